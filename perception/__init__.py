@@ -1,0 +1,1 @@
+"""perception: pure image/scan → metric-geometry stages (DESIGN.md §9). Imports neither sim, robot, MuJoCo nor rerun."""

@@ -1,0 +1,1 @@
+"""robot: HAL message types and interface, Ackermann kinematics, control loops, safety, the stack, drivers."""

@@ -1,0 +1,300 @@
+"""Robot configuration (DESIGN.md §4, §6, §8) and the one TOML loader every config file goes through.
+
+Defaults live here, once. A file is validated at the boundary: an unknown key, a wrong type or an
+out-of-range value raises :class:`ConfigError` whose message names the file and the field's dotted path.
+Angles in user-facing config carry ``_deg``; everything else is SI.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from perception.geometry import CameraIntrinsics, Mount
+
+
+class ConfigError(ValueError):
+    """A configuration file or value is invalid. ``str(err)`` is one line naming file and field."""
+
+
+class Strict(BaseModel):
+    """Base for all config models: unknown keys are errors, models are immutable."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+# --------------------------------------------------------------------------------------------- mounts
+class MountConfig(Strict):
+    """Sensor pose in ``base_link``: x, y, z [m], roll/pitch/yaw [deg] (positive pitch looks down)."""
+
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+    yaw_deg: float = 0.0
+
+    def to_mount(self) -> Mount:
+        return Mount(
+            self.x, self.y, self.z, math.radians(self.roll_deg), math.radians(self.pitch_deg), math.radians(self.yaw_deg)
+        )
+
+
+# --------------------------------------------------------------------------------------------- chassis
+class GeometryConfig(Strict):
+    """Table 3.1 of the thesis."""
+
+    wheelbase: float = Field(0.85, gt=0.1, le=5.0, description="[m] rear to front axle")
+    track: float = Field(0.585, gt=0.1, le=3.0, description="[m] wheel centre to wheel centre")
+    tire_radius: float = Field(0.23, gt=0.02, le=1.0, description="[m]")
+    tire_width: float = Field(0.09, gt=0.01, le=0.5, description="[m]")
+    height: float = Field(1.02, gt=0.1, le=3.0, description="[m] overall height")
+    body_length: float = Field(1.25, gt=0.1, le=6.0, description="[m] chassis box length")
+    body_width: float = Field(0.50, gt=0.1, le=3.0, description="[m] chassis box width (between the wheels)")
+    rear_overhang: float = Field(0.20, ge=0.0, le=2.0, description="[m] body behind the rear axle")
+    max_steer_deg: float = Field(35.0, gt=1.0, lt=60.0, description="[deg] virtual (bicycle) steering limit")
+    mass: float = Field(90.0, gt=1.0, le=2000.0, description="[kg] total mass")
+    com_height: float = Field(0.35, gt=0.0, le=2.0, description="[m] centre of mass above ground")
+
+    @property
+    def max_steer(self) -> float:
+        return math.radians(self.max_steer_deg)
+
+    @model_validator(mode="after")
+    def _check(self) -> "GeometryConfig":
+        if self.body_width >= self.track:
+            raise ValueError(f"body_width {self.body_width} must be narrower than track {self.track}")
+        return self
+
+
+class DriveConfig(Strict):
+    """BLDC rear drive through a differential, commanded by the VESC."""
+
+    gear_ratio: float = Field(22.0, gt=1.0, le=200.0, description="motor revs per wheel rev")
+    max_current_a: float = Field(40.0, gt=0.0, le=500.0, description="[A] motor phase current limit")
+    torque_constant: float = Field(0.11, gt=0.0, le=5.0, description="[N m/A] motor Kt")
+    max_motor_rpm: float = Field(5800.0, gt=100.0, le=50000.0, description="[rpm] no-load speed at battery voltage")
+    motor_inertia: float = Field(4.0e-4, gt=0.0, le=1.0, description="[kg m²] rotor inertia")
+    battery_voltage: float = Field(46.8, gt=0.0, le=100.0, description="[V] 13S Li-ion nominal")
+    encoder_counts_per_rev: int = Field(16384, ge=4, description="AS5047P 14-bit")
+    rolling_resistance: float = Field(0.015, ge=0.0, le=0.5, description="rolling resistance coefficient")
+    wheel_friction: float = Field(1.0, gt=0.05, le=3.0, description="tyre–asphalt sliding friction")
+
+
+class SteeringConfig(Strict):
+    """12 V DC motor through a rack and pinion, Roboclaw PWM, absolute encoder on the Teensy."""
+
+    motor_stall_torque: float = Field(6.0, gt=0.0, le=100.0, description="[N m] at the steering axis, full PWM")
+    max_rate_deg_s: float = Field(120.0, gt=1.0, le=2000.0, description="[deg/s] no-load steering rate, full PWM")
+    encoder_bits: int = Field(12, ge=6, le=20, description="absolute encoder resolution over one turn")
+    damping: float = Field(0.5, ge=0.0, le=100.0, description="[N m s/rad] linkage viscous damping")
+
+
+class PidGains(Strict):
+    """A PID loop's gains and limits. rate_hz is the loop rate; output in the loop's effort unit."""
+
+    kp: float = Field(ge=0.0)
+    ki: float = Field(0.0, ge=0.0)
+    kd: float = Field(0.0, ge=0.0)
+    rate_hz: float = Field(gt=0.0, le=10000.0)
+    out_min: float
+    out_max: float
+    d_filter_hz: float = Field(20.0, gt=0.0, description="[Hz] first-order low-pass on the derivative")
+    rate_limit: float = Field(math.inf, gt=0.0, description="max output change per second")
+    feedforward: float = Field(0.0, description="output per unit set-point, added to the PID output")
+
+    @model_validator(mode="after")
+    def _check(self) -> "PidGains":
+        if self.out_min >= self.out_max:
+            raise ValueError(f"out_min {self.out_min} must be below out_max {self.out_max}")
+        return self
+
+
+class ControlConfig(Strict):
+    """Host-side loops on top of the HAL (DESIGN.md §7, §8)."""
+
+    speed: PidGains = PidGains(kp=40.0, ki=120.0, kd=0.0, rate_hz=100.0, out_min=-40.0, out_max=40.0)
+    steering: PidGains = PidGains(kp=4.0, ki=2.0, kd=0.15, rate_hz=250.0, out_min=-1.0, out_max=1.0)
+    max_speed: float = Field(2.0, gt=0.0, le=10.0, description="[m/s] safety speed limit")
+    watchdog_timeout: float = Field(0.5, gt=0.0, le=10.0, description="[s] no fresh command -> brake, latched")
+
+
+# --------------------------------------------------------------------------------------------- sensors
+class CameraConfig(Strict):
+    name: str = "front"
+    enabled: bool = True
+    width: int = Field(640, ge=16, le=4096)
+    height: int = Field(480, ge=16, le=4096)
+    hfov_deg: float = Field(90.0, gt=10.0, lt=170.0)
+    rate_hz: float = Field(10.0, gt=0.0, le=120.0)
+    mount: MountConfig = MountConfig(x=0.95, y=0.0, z=1.0, pitch_deg=30.0)
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    depth: bool = False
+    noise_std: float = Field(2.0, ge=0.0, le=50.0, description="sensor noise, 8-bit levels (1σ)")
+    exposure: float = Field(1.0, gt=0.0, le=10.0, description="gain applied before quantisation")
+
+    def intrinsics(self) -> CameraIntrinsics:
+        return CameraIntrinsics.from_fov(self.width, self.height, self.hfov_deg, self.distortion)
+
+
+class LidarConfig(Strict):
+    """Horizontal 2D LiDAR for SLAM."""
+
+    enabled: bool = True
+    rate_hz: float = Field(10.0, gt=0.0, le=100.0)
+    fov_deg: float = Field(360.0, gt=1.0, le=360.0)
+    resolution_deg: float = Field(0.5, gt=0.01, le=10.0)
+    range_min: float = Field(0.1, ge=0.0)
+    range_max: float = Field(30.0, gt=0.5, le=300.0)
+    range_noise_std: float = Field(0.01, ge=0.0, le=1.0, description="[m] 1σ")
+    dropout_prob: float = Field(0.01, ge=0.0, le=1.0)
+    mount: MountConfig = MountConfig(x=0.6, y=0.0, z=1.08)
+
+
+class LrfConfig(Strict):
+    """Vertical-plane laser range finder (Hokuyo UTM-30LX-like) with reflection intensity."""
+
+    enabled: bool = True
+    rate_hz: float = Field(40.0, gt=0.0, le=100.0)
+    fov_deg: float = Field(270.0, gt=1.0, le=360.0)
+    resolution_deg: float = Field(0.25, gt=0.01, le=10.0)
+    range_min: float = Field(0.1, ge=0.0)
+    range_max: float = Field(30.0, gt=0.5, le=300.0)
+    range_noise_std: float = Field(0.01, ge=0.0, le=1.0, description="[m] 1σ (UTM-30LX: ±0.03 m)")
+    intensity_noise_std: float = Field(0.02, ge=0.0, le=1.0)
+    dropout_prob: float = Field(0.0, ge=0.0, le=1.0)
+    # Scan plane perpendicular to the ground and to the driving direction: body x -> left, body y -> up.
+    mount: MountConfig = MountConfig(x=0.3, y=0.0, z=1.30, roll_deg=90.0, yaw_deg=90.0)
+
+
+class ImuConfig(Strict):
+    enabled: bool = True
+    rate_hz: float = Field(100.0, gt=0.0, le=2000.0)
+    gyro_noise_std: float = Field(0.002, ge=0.0, description="[rad/s] 1σ white noise")
+    gyro_bias_std: float = Field(0.001, ge=0.0, description="[rad/s] 1σ of the constant bias drawn at start")
+    accel_noise_std: float = Field(0.05, ge=0.0, description="[m/s²] 1σ")
+    accel_bias_std: float = Field(0.02, ge=0.0, description="[m/s²] 1σ")
+    mount: MountConfig = MountConfig(x=0.4, y=0.0, z=0.4)
+
+
+class GnssOutage(Strict):
+    start: float = Field(ge=0.0, description="[s] sim time")
+    duration: float = Field(gt=0.0, description="[s]")
+
+
+class GnssConfig(Strict):
+    enabled: bool = True
+    rate_hz: float = Field(5.0, gt=0.0, le=100.0)
+    noise_std: float = Field(0.5, ge=0.0, description="[m] 1σ horizontal white noise")
+    bias_std: float = Field(0.3, ge=0.0, description="[m] 1σ of a slowly wandering bias")
+    bias_tau: float = Field(60.0, gt=0.0, description="[s] bias correlation time")
+    multipath_prob: float = Field(0.0, ge=0.0, le=1.0, description="per-fix probability of a multipath jump")
+    multipath_jump: float = Field(10.0, ge=0.0, description="[m] size of a multipath jump")
+    outages: tuple[GnssOutage, ...] = ()
+    mount: MountConfig = MountConfig(x=0.4, y=0.0, z=1.05)
+
+
+class EncoderConfig(Strict):
+    rate_hz: float = Field(100.0, gt=0.0, le=10000.0, description="drive encoder (VESC telemetry) rate")
+    steering_rate_hz: float = Field(250.0, gt=0.0, le=10000.0, description="steering encoder rate")
+
+
+class SensorsConfig(Strict):
+    cameras: tuple[CameraConfig, ...] = (CameraConfig(),)
+    lidar: LidarConfig = LidarConfig()
+    lrf: LrfConfig = LrfConfig()
+    imu: ImuConfig = ImuConfig()
+    gnss: GnssConfig = GnssConfig()
+    encoders: EncoderConfig = EncoderConfig()
+
+    @model_validator(mode="after")
+    def _unique_names(self) -> "SensorsConfig":
+        names = [c.name for c in self.cameras]
+        if len(set(names)) != len(names):
+            raise ValueError(f"camera names must be unique, got {names}")
+        return self
+
+
+class RobotConfig(Strict):
+    """Everything about the SPR itself: the same file configures the sim model and the real robot."""
+
+    name: str = "spr"
+    geometry: GeometryConfig = GeometryConfig()
+    drive: DriveConfig = DriveConfig()
+    steering: SteeringConfig = SteeringConfig()
+    control: ControlConfig = ControlConfig()
+    sensors: SensorsConfig = SensorsConfig()
+
+
+# --------------------------------------------------------------------------------------------- loader
+M = TypeVar("M", bound=BaseModel)
+
+
+def _format_error(source: str, err: ValidationError) -> str:
+    e = err.errors()[0]
+    loc = ".".join(str(p) for p in e["loc"]) or "<root>"
+    msg = e["msg"]
+    if e["type"] == "extra_forbidden":
+        msg = "unknown key"
+    value = e.get("input")
+    shown = "" if e["type"] in ("extra_forbidden", "missing") or isinstance(value, dict) else f" (got {value!r})"
+    more = f" [+{len(err.errors()) - 1} more]" if len(err.errors()) > 1 else ""
+    return f"{source}: {loc}: {msg}{shown}{more}"
+
+
+def validate(model: type[M], data: dict[str, Any], source: str = "<config>") -> M:
+    """Build ``model`` from plain data; raise a one-line :class:`ConfigError` naming the field path."""
+    try:
+        return model.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_error(source, err)) from None
+
+
+def set_dotted(data: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
+    """Return a copy of nested ``data`` with ``a.b.c = value`` (creating tables as needed)."""
+    out = dict(data)
+    node = out
+    parts = dotted.split(".")
+    for p in parts[:-1]:
+        child = node.get(p, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"{dotted}: '{p}' is not a table")
+        node[p] = dict(child)
+        node = node[p]
+    node[parts[-1]] = value
+    return out
+
+
+def load_toml(model: type[M], path: str | Path, overrides: dict[str, Any] | None = None) -> M:
+    """Read a TOML file into ``model``; ``overrides`` maps dotted paths to values applied on top."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such file")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from None
+    for k, v in (overrides or {}).items():
+        data = set_dotted(data, k, v)
+    return validate(model, data, str(path))
+
+
+def dump_toml(model: BaseModel) -> str:
+    """The resolved config as TOML (infinite floats and None dropped, as TOML has no null)."""
+    import tomli_w
+
+    def clean(v):
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items() if x is not None and not (isinstance(x, float) and math.isinf(x))}
+        if isinstance(v, (list, tuple)):
+            return [clean(x) for x in v]
+        return v
+
+    return tomli_w.dumps(clean(model.model_dump(mode="json")))
+
+
+Backend = Literal["sim", "real", "replay"]
