@@ -1,0 +1,58 @@
+"""Small result types that perception produces and mapping consumes."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+
+class SegClass(IntEnum):
+    """Per-pixel classes of every segmenter (classical and CNN share them)."""
+
+    GROUND = 0
+    MARKING = 1
+    VEHICLE = 2
+    OTHER = 3
+
+
+@dataclass(frozen=True)
+class LineSegment:
+    """One painted line: centre-line endpoints p0, p1 (x, y) [m] in ``frame``; paint width [m];
+    support = how many detections (Hough fragments or map observations) back it."""
+
+    p0: tuple[float, float]
+    p1: tuple[float, float]
+    width: float = 0.1
+    support: int = 1
+    frame: str = "base_link"
+
+    @property
+    def length(self) -> float:
+        return float(np.hypot(self.p1[0] - self.p0[0], self.p1[1] - self.p0[1]))
+
+    @property
+    def angle(self) -> float:
+        """Direction [rad] of p0 -> p1."""
+        return float(np.arctan2(self.p1[1] - self.p0[1], self.p1[0] - self.p0[0]))
+
+
+@dataclass(frozen=True)
+class Footprint:
+    """A vehicle's oriented box on the ground: centre (x, y) [m], length/width [m] along/across
+    ``yaw`` [rad], in ``frame``; confidence in [0, 1]."""
+
+    center: tuple[float, float]
+    length: float
+    width: float
+    yaw: float
+    confidence: float = 1.0
+    frame: str = "base_link"
+
+    def corners(self) -> np.ndarray:
+        """(4,2) corners, counter-clockwise."""
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        hl, hw = self.length / 2.0, self.width / 2.0
+        local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+        return np.asarray(self.center) + local @ np.array([[c, s], [-s, c]])

@@ -1,0 +1,1 @@
+"""Simulated exteroceptive sensors (cameras, RGB-D, 2D LiDAR, vertical LRF) for the sim backend."""
