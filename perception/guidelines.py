@@ -1,0 +1,351 @@
+"""Laser guideline extraction from a vertical-plane LRF (Wanayuth, Ohya, Tsubouchi; DESIGN.md §9.7).
+
+The LRF scans a plane perpendicular to the ground and to the driving direction (``base_link`` y–z
+plane). The method, one function per step:
+
+1. :func:`split_scan` — beams → 3D points in ``base_link``; a height threshold ``H_threshold`` splits
+   them into *ground* and *object* points.
+2. :func:`fit_intensity_line` — a straight line ``intensity = a·range + b`` through the asphalt
+   returns (robust fit: paint is the upper outlier); ground points whose intensity lies above the line
+   plus a margin are *guideline* points (:func:`guideline_mask`).
+3. :func:`accumulate` — scans and their poses (``base_link`` in a path frame whose x runs along the
+   drive, as in the paper) stack into one labelled cloud.
+4. :func:`detect_guidelines` — guideline points within the range ``V`` beyond the nearest guideline
+   point of each side are kept (this drops the far end line that would join the dividers) and grouped
+   into separate guidelines by connected components on a grid.
+5. :func:`pair_guidelines` — neighbouring guidelines of one side whose spacing is a plausible spot
+   width bound one spot.
+6. :func:`spot_vehicle_points` — object points between a pair of guidelines are that spot's vehicle.
+
+Inputs are plain arrays (ranges, angles, intensities) and a :class:`perception.geometry.Mount`;
+beams are in the sensor body x–y plane at ``angle`` about body z (``robot.hal.LaserScan`` layout).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from perception.geometry import Mount, Pose2
+
+GROUND, GUIDELINE, OBJECT = 0, 1, 2  # point labels in an accumulated cloud
+
+
+@dataclass(frozen=True)
+class GuidelineParams:
+    """Parameters of the method (lengths [m]).
+
+    height_threshold: points below it (``base_link`` z) are ground, above it objects (H_threshold).
+    intensity_line: a fixed separating line (a, b) with intensity = a·range + b (the paper sets it by
+        two points, experimentally); None fits the asphalt line to the data.
+    intensity_margin_sigma / intensity_margin_min: the fitted line is raised by
+        max(k·σ_asphalt, min) to separate paint from asphalt.
+    band: V, the range kept beyond the nearest guideline point of each side (paper: 2 m).
+    cell: grid cell of the connected-component grouping; gap: largest gap bridged inside one line.
+    min_points / min_length: smaller groups are dropped (far, low-quality guideline data).
+    max_tilt_deg: a guideline must run across the path (within this angle of the path-frame y axis;
+        45° angled stalls pass): drops the bottom edge of a vehicle's near face, which lies below the
+        height threshold and can be brighter than asphalt.
+    spot_width: (min, max) spacing of two guidelines that bound one spot.
+    spot_depth: how far beyond the band start a spot's vehicle points are collected; aisle_overhang:
+        how far towards the robot (vehicles sticking out of their spot).
+    """
+
+    height_threshold: float = 0.10
+    intensity_line: tuple[float, float] | None = None
+    intensity_margin_sigma: float = 4.0
+    intensity_margin_min: float = 0.05
+    band: float = 2.0
+    band_start_quantile: float = 0.02
+    cell: float = 0.05
+    gap: float = 0.15
+    min_points: int = 8
+    min_length: float = 0.5
+    max_tilt_deg: float = 50.0
+    spot_width: tuple[float, float] = (1.8, 4.0)
+    spot_depth: float = 6.5
+    aisle_overhang: float = 1.0
+
+
+@dataclass(frozen=True)
+class ScanSplit:
+    """One scan split by height: ``points`` (N,3) [m] in ``base_link``, ``ranges`` (N,) [m],
+    ``intensities`` (N,), ``ground`` (N,) bool (the rest are object points). Invalid beams are dropped."""
+
+    points: np.ndarray
+    ranges: np.ndarray
+    intensities: np.ndarray
+    ground: np.ndarray
+
+
+@dataclass(frozen=True)
+class LrfCloud:
+    """Scans stacked in the path frame: ``points`` (N,3) [m]; ``labels`` (N,) GROUND/GUIDELINE/OBJECT;
+    ``lateral`` (N,) [m] the point's ``base_link`` y at scan time (its side and distance from the
+    robot's path); ``ranges`` (N,) [m]; ``intensities`` (N,)."""
+
+    points: np.ndarray
+    labels: np.ndarray
+    lateral: np.ndarray
+    ranges: np.ndarray
+    intensities: np.ndarray
+
+
+@dataclass(frozen=True)
+class Guideline:
+    """One painted line seen by the LRF, in the path frame: ``p0``/``p1`` endpoints (x, y) [m] (p0
+    nearer the robot's path), ``centroid`` (x, y) [m], ``side`` +1 left / -1 right of the path,
+    ``support`` = number of guideline points."""
+
+    p0: tuple[float, float]
+    p1: tuple[float, float]
+    centroid: tuple[float, float]
+    side: int
+    support: int
+
+    @property
+    def length(self) -> float:
+        return float(np.hypot(self.p1[0] - self.p0[0], self.p1[1] - self.p0[1]))
+
+    def x_at(self, y: np.ndarray) -> np.ndarray:
+        """Path-frame x [m] of the guideline (extended as a straight line) at lateral y [m]."""
+        dx, dy = self.p1[0] - self.p0[0], self.p1[1] - self.p0[1]
+        y = np.asarray(y, dtype=float)
+        if abs(dy) < 1e-9:
+            return np.full_like(y, self.centroid[0])
+        return self.centroid[0] + (y - self.centroid[1]) * dx / dy
+
+
+@dataclass(frozen=True)
+class SpotBounds:
+    """A spot bounded by two guidelines of one side: ``lower`` has the smaller path x."""
+
+    lower: Guideline
+    upper: Guideline
+    side: int
+    band_start: float  # [m] |lateral| where this side's guidelines begin
+
+    @property
+    def width(self) -> float:
+        return float(self.upper.centroid[0] - self.lower.centroid[0])
+
+
+@dataclass(frozen=True)
+class SpotScan:
+    """A spot's bounds and the object (vehicle) points found between them (path frame, (M,3) [m])."""
+
+    bounds: SpotBounds
+    vehicle_points: np.ndarray = field(repr=False)
+
+    @property
+    def occupied(self) -> bool:
+        return len(self.vehicle_points) > 0
+
+
+def split_scan(
+    ranges: np.ndarray,
+    angles: np.ndarray,
+    mount: Mount,
+    intensities: np.ndarray | None = None,
+    params: GuidelineParams = GuidelineParams(),
+    range_min: float = 0.0,
+    range_max: float = np.inf,
+) -> ScanSplit:
+    """Step 1: beams [m], [rad] (sensor body x–y plane) → ``base_link`` points, split by height.
+
+    NaN, non-finite and out-of-range beams are dropped; missing intensities become NaN.
+    """
+    r = np.asarray(ranges, dtype=float).ravel()
+    a = np.asarray(angles, dtype=float).ravel()
+    if a.shape != r.shape:
+        raise ValueError(f"ranges and angles differ in length: {r.shape} vs {a.shape}")
+    inten = np.full_like(r, np.nan) if intensities is None else np.asarray(intensities, dtype=float).ravel()
+    if inten.shape != r.shape:
+        raise ValueError(f"ranges and intensities differ in length: {r.shape} vs {inten.shape}")
+    ok = np.isfinite(r) & (r >= range_min) & (r <= range_max) & (r > 0.0)
+    r, a, inten = r[ok], a[ok], inten[ok]
+    body = np.column_stack((r * np.cos(a), r * np.sin(a), np.zeros_like(r)))
+    pts = body @ mount.rotation.T + mount.translation
+    return ScanSplit(pts, r, inten, pts[:, 2] < params.height_threshold)
+
+
+def fit_intensity_line(ranges: np.ndarray, intensities: np.ndarray, iterations: int = 5) -> tuple[float, float, float]:
+    """Step 2: robust straight line intensity = a·range + b through the asphalt returns.
+
+    Paint is the bright minority, so the start is a line through per-range-bin medians (asphalt in every
+    bin where paint is under half the returns) and the spread σ comes from the residuals *below* the
+    line (asphalt only); then the line is refitted by least squares on the returns within 3σ.
+    Returns (a, b, σ) with σ the spread [intensity units] of asphalt about the line.
+    """
+    r = np.asarray(ranges, dtype=float).ravel()
+    i = np.asarray(intensities, dtype=float).ravel()
+    ok = np.isfinite(r) & np.isfinite(i)
+    r, i = r[ok], i[ok]
+    if len(r) < 2:
+        raise ValueError(f"need at least 2 ground points with intensity to fit the line, got {len(r)}")
+    edges = np.unique(np.quantile(r, np.linspace(0.0, 1.0, min(12, len(r) // 5 + 2))))
+    if len(edges) >= 3:
+        b_idx = np.clip(np.searchsorted(edges, r, side="right") - 1, 0, len(edges) - 2)
+        bins = [k for k in range(len(edges) - 1) if np.any(b_idx == k)]
+        rm = np.array([np.median(r[b_idx == k]) for k in bins])
+        im = np.array([np.median(i[b_idx == k]) for k in bins])
+        a, b = np.polyfit(rm, im, 1) if np.ptp(rm) > 1e-6 else (0.0, float(np.median(i)))
+    else:
+        a, b = 0.0, float(np.median(i))
+    sigma = 0.0
+    for _ in range(iterations):
+        res = i - (a * r + b)
+        below = res[res <= 0.0]
+        sigma = float(np.sqrt(np.mean(below**2))) if len(below) else 0.0
+        sigma = max(sigma, 1e-9)
+        keep = np.abs(res) <= 3.0 * sigma
+        if keep.sum() < 2:
+            break
+        if np.ptp(r[keep]) > 1e-6:
+            a, b = np.polyfit(r[keep], i[keep], 1)
+        else:
+            a, b = 0.0, float(np.mean(i[keep]))
+    return float(a), float(b), float(sigma)
+
+
+def guideline_mask(
+    ranges: np.ndarray, intensities: np.ndarray, params: GuidelineParams = GuidelineParams()
+) -> np.ndarray:
+    """Step 2: which ground returns are paint (intensity above the separating line)."""
+    r = np.asarray(ranges, dtype=float)
+    i = np.asarray(intensities, dtype=float)
+    if params.intensity_line is not None:
+        a, b = params.intensity_line
+        margin = 0.0
+    else:
+        if np.isfinite(i).sum() < 2:
+            return np.zeros(r.shape, dtype=bool)
+        a, b, sigma = fit_intensity_line(r, i)
+        margin = max(params.intensity_margin_sigma * sigma, params.intensity_margin_min)
+    with np.errstate(invalid="ignore"):
+        return np.nan_to_num(i, nan=-np.inf) > a * r + b + margin
+
+
+def accumulate(
+    splits: list[ScanSplit], poses: list[Pose2], params: GuidelineParams = GuidelineParams()
+) -> LrfCloud:
+    """Step 3: stack scans into the path frame (``poses[k]`` = ``base_link`` of scan k in that frame)
+    and label ground returns as guideline/asphalt with one intensity line fitted to all of them."""
+    if len(splits) != len(poses):
+        raise ValueError(f"{len(splits)} scans but {len(poses)} poses")
+    if not splits:
+        z = np.zeros((0,))
+        return LrfCloud(np.zeros((0, 3)), z.astype(np.int8), z, z, z)
+    pts, lat, rng, inten, ground = [], [], [], [], []
+    for s, p in zip(splits, poses):
+        xy = p.transform_points(s.points[:, :2])
+        pts.append(np.column_stack((xy, s.points[:, 2])))
+        lat.append(s.points[:, 1])
+        rng.append(s.ranges)
+        inten.append(s.intensities)
+        ground.append(s.ground)
+    points, lateral = np.vstack(pts), np.concatenate(lat)
+    ranges, intensities, ground = np.concatenate(rng), np.concatenate(inten), np.concatenate(ground)
+    labels = np.full(len(points), OBJECT, dtype=np.int8)
+    labels[ground] = GROUND
+    paint = guideline_mask(ranges[ground], intensities[ground], params)
+    gi = np.flatnonzero(ground)
+    labels[gi[paint]] = GUIDELINE
+    return LrfCloud(points, labels, lateral, ranges, intensities)
+
+
+def _band_start(cloud: LrfCloud, side: int, params: GuidelineParams) -> float | None:
+    sel = (cloud.labels == GUIDELINE) & (np.sign(cloud.lateral) == side)
+    if sel.sum() < params.min_points:
+        return None
+    return float(np.quantile(np.abs(cloud.lateral[sel]), params.band_start_quantile))
+
+
+def _groups(xy: np.ndarray, params: GuidelineParams) -> list[np.ndarray]:
+    """Connected components of the points rasterised on a grid (gaps up to ``params.gap`` bridged)."""
+    lo = xy.min(axis=0) - 2 * params.gap
+    idx = np.floor((xy - lo) / params.cell).astype(int)
+    shape = idx.max(axis=0) + 1 + int(np.ceil(2 * params.gap / params.cell))
+    grid = np.zeros((shape[1], shape[0]), dtype=np.uint8)
+    grid[idx[:, 1], idx[:, 0]] = 255
+    k = 2 * int(np.ceil(params.gap / (2 * params.cell))) + 1
+    bridged = cv2.dilate(grid, np.ones((k, k), np.uint8))
+    _, lab = cv2.connectedComponents(bridged, connectivity=8)
+    point_lab = lab[idx[:, 1], idx[:, 0]]
+    return [np.flatnonzero(point_lab == v) for v in np.unique(point_lab)]
+
+
+def detect_guidelines(cloud: LrfCloud, params: GuidelineParams = GuidelineParams()) -> list[Guideline]:
+    """Step 4: guideline points within ``band`` of each side's nearest guideline → one Guideline per
+    group, endpoints along the group's principal axis; sorted by side then path x."""
+    out: list[Guideline] = []
+    for side in (1, -1):
+        start = _band_start(cloud, side, params)
+        if start is None:
+            continue
+        lat = np.abs(cloud.lateral)
+        sel = (cloud.labels == GUIDELINE) & (np.sign(cloud.lateral) == side)
+        sel &= (lat >= start - params.cell) & (lat <= start + params.band)
+        xy = cloud.points[sel, :2]
+        if len(xy) < params.min_points:
+            continue
+        for g in _groups(xy, params):
+            if len(g) < params.min_points:
+                continue
+            pts = xy[g]
+            c = pts.mean(axis=0)
+            _, _, vt = np.linalg.svd(pts - c, full_matrices=False)
+            d = vt[0]
+            t = (pts - c) @ d
+            a, b = c + t.min() * d, c + t.max() * d
+            if np.hypot(*(b - a)) < params.min_length:
+                continue
+            if np.degrees(np.arccos(min(1.0, abs(d[1])))) > params.max_tilt_deg:
+                continue
+            if abs(a[1]) > abs(b[1]):  # p0 is the end nearer the path (smaller |y| in the path frame)
+                a, b = b, a
+            out.append(Guideline(tuple(map(float, a)), tuple(map(float, b)), tuple(map(float, c)), side, len(g)))
+    out.sort(key=lambda g: (-g.side, g.centroid[0]))
+    return out
+
+
+def pair_guidelines(
+    guidelines: list[Guideline], cloud: LrfCloud, params: GuidelineParams = GuidelineParams()
+) -> list[SpotBounds]:
+    """Step 5: neighbouring guidelines of one side (by mean path x) whose spacing lies in
+    ``spot_width`` bound a spot."""
+    spots: list[SpotBounds] = []
+    for side in (1, -1):
+        lines = sorted((g for g in guidelines if g.side == side), key=lambda g: g.centroid[0])
+        start = _band_start(cloud, side, params)
+        for lo, hi in zip(lines, lines[1:]):
+            if params.spot_width[0] <= hi.centroid[0] - lo.centroid[0] <= params.spot_width[1]:
+                spots.append(SpotBounds(lo, hi, side, float(start)))
+    return spots
+
+
+def spot_vehicle_points(cloud: LrfCloud, spots: list[SpotBounds], params: GuidelineParams = GuidelineParams()) -> list[SpotScan]:
+    """Step 6: object points between each pair of guidelines (on the spot's side, from
+    ``aisle_overhang`` before the band start to ``spot_depth`` beyond it) are that spot's vehicle."""
+    obj = cloud.labels == OBJECT
+    out = []
+    for s in spots:
+        lat = cloud.lateral * s.side
+        sel = obj & (lat >= s.band_start - params.aisle_overhang) & (lat <= s.band_start + params.spot_depth)
+        p = cloud.points[sel]
+        x_lo, x_hi = s.lower.x_at(p[:, 1]), s.upper.x_at(p[:, 1])
+        between = (p[:, 0] > x_lo) & (p[:, 0] < x_hi)
+        out.append(SpotScan(s, p[between]))
+    return out
+
+
+def extract_spots(
+    splits: list[ScanSplit], poses: list[Pose2], params: GuidelineParams = GuidelineParams()
+) -> tuple[LrfCloud, list[Guideline], list[SpotScan]]:
+    """Steps 3–6 in order: accumulate, detect guidelines, pair them, collect each spot's vehicle points."""
+    cloud = accumulate(splits, poses, params)
+    lines = detect_guidelines(cloud, params)
+    spots = pair_guidelines(lines, cloud, params)
+    return cloud, lines, spot_vehicle_points(cloud, spots, params)
