@@ -1,0 +1,325 @@
+"""Incremental line-marking map (DESIGN.md §10, thesis Chapter 5).
+
+Each segment perception reports in ``base_link`` is moved into ``map`` with the robot pose. An R-tree
+over the map segments' bounding boxes finds the few map segments near it; those that pass the angle,
+perpendicular-offset and longitudinal overlap-or-gap gates are merged with it into one segment. The
+merge is a support-weighted average kept as running sums (so the result does not depend on the order
+in which observations arrive, up to the gates):
+
+- direction: the doubled-angle vector sum ``Σ w (cos 2θ, sin 2θ)`` (sign-free, so p0/p1 order is moot),
+- position: the weighted centroid ``Σ w m / Σ w`` of the observations' midpoints (on the line),
+- width: ``Σ w width / Σ w``,
+- extent: the union of the projections of the extreme observed endpoints onto the merged line.
+
+A merged segment is re-indexed (delete + insert). Each update touches only the R-tree neighbourhood
+of the new segment, so its cost does not grow with the map (``bench_line_map`` measures it).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from typing import Iterable, Sequence
+
+import numpy as np
+from rtree import index
+
+from perception.geometry import Pose2
+from perception.types import LineSegment
+
+
+@dataclass(frozen=True)
+class LineMapConfig:
+    """Association gates of the line map.
+
+    angle_gate_deg [deg]: largest direction difference of segments that merge.
+    offset_gate [m]: largest perpendicular distance between the two lines where they meet.
+    gap_gate [m]: largest longitudinal gap between collinear segments that merge (overlap is < 0).
+    min_support: segments with less support are left out of ``segments()``.
+    index_pad [m]: the R-tree holds each bounding box grown by this much, so a merge that grows a
+    segment by less needs no re-indexing (R-tree deletes are the costly operation).
+    """
+
+    angle_gate_deg: float = 6.0
+    offset_gate: float = 0.15
+    gap_gate: float = 0.5
+    min_support: int = 1
+    index_pad: float = 0.25
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.angle_gate_deg < 45.0):
+            raise ValueError(f"angle_gate_deg={self.angle_gate_deg} must be in (0, 45)")
+        if self.offset_gate <= 0.0 or self.gap_gate < 0.0 or self.index_pad < 0.0:
+            raise ValueError(f"offset_gate={self.offset_gate} must be > 0, gap_gate={self.gap_gate} and "
+                             f"index_pad={self.index_pad} >= 0")
+
+
+@dataclass
+class _Track:
+    """Sufficient statistics of one map segment (support-weighted sums) and its extreme endpoints."""
+
+    w: float  # Σ support
+    sm: np.ndarray  # Σ w * midpoint (2,)
+    s2: np.ndarray  # Σ w * (cos 2θ, sin 2θ) (2,)
+    sw: float  # Σ w * width
+    ends: np.ndarray  # (2,2) extreme observed endpoints (raw points, not projected)
+
+    @staticmethod
+    def from_points(p0: np.ndarray, p1: np.ndarray, width: float, support: float) -> "_Track":
+        d = p1 - p0
+        th = np.arctan2(d[1], d[0])
+        w = float(max(support, 1))
+        return _Track(w, w * 0.5 * (p0 + p1), w * np.array([np.cos(2 * th), np.sin(2 * th)]), w * width,
+                      np.array([p0, p1], dtype=float))
+
+    # geometry derived from the sums ------------------------------------------------------------
+    def centre(self) -> np.ndarray:
+        return self.sm / self.w
+
+    def direction(self) -> np.ndarray:
+        th = 0.5 * np.arctan2(self.s2[1], self.s2[0])
+        return np.array([np.cos(th), np.sin(th)])
+
+    def endpoints(self) -> np.ndarray:
+        """(2,2) endpoints on the merged line: the extremes' projections."""
+        c, d = self.centre(), self.direction()
+        t = (self.ends - c) @ d
+        return np.array([c + t.min() * d, c + t.max() * d])
+
+    def bbox(self) -> tuple[float, float, float, float]:
+        e = self.endpoints()
+        lo, hi = e.min(axis=0), e.max(axis=0)
+        return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
+
+    def merged(self, other: "_Track") -> "_Track":
+        t = _Track(self.w + other.w, self.sm + other.sm, self.s2 + other.s2, self.sw + other.sw, self.ends)
+        c, d = t.centre(), t.direction()
+        pts = np.vstack((self.ends, other.ends))
+        proj = (pts - c) @ d
+        t.ends = pts[[int(np.argmin(proj)), int(np.argmax(proj))]].copy()
+        return t
+
+    def segment(self) -> LineSegment:
+        e = self.endpoints()
+        return LineSegment((float(e[0, 0]), float(e[0, 1])), (float(e[1, 0]), float(e[1, 1])),
+                           width=float(self.sw / self.w), support=int(round(self.w)), frame="map")
+
+
+def _gates_pass(a: _Track, b: _Track, cos_gate: float, offset_gate: float, gap_gate: float) -> bool:
+    """Angle, perpendicular-offset and longitudinal overlap-or-gap gates between two segments."""
+    da, db = a.direction(), b.direction()
+    if abs(float(da @ db)) < cos_gate:
+        return False
+    ref, oth = (a, b) if a.w >= b.w else (b, a)
+    c, d = ref.centre(), ref.direction()
+    n = np.array([-d[1], d[0]])
+    er, eo = ref.endpoints(), oth.endpoints()
+    tr, to = (er - c) @ d, (eo - c) @ d
+    r0, r1 = tr.min(), tr.max()
+    o0, o1 = to.min(), to.max()
+    gap = max(r0, o0) - min(r1, o1)
+    if gap > gap_gate:
+        return False
+    # offset of the other line from the reference where the two meet (centre of overlap or of gap)
+    tm = 0.5 * (max(r0, o0) + min(r1, o1))
+    do = oth.direction()
+    if abs(float(do @ d)) < 1e-9:
+        return False
+    oc = oth.centre()
+    s = (tm - float((oc - c) @ d)) / float(do @ d)
+    q = oc + s * do
+    return abs(float((q - c) @ n)) <= offset_gate
+
+
+class LineMap:
+    """The incremental line-marking map in ``map``; segments keyed by integer ids in an R-tree."""
+
+    def __init__(self, config: LineMapConfig | None = None) -> None:
+        self.config = config or LineMapConfig()
+        self._tracks: dict[int, _Track] = {}
+        self._bbox: dict[int, tuple[float, float, float, float]] = {}
+        self._index = index.Index(interleaved=True)
+        self._next_id = 0
+        self._cos_gate = float(np.cos(np.radians(self.config.angle_gate_deg)))
+
+    def __len__(self) -> int:
+        return len(self._tracks)
+
+    # index bookkeeping -------------------------------------------------------------------------
+    def _padded_bbox(self, track: _Track) -> tuple[float, float, float, float]:
+        x0, y0, x1, y1 = track.bbox()
+        p = self.config.index_pad
+        return (x0 - p, y0 - p, x1 + p, y1 + p)
+
+    def _insert(self, tid: int, track: _Track) -> None:
+        bb = self._padded_bbox(track)
+        self._tracks[tid] = track
+        self._bbox[tid] = bb
+        self._index.insert(tid, bb)
+
+    def _delete(self, tid: int) -> None:
+        self._index.delete(tid, self._bbox.pop(tid))
+        del self._tracks[tid]
+
+    def _replace(self, tid: int, track: _Track) -> None:
+        """Store the grown ``track`` under ``tid``; re-index only if it left its indexed box."""
+        x0, y0, x1, y1 = track.bbox()
+        b = self._bbox[tid]
+        if b[0] <= x0 and b[1] <= y0 and b[2] >= x1 and b[3] >= y1:
+            self._tracks[tid] = track
+        else:
+            self._delete(tid)
+            self._insert(tid, track)
+
+    def query(self, bbox: tuple[float, float, float, float]) -> list[int]:
+        """Ids of map segments whose indexed (padded) bounding box intersects ``bbox`` =
+        (xmin, ymin, xmax, ymax) [m]."""
+        return sorted(self._index.intersection(bbox))
+
+    def query_brute_force(self, bbox: tuple[float, float, float, float]) -> list[int]:
+        """Same answer as ``query`` by scanning every segment (reference for tests)."""
+        x0, y0, x1, y1 = bbox
+        return sorted(i for i, b in self._bbox.items() if b[0] <= x1 and b[2] >= x0 and b[1] <= y1 and b[3] >= y0)
+
+    # the update ----------------------------------------------------------------------------------
+    def update(self, segments_base: Sequence[LineSegment], pose: Pose2) -> list[int]:
+        """Move ``segments_base`` (in ``base_link``, or already in ``map``) into the map with ``pose``
+        (base_link in map) and merge each with the map segments it associates with.
+
+        Returns, per input segment, the id of the map segment that now holds it.
+        """
+        cfg = self.config
+        margin = max(cfg.offset_gate, cfg.gap_gate)
+        out: list[int] = []
+        redirect: dict[int, int] = {}
+        for seg in segments_base:
+            if seg.frame == "map":
+                pts = np.array([seg.p0, seg.p1], dtype=float)
+            elif seg.frame == "base_link":
+                pts = pose.transform_points(np.array([seg.p0, seg.p1], dtype=float))
+            else:
+                raise ValueError(f"segment frame {seg.frame!r} is neither 'base_link' nor 'map'")
+            if not np.all(np.isfinite(pts)) or np.hypot(*(pts[1] - pts[0])) <= 1e-6:
+                out.append(-1)
+                continue
+            track = _Track.from_points(pts[0], pts[1], seg.width, seg.support)
+            keep = -1
+            while True:  # merge until the grown segment associates with nothing more
+                x0, y0, x1, y1 = track.bbox()
+                cands = [i for i in self._index.intersection((x0 - margin, y0 - margin, x1 + margin, y1 + margin))
+                         if i != keep]
+                hits = [i for i in sorted(cands)
+                        if _gates_pass(track, self._tracks[i], self._cos_gate, cfg.offset_gate, cfg.gap_gate)]
+                if not hits:
+                    break
+                for i in hits:
+                    track = track.merged(self._tracks[i])
+                if keep >= 0:
+                    hits.append(keep)
+                keep = min(hits)
+                for i in hits:
+                    if i != keep:
+                        self._delete(i)
+                        redirect[i] = keep
+                self._replace(keep, track)
+            if keep < 0:
+                keep = self._next_id
+                self._next_id += 1
+                self._insert(keep, track)
+            out.append(keep)
+        # ids merged away later in this update point at their survivor
+        for k, v in list(redirect.items()):
+            while v in redirect:
+                v = redirect[v]
+            redirect[k] = v
+        return [redirect.get(i, i) for i in out]
+
+    # read-out --------------------------------------------------------------------------------
+    def segments(self, min_support: int | None = None) -> list[LineSegment]:
+        """Map segments (frame ``map``) with support >= ``min_support`` (config default), by id."""
+        ms = self.config.min_support if min_support is None else min_support
+        return [t.segment() for _, t in sorted(self._tracks.items()) if t.w >= ms]
+
+    def items(self) -> list[tuple[int, LineSegment]]:
+        """(id, segment) pairs of every map segment, by id."""
+        return [(i, t.segment()) for i, t in sorted(self._tracks.items())]
+
+    # serialisation ---------------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """Plain JSON-able state (config, next id, per segment its running sums)."""
+        return {
+            "config": asdict(self.config),
+            "next_id": self._next_id,
+            "segments": [
+                {"id": i, "w": t.w, "sm": t.sm.tolist(), "s2": t.s2.tolist(), "sw": t.sw, "ends": t.ends.tolist()}
+                for i, t in sorted(self._tracks.items())
+            ],
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "LineMap":
+        """Inverse of ``to_dict``; the R-tree is bulk-loaded."""
+        m = cls(LineMapConfig(**data["config"]))
+        m._next_id = int(data["next_id"])
+        for s in data["segments"]:
+            t = _Track(float(s["w"]), np.asarray(s["sm"], float), np.asarray(s["s2"], float), float(s["sw"]),
+                       np.asarray(s["ends"], float))
+            m._tracks[int(s["id"])] = t
+            m._bbox[int(s["id"])] = m._padded_bbox(t)
+        m._index = _bulk_index(m._bbox.items())
+        return m
+
+
+def _bulk_index(items: Iterable[tuple[int, tuple[float, float, float, float]]]) -> index.Index:
+    items = list(items)
+    if not items:
+        return index.Index(interleaved=True)
+    return index.Index(((i, bb, None) for i, bb in items), interleaved=True)
+
+
+def bench_line_map(sizes: Sequence[int] = (100, 1_000, 10_000, 100_000), n_updates: int = 300,
+                   rng: np.random.Generator | None = None) -> dict:
+    """Mapping update cost against map size (a benchmark, not a test).
+
+    For each size N a map of N separate segments (a grid of 2 m dashes, 3 m apart) is bulk-loaded,
+    then ``n_updates`` updates of 4 noisy observations each (half of them re-observing mapped
+    segments, half new) are timed. Returns per size the mean cost per update [s] and the log-log slope
+    of cost against N (target <= 0.3).
+    """
+    rng = rng or np.random.default_rng(0)
+    per_update: dict[int, float] = {}
+    for n in sizes:
+        side = int(np.ceil(np.sqrt(n)))
+        ij = np.array([(k // side, k % side) for k in range(n)], dtype=float)
+        tracks = {}
+        for k, (i, j) in enumerate(ij):
+            p0 = np.array([3.0 * i, 3.0 * j])
+            tracks[k] = _Track.from_points(p0, p0 + (2.0, 0.0), 0.1, 1)
+        m = LineMap()
+        m._tracks = tracks
+        m._bbox = {k: m._padded_bbox(t) for k, t in tracks.items()}
+        m._index = _bulk_index(m._bbox.items())
+        m._next_id = n
+        extent = 3.0 * side
+        batches = []
+        for u in range(n_updates):
+            segs = []
+            for _ in range(4):
+                if u % 2 == 0:  # re-observe a mapped dash
+                    k = int(rng.integers(n))
+                    p0 = np.array([3.0 * ij[k, 0], 3.0 * ij[k, 1]]) + rng.normal(0, 0.02, 2)
+                    p1 = p0 + (2.0, 0.0) + rng.normal(0, 0.02, 2)
+                else:  # something new, between the dashes
+                    p0 = rng.uniform(0, extent, 2) + (0.0, 1.5)
+                    p1 = p0 + (0.0, 1.0)
+                segs.append(LineSegment(tuple(p0), tuple(p1), frame="map"))
+            batches.append(segs)
+        t0 = time.perf_counter()
+        for segs in batches:
+            m.update(segs, Pose2())
+        per_update[n] = (time.perf_counter() - t0) / n_updates
+    ns = np.array(sorted(per_update), dtype=float)
+    cost = np.array([per_update[int(k)] for k in ns])
+    slope = float(np.polyfit(np.log(ns), np.log(cost), 1)[0]) if len(ns) > 1 else float("nan")
+    return {"sizes": [int(k) for k in ns], "seconds_per_update": cost.tolist(), "loglog_slope": slope,
+            "target_slope": 0.3, "ok": bool(slope <= 0.3)}

@@ -1,0 +1,153 @@
+import json
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from mapping.line_map import LineMap, LineMapConfig
+from perception.geometry import Pose2
+from perception.types import LineSegment
+
+FAST = settings(max_examples=25, deadline=None, derandomize=True)
+
+# well separated true lines: (p0, p1)
+TRUE_LINES = [((0.0, 0.0), (6.0, 0.0)), ((0.0, 2.7), (6.0, 2.7)), ((0.0, -1.0), (0.0, -6.5)),
+              ((3.0, -2.0), (7.0, -6.0)), ((10.0, 0.0), (10.0, 5.5))]
+
+
+def _fragments(rng: np.random.Generator, per_line: int = 6) -> list[LineSegment]:
+    """Noisy overlapping observations of TRUE_LINES, in map frame, chained so they cover each line."""
+    out = []
+    for p0, p1 in TRUE_LINES:
+        a, b = np.array(p0), np.array(p1)
+        d = b - a
+        n = np.array([-d[1], d[0]]) / np.linalg.norm(d)
+        for k in range(per_line):
+            t0 = max(0.0, k / per_line - 0.08)
+            t1 = min(1.0, (k + 1) / per_line + 0.08)
+            q0 = a + t0 * d + n * rng.normal(0, 0.01)
+            q1 = a + t1 * d + n * rng.normal(0, 0.01)
+            if rng.random() < 0.5:
+                q0, q1 = q1, q0
+            out.append(LineSegment(tuple(q0), tuple(q1), width=0.1 + rng.normal(0, 0.005),
+                                   support=int(rng.integers(1, 4)), frame="map"))
+    return out
+
+
+def _match(a: list[LineSegment], b: list[LineSegment], tol: float) -> bool:
+    if len(a) != len(b):
+        return False
+    used = set()
+    for s in a:
+        best, bi = np.inf, -1
+        for j, t in enumerate(b):
+            e1 = max(np.hypot(*np.subtract(s.p0, t.p0)), np.hypot(*np.subtract(s.p1, t.p1)))
+            e2 = max(np.hypot(*np.subtract(s.p0, t.p1)), np.hypot(*np.subtract(s.p1, t.p0)))
+            if min(e1, e2) < best and j not in used:
+                best, bi = min(e1, e2), j
+        if best > tol:
+            return False
+        used.add(bi)
+    return True
+
+
+@FAST
+@given(seed=st.integers(0, 2**31 - 1), perm_seed=st.integers(0, 2**31 - 1))
+def test_update_is_order_insensitive(seed, perm_seed):
+    frags = _fragments(np.random.default_rng(seed))
+    order = np.random.default_rng(perm_seed).permutation(len(frags))
+    m1, m2 = LineMap(), LineMap()
+    m1.update(frags, Pose2())
+    m2.update([frags[i] for i in order], Pose2())
+    s1, s2 = m1.segments(), m2.segments()
+    assert len(s1) == len(TRUE_LINES)
+    assert _match(s1, s2, tol=0.02)
+    assert sum(s.support for s in s1) == sum(f.support for f in frags) == sum(s.support for s in s2)
+    # and the map is the truth within noise
+    truth = [LineSegment(p0, p1, frame="map") for p0, p1 in TRUE_LINES]
+    assert _match(s1, truth, tol=0.06)
+
+
+@FAST
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 120))
+def test_index_queries_equal_brute_force(seed, n):
+    rng = np.random.default_rng(seed)
+    m = LineMap()
+    for _ in range(n):
+        p0 = rng.uniform(-30, 30, 2)
+        p1 = p0 + rng.normal(0, 3, 2)
+        m.update([LineSegment(tuple(p0), tuple(p1), frame="map")], Pose2())
+    for _ in range(20):
+        c = rng.uniform(-35, 35, 2)
+        h = rng.uniform(0.1, 15, 2)
+        box = (c[0] - h[0], c[1] - h[1], c[0] + h[0], c[1] + h[1])
+        assert m.query(box) == m.query_brute_force(box)
+    # every indexed box holds its segment
+    for i, s in m.items():
+        b = m._bbox[i]
+        for p in (s.p0, s.p1):
+            assert b[0] <= p[0] <= b[2] and b[1] <= p[1] <= b[3]
+
+
+def test_serialisation_round_trip_is_exact_and_keeps_working():
+    frags = _fragments(np.random.default_rng(3))
+    m = LineMap(LineMapConfig(angle_gate_deg=5.0))
+    m.update(frags[:20], Pose2())
+    m2 = LineMap.from_dict(json.loads(json.dumps(m.to_dict())))
+    assert m2.config == m.config
+    assert m2.items() == m.items()
+    ids1 = m.update(frags[20:], Pose2())
+    ids2 = m2.update(frags[20:], Pose2())
+    assert ids1 == ids2 and m2.items() == m.items()
+    box = (-100.0, -100.0, 100.0, 100.0)
+    assert m2.query(box) == m.query(box)
+
+
+def test_support_weighted_merge_and_pose_transform():
+    m = LineMap()
+    pose = Pose2(5.0, -2.0, np.pi / 2)
+    # in base_link, two observations of the line y=0 at offsets 0.0 (support 3) and 0.08 (support 1)
+    ids = m.update([LineSegment((0.0, 0.0), (4.0, 0.0), width=0.10, support=3),
+                    LineSegment((1.0, 0.08), (6.0, 0.08), width=0.14, support=1)], pose)
+    assert ids == [ids[0], ids[0]]
+    (s,) = m.segments()
+    assert s.support == 4 and s.frame == "map"
+    assert s.width == pytest.approx(0.11)
+    # base x -> map +y, base y -> map -x: offset 0.02 base y -> map x = 5 - 0.02
+    xs = [s.p0[0], s.p1[0]]
+    assert xs == pytest.approx([4.98, 4.98], abs=1e-3)
+    ys = sorted([s.p0[1], s.p1[1]])
+    assert ys == pytest.approx([-2.0, 4.0], abs=2e-3)  # extent = union of projections
+
+
+def test_gates_keep_distinct_lines_apart():
+    m = LineMap(LineMapConfig(angle_gate_deg=6.0, offset_gate=0.15, gap_gate=0.5))
+    base = LineSegment((0, 0), (5, 0), frame="map")
+    ids = m.update([base,
+                    LineSegment((0, 0.35), (5, 0.35), frame="map"),  # double line 0.35 m away: separate
+                    LineSegment((2.5, -2), (2.5, 2), frame="map"),  # perpendicular: separate
+                    LineSegment((5.9, 0), (8, 0), frame="map"),  # collinear, gap 0.9 > gate: separate
+                    LineSegment((0, 0), (5, 0.9), frame="map")], Pose2())  # 10 deg: separate
+    assert len(set(ids)) == 5 and len(m) == 5
+    # a bridging observation joins the gap; the ids of both pieces now name one segment
+    (j,) = m.update([LineSegment((4.8, 0.01), (6.2, 0.01), frame="map")], Pose2())
+    assert j == ids[0] and len(m) == 4
+    s = dict(m.items())[j]
+    assert sorted([s.p0[0], s.p1[0]]) == pytest.approx([0.0, 8.0], abs=0.01)
+
+
+def test_returned_ids_point_at_surviving_segments():
+    m = LineMap()
+    ids = m.update([LineSegment((0, 0), (2, 0), frame="map"), LineSegment((4, 0), (6, 0), frame="map"),
+                    LineSegment((1.5, 0), (4.5, 0), frame="map")], Pose2())
+    assert ids == [0, 0, 0] and [i for i, _ in m.items()] == [0]
+
+
+def test_bad_frame_and_degenerate_input():
+    m = LineMap()
+    with pytest.raises(ValueError):
+        m.update([LineSegment((0, 0), (1, 0), frame="camera_front")], Pose2())
+    assert m.update([LineSegment((1, 1), (1, 1))], Pose2()) == [-1]
+    assert len(m) == 0
+    with pytest.raises(ValueError):
+        LineMapConfig(angle_gate_deg=0.0)
