@@ -83,6 +83,7 @@ class DriveConfig(Strict):
     encoder_counts_per_rev: int = Field(16384, ge=4, description="AS5047P 14-bit")
     rolling_resistance: float = Field(0.015, ge=0.0, le=0.5, description="rolling resistance coefficient")
     wheel_friction: float = Field(1.0, gt=0.05, le=3.0, description="tyre–asphalt sliding friction")
+    phase_resistance: float = Field(0.05, gt=0.0, le=10.0, description="[Ω] motor phase resistance (voltage limit)")
 
 
 class SteeringConfig(Strict):

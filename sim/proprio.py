@@ -1,0 +1,171 @@
+"""Proprioceptive sensors of the SPR, simulated with the real parts' characteristics (DESIGN.md §6).
+
+Each sensor follows the :class:`sim.sensors.base.SimSensor` shape (``name``, ``field``, ``period``,
+``sample(model, data, stamp)``, ``close()``) so the backend schedules them like the plug-ins; each owns
+its own ``numpy.random.Generator`` (spawned from the backend's). ``sample`` may return ``None`` (no reading,
+e.g. during a GNSS outage).
+
+* :class:`DriveEncoderSim` — AS5047P on the BLDC shaft: motor angle = gear_ratio × carrier angle (the mean of
+  the two rear wheel angles, as the open differential's carrier turns); cumulative signed counts
+  (``floor``, 14-bit = 16384 per rev), rpm from the count difference over the encoder period as the VESC
+  reports it; the phase current the backend applied.
+* :class:`SteeringEncoderSim` — absolute encoder on the virtual steering axis, quantised to ``encoder_bits``
+  over one turn.
+* :class:`ImuSim` — MuJoCo gyro/accelerometer at site ``spr/imu`` + a constant bias drawn at start + white
+  noise.
+* :class:`GnssSim` — position of site ``spr/gnss`` → lat/lon through ``mapping.geo.LocalProjection``; white
+  noise + a first-order Gauss–Markov bias (σ_b, τ) + optional multipath jumps; no fix during outages.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from mapping.geo import LocalProjection
+from robot.config import RobotConfig
+from robot.hal import DriveEncoder, GnssFix, ImuReading, SteeringEncoder
+
+
+def _qadr(model: mujoco.MjModel, joint: str) -> int:
+    return int(model.joint(joint).qposadr[0])
+
+
+@dataclass
+class DriveTelemetry:
+    """What the motor controller knows about its own output, shared with the encoder: current [A], bus [V]."""
+
+    current_a: float = 0.0
+    voltage_v: float = 0.0
+
+
+class DriveEncoderSim:
+    """AS5047P on the drive motor shaft, read by the VESC at ``sensors.encoders.rate_hz``."""
+
+    field = "drive"
+
+    def __init__(self, model: mujoco.MjModel, cfg: RobotConfig, rng: np.random.Generator, telemetry: DriveTelemetry):
+        self.name = "drive_encoder"
+        self.period = 1.0 / cfg.sensors.encoders.rate_hz
+        self.cpr = int(cfg.drive.encoder_counts_per_rev)
+        self.gear = float(cfg.drive.gear_ratio)
+        self._adr = (_qadr(model, "spr/wheel_rl"), _qadr(model, "spr/wheel_rr"))
+        self._rng = rng
+        self._telemetry = telemetry
+        self._prev: int | None = None
+
+    def counts(self, data: mujoco.MjData) -> int:
+        """Cumulative motor-shaft counts now."""
+        carrier = 0.5 * (data.qpos[self._adr[0]] + data.qpos[self._adr[1]])
+        return int(math.floor(self.gear * carrier / (2.0 * math.pi) * self.cpr))
+
+    def reset(self, data: mujoco.MjData) -> None:
+        self._prev = self.counts(data)
+
+    def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> DriveEncoder:
+        c = self.counts(data)
+        prev = c if self._prev is None else self._prev
+        self._prev = c
+        rpm = (c - prev) / self.cpr / self.period * 60.0
+        return DriveEncoder(
+            stamp=stamp,
+            position_counts=c,
+            rpm=float(rpm),
+            counts_per_rev=self.cpr,
+            gear_ratio=self.gear,
+            current_a=float(self._telemetry.current_a),
+            voltage_v=float(self._telemetry.voltage_v),
+        )
+
+    def close(self) -> None:
+        pass
+
+
+class SteeringEncoderSim:
+    """Absolute encoder on the steering axis (virtual bicycle angle, left positive)."""
+
+    field = "steering"
+
+    def __init__(self, model: mujoco.MjModel, cfg: RobotConfig, rng: np.random.Generator):
+        self.name = "steering_encoder"
+        self.period = 1.0 / cfg.sensors.encoders.steering_rate_hz
+        self.counts_per_turn = 2 ** int(cfg.steering.encoder_bits)
+        self._adr = _qadr(model, "spr/steer")
+        self._rng = rng
+
+    def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> SteeringEncoder:
+        raw = int(round(float(data.qpos[self._adr]) / (2.0 * math.pi) * self.counts_per_turn))
+        return SteeringEncoder(stamp=stamp, angle=raw * 2.0 * math.pi / self.counts_per_turn, raw_counts=raw)
+
+    def close(self) -> None:
+        pass
+
+
+class ImuSim:
+    """Gyro [rad/s] and specific force [m/s²] in the IMU frame, with constant bias and white noise."""
+
+    field = "imu"
+
+    def __init__(self, model: mujoco.MjModel, cfg: RobotConfig, rng: np.random.Generator):
+        c = cfg.sensors.imu
+        self.name = "imu"
+        self.period = 1.0 / c.rate_hz
+        self.cfg = c
+        self.mount = c.mount.to_mount()
+        self._gyro = int(model.sensor("spr/imu_gyro").adr[0])
+        self._accel = int(model.sensor("spr/imu_accel").adr[0])
+        self._rng = rng
+        self.gyro_bias = rng.normal(0.0, c.gyro_bias_std, 3) if c.gyro_bias_std > 0 else np.zeros(3)
+        self.accel_bias = rng.normal(0.0, c.accel_bias_std, 3) if c.accel_bias_std > 0 else np.zeros(3)
+
+    def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> ImuReading:
+        c = self.cfg
+        g = data.sensordata[self._gyro : self._gyro + 3] + self.gyro_bias + self._rng.normal(0.0, 1.0, 3) * c.gyro_noise_std
+        a = data.sensordata[self._accel : self._accel + 3] + self.accel_bias + self._rng.normal(0.0, 1.0, 3) * c.accel_noise_std
+        return ImuReading(stamp=stamp, gyro=tuple(float(x) for x in g), accel=tuple(float(x) for x in a), mount=self.mount)
+
+    def close(self) -> None:
+        pass
+
+
+class GnssSim:
+    """A low-cost GNSS receiver at site ``spr/gnss``: lat/lon [deg] around the scenario origin."""
+
+    field = "gnss"
+
+    def __init__(self, model: mujoco.MjModel, cfg: RobotConfig, rng: np.random.Generator, origin: tuple[float, float]):
+        c = cfg.sensors.gnss
+        self.name = "gnss"
+        self.period = 1.0 / c.rate_hz
+        self.cfg = c
+        self.projection = LocalProjection(float(origin[0]), float(origin[1]))
+        self._site = int(model.site("spr/gnss").id)
+        self._rng = rng
+        self.bias = rng.normal(0.0, 1.0, 2) * c.bias_std
+        self._phi = math.exp(-self.period / c.bias_tau)
+
+    def in_outage(self, stamp: float) -> bool:
+        return any(o.start <= stamp < o.start + o.duration for o in self.cfg.outages)
+
+    def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> GnssFix | None:
+        c = self.cfg
+        # the bias wanders whether or not a fix comes out; draws happen in a fixed order (determinism)
+        self.bias = self._phi * self.bias + math.sqrt(1.0 - self._phi**2) * c.bias_std * self._rng.normal(0.0, 1.0, 2)
+        noise = self._rng.normal(0.0, 1.0, 2) * c.noise_std
+        jump = np.zeros(2)
+        if c.multipath_prob > 0.0 and self._rng.random() < c.multipath_prob:
+            ang = self._rng.uniform(-math.pi, math.pi)
+            jump = c.multipath_jump * np.array([math.cos(ang), math.sin(ang)])
+        if self.in_outage(stamp):
+            return None
+        p = data.site_xpos[self._site]
+        xy = p[:2] + self.bias + noise + jump
+        lon, lat = self.projection.to_lonlat(xy)[0]
+        std = math.hypot(c.noise_std, c.bias_std)
+        return GnssFix(stamp=stamp, lat=float(lat), lon=float(lon), alt=float(p[2]), std_m=max(std, 0.01), quality=1)
+
+    def close(self) -> None:
+        pass
