@@ -1,0 +1,294 @@
+"""Vehicle detection → footprints (oriented boxes on the ground, DESIGN.md §9.2).
+
+Two routes to the same :class:`perception.types.Footprint` in ``base_link``:
+
+* **monocular** (:func:`detect_vehicles_mono`): connected components of the segmenter's vehicle mask →
+  ground-contact pixels (the lowest vehicle pixel of each column, where the pixel below is ground or
+  marking) → IPM onto z = 0 (:func:`perception.camera.pixel_to_ground`) → oriented box fit;
+* **RGB-D** (:func:`detect_vehicles_rgbd`): depth → point cloud (:func:`perception.camera.depth_to_points`)
+  → ground removal (height above a robustly fitted ground plane) → clustering (connected components of
+  a bird's-eye occupancy grid) → oriented box fit.
+
+The box fit (:func:`fit_footprint`) is an L-shape fit of the visible outline (search over box angles,
+``cv2.minAreaRect`` as one candidate). A sensor that sees
+only one face of a vehicle gets a degenerate box; that side is completed with the prior vehicle size,
+extended away from the sensor, and the confidence drops.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from perception.camera import depth_to_points, pixel_to_ground
+from perception.geometry import CameraIntrinsics, Mount, wrap_angle
+from perception.types import Footprint, SegClass
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Detection parameters (lengths [m]).
+
+    min_height / max_height: RGB-D points this high above the ground plane are vehicle candidates.
+    ground_band: points below it (base_link z) seed the ground-plane fit; fit_ground: fit the plane
+        (copes with pitch/roll error of the mount) instead of taking z = 0.
+    cell / gap: bird's-eye grid cell and the largest gap bridged inside one cluster.
+    min_points: clusters with fewer points (or mono outlines with fewer contact pixels) are dropped.
+    min_size / max_size: clusters whose longer side is outside this range are not vehicles (poles,
+        walls, buildings).
+    degenerate: a box side shorter than this was not seen; it is completed with prior_width or
+        prior_length (whichever the seen side is not).
+    max_range: RGB-D points farther from the camera are ignored (depth noise grows with range).
+    stride: RGB-D depth subsampling; min_mask_area: mono mask components smaller than this [px] are
+        dropped; contact_max_slope: see :func:`contact_pixels`; full_points: points for full confidence.
+    """
+
+    min_height: float = 0.25
+    max_height: float = 2.6
+    ground_band: float = 0.15
+    fit_ground: bool = True
+    cell: float = 0.10
+    gap: float = 0.30
+    min_points: int = 25
+    min_size: float = 0.8
+    max_size: float = 7.5
+    degenerate: float = 0.5
+    prior_length: float = 4.6
+    prior_width: float = 1.85
+    max_range: float = 12.0
+    stride: int = 2
+    min_mask_area: int = 150
+    contact_max_slope: float = 3.0
+    full_points: int = 400
+
+
+def fit_footprint(
+    xy: np.ndarray, sensor_xy: tuple[float, float], params: VehicleParams = VehicleParams(), base_conf: float = 1.0
+) -> Footprint | None:
+    """Oriented box [m] of a vehicle's visible ground outline or points ``xy`` (N,2) in ``base_link``.
+
+    ``yaw`` is along the box's long side, wrapped to (-π/2, π/2]. A side shorter than
+    ``params.degenerate`` is completed to the prior size away from ``sensor_xy``; confidence is
+    ``base_conf`` × point-count factor × (0.6 if completed). None if there are too few points or the
+    box is too small or too big for a vehicle.
+    """
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    xy = xy[np.all(np.isfinite(xy), axis=1)]
+    if len(xy) < max(3, params.min_points):
+        return None
+    a = _box_angle(xy)
+    axes = [np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])]
+    c = xy.mean(axis=0)
+    ext = [0.0, 0.0]
+    for k in range(2):
+        t = (xy - c) @ axes[k]
+        c = c + axes[k] * (t.min() + t.max()) / 2.0
+        ext[k] = float(t.max() - t.min())
+    if max(ext) > params.max_size or max(ext) < params.min_size:
+        return None
+    completed = False
+    seen = int(np.argmax(ext))
+    other = 1 - seen
+    if ext[other] < params.degenerate:
+        is_length = ext[seen] > (params.prior_length + params.prior_width) / 2.0
+        target = params.prior_width if is_length else params.prior_length
+        away = np.sign((c - np.asarray(sensor_xy, dtype=np.float64)) @ axes[other]) or 1.0
+        c = c + axes[other] * away * (target - ext[other]) / 2.0
+        ext[other] = target
+        completed = True
+    long_ax = int(np.argmax(ext))
+    d = axes[long_ax]
+    yaw = float(wrap_angle(np.arctan2(d[1], d[0])))
+    if yaw <= -np.pi / 2 or yaw > np.pi / 2:
+        yaw = float(wrap_angle(yaw + np.pi))
+    conf = base_conf * min(1.0, len(xy) / params.full_points) * (0.6 if completed else 1.0)
+    return Footprint((float(c[0]), float(c[1])), ext[long_ax], ext[1 - long_ax], yaw, float(conf))
+
+
+def _box_angle(xy: np.ndarray, d0: float = 0.02) -> float:
+    """Box orientation [rad] in [0, π/2) by L-shape fitting (Zhang et al., "Efficient L-shape fitting
+    for vehicle detection using laser scanners", IV 2017, closeness criterion).
+
+    ``cv2.minAreaRect`` alone is wrong for a sensor's view of a vehicle: the visible outline is an L
+    whose convex hull is a triangle, and the smallest rectangle around a triangle need not be aligned
+    with its legs. Candidates: every 1° and the minAreaRect angle, refined to 0.1°; each scores
+    Σ 1 / max(distance to the nearest box edge, d0 [m]) over the points.
+    """
+    xy = xy - xy.mean(axis=0)
+
+    def score(th: np.ndarray) -> np.ndarray:
+        c, s = np.cos(th), np.sin(th)
+        p1 = xy @ np.vstack((c, s))  # (N, K)
+        p2 = xy @ np.vstack((-s, c))
+        d1 = np.minimum(p1 - p1.min(axis=0), p1.max(axis=0) - p1)
+        d2 = np.minimum(p2 - p2.min(axis=0), p2.max(axis=0) - p2)
+        return (1.0 / np.maximum(np.minimum(d1, d2), d0)).sum(axis=0)
+
+    ang = np.radians(cv2.minAreaRect(xy.astype(np.float32))[2]) % (np.pi / 2)
+    coarse = np.concatenate((np.radians(np.arange(0.0, 90.0, 1.0)), [ang]))
+    best = coarse[int(np.argmax(score(coarse)))]
+    fine = best + np.radians(np.arange(-1.0, 1.05, 0.1))
+    return float(fine[int(np.argmax(score(fine)))] % (np.pi / 2))
+
+
+# --------------------------------------------------------------------------------------------- mono
+
+
+def contact_pixels(mask: np.ndarray, label_img: np.ndarray, label: int, max_slope: float = 3.0) -> np.ndarray:
+    """(N,2) pixels (u, v) [px] where component ``label`` of ``label_img`` touches the ground.
+
+    The lowest pixel of each of its columns, kept only if the pixel below is GROUND or MARKING in
+    ``mask`` (not another vehicle or object occluding it, not the image border); then only the chain
+    of columns through the lowest pixel whose row changes by at most ``max_slope`` px per column:
+    the bottom edges of a vehicle project to gently sloping lines, while the columns beyond its outer
+    vertical edges have their lowest pixel in the air (the edge leans outwards under camera pitch).
+    v is the pixel's lower edge."""
+    ys, xs = np.nonzero(label_img == label)
+    if len(xs) == 0:
+        return np.zeros((0, 2))
+    order = np.lexsort((-ys, xs))  # per column, the largest row first
+    xs, ys = xs[order], ys[order]
+    first = np.ones(len(xs), dtype=bool)
+    first[1:] = xs[1:] != xs[:-1]
+    u, v = xs[first], ys[first]
+    h = mask.shape[0]
+    inside = v + 1 < h
+    u, v = u[inside], v[inside]
+    below = mask[v + 1, u]
+    ok = (below == SegClass.GROUND) | (below == SegClass.MARKING)
+    u, v = u[ok].astype(np.float64), v[ok].astype(np.float64)
+    if len(u) == 0:
+        return np.zeros((0, 2))
+    steep = np.abs(np.diff(v)) > max_slope * np.diff(u)
+    run = np.concatenate(([0], np.cumsum(steep)))
+    keep = run == run[int(np.argmax(v))]
+    return np.column_stack((u[keep], v[keep] + 0.5))
+
+
+def detect_vehicles_mono(
+    mask: np.ndarray, intr: CameraIntrinsics, mount: Mount, params: VehicleParams = VehicleParams()
+) -> list[Footprint]:
+    """Footprints [m] in ``base_link`` from an H×W SegClass mask of the camera ``intr``/``mount``.
+
+    A mask at another resolution than ``intr`` uses ``intr.scaled``. One footprint per vehicle-mask
+    component; vehicles that touch in the image merge into one component (a known limit).
+    """
+    mask = np.asarray(mask)
+    if mask.ndim != 2 or mask.size == 0:
+        return []
+    h, w = mask.shape
+    if (w, h) != (intr.width, intr.height):
+        intr = intr.scaled(w, h)
+    veh = (mask == SegClass.VEHICLE).astype(np.uint8)
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(veh, connectivity=8)
+    out = []
+    for k in range(1, n):
+        if stats[k, cv2.CC_STAT_AREA] < params.min_mask_area:
+            continue
+        uv = contact_pixels(mask, lab, k, params.contact_max_slope)
+        if len(uv) < 3:
+            continue
+        xy = pixel_to_ground(uv, intr, mount)
+        xy = xy[np.all(np.isfinite(xy), axis=1)]
+        rng = np.hypot(xy[:, 0] - mount.x, xy[:, 1] - mount.y)
+        xy = xy[rng <= params.max_range]
+        fp = fit_footprint(xy, (mount.x, mount.y), _mono_params(params), base_conf=0.8)
+        if fp is not None:
+            out.append(fp)
+    return out
+
+
+def _mono_params(p: VehicleParams) -> VehicleParams:
+    # a contact outline has one point per image column: fewer points than a cloud
+    return VehicleParams(**{**p.__dict__, "min_points": min(p.min_points, 10), "full_points": min(p.full_points, 60)})
+
+
+# --------------------------------------------------------------------------------------------- RGB-D
+
+
+def ground_height(points: np.ndarray, params: VehicleParams = VehicleParams()) -> np.ndarray:
+    """Height [m] of each (N,3) ``base_link`` point above the ground plane.
+
+    With ``params.fit_ground`` the plane z = a·x + b·y + c is fitted by least squares to the points
+    below ``ground_band`` and refitted twice on the inliers within 5 cm (falls back to z = 0 with
+    fewer than 50 candidate points).
+    """
+    z = points[:, 2]
+    if not params.fit_ground:
+        return z.copy()
+    cand = points[np.abs(z) < params.ground_band]
+    if len(cand) < 50:
+        return z.copy()
+    coef = np.array([0.0, 0.0, 0.0])
+    for _ in range(3):
+        a = np.column_stack((cand[:, 0], cand[:, 1], np.ones(len(cand))))
+        coef, *_ = np.linalg.lstsq(a, cand[:, 2], rcond=None)
+        res = np.abs(a @ coef - cand[:, 2])
+        inl = res < 0.05
+        if inl.sum() < 50:
+            break
+        cand = cand[inl]
+    return z - (coef[0] * points[:, 0] + coef[1] * points[:, 1] + coef[2])
+
+
+def cluster_points(xy: np.ndarray, params: VehicleParams = VehicleParams()) -> list[np.ndarray]:
+    """Index arrays of (N,2) points [m] grouped by connected components of a bird's-eye occupancy grid
+    (cell ``params.cell``, gaps up to ``params.gap`` bridged)."""
+    if len(xy) == 0:
+        return []
+    lo = xy.min(axis=0)
+    idx = np.floor((xy - lo) / params.cell).astype(np.int64)
+    pad = int(np.ceil(params.gap / params.cell))
+    idx += pad
+    shape = idx.max(axis=0) + 1 + pad
+    if shape[0] * shape[1] > 4_000_000:
+        raise ValueError(f"cluster grid too large ({shape[0]}x{shape[1]} cells): limit max_range or raise cell")
+    grid = np.zeros((int(shape[1]), int(shape[0])), dtype=np.uint8)
+    grid[idx[:, 1], idx[:, 0]] = 255
+    k = 2 * int(np.ceil(params.gap / (2 * params.cell))) + 1
+    bridged = cv2.dilate(grid, np.ones((k, k), np.uint8)) if k > 1 else grid
+    _, lab = cv2.connectedComponents(bridged, connectivity=8)
+    pl = lab[idx[:, 1], idx[:, 0]]
+    order = np.argsort(pl, kind="stable")
+    cuts = np.flatnonzero(np.diff(pl[order])) + 1
+    return [g for g in np.split(order, cuts) if len(g)]
+
+
+def detect_vehicles_rgbd(
+    depth: np.ndarray,
+    intr: CameraIntrinsics,
+    mount: Mount,
+    params: VehicleParams = VehicleParams(),
+    vehicle_mask: np.ndarray | None = None,
+) -> list[Footprint]:
+    """Footprints [m] in ``base_link`` from an H×W optical-axis depth image [m] (NaN/≤0 = invalid).
+
+    ``vehicle_mask`` (H×W bool or SegClass) optionally restricts the points to vehicle pixels. An
+    empty, all-invalid or all-NaN depth image gives no detections.
+    """
+    depth = np.asarray(depth, dtype=np.float64)
+    if depth.ndim != 2 or depth.size == 0:
+        return []
+    h, w = depth.shape
+    if (w, h) != (intr.width, intr.height):
+        intr = intr.scaled(w, h)
+    if vehicle_mask is not None:
+        vm = np.asarray(vehicle_mask)
+        keep = vm if vm.dtype == bool else vm == SegClass.VEHICLE
+        depth = np.where(keep, depth, np.nan)
+    pts = depth_to_points(depth, intr, mount, stride=params.stride)
+    if len(pts) == 0:
+        return []
+    pts = pts[np.hypot(pts[:, 0] - mount.x, pts[:, 1] - mount.y) <= params.max_range]
+    if len(pts) == 0:
+        return []
+    hgt = ground_height(pts, params)
+    obj = pts[(hgt > params.min_height) & (hgt < params.max_height)]
+    out = []
+    for g in cluster_points(obj[:, :2], params):
+        fp = fit_footprint(obj[g, :2], (mount.x, mount.y), params)
+        if fp is not None:
+            out.append(fp)
+    return out

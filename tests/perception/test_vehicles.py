@@ -1,0 +1,190 @@
+"""Vehicle footprints from synthetic depth images and masks ray-cast against known boxes."""
+
+import numpy as np
+import pytest
+
+from perception.camera import camera_extrinsics, depth_to_points, pixel_rays
+from perception.geometry import CameraIntrinsics, Mount, wrap_angle
+from perception.types import Footprint, SegClass
+from perception.vehicles import (
+    VehicleParams,
+    cluster_points,
+    detect_vehicles_mono,
+    detect_vehicles_rgbd,
+    fit_footprint,
+    ground_height,
+)
+
+INTR = CameraIntrinsics.from_fov(320, 240, 90.0)
+MOUNT = Mount(x=0.95, y=0.0, z=1.0, pitch=np.radians(20.0))
+
+
+def _render(cars, intr=INTR, mount=MOUNT, pole=None):
+    """Optical-axis depth [m] and a SegClass mask of boxes (cx, cy, length, width, yaw, height) on the
+    ground plane, plus an optional pole (x, y, radius, height) labelled OTHER."""
+    vs, us = np.mgrid[0 : intr.height, 0 : intr.width]
+    uv = np.column_stack((us.ravel(), vs.ravel())).astype(float)
+    rays = pixel_rays(uv, intr)  # optical (xn, yn, 1): the ray parameter is the optical depth
+    r_opt, _ = camera_extrinsics(mount)
+    d = rays @ r_opt
+    o = mount.translation
+    t = np.full(len(d), np.inf)
+    cls = np.full(len(d), SegClass.OTHER, dtype=np.uint8)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tg = np.where(d[:, 2] < -1e-12, -o[2] / d[:, 2], np.inf)
+    t = np.where(tg < t, tg, t)
+    cls[np.isfinite(tg)] = SegClass.GROUND
+    for cx, cy, ln, wd, yaw, ht in cars:
+        c, s = np.cos(yaw), np.sin(yaw)
+        rot = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])  # base -> box frame
+        ol = rot @ (o - np.array([cx, cy, 0.0]))
+        dl = d @ rot.T
+        lo, hi = np.array([-ln / 2, -wd / 2, 0.0]), np.array([ln / 2, wd / 2, ht])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t1, t2 = (lo - ol) / dl, (hi - ol) / dl
+        tmin = np.nanmax(np.minimum(t1, t2), axis=1)
+        tmax = np.nanmin(np.maximum(t1, t2), axis=1)
+        hit = (tmax >= tmin) & (tmin > 0) & (tmin < t)
+        t = np.where(hit, tmin, t)
+        cls[hit] = SegClass.VEHICLE
+    if pole is not None:
+        px, py, rad, ht = pole
+        # vertical cylinder: solve |o_xy + s d_xy - p|^2 = rad^2
+        oc = o[:2] - (px, py)
+        a = (d[:, :2] ** 2).sum(1)
+        b = 2 * (d[:, :2] @ oc)
+        cc = oc @ oc - rad**2
+        disc = b * b - 4 * a * cc
+        s = np.where(disc >= 0, (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a), np.inf)
+        z = o[2] + s * d[:, 2]
+        hit = (disc >= 0) & (s > 0) & (s < t) & (z >= 0) & (z <= ht)
+        t = np.where(hit, s, t)
+        cls[hit] = SegClass.OTHER
+    depth = np.where(np.isfinite(t), t, np.nan).reshape(intr.height, intr.width)
+    return depth, cls.reshape(intr.height, intr.width)
+
+
+def _match(fps, car):
+    assert fps, "no detection"
+    d = [np.hypot(f.center[0] - car[0], f.center[1] - car[1]) for f in fps]
+    return fps[int(np.argmin(d))], min(d)
+
+
+def _heading_err(f: Footprint, yaw: float) -> float:
+    e = abs(wrap_angle(f.yaw - yaw))
+    return min(e, np.pi - e)
+
+
+@pytest.mark.parametrize(
+    "car",
+    [
+        (6.0, 2.2, 4.5, 1.8, np.radians(30.0), 1.5),
+        (5.5, -1.8, 4.2, 1.75, np.radians(-60.0), 1.45),
+        (7.5, 0.5, 4.8, 1.9, np.radians(75.0), 1.6),
+    ],
+)
+def test_rgbd_footprint_within_20cm_and_5deg(car):
+    depth, _ = _render([car], pole=(4.0, -1.0, 0.1, 4.0))
+    rng = np.random.default_rng(0)
+    depth = depth * (1.0 + rng.normal(0.0, 0.005, depth.shape))  # ~0.5 % range noise
+    fps = detect_vehicles_rgbd(depth, INTR, MOUNT)
+    assert len(fps) == 1  # the pole is too small to be a vehicle
+    f, err = _match(fps, car)
+    assert err < 0.2
+    assert np.degrees(_heading_err(f, car[4])) < 5.0
+    assert f.length == pytest.approx(car[2], abs=0.3)
+    assert f.width == pytest.approx(car[3], abs=0.3)
+    assert 0.0 < f.confidence <= 1.0
+
+
+def test_rgbd_two_cars_are_separate_clusters():
+    cars = [(6.0, 2.5, 4.5, 1.8, 0.3, 1.5), (6.0, -2.2, 4.5, 1.8, -0.7, 1.5)]
+    depth, _ = _render(cars)
+    fps = detect_vehicles_rgbd(depth, INTR, MOUNT)
+    assert len(fps) == 2
+    for car in cars:
+        assert _match(fps, car)[1] < 0.25
+
+
+def test_rgbd_vehicle_mask_restricts_points():
+    car = (6.0, 2.2, 4.5, 1.8, 0.5, 1.5)
+    depth, mask = _render([car])
+    assert len(detect_vehicles_rgbd(depth, INTR, MOUNT, vehicle_mask=mask)) == 1
+    assert detect_vehicles_rgbd(depth, INTR, MOUNT, vehicle_mask=np.zeros_like(mask, dtype=bool)) == []
+
+
+@pytest.mark.parametrize(
+    "depth",
+    [np.zeros((0, 0)), np.full((240, 320), np.nan), np.zeros((240, 320)), np.full((240, 320), np.inf)],
+    ids=["empty", "nan", "zero", "inf"],
+)
+def test_rgbd_invalid_depth_gives_no_detections(depth):
+    assert detect_vehicles_rgbd(depth, INTR, MOUNT) == []
+
+
+def test_rgbd_ground_only_gives_no_detections_even_with_pitch_error():
+    depth, _ = _render([])
+    wrong = Mount(x=MOUNT.x, y=0.0, z=MOUNT.z, pitch=MOUNT.pitch + np.radians(1.0))
+    assert detect_vehicles_rgbd(depth, INTR, wrong) == []
+    pts = depth_to_points(depth, INTR, wrong, stride=4)
+    pts = pts[np.hypot(pts[:, 0], pts[:, 1]) < 12.0]
+    # the fitted plane absorbs the 1° error; z = 0 would put far ground 0.2 m high
+    assert np.abs(ground_height(pts)).max() < 0.02
+    assert np.abs(ground_height(pts, VehicleParams(fit_ground=False))).max() > 0.15
+
+
+@pytest.mark.parametrize(
+    "car",
+    [(6.0, 2.2, 4.5, 1.8, np.radians(30.0), 1.5), (5.5, -1.8, 4.2, 1.75, np.radians(-60.0), 1.45)],
+)
+def test_mono_footprint_from_ground_contact(car):
+    _, mask = _render([car])
+    fps = detect_vehicles_mono(mask, INTR, MOUNT)
+    assert len(fps) == 1
+    f, err = _match(fps, car)
+    assert err < 0.25
+    assert np.degrees(_heading_err(f, car[4])) < 5.0
+
+
+def test_mono_mask_at_lower_resolution_uses_scaled_intrinsics():
+    car = (6.0, 2.2, 4.5, 1.8, np.radians(30.0), 1.5)
+    big = INTR.scaled(640, 480)
+    _, mask = _render([car], intr=big)
+    small = mask[::2, ::2]
+    f, err = _match(detect_vehicles_mono(small, big, MOUNT), car)
+    assert err < 0.3
+
+
+def test_mono_occluded_columns_are_not_contacts():
+    # a bollard in front of the car hides part of its bottom edge (labelled OTHER below the car's
+    # pixels); those columns must not become contacts, and the rest still gives the car
+    car = (6.0, 0.0, 4.5, 1.8, np.radians(80.0), 1.5)
+    _, mask = _render([car], pole=(3.0, 0.0, 0.2, 0.6))
+    _, free = _render([car])
+    assert (mask != free).any()
+    f, err = _match(detect_vehicles_mono(mask, INTR, MOUNT), car)
+    assert err < 0.25
+    assert np.degrees(_heading_err(f, car[4])) < 5.0
+
+
+def test_fit_footprint_completes_a_single_face_away_from_sensor():
+    # only the near long side of a car at y = 3 is seen (a line of points at y = 2.1)
+    xy = np.column_stack((np.linspace(3.0, 7.5, 100), np.full(100, 2.1)))
+    f = fit_footprint(xy, (0.0, 0.0))
+    assert f.length == pytest.approx(4.5, abs=0.01)
+    assert f.width == pytest.approx(VehicleParams().prior_width)
+    assert f.center[1] > 2.1  # extended away from the sensor
+    assert f.confidence < 0.7
+    assert fit_footprint(xy[:5], (0.0, 0.0)) is None
+
+
+def test_cluster_points_is_input_order_independent():
+    rng = np.random.default_rng(1)
+    a = rng.normal((0, 0), 0.3, (200, 2))
+    b = rng.normal((5, 5), 0.3, (200, 2))
+    xy = np.vstack((a, b))
+    groups = cluster_points(xy)
+    assert sorted(len(g) for g in groups) == [200, 200]
+    perm = rng.permutation(len(xy))
+    groups2 = cluster_points(xy[perm])
+    assert sorted(sorted(perm[g].tolist()) for g in groups2) == sorted(sorted(g.tolist()) for g in groups)
