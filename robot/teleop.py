@@ -1,0 +1,103 @@
+"""Keyboard teleoperation as a pure state machine: key names in, speed/steer set-points out (DESIGN.md §8).
+
+The terminal front end (``spr teleop``) reads raw bytes, :func:`decode_keys` turns them into key names,
+:meth:`Teleop.handle` updates the set-points. Set-points are sticky (they hold until changed); the
+caller forwards them to the safety layer every tick, so the command watchdog still trips if the loop dies.
+
+Keys: w/↑ faster, s/↓ slower (then reverse), a/← steer left, d/→ steer right, c centre the steering,
+space stop (speed 0), e e-stop, r reset the safety latches, q / Ctrl-C quit.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+__all__ = ["TeleopConfig", "TeleopState", "Teleop", "decode_keys", "HELP"]
+
+HELP = "w/s or ↑/↓ speed, a/d or ←/→ steer, c centre, space stop, e e-stop, r reset, q quit"
+
+_ESCAPES = {b"\x1b[A": "up", b"\x1b[B": "down", b"\x1b[C": "right", b"\x1b[D": "left",
+            b"\x1bOA": "up", b"\x1bOB": "down", b"\x1bOC": "right", b"\x1bOD": "left"}
+_KEYS = {"w": "up", "s": "down", "a": "left", "d": "right", "c": "centre", " ": "stop",
+         "e": "estop", "r": "reset", "q": "quit", "\x03": "quit", "\x04": "quit"}
+
+
+def decode_keys(data: bytes) -> list[str]:
+    """Key names in a chunk of raw terminal input (arrow escape sequences and letters; others dropped)."""
+    out: list[str] = []
+    i = 0
+    while i < len(data):
+        seq = data[i:i + 3]
+        if seq in _ESCAPES:
+            out.append(_ESCAPES[seq])
+            i += 3
+            continue
+        ch = chr(data[i]).lower() if data[i] < 128 else ""
+        if ch in _KEYS:
+            out.append(_KEYS[ch])
+        i += 1
+    return out
+
+
+@dataclass(frozen=True)
+class TeleopConfig:
+    """speed_step [m/s] per key, steer_step [rad] per key, max_speed / max_reverse [m/s], max_steer [rad]."""
+
+    speed_step: float = 0.25
+    steer_step: float = math.radians(5.0)
+    max_speed: float = 2.0
+    max_reverse: float = 0.5
+    max_steer: float = math.radians(35.0)
+
+
+@dataclass(frozen=True)
+class TeleopState:
+    """Set-points speed [m/s], steer [rad]; one-shot requests estop/reset (cleared by the next key); quit."""
+
+    speed: float = 0.0
+    steer: float = 0.0
+    estop: bool = False
+    reset: bool = False
+    quit: bool = False
+
+
+class Teleop:
+    def __init__(self, cfg: TeleopConfig = TeleopConfig()):
+        self.cfg = cfg
+        self.state = TeleopState()
+
+    def handle(self, key: str) -> TeleopState:
+        """Apply one key name (see :func:`decode_keys`); unknown keys change nothing."""
+        c, s = self.cfg, replace(self.state, estop=False, reset=False)
+        clamp_v = lambda v: round(min(c.max_speed, max(-c.max_reverse, v)), 9)  # noqa: E731
+        clamp_d = lambda d: min(c.max_steer, max(-c.max_steer, d))  # noqa: E731
+        if key == "up":
+            s = replace(s, speed=clamp_v(s.speed + c.speed_step))
+        elif key == "down":
+            s = replace(s, speed=clamp_v(s.speed - c.speed_step))
+        elif key == "left":
+            s = replace(s, steer=clamp_d(s.steer + c.steer_step))
+        elif key == "right":
+            s = replace(s, steer=clamp_d(s.steer - c.steer_step))
+        elif key == "centre":
+            s = replace(s, steer=0.0)
+        elif key == "stop":
+            s = replace(s, speed=0.0)
+        elif key == "estop":
+            s = replace(s, speed=0.0, estop=True)
+        elif key == "reset":
+            s = replace(s, speed=0.0, reset=True)
+        elif key == "quit":
+            s = replace(s, speed=0.0, quit=True)
+        self.state = s
+        return s
+
+    def handle_all(self, keys: list[str]) -> TeleopState:
+        """Apply several keys; a one-shot request among them stays set in the result."""
+        est = rst = False
+        for k in keys:
+            st = self.handle(k)
+            est, rst = est or st.estop, rst or st.reset
+        self.state = replace(self.state, estop=est, reset=rst)
+        return self.state
