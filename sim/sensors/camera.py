@@ -1,0 +1,303 @@
+"""Simulated monocular RGB(-D) camera (DESIGN.md §6): pinhole render, radial distortion, gain, noise, depth.
+
+One :class:`mujoco.Renderer` per camera is created once and reused for every frame (RGB, depth and the
+ground-truth label image share it). The rendered image is exactly the pinhole image of
+``CameraConfig.intrinsics()``: the renderer's frustum is set from the intrinsics on every frame, so the
+model camera contributes only its pose (which must follow :func:`mount_to_mujoco_camera`).
+
+With distortion, a pinhole image with a margin (wide enough to cover every distorted pixel) is rendered
+and resampled with ``cv2.remap`` (bilinear for RGB, nearest for depth and labels).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import cv2
+import mujoco
+import numpy as np
+
+from perception.geometry import R_BODY_FROM_OPTICAL, CameraIntrinsics, Mount
+from robot.config import CameraConfig
+from robot.hal import CameraImage
+
+# MuJoCo camera frame (x right, y up, looking along -z) expressed in the optical frame (x right, y down, z fwd).
+R_OPTICAL_FROM_MJCAM = np.diag([1.0, -1.0, -1.0])
+
+NEAR_CLIP = 0.05  # [m] largest near-plane distance a camera accepts (see CameraSensor)
+_MAX_MARGIN_SCALE = 2.0  # a distorted camera never renders a pinhole image wider than this factor
+
+
+def mount_to_mujoco_camera(mount: Mount) -> tuple[np.ndarray, np.ndarray]:
+    """MuJoCo camera ``pos`` [m] and ``quat`` (w, x, y, z) in ``base_link`` for a camera body ``mount``.
+
+    Orientation = ``mount.rotation @ R_BODY_FROM_OPTICAL @ diag(1, -1, -1)`` so that the MuJoCo camera
+    (looking along its -z, +y up) sees what the optical frame (z forward, y down) sees.
+    """
+    rot = mount.rotation @ R_BODY_FROM_OPTICAL @ R_OPTICAL_FROM_MJCAM
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(rot).reshape(-1))
+    return mount.translation.copy(), quat
+
+
+def mujoco_fovy_deg(intr: CameraIntrinsics) -> float:
+    """The MuJoCo camera ``fovy`` [deg] (vertical field of view) of pinhole intrinsics."""
+    return math.degrees(intr.vfov)
+
+
+# D455 depth precision: 1.4 % of 4 m and 3.4 % of 8 m (1σ) -> σ = c z^p with p = log2(0.272 / 0.056).
+_D455_SIGMA_4M = 0.014 * 4.0  # [m]
+_D455_EXPONENT = math.log2((0.034 * 8.0) / _D455_SIGMA_4M)
+
+
+@dataclass(frozen=True)
+class DepthNoiseModel:
+    """D455-like depth error model; z is the planar depth [m].
+
+    precision (1σ) = ``sigma_coeff * z**exponent`` [m]: the defaults fit 1.4 % at 4 m and 3.4 % at 8 m
+    (σ/z = 0.014 and 0.034). bias = ``bias_coeff * z**2`` [m] (0.5 % at 4 m). Invalid (0) pixels:
+    z < ``z_min`` or z > ``z_max``; a random invalid fraction rising linearly from 0 at ``fade_start``
+    to ``far_invalid_prob`` at ``z_max``; incidence angles with cos below ``grazing_cos``; depth edges
+    where a neighbour differs by more than ``edge_rel_jump`` relative; and ``dropout_prob`` everywhere.
+    Depth is quantised to ``quantum`` [m] (D455 depth unit 1 mm).
+    """
+
+    sigma_coeff: float = _D455_SIGMA_4M / 4.0**_D455_EXPONENT
+    exponent: float = _D455_EXPONENT
+    bias_coeff: float = 0.005 / 4.0
+    z_min: float = 0.4
+    z_max: float = 12.0
+    fade_start: float = 6.0
+    far_invalid_prob: float = 0.5
+    grazing_cos: float = 0.15
+    edge_rel_jump: float = 0.05
+    dropout_prob: float = 0.002
+    quantum: float = 0.001
+
+    def sigma(self, z):
+        """Depth precision 1σ [m] at planar depth z [m]."""
+        return self.sigma_coeff * np.power(z, self.exponent)
+
+    def bias(self, z):
+        """Systematic depth error [m] at planar depth z [m] (measured = true + bias + noise)."""
+        return self.bias_coeff * np.square(z)
+
+
+def _undistort_grid(intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised pinhole coordinates (x, y) (H×W each) of every pixel of the distorted image."""
+    u, v = np.meshgrid(np.arange(intr.width, dtype=np.float64), np.arange(intr.height, dtype=np.float64))
+    pts = np.stack([u.ravel(), v.ravel()], axis=1).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9)
+    und = cv2.undistortPoints(pts, intr.K, np.asarray(intr.dist, dtype=np.float64), None, None, None, crit)
+    und = und.reshape(intr.height, intr.width, 2)
+    return und[..., 0], und[..., 1]
+
+
+class CameraSensor:
+    """A camera from a :class:`CameraConfig`, rendering the model camera ``spr/camera_<name>``.
+
+    ``sample`` returns a :class:`robot.hal.CameraImage` (RGB uint8, optional depth [m] float32);
+    ``label_image`` returns the ground-truth :class:`sim.sensors.labels.LabelImage` for scoring.
+    """
+
+    field = "cameras"
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        cfg: CameraConfig,
+        rng: np.random.Generator,
+        depth_model: DepthNoiseModel = DepthNoiseModel(),
+        shadows: bool | None = None,
+        camera_name: str | None = None,
+    ):
+        """``shadows`` None keeps the renderer default (on); ``camera_name`` overrides ``spr/camera_<name>``."""
+        self.cfg = cfg
+        self.name = cfg.name
+        self.period = 1.0 / cfg.rate_hz
+        self.rng = rng
+        self.depth_model = depth_model
+        self.intrinsics = cfg.intrinsics()
+        self.mount = cfg.mount.to_mount()
+        self.camera_name = camera_name or f"spr/camera_{cfg.name}"
+        self.cam_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, self.camera_name)
+        if self.cam_id < 0:
+            raise ValueError(f"camera '{self.camera_name}' not in the model")
+        self._check_pose(model)
+
+        intr = self.intrinsics
+        self._distorted = any(abs(d) > 0.0 for d in intr.dist)
+        if self._distorted:
+            xu, yu = _undistort_grid(intr)
+            ax = min(np.abs(xu).max(), _MAX_MARGIN_SCALE * intr.width / 2.0 / intr.fx)
+            ay = min(np.abs(yu).max(), _MAX_MARGIN_SCALE * intr.height / 2.0 / intr.fy)
+            w_src = int(2 * math.ceil(ax * intr.fx + 1.0))
+            h_src = int(2 * math.ceil(ay * intr.fy + 1.0))
+            self.render_intrinsics = CameraIntrinsics(w_src, h_src, intr.fx, intr.fy, (w_src - 1) / 2.0, (h_src - 1) / 2.0)
+            src = self.render_intrinsics
+            self._map_x = (xu * src.fx + src.cx).astype(np.float32)
+            self._map_y = (yu * src.fy + src.cy).astype(np.float32)
+        else:
+            self.render_intrinsics = CameraIntrinsics(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
+        src = self.render_intrinsics
+        # Frustum edges at unit distance (continuous pixel edges: pixel i spans [i - 0.5, i + 0.5]).
+        self._tan_top = (src.cy + 0.5) / src.fy
+        self._tan_bottom = (src.height - 0.5 - src.cy) / src.fy
+
+        # Near clipping plane: MuJoCo's default (1 % of the model extent) is ~1 m in a parking lot and
+        # would clip the ground in front of a down-looking camera. Enforce at most NEAR_CLIP [m].
+        if model.vis.map.znear * model.stat.extent > NEAR_CLIP:
+            model.vis.map.znear = NEAR_CLIP / model.stat.extent
+        gl = model.vis.global_
+        if gl.offwidth < src.width or gl.offheight < src.height:
+            # The offscreen buffer must hold the image; enlarging it only affects new render contexts.
+            gl.offwidth = max(gl.offwidth, src.width)
+            gl.offheight = max(gl.offheight, src.height)
+        self.renderer = mujoco.Renderer(model, height=src.height, width=src.width)
+        if shadows is not None:
+            self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(shadows)
+        self._mjcam = mujoco.MjvCamera()
+        self._mjcam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._mjcam.fixedcamid = self.cam_id
+        self._opt = mujoco.MjvOption()
+        self._opt.sitegroup[:] = 0  # sensor sites are bookkeeping, not things a camera sees
+
+        # Sensor noise: a bank of N(0, σ²) samples drawn once; each frame reads it at a random offset.
+        n = intr.width * intr.height * 3
+        self._noise_len = n
+        self._noise = (rng.standard_normal(2 * n, dtype=np.float32) * np.float32(cfg.noise_std)) if cfg.noise_std > 0 else None
+        self._rgb_src = np.empty((src.height, src.width, 3), dtype=np.uint8)
+        self._depth_src = np.empty((src.height, src.width), dtype=np.float32) if cfg.depth else None
+        self._labels = None  # sim.sensors.labels.LabelMapper, built on first use
+
+    # ------------------------------------------------------------------ setup helpers
+    def _check_pose(self, model: mujoco.MjModel) -> None:
+        body = model.body(int(model.cam_bodyid[self.cam_id])).name
+        if body != "spr/chassis":
+            return
+        pos, quat = mount_to_mujoco_camera(self.mount)
+        same_q = min(np.abs(quat - model.cam_quat[self.cam_id]).max(), np.abs(quat + model.cam_quat[self.cam_id]).max())
+        if np.abs(pos - model.cam_pos[self.cam_id]).max() > 1e-6 or same_q > 1e-6:
+            warnings.warn(f"camera {self.camera_name}: model pose differs from the configured mount {self.mount}")
+
+    # ------------------------------------------------------------------ rendering
+    def _update_scene(self, data: mujoco.MjData) -> None:
+        self.renderer.update_scene(data, self._mjcam, self._opt)
+        for cam in self.renderer.scene.camera:
+            near = cam.frustum_near
+            cam.frustum_center = 0.0
+            cam.frustum_top = near * self._tan_top
+            cam.frustum_bottom = -near * self._tan_bottom
+
+    def render_rgb(self, data: mujoco.MjData, update: bool = True) -> np.ndarray:
+        """Noise-free RGB image (H×W×3 uint8) of the delivered camera (distortion applied)."""
+        if update:
+            self._update_scene(data)
+        self.renderer.render(out=self._rgb_src)
+        if self._distorted:
+            return cv2.remap(self._rgb_src, self._map_x, self._map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        return self._rgb_src.copy()
+
+    def render_depth(self, data: mujoco.MjData, update: bool = True) -> np.ndarray:
+        """Noise-free planar depth [m] (H×W float32) aligned with the RGB image."""
+        if update:
+            self._update_scene(data)
+        out = self._depth_src if self._depth_src is not None else None
+        self.renderer.enable_depth_rendering()
+        try:
+            depth = self.renderer.render(out=out)
+        finally:
+            self.renderer.disable_depth_rendering()
+        if self._distorted:
+            return cv2.remap(depth, self._map_x, self._map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+        return depth.copy()
+
+    def render_segmentation(self, data: mujoco.MjData, update: bool = True) -> np.ndarray:
+        """MuJoCo segmentation (H×W×2 int32: object id, object type; -1 = background), distortion applied."""
+        if update:
+            self._update_scene(data)
+        self.renderer.enable_segmentation_rendering()
+        try:
+            seg = self.renderer.render()
+        finally:
+            self.renderer.disable_segmentation_rendering()
+        if self._distorted:
+            ch = [
+                cv2.remap(seg[..., k], self._map_x, self._map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
+                for k in range(2)
+            ]
+            seg = np.stack(ch, axis=-1)
+        return seg
+
+    # ------------------------------------------------------------------ noise models
+    def _apply_photometric(self, rgb: np.ndarray) -> np.ndarray:
+        gain = self.cfg.exposure
+        if self._noise is None and gain == 1.0:
+            return rgb
+        img = rgb.astype(np.float32)
+        if gain != 1.0:
+            img *= np.float32(gain)
+        if self._noise is not None:
+            off = int(self.rng.integers(0, self._noise_len))
+            img += self._noise[off : off + self._noise_len].reshape(img.shape)
+        np.clip(img, 0.0, 255.0, out=img)
+        return np.rint(img, out=img).astype(np.uint8)
+
+    def depth_noise(self, depth: np.ndarray) -> np.ndarray:
+        """Apply :attr:`depth_model` to a true planar depth image [m]; invalid pixels are 0."""
+        m = self.depth_model
+        z = depth.astype(np.float32)
+        h, w = z.shape
+        valid = (z >= m.z_min) & (z <= m.z_max)
+        # Depth edges (flying pixels): relative jump to a 4-neighbour.
+        jump = np.zeros_like(valid)
+        dzx = np.abs(np.diff(z, axis=1)) > m.edge_rel_jump * np.minimum(z[:, 1:], z[:, :-1])
+        dzy = np.abs(np.diff(z, axis=0)) > m.edge_rel_jump * np.minimum(z[1:, :], z[:-1, :])
+        jump[:, 1:] |= dzx
+        jump[:, :-1] |= dzx
+        jump[1:, :] |= dzy
+        jump[:-1, :] |= dzy
+        # Grazing incidence from the back-projected surface: n = dP/du × dP/dv, cos = |n·P| / (|n||P|).
+        intr = self.intrinsics
+        xn = ((np.arange(w, dtype=np.float32) - intr.cx) / intr.fx)[None, :]
+        yn = ((np.arange(h, dtype=np.float32) - intr.cy) / intr.fy)[:, None]
+        px, py = xn * z, yn * z
+        gxu, gyu, gzu = np.gradient(px, axis=1), np.gradient(py, axis=1), np.gradient(z, axis=1)
+        gxv, gyv, gzv = np.gradient(px, axis=0), np.gradient(py, axis=0), np.gradient(z, axis=0)
+        nx = gyu * gzv - gzu * gyv
+        ny = gzu * gxv - gxu * gzv
+        nz = gxu * gyv - gyu * gxv
+        dot = np.abs(nx * px + ny * py + nz * z)
+        norm = np.sqrt((nx * nx + ny * ny + nz * nz) * (px * px + py * py + z * z)) + np.float32(1e-12)
+        grazing = dot < np.float32(m.grazing_cos) * norm
+        u = self.rng.random((h, w), dtype=np.float32)
+        p_far = np.clip((z - m.fade_start) / max(m.z_max - m.fade_start, 1e-6), 0.0, 1.0) * m.far_invalid_prob
+        keep = valid & ~jump & ~grazing & (u >= p_far + m.dropout_prob)
+        noisy = z + m.bias(z).astype(np.float32) + m.sigma(z).astype(np.float32) * self.rng.standard_normal((h, w), dtype=np.float32)
+        if m.quantum > 0:
+            noisy = np.rint(noisy / np.float32(m.quantum)) * np.float32(m.quantum)
+        return np.where(keep & (noisy > 0), noisy, np.float32(0.0)).astype(np.float32)
+
+    # ------------------------------------------------------------------ SimSensor
+    def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> CameraImage:
+        """Render the camera now; ``stamp`` [s] goes into the image."""
+        self._update_scene(data)
+        rgb = self._apply_photometric(self.render_rgb(data, update=False))
+        depth = self.depth_noise(self.render_depth(data, update=False)) if self.cfg.depth else None
+        return CameraImage(stamp=stamp, name=self.name, image=rgb, intrinsics=self.intrinsics, extrinsics=self.mount, depth=depth)
+
+    def label_image(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float = 0.0):
+        """Ground-truth :class:`sim.sensors.labels.LabelImage` of this camera now (scoring only)."""
+        from sim.sensors.labels import LabelMapper
+
+        if self._labels is None or self._labels.model is not model:
+            self._labels = LabelMapper(model)
+        seg = self.render_segmentation(data)
+        return self._labels.label(seg, stamp=stamp, camera=self.name, intrinsics=self.intrinsics, extrinsics=self.mount)
+
+    def close(self) -> None:
+        if self.renderer is not None:
+            self.renderer.close()
+            self.renderer = None
