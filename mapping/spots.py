@@ -1,0 +1,354 @@
+"""Parking-spot detection from the mapped line geometry only (DESIGN.md §10, Remote Sens. 2021 types).
+
+The detector is re-run from scratch on the whole line map each call, so it follows the map as it
+grows. The method, one step per function:
+
+1. ``_prepare``: drop tiny fragments; fuse double (hairpin) lines, i.e. two near-parallel lines
+   0.15–0.7 m apart that overlap, into their centre line.
+2. ``_pairs``: every line's nearest near-parallel neighbour on either side that overlaps it
+   along its direction. A neighbour at a stall width (2.2–3.2 m) is a separator pair of perpendicular
+   or angled stalls; one at a parallel-stall length (5.8–7.8 m) is a pair of parallel-stall ticks.
+3. ``_sections``: the pair is cut where a crossing line (an end line, curb/edge line, or the shared
+   middle line of a double row) meets both of its lines; cuts close to the lines' ends close them,
+   cuts inside split them. Every section of plausible depth is a spot: a quadrilateral with
+   corners on the two lines (a rectangle for perpendicular stalls, a parallelogram whose short sides
+   run along the aisle for angled ones). A section of twice the plausible depth with no middle line
+   is split in half (back-to-back rows whose middle line is missing).
+4. type: from the spacing and from the angle between the lines and the entrance side
+   (≈90°: perpendicular or parallel; 35–75°: angled, the spacing along the aisle being
+   stall_width / sin θ); entrance: the open (uncrossed) side, else the side with no markings beyond.
+5. ``_clusters``: 2×2 clusters are four spots around a cross of two lines that are not separators of
+   any pair: a long line (two stall depths) crossed at its middle by a short one (two stall widths).
+6. overlapping detections are suppressed, higher confidence first.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+from shapely import STRtree
+from shapely.geometry import Polygon
+
+from perception.types import LineSegment
+
+SPOT_TYPES = ("perpendicular", "angled", "parallel", "cluster2x2")
+
+
+@dataclass(frozen=True)
+class SpotConfig:
+    """Plausible geometry of stalls and lines [m] / [deg]."""
+
+    min_line_length: float = 0.8
+    parallel_tol_deg: float = 6.0
+    double_line_gap: tuple[float, float] = (0.15, 0.7)
+    stall_width: tuple[float, float] = (2.2, 3.2)  # perpendicular spacing of separators
+    stall_depth: tuple[float, float] = (3.5, 8.5)  # separator length per stall (along the line)
+    parallel_length: tuple[float, float] = (5.8, 7.8)  # spacing of parallel-stall ticks
+    parallel_depth: tuple[float, float] = (1.5, 3.4)  # tick length
+    min_overlap_frac: float = 0.3
+    cross_tol: float = 0.35  # how far a crossing line may miss a line's extent
+    end_snap: float = 0.8  # a cut this close to the lines' ends closes them
+    depth_mismatch: float = 1.2  # largest difference of the two sides of a section
+    perpendicular_tol_deg: float = 15.0
+    angled_range_deg: tuple[float, float] = (35.0, 75.0)
+    cluster_width_arm: tuple[float, float] = (2.0, 3.4)
+    cluster_depth_arm: tuple[float, float] = (3.5, 8.5)
+    nms_iou: float = 0.3
+
+
+@dataclass(frozen=True, eq=False)
+class Spot:
+    """A detected stall in ``map``: polygon (4,2) CCW [m]; type (one of SPOT_TYPES); entrance (2,2)
+    [m], the polygon side vehicles enter through; confidence in [0, 1]."""
+
+    polygon: np.ndarray
+    type: str
+    entrance: np.ndarray
+    confidence: float
+    lines: tuple[int, ...] = field(default=())  # indices of the prepared lines that bound it
+
+    def shape(self) -> Polygon:
+        return Polygon(self.polygon)
+
+
+@dataclass
+class _Lines:
+    p0: np.ndarray  # (n,2)
+    p1: np.ndarray  # (n,2)
+
+    @property
+    def d(self) -> np.ndarray:
+        v = self.p1 - self.p0
+        return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+    @property
+    def length(self) -> np.ndarray:
+        return np.linalg.norm(self.p1 - self.p0, axis=1)
+
+    @property
+    def mid(self) -> np.ndarray:
+        return 0.5 * (self.p0 + self.p1)
+
+    def __len__(self) -> int:
+        return len(self.p0)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
+def _interval(l: _Lines, i: int, o: np.ndarray, d: np.ndarray) -> tuple[float, float]:
+    t = np.array([(l.p0[i] - o) @ d, (l.p1[i] - o) @ d])
+    return float(t.min()), float(t.max())
+
+
+def _prepare(segments: Sequence[LineSegment], cfg: SpotConfig) -> _Lines:
+    """Arrays of the usable lines, double lines fused into their centre line."""
+    p0 = np.array([s.p0 for s in segments], dtype=float).reshape(-1, 2)
+    p1 = np.array([s.p1 for s in segments], dtype=float).reshape(-1, 2)
+    keep = np.linalg.norm(p1 - p0, axis=1) >= cfg.min_line_length
+    lines = _Lines(p0[keep], p1[keep])
+    n = len(lines)
+    if n < 2:
+        return lines
+    d, mid, ln = lines.d, lines.mid, lines.length
+    cos_tol = np.cos(np.radians(cfg.parallel_tol_deg))
+    cand = []
+    for i in range(n):
+        cosd = np.abs(d @ d[i])
+        nrm = np.array([-d[i, 1], d[i, 0]])
+        off = np.abs((mid - mid[i]) @ nrm)
+        for j in np.nonzero((cosd >= cos_tol) & (off >= cfg.double_line_gap[0]) & (off <= cfg.double_line_gap[1]))[0]:
+            if j <= i:
+                continue
+            a0, a1 = _interval(lines, i, mid[i], d[i])
+            b0, b1 = _interval(lines, j, mid[i], d[i])
+            ov = min(a1, b1) - max(a0, b0)
+            if ov >= 0.6 * min(ln[i], ln[j]):
+                cand.append((off[j], i, j))
+    used: set[int] = set()
+    q0, q1 = [], []
+    for _, i, j in sorted(cand):
+        if i in used or j in used:
+            continue
+        used.update((i, j))
+        di = d[i]
+        dj = d[j] if d[j] @ di >= 0 else -d[j]
+        dm = (ln[i] * di + ln[j] * dj) / np.linalg.norm(ln[i] * di + ln[j] * dj)
+        c = 0.5 * (mid[i] + mid[j])
+        t = np.array([(p - c) @ dm for p in (lines.p0[i], lines.p1[i], lines.p0[j], lines.p1[j])])
+        q0.append(c + t.min() * dm)
+        q1.append(c + t.max() * dm)
+    rest = [k for k in range(n) if k not in used]
+    return _Lines(np.vstack([lines.p0[rest]] + ([np.array(q0)] if q0 else [])),
+                  np.vstack([lines.p1[rest]] + ([np.array(q1)] if q1 else [])))
+
+
+def _pairs(lines: _Lines, cfg: SpotConfig) -> list[tuple[int, int, float]]:
+    """(i, j, spacing [m]) for every line and its nearest overlapping near-parallel neighbour on
+    each side, each unordered pair once."""
+    n = len(lines)
+    if n < 2:
+        return []
+    d, mid, ln = lines.d, lines.mid, lines.length
+    cos_tol = np.cos(np.radians(cfg.parallel_tol_deg))
+    found: dict[tuple[int, int], float] = {}
+    for i in range(n):
+        nrm = np.array([-d[i, 1], d[i, 0]])
+        off = (mid - mid[i]) @ nrm
+        ta, tb = (lines.p0 - mid[i]) @ d[i], (lines.p1 - mid[i]) @ d[i]
+        lo, hi = np.minimum(ta, tb), np.maximum(ta, tb)
+        overlap = np.minimum(hi, hi[i]) - np.maximum(lo, lo[i])
+        ok = (np.abs(d @ d[i]) >= cos_tol) & (np.abs(off) > 0.05) & (overlap >= cfg.min_overlap_frac * np.minimum(ln, ln[i]))
+        best = {}
+        for side, m in ((1, ok & (off > 0)), (-1, ok & (off < 0))):
+            if m.any():
+                k = np.nonzero(m)[0]
+                j = int(k[np.argmin(np.abs(off[k]))])
+                best[side] = (float(abs(off[j])), j)
+        for dist, j in best.values():
+            if j >= 0:
+                found.setdefault((min(i, j), max(i, j)), float(dist))
+    return [(i, j, s) for (i, j), s in sorted(found.items())]
+
+
+def _line_hits(lines: _Lines, k: int, o: np.ndarray, d: np.ndarray, tol: float):
+    """Where every other line crosses line k: (t along d from o [m], point (2,), u along the crossing
+    line [m], mask of lines whose extent (± tol) contains the crossing and which cross at > 20°)."""
+    e = lines.d
+    pk, dk = lines.p0[k], lines.d[k]
+    den = _cross(np.broadcast_to(dk, e.shape), e)
+    ok = np.abs(den) > np.sin(np.radians(20.0))
+    den = np.where(ok, den, 1.0)
+    w = lines.p0 - pk
+    s = _cross(w, e) / den  # along line k from its p0
+    u = _cross(w, np.broadcast_to(dk, e.shape)) / den  # along crossing line from its p0
+    ok &= (u >= -tol) & (u <= lines.length + tol)
+    pts = pk + s[:, None] * dk
+    t = (pts - o) @ d
+    return t, pts, ok
+
+
+def _sections(lines: _Lines, i: int, j: int, cfg: SpotConfig) -> list[dict]:
+    """Cut the pair (i, j) by crossing lines into sections: dicts with corner points and closure."""
+    d = lines.d[i]
+    dj = lines.d[j] if lines.d[j] @ d >= 0 else -lines.d[j]
+    d = (d + dj) / np.linalg.norm(d + dj)
+    o = lines.mid[i]
+    a0, a1 = _interval(lines, i, o, d)
+    b0, b1 = _interval(lines, j, o, d)
+    tol = cfg.cross_tol
+    ta, pa, oka = _line_hits(lines, i, o, d, tol)
+    tb, pb, okb = _line_hits(lines, j, o, d, tol)
+    ok = oka & okb & (ta >= a0 - tol) & (ta <= a1 + tol) & (tb >= b0 - tol) & (tb <= b1 + tol)
+    ok[[i, j]] = False
+
+    pi0 = lines.p0[i] + ((o + a0 * d - lines.p0[i]) @ lines.d[i]) * lines.d[i]
+    pi1 = lines.p0[i] + ((o + a1 * d - lines.p0[i]) @ lines.d[i]) * lines.d[i]
+    pj0 = lines.p0[j] + ((o + b0 * d - lines.p0[j]) @ lines.d[j]) * lines.d[j]
+    pj1 = lines.p0[j] + ((o + b1 * d - lines.p0[j]) @ lines.d[j]) * lines.d[j]
+    bounds = [dict(ta=a0, tb=b0, pa=pi0, pb=pj0, closed=False, line=-1),
+              dict(ta=a1, tb=b1, pa=pi1, pb=pj1, closed=False, line=-1)]
+    cuts = sorted((dict(ta=float(ta[k]), tb=float(tb[k]), pa=pa[k], pb=pb[k], closed=True, line=int(k))
+                   for k in np.nonzero(ok)[0]), key=lambda c: c["ta"] + c["tb"])
+    inner = []
+    for c in cuts:
+        if abs(c["ta"] - a0) <= cfg.end_snap and abs(c["tb"] - b0) <= cfg.end_snap:
+            bounds[0] = c
+        elif abs(c["ta"] - a1) <= cfg.end_snap and abs(c["tb"] - b1) <= cfg.end_snap:
+            bounds[1] = c
+        else:
+            inner.append(c)
+    seq = [bounds[0]] + [c for c in inner if bounds[0]["ta"] < c["ta"] < bounds[1]["ta"]] + [bounds[1]]
+    return seq
+
+
+def _quad(c0: dict, c1: dict) -> np.ndarray:
+    return np.array([c0["pa"], c1["pa"], c1["pb"], c0["pb"]])
+
+
+def _ccw(poly: np.ndarray) -> np.ndarray:
+    x, y = poly[:, 0], poly[:, 1]
+    area2 = float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+    return poly if area2 > 0 else poly[::-1].copy()
+
+
+def _outside_markings(lines: _Lines, edge: np.ndarray, inward: np.ndarray) -> int:
+    """Line endpoints within 1.5 m of a point 1 m beyond ``edge`` (away from ``inward``)."""
+    c = edge.mean(axis=0) - 1.0 * inward / max(np.linalg.norm(inward), 1e-9)
+    ends = np.vstack((lines.p0, lines.p1))
+    return int(np.sum(np.linalg.norm(ends - c, axis=1) < 1.5))
+
+
+def _spots_from_pair(lines: _Lines, i: int, j: int, spacing: float, cfg: SpotConfig) -> list[Spot]:
+    wide = cfg.stall_width[0] <= spacing <= cfg.stall_width[1]
+    tick = cfg.parallel_length[0] <= spacing <= cfg.parallel_length[1]
+    if not (wide or tick):
+        return []
+    dmin, dmax = cfg.stall_depth if wide else cfg.parallel_depth
+    seq = _sections(lines, i, j, cfg)
+    # split over-long sections without a middle line in half (back-to-back rows, middle line missing)
+    full = []
+    for c0, c1 in zip(seq[:-1], seq[1:]):
+        la, lb = c1["ta"] - c0["ta"], c1["tb"] - c0["tb"]
+        if wide and 2 * dmin <= min(la, lb) and max(la, lb) <= 2 * dmax and not (c0["closed"] and c1["closed"]):
+            m = dict(ta=0.5 * (c0["ta"] + c1["ta"]), tb=0.5 * (c0["tb"] + c1["tb"]), pa=0.5 * (c0["pa"] + c1["pa"]),
+                     pb=0.5 * (c0["pb"] + c1["pb"]), closed=False, line=-2)
+            full += [(c0, m), (m, c1)]
+        else:
+            full.append((c0, c1))
+    out = []
+    for c0, c1 in full:
+        la, lb = c1["ta"] - c0["ta"], c1["tb"] - c0["tb"]
+        if not (dmin <= la <= dmax and dmin <= lb <= dmax) or abs(la - lb) > cfg.depth_mismatch:
+            continue
+        poly = _quad(c0, c1)
+        along = 0.5 * ((c1["pa"] - c0["pa"]) + (c1["pb"] - c0["pb"]))
+        across = 0.5 * ((c0["pb"] - c0["pa"]) + (c1["pb"] - c1["pa"]))
+        phi = np.degrees(np.arccos(min(1.0, abs(along @ across) / (np.linalg.norm(along) * np.linalg.norm(across)))))
+        if abs(phi - 90.0) <= cfg.perpendicular_tol_deg:
+            kind = "perpendicular" if wide else "parallel"
+        elif wide and cfg.angled_range_deg[0] <= phi <= cfg.angled_range_deg[1]:
+            kind = "angled"
+        else:
+            continue
+        if kind == "parallel" and not (c0["closed"] or c1["closed"]):
+            continue  # parallel stalls are bounded by ticks on an edge line
+        # entrance: the open end; if both (or neither) are open, the end with no markings beyond it
+        e0, e1 = np.array([c0["pa"], c0["pb"]]), np.array([c1["pa"], c1["pb"]])
+        if c0["closed"] != c1["closed"]:
+            ent = e1 if c0["closed"] else e0
+        else:
+            ent = e1 if _outside_markings(lines, e1, -along) < _outside_markings(lines, e0, along) else e0
+        conf = 0.95 if (c0["closed"] or c1["closed"]) else 0.8
+        if c0.get("line") == -2 or c1.get("line") == -2:
+            conf *= 0.8
+        conf *= float(np.exp(-((la - lb) / 0.8) ** 2))
+        if kind == "perpendicular" or kind == "parallel":
+            conf *= float(np.exp(-((phi - 90.0) / 20.0) ** 2))
+        bounding = tuple(k for k in (i, j, c0.get("line", -1), c1.get("line", -1)) if k >= 0)
+        out.append(Spot(_ccw(poly), kind, ent, round(conf, 4), bounding))
+    return out
+
+
+def _clusters(lines: _Lines, separators: set[int], cfg: SpotConfig) -> list[Spot]:
+    """Four spots around each cross of a long line (two depths) and a short one (two widths)."""
+    out = []
+    n = len(lines)
+    d, ln = lines.d, lines.length
+    for p in range(n):
+        if p in separators:
+            continue
+        for q in range(n):
+            if q == p or q in separators or abs(d[p] @ d[q]) > np.cos(np.radians(70.0)):
+                continue
+            den = float(_cross(d[p], d[q]))
+            w = lines.p0[q] - lines.p0[p]
+            s = float(_cross(w, d[q])) / den
+            u = float(_cross(w, d[p])) / den
+            arms_p, arms_q = (s, ln[p] - s), (u, ln[q] - u)
+            if not (all(cfg.cluster_depth_arm[0] <= a <= cfg.cluster_depth_arm[1] for a in arms_p)
+                    and all(cfg.cluster_width_arm[0] <= a <= cfg.cluster_width_arm[1] for a in arms_q)):
+                continue
+            x = lines.p0[p] + s * d[p]
+            for sp, ap in ((1.0, arms_p[1]), (-1.0, arms_p[0])):
+                for sq, aq in ((1.0, arms_q[1]), (-1.0, arms_q[0])):
+                    vp, vq = sp * ap * d[p], sq * aq * d[q]
+                    poly = np.array([x, x + vp, x + vp + vq, x + vq])
+                    ent = np.array([x + vp, x + vp + vq])
+                    sym = abs(arms_p[0] - arms_p[1]) + abs(arms_q[0] - arms_q[1])
+                    conf = 0.9 * float(np.exp(-(sym / 1.5) ** 2))
+                    out.append(Spot(_ccw(poly), "cluster2x2", ent, round(conf, 4), (p, q)))
+    return out
+
+
+def _suppress(spots: list[Spot], iou_max: float) -> list[Spot]:
+    """Keep spots in decreasing confidence unless they overlap a kept one by IoU > ``iou_max``."""
+    spots = [s for s in sorted(spots, key=lambda s: -s.confidence) if s.shape().is_valid and s.shape().area > 0]
+    shapes = [s.shape() for s in spots]
+    tree = STRtree(shapes)
+    kept_flag = np.zeros(len(spots), dtype=bool)
+    for k, g in enumerate(shapes):
+        near = [int(m) for m in tree.query(g) if kept_flag[int(m)]]
+        if any(g.intersection(shapes[m]).area / max(g.union(shapes[m]).area, 1e-12) > iou_max for m in near):
+            continue
+        kept_flag[k] = True
+    return [s for s, f in zip(spots, kept_flag) if f]
+
+
+def detect_spots(map_segments: Sequence[LineSegment], config: SpotConfig | None = None) -> list[Spot]:
+    """Spots from the mapped line segments (frame ``map``) alone; recomputed from scratch each call."""
+    cfg = config or SpotConfig()
+    lines = _prepare(map_segments, cfg)  # drop fragments, fuse double lines
+    spots: list[Spot] = []
+    separators: set[int] = set()
+    for i, j, spacing in _pairs(lines, cfg):  # nearest parallel neighbours
+        found = _spots_from_pair(lines, i, j, spacing, cfg)  # cut into sections, type, entrance
+        if found:
+            separators.update((i, j))
+            spots += found
+    spots += _clusters(lines, separators, cfg)  # 2x2 crosses
+    kept = _suppress(spots, cfg.nms_iou)
+    return sorted(kept, key=lambda s: (round(float(s.polygon[:, 0].mean()), 3), round(float(s.polygon[:, 1].mean()), 3)))

@@ -1,0 +1,182 @@
+"""Spot detection on synthetic line maps of every layout type (built here, independent of sim/lot.py)."""
+
+import numpy as np
+import pytest
+from shapely.geometry import Polygon
+
+from mapping.spots import SpotConfig, detect_spots
+from perception.types import LineSegment
+
+
+def _frame(origin, heading):
+    o = np.asarray(origin, float)
+    u = np.array([np.cos(heading), np.sin(heading)])  # along the aisle
+    v = np.array([-u[1], u[0]])  # into the stalls
+    return o, u, v
+
+
+def perpendicular_row(origin, heading, n, width=2.7, depth=5.5, end_line=True, double=0.0):
+    o, u, v = _frame(origin, heading)
+    lines, spots = [], []
+    for k in range(n + 1):
+        a = o + k * width * u
+        if double:
+            for s in (-0.5 * double, 0.5 * double):
+                lines.append((a + s * u, a + s * u + depth * v))
+        else:
+            lines.append((a, a + depth * v))
+    if end_line:
+        lines.append((o + depth * v, o + n * width * u + depth * v))
+    for k in range(n):
+        a = o + k * width * u
+        spots.append(("perpendicular", np.array([a, a + width * u, a + width * u + depth * v, a + depth * v])))
+    return lines, spots
+
+
+def double_row(origin, heading, n, width=2.6, depth=5.4, middle_line=True):
+    """Back-to-back rows: continuous separators of 2*depth, crossed by the shared middle line."""
+    o, u, v = _frame(origin, heading)
+    lines = [(o + k * width * u, o + k * width * u + 2 * depth * v) for k in range(n + 1)]
+    if middle_line:
+        lines.append((o + depth * v, o + n * width * u + depth * v))
+    spots = []
+    for k in range(n):
+        a = o + k * width * u
+        for b in (a, a + depth * v):
+            spots.append(("perpendicular", np.array([b, b + width * u, b + width * u + depth * v, b + depth * v])))
+    return lines, spots
+
+
+def angled_row(origin, heading, n, theta_deg, width=2.7, length=5.5, end_line=True):
+    o, u, v = _frame(origin, heading)
+    th = np.radians(theta_deg)
+    w = np.cos(th) * u + np.sin(th) * v  # stall direction, theta to the aisle
+    pitch = width / np.sin(th)  # spacing along the aisle
+    lines = [(o + k * pitch * u, o + k * pitch * u + length * w) for k in range(n + 1)]
+    if end_line:
+        lines.append((o + length * w, o + n * pitch * u + length * w))
+    spots = []
+    for k in range(n):
+        a = o + k * pitch * u
+        spots.append(("angled", np.array([a, a + pitch * u, a + pitch * u + length * w, a + length * w])))
+    return lines, spots
+
+
+def parallel_row(origin, heading, n, length=6.7, depth=2.5):
+    """An edge line along the curb and ticks of ``depth`` perpendicular to it every ``length``."""
+    o, u, v = _frame(origin, heading)
+    lines = [(o, o + n * length * u)] + [(o + k * length * u, o + k * length * u + depth * v) for k in range(n + 1)]
+    spots = [("parallel", np.array([o + k * length * u, o + (k + 1) * length * u,
+                                    o + (k + 1) * length * u + depth * v, o + k * length * u + depth * v]))
+             for k in range(n)]
+    return lines, spots
+
+
+def cluster(centre, heading, width=2.6, depth=5.4):
+    c, u, v = _frame(centre, heading)
+    lines = [(c - depth * v, c + depth * v), (c - width * u, c + width * u)]
+    spots = [("cluster2x2", np.array([c, c + su * width * u, c + su * width * u + sv * depth * v, c + sv * depth * v]))
+             for su in (-1, 1) for sv in (-1, 1)]
+    return lines, spots
+
+
+def _segments(lines, rng, noise=0.02):
+    out = []
+    for a, b in lines:
+        a = np.asarray(a) + rng.normal(0, noise, 2)
+        b = np.asarray(b) + rng.normal(0, noise, 2)
+        if rng.random() < 0.5:
+            a, b = b, a
+        out.append(LineSegment(tuple(a), tuple(b), width=0.12, support=5, frame="map"))
+    return out
+
+
+def _check(layout, seed=0, noise=0.02, min_iou=0.8):
+    lines, truth = layout
+    rng = np.random.default_rng(seed)
+    segs = _segments(lines, rng, noise)
+    segs = [segs[k] for k in rng.permutation(len(segs))]
+    found = detect_spots(segs)
+    assert len(found) == len(truth), f"{len(found)} spots detected, {len(truth)} true"
+    used = set()
+    for kind, poly in truth:
+        g = Polygon(poly)
+        ious = [g.intersection(s.shape()).area / g.union(s.shape()).area for s in found]
+        k = int(np.argmax(ious))
+        assert ious[k] >= min_iou, f"best IoU {ious[k]:.2f} for a {kind} spot"
+        assert found[k].type == kind
+        assert k not in used
+        used.add(k)
+    for s in found:
+        assert s.polygon.shape == (4, 2) and Polygon(s.polygon).exterior.is_ccw
+        assert 0.0 < s.confidence <= 1.0
+        assert s.entrance.shape == (2, 2)
+    return found
+
+
+@pytest.mark.parametrize("heading", [0.0, 0.7, -2.0])
+def test_perpendicular_row_with_end_line(heading):
+    found = _check(perpendicular_row((3, -4), heading, 8), seed=1)
+    # the entrance is the aisle side (the open end, at the row origin line)
+    o, u, v = _frame((3, -4), heading)
+    for s in found:
+        assert abs(float((s.entrance.mean(axis=0) - o) @ v)) < 0.2
+
+
+def test_perpendicular_row_missing_end_line():
+    _check(perpendicular_row((0, 0), 0.3, 6, end_line=False), seed=2)
+
+
+def test_perpendicular_row_with_double_lines():
+    _check(perpendicular_row((0, 0), 1.1, 6, width=2.9, double=0.35), seed=3)
+
+
+@pytest.mark.parametrize("middle", [True, False])
+def test_back_to_back_double_row(middle):
+    _check(double_row((-5, 2), -0.4, 5, middle_line=middle), seed=4)
+
+
+@pytest.mark.parametrize("theta", [45.0, 60.0])
+@pytest.mark.parametrize("end_line", [True, False])
+def test_angled_rows(theta, end_line):
+    _check(angled_row((1, 1), 0.5, 7, theta, end_line=end_line), seed=5)
+
+
+def test_parallel_row():
+    found = _check(parallel_row((0, 0), 2.5, 5), seed=6)
+    o, u, v = _frame((0, 0), 2.5)
+    for s in found:  # the entrance is the long side away from the edge line
+        assert float((s.entrance.mean(axis=0) - o) @ v) == pytest.approx(2.5, abs=0.1)
+
+
+def test_cluster_2x2():
+    _check(cluster((4, 4), 0.9), seed=7)
+
+
+def test_mixed_map_and_clutter():
+    parts = [perpendicular_row((0, 0), 0.0, 6), angled_row((0, 20), 0.0, 5, 60.0),
+             angled_row((30, 20), 0.0, 4, 45.0, end_line=False), parallel_row((0, -15), 0.0, 4),
+             cluster((35, -2), 0.2), double_row((30, -30), np.pi / 2, 3),
+             perpendicular_row((-30, 0), 0.1, 4, width=3.0, double=0.4)]
+    lines = [l for p in parts for l in p[0]]
+    truth = [t for p in parts for t in p[1]]
+    # clutter that must not become spots: an isolated long edge line, a lone arrow-like pair of short
+    # lines, a lone separator
+    lines += [((-40, 40), (40, 40)), ((50, 0), (50, 1.0)), ((50.5, 0), (50.5, 1.0)), ((60, 10), (60, 15.5))]
+    _check((lines, truth), seed=8)
+
+
+def test_detects_nothing_from_nothing_and_follows_the_map():
+    assert detect_spots([]) == []
+    lines, truth = perpendicular_row((0, 0), 0.0, 4)
+    rng = np.random.default_rng(9)
+    half = _segments(lines[:3], rng)  # only three separators mapped so far: two spots
+    assert len(detect_spots(half)) == 2
+    assert len(detect_spots(_segments(lines, rng))) == 4
+
+
+def test_spacing_outside_plausible_range_gives_no_spot():
+    lines, _ = perpendicular_row((0, 0), 0.0, 4, width=4.5)
+    assert detect_spots(_segments(lines, np.random.default_rng(0))) == []
+    cfg = SpotConfig(stall_width=(2.2, 5.0))
+    assert len(detect_spots(_segments(lines, np.random.default_rng(0)), cfg)) == 4
