@@ -27,6 +27,7 @@ Readings from MuJoCo's sensors and site poses are those computed at the start of
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -81,7 +82,9 @@ def load_model(model_or_xml: Any) -> mujoco.MjModel:
     if isinstance(model_or_xml, mujoco.MjModel):
         return model_or_xml
     if isinstance(model_or_xml, mujoco.MjSpec):
-        return model_or_xml.compile()
+        with warnings.catch_warnings():  # worlds attach the robot with an empty prefix (names stay spr/...)
+            warnings.filterwarnings("ignore", "Attaching a spec with an empty prefix")
+            return model_or_xml.compile()
     if isinstance(model_or_xml, Path) or (isinstance(model_or_xml, str) and not model_or_xml.lstrip().startswith("<")):
         return mujoco.MjModel.from_xml_path(str(model_or_xml))
     if isinstance(model_or_xml, str):
@@ -279,7 +282,9 @@ class SimRobot:
 
     def _check_stable(self) -> None:
         d = self.data
-        if d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number > 0 or not np.all(np.isfinite(d.qpos)):
+        w = mujoco.mjtWarning
+        bad = d.warning[w.mjWARN_BADQACC].number + d.warning[w.mjWARN_BADQVEL].number + d.warning[w.mjWARN_BADQPOS].number
+        if bad > 0 or not np.all(np.isfinite(d.qpos)):
             raise SimulationUnstable(
                 f"physics diverged at t={self.clock():.3f} s (bad qacc / non-finite state); "
                 f"check physics_dt={self.physics_dt} and the model"

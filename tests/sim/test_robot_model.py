@@ -1,0 +1,105 @@
+import math
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+
+from perception.geometry import R_BODY_FROM_OPTICAL
+from robot.config import ConfigError, RobotConfig, validate
+from sim.robot_model import (
+    ASSETS,
+    ROBOT_XML_PATH,
+    SCENE_XML_PATH,
+    ackermann_angles,
+    ackermann_polycoef,
+    flat_scene_spec,
+    robot_spec,
+    robot_xml,
+    scene_xml,
+)
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENES = sorted((ROOT / "assets").rglob("scene*.xml"))
+
+
+def test_shipped_assets_equal_the_generator_output():
+    assert ROBOT_XML_PATH.read_text() == robot_xml(RobotConfig())
+    assert SCENE_XML_PATH.read_text() == scene_xml()
+
+
+@pytest.mark.parametrize("path", SCENES, ids=[str(p.relative_to(ROOT)) for p in SCENES])
+def test_every_shipped_scene_compiles_and_steps_2s_without_warnings(path):
+    model = mujoco.MjModel.from_xml_path(str(path))
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(0)
+    lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+    for _ in range(int(2.0 / model.opt.timestep) // 25):
+        data.ctrl[:] = rng.uniform(lo, hi)
+        mujoco.mj_step(model, data, nstep=25)
+    assert all(w.number == 0 for w in data.warning), [w.number for w in data.warning]
+    assert np.all(np.isfinite(data.qpos))
+    assert abs(data.qpos[2]) < 0.01  # still on its wheels
+
+
+def test_spr_names_and_sensor_frames():
+    cfg = RobotConfig()
+    model = robot_spec(cfg).compile()
+    names = [model.body(i).name for i in range(1, model.nbody)]
+    names += [model.joint(i).name for i in range(model.njnt)] + [model.geom(i).name for i in range(model.ngeom)]
+    names += [model.site(i).name for i in range(model.nsite)] + [model.actuator(i).name for i in range(model.nu)]
+    assert names and all(n.startswith("spr/") for n in names)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    for name, mc in [("imu", cfg.sensors.imu.mount), ("lidar", cfg.sensors.lidar.mount), ("lrf", cfg.sensors.lrf.mount)]:
+        m = mc.to_mount()
+        sid = model.site(f"spr/{name}").id
+        np.testing.assert_allclose(data.site_xpos[sid], m.translation, atol=1e-9)
+        np.testing.assert_allclose(data.site_xmat[sid].reshape(3, 3), m.rotation, atol=1e-7)
+
+
+def test_camera_renders_the_pinhole_image_of_the_mount():
+    cfg = RobotConfig()
+    model = robot_spec(cfg).compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    cam_cfg = cfg.sensors.cameras[0]
+    mount, K = cam_cfg.mount.to_mount(), cam_cfg.intrinsics()
+    cam = model.camera(f"spr/camera_{cam_cfg.name}")
+    assert model.cam_fovy[cam.id] == pytest.approx(math.degrees(K.vfov), rel=1e-6)
+    r_cam = data.cam_xmat[cam.id].reshape(3, 3)
+    # a point 5 m ahead along the camera body x axis and 1 m to its left, projected both ways
+    p_body = np.array([5.0, 1.0, -0.5])
+    p_world = mount.translation + mount.rotation @ p_body
+    # pinhole of CameraIntrinsics: optical = R_BODY_FROM_OPTICAL^T body
+    po = R_BODY_FROM_OPTICAL.T @ p_body
+    u_ref, v_ref = K.fx * po[0] / po[2] + K.cx, K.fy * po[1] / po[2] + K.cy
+    # MuJoCo camera: looks along -z, +y up, fovy vertical
+    pc = r_cam.T @ (p_world - data.cam_xpos[cam.id])
+    f = (K.height / 2.0) / math.tan(math.radians(model.cam_fovy[cam.id]) / 2.0)
+    u = f * pc[0] / -pc[2] + (K.width - 1) / 2.0
+    v = -f * pc[1] / -pc[2] + (K.height - 1) / 2.0
+    assert (u, v) == pytest.approx((u_ref, v_ref), abs=1e-6)
+
+
+def test_ackermann_fit_is_within_a_tenth_of_a_degree():
+    g = RobotConfig().geometry
+    cl, cr, worst = ackermann_polycoef(g.wheelbase, g.track, g.max_steer)
+    assert math.degrees(worst) < 0.08  # over ±1.02·max_steer
+    d = np.linspace(-g.max_steer, g.max_steer, 11)
+    left, right = ackermann_angles(d, g.wheelbase, g.track)
+    assert np.all(np.abs(left[d > 0]) > np.abs(right[d > 0]))  # turning left: left wheel is inner
+    np.testing.assert_allclose(np.polyval(cl[::-1], d), left, atol=math.radians(0.08))
+
+
+@pytest.mark.filterwarnings("ignore:Attaching a spec with an empty prefix")
+def test_flat_scene_attach_keeps_names_and_compiles():
+    model = flat_scene_spec(RobotConfig()).compile()
+    assert model.body("spr/chassis").id > 0 and model.geom("static/ground/0").id >= 0
+    assert model.opt.timestep == 0.002
+
+
+def test_generator_refuses_impossible_mass():
+    cfg = validate(RobotConfig, {"geometry": {"mass": 10.0}})
+    with pytest.raises(ConfigError, match="mass"):
+        robot_xml(cfg)
