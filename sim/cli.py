@@ -35,6 +35,7 @@ app.add_typer(robot_app, name="robot")
 # Command modules, in the order their jobs appear in `spr --help`.
 COMMAND_MODULES = [
     "sim.commands.drive",
+    "sim.commands.tune",
 ]
 
 
