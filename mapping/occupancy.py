@@ -1,0 +1,152 @@
+"""Vehicles from footprints accumulated over frames, and spot occupancy (DESIGN.md §10).
+
+Footprints perception reports in ``base_link`` are moved into ``map`` with the robot pose and kept.
+``VehicleTracker.vehicles()`` clusters their centres with DBSCAN (as the Remote Sens. 2021 paper
+clusters its vehicle detections) and fuses each cluster into one oriented box: confidence-weighted
+mean centre, axial (π-periodic) mean heading, weighted median length and width, and the number of
+detections. ``occupancy`` marks a spot occupied when one vehicle covers more than a threshold fraction
+of the spot's area.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+from shapely import STRtree
+from shapely.geometry import Polygon
+from sklearn.cluster import DBSCAN
+
+from perception.geometry import Pose2, wrap_angle
+from perception.types import Footprint
+
+
+@dataclass(frozen=True)
+class OccupancyConfig:
+    """eps [m]: DBSCAN neighbourhood of footprint centres; min_samples: detections that make a vehicle;
+    overlap_threshold: share of a spot's area a vehicle must cover to occupy it; min_confidence:
+    footprints below it are ignored."""
+
+    eps: float = 0.8
+    min_samples: int = 3
+    overlap_threshold: float = 0.25
+    min_confidence: float = 0.0
+
+    def __post_init__(self) -> None:
+        if self.eps <= 0 or self.min_samples < 1 or not (0.0 < self.overlap_threshold < 1.0):
+            raise ValueError(f"bad occupancy config: eps={self.eps}, min_samples={self.min_samples}, "
+                             f"overlap_threshold={self.overlap_threshold}")
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """A fused vehicle in ``map``: centre (x, y) [m], length/width [m], yaw [rad] (π-ambiguous),
+    detections (footprints fused), confidence in [0, 1]."""
+
+    center: tuple[float, float]
+    length: float
+    width: float
+    yaw: float
+    detections: int
+    confidence: float
+
+    def corners(self) -> np.ndarray:
+        """(4,2) corners, counter-clockwise."""
+        return Footprint(self.center, self.length, self.width, self.yaw, frame="map").corners()
+
+
+def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
+    k = np.argsort(x)
+    c = np.cumsum(w[k])
+    return float(x[k][np.searchsorted(c, 0.5 * c[-1])])
+
+
+def fuse(rows: np.ndarray) -> Vehicle:
+    """One box from (N,6) rows of x, y, length, width, yaw, confidence (length and width swapped per
+    row where a detector reported them the other way round)."""
+    rows = np.array(rows, dtype=float)
+    swap = rows[:, 3] > rows[:, 2]
+    rows[swap, 2], rows[swap, 3] = rows[swap, 3], rows[swap, 2].copy()
+    rows[swap, 4] += np.pi / 2
+    w = np.maximum(rows[:, 5], 1e-6)
+    cx, cy = np.average(rows[:, 0], weights=w), np.average(rows[:, 1], weights=w)
+    yaw = 0.5 * np.arctan2(np.sum(w * np.sin(2 * rows[:, 4])), np.sum(w * np.cos(2 * rows[:, 4])))
+    length, width = _weighted_median(rows[:, 2], w), _weighted_median(rows[:, 3], w)
+    conf = float(1.0 - np.prod(1.0 - np.clip(rows[:, 5], 0.0, 0.999)))  # at least one detection right
+    return Vehicle((float(cx), float(cy)), float(length), float(width), float(wrap_angle(yaw)), len(rows), conf)
+
+
+class VehicleTracker:
+    """Footprints accumulated over frames in ``map``; ``vehicles()`` clusters them."""
+
+    def __init__(self, config: OccupancyConfig | None = None) -> None:
+        self.config = config or OccupancyConfig()
+        self._rows: list[np.ndarray] = []
+
+    def __len__(self) -> int:
+        return sum(len(r) for r in self._rows)
+
+    def add(self, footprints: Sequence[Footprint], pose: Pose2) -> None:
+        """Store ``footprints`` (``base_link``, or already ``map``) seen from ``pose`` (base_link in map)."""
+        rows = []
+        for f in footprints:
+            if f.confidence < self.config.min_confidence:
+                continue
+            if f.frame == "map":
+                c, yaw = np.asarray(f.center, float), f.yaw
+            elif f.frame == "base_link":
+                c, yaw = pose.transform_points(np.asarray(f.center, float))[0], pose.yaw + f.yaw
+            else:
+                raise ValueError(f"footprint frame {f.frame!r} is neither 'base_link' nor 'map'")
+            rows.append([c[0], c[1], f.length, f.width, wrap_angle(yaw), f.confidence])
+        if rows:
+            self._rows.append(np.asarray(rows, dtype=float))
+
+    def vehicles(self) -> list[Vehicle]:
+        """DBSCAN on the footprint centres; one fused box per cluster (noise points dropped)."""
+        if not self._rows:
+            return []
+        rows = np.vstack(self._rows)
+        labels = DBSCAN(eps=self.config.eps, min_samples=self.config.min_samples).fit_predict(rows[:, :2])
+        out = [fuse(rows[labels == k]) for k in sorted(set(labels.tolist()) - {-1})]
+        return sorted(out, key=lambda v: v.center)
+
+
+def _polygon(spot) -> Polygon:
+    return Polygon(np.asarray(getattr(spot, "polygon", spot), dtype=float).reshape(-1, 2))
+
+
+def overlap_fractions(spots: Sequence, vehicles: Sequence[Vehicle]) -> list[tuple[float, int]]:
+    """Per spot: the largest share of its area one vehicle covers, and that vehicle's index (-1: none)."""
+    vp = [Polygon(v.corners()) for v in vehicles]
+    tree = STRtree(vp) if vp else None
+    out = []
+    for s in spots:
+        g = _polygon(s)
+        best, bi = 0.0, -1
+        if tree is not None and g.area > 0:
+            for k in tree.query(g):
+                f = g.intersection(vp[int(k)]).area / g.area
+                if f > best:
+                    best, bi = f, int(k)
+        out.append((float(best), bi))
+    return out
+
+
+def occupancy(spots: Sequence, vehicles: Sequence[Vehicle], overlap_threshold: float = 0.25) -> list[tuple[bool, float]]:
+    """Per spot (a ``Spot`` or a (4,2) polygon [m]): (occupied, confidence in [0, 1]).
+
+    Occupied when one vehicle covers more than ``overlap_threshold`` of the spot's area. Confidence
+    grows with the distance of the covered share from the threshold (full at 0.2 away) and, for
+    occupied spots, with the vehicle's confidence.
+    """
+    out = []
+    for f, k in overlap_fractions(spots, vehicles):
+        occ = f > overlap_threshold
+        margin = min(1.0, abs(f - overlap_threshold) / 0.2)
+        conf = 0.5 + 0.5 * margin
+        if occ:
+            conf = 0.5 + (conf - 0.5) * vehicles[k].confidence
+        out.append((bool(occ), float(conf)))
+    return out

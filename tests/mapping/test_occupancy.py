@@ -1,0 +1,99 @@
+import numpy as np
+import pytest
+
+from mapping.occupancy import OccupancyConfig, Vehicle, VehicleTracker, fuse, occupancy, overlap_fractions
+from perception.geometry import Pose2, wrap_angle
+from perception.types import Footprint
+
+W, L = 2.7, 5.5
+
+
+def _row_spots(n, y0=0.0, facing=1):
+    return [np.array([[k * W, y0], [(k + 1) * W, y0], [(k + 1) * W, y0 + facing * L], [k * W, y0 + facing * L]])
+            for k in range(n)]
+
+
+def _scene(rng):
+    spots = _row_spots(8) + _row_spots(8, 0.0, -1)
+    occupied = rng.random(len(spots)) < 0.6
+    cars = []
+    for s, occ in zip(spots, occupied):
+        if occ:
+            c = s.mean(axis=0) + rng.normal(0, 0.1, 2)
+            cars.append((c, rng.uniform(4.0, 5.2), rng.uniform(1.7, 2.0), np.pi / 2 + rng.normal(0, 0.03)))
+    return spots, occupied, cars
+
+
+def _observe(cars, rng, poses, sigma=0.15):
+    """Noisy footprints in base_link from each pose, cars within 12 m; a few spurious ones."""
+    frames = []
+    for pose in poses:
+        fps = []
+        for c, length, width, yaw in cars:
+            if np.hypot(*(c - (pose.x, pose.y))) > 12.0:
+                continue
+            cb = pose.inverse_transform_points(c + rng.normal(0, sigma, 2))[0]
+            y = yaw - pose.yaw + rng.normal(0, 0.05) + (np.pi if rng.random() < 0.3 else 0.0)
+            fps.append(Footprint(tuple(cb), length + rng.normal(0, 0.2), width + rng.normal(0, 0.1),
+                                 float(wrap_angle(y)), confidence=float(rng.uniform(0.6, 0.95))))
+        if rng.random() < 0.2:  # a one-off false detection
+            fps.append(Footprint(tuple(rng.uniform(-20, 20, 2)), 4.0, 1.8, 0.0, confidence=0.5))
+        frames.append((pose, fps))
+    return frames
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_tracker_recovers_vehicles_and_occupancy_from_noisy_footprints(seed):
+    rng = np.random.default_rng(seed)
+    spots, occupied, cars = _scene(rng)
+    poses = [Pose2(x, 8.0 * side, 0.0 if side > 0 else np.pi) for side in (1, -1) for x in np.arange(-5, 27, 1.0)]
+    tr = VehicleTracker(OccupancyConfig(eps=0.8, min_samples=3))
+    for pose, fps in _observe(cars, rng, poses):
+        tr.add(fps, pose)
+    vehicles = tr.vehicles()
+    assert len(vehicles) == len(cars)
+    for c, length, width, yaw in cars:
+        v = min(vehicles, key=lambda v: np.hypot(*(np.asarray(v.center) - c)))
+        assert np.hypot(*(np.asarray(v.center) - c)) < 0.15
+        assert abs(wrap_angle(2 * (v.yaw - yaw))) / 2 < np.radians(5)
+        assert abs(v.length - length) < 0.3 and v.width <= v.length
+        assert v.detections >= 3 and 0.9 < v.confidence <= 1.0
+    occ = occupancy(spots, vehicles, 0.25)
+    assert [o for o, _ in occ] == occupied.tolist()
+    assert all(0.5 <= c <= 1.0 for _, c in occ)
+
+
+def test_overlap_threshold_and_confidence():
+    spot = np.array([[0, 0], [W, 0], [W, L], [0, L]], float)
+    # a car sitting over the line: 0.6 m of its 1.8 m width inside the spot, over 4 m of length
+    v = Vehicle((W + 0.3, L / 2), 4.0, 1.8, np.pi / 2, 10, 0.9)
+    (f, k), = overlap_fractions([spot], [v])
+    assert f == pytest.approx(0.6 * 4.0 / (W * L)) and k == 0
+    assert occupancy([spot], [v], 0.25) == [(False, pytest.approx(0.5 + 0.5 * min(1, (0.25 - f) / 0.2)))]
+    assert occupancy([spot], [v], 0.1)[0][0] is True
+    inside = Vehicle((W / 2, L / 2), 4.5, 1.8, np.pi / 2, 10, 1.0)
+    (occ, conf), = occupancy([spot], [inside], 0.25)
+    assert occ and conf == pytest.approx(1.0)
+    assert occupancy([spot], [], 0.25) == [(False, 1.0)]
+
+
+def test_fuse_handles_heading_ambiguity_and_swapped_sides():
+    rows = np.array([[0, 0, 4.5, 1.8, 0.5, 1.0], [0.1, 0, 4.4, 1.8, 0.5 + np.pi, 1.0],
+                     [0, 0.1, 1.8, 4.6, 0.5 + np.pi / 2, 1.0]])
+    v = fuse(rows)
+    assert v.length == pytest.approx(4.5) and v.width == pytest.approx(1.8)
+    assert abs(wrap_angle(2 * (v.yaw - 0.5))) < 1e-6
+    assert v.detections == 3
+
+
+def test_dbscan_keeps_adjacent_cars_apart_and_drops_noise():
+    tr = VehicleTracker(OccupancyConfig(eps=0.8, min_samples=3))
+    rng = np.random.default_rng(5)
+    for _ in range(10):
+        tr.add([Footprint((x + rng.normal(0, 0.2), rng.normal(0, 0.2)), 4.5, 1.8, np.pi / 2, frame="map")
+                for x in (0.0, W, 2 * W)], Pose2())
+    tr.add([Footprint((30.0, 30.0), 4.5, 1.8, 0.0, frame="map")], Pose2())  # seen once: noise
+    assert len(tr) == 31
+    assert len(tr.vehicles()) == 3
+    with pytest.raises(ValueError):
+        tr.add([Footprint((0, 0), 1, 1, 0, frame="lidar")], Pose2())
