@@ -27,7 +27,8 @@ from robot.hal import CameraImage
 R_OPTICAL_FROM_MJCAM = np.diag([1.0, -1.0, -1.0])
 
 NEAR_CLIP = 0.05  # [m] largest near-plane distance a camera accepts (see CameraSensor)
-_MAX_MARGIN_SCALE = 2.0  # a distorted camera never renders a pinhole image wider than this factor
+_MAX_MARGIN_SCALE = 2.0
+_LUT_STEP = 0.001  # [m] depth step of the depth-noise look-up tables  # a distorted camera never renders a pinhole image wider than this factor
 
 
 def mount_to_mujoco_camera(mount: Mount) -> tuple[np.ndarray, np.ndarray]:
@@ -131,6 +132,7 @@ class CameraSensor:
         self._distorted = any(abs(d) > 0.0 for d in intr.dist)
         if self._distorted:
             xu, yu = _undistort_grid(intr)
+            self._xu, self._yu = xu, yu
             ax = min(np.abs(xu).max(), _MAX_MARGIN_SCALE * intr.width / 2.0 / intr.fx)
             ay = min(np.abs(yu).max(), _MAX_MARGIN_SCALE * intr.height / 2.0 / intr.fy)
             w_src = int(2 * math.ceil(ax * intr.fx + 1.0))
@@ -245,40 +247,73 @@ class CameraSensor:
         np.clip(img, 0.0, 255.0, out=img)
         return np.rint(img, out=img).astype(np.uint8)
 
-    def depth_noise(self, depth: np.ndarray) -> np.ndarray:
-        """Apply :attr:`depth_model` to a true planar depth image [m]; invalid pixels are 0."""
+    def _depth_tables(self, shape: tuple[int, int]) -> None:
+        """Per-depth look-up tables (1 mm steps up to z_max) and noise banks for :meth:`depth_noise`."""
         m = self.depth_model
-        z = depth.astype(np.float32)
-        h, w = z.shape
+        zl = np.arange(0.0, m.z_max + 2 * _LUT_STEP, _LUT_STEP)
+        self._lut_sigma = m.sigma(zl).astype(np.float32)
+        self._lut_bias = m.bias(zl).astype(np.float32)
+        p_far = np.clip((zl - m.fade_start) / max(m.z_max - m.fade_start, 1e-6), 0.0, 1.0) * m.far_invalid_prob
+        self._lut_pdrop = (p_far + m.dropout_prob).astype(np.float32)
+        n = shape[0] * shape[1]
+        self._dnoise_len = n
+        self._dbank_normal = self.rng.standard_normal(2 * n, dtype=np.float32)
+        self._dbank_uniform = self.rng.random(2 * n, dtype=np.float32)
+        h, w = shape
+        if self._distorted:
+            self._xn, self._yn = self._xu.astype(np.float32), self._yu.astype(np.float32)
+        else:
+            intr = self.intrinsics
+            self._xn = ((np.arange(w, dtype=np.float32) - intr.cx) / intr.fx)[None, :]
+            self._yn = ((np.arange(h, dtype=np.float32) - intr.cy) / intr.fy)[:, None]
+        self._r2 = (1.0 + self._xn**2 + self._yn**2).astype(np.float32)
+
+    def _bank(self, bank: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        off = int(self.rng.integers(0, self._dnoise_len))
+        return bank[off : off + self._dnoise_len].reshape(shape)
+
+    def depth_noise(self, depth: np.ndarray) -> np.ndarray:
+        """Apply :attr:`depth_model` to a true planar depth image [m] (H×W); invalid pixels are 0.
+
+        Per-pixel noise is read from banks of N(0,1) and U(0,1) samples drawn once from the sensor's
+        generator, at a random offset per frame (cheap, seeded, different every frame).
+        """
+        m = self.depth_model
+        z = np.ascontiguousarray(depth, dtype=np.float32)
+        if getattr(self, "_dnoise_len", None) != z.size:
+            self._depth_tables(z.shape)
         valid = (z >= m.z_min) & (z <= m.z_max)
         # Depth edges (flying pixels): relative jump to a 4-neighbour.
         jump = np.zeros_like(valid)
-        dzx = np.abs(np.diff(z, axis=1)) > m.edge_rel_jump * np.minimum(z[:, 1:], z[:, :-1])
-        dzy = np.abs(np.diff(z, axis=0)) > m.edge_rel_jump * np.minimum(z[1:, :], z[:-1, :])
+        thr = np.float32(m.edge_rel_jump)
+        dzx = np.abs(z[:, 1:] - z[:, :-1]) > thr * np.minimum(z[:, 1:], z[:, :-1])
+        dzy = np.abs(z[1:, :] - z[:-1, :]) > thr * np.minimum(z[1:, :], z[:-1, :])
         jump[:, 1:] |= dzx
         jump[:, :-1] |= dzx
         jump[1:, :] |= dzy
         jump[:-1, :] |= dzy
-        # Grazing incidence from the back-projected surface: n = dP/du × dP/dv, cos = |n·P| / (|n||P|).
+        # Grazing incidence. With P = z (xn, yn, 1) and gu = dz/dxn, gv = dz/dyn, the surface normal is
+        # n ∝ (-gu, -gv, gu xn + gv yn + z) and cos(incidence) = z / (|n| |(xn, yn, 1)|).
         intr = self.intrinsics
-        xn = ((np.arange(w, dtype=np.float32) - intr.cx) / intr.fx)[None, :]
-        yn = ((np.arange(h, dtype=np.float32) - intr.cy) / intr.fy)[:, None]
-        px, py = xn * z, yn * z
-        gxu, gyu, gzu = np.gradient(px, axis=1), np.gradient(py, axis=1), np.gradient(z, axis=1)
-        gxv, gyv, gzv = np.gradient(px, axis=0), np.gradient(py, axis=0), np.gradient(z, axis=0)
-        nx = gyu * gzv - gzu * gyv
-        ny = gzu * gxv - gxu * gzv
-        nz = gxu * gyv - gyu * gxv
-        dot = np.abs(nx * px + ny * py + nz * z)
-        norm = np.sqrt((nx * nx + ny * ny + nz * nz) * (px * px + py * py + z * z)) + np.float32(1e-12)
-        grazing = dot < np.float32(m.grazing_cos) * norm
-        u = self.rng.random((h, w), dtype=np.float32)
-        p_far = np.clip((z - m.fade_start) / max(m.z_max - m.fade_start, 1e-6), 0.0, 1.0) * m.far_invalid_prob
-        keep = valid & ~jump & ~grazing & (u >= p_far + m.dropout_prob)
-        noisy = z + m.bias(z).astype(np.float32) + m.sigma(z).astype(np.float32) * self.rng.standard_normal((h, w), dtype=np.float32)
+        gu = np.gradient(z, axis=1) * np.float32(intr.fx)
+        gv = np.gradient(z, axis=0) * np.float32(intr.fy)
+        nz = gu * self._xn + gv * self._yn + z
+        n2 = gu * gu + gv * gv + nz * nz
+        c2 = np.float32(m.grazing_cos**2)
+        grazing = z * z < c2 * n2 * self._r2
+        idx = (np.minimum(np.maximum(z, 0.0), m.z_max + _LUT_STEP) * np.float32(1.0 / _LUT_STEP)).astype(np.int32)
+        keep = valid & ~jump & ~grazing & (self._bank(self._dbank_uniform, z.shape) >= np.take(self._lut_pdrop, idx))
+        noisy = np.take(self._lut_sigma, idx)
+        noisy *= self._bank(self._dbank_normal, z.shape)
+        noisy += np.take(self._lut_bias, idx)
+        noisy += z
         if m.quantum > 0:
-            noisy = np.rint(noisy / np.float32(m.quantum)) * np.float32(m.quantum)
-        return np.where(keep & (noisy > 0), noisy, np.float32(0.0)).astype(np.float32)
+            noisy *= np.float32(1.0 / m.quantum)
+            np.rint(noisy, out=noisy)
+            noisy *= np.float32(m.quantum)
+        np.maximum(noisy, 0.0, out=noisy)
+        noisy *= keep
+        return noisy
 
     # ------------------------------------------------------------------ SimSensor
     def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> CameraImage:
