@@ -78,9 +78,14 @@ class Path:
         return float(self.s[-1])
 
     def _locate(self, s: float) -> tuple[int, float]:
-        s = float(np.clip(s, 0.0, self.length))
-        i = int(np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.seg_len) - 1))
+        s = min(max(float(s), 0.0), self.length)
+        i = min(max(int(np.searchsorted(self.s, s, side="right")) - 1, 0), len(self.seg_len) - 1)
         return i, s - self.s[i]
+
+    def points_at(self, s: np.ndarray) -> np.ndarray:
+        """(N,2) points [m] at the arc lengths s (N,), clamped to the path's ends."""
+        s = np.clip(np.asarray(s, dtype=float), 0.0, self.length)
+        return np.column_stack((np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1])))
 
     def point_at(self, s: float) -> np.ndarray:
         """Point [m] at arc length s; beyond the ends it extends along the end segments."""
@@ -95,7 +100,7 @@ class Path:
         return float(self.seg_heading[self._locate(s)[0]])
 
     def curvature_at(self, s: float) -> float:
-        return float(np.interp(np.clip(s, 0.0, self.length), self.s, self.vertex_curvature))
+        return float(np.interp(min(max(s, 0.0), self.length), self.s, self.vertex_curvature))
 
     def project(self, p, s_hint: float | None = None, window: float = math.inf) -> Projection:
         """Nearest point to p (2,) [m]; with s_hint only segments within ±window [m] of arc length are
@@ -121,7 +126,7 @@ class Path:
     def resample(self, ds: float) -> "Path":
         """The same path with vertices every ds [m] (the ends kept)."""
         n = max(2, int(math.ceil(self.length / ds)) + 1)
-        return Path(np.array([self.point_at(s) for s in np.linspace(0.0, self.length, n)]))
+        return Path(self.points_at(np.linspace(0.0, self.length, n)))
 
 
 def cross_track_error(path: Path, points: np.ndarray) -> np.ndarray:

@@ -100,6 +100,13 @@ class PatrolDriver:
         v = float(np.interp(self._s, self.path.s, self.speeds))
         return PatrolSetpoints(max(v, self.cfg.creep_speed), cmd.steer)
 
+    def path_ahead(self, pose: Pose2, length: float = 8.0, ds: float = 0.25) -> np.ndarray:
+        """The next ``length`` [m] of the path from the current progress, as (M,2) [m] in ``base_link``
+        (for the safety layer's obstacle corridor)."""
+        s0 = self._s or 0.0
+        s = np.arange(s0, min(s0 + length, self.path.length) + ds, ds)
+        return pose.inverse_transform_points(self.path.points_at(s))
+
     def progress(self) -> PatrolProgress:
         s = self._s or 0.0
         total = self.path.length
