@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import warnings
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -42,7 +43,7 @@ def _cfg(cams=CAMS) -> RobotConfig:
     return RobotConfig(sensors=SensorsConfig(cameras=cams))
 
 
-def _scene(cfg: RobotConfig, wall_x: float = 9.0) -> str:
+def _scene(cfg: RobotConfig, wall_x: float = 9.0, rig: bool = True) -> str:
     geoms = []
     for i, (x, y, hl, hw, yaw) in enumerate(STRIPES):
         geoms.append(
@@ -55,7 +56,7 @@ def _scene(cfg: RobotConfig, wall_x: float = 9.0) -> str:
 {''.join(geoms)}
 <body name="wall"><geom name="static/building/0" type="box" pos="{wall_x} 0 3" size="0.1 20 3" rgba="0.6 0.5 0.4 1"/></body>
 <body name="vehicle/0" pos="4 -4 0"><geom name="vehicle/0/body" type="box" pos="0 0 0.7" size="2 0.9 0.5" rgba="0.8 0.1 0.1 1"/></body>
-{sensor_rig_xml(cfg)}
+{sensor_rig_xml(cfg) if rig else ""}
 </worldbody></mujoco>"""
 
 
@@ -99,19 +100,19 @@ def test_mount_to_mujoco_camera_convention():
     assert np.allclose(rot[:, 1], -(m.rotation @ R_BODY_FROM_OPTICAL)[:, 1], atol=1e-9)
 
 
-@pytest.mark.parametrize("name", ["front", "side", "fisheyeish"])
-def test_projected_markings_match_label_image_within_2px(world, name):
-    model, data, sensors = world
-    cam = sensors[name]
+def _check_markings_2px(model, data, cam: CameraSensor) -> int:
+    """Project every fully visible stripe through the config mount/intrinsics; compare with the labels."""
     lab = cam.label_image(model, data)
-    marking = lab.classes == LabelClass.MARKING
-    h, w = marking.shape
+    h, w = lab.classes.shape
+    chassis = data.body("spr/chassis")
+    rot_wb, pos_wb = chassis.xmat.reshape(3, 3), chassis.xpos
     checked = 0
     for i, st in enumerate(STRIPES):
         corners = _stripe_corners(*st)
         # Sample the stripe outline densely (edges are straight on the ground, curved in distorted images).
         t = np.linspace(0.0, 1.0, 60)[:, None]
-        outline = np.vstack([corners[k] + t * (corners[(k + 1) % 4] - corners[k]) for k in range(4)])
+        outline_w = np.vstack([corners[k] + t * (corners[(k + 1) % 4] - corners[k]) for k in range(4)])
+        outline = (outline_w - pos_wb) @ rot_wb  # world -> base_link
         in_front = ((outline - cam.mount.translation) @ cam.mount.rotation)[:, 0] > 0.2
         if not in_front.all():
             continue
@@ -121,16 +122,44 @@ def test_projected_markings_match_label_image_within_2px(world, name):
             continue  # stripe not fully visible in this camera
         poly = np.zeros((h, w), np.uint8)
         cv2.fillPoly(poly, [np.round(uv * 16).astype(np.int32)], 1, shift=4)
-        mine = lab.instances == [k for k, v in lab.instance_names.items() if v == f"marking/{i}"][0]
-        assert mine.sum() > 30, f"{name}: marking/{i} hardly visible"
+        mine = lab.mask(f"marking/{i}")
+        assert mine.sum() > 30, f"{cam.name}: marking/{i} hardly visible"
         k5 = np.ones((5, 5), np.uint8)  # 2 px in every direction
         grown = cv2.dilate(poly, k5).astype(bool)
         shrunk = cv2.erode(poly, k5).astype(bool)
-        assert not (mine & ~grown).any(), f"{name}: marking/{i} pixels more than 2 px outside the projection"
-        assert not (shrunk & ~mine).any(), f"{name}: projection interior not labelled marking/{i}"
+        assert not (mine & ~grown).any(), f"{cam.name}: marking/{i} pixels more than 2 px outside the projection"
+        assert not (shrunk & ~mine).any(), f"{cam.name}: projection interior not labelled marking/{i}"
+        assert (lab.classes[mine] == LabelClass.MARKING).all()
         checked += 1
-    assert checked >= 1
-    assert marking.sum() >= checked * 30
+    return checked
+
+
+@pytest.mark.parametrize("name", ["front", "side", "fisheyeish"])
+def test_projected_markings_match_label_image_within_2px(world, name):
+    model, data, sensors = world
+    assert _check_markings_2px(model, data, sensors[name]) >= 1
+
+
+def test_robot_model_cameras_follow_the_convention():
+    """The same 2 px check on the robot model of sim.robot_model (its cameras, its chassis pose)."""
+    robot_model = pytest.importorskip("sim.robot_model")
+    cfg = _cfg(CAMS[:2])
+    spec = mujoco.MjSpec.from_string(_scene(cfg, rig=False))
+    frame = spec.worldbody.add_frame(pos=[0.0, 0.0, 0.0])
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+        spec.attach(robot_model.robot_spec(cfg), prefix="", frame=frame)
+        model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    for c in cfg.sensors.cameras:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # a pose that differs from the mount warns in CameraSensor
+            cam = CameraSensor(model, c, np.random.default_rng(0))
+        try:
+            assert _check_markings_2px(model, data, cam) >= 1
+        finally:
+            cam.close()
 
 
 def test_distorted_image_has_no_black_border(world):
