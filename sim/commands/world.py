@@ -1,0 +1,69 @@
+"""``spr world``: generate a lot and write world.xml, groundtruth.geojson, route.json and top.png."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def build_world(scenario):
+    """(lot, appearance, spec) of a scenario; raises ConfigError before anything is written."""
+    from sim.appearance import resolve_appearance
+    from sim.lot import generate_lot
+    from sim.world import compile_world, world_spec
+
+    lot_rng, app_rng = scenario.rngs()
+    lot = generate_lot(scenario.lot, lot_rng)
+    appearance = resolve_appearance(scenario.appearance, lot, app_rng)
+    spec = world_spec(lot, appearance, scenario.robot)
+    compile_world(spec)  # fail here, not in the user's loader
+    return lot, appearance, spec
+
+
+def register(cli) -> None:
+    @cli.app.command("world")
+    def world(
+        scenario: Optional[str] = typer.Argument(None, help="scenario TOML (or a name in scenarios/); default: built in"),
+        out: Path = typer.Option(..., "--out", help="output folder"),
+        seed: Optional[int] = typer.Option(None, "--seed", help="override the scenario seed"),
+        layout: Optional[str] = typer.Option(None, "--layout", help="perpendicular|angled|parallel|cluster2x2|mixed"),
+        appearance: Optional[str] = typer.Option(None, "--appearance", help="default|hard"),
+    ) -> None:
+        """Generate the scenario's lot: world.xml (+ asphalt.png), groundtruth.geojson, route.json, top.png."""
+        from mapping.geo import LocalProjection
+        from sim.groundtruth import groundtruth_text, route_text
+        from sim.outputs import atomic_write_bytes, check_output_dir
+        from sim.scenario import load_scenario, resolve_path
+        from sim.topview import top_png
+        from sim.world import world_xml
+
+        overrides: dict = {}
+        if seed is not None:
+            overrides["seed"] = seed
+        if layout is not None:
+            overrides["lot.layout"] = layout
+            if layout != "mixed":
+                overrides["lot.row_types"] = None
+        if appearance is not None:
+            overrides["appearance.preset"] = appearance
+        check_output_dir(out)
+        sc = load_scenario(resolve_path(scenario) if scenario else None, overrides)
+        lot, _, spec = build_world(sc)
+        proj = LocalProjection(sc.origin.lat, sc.origin.lon)
+        # everything is computed before the first byte is written
+        files: dict[str, bytes] = {name: data for name, data in (spec.assets or {}).items()}
+        files["world.xml"] = world_xml(spec).encode()
+        files["groundtruth.geojson"] = groundtruth_text(lot, proj).encode()
+        files["route.json"] = route_text(lot).encode()
+        files["top.png"] = top_png(lot)
+        # camera_<name>.png from the start pose: the lead adds `render_start_views(spec, scenario, out)` here
+        # once the camera sensor (sim/sensors/camera.py) exists.
+        for name, data in files.items():
+            atomic_write_bytes(out / name, data)
+        n_occ = len(lot.vehicles)
+        typer.echo(
+            f"{out}: {len(lot.spots)} spots ({n_occ} occupied), {len(lot.markings)} markings, "
+            f"{len(lot.statics)} structures, route {len(lot.route)} waypoints; wrote {', '.join(files)}"
+        )

@@ -1,0 +1,81 @@
+"""Scenarios: one TOML file describes a run's world, robot and patrol (DESIGN.md §2, STYLE.md).
+
+``load_scenario(None)`` is the embedded default (a mixed lot of 64 spots, identical to
+``scenarios/default.toml``); ``load_scenario(path, {"lot.layout": "angled", "seed": 3})`` reads a file
+and applies dotted overrides; both go through :func:`robot.config.validate`, so a bad value is a one-line
+:class:`robot.config.ConfigError` naming the field.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import Field
+
+from robot.config import RobotConfig, Strict, load_toml, set_dotted, validate
+from sim.appearance import AppearanceParams
+from sim.lot import LotParams
+
+SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+class Origin(Strict):
+    """WGS84 position of the map frame's origin (the paved area's south-west corner) [deg]."""
+
+    lat: float = Field(43.4723, ge=-90.0, le=90.0)
+    lon: float = Field(-80.5449, ge=-180.0, le=180.0)
+
+
+class PatrolSettings(Strict):
+    """How the robot patrols the lot."""
+
+    patrols: int = Field(1, ge=1, le=100, description="number of patrols (multi-patrol history)")
+    laps: int = Field(1, ge=1, le=100, description="route laps per patrol")
+    speed: float = Field(1.0, gt=0.0, le=5.0, description="[m/s] cruise speed on the route")
+    interval_s: float = Field(3600.0, ge=0.0, description="[s] lot time between patrols (vehicles move)")
+
+
+DEFAULT_LOT = LotParams(
+    layout="mixed",
+    rows=7,
+    spots_per_row=12,
+    row_types=("perpendicular", "perpendicular", "angled", "angled", "cluster2x2", "cluster2x2", "parallel"),
+)
+
+
+class Scenario(Strict):
+    """A run: where (origin), which lot, how it looks, which robot, how long and how it patrols."""
+
+    name: str = "default"
+    seed: int = Field(0, ge=0)
+    origin: Origin = Origin()
+    lot: LotParams = DEFAULT_LOT
+    appearance: AppearanceParams = AppearanceParams()
+    robot: RobotConfig = RobotConfig()
+    duration_s: float = Field(600.0, gt=0.0, le=86400.0, description="[s] sim time limit of a run")
+    patrol: PatrolSettings = PatrolSettings()
+
+    def rngs(self) -> tuple[np.random.Generator, np.random.Generator]:
+        """Independent generators for (lot, appearance), both from ``seed``."""
+        lot_rng, app_rng = np.random.default_rng(self.seed).spawn(2)
+        return lot_rng, app_rng
+
+
+def load_scenario(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Scenario:
+    """The scenario in ``path`` (None: the embedded default) with dotted ``overrides`` applied."""
+    if path is not None:
+        return load_toml(Scenario, path, overrides)
+    data: dict[str, Any] = {}
+    for k, v in (overrides or {}).items():
+        data = set_dotted(data, k, v)
+    return validate(Scenario, data, "<default scenario>")
+
+
+def resolve_path(name: str) -> Path:
+    """A scenario argument: a file path, or the name of a file in ``scenarios/`` (``tiny`` → tiny.toml)."""
+    p = Path(name)
+    if p.is_file() or p.suffix == ".toml":
+        return p
+    return SCENARIOS_DIR / f"{name}.toml"
