@@ -181,3 +181,29 @@ def test_factory_children_are_deterministic_and_independent(seed):
     only = make_sensors(model, no_lidar, np.random.default_rng(seed))
     assert [x.field for x in only] == ["lrf"]
     assert np.array_equal(only[0].sample(model, data, 0.0).ranges, runs[0][1].ranges, equal_nan=True)
+
+
+def test_robot_model_never_sees_itself():
+    """On sim.robot_model's multi-body robot (chassis, knuckles, wheels), no beam returns a robot geom."""
+    import warnings
+
+    robot_model = pytest.importorskip("sim.robot_model")
+    cfg = RobotConfig(sensors=SensorsConfig(cameras=()))
+    spec = mujoco.MjSpec.from_string(
+        f"""<mujoco><worldbody><geom name="static/ground/0" type="plane" size="50 50 0.1"/>
+<geom name="marking/0" type="box" pos="3 {STRIPE_Y} 0.002" size="8 {STRIPE_HW} 0.002"/>
+<geom name="static/building/0" type="box" pos="{WALL_FACE + 0.2} 0 2" size="0.2 30 2"/>
+<geom name="static/building/1" type="box" pos="{BACK_FACE - 0.2} 0 2" size="0.2 30 2"/></worldbody></mujoco>"""
+    )
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+        spec.attach(robot_model.robot_spec(cfg), prefix="", frame=spec.worldbody.add_frame(pos=[0.0, 0.0, 0.0]))
+        model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    robot = {g for g in range(model.ngeom) if model.body(int(model.body_rootid[model.geom_bodyid[g]])).name == "spr/chassis"}
+    assert len(robot) > 3
+    for s in make_sensors(model, cfg, np.random.default_rng(0)):
+        dist, gid, _, _, _ = s.caster.cast(model, data)
+        assert not robot & set(gid[gid >= 0].tolist()), s.name
+        assert (gid >= 0).sum() > 100
