@@ -34,6 +34,7 @@ app.add_typer(robot_app, name="robot")
 
 # Command modules, in the order their jobs appear in `spr --help`.
 COMMAND_MODULES = [
+    "sim.commands.world",
     "sim.commands.drive",
     "sim.commands.tune",
 ]
