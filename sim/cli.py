@@ -37,6 +37,7 @@ COMMAND_MODULES = [
     "sim.commands.world",
     "sim.commands.drive",
     "sim.commands.tune",
+    "sim.commands.teleop",
 ]
 
 
