@@ -36,7 +36,10 @@ class _Loop:
         return 0.0 if self.last is None else self.last + self.period
 
     def run(self, sp: float, meas: float | None, now: float) -> None:
-        if meas is None or not self.due(now):
+        if not self.due(now):
+            return
+        if meas is None:  # nothing measured yet: output stays zero, try again next period
+            self.last = now
             return
         dt = self.period if self.last is None else now - self.last
         self.output = self.pid.update(sp, meas, dt)

@@ -1,3 +1,11 @@
 """sim: the MuJoCo twin — robot and lot models, sensor simulation, ground truth, the sim HAL backend,
 the Gymnasium env, scenario runner, sweeps, tuning, datasets and scoring. Importing it registers
 ``spr/Patrol-v0``."""
+
+from gymnasium.envs.registration import register as _register
+from gymnasium.envs.registration import registry as _registry
+
+ENV_ID = "spr/Patrol-v0"
+
+if ENV_ID not in _registry:
+    _register(id=ENV_ID, entry_point="sim.env:PatrolEnv", max_episode_steps=None)

@@ -230,6 +230,12 @@ class SimRobot:
             z=float(q[a + 2]),
         )
 
+    def tilt(self) -> float:
+        """Angle [rad] between the chassis z axis and the world vertical (ground truth)."""
+        r = np.empty(9)
+        mujoco.mju_quat2Mat(r, self.data.qpos[self._root_q + 3 : self._root_q + 7])
+        return math.acos(min(1.0, max(-1.0, float(r[8]))))
+
     def set_pose(self, pose: Pose2) -> None:
         """Place base_link at ``pose`` on the ground, at rest (velocities zeroed, steering kept)."""
         d = self.data
