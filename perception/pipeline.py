@@ -1,0 +1,151 @@
+"""The perception orchestrator (DESIGN.md §9): one camera frame in, metric line markings (and, when the
+optional detectors are plugged in, vehicle footprints and laser guidelines) out, with per-stage timing.
+
+``Pipeline.step`` reads like the method section: segment -> IPM -> filter -> detect -> cluster.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, Protocol, Sequence, runtime_checkable
+
+import cv2
+import numpy as np
+
+from perception.camera import BevSpec, BevWarper
+from perception.clustering import ClusterConfig, cluster_fragments
+from perception.geometry import CameraIntrinsics, Mount
+from perception.lines import HoughConfig, detect_fragments, fragment_components
+from perception.mask_filter import MaskFilter, MaskFilterConfig
+from perception.segmentation import Segmenter
+from perception.types import Footprint, LineSegment, SegClass
+
+
+@runtime_checkable
+class VehicleDetector(Protocol):
+    """Vehicle footprints from the segmentation mask (ground-contact pixels + IPM) and/or a depth image.
+
+    Called as ``detect(mask, intrinsics, mount, depth)``: mask (H,W) uint8 ``SegClass``; depth (H,W) [m] or
+    None; returns footprints in ``base_link``.
+    """
+
+    def detect(self, mask: np.ndarray, intrinsics: CameraIntrinsics, mount: Mount, depth: np.ndarray | None) -> Sequence[Footprint]: ...
+
+
+@runtime_checkable
+class GuidelineExtractor(Protocol):
+    """Laser guideline extraction (Wanayuth et al.); called as ``detect(scan)`` with whatever scan object the
+    caller passes to ``Pipeline.step(..., scan=...)``."""
+
+    def detect(self, scan: Any) -> Sequence[Any]: ...
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    """All parameters of the camera line pipeline. ``warp_method``: auto | remap | perspective (BevWarper).
+    The mask filter's range crop is measured from the camera's ground point (the mount's x, y)."""
+
+    bev: BevSpec = BevSpec()
+    mask_filter: MaskFilterConfig = MaskFilterConfig()
+    hough: HoughConfig = HoughConfig()
+    clustering: ClusterConfig = ClusterConfig()
+    warp_method: str = "auto"
+
+
+@dataclass(frozen=True, eq=False)
+class PerceptionResult:
+    """Output of one ``Pipeline.step``.
+
+    lines: one segment per painted line in ``base_link``; footprints / guidelines: from the optional
+    detectors (empty without them); mask: (H,W) uint8 ``SegClass`` image; bev: (rows, cols) uint8 0/255
+    filtered BEV marking mask; fragments: (N,2,2) PPHT fragments [m]; timing: seconds per stage.
+    """
+
+    lines: tuple[LineSegment, ...]
+    footprints: tuple[Footprint, ...]
+    guidelines: tuple[Any, ...]
+    mask: np.ndarray
+    bev: np.ndarray
+    fragments: np.ndarray
+    timing: dict[str, float] = field(default_factory=dict)
+
+
+class _StageClock:
+    """Runs one stage and records its wall time [s] under its name."""
+
+    def __init__(self):
+        self.timing: dict[str, float] = {}
+
+    def run(self, name: str, fn: Callable, *args):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        self.timing[name] = time.perf_counter() - t0
+        return out
+
+
+class Pipeline:
+    """Camera perception for one camera. ``segmenter`` is any ``Segmenter`` (classical or CNN);
+    ``vehicle_detector`` / ``guideline_extractor`` are optional objects with a ``detect`` method."""
+
+    def __init__(
+        self,
+        config: PerceptionConfig,
+        segmenter: Segmenter,
+        vehicle_detector: VehicleDetector | None = None,
+        guideline_extractor: GuidelineExtractor | None = None,
+    ):
+        self.config = config
+        self.segmenter = segmenter
+        self.vehicle_detector = vehicle_detector
+        self.guideline_extractor = guideline_extractor
+        self._clustering = replace(config.clustering, pixel_size=config.bev.m_per_px)
+        self._geometry_key: tuple | None = None
+
+    def _geometry(self, intrinsics: CameraIntrinsics, mount: Mount) -> tuple[BevWarper, MaskFilter]:
+        """BEV warper and mask filter for this camera, rebuilt only when intrinsics or mount change."""
+        key = (intrinsics, mount)
+        if key != self._geometry_key:
+            cfg = self.config
+            self._warper = BevWarper(intrinsics, mount, cfg.bev, cfg.warp_method)
+            self._filter = MaskFilter(cfg.bev, replace(cfg.mask_filter, origin_xy=(mount.x, mount.y)))
+            self._geometry_key = key
+        return self._warper, self._filter
+
+    def _vehicles(self, mask, intrinsics, mount, depth) -> tuple[Footprint, ...]:
+        if self.vehicle_detector is None:
+            return ()
+        return tuple(self.vehicle_detector.detect(mask, intrinsics, mount, depth))
+
+    def _guidelines(self, scan) -> tuple[Any, ...]:
+        if self.guideline_extractor is None or scan is None:
+            return ()
+        return tuple(self.guideline_extractor.detect(scan))
+
+    def _cluster(self, fragments: np.ndarray, blobs: np.ndarray) -> list[LineSegment]:
+        return cluster_fragments(fragments, self._clustering, fragment_components(fragments, blobs, self.config.bev))
+
+    def step(
+        self,
+        image: np.ndarray,
+        intrinsics: CameraIntrinsics,
+        mount: Mount,
+        depth: np.ndarray | None = None,
+        scan: Any = None,
+    ) -> PerceptionResult:
+        """Process one (H,W,3) uint8 RGB frame of the camera ``intrinsics`` mounted at ``mount``."""
+        if image.shape[:2] != (intrinsics.height, intrinsics.width):
+            raise ValueError(
+                f"image is {image.shape[1]}x{image.shape[0]} but the intrinsics are {intrinsics.width}x{intrinsics.height}"
+            )
+        warper, mask_filter = self._geometry(intrinsics, mount)
+        spec, clock = self.config.bev, _StageClock()
+        mask = clock.run("segment", self.segmenter.segment, image)  # 1. per-pixel classes
+        footprints = clock.run("vehicles", self._vehicles, mask, intrinsics, mount, depth)  # 2. 3D vehicles
+        bev = clock.run("ipm", warper.warp, cv2.compare(mask, int(SegClass.MARKING), cv2.CMP_EQ))  # 3. IPM
+        filtered, blobs = clock.run("filter", mask_filter.apply_labelled, bev)  # 4. mask filter
+        fragments = clock.run("hough", detect_fragments, filtered, spec, self.config.hough)  # 5. PPHT
+        lines = clock.run("cluster", self._cluster, fragments, blobs)  # 6. pose-based line clustering
+        guidelines = clock.run("guidelines", self._guidelines, scan)  # 7. laser guidelines
+        clock.timing["total"] = sum(clock.timing.values())
+        return PerceptionResult(tuple(lines), footprints, guidelines, mask, filtered, fragments, clock.timing)
