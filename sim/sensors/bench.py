@@ -29,7 +29,12 @@ def _quat(rot: np.ndarray) -> np.ndarray:
 
 
 def sensor_rig_xml(
-    cfg: RobotConfig, x: float = 0.0, y: float = 0.0, yaw: float = 0.0, with_wheel: bool = True, extra_xml: str = ""
+    cfg: RobotConfig,
+    x: float = 0.0,
+    y: float = 0.0,
+    yaw: float = 0.0,
+    with_wheel: bool = True,
+    extra_xml: str = "",
 ) -> str:
     """MJCF ``<body>`` of a static robot stand-in at (x [m], y [m], yaw [rad]) carrying cfg's sensors.
 
@@ -50,16 +55,22 @@ def sensor_rig_xml(
         )
     for cam in cfg.sensors.cameras:
         pos, quat = mount_to_mujoco_camera(cam.mount.to_mount())
-        parts.append(f'<camera name="spr/camera_{cam.name}" pos="{_f(pos)}" quat="{_f(quat)}" fovy="{mujoco_fovy_deg(cam.intrinsics()):.9g}"/>')
+        parts.append(
+            f'<camera name="spr/camera_{cam.name}" pos="{_f(pos)}" quat="{_f(quat)}" fovy="{mujoco_fovy_deg(cam.intrinsics()):.9g}"/>'
+        )
     for name, mc in (("lidar", cfg.sensors.lidar.mount), ("lrf", cfg.sensors.lrf.mount)):
         m = mc.to_mount()
-        parts.append(f'<site name="spr/{name}" pos="{_f(m.translation)}" quat="{_f(_quat(m.rotation))}" size="0.03"/>')
+        parts.append(
+            f'<site name="spr/{name}" pos="{_f(m.translation)}" quat="{_f(_quat(m.rotation))}" size="0.03"/>'
+        )
     parts.append(extra_xml)
     parts.append("</body>")
     return "\n".join(parts)
 
 
-def bench_scene_xml(cfg: RobotConfig, rows: int = 4, stalls: int = 16, seed: int = 0, shadows: bool = True) -> str:
+def bench_scene_xml(
+    cfg: RobotConfig, rows: int = 4, stalls: int = 16, seed: int = 0, shadows: bool = True
+) -> str:
     """A lot of ``rows`` × ``stalls`` perpendicular stalls (2.5 × 5 m), ~2/3 occupied by 7-geom box cars,
     lamp posts, curbs and two buildings (~300 geoms for the defaults), with the rig in the first aisle."""
     rng = np.random.default_rng(seed)
@@ -95,15 +106,23 @@ def bench_scene_xml(cfg: RobotConfig, rows: int = 4, stalls: int = 16, seed: int
             cy = y0 + length / 2 + rng.normal(0, 0.1)
             cl, cw = rng.uniform(3.8, 4.8), rng.uniform(1.6, 1.85)
             col = _f(rng.uniform(0.1, 0.9, 3))
-            xml.append(f'<body name="vehicle/{car}" pos="{_f([cx, cy, 0])}" euler="0 0 {90 + rng.normal(0, 3):.4g}">')
-            xml.append(f'<geom name="vehicle/{car}/body" type="box" pos="0 0 0.6" size="{_f([cl / 2, cw / 2, 0.35])}" rgba="{col} 1"/>')
-            xml.append(f'<geom name="vehicle/{car}/cabin" type="box" pos="-0.2 0 1.15" size="{_f([cl / 4, cw / 2 - 0.05, 0.22])}" rgba="0.2 0.25 0.3 1"/>')
+            xml.append(
+                f'<body name="vehicle/{car}" pos="{_f([cx, cy, 0])}" euler="0 0 {90 + rng.normal(0, 3):.4g}">'
+            )
+            xml.append(
+                f'<geom name="vehicle/{car}/body" type="box" pos="0 0 0.6" size="{_f([cl / 2, cw / 2, 0.35])}" rgba="{col} 1"/>'
+            )
+            xml.append(
+                f'<geom name="vehicle/{car}/cabin" type="box" pos="-0.2 0 1.15" size="{_f([cl / 4, cw / 2 - 0.05, 0.22])}" rgba="0.2 0.25 0.3 1"/>'
+            )
             for k, (sx, sy) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
                 xml.append(
                     f'<geom name="vehicle/{car}/wheel{k}" type="cylinder" pos="{_f([sx * (cl / 2 - 0.7), sy * (cw / 2 - 0.1), 0.32])}" '
                     'size="0.32 0.1" euler="90 0 0" rgba="0.05 0.05 0.05 1"/>'
                 )
-            xml.append(f'<geom name="vehicle/{car}/plate" type="box" pos="{_f([cl / 2 + 0.005, 0, 0.45])}" size="0.005 0.26 0.06" rgba="1 1 1 1"/>')
+            xml.append(
+                f'<geom name="vehicle/{car}/plate" type="box" pos="{_f([cl / 2 + 0.005, 0, 0.45])}" size="0.005 0.26 0.06" rgba="1 1 1 1"/>'
+            )
             xml.append("</body>")
             car += 1
         xml.append(
@@ -114,25 +133,32 @@ def bench_scene_xml(cfg: RobotConfig, rows: int = 4, stalls: int = 16, seed: int
                 f'<geom name="static/pole/{r * 5 + p}" type="cylinder" pos="{_f([-lot_w / 2 + p * lot_w / 4, y0 + length + 0.15, 3.0])}" '
                 'size="0.08 3.0" rgba="0.4 0.4 0.45 1"/>'
             )
-    xml.append(f'<geom name="static/building/0" type="box" pos="{_f([0, -8, 4])}" size="{_f([lot_w / 2, 3, 4])}" rgba="0.7 0.6 0.5 1"/>')
-    xml.append(f'<geom name="static/building/1" type="box" pos="{_f([lot_w / 2 + 8, 20, 4])}" size="3 20 4" rgba="0.6 0.6 0.65 1"/>')
+    xml.append(
+        f'<geom name="static/building/0" type="box" pos="{_f([0, -8, 4])}" size="{_f([lot_w / 2, 3, 4])}" rgba="0.7 0.6 0.5 1"/>'
+    )
+    xml.append(
+        f'<geom name="static/building/1" type="box" pos="{_f([lot_w / 2 + 8, 20, 4])}" size="3 20 4" rgba="0.6 0.6 0.65 1"/>'
+    )
     xml.append(sensor_rig_xml(cfg, x=-lot_w / 2 + 4.0, y=aisle / 2, yaw=0.0))
     xml += ["</worldbody>", "</mujoco>"]
     return "\n".join(xml)
 
 
-def _median_ms(fn, repeats: int) -> float:
+def _median_ms(fn, repeats: int) -> tuple[float, float]:
+    """Median wall and process-CPU time [ms] of ``fn`` (CPU time counts the renderer's threads too)."""
     fn()  # warm-up
-    ts = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fn()
-        ts.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(ts))
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return 1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu))
 
 
 def bench_sensors(model: mujoco.MjModel, data: mujoco.MjData, cfg: RobotConfig, repeats: int = 10) -> dict:
-    """Median wall time [ms] of each sensor path; keys like ``camera/front/rgb_shadows_ms``.
+    """Median wall time [ms] of each sensor path, keys like ``camera/front/rgb_shadows_ms``, and the
+    process CPU time of the same call under ``..._cpu_ms`` (less sensitive to a busy machine).
 
     Per enabled camera: RGB render with and without shadows (noise-free), photometric noise, label
     image, depth render and depth noise (whether or not the camera has depth configured), full
@@ -144,6 +170,10 @@ def bench_sensors(model: mujoco.MjModel, data: mujoco.MjData, cfg: RobotConfig, 
     mujoco.mj_forward(model, data)
     rng = np.random.default_rng(0)
     out: dict = {"ngeom": int(model.ngeom), "repeats": int(repeats)}
+
+    def put(key: str, fn, n: int = repeats) -> None:
+        out[f"{key}_ms"], out[f"{key}_cpu_ms"] = _median_ms(fn, n)
+
     sensors = make_sensors(model, cfg, rng)
     try:
         for s in sensors:
@@ -155,18 +185,18 @@ def bench_sensors(model: mujoco.MjModel, data: mujoco.MjData, cfg: RobotConfig, 
                 orig = flags[shadow]
                 for on in (True, False):
                     flags[shadow] = on
-                    out[f"{key}/rgb_{'shadows' if on else 'noshadows'}_ms"] = _median_ms(lambda: s.render_rgb(data), repeats)
+                    put(f"{key}/rgb_{'shadows' if on else 'noshadows'}", lambda: s.render_rgb(data))
                 flags[shadow] = orig
                 rgb = s.render_rgb(data)
-                out[f"{key}/photometric_noise_ms"] = _median_ms(lambda: s._apply_photometric(rgb), repeats)
-                out[f"{key}/label_ms"] = _median_ms(lambda: s.label_image(model, data), repeats)
-                out[f"{key}/depth_render_ms"] = _median_ms(lambda: s.render_depth(data), repeats)
+                put(f"{key}/photometric_noise", lambda: s._apply_photometric(rgb))
+                put(f"{key}/label", lambda: s.label_image(model, data))
+                put(f"{key}/depth_render", lambda: s.render_depth(data))
                 depth = s.render_depth(data)
-                out[f"{key}/depth_noise_ms"] = _median_ms(lambda: s.depth_noise(depth), repeats)
-                out[f"{key}/sample_ms"] = _median_ms(lambda: s.sample(model, data, 0.0), repeats)
+                put(f"{key}/depth_noise", lambda: s.depth_noise(depth))
+                put(f"{key}/sample", lambda: s.sample(model, data, 0.0))
             else:
                 out[f"{s.name}/beams"] = int(s.caster.n)
-                out[f"{s.name}/scan_ms"] = _median_ms(lambda: s.sample(model, data, 0.0), max(repeats, 50))
+                put(f"{s.name}/scan", lambda: s.sample(model, data, 0.0), max(repeats, 50))
     finally:
         for s in sensors:
             s.close()

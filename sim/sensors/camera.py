@@ -137,12 +137,16 @@ class CameraSensor:
             ay = min(np.abs(yu).max(), _MAX_MARGIN_SCALE * intr.height / 2.0 / intr.fy)
             w_src = int(2 * math.ceil(ax * intr.fx + 1.0))
             h_src = int(2 * math.ceil(ay * intr.fy + 1.0))
-            self.render_intrinsics = CameraIntrinsics(w_src, h_src, intr.fx, intr.fy, (w_src - 1) / 2.0, (h_src - 1) / 2.0)
+            self.render_intrinsics = CameraIntrinsics(
+                w_src, h_src, intr.fx, intr.fy, (w_src - 1) / 2.0, (h_src - 1) / 2.0
+            )
             src = self.render_intrinsics
             self._map_x = (xu * src.fx + src.cx).astype(np.float32)
             self._map_y = (yu * src.fy + src.cy).astype(np.float32)
         else:
-            self.render_intrinsics = CameraIntrinsics(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
+            self.render_intrinsics = CameraIntrinsics(
+                intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy
+            )
         src = self.render_intrinsics
         # Frustum edges at unit distance (continuous pixel edges: pixel i spans [i - 0.5, i + 0.5]).
         self._tan_top = (src.cy + 0.5) / src.fy
@@ -169,7 +173,11 @@ class CameraSensor:
         # Sensor noise: a bank of N(0, σ²) samples drawn once; each frame reads it at a random offset.
         n = intr.width * intr.height * 3
         self._noise_len = n
-        self._noise = (rng.standard_normal(2 * n, dtype=np.float32) * np.float32(cfg.noise_std)) if cfg.noise_std > 0 else None
+        self._noise = (
+            (rng.standard_normal(2 * n, dtype=np.float32) * np.float32(cfg.noise_std))
+            if cfg.noise_std > 0
+            else None
+        )
         self._rgb_src = np.empty((src.height, src.width, 3), dtype=np.uint8)
         self._depth_src = np.empty((src.height, src.width), dtype=np.float32) if cfg.depth else None
         self._labels = None  # sim.sensors.labels.LabelMapper, built on first use
@@ -180,9 +188,13 @@ class CameraSensor:
         if body != "spr/chassis":
             return
         pos, quat = mount_to_mujoco_camera(self.mount)
-        same_q = min(np.abs(quat - model.cam_quat[self.cam_id]).max(), np.abs(quat + model.cam_quat[self.cam_id]).max())
+        same_q = min(
+            np.abs(quat - model.cam_quat[self.cam_id]).max(), np.abs(quat + model.cam_quat[self.cam_id]).max()
+        )
         if np.abs(pos - model.cam_pos[self.cam_id]).max() > 1e-6 or same_q > 1e-6:
-            warnings.warn(f"camera {self.camera_name}: model pose differs from the configured mount {self.mount}")
+            warnings.warn(
+                f"camera {self.camera_name}: model pose differs from the configured mount {self.mount}"
+            )
 
     # ------------------------------------------------------------------ rendering
     def _update_scene(self, data: mujoco.MjData) -> None:
@@ -199,7 +211,9 @@ class CameraSensor:
             self._update_scene(data)
         self.renderer.render(out=self._rgb_src)
         if self._distorted:
-            return cv2.remap(self._rgb_src, self._map_x, self._map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            return cv2.remap(
+                self._rgb_src, self._map_x, self._map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT
+            )
         return self._rgb_src.copy()
 
     def render_depth(self, data: mujoco.MjData, update: bool = True) -> np.ndarray:
@@ -213,7 +227,9 @@ class CameraSensor:
         finally:
             self.renderer.disable_depth_rendering()
         if self._distorted:
-            return cv2.remap(depth, self._map_x, self._map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+            return cv2.remap(
+                depth, self._map_x, self._map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT
+            )
         return depth.copy()
 
     def render_segmentation(self, data: mujoco.MjData, update: bool = True) -> np.ndarray:
@@ -227,7 +243,14 @@ class CameraSensor:
             self.renderer.disable_segmentation_rendering()
         if self._distorted:
             ch = [
-                cv2.remap(seg[..., k], self._map_x, self._map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
+                cv2.remap(
+                    seg[..., k],
+                    self._map_x,
+                    self._map_y,
+                    cv2.INTER_NEAREST,
+                    borderMode=cv2.BORDER_CONSTANT,
+                    borderValue=-1,
+                )
                 for k in range(2)
             ]
             seg = np.stack(ch, axis=-1)
@@ -253,7 +276,9 @@ class CameraSensor:
         zl = np.arange(0.0, m.z_max + 2 * _LUT_STEP, _LUT_STEP)
         self._lut_sigma = m.sigma(zl).astype(np.float32)
         self._lut_bias = m.bias(zl).astype(np.float32)
-        p_far = np.clip((zl - m.fade_start) / max(m.z_max - m.fade_start, 1e-6), 0.0, 1.0) * m.far_invalid_prob
+        p_far = (
+            np.clip((zl - m.fade_start) / max(m.z_max - m.fade_start, 1e-6), 0.0, 1.0) * m.far_invalid_prob
+        )
         self._lut_pdrop = (p_far + m.dropout_prob).astype(np.float32)
         n = shape[0] * shape[1]
         self._dnoise_len = n
@@ -301,8 +326,15 @@ class CameraSensor:
         n2 = gu * gu + gv * gv + nz * nz
         c2 = np.float32(m.grazing_cos**2)
         grazing = z * z < c2 * n2 * self._r2
-        idx = (np.minimum(np.maximum(z, 0.0), m.z_max + _LUT_STEP) * np.float32(1.0 / _LUT_STEP)).astype(np.int32)
-        keep = valid & ~jump & ~grazing & (self._bank(self._dbank_uniform, z.shape) >= np.take(self._lut_pdrop, idx))
+        idx = (np.minimum(np.maximum(z, 0.0), m.z_max + _LUT_STEP) * np.float32(1.0 / _LUT_STEP)).astype(
+            np.int32
+        )
+        keep = (
+            valid
+            & ~jump
+            & ~grazing
+            & (self._bank(self._dbank_uniform, z.shape) >= np.take(self._lut_pdrop, idx))
+        )
         noisy = np.take(self._lut_sigma, idx)
         noisy *= self._bank(self._dbank_normal, z.shape)
         noisy += np.take(self._lut_bias, idx)
@@ -321,7 +353,14 @@ class CameraSensor:
         self._update_scene(data)
         rgb = self._apply_photometric(self.render_rgb(data, update=False))
         depth = self.depth_noise(self.render_depth(data, update=False)) if self.cfg.depth else None
-        return CameraImage(stamp=stamp, name=self.name, image=rgb, intrinsics=self.intrinsics, extrinsics=self.mount, depth=depth)
+        return CameraImage(
+            stamp=stamp,
+            name=self.name,
+            image=rgb,
+            intrinsics=self.intrinsics,
+            extrinsics=self.mount,
+            depth=depth,
+        )
 
     def label_image(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float = 0.0):
         """Ground-truth :class:`sim.sensors.labels.LabelImage` of this camera now (scoring only)."""
@@ -330,7 +369,9 @@ class CameraSensor:
         if self._labels is None or self._labels.model is not model:
             self._labels = LabelMapper(model)
         seg = self.render_segmentation(data)
-        return self._labels.label(seg, stamp=stamp, camera=self.name, intrinsics=self.intrinsics, extrinsics=self.mount)
+        return self._labels.label(
+            seg, stamp=stamp, camera=self.name, intrinsics=self.intrinsics, extrinsics=self.mount
+        )
 
     def close(self) -> None:
         if self.renderer is not None:

@@ -33,7 +33,9 @@ class LabelClass(IntEnum):
 
 
 # LabelClass -> perception.types.SegClass (STATIC and OTHER both become OTHER).
-_TO_SEG = np.array([SegClass.GROUND, SegClass.MARKING, SegClass.VEHICLE, SegClass.OTHER, SegClass.OTHER], dtype=np.uint8)
+_TO_SEG = np.array(
+    [SegClass.GROUND, SegClass.MARKING, SegClass.VEHICLE, SegClass.OTHER, SegClass.OTHER], dtype=np.uint8
+)
 
 
 @dataclass(frozen=True, eq=False)

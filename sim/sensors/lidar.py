@@ -35,7 +35,9 @@ class PlanarRayCaster:
 
     MAX_PASSES = 4  # robot geoms a single ray may pass through
 
-    def __init__(self, model: mujoco.MjModel, site: str, angle_min: float, increment: float, n: int, cutoff: float):
+    def __init__(
+        self, model: mujoco.MjModel, site: str, angle_min: float, increment: float, n: int, cutoff: float
+    ):
         self.site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site)
         if self.site_id < 0:
             raise ValueError(f"site '{site}' not in the model")
@@ -47,7 +49,9 @@ class PlanarRayCaster:
         self.exclude_body = body if body > 0 else -1
         root = int(model.body_rootid[body])
         # Geoms of the robot: every body in the kinematic tree that carries the sensor.
-        self.robot_geom = (model.body_rootid[model.geom_bodyid] == root) if body > 0 else np.zeros(model.ngeom, bool)
+        self.robot_geom = (
+            (model.body_rootid[model.geom_bodyid] == root) if body > 0 else np.zeros(model.ngeom, bool)
+        )
         self._vec = np.empty(3 * n)
         self._dist = np.empty(n)
         self._geomid = np.empty(n, dtype=np.int32)
@@ -76,7 +80,9 @@ class PlanarRayCaster:
             dist[i], gid[i] = -1.0, -1
             for _ in range(self.MAX_PASSES):
                 start = origin + (travelled + 1e-6) * dirs[i]
-                d = mujoco.mj_ray(model, data, start, dirs[i], None, 1, int(model.geom_bodyid[g]), self._gid1, self._nrm1)
+                d = mujoco.mj_ray(
+                    model, data, start, dirs[i], None, 1, int(model.geom_bodyid[g]), self._gid1, self._nrm1
+                )
                 if d < 0 or self._gid1[0] < 0:
                     break
                 travelled += 1e-6 + d
@@ -90,7 +96,12 @@ class PlanarRayCaster:
 
 
 def noisy_ranges(
-    dist: np.ndarray, range_min: float, range_max: float, noise_std: float, dropout_prob: float, rng: np.random.Generator
+    dist: np.ndarray,
+    range_min: float,
+    range_max: float,
+    noise_std: float,
+    dropout_prob: float,
+    rng: np.random.Generator,
 ) -> np.ndarray:
     """Measured ranges [m] float32: true distance + N(0, σ²); NaN for no return, out of range or dropout."""
     r = dist + noise_std * rng.standard_normal(dist.shape)
@@ -104,7 +115,9 @@ class LidarSensor:
 
     field = "lidar"
 
-    def __init__(self, model: mujoco.MjModel, cfg: LidarConfig, rng: np.random.Generator, site: str = "spr/lidar"):
+    def __init__(
+        self, model: mujoco.MjModel, cfg: LidarConfig, rng: np.random.Generator, site: str = "spr/lidar"
+    ):
         self.cfg = cfg
         self.name = "lidar"
         self.period = 1.0 / cfg.rate_hz

@@ -92,7 +92,9 @@ class LrfSensor:
         self.caster = PlanarRayCaster(model, site, self.angle_min, self.angle_increment, n, cfg.range_max)
         self.rho = geom_reflectivity(model, intensity)
 
-    def true_intensity(self, dist: np.ndarray, gid: np.ndarray, normal: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    def true_intensity(
+        self, dist: np.ndarray, gid: np.ndarray, normal: np.ndarray, dirs: np.ndarray
+    ) -> np.ndarray:
         """Noise-free intensity [0–1] per beam (0 where nothing is hit)."""
         hit = gid >= 0
         cos_inc = np.abs(np.einsum("ij,ij->i", normal, dirs))
@@ -105,7 +107,9 @@ class LrfSensor:
         dist, gid, normal, dirs, _ = self.caster.cast(model, data)
         c = self.cfg
         ranges = noisy_ranges(dist, c.range_min, c.range_max, c.range_noise_std, c.dropout_prob, self.rng)
-        inten = self.true_intensity(dist, gid, normal, dirs) + c.intensity_noise_std * self.rng.standard_normal(len(dist))
+        inten = self.true_intensity(
+            dist, gid, normal, dirs
+        ) + c.intensity_noise_std * self.rng.standard_normal(len(dist))
         inten = np.clip(inten, 0.0, 1.0)
         inten[np.isnan(ranges)] = 0.0
         return LaserScan(

@@ -16,7 +16,9 @@ from sim.sensors.bench import sensor_rig_xml
 from sim.sensors.camera import CameraSensor
 from sim.sensors.labels import LabelClass, LabelMapper
 
-CAM = CameraConfig(name="front", width=320, height=240, noise_std=0.0, mount=MountConfig(x=0.95, z=1.0, pitch_deg=10.0))
+CAM = CameraConfig(
+    name="front", width=320, height=240, noise_std=0.0, mount=MountConfig(x=0.95, z=1.0, pitch_deg=10.0)
+)
 CFG = RobotConfig(sensors=SensorsConfig(cameras=(CAM,)))
 # A mast in front of the camera (robot: OTHER), a marking, two cars (one with an unnamed geom on a child
 # body), a pole and a curb; sky above the horizon.
@@ -59,7 +61,15 @@ def test_mapper_classes_and_instances(scene):
     assert cls["static/pole/0"] == cls["static/curb/0"] == LabelClass.STATIC
     assert cls["spr/mast"] == cls["spr/body"] == cls["unlabelled"] == LabelClass.OTHER
     names = {v: k for k, v in m.instance_names.items()}
-    assert set(names) == {"static/ground/0", "marking/7", "marking/8", "vehicle/3", "vehicle/4", "static/pole/0", "static/curb/0"}
+    assert set(names) == {
+        "static/ground/0",
+        "marking/7",
+        "marking/8",
+        "vehicle/3",
+        "vehicle/4",
+        "static/pole/0",
+        "static/curb/0",
+    }
     # Unnamed geoms take their ancestors' labels: vehicle/3's wheel (child body) and vehicle/4's box.
     wheel = int(model.body("vehicle/3/wheels").geomadr[0])
     box4 = int(model.body("vehicle/4").geomadr[0])
@@ -72,20 +82,33 @@ def test_mapper_classes_and_instances(scene):
 def test_label_image_pixels(scene):
     model, data, cam = scene
     lab = cam.label_image(model, data, stamp=2.0)
-    assert lab.stamp == 2.0 and lab.camera == "front" and lab.classes.shape == (240, 320) and lab.classes.dtype == np.uint8
+    assert (
+        lab.stamp == 2.0
+        and lab.camera == "front"
+        and lab.classes.shape == (240, 320)
+        and lab.classes.dtype == np.uint8
+    )
     assert lab.intrinsics == CAM.intrinsics() and lab.extrinsics == CAM.mount.to_mount()
     seg = cam.render_segmentation(data)
     # Every pixel agrees with the raw segmentation through the names.
-    for name, cls in (("marking/7", LabelClass.MARKING), ("vehicle/3/body", LabelClass.VEHICLE), ("static/pole/0", LabelClass.STATIC)):
+    for name, cls in (
+        ("marking/7", LabelClass.MARKING),
+        ("vehicle/3/body", LabelClass.VEHICLE),
+        ("static/pole/0", LabelClass.STATIC),
+    ):
         px = (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM) & (seg[..., 0] == _gid(model, name))
         assert px.sum() > 20, name
         assert (lab.classes[px] == cls).all()
     assert (lab.classes[0] == LabelClass.OTHER).all()  # sky row
     assert (lab.classes[-1] == LabelClass.GROUND).all()  # ground just in front
     mast = (seg[..., 0] == _gid(model, "spr/mast")) & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)
-    assert mast.sum() > 20 and (lab.classes[mast] == LabelClass.OTHER).all() and (lab.instances[mast] == 0).all()
+    assert (
+        mast.sum() > 20 and (lab.classes[mast] == LabelClass.OTHER).all() and (lab.instances[mast] == 0).all()
+    )
     v3 = [_gid(model, "vehicle/3/body"), int(model.body("vehicle/3/wheels").geomadr[0])]
-    assert np.array_equal(lab.mask("vehicle/3"), np.isin(seg[..., 0], v3) & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM))
+    assert np.array_equal(
+        lab.mask("vehicle/3"), np.isin(seg[..., 0], v3) & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)
+    )
     assert lab.mask("vehicle/3").any() and lab.mask("vehicle/4").any() and not lab.mask("vehicle/99").any()
     assert set(np.unique(lab.classes)) == set(LabelClass)
 

@@ -21,11 +21,20 @@ from sim.sensors.labels import LabelClass
 STRIPE_Z = 0.004  # [m] top of the painted stripe boxes
 
 # Stripes (centre x, centre y, half length, half width, yaw [rad]) in the world; the rig sits at the origin.
-STRIPES = [(3.0, 0.4, 1.2, 0.05, 0.0), (3.2, -0.9, 0.9, 0.06, 0.6), (1.2, -2.3, 0.8, 0.05, -0.3), (2.2, 3.0, 1.0, 0.05, 1.2)]
+STRIPES = [
+    (3.0, 0.4, 1.2, 0.05, 0.0),
+    (3.2, -0.9, 0.9, 0.06, 0.6),
+    (1.2, -2.3, 0.8, 0.05, -0.3),
+    (2.2, 3.0, 1.0, 0.05, 1.2),
+]
 
 CAMS = (
     CameraConfig(name="front", noise_std=0.0),
-    CameraConfig(name="side", noise_std=0.0, mount=MountConfig(x=0.5, y=-0.2, z=0.9, roll_deg=4.0, pitch_deg=25.0, yaw_deg=-70.0)),
+    CameraConfig(
+        name="side",
+        noise_std=0.0,
+        mount=MountConfig(x=0.5, y=-0.2, z=0.9, roll_deg=4.0, pitch_deg=25.0, yaw_deg=-70.0),
+    ),
     CameraConfig(
         name="fisheyeish",
         noise_std=0.0,
@@ -35,7 +44,9 @@ CAMS = (
         distortion=(-0.12, 0.02, 0.0, 0.0, 0.0),
         mount=MountConfig(x=0.8, y=0.2, z=1.1, roll_deg=-3.0, pitch_deg=35.0, yaw_deg=40.0),
     ),
-    CameraConfig(name="depth", noise_std=0.0, width=160, height=120, depth=True, mount=MountConfig(x=0.5, z=1.0)),
+    CameraConfig(
+        name="depth", noise_std=0.0, width=160, height=120, depth=True, mount=MountConfig(x=0.5, z=1.0)
+    ),
 )
 
 
@@ -127,7 +138,9 @@ def _check_markings_2px(model, data, cam: CameraSensor) -> int:
         k5 = np.ones((5, 5), np.uint8)  # 2 px in every direction
         grown = cv2.dilate(poly, k5).astype(bool)
         shrunk = cv2.erode(poly, k5).astype(bool)
-        assert not (mine & ~grown).any(), f"{cam.name}: marking/{i} pixels more than 2 px outside the projection"
+        assert not (
+            mine & ~grown
+        ).any(), f"{cam.name}: marking/{i} pixels more than 2 px outside the projection"
         assert not (shrunk & ~mine).any(), f"{cam.name}: projection interior not labelled marking/{i}"
         assert (lab.classes[mine] == LabelClass.MARKING).all()
         checked += 1
@@ -185,7 +198,12 @@ def test_image_carries_intrinsics_extrinsics_and_photometrics(world):
     noisy = CameraSensor(model, base.model_copy(update={"noise_std": 5.0}), np.random.default_rng(0))
     try:
         a = quiet.sample(model, data, 1.25)
-        assert a.stamp == 1.25 and a.name == "front" and a.image.dtype == np.uint8 and a.image.shape == (480, 640, 3)
+        assert (
+            a.stamp == 1.25
+            and a.name == "front"
+            and a.image.dtype == np.uint8
+            and a.image.shape == (480, 640, 3)
+        )
         assert a.intrinsics == base.intrinsics() and a.extrinsics == base.mount.to_mount() and a.depth is None
         b = bright.sample(model, data, 0.0).image.astype(float)
         dark = a.image < 150
@@ -216,7 +234,9 @@ def test_one_renderer_per_camera_reused(world, monkeypatch):
         cam.label_image(model, data)
         assert len(made) == 1 and cam.renderer is made[0]
         # Frames do not alias each other's buffers.
-        assert frames[0].image is not frames[1].image and not np.shares_memory(frames[0].image, frames[1].image)
+        assert frames[0].image is not frames[1].image and not np.shares_memory(
+            frames[0].image, frames[1].image
+        )
         assert not np.shares_memory(frames[0].depth, frames[1].depth)
     finally:
         cam.close()
@@ -224,21 +244,37 @@ def test_one_renderer_per_camera_reused(world, monkeypatch):
 
 def test_seeded_noise_is_deterministic(world):
     model, data, _ = world
-    cfg = CameraConfig(name="depth", width=160, height=120, depth=True, noise_std=3.0, mount=MountConfig(x=0.5, z=1.0))
+    cfg = CameraConfig(
+        name="depth", width=160, height=120, depth=True, noise_std=3.0, mount=MountConfig(x=0.5, z=1.0)
+    )
     outs = []
     for seed in (5, 5, 6):
         cam = CameraSensor(model, cfg, np.random.default_rng(seed))
         f = [cam.sample(model, data, 0.0) for _ in range(2)]
         cam.close()
         outs.append(f)
-    assert all(np.array_equal(x.image, y.image) and np.array_equal(x.depth, y.depth) for x, y in zip(outs[0], outs[1]))
+    assert all(
+        np.array_equal(x.image, y.image) and np.array_equal(x.depth, y.depth)
+        for x, y in zip(outs[0], outs[1])
+    )
     assert not np.array_equal(outs[0][0].image, outs[2][0].image)
     assert not np.array_equal(outs[0][0].image, outs[0][1].image)  # fresh noise each frame
 
 
 def test_depth_is_planar_and_noise_grows_with_range_as_specified():
     """Wall facing the depth camera at several distances: σ(z) fits 1.4 % at 4 m and 3.4 % at 8 m."""
-    cfg = _cfg((CameraConfig(name="depth", noise_std=0.0, width=160, height=120, depth=True, mount=MountConfig(x=0.5, z=1.0)),))
+    cfg = _cfg(
+        (
+            CameraConfig(
+                name="depth",
+                noise_std=0.0,
+                width=160,
+                height=120,
+                depth=True,
+                mount=MountConfig(x=0.5, z=1.0),
+            ),
+        )
+    )
     model = mujoco.MjModel.from_xml_string(_scene(cfg, wall_x=5.0))
     data = mujoco.MjData(model)
     cam = CameraSensor(model, cfg.sensors.cameras[0], np.random.default_rng(3))
@@ -286,7 +322,9 @@ def test_depth_invalid_pixels():
         assert (out[30:, 79:81] == 0).all(), "flying pixels at the depth edge must be invalid"
         assert (out[30:, 5:70] > 0).all() and (out[30:, 90:150] > 0).all()
         # Grazing: a plane whose normal is 80° off the optical axis (edge test disabled to isolate it).
-        graze_cam = CameraSensor(model, CAMS[3], rng, depth_model=DepthNoiseModel(dropout_prob=0.0, edge_rel_jump=10.0))
+        graze_cam = CameraSensor(
+            model, CAMS[3], rng, depth_model=DepthNoiseModel(dropout_prob=0.0, edge_rel_jump=10.0)
+        )
         intr = graze_cam.intrinsics
         xn = (np.arange(160) - intr.cx)[None, :] / intr.fx
         yn = (np.arange(120) - intr.cy)[:, None] / intr.fy

@@ -48,7 +48,11 @@ def test_beam_layouts():
     amin, inc, n = beam_angles(360.0, 0.5)
     assert n == 720 and np.isclose(amin, -np.pi) and np.isclose(amin + inc * n, np.pi)
     amin, inc, n = beam_angles(270.0, 0.25)
-    assert n == 1081 and np.isclose(amin, -np.radians(135.0)) and np.isclose(amin + inc * (n - 1), np.radians(135.0))
+    assert (
+        n == 1081
+        and np.isclose(amin, -np.radians(135.0))
+        and np.isclose(amin + inc * (n - 1), np.radians(135.0))
+    )
 
 
 def test_lidar_wall_range_within_3_sigma_and_self_exclusion():
@@ -56,7 +60,12 @@ def test_lidar_wall_range_within_3_sigma_and_self_exclusion():
     model, data = _model(cfg)
     lidar = LidarSensor(model, cfg.sensors.lidar, np.random.default_rng(0))
     scan = lidar.sample(model, data, 0.5)
-    assert scan.frame == "lidar" and scan.stamp == 0.5 and scan.ranges.dtype == np.float32 and len(scan.ranges) == 720
+    assert (
+        scan.frame == "lidar"
+        and scan.stamp == 0.5
+        and scan.ranges.dtype == np.float32
+        and len(scan.ranges) == 720
+    )
     assert scan.intensities is None and scan.mount == cfg.sensors.lidar.mount.to_mount()
     x0 = cfg.sensors.lidar.mount.x
     a = scan.angles
@@ -88,7 +97,9 @@ def test_lidar_dropouts_and_out_of_range_are_nan():
         s = lidar.sample(model, data, 0.0)
         nan_fwd.append(np.isnan(s.ranges[fwd]).mean())
         nan_side.append(np.isnan(s.ranges[side]).mean())
-        assert np.all(np.isnan(s.ranges) | ((s.ranges >= s.range_min - 0.05) & (s.ranges <= s.range_max + 0.05)))
+        assert np.all(
+            np.isnan(s.ranges) | ((s.ranges >= s.range_min - 0.05) & (s.ranges <= s.range_max + 0.05))
+        )
     assert abs(np.mean(nan_fwd) - 0.2) < 0.03  # binomial: 50 scans x 81 beams
     assert np.mean(nan_side) == 1.0
 
@@ -96,7 +107,12 @@ def test_lidar_dropouts_and_out_of_range_are_nan():
 def _lrf(cfg_kw=None, intensity=IntensityModel()):
     cfg = RobotConfig(sensors=SensorsConfig(cameras=(), lrf=LrfConfig(**(cfg_kw or {}))))
     model, data = _model(cfg)
-    return model, data, cfg.sensors.lrf, LrfSensor(model, cfg.sensors.lrf, np.random.default_rng(2), intensity)
+    return (
+        model,
+        data,
+        cfg.sensors.lrf,
+        LrfSensor(model, cfg.sensors.lrf, np.random.default_rng(2), intensity),
+    )
 
 
 def _hit_points(scan) -> np.ndarray:
@@ -143,7 +159,9 @@ def test_lrf_intensity_falls_with_range_and_incidence_and_is_overridable():
     d = np.tile([0.0, 0.0, -1.0], (3, 1))
     v = lrf.true_intensity(np.array([1.0, 5.0, 20.0]), same, n, d)
     assert v[0] > v[1] > v[2] > 0
-    rho = dict(zip((model.geom(g).name for g in range(model.ngeom)), geom_reflectivity(model, IntensityModel())))
+    rho = dict(
+        zip((model.geom(g).name for g in range(model.ngeom)), geom_reflectivity(model, IntensityModel()))
+    )
     assert rho["vehicle/0/plate"] > rho["marking/0"] > rho["static/ground/0"] > rho["vehicle/0/body"]
     painted_dark = IntensityModel(table=(("marking/*", 0.05),))
     model2, data2, _, lrf2 = _lrf(intensity=painted_dark)
@@ -177,7 +195,9 @@ def test_factory_children_are_deterministic_and_independent(seed):
     assert np.array_equal(runs[0][1].intensities, runs[1][1].intensities)
     assert not np.array_equal(runs[0][0].ranges, runs[2][0].ranges, equal_nan=True)
     # Disabling the LiDAR leaves the LRF's noise stream unchanged.
-    no_lidar = cfg.model_copy(update={"sensors": cfg.sensors.model_copy(update={"lidar": LidarConfig(enabled=False)})})
+    no_lidar = cfg.model_copy(
+        update={"sensors": cfg.sensors.model_copy(update={"lidar": LidarConfig(enabled=False)})}
+    )
     only = make_sensors(model, no_lidar, np.random.default_rng(seed))
     assert [x.field for x in only] == ["lrf"]
     assert np.array_equal(only[0].sample(model, data, 0.0).ranges, runs[0][1].ranges, equal_nan=True)
@@ -197,11 +217,17 @@ def test_robot_model_never_sees_itself():
     )
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
-        spec.attach(robot_model.robot_spec(cfg), prefix="", frame=spec.worldbody.add_frame(pos=[0.0, 0.0, 0.0]))
+        spec.attach(
+            robot_model.robot_spec(cfg), prefix="", frame=spec.worldbody.add_frame(pos=[0.0, 0.0, 0.0])
+        )
         model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    robot = {g for g in range(model.ngeom) if model.body(int(model.body_rootid[model.geom_bodyid[g]])).name == "spr/chassis"}
+    robot = {
+        g
+        for g in range(model.ngeom)
+        if model.body(int(model.body_rootid[model.geom_bodyid[g]])).name == "spr/chassis"
+    }
     assert len(robot) > 3
     for s in make_sensors(model, cfg, np.random.default_rng(0)):
         dist, gid, _, _, _ = s.caster.cast(model, data)
