@@ -34,10 +34,12 @@ app.add_typer(robot_app, name="robot")
 
 # Command modules, in the order their jobs appear in `spr --help`.
 COMMAND_MODULES = [
+    "sim.commands.run",
     "sim.commands.world",
     "sim.commands.drive",
     "sim.commands.tune",
     "sim.commands.teleop",
+    "sim.commands.bench_sim",
 ]
 
 

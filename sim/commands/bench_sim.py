@@ -1,0 +1,103 @@
+"""``spr bench sim``: physics throughput of the SPR on flat ground, the HAL + low-level loops' real-time
+factor, and the OpenGL renderer MuJoCo gets (a table, or one JSON object with ``--json``)."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import typer
+
+
+def physics_steps_per_s(physics_dt: float, steps: int) -> float:
+    """Raw ``mj_step`` throughput [steps/s] of the flat scene, robot driving in a circle (one thread)."""
+    import mujoco
+
+    from sim.robot_model import SCENE_XML_PATH
+
+    m = mujoco.MjModel.from_xml_path(str(SCENE_XML_PATH))
+    m.opt.timestep = physics_dt
+    d = mujoco.MjData(m)
+    d.ctrl[m.actuator("spr/drive").id] = 15.0
+    d.ctrl[m.actuator("spr/steer_motor").id] = 0.3
+    mujoco.mj_step(m, d, nstep=500)  # settle, warm caches
+    t0 = time.perf_counter()
+    mujoco.mj_step(m, d, nstep=steps)
+    return steps / (time.perf_counter() - t0)
+
+
+def backend_real_time_factor(physics_dt: float, sim_seconds: float) -> float:
+    """Sim seconds per wall second of :class:`SimRobot` + :class:`LowLevelController` (proprio sensors only)."""
+    import numpy as np
+
+    from robot.config import RobotConfig
+    from robot.lowlevel import LowLevelController
+    from sim.backend import SimRobot
+    from sim.robot_model import SCENE_XML_PATH
+
+    cfg = RobotConfig()
+    robot = SimRobot(SCENE_XML_PATH, cfg, np.random.default_rng(0), physics_dt=physics_dt)
+    ll = LowLevelController(cfg)
+    t0 = time.perf_counter()
+    while robot.clock() < sim_seconds:
+        robot.sleep_until(ll.next_update_time())
+        robot.send(ll.update(robot.read(), 1.0, 0.3, robot.clock()))
+    wall = time.perf_counter() - t0
+    robot.close()
+    return sim_seconds / wall
+
+
+def gl_renderer() -> str:
+    """GL_RENDERER string of MuJoCo's offscreen context (MUJOCO_GL, default egl), or why there is none."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        import mujoco
+
+        ctx = mujoco.GLContext(64, 64)
+        ctx.make_current()
+        try:
+            from OpenGL import GL
+
+            s = GL.glGetString(GL.GL_RENDERER)
+            v = GL.glGetString(GL.GL_VERSION)
+            return f"{s.decode()} | {v.decode()}" if s else "unknown (glGetString returned nothing)"
+        finally:
+            ctx.free()
+    except Exception as err:  # report, do not fail the benchmark
+        return f"unavailable ({type(err).__name__}: {err})"
+
+
+def register(cli) -> None:
+    @cli.bench.command("sim")
+    def bench_sim(
+        as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
+        steps: int = typer.Option(50_000, "--steps", min=1000, help="physics steps to time"),
+        physics_dt: float = typer.Option(0.002, "--physics-dt", help="physics step [s]"),
+        sim_seconds: float = typer.Option(20.0, "--sim-seconds", help="sim time for the HAL + loops figure [s]"),
+    ) -> None:
+        """Physics steps/s on one core, real-time factors, GL renderer."""
+        import mujoco
+
+        sps = physics_steps_per_s(physics_dt, steps)
+        result = {
+            "mujoco": mujoco.__version__,
+            "physics_dt_s": physics_dt,
+            "physics_steps_per_s": round(sps, 1),
+            "physics_real_time_factor": round(sps * physics_dt, 2),
+            "hal_loops_real_time_factor": round(backend_real_time_factor(physics_dt, sim_seconds), 2),
+            "gl_renderer": gl_renderer(),
+            "mujoco_gl": os.environ.get("MUJOCO_GL", ""),
+        }
+        if as_json:
+            typer.echo(json.dumps(result))
+            return
+        from rich.console import Console
+        from rich.table import Table
+
+        table = Table(title="spr bench sim (SPR on flat ground, one thread)")
+        table.add_column("figure")
+        table.add_column("value", justify="right")
+        for k, v in result.items():
+            table.add_row(k, str(v))
+        Console().print(table)
