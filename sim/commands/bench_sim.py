@@ -10,8 +10,9 @@ import time
 import typer
 
 
-def physics_steps_per_s(physics_dt: float, steps: int) -> float:
-    """Raw ``mj_step`` throughput [steps/s] of the flat scene, robot driving in a circle (one thread)."""
+def physics_steps_per_s(physics_dt: float, steps: int) -> tuple[float, float]:
+    """Raw ``mj_step`` throughput of the flat scene, robot driving in a circle (one thread):
+    (steps per wall second, steps per CPU second of this thread — the fairer figure on a loaded machine)."""
     import mujoco
 
     from sim.robot_model import SCENE_XML_PATH
@@ -22,13 +23,14 @@ def physics_steps_per_s(physics_dt: float, steps: int) -> float:
     d.ctrl[m.actuator("spr/drive").id] = 15.0
     d.ctrl[m.actuator("spr/steer_motor").id] = 0.3
     mujoco.mj_step(m, d, nstep=500)  # settle, warm caches
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     mujoco.mj_step(m, d, nstep=steps)
-    return steps / (time.perf_counter() - t0)
+    return steps / (time.perf_counter() - t0), steps / (time.thread_time() - c0)
 
 
-def backend_real_time_factor(physics_dt: float, sim_seconds: float) -> float:
-    """Sim seconds per wall second of :class:`SimRobot` + :class:`LowLevelController` (proprio sensors only)."""
+def backend_real_time_factor(physics_dt: float, sim_seconds: float) -> tuple[float, float]:
+    """Sim seconds per wall second and per CPU second of :class:`SimRobot` + :class:`LowLevelController`
+    (proprioceptive sensors only)."""
     import numpy as np
 
     from robot.config import RobotConfig
@@ -39,13 +41,13 @@ def backend_real_time_factor(physics_dt: float, sim_seconds: float) -> float:
     cfg = RobotConfig()
     robot = SimRobot(SCENE_XML_PATH, cfg, np.random.default_rng(0), physics_dt=physics_dt)
     ll = LowLevelController(cfg)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     while robot.clock() < sim_seconds:
         robot.sleep_until(ll.next_update_time())
         robot.send(ll.update(robot.read(), 1.0, 0.3, robot.clock()))
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
     robot.close()
-    return sim_seconds / wall
+    return sim_seconds / wall, sim_seconds / cpu
 
 
 def gl_renderer() -> str:
@@ -79,13 +81,16 @@ def register(cli) -> None:
         """Physics steps/s on one core, real-time factors, GL renderer."""
         import mujoco
 
-        sps = physics_steps_per_s(physics_dt, steps)
+        sps, sps_cpu = physics_steps_per_s(physics_dt, steps)
+        rtf, rtf_cpu = backend_real_time_factor(physics_dt, sim_seconds)
         result = {
             "mujoco": mujoco.__version__,
             "physics_dt_s": physics_dt,
             "physics_steps_per_s": round(sps, 1),
+            "physics_steps_per_cpu_s": round(sps_cpu, 1),
             "physics_real_time_factor": round(sps * physics_dt, 2),
-            "hal_loops_real_time_factor": round(backend_real_time_factor(physics_dt, sim_seconds), 2),
+            "hal_loops_real_time_factor": round(rtf, 2),
+            "hal_loops_real_time_factor_cpu": round(rtf_cpu, 2),
             "gl_renderer": gl_renderer(),
             "mujoco_gl": os.environ.get("MUJOCO_GL", ""),
         }
