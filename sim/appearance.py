@@ -25,13 +25,13 @@ from sim.lot import Lot
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "hard": {
-        "sun_elevation_deg": (6.0, 18.0),
-        "sun_intensity": (0.85, 1.0),
-        "ambient": 0.18,
+        "sun_elevation_deg": (8.0, 20.0),
+        "sun_intensity": (0.9, 1.0),
+        "ambient": 0.38,
         "shadows": True,
         "shadowsize": 4096,
-        "wear_gap_rate": 0.6,
-        "wear_fade": (0.2, 0.65),
+        "wear_gap_rate": 0.35,
+        "wear_fade": (0.15, 0.5),
         "wear_max_gap_share": 0.18,
         "stain_density": 2.5,
         "tint_jitter": 0.06,
@@ -50,6 +50,7 @@ class AppearanceParams(Strict):
     ambient: float = Field(0.35, ge=0.0, le=1.0)
     shadows: bool = True
     shadowsize: int = Field(2048, ge=256, le=8192)
+    sky: bool = Field(True, description="gradient skybox (else a black background; ~10 % faster renders)")
     asphalt_texture: bool = True
     texture_px_per_m: float = Field(10.0, gt=1.0, le=64.0, description="ground texture resolution")
     randomize_tint: bool = True
@@ -58,6 +59,7 @@ class AppearanceParams(Strict):
     line_wear: bool = True
     wear_gap_rate: float = Field(0.15, ge=0.0, le=5.0, description="[1/m] gaps/cracks per metre of paint")
     wear_max_gap_share: float = Field(0.12, ge=0.0, le=0.5, description="max share of a line lost to gaps")
+    wear_max_gaps: int = Field(3, ge=0, le=20, description="max gaps per line (each gap adds a geom)")
     wear_fade: tuple[float, float] = Field((0.0, 0.25), description="paint blend towards asphalt, range")
     cracks: bool = True
     stains: bool = True
@@ -86,6 +88,7 @@ class Appearance:
     ambient: float
     shadows: bool
     shadowsize: int
+    sky: bool
     asphalt_rgb: tuple[float, float, float]
     texture: np.ndarray | None
     """(H,W,3) uint8 RGB ground texture covering ``texture_bounds``; row 0 = north edge"""
@@ -126,7 +129,8 @@ def resolve_appearance(params: AppearanceParams, lot: Lot, rng: np.random.Genera
     gb = ground_bounds(lot)
     tex = _texture(lot, params, rgb, gb, rng) if params.asphalt_texture else None
     return Appearance(
-        -to_sun, inten, params.ambient, params.shadows, params.shadowsize, tuple(float(c) for c in rgb), tex, gb, fade, gaps
+        -to_sun, inten, params.ambient, params.shadows, params.shadowsize, params.sky, tuple(float(c) for c in rgb), tex, gb,
+        fade, gaps,
     )
 
 
@@ -135,7 +139,7 @@ def _gaps(length: float, p: AppearanceParams, rng: np.random.Generator) -> tuple
     margin = 0.25
     if length < 2 * margin + 0.5:
         return ()
-    n = int(rng.poisson(p.wear_gap_rate * length))
+    n = min(int(rng.poisson(p.wear_gap_rate * length)), p.wear_max_gaps)
     budget = p.wear_max_gap_share * length
     out: list[tuple[float, float]] = []
     for _ in range(n):

@@ -12,9 +12,10 @@ Layout (map frame: x east, y north, origin at the south-west corner of the paved
 Stall geometry per type (``w`` = stall width, ``L`` = stall length, θ = angle to the aisle):
 
 * ``perpendicular``: w × L rectangles; separators of length L perpendicular to the aisle.
-* ``angled``: parallelograms; separators of length L at θ to the entrance line, w apart measured
-  perpendicular to the separators (so the pitch along the aisle is w / sin θ and the depth L sin θ);
-  separators lean towards +x from the entrance to the back.
+* ``angled``: parallelograms; separators of length ``angled_length`` (La) at θ to the entrance line,
+  w apart measured perpendicular to the separators (so the pitch along the aisle is w / sin θ and the
+  depth La sin θ); separators lean towards +x from the entrance to the back. La defaults to 6.5 m so
+  that a sedan's rectangle fits the parallelogram (needs length + width / tan θ).
 * ``parallel``: ``parallel_length`` along the aisle × ``parallel_width`` deep.
 * ``cluster2x2``: perpendicular stalls in pairs separated by ``cluster_gap``; two cluster rows back to
   back make the 2 × 2 clusters.
@@ -25,8 +26,9 @@ line along the back of each band. Double lines straddle the nominal separator ``
 (the row's two end separators stay single).
 
 Vehicles: sizes compact … pickup, centred laterally with noise, ``back_gap`` from the back line, a
-heading noise, some shifted over a line; placements that would touch another vehicle or a static
-structure are redrawn with less noise. Vehicles carry a licence plate text (geoms in ``sim.world``).
+heading noise, some shifted over a line (at most ``MAX_PROTRUSION`` out of the entrance); placements
+that would come within 5 cm of another vehicle or a curb/island/pole are redrawn with less noise, then
+tried at fixed lateral shifts, then with the narrowest allowed class. Vehicles carry a licence plate text (geoms in ``sim.world``).
 
 IDs: rows are lettered A, B, …; spot ``B07`` is the 7th stall of row B from the west; markings
 ``B-sep07`` (separator between B06 and B07; ``B-sep07b`` the second line of a double pair),
@@ -546,8 +548,11 @@ def _fits(p: LotParams, t: str, cls: str) -> bool:
     return length + p.back_gap[1] <= p.stall_length + MAX_PROTRUSION
 
 
-def _place(p: LotParams, spot: Spot, cls: str, scale: float, over: bool, rng: np.random.Generator):
-    """Centre (2,) and yaw [rad] of a vehicle of ``cls`` in ``spot``; noise scaled by ``scale``."""
+def _place(p: LotParams, spot: Spot, cls: str, scale: float, over: bool, rng: np.random.Generator, shift: float | None = None):
+    """Centre (2,) and yaw [rad] of a vehicle of ``cls`` in ``spot``; noise scaled by ``scale``.
+
+    ``shift`` in [-1, 1] replaces the random lateral offset by that share of the free width.
+    """
     vl, vw, _, _ = VEHICLE_SIZES[cls]
     psi = float(np.clip(rng.normal(0.0, math.radians(p.heading_noise_deg)), -0.2, 0.2)) * scale
     flip = bool(rng.random() < 0.5)
@@ -559,6 +564,8 @@ def _place(p: LotParams, spot: Spot, cls: str, scale: float, over: bool, rng: np
             s = float(rng.choice([-1.0, 1.0])) * (free + rng.uniform(0.05, 0.3))
         else:
             s = float(np.clip(rng.normal(0.0, 2 * p.position_noise), -0.8 * free, 0.8 * free)) * scale
+        if shift is not None:
+            s = shift * 0.9 * free
         gap = float(rng.uniform(0.15, 0.35))
         t = p.parallel_width / 2 - vw / 2 - gap
         c = spot.center + s * along + t * inward
@@ -571,6 +578,8 @@ def _place(p: LotParams, spot: Spot, cls: str, scale: float, over: bool, rng: np
         t = float(rng.choice([-1.0, 1.0])) * (free + rng.uniform(0.05, 0.25))
     else:
         t = float(np.clip(rng.normal(0.0, p.position_noise), -0.9 * free, 0.9 * free)) * scale
+    if shift is not None:
+        t = shift * 0.9 * free
     yaw = math.atan2(a[1], a[0]) + psi
     c0 = spot.center + t * n
     # slide along the axis so that the vehicle's rearmost corner is ``gap`` before the back line
@@ -606,10 +615,12 @@ def _vehicles(p: LotParams, spots: list[Spot], statics: list[Static], rng: np.ra
         cls = classes[int(rng.choice(len(classes), p=weights / weights.sum()))]
         over = bool(rng.random() < p.over_line_prob)
         ok = False
-        for attempt, scale in enumerate((1.0, 1.0, 0.5, 0.25, 0.0, 0.0)):
-            if attempt == 5:
-                cls = min(classes, key=lambda c: VEHICLE_SIZES[c][1])
-            c, yaw = _place(p, spot, cls, scale, over and attempt < 2, rng)
+        # random placements with less and less noise, then deterministic lateral shifts, then the narrowest class
+        narrow = min(classes, key=lambda c: VEHICLE_SIZES[c][1])
+        tries = [(cls, sc, None) for sc in (1.0, 1.0, 0.5, 0.25)]
+        tries += [(k, 0.0, sh) for k in (cls, narrow) for sh in (0.0, -0.5, 0.5, -1.0, 1.0)]
+        for attempt, (cls, scale, shift) in enumerate(tries):
+            c, yaw = _place(p, spot, cls, scale, over and attempt < 2, rng, shift)
             vl, vw, vh, _ = VEHICLE_SIZES[cls]
             poly = Polygon(box_corners(c, yaw, vl, vw))
             if all(poly.distance(q) >= 0.05 for q in placed + obstacles):

@@ -178,7 +178,7 @@ class _Checker:
         return not (self.keep is not None and g.distance(self.keep) < KEEP_OUT_CLEARANCE)
 
 
-_EXT_ROW = (0.0, 1.0, 2.0, 3.0, 4.0)
+_EXT_ROW = (0.0, 1.0, 2.0, 3.0, 4.0, 6.0, 8.0, 11.0, 15.0, 20.0, 30.0)
 _EXT_TRANSIT = (0.0, -2.0, -4.0, -6.0, -8.0, -12.0, 1.0, 2.0)
 
 

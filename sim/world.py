@@ -83,10 +83,11 @@ def world_spec(lot: Lot, appearance: Appearance, robot: RobotConfig | None = Non
         dir=[_r(c) for c in d], diffuse=[_r(appearance.sun_diffuse)] * 3, specular=[0.1] * 3,
         castshadow=appearance.shadows,
     )
-    spec.add_texture(
-        name="static/sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
-        rgb1=[0.62, 0.74, 0.88], rgb2=[0.95, 0.96, 0.98], width=256, height=256,
-    )
+    if appearance.sky:
+        spec.add_texture(
+            name="static/sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+            rgb1=[0.62, 0.74, 0.88], rgb2=[0.95, 0.96, 0.98], width=256, height=256,
+        )
     # ground
     ground = spec.add_material(name="static/asphalt", specular=0.05, shininess=0.1, reflectance=0.0)
     if appearance.texture is not None:

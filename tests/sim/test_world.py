@@ -164,11 +164,11 @@ def test_appearance_switches_reach_the_model():
     assert m.light_type[lid] == mujoco.mjtLightType.mjLIGHT_DIRECTIONAL and m.light_castshadow[lid]
     assert math.degrees(math.asin(-d[2] / np.linalg.norm(d))) == pytest.approx(30.0, abs=1e-3)
     assert d[1] < 0 and abs(d[0]) < 1e-6  # the sun in the north shines southwards
-    off = base.model_copy(update={"shadows": False, "asphalt_texture": False, "line_wear": False, "shadowsize": 1024})
+    off = base.model_copy(update={"shadows": False, "asphalt_texture": False, "line_wear": False, "shadowsize": 1024, "sky": False})
     lot, app, spec = _build(app=off, robot=False)
     m = compile_world(spec)
     assert not m.light_castshadow[lid] and m.vis.quality.shadowsize == 1024
-    assert not spec.assets and m.ntex == 1  # the sky only
+    assert not spec.assets and m.ntex == 0
     geoms = _names(m, mujoco.mjtObj.mjOBJ_GEOM, m.ngeom)
     assert sum(g.startswith("marking/") for g in geoms) == len(lot.markings)
     hard = preset("hard")
