@@ -10,8 +10,11 @@ Tests (times [s] from the start of a trial, set-points in the loop's unit):
 
 * ``speed``: a step 0 → 1.0 m/s (step figures), then the cruise profile 1.0 → 1.5 → 1.0 → 0.5 → 1.0 m/s
   (±0.5 m/s steps ramped at 2 m/s², tracking RMSE over the profile), steering held at 0.
-* ``steering``: rolling at 0.5 m/s, a step 0 → 20° (step figures), then a ±20° cosine at 0.5 Hz
+* ``steering``: rolling at 0.5 m/s on the VESC's own speed loop (``DriveMode.RPM``, so the result does
+  not depend on the host speed gains), a step 0 → 20° (step figures), then a ±20° cosine at 0.5 Hz
   (tracking RMSE).
+* The speed test holds the steering at 0 with the config's steering loop; a speed snippet therefore
+  reproduces its cost exactly with the same steering gains (``gains.toml`` records them in a comment).
 
 The cost (dimensionless, lower is better) sums each figure over its target (BENCHMARKS.md):
 rise/0.3 s + overshoot/5 % + settling/0.6 s + |ss error|/tol + RMSE/tol + 0.1·effort, where a response
@@ -25,13 +28,14 @@ import csv
 import itertools
 import math
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
 from robot.config import PidGains, RobotConfig
+from robot.hal import DriveMode
 from robot.step_response import StepMetrics, effort, step_metrics, tracking_rmse
 
 Loop = Literal["speed", "steering"]
@@ -166,6 +170,8 @@ def run_trial(cfg: RobotConfig, plan: TestPlan, seed: int = 0) -> Trace:
     robot = SimRobot(model, cfg, np.random.default_rng(seed), physics_dt=PHYSICS_DT)
     ll = LowLevelController(cfg)
     dur = plan.duration
+    g = cfg.geometry
+    cruise_rpm = plan.cruise / (2.0 * math.pi * g.tire_radius) * 60.0 * cfg.drive.gear_ratio
     rec_t, rec_y, rec_u = [], [], []
     t0 = robot.clock()
     try:
@@ -178,7 +184,9 @@ def run_trial(cfg: RobotConfig, plan: TestPlan, seed: int = 0) -> Trace:
                 cmd = ll.update(frame, ref, 0.0, now)
                 y, u = ll.speed, cmd.drive_value
             else:
-                cmd = ll.update(frame, plan.cruise, ref, now)
+                # the roll comes from the VESC's own speed loop (RPM mode), so the steering figures do not
+                # depend on the host speed gains and a tuned steering snippet reproduces on any config
+                cmd = replace(ll.update(frame, 0.0, ref, now), drive_mode=DriveMode.RPM, drive_value=cruise_rpm)
                 y, u = ll.steering, cmd.steering_pwm
             robot.send(cmd)
             if y is not None:
@@ -373,9 +381,13 @@ def write_outputs(out: Path, cfg: RobotConfig, result: TuneResult, short: bool =
     loop = result.loop  # type: ignore[assignment]
     plan = plan_for(loop, short)
     paths = {"gains": out / "gains.toml", "trials": out / "trials.csv", "plot": out / "step_response.png"}
+    note = ""
+    if loop == "speed":
+        st = cfg.control.steering
+        note = f"# steering loop during the test: kp={st.kp!r} ki={st.ki!r} kd={st.kd!r}\n"
     paths["gains"].write_text(
         f"# spr tune {loop}: best of {len(result.trials)} trials, cost {result.best.score.cost:.6g} "
-        f"(start {result.start.score.cost:.6g})\n" + gains_toml(loop, result.best.gains)
+        f"(start {result.start.score.cost:.6g})\n" + note + gains_toml(loop, result.best.gains)
     )
     write_trials_csv(paths["trials"], result)
     traces = {
