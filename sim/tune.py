@@ -369,7 +369,7 @@ def plot_step_response(path: Path, loop: Loop, traces: dict[str, Trace], plan: T
     axes[0].set_ylabel(f"{loop} [{unit}]")
     axes[0].set_title("step")
     axes[1].set_title("profile")
-    axes[0].legend()
+    axes[0].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -390,9 +390,13 @@ def write_outputs(out: Path, cfg: RobotConfig, result: TuneResult, short: bool =
         f"(start {result.start.score.cost:.6g})\n" + note + gains_toml(loop, result.best.gains)
     )
     write_trials_csv(paths["trials"], result)
+    def label(name: str, tr: Trial) -> str:
+        g = tr.gains
+        return f"{name}: kp {g.kp:.3g}, ki {g.ki:.3g}, kd {g.kd:.3g} (cost {tr.score.cost:.3g})"
+
     traces = {
-        "start": evaluate(cfg, loop, result.start.gains, plan, seed)[1],
-        "tuned": evaluate(cfg, loop, result.best.gains, plan, seed)[1],
+        label("start", result.start): evaluate(cfg, loop, result.start.gains, plan, seed)[1],
+        label("tuned", result.best): evaluate(cfg, loop, result.best.gains, plan, seed)[1],
     }
     plot_step_response(paths["plot"], loop, traces, plan)
     return paths
