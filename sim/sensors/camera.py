@@ -113,8 +113,11 @@ class CameraSensor:
         depth_model: DepthNoiseModel = DepthNoiseModel(),
         shadows: bool | None = None,
         camera_name: str | None = None,
+        msaa_samples: int | None = None,
     ):
-        """``shadows`` None keeps the renderer default (on); ``camera_name`` overrides ``spr/camera_<name>``."""
+        """``shadows`` None keeps the renderer default (on); ``camera_name`` overrides ``spr/camera_<name>``;
+        ``msaa_samples`` sets this renderer's multisampling (None: the model's ``visual/quality offsamples``;
+        0 renders about 3x faster on llvmpipe)."""
         self.cfg = cfg
         self.name = cfg.name
         self.period = 1.0 / cfg.rate_hz
@@ -161,7 +164,13 @@ class CameraSensor:
             # The offscreen buffer must hold the image; enlarging it only affects new render contexts.
             gl.offwidth = max(gl.offwidth, src.width)
             gl.offheight = max(gl.offheight, src.height)
-        self.renderer = mujoco.Renderer(model, height=src.height, width=src.width)
+        samples = int(model.vis.quality.offsamples)
+        if msaa_samples is not None:
+            model.vis.quality.offsamples = int(msaa_samples)  # read once, when the render context is made
+        try:
+            self.renderer = mujoco.Renderer(model, height=src.height, width=src.width)
+        finally:
+            model.vis.quality.offsamples = samples
         if shadows is not None:
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(shadows)
         self._mjcam = mujoco.MjvCamera()
