@@ -183,3 +183,14 @@ def test_instability_raises_instead_of_hanging():
     r.data.qvel[0] = np.nan
     with pytest.raises(SimulationUnstable):
         r.sleep_until(0.1)
+
+
+def test_substeps_accepts_whole_multiples_only():
+    from sim.timing import substeps
+
+    assert substeps(0.01, 0.002) == 5
+    assert substeps(1 / 250, 0.002) == 2
+    assert substeps(0.002, 0.002) == 1
+    for bad in (0.003, 0.001, 1 / 300, 0.0):
+        with pytest.raises(ConfigError):
+            substeps(bad, 0.002)

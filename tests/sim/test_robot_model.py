@@ -1,12 +1,15 @@
 import math
+import os
 from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco
 import numpy as np
 import pytest
 
 from perception.geometry import R_BODY_FROM_OPTICAL
-from robot.config import ConfigError, RobotConfig, validate
+from robot.config import CameraConfig, ConfigError, MountConfig, RobotConfig, SensorsConfig, validate
 from sim.robot_model import (
     ASSETS,
     ROBOT_XML_PATH,
@@ -103,3 +106,32 @@ def test_generator_refuses_impossible_mass():
     cfg = validate(RobotConfig, {"geometry": {"mass": 10.0}})
     with pytest.raises(ConfigError, match="mass"):
         robot_xml(cfg)
+
+
+@pytest.mark.filterwarnings("ignore:Attaching a spec with an empty prefix")
+def test_rendered_marker_lands_on_its_pinhole_pixel():
+    """Render a red ball with MuJoCo and find it where CameraIntrinsics.from_fov projects it."""
+    cam_cfg = CameraConfig(name="t", width=160, height=120, hfov_deg=80.0, mount=MountConfig(x=0.9, z=1.0, pitch_deg=20.0, yaw_deg=10.0))
+    cfg = RobotConfig(sensors=SensorsConfig(cameras=(cam_cfg,)))
+    spec = flat_scene_spec(cfg)
+    mount, K = cam_cfg.mount.to_mount(), cam_cfg.intrinsics()
+    p_body = np.array([3.0, 0.5, 0.3])  # in the camera body frame (above the ground)
+    p_world = mount.translation + mount.rotation @ p_body
+    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.12, 0, 0], pos=p_world, rgba=[1, 0, 0, 1],
+                            contype=0, conaffinity=0)
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    try:
+        renderer = mujoco.Renderer(model, K.height, K.width)
+    except Exception as err:  # no GL on this machine
+        pytest.skip(f"no offscreen GL: {err}")
+    renderer.update_scene(data, camera="spr/camera_t")
+    img = renderer.render().astype(int)
+    renderer.close()
+    red = img[..., 0] > img[..., 1] + 40
+    assert red.sum() > 10
+    vs, us = np.nonzero(red)
+    po = R_BODY_FROM_OPTICAL.T @ p_body
+    u_ref, v_ref = K.fx * po[0] / po[2] + K.cx, K.fy * po[1] / po[2] + K.cy
+    assert abs(us.mean() - u_ref) < 1.0 and abs(vs.mean() - v_ref) < 1.0
