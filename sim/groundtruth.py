@@ -12,8 +12,12 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mapping import geojson
 from mapping.geo import LocalProjection
+from perception.geometry import Pose2
+from robot.config import ConfigError
 from sim.lot import Lot
 
 
@@ -41,6 +45,21 @@ def route_text(lot: Lot) -> str:
         "waypoints": [[round(float(x), 6), round(float(y), 6)] for x, y in lot.route],
     }
     return json.dumps(data, indent=0) + "\n"
+
+
+def read_route(path: str | Path) -> tuple[np.ndarray, Pose2]:
+    """``route.json`` → (waypoints (N,2) [m, map], start pose); the inverse of :func:`route_text`."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+        wp = np.asarray(data["waypoints"], float).reshape(-1, 2)
+        st = data["start"]
+        start = Pose2(float(st["x"]), float(st["y"]), float(st["yaw"]))
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ConfigError(f"{path}: not a route file ({err})") from None
+    if data.get("frame") != "map" or len(wp) < 2:
+        raise ConfigError(f"{path}: a route needs frame 'map' and at least 2 waypoints")
+    return wp, start
 
 
 def write_groundtruth(folder: str | Path, lot: Lot, proj: LocalProjection) -> Path:
