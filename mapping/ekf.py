@@ -5,7 +5,8 @@ State vector (5,):  ``[x [m], y [m], yaw [rad], v [m/s], b [rad/s]]`` in the loc
 rear-axle centre), ``v`` its forward speed and ``b`` the additive bias of the IMU yaw rate.
 
 Process model (the same kinematic bicycle on the rear axle as ``robot/kinematics.py``; re-implemented here
-because ``mapping`` may not import ``robot``).  With the yaw rate ``w`` over the step ``dt`` and the midpoint
+because ``mapping`` may not import ``robot``; ``robot.kinematics.step`` integrates the exact arc, this filter
+the midpoint-heading discretisation, which differs by O(v dt (w dt)²) per step).  With the yaw rate ``w`` over the step ``dt`` and the midpoint
 heading ``m = yaw + w dt / 2``::
 
     x'   = x + v cos(m) dt
@@ -244,6 +245,10 @@ class DeadReckoningEKF:
         self._kf.update(z, lambda _x: H, hx, R=R)
         self._kf.x[2] = wrap_angle(self._kf.x[2])
         return True
+
+    def update_gnss_lonlat(self, projection, lat: float, lon: float, std: float) -> bool:
+        """:meth:`update_gnss` of a WGS84 fix [deg], moved into local ENU by a ``mapping.geo.LocalProjection``."""
+        return self.update_gnss(projection.to_local([[float(lon), float(lat)]])[0], std)
 
     # ------------------------------------------------------------- one step
     def step(self, dt: float, wheel_speed: float | None, steering: float | None, yaw_rate: float | None) -> None:

@@ -14,19 +14,25 @@ all poses are of ``base_link`` in ``map``.  Scans are flattened to the ground pl
 3D mount transform; fine for a horizontal LiDAR).
 
 Registration back-end: measured on the synthetic parking-lot scans of ``tests/mapping/test_slam.py``
-(720 beams over 360°, 1 cm range noise, 1 % dropouts, 30 m range, local map of the last 8 keyframes,
-seeded with a drifting odometry, 150 scans; one core, registration call only)::
+(720 beams over 360°, 1 cm range noise, 1 % dropouts, 30 m range; scan i registered to the last 8 scans at
+their true poses, seeded by a drifting odometry increment; 142 scans; scan at 0.2 m voxels, map at 0.1 m;
+one thread; ``python tests/mapping/test_slam.py``).  Timings were taken on the shared 2-core machine at a
+load average of 11–13, so absolute times are inflated several-fold; the ratios are what matters::
 
-    back-end                          mean error [m]  max error [m]  mean yaw err [deg]  time/scan [ms]
-    small_gicp GICP (extruded 2D)     0.0036          0.011          0.019               2.3
-    small_gicp point-to-point ICP     0.0076          0.029          0.036               1.3
-    KISS-ICP (point-to-point, voxel)  0.0131          0.046          0.072               1.1
+    back-end                             mean / max error [mm]   mean yaw err [deg]   align [ms/scan]   target [ms]
+    small_gicp GICP (2D points extruded)  1.3 / 4.0               0.003                7.4 – 10.3        12.4
+    small_gicp point-to-point ICP         9.3 / 22.5              0.035                1.1               0.3
+    KISS-ICP registration (voxel map)     8.1 / 19.6              0.026                12.0              0.3
 
-(script: the ``bench_registration`` recipe in the test module's docstring.)  GICP needs covariances of a
-surface: a flat scan has two null directions (z and the normal) and small_gicp's plane regularisation
-cannot tell them apart, so each 2D point is *extruded* into a short vertical column (``extrude_heights``),
-which makes every wall a plane; the 3D result is projected back to SE(2).  small_gicp GICP was chosen:
-3.6× more accurate than KISS-ICP for ~1 ms more per scan, and it returns the Hessian.
+    full LidarSlam on the 1.3-lap test loop (386 scans): keyframe ATE 5 mm (GICP), 23 mm (ICP), 20 mm (KISS);
+    mean update 14 ms (GICP), 10 ms (ICP), 20 ms (KISS), same load.
+
+small_gicp GICP is the default: 6–7× more accurate than either point-to-point method, and it is faster than
+KISS-ICP's registration on these 2D scans; the target (local map) is rebuilt only once per keyframe.  Use
+``backend="small_icp"`` where time matters more than millimetres (still far inside the 0.10 m ATE target).
+GICP needs the covariance of a surface around each point: a flat scan has two null directions (z and the
+normal) that small_gicp's plane regularisation cannot tell apart, so each 2D point is *extruded* into copies
+at ``extrude_heights``, which makes every wall a vertical plane; the 3D result is projected back to SE(2).
 
 Degeneracy (e.g. one wall only, a corridor, an open lot) is checked from the scan alone: 2D normals by PCA
 of neighbours, the point-to-line information ``A = Σ J Jᵀ`` with ``J = [n_x, n_y, (p × n) / L]`` and
@@ -87,6 +93,7 @@ class SlamConfig(BaseModel):
     loop_max_rmse: float = Field(0.06, gt=0.0, description="[m] RMS of inlier distances")
     loop_max_correction: tuple[float, float] = Field((3.0, 0.5), description="[m], [rad]")
     loop_sigma: tuple[float, float, float] = (0.03, 0.03, 0.006)
+    loop_every: int = Field(3, ge=1, description="keyframes between loop-closure searches after a closure")
 
 
 # ----------------------------------------------------------------------------------------- scan geometry
@@ -410,6 +417,8 @@ class LidarSlam:
 
     def _find_loop(self, k: int, pts: np.ndarray, pose: Pose2) -> LoopClosure | None:
         c = self.config
+        if self.loop_closures and k - self.loop_closures[-1].newer < c.loop_every:
+            return None
         travelled = self._keyframes[k].travelled
         cands = [
             j for j in range(k)

@@ -180,6 +180,19 @@ def test_twist_mode_with_and_without_imu(log):
     assert e_imu < 0.1 * e_raw and e_odo < 0.2 * e_raw
 
 
+def test_gnss_fix_in_lonlat_goes_through_the_local_projection(log):
+    from mapping.geo import LocalProjection
+
+    proj = LocalProjection(48.1, 11.5)
+    _, ekf = run_ekf(log)
+    p = ekf.pose()
+    lon, lat = proj.to_lonlat([[p.x + 20.0, p.y]])[0]
+    assert not ekf.update_gnss_lonlat(proj, lat, lon, GNSS_STD)  # the same 20 m jump, in degrees
+    lon, lat = proj.to_lonlat([[p.x + 0.2, p.y]])[0]
+    assert ekf.update_gnss_lonlat(proj, lat, lon, GNSS_STD)
+    assert ekf.pose().x > p.x
+
+
 def test_jacobian_matches_finite_differences():
     cfg = EkfConfig(wheelbase=L, gnss_lever_arm=(0.3, -0.1))
     for kw in ({"yaw_rate": 0.4}, {"steering": 0.3}):

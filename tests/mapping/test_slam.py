@@ -239,21 +239,23 @@ def bench_registration(n_scans: int = 150) -> None:
                                           LIDAR), 0.1) for p in truth]
     for backend in ("small_gicp", "small_icp", "kiss_icp"):
         cfg = SlamConfig(backend=backend)
-        errs, yerrs, times = [], [], []
+        errs, yerrs, times, t_target = [], [], [], []
         for i in range(8, n_scans):
             # local map: the 8 previous scans at their true poses; seed: odometry increment from scan i-1
             local = voxel_downsample(np.concatenate([Pose2(*truth[j]).transform_points(scans[j])
                                                      for j in range(i - 8, i)]), 0.1)
             seed = Pose2(*truth[i - 1]).compose(odom[i - 1].inverse().compose(odom[i]))
             reg = make_registrar(cfg)
-            reg.set_target(local)
             t0 = time.perf_counter()
-            est = reg.align(scans[i], seed)
-            times.append(time.perf_counter() - t0)
+            reg.set_target(local)
+            t1 = time.perf_counter()
+            est = reg.align(voxel_downsample(scans[i], cfg.source_voxel), seed)
+            times.append(time.perf_counter() - t1)
+            t_target.append(t1 - t0)
             errs.append(np.hypot(est.x - truth[i, 0], est.y - truth[i, 1]))
             yerrs.append(abs(wrap_angle(est.yaw - truth[i, 2])))
         print(f"{backend:12s} mean {np.mean(errs):.4f} m  max {np.max(errs):.4f} m  yaw {np.degrees(np.mean(yerrs)):.3f}"
-              f" deg  {1e3 * np.mean(times):.2f} ms/scan (median {1e3 * np.median(times):.2f})")
+              f" deg  align {1e3 * np.median(times):.2f} ms/scan (median), target build {1e3 * np.median(t_target):.2f} ms")
 
 
 if __name__ == "__main__":
