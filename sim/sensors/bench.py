@@ -160,7 +160,8 @@ def bench_sensors(model: mujoco.MjModel, data: mujoco.MjData, cfg: RobotConfig, 
     """Median wall time [ms] of each sensor path, keys like ``camera/front/rgb_shadows_ms``, and the
     process CPU time of the same call under ``..._cpu_ms`` (less sensitive to a busy machine).
 
-    Per enabled camera: RGB render with and without shadows (noise-free), photometric noise, label
+    Per enabled camera: RGB render with and without shadows (noise-free; also with multisampling off,
+    ``..._msaa0``), photometric noise, label
     image, depth render and depth noise (whether or not the camera has depth configured), full
     ``sample``. LiDAR and LRF: one full scan each. Also ``ngeom`` and the beam counts.
     """
@@ -187,6 +188,16 @@ def bench_sensors(model: mujoco.MjModel, data: mujoco.MjData, cfg: RobotConfig, 
                     flags[shadow] = on
                     put(f"{key}/rgb_{'shadows' if on else 'noshadows'}", lambda: s.render_rgb(data))
                 flags[shadow] = orig
+                fast = CameraSensor(model, s.cfg, np.random.default_rng(0), msaa_samples=0)
+                try:
+                    for on in (True, False):
+                        fast.renderer.scene.flags[shadow] = on
+                        put(
+                            f"{key}/rgb_{'shadows' if on else 'noshadows'}_msaa0",
+                            lambda: fast.render_rgb(data),
+                        )
+                finally:
+                    fast.close()
                 rgb = s.render_rgb(data)
                 put(f"{key}/photometric_noise", lambda: s._apply_photometric(rgb))
                 put(f"{key}/label", lambda: s.label_image(model, data))
