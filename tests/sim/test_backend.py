@@ -194,3 +194,27 @@ def test_substeps_accepts_whole_multiples_only():
     for bad in (0.003, 0.001, 1 / 300, 0.0):
         with pytest.raises(ConfigError):
             substeps(bad, 0.002)
+
+
+def test_gnss_noise_bias_and_multipath_and_imu_bias():
+    from mapping.geo import LocalProjection
+
+    cfg = validate(RobotConfig, {"sensors": {"gnss": {"rate_hz": 10.0, "noise_std": 0.5, "bias_std": 0.0,
+                                                       "multipath_prob": 0.2, "multipath_jump": 10.0}}})
+    r = _robot(cfg, seed=2)
+    proj = LocalProjection(45.5, -73.6)
+    errs, gyro_z = [], []
+    for k in range(1, 201):
+        r.sleep_until(k * 0.1)
+        f = r.read()
+        truth = r.data.site_xpos[r.model.site("spr/gnss").id][:2]
+        errs.append(np.linalg.norm(proj.to_local([[f.gnss.lon, f.gnss.lat]])[0] - truth))
+        gyro_z.append(f.imu.gyro[2])
+    errs = np.array(errs)
+    jumps = errs > 5.0
+    assert 0.1 < jumps.mean() < 0.3  # ~20 % of the fixes jump ~10 m
+    small = errs[~jumps]
+    assert 0.3 < np.sqrt(np.mean(small**2) / 2) < 0.7  # 1σ per axis ≈ 0.5 m
+    imu = next(s.sensor for s in r._sched if s.sensor.field == "imu")
+    # standing still: the gyro mean is the drawn constant bias
+    assert np.mean(gyro_z) == pytest.approx(imu.gyro_bias[2], abs=3 * 0.002 / np.sqrt(200) + 1e-4)
