@@ -14,9 +14,10 @@ saturated (yellow) structures on darker asphalt. Its steps:
    *yellow* paint = ratio and top-hat above (lower) thresholds, hue in the yellow band and enough saturation.
 4. A 3x3 opening of the binary result removes single-pixel speckle.
 
-It labels MARKING and GROUND only: vehicles and other structures are left as GROUND (a bright car panel or
-sky larger than the window is background for step 2, so it is *not* marked; thin bright edges of objects
-can be, and are removed later by the BEV mask filter, which also never sees pixels above the horizon).
+It labels MARKING and GROUND only: vehicles and other structures are left as GROUND. A bright car panel or
+sky larger than the window in both image directions is background for step 2, so it is *not* marked;
+smaller bright regions (a light object far away, foreshortened) and thin bright edges of objects can be,
+and are left to the BEV mask filter (area / elongation / thickness), which also never sees the sky.
 """
 
 from __future__ import annotations
@@ -101,6 +102,9 @@ class ClassicalSegmenter:
         return masks[0], masks[1]
 
     def _despeckle(self, m: np.ndarray) -> np.ndarray:
+        # (the 3x3 blur has already widened paint by about a pixel, so far lines 1-2 px thin survive this;
+        # blur 0.5 / no blur and a bar-shaped opening were tried: sharper masks, but far stall lines lost
+        # or more noise segments on the synthetic test lots)
         return cv2.morphologyEx(m, cv2.MORPH_OPEN, self._speckle) > 0
 
     def segment(self, rgb: np.ndarray) -> np.ndarray:

@@ -44,8 +44,10 @@ def render(
     shadow_gain: float = 0.4,
     noise_std: float = 3.0,
     asphalt: float = 85.0,
+    blobs: tuple[tuple[float, float, float], ...] = (),
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(rgb (H,W,3) uint8, gt (H,W) bool marking mask). ``shadow`` = (x0, x1, y0, y1) [m] on the ground."""
+    """(rgb (H,W,3) uint8, paint (H,W) int: index into ``lines`` of the paint at each pixel centre, -1 for
+    none). ``shadow`` = (x0, x1, y0, y1) [m] on the ground; ``blobs`` = bright squares (x, y, side) [m]."""
     vs, us = np.mgrid[0 : intr.height, 0 : intr.width]
     uv = np.column_stack((us.ravel(), vs.ravel())).astype(float)
     g = pixel_to_ground(uv, intr, mount)
@@ -59,14 +61,17 @@ def render(
     hits = paint_hits(gg, lines)
     for i, ln in enumerate(lines):
         col[hits == i] = np.asarray(ln.colour, float) * rng.uniform(0.9, 1.0)
+    for bx, by, side in blobs:  # e.g. a light car panel or a puddle of glare, not paint
+        inside = (np.abs(gg[:, 0] - bx) <= side / 2) & (np.abs(gg[:, 1] - by) <= side / 2)
+        col[inside] = (220.0, 222.0, 225.0)
     if shadow is not None:
         x0, x1, y0, y1 = shadow
         inside = (gg[:, 0] >= x0) & (gg[:, 0] <= x1) & (gg[:, 1] >= y0) & (gg[:, 1] <= y1)
         col[inside] *= shadow_gain
     img[ground] = col
     img += rng.normal(0.0, noise_std, img.shape)
-    gt = np.zeros(len(uv), bool)
-    gt[np.flatnonzero(ground)[hits >= 0]] = True
+    gt = np.full(len(uv), -1)
+    gt[np.flatnonzero(ground)] = hits
     shape = (intr.height, intr.width)
     return np.clip(img, 0, 255).astype(np.uint8).reshape(*shape, 3), gt.reshape(shape)
 

@@ -1,0 +1,127 @@
+"""The whole camera pipeline on ray-cast synthetic lots: lines recovered in base_link, slots, timing."""
+
+import numpy as np
+import pytest
+
+from perception.camera import project_points
+from perception.geometry import CameraIntrinsics, Mount
+from perception.pipeline import PerceptionConfig, PerceptionResult, Pipeline
+from perception.segmentation import ClassicalSegmenter
+from perception.types import Footprint, SegClass
+from tests.perception.synthetic_scene import default_lot, render
+
+INTR = CameraIntrinsics.from_fov(640, 480, 90.0)
+LEVEL = Mount(0.95, 0.0, 1.0, 0.0, np.radians(30.0), 0.0)
+TILTED = Mount(0.95, 0.05, 1.02, np.radians(2.0), np.radians(27.0), np.radians(-3.0))
+
+
+def visible_part(p0, p1, intr, mount, max_range=8.0):
+    """Sub-segment of a GT line (x, y) [m] that the camera sees within max_range of its ground point."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    t = np.linspace(0.0, 1.0, 400)
+    pts = p0 + t[:, None] * (p1 - p0)
+    uv = project_points(np.column_stack((pts, np.zeros(len(pts)))), intr, mount)
+    ok = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 2) & (uv[:, 0] <= intr.width - 3) & (uv[:, 1] >= 2)
+    ok &= (uv[:, 1] <= intr.height - 3) & (np.hypot(pts[:, 0] - mount.x, pts[:, 1] - mount.y) <= max_range)
+    if not ok.any():
+        return None
+    return pts[ok][0], pts[ok][-1], bool(ok[0]), bool(ok[-1])
+
+
+def recovered(gt0, gt1, lines, tol=0.15, ang=np.radians(5.0)):
+    """DESIGN §12: segments within tol of the GT centre line and within ang of its direction cover >= 80 %
+    of it. Returns (covered fraction, the such segment overlapping it most)."""
+    d = gt1 - gt0
+    length = np.hypot(*d)
+    u, n = d / length, np.array([-d[1], d[0]]) / length
+    cover = np.zeros(200, bool)
+    best, best_overlap = None, 0.0
+    for s in lines:
+        a, b = np.asarray(s.p0), np.asarray(s.p1)
+        dang = abs(((s.angle - np.arctan2(d[1], d[0])) + np.pi / 2) % np.pi - np.pi / 2)
+        if dang > ang or max(abs((a - gt0) @ n), abs((b - gt0) @ n)) > tol:
+            continue
+        ta, tb = sorted(((a - gt0) @ u / length, (b - gt0) @ u / length))
+        if tb < 0 or ta > 1:
+            continue
+        cover[int(np.clip(ta, 0, 1) * 199) : int(np.clip(tb, 0, 1) * 199) + 1] = True
+        overlap = min(tb, 1) - max(ta, 0)
+        if overlap > best_overlap:
+            best, best_overlap = s, overlap
+    return cover.mean(), best
+
+
+@pytest.fixture(scope="module", params=[LEVEL, TILTED], ids=["level", "pitch_roll_yaw"])
+def run(request):
+    mount = request.param
+    lot = default_lot()
+    rgb, _ = render(INTR, mount, lot, np.random.default_rng(11))
+    pipe = Pipeline(PerceptionConfig(), ClassicalSegmenter())
+    return mount, lot, rgb, pipe, pipe.step(rgb, INTR, mount)
+
+
+def test_lines_are_recovered_in_base_link(run):
+    mount, lot, _, _, res = run
+    assert isinstance(res, PerceptionResult)
+    errs, n_visible = [], 0
+    for ln in lot:
+        vis = visible_part(ln.p0, ln.p1, INTR, mount)
+        if vis is None or np.hypot(*(vis[1] - vis[0])) < 0.8:
+            continue
+        n_visible += 1
+        frac, seg = recovered(vis[0], vis[1], res.lines)
+        assert frac >= 0.8, (ln, frac)
+        for end, whole in ((vis[0], vis[2]), (vis[1], vis[3])):
+            if whole and np.hypot(end[0] - mount.x, end[1] - mount.y) < 7.0:  # a true line end, not the view edge
+                errs.append(min(np.hypot(*(np.asarray(seg.p0) - end)), np.hypot(*(np.asarray(seg.p1) - end))))
+    assert n_visible >= 6
+    assert len(errs) >= 4 and np.median(errs) <= 0.05, errs
+    # nothing but the painted lines (fragments of one line are merged): at most one spurious segment
+    assert len(res.lines) <= n_visible + 1
+    for s in res.lines:
+        assert s.frame == "base_link" and 0.05 <= s.width <= 0.3
+
+
+def test_result_contents_and_timing(run):
+    _, _, rgb, pipe, res = run
+    assert res.mask.shape == rgb.shape[:2] and (res.mask == SegClass.MARKING).any()
+    assert res.bev.shape == PerceptionConfig().bev.shape
+    assert res.fragments.ndim == 3 and res.fragments.shape[1:] == (2, 2)
+    assert {"segment", "vehicles", "ipm", "filter", "hough", "cluster", "guidelines", "total"} <= set(res.timing)
+    assert all(v >= 0.0 for v in res.timing.values())
+    assert res.footprints == () and res.guidelines == ()
+
+
+def test_same_frame_same_result(run):
+    mount, _, rgb, pipe, res = run
+    again = pipe.step(rgb, INTR, mount)
+    assert again.lines == res.lines
+
+
+class FakeVehicles:
+    def __init__(self):
+        self.calls = []
+
+    def detect(self, mask, intrinsics, mount, depth):
+        self.calls.append((mask.shape, intrinsics, mount, depth))
+        return [Footprint((5.0, 1.0), 4.5, 1.8, 0.1)]
+
+
+class FakeGuidelines:
+    def detect(self, scan):
+        return [("guideline", scan)]
+
+
+def test_optional_detector_slots_and_bad_input():
+    rgb = np.full((480, 640, 3), 90, np.uint8)
+    veh, gl = FakeVehicles(), FakeGuidelines()
+    pipe = Pipeline(PerceptionConfig(), ClassicalSegmenter(), vehicle_detector=veh, guideline_extractor=gl)
+    depth = np.ones((480, 640))
+    res = pipe.step(rgb, INTR, LEVEL, depth=depth, scan="scan-1")
+    assert res.footprints == (Footprint((5.0, 1.0), 4.5, 1.8, 0.1),)
+    assert res.guidelines == (("guideline", "scan-1"),)
+    assert veh.calls[0][0] == (480, 640) and veh.calls[0][3] is depth
+    assert pipe.step(rgb, INTR, LEVEL).guidelines == ()  # no scan, no call
+    assert res.lines == ()  # plain asphalt: no lines
+    with pytest.raises(ValueError):
+        pipe.step(rgb[:240], INTR, LEVEL)
