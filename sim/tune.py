@@ -240,8 +240,9 @@ def evaluate(cfg: RobotConfig, loop: Loop, gains: PidGains, plan: TestPlan, seed
 TUNED = {"speed": ("kp", "ki"), "steering": ("kp", "ki", "kd")}
 """Gains the search varies per loop (the speed loop, a current loop on a big inertia, needs no D)."""
 SPAN = 10.0
-"""Each gain is searched over [base / SPAN, base · SPAN] (log scale); a zero base uses BASE_FALLBACK."""
-BASE_FALLBACK = {"speed": {"kp": 40.0, "ki": 120.0}, "steering": {"kp": 4.0, "ki": 2.0, "kd": 0.15}}
+"""Each gain is searched on a log scale over [min(start, default) / SPAN, max(start, default) · SPAN], where
+default is the gain of the shipped ``ControlConfig``: the box always holds both the start and a known-good
+point, so a search from poor gains can reach good ones."""
 
 
 @dataclass
@@ -260,10 +261,13 @@ class TuneResult:
 
 
 def _bounds(loop: Loop, base: PidGains) -> dict[str, tuple[float, float]]:
+    from robot.config import ControlConfig
+
+    default = getattr(ControlConfig(), loop)
     out = {}
     for name in TUNED[loop]:
-        b = getattr(base, name) or BASE_FALLBACK[loop][name]
-        out[name] = (b / SPAN, b * SPAN)
+        vals = [v for v in (getattr(base, name), getattr(default, name)) if v > 0]
+        out[name] = (min(vals) / SPAN, max(vals) * SPAN)
     return out
 
 
