@@ -50,28 +50,32 @@ def available_cascades() -> dict[str, Path]:
 class PlateParams:
     """Bright-rectangle plate detector.
 
-    min_contrast: plate brightness above the local background (white top-hat) [8-bit levels].
+    min_contrast / min_ratio: plate brightness above the local background (grey opening of V):
+        V - background [8-bit levels] and V / background; relative, so plates in shadow count.
     min_value / max_saturation: HSV limits of the plate background (white or light yellow).
     aspect: (min, max) width / height of the rectangle (EU 4.7, US 2.0, the twin's ~2–5).
     min_area / max_area_frac: rectangle area [px] and its maximum fraction of the image.
     min_fill: contour area / fitted rectangle area (rectangularity).
     min_dark_frac: fraction of pixels inside darker than the plate's median by ``dark_delta`` (the
-        characters), which separates plates from plain bright panels and from painted lines.
+        characters), which separates plates from plain bright panels and from painted lines. It is
+        only required without a segmentation mask: inside vehicle pixels a blank bright rectangle is
+        taken as a plate (small or blurred plates show no characters; the twin's plates are blank).
     window_frac: top-hat window as a fraction of the image height.
     vehicle_dilate: [px] dilation of the vehicle mask within which plates are searched.
     """
 
-    min_contrast: float = 30.0
-    min_value: int = 120
+    min_contrast: float = 15.0
+    min_ratio: float = 1.35
+    min_value: int = 45
     max_saturation: int = 90
     aspect: tuple[float, float] = (1.5, 6.0)
-    min_area: int = 40
+    min_area: int = 12
     max_area_frac: float = 0.05
     min_fill: float = 0.70
     min_dark_frac: float = 0.03
     dark_delta: float = 50.0
     window_frac: float = 0.15
-    vehicle_dilate: int = 7
+    vehicle_dilate: int = 3
 
 
 class PlateDetector:
@@ -88,8 +92,10 @@ class PlateDetector:
         hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
         val = hsv[:, :, 2]
         k = max(3, int(p.window_frac * h) | 1)
-        tophat = cv2.morphologyEx(val, cv2.MORPH_TOPHAT, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k)))
-        cand = (tophat >= p.min_contrast) & (val >= p.min_value) & (hsv[:, :, 1] <= p.max_saturation)
+        bg = cv2.morphologyEx(val, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))).astype(np.float32)
+        v = val.astype(np.float32)
+        cand = (v - bg >= p.min_contrast) & (v >= p.min_ratio * bg) & (val >= p.min_value)
+        cand &= hsv[:, :, 1] <= p.max_saturation
         cand = cand.astype(np.uint8)
         # close the characters' holes so the plate is one blob
         cand = cv2.morphologyEx(cand, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_RECT, (5, 3)))
@@ -119,7 +125,7 @@ class PlateDetector:
             if len(vals) == 0:
                 continue
             dark = (vals < np.median(vals) - p.dark_delta).mean()
-            if dark < p.min_dark_frac:
+            if seg is None and dark < p.min_dark_frac:
                 continue
             boxes.append((int(x), int(y), int(bw), int(bh)))
         return boxes

@@ -43,6 +43,9 @@ class VehicleParams:
     max_range: RGB-D points farther from the camera are ignored (depth noise grows with range).
     stride: RGB-D depth subsampling; min_mask_area: mono mask components smaller than this [px] are
         dropped; contact_max_slope: see :func:`contact_pixels`; full_points: points for full confidence.
+    contact_height: height [m] of a vehicle's lowest visible edge, where the mono contact rays are
+        intersected: the twin's box vehicles have 0.12 m ground clearance (``sim.world``); a real car
+        shows tyres (0) and sills/bumpers (~0.15–0.3 m) as its lowest pixels.
     """
 
     min_height: float = 0.25
@@ -61,6 +64,7 @@ class VehicleParams:
     stride: int = 2
     min_mask_area: int = 150
     contact_max_slope: float = 3.0
+    contact_height: float = 0.12
     full_points: int = 400
 
 
@@ -190,7 +194,9 @@ def detect_vehicles_mono(
         uv = contact_pixels(mask, lab, k, params.contact_max_slope)
         if len(uv) < 3:
             continue
-        xy = pixel_to_ground(uv, intr, mount)
+        # rays meet the plane z = contact_height: the same as the ground for a camera that much lower
+        low = Mount(mount.x, mount.y, mount.z - params.contact_height, mount.roll, mount.pitch, mount.yaw)
+        xy = pixel_to_ground(uv, intr, low)
         xy = xy[np.all(np.isfinite(xy), axis=1)]
         rng = np.hypot(xy[:, 0] - mount.x, xy[:, 1] - mount.y)
         xy = xy[rng <= params.max_range]

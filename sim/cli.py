@@ -40,6 +40,8 @@ COMMAND_MODULES = [
     "sim.commands.tune",
     "sim.commands.teleop",
     "sim.commands.bench_sim",
+    "sim.commands.dataset",
+    "sim.commands.train",
 ]
 
 

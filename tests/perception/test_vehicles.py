@@ -19,9 +19,9 @@ INTR = CameraIntrinsics.from_fov(320, 240, 90.0)
 MOUNT = Mount(x=0.95, y=0.0, z=1.0, pitch=np.radians(20.0))
 
 
-def _render(cars, intr=INTR, mount=MOUNT, pole=None):
-    """Optical-axis depth [m] and a SegClass mask of boxes (cx, cy, length, width, yaw, height) on the
-    ground plane, plus an optional pole (x, y, radius, height) labelled OTHER."""
+def _render(cars, intr=INTR, mount=MOUNT, pole=None, clearance=0.0):
+    """Optical-axis depth [m] and a SegClass mask of boxes (cx, cy, length, width, yaw, height) from
+    ``clearance`` [m] above the ground plane up, plus an optional pole (x, y, radius, height) labelled OTHER."""
     vs, us = np.mgrid[0 : intr.height, 0 : intr.width]
     uv = np.column_stack((us.ravel(), vs.ravel())).astype(float)
     rays = pixel_rays(uv, intr)  # optical (xn, yn, 1): the ray parameter is the optical depth
@@ -39,7 +39,7 @@ def _render(cars, intr=INTR, mount=MOUNT, pole=None):
         rot = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1]])  # base -> box frame
         ol = rot @ (o - np.array([cx, cy, 0.0]))
         dl = d @ rot.T
-        lo, hi = np.array([-ln / 2, -wd / 2, 0.0]), np.array([ln / 2, wd / 2, ht])
+        lo, hi = np.array([-ln / 2, -wd / 2, clearance]), np.array([ln / 2, wd / 2, ht])
         with np.errstate(divide="ignore", invalid="ignore"):
             t1, t2 = (lo - ol) / dl, (hi - ol) / dl
         tmin = np.nanmax(np.minimum(t1, t2), axis=1)
@@ -139,7 +139,7 @@ def test_rgbd_ground_only_gives_no_detections_even_with_pitch_error():
 )
 def test_mono_footprint_from_ground_contact(car):
     _, mask = _render([car])
-    fps = detect_vehicles_mono(mask, INTR, MOUNT)
+    fps = detect_vehicles_mono(mask, INTR, MOUNT, VehicleParams(contact_height=0.0))
     assert len(fps) == 1
     f, err = _match(fps, car)
     assert err < 0.25
@@ -151,8 +151,18 @@ def test_mono_mask_at_lower_resolution_uses_scaled_intrinsics():
     big = INTR.scaled(640, 480)
     _, mask = _render([car], intr=big)
     small = mask[::2, ::2]
-    f, err = _match(detect_vehicles_mono(small, big, MOUNT), car)
+    f, err = _match(detect_vehicles_mono(small, big, MOUNT, VehicleParams(contact_height=0.0)), car)
     assert err < 0.3
+
+
+def test_mono_contact_height_matches_vehicle_clearance():
+    # the twin's vehicles float 0.12 m above the ground: their lowest pixels are the body's bottom edge
+    car = (6.0, 2.2, 4.5, 1.8, np.radians(30.0), 1.5)
+    _, mask = _render([car], clearance=0.12)
+    f, err = _match(detect_vehicles_mono(mask, INTR, MOUNT, VehicleParams(contact_height=0.12)), car)
+    assert err < 0.25
+    _, wrong = _match(detect_vehicles_mono(mask, INTR, MOUNT, VehicleParams(contact_height=0.0)), car)
+    assert wrong > err + 0.3
 
 
 def test_mono_occluded_columns_are_not_contacts():
@@ -162,7 +172,7 @@ def test_mono_occluded_columns_are_not_contacts():
     _, mask = _render([car], pole=(3.0, 0.0, 0.2, 0.6))
     _, free = _render([car])
     assert (mask != free).any()
-    f, err = _match(detect_vehicles_mono(mask, INTR, MOUNT), car)
+    f, err = _match(detect_vehicles_mono(mask, INTR, MOUNT, VehicleParams(contact_height=0.0)), car)
     assert err < 0.25
     assert np.degrees(_heading_err(f, car[4])) < 5.0
 

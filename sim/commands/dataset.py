@@ -1,0 +1,54 @@
+"""``spr dataset``: render RGB + label pairs from randomised lots and poses for segmentation training."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def _size(text: str) -> tuple[int, int] | None:
+    if text == "camera":
+        return None
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise typer.BadParameter(f"expected WxH (e.g. 320x240) or 'camera', got {text!r}") from None
+    if w < 8 or h < 8 or w % 8 or h % 8:
+        raise typer.BadParameter(f"W and H must be multiples of 8 and >= 8, got {text!r}")
+    return (w, h)
+
+
+def register(cli) -> None:
+    @cli.app.command("dataset")
+    def dataset(
+        frames: int = typer.Option(..., "--frames", min=1, help="number of image/label pairs"),
+        out: Path = typer.Option(..., "--out", help="output folder (images/, labels/, meta.json)"),
+        appearance: str = typer.Option("mixed", "--appearance", help="default | hard | mixed (alternate per lot)"),
+        size: str = typer.Option("320x240", "--size", help="stored WxH (the CNN input), or 'camera' for full size"),
+        seed: int = typer.Option(0, "--seed"),
+        frames_per_lot: int = typer.Option(20, "--frames-per-lot", min=1, help="poses rendered per generated lot"),
+    ) -> None:
+        """Render segmentation training pairs (plates blurred before writing)."""
+        from sim.cli import fail
+        from sim.dataset import APPEARANCES, DatasetSpec, generate
+
+        if appearance not in APPEARANCES:
+            fail(f"--appearance {appearance!r}: expected one of {', '.join(APPEARANCES)}")
+        if (out / "meta.json").exists():
+            fail(f"{out}: already holds a dataset (meta.json); choose another --out")
+        spec = DatasetSpec(frames=frames, appearance=appearance, size=_size(size), seed=seed, frames_per_lot=frames_per_lot)
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        with Progress(
+            TextColumn("rendering"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()
+        ) as bar:
+            task = bar.add_task("frames", total=frames)
+            meta = generate(spec, out, progress=lambda k, n: bar.update(task, completed=k))
+        share = ", ".join(f"{k.lower()} {v:.3f}" for k, v in meta["class_share"].items())
+        pd = meta["plate_detector"]
+        typer.echo(f"wrote {len(meta['frames'])} frames from {meta['lots']} lots to {out}; pixel share: {share}")
+        if pd["recall"] is not None:
+            typer.echo(f"plate detector vs known plates: recall {pd['recall']:.2f}, precision "
+                       f"{pd['precision'] if pd['precision'] is None else round(pd['precision'], 2)}; "
+                       "known plate boxes are always blurred")

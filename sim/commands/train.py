@@ -1,0 +1,57 @@
+"""``spr train seg``: train the CNN segmenter on ``spr dataset`` folders and export ONNX (extra ``train``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def register(cli) -> None:
+    @cli.train.command("seg")
+    def seg(
+        data: list[Path] = typer.Option(..., "--data", help="dataset folder(s) written by `spr dataset`"),
+        out: Path = typer.Option(..., "--out", help="ONNX file to write (fixed I/O, see perception/cnn.py)"),
+        minutes: float = typer.Option(20.0, "--minutes", min=0.1, help="wall-clock training budget [min]"),
+        steps: int = typer.Option(4000, "--steps", min=1, help="maximum optimiser steps"),
+        threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads"),
+        seed: int = typer.Option(0, "--seed"),
+        eval_dirs: list[Path] = typer.Option([], "--eval", help="held-out dataset folder(s) to score the ONNX model on"),
+        card: Path = typer.Option(None, "--card", help="write a model card (Markdown) here"),
+    ) -> None:
+        """Train the small U-Net segmenter, export it to ONNX, optionally score it and write a model card."""
+        from sim.cli import fail
+
+        try:
+            from sim import train_seg
+            train_seg._torch()
+        except ImportError as err:
+            fail(str(err))
+        for d in [*data, *eval_dirs]:
+            if not (d / "meta.json").is_file():
+                fail(f"{d}: not an `spr dataset` folder (no meta.json)")
+        if out.suffix != ".onnx":
+            fail(f"--out {out}: expected a .onnx file name")
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+        cfg = train_seg.TrainConfig(max_steps=steps, budget_s=minutes * 60.0, threads=threads, seed=seed)
+        with Progress(
+            TextColumn("training"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
+            TextColumn("loss {task.fields[loss]:.3f}"), TimeElapsedColumn(), transient=False,
+        ) as bar:
+            task = bar.add_task("train", total=steps, loss=float("nan"))
+
+            def progress(step, total, loss):
+                bar.update(task, completed=step, loss=loss)
+
+            summary = train_seg.train(data, out, cfg, progress=progress, log=bar.console.print)
+        summary["onnx"] = str(out)
+        typer.echo(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB, {summary['params']:,} parameters)")
+        evals = {}
+        for d in eval_dirs:
+            ev = train_seg.evaluate_onnx(out, d)
+            evals[d.name] = ev
+            typer.echo(f"{d}: IoU " + train_seg._fmt_iou(ev["iou"]) + f"; {ev['ms']:.1f} ms/frame")
+        if card is not None:
+            train_seg.write_model_card(card, summary, evals)
+            typer.echo(f"wrote {card}")

@@ -1,0 +1,350 @@
+"""Train the CNN segmenter on twin-rendered data and export it to ONNX (DESIGN.md §9.1, extra ``train``).
+
+Model: a small U-Net (:func:`build_model`, ~64 k parameters): four encoder stages of two 3×3
+conv + batch-norm + ReLU blocks at 1, 1/2, 1/4, 1/8 resolution (8, 16, 32, 48 channels; the 1/8 stage
+has one block), bilinear up-sampling with skip concatenation and one block per decoder stage, and a 1×1
+head to the four :class:`perception.types.SegClass` logits.
+
+Training: random crops of the dataset frames (a fully convolutional net trains on crops and runs on
+whole frames), horizontal flips, brightness/contrast/colour jitter; loss = class-weighted cross-entropy
++ soft Dice on MARKING (thin lines are a small fraction of the pixels); AdamW with a one-cycle
+schedule, for a fixed wall-clock budget or a number of steps.
+
+Export: ``torch.onnx.export(..., dynamo=False)`` (the dynamo exporter needs onnxscript, DESIGN.md §15)
+with the fixed I/O of :mod:`perception.cnn`: input ``image`` float32 [1,3,H,W] RGB in 0..1 at the model
+resolution, output ``logits`` float32 [1,4,H,W]. The exported file is checked by loading it with
+:class:`perception.cnn.OnnxSegmenter` and comparing its output with torch's.
+
+torch is imported lazily: without it every entry point fails with the install hint.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from perception.types import SegClass
+
+TORCH_HINT = 'torch is needed for training: pip install "spr-twin[train]" (torch==2.13.0, CPU)'
+CHANNELS = (8, 16, 32, 48)
+
+
+def _torch():
+    try:
+        import torch
+    except ImportError as err:  # pragma: no cover - depends on the environment
+        raise ImportError(TORCH_HINT) from err
+    return torch
+
+
+def build_model(channels: tuple[int, ...] = CHANNELS):
+    """The small U-Net (a ``torch.nn.Module``: float [B,3,H,W] in 0..1 → logits [B,4,H,W]; H, W
+    multiples of 8)."""
+    torch = _torch()
+    nn = torch.nn
+    F = torch.nn.functional
+
+    def block(cin, cout):
+        return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+    class SmallUNet(nn.Module):
+        def __init__(self):
+            super().__init__()
+            c1, c2, c3, c4 = channels
+            self.register_buffer("mean", torch.tensor([0.45, 0.45, 0.45]).view(1, 3, 1, 1))
+            self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1))
+            self.e1 = nn.Sequential(block(3, c1), block(c1, c1))
+            self.e2 = nn.Sequential(block(c1, c2), block(c2, c2))
+            self.e3 = nn.Sequential(block(c2, c3), block(c3, c3))
+            self.e4 = block(c3, c4)
+            self.d3 = block(c4 + c3, c3)
+            self.d2 = block(c3 + c2, c2)
+            self.d1 = block(c2 + c1, c1)
+            self.head = nn.Conv2d(c1, len(SegClass), 1)
+
+        def forward(self, x):
+            x = (x - self.mean) / self.std
+            f1 = self.e1(x)
+            f2 = self.e2(F.max_pool2d(f1, 2))
+            f3 = self.e3(F.max_pool2d(f2, 2))
+            f4 = self.e4(F.max_pool2d(f3, 2))
+            up = lambda t: F.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=False)  # noqa: E731
+            y = self.d3(torch.cat((up(f4), f3), 1))
+            y = self.d2(torch.cat((up(y), f2), 1))
+            y = self.d1(torch.cat((up(y), f1), 1))
+            return self.head(y)
+
+    return SmallUNet()
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training settings: crop (W, H) [px] of the stored frames; batch size; learning rate; AdamW weight
+    decay; stop at ``max_steps`` or after ``budget_s`` [s] of wall time, whichever first; torch CPU
+    threads; class weights of the cross-entropy (GROUND, MARKING, VEHICLE, OTHER); Dice weight; seed;
+    fraction of frames held out for validation."""
+
+    crop: tuple[int, int] = (128, 96)
+    batch: int = 8
+    lr: float = 4e-3
+    weight_decay: float = 1e-4
+    max_steps: int = 4000
+    budget_s: float = 20 * 60.0
+    threads: int = 1
+    class_weights: tuple[float, float, float, float] = (1.0, 3.0, 1.5, 1.0)
+    dice_weight: float = 0.5
+    seed: int = 0
+    val_fraction: float = 0.05
+
+
+def load_dataset(folder: Path) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(images N×H×W×3 uint8, labels N×H×W uint8 SegClass, meta) of an ``spr dataset`` folder."""
+    import cv2
+
+    folder = Path(folder)
+    meta_path = folder / "meta.json"
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"{folder}: no meta.json (not an `spr dataset` folder)")
+    meta = json.loads(meta_path.read_text())
+    frames = meta["frames"]
+    if not frames:
+        raise ValueError(f"{folder}: the dataset has no frames")
+    imgs, labs = [], []
+    for f in frames:
+        bgr = cv2.imread(str(folder / f["image"]), cv2.IMREAD_COLOR)
+        lab = cv2.imread(str(folder / f["label"]), cv2.IMREAD_UNCHANGED)
+        if bgr is None or lab is None:
+            raise ValueError(f"{folder}: cannot read {f['image']} or {f['label']}")
+        imgs.append(bgr[:, :, ::-1])
+        labs.append(lab)
+    return np.stack(imgs), np.stack(labs), meta
+
+
+def _augment(img, lab, rng: np.random.Generator, crop: tuple[int, int]):
+    """Random crop (biased to contain markings), flip and photometric jitter of a batch."""
+    n, h, w, _ = img.shape
+    cw, ch = min(crop[0], w) // 8 * 8, min(crop[1], h) // 8 * 8
+    xs, ys = [], []
+    for k in range(n):
+        x0 = int(rng.integers(0, w - cw + 1))
+        y0 = int(rng.integers(0, h - ch + 1))
+        xs.append(img[k, y0 : y0 + ch, x0 : x0 + cw])
+        ys.append(lab[k, y0 : y0 + ch, x0 : x0 + cw])
+    x = np.stack(xs).astype(np.float32) / 255.0
+    y = np.stack(ys).astype(np.int64)
+    flip = rng.random(n) < 0.5
+    x[flip] = x[flip, :, ::-1]
+    y[flip] = y[flip, :, ::-1]
+    gain = rng.uniform(0.6, 1.4, (n, 1, 1, 1)).astype(np.float32)
+    bias = rng.uniform(-0.1, 0.1, (n, 1, 1, 1)).astype(np.float32)
+    tint = rng.uniform(0.9, 1.1, (n, 1, 1, 3)).astype(np.float32)
+    mean = x.mean(axis=(1, 2, 3), keepdims=True)
+    contrast = rng.uniform(0.7, 1.3, (n, 1, 1, 1)).astype(np.float32)
+    x = ((x - mean) * contrast + mean) * gain * tint + bias
+    x += rng.normal(0.0, 0.01, x.shape).astype(np.float32) * rng.uniform(0, 2, (n, 1, 1, 1)).astype(np.float32)
+    return np.clip(x, 0.0, 1.0).transpose(0, 3, 1, 2).copy(), y.copy()
+
+
+def confusion(pred: np.ndarray, gt: np.ndarray, n: int = len(SegClass)) -> np.ndarray:
+    """n×n confusion matrix (rows = ground truth) of two label arrays."""
+    return np.bincount(gt.ravel().astype(np.int64) * n + pred.ravel().astype(np.int64), minlength=n * n).reshape(n, n)
+
+
+def iou_from_confusion(cm: np.ndarray) -> dict[str, float]:
+    """Per-class IoU (NaN for a class absent from both) keyed by SegClass name."""
+    tp = np.diag(cm).astype(float)
+    union = cm.sum(0) + cm.sum(1) - tp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        iou = tp / union
+    return {c.name: float(iou[c]) for c in SegClass}
+
+
+def train(
+    data: Path | list[Path],
+    out: Path,
+    cfg: TrainConfig = TrainConfig(),
+    progress=None,
+    log=print,
+) -> dict:
+    """Train on one or more dataset folders, export ``out`` (.onnx), return a summary dict.
+
+    ``progress(step, total, loss)`` is called every step when given.
+    """
+    torch = _torch()
+    F = torch.nn.functional
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(max(1, cfg.threads))
+    rng = np.random.default_rng(cfg.seed)
+    folders = [Path(data)] if isinstance(data, (str, Path)) else [Path(d) for d in data]
+    parts = [load_dataset(f) for f in folders]
+    imgs = np.concatenate([p[0] for p in parts])
+    labs = np.concatenate([p[1] for p in parts])
+    if imgs.shape[1] % 8 or imgs.shape[2] % 8:
+        raise ValueError(f"frame size {imgs.shape[2]}x{imgs.shape[1]} must be a multiple of 8")
+    n = len(imgs)
+    order = rng.permutation(n)
+    n_val = max(1, int(round(cfg.val_fraction * n))) if n > 1 else 0
+    val_idx, tr_idx = order[:n_val], order[n_val:] if n > 1 else order
+    log(f"training on {len(tr_idx)} frames ({imgs.shape[2]}x{imgs.shape[1]}), validating on {len(val_idx)}")
+
+    model = build_model()
+    n_params = sum(p.numel() for p in model.parameters())
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.max_steps, pct_start=0.1)
+    weights = torch.tensor(cfg.class_weights, dtype=torch.float32)
+    t0 = time.monotonic()
+    step, loss_ema = 0, None
+    model.train()
+    while step < cfg.max_steps and time.monotonic() - t0 < cfg.budget_s:
+        b = rng.choice(tr_idx, size=min(cfg.batch, len(tr_idx)), replace=len(tr_idx) < cfg.batch)
+        x, y = _augment(imgs[b], labs[b], rng, cfg.crop)
+        xt, yt = torch.from_numpy(x), torch.from_numpy(y)
+        logits = model(xt)
+        loss = F.cross_entropy(logits, yt, weight=weights)
+        if cfg.dice_weight > 0:
+            pm = torch.softmax(logits, 1)[:, SegClass.MARKING]
+            gm = (yt == SegClass.MARKING).float()
+            dice = 1.0 - (2 * (pm * gm).sum() + 1.0) / (pm.sum() + gm.sum() + 1.0)
+            loss = loss + cfg.dice_weight * dice
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        sched.step()
+        step += 1
+        lv = float(loss.detach())
+        loss_ema = lv if loss_ema is None else 0.98 * loss_ema + 0.02 * lv
+        if progress is not None:
+            progress(step, cfg.max_steps, loss_ema)
+    train_s = time.monotonic() - t0
+    model.eval()
+    cm = np.zeros((len(SegClass),) * 2, dtype=np.int64)
+    with torch.no_grad():
+        for k in val_idx:
+            x = torch.from_numpy(imgs[k : k + 1].astype(np.float32).transpose(0, 3, 1, 2) / 255.0)
+            pred = model(x).argmax(1).numpy()[0]
+            cm += confusion(pred, labs[k])
+    val_iou = iou_from_confusion(cm)
+    log(f"{step} steps in {train_s:.0f} s; validation IoU (model resolution): " + _fmt_iou(val_iou))
+    size = (int(imgs.shape[2]), int(imgs.shape[1]))
+    export_onnx(model, Path(out), size)
+    return {
+        "steps": step,
+        "train_seconds": round(train_s, 1),
+        "params": int(n_params),
+        "frames": int(len(tr_idx)),
+        "val_frames": int(len(val_idx)),
+        "size": list(size),
+        "val_iou_model_res": val_iou,
+        "config": asdict(cfg),
+        "data": [str(f) for f in folders],
+        "appearances": sorted({fr.get("appearance", "?") for p in parts for fr in p[2]["frames"]}),
+    }
+
+
+def export_onnx(model, out: Path, size: tuple[int, int]) -> None:
+    """Export with the fixed I/O of :mod:`perception.cnn` at (W, H) ``size`` and check the file."""
+    torch = _torch()
+    from perception.cnn import OnnxSegmenter
+
+    w, h = size
+    model = model.eval()
+    dummy = torch.rand(1, 3, h, w)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".tmp.onnx")
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter is what we want here
+        torch.onnx.export(
+            model,
+            (dummy,),
+            str(tmp),
+            input_names=["image"],
+            output_names=["logits"],
+            opset_version=17,
+            do_constant_folding=True,
+            dynamo=False,
+        )
+    seg = OnnxSegmenter(tmp)
+    with torch.no_grad():
+        ref = model(dummy).numpy()[0]
+    got = seg._sess.run(["logits"], {"image": dummy.numpy()})[0][0]
+    if not np.allclose(ref, got, atol=1e-3, rtol=1e-3):
+        raise RuntimeError(f"{out}: exported ONNX disagrees with torch (max |diff| {np.abs(ref - got).max():.3g})")
+    tmp.replace(out)
+
+
+def _fmt_iou(iou: dict[str, float]) -> str:
+    return ", ".join(f"{k.lower()} {v:.3f}" for k, v in iou.items())
+
+
+def evaluate_onnx(model_path: Path, folder: Path, threads: int = 1) -> dict:
+    """Per-class IoU and mean latency [ms] of an ONNX segmenter on a dataset folder, at the folder's
+    stored resolution (camera resolution for held-out sets), through :class:`perception.cnn.OnnxSegmenter`."""
+    from perception.cnn import OnnxSegmenter
+
+    seg = OnnxSegmenter(model_path, threads=threads)
+    imgs, labs, meta = load_dataset(folder)
+    cm = np.zeros((len(SegClass),) * 2, dtype=np.int64)
+    times = []
+    for img, lab in zip(imgs, labs):
+        t = time.perf_counter()
+        pred = seg.segment(img)
+        times.append(time.perf_counter() - t)
+        cm += confusion(pred, lab)
+    return {"iou": iou_from_confusion(cm), "ms": 1000.0 * float(np.median(times)), "frames": len(imgs), "size": list(imgs.shape[2:0:-1])}
+
+
+def write_model_card(path: Path, summary: dict, evals: dict[str, dict]) -> None:
+    """Markdown model card: I/O, architecture, data, size, training time, IoU on held-out sets."""
+    onnx_path = Path(summary.get("onnx", ""))
+    size_kb = onnx_path.stat().st_size / 1024 if onnx_path.is_file() else float("nan")
+    w, h = summary["size"]
+    lines = [
+        "# seg.onnx — line-marking CNN segmenter",
+        "",
+        "Trained in the twin by `spr train seg`; run by `perception.cnn.OnnxSegmenter` (onnxruntime, CPU).",
+        "",
+        "## I/O (fixed; a model trained on real images with the same I/O can replace this file)",
+        "",
+        f"- input `image`: float32 `[1, 3, {h}, {w}]`, RGB, values 0..1 (normalisation is inside the model)",
+        f"- output `logits`: float32 `[1, 4, {h}, {w}]`, channels GROUND, MARKING, VEHICLE, OTHER",
+        "- `OnnxSegmenter` resizes the camera image to the model size (area filter) and the logits back",
+        "  (bilinear), then takes the arg-max.",
+        "",
+        "## Model",
+        "",
+        f"- small U-Net, channels {list(CHANNELS)}, {summary['params']:,} parameters, file {size_kb:.0f} KiB",
+        "",
+        "## Data",
+        "",
+        f"- {summary['frames']} training + {summary['val_frames']} validation frames rendered by `spr dataset`"
+        f" at {w}×{h} (downsampled from the camera's resolution), appearances: {', '.join(summary['appearances'])}",
+        f"- folders: {', '.join(summary['data'])}",
+        "",
+        "## Training",
+        "",
+        f"- {summary['steps']} steps, batch {summary['config']['batch']}, crops {summary['config']['crop']},"
+        f" {summary['train_seconds'] / 60:.1f} min wall on {summary['config']['threads']} CPU threads",
+        f"- loss: weighted cross-entropy {summary['config']['class_weights']} + {summary['config']['dice_weight']}"
+        " × Dice(MARKING); AdamW one-cycle, lr "
+        f"{summary['config']['lr']}",
+        f"- validation IoU at model resolution: {_fmt_iou(summary['val_iou_model_res'])}",
+        "",
+        "## Held-out evaluation (fresh lots and poses, camera resolution, via OnnxSegmenter)",
+        "",
+        "| set | frames | size | ground | marking | vehicle | other | median ms (1 thread) |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, ev in evals.items():
+        i = ev["iou"]
+        lines.append(
+            f"| {name} | {ev['frames']} | {ev['size'][0]}×{ev['size'][1]} | {i['GROUND']:.3f} | {i['MARKING']:.3f} |"
+            f" {i['VEHICLE']:.3f} | {i['OTHER']:.3f} | {ev['ms']:.1f} |"
+        )
+    lines.append("")
+    path.write_text("\n".join(lines))
