@@ -122,10 +122,12 @@ def test_sensor_timeout_latches():
 
 def closed_loop(safety, boxes_at, t_end, v_cruise=1.5, dt=0.01, decel=2.0, accel=1.0):
     """Point-mass robot along +x; boxes_at(t, x) gives obstacle boxes in map (x only, y in base)."""
-    x, v, t = 0.0, 0.0, 0.0
+    x, v, t, k = 0.0, 0.0, 0.0, 0
     trace = []
     while t < t_end:
-        boxes = [(b[0] - x, b[1], b[2] - x, b[3]) for b in boxes_at(t)]
+        # the LiDAR runs at 10 Hz, the loop at 100 Hz
+        boxes = [(b[0] - x, b[1], b[2] - x, b[3]) for b in boxes_at(t)] if k % 10 == 0 else None
+        k += 1
         safety.setpoint(v_cruise, 0.0, t)
         sp = safety.update(frame(t, v, boxes), t)
         cmd = safety.filter(ActuatorCommand(t, DriveMode.CURRENT, 10.0, 0.0))
