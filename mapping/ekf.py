@@ -48,7 +48,9 @@ Measurements:
 
 Missing inputs (outages) are simply passed as ``None``: the filter then predicts only, with the speed held
 by the random-walk model and the covariance growing (with no yaw-rate input at all the yaw variance grows
-as ``(no_yaw_rate_std * T)²`` over the coasting time ``T``: the unknown turn rate persists).  Updates use filterpy's ``ExtendedKalmanFilter``.
+as ``(no_yaw_rate_std * T)²`` over the coasting time ``T``: the unknown turn rate persists).  The state and covariance live in a filterpy ``ExtendedKalmanFilter``, whose ``update`` fuses the GNSS fixes;
+the scalar speed and bias observations use the same Joseph-form update written out in closed form (they
+run at the odometry rate).
 """
 
 from __future__ import annotations
@@ -205,19 +207,26 @@ class DeadReckoningEKF:
         self._kf.P = F @ self._kf.P @ F.T + Q
 
     # ---------------------------------------------------------- measurements
-    def _update_scalar(self, z: float, H: np.ndarray, var: float) -> None:
-        H = H.reshape(1, 5)
-        self._kf.update(np.array([z]), lambda _x: H, lambda s: H @ s, R=np.array([[var]]))
+    def _update_scalar(self, z: float, j: int, var: float) -> None:
+        """Kalman update of a direct scalar observation of state ``j`` (H = e_j), Joseph form.  Closed form
+        rather than filterpy's general ``update`` because it runs at the full odometry rate."""
+        P = self._kf.P
+        s = P[j, j] + var
+        K = P[:, j] / s
+        self._kf.x = self._kf.x + K * (z - self._kf.x[j])
+        A = np.eye(5)
+        A[:, j] -= K
+        self._kf.P = A @ P @ A.T + np.outer(K, K) * var
 
     def update_speed(self, speed: float, std: float | None = None) -> None:
         """Forward speed [m/s] from the wheels (or odometry)."""
         s = self.config.wheel_speed_std if std is None else std
-        self._update_scalar(speed, np.array([0.0, 0.0, 0.0, 1.0, 0.0]), s * s)
+        self._update_scalar(speed, 3, s * s)
 
     def update_bias(self, gyro_yaw_rate: float, reference_yaw_rate: float, reference_std: float) -> None:
         """Observe the gyro bias from ``gyro - reference`` [rad/s] (reference: kinematic or odometry rate)."""
         var = self.config.gyro_std**2 + reference_std**2
-        self._update_scalar(gyro_yaw_rate - reference_yaw_rate, np.array([0.0, 0.0, 0.0, 0.0, 1.0]), var)
+        self._update_scalar(gyro_yaw_rate - reference_yaw_rate, 4, var)
 
     def update_gnss(self, xy, std: float) -> bool:
         """Fuse a GNSS fix at local ENU ``xy`` [m] with 1σ horizontal ``std`` [m]; returns False if gated out."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -90,8 +91,14 @@ def log() -> Log:
     return simulate(np.random.default_rng(7))
 
 
-def test_ekf_with_gnss_beats_raw_odometry(log):
-    est, ekf = run_ekf(log)
+@pytest.fixture(scope="module")
+def fused(log):
+    """The bicycle-mode EKF with every fix, run once; tests that go on feeding it take a deep copy."""
+    return run_ekf(log)
+
+
+def test_ekf_with_gnss_beats_raw_odometry(log, fused):
+    est, ekf = fused
     raw = raw_odometry(log, log.gyro)
     e_ekf, e_raw = pos_rmse(est, log.truth), pos_rmse(raw, log.truth)
     print(f"bicycle mode: EKF+GNSS RMSE {e_ekf:.3f} m, raw odometry {e_raw:.3f} m")
@@ -110,8 +117,8 @@ def test_ekf_without_gnss_beats_raw_odometry_by_estimating_the_gyro_bias(log):
     assert abs(ekf.gyro_bias - log.bias) < 0.01
 
 
-def test_gnss_jump_of_20_m_is_rejected_and_counted(log):
-    _, ekf = run_ekf(log)
+def test_gnss_jump_of_20_m_is_rejected_and_counted(fused):
+    ekf = copy.deepcopy(fused[1])
     before, rejected = ekf.pose(), ekf.gnss_rejected
     fix = np.array([before.x + 20.0, before.y])
     assert not ekf.update_gnss(fix, GNSS_STD)
@@ -180,11 +187,11 @@ def test_twist_mode_with_and_without_imu(log):
     assert e_imu < 0.1 * e_raw and e_odo < 0.2 * e_raw
 
 
-def test_gnss_fix_in_lonlat_goes_through_the_local_projection(log):
+def test_gnss_fix_in_lonlat_goes_through_the_local_projection(fused):
     from mapping.geo import LocalProjection
 
     proj = LocalProjection(48.1, 11.5)
-    _, ekf = run_ekf(log)
+    ekf = copy.deepcopy(fused[1])
     p = ekf.pose()
     lon, lat = proj.to_lonlat([[p.x + 20.0, p.y]])[0]
     assert not ekf.update_gnss_lonlat(proj, lat, lon, GNSS_STD)  # the same 20 m jump, in degrees
@@ -251,19 +258,22 @@ def read_husky_bag(path: Path):
     return (np.array(a)[np.argsort(np.array(a)[:, 0])] for a in (imu, odom, fix))
 
 
-def replay(imu, odom, fix_xy, fix_t, fix_std, pose0, use_fix, with_imu=True, cfg=None):
-    """Step the EKF at every IMU (or odometry) sample with the latest odometry twist; fuse selected fixes.
+def replay(imu, odom, fix_xy, fix_t, fix_std, pose0, use_fix, cfg=None):
+    """Step the EKF at every odometry sample and fix time with the latest odometry twist and the IMU yaw
+    rate averaged over the step (from the integral of the 30 Hz samples); fuse the selected fixes.
     Returns the EKF and its pose at every fix time (N, 3)."""
     ekf = DeadReckoningEKF(cfg or HUSKY_EKF, pose0, speed0=odom[0, 1])
     ekf.reset(pose0, odom[0, 1], pose_std=(1.0, 0.05))
-    ticks = imu[:, 0] if with_imu else odom[:, 0]
-    events = sorted([(t, 0, i) for i, t in enumerate(ticks)] + [(t, 1, i) for i, t in enumerate(fix_t)])
-    t_prev, at_fix = max(ticks[0], odom[0, 0]), np.zeros((len(fix_t), 3))
+    yaw_int = np.concatenate(([0.0], np.cumsum(imu[:-1, 1] * np.diff(imu[:, 0]))))  # ∫ yaw rate dt [rad]
+    events = sorted([(t, 0, i) for i, t in enumerate(odom[:, 0])] + [(t, 1, i) for i, t in enumerate(fix_t)])
+    t_prev, at_fix = max(imu[0, 0], odom[0, 0]), np.zeros((len(fix_t), 3))
     for t, kind, i in events:
-        if t < t_prev:
+        if t <= t_prev:
+            if kind == 1:
+                at_fix[i] = ekf.pose().as_array()
             continue
         k = max(np.searchsorted(odom[:, 0], t) - 1, 0)
-        g = imu[max(np.searchsorted(imu[:, 0], t) - 1, 0), 1] if with_imu else None
+        g = (np.interp(t, imu[:, 0], yaw_int) - np.interp(t_prev, imu[:, 0], yaw_int)) / (t - t_prev)
         ekf.step_twist(t - t_prev, odom[k, 1], odom[k, 2], g)
         t_prev = t
         if kind == 1:
