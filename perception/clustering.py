@@ -119,21 +119,17 @@ def pairwise_metrics(fragments: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def _components(adj: np.ndarray) -> np.ndarray:
-    """Label (N,) of the connected components of a symmetric boolean adjacency matrix (union-find)."""
+    """Label (N,) of the connected components of a symmetric boolean adjacency matrix: each node gets the
+    smallest index in its component (min-label propagation, vectorised; converges in <= diameter steps)."""
     n = len(adj)
-    parent = np.arange(n)
-
-    def find(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    for i, j in zip(*np.nonzero(np.triu(adj, 1))):
-        ri, rj = find(int(i)), find(int(j))
-        if ri != rj:
-            parent[max(ri, rj)] = min(ri, rj)
-    return np.array([find(i) for i in range(n)])
+    labels = np.arange(n)
+    adj = adj | np.eye(n, dtype=bool)
+    while True:
+        new = np.where(adj, labels[None, :], n).min(axis=1)
+        new = new[new]  # pointer jumping: follow the label's own label
+        if np.array_equal(new, labels):
+            return labels
+        labels = new
 
 
 def _principal_axis(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -194,34 +190,34 @@ def snap_junctions(segments: list[LineSegment], config: ClusterConfig = ClusterC
     intersection of the two centre lines (by at most B's width). All tests use the unsnapped input, so the
     result does not depend on the order of ``segments``.
     """
+    if len(segments) < 2:
+        return list(segments)
+    p0 = np.array([sg.p0 for sg in segments], dtype=np.float64)
+    p1 = np.array([sg.p1 for sg in segments], dtype=np.float64)
+    length = np.maximum(np.hypot(*(p1 - p0).T), 1e-9)
+    u = (p1 - p0) / length[:, None]
+    nrm = np.column_stack((-u[:, 1], u[:, 0]))
+    width = np.array([sg.width for sg in segments])
+    tol = 2.0 * config.pixel_size  # PPHT may run a pixel or two past ragged paint edges
+    sin_min = np.sin(np.radians(config.junction_angle_deg))
+    cross = np.abs(u[:, None, 0] * u[None, :, 1] - u[:, None, 1] * u[None, :, 0])  # (A, B)
     out = []
-    for i, a in enumerate(segments):
-        ends = [np.asarray(a.p0, float), np.asarray(a.p1, float)]
-        da = (ends[1] - ends[0]) / max(a.length, 1e-9)
-        new = [e.copy() for e in ends]
-        for k, e in enumerate(ends):
-            best = None
-            for j, b in enumerate(segments):
-                if j == i:
-                    continue
-                b0 = np.asarray(b.p0, float)
-                db = (np.asarray(b.p1, float) - b0) / max(b.length, 1e-9)
-                cross = da[0] * db[1] - da[1] * db[0]
-                if abs(cross) < np.sin(np.radians(config.junction_angle_deg)):
-                    continue
-                nb = np.array([-db[1], db[0]])
-                t, s_ = (e - b0) @ db, (e - b0) @ nb
-                tol = 2.0 * config.pixel_size  # PPHT may run a pixel or two past ragged paint edges
-                if abs(s_) > b.width / 2 + tol or not (-tol <= t <= b.length + tol):
-                    continue
-                # intersection of A's line (through e along da) with B's centre line: (e + x da - b0) . nb = 0
-                x = -s_ / (da @ nb)
-                if abs(x) <= b.width and (best is None or abs(x) < abs(best)):
-                    best = x
-            if best is not None:
-                new[k] = e + best * da
+    for i, sg in enumerate(segments):
+        new = [p0[i].copy(), p1[i].copy()]
+        for k, e in enumerate((p0[i], p1[i])):
+            d = e - p0  # (B, 2): the endpoint relative to every B's start
+            t, s_ = (d * u).sum(axis=1), (d * nrm).sum(axis=1)
+            inside = (np.abs(s_) <= width / 2 + tol) & (t >= -tol) & (t <= length + tol) & (cross[i] >= sin_min)
+            inside[i] = False
+            if not inside.any():
+                continue
+            # intersection of A's line (e + x u_A) with B's centre line: s_ + x (u_A . n_B) = 0
+            x = -s_[inside] / (nrm[inside] @ u[i])
+            x = x[np.abs(x) <= width[inside]]
+            if len(x):
+                new[k] = e + x[np.argmin(np.abs(x))] * u[i]
         out.append(
-            LineSegment((float(new[0][0]), float(new[0][1])), (float(new[1][0]), float(new[1][1])), a.width, a.support, a.frame)
+            LineSegment((float(new[0][0]), float(new[0][1])), (float(new[1][0]), float(new[1][1])), sg.width, sg.support, sg.frame)
         )
     return out
 

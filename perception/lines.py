@@ -18,7 +18,12 @@ from perception.camera import BevSpec
 @dataclass(frozen=True)
 class HoughConfig:
     """rho: distance resolution [m]; theta_deg: angle resolution [deg]; threshold: accumulator votes [-];
-    min_length: shortest fragment [m]; max_gap: largest gap bridged inside a fragment [m]."""
+    min_length: shortest fragment [m]; max_gap: largest gap bridged inside a fragment [m].
+
+    PPHT's cost grows with paint pixels x angle bins. theta_deg = 1.0 halves it, but its corridors then
+    drift up to 0.5 deg off a line's true direction, and on the test scenes double lines 0.1 m apart merged
+    in 3 of 40 layouts (0 of 40 at 0.5 deg). Hough on edge or ridge pixels only was faster still and
+    lost lines."""
 
     rho: float = 0.02
     theta_deg: float = 0.5
