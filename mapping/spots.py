@@ -24,7 +24,7 @@ grows. The method, one step per function:
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Sequence
 
 import numpy as np
@@ -55,6 +55,8 @@ class SpotConfig:
     angled_range_deg: tuple[float, float] = (35.0, 75.0)
     cluster_width_arm: tuple[float, float] = (2.0, 3.4)
     cluster_depth_arm: tuple[float, float] = (3.5, 8.5)
+    cluster_gap: tuple[float, float] = (0.3, 2.1)  # between the outer lines of neighbouring clusters
+    row_extension_tol: float = 0.4  # closing line running on one pitch past a row's last line
     nms_iou: float = 0.3
 
 
@@ -77,6 +79,11 @@ class Spot:
 class _Lines:
     p0: np.ndarray  # (n,2)
     p1: np.ndarray  # (n,2)
+    virtual: np.ndarray | None = None  # (n,) inferred, not mapped
+
+    def __post_init__(self) -> None:
+        if self.virtual is None:
+            self.virtual = np.zeros(len(self.p0), dtype=bool)
 
     @property
     def d(self) -> np.ndarray:
@@ -338,17 +345,103 @@ def _suppress(spots: list[Spot], iou_max: float) -> list[Spot]:
     return [s for s, f in zip(spots, kept_flag) if f]
 
 
+def _pair_spots(lines: _Lines, pairs: list[tuple[int, int, float]], cfg: SpotConfig) -> list[tuple[int, int, float, list[Spot]]]:
+    out = []
+    for i, j, spacing in pairs:
+        found = _spots_from_pair(lines, i, j, spacing, cfg)
+        if found:
+            out.append((i, j, spacing, found))
+    return out
+
+
+def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
+    """Add a virtual outermost separator where a row's last line has stalls on one side only and a
+    line crossing it at a right angle (the end/back line) runs on by one stall pitch on the other
+    (rows whose outermost separator is not painted). Not for angled rows, whose back line overhangs
+    the last separator by the row's lean whether or not a separator is missing."""
+    d, mid, ln = lines.d, lines.mid, lines.length
+    sides: dict[int, list[tuple[int, float]]] = {}
+    for i, j, spacing, _ in found:
+        for a, b in ((i, j), (j, i)):
+            nrm = np.array([-d[a, 1], d[a, 0]])
+            sides.setdefault(a, []).append((1 if (mid[b] - mid[a]) @ nrm > 0 else -1, spacing))
+    cos_tol = np.cos(np.radians(cfg.parallel_tol_deg))
+    new0, new1 = [], []
+    for a, lst in sorted(sides.items()):
+        if len({sd for sd, _ in lst}) != 1:
+            continue
+        side, spacing = lst[0][0], float(np.mean([sp for _, sp in lst]))
+        nrm = np.array([-d[a, 1], d[a, 0]])
+        t, pts, ok = _line_hits(lines, a, lines.p0[a], d[a], cfg.cross_tol)
+        ok &= (t >= -cfg.cross_tol) & (t <= ln[a] + cfg.cross_tol)
+        ok[a] = False
+        ok &= np.abs(d @ d[a]) <= np.sin(np.radians(cfg.perpendicular_tol_deg))
+        for c in np.nonzero(ok)[0]:  # only square rows: an angled row's back line overhangs anyway
+            for e in (lines.p0[c], lines.p1[c]):
+                v = e - pts[c]
+                h = float(v @ nrm)
+                if -side * h <= 0 or abs(abs(h) - spacing) > cfg.row_extension_tol:
+                    continue
+                q0, q1 = lines.p0[a] + v, lines.p1[a] + v
+                qm = 0.5 * (q0 + q1)
+                off = np.abs((mid - qm) @ nrm)
+                if np.any((np.abs(d @ d[a]) >= cos_tol) & (off < 0.3) & (np.linalg.norm(mid - qm, axis=1) < 0.5 * ln[a] + 0.5 * ln)):
+                    continue  # a line is already there
+                if any(np.linalg.norm(0.5 * (b0 + b1) - qm) < 0.3 for b0, b1 in zip(new0, new1)):
+                    continue
+                new0.append(q0)
+                new1.append(q1)
+    if not new0:
+        return lines
+    return _Lines(np.vstack((lines.p0, new0)), np.vstack((lines.p1, new1)),
+                  np.concatenate((lines.virtual, np.ones(len(new0), dtype=bool))))
+
+
+def _retype_clusters(found, pairs: list[tuple[int, int, float]], cfg: SpotConfig):
+    """Perpendicular stalls in runs of at most two whose outer line has a neighbour a cluster gap
+    away are 2×2 clusters (clusters drawn with full outlines)."""
+    gap_adjacent = {k for i, j, sp in pairs if cfg.cluster_gap[0] <= sp <= cfg.cluster_gap[1] for k in (i, j)}
+    edges = [(i, j) for i, j, _, spots in found if all(s.type == "perpendicular" for s in spots)]
+    parent: dict[int, int] = {}
+
+    def root(x: int) -> int:
+        while parent.setdefault(x, x) != x:
+            x = parent[x]
+        return x
+
+    for i, j in edges:
+        parent[root(i)] = root(j)
+    comp_edges: dict[int, int] = {}
+    comp_gap: dict[int, bool] = {}
+    for i, j in edges:
+        r = root(i)
+        comp_edges[r] = comp_edges.get(r, 0) + 1
+        comp_gap[r] = comp_gap.get(r, False) or i in gap_adjacent or j in gap_adjacent
+    out = []
+    for i, j, sp, spots in found:
+        r = root(i) if (i, j) in set(edges) else None
+        if r is not None and comp_edges[r] <= 2 and comp_gap[r]:
+            spots = [replace(s, type="cluster2x2") for s in spots]
+        out.append((i, j, sp, spots))
+    return out
+
+
 def detect_spots(map_segments: Sequence[LineSegment], config: SpotConfig | None = None) -> list[Spot]:
     """Spots from the mapped line segments (frame ``map``) alone; recomputed from scratch each call."""
     cfg = config or SpotConfig()
     lines = _prepare(map_segments, cfg)  # drop fragments, fuse double lines
-    spots: list[Spot] = []
-    separators: set[int] = set()
-    for i, j, spacing in _pairs(lines, cfg):  # nearest parallel neighbours
-        found = _spots_from_pair(lines, i, j, spacing, cfg)  # cut into sections, type, entrance
-        if found:
-            separators.update((i, j))
-            spots += found
+    pairs = _pairs(lines, cfg)  # nearest parallel neighbours
+    found = _pair_spots(lines, pairs, cfg)  # cut into sections, type, entrance
+    extended = _extend_rows(lines, found, cfg)  # unpainted outermost separators
+    if len(extended) > len(lines):
+        lines = extended
+        pairs = _pairs(lines, cfg)
+        found = _pair_spots(lines, pairs, cfg)
+    found = _retype_clusters(found, pairs, cfg)  # outlined 2x2 clusters
+    spots = [s for *_, ss in found for s in ss]
+    separators = {k for i, j, *_ in found for k in (i, j)}
     spots += _clusters(lines, separators, cfg)  # 2x2 crosses
+    spots = [replace(s, confidence=round(s.confidence * 0.85, 4)) if any(lines.virtual[k] for k in s.lines) else s
+             for s in spots]
     kept = _suppress(spots, cfg.nms_iou)
     return sorted(kept, key=lambda s: (round(float(s.polygon[:, 0].mean()), 3), round(float(s.polygon[:, 1].mean()), 3)))
