@@ -6,8 +6,8 @@ rear-axle centre), ``v`` its forward speed and ``b`` the additive bias of the IM
 
 Process model (the same kinematic bicycle on the rear axle as ``robot/kinematics.py``; re-implemented here
 because ``mapping`` may not import ``robot``; ``robot.kinematics.step`` integrates the exact arc, this filter
-the midpoint-heading discretisation, which differs by O(v dt (w dt)²) per step).  With the yaw rate ``w`` over the step ``dt`` and the midpoint
-heading ``m = yaw + w dt / 2``::
+the midpoint-heading discretisation, which differs by O(v dt (w dt)²) per step).  With the yaw rate ``w``
+over the step ``dt`` and the midpoint heading ``m = yaw + w dt / 2``::
 
     x'   = x + v cos(m) dt
     y'   = y + v sin(m) dt
@@ -48,7 +48,9 @@ Measurements:
 
 Missing inputs (outages) are simply passed as ``None``: the filter then predicts only, with the speed held
 by the random-walk model and the covariance growing (with no yaw-rate input at all the yaw variance grows
-as ``(no_yaw_rate_std * T)²`` over the coasting time ``T``: the unknown turn rate persists).  The state and covariance live in a filterpy ``ExtendedKalmanFilter``, whose ``update`` fuses the GNSS fixes;
+as ``(no_yaw_rate_std * T)²`` over the coasting time ``T``: the unknown turn rate persists).
+
+The state and covariance live in a filterpy ``ExtendedKalmanFilter``, whose ``update`` fuses the GNSS fixes;
 the scalar speed and bias observations use the same Joseph-form update written out in closed form (they
 run at the odometry rate).
 """
@@ -82,17 +84,17 @@ class EkfConfig(BaseModel):
     yaw_walk: float = Field(0.005, ge=0.0, description="[rad/sqrt(s)] yaw model error")
     no_yaw_rate_std: float = Field(0.3, gt=0.0, description="[rad/s] yaw-rate uncertainty with no yaw input")
     kinematic_yaw_rate_std: float = Field(0.05, gt=0.0, description="[rad/s] bicycle-model mismatch (slip)")
-    twist_yaw_rate_std: float = Field(0.05, gt=0.0, description="[rad/s] odometry yaw-rate noise (twist mode)")
+    twist_yaw_rate_std: float = Field(0.05, gt=0.0, description="[rad/s] odometry yaw-rate noise (twist)")
     bias_min_speed: float = Field(0.2, ge=0.0, description="[m/s] bias is observed above this speed only")
     bias_max_steering: float = Field(
-        0.05, ge=0.0, description="[rad] bias is observed near straight driving only (scale errors vanish there)"
+        0.05, ge=0.0, description="[rad] bias observed near straight driving only (scale errors vanish)"
     )
     init_pos_std: float = Field(1.0, gt=0.0, description="[m]")
     init_yaw_std: float = Field(0.1, gt=0.0, description="[rad]")
     init_speed_std: float = Field(0.5, gt=0.0, description="[m/s]")
     init_bias_std: float = Field(0.01, gt=0.0, description="[rad/s]")
     gnss_std_scale: float = Field(
-        1.0, gt=0.0, description="multiplies the receiver's std (receivers under-report time-correlated errors)"
+        1.0, gt=0.0, description="multiplies the receiver's std (it under-reports time-correlated errors)"
     )
     gate_chi2: float = Field(CHI2_2DOF_999, gt=0.0, description="GNSS gate on d² (2 dof)")
     alarm_window: int = Field(20, ge=1, description="number of recent fixes watched by the alarm")
@@ -100,7 +102,7 @@ class EkfConfig(BaseModel):
 
 
 def yaw_rate_in_base(gyro, mount: Mount) -> float:
-    """Yaw rate [rad/s] about base_link z from a gyro vector (3,) [rad/s] measured in the IMU frame of ``mount``."""
+    """Yaw rate [rad/s] about base_link z from a gyro vector (3,) [rad/s] in the IMU frame of ``mount``."""
     return float((mount.rotation @ np.asarray(gyro, dtype=float).reshape(3))[2])
 
 
@@ -155,7 +157,8 @@ class DeadReckoningEKF:
     def alarm(self) -> bool:
         """True while the rejected share of the last ``alarm_window`` fixes is ≥ ``alarm_fraction``."""
         n = len(self._recent)
-        return n >= self.config.alarm_window and sum(not a for a in self._recent) >= self.config.alarm_fraction * n
+        rejected = sum(not a for a in self._recent)
+        return n >= self.config.alarm_window and rejected >= self.config.alarm_fraction * n
 
     # ------------------------------------------------------------ prediction
     def predict(
@@ -178,14 +181,16 @@ class DeadReckoningEKF:
             k = np.tan(steering) / c.wheelbase
             w = v * k
             dw_dv, dw_db = k, 0.0
-            q_w = (v * c.steering_std / (c.wheelbase * np.cos(steering) ** 2)) ** 2 + c.kinematic_yaw_rate_std**2
+            q_w = (v * c.steering_std / (c.wheelbase * np.cos(steering) ** 2)) ** 2
+            q_w += c.kinematic_yaw_rate_std**2
         elif odom_yaw_rate is not None:
             w, dw_dv, dw_db, q_w = odom_yaw_rate, 0.0, 0.0, c.twist_yaw_rate_std**2
         else:
             # Unknown yaw rate, persistent over the outage: var(yaw) grows as (no_yaw_rate_std * T)².
             w, dw_dv, dw_db = 0.0, 0.0, 0.0
             q_w = c.no_yaw_rate_std**2 * ((self._coast + dt) ** 2 - self._coast**2) / dt**2
-        self._coast = self._coast + dt if (yaw_rate is None and steering is None and odom_yaw_rate is None) else 0.0
+        blind = yaw_rate is None and steering is None and odom_yaw_rate is None
+        self._coast = self._coast + dt if blind else 0.0
         m = yaw + 0.5 * w * dt
         sm, cm = np.sin(m), np.cos(m)
         self._kf.x = np.array([x + v * cm * dt, y + v * sm * dt, wrap_angle(yaw + w * dt), v, b])
@@ -229,7 +234,7 @@ class DeadReckoningEKF:
         self._update_scalar(gyro_yaw_rate - reference_yaw_rate, 4, var)
 
     def update_gnss(self, xy, std: float) -> bool:
-        """Fuse a GNSS fix at local ENU ``xy`` [m] with 1σ horizontal ``std`` [m]; returns False if gated out."""
+        """Fuse a GNSS fix at local ENU ``xy`` [m] with 1σ horizontal ``std`` [m]; False if gated out."""
         c = self.config
         ax, ay = c.gnss_lever_arm
         z = np.asarray(xy, dtype=float).reshape(2)
@@ -256,11 +261,14 @@ class DeadReckoningEKF:
         return True
 
     def update_gnss_lonlat(self, projection, lat: float, lon: float, std: float) -> bool:
-        """:meth:`update_gnss` of a WGS84 fix [deg], moved into local ENU by a ``mapping.geo.LocalProjection``."""
+        """:meth:`update_gnss` of a WGS84 fix [deg], moved to local ENU by ``projection``
+        (a ``mapping.geo.LocalProjection``)."""
         return self.update_gnss(projection.to_local([[float(lon), float(lat)]])[0], std)
 
     # ------------------------------------------------------------- one step
-    def step(self, dt: float, wheel_speed: float | None, steering: float | None, yaw_rate: float | None) -> None:
+    def step(
+        self, dt: float, wheel_speed: float | None, steering: float | None, yaw_rate: float | None
+    ) -> None:
         """Ackermann robot: wheel speed [m/s], steering angle [rad], IMU yaw rate about base z [rad/s].
 
         The readings describe the interval of length ``dt`` [s] that ends now; any may be ``None`` (outage).
@@ -270,16 +278,20 @@ class DeadReckoningEKF:
         if wheel_speed is not None:
             self.update_speed(wheel_speed)
         straight = steering is not None and abs(steering) <= c.bias_max_steering
-        if yaw_rate is not None and straight and wheel_speed is not None and abs(wheel_speed) >= c.bias_min_speed:
+        moving = wheel_speed is not None and abs(wheel_speed) >= c.bias_min_speed
+        if yaw_rate is not None and straight and moving:
             k = np.tan(steering) / c.wheelbase
-            ref_std = np.hypot(
-                np.hypot(k * c.wheel_speed_std, wheel_speed * c.steering_std / (c.wheelbase * np.cos(steering) ** 2)),
-                c.kinematic_yaw_rate_std,
+            dk_ddelta = 1.0 / (c.wheelbase * np.cos(steering) ** 2)
+            ref_std = np.sqrt(
+                (k * c.wheel_speed_std) ** 2 + (wheel_speed * c.steering_std * dk_ddelta) ** 2
+                + c.kinematic_yaw_rate_std**2
             )
             self.update_bias(yaw_rate, wheel_speed * k, float(ref_std))
         self.predict(dt, yaw_rate=yaw_rate, steering=steering)
 
-    def step_twist(self, dt: float, speed: float | None, odom_yaw_rate: float | None, yaw_rate: float | None = None) -> None:
+    def step_twist(
+        self, dt: float, speed: float | None, odom_yaw_rate: float | None, yaw_rate: float | None = None
+    ) -> None:
         """Generic odometry twist (other robots' logs): forward speed [m/s], odometry yaw rate [rad/s] and an
         optional IMU yaw rate [rad/s].  With the IMU, its rate drives the yaw and the odometry rate only
         observes the gyro bias (with ``twist_yaw_rate_std``); without it, the odometry rate drives the yaw."""

@@ -19,10 +19,10 @@ their true poses, seeded by a drifting odometry increment; 142 scans; scan at 0.
 one thread; ``python tests/mapping/test_slam.py``).  Timings were taken on the shared 2-core machine at a
 load average of 11–13, so absolute times are inflated several-fold; the ratios are what matters::
 
-    back-end                             mean / max error [mm]   mean yaw err [deg]   align [ms/scan]   target [ms]
-    small_gicp GICP (2D points extruded)  1.3 / 4.0               0.003                7.4 – 10.3        12.4
-    small_gicp point-to-point ICP         9.3 / 22.5              0.035                1.1               0.3
-    KISS-ICP registration (voxel map)     8.1 / 19.6              0.026                12.0              0.3
+    back-end                            mean/max error [mm]  mean yaw err [deg]  align [ms/scan]  target [ms]
+    small_gicp GICP (2D points extruded)  1.3 / 4.0            0.003               7.4 – 10.3       12.4
+    small_gicp point-to-point ICP         9.3 / 22.5           0.035               1.1              0.3
+    KISS-ICP registration (voxel map)     8.1 / 19.6           0.026               12.0             0.3
 
     full LidarSlam on the 1.3-lap test loop (386 scans): keyframe ATE 5 mm (GICP), 23 mm (ICP), 20 mm (KISS);
     mean update 14 ms (GICP), 10 ms (ICP), 20 ms (KISS), same load.
@@ -63,7 +63,7 @@ class SlamConfig(BaseModel):
     backend: Literal["small_gicp", "small_icp", "kiss_icp"] = "small_gicp"
     voxel: float = Field(0.1, gt=0.0, description="[m] downsampling of keyframe scans and maps")
     source_voxel: float = Field(0.2, gt=0.0, description="[m] downsampling of the scan being registered")
-    extrude_heights: tuple[float, ...] = Field((-0.1, 0.1), description="[m] GICP: z of each copy of a 2D point")
+    extrude_heights: tuple[float, ...] = Field((-0.1, 0.1), description="[m] GICP: z of each copy of a point")
     gicp_neighbours: int = Field(8, ge=4, description="neighbours for GICP covariances")
     max_correspondence: float = Field(0.5, gt=0.0, description="[m] registration correspondence distance")
     max_iterations: int = Field(30, ge=1)
@@ -113,8 +113,10 @@ def scan_points(
 
 
 def scan_points_of(scan) -> np.ndarray:
-    """:func:`scan_points` of any object with a LaserScan's fields (``ranges``, ``angle_min``, ..., ``mount``)."""
-    return scan_points(scan.ranges, scan.angle_min, scan.angle_increment, scan.range_min, scan.range_max, scan.mount)
+    """:func:`scan_points` of any object with a LaserScan's fields (``ranges``, ``angle_min``, ...)."""
+    return scan_points(
+        scan.ranges, scan.angle_min, scan.angle_increment, scan.range_min, scan.range_max, scan.mount
+    )
 
 
 def voxel_downsample(xy: np.ndarray, voxel: float) -> np.ndarray:
@@ -223,7 +225,9 @@ class KissIcpRegistrar:
 
         self.cfg = cfg
         self._map_cls = VoxelHashMap
-        self._reg = Registration(max_num_iterations=cfg.max_iterations, convergence_criterion=1e-4, max_num_threads=1)
+        self._reg = Registration(
+            max_num_iterations=cfg.max_iterations, convergence_criterion=1e-4, max_num_threads=1
+        )
         self._map = None
 
     def set_target(self, map_xy: np.ndarray) -> None:
@@ -322,9 +326,14 @@ class LidarSlam:
         """All keyframe scans in ``map`` at their optimised poses, (N, 2) [m]."""
         if not self._keyframes:
             return np.zeros((0, 2))
-        return np.concatenate([p.transform_points(kf.points) for kf, p in zip(self._keyframes, self._kf_poses)])
+        return self._points_in_map(range(len(self._keyframes)))
 
     # ------------------------------------------------------------------------------ the step
+    def update_scan(self, scan, odom: Pose2) -> SlamStep:
+        """:meth:`update` from a LaserScan-like object (``ranges``, ``angle_*``, ``range_*``, ``mount``,
+        ``stamp``)."""
+        return self.update(scan_points_of(scan), odom, float(scan.stamp))
+
     def update(self, points_base: np.ndarray, odom: Pose2, stamp: float) -> SlamStep:
         """One scan: (N, 2) points [m] in ``base_link`` and the odometry/EKF pose at the scan's time."""
         c = self.config
@@ -359,7 +368,8 @@ class LidarSlam:
         est = self._reg.align(pts, predicted)
         d = predicted.inverse().compose(est)
         fit, _ = fitness(self._local_tree, est.transform_points(pts), c.inlier_dist)
-        if np.hypot(d.x, d.y) > c.max_correction[0] or abs(d.yaw) > c.max_correction[1] or fit < c.min_fitness:
+        too_far = np.hypot(d.x, d.y) > c.max_correction[0] or abs(d.yaw) > c.max_correction[1]
+        if too_far or fit < c.min_fitness:
             self.rejected_count += 1
             return predicted, False
         return est, True
@@ -375,7 +385,8 @@ class LidarSlam:
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         values.insert(k, _to_gtsam(pose))
         if k == 0:
-            graph.add(gtsam.PriorFactorPose2(0, _to_gtsam(pose), gtsam.noiseModel.Diagonal.Sigmas([1e-3] * 3)))
+            prior = gtsam.noiseModel.Diagonal.Sigmas(np.full(3, 1e-3))
+            graph.add(gtsam.PriorFactorPose2(0, _to_gtsam(pose), prior))
         else:
             rel = self._kf_poses[-1].inverse().compose(pose)
             if self._since_kf_degenerate:
@@ -383,7 +394,8 @@ class LidarSlam:
                 sig = np.array(c.odom_sigma_per_m) * dist
             else:
                 sig = np.array(c.scan_sigma)
-            graph.add(gtsam.BetweenFactorPose2(k - 1, k, _to_gtsam(rel), gtsam.noiseModel.Diagonal.Sigmas(sig)))
+            noise = gtsam.noiseModel.Diagonal.Sigmas(sig)
+            graph.add(gtsam.BetweenFactorPose2(k - 1, k, _to_gtsam(rel), noise))
             if self._since_kf_degenerate and rel_dist_exceeds(rel, c.keyframe_distance * 2):
                 self._local_start = k  # after a long blind stretch the old keyframes disagree: start afresh
         self._keyframes.append(Keyframe(k, stamp, pts, self._travelled))
@@ -391,9 +403,9 @@ class LidarSlam:
         self._since_kf_degenerate = False
         loop = self._find_loop(k, pts, pose)
         if loop is not None:
-            noise = gtsam.noiseModel.Robust.Create(
-                gtsam.noiseModel.mEstimator.Huber.Create(1.345), gtsam.noiseModel.Diagonal.Sigmas(c.loop_sigma)
-            )
+            huber = gtsam.noiseModel.mEstimator.Huber.Create(1.345)
+            base = gtsam.noiseModel.Diagonal.Sigmas(np.array(c.loop_sigma))
+            noise = gtsam.noiseModel.Robust.Create(huber, base)
             graph.add(gtsam.BetweenFactorPose2(loop.older, loop.newer, _to_gtsam(loop.relative), noise))
             self.loop_closures.append(loop)
         self._isam.update(graph, values)
@@ -406,12 +418,15 @@ class LidarSlam:
         self._rebuild_local_map()
         return loop is not None
 
+    def _points_in_map(self, indices) -> np.ndarray:
+        kfs, poses = self._keyframes, self._kf_poses
+        return np.concatenate([poses[i].transform_points(kfs[i].points) for i in indices])
+
     def _rebuild_local_map(self) -> None:
         c = self.config
-        sel = range(max(self._local_start, len(self._keyframes) - c.local_map_keyframes), len(self._keyframes))
-        local = voxel_downsample(
-            np.concatenate([self._kf_poses[i].transform_points(self._keyframes[i].points) for i in sel]), c.voxel
-        )
+        n = len(self._keyframes)
+        first = max(self._local_start, n - c.local_map_keyframes)
+        local = voxel_downsample(self._points_in_map(range(first, n)), c.voxel)
         self._reg.set_target(local)
         self._local_tree = cKDTree(local)
 
@@ -429,11 +444,9 @@ class LidarSlam:
             return None
         j = min(cands, key=lambda i: np.hypot(self._kf_poses[i].x - pose.x, self._kf_poses[i].y - pose.y))
         lo, hi = max(0, j - c.loop_submap), min(k, j + c.loop_submap + 1)
-        hi = min(hi, next((i for i in range(j, k) if travelled - self._keyframes[i].travelled < c.loop_min_travel), k))
-        sub = voxel_downsample(
-            np.concatenate([self._kf_poses[i].transform_points(self._keyframes[i].points) for i in range(lo, hi)]),
-            c.voxel,
-        )
+        recent = (i for i in range(j, k) if travelled - self._keyframes[i].travelled < c.loop_min_travel)
+        hi = min(hi, next(recent, k))  # the submap holds old keyframes only
+        sub = voxel_downsample(self._points_in_map(range(lo, hi)), c.voxel)
         reg = make_registrar(c)
         reg.set_target(sub)
         est = reg.align(pts, pose)

@@ -321,10 +321,12 @@ def test_husky_log_ekf_with_gnss_vs_odometry():
     held_odo, held_ekf, held_imu = rms(d(odo_at_fix, held)), rms(d(at_half, held)), rms(d(at_none, held))
     tail_odo, tail_ekf = d(odo_at_fix)[-1], d(at_tail)[-1]
     print(
-        f"\nHusky {fix[-1, 0] - fix[0, 0]:.0f} s, {n} fixes: final distance to last fix: odometry {final_odo:.2f} m,"
+        f"\nHusky {fix[-1, 0] - fix[0, 0]:.0f} s, {n} fixes: final distance to last fix: "
+        f"odometry {final_odo:.2f} m,"
         f" EKF+GNSS {final_ekf:.2f} m; held-out fixes RMS: odometry {held_odo:.2f} m, EKF odom+IMU (no GNSS)"
         f" {held_imu:.2f} m, EKF+half GNSS {held_ekf:.2f} m; after a 60 s GNSS outage at the end: odometry"
-        f" {tail_odo:.2f} m, EKF {tail_ekf:.2f} m; rejected {ekf_all.gnss_rejected}/{n}, alarm {ekf_all.alarm}"
+        f" {tail_odo:.2f} m, EKF {tail_ekf:.2f} m; rejected {ekf_all.gnss_rejected}/{n}, "
+        f"alarm {ekf_all.alarm}"
     )
     assert final_ekf < 5.0 and final_ekf < 0.5 * final_odo
     assert held_ekf < 0.5 * held_odo

@@ -34,8 +34,9 @@ class World:
 
 def box(cx, cy, yaw, length, width) -> list[tuple[float, float, float, float]]:
     c, s = np.cos(yaw), np.sin(yaw)
-    corners = [(cx + c * a - s * b, cy + s * a + c * b) for a, b in
-               ((length / 2, width / 2), (-length / 2, width / 2), (-length / 2, -width / 2), (length / 2, -width / 2))]
+    hl, hw = length / 2, width / 2
+    local = ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))
+    corners = [(cx + c * a - s * b, cy + s * a + c * b) for a, b in local]
     return [(*corners[i], *corners[(i + 1) % 4]) for i in range(4)]
 
 
@@ -46,7 +47,8 @@ def parking_lot(rng: np.random.Generator) -> World:
     for row_y, facing in ((3.0, np.pi / 2), (-3.0, -np.pi / 2)):
         for x in np.arange(-12.0, 12.1, 2.6):
             if rng.random() < 0.7:
-                segs += box(x + rng.normal(0, 0.1), row_y + rng.normal(0, 0.15), facing + rng.normal(0, 0.04), 4.6, 1.9)
+                cx, cy = x + rng.normal(0, 0.1), row_y + rng.normal(0, 0.15)
+                segs += box(cx, cy, facing + rng.normal(0, 0.04), 4.6, 1.9)
     circles = [(x, y, 0.15) for x in (-18.0, -6.0, 6.0, 18.0) for y in (-12.0, 12.0)] + [(0.0, 0.0, 0.3)]
     return World(np.array(segs, float), np.array(circles, float))
 
@@ -82,8 +84,8 @@ def raycast(world: World, pose: Pose2, rng: np.random.Generator, noise=0.01, dro
 
 
 def loop_path(laps: float = 1.3, step: float = 0.3) -> np.ndarray:
-    """Poses (N, 3) every ``step`` [m] along a rounded rectangle x∈[-15, 15], y∈[-8.5, 8.5], corner radius 3 m,
-    driven counter-clockwise from (-12, -8.5)."""
+    """Poses (N, 3) every ``step`` [m] along a rounded rectangle x∈[-15, 15], y∈[-8.5, 8.5] with 3 m corner
+    radius, driven counter-clockwise from (-12, -8.5)."""
     hx, hy, rc = 15.0, 8.5, 3.0
     centres = ((hx - rc, -hy + rc), (hx - rc, hy - rc), (-hx + rc, hy - rc), (-hx + rc, -hy + rc))
     pts = []
@@ -92,7 +94,8 @@ def loop_path(laps: float = 1.3, step: float = 0.3) -> np.ndarray:
         start = np.array(centres[k - 1]) + rc * np.array([np.cos(a0), np.sin(a0)])  # end of the previous arc
         end = np.array((cx, cy)) + rc * np.array([np.cos(a0), np.sin(a0)])
         pts += list(np.linspace(start, end, 200, endpoint=False))  # straight edge
-        pts += [(cx + rc * np.cos(a), cy + rc * np.sin(a)) for a in np.linspace(a0, a0 + np.pi / 2, 60, endpoint=False)]
+        arc = np.linspace(a0, a0 + np.pi / 2, 60, endpoint=False)
+        pts += list(np.column_stack((cx + rc * np.cos(arc), cy + rc * np.sin(arc))))
     closed = np.vstack((pts, pts[:1]))
     s = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(closed, axis=0).T))))
     q = np.arange(0.0, laps * s[-1], step) % s[-1]
@@ -100,6 +103,11 @@ def loop_path(laps: float = 1.3, step: float = 0.3) -> np.ndarray:
     heading = np.diff(closed, axis=0)
     yaw = np.interp(q, s[:-1], np.unwrap(np.arctan2(heading[:, 1], heading[:, 0])))
     return np.column_stack((x, y, wrap_angle(yaw)))
+
+
+def scan(world: World, pose: Pose2, rng: np.random.Generator) -> np.ndarray:
+    """Ray-cast scan of ``world`` from ``pose`` as (N, 2) points in base_link."""
+    return scan_points(raycast(world, pose, rng), ANGLE_MIN, ANGLE_INC, 0.1, RANGE_MAX, LIDAR)
 
 
 def drifting_odometry(truth: np.ndarray, rng: np.random.Generator) -> list[Pose2]:
@@ -128,8 +136,7 @@ def run():
     slam = LidarSlam(SlamConfig(), initial_pose=Pose2(*truth[0]))
     steps = []
     for i, (p, o) in enumerate(zip(truth, odom)):
-        pts = scan_points(raycast(world, Pose2(*p), rng), ANGLE_MIN, ANGLE_INC, 0.1, RANGE_MAX, LIDAR)
-        steps.append(slam.update(pts, o, stamp=0.2 * i))
+        steps.append(slam.update(scan(world, Pose2(*p), rng), o, stamp=0.2 * i))
     return world, truth, odom, slam, steps
 
 
@@ -167,16 +174,16 @@ def test_degenerate_scan_falls_back_to_odometry(run):
     rng = np.random.default_rng(5)
     slam = LidarSlam(SlamConfig(), initial_pose=Pose2(*truth[0]))
     p0 = Pose2(*truth[0])
-    slam.update(scan_points(raycast(world, p0, rng), ANGLE_MIN, ANGLE_INC, 0.1, RANGE_MAX, LIDAR), p0, 0.0)
+    slam.update(scan(world, p0, rng), p0, 0.0)
     # Next scan sees a single long wall only; the odometry says the robot moved 0.4 m forward.
     p1 = p0.compose(Pose2(0.4, 0.0, 0.0))
     odo = p0.compose(Pose2(0.43, 0.01, 0.002))
-    step = slam.update(scan_points(raycast(one_wall(), p1, rng), ANGLE_MIN, ANGLE_INC, 0.1, RANGE_MAX, LIDAR), odo, 0.2)
+    step = slam.update(scan(one_wall(), p1, rng), odo, 0.2)
     assert step.degenerate and not step.registered and not step.keyframe
     assert slam.pose() == odo  # the first pose was the odometry's too
     # too few points (an open lot: a single pole) is degenerate as well
     pole = World(np.zeros((0, 4)), np.array([[p1.x + 3.0, p1.y, 0.2]]))
-    step = slam.update(scan_points(raycast(pole, p1, rng), ANGLE_MIN, ANGLE_INC, 0.1, RANGE_MAX, LIDAR), odo, 0.4)
+    step = slam.update(scan(pole, p1, rng), odo, 0.4)
     assert step.degenerate and slam.degenerate_count == 2
 
 
@@ -187,8 +194,7 @@ def test_loop_closure_repairs_the_drift_of_a_blind_stretch():
     world, truth = parking_lot(rng), loop_path()
     odom = drifting_odometry(truth, rng)
     wall = World(np.array([(-60.0, -9.5, 60.0, -9.5)]), np.zeros((0, 3)))
-    scans = [scan_points(raycast(wall if 120 <= i < 200 else world, Pose2(*p), rng), ANGLE_MIN, ANGLE_INC, 0.1,
-                         RANGE_MAX, LIDAR) for i, p in enumerate(truth)]
+    scans = [scan(wall if 120 <= i < 200 else world, Pose2(*p), rng) for i, p in enumerate(truth)]
     result = {}
     for name, cfg in (("loops", SlamConfig()), ("no loops", SlamConfig(loop_radius=1e-3))):
         slam = LidarSlam(cfg, initial_pose=Pose2(*truth[0]))
@@ -213,8 +219,7 @@ def test_scan_information_sees_corridors_and_single_walls():
     corridor = World(np.array([(-60.0, 2.0, 60.0, 2.0), (-60.0, -2.0, 60.0, -2.0)]), np.zeros((0, 3)))
 
     def info(w):
-        pts = voxel_downsample(scan_points(raycast(w, origin, rng), ANGLE_MIN, ANGLE_INC, 0.1, RANGE_MAX, LIDAR), 0.1)
-        return scan_information(pts)
+        return scan_information(voxel_downsample(scan(w, origin, rng), 0.1))
 
     lot_ev, _ = info(parking_lot(rng))
     for w in (one_wall(), corridor):
@@ -227,7 +232,29 @@ def test_scan_information_sees_corridors_and_single_walls():
 def test_scan_points_apply_the_mount():
     m = Mount(0.5, 0.1, 1.0, yaw=np.pi / 2)
     pts = scan_points([2.0, np.inf, 0.01, 3.0], 0.0, np.pi / 2, 0.1, 30.0, m)
-    np.testing.assert_allclose(pts, [[0.5, 2.1], [0.5 + 3.0, 0.1]], atol=1e-12)  # beam 3 looks right = base +x
+    np.testing.assert_allclose(pts, [[0.5, 2.1], [0.5 + 3.0, 0.1]], atol=1e-12)  # beam 3: right = base +x
+
+
+def test_update_scan_reads_a_laser_scan_like_object():
+    @dataclass(frozen=True)
+    class Scan:  # the fields of robot.hal.LaserScan (mapping may not import robot)
+        stamp: float
+        ranges: np.ndarray
+        angle_min: float = ANGLE_MIN
+        angle_increment: float = ANGLE_INC
+        range_min: float = 0.1
+        range_max: float = RANGE_MAX
+        mount: Mount = LIDAR
+
+    rng = np.random.default_rng(4)
+    world, p0 = parking_lot(rng), Pose2(-12.0, -8.5, 0.0)
+    slam = LidarSlam(SlamConfig(), initial_pose=p0)
+    slam.update_scan(Scan(0.0, raycast(world, p0, rng)), Pose2())
+    p1 = p0.compose(Pose2(0.3, 0.0, 0.02))
+    step = slam.update_scan(Scan(0.2, raycast(world, p1, rng)), Pose2(0.35, 0.03, 0.0))  # odometry is off
+    assert step.registered and not step.degenerate
+    assert np.hypot(slam.pose().x - p1.x, slam.pose().y - p1.y) < 0.02
+    assert abs(wrap_angle(slam.pose().yaw - p1.yaw)) < 0.005
 
 
 def bench_registration(n_scans: int = 150) -> None:
@@ -235,8 +262,7 @@ def bench_registration(n_scans: int = 150) -> None:
     rng = np.random.default_rng(11)
     world, truth = parking_lot(rng), loop_path(laps=1.0)[:n_scans]
     odom = drifting_odometry(truth, rng)
-    scans = [voxel_downsample(scan_points(raycast(world, Pose2(*p), rng), ANGLE_MIN, ANGLE_INC, 0.1, RANGE_MAX,
-                                          LIDAR), 0.1) for p in truth]
+    scans = [voxel_downsample(scan(world, Pose2(*p), rng), 0.1) for p in truth]
     for backend in ("small_gicp", "small_icp", "kiss_icp"):
         cfg = SlamConfig(backend=backend)
         errs, yerrs, times, t_target = [], [], [], []
@@ -254,8 +280,11 @@ def bench_registration(n_scans: int = 150) -> None:
             t_target.append(t1 - t0)
             errs.append(np.hypot(est.x - truth[i, 0], est.y - truth[i, 1]))
             yerrs.append(abs(wrap_angle(est.yaw - truth[i, 2])))
-        print(f"{backend:12s} mean {np.mean(errs):.4f} m  max {np.max(errs):.4f} m  yaw {np.degrees(np.mean(yerrs)):.3f}"
-              f" deg  align {1e3 * np.median(times):.2f} ms/scan (median), target build {1e3 * np.median(t_target):.2f} ms")
+        print(
+            f"{backend:12s} mean {np.mean(errs):.4f} m  max {np.max(errs):.4f} m  "
+            f"yaw {np.degrees(np.mean(yerrs)):.3f} deg  align {1e3 * np.median(times):.2f} ms/scan (median), "
+            f"target build {1e3 * np.median(t_target):.2f} ms"
+        )
 
 
 if __name__ == "__main__":
