@@ -79,7 +79,7 @@ def register(cli) -> None:
         from robot.config import ConfigError
 
         if not (sys.stdin.isatty() and sys.stdout.isatty()):
-            raise ConfigError("spr teleop: needs an interactive terminal (stdin/stdout is not a tty)")
+            raise ConfigError("teleop: needs an interactive terminal (stdin/stdout is not a tty)")
         import select
         import termios
         import tty
@@ -92,7 +92,10 @@ def register(cli) -> None:
         from sim.backend import SimRobot
 
         cfg = RobotConfig()
-        cfg = cfg.model_copy(update={"sensors": cfg.sensors.model_copy(update={"cameras": ()})})
+        # teleop needs the encoders and the LiDAR (obstacle stop); no cameras or LRF
+        s = cfg.sensors
+        cfg = cfg.model_copy(update={"sensors": s.model_copy(update={
+            "cameras": (), "lrf": s.lrf.model_copy(update={"enabled": False})})})
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             if lot:
@@ -129,7 +132,7 @@ def register(cli) -> None:
 
         sys.stdout.write(HELP + "\r\n")
         try:
-            tty.setcbreak(fd)
+            tty.setcbreak(fd, termios.TCSANOW)  # keep keys typed during start-up
             result = drive_session(robot, cfg, read_keys, show, t_max=duration or math.inf)
         finally:
             termios.tcsetattr(fd, termios.TCSADRAIN, saved)

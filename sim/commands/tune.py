@@ -23,9 +23,9 @@ def register(cli) -> None:
         from robot.config import ConfigError
 
         if loop not in ("speed", "steering"):
-            raise ConfigError(f"spr tune: loop: expected speed or steering, got {loop!r}")
+            raise ConfigError(f"tune: loop: expected speed or steering, got {loop!r}")
         if method not in ("grid", "optuna"):
-            raise ConfigError(f"spr tune: --method: expected grid or optuna, got {method!r}")
+            raise ConfigError(f"tune: --method: expected grid or optuna, got {method!r}")
         from rich.console import Console
         from rich.progress import Progress
         from rich.table import Table
