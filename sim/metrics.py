@@ -301,3 +301,32 @@ def score_geometry(map_markings: Sequence, gt_markings: Sequence, map_spots: Seq
     return {"markings": marking_metrics(gt_markings, map_markings),
             "spots": spot_metrics(gt_spots, map_spots),
             "occupancy": occupancy_metrics(gt_spots, map_spots)}
+
+
+def _features_local(path: str | Path, proj_to=None):
+    """Features of a GeoJSON file in local metres of ``proj_to`` (default: the file's own origin)."""
+    from mapping.geojson import read_collection
+
+    proj, feats = read_collection(Path(path))
+    if proj_to is not None and (proj_to.lat0, proj_to.lon0) != (proj.lat0, proj.lon0):
+        feats = [type(f)(f.kind, f.id, proj_to.to_local(proj.to_lonlat(f.geometry)), f.properties) for f in feats]
+    return proj, feats
+
+
+def _scored_spots(feats) -> list[ScoredSpot]:
+    return [ScoredSpot(f.geometry, str(f.properties["type"]),
+                       None if f.properties.get("occupied") is None else bool(f.properties["occupied"]))
+            for f in feats if f.kind == "spot"]
+
+
+def score_files(map_geojson: str | Path, groundtruth_geojson: str | Path) -> dict:
+    """§12 markings, spots and occupancy scores of ``map.geojson`` against ``groundtruth.geojson``,
+    from the two files alone (the map is brought into the ground truth's local frame through WGS84
+    when the origins differ)."""
+    gt_proj, gt = _features_local(groundtruth_geojson)
+    _, mp = _features_local(map_geojson, gt_proj)
+    out = score_geometry([f.geometry for f in mp if f.kind == "marking"], [f.geometry for f in gt if f.kind == "marking"],
+                         _scored_spots(mp), _scored_spots(gt))
+    out["counts"] = {"map": {k: sum(f.kind == k for f in mp) for k in ("marking", "spot", "vehicle", "path")},
+                     "groundtruth": {k: sum(f.kind == k for f in gt) for k in ("marking", "spot", "vehicle", "path")}}
+    return out
