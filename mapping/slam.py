@@ -315,7 +315,8 @@ class LidarSlam:
         return self._pose
 
     def keyframe_trajectory(self) -> list[tuple[float, Pose2]]:
-        """(stamp [s], optimised map pose) of every keyframe."""
+        """(stamp [s], optimised map pose) of every keyframe (all re-read from the graph)."""
+        self._refresh_all()
         return [(kf.stamp, p) for kf, p in zip(self._keyframes, self._kf_poses)]
 
     @property
@@ -326,7 +327,13 @@ class LidarSlam:
         """All keyframe scans in ``map`` at their optimised poses, (N, 2) [m]."""
         if not self._keyframes:
             return np.zeros((0, 2))
+        self._refresh_all()
         return self._points_in_map(range(len(self._keyframes)))
+
+    def _refresh_all(self) -> None:
+        if self._keyframes:
+            est = self._isam.calculateEstimate()
+            self._kf_poses = [_from_gtsam(est.atPose2(i)) for i in range(len(self._keyframes))]
 
     # ------------------------------------------------------------------------------ the step
     def update_scan(self, scan, odom: Pose2) -> SlamStep:
@@ -412,8 +419,10 @@ class LidarSlam:
         if loop is not None:
             for _ in range(3):
                 self._isam.update()
-        est = self._isam.calculateEstimate()
-        self._kf_poses = [_from_gtsam(est.atPose2(i)) for i in range(k + 1)]
+        # After a loop closure every pose may move; otherwise only the recent ones do (read those: flat cost).
+        first = 0 if loop is not None else max(0, k - c.local_map_keyframes)
+        for i in range(first, k + 1):
+            self._kf_poses[i] = _from_gtsam(self._isam.calculateEstimatePose2(i))
         self._pose = self._kf_poses[-1]  # the newest keyframe *is* the current scan
         self._rebuild_local_map()
         return loop is not None

@@ -169,6 +169,18 @@ def test_a_loop_closure_happens_and_is_right(run):
         assert lc.newer - lc.older > 10
 
 
+def test_same_scans_same_result():
+    rng = np.random.default_rng(8)
+    world, truth = parking_lot(rng), loop_path()[:40]
+    odom = drifting_odometry(truth, rng)
+    scans = [scan(world, Pose2(*p), rng) for p in truth]
+    runs = []
+    for _ in range(2):
+        slam = LidarSlam(SlamConfig(), initial_pose=Pose2(*truth[0]))
+        runs.append([slam.update(p, o, 0.2 * i).pose for i, (p, o) in enumerate(zip(scans, odom))])
+    assert runs[0] == runs[1]
+
+
 def test_degenerate_scan_falls_back_to_odometry(run):
     world, truth, _, _, _ = run
     rng = np.random.default_rng(5)
