@@ -13,12 +13,17 @@ import cv2
 import numpy as np
 
 from perception.camera import BevSpec
+from perception.types import LineSegment
 
 
 @dataclass(frozen=True)
 class HoughConfig:
     """rho: distance resolution [m]; theta_deg: angle resolution [deg]; threshold: accumulator votes [-];
-    min_length: shortest fragment [m]; max_gap: largest gap bridged inside a fragment [m].
+    min_length: shortest fragment [m]; max_gap: largest gap bridged inside a fragment [m];
+    downsample: run PPHT on the mask block-max-pooled by this factor (fewer pixels, coarser fragments;
+    ``refine_lines`` then re-fits the clustered lines on the full-resolution mask). 2 makes PPHT ~3x
+    faster with the same accuracy on the rendered test lots, but on the harder rasterised layouts double
+    lines 0.1 m apart then merged in ~30 % of them (the clustering thresholds are tuned for 1).
 
     PPHT's cost grows with paint pixels x angle bins. theta_deg = 1.0 halves it, but its corridors then
     drift up to 0.5 deg off a line's true direction, and on the test scenes double lines 0.1 m apart merged
@@ -30,6 +35,7 @@ class HoughConfig:
     threshold: int = 20
     min_length: float = 0.3
     max_gap: float = 0.06
+    downsample: int = 1
 
 
 def detect_fragments(bev: np.ndarray, spec: BevSpec, config: HoughConfig = HoughConfig()) -> np.ndarray:
@@ -38,8 +44,13 @@ def detect_fragments(bev: np.ndarray, spec: BevSpec, config: HoughConfig = Hough
 
     PPHT is randomised inside OpenCV (its own fixed-seed RNG, so repeatable for the same image).
     """
-    m = spec.m_per_px
+    ds = max(1, int(config.downsample))
+    m = spec.m_per_px * ds
     mask = bev if bev.dtype == np.uint8 else (bev > 0).astype(np.uint8)
+    if ds > 1:
+        rows, cols = (mask.shape[0] // ds) * ds, (mask.shape[1] // ds) * ds
+        pooled = cv2.resize(mask[:rows, :cols], (cols // ds, rows // ds), interpolation=cv2.INTER_AREA)
+        mask = cv2.compare(pooled, 0, cv2.CMP_GT)
     found = cv2.HoughLinesP(
         mask,
         rho=max(config.rho / m, 1e-3),
@@ -50,9 +61,57 @@ def detect_fragments(bev: np.ndarray, spec: BevSpec, config: HoughConfig = Hough
     )
     if found is None:
         return np.zeros((0, 2, 2))
-    seg = found.reshape(-1, 4).astype(np.float64)  # (col, row) pairs
+    seg = found.reshape(-1, 4).astype(np.float64) * ds + (ds - 1) / 2.0  # (col, row) pairs, full resolution
     rc = np.column_stack((seg[:, 1], seg[:, 0], seg[:, 3], seg[:, 2])).reshape(-1, 2)
     return spec.bev_to_base(rc).reshape(-1, 2, 2)
+
+
+def refine_lines(segments: list[LineSegment], bev: np.ndarray, spec: BevSpec, min_pixels: int = 8) -> list[LineSegment]:
+    """Re-fit each line on the paint pixels of the full-resolution BEV mask inside its band.
+
+    The band is the line's width (at least 0.06 m) plus two pixels each side, and its length plus three
+    pixels at each end. The pixels in it, taken as the paint's area, give the centre line by PCA (exact
+    for a filled stripe), the endpoints as their extreme projections plus half a pixel, and the width as
+    sqrt(12) x the standard deviation of their lateral offsets (paint spread evenly across its width). A
+    second pass repeats this on the first pass's line, so a rough band that grazed a neighbour is
+    narrowed. Lines with fewer than ``min_pixels`` pixels in the band are kept as they are. Pixels of a
+    crossing line inside the band pull an end to that line's far edge: run
+    ``perception.clustering.snap_junctions`` afterwards.
+    """
+    return [_refine_one(_refine_one(sg, bev, spec, min_pixels), bev, spec, min_pixels) for sg in segments]
+
+
+def _refine_one(sg: LineSegment, bev: np.ndarray, spec: BevSpec, min_pixels: int) -> LineSegment:
+    """One refit pass of ``refine_lines`` for one line."""
+    px = spec.m_per_px
+    rows, cols = bev.shape
+    a, b = np.asarray(sg.p0, float), np.asarray(sg.p1, float)
+    length = max(np.hypot(*(b - a)), 1e-9)
+    u = (b - a) / length
+    n = np.array([-u[1], u[0]])
+    half = max(sg.width, 0.06) / 2.0 + 2.0 * px
+    ext = 3.0 * px
+    corners = np.array([a - ext * u + half * n, a - ext * u - half * n, b + ext * u + half * n, b + ext * u - half * n])
+    rc = spec.base_to_bev(corners)
+    r0, c0 = np.clip(np.floor(rc.min(axis=0)).astype(int), 0, [rows, cols])
+    r1, c1 = np.clip(np.ceil(rc.max(axis=0)).astype(int) + 1, 0, [rows, cols])
+    rr, cc = np.nonzero(bev[r0:r1, c0:c1])
+    if len(rr) < min_pixels:
+        return sg
+    xy = spec.bev_to_base(np.column_stack((rr + r0, cc + c0)))
+    t, s = (xy - a) @ u, (xy - a) @ n
+    sel = (np.abs(s) <= half) & (t >= -ext) & (t <= length + ext)
+    if sel.sum() < min_pixels:
+        return sg
+    p = xy[sel]
+    c = p.mean(axis=0)
+    w, v = np.linalg.eigh(np.cov((p - c).T))
+    d = v[:, int(np.argmax(w))]
+    d = d if d @ u >= 0 else -d
+    t, s = (p - c) @ d, (p - c) @ np.array([-d[1], d[0]])
+    p0, p1 = c + (t.min() - px / 2) * d, c + (t.max() + px / 2) * d
+    width = float(np.sqrt(12.0) * s.std())  # uniform across the paint: std = w / sqrt(12)
+    return LineSegment((float(p0[0]), float(p0[1])), (float(p1[0]), float(p1[1])), width, sg.support, sg.frame)
 
 
 def fragment_components(fragments: np.ndarray, labels: np.ndarray, spec: BevSpec) -> np.ndarray:

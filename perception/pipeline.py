@@ -14,9 +14,9 @@ import cv2
 import numpy as np
 
 from perception.camera import BevSpec, BevWarper
-from perception.clustering import ClusterConfig, cluster_fragments
+from perception.clustering import ClusterConfig, cluster_fragments, snap_junctions
 from perception.geometry import CameraIntrinsics, Mount
-from perception.lines import HoughConfig, detect_fragments, fragment_components
+from perception.lines import HoughConfig, detect_fragments, fragment_components, refine_lines
 from perception.mask_filter import MaskFilter, MaskFilterConfig
 from perception.segmentation import Segmenter
 from perception.types import Footprint, LineSegment, SegClass
@@ -44,6 +44,7 @@ class GuidelineExtractor(Protocol):
 @dataclass(frozen=True)
 class PerceptionConfig:
     """All parameters of the camera line pipeline. ``warp_method``: auto | remap | perspective (BevWarper).
+    ``refine``: re-fit the clustered lines on the full-resolution BEV (``lines.refine_lines``).
     The mask filter's range crop is measured from the camera's ground point (the mount's x, y)."""
 
     bev: BevSpec = BevSpec()
@@ -51,6 +52,7 @@ class PerceptionConfig:
     hough: HoughConfig = HoughConfig()
     clustering: ClusterConfig = ClusterConfig()
     warp_method: str = "auto"
+    refine: bool = True
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,6 +102,9 @@ class Pipeline:
         self.vehicle_detector = vehicle_detector
         self.guideline_extractor = guideline_extractor
         self._clustering = replace(config.clustering, pixel_size=config.bev.m_per_px)
+        self._snap = config.clustering.snap_junctions
+        if config.refine:  # junctions are snapped after the refit instead
+            self._clustering = replace(self._clustering, snap_junctions=False)
         self._geometry_key: tuple | None = None
 
     def _geometry(self, intrinsics: CameraIntrinsics, mount: Mount) -> tuple[BevWarper, MaskFilter]:
@@ -125,6 +130,12 @@ class Pipeline:
     def _cluster(self, fragments: np.ndarray, blobs: np.ndarray) -> list[LineSegment]:
         return cluster_fragments(fragments, self._clustering, fragment_components(fragments, blobs, self.config.bev))
 
+    def _refine(self, lines: list[LineSegment], filtered: np.ndarray) -> list[LineSegment]:
+        if not self.config.refine:
+            return lines
+        refined = refine_lines(lines, filtered, self.config.bev)
+        return snap_junctions(refined, self._clustering) if self._snap else refined
+
     def step(
         self,
         image: np.ndarray,
@@ -146,6 +157,7 @@ class Pipeline:
         filtered, blobs = clock.run("filter", mask_filter.apply_labelled, bev)  # 4. mask filter
         fragments = clock.run("hough", detect_fragments, filtered, spec, self.config.hough)  # 5. PPHT
         lines = clock.run("cluster", self._cluster, fragments, blobs)  # 6. pose-based line clustering
+        lines = clock.run("refine", self._refine, lines, filtered)  # 6b. re-fit on the full-resolution BEV
         guidelines = clock.run("guidelines", self._guidelines, scan)  # 7. laser guidelines
         clock.timing["total"] = sum(clock.timing.values())
         return PerceptionResult(tuple(lines), footprints, guidelines, mask, filtered, fragments, clock.timing)

@@ -4,7 +4,8 @@ import cv2
 import numpy as np
 
 from perception.camera import BevSpec
-from perception.lines import HoughConfig, detect_fragments, fragment_components
+from perception.lines import HoughConfig, detect_fragments, fragment_components, refine_lines
+from perception.types import LineSegment
 
 SPEC = BevSpec()
 
@@ -52,3 +53,33 @@ def test_fragment_components_reads_the_label_under_each_midpoint():
     f = np.array([SPEC.bev_to_base([[100, 10], [100, 200]]), SPEC.bev_to_base([[300, 10], [300, 200]]), [[-5.0, 0], [-4.0, 0]]])
     np.testing.assert_array_equal(fragment_components(f, labels, SPEC), [3, 0, 0])
     assert fragment_components(np.zeros((0, 2, 2)), labels, SPEC).shape == (0,)
+
+
+def _stripe(p0, p1, w):
+    """Filled rotated rectangle of paint (centre line p0 -> p1, width w [m]) in a BEV mask."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    u = (p1 - p0) / np.hypot(*(p1 - p0))
+    n = np.array([-u[1], u[0]]) * w / 2
+    rc = SPEC.base_to_bev(np.array([p0 + n, p1 + n, p1 - n, p0 - n]))
+    bev = np.zeros(SPEC.shape, np.uint8)
+    rr, cc = np.mgrid[0 : SPEC.shape[0], 0 : SPEC.shape[1]]
+    xy = SPEC.bev_to_base(np.column_stack((rr.ravel(), cc.ravel())))
+    t, s = (xy - p0) @ u, (xy - p0) @ (n / np.hypot(*n))
+    inside = (t >= 0) & (t <= np.hypot(*(p1 - p0))) & (np.abs(s) <= w / 2)
+    bev.ravel()[inside] = 255
+    return bev
+
+
+def test_refine_lines_recovers_centre_ends_and_width_from_the_mask():
+    p0, p1, w = (2.0, -1.0), (7.0, 1.5), 0.12
+    bev = _stripe(p0, p1, w)
+    rough = LineSegment((2.03, -0.96), (6.95, 1.53), 0.16, 7)  # 3-5 cm off, too wide
+    (fine,) = refine_lines([rough], bev, SPEC)
+    ends = sorted([fine.p0, fine.p1])
+    np.testing.assert_allclose(ends, [p0, p1], atol=0.015)
+    assert abs(fine.width - w) <= 0.02 and fine.support == 7
+    # a line without paint under it stays as it was; a neighbour 0.1 m away is not pulled in
+    assert refine_lines([LineSegment((2.0, 3.0), (4.0, 3.0))], bev, SPEC)[0] == LineSegment((2.0, 3.0), (4.0, 3.0))
+    two = np.maximum(bev, _stripe((2.0, -1.0 + 0.22 / np.cos(np.arctan(0.5))), (7.0, 1.5 + 0.22 / np.cos(np.arctan(0.5))), w))
+    (again,) = refine_lines([rough], two, SPEC)
+    np.testing.assert_allclose(sorted([again.p0, again.p1]), [p0, p1], atol=0.015)

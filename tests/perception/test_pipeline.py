@@ -87,7 +87,7 @@ def test_result_contents_and_timing(run):
     assert res.mask.shape == rgb.shape[:2] and (res.mask == SegClass.MARKING).any()
     assert res.bev.shape == PerceptionConfig().bev.shape
     assert res.fragments.ndim == 3 and res.fragments.shape[1:] == (2, 2)
-    assert {"segment", "vehicles", "ipm", "filter", "hough", "cluster", "guidelines", "total"} <= set(res.timing)
+    assert {"segment", "vehicles", "ipm", "filter", "hough", "cluster", "refine", "guidelines", "total"} <= set(res.timing)
     assert all(v >= 0.0 for v in res.timing.values())
     assert res.footprints == () and res.guidelines == ()
 
