@@ -1,7 +1,12 @@
 """The perception orchestrator (DESIGN.md §9): one camera frame in, metric line markings (and, when the
 optional detectors are plugged in, vehicle footprints and laser guidelines) out, with per-stage timing.
 
-``Pipeline.step`` reads like the method section: segment -> IPM -> filter -> detect -> cluster.
+``Pipeline.step`` reads like the method section: segment -> (vehicles) -> IPM -> filter -> detect (PPHT)
+-> cluster -> refine (re-fit each clustered line on the full-resolution BEV, then join lines that meet at
+their centre-line intersection) -> (laser guidelines). Each stage's wall time [s] is in ``timing``.
+
+The optional slots take any object with a ``detect`` method (``VehicleDetector``, ``GuidelineExtractor``
+below); without them the pipeline returns no footprints / guidelines.
 """
 
 from __future__ import annotations
