@@ -26,6 +26,9 @@ load average of 11–13, so absolute times are inflated several-fold; the ratios
 
     full LidarSlam on the 1.3-lap test loop (386 scans): keyframe ATE 5 mm (GICP), 23 mm (ICP), 20 mm (KISS);
     mean update 14 ms (GICP), 10 ms (ICP), 20 ms (KISS), same load.
+    sim.sensors.lidar scans of the default lot (robot placed along its 439 m route every 0.15 m, odometry
+    with 2 % scale error and 0.004 rad/m heading drift): keyframe ATE 9.6 mm vs 29 m for the odometry,
+    72 loop closures, no degenerate scan, update 21 ms median at a load average of ~12.
 
 small_gicp GICP is the default: 6–7× more accurate than either point-to-point method, and it is faster than
 KISS-ICP's registration on these 2D scans; the target (local map) is rebuilt only once per keyframe.  Use
