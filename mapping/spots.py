@@ -5,8 +5,8 @@ grows. The method, one step per function:
 
 1. ``_prepare``: drop tiny fragments; fuse double (hairpin) lines, i.e. two near-parallel lines
    0.15–0.7 m apart that overlap, into their centre line.
-2. ``_pairs``: every line's nearest near-parallel neighbour on either side that overlaps it
-   along its direction. A neighbour at a stall width (2.2–3.2 m) is a separator pair of perpendicular
+2. ``_neighbours``/``_pair_spots``: every line's nearest near-parallel neighbour of similar length on
+   either side that overlaps it along its direction (passing over stray lines that bound nothing). A neighbour at a stall width (2.2–3.2 m) is a separator pair of perpendicular
    or angled stalls; one at a parallel-stall length (5.8–7.8 m) is a pair of parallel-stall ticks.
 3. ``_sections``: the pair is cut where a crossing line (an end line, curb/edge line, or the shared
    middle line of a double row) meets both of its lines; cuts close to the lines' ends close them,
@@ -48,6 +48,7 @@ class SpotConfig:
     parallel_length: tuple[float, float] = (5.8, 7.8)  # spacing of parallel-stall ticks
     parallel_depth: tuple[float, float] = (1.5, 3.4)  # tick length
     min_overlap_frac: float = 0.3
+    min_neighbour_ratio: float = 0.6  # lines whose lengths differ more are not neighbours
     cross_tol: float = 0.35  # how far a crossing line may miss a line's extent
     end_snap: float = 0.8  # a cut this close to the lines' ends closes them
     depth_mismatch: float = 1.2  # largest difference of the two sides of a section
@@ -133,7 +134,7 @@ def _prepare(segments: Sequence[LineSegment], cfg: SpotConfig) -> _Lines:
             a0, a1 = _interval(lines, i, mid[i], d[i])
             b0, b1 = _interval(lines, j, mid[i], d[i])
             ov = min(a1, b1) - max(a0, b0)
-            if ov >= 0.6 * min(ln[i], ln[j]):
+            if ov >= 0.6 * max(ln[i], ln[j]):  # a pair of equal lines side by side, not a stray fragment
                 cand.append((off[j], i, j))
     used: set[int] = set()
     q0, q1 = [], []
@@ -153,15 +154,13 @@ def _prepare(segments: Sequence[LineSegment], cfg: SpotConfig) -> _Lines:
                   np.vstack([lines.p1[rest]] + ([np.array(q1)] if q1 else [])))
 
 
-def _pairs(lines: _Lines, cfg: SpotConfig) -> list[tuple[int, int, float]]:
-    """(i, j, spacing [m]) for every line and its nearest overlapping near-parallel neighbour on
-    each side, each unordered pair once."""
+def _neighbours(lines: _Lines, cfg: SpotConfig, k: int = 3) -> dict[tuple[int, int], list[tuple[float, int]]]:
+    """Per line and side (+1 left, -1 right): up to ``k`` overlapping near-parallel lines of similar
+    length, nearest first, as (perpendicular distance [m], index)."""
     n = len(lines)
-    if n < 2:
-        return []
     d, mid, ln = lines.d, lines.mid, lines.length
     cos_tol = np.cos(np.radians(cfg.parallel_tol_deg))
-    found: dict[tuple[int, int], float] = {}
+    out: dict[tuple[int, int], list[tuple[float, int]]] = {}
     for i in range(n):
         nrm = np.array([-d[i, 1], d[i, 0]])
         off = (mid - mid[i]) @ nrm
@@ -169,15 +168,21 @@ def _pairs(lines: _Lines, cfg: SpotConfig) -> list[tuple[int, int, float]]:
         lo, hi = np.minimum(ta, tb), np.maximum(ta, tb)
         overlap = np.minimum(hi, hi[i]) - np.maximum(lo, lo[i])
         ok = (np.abs(d @ d[i]) >= cos_tol) & (np.abs(off) > 0.05) & (overlap >= cfg.min_overlap_frac * np.minimum(ln, ln[i]))
-        best = {}
+        ok &= np.minimum(ln, ln[i]) >= cfg.min_neighbour_ratio * np.maximum(ln, ln[i])  # similar lengths
         for side, m in ((1, ok & (off > 0)), (-1, ok & (off < 0))):
-            if m.any():
-                k = np.nonzero(m)[0]
-                j = int(k[np.argmin(np.abs(off[k]))])
-                best[side] = (float(abs(off[j])), j)
-        for dist, j in best.values():
-            if j >= 0:
-                found.setdefault((min(i, j), max(i, j)), float(dist))
+            idx = np.nonzero(m)[0]
+            if len(idx):
+                idx = idx[np.argsort(np.abs(off[idx]), kind="stable")][:k]
+                out[(i, side)] = [(float(abs(off[j])), int(j)) for j in idx]
+    return out
+
+
+def _pairs(neigh: dict[tuple[int, int], list[tuple[float, int]]]) -> list[tuple[int, int, float]]:
+    """(i, j, spacing [m]): every line with its nearest neighbour on each side, each pair once."""
+    found: dict[tuple[int, int], float] = {}
+    for (i, _), cands in sorted(neigh.items()):
+        dist, j = cands[0]
+        found.setdefault((min(i, j), max(i, j)), dist)
     return [(i, j, s) for (i, j), s in sorted(found.items())]
 
 
@@ -345,13 +350,20 @@ def _suppress(spots: list[Spot], iou_max: float) -> list[Spot]:
     return [s for s, f in zip(spots, kept_flag) if f]
 
 
-def _pair_spots(lines: _Lines, pairs: list[tuple[int, int, float]], cfg: SpotConfig) -> list[tuple[int, int, float, list[Spot]]]:
-    out = []
-    for i, j, spacing in pairs:
-        found = _spots_from_pair(lines, i, j, spacing, cfg)
-        if found:
-            out.append((i, j, spacing, found))
-    return out
+def _pair_spots(lines: _Lines, neigh, cfg: SpotConfig) -> list[tuple[int, int, float, list[Spot]]]:
+    """Spots between each line and, per side, the nearest neighbour that bounds any (a stray line
+    in between that bounds none is passed over)."""
+    tried: dict[tuple[int, int], list[Spot]] = {}
+    spacing: dict[tuple[int, int], float] = {}
+    for (i, _), cands in sorted(neigh.items()):
+        for dist, j in cands:
+            key = (min(i, j), max(i, j))
+            if key not in tried:
+                tried[key] = _spots_from_pair(lines, key[0], key[1], dist, cfg)
+                spacing[key] = dist
+            if tried[key]:
+                break
+    return [(i, j, spacing[(i, j)], spots) for (i, j), spots in sorted(tried.items()) if spots]
 
 
 def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
@@ -397,10 +409,12 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
                   np.concatenate((lines.virtual, np.ones(len(new0), dtype=bool))))
 
 
-def _retype_clusters(found, pairs: list[tuple[int, int, float]], cfg: SpotConfig):
+def _retype_clusters(lines: _Lines, found, pairs: list[tuple[int, int, float]], cfg: SpotConfig):
     """Perpendicular stalls in runs of at most two whose outer line has a neighbour a cluster gap
     away are 2×2 clusters (clusters drawn with full outlines)."""
-    gap_adjacent = {k for i, j, sp in pairs if cfg.cluster_gap[0] <= sp <= cfg.cluster_gap[1] for k in (i, j)}
+    ln = lines.length
+    gap_adjacent = {k for i, j, sp in pairs if cfg.cluster_gap[0] <= sp <= cfg.cluster_gap[1]
+                    and min(ln[i], ln[j]) >= 0.8 * max(ln[i], ln[j]) for k in (i, j)}
     edges = [(i, j) for i, j, _, spots in found if all(s.type == "perpendicular" for s in spots)]
     parent: dict[int, int] = {}
 
@@ -430,14 +444,14 @@ def detect_spots(map_segments: Sequence[LineSegment], config: SpotConfig | None 
     """Spots from the mapped line segments (frame ``map``) alone; recomputed from scratch each call."""
     cfg = config or SpotConfig()
     lines = _prepare(map_segments, cfg)  # drop fragments, fuse double lines
-    pairs = _pairs(lines, cfg)  # nearest parallel neighbours
-    found = _pair_spots(lines, pairs, cfg)  # cut into sections, type, entrance
+    neigh = _neighbours(lines, cfg)  # near-parallel neighbours on each side
+    found = _pair_spots(lines, neigh, cfg)  # cut pairs into sections, type, entrance
     extended = _extend_rows(lines, found, cfg)  # unpainted outermost separators
     if len(extended) > len(lines):
         lines = extended
-        pairs = _pairs(lines, cfg)
-        found = _pair_spots(lines, pairs, cfg)
-    found = _retype_clusters(found, pairs, cfg)  # outlined 2x2 clusters
+        neigh = _neighbours(lines, cfg)
+        found = _pair_spots(lines, neigh, cfg)
+    found = _retype_clusters(lines, found, _pairs(neigh), cfg)  # outlined 2x2 clusters
     spots = [s for *_, ss in found for s in ss]
     separators = {k for i, j, *_ in found for k in (i, j)}
     spots += _clusters(lines, separators, cfg)  # 2x2 crosses

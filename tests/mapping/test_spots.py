@@ -180,3 +180,51 @@ def test_spacing_outside_plausible_range_gives_no_spot():
     assert detect_spots(_segments(lines, np.random.default_rng(0))) == []
     cfg = SpotConfig(stall_width=(2.2, 5.0))
     assert len(detect_spots(_segments(lines, np.random.default_rng(0)), cfg)) == 4
+
+
+def test_stray_fragments_beside_lines_do_not_hide_spots():
+    parts = [perpendicular_row((0, 0), 0.2, 6), parallel_row((0, -20), 0.2, 4)]
+    lines = [l for p in parts for l in p[0]]
+    truth = [t for p in parts for t in p[1]]
+    rng = np.random.default_rng(11)
+    strays = []
+    for a, b in lines[:12]:  # a short parallel fragment 0.4-1.2 m beside many lines
+        a, b = np.asarray(a), np.asarray(b)
+        u = (b - a) / np.linalg.norm(b - a)
+        c = a + u * rng.uniform(0.3, 0.7) * np.linalg.norm(b - a) + np.array([-u[1], u[0]]) * rng.choice([-1, 1]) * rng.uniform(0.4, 1.2)
+        h = rng.uniform(0.5, 0.9)
+        strays.append((c - h * u, c + h * u))
+    _check((lines + strays, truth), seed=12)
+
+
+def test_generated_lots_through_the_line_map():
+    """One extra check on H2's generator: noisy, fragmented observations of every marking go through the
+    line map, then spot detection recovers every spot of a mixed lot."""
+    lot_mod = pytest.importorskip("sim.lot")
+    from mapping.line_map import LineMap
+    from perception.geometry import Pose2
+
+    lot = lot_mod.generate_lot(lot_mod.LotParams(layout="mixed", rows=7, double_lines=True), np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    obs = []
+    for m in lot.markings:
+        u = (m.p1 - m.p0) / m.length
+        for _ in range(3):
+            t = 0.0
+            while True:
+                t1 = min(m.length, t + rng.uniform(1.0, 3.0))
+                obs.append(LineSegment(tuple(m.p0 + u * t + rng.normal(0, 0.03, 2)),
+                                       tuple(m.p0 + u * t1 + rng.normal(0, 0.03, 2)), m.width, 2, "map"))
+                if t1 >= m.length:
+                    break
+                t = t1 - rng.uniform(0.0, 0.3)
+    lm = LineMap()
+    for k in rng.permutation(len(obs)):
+        lm.update([obs[k]], Pose2())
+    found = detect_spots(lm.segments())
+    truth = [(s.type, s.polygon) for s in lot.spots]
+    assert len(found) == len(truth)
+    for kind, poly in truth:
+        g = Polygon(poly)
+        best = max(found, key=lambda s: g.intersection(s.shape()).area / g.union(s.shape()).area)
+        assert g.intersection(best.shape()).area / g.union(best.shape()).area >= 0.8 and best.type == kind
