@@ -26,11 +26,13 @@ from perception.types import Footprint
 class OccupancyConfig:
     """eps [m]: DBSCAN neighbourhood of footprint centres; min_samples: detections that make a vehicle;
     overlap_threshold: share of a spot's area a vehicle must cover to occupy it; min_confidence:
-    footprints below it are ignored."""
+    footprints below it are ignored. The 0.2 default sits between the shares measured with the true
+    footprints of generated lots (sim.lot, 30 % of vehicles over a line): occupied spots >= 0.34,
+    empty ones <= 0.08."""
 
     eps: float = 0.8
     min_samples: int = 3
-    overlap_threshold: float = 0.25
+    overlap_threshold: float = 0.2
     min_confidence: float = 0.0
 
     def __post_init__(self) -> None:
@@ -134,7 +136,7 @@ def overlap_fractions(spots: Sequence, vehicles: Sequence[Vehicle]) -> list[tupl
     return out
 
 
-def occupancy(spots: Sequence, vehicles: Sequence[Vehicle], overlap_threshold: float = 0.25) -> list[tuple[bool, float]]:
+def occupancy(spots: Sequence, vehicles: Sequence[Vehicle], overlap_threshold: float = 0.2) -> list[tuple[bool, float]]:
     """Per spot (a ``Spot`` or a (4,2) polygon [m]): (occupied, confidence in [0, 1]).
 
     Occupied when one vehicle covers more than ``overlap_threshold`` of the spot's area. Confidence
