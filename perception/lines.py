@@ -82,34 +82,40 @@ def refine_lines(segments: list[LineSegment], bev: np.ndarray, spec: BevSpec, mi
 
 
 def _refine_one(sg: LineSegment, bev: np.ndarray, spec: BevSpec, min_pixels: int) -> LineSegment:
-    """One refit pass of ``refine_lines`` for one line."""
-    px = spec.m_per_px
+    """One refit pass of ``refine_lines`` for one line (plain array arithmetic: it runs per line per frame)."""
+    m = spec.m_per_px
     rows, cols = bev.shape
     a, b = np.asarray(sg.p0, float), np.asarray(sg.p1, float)
-    length = max(np.hypot(*(b - a)), 1e-9)
-    u = (b - a) / length
-    n = np.array([-u[1], u[0]])
-    half = max(sg.width, 0.06) / 2.0 + 2.0 * px
-    ext = 3.0 * px
-    corners = np.array([a - ext * u + half * n, a - ext * u - half * n, b + ext * u + half * n, b + ext * u - half * n])
-    rc = spec.base_to_bev(corners)
+    length = max(float(np.hypot(*(b - a))), 1e-9)
+    ux, uy = (b - a) / length
+    half = max(sg.width, 0.06) / 2.0 + 2.0 * m
+    ext = 3.0 * m
+    corners = np.array([[-ext, half], [-ext, -half], [length + ext, half], [length + ext, -half]])
+    xy = a + corners[:, :1] * (ux, uy) + corners[:, 1:] * (-uy, ux)
+    rc = spec.base_to_bev(xy)
     r0, c0 = np.clip(np.floor(rc.min(axis=0)).astype(int), 0, [rows, cols])
     r1, c1 = np.clip(np.ceil(rc.max(axis=0)).astype(int) + 1, 0, [rows, cols])
     rr, cc = np.nonzero(bev[r0:r1, c0:c1])
     if len(rr) < min_pixels:
         return sg
-    xy = spec.bev_to_base(np.column_stack((rr + r0, cc + c0)))
-    t, s = (xy - a) @ u, (xy - a) @ n
+    dx = (spec.x_max - (rr + (r0 + 0.5)) * m) - a[0]
+    dy = (spec.y_max - (cc + (c0 + 0.5)) * m) - a[1]
+    t, s = dx * ux + dy * uy, dy * ux - dx * uy
     sel = (np.abs(s) <= half) & (t >= -ext) & (t <= length + ext)
-    if sel.sum() < min_pixels:
+    if np.count_nonzero(sel) < min_pixels:
         return sg
-    p = xy[sel]
-    c = p.mean(axis=0)
-    w, v = np.linalg.eigh(np.cov((p - c).T))
-    d = v[:, int(np.argmax(w))]
-    d = d if d @ u >= 0 else -d
-    t, s = (p - c) @ d, (p - c) @ np.array([-d[1], d[0]])
-    p0, p1 = c + (t.min() - px / 2) * d, c + (t.max() + px / 2) * d
+    dx, dy = dx[sel], dy[sel]
+    mx, my = dx.mean(), dy.mean()
+    X, Y = dx - mx, dy - my
+    sxx, syy, sxy = (X * X).mean(), (Y * Y).mean(), (X * Y).mean()
+    phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # principal axis of the 2x2 covariance
+    dxn, dyn = np.cos(phi), np.sin(phi)
+    if dxn * ux + dyn * uy < 0:
+        dxn, dyn = -dxn, -dyn
+    t, s = X * dxn + Y * dyn, Y * dxn - X * dyn
+    c = a + (mx, my)
+    d = np.array([dxn, dyn])
+    p0, p1 = c + (t.min() - m / 2) * d, c + (t.max() + m / 2) * d
     width = float(np.sqrt(12.0) * s.std())  # uniform across the paint: std = w / sqrt(12)
     return LineSegment((float(p0[0]), float(p0[1])), (float(p1[0]), float(p1[1])), width, sg.support, sg.frame)
 
