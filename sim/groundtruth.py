@@ -4,6 +4,11 @@
 spots (type, occupied, entrance), vehicles (footprint, ``vehicle_id``). The patrol route is not part of
 the schema: it goes into ``route.json`` (``{"frame": "map", "closed": true, "start": {x, y, yaw},
 "waypoints": [[x, y], ...]}`` in metres / radians).
+
+:func:`layout_collection` is the same collection plus the extra kinds of the layout format
+(docs/layout.md): structure (``curb`` LineStrings, ``island`` / ``building`` / ``fence`` Polygons, ``pole`` /
+``tree`` Points, each with ``height_m``), the paved ``lot`` Polygon and the ``route`` LineString, and vehicle
+``spot_id`` / ``height_m`` / ``size_class``; ``sim.layout_import`` reads it back to the same world.
 """
 
 from __future__ import annotations
@@ -69,3 +74,49 @@ def write_groundtruth(folder: str | Path, lot: Lot, proj: LocalProjection) -> Pa
     folder = Path(folder)
     atomic_write_text(folder / "route.json", route_text(lot))
     return atomic_write_text(folder / "groundtruth.geojson", groundtruth_text(lot, proj))
+
+
+def _relabel(feature: dict[str, Any], kind: str, **props) -> dict[str, Any]:
+    """A feature built by a shared-schema builder, given another ``kind`` (the layout's extra kinds)."""
+    feature["properties"] = {"kind": kind, "id": feature["id"], **props}
+    return feature
+
+
+def structure_feature(s, proj: LocalProjection) -> dict[str, Any]:
+    """A ``sim.lot.Static`` as a layout feature with id ``<kind>-<id>``: boxes of kind curb as their centre
+    line along the long side (``width_m``), other boxes as footprint Polygons, cylinders as Points
+    (``diameter_m``); all with ``height_m``."""
+    import math
+
+    fid = f"{s.kind}-{s.id}"
+    if s.shape == "cylinder":
+        f = geojson.path_feature(fid, [s.center, s.center], proj)
+        f["geometry"] = {"type": "Point", "coordinates": f["geometry"]["coordinates"][0]}
+        return _relabel(f, s.kind, height_m=float(s.height), diameter_m=float(s.size[0]))
+    if s.kind == "curb":
+        length, width, yaw = (s.size[0], s.size[1], s.yaw) if s.size[0] >= s.size[1] else (s.size[1], s.size[0], s.yaw + math.pi / 2)
+        d = np.array([math.cos(yaw), math.sin(yaw)]) * (length / 2)
+        f = geojson.path_feature(fid, [s.center - d, s.center + d], proj)
+        return _relabel(f, "curb", width_m=float(width), height_m=float(s.height))
+    return _relabel(geojson.vehicle_feature(fid, s.footprint, proj), s.kind, height_m=float(s.height))
+
+
+def layout_collection(lot: Lot, proj: LocalProjection) -> dict[str, Any]:
+    """The ground truth plus structure, the paved area and the route: an importable layout (docs/layout.md)."""
+    fc = groundtruth_collection(lot, proj)
+    by_id = {v.id: v for v in lot.vehicles}
+    for f in fc["features"]:
+        if f["properties"]["kind"] == "vehicle":
+            v = by_id[f["id"]]
+            extra = {} if v.spot_id is None else {"spot_id": v.spot_id}
+            f["properties"].update(extra, height_m=float(v.height), size_class=v.size_class)
+    feats = fc["features"]
+    feats += [structure_feature(s, proj) for s in lot.statics]
+    x0, y0, x1, y1 = lot.bounds
+    feats.append(_relabel(geojson.vehicle_feature("lot", [[x0, y0], [x1, y0], [x1, y1], [x0, y1]], proj), "lot"))
+    feats.append(_relabel(geojson.path_feature("route", lot.route, proj), "route"))
+    return fc
+
+
+def layout_text(lot: Lot, proj: LocalProjection) -> str:
+    return geojson.dumps(layout_collection(lot, proj))

@@ -596,6 +596,40 @@ def _place(p: LotParams, spot: Spot, cls: str, scale: float, over: bool, rng: np
     return c, yaw + (math.pi if flip else 0.0)
 
 
+def park_vehicle(p: LotParams, spot: Spot, avoid: list, rng: np.random.Generator):
+    """Draw and park one vehicle in ``spot``: (class, centre (2,) [m], yaw [rad], footprint shapely Polygon).
+
+    The class is drawn from ``p.vehicle_classes`` among those that fit the stall (stall size from ``p``);
+    the placement keeps >= 5 cm from every shapely geometry in ``avoid`` (redrawn with less noise, then at
+    fixed lateral shifts, then with the narrowest class). Raises ConfigError if nothing fits.
+    """
+    from shapely.geometry import Polygon
+
+    classes = [c for c in p.vehicle_classes if _fits(p, spot.type, c)]
+    if not classes:
+        raise ConfigError(f"lot: no vehicle class in {list(p.vehicle_classes)} fits a {spot.type} stall of this size")
+    weights = np.array([VEHICLE_SIZES[c][3] for c in classes])
+    cls = classes[int(rng.choice(len(classes), p=weights / weights.sum()))]
+    over = bool(rng.random() < p.over_line_prob)
+    # random placements with less and less noise, then deterministic lateral shifts, then the narrowest class
+    narrow = min(classes, key=lambda c: VEHICLE_SIZES[c][1])
+    tries = [(cls, sc, None) for sc in (1.0, 1.0, 0.5, 0.25)]
+    tries += [(k, 0.0, sh) for k in (cls, narrow) for sh in (0.0, -0.5, 0.5, -1.0, 1.0)]
+    for attempt, (cls, scale, shift) in enumerate(tries):
+        c, yaw = _place(p, spot, cls, scale, over and attempt < 2, rng, shift)
+        vl, vw, _, _ = VEHICLE_SIZES[cls]
+        poly = Polygon(box_corners(c, yaw, vl, vw))
+        if all(poly.distance(q) >= 0.05 for q in avoid):
+            return cls, c, yaw, poly
+    raise ConfigError(f"lot: cannot park a vehicle in spot {spot.id} without touching a neighbour")
+
+
+def vehicle_looks(rng: np.random.Generator) -> tuple[tuple[float, float, float], str]:
+    """(rgb colour, licence plate text) of a vehicle, in this draw order."""
+    colour = VEHICLE_COLOURS[int(rng.integers(len(VEHICLE_COLOURS)))]
+    return colour, _plate(rng)
+
+
 def _vehicles(p: LotParams, spots: list[Spot], statics: list[Static], rng: np.random.Generator) -> list[Vehicle]:
     from shapely.geometry import Polygon
 
@@ -608,32 +642,12 @@ def _vehicles(p: LotParams, spots: list[Spot], statics: list[Static], rng: np.ra
     placed: list[Polygon] = []
     out: list[Vehicle] = []
     for spot in chosen:
-        classes = [c for c in p.vehicle_classes if _fits(p, spot.type, c)]
-        if not classes:
-            raise ConfigError(f"lot: no vehicle class in {list(p.vehicle_classes)} fits a {spot.type} stall of this size")
-        weights = np.array([VEHICLE_SIZES[c][3] for c in classes])
-        cls = classes[int(rng.choice(len(classes), p=weights / weights.sum()))]
-        over = bool(rng.random() < p.over_line_prob)
-        ok = False
-        # random placements with less and less noise, then deterministic lateral shifts, then the narrowest class
-        narrow = min(classes, key=lambda c: VEHICLE_SIZES[c][1])
-        tries = [(cls, sc, None) for sc in (1.0, 1.0, 0.5, 0.25)]
-        tries += [(k, 0.0, sh) for k in (cls, narrow) for sh in (0.0, -0.5, 0.5, -1.0, 1.0)]
-        for attempt, (cls, scale, shift) in enumerate(tries):
-            c, yaw = _place(p, spot, cls, scale, over and attempt < 2, rng, shift)
-            vl, vw, vh, _ = VEHICLE_SIZES[cls]
-            poly = Polygon(box_corners(c, yaw, vl, vw))
-            if all(poly.distance(q) >= 0.05 for q in placed + obstacles):
-                ok = True
-                break
-        if not ok:
-            raise ConfigError(f"lot: cannot park a vehicle in spot {spot.id} without touching a neighbour")
+        cls, c, yaw, poly = park_vehicle(p, spot, placed + obstacles, rng)
+        vl, vw, vh, _ = VEHICLE_SIZES[cls]
         placed.append(poly)
-        colour = VEHICLE_COLOURS[int(rng.integers(len(VEHICLE_COLOURS)))]
+        colour, plate = vehicle_looks(rng)
         plates = ("front", "back") if p.plates == "both" else (p.plates,)
-        out.append(
-            Vehicle(f"V{len(out) + 1:03d}", spot.id, np.asarray(c, float), float(yaw), vl, vw, vh, cls, _plate(rng), colour, plates)
-        )
+        out.append(Vehicle(f"V{len(out) + 1:03d}", spot.id, np.asarray(c, float), float(yaw), vl, vw, vh, cls, plate, colour, plates))
     return out
 
 
