@@ -2,7 +2,7 @@
 
 Footprints perception reports in ``base_link`` are moved into ``map`` with the robot pose and kept.
 ``VehicleTracker.vehicles()`` clusters their centres with DBSCAN (as the Remote Sens. 2021 paper
-clusters its vehicle detections) and fuses each cluster into one oriented box: confidence-weighted
+clusters its vehicle detections; centres pooled into small grid cells first) and fuses each cluster into one oriented box: confidence-weighted
 mean centre, axial (π-periodic) mean heading, weighted median length and width, and the number of
 detections. ``occupancy`` marks a spot occupied when one vehicle covers more than a threshold fraction
 of the spot's area.
@@ -80,11 +80,18 @@ def fuse(rows: np.ndarray) -> Vehicle:
 
 
 class VehicleTracker:
-    """Footprints accumulated over frames in ``map``; ``vehicles()`` clusters them."""
+    """Footprints accumulated over frames in ``map``; ``vehicles()`` clusters them.
 
-    def __init__(self, config: OccupancyConfig | None = None) -> None:
+    DBSCAN runs on footprint centres pooled into ``cell`` [m] grid cells (cell centroids weighted by
+    their number of footprints, so the cost follows the area seen, not the number of frames); the
+    footprints of each cluster's cells are then fused. The result is cached until the next ``add``.
+    """
+
+    def __init__(self, config: OccupancyConfig | None = None, cell: float = 0.2) -> None:
         self.config = config or OccupancyConfig()
+        self.cell = float(cell)
         self._rows: list[np.ndarray] = []
+        self._cache: list[Vehicle] | None = None
 
     def __len__(self) -> int:
         return sum(len(r) for r in self._rows)
@@ -104,15 +111,28 @@ class VehicleTracker:
             rows.append([c[0], c[1], f.length, f.width, wrap_angle(yaw), f.confidence])
         if rows:
             self._rows.append(np.asarray(rows, dtype=float))
+            self._cache = None
 
     def vehicles(self) -> list[Vehicle]:
         """DBSCAN on the footprint centres; one fused box per cluster (noise points dropped)."""
+        if self._cache is not None:
+            return list(self._cache)
         if not self._rows:
             return []
-        rows = np.vstack(self._rows)
-        labels = DBSCAN(eps=self.config.eps, min_samples=self.config.min_samples).fit_predict(rows[:, :2])
-        out = [fuse(rows[labels == k]) for k in sorted(set(labels.tolist()) - {-1})]
-        return sorted(out, key=lambda v: v.center)
+        self._rows = [np.vstack(self._rows)]
+        rows = self._rows[0]
+        keys = np.floor(rows[:, :2] / self.cell).astype(np.int64)
+        keys = (keys[:, 0] << 32) + (keys[:, 1] & 0xFFFFFFFF)
+        _, inv, counts = np.unique(keys, return_inverse=True, return_counts=True)
+        inv = inv.reshape(-1)
+        cx = np.bincount(inv, weights=rows[:, 0]) / counts
+        cy = np.bincount(inv, weights=rows[:, 1]) / counts
+        cell_labels = DBSCAN(eps=self.config.eps, min_samples=self.config.min_samples).fit_predict(
+            np.column_stack((cx, cy)), sample_weight=counts)
+        labels = cell_labels[inv]
+        out = [fuse(rows[labels == k]) for k in sorted(set(cell_labels.tolist()) - {-1})]
+        self._cache = sorted(out, key=lambda v: v.center)
+        return list(self._cache)
 
 
 def _polygon(spot) -> Polygon:
