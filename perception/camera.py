@@ -67,7 +67,8 @@ def pixel_rays(uv: np.ndarray, intr: CameraIntrinsics) -> np.ndarray:
     uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
     if _has_distortion(intr) and len(uv):
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-        n = cv2.undistortPoints(uv.reshape(-1, 1, 2), intr.K, _dist(intr), None, None, criteria=crit).reshape(-1, 2)
+        n = cv2.undistortPoints(uv.reshape(-1, 1, 2), intr.K, _dist(intr), None, None, criteria=crit)
+        n = n.reshape(-1, 2)
     else:
         n = np.column_stack(((uv[:, 0] - intr.cx) / intr.fx, (uv[:, 1] - intr.cy) / intr.fy))
     return np.column_stack((n, np.ones(len(n))))
@@ -92,7 +93,7 @@ def pixel_to_ground(uv: np.ndarray, intr: CameraIntrinsics, mount: Mount) -> np.
 
 
 def ground_homography(intr: CameraIntrinsics, mount: Mount) -> np.ndarray:
-    """3x3 H with ``[u, v, 1] ~ H @ [x, y, 1]`` mapping ground (x, y) [m] on z = 0 to *undistorted* pixels [px].
+    """3x3 H with ``[u, v, 1] ~ H @ [x, y, 1]``: ground (x, y) [m] on z = 0 to *undistorted* pixels [px].
 
     Its inverse maps pixels back to the ground. Lens distortion is not representable by a homography;
     ``pixel_to_ground`` / ``BevWarper`` handle it exactly.
@@ -126,7 +127,8 @@ def depth_to_points(depth: np.ndarray, intr: CameraIntrinsics, mount: Mount, str
 
 @dataclass(frozen=True)
 class BevSpec:
-    """Bird's-eye-view region in ``base_link``: x_min..x_max forward, y_min..y_max left [m]; m_per_px [m/px]."""
+    """Bird's-eye-view region in ``base_link``: x_min..x_max forward, y_min..y_max left [m];
+    m_per_px [m/px]."""
 
     x_min: float = 1.0
     x_max: float = 9.0
@@ -163,7 +165,9 @@ class BevSpec:
     def bev_from_ground(self) -> np.ndarray:
         """3x3 affine homography ``[c, r, 1] ~ A @ [x, y, 1]`` (OpenCV (col, row) order)."""
         m = self.m_per_px
-        return np.array([[0.0, -1.0 / m, self.y_max / m - 0.5], [-1.0 / m, 0.0, self.x_max / m - 0.5], [0, 0, 1.0]])
+        return np.array(
+            [[0.0, -1.0 / m, self.y_max / m - 0.5], [-1.0 / m, 0.0, self.x_max / m - 0.5], [0.0, 0.0, 1.0]]
+        )
 
 
 class BevWarper:

@@ -1,5 +1,5 @@
-"""Pose-based line clustering (DESIGN.md §9.6): group the PPHT fragments of one painted line by pose similarity
-and fit one ``LineSegment`` per group, in ``base_link``.
+"""Pose-based line clustering (DESIGN.md §9.6): group the PPHT fragments of one painted line by pose
+similarity and fit one ``LineSegment`` per group, in ``base_link``.
 
 Pose-similarity metrics between two fragments a, b (each a pair of endpoints [m]):
 
@@ -141,7 +141,8 @@ def _principal_axis(f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     wsum = length.sum()
     c = (length[:, None] * mid).sum(axis=0) / wsum
     dm = mid - c
-    cov = (length[:, None, None] * (d[:, :, None] * d[:, None, :] / 12.0 + dm[:, :, None] * dm[:, None, :])).sum(0)
+    second = d[:, :, None] * d[:, None, :] / 12.0 + dm[:, :, None] * dm[:, None, :]
+    cov = (length[:, None, None] * second).sum(axis=0)
     w, v = np.linalg.eigh(cov / wsum)
     u = v[:, int(np.argmax(w))]
     if u[0] < 0 or (u[0] == 0 and u[1] < 0):
@@ -207,7 +208,8 @@ def snap_junctions(segments: list[LineSegment], config: ClusterConfig = ClusterC
         for k, e in enumerate((p0[i], p1[i])):
             d = e - p0  # (B, 2): the endpoint relative to every B's start
             t, s_ = (d * u).sum(axis=1), (d * nrm).sum(axis=1)
-            inside = (np.abs(s_) <= width / 2 + tol) & (t >= -tol) & (t <= length + tol) & (cross[i] >= sin_min)
+            inside = (np.abs(s_) <= width / 2 + tol) & (t >= -tol) & (t <= length + tol)
+            inside &= cross[i] >= sin_min
             inside[i] = False
             if not inside.any():
                 continue
@@ -217,7 +219,13 @@ def snap_junctions(segments: list[LineSegment], config: ClusterConfig = ClusterC
             if len(x):
                 new[k] = e + x[np.argmin(np.abs(x))] * u[i]
         out.append(
-            LineSegment((float(new[0][0]), float(new[0][1])), (float(new[1][0]), float(new[1][1])), sg.width, sg.support, sg.frame)
+            LineSegment(
+                (float(new[0][0]), float(new[0][1])),
+                (float(new[1][0]), float(new[1][1])),
+                sg.width,
+                sg.support,
+                sg.frame,
+            )
         )
     return out
 

@@ -66,7 +66,9 @@ def detect_fragments(bev: np.ndarray, spec: BevSpec, config: HoughConfig = Hough
     return spec.bev_to_base(rc).reshape(-1, 2, 2)
 
 
-def refine_lines(segments: list[LineSegment], bev: np.ndarray, spec: BevSpec, min_pixels: int = 8) -> list[LineSegment]:
+def refine_lines(
+    segments: list[LineSegment], bev: np.ndarray, spec: BevSpec, min_pixels: int = 8
+) -> list[LineSegment]:
     """Re-fit each line on the paint pixels of the full-resolution BEV mask inside its band.
 
     The band is the line's width (at least 0.06 m) plus two pixels each side, and its length plus three
@@ -82,7 +84,7 @@ def refine_lines(segments: list[LineSegment], bev: np.ndarray, spec: BevSpec, mi
 
 
 def _refine_one(sg: LineSegment, bev: np.ndarray, spec: BevSpec, min_pixels: int) -> LineSegment:
-    """One refit pass of ``refine_lines`` for one line (plain array arithmetic: it runs per line per frame)."""
+    """One refit pass of ``refine_lines`` for one line (plain array arithmetic: runs per line per frame)."""
     m = spec.m_per_px
     rows, cols = bev.shape
     a, b = np.asarray(sg.p0, float), np.asarray(sg.p1, float)
@@ -117,7 +119,9 @@ def _refine_one(sg: LineSegment, bev: np.ndarray, spec: BevSpec, min_pixels: int
     d = np.array([dxn, dyn])
     p0, p1 = c + (t.min() - m / 2) * d, c + (t.max() + m / 2) * d
     width = float(np.sqrt(12.0) * s.std())  # uniform across the paint: std = w / sqrt(12)
-    return LineSegment((float(p0[0]), float(p0[1])), (float(p1[0]), float(p1[1])), width, sg.support, sg.frame)
+    return LineSegment(
+        (float(p0[0]), float(p0[1])), (float(p1[0]), float(p1[1])), width, sg.support, sg.frame
+    )
 
 
 def fragment_components(fragments: np.ndarray, labels: np.ndarray, spec: BevSpec) -> np.ndarray:

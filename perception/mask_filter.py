@@ -59,7 +59,8 @@ class MaskFilter:
         rr, cc = np.mgrid[0:rows, 0:cols]
         xy = spec.bev_to_base(np.column_stack((rr.ravel(), cc.ravel()))).reshape(rows, cols, 2)
         rng_ = np.hypot(xy[..., 0] - config.origin_xy[0], xy[..., 1] - config.origin_xy[1])
-        self.keep_region = ((rng_ <= config.max_range) & (np.abs(xy[..., 1]) <= config.max_lateral)).astype(np.uint8)
+        keep = (rng_ <= config.max_range) & (np.abs(xy[..., 1]) <= config.max_lateral)
+        self.keep_region = keep.astype(np.uint8)
         d = max(3, int(round(config.max_thickness / spec.m_per_px)) | 1)
         self._disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (d, d))
         self._radius_px = d / 2.0

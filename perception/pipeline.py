@@ -35,7 +35,9 @@ class VehicleDetector(Protocol):
     None; returns footprints in ``base_link``.
     """
 
-    def detect(self, mask: np.ndarray, intrinsics: CameraIntrinsics, mount: Mount, depth: np.ndarray | None) -> Sequence[Footprint]: ...
+    def detect(
+        self, mask: np.ndarray, intrinsics: CameraIntrinsics, mount: Mount, depth: np.ndarray | None
+    ) -> Sequence[Footprint]: ...
 
 
 @runtime_checkable
@@ -133,7 +135,8 @@ class Pipeline:
         return tuple(self.guideline_extractor.detect(scan))
 
     def _cluster(self, fragments: np.ndarray, blobs: np.ndarray) -> list[LineSegment]:
-        return cluster_fragments(fragments, self._clustering, fragment_components(fragments, blobs, self.config.bev))
+        components = fragment_components(fragments, blobs, self.config.bev)
+        return cluster_fragments(fragments, self._clustering, components)
 
     def _refine(self, lines: list[LineSegment], filtered: np.ndarray) -> list[LineSegment]:
         if not self.config.refine:
@@ -152,7 +155,8 @@ class Pipeline:
         """Process one (H,W,3) uint8 RGB frame of the camera ``intrinsics`` mounted at ``mount``."""
         if image.shape[:2] != (intrinsics.height, intrinsics.width):
             raise ValueError(
-                f"image is {image.shape[1]}x{image.shape[0]} but the intrinsics are {intrinsics.width}x{intrinsics.height}"
+                f"image is {image.shape[1]}x{image.shape[0]} but the intrinsics are "
+                f"{intrinsics.width}x{intrinsics.height}"
             )
         warper, mask_filter = self._geometry(intrinsics, mount)
         spec, clock = self.config.bev, _StageClock()

@@ -75,7 +75,9 @@ class ClassicalSegmenter:
         cfg = self.config
         rgb = np.ascontiguousarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-            raise ValueError(f"ClassicalSegmenter expects an HxWx3 uint8 RGB image, got {rgb.shape} {rgb.dtype}")
+            raise ValueError(
+                f"ClassicalSegmenter expects an HxWx3 uint8 RGB image, got {rgb.shape} {rgb.dtype}"
+            )
         h, w = rgb.shape[:2]
         if cfg.blur_px > 0:
             rgb = cv2.GaussianBlur(rgb, (3, 3), cfg.blur_px)
@@ -96,7 +98,8 @@ class ClassicalSegmenter:
             (cfg.yellow_ratio, (cfg.yellow_hue[0], cfg.yellow_min_sat, 0), (cfg.yellow_hue[1], 255, 255)),
         ):
             thr = np.maximum(ratio * (bg + 4.0), bg + cfg.min_tophat)
-            thr = cv2.resize(np.clip(np.ceil(thr), 0, 255).astype(np.uint8), (w, h), interpolation=cv2.INTER_LINEAR)
+            thr = np.clip(np.ceil(thr), 0, 255).astype(np.uint8)
+            thr = cv2.resize(thr, (w, h), interpolation=cv2.INTER_LINEAR)
             m = cv2.bitwise_and(cv2.compare(v, thr, cv2.CMP_GE), cv2.inRange(hsv, lo, hi))
             masks.append(self._despeckle(m))
         return masks[0], masks[1]

@@ -45,7 +45,8 @@ def test_ground_pixel_ground_round_trip():
 def test_golden_values_from_trigonometry():
     # principal ray pitched 30 deg down from 1.0 m: hits at 1/tan(30 deg) ahead of the camera
     c = [[INTR.cx, INTR.cy]]
-    np.testing.assert_allclose(pixel_to_ground(c, INTR, MOUNT), [[0.95 + 1.0 / np.tan(np.radians(30.0)), 0.0]])
+    x_hit = 0.95 + 1.0 / np.tan(np.radians(30.0))
+    np.testing.assert_allclose(pixel_to_ground(c, INTR, MOUNT), [[x_hit, 0.0]])
     # a camera yawed 90 deg looks left (+y)
     left = Mount(0.0, 0.0, 1.0, 0.0, np.radians(45.0), np.radians(90.0))
     np.testing.assert_allclose(pixel_to_ground(c, INTR, left), [[0.0, 1.0]], atol=1e-12)

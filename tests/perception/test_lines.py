@@ -50,7 +50,9 @@ def test_short_marks_and_empty_masks_give_no_fragments():
 def test_fragment_components_reads_the_label_under_each_midpoint():
     labels = np.zeros(SPEC.shape, np.int32)
     labels[100, :] = 3
-    f = np.array([SPEC.bev_to_base([[100, 10], [100, 200]]), SPEC.bev_to_base([[300, 10], [300, 200]]), [[-5.0, 0], [-4.0, 0]]])
+    on_row_100 = SPEC.bev_to_base([[100, 10], [100, 200]])
+    elsewhere = SPEC.bev_to_base([[300, 10], [300, 200]])
+    f = np.array([on_row_100, elsewhere, [[-5.0, 0], [-4.0, 0]]])
     np.testing.assert_array_equal(fragment_components(f, labels, SPEC), [3, 0, 0])
     assert fragment_components(np.zeros((0, 2, 2)), labels, SPEC).shape == (0,)
 
@@ -79,7 +81,9 @@ def test_refine_lines_recovers_centre_ends_and_width_from_the_mask():
     np.testing.assert_allclose(ends, [p0, p1], atol=0.015)
     assert abs(fine.width - w) <= 0.02 and fine.support == 7
     # a line without paint under it stays as it was; a neighbour 0.1 m away is not pulled in
-    assert refine_lines([LineSegment((2.0, 3.0), (4.0, 3.0))], bev, SPEC)[0] == LineSegment((2.0, 3.0), (4.0, 3.0))
-    two = np.maximum(bev, _stripe((2.0, -1.0 + 0.22 / np.cos(np.arctan(0.5))), (7.0, 1.5 + 0.22 / np.cos(np.arctan(0.5))), w))
+    empty = LineSegment((2.0, 3.0), (4.0, 3.0))
+    assert refine_lines([empty], bev, SPEC)[0] == empty
+    dy = 0.22 / np.cos(np.arctan(0.5))  # a parallel neighbour, centres 0.22 m apart (gap 0.1 m)
+    two = np.maximum(bev, _stripe((2.0, -1.0 + dy), (7.0, 1.5 + dy), w))
     (again,) = refine_lines([rough], two, SPEC)
     np.testing.assert_allclose(sorted([again.p0, again.p1]), [p0, p1], atol=0.015)

@@ -14,7 +14,8 @@ def rect(img, centre, length, width, yaw=0.0):
     """Fill a rotated rectangle (centre (x, y) [m], length along yaw, width [m]) in a BEV image."""
     c, s = np.cos(yaw), np.sin(yaw)
     hl, hw = length / 2, width / 2
-    xy = np.asarray(centre) + np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]]) @ np.array([[c, s], [-s, c]])
+    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
+    xy = np.asarray(centre) + local @ np.array([[c, s], [-s, c]])
     rc = SPEC.base_to_bev(xy)
     cv2.fillPoly(img, [np.rint(rc[:, ::-1]).astype(np.int32)], 255)
     return img
@@ -48,7 +49,9 @@ def test_keeps_lines_drops_blobs_specks_and_squares():
         assert 0.08 <= s.thickness <= 0.16  # 0.10 and 0.12 m lines, +-1 px of rasterisation
         assert s.elongation > 10
     # the line keeps almost all its pixels
-    assert (out > 0).sum() >= 0.95 * ((rect(np.zeros_like(bev), (4.0, 1.0), 3.0, 0.1, 0.2) > 0).sum() + (rect(np.zeros_like(bev), (5.0, -1.0), 2.0, 0.12, 1.3) > 0).sum())
+    n_line = (rect(np.zeros_like(bev), (4.0, 1.0), 3.0, 0.1, 0.2) > 0).sum()
+    n_line += (rect(np.zeros_like(bev), (5.0, -1.0), 2.0, 0.12, 1.3) > 0).sum()
+    assert (out > 0).sum() >= 0.95 * n_line
 
 
 def test_thick_region_is_cut_off_a_line_that_touches_it():

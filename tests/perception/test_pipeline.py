@@ -72,7 +72,8 @@ def test_lines_are_recovered_in_base_link(run):
         frac, seg = recovered(vis[0], vis[1], res.lines)
         assert frac >= 0.8, (ln, frac)
         for end, whole in ((vis[0], vis[2]), (vis[1], vis[3])):
-            if whole and np.hypot(end[0] - mount.x, end[1] - mount.y) < 7.0:  # a true line end, not the view edge
+            # a true line end (not where the view cuts the line), within 7 m of the camera
+            if whole and np.hypot(end[0] - mount.x, end[1] - mount.y) < 7.0:
                 errs.append(min(np.hypot(*(np.asarray(seg.p0) - end)), np.hypot(*(np.asarray(seg.p1) - end))))
     assert n_visible >= 6
     assert len(errs) >= 4 and np.median(errs) <= 0.03, errs  # the target is 0.05
@@ -87,7 +88,8 @@ def test_result_contents_and_timing(run):
     assert res.mask.shape == rgb.shape[:2] and (res.mask == SegClass.MARKING).any()
     assert res.bev.shape == PerceptionConfig().bev.shape
     assert res.fragments.ndim == 3 and res.fragments.shape[1:] == (2, 2)
-    assert {"segment", "vehicles", "ipm", "filter", "hough", "cluster", "refine", "guidelines", "total"} <= set(res.timing)
+    stages = {"segment", "vehicles", "ipm", "filter", "hough", "cluster", "refine", "guidelines", "total"}
+    assert stages <= set(res.timing)
     assert all(v >= 0.0 for v in res.timing.values())
     assert res.footprints == () and res.guidelines == ()
 

@@ -1,4 +1,4 @@
-"""Classical segmenter on a ray-cast synthetic lot: white and yellow paint on noisy asphalt with a cast shadow."""
+"""Classical segmenter on a ray-cast synthetic lot: white and yellow paint on noisy asphalt, a cast shadow."""
 
 import cv2
 import numpy as np
@@ -46,9 +46,11 @@ def test_finds_paint_overall_in_shadow_and_not_asphalt(lot_image):
     assert _iou(pred, gt) >= 0.75
     # paint inside the cast shadow (40 % light) is found as well as in the sun
     vs, us = np.mgrid[0 : INTR.height, 0 : INTR.width]
-    g = pixel_to_ground(np.column_stack((us.ravel(), vs.ravel())), INTR, MOUNT).reshape(INTR.height, INTR.width, 2)
+    g = pixel_to_ground(np.column_stack((us.ravel(), vs.ravel())), INTR, MOUNT)
+    g = g.reshape(INTR.height, INTR.width, 2)
     with np.errstate(invalid="ignore"):
-        shade = (g[..., 0] > SHADOW[0] + 0.1) & (g[..., 0] < SHADOW[1] - 0.1) & (g[..., 1] > SHADOW[2]) & (g[..., 1] < SHADOW[3] - 0.1)
+        shade = (g[..., 0] > SHADOW[0] + 0.1) & (g[..., 0] < SHADOW[1] - 0.1)
+        shade &= (g[..., 1] > SHADOW[2]) & (g[..., 1] < SHADOW[3] - 0.1)
     assert (gt & shade).sum() > 500
     assert (pred & gt & shade).sum() / (gt & shade).sum() >= 0.85
     # asphalt (away from paint edges) is almost never marked, in sun or shade
@@ -77,5 +79,6 @@ def test_large_bright_region_is_not_paint():
     pred = ClassicalSegmenter().segment(rgb) == SegClass.MARKING
     assert pred[inner].mean() < 0.05
     # the check can fail: with a window wider than the blob's image the blob counts as paint
-    wide = ClassicalSegmenter(ClassicalSegmenterConfig(background_window=0.6)).segment(rgb) == SegClass.MARKING
+    wide = ClassicalSegmenter(ClassicalSegmenterConfig(background_window=0.6)).segment(rgb)
+    wide = wide == SegClass.MARKING
     assert wide[inner].mean() > 0.5
