@@ -5,9 +5,10 @@ grows. The method, one step per function:
 
 1. ``_prepare``: drop tiny fragments; fuse double (hairpin) lines, i.e. two near-parallel lines
    0.15–0.7 m apart that overlap, into their centre line.
-2. ``_neighbours``/``_pair_spots``: every line's nearest near-parallel neighbour of similar length on
-   either side that overlaps it along its direction (passing over stray lines that bound nothing). A neighbour at a stall width (2.2–3.2 m) is a separator pair of perpendicular
-   or angled stalls; one at a parallel-stall length (5.8–7.8 m) is a pair of parallel-stall ticks.
+2. ``_neighbours``/``_pair_spots``: every line's nearest near-parallel neighbour of similar length
+   on either side that overlaps it along its direction (passing over stray lines that bound
+   nothing). A neighbour at a stall width (2.2–3.2 m) is a separator pair of perpendicular or angled
+   stalls; one at a parallel-stall length (5.8–7.8 m) is a pair of parallel-stall ticks.
 3. ``_sections``: the pair is cut where a crossing line (an end line, curb/edge line, or the shared
    middle line of a double row) meets both of its lines; cuts close to the lines' ends close them,
    cuts inside split them. Every section of plausible depth is a spot: a quadrilateral with
@@ -17,14 +18,20 @@ grows. The method, one step per function:
 4. type: from the spacing and from the angle between the lines and the entrance side
    (≈90°: perpendicular or parallel; 35–75°: angled, the spacing along the aisle being
    stall_width / sin θ); entrance: the open (uncrossed) side, else the side with no markings beyond.
-5. ``_clusters``: 2×2 clusters are four spots around a cross of two lines that are not separators of
-   any pair: a long line (two stall depths) crossed at its middle by a short one (two stall widths).
-6. overlapping detections are suppressed, higher confidence first.
+5. ``_extend_rows``: where a square row's last separator has stalls on one side only and the back
+   line runs on by one pitch, a virtual separator closes the outermost stall (rows whose end
+   separators are not painted); steps 2–4 are re-run with it (its spots get 0.85× confidence).
+6. ``_retype_clusters``: runs of at most two perpendicular stalls whose outer line has a same-length
+   neighbour a cluster gap (0.3–2.1 m) away are outlined 2×2 clusters; ``_clusters`` finds the
+   unoutlined kind, four spots around a cross of two lines that bound no pair: a long line (two
+   stall depths) crossed at its middle by a short one (two stall widths).
+7. overlapping detections are suppressed, higher confidence first.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Sequence
 
 import numpy as np
@@ -86,16 +93,16 @@ class _Lines:
         if self.virtual is None:
             self.virtual = np.zeros(len(self.p0), dtype=bool)
 
-    @property
+    @cached_property
     def d(self) -> np.ndarray:
         v = self.p1 - self.p0
         return v / np.linalg.norm(v, axis=1, keepdims=True)
 
-    @property
+    @cached_property
     def length(self) -> np.ndarray:
         return np.linalg.norm(self.p1 - self.p0, axis=1)
 
-    @property
+    @cached_property
     def mid(self) -> np.ndarray:
         return 0.5 * (self.p0 + self.p1)
 
