@@ -67,20 +67,26 @@ def detect_fragments(bev: np.ndarray, spec: BevSpec, config: HoughConfig = Hough
 
 
 def refine_lines(
-    segments: list[LineSegment], bev: np.ndarray, spec: BevSpec, min_pixels: int = 8
+    segments: list[LineSegment], bev: np.ndarray, spec: BevSpec, min_pixels: int = 8, passes: int = 1
 ) -> list[LineSegment]:
     """Re-fit each line on the paint pixels of the full-resolution BEV mask inside its band.
 
     The band is the line's width (at least 0.06 m) plus two pixels each side, and its length plus three
     pixels at each end. The pixels in it, taken as the paint's area, give the centre line by PCA (exact
     for a filled stripe), the endpoints as their extreme projections plus half a pixel, and the width as
-    sqrt(12) x the standard deviation of their lateral offsets (paint spread evenly across its width). A
-    second pass repeats this on the first pass's line, so a rough band that grazed a neighbour is
-    narrowed. Lines with fewer than ``min_pixels`` pixels in the band are kept as they are. Pixels of a
-    crossing line inside the band pull an end to that line's far edge: run
+    sqrt(12) x the standard deviation of their lateral offsets (paint spread evenly across its width).
+    ``passes`` > 1 repeats this on the previous pass's line, which narrows a rough band that grazed a
+    neighbour (clustered lines are within ~2 cm: one pass gave the same results on the test layouts).
+    Lines with fewer than ``min_pixels`` pixels in the band are kept as they are. Pixels of a crossing
+    line inside the band pull an end to that line's far edge: run
     ``perception.clustering.snap_junctions`` afterwards.
     """
-    return [_refine_one(_refine_one(sg, bev, spec, min_pixels), bev, spec, min_pixels) for sg in segments]
+    out = []
+    for sg in segments:
+        for _ in range(max(1, passes)):
+            sg = _refine_one(sg, bev, spec, min_pixels)
+        out.append(sg)
+    return out
 
 
 def _refine_one(sg: LineSegment, bev: np.ndarray, spec: BevSpec, min_pixels: int) -> LineSegment:

@@ -85,5 +85,5 @@ def test_refine_lines_recovers_centre_ends_and_width_from_the_mask():
     assert refine_lines([empty], bev, SPEC)[0] == empty
     dy = 0.22 / np.cos(np.arctan(0.5))  # a parallel neighbour, centres 0.22 m apart (gap 0.1 m)
     two = np.maximum(bev, _stripe((2.0, -1.0 + dy), (7.0, 1.5 + dy), w))
-    (again,) = refine_lines([rough], two, SPEC)
+    (again,) = refine_lines([rough], two, SPEC, passes=2)
     np.testing.assert_allclose(sorted([again.p0, again.p1]), [p0, p1], atol=0.015)
