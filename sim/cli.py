@@ -42,6 +42,7 @@ COMMAND_MODULES = [
     "sim.commands.bench_sim",
     "sim.commands.dataset",
     "sim.commands.train",
+    "sim.commands.sweep",
 ]
 
 

@@ -1,0 +1,105 @@
+"""``spr sweep FILE --out DIR``: run a scenario sweep headless (local process pool or Ray), resumable;
+``spr sweep report DIR``: tables and plots of the results; ``spr bench sweep``: backend scaling figures."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def _run(file: Path, out: Path, workers: Optional[int], backend: str, address: Optional[str], retry_failed: bool) -> None:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from sim.cli import fail
+    from sim.sweep.runner import run_sweep
+    from sim.sweep.spec import load_sweep
+
+    if backend not in ("local", "ray"):
+        fail(f"--backend: expected local or ray, got {backend!r}")
+    sweep = load_sweep(file)
+    console = Console(stderr=True)
+    failed = [0]
+    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[note]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
+                  console=console, transient=False) as bar:
+        task = bar.add_task(f"sweep {sweep.file.name}", total=len(sweep.runs), note="")
+
+        def tick(done: int, total: int, row: dict | None) -> None:
+            if row is None:
+                bar.reset(task, total=total, completed=done)  # ETA from this call's runs only
+                return
+            if row["status"] != "ok":
+                failed[0] += 1
+                console.print(f"run {row['index']} ({row['key']}) failed: {row['error']}")
+            bar.update(task, completed=done, note=f"{failed[0]} failed" if failed[0] else "")
+
+        outcome = run_sweep(sweep, out, backend=backend, workers=workers, address=address,
+                            retry_failed=retry_failed, progress=tick)
+    if outcome.interrupted:
+        typer.echo(f"spr: interrupted: {outcome.skipped + len(outcome.executed)} of {outcome.total} runs recorded "
+                   f"in {out / 'results.csv'}; run the same command again to resume", err=True)
+        raise typer.Exit(130)
+    typer.echo(f"{outcome.total} runs: {outcome.skipped} already done, {outcome.ok} ok, {len(outcome.failed)} failed "
+               f"this time ({outcome.wall_s:.1f} s); results in {out / 'results.csv'}")
+    if outcome.failed:
+        raise typer.Exit(1)
+
+
+def register(cli) -> None:
+    @cli.app.command("sweep")
+    def sweep_cmd(
+        file: str = typer.Argument(..., help="sweep file (TOML, see scenarios/sweeps/), or `report`"),
+        report_dir: Optional[Path] = typer.Argument(None, metavar="[DIR]", help="with `report`: a results folder"),
+        out: Optional[Path] = typer.Option(None, "--out", help="results folder (re-run the command to resume)"),
+        workers: Optional[int] = typer.Option(None, "--workers", min=1, max=4096, help="parallel runs (default: CPUs)"),
+        backend: str = typer.Option("local", "--backend", help="local (process pool) or ray (extra 'cluster')"),
+        address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: start a local Ray)"),
+        retry_failed: bool = typer.Option(False, "--retry-failed", help="re-run runs recorded as failed"),
+    ) -> None:
+        """Run every run of a sweep FILE not yet in DIR/results.csv (one row per run; Ctrl-C keeps them).
+        `spr sweep report DIR` writes grouped tables and metric-vs-parameter plots into DIR/report.md."""
+        from sim.cli import fail
+
+        if file == "report" and not Path(file).is_file():
+            if report_dir is None:
+                fail("spr sweep report: give the results folder DIR")
+            from sim.sweep.report import write_report
+
+            typer.echo(f"wrote {write_report(report_dir)}")
+            return
+        if report_dir is not None:
+            fail(f"spr sweep: unexpected argument {str(report_dir)!r}")
+        if out is None:
+            fail("spr sweep: --out DIR is required")
+        _run(Path(file), out, workers, backend, address, retry_failed)
+
+    @cli.bench.command("sweep")
+    def bench_cmd(
+        runs: int = typer.Option(4, min=2, max=1000, help="runs per measurement"),
+        job: str = typer.Option("drive", help="job of the benchmark sweep (drive, tune or run)"),
+        seconds: float = typer.Option(4.0, min=0.1, help="drive job: simulated seconds per run"),
+        ray: bool = typer.Option(True, "--ray/--no-ray", help="also measure the Ray backend"),
+        json_out: bool = typer.Option(False, "--json", help="print one JSON object"),
+    ) -> None:
+        """Scaling efficiency speedup(n)/n at 1 and 2 workers, Ray vs local throughput, per-run overhead."""
+        import json
+
+        from rich.console import Console
+        from rich.table import Table
+
+        from sim.sweep.bench import bench_sweep
+
+        res = bench_sweep(runs=runs, job=job, seconds=seconds, with_ray=ray)
+        if json_out:
+            typer.echo(json.dumps(res))
+            return
+        table = Table(title=f"spr bench sweep ({res['runs']} {res['job']} runs per measurement)")
+        table.add_column("figure")
+        table.add_column("value", justify="right")
+        table.add_column("target", justify="right")
+        for name, value, target in res["table"]:
+            table.add_row(name, value, target)
+        Console().print(table)

@@ -1,0 +1,148 @@
+"""What one run of a sweep does: a *job* takes the resolved scenario and returns a nested metrics dict.
+
+Built-in jobs (``job = ...`` in the sweep file):
+
+* ``run`` — the closed-loop patrol of ``spr run`` (:func:`sim.run.run`), §12 metrics; its outputs go to
+  ``<out>/runs/<key>/`` (``job_options.keep_outputs = false``: a temporary folder, deleted).
+* ``drive`` — open-loop drive on flat ground through the low-level loops (``spr drive``) at the scenario's
+  ``patrol.speed``; options ``seconds`` (2.0), ``steer_deg`` (0.0), ``physics_dt`` (0.002). Cheap: for
+  checking a sweep set-up and for the backend tests and benchmark.
+* ``tune`` — one closed-loop PID test (``spr tune``'s cost) of the scenario's robot gains; options ``loop``
+  (``speed``/``steering``), ``short`` (false).
+
+Any other job is ``package.module:function`` with the signature of :data:`JobFn`, imported in the worker.
+A job runs inside a worker process; :func:`execute` turns whatever happens into one result record.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import time
+import traceback
+from pathlib import Path
+from typing import Any, Callable
+
+from robot.config import ConfigError
+
+JobFn = Callable[[Any, dict, Path], dict]
+"""``fn(scenario: sim.scenario.Scenario, options: dict, run_dir: Path) -> metrics (nested dict)``."""
+
+DEFAULT_METRICS = {
+    "run": ["markings.recall", "markings.precision", "spots.overall.f1", "occupancy.overall.accuracy",
+            "localisation.stack.ate_rmse_m", "control.cross_track_rmse_m", "run.real_time_factor"],
+    "drive": ["drive.x_m", "drive.y_m", "drive.yaw_rad", "drive.distance_m", "drive.mean_speed_mps"],
+    "tune": ["tune.cost", "tune.rise_time", "tune.overshoot_pct", "tune.settling_time", "tune.rmse", "tune.effort"],
+}
+
+
+def job_run(scenario, options: dict, run_dir: Path) -> dict:
+    from sim.run import run
+
+    if not options.get("keep_outputs", True):
+        import shutil
+        import tempfile
+
+        tmp = Path(tempfile.mkdtemp(prefix="spr-sweep-"))
+        try:
+            return run(scenario, tmp / "out").metrics
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    return run(scenario, run_dir).metrics
+
+
+def job_drive(scenario, options: dict, run_dir: Path) -> dict:
+    from sim.commands.drive import run_drive
+
+    seconds = float(options.get("seconds", 2.0))
+    steer = math.radians(float(options.get("steer_deg", 0.0)))
+    rows = run_drive(scenario.robot, scenario.patrol.speed, steer, seconds, seed=scenario.seed,
+                     physics_dt=float(options.get("physics_dt", 0.002)))
+    xs = [r[1] for r in rows]
+    ys = [r[2] for r in rows]
+    dist = sum(math.hypot(x1 - x0, y1 - y0) for x0, y0, x1, y1 in zip(xs, ys, xs[1:], ys[1:]))
+    return {"drive": {"x_m": xs[-1], "y_m": ys[-1], "yaw_rad": rows[-1][3], "distance_m": dist,
+                      "mean_speed_mps": dist / seconds if seconds > 0 else math.nan, "final_speed_mps": rows[-1][4]}}
+
+
+def job_tune(scenario, options: dict, run_dir: Path) -> dict:
+    from sim.tune import evaluate, plan_for
+
+    loop = options.get("loop", "speed")
+    cfg = scenario.robot
+    gains = getattr(cfg.control, loop)
+    score, _trace = evaluate(cfg, loop, gains, plan_for(loop, bool(options.get("short", False))), seed=scenario.seed)
+    return {"tune": {**score.row(), "failed": bool(score.failed)}}
+
+
+BUILTIN: dict[str, JobFn] = {"run": job_run, "drive": job_drive, "tune": job_tune}
+
+
+def default_metrics(job: str) -> list[str]:
+    return list(DEFAULT_METRICS.get(job, []))
+
+
+def resolve_job(name: str) -> JobFn:
+    if name in BUILTIN:
+        return BUILTIN[name]
+    mod, _, attr = name.partition(":")
+    fn = getattr(importlib.import_module(mod), attr)
+    if not callable(fn):
+        raise TypeError(f"job {name!r} is not callable")
+    return fn
+
+
+def check_job(name: str, source: str) -> None:
+    """Reject an unknown job name at load time (one line)."""
+    if name in BUILTIN:
+        return
+    if ":" not in name:
+        raise ConfigError(f"{source}: job: unknown job {name!r} (expected {', '.join(BUILTIN)} or package.module:function)")
+    try:
+        resolve_job(name)
+    except (ImportError, AttributeError, TypeError) as err:
+        raise ConfigError(f"{source}: job: cannot load {name!r}: {err}") from None
+
+
+def pick(metrics: dict, dotted: str) -> Any:
+    """The value at a dotted path of a nested metrics dict (None when absent); numbers as floats."""
+    node: Any = metrics
+    for p in dotted.split("."):
+        if isinstance(node, dict) and p in node:
+            node = node[p]
+        elif isinstance(node, (list, tuple)) and p.isdigit() and int(p) < len(node):
+            node = node[int(p)]
+        else:
+            return None
+    if hasattr(node, "item"):  # numpy scalars
+        node = node.item()
+    if isinstance(node, (dict, list, tuple)):
+        return None
+    return node
+
+
+def execute(task: dict) -> dict:
+    """Run one task in this process and return its record (never raises for a job error):
+    ``{"key", "status": "ok"|"error", "error", "metrics": {name: value}, "missing": [names], "run_s"}``."""
+    from robot.config import validate
+    from sim.scenario import Scenario
+
+    t0 = time.perf_counter()
+    rec = {"key": task["key"], "status": "ok", "error": "", "metrics": {}, "missing": [], "run_s": math.nan}
+    try:
+        sc = validate(Scenario, task["scenario"], f"run {task['key']}")
+        fn = resolve_job(task["job"])
+        run_dir = Path(task["run_dir"])
+        metrics = fn(sc, dict(task["options"]), run_dir)
+        for name in task["metrics"]:
+            v = pick(metrics, name)
+            rec["metrics"][name] = v
+            if v is None:
+                rec["missing"].append(name)
+    except Exception as err:  # a job's own failure is data, not a crash of the sweep
+        rec["status"] = "error"
+        tb = traceback.extract_tb(err.__traceback__)
+        where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
+        rec["error"] = f"{type(err).__name__}: {err}{where}".replace("\n", " ")[:500]
+    rec["run_s"] = time.perf_counter() - t0
+    return rec

@@ -1,0 +1,127 @@
+"""Run a sweep: skip the runs already recorded, dispatch the rest to a backend, append one row per run.
+
+The parent only dispatches and writes; every run happens in a worker (:mod:`sim.sweep.local`,
+:mod:`sim.sweep.ray_backend`). A run's inputs are its resolved scenario, job and options alone (its seed
+is in the scenario, from the sweep), so its result does not depend on the backend, the worker count or
+the order runs finish in. Ctrl-C (KeyboardInterrupt) stops the workers, keeps every row written and
+returns with ``interrupted``; the same call later runs only what is missing.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from robot.config import ConfigError
+from sim.sweep.results import ResultsTable, columns, latest_by_key
+from sim.sweep.spec import RunSpec, Sweep
+
+POLL_S = 0.25  # [s] the dispatcher's wake-up period (progress, deadlines)
+
+
+@dataclass
+class SweepOutcome:
+    total: int
+    skipped: int  # recorded before this call
+    executed: list[str] = field(default_factory=list)  # keys run by this call, in completion order
+    failed: list[str] = field(default_factory=list)
+    interrupted: bool = False
+    wall_s: float = 0.0
+    run_s: float = 0.0  # sum of the time spent inside the jobs [s]
+    slot_s: float = 0.0  # sum of dispatch-to-result times [s]
+
+    @property
+    def ok(self) -> int:
+        return len(self.executed) - len(self.failed)
+
+
+def make_backend(backend: str, workers: int | None, address: str | None):
+    if backend == "local":
+        if address is not None:
+            raise ConfigError("--address: only for --backend ray")
+        from sim.sweep.local import LocalPool
+
+        return LocalPool(workers or os.cpu_count() or 1)
+    if backend == "ray":
+        from sim.sweep.ray_backend import RayPool
+
+        return RayPool(workers, address)
+    raise ConfigError(f"--backend: expected local or ray, got {backend!r}")
+
+
+def task_of(sweep: Sweep, run: RunSpec, out: Path) -> dict:
+    return {"key": run.key, "job": sweep.file.job, "options": dict(sweep.file.job_options),
+            "scenario": run.scenario_data, "metrics": sweep.metric_names,
+            "time_limit_s": sweep.file.time_limit_s, "run_dir": str(Path(out).resolve() / "runs" / run.key)}
+
+
+def row_of(run: RunSpec, rec: dict, backend: str) -> dict:
+    err = rec.get("error", "")
+    if rec["status"] == "ok" and rec.get("missing"):
+        err = "missing metrics: " + ", ".join(rec["missing"])
+    return {"key": run.key, "index": run.index, "status": rec["status"], "error": err, "seed": run.seed,
+            "repeat": run.repeat, **run.params, **rec.get("metrics", {}), "run_s": rec.get("run_s"),
+            "wall_s": rec.get("wall_s"), "backend": backend}
+
+
+def pending_runs(sweep: Sweep, rows: list[dict], retry_failed: bool = False) -> list[RunSpec]:
+    done = latest_by_key(rows)
+    keep = []
+    for r in sweep.runs:
+        prev = done.get(r.key)
+        if prev is None or (retry_failed and prev["status"] != "ok"):
+            keep.append(r)
+    return keep
+
+
+def run_sweep(sweep: Sweep, out: str | Path, backend: str = "local", workers: int | None = None,
+              address: str | None = None, retry_failed: bool = False,
+              progress: Callable[[int, int, dict | None], None] | None = None) -> SweepOutcome:
+    """Run every missing run of ``sweep`` into ``out`` (``results.csv``, ``sweep.json``, ``runs/``).
+
+    ``progress(done, total, row)`` is called once at the start (row None) and after every run."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out}: exists and is not a folder")
+    table = ResultsTable(out, columns(sweep.param_names, sweep.metric_names))
+    (out / "sweep.json").write_text(json.dumps(sweep.describe(), indent=2, default=str) + "\n")
+    todo = pending_runs(sweep, table.rows(), retry_failed)
+    outcome = SweepOutcome(total=len(sweep.runs), skipped=len(sweep.runs) - len(todo))
+    done = outcome.skipped
+    if progress is not None:
+        progress(done, outcome.total, None)
+    t0 = time.perf_counter()
+    if not todo:
+        return outcome
+    by_key = {r.key: r for r in todo}
+    queue = list(todo)
+    pool = make_backend(backend, workers, address)
+    try:
+        while queue or pool.busy:
+            while queue and pool.idle > 0:
+                pool.submit(task_of(sweep, queue.pop(0), out))
+            for rec in pool.wait(POLL_S):
+                run = by_key[rec["key"]]
+                row = row_of(run, rec, pool.name)
+                table.append(row)
+                outcome.executed.append(run.key)
+                if rec["status"] != "ok":
+                    outcome.failed.append(run.key)
+                outcome.run_s += rec["run_s"] if rec.get("run_s") == rec.get("run_s") else 0.0
+                outcome.slot_s += rec.get("wall_s") or 0.0
+                done += 1
+                if progress is not None:
+                    progress(done, outcome.total, row)
+    except KeyboardInterrupt:
+        outcome.interrupted = True
+        pool.close(kill=True)
+        pool = None
+    finally:
+        if pool is not None:
+            pool.close()
+        outcome.wall_s = time.perf_counter() - t0
+    return outcome
