@@ -268,6 +268,10 @@ def _read_feature(f, i: int, proj: LocalProjection, lat: float, lon: float) -> I
             props["occupied"] = bool(p.get("occupied") or False)
         errs = geojson.problems({"type": "FeatureCollection", "origin": {"lat": lat, "lon": lon},
                                  "features": [{"type": "Feature", "geometry": g, "properties": props}]})
+        # RFC 7946 §3.1.6: parsers should not reject rings against the right-hand rule; they are reoriented
+        errs = [e for e in errs if "counter-clockwise" not in e and "interior ring is not clockwise" not in e]
+        if not errs and g["type"] == "Polygon" and not _simple_ring(g["coordinates"][0]):
+            errs = [f"{name}: self-intersecting polygon"]
         if errs:
             msg = errs[0].split(": ", 1)[1] if ": " in errs[0] else errs[0]
             msg = msg.replace("coordinates are not lon/lat degrees", "coordinates are not WGS84 lon/lat degrees")
@@ -292,6 +296,12 @@ def _read_feature(f, i: int, proj: LocalProjection, lat: float, lon: float) -> I
     auto = {"marking": "M", "spot": "S", "vehicle": "", "lot": "lot", "route": "route"}.get(kind, "")
     return Item(kind, fid if fid is not None else (f"{auto}{i:03d}" if kind in ("marking", "spot") else (auto or str(i))),
                 snap(xy), xy, dict(p), name, i)
+
+
+def _simple_ring(ring) -> bool:
+    from shapely.geometry import Polygon
+
+    return bool(Polygon([c[:2] for c in ring]).is_valid)
 
 
 # --------------------------------------------------------------------------------------------- geometry checks

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, field_validator, model_validator
 
 from robot.config import RobotConfig, Strict, load_toml, set_dotted, validate
 from sim.appearance import AppearanceParams
@@ -56,6 +56,33 @@ class Scenario(Strict):
     robot: RobotConfig = RobotConfig()
     duration_s: float = Field(600.0, gt=0.0, le=86400.0, description="[s] sim time limit of a run")
     patrol: PatrolSettings = PatrolSettings()
+    layout_file: str | None = Field(
+        None, description="GeoJSON layout (docs/layout.md) built instead of the generator's lot; its origin is the map origin"
+    )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _origin_of_layout(cls, data: Any) -> Any:
+        """With a layout file, ``origin`` is the file's (the layout's local metres are relative to it)."""
+        if not isinstance(data, dict) or not data.get("layout_file"):
+            return data
+        from sim.layout_import import layout_origin
+
+        try:
+            lat, lon = layout_origin(str(data["layout_file"]))
+        except ValueError:
+            return data  # reported by the layout_file check
+        return {**data, "origin": {"lat": lat, "lon": lon}}
+
+    @field_validator("layout_file")
+    @classmethod
+    def _layout_readable(cls, v: str | None) -> str | None:
+        if v:
+            from sim.layout_import import layout_origin
+
+            layout_origin(v)  # a ConfigError (ValueError) names the file and the problem
+        return v
+
 
     def rngs(self) -> tuple[np.random.Generator, np.random.Generator]:
         """Independent generators for (lot, appearance), both from ``seed``."""
@@ -66,11 +93,26 @@ class Scenario(Strict):
 def load_scenario(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Scenario:
     """The scenario in ``path`` (None: the embedded default) with dotted ``overrides`` applied."""
     if path is not None:
-        return load_toml(Scenario, path, overrides)
+        return load_toml(Scenario, path, _layout_beside(Path(path), overrides or {}))
     data: dict[str, Any] = {}
     for k, v in (overrides or {}).items():
         data = set_dotted(data, k, v)
     return validate(Scenario, data, "<default scenario>")
+
+
+def _layout_beside(path: Path, overrides: dict[str, Any]) -> dict[str, Any]:
+    """A relative ``layout_file`` in a scenario file is relative to that file's folder."""
+    import tomllib
+
+    if "layout_file" in overrides:
+        return overrides
+    try:
+        value = tomllib.loads(path.read_text()).get("layout_file")
+    except (OSError, ValueError):
+        return overrides  # load_toml reports it
+    if isinstance(value, str) and value and not Path(value).is_absolute():
+        return {**overrides, "layout_file": str(path.parent / value)}
+    return overrides
 
 
 def resolve_path(name: str) -> Path:

@@ -15,7 +15,12 @@ def build_world(scenario):
     from sim.world import compile_world, world_spec
 
     lot_rng, app_rng = scenario.rngs()
-    lot = generate_lot(scenario.lot, lot_rng)
+    if scenario.layout_file:
+        from sim.layout_import import lot_from_geojson
+
+        lot = lot_from_geojson(scenario.layout_file, scenario.lot, lot_rng)
+    else:
+        lot = generate_lot(scenario.lot, lot_rng)
     appearance = resolve_appearance(scenario.appearance, lot, app_rng)
     spec = world_spec(lot, appearance, scenario.robot)
     compile_world(spec)  # fail here, not in the user's loader
@@ -30,10 +35,18 @@ def register(cli) -> None:
         seed: Optional[int] = typer.Option(None, "--seed", help="override the scenario seed"),
         layout: Optional[str] = typer.Option(None, "--layout", help="perpendicular|angled|parallel|cluster2x2|mixed"),
         appearance: Optional[str] = typer.Option(None, "--appearance", help="default|hard"),
+        from_geojson: Optional[Path] = typer.Option(
+            None, "--from-geojson", help="build the lot from this GeoJSON layout (docs/layout.md) instead of the generator"
+        ),
     ) -> None:
-        """Generate the scenario's lot: world.xml (+ asphalt.png), groundtruth.geojson, route.json, top.png."""
+        """Generate the scenario's lot: world.xml (+ asphalt.png), groundtruth.geojson, route.json, top.png.
+
+        With a layout (``--from-geojson`` or the scenario's ``layout_file``) also ``layout.geojson``: the
+        world's full layout (ground truth + structure + route), which imports back to the same world.
+        """
         from mapping.geo import LocalProjection
-        from sim.groundtruth import groundtruth_text, route_text
+        from robot.config import ConfigError
+        from sim.groundtruth import groundtruth_text, layout_text, route_text
         from sim.outputs import atomic_write_bytes, check_output_dir
         from sim.scenario import load_scenario, resolve_path
         from sim.topview import top_png
@@ -48,6 +61,13 @@ def register(cli) -> None:
                 overrides["lot.row_types"] = None
         if appearance is not None:
             overrides["appearance.preset"] = appearance
+        if from_geojson is not None:
+            if layout is not None:
+                raise ConfigError("--layout and --from-geojson exclude each other")
+            from sim.layout_import import read_layout
+
+            read_layout(from_geojson)  # a clean one-line error naming the file and feature, before anything else
+            overrides["layout_file"] = str(from_geojson.resolve())
         check_output_dir(out)
         sc = load_scenario(resolve_path(scenario) if scenario else None, overrides)
         lot, _, spec = build_world(sc)
@@ -57,6 +77,8 @@ def register(cli) -> None:
         files["world.xml"] = world_xml(spec).encode()
         files["groundtruth.geojson"] = groundtruth_text(lot, proj).encode()
         files["route.json"] = route_text(lot).encode()
+        if sc.layout_file:
+            files["layout.geojson"] = layout_text(lot, proj).encode()
         files["top.png"] = top_png(lot)
         # camera_<name>.png from the start pose: the lead adds `render_start_views(spec, scenario, out)` here
         # once the camera sensor (sim/sensors/camera.py) exists.
