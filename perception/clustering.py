@@ -168,18 +168,28 @@ def fit_line(fragments: np.ndarray, config: ClusterConfig = ClusterConfig()) -> 
     return LineSegment((float(p0[0]), float(p0[1])), (float(p1[0]), float(p1[1])), width, len(f), "base_link")
 
 
-def _contained(inner: np.ndarray, seg: LineSegment, config: ClusterConfig) -> bool:
-    """Do all endpoints of the (K,2,2) fragments ``inner`` lie inside the painted band of ``seg``
-    (within width/2 + one pixel of its centre line, and within max_gap of its ends)?"""
-    a, b = np.asarray(seg.p0), np.asarray(seg.p1)
-    u = (b - a) / max(seg.length, 1e-9)
-    e = inner.reshape(-1, 2) - a
-    t, s = e @ u, np.abs(e @ np.array([-u[1], u[0]]))
-    return bool(
-        np.all(s <= seg.width / 2.0 + config.pixel_size)
-        and np.all(t >= -config.max_gap)
-        and np.all(t <= seg.length + config.max_gap)
-    )
+def _containment(groups: list[np.ndarray], fits: list[LineSegment], config: ClusterConfig) -> np.ndarray:
+    """(K,K) symmetric: does one cluster lie wholly inside the other's painted band? A cluster j is inside
+    the band of a cluster i at least as long if all its fragment endpoints are within width/2 + one pixel
+    of i's centre line and within max_gap of i's ends."""
+    k = len(groups)
+    ends = np.concatenate([g.reshape(-1, 2) for g in groups])
+    gid = np.repeat(np.arange(k), [2 * len(g) for g in groups])
+    lengths = np.array([fs.length for fs in fits])
+    contain = np.zeros((k, k), dtype=bool)
+    for i, fs in enumerate(fits):
+        a = np.asarray(fs.p0)
+        u = (np.asarray(fs.p1) - a) / max(fs.length, 1e-9)
+        e = ends - a
+        t, s = e @ u, np.abs(e @ np.array([-u[1], u[0]]))
+        outside = s > fs.width / 2.0 + config.pixel_size
+        outside |= (t < -config.max_gap) | (t > fs.length + config.max_gap)
+        inside = np.bincount(gid[outside], minlength=k) == 0
+        inside &= lengths <= lengths[i]
+        inside[i] = False
+        contain[i] |= inside
+        contain[:, i] |= inside
+    return contain
 
 
 def snap_junctions(segments: list[LineSegment], config: ClusterConfig = ClusterConfig()) -> list[LineSegment]:
@@ -260,12 +270,7 @@ def cluster_fragments(
     ids = np.unique(labels)
     groups = [f[labels == k] for k in ids]
     fits = [fit_line(g, config) for g in groups]
-    contain = np.zeros((len(ids), len(ids)), dtype=bool)
-    for i in range(len(ids)):
-        for j in range(len(ids)):
-            if i != j and fits[i].length >= fits[j].length and _contained(groups[j], fits[i], config):
-                contain[i, j] = contain[j, i] = True
-    merged = _components(contain)
+    merged = _components(_containment(groups, fits, config))
     out = []
     for lab in np.unique(merged):
         idx = np.flatnonzero(merged == lab)
