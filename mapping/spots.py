@@ -3,7 +3,8 @@
 The detector is re-run from scratch on the whole line map each call, so it follows the map as it
 grows. The method, one step per function:
 
-1. ``_prepare``: drop tiny fragments; fuse double (hairpin) lines, i.e. two near-parallel lines
+1. ``_prepare``: join collinear pieces of worn lines (gaps up to 1.5 m); drop tiny fragments; fuse
+   double (hairpin) lines, i.e. two near-parallel lines
    0.15–0.7 m apart that overlap, into their centre line.
 2. ``_neighbours``/``_pair_spots``: every line's nearest near-parallel neighbour of similar length
    on either side that overlaps it along its direction (passing over stray lines that bound
@@ -48,6 +49,9 @@ class SpotConfig:
     """Plausible geometry of stalls and lines [m] / [deg]."""
 
     min_line_length: float = 0.8
+    join_gap: float = 1.5  # collinear pieces of a worn line this far apart are joined
+    join_angle_deg: float = 10.0  # loose: the shorter piece's ends must lie within join_offset
+    join_offset: float = 0.12
     parallel_tol_deg: float = 6.0
     double_line_gap: tuple[float, float] = (0.15, 0.7)
     stall_width: tuple[float, float] = (2.2, 3.2)  # perpendicular spacing of separators
@@ -119,10 +123,63 @@ def _interval(l: _Lines, i: int, o: np.ndarray, d: np.ndarray) -> tuple[float, f
     return float(t.min()), float(t.max())
 
 
+def _join_collinear(p0: np.ndarray, p1: np.ndarray, cfg: SpotConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Join collinear pieces of one worn line (gaps up to ``join_gap``; the shorter piece's ends within
+    ``join_offset`` of the longer one's line) into one line each: direction
+    the length-weighted doubled-angle mean, through the length-weighted centroid, extent the union of
+    the pieces' projections."""
+    n = len(p0)
+    if n < 2:
+        return p0, p1
+    v = p1 - p0
+    ln = np.maximum(np.linalg.norm(v, axis=1), 1e-12)
+    d = v / ln[:, None]
+    mid = 0.5 * (p0 + p1)
+    cos_tol = np.cos(np.radians(cfg.join_angle_deg))
+    parent = np.arange(n)
+
+    def root(x: int) -> int:
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for i in range(n):  # i is the reference line for every piece not longer than it
+        nrm = np.array([-d[i, 1], d[i, 0]])
+        ta, tb = (p0 - mid[i]) @ d[i], (p1 - mid[i]) @ d[i]
+        gap = np.maximum(np.minimum(ta, tb) - ln[i] / 2, -ln[i] / 2 - np.maximum(ta, tb))
+        shorter = (ln < ln[i]) | ((ln == ln[i]) & (np.arange(n) > i))
+        ok = (shorter & (np.abs(d @ d[i]) >= cos_tol) & (np.abs((p0 - mid[i]) @ nrm) <= cfg.join_offset)
+              & (np.abs((p1 - mid[i]) @ nrm) <= cfg.join_offset) & (gap <= cfg.join_gap))
+        for j in np.nonzero(ok)[0]:
+            parent[root(int(j))] = root(i)
+    groups: dict[int, list[int]] = {}
+    for i in range(n):
+        groups.setdefault(root(i), []).append(i)
+    q0, q1 = [], []
+    for idx in groups.values():
+        if len(idx) == 1:
+            q0.append(p0[idx[0]])
+            q1.append(p1[idx[0]])
+            continue
+        w = ln[idx]
+        th = 0.5 * np.arctan2(np.sum(w * np.sin(2 * np.arctan2(d[idx, 1], d[idx, 0]))),
+                              np.sum(w * np.cos(2 * np.arctan2(d[idx, 1], d[idx, 0]))))
+        u = np.array([np.cos(th), np.sin(th)])
+        c = np.average(mid[idx], axis=0, weights=w)
+        t = np.concatenate(((p0[idx] - c) @ u, (p1[idx] - c) @ u))
+        q0.append(c + t.min() * u)
+        q1.append(c + t.max() * u)
+    return np.array(q0), np.array(q1)
+
+
 def _prepare(segments: Sequence[LineSegment], cfg: SpotConfig) -> _Lines:
-    """Arrays of the usable lines, double lines fused into their centre line."""
+    """Arrays of the usable lines: worn pieces joined, tiny fragments dropped, double lines fused
+    into their centre line."""
     p0 = np.array([s.p0 for s in segments], dtype=float).reshape(-1, 2)
     p1 = np.array([s.p1 for s in segments], dtype=float).reshape(-1, 2)
+    good = np.linalg.norm(p1 - p0, axis=1) > 1e-9
+    p0, p1 = _join_collinear(p0[good], p1[good], cfg)
     keep = np.linalg.norm(p1 - p0, axis=1) >= cfg.min_line_length
     lines = _Lines(p0[keep], p1[keep])
     n = len(lines)

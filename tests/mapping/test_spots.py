@@ -228,3 +228,29 @@ def test_generated_lots_through_the_line_map():
         g = Polygon(poly)
         best = max(found, key=lambda s: g.intersection(s.shape()).area / g.union(s.shape()).area)
         assert g.intersection(best.shape()).area / g.union(best.shape()).area >= 0.8 and best.type == kind
+
+
+def test_worn_lines_in_pieces():
+    """Every line broken into 2-3 pieces with gaps of 0.3-1.0 m (worn paint the line map cannot bridge)."""
+    parts = [perpendicular_row((0, 0), 0.4, 6), angled_row((0, 25), 0.4, 4, 45.0), parallel_row((-20, -20), 0.4, 3),
+             double_row((40, 0), 0.4, 3)]
+    lines = [l for p in parts for l in p[0]]
+    truth = [t for p in parts for t in p[1]]
+    rng = np.random.default_rng(13)
+    pieces = []
+    for a, b in lines:
+        a, b = np.asarray(a), np.asarray(b)
+        length = np.linalg.norm(b - a)
+        while True:  # 1-2 gaps of 0.3-1.0 m, every piece at least 0.5 m long
+            n_gaps = 1 if length < 4.0 else int(rng.integers(1, 3))
+            gaps = rng.uniform(0.3, 1.0, n_gaps)
+            cuts = np.sort(rng.uniform(0.0, length - gaps.sum(), n_gaps))
+            ends = np.concatenate(([0.0], cuts + np.cumsum(gaps) - gaps, [length - gaps.sum()]))
+            if np.all(np.diff(ends) >= 0.5):
+                break
+        t = 0.0
+        for k in range(n_gaps + 1):
+            t1 = t + (ends[k + 1] - ends[k])
+            pieces.append((a + t / length * (b - a), a + t1 / length * (b - a)))
+            t = t1 + (gaps[k] if k < n_gaps else 0.0)
+    _check((pieces, truth), seed=14)
