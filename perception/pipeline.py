@@ -152,15 +152,23 @@ class Pipeline:
         depth: np.ndarray | None = None,
         scan: Any = None,
     ) -> PerceptionResult:
-        """Process one (H,W,3) uint8 RGB frame of the camera ``intrinsics`` mounted at ``mount``."""
+        """Process one (H,W,3) uint8 RGB frame of the camera ``intrinsics`` mounted at ``mount``.
+
+        ``depth`` (H,W) [m] goes to the vehicle detector (with the mask and the unscaled ``intrinsics``),
+        ``scan`` to the guideline extractor. A segmenter that returns its mask at another resolution is
+        handled (the BEV uses ``intrinsics.scaled``).
+        """
         if image.shape[:2] != (intrinsics.height, intrinsics.width):
             raise ValueError(
                 f"image is {image.shape[1]}x{image.shape[0]} but the intrinsics are "
                 f"{intrinsics.width}x{intrinsics.height}"
             )
-        warper, mask_filter = self._geometry(intrinsics, mount)
         spec, clock = self.config.bev, _StageClock()
         mask = clock.run("segment", self.segmenter.segment, image)  # 1. per-pixel classes
+        mask_intr = intrinsics  # the camera as the mask sees it (scaled only if needed: a new key rebuilds)
+        if mask.shape != image.shape[:2]:
+            mask_intr = intrinsics.scaled(mask.shape[1], mask.shape[0])
+        warper, mask_filter = self._geometry(mask_intr, mount)
         footprints = clock.run("vehicles", self._vehicles, mask, intrinsics, mount, depth)  # 2. 3D vehicles
         bev = clock.run("ipm", warper.warp, cv2.compare(mask, int(SegClass.MARKING), cv2.CMP_EQ))  # 3. IPM
         filtered, blobs = clock.run("filter", mask_filter.apply_labelled, bev)  # 4. mask filter

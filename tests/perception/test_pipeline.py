@@ -1,5 +1,6 @@
 """The whole camera pipeline on ray-cast synthetic lots: lines recovered in base_link, slots, timing."""
 
+import cv2
 import numpy as np
 import pytest
 
@@ -98,6 +99,27 @@ def test_same_frame_same_result(run):
     mount, _, rgb, pipe, res = run
     again = pipe.step(rgb, INTR, mount)
     assert again.lines == res.lines
+
+
+class HalfResolution:
+    """A segmenter that answers at half resolution (as a CNN on a downscaled input may)."""
+
+    def segment(self, rgb):
+        full = ClassicalSegmenter().segment(rgb)
+        return cv2.resize(full, (rgb.shape[1] // 2, rgb.shape[0] // 2), interpolation=cv2.INTER_NEAREST)
+
+
+def test_mask_at_another_resolution_maps_to_the_same_metres(run):
+    mount, _, rgb, _, res = run
+    half = Pipeline(PerceptionConfig(), HalfResolution()).step(rgb, INTR, mount)
+    assert half.mask.shape == (240, 320) and len(half.lines) >= len(res.lines) - 1
+    for s in res.lines:
+        if s.length < 1.5:
+            continue
+        mid = (np.asarray(s.p0) + np.asarray(s.p1)) / 2
+        best = min(half.lines, key=lambda h: np.hypot(*((np.asarray(h.p0) + np.asarray(h.p1)) / 2 - mid)))
+        assert abs(abs(np.cos(best.angle - s.angle)) - 1.0) < 1e-2
+        assert np.hypot(*((np.asarray(best.p0) + np.asarray(best.p1)) / 2 - mid)) < 0.3
 
 
 class FakeVehicles:
