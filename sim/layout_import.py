@@ -688,6 +688,8 @@ def _route(lay: Layout, p: LotParams, spots: list[Spot], vehicles: list[Vehicle]
             if line.intersects(Polygon(v.footprint())):
                 raise ConfigError(f"{lay.source}: {it.name}: route crosses vehicle {v.id!r} (in spot {v.spot_id})")
         return _canonical_route(xy, p.route_spacing)
+    if not spots:
+        raise ConfigError(f"{lay.source}: no spots to plan a patrol route along; add a route LineString to the layout")
     passes = row_passes(spots, p.route_offset, lead=1.0)
     kwargs = dict(
         obstacles=[v.footprint() for v in vehicles] + [s.footprint for s in statics], keep_out=[s.polygon for s in spots],

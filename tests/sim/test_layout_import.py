@@ -335,3 +335,42 @@ def test_cli_with_a_bad_layout_exits_nonzero_with_one_line_and_writes_nothing(tm
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("spr: error:") and "'A03'" in lines[0], res.stderr
     assert not out.exists()
+
+
+def test_clockwise_rings_are_accepted_and_reoriented():
+    from sim.layout_import import read_layout
+
+    def reverse(f):
+        ring = f["geometry"]["coordinates"][0]
+        f["geometry"]["coordinates"][0] = ring[::-1]
+
+    fc = _mutate(_mutate(hand_layout(), "A03", reverse), "west-B", reverse)
+    a, b = read_layout(hand_layout()), read_layout(fc)
+    for kind in ("spot", "island"):
+        for x, y in zip(a.of(kind), b.of(kind)):
+            assert x.id == y.id and _same_ring(x.xy, y.xy, 1e-6)
+
+
+def test_generated_lot_layout_round_trips_with_fences_and_trees():
+    from sim.appearance import AppearanceParams, resolve_appearance
+    from sim.groundtruth import layout_collection
+    from sim.layout_import import lot_from_geojson
+    from sim.lot import generate_lot
+    from sim.world import world_spec, world_xml
+
+    params = LotParams(layout="angled", rows=2, spots_per_row=4, trees=True, buildings=1)
+    gen = generate_lot(params, np.random.default_rng(2))
+    texts = []
+    src = layout_collection(gen, PROJ)
+    for _ in range(2):
+        lot_rng, app_rng = np.random.default_rng(9).spawn(2)
+        lot = lot_from_geojson(src, params, lot_rng)
+        texts.append(world_xml(world_spec(lot, resolve_appearance(AppearanceParams(asphalt_texture=False), lot, app_rng))))
+        src = json.loads(json.dumps(layout_collection(lot, PROJ)))
+    assert texts[0] == texts[1]
+    kinds = {s.kind for s in lot.statics}
+    assert {"curb", "island", "pole", "fence", "tree", "building"} <= kinds
+    assert {v.spot_id for v in lot.vehicles} == {v.spot_id for v in gen.vehicles}
+    for v in lot.vehicles:  # the file's vehicles are kept (within the 0.1 mm grid)
+        g = next(w for w in gen.vehicles if w.id == v.id)
+        assert np.max(np.abs(v.footprint() - g.footprint())) < 1e-3
