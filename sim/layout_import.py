@@ -74,6 +74,8 @@ OVERLAP_TOL = 0.01
 """[m²] spot (and vehicle) overlaps larger than this are errors"""
 INSIDE_TOL = 0.05
 """[m] how far paint / spots / vehicles may reach outside the ``lot`` polygon"""
+ROW_GAP = 10.0
+"""[m] collinear spots facing the same way with a larger gap between entrances are separate rows"""
 CRS84 = ("urn:ogc:def:crs:OGC:1.3:CRS84", "urn:ogc:def:crs:OGC::CRS84", "EPSG:4326", "urn:ogc:def:crs:EPSG::4326")
 
 
@@ -428,35 +430,40 @@ def _markings(lay: Layout) -> list[Marking]:
     return out
 
 
-def _edge_blocked(lay: Layout, it: Item, i: int, others, structure, curbs, paint, area) -> bool:
-    """Is the side beyond edge i → i+1 of spot ``it`` closed (another spot, structure, a curb, paint along
-    it, or outside the lot)?"""
+def _edge_blocked(it: Item, i: int, k: int, closed, paint, area) -> bool:
+    """Is the side beyond edge i → i+1 of spot ``it`` (index ``k``) closed: another spot or structure
+    there, a curb within 0.8 m, paint along the edge, or outside the lot? ``closed`` / ``paint`` are
+    (STRtree, geometries) pairs: spots + structure footprints (curbs buffered by 0.8 m), marking buffers."""
     from shapely.geometry import LineString, Point
 
     a, b = it.xy[i], it.xy[(i + 1) % 4]
     mid = (a + b) / 2
-    out_dir = mid - it.xy.mean(axis=0)
     d = (b - a) / np.linalg.norm(b - a)
     nrm = np.array([-d[1], d[0]])
-    if nrm @ out_dir < 0:
+    if nrm @ (mid - it.xy.mean(axis=0)) < 0:
         nrm = -nrm
     probe = Point(mid + 1.0 * nrm)
-    if any(o.contains(probe) for o in others + structure) or any(c.distance(probe) < 0.8 for c in curbs):
+    tree, geoms = closed
+    if any(int(j) != k and geoms[int(j)].contains(probe) for j in tree.query(probe)):
         return True
     if area is not None and not area.contains(probe):
         return True
     edge = LineString([a, b])
-    return any(m.buffer(0.1).intersection(edge).length > 0.5 * edge.length for m in paint)
+    tree, geoms = paint
+    return any(geoms[int(j)].intersection(edge).length > 0.5 * edge.length for j in tree.query(edge))
 
 
 def _spots(lay: Layout) -> list[Spot]:
     from shapely.geometry import LineString, Polygon
 
+    from shapely.strtree import STRtree
+
     items = lay.of("spot")
-    polys = [Polygon(it.xy) for it in items]
-    structure = [Polygon(s.footprint) for s in _statics(lay) if s.kind != "curb"]
-    curbs = [LineString(it.xy) for it in lay.of("curb")]
-    paint = [LineString(it.xy) for it in lay.of("marking")]
+    closed = [Polygon(it.xy) for it in items]  # spot k is closed[k]
+    closed += [Polygon(s.footprint) for s in _statics(lay) if s.kind != "curb"]
+    closed += [LineString(it.xy).buffer(0.8) for it in lay.of("curb")]
+    paint = [LineString(it.xy).buffer(0.1) for it in lay.of("marking")]
+    closed_idx, paint_idx = (STRtree(closed), closed), (STRtree(paint), paint)
     lots = lay.of("lot")
     area = Polygon(lots[0].xy).buffer(INSIDE_TOL) if lots else None
     raw = []
@@ -475,8 +482,7 @@ def _spots(lay: Layout) -> list[Spot]:
             short = (0, 2) if pair_a <= pair_b else (1, 3)
             long = (1, 3) if short == (0, 2) else (0, 2)
             cand = long if it.props.get("type") == "parallel" else short
-            others = polys[:k] + polys[k + 1:]
-            free = [i for i in cand if not _edge_blocked(lay, it, i, others, structure, curbs, paint, area)]
+            free = [i for i in cand if not _edge_blocked(it, i, k, closed_idx, paint_idx, area)]
             if len(free) != 1:
                 why = "both sides are open" if len(free) == 2 else "no side is open"
                 raise ConfigError(f"{lay.source}: {it.name}: cannot tell the entrance ({why}); give an entrance property")
@@ -509,7 +515,7 @@ def _axis(it: Item, i: int) -> np.ndarray:
 
 def _with_rows(raw) -> list[Spot]:
     """Spots with row indices: a row = spots facing the same way whose entrances lie on one line without
-    gaps over 1 m (the route makes one pass per row)."""
+    gaps over ``ROW_GAP`` (the route makes one pass per row)."""
     info = []
     for it, i, e in raw:
         ax = _axis(it, i)
@@ -535,7 +541,7 @@ def _with_rows(raw) -> list[Spot]:
         for k in span[1:]:
             prev_end = max(float(p @ d0) for p in info[cur[-1]][1])
             start = min(float(p @ d0) for p in info[k][1])
-            if start - prev_end > 1.0:
+            if start - prev_end > ROW_GAP:
                 split.append(cur)
                 cur = []
             cur.append(k)
