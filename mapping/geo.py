@@ -24,6 +24,8 @@ class LocalProjection:
     def __post_init__(self) -> None:
         if not (-90.0 <= self.lat0 <= 90.0 and -180.0 <= self.lon0 <= 180.0):
             raise ValueError(f"origin lat={self.lat0}, lon={self.lon0} is not a WGS84 coordinate")
+        object.__setattr__(self, "lat0", float(self.lat0))
+        object.__setattr__(self, "lon0", float(self.lon0))
         local = CRS.from_proj4(f"+proj=aeqd +lat_0={self.lat0!r} +lon_0={self.lon0!r} +datum=WGS84 +units=m")
         object.__setattr__(self, "_fwd", Transformer.from_crs(local, "EPSG:4326", always_xy=True))
         object.__setattr__(self, "_inv", Transformer.from_crs("EPSG:4326", local, always_xy=True))

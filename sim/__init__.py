@@ -2,6 +2,12 @@
 the Gymnasium env, scenario runner, sweeps, tuning, datasets and scoring. Importing it registers
 ``spr/Patrol-v0``."""
 
+import os
+
+# Headless CPU rendering unless the user chose a GL backend (must be set before mujoco is imported).
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
 from gymnasium.envs.registration import register as _register
 from gymnasium.envs.registration import registry as _registry
 

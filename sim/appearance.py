@@ -29,7 +29,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "sun_intensity": (0.9, 1.0),
         "ambient": 0.38,
         "shadows": True,
-        "shadowsize": 4096,
+        "shadowsize": 2048,
         "wear_gap_rate": 0.35,
         "wear_fade": (0.15, 0.5),
         "wear_max_gap_share": 0.18,
@@ -48,7 +48,7 @@ class AppearanceParams(Strict):
     sun_elevation_deg: tuple[float, float] = Field((35.0, 70.0), description="[deg] range (lo = value when fixed)")
     sun_intensity: tuple[float, float] = Field((0.6, 0.85), description="directional diffuse, range")
     ambient: float = Field(0.35, ge=0.0, le=1.0)
-    shadows: bool = True
+    shadows: bool = Field(False, description="cast shadows (about 3x the render cost on a CPU renderer; on in 'hard')")
     shadowsize: int = Field(2048, ge=256, le=8192)
     sky: bool = Field(True, description="gradient skybox (else a black background; ~10 % faster renders)")
     asphalt_texture: bool = True

@@ -236,6 +236,17 @@ class SimRobot:
         mujoco.mju_quat2Mat(r, self.data.qpos[self._root_q + 3 : self._root_q + 7])
         return math.acos(min(1.0, max(-1.0, float(r[8]))))
 
+    def label_images(self) -> dict[str, Any]:
+        """Ground-truth label images (:class:`sim.sensors.labels.LabelImage`) of every camera plug-in at
+        the current state, by camera name. For scoring and datasets only; never part of a SensorFrame."""
+        return {
+            s.name: s.label_image(self.model, self.data, self.clock()) for s in self._plugins if hasattr(s, "label_image")
+        }
+
+    def camera_images(self) -> dict[str, Any]:
+        """Render every camera plug-in now (outside the sensor schedule): for start views and datasets."""
+        return {s.name: s.sample(self.model, self.data, self.clock()) for s in self._plugins if s.field == "cameras"}
+
     def set_pose(self, pose: Pose2) -> None:
         """Place base_link at ``pose`` on the ground, at rest (velocities zeroed, steering kept)."""
         d = self.data

@@ -12,9 +12,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, model_validator, field_validator, model_validator
 
-from robot.config import RobotConfig, Strict, load_toml, set_dotted, validate
+from robot.config import PATROL_CAMERAS, RobotConfig, SensorsConfig, Strict, load_toml, set_dotted, validate
+from robot.stack import StackConfig
 from sim.appearance import AppearanceParams
 from sim.lot import LotParams
 
@@ -53,9 +54,13 @@ class Scenario(Strict):
     origin: Origin = Origin()
     lot: LotParams = DEFAULT_LOT
     appearance: AppearanceParams = AppearanceParams()
-    robot: RobotConfig = RobotConfig()
+    robot: RobotConfig = Field(
+        RobotConfig(sensors=SensorsConfig(cameras=PATROL_CAMERAS)),
+        description="the robot; its cameras default to the patrol pair (left/right) unless the file lists them",
+    )
     duration_s: float = Field(600.0, gt=0.0, le=86400.0, description="[s] sim time limit of a run")
     patrol: PatrolSettings = PatrolSettings()
+    stack: StackConfig = StackConfig()
     layout_file: str | None = Field(
         None, description="GeoJSON layout (docs/layout.md) built instead of the generator's lot; its origin is the map origin"
     )
@@ -83,6 +88,17 @@ class Scenario(Strict):
             layout_origin(v)  # a ConfigError (ValueError) names the file and the problem
         return v
 
+    @model_validator(mode="before")
+    @classmethod
+    def _patrol_cameras_by_default(cls, data: Any) -> Any:
+        """A scenario's robot looks sideways at the stalls it passes unless the file names its cameras."""
+        if isinstance(data, dict) and isinstance(data.get("robot"), dict):
+            robot = dict(data["robot"])
+            sensors = robot.get("sensors", {})
+            if isinstance(sensors, dict) and "cameras" not in sensors:
+                robot["sensors"] = {**sensors, "cameras": [c.model_dump() for c in PATROL_CAMERAS]}
+                data = {**data, "robot": robot}
+        return data
 
     def rngs(self) -> tuple[np.random.Generator, np.random.Generator]:
         """Independent generators for (lot, appearance), both from ``seed``."""

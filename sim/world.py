@@ -69,6 +69,7 @@ def world_spec(lot: Lot, appearance: Appearance, robot: RobotConfig | None = Non
     spec.visual.map.znear = _r(0.02 / spec.stat.extent)  # 2 cm near plane
     spec.visual.map.zfar = _r(400.0 / spec.stat.extent)
     spec.visual.quality.shadowsize = appearance.shadowsize
+    spec.visual.quality.offsamples = 0  # no MSAA: a real sensor has none, and it costs ~2/3 of a frame on llvmpipe
     spec.visual.headlight.ambient = [appearance.ambient] * 3
     spec.visual.headlight.diffuse = [0.1] * 3
     spec.visual.headlight.specular = [0.0] * 3

@@ -27,6 +27,37 @@ def build_world(scenario):
     return lot, appearance, spec
 
 
+def render_start_views(spec, scenario, lot) -> dict[str, bytes]:
+    """``camera_<name>.png`` of every enabled camera from the start pose, anonymised (plates blurred)
+    like every image the project writes to disk."""
+    import cv2
+    import numpy as np
+
+    from perception.anonymize import Anonymizer
+    from sim.backend import SimRobot
+    from sim.sensors.factory import make_sensors
+    from sim.world import compile_world
+
+    model = compile_world(spec)
+    rng_backend, rng_sensors = np.random.default_rng([scenario.seed, 11]).spawn(2)
+    cams = [s for s in make_sensors(model, scenario.robot, rng_sensors) if s.field == "cameras"]
+    robot = SimRobot(model, scenario.robot, rng_backend, (scenario.origin.lat, scenario.origin.lon),
+                     physics_dt=0.001, sensors=cams)
+    try:
+        robot.set_pose(lot.start)
+        labels = robot.label_images()
+        anonymize = Anonymizer(cascades=())
+        out = {}
+        for name, img in robot.camera_images().items():
+            seg = labels[name].to_seg_classes() if name in labels else None
+            rgb, _ = anonymize(img.image, seg)
+            ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            out[f"camera_{name}.png"] = png.tobytes()
+        return out
+    finally:
+        robot.close()
+
+
 def register(cli) -> None:
     @cli.app.command("world")
     def world(
@@ -80,8 +111,7 @@ def register(cli) -> None:
         if sc.layout_file:
             files["layout.geojson"] = layout_text(lot, proj).encode()
         files["top.png"] = top_png(lot)
-        # camera_<name>.png from the start pose: the lead adds `render_start_views(spec, scenario, out)` here
-        # once the camera sensor (sim/sensors/camera.py) exists.
+        files.update(render_start_views(spec, sc, lot))
         for name, data in files.items():
             atomic_write_bytes(out / name, data)
         n_occ = len(lot.vehicles)

@@ -39,7 +39,13 @@ def test_world_command_writes_everything(tmp_path):
     out = tmp_path / "w"
     res = _run("tiny", "--out", str(out))
     assert res.exit_code == 0, res.output
-    assert sorted(p.name for p in out.iterdir()) == ["asphalt.png", "groundtruth.geojson", "route.json", "top.png", "world.xml"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        "asphalt.png", "camera_left.png", "camera_right.png", "groundtruth.geojson", "route.json", "top.png", "world.xml"
+    ]
+    import cv2
+
+    view = cv2.imread(str(out / "camera_left.png"))
+    assert view is not None and view.shape == (480, 640, 3) and view.std() > 5  # a real render, not a blank
     model = mujoco.MjModel.from_xml_path(str(out / "world.xml"))
     assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "spr/chassis") >= 0
     fc = json.loads((out / "groundtruth.geojson").read_text())
@@ -62,7 +68,7 @@ def test_same_seed_same_bytes_other_seed_differs(tmp_path):
 def test_hard_appearance_option(tmp_path):
     assert _run("tiny", "--appearance", "hard", "--out", str(tmp_path / "h")).exit_code == 0
     model = mujoco.MjModel.from_xml_path(str(tmp_path / "h" / "world.xml"))
-    assert model.vis.quality.shadowsize == 4096
+    assert model.vis.quality.shadowsize == 2048
     d = model.light_dir[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_LIGHT, "static/sun")]
     assert -d[2] < 0.35  # sun below ~20° elevation
 

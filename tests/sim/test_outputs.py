@@ -37,3 +37,8 @@ def test_atomic_write_replaces(tmp_path):
     atomic_write_text(p, "1")
     atomic_write_text(p, "2")
     assert p.read_text() == "2" and len(list(tmp_path.iterdir())) == 1
+
+
+def test_written_files_get_the_usual_permissions(tmp_path):
+    p = atomic_write_text(tmp_path / "x.txt", "1")
+    assert p.stat().st_mode & 0o044 == 0o044  # group/other readable like any file the user writes

@@ -156,7 +156,7 @@ def test_structure_geoms_are_named_by_kind():
 
 
 def test_appearance_switches_reach_the_model():
-    base = AppearanceParams(texture_px_per_m=4.0, randomize_sun=False, sun_azimuth_deg=90.0, sun_elevation_deg=(30.0, 40.0))
+    base = AppearanceParams(texture_px_per_m=4.0, randomize_sun=False, sun_azimuth_deg=90.0, sun_elevation_deg=(30.0, 40.0), shadows=True)
     _, _, spec = _build(app=base, robot=False)
     m = compile_world(spec)
     lid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_LIGHT, "static/sun")
@@ -172,9 +172,9 @@ def test_appearance_switches_reach_the_model():
     geoms = _names(m, mujoco.mjtObj.mjOBJ_GEOM, m.ngeom)
     assert sum(g.startswith("marking/") for g in geoms) == len(lot.markings)
     hard = preset("hard")
-    assert hard.sun_elevation_deg[1] <= 20.0 and hard.shadowsize == 4096 and hard.shadows
+    assert hard.sun_elevation_deg[1] <= 20.0 and hard.shadowsize == 2048 and hard.shadows
     tweaked = AppearanceParams.model_validate({"preset": "hard", "shadows": False})
-    assert tweaked.shadowsize == 4096 and not tweaked.shadows
+    assert tweaked.shadowsize == 2048 and not tweaked.shadows
     rng = np.random.default_rng(0)
     lot = generate_lot(LotParams(rows=2, spots_per_row=4), rng)
     ha = resolve_appearance(AppearanceParams(preset="hard", texture_px_per_m=4.0), lot, np.random.default_rng(1))

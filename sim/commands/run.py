@@ -1,0 +1,94 @@
+"""``spr run``: patrol a lot closed loop and write map, metrics and report (DESIGN.md §11–§13)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def scenario_overrides(seed=None, layout=None, appearance=None, segmenter=None) -> dict:
+    """Command-line options as dotted scenario overrides (shared by the jobs that run a scenario)."""
+    o: dict = {}
+    if seed is not None:
+        o["seed"] = seed
+    if layout is not None:
+        o["lot.layout"] = layout
+        if layout != "mixed":
+            o["lot.row_types"] = None
+    if appearance is not None:
+        o["appearance.preset"] = appearance
+    if segmenter is not None:
+        o["stack.perception.segmenter"] = segmenter
+    return o
+
+
+def register(cli) -> None:
+    @cli.app.command("run")
+    def run(
+        scenario: Optional[str] = typer.Argument(None, help="scenario TOML (or a name in scenarios/); default: built in"),
+        out: Path = typer.Option(Path("out/run"), "--out", help="output folder (replaced when the run finishes)"),
+        seed: Optional[int] = typer.Option(None, "--seed", help="override the scenario seed"),
+        layout: Optional[str] = typer.Option(None, "--layout", help="perpendicular|angled|parallel|cluster2x2|mixed"),
+        appearance: Optional[str] = typer.Option(None, "--appearance", help="default|hard"),
+        segmenter: Optional[str] = typer.Option(None, "--segmenter", help="cnn|classical"),
+        rerun: Optional[Path] = typer.Option(None, "--rerun", help="also write a rerun recording (.rrd)"),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+    ) -> None:
+        """Patrol the scenario's lot on the estimated pose; write map.geojson, groundtruth.geojson, map.png,
+        metrics.json, config.resolved.toml, report.md (and the .rrd with --rerun)."""
+        from rich.console import Console
+        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        from sim.outputs import check_output_dir
+        from sim.run import run as run_patrol
+        from sim.scenario import load_scenario, resolve_path
+
+        check_output_dir(out)
+        if rerun is not None and rerun.exists() and rerun.is_dir():
+            raise typer.BadParameter(f"{rerun} is a folder", param_hint="--rerun")
+        path = resolve_path(scenario) if scenario else None
+        if path is not None and not path.is_file():
+            from robot.config import ConfigError
+
+            raise ConfigError(f"{path}: no such scenario file")
+        sc = load_scenario(path, scenario_overrides(seed, layout, appearance, segmenter))
+        console = Console(stderr=True)
+        with Progress(TextColumn("[bold]patrol"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
+                      TextColumn("sim {task.fields[t]:.0f} s"), TimeElapsedColumn(), TimeRemainingColumn(),
+                      console=console, disable=quiet, transient=True) as bar:
+            task = bar.add_task("patrol", total=1.0, t=0.0)
+            result = run_patrol(sc, out, rerun, progress=lambda f, t: bar.update(task, completed=f, t=t))
+        summary(result, out, console)
+
+
+def summary(result, out, console) -> None:
+    from rich.table import Table
+
+    m = result.metrics
+    t = Table(title=f"spr run → {out}", show_header=True)
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+
+    def f(x, nd=3):
+        return "–" if x is None else (f"{x:.{nd}f}" if isinstance(x, float) else str(x))
+
+    sp, oc, mk = m["spots"]["overall"], m["occupancy"]["overall"], m["markings"]
+    loc = m.get("localisation", {}).get("stack", {})
+    rows = [
+        ("spots precision / recall / F1", f"{f(sp['precision'])} / {f(sp['recall'])} / {f(sp['f1'])}"),
+        ("spots TP / FN / FP", f"{sp['tp']} / {sp['fn']} / {sp['fp']}"),
+        ("occupancy accuracy", f(oc["accuracy"])),
+        ("markings recall / precision", f"{f(mk['recall'])} / {f(mk['precision'])}"),
+        ("endpoint error median [m]", f(mk["endpoint_error_median_m"])),
+        ("ATE RMSE [m]", f(loc.get("ate_rmse_m"))),
+        ("cross-track RMSE [m]", f(m.get("control", {}).get("cross_track_rmse_m"))),
+        ("sim / wall time [s]", f"{result.sim_time:.1f} / {result.wall_time:.1f}"),
+        ("real-time factor", f(result.real_time_factor, 2)),
+        ("patrol completed", str(m["run"]["patrol_completed"])),
+    ]
+    for k, v in rows:
+        t.add_row(k, v)
+    console.print(t)
+    console.print(f"wrote {', '.join(result.files)}")
