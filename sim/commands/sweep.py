@@ -78,9 +78,9 @@ def register(cli) -> None:
 
     @cli.bench.command("sweep")
     def bench_cmd(
-        runs: int = typer.Option(4, min=2, max=1000, help="runs per measurement"),
+        runs: int = typer.Option(6, min=2, max=1000, help="runs per measurement"),
         job: str = typer.Option("drive", help="job of the benchmark sweep (drive, tune or run)"),
-        seconds: float = typer.Option(4.0, min=0.1, help="drive job: simulated seconds per run"),
+        seconds: float = typer.Option(15.0, min=0.1, help="drive job: simulated seconds per run"),
         ray: bool = typer.Option(True, "--ray/--no-ray", help="also measure the Ray backend"),
         json_out: bool = typer.Option(False, "--json", help="print one JSON object"),
     ) -> None:

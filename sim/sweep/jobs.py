@@ -123,12 +123,14 @@ def pick(metrics: dict, dotted: str) -> Any:
 
 def execute(task: dict) -> dict:
     """Run one task in this process and return its record (never raises for a job error):
-    ``{"key", "status": "ok"|"error", "error", "metrics": {name: value}, "missing": [names], "run_s"}``."""
+    ``{"key", "status": "ok"|"error", "error", "metrics": {name: value}, "missing": [names], "run_s", "cpu_s"}``
+    (wall and CPU time of this process inside the run [s])."""
     from robot.config import validate
     from sim.scenario import Scenario
 
-    t0 = time.perf_counter()
-    rec = {"key": task["key"], "status": "ok", "error": "", "metrics": {}, "missing": [], "run_s": math.nan}
+    t0, c0 = time.perf_counter(), time.process_time()
+    rec = {"key": task["key"], "status": "ok", "error": "", "metrics": {}, "missing": [], "run_s": math.nan,
+           "cpu_s": math.nan}
     try:
         sc = validate(Scenario, task["scenario"], f"run {task['key']}")
         fn = resolve_job(task["job"])
@@ -145,4 +147,5 @@ def execute(task: dict) -> dict:
         where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
         rec["error"] = f"{type(err).__name__}: {err}{where}".replace("\n", " ")[:500]
     rec["run_s"] = time.perf_counter() - t0
+    rec["cpu_s"] = time.process_time() - c0
     return rec

@@ -9,6 +9,7 @@ recorded with the reason. Nothing a run does reaches the parent except its resul
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing as mp
 import os
 import signal
@@ -16,18 +17,54 @@ import time
 from multiprocessing.connection import wait as mp_wait
 
 KILL_GRACE_S = 2.0  # [s] between terminate and kill when stopping a worker
+SINGLE_THREAD = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
+"""One run per CPU: numeric libraries in a worker stay single-threaded unless the user set otherwise."""
 
 
-def warm_up() -> None:
-    """Import what every run needs before the worker reports ready (so a run's time limit does not pay
-    for interpreter start-up and imports, which take tens of seconds on a loaded machine)."""
+@contextlib.contextmanager
+def _child_env():
+    """The environment a worker starts with (spawn copies it): single-threaded numeric libraries (set
+    before the child imports numpy) and headless MuJoCo rendering; the parent's own is restored."""
+    saved = {k: os.environ.get(k) for k in SINGLE_THREAD + ("MUJOCO_GL",)}
+    for k in SINGLE_THREAD:
+        os.environ.setdefault(k, "1")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        yield
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+WARM_MODULES = {
+    "run": ("sim.run", "sim.backend", "sim.commands.world", "sim.sensors.factory", "sim.world", "sim.groundtruth", "sim.report"),
+    "drive": ("sim.commands.drive", "sim.backend", "sim.robot_model"),
+    "tune": ("sim.tune", "sim.backend", "sim.robot_model", "robot.lowlevel"),
+}
+
+
+def warm_up(job: str = "") -> None:
+    """Import what every run of ``job`` needs before the worker reports ready (so a run's time limit and
+    the first run's time do not pay for interpreter start-up and imports, tens of seconds on a loaded
+    machine)."""
+    import importlib
+
     import sim.scenario  # noqa: F401  (pulls in the robot stack, perception and mapping)
     import sim.sweep.jobs  # noqa: F401
 
+    for name in WARM_MODULES.get(job, (job.partition(":")[0],) if ":" in job else ()):
+        try:
+            importlib.import_module(name)
+        except ImportError:  # the job itself will report it
+            pass
 
-def _worker_main(conn) -> None:
+
+def _worker_main(conn, job: str) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    warm_up()
+    warm_up(job)
     from sim.sweep.jobs import execute
 
     conn.send(("ready", os.getpid()))
@@ -42,11 +79,12 @@ def _worker_main(conn) -> None:
 
 
 class _Worker:
-    def __init__(self, ctx):
+    def __init__(self, ctx, job: str):
         parent, child = ctx.Pipe(duplex=True)
         self.conn = parent
-        self.proc = ctx.Process(target=_worker_main, args=(child,), daemon=True, name="spr-sweep-worker")
-        self.proc.start()
+        self.proc = ctx.Process(target=_worker_main, args=(child, job), daemon=True, name="spr-sweep-worker")
+        with _child_env():
+            self.proc.start()
         child.close()
         self.ready = False
         self.task: dict | None = None
@@ -76,14 +114,14 @@ class LocalPool:
     name = "local"
     MAX_WARMUP_DEATHS = 3
 
-    def __init__(self, workers: int):
+    def __init__(self, workers: int, job: str = ""):
         if workers < 1:
             raise ValueError("workers must be >= 1")
-        os.environ.setdefault("MUJOCO_GL", "egl")
         self._ctx = mp.get_context("spawn")
         self.workers = workers
         self._deaths = 0
-        self._pool: list[_Worker] = [_Worker(self._ctx) for _ in range(workers)]
+        self._job = job
+        self._pool: list[_Worker] = [_Worker(self._ctx, self._job) for _ in range(workers)]
 
     @property
     def idle(self) -> int:
@@ -103,7 +141,7 @@ class LocalPool:
 
     def _replace(self, i: int) -> None:
         self._pool[i].stop(kill=True)
-        self._pool[i] = _Worker(self._ctx)
+        self._pool[i] = _Worker(self._ctx, self._job)
 
     def _fail(self, i: int, reason: str) -> dict:
         w = self._pool[i]

@@ -44,10 +44,10 @@ def _local_pythonpath() -> str:
 def _runner_class(ray):
     @ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)
     class SweepRunner:
-        def __init__(self):
+        def __init__(self, job: str):
             from sim.sweep.local import warm_up
 
-            warm_up()
+            warm_up(job)
 
         def ready(self) -> int:
             return os.getpid()
@@ -61,8 +61,8 @@ def _runner_class(ray):
 
 
 class _Slot:
-    def __init__(self, cls):
-        self.actor = cls.remote()
+    def __init__(self, cls, job: str):
+        self.actor = cls.remote(job)
         self.ready_ref = self.actor.ready.remote()
         self.ref = None
         self.task: dict | None = None
@@ -73,10 +73,12 @@ class RayPool:
     name = "ray"
     MAX_WARMUP_DEATHS = 3
 
-    def __init__(self, workers: int | None, address: str | None = None):
+    def __init__(self, workers: int | None, address: str | None = None, job: str = ""):
         ray = import_ray()
         self._ray = ray
-        env = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+        from sim.sweep.local import SINGLE_THREAD
+
+        env = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), **{k: os.environ.get(k, "1") for k in SINGLE_THREAD}}
         self._started = False
         if not ray.is_initialized():
             if address is None:
@@ -90,7 +92,8 @@ class RayPool:
         self.workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         self._cls = _runner_class(ray)
         self._deaths = 0
-        self._slots = [_Slot(self._cls) for _ in range(self.workers)]
+        self._job = job
+        self._slots = [_Slot(self._cls, self._job) for _ in range(self.workers)]
 
     @property
     def idle(self) -> int:
@@ -113,7 +116,7 @@ class RayPool:
             self._ray.kill(self._slots[i].actor, no_restart=True)
         except Exception:
             pass
-        self._slots[i] = _Slot(self._cls)
+        self._slots[i] = _Slot(self._cls, self._job)
 
     def _fail(self, i: int, reason: str) -> dict:
         s = self._slots[i]

@@ -10,6 +10,7 @@ returns with ``interrupted``; the same call later runs only what is missing.
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -32,24 +33,30 @@ class SweepOutcome:
     interrupted: bool = False
     wall_s: float = 0.0
     run_s: float = 0.0  # sum of the time spent inside the jobs [s]
+    cpu_s: float = 0.0  # sum of the CPU time of the workers inside the jobs [s]
     slot_s: float = 0.0  # sum of dispatch-to-result times [s]
+    busy_wall_s: float = 0.0  # first dispatch to last result [s] (throughput without pool start-up)
 
     @property
     def ok(self) -> int:
         return len(self.executed) - len(self.failed)
 
 
-def make_backend(backend: str, workers: int | None, address: str | None):
+def _finite(v) -> float:
+    return v if isinstance(v, float) and math.isfinite(v) else 0.0
+
+
+def make_backend(backend: str, workers: int | None, address: str | None, job: str = ""):
     if backend == "local":
         if address is not None:
             raise ConfigError("--address: only for --backend ray")
         from sim.sweep.local import LocalPool
 
-        return LocalPool(workers or os.cpu_count() or 1)
+        return LocalPool(workers or os.cpu_count() or 1, job)
     if backend == "ray":
         from sim.sweep.ray_backend import RayPool
 
-        return RayPool(workers, address)
+        return RayPool(workers, address, job)
     raise ConfigError(f"--backend: expected local or ray, got {backend!r}")
 
 
@@ -64,7 +71,7 @@ def row_of(run: RunSpec, rec: dict, backend: str) -> dict:
     if rec["status"] == "ok" and rec.get("missing"):
         err = "missing metrics: " + ", ".join(rec["missing"])
     return {"key": run.key, "index": run.index, "status": rec["status"], "error": err, "seed": run.seed,
-            "repeat": run.repeat, **run.params, **rec.get("metrics", {}), "run_s": rec.get("run_s"),
+            "repeat": run.repeat, **run.params, **rec.get("metrics", {}), "run_s": rec.get("run_s"), "cpu_s": rec.get("cpu_s"),
             "wall_s": rec.get("wall_s"), "backend": backend}
 
 
@@ -80,10 +87,12 @@ def pending_runs(sweep: Sweep, rows: list[dict], retry_failed: bool = False) -> 
 
 def run_sweep(sweep: Sweep, out: str | Path, backend: str = "local", workers: int | None = None,
               address: str | None = None, retry_failed: bool = False,
-              progress: Callable[[int, int, dict | None], None] | None = None) -> SweepOutcome:
+              progress: Callable[[int, int, dict | None], None] | None = None,
+              warm_all: bool = False) -> SweepOutcome:
     """Run every missing run of ``sweep`` into ``out`` (``results.csv``, ``sweep.json``, ``runs/``).
 
-    ``progress(done, total, row)`` is called once at the start (row None) and after every run."""
+    ``progress(done, total, row)`` is called once at the start (row None) and after every run.
+    ``warm_all``: dispatch nothing until every worker has warmed up (benchmarks)."""
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a folder")
@@ -99,11 +108,15 @@ def run_sweep(sweep: Sweep, out: str | Path, backend: str = "local", workers: in
         return outcome
     by_key = {r.key: r for r in todo}
     queue = list(todo)
-    pool = make_backend(backend, workers, address)
+    pool = make_backend(backend, workers, address, sweep.file.job)
+    t_first = t_last = None
     try:
+        while warm_all and pool.idle < pool.workers:
+            pool.wait(POLL_S)
         while queue or pool.busy:
             while queue and pool.idle > 0:
                 pool.submit(task_of(sweep, queue.pop(0), out))
+                t_first = t_first or time.perf_counter()
             for rec in pool.wait(POLL_S):
                 run = by_key[rec["key"]]
                 row = row_of(run, rec, pool.name)
@@ -111,9 +124,11 @@ def run_sweep(sweep: Sweep, out: str | Path, backend: str = "local", workers: in
                 outcome.executed.append(run.key)
                 if rec["status"] != "ok":
                     outcome.failed.append(run.key)
-                outcome.run_s += rec["run_s"] if rec.get("run_s") == rec.get("run_s") else 0.0
+                outcome.run_s += _finite(rec.get("run_s"))
+                outcome.cpu_s += _finite(rec.get("cpu_s"))
                 outcome.slot_s += rec.get("wall_s") or 0.0
                 done += 1
+                t_last = time.perf_counter()
                 if progress is not None:
                     progress(done, outcome.total, row)
     except KeyboardInterrupt:
@@ -124,4 +139,6 @@ def run_sweep(sweep: Sweep, out: str | Path, backend: str = "local", workers: in
         if pool is not None:
             pool.close()
         outcome.wall_s = time.perf_counter() - t0
+        if t_first is not None and t_last is not None:
+            outcome.busy_wall_s = t_last - t_first
     return outcome

@@ -69,10 +69,13 @@ def test_expansion_offsets_ranges_and_random_axes():
         ]})
     assert [r.key for r in again.runs] == [r.key for r in sw.runs]
     assert len({r.key for r in sw.runs}) == len(sw.runs)
-    # offset: added to the base camera pitch (30 deg) in the resolved scenario
+    # offset: added to the base scenario's camera pitch in the resolved scenario
+    from sim.scenario import load_scenario, resolve_path
+
+    p0 = load_scenario(resolve_path("tiny")).robot.sensors.cameras[0].mount.pitch_deg
     pitches = {r.params["robot.sensors.cameras.0.mount.pitch_deg"]:
                r.scenario_data["robot"]["sensors"]["cameras"][0]["mount"]["pitch_deg"] for r in sw.runs}
-    assert pitches == {-1.0: 29.0, 1.0: 31.0}
+    assert pitches == {-1.0: p0 - 1.0, 1.0: p0 + 1.0}
     # the tiny scenario's own values are kept where no axis touches them
     assert all(r.scenario_data["lot"]["spots_per_row"] == 4 for r in sw.runs)
 
@@ -171,3 +174,24 @@ def test_local_and_ray_give_identical_per_run_metrics(tmp_path):
     assert remote.failed == [] and len(remote.executed) == 6
     b = per_run(read_rows(tmp_path / "ray" / "results.csv"), names)
     assert a == b
+
+
+def test_cli_sweep_then_report(tmp_path):
+    from typer.testing import CliRunner
+
+    from sim.cli import app
+
+    f = tmp_path / "toy.toml"
+    f.write_text(f'name = "cli"\njob = "{TOY}"\njob_options = {{ raise_at = 1.0 }}\nmetrics = ["toy.score"]\n'
+                 '[base]\npath = "tiny"\n[[axes]]\npath = "patrol.speed"\nvalues = [0.5, 1.0]\n')
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["sweep", str(f), "--out", str(out), "--workers", "1"])
+    assert res.exit_code == 1, res.output  # one run failed: recorded, and the exit status says so
+    rows = read_rows(out / "results.csv")
+    assert sorted(r["status"] for r in rows) == ["error", "ok"]
+    res = CliRunner().invoke(app, ["sweep", "report", str(out)])
+    assert res.exit_code == 0, res.output
+    text = (out / "report.md").read_text()
+    assert "## Failed runs" in text and "forced failure" in text
+    res = CliRunner().invoke(app, ["sweep", str(tmp_path / "missing.toml"), "--out", str(out)])
+    assert isinstance(res.exception, ConfigError) and "missing.toml" in str(res.exception)
