@@ -654,8 +654,6 @@ def _vehicles(p: LotParams, spots: list[Spot], statics: list[Static], rng: np.ra
 # --------------------------------------------------------------------------------------------- entry
 def generate_lot(params: LotParams, rng: np.random.Generator) -> Lot:
     """Build the lot described by ``params``; all randomness from ``rng``. Raises ConfigError if impossible."""
-    from sim.route import Pass, propose_route, row_passes
-
     try:
         plan = _plan(params)
     except ValueError as err:  # params built without validation (model_construct)
@@ -669,11 +667,20 @@ def generate_lot(params: LotParams, rng: np.random.Generator) -> Lot:
     statics = _statics(params, plan, rng)
     vehicles = _vehicles(params, spots, statics, rng)
     bounds = (0.0, 0.0, float(plan.length), float(plan.width))
+    route, start = lot_route(params, spots, vehicles, statics, bounds)
+    return Lot(params, tuple(markings), tuple(spots), tuple(vehicles), tuple(statics), bounds, route, start)
+
+
+def lot_route(params: LotParams, spots, vehicles, statics, bounds: tuple[float, float, float, float]) -> tuple[np.ndarray, Pose2]:
+    """(route (N,2) [m], start pose) of a lot's patrol past ``spots``, clear of ``vehicles`` and ``statics``
+    (used by :func:`generate_lot`, and by ``sim.timeline`` for a lot whose vehicles changed)."""
+    from sim.route import Pass, propose_route, row_passes
+
     passes = row_passes(spots, params.route_offset, lead=1.0)
     if len(passes) % 2 == 1:
         # an odd pass count ends eastwards: come back west along the south side of aisle 0
         y = params.route_offset
-        passes.append(Pass((plan.length - params.end_aisle_width / 2, y), (params.end_aisle_width, y), transit=True))
+        passes.append(Pass((bounds[2] - params.end_aisle_width / 2, y), (params.end_aisle_width, y), transit=True))
     route, start = propose_route(
         passes,
         obstacles=[v.footprint() for v in vehicles] + [s.footprint for s in statics],
@@ -683,4 +690,4 @@ def generate_lot(params: LotParams, rng: np.random.Generator) -> Lot:
         clearance=params.route_clearance,
         spacing=params.route_spacing,
     )
-    return Lot(params, tuple(markings), tuple(spots), tuple(vehicles), tuple(statics), bounds, route, start)
+    return route, start

@@ -18,6 +18,7 @@ from robot.config import PATROL_CAMERAS, RobotConfig, SensorsConfig, Strict, loa
 from robot.stack import StackConfig
 from sim.appearance import AppearanceParams
 from sim.lot import LotParams
+from sim.timeline import TimelineSettings
 
 SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -61,6 +62,7 @@ class Scenario(Strict):
     duration_s: float = Field(600.0, gt=0.0, le=86400.0, description="[s] sim time limit of a run")
     patrol: PatrolSettings = PatrolSettings()
     stack: StackConfig = StackConfig()
+    timeline: TimelineSettings = Field(TimelineSettings(), description="multi-patrol runs (spr patrol): times, vehicle changes")
     layout_file: str | None = Field(
         None, description="GeoJSON layout (docs/layout.md) built instead of the generator's lot; its origin is the map origin"
     )
