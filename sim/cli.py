@@ -43,6 +43,7 @@ COMMAND_MODULES = [
     "sim.commands.dataset",
     "sim.commands.train",
     "sim.commands.sweep",
+    "sim.commands.record", "sim.commands.robot",
 ]
 
 

@@ -55,8 +55,9 @@ def stack_config_for(scenario: Scenario) -> StackConfig:
     return stack.model_copy(update={"patrol": p.model_copy(update={"laps": scenario.patrol.laps, "follower": follower})})
 
 
-def simulate(scenario: Scenario, recorder=None, progress=None) -> RunResult:
-    """Run the patrol; ``progress(fraction, sim_t)`` is called now and then."""
+def simulate(scenario: Scenario, recorder=None, progress=None, frame_hook=None) -> RunResult:
+    """Run the patrol; ``progress(fraction, sim_t)`` is called now and then; ``frame_hook(frame)``, if
+    given, sees every SensorFrame the stack gets (``spr record`` writes them to a log)."""
     from sim.backend import SimRobot
     from sim.commands.world import build_world
     from sim.sensors.factory import make_sensors
@@ -82,6 +83,8 @@ def simulate(scenario: Scenario, recorder=None, progress=None) -> RunResult:
     try:
         while not stack.done and t < scenario.duration_s:
             frame = robot.read()
+            if frame_hook is not None:
+                frame_hook(frame)
             cmd = stack.step(frame)
             robot.send(cmd)
             t += CONTROL_DT

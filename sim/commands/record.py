@@ -1,0 +1,118 @@
+"""``spr record``: a sim patrol written to a ROS log, for the replay backend (DESIGN.md §7).
+
+The patrol runs exactly as in ``spr run`` (:func:`sim.run.simulate`); every :class:`SensorFrame` the stack
+received is written with :class:`robot.logwriter.LogWriter`. Beside the log go
+
+* ``<log>.robot.toml`` — a ``robot.toml`` (:mod:`robot.robot_config`) with the scenario's robot and stack
+  config, origin, route and start pose, so that
+  ``spr robot run --config <log>.robot.toml --backend replay --log <log>`` replays the run through the
+  same stack;
+* ``<log>.map.geojson`` — the map the sim run produced, to compare the replayed map with.
+
+(``<log>`` without a ``.bag`` suffix.) Commands the stack sends on replay go nowhere: the log sets the
+motion, so with deterministic perception and mapping the replayed map equals the recorded one.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def sidecar(log: Path, what: str) -> Path:
+    """``<log>.<what>`` with a ``.bag`` suffix dropped (``run.bag`` -> ``run.robot.toml``)."""
+    base = log.with_suffix("") if log.suffix == ".bag" else log
+    return base.with_name(f"{base.name}.{what}")
+
+
+def run_config_text(sc, lot) -> str:
+    """The ``robot.toml`` that replays a recording of scenario ``sc`` on ``lot``."""
+    from robot.config import dump_toml
+    from robot.robot_config import OriginConfig, RobotRunConfig, RouteConfig, StartPose
+    from sim.run import CONTROL_DT, stack_config_for
+
+    cfg = RobotRunConfig(
+        name=sc.name, robot=sc.robot, stack=stack_config_for(sc),
+        origin=OriginConfig(lat=sc.origin.lat, lon=sc.origin.lon),
+        route=RouteConfig(waypoints=tuple((float(x), float(y)) for x, y in lot.route)),
+        start=StartPose(x=lot.start.x, y=lot.start.y, yaw_deg=math.degrees(lot.start.yaw)),
+        control_dt=CONTROL_DT,
+    )
+    head = f"# written by spr record from scenario {sc.name!r} (seed {sc.seed}); replay with\n" \
+           f"# spr robot run --config THIS --backend replay --log LOG\n"
+    return head + dump_toml(cfg)
+
+
+def record(sc, log: Path, fmt: str = "mcap", progress=None) -> dict:
+    """Simulate ``sc``, write the log and its two sidecars; returns a small summary."""
+    from mapping import geojson
+    from mapping.geo import LocalProjection
+    from robot.logwriter import LogWriter
+    from sim.outputs import atomic_write_text
+    from sim.run import map_collection, simulate
+
+    log = Path(log)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    writer = LogWriter(log, fmt)
+    frames = 0
+
+    def hook(frame) -> None:
+        nonlocal frames
+        writer.write_frame(frame)
+        frames += 1
+
+    try:
+        result = simulate(sc, progress=progress, frame_hook=hook)
+    except BaseException:
+        import shutil
+
+        writer._writer.close()  # no half-written log: drop the temporary file
+        shutil.rmtree(writer._tmp, ignore_errors=True) if writer._tmp.is_dir() else writer._tmp.unlink(missing_ok=True)
+        raise
+    writer.close()
+    proj = LocalProjection(sc.origin.lat, sc.origin.lon)
+    atomic_write_text(sidecar(log, "robot.toml"), run_config_text(sc, result.lot))
+    atomic_write_text(sidecar(log, "map.geojson"), geojson.dumps(map_collection(result.snapshot, proj)))
+    return {"frames": frames, "sim_time": result.sim_time, "wall_time": result.wall_time,
+            "spots": len(result.snapshot.spots), "segments": len(result.snapshot.segments)}
+
+
+def register(cli) -> None:
+    @cli.app.command("record")
+    def record_cmd(
+        scenario: Optional[str] = typer.Argument(None, help="scenario TOML (or a name in scenarios/); default: built in"),
+        out: Path = typer.Option(..., "--out", help="log to write: a rosbag2 folder (mcap/sqlite3) or a .bag file"),
+        fmt: Optional[str] = typer.Option(None, "--format", help="mcap|sqlite3|rosbag1 (default: rosbag1 for .bag, else mcap)"),
+        seed: Optional[int] = typer.Option(None, "--seed", help="override the scenario seed"),
+        duration: Optional[float] = typer.Option(None, "--duration", help="[s] override the scenario's sim time limit"),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
+    ) -> None:
+        """Run a sim patrol and write every sensor frame the stack got to a ROS log (+ robot.toml, map)."""
+        from robot.config import ConfigError
+        from sim.cli import fail
+        from sim.scenario import load_scenario, resolve_path
+
+        fmt = fmt or ("rosbag1" if out.suffix == ".bag" else "mcap")
+        if fmt not in ("mcap", "sqlite3", "rosbag1"):
+            fail(f"--format: {fmt!r} is not one of mcap, sqlite3, rosbag1")
+        if out.exists() and not out.is_dir() and fmt != "rosbag1":
+            fail(f"--out {out}: exists and is not a folder (a rosbag2 log is a folder)")
+        path = resolve_path(scenario) if scenario else None
+        if path is not None and not path.is_file():
+            raise ConfigError(f"{path}: no such scenario file")
+        overrides: dict = {}
+        if seed is not None:
+            overrides["seed"] = seed
+        if duration is not None:
+            overrides["duration_s"] = duration
+        sc = load_scenario(path, overrides)
+        prog = None if quiet else (lambda f, t: typer.echo(f"\r patrol {100 * f:5.1f} %  sim {t:6.1f} s", nl=False, err=True))
+        s = record(sc, out, fmt, progress=prog)
+        if not quiet:
+            typer.echo("", err=True)
+        typer.echo(f"spr record: {s['frames']} frames, {s['sim_time']:.1f} s sim in {s['wall_time']:.1f} s -> {out} "
+                   f"(+ {sidecar(out, 'robot.toml').name}, {sidecar(out, 'map.geojson').name}); "
+                   f"{s['spots']} spots, {s['segments']} markings")
