@@ -30,7 +30,9 @@ as one-line strings in ``SensorFrame.faults`` (and, when they start and end, in 
 A silent or corrupt VESC or MCU delivers no encoder reading — as does an MCU reporting an ENCODER fault —
 so the stack's :class:`robot.safety.SafetyLayer` brakes after its sensor timeout (latched). In addition
 :meth:`RealRobot.send` brakes the drive itself while a device listed in ``RealConfig.interlock`` is
-faulted (by default the LiDAR, whose silence would otherwise blind the obstacle stop).
+silent (by default the VESC and the MCU — also when they never answered, which the safety layer's
+sensor watchdog, armed by a first reading, does not catch — and the LiDAR, whose silence would blind
+the obstacle stop).
 
 ``send()`` maps :class:`ActuatorCommand` to the VESC (CURRENT → SET_CURRENT, DUTY → SET_DUTY, BRAKE →
 SET_CURRENT_BRAKE, RPM → SET_RPM with mechanical rpm × pole pairs) and to the MCU (PWM + e-stop flag);
@@ -134,7 +136,8 @@ class RealConfig(Strict):
     gnss: GnssPort = GnssPort()
     imu: ImuPort = ImuPort()
     cameras: tuple[CameraSource, ...] = ()
-    interlock: tuple[str, ...] = Field(("lidar",), description="roles whose fault brakes the drive in send()")
+    interlock: tuple[str, ...] = Field(("vesc", "steering", "lidar"),
+                                       description="roles whose silence brakes the drive in send()")
     max_current_a: float | None = Field(None, gt=0.0, description="[A] clip on drive current; default drive.max_current_a")
 
 
@@ -176,8 +179,9 @@ def open_stream(role: str, cfg: PortConfig) -> Stream:
 class _CameraThread:
     """Grabs frames continuously; :meth:`take` returns the newest one not yet taken."""
 
-    def __init__(self, cam: OpenCvCamera) -> None:
+    def __init__(self, cam: OpenCvCamera, rate_hz: float) -> None:
         self.cam = cam
+        self.period = 1.0 / rate_hz  # a file or a non-blocking source is paced at the camera's rate
         self._latest: CameraImage | None = None
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -186,12 +190,12 @@ class _CameraThread:
 
     def _run(self) -> None:
         while not self._stop.is_set():
+            t0 = time.monotonic()
             img = self.cam.grab()
-            if img is None:
-                time.sleep(0.01)
-                continue
-            with self._lock:
-                self._latest = img
+            if img is not None:
+                with self._lock:
+                    self._latest = img
+            self._stop.wait(max(0.0, self.period - (time.monotonic() - t0)) if img is not None else 0.01)
 
     def take(self) -> CameraImage | None:
         with self._lock:
@@ -270,7 +274,7 @@ class RealRobot:
                 self.close()
                 raise ConfigError(f"real backend: capture {name!r} is not an enabled camera of the robot")
             cam = OpenCvCamera(cap, name, cc.intrinsics(), cc.mount.to_mount(), clock, timeouts.get(name, 0.5))
-            self.cameras[name] = _CameraThread(cam)
+            self.cameras[name] = _CameraThread(cam, cc.rate_hz)
         self._errors: dict[str, int] = {}
         self._active: set[str] = set()
         self._faulted: set[str] = set()
