@@ -147,8 +147,8 @@ class CameraConfig(Strict):
 # The patrol's cameras: one each side, looking across the stalls the route passes (DESIGN.md §6 allows
 # "one or more monocular cameras"; a forward camera sees the stalls beside an aisle only at long range).
 PATROL_CAMERAS = (
-    CameraConfig(name="left", rate_hz=5.0, mount=MountConfig(x=0.5, y=0.26, z=1.0, pitch_deg=28.0, yaw_deg=90.0)),
-    CameraConfig(name="right", rate_hz=5.0, mount=MountConfig(x=0.5, y=-0.26, z=1.0, pitch_deg=28.0, yaw_deg=-90.0)),
+    CameraConfig(name="left", rate_hz=5.0, depth=True, mount=MountConfig(x=0.5, y=0.26, z=1.0, pitch_deg=28.0, yaw_deg=90.0)),
+    CameraConfig(name="right", rate_hz=5.0, depth=True, mount=MountConfig(x=0.5, y=-0.26, z=1.0, pitch_deg=28.0, yaw_deg=-90.0)),
 )
 
 

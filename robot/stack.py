@@ -56,7 +56,9 @@ class PerceptionSettings(Strict):
     threads: int = Field(1, ge=1, le=64, description="onnxruntime intra-op threads")
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="camera frames processed per second (at most)")
     cameras: tuple[str, ...] = Field(("left", "right"), description="cameras whose images feed lines and vehicles")
-    vehicles: Literal["camera", "rgbd", "none"] = Field("camera", description="source of vehicle footprints")
+    vehicles: Literal["camera", "rgbd", "none"] = Field(
+        "rgbd", description="vehicle footprints from the depth images (rgbd) or the segmentation mask (camera)"
+    )
 
 
 class LocalisationSettings(Strict):
@@ -68,6 +70,9 @@ class MappingSettings(Strict):
     spot_period: float = Field(2.0, gt=0.0, description="[s] re-detect spots from the map this often")
     min_support: int = Field(2, ge=1, description="map segments seen fewer times are not used for spots")
     occupancy_overlap: float = Field(0.2, gt=0.0, lt=1.0, description="vehicle/spot overlap fraction for occupied")
+    vehicle_eps: float = Field(0.5, gt=0.0, description="[m] DBSCAN neighbourhood of footprint centres")
+    vehicle_min_detections: int = Field(3, ge=1, description="footprints that make a vehicle")
+    vehicle_min_confidence: float = Field(0.5, ge=0.0, le=1.0, description="weaker footprints are ignored")
 
 
 class StackConfig(Strict):
@@ -75,6 +80,7 @@ class StackConfig(Strict):
     localisation: LocalisationSettings = LocalisationSettings()
     mapping: MappingSettings = MappingSettings()
     patrol: PatrolConfig = PatrolConfig()
+    follow_rate_hz: float = Field(50.0, gt=0.0, le=1000.0, description="path follower rate (loops run every tick)")
     safety: SafetyParams = SafetyParams()
 
 
@@ -151,13 +157,13 @@ class Stack:
         self._slam_pose: Pose2 | None = None
         self._slam_odom = start_pose
         # 2. perception: one segmenter, one pipeline per camera (its BEV region follows the mount)
-        segmenter, vehicles = make_segmenter(cfg.perception), self._vehicle_detector()
+        segmenter = make_segmenter(cfg.perception)
         mounts = {c.name: c.mount.to_mount() for c in robot_cfg.sensors.cameras if c.enabled}
         missing = [n for n in cfg.perception.cameras if n not in mounts]
         if missing:
             raise ConfigError(f"stack.perception.cameras: {missing} not among the robot's enabled cameras {sorted(mounts)}")
         self.pipelines = {
-            n: Pipeline(perception_config_for(mounts[n], cfg.perception), segmenter, vehicle_detector=vehicles)
+            n: Pipeline(perception_config_for(mounts[n], cfg.perception), segmenter, vehicle_detector=self._vehicle_detector())
             for n in cfg.perception.cameras
         }
         self._perception_period = 1.0 / cfg.perception.rate_hz
@@ -172,6 +178,8 @@ class Stack:
         self.patrol = PatrolDriver(route, cfg.patrol, g.wheelbase, g.max_steer)
         self.safety = SafetyLayer(robot_cfg, cfg.safety, self.faults)
         self.lowlevel = LowLevelController(robot_cfg)
+        self._follow_period = 1.0 / cfg.follow_rate_hz
+        self._last_follow = -math.inf
         self._last_t: float | None = None
         self._wheel_speed: float | None = None
         self._steer: float | None = None
@@ -186,9 +194,12 @@ class Stack:
         return _RgbdVehicles() if src == "rgbd" else _MonoVehicles()
 
     def _vehicle_tracks(self):
-        from mapping.occupancy import VehicleTracker
+        from mapping.occupancy import OccupancyConfig, VehicleTracker
 
-        return VehicleTracker()
+        m = self.cfg.mapping
+        return VehicleTracker(OccupancyConfig(eps=m.vehicle_eps, min_samples=m.vehicle_min_detections,
+                                              overlap_threshold=m.occupancy_overlap,
+                                              min_confidence=m.vehicle_min_confidence))
 
     @property
     def pose(self) -> Pose2:
@@ -232,6 +243,8 @@ class Stack:
         return cmd
 
     def _estimate(self, frame: SensorFrame, now: float) -> None:
+        if frame.drive is None and frame.imu is None and frame.odom is None and frame.gnss is None:
+            return  # nothing new: predict at the next reading over the whole interval
         dt = 0.0 if self._last_t is None else now - self._last_t
         self._last_t = now
         g = self.robot_cfg.geometry
@@ -286,19 +299,14 @@ class Stack:
         return [r[0] for r in res], [r[1] for r in res]
 
     def _control(self, frame: SensorFrame, pose: Pose2, now: float) -> ActuatorCommand:
-        v = self._wheel_speed or 0.0
-        sp = self.patrol.update(pose, v)
-        self.safety.setpoint(sp.speed, sp.steer, now)
-        safe = self.safety.update(frame, now, self._path_ahead(pose))
+        if now - self._last_follow >= self._follow_period - 1e-9:  # path follower at its own rate
+            sp = self.patrol.update(pose, self._wheel_speed or 0.0)
+            self.safety.setpoint(sp.speed, sp.steer, now)
+            self._last_follow = now
+        ahead = self.patrol.path_ahead(pose) if frame.lidar is not None else None
+        safe = self.safety.update(frame, now, ahead)
         cmd = self.lowlevel.update(frame, safe.speed, safe.steer, now)
         return self.safety.filter(cmd)
-
-    def _path_ahead(self, pose: Pose2, horizon: float = 6.0) -> np.ndarray:
-        path = self.patrol.path
-        s = self.patrol.progress().distance
-        ss = np.linspace(s, min(s + horizon, path.length), 25)
-        pts = np.array([path.point_at(x) for x in ss])
-        return pose.inverse_transform_points(pts)
 
     # ----------------------------------------------------------------------------- results
     @property
@@ -334,12 +342,20 @@ class _MonoVehicles:
 
 
 class _RgbdVehicles:
-    """Footprints from the aligned depth image, restricted to the mask's vehicle pixels."""
+    """Footprints from the aligned depth image (ground removal, clustering, L-shape box fit); every
+    ``every``-th frame of a camera, depth subsampled by 4 and cut at 9 m (D455 noise grows with range)."""
+
+    def __init__(self, every: int = 2) -> None:
+        from perception.vehicles import VehicleParams
+
+        self.params = VehicleParams(stride=4, max_range=9.0)
+        self.every = every
+        self._n = 0
 
     def detect(self, mask, intrinsics, mount, depth=None):
-        from perception.types import SegClass
         from perception.vehicles import detect_vehicles_rgbd
 
-        if depth is None:
+        self._n += 1
+        if depth is None or self._n % self.every:
             return []
-        return detect_vehicles_rgbd(depth, intrinsics, mount, vehicle_mask=(mask == SegClass.VEHICLE))
+        return detect_vehicles_rgbd(depth, intrinsics, mount, self.params)

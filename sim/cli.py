@@ -40,10 +40,13 @@ COMMAND_MODULES = [
     "sim.commands.tune",
     "sim.commands.teleop",
     "sim.commands.bench_sim",
+    "sim.commands.eval_perception", "sim.commands.bench_perception",
+    "sim.commands.bench_run",
     "sim.commands.dataset",
     "sim.commands.train",
     "sim.commands.sweep",
     "sim.commands.record", "sim.commands.robot",
+    "sim.commands.patrol",
 ]
 
 

@@ -1,0 +1,79 @@
+"""``spr bench run``: closed-loop real-time factor of a patrol (physics, all default sensors, perception,
+SLAM, mapping, control) with the share of time per component, and the mapping update cost against map
+size (10² … 10⁵ segments, log-log slope). A table, or one JSON object with ``--json``."""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Optional
+
+import typer
+
+
+def bench_patrol(scenario_name: Optional[str], seconds: float, segmenter: Optional[str]) -> dict:
+    from sim.commands.run import scenario_overrides
+    from sim.run import simulate
+    from sim.scenario import load_scenario, resolve_path
+
+    overrides = {**scenario_overrides(segmenter=segmenter), "duration_s": seconds}
+    sc = load_scenario(resolve_path(scenario_name) if scenario_name else None, overrides)
+    c0 = time.process_time()
+    res = simulate(sc)
+    cpu = time.process_time() - c0
+    timing = {k: v for k, v in res.timing.items() if "." not in k}
+    total = sum(timing.values())
+    return {
+        "scenario": sc.name,
+        "segmenter": sc.stack.perception.segmenter,
+        "sim_seconds": res.sim_time,
+        "wall_seconds": res.wall_time,
+        "cpu_seconds": cpu,
+        "real_time_factor_wall": res.real_time_factor,
+        "real_time_factor_cpu": res.sim_time / cpu if cpu > 0 else None,
+        "share": {k: v / total for k, v in sorted(timing.items(), key=lambda kv: -kv[1])},
+        "seconds": timing,
+        "perception_stages_s": {k: v for k, v in res.timing.items() if k.startswith("perception.")},
+        "perception_frames": res.stack.perception_frames,
+    }
+
+
+def register(cli) -> None:
+    @cli.bench.command("run")
+    def bench_run(
+        scenario: Optional[str] = typer.Argument(None, help="scenario (default: the built-in lot)"),
+        seconds: float = typer.Option(60.0, "--seconds", help="sim seconds of patrol to time"),
+        segmenter: Optional[str] = typer.Option(None, "--segmenter", help="cnn|classical"),
+        json_out: bool = typer.Option(False, "--json", help="print one JSON object"),
+        skip_map: bool = typer.Option(False, "--skip-map-scaling", help="leave out the 10^5-segment map test"),
+    ) -> None:
+        """Closed-loop real-time factor per component, and line-map update cost vs map size."""
+        from mapping.line_map import bench_line_map
+
+        out = {"patrol": bench_patrol(scenario, seconds, segmenter)}
+        if not skip_map:
+            out["line_map"] = bench_line_map()
+        if json_out:
+            typer.echo(json.dumps(out))
+            return
+        from rich.console import Console
+        from rich.table import Table
+
+        p = out["patrol"]
+        t = Table(title=f"spr bench run: {p['scenario']} ({p['segmenter']}), {p['sim_seconds']:.0f} s sim")
+        t.add_column("component")
+        t.add_column("wall [s]", justify="right")
+        t.add_column("share", justify="right")
+        for k, share in p["share"].items():
+            t.add_row(k, f"{p['seconds'][k]:.2f}", f"{100 * share:.0f} %")
+        t.add_row("real-time factor (wall / CPU)", f"{p['real_time_factor_wall']:.2f}", f"{p['real_time_factor_cpu']:.2f}")
+        Console().print(t)
+        if "line_map" in out:
+            lm = out["line_map"]
+            t2 = Table(title="line map update cost")
+            t2.add_column("segments", justify="right")
+            t2.add_column("ms / update", justify="right")
+            for n, s in zip(lm["sizes"], lm["seconds_per_update"]):
+                t2.add_row(str(n), f"{1000 * s:.2f}")
+            t2.add_row("log-log slope", f"{lm['loglog_slope']:.3f} (target ≤ 0.3)")
+            Console().print(t2)
