@@ -62,6 +62,8 @@ class PlateParams:
         taken as a plate (small or blurred plates show no characters; the twin's plates are blank).
     window_frac: top-hat window as a fraction of the image height.
     vehicle_dilate: [px] dilation of the vehicle mask within which plates are searched.
+    min_ring_vehicle: with a mask, the share of a ring around the candidate (a third of its height
+        wide) that must be vehicle: a plate sits on a vehicle, a bright car body does not.
     """
 
     min_contrast: float = 15.0
@@ -76,6 +78,7 @@ class PlateParams:
     dark_delta: float = 50.0
     window_frac: float = 0.15
     vehicle_dilate: int = 3
+    min_ring_vehicle: float = 0.6
 
 
 class PlateDetector:
@@ -99,8 +102,10 @@ class PlateDetector:
         cand = cand.astype(np.uint8)
         # close the characters' holes so the plate is one blob
         cand = cv2.morphologyEx(cand, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_RECT, (5, 3)))
+        veh_raw = None
         if seg is not None:
             veh = (np.asarray(seg) == SegClass.VEHICLE).astype(np.uint8)
+            veh_raw = veh.astype(bool)
             if p.vehicle_dilate > 0:
                 veh = cv2.dilate(veh, np.ones((2 * p.vehicle_dilate + 1,) * 2, np.uint8))
             cand &= veh
@@ -127,6 +132,14 @@ class PlateDetector:
             dark = (vals < np.median(vals) - p.dark_delta).mean()
             if seg is None and dark < p.min_dark_frac:
                 continue
+            if veh_raw is not None:
+                m = max(2, int(np.ceil(bh / 3)))
+                x0, y0, x1, y1 = max(0, x - m), max(0, y - m), min(w, x + bw + m), min(h, y + bh + m)
+                ring = veh_raw[y0:y1, x0:x1].copy()
+                inner = np.ones_like(ring, dtype=bool)
+                inner[y - y0 : y - y0 + bh, x - x0 : x - x0 + bw] = False
+                if inner.sum() and ring[inner].mean() < p.min_ring_vehicle:
+                    continue
             boxes.append((int(x), int(y), int(bw), int(bh)))
         return boxes
 
@@ -229,9 +242,18 @@ class BoxScore:
         return self.tp / (self.tp + self.fp) if self.tp + self.fp else 1.0
 
 
-def evaluate_boxes(pred: list[Box], gt: list[Box], shape: tuple[int, int], iou: float = 0.3, margin: float = 0.15) -> BoxScore:
+def evaluate_boxes(
+    pred: list[Box], gt: list[Box], shape: tuple[int, int], iou: float = 0.3, margin: float = 0.15, min_height: int = 0
+) -> BoxScore:
     """Greedy one-to-one matching by IoU ≥ ``iou``; ``covered`` = blurred GT pixels / GT pixels, with the
-    blur region of :func:`blur_boxes` (boxes grown by ``margin``) in an image of ``shape`` (H, W)."""
+    blur region of :func:`blur_boxes` (boxes grown by ``margin``) in an image of ``shape`` (H, W).
+
+    Ground-truth boxes lower than ``min_height`` [px] (too small to read) are ignored: neither misses
+    when not found nor false positives when found.
+    """
+    small = [g for g in gt if g[3] < min_height]
+    gt = [g for g in gt if g[3] >= min_height]
+    pred = [q for q in pred if not any(box_iou(q, g) >= iou for g in small) or any(box_iou(q, g) >= iou for g in gt)]
     pairs = sorted(((box_iou(p, g), i, j) for i, p in enumerate(pred) for j, g in enumerate(gt)), reverse=True)
     used_p, used_g = set(), set()
     for v, i, j in pairs:

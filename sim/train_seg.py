@@ -7,8 +7,9 @@ head to the four :class:`perception.types.SegClass` logits.
 
 Training: random crops of the dataset frames (a fully convolutional net trains on crops and runs on
 whole frames), horizontal flips, brightness/contrast/colour jitter; loss = class-weighted cross-entropy
-+ soft Dice on MARKING (thin lines are a small fraction of the pixels); AdamW with a one-cycle
-schedule, for a fixed wall-clock budget or a number of steps.
++ soft Dice on MARKING (thin lines are a small fraction of the pixels); AdamW with a warm-up + cosine
+schedule (warm-up, cosine decay on the larger of step and wall-clock progress), for a fixed wall-clock
+budget or a number of steps.
 
 Export: ``torch.onnx.export(..., dynamo=False)`` (the dynamo exporter needs onnxscript, DESIGN.md §15)
 with the fixed I/O of :mod:`perception.cnn`: input ``image`` float32 [1,3,H,W] RGB in 0..1 at the model
@@ -86,7 +87,8 @@ class TrainConfig:
     """Training settings: crop (W, H) [px] of the stored frames; batch size; learning rate; AdamW weight
     decay; stop at ``max_steps`` or after ``budget_s`` [s] of wall time, whichever first; torch CPU
     threads; class weights of the cross-entropy (GROUND, MARKING, VEHICLE, OTHER); Dice weight; seed;
-    fraction of frames held out for validation."""
+    fraction of frames held out for validation; re-read the dataset folders every ``reload_every`` steps
+    (0: never) to use frames a running ``spr dataset`` adds."""
 
     crop: tuple[int, int] = (128, 96)
     batch: int = 8
@@ -99,6 +101,64 @@ class TrainConfig:
     dice_weight: float = 0.5
     seed: int = 0
     val_fraction: float = 0.05
+    reload_every: int = 100
+
+
+class _FramePool:
+    """Frames of dataset folders held in memory; :meth:`refresh` picks up frames a still-running
+    ``spr dataset`` has added to ``meta.json`` since (so training can start before rendering ends).
+    Every ``1/val_fraction``-th frame of each folder is held out for validation."""
+
+    def __init__(self, folders: list[Path], val_fraction: float):
+        import cv2
+
+        self._cv2 = cv2
+        self.folders = folders
+        self.every = max(2, int(round(1.0 / val_fraction))) if val_fraction > 0 else 0
+        self.seen: list[set[str]] = [set() for _ in folders]
+        self._img: list[np.ndarray] = []
+        self._lab: list[np.ndarray] = []
+        self.train_idx: list[int] = []
+        self.val_idx: list[int] = []
+        self.appearances: set[str] = set()
+        self.size: tuple[int, int] | None = None
+
+    def refresh(self) -> bool:
+        """Load new frames; True if any were added."""
+        added = False
+        for fi, folder in enumerate(self.folders):
+            meta_path = folder / "meta.json"
+            if not meta_path.is_file():
+                raise FileNotFoundError(f"{folder}: no meta.json (not an `spr dataset` folder)")
+            for k, f in enumerate(json.loads(meta_path.read_text())["frames"]):
+                if f["image"] in self.seen[fi]:
+                    continue
+                bgr = self._cv2.imread(str(folder / f["image"]), self._cv2.IMREAD_COLOR)
+                lab = self._cv2.imread(str(folder / f["label"]), self._cv2.IMREAD_UNCHANGED)
+                if bgr is None or lab is None:
+                    raise ValueError(f"{folder}: cannot read {f['image']} or {f['label']}")
+                size = (bgr.shape[1], bgr.shape[0])
+                if self.size is None:
+                    if size[0] % 8 or size[1] % 8:
+                        raise ValueError(f"{folder}: frame size {size[0]}x{size[1]} must be a multiple of 8")
+                    self.size = size
+                elif size != self.size:
+                    raise ValueError(f"{folder}: frame size {size} differs from {self.size}")
+                self.seen[fi].add(f["image"])
+                (self.val_idx if self.every and k % self.every == self.every - 1 else self.train_idx).append(len(self._img))
+                self._img.append(bgr[:, :, ::-1].copy())
+                self._lab.append(lab)
+                self.appearances.add(f.get("appearance", "?"))
+                added = True
+        if not self.train_idx and self.val_idx:  # tiny sets: train on everything
+            self.train_idx = list(self.val_idx)
+        return added
+
+    def images(self, idx) -> np.ndarray:
+        return np.stack([self._img[i] for i in idx])
+
+    def labels(self, idx) -> np.ndarray:
+        return np.stack([self._lab[i] for i in idx])
 
 
 def load_dataset(folder: Path) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -180,28 +240,29 @@ def train(
     torch.set_num_threads(max(1, cfg.threads))
     rng = np.random.default_rng(cfg.seed)
     folders = [Path(data)] if isinstance(data, (str, Path)) else [Path(d) for d in data]
-    parts = [load_dataset(f) for f in folders]
-    imgs = np.concatenate([p[0] for p in parts])
-    labs = np.concatenate([p[1] for p in parts])
-    if imgs.shape[1] % 8 or imgs.shape[2] % 8:
-        raise ValueError(f"frame size {imgs.shape[2]}x{imgs.shape[1]} must be a multiple of 8")
-    n = len(imgs)
-    order = rng.permutation(n)
-    n_val = max(1, int(round(cfg.val_fraction * n))) if n > 1 else 0
-    val_idx, tr_idx = order[:n_val], order[n_val:] if n > 1 else order
-    log(f"training on {len(tr_idx)} frames ({imgs.shape[2]}x{imgs.shape[1]}), validating on {len(val_idx)}")
+    pool = _FramePool(folders, cfg.val_fraction)
+    pool.refresh()
+    if not pool.train_idx:
+        raise ValueError(f"{', '.join(map(str, folders))}: no training frames")
+    log(f"training on {len(pool.train_idx)} frames ({pool.size[0]}x{pool.size[1]}), validating on {len(pool.val_idx)}")
 
     model = build_model()
     n_params = sum(p.numel() for p in model.parameters())
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.max_steps, pct_start=0.1)
     weights = torch.tensor(cfg.class_weights, dtype=torch.float32)
     t0 = time.monotonic()
     step, loss_ema = 0, None
     model.train()
     while step < cfg.max_steps and time.monotonic() - t0 < cfg.budget_s:
-        b = rng.choice(tr_idx, size=min(cfg.batch, len(tr_idx)), replace=len(tr_idx) < cfg.batch)
-        x, y = _augment(imgs[b], labs[b], rng, cfg.crop)
+        if cfg.reload_every and step and step % cfg.reload_every == 0 and pool.refresh():
+            log(f"step {step}: now {len(pool.train_idx)} training frames")
+        # schedule on the larger of step and time progress: warm-up, then cosine to 2 % of lr
+        prog = max(step / cfg.max_steps, (time.monotonic() - t0) / cfg.budget_s)
+        lr = cfg.lr * (prog / 0.05 if prog < 0.05 else 0.02 + 0.98 * 0.5 * (1 + np.cos(np.pi * (prog - 0.05) / 0.95)))
+        for g in opt.param_groups:
+            g["lr"] = lr
+        b = rng.choice(pool.train_idx, size=cfg.batch, replace=len(pool.train_idx) < cfg.batch)
+        x, y = _augment(pool.images(b), pool.labels(b), rng, cfg.crop)
         xt, yt = torch.from_numpy(x), torch.from_numpy(y)
         logits = model(xt)
         loss = F.cross_entropy(logits, yt, weight=weights)
@@ -213,35 +274,37 @@ def train(
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
-        sched.step()
         step += 1
         lv = float(loss.detach())
         loss_ema = lv if loss_ema is None else 0.98 * loss_ema + 0.02 * lv
         if progress is not None:
             progress(step, cfg.max_steps, loss_ema)
+        if step % 200 == 0:
+            log(f"step {step}: loss {loss_ema:.3f}, lr {lr:.2g}, {time.monotonic() - t0:.0f} s")
     train_s = time.monotonic() - t0
     model.eval()
+    pool.refresh()
     cm = np.zeros((len(SegClass),) * 2, dtype=np.int64)
     with torch.no_grad():
-        for k in val_idx:
-            x = torch.from_numpy(imgs[k : k + 1].astype(np.float32).transpose(0, 3, 1, 2) / 255.0)
+        for k in pool.val_idx:
+            x = torch.from_numpy(pool.images([k]).astype(np.float32).transpose(0, 3, 1, 2) / 255.0)
             pred = model(x).argmax(1).numpy()[0]
-            cm += confusion(pred, labs[k])
+            cm += confusion(pred, pool.labels([k])[0])
     val_iou = iou_from_confusion(cm)
     log(f"{step} steps in {train_s:.0f} s; validation IoU (model resolution): " + _fmt_iou(val_iou))
-    size = (int(imgs.shape[2]), int(imgs.shape[1]))
+    size = pool.size
     export_onnx(model, Path(out), size)
     return {
         "steps": step,
         "train_seconds": round(train_s, 1),
         "params": int(n_params),
-        "frames": int(len(tr_idx)),
-        "val_frames": int(len(val_idx)),
+        "frames": int(len(pool.train_idx)),
+        "val_frames": int(len(pool.val_idx)),
         "size": list(size),
         "val_iou_model_res": val_iou,
         "config": asdict(cfg),
         "data": [str(f) for f in folders],
-        "appearances": sorted({fr.get("appearance", "?") for p in parts for fr in p[2]["frames"]}),
+        "appearances": sorted(pool.appearances),
     }
 
 
@@ -331,7 +394,7 @@ def write_model_card(path: Path, summary: dict, evals: dict[str, dict]) -> None:
         f"- {summary['steps']} steps, batch {summary['config']['batch']}, crops {summary['config']['crop']},"
         f" {summary['train_seconds'] / 60:.1f} min wall on {summary['config']['threads']} CPU threads",
         f"- loss: weighted cross-entropy {summary['config']['class_weights']} + {summary['config']['dice_weight']}"
-        " × Dice(MARKING); AdamW one-cycle, lr "
+        " × Dice(MARKING); AdamW, warm-up + cosine, peak lr "
         f"{summary['config']['lr']}",
         f"- validation IoU at model resolution: {_fmt_iou(summary['val_iou_model_res'])}",
         "",

@@ -92,6 +92,17 @@ def test_box_metrics():
     assert s.recall == 0.5 and s.precision == 0.5
     assert s.covered == pytest.approx(100 / 116)
     assert blur_boxes(np.zeros((4, 4, 3), np.uint8), [(10, 10, 3, 3)]).shape == (4, 4, 3)
+    # unreadably small ground-truth plates are ignored: not a miss, and finding them is no false positive
+    s = evaluate_boxes([(30, 30, 4, 4)], [(1, 1, 10, 10), (30, 30, 4, 4)], (100, 100), min_height=6)
+    assert (s.tp, s.fp, s.fn) == (0, 0, 1)
+
+
+def test_bright_car_body_is_not_a_plate():
+    img = np.full((240, 320, 3), 60, np.uint8)
+    seg = np.zeros((240, 320), np.uint8)
+    cv2.rectangle(img, (100, 100), (190, 135), (200, 200, 200), -1)  # a light-grey car, plate-shaped
+    seg[100:136, 100:191] = SegClass.VEHICLE
+    assert PlateDetector().detect(img, seg) == []
 
 
 def test_cascades_load_when_present():

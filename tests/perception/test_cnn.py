@@ -101,3 +101,20 @@ def test_input_size_must_agree_with_fixed_model_and_image_is_checked(tmp_path):
         seg.segment(np.zeros((24, 32), np.uint8))
     with pytest.raises(ValueError, match="upsample"):
         OnnxSegmenter(p, upsample="cubic")
+
+
+SHIPPED = __import__("pathlib").Path(__file__).resolve().parents[2] / "assets" / "models" / "seg.onnx"
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped model")
+def test_shipped_model_has_the_documented_io_and_segments_a_frame():
+    seg = OnnxSegmenter(SHIPPED, threads=1)
+    assert seg.size == (320, 240)
+    assert SHIPPED.stat().st_size < 4 * 1024 * 1024
+    rng = np.random.default_rng(0)
+    img = rng.integers(40, 70, (480, 640, 3)).astype(np.uint8)  # dark asphalt-like noise
+    img[300:480, 300:312] = 235  # a bright painted stripe on the near ground
+    m = seg.segment(img)
+    assert m.shape == (480, 640) and set(np.unique(m)) <= {int(c) for c in SegClass}
+    assert (m[320:470, 302:310] == SegClass.MARKING).mean() > 0.5
+    assert (m[320:470, 100:200] == SegClass.MARKING).mean() < 0.05
