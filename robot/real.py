@@ -230,11 +230,16 @@ class RealRobot:
         self.cfg, self.robot_cfg, self._clock = cfg, robot_cfg, clock
         self.faults = FaultLog()
         self._owned: list[object] = []  # streams this object opened (and closes)
-        for role in ROLES:
-            port_cfg = getattr(cfg, role)
-            if role not in streams and port_cfg.port:
-                streams[role] = open_stream(role, port_cfg)
-                self._owned.append(streams[role])
+        try:
+            for role in ROLES:
+                port_cfg = getattr(cfg, role)
+                if role not in streams and port_cfg.port:
+                    streams[role] = open_stream(role, port_cfg)
+                    self._owned.append(streams[role])
+        except HardwareFault:
+            for st in self._owned:
+                st.close()
+            raise
         s = robot_cfg.sensors
         self.vesc = self.mcu = self.lidar = self.lrf = self.gnss = self.imu = None
         if "vesc" in streams:

@@ -39,9 +39,14 @@ def register(cli) -> None:
             fail(f"--record-format: {record_format!r} is not one of mcap, sqlite3, rosbag1")
         from sim.outputs import check_output_dir
 
+        from robot.hal import HardwareFault
+
         check_output_dir(out)
-        result = run_robot(config, backend, log, record, record_format, out, duration, realtime,
-                           progress=None if quiet else (lambda t: typer.echo(f"\r t = {t:7.1f} s", nl=False, err=True)))
+        try:
+            result = run_robot(config, backend, log, record, record_format, out, duration, realtime,
+                               progress=None if quiet else (lambda t: typer.echo(f"\r t = {t:7.1f} s", nl=False, err=True)))
+        except HardwareFault as err:
+            fail(str(err))
         if not quiet:
             typer.echo("", err=True)
         typer.echo(f"spr robot run: {result['ticks']} ticks, {result['time_s']:.1f} s, stopped: {result['stopped_by']}; "
