@@ -1,0 +1,154 @@
+"""Laser inspection (Wanayuth et al.): the vertical LRF's returns accumulated in ``map`` (issue 7).
+
+Each LRF scan is split by height (:func:`perception.guidelines.split_scan`: ground below
+``height_threshold``, objects above) and moved into ``map`` with the estimated pose. Object points are
+kept on a 3D voxel grid (one point per ``voxel`` cell, the first seen), ground returns on a 2D grid (so
+that "the LRF looked here and saw asphalt" is known). From them:
+
+* :meth:`LrfInspector.points_in` — the object points of a spot: inside its polygon (shrunk across,
+  extended ``overhang`` out of the entrance, as the paper collects points from before the band start):
+  that spot's vehicle as the laser saw it (the points between the guidelines that bound the spot, in
+  the paper's words; here the bounds are the mapped spot's separators);
+* :meth:`LrfInspector.occupancy` — laser-only occupancy: a spot is occupied when at least
+  ``min_points`` object points lie inside it, unknown when the laser saw neither objects nor ground
+  there (confidence 0).
+
+Points farther than ``max_lateral`` from the robot or higher than ``max_height`` (trees, buildings) are
+dropped at the source.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from perception.geometry import Pose2
+from perception.guidelines import GuidelineParams, split_scan
+
+
+@dataclass(frozen=True)
+class InspectionConfig:
+    height_threshold: float = 0.15  # [m] ground / object split (base_link z)
+    max_height: float = 2.5  # [m] object points above are structure, not vehicles
+    max_lateral: float = 9.0  # [m] from the robot, across the path
+    voxel: float = 0.04  # [m] object point grid
+    ground_cell: float = 0.25  # [m] ground coverage grid
+    min_points: int = 25  # object points in a spot for "occupied"
+    min_ground: int = 4  # ground cells in a spot for "seen empty"
+    shrink: float = 0.15  # [m] spot polygon shrunk by this before counting (neighbours' overhang)
+    overhang: float = 0.9  # [m] and extended this far out of its entrance (the face the laser sees)
+
+
+class LrfInspector:
+    """Accumulates vertical-LRF scans at the estimated pose; answers per-spot questions."""
+
+    def __init__(self, cfg: InspectionConfig = InspectionConfig()) -> None:
+        self.cfg = cfg
+        self._params = GuidelineParams(height_threshold=cfg.height_threshold)
+        self._voxels: dict[tuple[int, int, int], tuple[float, float, float]] = {}
+        self._ground: set[tuple[int, int]] = set()
+        self.scans = 0
+        self._cache: np.ndarray | None = None
+
+    def add(self, scan, pose: Pose2) -> None:
+        """One ``robot.hal.LaserScan`` of the vertical LRF with ``base_link`` at ``pose`` in ``map``."""
+        sp = split_scan(scan.ranges, scan.angles, scan.mount, scan.intensities, self._params, scan.range_min, scan.range_max)
+        pts = sp.points
+        keep = (np.abs(pts[:, 1]) <= self.cfg.max_lateral) & (pts[:, 2] <= self.cfg.max_height)
+        pts, ground = pts[keep], sp.ground[keep]
+        if len(pts) == 0:
+            return
+        xy = pose.transform_points(pts[:, :2])
+        obj = np.column_stack((xy[~ground], pts[~ground, 2]))
+        if len(obj):
+            keys = np.floor(obj / self.cfg.voxel).astype(np.int64)
+            for key, p in zip(map(tuple, keys), obj):
+                self._voxels.setdefault(key, (float(p[0]), float(p[1]), float(p[2])))
+            self._cache = None
+        g = np.floor(xy[ground] / self.cfg.ground_cell).astype(np.int64)
+        self._ground.update(map(tuple, g))
+        self.scans += 1
+
+    def object_points(self) -> np.ndarray:
+        """(N,3) [m] object points in ``map`` (one per voxel)."""
+        if self._cache is None:
+            self._cache = np.array(list(self._voxels.values()), float).reshape(-1, 3)
+        return self._cache
+
+    def ground_cells(self) -> np.ndarray:
+        """(M,2) [m] centres of the ground cells the laser saw."""
+        g = np.array(sorted(self._ground), float).reshape(-1, 2)
+        return (g + 0.5) * self.cfg.ground_cell
+
+    def region(self, polygon: np.ndarray, entrance: np.ndarray | None = None):
+        """The shapely area whose object points belong to a spot: the polygon extended ``overhang`` out of
+        its ``entrance`` (2,2) (vehicles stick out; the laser sees their aisle-side face), shrunk by
+        ``shrink`` (the neighbours' sides)."""
+        from shapely.geometry import Polygon
+
+        poly = Polygon(polygon)
+        if entrance is not None:
+            e = np.asarray(entrance, float)
+            u = e[1] - e[0]
+            n = np.array([-u[1], u[0]]) / max(float(np.linalg.norm(u)), 1e-9)
+            if (e.mean(axis=0) - np.asarray(polygon).mean(axis=0)) @ n < 0:
+                n = -n
+            poly = poly.union(Polygon([e[0], e[1], e[1] + self.cfg.overhang * n, e[0] + self.cfg.overhang * n]))
+        return poly.buffer(-self.cfg.shrink)
+
+    def points_in(self, polygon: np.ndarray, pts: np.ndarray | None = None, entrance: np.ndarray | None = None) -> np.ndarray:
+        """Object points (K,3) of the spot ``polygon`` (4,2) [m, map] (see :meth:`region`)."""
+        from shapely import contains_xy
+
+        pts = self.object_points() if pts is None else pts
+        if len(pts) == 0:
+            return pts
+        shape = self.region(polygon, entrance)
+        if shape.is_empty:
+            return pts[:0]
+        x0, y0, x1, y1 = shape.bounds
+        near = (pts[:, 0] >= x0) & (pts[:, 0] <= x1) & (pts[:, 1] >= y0) & (pts[:, 1] <= y1)
+        cand = pts[near]
+        return cand[contains_xy(shape, cand[:, 0], cand[:, 1])]
+
+    def occupancy(self, polygons, entrances=None) -> list[tuple[bool | None, float]]:
+        """Per polygon (occupied, confidence); (None, 0.0) when the laser saw nothing there. Ground
+        coverage counts inside the polygon itself (shrunk)."""
+        from shapely import contains_xy
+        from shapely.geometry import Polygon
+
+        pts = self.object_points()
+        ground = self.ground_cells()
+        out = []
+        for i, poly in enumerate(polygons):
+            n = len(self.points_in(poly, pts, None if entrances is None else entrances[i]))
+            shape = Polygon(poly).buffer(-self.cfg.shrink)
+            ng = int(contains_xy(shape, ground[:, 0], ground[:, 1]).sum()) if len(ground) and not shape.is_empty else 0
+            if n >= self.cfg.min_points:
+                out.append((True, float(min(1.0, 0.5 + 0.5 * n / (4 * self.cfg.min_points)))))
+            elif ng >= self.cfg.min_ground:
+                out.append((False, float(min(1.0, 0.5 + 0.5 * (1 - n / self.cfg.min_points)))))
+            else:
+                out.append((None, 0.0))
+        return out
+
+
+def fuse(camera: list[tuple[bool, float]], laser: list[tuple[bool | None, float]]) -> list[tuple[bool, float]]:
+    """Fused occupancy: the laser where it saw the spot (it measures the vehicle directly), else the
+    camera; agreeing sources raise the confidence."""
+    out = []
+    for (c_occ, c_conf), (l_occ, l_conf) in zip(camera, laser):
+        if l_occ is None:
+            out.append((bool(c_occ), float(c_conf)))
+        elif l_occ == c_occ:
+            out.append((bool(l_occ), float(1.0 - (1.0 - c_conf) * (1.0 - l_conf))))
+        else:
+            out.append((bool(l_occ), float(l_conf)))
+    return out
+
+
+def laser_only(laser: list[tuple[bool | None, float]]) -> list[tuple[bool, float]]:
+    """Laser occupancy with unseen spots reported empty at confidence 0."""
+    return [(bool(o), float(c)) if o is not None else (False, 0.0) for o, c in laser]

@@ -1,0 +1,442 @@
+"""``spr patrol``: the patrols of a timeline, each a closed-loop run building its own map; then the
+multi-patrol inspection of Wanayuth et al. (issue 7; DESIGN.md §10 last item, §11, §12).
+
+1. :func:`plan` — the scenario's lot and :class:`sim.timeline.Timeline` (validated before anything runs).
+2. :func:`simulate_patrol` — one patrol: the lot with that patrol's vehicles and sun in MuJoCo, the
+   :class:`robot.stack.Stack` on its estimated pose, and beside it a :class:`robot.inspection.LrfInspector`
+   fed with every vertical-LRF scan at the stack's pose (the laser inspection mode).
+3. :func:`inspect` — patrol maps aligned to the one before by ICP on the line markings
+   (:func:`mapping.patrols.align_maps`), chained into patrol 0's frame; reference spots = patrol 0's
+   mapped spots plus those first seen later; per reference spot and patrol: occupancy from the chosen
+   source (``camera``/``rgbd``: vehicle footprint tracks; ``lrf``: laser object points alone; ``fused``:
+   the laser where it saw the spot, else the footprints), the laser points of its vehicle, the
+   same-vehicle comparison, the state, long-term parking.
+4. :func:`run_patrols` — everything into ``out``: ``occupancy.csv``, ``map.geojson`` (spots with
+   ``history``), ``violations.csv``, ``metrics.json`` (state accuracy vs the GT timeline, long-term
+   precision/recall, alignments, same-vehicle distances, per-patrol map scores), ``occupancy.png``,
+   ``report.md`` and per patrol ``patrol_<k>/map.geojson`` + ``groundtruth.geojson``.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mapping import geojson
+from mapping.geo import LocalProjection
+from mapping.patrols import (
+    Alignment, CompareConfig, Comparison, SpotObservation, align_maps, long_term, match_spots, spot_histories,
+    state_accuracy, transform_xy,
+)
+from perception.geometry import Pose2
+from robot.config import ConfigError
+from robot.inspection import InspectionConfig, LrfInspector, fuse, laser_only
+from sim.scenario import Scenario
+from sim.timeline import PatrolPlan, Timeline, build_timeline, format_clock
+
+SOURCES = ("camera", "rgbd", "lrf", "fused")
+SYMBOLS = {"empty": "■", "occupied": "●", "continuing": "↓"}
+
+
+# ------------------------------------------------------------------------------------------ 1. plan
+def plan(sc: Scenario) -> Timeline:
+    """The timeline of ``sc`` (lot from its seed, changes from ``seed`` + 11); ConfigError on bad input."""
+    from sim.lot import generate_lot
+
+    lot_rng, _ = sc.rngs()
+    if sc.layout_file:
+        from sim.layout_import import lot_from_geojson
+
+        lot = lot_from_geojson(sc.layout_file, sc.lot, lot_rng)
+    else:
+        lot = generate_lot(sc.lot, lot_rng)
+    return build_timeline(lot, sc.timeline, sc.patrol.patrols, sc.patrol.interval_s, sc.origin.lat,
+                          np.random.default_rng([sc.seed, 11]), keep_route=bool(sc.layout_file))
+
+
+def patrol_scenario(sc: Scenario, p: PatrolPlan, source: str) -> Scenario:
+    """The scenario of one patrol: the sun of its time of day; vehicle footprints for ``source``."""
+    if source not in SOURCES:
+        raise ConfigError(f"--occupancy-source: {source!r} is not one of {'|'.join(SOURCES)}")
+    app = sc.appearance.model_copy(update={"randomize_sun": False, "sun_azimuth_deg": p.sun_azimuth_deg,
+                                           "sun_elevation_deg": (p.sun_elevation_deg, p.sun_elevation_deg)})
+    vehicles = {"camera": "camera", "rgbd": "rgbd", "lrf": "none", "fused": "rgbd"}[source]
+    perception = sc.stack.perception.model_copy(update={"vehicles": vehicles})
+    stack = sc.stack.model_copy(update={"perception": perception})
+    return sc.model_copy(update={"appearance": app, "stack": stack, "seed": sc.seed})
+
+
+# ------------------------------------------------------------------------------------------ 2. one patrol
+@dataclass
+class PatrolRecord:
+    plan: PatrolPlan
+    result: object  # sim.run.RunResult
+    inspector: LrfInspector
+
+
+def simulate_patrol(sc: Scenario, p: PatrolPlan, seed_offset: int = 0, progress=None) -> PatrolRecord:
+    """One closed-loop patrol of ``p.lot`` (the same loop as :func:`sim.run.simulate`, on a given lot),
+    with the LRF inspector fed at the stack's estimated pose."""
+    from robot.recorder import NullRecorder
+    from robot.stack import Stack
+    from sim.appearance import resolve_appearance
+    from sim.backend import SimRobot
+    from sim.run import CONTROL_DT, TRUTH_DT, PHYSICS_DT, RunResult, stack_config_for
+    from sim.sensors.factory import make_sensors
+    from sim.timing import substeps
+    from sim.world import compile_world, world_spec
+
+    lot = p.lot
+    _, app_rng = sc.rngs()  # the same ground texture and stains every patrol; the sun differs
+    appearance = resolve_appearance(sc.appearance, lot, app_rng)
+    model = compile_world(world_spec(lot, appearance, sc.robot))
+    cfg = sc.robot
+    backend_rng, sensor_rng = np.random.default_rng([sc.seed, 7, seed_offset]).spawn(2)
+    sensors = make_sensors(model, cfg, sensor_rng)
+    origin = (sc.origin.lat, sc.origin.lon)
+    robot = SimRobot(model, cfg, backend_rng, origin=origin, physics_dt=PHYSICS_DT, sensors=sensors)
+    substeps(CONTROL_DT, robot.physics_dt, "control period")
+    robot.set_pose(lot.start)
+    stack = Stack(cfg, stack_config_for(sc), lot.route, origin, lot.start, NullRecorder())
+    inspector = LrfInspector(InspectionConfig())
+    truth = []
+    wall0 = time.perf_counter()
+    physics = lrf_time = 0.0
+    t = robot.clock()
+    next_truth = next_progress = t
+    try:
+        while not stack.done and t < sc.duration_s:
+            frame = robot.read()
+            cmd = stack.step(frame)
+            if frame.lrf is not None:
+                l0 = time.perf_counter()
+                inspector.add(frame.lrf, stack.pose)
+                lrf_time += time.perf_counter() - l0
+            robot.send(cmd)
+            t += CONTROL_DT
+            p0 = time.perf_counter()
+            robot.sleep_until(t)
+            physics += time.perf_counter() - p0
+            if t >= next_truth - 1e-9:
+                gt = robot.ground_truth()
+                truth.append((gt.stamp, gt.pose.x, gt.pose.y, gt.pose.yaw, gt.speed))
+                next_truth += TRUTH_DT
+            if progress is not None and t >= next_progress:
+                progress(stack.patrol.progress().fraction, t)
+                next_progress += 1.0
+    finally:
+        robot.close()
+    wall = time.perf_counter() - wall0
+    snap = stack.snapshot()
+    timing = {"physics+sensors": physics, "lrf_inspection": lrf_time, **stack.timing.seconds}
+    result = RunResult(lot, stack, snap, np.asarray(truth, float).reshape(-1, 5), t, wall, timing)
+    return PatrolRecord(p, result, inspector)
+
+
+# ------------------------------------------------------------------------------------------ 3. inspection
+@dataclass(frozen=True)
+class PatrolData:
+    """What one patrol's run left for the inspection (all in that patrol's map frame)."""
+
+    segments: tuple
+    spots: tuple  # mapping.spots.Spot
+    vehicles: tuple  # footprints with .corners() and .confidence
+    lrf_points: np.ndarray  # (N,3) object points
+    inspector: LrfInspector | None = None
+
+
+@dataclass
+class Inspection:
+    alignments: list[Alignment | None]
+    to_ref: list[Pose2]
+    ref_polygons: list[np.ndarray]
+    ref_types: list[str]
+    ref_entrances: list[np.ndarray]
+    first_seen: list[int]
+    observations: list[list[SpotObservation]]
+    confidence: list[list[float]]
+    states: list[list[str]]
+    comparisons: list[list[Comparison | None]]
+    violations: list = field(default_factory=list)
+
+
+def _axis(polygon: np.ndarray, entrance: np.ndarray) -> np.ndarray:
+    a = np.asarray(polygon).mean(axis=0) - np.asarray(entrance).mean(axis=0)
+    n = float(np.linalg.norm(a))
+    return a / n if n > 1e-9 else np.array([1.0, 0.0])
+
+
+def inspect(data: list[PatrolData], times_s: list[float], source: str, overlap: float, settings) -> Inspection:
+    """Align, match, observe, compare, classify (step 3 of the module docstring)."""
+    from mapping.occupancy import occupancy
+
+    aligns: list[Alignment | None] = [None]
+    to_ref = [Pose2(0.0, 0.0, 0.0)]
+    for k in range(1, len(data)):
+        al = align_maps(data[k].segments, data[k - 1].segments)
+        aligns.append(al)
+        step = al.pose if al.ok else Pose2(0.0, 0.0, 0.0)
+        to_ref.append(to_ref[k - 1].compose(step))
+    ref_polys, ref_types, ref_ent, first = [], [], [], []
+    for k, d in enumerate(data):
+        polys = [s.polygon for s in d.spots]
+        matched = {j for _, j, _ in match_spots(ref_polys, polys, to_ref[k], min_iou=0.5)} if ref_polys else set()
+        for j, s in enumerate(d.spots):
+            if j not in matched:
+                ref_polys.append(transform_xy(to_ref[k], s.polygon))
+                ref_types.append(s.type)
+                ref_ent.append(transform_xy(to_ref[k], s.entrance))
+                first.append(k)
+    cmp_cfg = CompareConfig(threshold=settings.same_vehicle_m)
+    obs, conf = [], []
+    for k, d in enumerate(data):
+        back = to_ref[k].inverse()
+        local = [transform_xy(back, p) for p in ref_polys]
+        local_ent = [transform_xy(back, e) for e in ref_ent]
+        cam = occupancy(local, list(d.vehicles), overlap) if local else []
+        if source in ("lrf", "fused"):
+            laser = d.inspector.occupancy(local, local_ent) if d.inspector is not None else [(None, 0.0)] * len(local)
+            occ = laser_only(laser) if source == "lrf" else fuse(cam, laser)
+        else:
+            occ = cam
+        row, crow = [], []
+        for poly, ent, (o, c) in zip(local, local_ent, occ):
+            pts = d.inspector.points_in(poly, d.lrf_points, ent) if d.inspector is not None else np.zeros((0, 3))
+            row.append(SpotObservation(bool(o), transform_xy(to_ref[k], pts)))
+            crow.append(float(c))
+        obs.append(row)
+        conf.append(crow)
+    axes = [_axis(p, e) for p, e in zip(ref_polys, ref_ent)]
+    states, comps = spot_histories(obs, axes, cmp_cfg)
+    viol = long_term(states, times_s, settings.long_term_patrols, settings.long_term_s)
+    return Inspection(aligns, to_ref, ref_polys, ref_types, ref_ent, first, obs, conf, states, comps, viol)
+
+
+def gt_match(ins: Inspection, timeline: Timeline) -> dict[int, str]:
+    """Reference spot index → GT spot id (IoU ≥ 0.5, one to one)."""
+    gt = timeline.patrols[0].lot.spots
+    pairs = match_spots([s.polygon for s in gt], ins.ref_polygons, None, min_iou=0.5)
+    return {j: gt[i].id for i, j, _ in pairs}
+
+
+def history_metrics(ins: Inspection, timeline: Timeline, match: dict[int, str]) -> dict:
+    """§12 patrol history: per-spot per-patrol state accuracy on matched spots, long-term P/R, distances."""
+    truth = timeline.states()
+    pred = {match[s]: ins.states[s] for s in match}
+    acc = state_accuracy(pred, truth)
+    acc["gt_spots"] = len(truth)
+    acc["matched_spots"] = len(match)
+    acc["unmatched_reference_spots"] = len(ins.ref_polygons) - len(match)
+    # long-term parking on GT spots: (spot, flagged patrol) keys
+    times = [p.time_s for p in timeline.patrols]
+    st = timeline.settings
+    gt_ids = list(truth)
+    gt_v = {(gt_ids[v.spot], v.flagged_patrol) for v in long_term([truth[s] for s in gt_ids], times, st.long_term_patrols, st.long_term_s)}
+    pr_v = {(match[v.spot], v.flagged_patrol) for v in ins.violations if v.spot in match}
+    tp = len(gt_v & pr_v)
+    lt = {"tp": tp, "fp": len(pr_v - gt_v), "fn": len(gt_v - pr_v),
+          "precision": tp / len(pr_v) if pr_v else (1.0 if not gt_v else 0.0),
+          "recall": tp / len(gt_v) if gt_v else 1.0}
+    # same-vehicle distances split by what the GT says the pair was
+    dist: dict[str, list[float]] = {"same": [], "different": []}
+    unknown = {"same": 0, "different": 0}
+    for s, sid in match.items():
+        for k in range(1, len(timeline.patrols)):
+            c = ins.comparisons[s][k]
+            if c is None or truth[sid][k] == "empty" or truth[sid][k - 1] == "empty":
+                continue
+            kind = "same" if truth[sid][k] == "continuing" else "different"
+            if c.verdict == "unknown":
+                unknown[kind] += 1
+            else:
+                dist[kind].append(c.mean_distance)
+    summary = {k: {"n": len(v), "unknown": unknown[k], "mean_m": float(np.mean(v)) if v else None,
+                   "max_m": float(np.max(v)) if v else None, "min_m": float(np.min(v)) if v else None}
+               for k, v in dist.items()}
+    return {"states": acc, "long_term": lt, "same_vehicle_distance": summary}
+
+
+# ------------------------------------------------------------------------------------------ 4. outputs
+def occupancy_csv(ins: Inspection, timeline: Timeline, match: dict[int, str]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["spot", "gt_spot", "type"] + [f"p{p.index}@{format_clock(p.time_s)}" for p in timeline.patrols])
+    for s, row in enumerate(ins.states):
+        w.writerow([f"s{s}", match.get(s, ""), ins.ref_types[s]] + row)
+    return buf.getvalue()
+
+
+def violations_csv(ins: Inspection, timeline: Timeline, match: dict[int, str]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["spot", "gt_spot", "since_patrol", "since_time", "flagged_patrol", "flagged_time", "patrols_seen", "parked_h"])
+    for v in ins.violations:
+        t = timeline.patrols
+        w.writerow([f"s{v.spot}", match.get(v.spot, ""), v.since_patrol, format_clock(t[v.since_patrol].time_s),
+                    v.flagged_patrol, format_clock(t[v.flagged_patrol].time_s), v.patrols, f"{v.duration_s / 3600:.2f}"])
+    return buf.getvalue()
+
+
+def map_geojson(ins: Inspection, records_data: list[PatrolData], proj: LocalProjection, path: np.ndarray) -> dict:
+    """Patrol 0's markings, the reference spots with ``history`` (``occupied`` = last patrol), the last
+    patrol's vehicles (in patrol 0's frame), patrol 0's path."""
+    feats = []
+    for i, s in enumerate(records_data[0].segments):
+        feats.append(geojson.marking_feature(f"m{i}", s.p0, s.p1, s.width, "white", proj, support=int(s.support)))
+    last = len(ins.states[0]) - 1 if ins.states else 0
+    for i, poly in enumerate(ins.ref_polygons):
+        feats.append(geojson.spot_feature(f"s{i}", poly, ins.ref_types[i], ins.states[i][last] != "empty", proj,
+                                          entrance=ins.ref_entrances[i], confidence=ins.confidence[last][i],
+                                          history=ins.states[i], first_patrol=ins.first_seen[i]))
+    for i, v in enumerate(records_data[-1].vehicles):
+        feats.append(geojson.vehicle_feature(f"v{i}", transform_xy(ins.to_ref[-1], v.corners()), proj))
+    if len(path) >= 2:
+        step = max(1, len(path) // 2000)
+        feats.append(geojson.path_feature("path", path[::step, 1:3], proj))
+    return geojson.feature_collection(feats, proj)
+
+
+def state_table(ins: Inspection, timeline: Timeline, match: dict[int, str], truth: dict[str, list[str]] | None = None) -> str:
+    """The paper's spot × patrol table (■ empty, ● occupied, ↓ continuing); wrong cells marked ✗ with the truth."""
+    head = "| spot | " + " | ".join(format_clock(p.time_s) for p in timeline.patrols) + " |"
+    lines = [head, "|" + "---|" * (len(timeline.patrols) + 1)]
+    for s, row in enumerate(ins.states):
+        sid = match.get(s)
+        cells = []
+        for k, st in enumerate(row):
+            cell = SYMBOLS[st]
+            if truth is not None and sid is not None and truth[sid][k] != st:
+                cell += f" ✗({SYMBOLS[truth[sid][k]]})"
+            cells.append(cell)
+        lines.append(f"| {sid or f's{s}'} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def occupancy_plot(ins: Inspection, timeline: Timeline) -> bytes:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    hours = [p.time_s / 3600 for p in timeline.patrols]
+    truth = timeline.states()
+    fig, ax = plt.subplots(figsize=(6, 3.2), dpi=110)
+    for name, states, style in (("map", ins.states, "-o"), ("ground truth", list(truth.values()), "--s")):
+        occ = [sum(r[k] != "empty" for r in states) for k in range(len(hours))]
+        cont = [sum(r[k] == "continuing" for r in states) for k in range(len(hours))]
+        ax.plot(hours, occ, style, label=f"occupied ({name})")
+        ax.plot(hours, cont, style, alpha=0.6, label=f"continuing ({name})")
+    ax.set_xlabel("time of day [h]")
+    ax.set_ylabel("spots")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def report_md(sc: Scenario, timeline: Timeline, ins: Inspection, match, metrics: dict, source: str) -> str:
+    h = metrics["history"]
+    st, lt = h["states"], h["long_term"]
+    lines = [f"# spr patrol — {sc.name}", "",
+             f"{len(timeline.patrols)} patrols, occupancy source `{source}`, {len(ins.ref_polygons)} mapped spots "
+             f"({st['matched_spots']} matched to {st['gt_spots']} ground-truth spots).", "",
+             f"- per-spot per-patrol state accuracy: **{st['accuracy']:.3f}** over {st['n']} (spot, patrol) cells",
+             f"- long-term parking (≥ {sc.timeline.long_term_patrols} patrols"
+             + (f" or > {sc.timeline.long_term_s / 3600:.1f} h" if sc.timeline.long_term_s else "")
+             + f"): precision {lt['precision']:.2f}, recall {lt['recall']:.2f} (TP {lt['tp']}, FP {lt['fp']}, FN {lt['fn']})",
+             "", "## Patrols", "", "| patrol | time | sun az/el [deg] | sim / wall [s] | alignment dx, dy [m], dyaw [deg], residual [m] |",
+             "|---|---|---|---|---|"]
+    for k, p in enumerate(timeline.patrols):
+        r = metrics["patrols"][k]
+        al = ins.alignments[k]
+        a = "reference" if al is None else f"{al.pose.x:+.3f}, {al.pose.y:+.3f}, {math.degrees(al.pose.yaw):+.2f}, {al.residual:.3f}" + ("" if al.ok else " (failed: identity used)")
+        lines.append(f"| {k} | {format_clock(p.time_s)} | {p.sun_azimuth_deg:.0f} / {p.sun_elevation_deg:.0f} | "
+                     f"{r['sim_time_s']:.0f} / {r['wall_time_s']:.0f} | {a} |")
+    lines += ["", "## Spot × patrol (■ empty, ● occupied, ↓ continuing; ✗(truth) where wrong)", "",
+              state_table(ins, timeline, match, timeline.states()), "",
+              "![occupancy over time](occupancy.png)", "", "## Same-vehicle comparison", ""]
+    for kind, v in h["same_vehicle_distance"].items():
+        if v["n"]:
+            lines.append(f"- GT {kind} vehicle: {v['n']} comparisons, mean nearest-point distance mean {v['mean_m']:.3f} m "
+                         f"(min {v['min_m']:.3f}, max {v['max_m']:.3f}); {v['unknown']} undecidable (too few points)")
+        elif v["unknown"]:
+            lines.append(f"- GT {kind} vehicle: {v['unknown']} comparisons undecidable (too few points)")
+    undecided = [(s, k, c.reason) for s, row in enumerate(ins.comparisons) for k, c in enumerate(row) if c is not None and c.verdict == "unknown"]
+    for s, k, why in undecided[:20]:
+        lines.append(f"- {match.get(s, f's{s}')} at patrol {k}: the data cannot tell — {why}; taken as continuing")
+    lines += ["", "## Long-term parking", ""]
+    if not ins.violations:
+        lines.append("none")
+    for v in ins.violations:
+        lines.append(f"- {match.get(v.spot, f's{v.spot}')}: seen in {v.patrols} patrols since {format_clock(timeline.patrols[v.since_patrol].time_s)}, "
+                     f"flagged at patrol {v.flagged_patrol}")
+    return "\n".join(lines) + "\n"
+
+
+@dataclass
+class PatrolRun:
+    timeline: Timeline
+    inspection: Inspection
+    metrics: dict
+    files: list[str]
+    records: list[PatrolRecord]
+
+
+def run_patrols(sc: Scenario, out: str | Path, source: str = "fused", progress=None) -> PatrolRun:
+    """Plan, run every patrol, inspect, write the outputs (atomically replacing ``out``)."""
+    from robot.config import dump_toml
+    from sim.groundtruth import groundtruth_text
+    from sim.outputs import atomic_write_bytes, atomic_write_text, check_output_dir, output_dir
+    from sim.run import _json_default, map_collection, score
+
+    out = check_output_dir(out)
+    timeline = plan(sc)  # every ConfigError before anything runs
+    if source not in SOURCES:
+        raise ConfigError(f"--occupancy-source: {source!r} is not one of {'|'.join(SOURCES)}")
+    proj = LocalProjection(sc.origin.lat, sc.origin.lon)
+    n = len(timeline.patrols)
+    records = []
+    for p in timeline.patrols:
+        psc = patrol_scenario(sc, p, source)
+        cb = None if progress is None else (lambda f, t, k=p.index: progress((k + f) / n, k, t))
+        records.append(simulate_patrol(psc, p, p.index, cb))
+    data = [PatrolData(r.result.snapshot.segments, r.result.snapshot.spots, r.result.snapshot.vehicles,
+                       r.inspector.object_points(), r.inspector) for r in records]
+    ins = inspect(data, [p.time_s for p in timeline.patrols], source, sc.stack.mapping.occupancy_overlap, sc.timeline)
+    match = gt_match(ins, timeline)
+    metrics: dict = {"occupancy_source": source, "patrols": [], "alignment": [a.as_dict() if a else None for a in ins.alignments]}
+    with output_dir(out) as tmp:
+        for r in records:
+            sub = tmp / f"patrol_{r.plan.index}"
+            sub.mkdir()
+            atomic_write_text(sub / "groundtruth.geojson", groundtruth_text(r.plan.lot, proj))
+            atomic_write_text(sub / "map.geojson", geojson.dumps(map_collection(r.result.snapshot, proj)))
+            m = score(sub / "map.geojson", sub / "groundtruth.geojson", r.result)
+            metrics["patrols"].append({
+                "time": format_clock(r.plan.time_s), "sim_time_s": r.result.sim_time, "wall_time_s": r.result.wall_time,
+                "completed": bool(r.result.stack.done), "lrf_scans": r.inspector.scans,
+                "lrf_object_points": int(len(r.inspector.object_points())),
+                "spots": m["spots"]["overall"], "occupancy": m["occupancy"]["overall"],
+                "localisation": m.get("localisation", {}).get("stack"), "timing_s": r.result.timing,
+            })
+        metrics["history"] = history_metrics(ins, timeline, match)
+        atomic_write_text(tmp / "occupancy.csv", occupancy_csv(ins, timeline, match))
+        atomic_write_text(tmp / "violations.csv", violations_csv(ins, timeline, match))
+        path = records[0].result.snapshot.path
+        atomic_write_text(tmp / "map.geojson", geojson.dumps(map_geojson(ins, data, proj, path)))
+        atomic_write_text(tmp / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
+        atomic_write_bytes(tmp / "occupancy.png", occupancy_plot(ins, timeline))
+        atomic_write_text(tmp / "report.md", report_md(sc, timeline, ins, match, metrics, source))
+        atomic_write_text(tmp / "config.resolved.toml", dump_toml(sc))
+        files = sorted(p.name for p in tmp.iterdir())
+    return PatrolRun(timeline, ins, metrics, files, records)

@@ -1,0 +1,72 @@
+"""robot.inspection: vertical-LRF points accumulated at the pose; laser occupancy; fusion."""
+
+import math
+
+import numpy as np
+
+from perception.geometry import Pose2
+from robot.config import LrfConfig
+from robot.hal import LaserScan
+from robot.inspection import InspectionConfig, LrfInspector, fuse, laser_only
+
+MOUNT = LrfConfig().mount.to_mount()
+BOX = (2.0, 3.8, 2.0, 6.5, 1.45)  # x0, x1, y0, y1, height [m, map]: a vehicle left of the path
+
+
+def scan_at(x: float, rng) -> LaserScan:
+    """Ray-cast one vertical scan from base_link at (x, 0, yaw 0) against the ground and BOX."""
+    n = 1081
+    ang = -math.radians(135) + math.radians(0.25) * np.arange(n)
+    d = np.column_stack((np.cos(ang), np.sin(ang), np.zeros(n))) @ MOUNT.rotation.T
+    o = np.array([x, 0.0, 0.0]) + MOUNT.translation
+    r = np.full(n, np.nan)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tg = np.where(d[:, 2] < -1e-9, -o[2] / d[:, 2], np.inf)
+        lo, hi = np.array([BOX[0], BOX[2], 0.0]), np.array([BOX[1], BOX[3], BOX[4]])
+        t1, t2 = (lo - o) / d, (hi - o) / d
+        tn, tf = np.nanmax(np.minimum(t1, t2), axis=1), np.nanmin(np.maximum(t1, t2), axis=1)
+    tb = np.where((tf >= tn) & (tn > 0), tn, np.inf)
+    t = np.minimum(tg, tb)
+    ok = np.isfinite(t) & (t < 30)
+    r[ok] = t[ok] + rng.normal(0, 0.01, ok.sum())
+    return LaserScan(0.0, "lrf", float(ang[0]), math.radians(0.25), r.astype(np.float32), 0.1, 30.0, MOUNT,
+                     np.full(n, 0.3, np.float32))
+
+
+def stall(x0: float) -> np.ndarray:
+    return np.array([[x0, 1.5], [x0 + 2.7, 1.5], [x0 + 2.7, 7.0], [x0, 7.0]])
+
+
+def test_laser_occupancy_and_vehicle_points():
+    rng = np.random.default_rng(0)
+    ins = LrfInspector(InspectionConfig())
+    for x in np.arange(-1.0, 9.0, 0.05):
+        ins.add(scan_at(float(x), rng), Pose2(float(x), 0.0, 0.0))
+    occupied, empty, unseen = stall(1.55), stall(4.5), stall(40.0)
+    pts = ins.points_in(occupied)
+    assert len(pts) > 200
+    # the laser sees the vehicle's near face (y = y0) from the aisle
+    assert abs(np.median(pts[:, 1]) - BOX[2]) < 0.03 and pts[:, 2].max() <= BOX[4] + 0.05
+    res = ins.occupancy([occupied, empty, unseen])
+    assert res[0][0] is True and res[1][0] is False and res[2] == (None, 0.0)
+    assert laser_only(res)[2] == (False, 0.0)
+
+
+def test_points_follow_the_pose():
+    rng = np.random.default_rng(1)
+    a, b = LrfInspector(), LrfInspector()
+    shift = Pose2(0.5, -0.2, 0.0)
+    for x in np.arange(1.5, 4.5, 0.05):
+        s = scan_at(float(x), rng)
+        a.add(s, Pose2(float(x), 0.0, 0.0))
+        b.add(s, shift.compose(Pose2(float(x), 0.0, 0.0)))
+    pa, pb = a.object_points(), b.object_points()
+    assert abs(pb[:, 0].mean() - pa[:, 0].mean() - 0.5) < 0.02 and abs(pb[:, 1].mean() - pa[:, 1].mean() + 0.2) < 0.02
+
+
+def test_fuse_prefers_the_laser_where_it_saw():
+    cam = [(True, 0.9), (False, 0.8), (True, 0.7)]
+    laser = [(True, 0.8), (True, 0.9), (None, 0.0)]
+    out = fuse(cam, laser)
+    assert [o for o, _ in out] == [True, True, True]
+    assert out[0][1] > 0.9 and out[1][1] == 0.9 and out[2][1] == 0.7
