@@ -1,0 +1,100 @@
+"""``spr bench perception``: per-stage latency of the camera pipeline at 640×480 on rendered lot frames,
+classical segmenter and the CNN with 1 and 2 onnxruntime threads; OpenCV limited to one thread
+(``cv2.setNumThreads(1)``) for the one-core figure. A table, or one JSON object with ``--json``."""
+
+from __future__ import annotations
+
+import json
+
+import typer
+
+
+def bench_frames(n: int, seed: int = 0):
+    """n rendered 640×480 frames (RGB, intrinsics, mount) of the patrol cameras in held-out lots."""
+    from sim.eval_perception import EvalSpec, render_frames
+
+    return [(f.image, f.intrinsics, f.mount) for f in render_frames(EvalSpec(frames=n, seed=seed, frames_per_lot=n))]
+
+
+class _Mono:
+    """Vehicle slot: footprints from the mask's vehicle pixels (as the stack's default ``vehicles = camera``)."""
+
+    def detect(self, mask, intrinsics, mount, depth=None):
+        from perception.vehicles import detect_vehicles_mono
+
+        return detect_vehicles_mono(mask, intrinsics, mount)
+
+
+def bench_pipeline(segmenter, frames, repeats: int) -> dict:
+    """Median and p95 [ms] per stage over ``repeats`` passes of every frame (one warm-up pass), with the
+    monocular vehicle detector in the pipeline's vehicle slot (the stack's default)."""
+    import numpy as np
+
+    from perception.pipeline import Pipeline
+    from robot.stack import PerceptionSettings, perception_config_for
+
+    pipes = {}
+    times: dict[str, list[float]] = {}
+    for k in range(repeats + 1):
+        for img, intr, mount in frames:
+            key = mount
+            if key not in pipes:
+                pipes[key] = Pipeline(perception_config_for(mount, PerceptionSettings()), segmenter, _Mono())
+            res = pipes[key].step(img, intr, mount)
+            if k == 0:
+                continue
+            for st, v in res.timing.items():
+                times.setdefault(st, []).append(1e3 * v)
+    return {st: {"median": round(float(np.median(v)), 3), "p95": round(float(np.percentile(v, 95)), 3)}
+            for st, v in times.items()}
+
+
+def register(cli) -> None:
+    @cli.bench.command("perception")
+    def bench_perception(
+        as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
+        frames: int = typer.Option(6, "--frames", min=1, help="rendered frames to cycle through"),
+        repeats: int = typer.Option(10, "--repeats", min=1, help="passes over the frames"),
+        model: str = typer.Option("", "--model", help="ONNX segmenter; empty = assets/models/seg.onnx"),
+    ) -> None:
+        """Per-stage perception latency at 640x480: classical, CNN with 1 and 2 onnxruntime threads."""
+        import os
+
+        import cv2
+
+        from perception.segmentation import ClassicalSegmenter
+        from robot.stack import DEFAULT_MODEL
+
+        cv2.setNumThreads(1)
+        path = model or str(DEFAULT_MODEL)
+        fr = bench_frames(frames)
+        h, w = fr[0][0].shape[:2]
+        runs = {"classical": bench_pipeline(ClassicalSegmenter(), fr, repeats)}
+        if os.path.isfile(path):
+            from perception.cnn import OnnxSegmenter
+
+            for t in (1, 2):
+                runs[f"cnn_threads{t}"] = bench_pipeline(OnnxSegmenter(path, threads=t), fr, repeats)
+        else:
+            runs["cnn"] = f"model missing ({path})"
+        result = {"resolution": f"{w}x{h}", "frames": len(fr), "repeats": repeats, "cv2_threads": 1,
+                  "cpu_count": os.cpu_count(), "model": path, "latency_ms": runs,
+                  "targets_ms": {"total": 30.0, "segment(cnn)": 15.0, "ipm": 1.0, "hough": 5.0}}
+        if as_json:
+            typer.echo(json.dumps(result))
+            return
+        from rich.console import Console
+        from rich.table import Table
+
+        ok = {k: v for k, v in runs.items() if isinstance(v, dict)}
+        table = Table(title=f"spr bench perception ({w}x{h}, cv2 1 thread; median / p95 ms)", title_justify="left")
+        table.add_column("stage")
+        for k in ok:
+            table.add_column(k, justify="right")
+        for st in next(iter(ok.values())):
+            table.add_row(st, *[f"{v[st]['median']:.2f} / {v[st]['p95']:.2f}" for v in ok.values()])
+        con = Console()
+        con.print(table)
+        for k, v in runs.items():
+            if not isinstance(v, dict):
+                con.print(f"[yellow]{k}: {v}[/yellow]")

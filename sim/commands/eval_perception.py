@@ -1,0 +1,171 @@
+"""``spr eval perception`` (segmentation IoU, line recall / endpoint error, vehicle footprint errors,
+per-stage latency on held-out rendered frames) and ``spr eval ipm-pitch`` (IPM pitch sensitivity, with a
+plot). Tables by default, one JSON object on stdout with ``--json`` (DESIGN.md §13)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+
+def _progress(label: str):
+    """A rich progress bar on stderr (so ``--json`` stdout stays one object)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn(),
+                    console=Console(stderr=True))
+
+
+def _fmt(v, digits: int = 3) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        return f"{v:.{digits}f}"
+    return str(v)
+
+
+def print_perception(r: dict) -> None:
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.table import Table
+
+    con = Console()
+    ok = {k: v for k, v in r["segmenters"].items() if v.get("status") == "ok"}
+    head = (f"spr eval perception: {r['frames']} frames ({r['resolution']}, cameras {', '.join(r['cameras'])}), "
+            f"appearance {r['appearance']}, seed {r['seed']}; {r['visible_markings']} fully visible markings, "
+            f"{r['visible_vehicles']} visible vehicles within {r['rules']['visible_range_m']} m")
+    con.print(head)
+    for k, v in r["segmenters"].items():
+        if v.get("status") != "ok":
+            con.print(f"[yellow]{k}: {v['status']}[/yellow]")
+    t = Table(title="segmentation IoU (pooled over pixels)")
+    t.add_column("segmenter")
+    classes = list(next(iter(ok.values()))["iou"]) if ok else []
+    for c in classes:
+        t.add_column(c, justify="right")
+    for k, v in ok.items():
+        t.add_row(k, *[_fmt(v["iou"][c]) for c in classes])
+    con.print(t)
+    t = Table(title="line detection vs fully visible GT markings (DESIGN §12)")
+    for c in ("segmenter", "visible", "recovered", "recall (length)", "precision", "endpoint med [m]", "p95 [m]"):
+        t.add_column(escape(c), justify="right")
+    for k, v in ok.items():
+        L = v["lines"]
+        e = L["endpoint_error_m"]
+        t.add_row(k, str(L["gt_visible"]), str(L["recovered"]), _fmt(L["recall"]), _fmt(L["precision"]),
+                  _fmt(e["median"]), _fmt(e["p95"]))
+    con.print(t)
+    t = Table(title="vehicle footprints vs visible GT vehicles (median / p95)")
+    for c in ("segmenter", "source", "visible", "matched", "detections", "unmatched", "centre [m]",
+              "heading [deg]", "length [m]", "width [m]"):
+        t.add_column(escape(c), justify="right")
+    for k, v in ok.items():
+        for src, s in v["vehicles"].items():
+            def mp(x, d=2):
+                return f"{_fmt(x['median'], d)} / {_fmt(x['p95'], d)}"
+
+            t.add_row(k, src, str(s["gt_visible"]), str(s["matched"]), str(s["detections"]),
+                      str(s["unmatched_detections"]), mp(s["centre_error_m"]), mp(s["heading_error_deg"], 1),
+                      mp(s["length_error_m"]), mp(s["width_error_m"]))
+    con.print(t)
+    t = Table(title=escape("per-stage latency [ms] (median / p95)"))
+    t.add_column("stage")
+    for k in ok:
+        t.add_column(k, justify="right")
+    stages = list(next(iter(ok.values()))["latency_ms"]) if ok else []
+    for st in stages:
+        t.add_row(st, *[f"{_fmt(v['latency_ms'][st]['median'], 2)} / {_fmt(v['latency_ms'][st]['p95'], 2)}"
+                        for v in ok.values()])
+    con.print(t)
+
+
+def print_pitch(r: dict, png: Path | None) -> None:
+    from rich.console import Console
+    from rich.markup import escape
+    from rich.table import Table
+
+    con = Console()
+    cam = r["camera"]
+    con.print(f"spr eval ipm-pitch: camera {cam['name']} h = {cam['height_m']} m, pitch {cam['pitch_deg']} deg, "
+              f"{cam['resolution']}; rendered: {r['frames']} frames, segmenter {r['segmenter']}")
+    for part, title in (("analytic", "analytic error [m] (centre column, project true / back-project offset)"),
+                        ("rendered", "rendered error [m] (median per distance bin; pipeline IPM with the offset)")):
+        t = Table(title=escape(title))
+        t.add_column(escape("offset [deg]"))
+        for d in r["distances_m"]:
+            t.add_column(f"{d:g} m", justify="right")
+        for o, row in r[part].items():
+            vals = row["centre"] if part == "analytic" else row["median"]
+            t.add_row(o, *[_fmt(v) for v in vals])
+        con.print(t)
+    if png is not None:
+        con.print(f"plot: {png}")
+
+
+def register(cli) -> None:
+    @cli.eval.command("perception")
+    def eval_perception(
+        appearance: str = typer.Option("default", "--appearance", help="default | hard"),
+        frames: int = typer.Option(60, "--frames", min=1, help="camera images to score"),
+        seed: int = typer.Option(0, "--seed", help="held-out lot seeds are drawn from this"),
+        frames_per_lot: int = typer.Option(10, "--frames-per-lot", min=1),
+        model: str = typer.Option("", "--model", help="ONNX segmenter; empty = assets/models/seg.onnx"),
+        threads: int = typer.Option(1, "--threads", min=1, help="onnxruntime threads"),
+        as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
+    ) -> None:
+        """Score segmentation, line detection and vehicle footprints against ground truth."""
+        from sim.cli import fail
+        from sim.eval_perception import APPEARANCES, EvalSpec, evaluate
+
+        if appearance not in APPEARANCES:
+            fail(f"--appearance {appearance!r}: expected one of {', '.join(APPEARANCES)}")
+        if model and not Path(model).is_file():
+            fail(f"--model {model}: no such file")
+        spec = EvalSpec(frames=frames, appearance=appearance, seed=seed, frames_per_lot=frames_per_lot,
+                        model=model, threads=threads)
+        with _progress("evaluating") as bar:
+            task = bar.add_task("frames", total=frames)
+            try:
+                r = evaluate(spec, progress=lambda k, n: bar.update(task, completed=k))
+            except ValueError as err:  # e.g. an unreadable ONNX model
+                fail(str(err))
+        if as_json:
+            typer.echo(json.dumps(r))
+        else:
+            print_perception(r)
+
+    @cli.eval.command("ipm-pitch")
+    def eval_ipm_pitch(
+        frames: int = typer.Option(20, "--frames", min=1, help="rendered camera images"),
+        seed: int = typer.Option(0, "--seed"),
+        max_offset: float = typer.Option(3.0, "--max-offset", min=0.1, max=10.0, help="[deg] offsets -X..+X"),
+        segmenter: str = typer.Option("classical", "--segmenter", help="classical | cnn | gt (label mask)"),
+        out: Path = typer.Option(Path("ipm_pitch.png"), "--out", help="plot PNG"),
+        as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
+    ) -> None:
+        """Marking position error vs camera pitch offset and distance (analytic and rendered), with a plot."""
+        from sim.cli import fail
+        from sim.eval_perception import PitchSpec, ipm_pitch, plot_ipm_pitch
+
+        if segmenter not in ("classical", "cnn", "gt"):
+            fail(f"--segmenter {segmenter!r}: expected classical, cnn or gt")
+        m = max_offset
+        offsets = tuple(sorted({-m, -2 * m / 3, -m / 3, -m / 6, 0.0, m / 6, m / 3, 2 * m / 3, m}))
+        spec = PitchSpec(offsets_deg=tuple(round(o, 3) for o in offsets), frames=frames, seed=seed,
+                         segmenter=segmenter)
+        with _progress("rendering") as bar:
+            task = bar.add_task("frames", total=frames)
+            try:
+                r = ipm_pitch(spec, progress=lambda k, n: bar.update(task, completed=k))
+            except ValueError as err:
+                fail(str(err))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        plot_ipm_pitch(r, out)
+        r["plot"] = str(out)
+        if as_json:
+            typer.echo(json.dumps(r))
+        else:
+            print_pitch(r, out)
