@@ -41,7 +41,6 @@ COMMAND_MODULES = [
     "sim.commands.teleop",
     "sim.commands.bench_sim",
     "sim.commands.eval_perception", "sim.commands.bench_perception",
-    "sim.commands.eval_perception", "sim.commands.bench_perception",
     "sim.commands.bench_run",
     "sim.commands.dataset",
     "sim.commands.train",
