@@ -279,3 +279,32 @@ def test_run_config_errors_name_file_and_field(tmp_path):
     with pytest.raises(ConfigError, match="route"):
         load_run_config(p)
     assert RobotRunConfig().start.pose() == Pose2(0.0, 0.0, 0.0)
+
+
+def test_checkerboard_calibration_recovers_the_camera_mount():
+    """docs/deployment.md: a board on the ground, rendered through a known mount, gives that mount back."""
+    import cv2
+
+    from perception.camera import pixel_to_ground
+    from robot.examples.calibrate_camera import board_points_base, find_corners, solve_board
+
+    cam = _robot_cfg().sensors.cameras[0]  # "left": looks sideways, pitched 28 deg down
+    truth = cam.mount.to_mount()
+    intr, ss = cam.intrinsics(), 3
+    cols, rows, sq, origin, yaw = 9, 6, 0.1, (0.15, 1.7), math.radians(5.0)
+    hi = intr.scaled(intr.width * ss, intr.height * ss)
+    v, u = np.mgrid[0:hi.height, 0:hi.width]
+    g = pixel_to_ground(np.column_stack((u.ravel(), v.ravel())).astype(float), hi, truth)
+    c, s = math.cos(yaw), math.sin(yaw)
+    rel = (g - np.asarray(origin)) @ np.array([[c, -s], [s, c]])  # ground -> board axes: R(yaw).T per point
+    i, j = np.floor(rel[:, 0] / sq) + 1, np.floor(rel[:, 1] / sq) + 1  # square indices, outer square = 0
+    inside = (i >= 0) & (i <= cols) & (j >= 0) & (j <= rows)
+    img = np.where(inside & ((i + j) % 2 == 0), 0, 255).astype(np.float32).reshape(hi.height, hi.width)
+    img = cv2.resize(img, (intr.width, intr.height), interpolation=cv2.INTER_AREA).astype(np.uint8)
+    corners = find_corners(img, cols, rows)
+    obj = board_points_base(cols, rows, sq, origin, yaw)
+    rough = type(truth)(truth.x + 0.3, truth.y - 0.2, truth.z + 0.2)  # a tape measure's worth
+    mount, err = solve_board(corners, cols, rows, obj, intr, nominal=rough)
+    assert err < 0.5
+    assert np.allclose([mount.x, mount.y, mount.z], [truth.x, truth.y, truth.z], atol=0.02)
+    assert np.allclose([mount.roll, mount.pitch, mount.yaw], [truth.roll, truth.pitch, truth.yaw], atol=math.radians(0.5))
