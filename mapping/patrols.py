@@ -235,10 +235,28 @@ def compare_vehicles(before: np.ndarray, after: np.ndarray, axis: np.ndarray | N
 # ------------------------------------------------------------------------------------------ history
 @dataclass(frozen=True)
 class SpotObservation:
-    """One spot in one patrol: ``occupied``; the vehicle's points (K,2|3) [m] in the reference frame."""
+    """One spot in one patrol: ``occupied``; the vehicle's points (K,2|3) [m] and, where a footprint
+    tracker saw it, its footprint corners (4,2) [m], both in the reference frame."""
 
     occupied: bool
     points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    footprint: np.ndarray | None = None
+
+
+def compare_footprints(before: np.ndarray, after: np.ndarray, center_tol: float = 0.3, size_tol: float = 0.3) -> Comparison:
+    """The fallback when the points cannot tell: two footprint boxes (4,2) [m] are the same vehicle when
+    their centres lie within ``center_tol`` and their side lengths within ``size_tol``. Footprints from
+    cameras are decimetre-accurate, so a same-model re-park by less than ``center_tol`` is missed."""
+    def dims(c):
+        c = np.asarray(c, float)
+        sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
+        return np.sort([sides[0], sides[1]])
+
+    d = float(np.linalg.norm(np.mean(before, axis=0) - np.mean(after, axis=0)))
+    size = float(np.abs(dims(before) - dims(after)).max())
+    same = d < center_tol and size < size_tol
+    return Comparison("same" if same else "different", d, size, 4, 4,
+                      f"footprints: centres {d:.2f} m apart, sizes differ by {size:.2f} m (points too few)")
 
 
 def spot_histories(observations: Sequence[Sequence[SpotObservation]], axes: Sequence[np.ndarray | None] | None = None,
@@ -246,7 +264,8 @@ def spot_histories(observations: Sequence[Sequence[SpotObservation]], axes: Sequ
                    ) -> tuple[list[list[str]], list[list[Comparison | None]]]:
     """States [spot][patrol] and comparisons [spot][patrol] (None where nothing was compared) from
     ``observations[patrol][spot]``. Occupied after occupied is ``continuing`` when the comparison says
-    same, ``occupied`` when it says different, and ``unknown_as`` when the data cannot tell."""
+    same, ``occupied`` when it says different; when the points cannot tell, the footprints decide
+    (:func:`compare_footprints`), and without them ``unknown_as``."""
     n_p = len(observations)
     n_s = len(observations[0]) if n_p else 0
     states = [["empty"] * n_p for _ in range(n_s)]
@@ -260,7 +279,10 @@ def spot_histories(observations: Sequence[Sequence[SpotObservation]], axes: Sequ
             if k == 0 or not observations[k - 1][s].occupied:
                 states[s][k] = "occupied"
                 continue
-            c = compare_vehicles(observations[k - 1][s].points, o.points, axis, cfg)
+            prev = observations[k - 1][s]
+            c = compare_vehicles(prev.points, o.points, axis, cfg)
+            if c.verdict == "unknown" and prev.footprint is not None and o.footprint is not None:
+                c = compare_footprints(prev.footprint, o.footprint)
             comps[s][k] = c
             states[s][k] = {"same": "continuing", "different": "occupied"}.get(c.verdict, unknown_as)
     return states, comps

@@ -175,7 +175,7 @@ def _axis(polygon: np.ndarray, entrance: np.ndarray) -> np.ndarray:
 
 def inspect(data: list[PatrolData], times_s: list[float], source: str, overlap: float, settings) -> Inspection:
     """Align, match, observe, compare, classify (step 3 of the module docstring)."""
-    from mapping.occupancy import occupancy
+    from mapping.occupancy import occupancy, overlap_fractions
 
     aligns: list[Alignment | None] = [None]
     to_ref = [Pose2(0.0, 0.0, 0.0)]
@@ -207,9 +207,11 @@ def inspect(data: list[PatrolData], times_s: list[float], source: str, overlap: 
         else:
             occ = cam
         row, crow = [], []
-        for poly, ent, (o, c) in zip(local, local_ent, occ):
+        owners = overlap_fractions(local, list(d.vehicles)) if local else []
+        for poly, ent, (o, c), (f, vi) in zip(local, local_ent, occ, owners):
             pts = d.inspector.points_in(poly, d.lrf_points, ent) if d.inspector is not None else np.zeros((0, 3))
-            row.append(SpotObservation(bool(o), transform_xy(to_ref[k], pts)))
+            fp = transform_xy(to_ref[k], d.vehicles[vi].corners()) if vi >= 0 and f > overlap else None
+            row.append(SpotObservation(bool(o), transform_xy(to_ref[k], pts), fp))
             crow.append(float(c))
         obs.append(row)
         conf.append(crow)

@@ -188,3 +188,14 @@ def test_long_term_by_patrols_and_duration():
     assert v[0].duration_s == 10800.0
     v2 = long_term(states, times, max_patrols=10, max_duration_s=3000.0)
     assert [(x.spot, x.since_patrol, x.flagged_patrol) for x in v2] == [(0, 0, 1), (1, 0, 1), (1, 2, 3)]
+
+
+def test_footprints_decide_when_points_are_too_few():
+    box = lambda x, y, l, w: np.array([[x, y], [x + w, y], [x + w, y + l], [x, y + l]])
+    few = np.zeros((3, 3))
+    obs = [[SpotObservation(True, few, box(0.4, 0.3, 4.7, 1.8)), SpotObservation(True, few, box(3.1, 0.3, 4.7, 1.8))],
+           [SpotObservation(True, few, box(0.45, 0.32, 4.72, 1.8)), SpotObservation(True, few, box(3.1, 0.2, 5.6, 2.0))],
+           [SpotObservation(True, few, None), SpotObservation(True, few, box(3.1, 0.2, 5.6, 2.0))]]
+    states, comps = spot_histories(obs)
+    assert states == [["occupied", "continuing", "continuing"], ["occupied", "occupied", "continuing"]]
+    assert "footprints" in comps[0][1].reason and comps[0][2].verdict == "unknown"
