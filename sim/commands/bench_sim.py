@@ -1,5 +1,8 @@
 """``spr bench sim``: physics throughput of the SPR on flat ground, the HAL + low-level loops' real-time
-factor, and the OpenGL renderer MuJoCo gets (a table, or one JSON object with ``--json``)."""
+factor, the OpenGL renderer MuJoCo gets, and (unless ``--no-sensors``) the sensor costs in the default
+scenario's lot: per camera RGB render with/without shadows, label image, depth, LiDAR and LRF scans
+(``sim.sensors.bench.bench_sensors``), and the real-time factor with every default sensor at its rate
+(a table, or one JSON object with ``--json``)."""
 
 from __future__ import annotations
 
@@ -50,6 +53,59 @@ def backend_real_time_factor(physics_dt: float, sim_seconds: float) -> tuple[flo
     return sim_seconds / wall, sim_seconds / cpu
 
 
+def default_world():
+    """(compiled model, robot config) of the default scenario (its lot, appearance and patrol cameras)."""
+    from sim.commands.world import build_world
+    from sim.scenario import load_scenario
+    from sim.world import compile_world
+
+    scenario = load_scenario()
+    _, _, spec = build_world(scenario)
+    return compile_world(spec), scenario.robot
+
+
+def sensor_timings(repeats: int) -> dict:
+    """``bench_sensors`` on the default scenario's world, robot at its start pose: keys ``sensors/...``."""
+    import mujoco
+
+    model, cfg = default_world()
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    return {f"sensors/{k}": (round(v, 3) if isinstance(v, float) else v)
+            for k, v in bench_sensors_of(model, data, cfg, repeats).items()}
+
+
+def bench_sensors_of(model, data, cfg, repeats: int) -> dict:
+    from sim.sensors.bench import bench_sensors
+
+    return bench_sensors(model, data, cfg, repeats=repeats)
+
+
+def all_sensors_real_time_factor(sim_seconds: float) -> tuple[float, float]:
+    """Sim seconds per wall second and per process-CPU second of :class:`SimRobot` with every default
+    sensor of the default scenario at its rate (cameras, LiDAR, LRF, IMU, GNSS, encoders) plus the
+    low-level loops, robot driving a slow circle in the lot, at ``spr run``'s physics step. The renderer may use more threads than one;
+    the CPU figure counts them all."""
+    import numpy as np
+
+    from robot.lowlevel import LowLevelController
+    from sim.backend import SimRobot
+    from sim.run import PHYSICS_DT as physics_dt
+    from sim.sensors.factory import make_sensors
+
+    model, cfg = default_world()
+    rng = np.random.default_rng(0)
+    robot = SimRobot(model, cfg, rng, physics_dt=physics_dt, sensors=make_sensors(model, cfg, rng))
+    ll = LowLevelController(cfg)
+    t0, c0 = time.perf_counter(), time.process_time()
+    while robot.clock() < sim_seconds:
+        robot.sleep_until(ll.next_update_time())
+        robot.send(ll.update(robot.read(), 0.8, 0.2, robot.clock()))
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    robot.close()
+    return sim_seconds / wall, sim_seconds / cpu
+
+
 def gl_renderer() -> str:
     """GL_RENDERER string of MuJoCo's offscreen context (MUJOCO_GL, default egl), or why there is none."""
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -77,6 +133,9 @@ def register(cli) -> None:
         steps: int = typer.Option(50_000, "--steps", min=1000, help="physics steps to time"),
         physics_dt: float = typer.Option(0.002, "--physics-dt", help="physics step [s]"),
         sim_seconds: float = typer.Option(20.0, "--sim-seconds", help="sim time for the HAL + loops figure [s]"),
+        sensors: bool = typer.Option(True, "--sensors/--no-sensors", help="also time the sensors in the default lot"),
+        sensor_seconds: float = typer.Option(5.0, "--sensor-seconds", min=0.5, help="sim time with all sensors [s]"),
+        repeats: int = typer.Option(10, "--repeats", min=1, help="repetitions per sensor timing"),
     ) -> None:
         """Physics steps/s on one core, real-time factors, GL renderer."""
         import mujoco
@@ -94,6 +153,14 @@ def register(cli) -> None:
             "gl_renderer": gl_renderer(),
             "mujoco_gl": os.environ.get("MUJOCO_GL", ""),
         }
+        if sensors:
+            import cv2
+
+            cv2.setNumThreads(1)
+            result.update(sensor_timings(repeats))
+            rtf_s, rtf_s_cpu = all_sensors_real_time_factor(sensor_seconds)
+            result["all_sensors_real_time_factor"] = round(rtf_s, 3)
+            result["all_sensors_real_time_factor_cpu"] = round(rtf_s_cpu, 3)
         if as_json:
             typer.echo(json.dumps(result))
             return
@@ -101,7 +168,7 @@ def register(cli) -> None:
         from rich.table import Table
 
         table = Table(title="spr bench sim (SPR on flat ground, one thread)")
-        table.add_column("figure")
+        table.add_column("figure", no_wrap=True)
         table.add_column("value", justify="right")
         for k, v in result.items():
             table.add_row(k, str(v))
