@@ -77,32 +77,20 @@ def test_match_spots_after_alignment():
 # --------------------------------------------------------------------------- LRF-like vehicle points
 def lrf_points(box, phase, rng, noise=0.01, sensor=(-2.0, 1.3), dx=0.025, dth=math.radians(0.25)):
     """A vertical LRF driven along x at y = sensor[0], height sensor[1], scanning every ``dx`` [m] from
-    x offset ``phase``; ray-cast against an axis-aligned box (x0, x1, y0, y1, height); range noise."""
+    x offset ``phase``; each beam ray-cast to the box's aisle face (x0..x1, y = y0, z 0..height); range
+    noise. (The sensor sits below the roofs, so the face is what it sees, as in the simulation.)"""
     x0, x1, y0, y1, h = box
     ys, zs = sensor
-    pts = []
-    for x in np.arange(x0 - 1 + phase, x1 + 1, dx):
-        if not x0 <= x <= x1:
-            continue
-        for th in np.arange(-math.pi / 2, math.pi / 2, dth):
-            d = np.array([math.cos(th), math.sin(th)])  # (y, z) direction
-            if d[0] <= 1e-6:
-                continue
-            t = (y0 - ys) / d[0]
-            z = zs + t * d[1]
-            hit = None
-            if 0.0 <= z <= h:
-                hit = t
-            elif z > h and d[1] > 0:
-                pass  # above the vehicle
-            if hit is None and d[1] < 0:
-                continue
-            if hit is None:
-                continue
-            r = hit + rng.normal(0.0, noise)
-            pts.append((x, ys + r * d[0], zs + r * d[1]))
-    return np.array(pts)
-
+    xs = np.arange(x0 - 1 + phase, x1 + 1, dx)
+    xs = xs[(xs >= x0) & (xs <= x1)]
+    th = np.arange(-math.pi / 2, math.pi / 2, dth)
+    t = (y0 - ys) / np.cos(th)
+    z = zs + t * np.sin(th)
+    th, t = th[(z >= 0.0) & (z <= h)], t[(z >= 0.0) & (z <= h)]
+    X = np.repeat(xs, len(th))
+    r = np.tile(t, len(xs)) + rng.normal(0.0, noise, len(X))
+    T = np.tile(th, len(xs))
+    return np.column_stack((X, ys + r * np.cos(T), zs + r * np.sin(T)))
 
 
 SEDAN = (0.44, 2.26, 0.3, 5.0, 1.45)
