@@ -11,7 +11,9 @@ Pure functions on maps and point clouds of several patrols of one lot:
 3. :func:`compare_vehicles` — the paper's test: mean nearest-point distance between the vehicle points
    seen in the two patrols (symmetric, 3D when heights are given); same vehicle below ``threshold``
    (0.1 m); plus a size check on the points' extent along/across the stall and their height, so that a
-   vehicle of another size is "different" whatever the distance. Too few points on either side gives
+   vehicle of another size is "different" whatever the distance, and a position check on the points'
+   bounds across the stall (a same-model re-park sideways barely changes the nearest-point distance of
+   the one face a side-looking laser sees). Too few points on either side gives
    ``unknown`` — the data cannot tell.
 4. :func:`spot_histories` — per spot and patrol ``empty`` / ``occupied`` / ``continuing`` from the
    per-patrol occupancy and the comparisons; :func:`long_term` flags vehicles continuing too long.
@@ -174,6 +176,8 @@ class CompareConfig:
     threshold: float = 0.1  # [m] mean nearest-point distance: same vehicle below (the paper's 0.1 m)
     min_points: int = 30  # fewer on either side: unknown
     size_tol: float = 0.25  # [m] extent along/across the stall and height may differ this much
+    shift_tol: float = 0.12  # [m] the points' bounds across the stall may move this much (a re-park sideways
+    # slides the face the laser sees along itself: the nearest-point distance hardly changes, its ends do)
     trim: float = 0.9  # share of nearest distances kept (drops stray returns)
 
 
@@ -188,6 +192,13 @@ class Comparison:
     n_before: int
     n_after: int
     reason: str
+
+
+def _bounds(pts: np.ndarray, axis: np.ndarray | None) -> np.ndarray:
+    """Robust (lo, hi) [m] of the points across ``axis`` (the stall's lateral direction)."""
+    a = np.array([1.0, 0.0]) if axis is None else np.asarray(axis, float) / np.linalg.norm(axis)
+    v = pts[:, :2] @ np.array([-a[1], a[0]])
+    return np.array([np.percentile(v, 3), np.percentile(v, 97)])
 
 
 def _extent(pts: np.ndarray, axis: np.ndarray | None) -> np.ndarray:
@@ -227,6 +238,9 @@ def compare_vehicles(before: np.ndarray, after: np.ndarray, axis: np.ndarray | N
     size = float(np.abs(_extent(before[:, :dim], axis) - _extent(after[:, :dim], axis)).max())
     if size > cfg.size_tol:
         return Comparison("different", dist, size, nb, na, f"size differs by {size:.2f} m")
+    shift = float(np.abs(_bounds(before, axis) - _bounds(after, axis)).max())
+    if shift > cfg.shift_tol:
+        return Comparison("different", dist, size, nb, na, f"moved {shift:.2f} m across the stall")
     if dist < cfg.threshold:
         return Comparison("same", dist, size, nb, na, f"mean distance {dist:.3f} m < {cfg.threshold} m")
     return Comparison("different", dist, size, nb, na, f"mean distance {dist:.3f} m >= {cfg.threshold} m")

@@ -14,7 +14,8 @@ multi-patrol inspection of Wanayuth et al. (issue 7; DESIGN.md §10 last item, �
 4. :func:`run_patrols` — everything into ``out``: ``occupancy.csv``, ``map.geojson`` (spots with
    ``history``), ``violations.csv``, ``metrics.json`` (state accuracy vs the GT timeline, long-term
    precision/recall, alignments, same-vehicle distances, per-patrol map scores), ``occupancy.png``,
-   ``report.md`` and per patrol ``patrol_<k>/map.geojson`` + ``groundtruth.geojson``.
+   ``report.md`` and per patrol ``patrol_<k>/map.geojson``, ``groundtruth.geojson`` and ``lrf_points.npz``
+   (the laser's object points and ground cells in that patrol's map frame).
 """
 
 from __future__ import annotations
@@ -423,6 +424,9 @@ def run_patrols(sc: Scenario, out: str | Path, source: str = "fused", progress=N
             sub.mkdir()
             atomic_write_text(sub / "groundtruth.geojson", groundtruth_text(r.plan.lot, proj))
             atomic_write_text(sub / "map.geojson", geojson.dumps(map_collection(r.result.snapshot, proj)))
+            buf = io.BytesIO()
+            np.savez_compressed(buf, object_points=r.inspector.object_points(), ground_cells=r.inspector.ground_cells())
+            atomic_write_bytes(sub / "lrf_points.npz", buf.getvalue())
             m = score(sub / "map.geojson", sub / "groundtruth.geojson", r.result)
             metrics["patrols"].append({
                 "time": format_clock(r.plan.time_s), "sim_time_s": r.result.sim_time, "wall_time_s": r.result.wall_time,

@@ -118,6 +118,10 @@ def test_different_vehicle_is_far():
     shifted = lrf_points((x0 + 0.05, x1 + 0.05, y0 + 0.2, y1 + 0.2, h), 0.005, rng)
     c2 = compare_vehicles(a, shifted, axis=np.array([0.0, 1.0]))
     assert c2.verdict == "different" and c2.mean_distance >= 0.1 and c2.size_delta < 0.25
+    # parked 0.2 m sideways: the face slides along itself, the distance stays small, its ends move
+    sideways = lrf_points((x0 + 0.2, x1 + 0.2, y0 + 0.02, y1 + 0.02, h), 0.01, rng)
+    c3 = compare_vehicles(a, sideways, axis=np.array([0.0, 1.0]))
+    assert c3.mean_distance < 0.1 and c3.verdict == "different" and "moved" in c3.reason
 
 
 def test_too_few_points_is_unknown():
