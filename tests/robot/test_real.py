@@ -89,6 +89,7 @@ def test_commands_arrive_byte_correct():
     with _devices(vesc=VescEmulator(), steering=McuEmulator()) as (dev, ports):
         robot = RealRobot(RealConfig(), _robot_cfg(), streams=ports)
         assert dev["vesc"].wait_for(lambda: dev["vesc"].commands[:1] == [vesc.cmd_set_current(0.0)])
+        assert dev["steering"].wait_for(lambda: [f[2] for f in dev["steering"].frames[:1]] == [struct.pack(">hB", 0, 0)])
         n0, m0 = len(dev["vesc"].commands), len(dev["steering"].frames)
         robot.send(ActuatorCommand(1.0, DriveMode.CURRENT, 5.0, 0.3))
         robot.send(ActuatorCommand(1.0, DriveMode.CURRENT, 99.0, -1.5))  # clipped to 40 A and PWM -1
@@ -138,8 +139,8 @@ def test_telemetry_becomes_sensor_frames():
             assert s.frame == role and len(s.ranges) == 1081 and np.isnan(s.ranges[5])
             assert s.angle_min == pytest.approx(-3 * math.pi / 4) and s.angle_increment == pytest.approx(math.radians(0.25))
             assert s.intensities is not None and s.range_max == pytest.approx(30.0)
-        assert seen["lrf"].mount.roll == pytest.approx(math.pi / 2)  # the vertical LRF's mount from the config
-        assert seen["lidar"].mount.z == pytest.approx(1.08)
+        assert seen["lrf"].mount == cfg.sensors.lrf.mount.to_mount()  # the vertical LRF's mount from the config
+        assert seen["lidar"].mount == cfg.sensors.lidar.mount.to_mount()
         assert seen["imu"].gyro == pytest.approx((0.01, -0.02, 0.3)) and seen["imu"].mount.x == pytest.approx(0.4)
         assert seen["gnss"].lat == pytest.approx(48.1173)
         cam = seen["camera"]
