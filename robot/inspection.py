@@ -52,6 +52,15 @@ class LrfInspector:
         self.scans = 0
         self._cache: np.ndarray | None = None
 
+    @classmethod
+    def from_points(cls, object_points: np.ndarray, ground_cells: np.ndarray, cfg: InspectionConfig = InspectionConfig()) -> "LrfInspector":
+        """An inspector holding already accumulated object points (N,3) and ground cell centres (M,2) [m]."""
+        ins = cls(cfg)
+        pts = np.asarray(object_points, float).reshape(-1, 3)
+        ins._voxels = {tuple(k): tuple(p) for k, p in zip(np.floor(pts / cfg.voxel).astype(np.int64), pts)}
+        ins._ground = {tuple(k) for k in np.floor(np.asarray(ground_cells, float).reshape(-1, 2) / cfg.ground_cell).astype(np.int64)}
+        return ins
+
     def add(self, scan, pose: Pose2) -> None:
         """One ``robot.hal.LaserScan`` of the vertical LRF with ``base_link`` at ``pose`` in ``map``."""
         sp = split_scan(scan.ranges, scan.angles, scan.mount, scan.intensities, self._params, scan.range_min, scan.range_max)

@@ -397,10 +397,8 @@ class PatrolRun:
 
 def run_patrols(sc: Scenario, out: str | Path, source: str = "fused", progress=None) -> PatrolRun:
     """Plan, run every patrol, inspect, write the outputs (atomically replacing ``out``)."""
-    from robot.config import dump_toml
-    from sim.groundtruth import groundtruth_text
-    from sim.outputs import atomic_write_bytes, atomic_write_text, check_output_dir, output_dir
-    from sim.run import _json_default, map_collection, score
+    from sim.outputs import check_output_dir
+    from sim.run import map_collection, score
 
     out = check_output_dir(out)
     timeline = plan(sc)  # every ConfigError before anything runs
@@ -415,34 +413,110 @@ def run_patrols(sc: Scenario, out: str | Path, source: str = "fused", progress=N
         records.append(simulate_patrol(psc, p, p.index, cb))
     data = [PatrolData(r.result.snapshot.segments, r.result.snapshot.spots, r.result.snapshot.vehicles,
                        r.inspector.object_points(), r.inspector) for r in records]
+    maps = [geojson.dumps(map_collection(r.result.snapshot, proj)) for r in records]
+
+    def per_patrol(r: PatrolRecord, sub: Path) -> dict:
+        m = score(sub / "map.geojson", sub / "groundtruth.geojson", r.result)
+        return {"time": format_clock(r.plan.time_s), "sim_time_s": r.result.sim_time, "wall_time_s": r.result.wall_time,
+                "completed": bool(r.result.stack.done), "lrf_scans": r.inspector.scans,
+                "lrf_object_points": int(len(r.inspector.object_points())),
+                "spots": m["spots"]["overall"], "occupancy": m["occupancy"]["overall"],
+                "localisation": m.get("localisation", {}).get("stack"), "timing_s": r.result.timing}
+
+    paths = records[0].result.snapshot.path[:, :3]
+    ins, metrics, files = write_outputs(sc, timeline, data, maps, out, source, paths,
+                                        lambda k, sub: per_patrol(records[k], sub))
+    return PatrolRun(timeline, ins, metrics, files, records)
+
+
+def write_outputs(sc: Scenario, timeline: Timeline, data: list[PatrolData], maps: list[str], out: Path, source: str,
+                  path: np.ndarray, patrol_metrics) -> tuple[Inspection, dict, list[str]]:
+    """Inspect ``data`` and write every output into ``out``; ``patrol_metrics(k, folder)`` scores patrol k."""
+    from robot.config import dump_toml
+    from sim.groundtruth import groundtruth_text
+    from sim.outputs import atomic_write_bytes, atomic_write_text, output_dir
+    from sim.run import _json_default
+
+    proj = LocalProjection(sc.origin.lat, sc.origin.lon)
     ins = inspect(data, [p.time_s for p in timeline.patrols], source, sc.stack.mapping.occupancy_overlap, sc.timeline)
     match = gt_match(ins, timeline)
     metrics: dict = {"occupancy_source": source, "patrols": [], "alignment": [a.as_dict() if a else None for a in ins.alignments]}
     with output_dir(out) as tmp:
-        for r in records:
-            sub = tmp / f"patrol_{r.plan.index}"
+        for k, (p, d) in enumerate(zip(timeline.patrols, data)):
+            sub = tmp / f"patrol_{k}"
             sub.mkdir()
-            atomic_write_text(sub / "groundtruth.geojson", groundtruth_text(r.plan.lot, proj))
-            atomic_write_text(sub / "map.geojson", geojson.dumps(map_collection(r.result.snapshot, proj)))
+            atomic_write_text(sub / "groundtruth.geojson", groundtruth_text(p.lot, proj))
+            atomic_write_text(sub / "map.geojson", maps[k])
             buf = io.BytesIO()
-            np.savez_compressed(buf, object_points=r.inspector.object_points(), ground_cells=r.inspector.ground_cells())
+            ground = d.inspector.ground_cells() if d.inspector is not None else np.zeros((0, 2))
+            np.savez_compressed(buf, object_points=d.lrf_points, ground_cells=ground)
             atomic_write_bytes(sub / "lrf_points.npz", buf.getvalue())
-            m = score(sub / "map.geojson", sub / "groundtruth.geojson", r.result)
-            metrics["patrols"].append({
-                "time": format_clock(r.plan.time_s), "sim_time_s": r.result.sim_time, "wall_time_s": r.result.wall_time,
-                "completed": bool(r.result.stack.done), "lrf_scans": r.inspector.scans,
-                "lrf_object_points": int(len(r.inspector.object_points())),
-                "spots": m["spots"]["overall"], "occupancy": m["occupancy"]["overall"],
-                "localisation": m.get("localisation", {}).get("stack"), "timing_s": r.result.timing,
-            })
+            metrics["patrols"].append(patrol_metrics(k, sub))
         metrics["history"] = history_metrics(ins, timeline, match)
         atomic_write_text(tmp / "occupancy.csv", occupancy_csv(ins, timeline, match))
         atomic_write_text(tmp / "violations.csv", violations_csv(ins, timeline, match))
-        path = records[0].result.snapshot.path
         atomic_write_text(tmp / "map.geojson", geojson.dumps(map_geojson(ins, data, proj, path)))
         atomic_write_text(tmp / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
         atomic_write_bytes(tmp / "occupancy.png", occupancy_plot(ins, timeline))
         atomic_write_text(tmp / "report.md", report_md(sc, timeline, ins, match, metrics, source))
         atomic_write_text(tmp / "config.resolved.toml", dump_toml(sc))
         files = sorted(p.name for p in tmp.iterdir())
-    return PatrolRun(timeline, ins, metrics, files, records)
+    return ins, metrics, files
+
+
+@dataclass(frozen=True)
+class _Box:
+    """A vehicle footprint read back from a map file."""
+
+    polygon: np.ndarray
+    confidence: float = 1.0
+
+    def corners(self) -> np.ndarray:
+        return self.polygon
+
+
+def read_patrol(folder: Path, proj: LocalProjection) -> tuple[PatrolData, str]:
+    """One ``patrol_<k>`` folder of an ``spr patrol`` output back into :class:`PatrolData` (+ its map text)."""
+    from mapping.spots import Spot
+    from perception.types import LineSegment
+
+    text = (folder / "map.geojson").read_text()
+    fproj, feats = geojson.read_collection(folder / "map.geojson")
+    segs, spots, vehicles = [], [], []
+    for f in feats:
+        g = proj.to_local(fproj.to_lonlat(f.geometry))
+        if f.kind == "marking":
+            segs.append(LineSegment(tuple(g[0]), tuple(g[-1]), float(f.properties.get("width_m", 0.1)),
+                                    int(f.properties.get("support", 1)), "map"))
+        elif f.kind == "spot":
+            ent = proj.to_local(np.asarray(f.properties["entrance"], float)) if "entrance" in f.properties else g[:2]
+            spots.append(Spot(g, f.properties["type"], ent, float(f.properties.get("confidence", 1.0))))
+        elif f.kind == "vehicle":
+            vehicles.append(_Box(g))
+    z = np.load(folder / "lrf_points.npz")
+    ins = LrfInspector.from_points(z["object_points"], z["ground_cells"])
+    return PatrolData(tuple(segs), tuple(spots), tuple(vehicles), ins.object_points(), ins), text
+
+
+def reinspect(folder: str | Path, out: str | Path, source: str) -> tuple[Inspection, dict, list[str]]:
+    """Redo the inspection of an ``spr patrol`` output with another occupancy source (no simulation).
+    The vehicle footprints are those the runs made (``lrf``/``fused``/``rgbd`` share a fused run's)."""
+    from robot.config import load_toml
+    from sim.outputs import check_output_dir
+
+    folder = Path(folder)
+    if source not in SOURCES:
+        raise ConfigError(f"--occupancy-source: {source!r} is not one of {'|'.join(SOURCES)}")
+    try:
+        old = json.loads((folder / "metrics.json").read_text())
+    except (OSError, ValueError) as err:
+        raise ConfigError(f"{folder}: not an spr patrol output ({err})") from None
+    sc = load_toml(Scenario, folder / "config.resolved.toml")
+    timeline = plan(sc)
+    out = check_output_dir(out)
+    proj = LocalProjection(sc.origin.lat, sc.origin.lon)
+    read = [read_patrol(folder / f"patrol_{k}", proj) for k in range(len(timeline.patrols))]
+    path_feats = [f for f in geojson.read_collection(folder / "map.geojson")[1] if f.kind == "path"]
+    path = np.column_stack((np.zeros(len(path_feats[0].geometry)), path_feats[0].geometry)) if path_feats else np.zeros((0, 3))
+    return write_outputs(sc, timeline, [r[0] for r in read], [r[1] for r in read], out, source, path,
+                         lambda k, sub: old["patrols"][k])

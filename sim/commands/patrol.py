@@ -18,6 +18,7 @@ def register(cli) -> None:
         seed: Optional[int] = typer.Option(None, "--seed", help="override the scenario seed"),
         segmenter: Optional[str] = typer.Option(None, "--segmenter", help="cnn|classical"),
         quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+        reinspect: Optional[Path] = typer.Option(None, "--reinspect", help="redo the inspection of this spr patrol output (no simulation; SCENARIO ignored)"),
     ) -> None:
         """Run all patrols (each its own map, the lot's vehicles and sun at that time), align the maps, compare
         vehicles; write occupancy.csv, map.geojson (spot history), violations.csv, metrics.json, occupancy.png,
@@ -30,11 +31,17 @@ def register(cli) -> None:
         from sim.commands.run import scenario_overrides
         from sim.outputs import check_output_dir
         from sim.patrol_run import SOURCES, plan, run_patrols
+        from sim.patrol_run import reinspect as redo
         from sim.scenario import load_scenario, resolve_path
 
         if occupancy_source not in SOURCES:
             raise ConfigError(f"--occupancy-source: {occupancy_source!r} is not one of {'|'.join(SOURCES)}")
         check_output_dir(out)
+        console = Console(stderr=True)
+        if reinspect is not None:
+            ins, metrics, files = redo(reinspect, out, occupancy_source)
+            _summary(console, out, occupancy_source, ins, metrics, files)
+            return
         path = resolve_path(scenario)
         if not path.is_file():
             raise ConfigError(f"{path}: no such scenario file")
@@ -43,29 +50,34 @@ def register(cli) -> None:
             overrides["patrol.patrols"] = patrols
         sc = load_scenario(path, overrides)
         plan(sc)  # validate the timeline before the progress bar appears
-        console = Console(stderr=True)
         with Progress(TextColumn("[bold]patrol {task.fields[k]}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
                       TextColumn("sim {task.fields[t]:.0f} s"), TimeElapsedColumn(), TimeRemainingColumn(),
                       console=console, disable=quiet, transient=True) as bar:
             task = bar.add_task("patrols", total=1.0, t=0.0, k=0)
             res = run_patrols(sc, out, occupancy_source, progress=lambda f, k, t: bar.update(task, completed=f, k=k, t=t))
-        h = res.metrics["history"]
-        t = Table(title=f"spr patrol → {out}")
-        t.add_column("metric")
-        t.add_column("value", justify="right")
-        st, lt = h["states"], h["long_term"]
-        t.add_row("patrols", str(len(res.timeline.patrols)))
-        t.add_row("spots mapped / matched / GT", f"{len(res.inspection.ref_polygons)} / {st['matched_spots']} / {st['gt_spots']}")
-        t.add_row(f"state accuracy ({occupancy_source})", f"{st['accuracy']:.3f}")
-        t.add_row("long-term precision / recall", f"{lt['precision']:.2f} / {lt['recall']:.2f}")
-        for kind, v in h["same_vehicle_distance"].items():
-            if v["n"]:
-                t.add_row(f"same-vehicle distance, GT {kind} [m]", f"{v['mean_m']:.3f} (n={v['n']}, unknown {v['unknown']})")
-        for k, a in enumerate(res.metrics["alignment"]):
-            if a:
-                t.add_row(f"alignment {k}→{k - 1} dx,dy [m] dyaw [°] res [m]",
-                          f"{a['dx_m']:+.3f},{a['dy_m']:+.3f} {a['dyaw_deg']:+.2f} {a['residual_m']:.3f}")
-        wall = sum(p["wall_time_s"] for p in res.metrics["patrols"])
-        t.add_row("wall time [s]", f"{wall:.0f}")
-        console.print(t)
-        console.print(f"wrote {', '.join(res.files)}")
+        _summary(console, out, occupancy_source, res.inspection, res.metrics, res.files)
+
+
+def _summary(console, out, source, ins, metrics, files) -> None:
+    from rich.table import Table
+
+    h = metrics["history"]
+    t = Table(title=f"spr patrol → {out}")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    st, lt = h["states"], h["long_term"]
+    t.add_row("patrols", str(len(metrics["patrols"])))
+    t.add_row("spots mapped / matched / GT", f"{len(ins.ref_polygons)} / {st['matched_spots']} / {st['gt_spots']}")
+    t.add_row(f"state accuracy ({source})", f"{st['accuracy']:.3f}")
+    t.add_row("long-term precision / recall", f"{lt['precision']:.2f} / {lt['recall']:.2f}")
+    for kind, v in h["same_vehicle_distance"].items():
+        if v["n"]:
+            t.add_row(f"same-vehicle distance, GT {kind} [m]", f"{v['mean_m']:.3f} (n={v['n']}, unknown {v['unknown']})")
+    for k, a in enumerate(metrics["alignment"]):
+        if a:
+            t.add_row(f"alignment {k}→{k - 1} dx,dy [m] dyaw [°] res [m]",
+                      f"{a['dx_m']:+.3f},{a['dy_m']:+.3f} {a['dyaw_deg']:+.2f} {a['residual_m']:.3f}")
+    wall = sum(p["wall_time_s"] for p in metrics["patrols"])
+    t.add_row("wall time [s]", f"{wall:.0f}")
+    console.print(t)
+    console.print(f"wrote {', '.join(files)}")
