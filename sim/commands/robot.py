@@ -27,9 +27,15 @@ def register(cli) -> None:
         duration: Optional[float] = typer.Option(None, "--duration", help="[s] stop after this long (0: no limit)"),
         realtime: bool = typer.Option(False, "--realtime", help="replay at the log's rate instead of flat out"),
         quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
+        check: bool = typer.Option(False, "--check", help="validate the config, route and stack; open no device"),
     ) -> None:
         """Run the patrol stack on the robot (--backend real) or a log (--backend replay --log FILE)."""
         from sim.cli import fail
+
+        if check:
+            s = check_config(config)
+            typer.echo(f"spr robot run: {config} is valid: {s}")
+            return
 
         if backend not in ("real", "replay"):
             fail(f"--backend: {backend!r} is not one of real, replay")
@@ -51,6 +57,20 @@ def register(cli) -> None:
             typer.echo("", err=True)
         typer.echo(f"spr robot run: {result['ticks']} ticks, {result['time_s']:.1f} s, stopped: {result['stopped_by']}; "
                    f"{result['spots']} spots, {result['segments']} markings, {len(result['faults'])} faults -> {out}")
+
+
+def check_config(config: Path) -> str:
+    """Validate ``config`` as far as possible without hardware: the file, the route, the stack."""
+    from robot.robot_config import load_route, load_run_config
+    from robot.stack import Stack
+
+    cfg = load_run_config(config)
+    route = load_route(cfg, Path(config).parent)
+    Stack(cfg.robot, cfg.stack, route, (cfg.origin.lat, cfg.origin.lon), cfg.start.pose())
+    r = cfg.real
+    devices = [k for k in ("vesc", "steering", "lidar", "lrf", "gnss", "imu") if getattr(r, k).port]
+    devices += [f"camera {c.name}" for c in r.cameras]
+    return f"route of {len(route)} points; devices: {', '.join(devices) or 'none'}"
 
 
 def run_robot(config: Path, backend: str, log: Path | None, record: Path | None, record_format: str, out: Path,

@@ -161,3 +161,14 @@ def test_record_refuses_a_bad_format(tmp_path):
     assert res.exit_code != 0 and "zip" in res.output
     res = _invoke("robot", "run", "--config", tmp_path / "none.toml", "--backend", "replay")
     assert res.exit_code != 0 and "--log" in res.output
+
+
+def test_check_validates_a_config_without_hardware(tmp_path):
+    example = Path(__file__).resolve().parents[2] / "robot" / "examples" / "robot.toml"
+    res = _invoke("robot", "run", "--config", example, "--check")
+    assert res.exit_code == 0 and "is valid" in res.output and "vesc" in res.output, res.output
+    bad = tmp_path / "robot.toml"
+    bad.write_text(example.read_text().replace("pole_pairs = 7", "pole_pairs = 0"))
+    res = _invoke("robot", "run", "--config", bad, "--check")
+    assert isinstance(res.exception, ConfigError) and "real.vesc.pole_pairs" in str(res.exception)
+    assert "\n" not in str(res.exception)
