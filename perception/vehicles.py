@@ -53,7 +53,7 @@ class VehicleParams:
     ground_band: float = 0.15
     fit_ground: bool = True
     cell: float = 0.10
-    gap: float = 0.30
+    gap: float = 0.20
     min_points: int = 25
     min_size: float = 0.8
     max_size: float = 7.5

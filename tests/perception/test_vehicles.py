@@ -193,8 +193,9 @@ def test_cluster_points_is_input_order_independent():
     a = rng.normal((0, 0), 0.3, (200, 2))
     b = rng.normal((5, 5), 0.3, (200, 2))
     xy = np.vstack((a, b))
-    groups = cluster_points(xy)
+    params = VehicleParams(gap=0.4)
+    groups = cluster_points(xy, params)
     assert sorted(len(g) for g in groups) == [200, 200]
     perm = rng.permutation(len(xy))
-    groups2 = cluster_points(xy[perm])
+    groups2 = cluster_points(xy[perm], params)
     assert sorted(sorted(perm[g].tolist()) for g in groups2) == sorted(sorted(g.tolist()) for g in groups)
