@@ -49,8 +49,11 @@ class GuidelineParams:
         45° angled stalls pass): drops the bottom edge of a vehicle's near face, which lies below the
         height threshold and can be brighter than asphalt.
     spot_width: (min, max) spacing of two guidelines that bound one spot.
-    spot_depth: how far beyond the band start a spot's vehicle points are collected; aisle_overhang:
-        how far towards the robot (vehicles sticking out of their spot).
+    spot_depth: how far beyond the band start a spot's vehicle points are collected (less than the
+        stall length, so the back curb and the next row stay out); aisle_overhang: how far towards the
+        robot (vehicles sticking out of their spot).
+    vehicle_min_height: object points lower than this (curbs, wheel stops) are not vehicle points;
+    min_vehicle_points: a spot with fewer vehicle points is empty.
     """
 
     height_threshold: float = 0.10
@@ -65,8 +68,10 @@ class GuidelineParams:
     min_length: float = 0.5
     max_tilt_deg: float = 50.0
     spot_width: tuple[float, float] = (1.8, 4.0)
-    spot_depth: float = 6.5
+    spot_depth: float = 5.0
     aisle_overhang: float = 1.0
+    vehicle_min_height: float = 0.3
+    min_vehicle_points: int = 30
 
 
 @dataclass(frozen=True)
@@ -134,14 +139,12 @@ class SpotBounds:
 
 @dataclass(frozen=True)
 class SpotScan:
-    """A spot's bounds and the object (vehicle) points found between them (path frame, (M,3) [m])."""
+    """A spot's bounds, the object (vehicle) points found between them (path frame, (M,3) [m]) and
+    whether there are enough of them for the spot to be occupied."""
 
     bounds: SpotBounds
     vehicle_points: np.ndarray = field(repr=False)
-
-    @property
-    def occupied(self) -> bool:
-        return len(self.vehicle_points) > 0
+    occupied: bool = False
 
 
 def split_scan(
@@ -328,8 +331,9 @@ def pair_guidelines(
 
 def spot_vehicle_points(cloud: LrfCloud, spots: list[SpotBounds], params: GuidelineParams = GuidelineParams()) -> list[SpotScan]:
     """Step 6: object points between each pair of guidelines (on the spot's side, from
-    ``aisle_overhang`` before the band start to ``spot_depth`` beyond it) are that spot's vehicle."""
-    obj = cloud.labels == OBJECT
+    ``aisle_overhang`` before the band start to ``spot_depth`` beyond it, at least
+    ``vehicle_min_height`` high) are that spot's vehicle; ``min_vehicle_points`` of them make it occupied."""
+    obj = (cloud.labels == OBJECT) & (cloud.points[:, 2] >= params.vehicle_min_height)
     out = []
     for s in spots:
         lat = cloud.lateral * s.side
@@ -337,7 +341,7 @@ def spot_vehicle_points(cloud: LrfCloud, spots: list[SpotBounds], params: Guidel
         p = cloud.points[sel]
         x_lo, x_hi = s.lower.x_at(p[:, 1]), s.upper.x_at(p[:, 1])
         between = (p[:, 0] > x_lo) & (p[:, 0] < x_hi)
-        out.append(SpotScan(s, p[between]))
+        out.append(SpotScan(s, p[between], bool(between.sum() >= params.min_vehicle_points)))
     return out
 
 

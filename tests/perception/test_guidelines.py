@@ -22,7 +22,9 @@ SPOT_W, DEPTH, ENTRANCE, LINE_W = 2.7, 5.5, 3.0, 0.12
 DIVIDERS_X = [1.0 + k * SPOT_W for k in range(6)]  # left-side dividers, lines along y
 # vehicles (box: x0, x1, y0, y1, height) in spots 1 and 3 (0-based), none elsewhere
 CARS = [(DIVIDERS_X[1] + 0.45, DIVIDERS_X[2] - 0.45, ENTRANCE + 0.4, ENTRANCE + 4.9, 1.5),
-        (DIVIDERS_X[3] + 0.50, DIVIDERS_X[4] - 0.40, ENTRANCE + 0.2, ENTRANCE + 4.6, 1.4)]
+        (DIVIDERS_X[3] + 0.50, DIVIDERS_X[4] - 0.40, ENTRANCE + 0.2, ENTRANCE + 4.6, 1.4),
+        (DIVIDERS_X[4] + 0.60, DIVIDERS_X[5] - 0.60, ENTRANCE + 4.5, ENTRANCE + 4.7, 0.15),  # a wheel stop
+        (DIVIDERS_X[0] - 1.0, DIVIDERS_X[-1] + 1.0, ENTRANCE + DEPTH + 0.3, ENTRANCE + DEPTH + 0.6, 0.15)]  # back curb
 
 
 def _paint(x, y):
@@ -113,7 +115,7 @@ def test_drive_past_lot_finds_dividers_spots_and_vehicles():
         assert abs(g.p1[0] - g.p0[0]) < 0.05  # runs along y, like the painted divider
     assert len(spots) == len(DIVIDERS_X) - 1
     occupied = [s.occupied for s in spots]
-    assert occupied == [False, True, False, True, False]
+    assert occupied == [False, True, False, True, False]  # the wheel stop and the curb are not vehicles
     for s in spots:
         assert s.bounds.width == pytest.approx(SPOT_W, abs=0.05)
         if s.occupied:
