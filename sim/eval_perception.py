@@ -11,14 +11,21 @@ scores:
   GT markings *fully visible* in the frame: both centre-line endpoints inside the camera's BEV box and
   within ``visible_range`` of the camera's ground point, all four paint corners inside the image, and
   at least ``visible_fraction`` of the marking's projected paint pixels (wear gaps removed) carrying
-  its label (i.e. not occluded). Precision is against every GT marking of the lot;
+  its label (i.e. not occluded). Precision is against every GT marking of the lot. Endpoint error: for
+  detected lines matched to a visible marking, each endpoint's distance to the nearest GT endpoint of any
+  marking; ``endpoint_error_m`` counts only endpoints not cut by the view (0.3 m inside the BEV box and
+  range crop, 4 px inside the image), ``endpoint_error_incl_view_cut_m`` all of them (a line running out
+  of view ends at the cut, not at paint);
 * **vehicles**: footprints from the monocular mask (``detect_vehicles_mono``) and from RGB-D
   (``detect_vehicles_rgbd`` on the camera's noisy depth, restricted to the mask's vehicle pixels) against
   GT vehicles whose centre is within ``visible_range`` of the camera's ground point, whose 8 box corners
   project inside the image and whose label pixels fill at least half of the projected box hull.
   Nearest detection within ``match_radius``; errors in centre [m], heading [deg] (mod 180°), length and
   width [m];
-* **latency**: the pipeline's per-stage wall time [ms] (median, p95).
+* **latency**: the pipeline's per-stage wall time [ms] (median, p95); its ``vehicles`` stage is the RGB-D
+  detector, ``vehicles_mono`` the monocular one (run after the pipeline on its mask);
+* **oracle** (``EvalSpec.oracle``): the same pipeline fed the ground-truth label mask, separating
+  segmentation errors from IPM / filter / Hough / clustering errors.
 
 :func:`ipm_pitch` is the thesis' IPM pitch sensitivity analysis: marking position error vs camera pitch
 offset and ground distance, analytically (project with the true mount, back-project with the offset
@@ -84,7 +91,8 @@ class EvalSpec:
 @dataclass(frozen=True, eq=False)
 class Frame:
     """One rendered camera image with its ground truth. pose: base_link in the world [m, rad];
-    gt: (H,W) uint8 SegClass; label: the camera's ``LabelImage``; depth [m] or None."""
+    gt: (H,W) uint8 SegClass; label: the camera's ``LabelImage``; depth [m] or None; lot_seed: the
+    generated lot's seed (held out: >= ``HELD_OUT_SEED_LO``)."""
 
     camera: str
     image: np.ndarray
@@ -96,6 +104,7 @@ class Frame:
     pose: Pose2
     lot: object
     appearance: object
+    lot_seed: int = -1
 
 
 def _chassis_pose(data) -> Pose2:
@@ -160,7 +169,8 @@ def render_frames(spec: EvalSpec, cameras=None) -> Iterator[Frame]:
         if lots >= 10 + 5 * math.ceil(spec.frames / spec.frames_per_lot):
             raise RuntimeError(f"only {made} of {spec.frames} frames after {lots} lots: no clear robot poses")
         lots += 1
-        rng = np.random.default_rng(int(root.integers(HELD_OUT_SEED_LO, HELD_OUT_SEED_HI)))
+        lot_seed = int(root.integers(HELD_OUT_SEED_LO, HELD_OUT_SEED_HI))
+        rng = np.random.default_rng(lot_seed)
         params = (spec.lot_params or random_lot_params)(rng)
         lot = generate_lot(params, rng)
         app = resolve_appearance(AppearanceParams(preset=spec.appearance), lot, rng)
@@ -182,7 +192,7 @@ def render_frames(spec: EvalSpec, cameras=None) -> Iterator[Frame]:
                     lab = cam.label_image(model, data)
                     made += 1
                     yield Frame(cam.name, img.image, img.depth, lab.to_seg_classes(), lab, cam.intrinsics,
-                                cam.mount, pose, lot, app)
+                                cam.mount, pose, lot, app, lot_seed)
         finally:
             for cam in sensors:
                 cam.close()
@@ -282,20 +292,41 @@ def visible_vehicles(frame: Frame, visible_range: float = 8.0, min_fill: float =
 
 
 # ------------------------------------------------------------------------------------------ scoring
-def endpoint_errors(gt: Sequence[np.ndarray], lines: Sequence[LineSegment]) -> list[float]:
-    """Per §12: for each detected line matched to a GT marking (``marking_metrics``' gate), the distance [m]
-    of each of its endpoints to the nearest GT endpoint."""
+def endpoint_errors(gt: Sequence[np.ndarray], lines: Sequence[LineSegment], all_ends: np.ndarray | None = None,
+                    interior: Callable[[np.ndarray], np.ndarray] | None = None) -> tuple[list[float], list[float]]:
+    """Per §12: for each detected line matched to a GT marking of ``gt`` (``marking_metrics``' gate), the
+    distance [m] of each of its endpoints to the nearest GT endpoint (of ``all_ends`` (N,2) if given, else
+    of ``gt``). Returns (all matched endpoints, those where ``interior`` (K,2) -> (K,) bool is true: not
+    cut by the edge of the view, so expected on a painted end)."""
     from sim.metrics import marking_metrics
 
     if not gt:
-        return []
-    ends = np.array([p for g in gt for p in g])
-    out = []
+        return [], []
+    ends = np.array([p for g in gt for p in g]) if all_ends is None else np.asarray(all_ends, dtype=float)
+    every, inner = [], []
     for s in lines:
         seg = np.array([s.p0, s.p1])
         if marking_metrics(gt, [seg])["n_matched_mapped"]:
-            out += np.min(np.linalg.norm(seg[:, None] - ends[None], axis=2), axis=1).tolist()
-    return out
+            err = np.min(np.linalg.norm(seg[:, None] - ends[None], axis=2), axis=1)
+            every += err.tolist()
+            keep = np.ones(2, bool) if interior is None else interior(seg)
+            inner += err[keep].tolist()
+    return every, inner
+
+
+def view_interior(frame: Frame, bev, visible_range: float, margin: float = 0.3, px: float = 4.0):
+    """Function (K,2) base_link points [m] -> bool: at least ``margin`` inside the BEV box and the range
+    crop, and projecting at least ``px`` inside the image (an endpoint there is not the view's cut)."""
+    intr, mount = frame.intrinsics, frame.mount
+
+    def inside(xy: np.ndarray) -> np.ndarray:
+        xy = np.asarray(xy, dtype=float).reshape(-1, 2)
+        ok = ((xy[:, 0] >= bev.x_min + margin) & (xy[:, 0] <= bev.x_max - margin)
+              & (xy[:, 1] >= bev.y_min + margin) & (xy[:, 1] <= bev.y_max - margin))
+        ok &= np.hypot(xy[:, 0] - mount.x, xy[:, 1] - mount.y) <= visible_range - margin
+        return ok & _in_image(project_points(np.c_[xy, np.zeros(len(xy))], intr, mount), intr, px)
+
+    return inside
 
 
 def match_footprints(gt: Sequence[Footprint], det: Sequence[Footprint], radius: float) -> list[tuple[Footprint, Footprint]]:
@@ -367,6 +398,7 @@ class _SegScore:
         self.gt_len = self.rec_len = self.map_len = self.near_len = 0.0
         self.n_gt = self.n_rec = 0
         self.ends: list[float] = []
+        self.ends_inner: list[float] = []
         self.mono, self.rgbd = _VehicleScore(), _VehicleScore()
         self.timing: dict[str, list[float]] = {}
 
@@ -376,7 +408,7 @@ class _SegScore:
             self.inter[c] += int(np.count_nonzero(p & g))
             self.union[c] += int(np.count_nonzero(p | g))
 
-    def add_lines(self, vis: list, everything: list, lines: Sequence[LineSegment]) -> None:
+    def add_lines(self, vis: list, everything: list, lines: Sequence[LineSegment], interior=None) -> None:
         from sim.metrics import marking_metrics
 
         det = [np.array([s.p0, s.p1]) for s in lines]
@@ -388,7 +420,10 @@ class _SegScore:
         p = marking_metrics(everything, det)
         self.map_len += p["mapped_length_m"]
         self.near_len += p["mapped_length_near_gt_m"]
-        self.ends += endpoint_errors(vis, lines)
+        all_ends = np.array([p for g in everything for p in g]).reshape(-1, 2)
+        every, inner = endpoint_errors(vis, lines, all_ends, interior)
+        self.ends += every
+        self.ends_inner += inner
 
     def add_timing(self, timing: dict[str, float]) -> None:
         for k, v in timing.items():
@@ -405,7 +440,8 @@ class _SegScore:
                 "recall": round(self.rec_len / self.gt_len, 4) if self.gt_len else None,
                 "recall_count": round(self.n_rec / self.n_gt, 4) if self.n_gt else None,
                 "precision": round(self.near_len / self.map_len, 4) if self.map_len else None,
-                "endpoint_error_m": _stats(self.ends),
+                "endpoint_error_m": _stats(self.ends_inner),
+                "endpoint_error_incl_view_cut_m": _stats(self.ends),
             },
             "vehicles": {"mono": self.mono.result(), "rgbd": self.rgbd.result()},
             "latency_ms": {k: _stats(v, 1e3, 3) for k, v in self.timing.items()},
@@ -443,8 +479,9 @@ class _RgbdDetector:
         return detect_vehicles_rgbd(depth, intrinsics, mount, vehicle_mask=(mask == SegClass.VEHICLE))
 
 
-def evaluate(spec: EvalSpec, progress: Callable[[int, int], None] | None = None) -> dict:
-    """Run the evaluation; returns one JSON-ready dict (see module doc)."""
+def evaluate(spec: EvalSpec, progress: Callable[[int, int], None] | None = None, frames=None) -> dict:
+    """Run the evaluation; returns one JSON-ready dict (see module doc). ``frames``: score these
+    :class:`Frame` objects instead of rendering ``render_frames(spec)``."""
     from perception.pipeline import Pipeline
     from perception.vehicles import detect_vehicles_mono
     from robot.stack import PerceptionSettings, perception_config_for
@@ -457,10 +494,12 @@ def evaluate(spec: EvalSpec, progress: Callable[[int, int], None] | None = None)
     settings = PerceptionSettings(bev_far=spec.visible_range)
     pipelines: dict[tuple[str, str], Pipeline] = {}
     n_vis_lines = n_vis_veh = 0
+    resolution = None
     t0 = time.perf_counter()
     done = 0
-    for fr in render_frames(spec):
+    for fr in render_frames(spec) if frames is None else frames:
         cfg = perception_config_for(fr.mount, settings)
+        resolution = f"{fr.intrinsics.width}x{fr.intrinsics.height}"
         vis, everything = visible_markings(fr, cfg.bev, spec.visible_range, spec.visible_fraction)
         gt_veh = visible_vehicles(fr, spec.visible_range)
         all_veh = [
@@ -468,6 +507,7 @@ def evaluate(spec: EvalSpec, progress: Callable[[int, int], None] | None = None)
                       v.width, v.yaw - fr.pose.yaw)
             for v in fr.lot.vehicles
         ]
+        interior = view_interior(fr, cfg.bev, spec.visible_range)
         n_vis_lines += len(vis)
         n_vis_veh += len(gt_veh)
         oracle.mask = fr.gt
@@ -478,7 +518,7 @@ def evaluate(spec: EvalSpec, progress: Callable[[int, int], None] | None = None)
             res = pipelines[key].step(fr.image, fr.intrinsics, fr.mount, fr.depth)
             sc = scores[name]
             sc.add_mask(res.mask, fr.gt)
-            sc.add_lines(vis, everything, res.lines)
+            sc.add_lines(vis, everything, res.lines, interior)
             sc.rgbd.add(gt_veh, all_veh, res.footprints, spec.match_radius)
             tm = time.perf_counter()
             mono = detect_vehicles_mono(res.mask, fr.intrinsics, fr.mount)
@@ -493,7 +533,7 @@ def evaluate(spec: EvalSpec, progress: Callable[[int, int], None] | None = None)
         "frames": done,
         "seed": spec.seed,
         "cameras": sorted({k[1] for k in pipelines}),
-        "resolution": None,
+        "resolution": resolution,
         "visible_markings": n_vis_lines,
         "visible_vehicles": n_vis_veh,
         "rules": {"visible_range_m": spec.visible_range, "visible_fraction": spec.visible_fraction,
@@ -503,9 +543,6 @@ def evaluate(spec: EvalSpec, progress: Callable[[int, int], None] | None = None)
     }
     for name, st in status.items():
         out["segmenters"][name] = scores[name].result() if name in scores else {"status": st}
-    from robot.config import PATROL_CAMERAS
-
-    out["resolution"] = f"{PATROL_CAMERAS[0].width}x{PATROL_CAMERAS[0].height}"
     return out
 
 
@@ -558,7 +595,7 @@ class _FixedMask:
         return self.mask
 
 
-def ipm_pitch(spec: PitchSpec, progress: Callable[[int, int], None] | None = None) -> dict:
+def ipm_pitch(spec: PitchSpec, progress: Callable[[int, int], None] | None = None, frames=None) -> dict:
     """Marking position error vs pitch offset and distance: analytic and rendered (see module doc).
 
     Rendered: each frame is segmented once; the pipeline runs with the mount pitched by each offset. A
@@ -566,6 +603,7 @@ def ipm_pitch(spec: PitchSpec, progress: Callable[[int, int], None] | None = Non
     re-projecting it to the image with the offset mount and back to the ground with the true mount (within
     ``match_radius``); its error is its distance from that GT endpoint, binned by the GT endpoint's
     distance from the camera. ``analytic_same_points``: the pure camera-model error of the same points.
+    ``frames``: use these :class:`Frame` objects instead of rendering ``spec.frames`` new ones.
     """
     from perception.pipeline import Pipeline
     from robot.stack import PerceptionSettings, perception_config_for
@@ -597,7 +635,7 @@ def ipm_pitch(spec: PitchSpec, progress: Callable[[int, int], None] | None = Non
     dist_sum = np.zeros(len(edges))
     ev = EvalSpec(frames=spec.frames, appearance="default", seed=spec.seed)
     done = 0
-    for fr in render_frames(ev, cams):
+    for fr in render_frames(ev, cams) if frames is None else frames:
         cfg = perception_config_for(fr.mount, settings)
         gt_ends = visible_endpoints(fr, cfg.bev)
         mask = fr.gt if seg is None else seg.segment(fr.image)

@@ -50,13 +50,15 @@ def print_perception(r: dict) -> None:
         t.add_row(k, *[_fmt(v["iou"][c]) for c in classes])
     con.print(t)
     t = Table(title="line detection vs fully visible GT markings (DESIGN §12)")
-    for c in ("segmenter", "visible", "recovered", "recall (length)", "precision", "endpoint med [m]", "p95 [m]"):
+    for c in ("segmenter", "visible", "recovered", "recall (length)", "precision", "endpoint med [m]", "p95 [m]",
+              "incl. view cut med / p95 [m]"):
         t.add_column(escape(c), justify="right")
     for k, v in ok.items():
         L = v["lines"]
         e = L["endpoint_error_m"]
         t.add_row(k, str(L["gt_visible"]), str(L["recovered"]), _fmt(L["recall"]), _fmt(L["precision"]),
-                  _fmt(e["median"]), _fmt(e["p95"]))
+                  _fmt(e["median"]), _fmt(e["p95"]),
+                  f"{_fmt(L['endpoint_error_incl_view_cut_m']['median'])} / {_fmt(L['endpoint_error_incl_view_cut_m']['p95'])}")
     con.print(t)
     t = Table(title="vehicle footprints vs visible GT vehicles (median / p95)")
     for c in ("segmenter", "source", "visible", "matched", "detections", "unmatched", "centre [m]",

@@ -20,10 +20,17 @@ def tiny_lot(rng):
 
 
 @pytest.fixture(scope="module")
-def result():
+def frames():
+    from sim.eval_perception import EvalSpec, render_frames
+
+    return list(render_frames(EvalSpec(frames=2, frames_per_lot=2, seed=1, lot_params=tiny_lot)))
+
+
+@pytest.fixture(scope="module")
+def result(frames):
     from sim.eval_perception import EvalSpec, evaluate
 
-    return evaluate(EvalSpec(frames=2, frames_per_lot=2, seed=1, lot_params=tiny_lot))
+    return evaluate(EvalSpec(frames=2, frames_per_lot=2, seed=1, lot_params=tiny_lot), frames=frames)
 
 
 def test_eval_returns_sane_numbers(result):
@@ -47,24 +54,25 @@ def test_eval_returns_sane_numbers(result):
     assert seg["classical"]["iou"]["ground"] > 0.6
 
 
-def test_frames_are_held_out_and_deterministic():
-    from sim.dataset import random_lot_params
+def test_frames_are_held_out_and_deterministic(frames):
     from sim.eval_perception import HELD_OUT_SEED_LO, EvalSpec, render_frames
 
-    a = next(render_frames(EvalSpec(frames=1, seed=5, lot_params=tiny_lot)))
-    b = next(render_frames(EvalSpec(frames=1, seed=5, lot_params=tiny_lot)))
+    a = frames[0]
+    b = next(render_frames(EvalSpec(frames=1, frames_per_lot=2, seed=1, lot_params=tiny_lot)))
     assert np.array_equal(a.image, b.image) and a.pose == b.pose
-    assert HELD_OUT_SEED_LO >= 2**31 - 1  # sim.dataset draws lot seeds in [0, 2**31 - 1)
-    assert random_lot_params is not None
+    assert a.lot_seed >= HELD_OUT_SEED_LO >= 2**31 - 1  # sim.dataset draws lot seeds in [0, 2**31 - 1)
 
 
 def test_endpoint_errors_and_footprint_matching():
     from sim.eval_perception import _VehicleScore, endpoint_errors, match_footprints
 
     gt = [np.array([[0.0, 0.0], [4.0, 0.0]])]
-    errs = endpoint_errors(gt, [LineSegment((0.03, 0.02), (3.96, 0.0)), LineSegment((0.0, 3.0), (4.0, 3.0))])
+    lines = [LineSegment((0.03, 0.02), (3.96, 0.0)), LineSegment((0.0, 3.0), (4.0, 3.0))]
+    errs, inner = endpoint_errors(gt, lines)
     assert len(errs) == 2  # the far line is not matched
-    assert errs == pytest.approx([math.hypot(0.03, 0.02), 0.04])
+    assert errs == pytest.approx([math.hypot(0.03, 0.02), 0.04]) and inner == errs
+    errs, inner = endpoint_errors(gt, lines, np.array([[0.0, 0.0], [3.9, 0.0]]), lambda xy: xy[:, 0] < 2.0)
+    assert errs == pytest.approx([math.hypot(0.03, 0.02), 0.06]) and inner == pytest.approx(errs[:1])
     g = [Footprint((5.0, 0.0), 4.5, 1.8, 0.0), Footprint((5.0, 3.0), 4.5, 1.8, 0.0)]
     d = [Footprint((5.1, 3.0), 4.4, 1.9, math.pi + 0.05), Footprint((5.0, 0.2), 4.5, 1.8, 0.1), Footprint((20, 0), 4, 2, 0)]
     pairs = match_footprints(g, d, 2.0)
@@ -105,12 +113,10 @@ def test_pitch_error_analytic_matches_closed_form_and_grows():
     assert np.allclose(pitch_error_analytic(mount, intr, 0.0, d), 0.0, atol=1e-9)
 
 
-def test_ipm_pitch_rendered_agrees_with_the_camera_model(monkeypatch):
+def test_ipm_pitch_rendered_agrees_with_the_camera_model(frames):
     import sim.eval_perception as ev
 
-    orig = ev.EvalSpec
-    monkeypatch.setattr(ev, "EvalSpec", lambda **kw: orig(**kw, lot_params=tiny_lot))
-    r = ev.ipm_pitch(ev.PitchSpec(offsets_deg=(0.0, 2.0), frames=2, seed=1, segmenter="gt"))
+    r = ev.ipm_pitch(ev.PitchSpec(offsets_deg=(0.0, 2.0), frames=2, seed=1, segmenter="gt"), frames=frames)
     zero, two = r["rendered"]["+0.0"], r["rendered"]["+2.0"]
     pairs = [(m, a) for m, a in zip(two["median"], two["analytic_same_points"]) if m is not None]
     assert pairs, "no GT endpoint matched"
