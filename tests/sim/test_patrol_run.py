@@ -17,8 +17,8 @@ def stall(i: int) -> np.ndarray:
     return np.array([[x, 0.0], [x + 2.7, 0.0], [x + 2.7, 5.5], [x, 5.5]])
 
 
-def test_inspect_reproduces_states_across_shifted_maps():
-    rng = np.random.default_rng(0)
+def synthetic_patrols(rng):
+    """Three patrols of four stalls in shifted map frames: PatrolData, the true states per stall."""
     # vehicle boxes in the lot frame (x0, x1, y0, y1, h), per stall index; sedan2 = same model 0.25 m deeper
     def sedan(i, dy=0.0):
         return (2.7 * i + 0.44, 2.7 * i + 2.26, 0.3 + dy, 5.0 + dy, 1.45)
@@ -46,6 +46,11 @@ def test_inspect_reproduces_states_across_shifted_maps():
             c = to_map.transform_points(np.array([[(b[0] + b[1]) / 2, (b[2] + b[3]) / 2]]))[0]
             vehicles.append(Footprint(tuple(c), b[3] - b[2], b[1] - b[0], np.pi / 2 + to_map.yaw))
         data.append(PatrolData(tuple(msegs), tuple(spots[::-1]), tuple(vehicles), np.vstack(pts), LrfInspector()))
+    return data, truth
+
+
+def test_inspect_reproduces_states_across_shifted_maps():
+    data, truth = synthetic_patrols(np.random.default_rng(0))
     ins = inspect(data, [0.0, 3600.0, 7200.0], "camera", 0.2, TimelineSettings(long_term_patrols=3))
     assert len(ins.ref_polygons) == 4  # every later spot matched a reference spot
     order = [int(np.argmin([np.linalg.norm(p.mean(axis=0) - stall(i).mean(axis=0)) for p in ins.ref_polygons])) for i in range(4)]
@@ -62,3 +67,38 @@ class _Timeline3:
             self.time_s = t
 
     patrols = [_P(0.0), _P(3600.0), _P(7200.0)]
+
+
+def test_outputs_and_reinspection_round_trip(tmp_path):
+    """write_outputs then --reinspect from the files alone gives the same states; the files are complete."""
+    import csv
+    import json
+
+    from mapping import geojson
+    from mapping.geo import LocalProjection
+    from sim.patrol_run import plan, reinspect, write_outputs
+    from sim.scenario import load_scenario
+
+    sc = load_scenario("scenarios/patrols_tiny.toml", {"patrol.patrols": 3, "timeline.events": []})
+    timeline = plan(sc)
+    data, truth = synthetic_patrols(np.random.default_rng(0))
+    proj = LocalProjection(sc.origin.lat, sc.origin.lon)
+    maps = []
+    for d in data:
+        feats = [geojson.marking_feature(f"m{i}", s.p0, s.p1, 0.1, "white", proj) for i, s in enumerate(d.segments)]
+        feats += [geojson.spot_feature(f"s{i}", s.polygon, s.type, False, proj, entrance=s.entrance) for i, s in enumerate(d.spots)]
+        feats += [geojson.vehicle_feature(f"v{i}", v.corners(), proj) for i, v in enumerate(d.vehicles)]
+        maps.append(geojson.dumps(geojson.feature_collection(feats, proj)))
+    path = np.array([[0.0, 0.0, -2.0], [1.0, 10.0, -2.0]])
+    ins, metrics, files = write_outputs(sc, timeline, data, maps, tmp_path / "a", "camera", path, lambda k, sub: {"wall_time_s": 1.0, "sim_time_s": 1.0})
+    assert {"occupancy.csv", "violations.csv", "map.geojson", "metrics.json", "report.md", "occupancy.png", "patrol_0"} <= set(files)
+    rows = list(csv.reader((tmp_path / "a" / "occupancy.csv").open()))
+    assert len(rows) == 5 and len(rows[0]) == 6
+    hist = [f["properties"]["history"] for f in json.loads((tmp_path / "a" / "map.geojson").read_text())["features"]
+            if f["properties"]["kind"] == "spot"]
+    assert sorted(map(tuple, hist)) == sorted(map(tuple, truth))
+    report = (tmp_path / "a" / "report.md").read_text()
+    assert "↓" in report and "■" in report and "●" in report
+    ins2, metrics2, _ = reinspect(tmp_path / "a", tmp_path / "b", "camera")
+    assert ins2.states == ins.states
+    assert metrics2["history"]["states"] == metrics["history"]["states"]
