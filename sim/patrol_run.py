@@ -250,6 +250,7 @@ def history_metrics(ins: Inspection, timeline: Timeline, match: dict[int, str]) 
     # same-vehicle distances split by what the GT says the pair was
     dist: dict[str, list[float]] = {"same": [], "different": []}
     unknown = {"same": 0, "different": 0}
+    by_footprint = {"same": 0, "different": 0}  # laser points too few: decided on the footprints
     for s, sid in match.items():
         for k in range(1, len(timeline.patrols)):
             c = ins.comparisons[s][k]
@@ -258,9 +259,11 @@ def history_metrics(ins: Inspection, timeline: Timeline, match: dict[int, str]) 
             kind = "same" if truth[sid][k] == "continuing" else "different"
             if c.verdict == "unknown":
                 unknown[kind] += 1
+            elif c.reason.startswith("footprints"):
+                by_footprint[kind] += 1
             else:
                 dist[kind].append(c.mean_distance)
-    summary = {k: {"n": len(v), "unknown": unknown[k], "mean_m": float(np.mean(v)) if v else None,
+    summary = {k: {"n": len(v), "unknown": unknown[k], "by_footprint": by_footprint[k], "mean_m": float(np.mean(v)) if v else None,
                    "max_m": float(np.max(v)) if v else None, "min_m": float(np.min(v)) if v else None}
                for k, v in dist.items()}
     return {"states": acc, "long_term": lt, "same_vehicle_distance": summary}
@@ -371,7 +374,8 @@ def report_md(sc: Scenario, timeline: Timeline, ins: Inspection, match, metrics:
     for kind, v in h["same_vehicle_distance"].items():
         if v["n"]:
             lines.append(f"- GT {kind} vehicle: {v['n']} comparisons, mean nearest-point distance mean {v['mean_m']:.3f} m "
-                         f"(min {v['min_m']:.3f}, max {v['max_m']:.3f}); {v['unknown']} undecidable (too few points)")
+                         f"(min {v['min_m']:.3f}, max {v['max_m']:.3f}); {v['by_footprint']} decided on footprints, "
+                         f"{v['unknown']} undecidable (too few points)")
         elif v["unknown"]:
             lines.append(f"- GT {kind} vehicle: {v['unknown']} comparisons undecidable (too few points)")
     undecided = [(s, k, c.reason) for s, row in enumerate(ins.comparisons) for k, c in enumerate(row) if c is not None and c.verdict == "unknown"]
