@@ -178,8 +178,9 @@ class LrfConfig(Strict):
     range_noise_std: float = Field(0.01, ge=0.0, le=1.0, description="[m] 1σ (UTM-30LX: ±0.03 m)")
     intensity_noise_std: float = Field(0.02, ge=0.0, le=1.0)
     dropout_prob: float = Field(0.0, ge=0.0, le=1.0)
-    # Scan plane perpendicular to the ground and to the driving direction: body x -> left, body y -> up.
-    mount: MountConfig = MountConfig(x=0.3, y=0.0, z=1.30, roll_deg=90.0, yaw_deg=90.0)
+    # Scan plane perpendicular to the ground and to the driving direction, the 270° fan centred straight
+    # down (body x -> down, body y -> left): both sides of the aisle are seen up to 45° above horizontal.
+    mount: MountConfig = MountConfig(x=0.3, y=0.0, z=1.30, pitch_deg=90.0)
 
 
 class ImuConfig(Strict):

@@ -70,6 +70,9 @@ class MappingSettings(Strict):
     spot_period: float = Field(2.0, gt=0.0, description="[s] re-detect spots from the map this often")
     min_support: int = Field(2, ge=1, description="map segments seen fewer times are not used for spots")
     occupancy_overlap: float = Field(0.2, gt=0.0, lt=1.0, description="vehicle/spot overlap fraction for occupied")
+    occupancy: Literal["footprints", "lrf", "fused"] = Field(
+        "fused", description="spot occupancy from vehicle footprints, the vertical LRF's object points, or both"
+    )
     vehicle_eps: float = Field(0.5, gt=0.0, description="[m] DBSCAN neighbourhood of footprint centres")
     vehicle_min_detections: int = Field(3, ge=1, description="footprints that make a vehicle")
     vehicle_min_confidence: float = Field(0.5, ge=0.0, le=1.0, description="weaker footprints are ignored")
@@ -173,6 +176,13 @@ class Stack:
         self.spot_config = SpotConfig()
         self.tracks = self._vehicle_tracks()
         self.spots: list[Spot] = []
+        self.inspector = None
+        if cfg.mapping.occupancy in ("lrf", "fused"):
+            if not robot_cfg.sensors.lrf.enabled:
+                raise ConfigError(f"stack.mapping.occupancy = {cfg.mapping.occupancy!r} needs robot.sensors.lrf.enabled")
+            from robot.inspection import LrfInspector
+
+            self.inspector = LrfInspector()
         self._last_spots = -math.inf
         # 4. control
         self.patrol = PatrolDriver(route, cfg.patrol, g.wheelbase, g.max_steer)
@@ -227,6 +237,10 @@ class Stack:
             self.timing.add("slam", t2 - t1)
             t1 = t2
         pose = self.pose
+        if frame.lrf is not None and self.inspector is not None:
+            t2 = time.perf_counter()
+            self.inspector.add(frame.lrf, pose)  # 1c. laser inspection points into map
+            self.timing.add("lrf", time.perf_counter() - t2)
         if frame.cameras and now - self._last_perception >= self._perception_period - 1e-9:
             self._perceive(frame, pose)  # 2.+3. perception and mapping
             self._last_perception = now
@@ -293,9 +307,16 @@ class Stack:
         )
 
     def occupancy(self) -> tuple[list[bool], list[float]]:
+        """Per detected spot (occupied, confidence) from the configured source."""
         from mapping.occupancy import occupancy
 
+        source = self.cfg.mapping.occupancy
         res = occupancy(self.spots, self.tracks.vehicles(), self.cfg.mapping.occupancy_overlap)
+        if self.inspector is not None and self.spots:
+            from robot.inspection import fuse, laser_only
+
+            laser = self.inspector.occupancy([s.polygon for s in self.spots], [s.entrance for s in self.spots])
+            res = laser_only(laser) if source == "lrf" else fuse(res, laser)
         return [r[0] for r in res], [r[1] for r in res]
 
     def _control(self, frame: SensorFrame, pose: Pose2, now: float) -> ActuatorCommand:

@@ -7,7 +7,7 @@
       <geom name="spr/body" type="box" pos="0.425 0 0.585" size="0.625 0.25 0.435" contype="1" conaffinity="2" condim="3" mass="0" group="1" rgba="0.85 0.85 0.9 1"/>
       <site name="spr/imu" pos="0.4 0 0.4" quat="1 0 0 0" size="0.02" type="box" group="3" rgba="0.9 0.3 0.1 1"/>
       <site name="spr/lidar" pos="0.6 0 1.08" quat="1 0 0 0" size="0.02" type="box" group="3" rgba="0.9 0.3 0.1 1"/>
-      <site name="spr/lrf" pos="0.3 0 1.3" quat="0.5 0.5 0.5 0.5" size="0.02" type="box" group="3" rgba="0.9 0.3 0.1 1"/>
+      <site name="spr/lrf" pos="0.3 0 1.3" quat="0.707106781 0 0.707106781 0" size="0.02" type="box" group="3" rgba="0.9 0.3 0.1 1"/>
       <site name="spr/gnss" pos="0.4 0 1.05" quat="1 0 0 0" size="0.02" type="box" group="3" rgba="0.9 0.3 0.1 1"/>
       <camera name="spr/camera_front" mode="fixed" pos="0.95 0 1" quat="0.612372436 0.353553391 -0.353553391 -0.612372436" fovy="73.7397953" resolution="640 480"/>
       <body name="spr/wheel_rl" pos="0 0.2925 0.23">

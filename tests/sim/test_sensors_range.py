@@ -131,7 +131,7 @@ def test_lrf_scan_plane_ranges_and_intensity_paint_vs_asphalt():
     # The scan plane is perpendicular to the driving direction: every hit at x = mount x.
     assert np.allclose(pts[ok, 0], c.mount.x, atol=1e-3)
     # Straight down hits the ground within 3σ.
-    down = int(np.argmin(np.abs(scan.angles + np.pi / 2)))
+    down = int(np.argmin(np.abs(scan.angles)))  # the default mount centres the fan straight down
     assert abs(scan.ranges[down] - c.mount.z) < 3 * c.range_noise_std
     ground = ok & (np.abs(pts[:, 2]) < 0.05)
     on_paint = ground & (np.abs(pts[:, 1] - STRIPE_Y) < STRIPE_HW - 0.02)
@@ -149,8 +149,8 @@ def test_lrf_intensity_falls_with_range_and_incidence_and_is_overridable():
     clean = lrf.true_intensity(dist, gid, normal, dirs)
     asphalt = gid == mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "static/ground/0")
     a = lrf.angle_min + lrf.angle_increment * np.arange(len(dist))
-    # On the asphalt to the left (beam angle below -90° towards 0): farther and more grazing -> weaker.
-    left = asphalt & (a > -np.pi / 2) & (a < 0)
+    # On the asphalt to the left (beam angle from 0 = down towards 90° = left): farther and more grazing -> weaker.
+    left = asphalt & (a > 0) & (a < np.pi / 2)
     order = np.argsort(dist[left])
     assert np.all(np.diff(clean[left][order]) < 0)
     # Same surface, same incidence, different range: falls with range.
