@@ -309,3 +309,20 @@ def test_checkerboard_calibration_recovers_the_camera_mount():
     assert err < 0.5
     assert np.allclose([mount.x, mount.y, mount.z], [truth.x, truth.y, truth.z], atol=0.02)
     assert np.allclose([mount.roll, mount.pitch, mount.yaw], [truth.roll, truth.pitch, truth.yaw], atol=math.radians(0.5))
+
+
+def test_a_device_that_never_answers_trips_the_interlock():
+    """The safety layer's encoder watchdog arms on a first reading; a never-answering MCU is caught here."""
+    cfg = _robot_cfg()
+    mcu_dev = McuEmulator()
+    mcu_dev.answering = False
+    with _devices(vesc=VescEmulator(), steering=mcu_dev) as (dev, ports):
+        robot = RealRobot(RealConfig(steering=RealConfig().steering.model_copy(update={"status_timeout": 0.1})),
+                          cfg, streams=ports)
+        frames = _until(robot, lambda f: "steering" in robot.faulted)
+        assert any("steering: silent" in x for x in frames[-1].faults) and frames[-1].steering is None
+        n = len(dev["vesc"].commands)
+        robot.send(ActuatorCommand(robot.clock(), DriveMode.CURRENT, 10.0, 0.2))
+        assert robot.last_sent.drive_mode == DriveMode.BRAKE and robot.last_sent.steering_pwm == 0.2
+        assert dev["vesc"].wait_for(lambda: vesc.cmd_set_brake(40.0) in dev["vesc"].commands[n:])
+        robot.close()

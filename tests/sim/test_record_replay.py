@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 from mapping.geo import LocalProjection
 from robot.config import ConfigError
+from robot.logwriter import recorded_log_config
 from robot.replay import ReplayConfig, ReplayRobot, ReplayTopics
 
 SCENARIO = """
@@ -26,9 +27,6 @@ spots_per_row = 4
 occupancy = 0.5
 buildings = 1
 end_aisle_width = 7.5
-
-[robot.sensors.lrf]
-enabled = false
 
 [[robot.sensors.cameras]]
 name = "left"
@@ -172,3 +170,37 @@ def test_check_validates_a_config_without_hardware(tmp_path):
     res = _invoke("robot", "run", "--config", bad, "--check")
     assert isinstance(res.exception, ConfigError) and "real.vesc.pole_pairs" in str(res.exception)
     assert "\n" not in str(res.exception)
+
+
+def test_robot_run_on_the_real_backend_against_emulated_devices(tmp_path):
+    """`spr robot run --backend real` opens the ports (pyserial on pseudo-terminals), runs the stack,
+    commands reach the VESC and the MCU, and --record writes a log that replays."""
+    from robot.drivers import steering_mcu as mcu
+    from robot.drivers import vesc
+    from tests.robot.test_scip import UtmEmulator
+    from tests.robot.test_steering_mcu import McuEmulator
+    from tests.robot.test_vesc import VescEmulator
+
+    with VescEmulator() as v, McuEmulator() as m, UtmEmulator() as lidar:
+        v.rpm = 0.0
+        (tmp_path / "robot.toml").write_text(
+            '[robot.sensors]\ncameras = []\n'
+            '[stack.perception]\ncameras = []\nsegmenter = "classical"\n'
+            f'[real.vesc]\nport = "{v.port}"\n[real.steering]\nport = "{m.port}"\n[real.lidar]\nport = "{lidar.port}"\n'
+            '[route]\nwaypoints = [[0.0, 0.0], [20.0, 0.0]]\n')
+        res = _invoke("robot", "run", "--config", tmp_path / "robot.toml", "--duration", "1.0",
+                      "--record", tmp_path / "rec", "--out", tmp_path / "out", "--quiet")
+        assert res.exit_code == 0, res.output
+    run = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert run["backend"] == "real" and run["stopped_by"] == "duration" and run["ticks"] > 20
+    # (a device may be reported silent for a moment at start-up on a loaded machine: not asserted)
+    sets = [c for c in v.commands if c[0] in (vesc.CommPacketId.COMM_SET_CURRENT, vesc.CommPacketId.COMM_SET_CURRENT_BRAKE)]
+    assert len(sets) > 20 and sets[-1][0] == vesc.CommPacketId.COMM_SET_CURRENT  # the last: close() -> 0 A
+    assert any(c[0] == vesc.CommPacketId.COMM_SET_CURRENT and c != vesc.cmd_set_current(0.0) for c in sets)
+    assert sum(f[0] == mcu.MsgType.SET_PWM for f in m.frames) > 20
+    assert b"QT" in lidar.lines  # laser off on close
+    r = ReplayRobot(recorded_log_config(()), tmp_path / "rec")
+    r.sleep_until(r.clock() + 10.0)
+    f = r.read()
+    r.close()
+    assert f.drive is not None and f.steering is not None and f.lidar is not None
