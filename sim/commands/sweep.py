@@ -19,6 +19,11 @@ def _run(file: Path, out: Path, workers: Optional[int], backend: str, address: O
 
     if backend not in ("local", "ray"):
         fail(f"--backend: expected local or ray, got {backend!r}")
+    import os
+    import sys
+
+    if os.getcwd() not in sys.path:  # jobs given as package.module:function import from here, as with python -m
+        sys.path.insert(0, os.getcwd())
     sweep = load_sweep(file)
     console = Console(stderr=True)
     failed = [0]
@@ -80,7 +85,8 @@ def register(cli) -> None:
     def bench_cmd(
         runs: int = typer.Option(6, min=2, max=1000, help="runs per measurement"),
         job: str = typer.Option("drive", help="job of the benchmark sweep (drive, tune or run)"),
-        seconds: float = typer.Option(15.0, min=0.1, help="drive job: simulated seconds per run"),
+        seconds: float = typer.Option(30.0, min=0.1, help="drive job: simulated seconds per run"),
+        rounds: int = typer.Option(3, min=1, max=100, help="alternating measurement rounds (medians)"),
         ray: bool = typer.Option(True, "--ray/--no-ray", help="also measure the Ray backend"),
         json_out: bool = typer.Option(False, "--json", help="print one JSON object"),
     ) -> None:
@@ -92,11 +98,11 @@ def register(cli) -> None:
 
         from sim.sweep.bench import bench_sweep
 
-        res = bench_sweep(runs=runs, job=job, seconds=seconds, with_ray=ray)
+        res = bench_sweep(runs=runs, job=job, seconds=seconds, with_ray=ray, rounds=rounds)
         if json_out:
             typer.echo(json.dumps(res))
             return
-        table = Table(title=f"spr bench sweep ({res['runs']} {res['job']} runs per measurement)")
+        table = Table(title=f"spr bench sweep ({res['runs']} {res['job']} runs per measurement, {res['rounds']} rounds)")
         table.add_column("figure")
         table.add_column("value", justify="right")
         table.add_column("target", justify="right")

@@ -11,12 +11,15 @@ relative to local (runs/s at 2 workers); per-run overhead outside the run = (dis
 time inside the job) / dispatch-to-result time, summed over runs; start-up = end-to-end wall − busy wall.
 The mean CPU time per run at 1 and 2 workers tells the sweep machinery's cost apart from CPU contention:
 on a machine shared with other work, two runs at once may get less than two cores, which shows as a
-longer wall time per run at the same CPU time.
+longer wall time per run at the same CPU time (and as a worker CPU utilisation, CPU time over busy
+wall × workers, below 100 %). The three measurements alternate for ``rounds`` rounds; the figures are
+medians of the per-round values.
 """
 
 from __future__ import annotations
 
 import shutil
+import statistics
 import tempfile
 from pathlib import Path
 
@@ -48,41 +51,62 @@ def _measure(sweep, backend: str, workers: int) -> dict:
             "mean_run_s": o.run_s / n, "mean_cpu_s": o.cpu_s / n}
 
 
-def bench_sweep(runs: int = 6, job: str = "drive", seconds: float = 15.0, with_ray: bool = True) -> dict:
+def _median(ms: list[dict], key: str) -> float:
+    return float(statistics.median(m[key] for m in ms))
+
+
+def bench_sweep(runs: int = 6, job: str = "drive", seconds: float = 30.0, with_ray: bool = True,
+                rounds: int = 3) -> dict:
+    """Alternate local-1, local-2 (and Ray-2) measurements ``rounds`` times; figures are medians over
+    the rounds (the ratios per round, so a load swing during one round does not bias both sides)."""
     sweep = sweep_from_dict(bench_sweep_file(runs, job, seconds), "<bench sweep>")
-    local1 = _measure(sweep, "local", 1)
-    local2 = _measure(sweep, "local", 2)
-    speedup = local1["busy_wall_s"] / local2["busy_wall_s"]
-    res = {"runs": runs, "job": job, "seconds": seconds, "local_1": local1, "local_2": local2,
-           "speedup_2": speedup, "efficiency_2": speedup / 2.0,
-           "overhead": max(local1["overhead"], local2["overhead"]), "targets": TARGETS}
-    ray = None
+    ray_ok = False
     if with_ray:
         try:
             import ray as _ray  # noqa: F401
+
+            ray_ok = True
         except ImportError:
-            res["ray_2"] = None
-            res["ray_skipped"] = 'ray not installed (pip install "spr-twin[cluster]")'
-        else:
-            ray = _measure(sweep, "ray", 2)
-            res["ray_2"] = ray
-            res["ray_vs_local"] = ray["throughput_runs_per_s"] / local2["throughput_runs_per_s"]
-            res["overhead"] = max(res["overhead"], ray["overhead"])
+            pass
+    per = {"local_1": [], "local_2": [], "ray_2": []}
+    for _ in range(rounds):
+        per["local_1"].append(_measure(sweep, "local", 1))
+        per["local_2"].append(_measure(sweep, "local", 2))
+        if ray_ok:
+            per["ray_2"].append(_measure(sweep, "ray", 2))
+    for ms in per.values():
+        for m in ms:
+            m["utilisation"] = m["mean_cpu_s"] * m["runs"] / (m["busy_wall_s"] * m["workers"])
+    speedups = [a["busy_wall_s"] / b["busy_wall_s"] for a, b in zip(per["local_1"], per["local_2"])]
+    speedup = float(statistics.median(speedups))
+    res = {"runs": runs, "job": job, "seconds": seconds, "rounds": rounds, "measurements": per,
+           "speedup_2": speedup, "speedup_2_rounds": speedups, "efficiency_2": speedup / 2.0,
+           "overhead": max(_median(ms, "overhead") for ms in per.values() if ms), "targets": TARGETS}
+    l1, l2 = per["local_1"], per["local_2"]
     rows = [
-        ("mean CPU time per run, local 1 / 2 workers [s]", f"{local1['mean_cpu_s']:.2f} / {local2['mean_cpu_s']:.2f}", ""),
-        ("mean wall time per run, local 1 / 2 workers [s]", f"{local1['mean_run_s']:.2f} / {local2['mean_run_s']:.2f}", ""),
-        ("local, 1 worker: busy wall [s] (start-up [s])", f"{local1['busy_wall_s']:.1f} ({local1['startup_s']:.1f})", ""),
-        ("local, 2 workers: busy wall [s] (start-up [s])", f"{local2['busy_wall_s']:.1f} ({local2['startup_s']:.1f})", ""),
-        ("speedup(2)", f"{speedup:.2f}", ""),
-        ("scaling efficiency speedup(2)/2", f"{speedup / 2:.2f}", f">= {TARGETS['efficiency_2']}"),
-        ("per-run overhead outside the run, local 1 / 2", f"{local1['overhead']:.2%} / {local2['overhead']:.2%}",
+        ("mean CPU time per run, local 1 / 2 workers [s]", f"{_median(l1, 'mean_cpu_s'):.2f} / {_median(l2, 'mean_cpu_s'):.2f}", ""),
+        ("mean wall time per run, local 1 / 2 workers [s]", f"{_median(l1, 'mean_run_s'):.2f} / {_median(l2, 'mean_run_s'):.2f}", ""),
+        ("worker CPU utilisation, local 1 / 2 workers", f"{_median(l1, 'utilisation'):.0%} / {_median(l2, 'utilisation'):.0%}", ""),
+        ("local busy wall, 1 / 2 workers [s]", f"{_median(l1, 'busy_wall_s'):.1f} / {_median(l2, 'busy_wall_s'):.1f}", ""),
+        ("pool start-up, 1 / 2 workers [s]", f"{_median(l1, 'startup_s'):.1f} / {_median(l2, 'startup_s'):.1f}", ""),
+        ("speedup(2) per round", " ".join(f"{x:.2f}" for x in speedups), ""),
+        ("scaling efficiency speedup(2)/2 (median)", f"{speedup / 2:.2f}", f">= {TARGETS['efficiency_2']}"),
+        ("per-run overhead outside the run, local 1 / 2", f"{_median(l1, 'overhead'):.2%} / {_median(l2, 'overhead'):.2%}",
          f"<= {TARGETS['overhead']:.0%}"),
     ]
-    if ray is not None:
+    if ray_ok:
+        rr = per["ray_2"]
+        ratios = [r["throughput_runs_per_s"] / b["throughput_runs_per_s"] for r, b in zip(rr, l2)]
+        res["ray_vs_local"] = float(statistics.median(ratios))
+        res["ray_vs_local_rounds"] = ratios
         rows += [
-            ("Ray, 2 workers: busy wall [s] (start-up [s])", f"{ray['busy_wall_s']:.1f} ({ray['startup_s']:.1f})", ""),
-            ("Ray throughput / local throughput (2 workers)", f"{res['ray_vs_local']:.2f}", f">= {TARGETS['ray_vs_local']}"),
-            ("per-run overhead outside the run, Ray", f"{ray['overhead']:.2%}", f"<= {TARGETS['overhead']:.0%}"),
+            ("Ray busy wall, 2 workers [s] (start-up [s])", f"{_median(rr, 'busy_wall_s'):.1f} ({_median(rr, 'startup_s'):.1f})", ""),
+            ("worker CPU utilisation, Ray 2 workers", f"{_median(rr, 'utilisation'):.0%}", ""),
+            ("Ray / local throughput per round", " ".join(f"{x:.2f}" for x in ratios), ""),
+            ("Ray / local throughput, 2 workers (median)", f"{res['ray_vs_local']:.2f}", f">= {TARGETS['ray_vs_local']}"),
+            ("per-run overhead outside the run, Ray", f"{_median(rr, 'overhead'):.2%}", f"<= {TARGETS['overhead']:.0%}"),
         ]
+    elif with_ray:
+        res["ray_skipped"] = 'ray not installed (pip install "spr-twin[cluster]")'
     res["table"] = rows
     return res

@@ -1,10 +1,11 @@
 """Local backend: a pool of worker processes (spawn context), one run at a time per worker.
 
 Each worker is a fresh interpreter (``spawn``: no state inherited from the parent, one MuJoCo model and
-renderer of its own, ``MUJOCO_GL=egl``) that ignores SIGINT so Ctrl-C reaches only the parent, which
-then stops the workers. A run that raises comes back as an error record; a run past its time limit, or
-a worker that dies (segfault, OOM kill), costs that worker, which is killed and replaced, and the run is
-recorded with the reason. Nothing a run does reaches the parent except its result record.
+renderer of its own, ``MUJOCO_GL=egl``, single-threaded numeric libraries) in a session of its own that
+ignores SIGINT, so Ctrl-C reaches only the parent, which then stops the workers. A worker warms up
+(imports) once and reports ready before it gets a run. A run that raises comes back as an error
+record; a run past its time limit, or a worker that dies (segfault, OOM kill), costs that worker, which
+is killed and replaced, and the run is recorded with the reason. Nothing a run does reaches the parent except its result record.
 """
 
 from __future__ import annotations
@@ -64,6 +65,14 @@ def warm_up(job: str = "") -> None:
 
 def _worker_main(conn, job: str) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # Its own session: the terminal's Ctrl-C goes to the parent only, and with Linux autogroup scheduling
+    # (sched_autogroup_enabled) each worker is scheduled as a job of its own, as Ray's workers are, instead
+    # of all workers sharing the CPU share of the parent's session (measured: 2 workers got no speedup).
+    if hasattr(os, "setsid"):
+        try:
+            os.setsid()
+        except OSError:
+            pass
     warm_up(job)
     from sim.sweep.jobs import execute
 

@@ -73,7 +73,8 @@ def _table(stats: list[dict], by: list[str], metrics: list[str]) -> list[str]:
         cells = [_fmt(v) for v in e["values"]] + [str(e["n"])]
         for m in metrics:
             mean, std, n = e[m]
-            cells.append("–" if n == 0 else f"{mean:.4g} ± {std:.2g}" + ("" if n == e["n"] else f" (n={n})"))
+            spread = f" ± {std:.2g}" if n > 1 else ""
+            cells.append("–" if n == 0 else f"{mean:.4g}{spread}" + ("" if n == e["n"] else f" (n={n})"))
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 

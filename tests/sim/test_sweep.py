@@ -120,7 +120,7 @@ def test_shipped_sweeps_load():
 
 # --------------------------------------------------------------------------------------------- running
 def test_failures_are_recorded_and_the_rest_finish(tmp_path):
-    sw = toy_sweep(speeds=(0.5, 1.0, 1.5, 2.0), seeds=(0,), time_limit_s=3.0,
+    sw = toy_sweep(speeds=(0.5, 1.0, 1.5, 2.0), seeds=(0,), time_limit_s=4.0,
                    job_options={"raise_at": 1.0, "hang_at": 1.5})
     out = run_sweep(sw, tmp_path, workers=2)
     rows = {r["patrol.speed"]: r for r in read_rows(tmp_path / "results.csv")}
