@@ -106,6 +106,8 @@ def register(cli) -> None:
         table.add_column("figure")
         table.add_column("value", justify="right")
         table.add_column("target", justify="right")
+        from rich.markup import escape
+
         for name, value, target in res["table"]:
-            table.add_row(name, value, target)
+            table.add_row(escape(name), value, target)
         Console().print(table)

@@ -48,7 +48,7 @@ def _measure(sweep, backend: str, workers: int) -> dict:
     return {"backend": backend, "workers": workers, "runs": n, "busy_wall_s": o.busy_wall_s, "wall_s": o.wall_s,
             "startup_s": o.wall_s - o.busy_wall_s, "throughput_runs_per_s": n / o.busy_wall_s,
             "run_s": o.run_s, "slot_s": o.slot_s, "overhead": (o.slot_s - o.run_s) / o.slot_s,
-            "mean_run_s": o.run_s / n, "mean_cpu_s": o.cpu_s / n}
+            "mean_run_s": o.run_s / n, "mean_cpu_s": o.cpu_s / n, "overhead_ms": 1e3 * (o.slot_s - o.run_s) / n}
 
 
 def _median(ms: list[dict], key: str) -> float:
@@ -93,6 +93,7 @@ def bench_sweep(runs: int = 6, job: str = "drive", seconds: float = 30.0, with_r
         ("scaling efficiency speedup(2)/2 (median)", f"{speedup / 2:.2f}", f">= {TARGETS['efficiency_2']}"),
         ("per-run overhead outside the run, local 1 / 2", f"{_median(l1, 'overhead'):.2%} / {_median(l2, 'overhead'):.2%}",
          f"<= {TARGETS['overhead']:.0%}"),
+        ("per-run overhead outside the run, local 1 / 2 [ms]", f"{_median(l1, 'overhead_ms'):.1f} / {_median(l2, 'overhead_ms'):.1f}", ""),
     ]
     if ray_ok:
         rr = per["ray_2"]
@@ -105,6 +106,7 @@ def bench_sweep(runs: int = 6, job: str = "drive", seconds: float = 30.0, with_r
             ("Ray / local throughput per round", " ".join(f"{x:.2f}" for x in ratios), ""),
             ("Ray / local throughput, 2 workers (median)", f"{res['ray_vs_local']:.2f}", f">= {TARGETS['ray_vs_local']}"),
             ("per-run overhead outside the run, Ray", f"{_median(rr, 'overhead'):.2%}", f"<= {TARGETS['overhead']:.0%}"),
+            ("per-run overhead outside the run, Ray [ms]", f"{_median(rr, 'overhead_ms'):.1f}", ""),
         ]
     elif with_ray:
         res["ray_skipped"] = 'ray not installed (pip install "spr-twin[cluster]")'
