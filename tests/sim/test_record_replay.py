@@ -204,3 +204,31 @@ def test_robot_run_on_the_real_backend_against_emulated_devices(tmp_path):
     f = r.read()
     r.close()
     assert f.drive is not None and f.steering is not None and f.lidar is not None
+
+
+HUSKY = Path(__file__).resolve().parents[3] / "shared" / "realdata" / "robot_localization_test1_husky.bag"
+
+
+@pytest.mark.skipif(not HUSKY.exists(), reason=f"real data not found at {HUSKY}")
+def test_the_stack_runs_on_a_real_robot_log(tmp_path):
+    """robot/examples/husky_replay.toml: odometry + IMU + GNSS of a Husky; the estimate follows GNSS."""
+    example = Path(__file__).resolve().parents[2] / "robot" / "examples" / "husky_replay.toml"
+    res = _invoke("robot", "run", "--config", example, "--backend", "replay", "--log", HUSKY,
+                  "--out", tmp_path / "out", "--duration", "30", "--quiet")
+    assert res.exit_code == 0, res.output
+    run = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert run["stopped_by"] == "duration" and run["faults"] == []
+    from robot.robot_config import load_run_config
+
+    cfg = load_run_config(example)
+    proj = LocalProjection(cfg.origin.lat, cfg.origin.lon)
+    feats = json.loads((tmp_path / "out" / "map.geojson").read_text())["features"]
+    path = proj.to_local([f for f in feats if f["properties"]["kind"] == "path"][0]["geometry"]["coordinates"])
+    r = ReplayRobot(ReplayConfig(topics=ReplayTopics(gnss="/fix")), HUSKY)
+    t0, fix = r.clock(), None
+    r.sleep_until(t0 + 30.0)
+    fix = r.read().gnss
+    r.close()
+    end_gnss = proj.to_local([[fix.lon, fix.lat]])[0]
+    assert np.linalg.norm(path[-1] - path[0]) > 20.0  # it moved with the log
+    assert np.linalg.norm(path[-1] - end_gnss) < 5.0, (path[-1], end_gnss)
