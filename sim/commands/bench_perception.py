@@ -25,9 +25,28 @@ class _Mono:
         return detect_vehicles_mono(mask, intrinsics, mount)
 
 
+class _CpuTimed:
+    """Segmenter proxy recording the process CPU time [s] of each ``segment`` call."""
+
+    def __init__(self, seg):
+        self.seg, self.cpu = seg, 0.0
+
+    def segment(self, image):
+        import time
+
+        c0 = time.process_time()
+        out = self.seg.segment(image)
+        self.cpu = time.process_time() - c0
+        return out
+
+
 def bench_pipeline(segmenter, frames, repeats: int) -> dict:
     """Median and p95 [ms] per stage over ``repeats`` passes of every frame (one warm-up pass), with the
-    monocular vehicle detector in the pipeline's vehicle slot (the stack's default)."""
+    monocular vehicle detector in the pipeline's vehicle slot (the stack's default). Also ``segment_cpu``
+    and ``total_cpu``: process CPU time [ms] (all this process's threads), which a busy shared machine
+    inflates less than wall time."""
+    import time
+
     import numpy as np
 
     from perception.pipeline import Pipeline
@@ -35,15 +54,18 @@ def bench_pipeline(segmenter, frames, repeats: int) -> dict:
 
     pipes = {}
     times: dict[str, list[float]] = {}
+    segmenter = _CpuTimed(segmenter)
     for k in range(repeats + 1):
         for img, intr, mount in frames:
             key = mount
             if key not in pipes:
                 pipes[key] = Pipeline(perception_config_for(mount, PerceptionSettings()), segmenter, _Mono())
+            c0 = time.process_time()
             res = pipes[key].step(img, intr, mount)
+            cpu = time.process_time() - c0
             if k == 0:
                 continue
-            for st, v in res.timing.items():
+            for st, v in dict(res.timing, segment_cpu=segmenter.cpu, total_cpu=cpu).items():
                 times.setdefault(st, []).append(1e3 * v)
     return {st: {"median": round(float(np.median(v)), 3), "p95": round(float(np.percentile(v, 95)), 3)}
             for st, v in times.items()}
@@ -78,7 +100,8 @@ def register(cli) -> None:
         else:
             runs["cnn"] = f"model missing ({path})"
         result = {"resolution": f"{w}x{h}", "frames": len(fr), "repeats": repeats, "cv2_threads": 1,
-                  "cpu_count": os.cpu_count(), "model": path, "latency_ms": runs,
+                  "cpu_count": os.cpu_count(),
+                  "load_average_1min": round(os.getloadavg()[0], 2), "model": path, "latency_ms": runs,
                   "targets_ms": {"total": 30.0, "segment(cnn)": 15.0, "ipm": 1.0, "hough": 5.0}}
         if as_json:
             typer.echo(json.dumps(result))
