@@ -83,7 +83,7 @@ class VescPort(PortConfig):
     pole_pairs: int = Field(7, ge=1, le=64, description="motor pole pairs: ERPM / pole_pairs = rpm")
     tacho_per_erev: int = Field(6, ge=1, description="VESC tachometer steps per electrical revolution")
     keepalive: float = Field(0.1, gt=0.0, description="[s] re-send the set-point this often (< app timeout)")
-    telemetry_rate_hz: float = Field(100.0, gt=0.0, le=1000.0, description="COMM_GET_VALUES requests per second")
+    telemetry_rate_hz: float = Field(100.0, gt=0.0, le=1000.0, description="COMM_GET_VALUES per second")
     telemetry_timeout: float = Field(0.2, gt=0.0, description="[s] no telemetry -> silent")
 
 
@@ -138,7 +138,7 @@ class RealConfig(Strict):
     cameras: tuple[CameraSource, ...] = ()
     interlock: tuple[str, ...] = Field(("vesc", "steering", "lidar"),
                                        description="roles whose silence brakes the drive in send()")
-    max_current_a: float | None = Field(None, gt=0.0, description="[A] clip on drive current; default drive.max_current_a")
+    max_current_a: float | None = Field(None, gt=0.0, description="[A] drive current clip; default drive.max_current_a")
 
 
 # --------------------------------------------------------------------------------------------- streams
@@ -249,8 +249,8 @@ class RealRobot:
             self.vesc.set_current(0.0)
         if "steering" in streams:
             m = cfg.steering
-            self.mcu = SteeringMcuDriver(streams["steering"], clock, robot_cfg.steering.encoder_bits, m.zero_counts,
-                                         m.counts_sign, m.status_timeout)
+            self.mcu = SteeringMcuDriver(streams["steering"], clock, robot_cfg.steering.encoder_bits,
+                                         m.zero_counts, m.counts_sign, m.status_timeout)
             self.mcu.set_pwm(0.0)
         self._scan_mounts = {"lidar": s.lidar.mount.to_mount(), "lrf": s.lrf.mount.to_mount()}
         for role in ("lidar", "lrf"):
@@ -269,7 +269,8 @@ class RealRobot:
         for src in cfg.cameras:
             if src.name not in by_name:
                 self.close()
-                raise ConfigError(f"real.cameras: {src.name!r} is not an enabled camera of the robot ({sorted(by_name)})")
+                raise ConfigError(f"real.cameras: {src.name!r} is not an enabled camera of the robot "
+                                  f"({sorted(by_name)})")
             if src.name not in captures:
                 captures[src.name] = open_capture(src.source)
         timeouts = {c.name: c.timeout for c in cfg.cameras}
@@ -278,7 +279,8 @@ class RealRobot:
             if cc is None:
                 self.close()
                 raise ConfigError(f"real backend: capture {name!r} is not an enabled camera of the robot")
-            cam = OpenCvCamera(cap, name, cc.intrinsics(), cc.mount.to_mount(), clock, timeouts.get(name, 0.5))
+            cam = OpenCvCamera(cap, name, cc.intrinsics(), cc.mount.to_mount(), clock,
+                               timeouts.get(name, 0.5))
             self.cameras[name] = _CameraThread(cam, cc.rate_hz)
         self._errors: dict[str, int] = {}
         self._active: set[str] = set()
@@ -301,21 +303,23 @@ class RealRobot:
         drive = steering = lidar = lrf = imu = gnss = None
         if self.vesc is not None:
             new = self.vesc.poll()
-            self._health("vesc", self.vesc.silent(), self.vesc.parser.errors, self.vesc.parser.last_error, faults)
+            p = self.vesc.parser
+            self._health("vesc", self.vesc.silent(), p.errors, p.last_error, faults)
             if new is not None:
                 drive = self._drive_encoder(new)
                 if new.fault_code:
                     faults.append(f"vesc: fault {FAULT_NAMES.get(new.fault_code, new.fault_code)}")
         if self.mcu is not None:
             new = self.mcu.poll()
-            self._health("steering", self.mcu.silent(), self.mcu.parser.errors, self.mcu.parser.last_error, faults)
+            p = self.mcu.parser
+            self._health("steering", self.mcu.silent(), p.errors, p.last_error, faults)
             if new is not None:
                 flags = new.faults & ~McuFault.ESTOP  # ESTOP echoes our own command
                 if flags:
                     faults.append(f"steering: MCU faults {flags!r}")
                 if not new.faults & McuFault.ENCODER:  # a failed encoder read is no measurement
-                    steering = SteeringEncoder(self.mcu.status_stamp, self.mcu.counts_to_angle(new.raw_counts),
-                                               new.raw_counts, int(new.faults))
+                    angle = self.mcu.counts_to_angle(new.raw_counts)
+                    steering = SteeringEncoder(self.mcu.status_stamp, angle, new.raw_counts, int(new.faults))
         for role in ("lidar", "lrf"):
             drv: ScipDriver | None = getattr(self, role)
             if drv is None:
@@ -341,11 +345,12 @@ class RealRobot:
             self._health(name, th.cam.silent(), th.cam.failures, "no frame from the capture", faults)
             if img is not None:
                 cams.append(img)
-        return SensorFrame(stamp=now, cameras=tuple(cams), lidar=lidar, lrf=lrf, drive=drive, steering=steering,
-                           imu=imu, gnss=gnss, faults=tuple(faults))
+        return SensorFrame(stamp=now, cameras=tuple(cams), lidar=lidar, lrf=lrf, drive=drive,
+                           steering=steering, imu=imu, gnss=gnss, faults=tuple(faults))
 
     def send(self, cmd: ActuatorCommand) -> None:
-        if any(r in self._faulted for r in self.cfg.interlock) and not cmd.estop and cmd.drive_mode != DriveMode.BRAKE:
+        tripped = any(r in self._faulted for r in self.cfg.interlock)
+        if tripped and not cmd.estop and cmd.drive_mode != DriveMode.BRAKE:
             cmd = ActuatorCommand(cmd.stamp, DriveMode.BRAKE, self._max_current, cmd.steering_pwm, False)
         self.last_sent = cmd
         if self.vesc is not None:

@@ -186,7 +186,8 @@ class LoopResult:
     stopped_by: str  # "patrol done", "log end", "duration", "interrupted"
 
 
-def run_stack(robot, stack, dt: float, duration: float = 0.0, frame_hook: Callable[[SensorFrame], None] | None = None,
+def run_stack(robot, stack, dt: float, duration: float = 0.0,
+              frame_hook: Callable[[SensorFrame], None] | None = None,
               progress: Callable[[float], None] | None = None) -> LoopResult:
     """read → step → send → sleep until the next tick, until the patrol is done, the log ends
     (``robot.finished``) or ``duration`` [s] (0 = no limit) has passed. A KeyboardInterrupt stops the

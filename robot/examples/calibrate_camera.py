@@ -52,7 +52,8 @@ def mount_from_pnp(rvec, tvec) -> Mount:
     return Mount(float(pos[0]), float(pos[1]), float(pos[2]), roll, pitch, yaw)
 
 
-def solve_mount(image_points: np.ndarray, object_points: np.ndarray, intr: CameraIntrinsics) -> tuple[Mount, float]:
+def solve_mount(image_points: np.ndarray, object_points: np.ndarray,
+                intr: CameraIntrinsics) -> tuple[Mount, float]:
     """Mount and RMS reprojection error [px] from matched corners (pixels, ``base_link`` points)."""
     import cv2
 
@@ -75,7 +76,9 @@ def solve_board(corners: np.ndarray, cols: int, rows: int, object_points: np.nda
     reprojection error without one)."""
     grid = np.asarray(corners, float).reshape(rows, cols, 2)
     best = None
-    key = (lambda m, e: math.dist((m.x, m.y, m.z), (nominal.x, nominal.y, nominal.z))) if nominal else (lambda m, e: e)
+    def key(m: Mount, err: float) -> float:
+        return math.dist((m.x, m.y, m.z), (nominal.x, nominal.y, nominal.z)) if nominal else err
+
     for flip_r in (False, True):
         for flip_c in (False, True):
             g = grid[::-1] if flip_r else grid
@@ -118,7 +121,7 @@ def main(argv=None) -> int:
     ap.add_argument("--board", default="9x6", help="inner corners COLSxROWS")
     ap.add_argument("--square", type=float, default=0.1, help="[m] square size")
     ap.add_argument("--origin", default="1.0,0.0", help="[m] x,y of the first inner corner in base_link")
-    ap.add_argument("--board-yaw-deg", type=float, default=0.0, help="[deg] direction of the board's x in base_link")
+    ap.add_argument("--board-yaw-deg", type=float, default=0.0, help="[deg] board x direction in base_link")
     a = ap.parse_args(argv)
     cfg = load_run_config(a.config)
     cams = {c.name: c for c in cfg.robot.sensors.cameras}

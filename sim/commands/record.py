@@ -70,7 +70,10 @@ def record(sc, log: Path, fmt: str = "mcap", progress=None) -> dict:
         import shutil
 
         writer._writer.close()  # no half-written log: drop the temporary file
-        shutil.rmtree(writer._tmp, ignore_errors=True) if writer._tmp.is_dir() else writer._tmp.unlink(missing_ok=True)
+        if writer._tmp.is_dir():
+            shutil.rmtree(writer._tmp, ignore_errors=True)
+        else:
+            writer._tmp.unlink(missing_ok=True)
         raise
     writer.close()
     proj = LocalProjection(sc.origin.lat, sc.origin.lon)
@@ -109,10 +112,14 @@ def register(cli) -> None:
         if duration is not None:
             overrides["duration_s"] = duration
         sc = load_scenario(path, overrides)
-        prog = None if quiet else (lambda f, t: typer.echo(f"\r patrol {100 * f:5.1f} %  sim {t:6.1f} s", nl=False, err=True))
-        s = record(sc, out, fmt, progress=prog)
+
+        def prog(f, t):
+            typer.echo(f"\r patrol {100 * f:5.1f} %  sim {t:6.1f} s", nl=False, err=True)
+
+        s = record(sc, out, fmt, progress=None if quiet else prog)
         if not quiet:
             typer.echo("", err=True)
-        typer.echo(f"spr record: {s['frames']} frames, {s['sim_time']:.1f} s sim in {s['wall_time']:.1f} s -> {out} "
+        typer.echo(f"spr record: {s['frames']} frames, {s['sim_time']:.1f} s sim in {s['wall_time']:.1f} s "
+                   f"-> {out} "
                    f"(+ {sidecar(out, 'robot.toml').name}, {sidecar(out, 'map.geojson').name}); "
                    f"{s['spots']} spots, {s['segments']} markings")

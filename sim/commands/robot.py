@@ -49,14 +49,15 @@ def register(cli) -> None:
 
         check_output_dir(out)
         try:
-            result = run_robot(config, backend, log, record, record_format, out, duration, realtime,
-                               progress=None if quiet else (lambda t: typer.echo(f"\r t = {t:7.1f} s", nl=False, err=True)))
+            progress = None if quiet else (lambda t: typer.echo(f"\r t = {t:7.1f} s", nl=False, err=True))
+            result = run_robot(config, backend, log, record, record_format, out, duration, realtime, progress)
         except HardwareFault as err:
             fail(str(err))
         if not quiet:
             typer.echo("", err=True)
-        typer.echo(f"spr robot run: {result['ticks']} ticks, {result['time_s']:.1f} s, stopped: {result['stopped_by']}; "
-                   f"{result['spots']} spots, {result['segments']} markings, {len(result['faults'])} faults -> {out}")
+        r = result
+        typer.echo(f"spr robot run: {r['ticks']} ticks, {r['time_s']:.1f} s, stopped: {r['stopped_by']}; "
+                   f"{r['spots']} spots, {r['segments']} markings, {len(r['faults'])} faults -> {out}")
 
 
 def check_config(config: Path) -> str:
@@ -73,8 +74,8 @@ def check_config(config: Path) -> str:
     return f"route of {len(route)} points; devices: {', '.join(devices) or 'none'}"
 
 
-def run_robot(config: Path, backend: str, log: Path | None, record: Path | None, record_format: str, out: Path,
-              duration: float | None, realtime: bool = False, progress=None) -> dict:
+def run_robot(config: Path, backend: str, log: Path | None, record: Path | None, record_format: str,
+              out: Path, duration: float | None, realtime: bool = False, progress=None) -> dict:
     """Build the backend and the stack from ``config``, run, write ``out``/map.geojson and run.json."""
     import json
 
@@ -112,7 +113,8 @@ def run_robot(config: Path, backend: str, log: Path | None, record: Path | None,
             writer.close()
     snap = stack.snapshot()
     proj = LocalProjection(*origin)
-    faults = [list(f) for f in snap.faults] + [list(f) for f in getattr(getattr(robot, "faults", None), "entries", [])]
+    device_faults = getattr(getattr(robot, "faults", None), "entries", [])  # RealRobot's FaultLog
+    faults = [list(f) for f in snap.faults] + [list(f) for f in device_faults]
     if backend == "replay":
         faults += [[0.0, "replay", w] for w in robot.inner.warnings]
     summary = {"backend": backend, "ticks": res.ticks, "time_s": res.sim_time, "stopped_by": res.stopped_by,

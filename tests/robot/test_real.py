@@ -89,7 +89,8 @@ def test_commands_arrive_byte_correct():
     with _devices(vesc=VescEmulator(), steering=McuEmulator()) as (dev, ports):
         robot = RealRobot(RealConfig(), _robot_cfg(), streams=ports)
         assert dev["vesc"].wait_for(lambda: dev["vesc"].commands[:1] == [vesc.cmd_set_current(0.0)])
-        assert dev["steering"].wait_for(lambda: [f[2] for f in dev["steering"].frames[:1]] == [struct.pack(">hB", 0, 0)])
+        first_pwm = lambda: [f[2] for f in dev["steering"].frames[:1]]
+        assert dev["steering"].wait_for(lambda: first_pwm() == [struct.pack(">hB", 0, 0)])
         n0, m0 = len(dev["vesc"].commands), len(dev["steering"].frames)
         robot.send(ActuatorCommand(1.0, DriveMode.CURRENT, 5.0, 0.3))
         robot.send(ActuatorCommand(1.0, DriveMode.CURRENT, 99.0, -1.5))  # clipped to 40 A and PWM -1
@@ -115,8 +116,9 @@ def test_telemetry_becomes_sensor_frames():
     cfg = _robot_cfg()
     imu_line = format_imu_line(123, (0.01, -0.02, 0.3), (0.1, 0.2, 9.81))
     gga = f"${GGA}*{nmea_checksum(GGA)}\r\n".encode()
-    with _devices(vesc=VescEmulator(), steering=McuEmulator(raw_counts=2048 + 100), lidar=UtmEmulator(),
-                  lrf=UtmEmulator(), imu=LineEmitter(imu_line, 0.01), gnss=LineEmitter(gga, 0.1)) as (dev, ports):
+    emulators = dict(vesc=VescEmulator(), steering=McuEmulator(raw_counts=2048 + 100), lidar=UtmEmulator(),
+                     lrf=UtmEmulator(), imu=LineEmitter(imu_line, 0.01), gnss=LineEmitter(gga, 0.1))
+    with _devices(**emulators) as (dev, ports):
         cap = FakeCapture()
         robot = RealRobot(RealConfig(), cfg, streams=ports, captures={"left": cap})
         seen = {}
@@ -133,15 +135,18 @@ def test_telemetry_becomes_sensor_frames():
         d = seen["drive"]
         assert d.rpm == pytest.approx(1000.0) and d.gear_ratio == 22.0 and d.voltage_v == pytest.approx(46.8)
         assert d.position_counts == round(1234 / (6 * 7) * 16384) and d.current_a == pytest.approx(3.25)
-        assert seen["steering"].angle == pytest.approx(100 * 2 * math.pi / 4096) and seen["steering"].raw_counts == 2148
+        assert seen["steering"].angle == pytest.approx(100 * 2 * math.pi / 4096)
+        assert seen["steering"].raw_counts == 2148
         for role in ("lidar", "lrf"):
             s = seen[role]
             assert s.frame == role and len(s.ranges) == 1081 and np.isnan(s.ranges[5])
-            assert s.angle_min == pytest.approx(-3 * math.pi / 4) and s.angle_increment == pytest.approx(math.radians(0.25))
+            assert s.angle_min == pytest.approx(-3 * math.pi / 4)
+            assert s.angle_increment == pytest.approx(math.radians(0.25))
             assert s.intensities is not None and s.range_max == pytest.approx(30.0)
-        assert seen["lrf"].mount == cfg.sensors.lrf.mount.to_mount()  # the vertical LRF's mount from the config
+        assert seen["lrf"].mount == cfg.sensors.lrf.mount.to_mount()  # the vertical LRF's mount, from config
         assert seen["lidar"].mount == cfg.sensors.lidar.mount.to_mount()
-        assert seen["imu"].gyro == pytest.approx((0.01, -0.02, 0.3)) and seen["imu"].mount.x == pytest.approx(0.4)
+        assert seen["imu"].gyro == pytest.approx((0.01, -0.02, 0.3))
+        assert seen["imu"].mount == cfg.sensors.imu.mount.to_mount()
         assert seen["gnss"].lat == pytest.approx(48.1173)
         cam = seen["camera"]
         assert cam.name == "left" and cam.image.shape == (48, 64, 3) and cam.image[0, 0, 2] == 200  # RGB
@@ -183,7 +188,8 @@ def test_a_silent_vesc_is_reported_and_the_safety_layer_brakes():
         assert cmds[-1].drive_mode == DriveMode.BRAKE and cmds[-1].drive_value > 0
         n = len(dev["vesc"].commands)
         robot.send(cmds[-1])
-        assert dev["vesc"].wait_for(lambda: vesc.CommPacketId.COMM_SET_CURRENT_BRAKE in [c[0] for c in dev["vesc"].commands[n:]])
+        brake = vesc.CommPacketId.COMM_SET_CURRENT_BRAKE
+        assert dev["vesc"].wait_for(lambda: brake in [c[0] for c in dev["vesc"].commands[n:]])
         assert any(src == "vesc" and "silent" in why for _, src, why in robot.faults.entries)
         robot.close()
 
@@ -216,7 +222,8 @@ def test_mcu_encoder_fault_withholds_the_angle_and_estop_reaches_both_devices():
         assert cmd.estop
         m0, n0 = len(dev["steering"].frames), len(dev["vesc"].commands)
         robot.send(cmd)
-        assert dev["steering"].wait_for(lambda: any(f[2] == struct.pack(">hB", 0, 1) for f in dev["steering"].frames[m0:]))
+        estop_frame = struct.pack(">hB", 0, 1)
+        assert dev["steering"].wait_for(lambda: any(f[2] == estop_frame for f in dev["steering"].frames[m0:]))
         assert dev["vesc"].wait_for(lambda: vesc.cmd_set_current(0.0) in dev["vesc"].commands[n0:])
         assert vesc.cmd_set_current(10.0) not in dev["vesc"].commands[n0:]
         robot.close()
@@ -308,7 +315,8 @@ def test_checkerboard_calibration_recovers_the_camera_mount():
     mount, err = solve_board(corners, cols, rows, obj, intr, nominal=rough)
     assert err < 0.5
     assert np.allclose([mount.x, mount.y, mount.z], [truth.x, truth.y, truth.z], atol=0.02)
-    assert np.allclose([mount.roll, mount.pitch, mount.yaw], [truth.roll, truth.pitch, truth.yaw], atol=math.radians(0.5))
+    assert np.allclose([mount.roll, mount.pitch, mount.yaw], [truth.roll, truth.pitch, truth.yaw],
+                       atol=math.radians(0.5))
 
 
 def test_a_device_that_never_answers_trips_the_interlock():
@@ -317,8 +325,8 @@ def test_a_device_that_never_answers_trips_the_interlock():
     mcu_dev = McuEmulator()
     mcu_dev.answering = False
     with _devices(vesc=VescEmulator(), steering=mcu_dev) as (dev, ports):
-        robot = RealRobot(RealConfig(steering=RealConfig().steering.model_copy(update={"status_timeout": 0.1})),
-                          cfg, streams=ports)
+        real = RealConfig(steering=RealConfig().steering.model_copy(update={"status_timeout": 0.1}))
+        robot = RealRobot(real, cfg, streams=ports)
         frames = _until(robot, lambda f: "steering" in robot.faulted)
         assert any("steering: silent" in x for x in frames[-1].faults) and frames[-1].steering is None
         n = len(dev["vesc"].commands)

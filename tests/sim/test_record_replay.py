@@ -83,9 +83,10 @@ def recorded(tmp_path_factory):
 def _map(path: Path, proj: LocalProjection):
     """Markings as (N, 2, 2) endpoints [m] and spots as (type, occupied, (4, 2) polygon [m])."""
     feats = json.loads(path.read_text())["features"]
-    marks = [proj.to_local(f["geometry"]["coordinates"]) for f in feats if f["properties"]["kind"] == "marking"]
+    kind = lambda f: f["properties"]["kind"]  # noqa: E731
+    marks = [proj.to_local(f["geometry"]["coordinates"]) for f in feats if kind(f) == "marking"]
     spots = [(f["properties"]["type"], f["properties"]["occupied"], proj.to_local(f["geometry"]["coordinates"][0]))
-             for f in feats if f["properties"]["kind"] == "spot"]
+             for f in feats if kind(f) == "spot"]
     return marks, spots
 
 
@@ -118,8 +119,8 @@ def test_a_log_without_the_cameras_degrades_and_says_so(recorded, tmp_path):
                 '[replay.topics]\nlidar = "/scan"\nimu = "/imu/data"\njoints = "/joint_states"\n' \
                 'cameras = { left = "/nocam" }\n'
     (tmp_path / "robot.toml").write_text(cfg_text)
-    res = _invoke("robot", "run", "--config", tmp_path / "robot.toml", "--backend", "replay", "--log", d / "log",
-                  "--out", tmp_path / "out", "--quiet", "--duration", "1.0")
+    res = _invoke("robot", "run", "--config", tmp_path / "robot.toml", "--backend", "replay",
+                  "--log", d / "log", "--out", tmp_path / "out", "--quiet", "--duration", "1.0")
     assert res.exit_code == 0, res.output
     run = json.loads((tmp_path / "out" / "run.json").read_text())
     assert run["stopped_by"] == "duration" and run["perception_frames"] == 0 and run["segments"] == 0
@@ -151,7 +152,8 @@ def test_truncated_recording_fails_clearly_or_degrades(recorded, tmp_path):
         run = json.loads((tmp_path / "out" / "run.json").read_text())
         assert run["ticks"] > 0 and any("log ends early" in f[2] for f in run["faults"]), run["faults"]
     else:
-        assert isinstance(res.exception, (ConfigError, SystemExit)) and "cut" in str(res.exception) + res.output
+        assert isinstance(res.exception, (ConfigError, SystemExit))
+        assert "cut" in str(res.exception) + res.output
 
 
 def test_record_refuses_a_bad_format(tmp_path):
@@ -186,7 +188,8 @@ def test_robot_run_on_the_real_backend_against_emulated_devices(tmp_path):
         (tmp_path / "robot.toml").write_text(
             '[robot.sensors]\ncameras = []\n'
             '[stack.perception]\ncameras = []\nsegmenter = "classical"\n'
-            f'[real.vesc]\nport = "{v.port}"\n[real.steering]\nport = "{m.port}"\n[real.lidar]\nport = "{lidar.port}"\n'
+            f'[real.vesc]\nport = "{v.port}"\n[real.steering]\nport = "{m.port}"\n'
+            f'[real.lidar]\nport = "{lidar.port}"\n'
             '[route]\nwaypoints = [[0.0, 0.0], [20.0, 0.0]]\n')
         res = _invoke("robot", "run", "--config", tmp_path / "robot.toml", "--duration", "1.0",
                       "--record", tmp_path / "rec", "--out", tmp_path / "out", "--quiet")
@@ -194,7 +197,8 @@ def test_robot_run_on_the_real_backend_against_emulated_devices(tmp_path):
     run = json.loads((tmp_path / "out" / "run.json").read_text())
     assert run["backend"] == "real" and run["stopped_by"] == "duration" and run["ticks"] > 20
     # (a device may be reported silent for a moment at start-up on a loaded machine: not asserted)
-    sets = [c for c in v.commands if c[0] in (vesc.CommPacketId.COMM_SET_CURRENT, vesc.CommPacketId.COMM_SET_CURRENT_BRAKE)]
+    ids = (vesc.CommPacketId.COMM_SET_CURRENT, vesc.CommPacketId.COMM_SET_CURRENT_BRAKE)
+    sets = [c for c in v.commands if c[0] in ids]
     assert len(sets) > 20 and sets[-1][0] == vesc.CommPacketId.COMM_SET_CURRENT  # the last: close() -> 0 A
     assert any(c[0] == vesc.CommPacketId.COMM_SET_CURRENT and c != vesc.cmd_set_current(0.0) for c in sets)
     assert sum(f[0] == mcu.MsgType.SET_PWM for f in m.frames) > 20
@@ -223,7 +227,8 @@ def test_the_stack_runs_on_a_real_robot_log(tmp_path):
     cfg = load_run_config(example)
     proj = LocalProjection(cfg.origin.lat, cfg.origin.lon)
     feats = json.loads((tmp_path / "out" / "map.geojson").read_text())["features"]
-    path = proj.to_local([f for f in feats if f["properties"]["kind"] == "path"][0]["geometry"]["coordinates"])
+    (path_feature,) = [f for f in feats if f["properties"]["kind"] == "path"]
+    path = proj.to_local(path_feature["geometry"]["coordinates"])
     r = ReplayRobot(ReplayConfig(topics=ReplayTopics(gnss="/fix")), HUSKY)
     t0, fix = r.clock(), None
     r.sleep_until(t0 + 30.0)
