@@ -54,6 +54,14 @@ def test_eval_returns_sane_numbers(result):
     assert seg["classical"]["iou"]["ground"] > 0.6
 
 
+def test_tables_print(result, capsys):
+    from sim.commands.eval_perception import print_perception
+
+    print_perception(result)
+    out = capsys.readouterr().out
+    assert "segmentation IoU" in out and "classical" in out and "latency" in out
+
+
 def test_frames_are_held_out_and_deterministic(frames):
     from sim.eval_perception import HELD_OUT_SEED_LO, EvalSpec, render_frames
 
@@ -122,6 +130,9 @@ def test_ipm_pitch_rendered_agrees_with_the_camera_model(frames):
     assert pairs, "no GT endpoint matched"
     for m, a in pairs:
         assert abs(m - a) < 0.1 + 0.2 * a
+    from sim.commands.eval_perception import print_pitch
+
+    print_pitch(r, None)
     near = [v for v, d in zip(zero["median"], r["mean_distance_m"]) if v is not None and d < 4.0]
     assert near and max(near) < 0.05  # the true mount: centimetres near the camera
 
