@@ -1,0 +1,96 @@
+"""`spr run` end to end on a tiny lot, kept short (a few tens of sim seconds): every output of DESIGN.md §11,
+valid GeoJSON, plausible metrics that an independent scorer reproduces from the two files; bad input."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mapping import geojson
+from sim.run import run, simulate
+from sim.scenario import load_scenario, resolve_path
+from tests.sim.test_independent_scorer import independent_score
+
+SHORT = {"duration_s": 25.0, "stack.perception.segmenter": "classical"}
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "out"
+    sc = load_scenario(resolve_path("tiny"), SHORT)
+    return out, run(sc, out, rerun=out.parent / "run.rrd")
+
+
+def test_short_run_writes_every_output(short_run):
+    out, res = short_run
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["config.resolved.toml", "groundtruth.geojson", "map.geojson", "map.png", "metrics.json", "report.md"]
+    assert (out.parent / "run.rrd").read_bytes()[:4] == b"RRF2"
+    for name in ("map.geojson", "groundtruth.geojson"):
+        fc = json.loads((out / name).read_text())
+        assert geojson.problems(fc) == [], name
+        assert fc["origin"] == {"lat": pytest.approx(43.4723), "lon": pytest.approx(-80.5449)}
+    fc = json.loads((out / "map.geojson").read_text())
+    kinds = {f["properties"]["kind"] for f in fc["features"]}
+    assert {"marking", "path"} <= kinds
+    assert (out / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (out / "report.md").read_text()
+    assert "## Spots" in report and "map.png" in report
+    # the resolved config is a valid scenario that reproduces this one
+    again = load_scenario(out / "config.resolved.toml")
+    assert again.duration_s == 25.0 and again.stack.perception.segmenter == "classical"
+
+
+def test_short_run_metrics_are_plausible_and_independently_reproduced(short_run):
+    out, res = short_run
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["run"]["sim_time_s"] == pytest.approx(25.0, abs=0.01)
+    loc = m["localisation"]["stack"]
+    assert loc["ate_rmse_m"] < 0.3 and loc["heading_rmse_rad"] < 0.05
+    assert m["control"]["cross_track_rmse_m"] < 0.3
+    assert m["markings"]["n_mapped"] > 0 and m["markings"]["precision"] > 0.3
+    theirs = independent_score(out / "map.geojson", out / "groundtruth.geojson")
+    assert theirs["markings"]["recall"] == pytest.approx(m["markings"]["recall"], abs=1e-6)
+    assert theirs["markings"]["precision"] == pytest.approx(m["markings"]["precision"], abs=1e-6)
+    for k in ("tp", "fp", "fn"):
+        assert theirs["spots"]["overall"][k] == m["spots"]["overall"][k]
+
+
+def test_interrupted_run_leaves_no_outputs(tmp_path):
+    sc = load_scenario(resolve_path("tiny"), {**SHORT, "duration_s": 5.0})
+
+    def interrupt(fraction, t):
+        if t > 1.0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run(sc, tmp_path / "out", progress=interrupt)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_same_seed_same_patrol_and_map():
+    sc = load_scenario(resolve_path("tiny"), {**SHORT, "duration_s": 4.0})
+    a, b = simulate(sc), simulate(sc)
+    np.testing.assert_array_equal(a.truth, b.truth)
+    np.testing.assert_array_equal(a.snapshot.path, b.snapshot.path)
+    assert [(s.p0, s.p1) for s in a.snapshot.segments] == [(s.p0, s.p1) for s in b.snapshot.segments]
+
+
+def _spr(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "sim.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_bad_input_fails_with_one_line_and_writes_nothing(tmp_path):
+    r = _spr("run", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o1"), cwd=tmp_path)
+    assert r.returncode != 0 and "nope.toml" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[lot]\nlayout = "hexagonal"\n')
+    r = _spr("run", str(bad), "--out", str(tmp_path / "o2"), cwd=tmp_path)
+    assert r.returncode != 0 and "lot.layout" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    f = tmp_path / "afile"
+    f.write_text("x")
+    r = _spr("run", "tiny", "--out", str(f), cwd=tmp_path)
+    assert r.returncode != 0 and "not a folder" in r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "bad.toml"]
