@@ -237,3 +237,24 @@ def test_the_stack_runs_on_a_real_robot_log(tmp_path):
     end_gnss = proj.to_local([[fix.lon, fix.lat]])[0]
     assert np.linalg.norm(path[-1] - path[0]) > 20.0  # it moved with the log
     assert np.linalg.norm(path[-1] - end_gnss) < 5.0, (path[-1], end_gnss)
+
+
+def test_robot_run_does_not_need_mujoco(recorded, tmp_path):
+    """The robot side starts without the simulator: replaying a log imports no MuJoCo."""
+    import subprocess
+    import sys
+
+    d = recorded
+    code = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from sim.commands.robot import run_robot\n"
+        f"r = run_robot(Path({str(d / 'log.robot.toml')!r}), 'replay', Path({str(d / 'log')!r}), None, 'mcap',\n"
+        f"              Path({str(tmp_path / 'out')!r}), 0.5)\n"
+        "assert r['ticks'] > 100, r\n"
+        "print('mujoco' in sys.modules)\n"
+    )
+    res = subprocess.run([sys.executable, "-W", "ignore", "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[2], timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip().splitlines()[-1] == "False"
