@@ -70,7 +70,9 @@ def patrol_scenario(sc: Scenario, p: PatrolPlan, source: str) -> Scenario:
                                            "sun_elevation_deg": (p.sun_elevation_deg, p.sun_elevation_deg)})
     vehicles = {"camera": "camera", "rgbd": "rgbd", "lrf": "none", "fused": "rgbd"}[source]
     perception = sc.stack.perception.model_copy(update={"vehicles": vehicles})
-    stack = sc.stack.model_copy(update={"perception": perception})
+    occupancy = {"camera": "footprints", "rgbd": "footprints", "lrf": "lrf", "fused": "fused"}[source]
+    mapping = sc.stack.mapping.model_copy(update={"occupancy": occupancy})
+    stack = sc.stack.model_copy(update={"perception": perception, "mapping": mapping})
     return sc.model_copy(update={"appearance": app, "stack": stack, "seed": sc.seed})
 
 
@@ -106,7 +108,10 @@ def simulate_patrol(sc: Scenario, p: PatrolPlan, seed_offset: int = 0, progress=
     substeps(CONTROL_DT, robot.physics_dt, "control period")
     robot.set_pose(lot.start)
     stack = Stack(cfg, stack_config_for(sc), lot.route, origin, lot.start, NullRecorder())
-    inspector = LrfInspector(InspectionConfig())
+    # the stack's own LRF inspector (occupancy lrf/fused), else one fed here: the laser points of every
+    # spot's vehicle are needed for the same-vehicle comparison whatever the occupancy source
+    own = getattr(stack, "inspector", None) is None
+    inspector = LrfInspector(InspectionConfig()) if own else stack.inspector
     truth = []
     wall0 = time.perf_counter()
     physics = lrf_time = 0.0
@@ -116,7 +121,7 @@ def simulate_patrol(sc: Scenario, p: PatrolPlan, seed_offset: int = 0, progress=
         while not stack.done and t < sc.duration_s:
             frame = robot.read()
             cmd = stack.step(frame)
-            if frame.lrf is not None:
+            if own and frame.lrf is not None:
                 l0 = time.perf_counter()
                 inspector.add(frame.lrf, stack.pose)
                 lrf_time += time.perf_counter() - l0
