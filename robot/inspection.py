@@ -19,7 +19,6 @@ dropped at the source.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np

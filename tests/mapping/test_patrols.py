@@ -3,7 +3,6 @@
 import math
 
 import numpy as np
-import pytest
 
 from mapping.patrols import (
     CompareConfig, SpotObservation, align_maps, compare_vehicles, long_term, match_spots, segment_array,

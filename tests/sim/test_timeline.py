@@ -1,6 +1,5 @@
 """sim.timeline: per-patrol lots, ground-truth states, sun from the time of day, validation."""
 
-import math
 
 import numpy as np
 import pytest
