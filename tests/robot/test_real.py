@@ -334,3 +334,20 @@ def test_a_device_that_never_answers_trips_the_interlock():
         assert robot.last_sent.drive_mode == DriveMode.BRAKE and robot.last_sent.steering_pwm == 0.2
         assert dev["vesc"].wait_for(lambda: vesc.cmd_set_brake(40.0) in dev["vesc"].commands[n:])
         robot.close()
+
+
+def test_corrupt_scans_and_bad_imu_checksums_are_reported():
+    cfg = _robot_cfg()
+    bad_imu = bytearray(format_imu_line(1, (0.0, 0.0, 0.1), (0.0, 0.0, 9.8)))
+    bad_imu[-4:-2] = b"00" if bad_imu[-4:-2] != b"00" else b"11"  # wrong XOR checksum
+    with _devices(vesc=VescEmulator(), lidar=UtmEmulator(corrupt=True), imu=LineEmitter(bytes(bad_imu), 0.01)) \
+            as (dev, ports):
+        robot = RealRobot(RealConfig(lidar=ScipPort(scan_timeout=0.15)), cfg, streams=ports)
+        frames = _until(robot, lambda f: "lidar" in robot.faulted and "imu" in robot.faulted)
+        faults = [x for f in frames for x in f.faults]
+        assert any(x.startswith("lidar:") and "corrupt" in x and "checksum" in x for x in faults)
+        assert any(x.startswith("imu:") and "corrupt" in x and "checksum" in x for x in faults)
+        assert all(f.lidar is None and f.imu is None for f in frames)
+        robot.send(ActuatorCommand(robot.clock(), DriveMode.CURRENT, 10.0, 0.0))
+        assert robot.last_sent.drive_mode == DriveMode.BRAKE  # the LiDAR is in the interlock
+        robot.close()
