@@ -28,6 +28,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
+from mapping import geojson
 from mapping.ekf import DeadReckoningEKF, EkfConfig, yaw_rate_in_base
 from mapping.geo import LocalProjection
 from mapping.line_map import LineMap, LineMapConfig
@@ -346,6 +347,22 @@ class Stack:
             path=np.asarray(self._path, dtype=float).reshape(-1, 4),
             faults=tuple(self.faults.entries),
         )
+
+
+def map_collection(snap: StackSnapshot, proj: LocalProjection) -> dict:
+    """``map.geojson``: markings, spots (type, occupied, confidence), vehicles, the robot's path."""
+    feats = []
+    for i, s in enumerate(snap.segments):
+        feats.append(geojson.marking_feature(f"m{i}", s.p0, s.p1, s.width, "white", proj, support=int(s.support)))
+    for i, (sp, occ, conf) in enumerate(zip(snap.spots, snap.occupied, snap.occupancy_confidence)):
+        feats.append(geojson.spot_feature(f"s{i}", sp.polygon, sp.type, occ, proj, entrance=sp.entrance,
+                                          confidence=float(min(sp.confidence, conf) if occ else sp.confidence)))
+    for i, v in enumerate(snap.vehicles):
+        feats.append(geojson.vehicle_feature(f"v{i}", v.corners(), proj, detections=int(v.detections)))
+    if len(snap.path) >= 2:
+        step = max(1, len(snap.path) // 2000)
+        feats.append(geojson.path_feature("path", snap.path[::step, 1:3], proj))
+    return geojson.feature_collection(feats, proj)
 
 
 def _segments_px(lines, spec) -> list[np.ndarray]:

@@ -407,7 +407,8 @@ class PatrolRun:
 def run_patrols(sc: Scenario, out: str | Path, source: str = "fused", progress=None) -> PatrolRun:
     """Plan, run every patrol, inspect, write the outputs (atomically replacing ``out``)."""
     from sim.outputs import check_output_dir
-    from sim.run import map_collection, score
+    from robot.stack import map_collection
+    from sim.run import score
 
     out = check_output_dir(out)
     timeline = plan(sc)  # every ConfigError before anything runs

@@ -20,7 +20,7 @@ from mapping import geojson
 from mapping.geo import LocalProjection
 from robot.config import dump_toml
 from robot.recorder import NullRecorder
-from robot.stack import Stack, StackConfig, StackSnapshot
+from robot.stack import Stack, StackConfig, StackSnapshot, map_collection
 from sim.outputs import atomic_write_bytes, atomic_write_text, check_output_dir, output_dir
 from sim.scenario import Scenario
 from sim.timing import substeps
@@ -106,22 +106,6 @@ def simulate(scenario: Scenario, recorder=None, progress=None, frame_hook=None) 
     timing = {"physics+sensors": physics, **stack.timing.seconds}
     truth_arr = np.asarray(truth, float).reshape(-1, 5)
     return RunResult(lot, stack, snap, truth_arr, t, wall, timing)
-
-
-def map_collection(snap: StackSnapshot, proj: LocalProjection) -> dict:
-    """``map.geojson``: markings, spots (type, occupied, confidence), vehicles, the robot's path."""
-    feats = []
-    for i, s in enumerate(snap.segments):
-        feats.append(geojson.marking_feature(f"m{i}", s.p0, s.p1, s.width, "white", proj, support=int(s.support)))
-    for i, (sp, occ, conf) in enumerate(zip(snap.spots, snap.occupied, snap.occupancy_confidence)):
-        feats.append(geojson.spot_feature(f"s{i}", sp.polygon, sp.type, occ, proj, entrance=sp.entrance,
-                                          confidence=float(min(sp.confidence, conf) if occ else sp.confidence)))
-    for i, v in enumerate(snap.vehicles):
-        feats.append(geojson.vehicle_feature(f"v{i}", v.corners(), proj, detections=int(v.detections)))
-    if len(snap.path) >= 2:
-        step = max(1, len(snap.path) // 2000)
-        feats.append(geojson.path_feature("path", snap.path[::step, 1:3], proj))
-    return geojson.feature_collection(feats, proj)
 
 
 def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:

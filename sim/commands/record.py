@@ -52,7 +52,8 @@ def record(sc, log: Path, fmt: str = "mcap", progress=None) -> dict:
     from mapping.geo import LocalProjection
     from robot.logwriter import LogWriter
     from sim.outputs import atomic_write_text
-    from sim.run import map_collection, simulate
+    from robot.stack import map_collection
+    from sim.run import simulate
 
     log = Path(log)
     log.parent.mkdir(parents=True, exist_ok=True)

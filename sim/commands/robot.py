@@ -84,7 +84,7 @@ def run_robot(config: Path, backend: str, log: Path | None, record: Path | None,
     from robot.robot_config import TickReplay, load_route, load_run_config, replay_config, run_stack
     from robot.stack import Stack
     from sim.outputs import atomic_write_text, output_dir
-    from sim.run import map_collection
+    from robot.stack import map_collection
 
     cfg = load_run_config(config)
     route = load_route(cfg, Path(config).parent)
