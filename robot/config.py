@@ -281,15 +281,20 @@ def set_dotted(data: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:
     return out
 
 
-def load_toml(model: type[M], path: str | Path, overrides: dict[str, Any] | None = None) -> M:
-    """Read a TOML file into ``model``; ``overrides`` maps dotted paths to values applied on top."""
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The tables of a TOML file; a missing or malformed file is a one-line :class:`ConfigError`."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: no such file")
     try:
-        data = tomllib.loads(path.read_text())
+        return tomllib.loads(path.read_text())
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
         raise ConfigError(f"{path}: not valid TOML: {err}") from None
+
+
+def load_toml(model: type[M], path: str | Path, overrides: dict[str, Any] | None = None) -> M:
+    """Read a TOML file into ``model``; ``overrides`` maps dotted paths to values applied on top."""
+    data = read_toml(path)
     for k, v in (overrides or {}).items():
         data = set_dotted(data, k, v)
     return validate(model, data, str(path))

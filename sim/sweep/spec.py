@@ -41,7 +41,6 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
 import typing
 from dataclasses import dataclass
 from pathlib import Path
@@ -50,7 +49,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, Field, model_validator
 
-from robot.config import ConfigError, Strict, dump_toml, validate
+from robot.config import ConfigError, Strict, dump_toml, read_toml, validate
 from sim.scenario import SCENARIOS_DIR, Scenario, resolve_path
 
 
@@ -302,10 +301,7 @@ def _base_raw(spec: BaseSpec, sweep_dir: Path, source: str) -> dict:
             p = resolve_path(spec.path)
         if not p.is_file():
             raise ConfigError(f"{source}: base.path: no such scenario {spec.path!r} (looked in {sweep_dir} and {SCENARIOS_DIR})")
-        try:
-            data = tomllib.loads(p.read_text())
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-            raise ConfigError(f"{p}: not valid TOML: {err}") from None
+        data = read_toml(p)
     return _merge(data, spec.scenario)
 
 
@@ -379,13 +375,7 @@ def build(sweep: SweepFile, source: str, sweep_dir: Path) -> Sweep:
 def load_sweep(path: str | Path) -> Sweep:
     """Read, validate and expand a sweep file."""
     path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"{path}: no such file")
-    try:
-        data = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as err:
-        raise ConfigError(f"{path}: not valid TOML: {err}") from None
-    return build(validate(SweepFile, data, str(path)), str(path), path.parent)
+    return build(validate(SweepFile, read_toml(path), str(path)), str(path), path.parent)
 
 
 def sweep_from_dict(data: dict, source: str = "<sweep>", sweep_dir: str | Path = ".") -> Sweep:
