@@ -1,10 +1,10 @@
 """Perception scored against the twin's ground truth (issue 5 item 10, DESIGN.md §9, §12).
 
-:func:`evaluate` renders frames from randomised generated lots (``sim.dataset``'s lot sampling) and robot poses along the patrol route (
-:func:`patrol_poses`; *held out*: lot seeds are drawn from [2^31, 2^32), disjoint from the dataset generator's
-[0, 2^31)), runs the real :class:`perception.pipeline.Pipeline` per camera (BEV region from
-``robot.stack.perception_config_for``) with each segmenter (classical; CNN when the ONNX model exists) and
-scores:
+:func:`evaluate` renders frames from randomised generated lots (``sim.dataset``'s lot sampling) and
+robot poses along the patrol route (:func:`patrol_poses`; *held out*: lot seeds are drawn from
+[2^31, 2^32), disjoint from the dataset generator's [0, 2^31)), runs the real
+:class:`perception.pipeline.Pipeline` per camera (BEV region from ``robot.stack.perception_config_for``)
+with each segmenter (classical; CNN when the ONNX model exists) and scores:
 
 * **segmentation**: IoU per ``SegClass``, pooled over all pixels of all frames (intersection / union);
 * **lines** (§12 rules via :func:`sim.metrics.marking_metrics`): recall and endpoint error against the
@@ -162,7 +162,8 @@ def render_frames(spec: EvalSpec, cameras=None) -> Iterator[Frame]:
     from sim.world import compile_world, world_spec
 
     cams = tuple(cameras or eval_cameras())
-    cfg = RobotConfig().model_copy(update={"sensors": RobotConfig().sensors.model_copy(update={"cameras": cams})})
+    base = RobotConfig()
+    cfg = base.model_copy(update={"sensors": base.sensors.model_copy(update={"cameras": cams})})
     root = np.random.default_rng(spec.seed)
     made = lots = 0
     while made < spec.frames:
@@ -214,7 +215,9 @@ def _label_pixels(label, name: str) -> int:
     return int(label.mask(name).sum())
 
 
-def visible_markings(frame: Frame, bev, visible_range: float = 8.0, visible_fraction: float = 0.8) -> tuple[list, list]:
+def visible_markings(
+    frame: Frame, bev, visible_range: float = 8.0, visible_fraction: float = 0.8
+) -> tuple[list, list]:
     """(fully visible, all) GT marking centre lines as (2,2) arrays [m] in ``base_link`` (see module doc)."""
     from sim.world import MARKING_TOP, marking_pieces
 
@@ -292,8 +295,12 @@ def visible_vehicles(frame: Frame, visible_range: float = 8.0, min_fill: float =
 
 
 # ------------------------------------------------------------------------------------------ scoring
-def endpoint_errors(gt: Sequence[np.ndarray], lines: Sequence[LineSegment], all_ends: np.ndarray | None = None,
-                    interior: Callable[[np.ndarray], np.ndarray] | None = None) -> tuple[list[float], list[float]]:
+def endpoint_errors(
+    gt: Sequence[np.ndarray],
+    lines: Sequence[LineSegment],
+    all_ends: np.ndarray | None = None,
+    interior: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> tuple[list[float], list[float]]:
     """Per §12: for each detected line matched to a GT marking of ``gt`` (``marking_metrics``' gate), the
     distance [m] of each of its endpoints to the nearest GT endpoint (of ``all_ends`` (N,2) if given, else
     of ``gt``). Returns (all matched endpoints, those where ``interior`` (K,2) -> (K,) bool is true: not
@@ -329,7 +336,9 @@ def view_interior(frame: Frame, bev, visible_range: float, margin: float = 0.3, 
     return inside
 
 
-def match_footprints(gt: Sequence[Footprint], det: Sequence[Footprint], radius: float) -> list[tuple[Footprint, Footprint]]:
+def match_footprints(
+    gt: Sequence[Footprint], det: Sequence[Footprint], radius: float
+) -> list[tuple[Footprint, Footprint]]:
     """Greedy one-to-one matching by centre distance [m] (closest pairs first) within ``radius``."""
     pairs = sorted(
         (math.dist(g.center, d.center), i, j) for i, g in enumerate(gt) for j, d in enumerate(det)
@@ -365,7 +374,8 @@ class _VehicleScore:
     length: list = field(default_factory=list)
     width: list = field(default_factory=list)
 
-    def add(self, gt: Sequence[Footprint], all_gt: Sequence[Footprint], det: Sequence[Footprint], radius: float):
+    def add(self, gt: Sequence[Footprint], all_gt: Sequence[Footprint], det: Sequence[Footprint],
+            radius: float) -> None:
         self.gt += len(gt)
         self.detections += len(det)
         pairs = match_footprints(gt, det, radius)
@@ -563,7 +573,8 @@ def pitch_error_analytic(mount: Mount, intr: CameraIntrinsics, offset_deg: float
 
 
 def pitch_error_closed_form(height: float, offset_deg: float, distances: Sequence[float]) -> np.ndarray:
-    """|h / tan(atan(h/d) + δ) − d| [m] along the camera's centre column (no roll); NaN past the horizon."""
+    """|h / tan(atan(h/d) + δ) − d| [m] along the camera's centre column (no roll); NaN past the
+    horizon."""
     d = np.asarray(distances, dtype=float)
     ang = np.arctan2(height, d) + math.radians(offset_deg)
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -654,9 +665,10 @@ def ipm_pitch(spec: PitchSpec, progress: Callable[[int, int], None] | None = Non
             back = pixel_to_ground(uv, fr.intrinsics, fr.mount)
             dist = np.linalg.norm(back[:, None] - gt_ends[None], axis=2)
             dist[~np.isfinite(dist)] = np.inf
-            # the same GT points through the pure camera model: project with the true mount, IPM with the offset
-            ideal = pixel_to_ground(project_points(np.c_[gt_ends, np.zeros(len(gt_ends))], fr.intrinsics, fr.mount),
-                                    fr.intrinsics, off)
+            # the same GT points through the pure camera model: project with the true mount, IPM with the
+            # offset one
+            gt_uv = project_points(np.c_[gt_ends, np.zeros(len(gt_ends))], fr.intrinsics, fr.mount)
+            ideal = pixel_to_ground(gt_uv, fr.intrinsics, off)
             taken = set()
             for k in np.argsort(dist.min(axis=1)):
                 j = int(np.argmin(dist[k]))
@@ -674,19 +686,23 @@ def ipm_pitch(spec: PitchSpec, progress: Callable[[int, int], None] | None = Non
             "median": [round(float(np.median(e)), 4) if e else None for e in errs[o]],
             "analytic_same_points": [round(float(np.median(e)), 4) if e else None for e in model_errs[o]],
             "n": [len(e) for e in errs[o]],
-            "found": [round(float(found[o][i] / total[i]), 3) if total[i] else None for i in range(len(edges))],
+            "found": [round(float(found[o][i] / total[i]), 3) if total[i] else None
+                      for i in range(len(edges))],
         }
         for o in spec.offsets_deg
     }
     return {
-        "camera": {"name": cams[0].name, "height_m": mount0.z, "pitch_deg": round(math.degrees(mount0.pitch), 2),
+        "camera": {"name": cams[0].name, "height_m": mount0.z,
+                   "pitch_deg": round(math.degrees(mount0.pitch), 2),
                    "resolution": f"{intr0.width}x{intr0.height}", "hfov_deg": cams[0].hfov_deg},
         "segmenter": spec.segmenter,
         "frames": done,
         "distances_m": list(map(float, edges)),
-        "distance_bins": "rendered: GT endpoint distance d from the camera ground point, bin = first edge >= d",
+        "distance_bins": "rendered: GT endpoint distance d from the camera ground point, "
+                         "bin = first edge >= d",
         "gt_endpoints_per_bin": total.tolist(),
-        "mean_distance_m": [round(float(dist_sum[i] / total[i]), 3) if total[i] else None for i in range(len(edges))],
+        "mean_distance_m": [round(float(dist_sum[i] / total[i]), 3) if total[i] else None
+                            for i in range(len(edges))],
         "analytic": analytic,
         "rendered": rendered,
     }

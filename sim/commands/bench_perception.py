@@ -13,11 +13,12 @@ def bench_frames(n: int, seed: int = 0):
     """n rendered 640×480 frames (RGB, intrinsics, mount) of the patrol cameras in held-out lots."""
     from sim.eval_perception import EvalSpec, render_frames
 
-    return [(f.image, f.intrinsics, f.mount) for f in render_frames(EvalSpec(frames=n, seed=seed, frames_per_lot=n))]
+    spec = EvalSpec(frames=n, seed=seed, frames_per_lot=n)
+    return [(f.image, f.intrinsics, f.mount) for f in render_frames(spec)]
 
 
 class _Mono:
-    """Vehicle slot: footprints from the mask's vehicle pixels (as the stack's default ``vehicles = camera``)."""
+    """Vehicle slot: footprints from the mask's vehicle pixels (the stack's default ``vehicles = camera``)."""
 
     def detect(self, mask, intrinsics, mount, depth=None):
         from perception.vehicles import detect_vehicles_mono
@@ -110,7 +111,8 @@ def register(cli) -> None:
         from rich.table import Table
 
         ok = {k: v for k, v in runs.items() if isinstance(v, dict)}
-        table = Table(title=f"spr bench perception ({w}x{h}, cv2 1 thread; median / p95 ms)", title_justify="left")
+        table = Table(title=f"spr bench perception ({w}x{h}, cv2 1 thread; median / p95 ms)",
+                      title_justify="left")
         table.add_column("stage")
         for k in ok:
             table.add_column(k, justify="right")

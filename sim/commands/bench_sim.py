@@ -84,8 +84,8 @@ def bench_sensors_of(model, data, cfg, repeats: int) -> dict:
 def all_sensors_real_time_factor(sim_seconds: float) -> tuple[float, float]:
     """Sim seconds per wall second and per process-CPU second of :class:`SimRobot` with every default
     sensor of the default scenario at its rate (cameras, LiDAR, LRF, IMU, GNSS, encoders) plus the
-    low-level loops, robot driving a slow circle in the lot, at ``spr run``'s physics step. The renderer may use more threads than one;
-    the CPU figure counts them all."""
+    low-level loops, robot driving a slow circle in the lot, at ``spr run``'s physics step. The renderer
+    may use more threads than one; the CPU figure counts them all."""
     import numpy as np
 
     from robot.lowlevel import LowLevelController
@@ -133,8 +133,10 @@ def register(cli) -> None:
         steps: int = typer.Option(50_000, "--steps", min=1000, help="physics steps to time"),
         physics_dt: float = typer.Option(0.002, "--physics-dt", help="physics step [s]"),
         sim_seconds: float = typer.Option(20.0, "--sim-seconds", help="sim time for the HAL + loops figure [s]"),
-        sensors: bool = typer.Option(True, "--sensors/--no-sensors", help="also time the sensors in the default lot"),
-        sensor_seconds: float = typer.Option(5.0, "--sensor-seconds", min=0.5, help="sim time with all sensors [s]"),
+        sensors: bool = typer.Option(True, "--sensors/--no-sensors",
+                                     help="also time the sensors in the default lot"),
+        sensor_seconds: float = typer.Option(5.0, "--sensor-seconds", min=0.5,
+                                             help="sim time with all sensors [s]"),
         repeats: int = typer.Option(10, "--repeats", min=1, help="repetitions per sensor timing"),
     ) -> None:
         """Physics steps/s on one core, real-time factors, GL renderer."""

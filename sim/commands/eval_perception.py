@@ -13,10 +13,11 @@ import typer
 def _progress(label: str):
     """A rich progress bar on stderr (so ``--json`` stdout stays one object)."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                               TimeRemainingColumn)
 
-    return Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn(),
-                    console=Console(stderr=True))
+    return Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TimeRemainingColumn(), console=Console(stderr=True))
 
 
 def _fmt(v, digits: int = 3) -> str:
@@ -34,8 +35,9 @@ def print_perception(r: dict) -> None:
 
     con = Console()
     ok = {k: v for k, v in r["segmenters"].items() if v.get("status") == "ok"}
-    head = (f"spr eval perception: {r['frames']} frames ({r['resolution']}, cameras {', '.join(r['cameras'])}), "
-            f"appearance {r['appearance']}, seed {r['seed']}; {r['visible_markings']} fully visible markings, "
+    head = (f"spr eval perception: {r['frames']} frames ({r['resolution']}, cameras "
+            f"{', '.join(r['cameras'])}), appearance {r['appearance']}, seed {r['seed']}; "
+            f"{r['visible_markings']} fully visible markings, "
             f"{r['visible_vehicles']} visible vehicles within {r['rules']['visible_range_m']} m")
     con.print(head)
     for k, v in r["segmenters"].items():
@@ -50,15 +52,16 @@ def print_perception(r: dict) -> None:
         t.add_row(k, *[_fmt(v["iou"][c]) for c in classes])
     con.print(t)
     t = Table(title="line detection vs fully visible GT markings (DESIGN §12)")
-    for c in ("segmenter", "visible", "recovered", "recall (length)", "precision", "endpoint med [m]", "p95 [m]",
+    for c in ("segmenter", "visible", "recovered", "recall (length)", "precision", "endpoint med [m]",
+              "p95 [m]",
               "incl. view cut med / p95 [m]"):
         t.add_column(escape(c), justify="right")
     for k, v in ok.items():
         L = v["lines"]
-        e = L["endpoint_error_m"]
+        e, cut = L["endpoint_error_m"], L["endpoint_error_incl_view_cut_m"]
         t.add_row(k, str(L["gt_visible"]), str(L["recovered"]), _fmt(L["recall"]), _fmt(L["precision"]),
                   _fmt(e["median"]), _fmt(e["p95"]),
-                  f"{_fmt(L['endpoint_error_incl_view_cut_m']['median'])} / {_fmt(L['endpoint_error_incl_view_cut_m']['p95'])}")
+                  f"{_fmt(cut['median'])} / {_fmt(cut['p95'])}")
     con.print(t)
     t = Table(title="vehicle footprints vs visible GT vehicles (median / p95)")
     for c in ("segmenter", "source", "visible", "matched", "detections", "unmatched", "centre [m]",
@@ -91,10 +94,13 @@ def print_pitch(r: dict, png: Path | None) -> None:
 
     con = Console()
     cam = r["camera"]
-    con.print(f"spr eval ipm-pitch: camera {cam['name']} h = {cam['height_m']} m, pitch {cam['pitch_deg']} deg, "
+    con.print(f"spr eval ipm-pitch: camera {cam['name']} h = {cam['height_m']} m, "
+              f"pitch {cam['pitch_deg']} deg, "
               f"{cam['resolution']}; rendered: {r['frames']} frames, segmenter {r['segmenter']}")
-    for part, title in (("analytic", "analytic error [m] (centre column, project true / back-project offset)"),
-                        ("rendered", "rendered error [m] (median per distance bin; pipeline IPM with the offset)")):
+    for part, title in (
+        ("analytic", "analytic error [m] (centre column, project true / back-project offset)"),
+        ("rendered", "rendered error [m] (median per distance bin; pipeline IPM with the offset)"),
+    ):
         t = Table(title=escape(title))
         t.add_column(escape("offset [deg]"))
         for d in r["distances_m"]:
