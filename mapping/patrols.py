@@ -9,7 +9,7 @@ Pure functions on maps and point clouds of several patrols of one lot:
    the RMS point-to-line residual [m] over the inliers.
 2. :func:`match_spots` — spot polygons of two patrols, one-to-one by IoU after alignment.
 3. :func:`compare_vehicles` — the paper's test: mean nearest-point distance between the vehicle points
-   seen in the two patrols (symmetric, 3D when heights are given); same vehicle below ``threshold``
+   seen in the two patrols (from the lesser view into the fuller one, 3D when heights are given); same vehicle below ``threshold``
    (0.1 m); plus a size check on the points' extent along/across the stall and their height, so that a
    vehicle of another size is "different" whatever the distance, and a position check on the points'
    bounds across the stall (a same-model re-park sideways barely changes the nearest-point distance of
@@ -134,6 +134,29 @@ def align_maps(source, target, cfg: AlignConfig = AlignConfig()) -> Alignment:
     return Alignment(Pose2(float(pose[0]), float(pose[1]), math.atan2(math.sin(pose[2]), math.cos(pose[2]))), rms, n_in, len(src), ok)
 
 
+def align_local(source, target, centre, radius: float = 6.0, max_correction: float = 0.3,
+                cfg: AlignConfig = AlignConfig(gates=(0.25, 0.12, 0.06), start_yaw_deg=(0.0,))) -> Alignment:
+    """A local refinement of two already aligned maps: ICP on the markings within ``radius`` [m] of
+    ``centre`` only (the pose drifts along a patrol, so one global transform leaves centimetres here and
+    there). Rejected (``ok`` false) when it would move more than ``max_correction`` [m]."""
+    src, _ = sample_segments(source, cfg.step)
+    dst, dst_n = sample_segments(target, cfg.step)
+    c = np.asarray(centre, float)
+    ks = np.hypot(*(src - c).T) <= radius if len(src) else np.zeros(0, bool)
+    kd = np.hypot(*(dst - c).T) <= radius + 1.0 if len(dst) else np.zeros(0, bool)
+    src, dst, dst_n = src[ks], dst[kd], dst_n[kd]
+    if len(src) < 20 or len(dst) < 20:
+        return Alignment(Pose2(0.0, 0.0, 0.0), math.inf, 0, len(src), False)
+    pose, rms, n_in = _icp(src - c, cKDTree(dst - c), dst_n, dst - c, np.zeros(3), cfg)
+    # back from centre-relative coordinates: p' = R (p - c) + t + c
+    th = float(pose[2])
+    R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    t = pose[:2] + c - R @ c
+    moved = float(np.hypot(*(R @ c + t - c)))
+    ok = n_in >= cfg.min_inlier_share * len(src) and moved <= max_correction and abs(th) < math.radians(2.0)
+    return Alignment(Pose2(float(t[0]), float(t[1]), th), rms, n_in, len(src), ok)
+
+
 def transform_xy(pose: Pose2, pts: np.ndarray) -> np.ndarray:
     """(N,2) or (N,3) points through ``pose`` (z kept)."""
     pts = np.asarray(pts, float)
@@ -216,14 +239,17 @@ def _extent(pts: np.ndarray, axis: np.ndarray | None) -> np.ndarray:
 
 
 def mean_nearest_distance(a: np.ndarray, b: np.ndarray, trim: float = 1.0) -> float:
-    """Symmetric mean nearest-point distance [m] between clouds (N,d) and (M,d), the ``trim`` share
-    of the smallest distances of each direction."""
+    """Mean nearest-point distance [m] between clouds (N,d) and (M,d): the smaller of the two directions
+    (each the mean of its ``trim`` share of smallest distances). A patrol may see more of the same
+    vehicle than the one before (a neighbour left and uncovered its side): the extra points have no
+    counterpart, but the points seen in both patrols match, so the direction from the lesser view
+    into the fuller one measures the change."""
     def one(p, q):
         d, _ = cKDTree(q).query(p)
         d = np.sort(d)[: max(1, int(round(trim * len(d))))]
         return float(d.mean())
 
-    return 0.5 * (one(a, b) + one(b, a))
+    return min(one(a, b), one(b, a))
 
 
 def compare_vehicles(before: np.ndarray, after: np.ndarray, axis: np.ndarray | None = None,
@@ -255,6 +281,8 @@ class SpotObservation:
     occupied: bool
     points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     footprint: np.ndarray | None = None
+    points_vs_before: np.ndarray | None = None
+    """the points once more, locally refined onto the patrol before (None: use ``points``)"""
 
 
 def compare_footprints(before: np.ndarray, after: np.ndarray, center_tol: float = 0.3, size_tol: float = 0.3) -> Comparison:
@@ -294,7 +322,7 @@ def spot_histories(observations: Sequence[Sequence[SpotObservation]], axes: Sequ
                 states[s][k] = "occupied"
                 continue
             prev = observations[k - 1][s]
-            c = compare_vehicles(prev.points, o.points, axis, cfg)
+            c = compare_vehicles(prev.points, o.points if o.points_vs_before is None else o.points_vs_before, axis, cfg)
             if c.verdict == "unknown" and prev.footprint is not None and o.footprint is not None:
                 c = compare_footprints(prev.footprint, o.footprint)
             comps[s][k] = c

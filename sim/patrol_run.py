@@ -33,7 +33,7 @@ import numpy as np
 from mapping import geojson
 from mapping.geo import LocalProjection
 from mapping.patrols import (
-    Alignment, CompareConfig, Comparison, SpotObservation, align_maps, long_term, match_spots, spot_histories,
+    Alignment, CompareConfig, Comparison, SpotObservation, align_local, align_maps, long_term, segment_array, match_spots, spot_histories,
     state_accuracy, transform_xy,
 )
 from perception.geometry import Pose2
@@ -221,6 +221,17 @@ def inspect(data: list[PatrolData], times_s: list[float], source: str, overlap: 
             crow.append(float(c))
         obs.append(row)
         conf.append(crow)
+    # each comparison (k-1, k) after a local refinement on the markings around the spot
+    segs_ref = [np.array([transform_xy(to_ref[k], s) for s in segment_array(d.segments)]).reshape(-1, 2, 2)
+                for k, d in enumerate(data)]
+    for k in range(1, len(data)):
+        for si, poly in enumerate(ref_polys):
+            if not (obs[k][si].occupied and obs[k - 1][si].occupied) or len(obs[k][si].points) == 0:
+                continue
+            loc = align_local(segs_ref[k], segs_ref[k - 1], np.mean(poly, axis=0))
+            if loc.ok:
+                o = obs[k][si]
+                obs[k][si] = SpotObservation(o.occupied, o.points, o.footprint, transform_xy(loc.pose, o.points))
     axes = [_axis(p, e) for p, e in zip(ref_polys, ref_ent)]
     states, comps = spot_histories(obs, axes, cmp_cfg)
     viol = long_term(states, times_s, settings.long_term_patrols, settings.long_term_s)

@@ -190,3 +190,18 @@ def test_footprints_decide_when_points_are_too_few():
     states, comps = spot_histories(obs)
     assert states == [["occupied", "continuing", "continuing"], ["occupied", "occupied", "continuing"]]
     assert "footprints" in comps[0][1].reason and comps[0][2].verdict == "unknown"
+
+
+def test_local_refinement_removes_drift_near_a_spot():
+    from mapping.patrols import align_local
+
+    rng = np.random.default_rng(6)
+    segs = lot_segments()
+    drift = Pose2(0.04, -0.03, 0.0)  # this part of the new map is 5 cm off
+    src = moved(segs, drift, rng, noise=0.005)
+    loc = align_local(src, segs, centre=(5.4, 2.75), radius=6.0)
+    assert loc.ok
+    err = loc.pose.compose(drift)
+    assert math.hypot(err.x, err.y) < 0.01 and abs(err.yaw) < math.radians(0.2)
+    far = align_local(src, segs, centre=(200.0, 0.0))
+    assert not far.ok
