@@ -1,6 +1,6 @@
 """``spr bench sim``: physics throughput of the SPR on flat ground, the HAL + low-level loops' real-time
 factor, the OpenGL renderer MuJoCo gets, and (unless ``--no-sensors``) the sensor costs in the default
-scenario's lot: per camera RGB render with/without shadows, label image, depth, LiDAR and LRF scans
+scenario's lot ('hard' appearance, which casts shadows): per camera RGB render with/without shadows, label image, depth, LiDAR and LRF scans
 (``sim.sensors.bench.bench_sensors``), and the real-time factor with every default sensor at its rate
 (a table, or one JSON object with ``--json``)."""
 
@@ -53,22 +53,25 @@ def backend_real_time_factor(physics_dt: float, sim_seconds: float) -> tuple[flo
     return sim_seconds / wall, sim_seconds / cpu
 
 
-def default_world():
-    """(compiled model, robot config) of the default scenario (its lot, appearance and patrol cameras)."""
+def default_world(overrides: dict | None = None):
+    """(compiled model, robot config) of the default scenario (its lot, appearance and patrol cameras),
+    with optional dotted ``overrides`` (e.g. ``{"appearance.preset": "hard"}``)."""
     from sim.commands.world import build_world
     from sim.scenario import load_scenario
     from sim.world import compile_world
 
-    scenario = load_scenario()
+    scenario = load_scenario(None, overrides or {})
     _, _, spec = build_world(scenario)
     return compile_world(spec), scenario.robot
 
 
 def sensor_timings(repeats: int) -> dict:
-    """``bench_sensors`` on the default scenario's world, robot at its start pose: keys ``sensors/...``."""
+    """``bench_sensors`` on the default scenario's world with the 'hard' appearance (its lights cast
+    shadows, so the with/without-shadow figures differ; the default appearance has none), robot at its
+    start pose: keys ``sensors/...``."""
     import mujoco
 
-    model, cfg = default_world()
+    model, cfg = default_world({"appearance.preset": "hard"})
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     return {f"sensors/{k}": (round(v, 3) if isinstance(v, float) else v)
