@@ -1,5 +1,5 @@
 """``spr bench sim``: physics throughput of the SPR on flat ground, the HAL + low-level loops' real-time
-factor, the OpenGL renderer MuJoCo gets, and (unless ``--no-sensors``) the sensor costs in the default
+factor, the OpenGL renderer MuJoCo gets, and (with ``--sensors``) the sensor costs in the default
 scenario's lot ('hard' appearance, which casts shadows): per camera RGB render with/without shadows, label image, depth, LiDAR and LRF scans
 (``sim.sensors.bench.bench_sensors``), and the real-time factor with every default sensor at its rate
 (a table, or one JSON object with ``--json``)."""
@@ -136,8 +136,8 @@ def register(cli) -> None:
         steps: int = typer.Option(50_000, "--steps", min=1000, help="physics steps to time"),
         physics_dt: float = typer.Option(0.002, "--physics-dt", help="physics step [s]"),
         sim_seconds: float = typer.Option(20.0, "--sim-seconds", help="sim time for the HAL + loops figure [s]"),
-        sensors: bool = typer.Option(True, "--sensors/--no-sensors",
-                                     help="also time the sensors in the default lot"),
+        sensors: bool = typer.Option(False, "--sensors/--no-sensors",
+                                     help="also time the sensors in the default lot (about a minute)"),
         sensor_seconds: float = typer.Option(5.0, "--sensor-seconds", min=0.5,
                                              help="sim time with all sensors [s]"),
         repeats: int = typer.Option(10, "--repeats", min=1, help="repetitions per sensor timing"),
