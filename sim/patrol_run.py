@@ -85,64 +85,27 @@ class PatrolRecord:
 
 
 def simulate_patrol(sc: Scenario, p: PatrolPlan, seed_offset: int = 0, progress=None) -> PatrolRecord:
-    """One closed-loop patrol of ``p.lot`` (the same loop as :func:`sim.run.simulate`, on a given lot),
-    with the LRF inspector fed at the stack's estimated pose."""
-    from robot.recorder import NullRecorder
-    from robot.stack import Stack
-    from sim.appearance import resolve_appearance
-    from sim.backend import SimRobot
-    from sim.run import CONTROL_DT, TRUTH_DT, PHYSICS_DT, RunResult, stack_config_for
-    from sim.sensors.factory import make_sensors
-    from sim.timing import substeps
-    from sim.world import compile_world, world_spec
+    """One closed-loop patrol of ``p.lot`` (:func:`sim.run.simulate` on a given lot), with the LRF
+    inspector fed at the stack's estimated pose: the stack's own (occupancy lrf/fused), else one fed
+    here, since the laser points of every spot's vehicle are needed for the same-vehicle comparison
+    whatever the occupancy source."""
+    from sim.run import simulate
 
-    lot = p.lot
-    _, app_rng = sc.rngs()  # the same ground texture and stains every patrol; the sun differs
-    appearance = resolve_appearance(sc.appearance, lot, app_rng)
-    model = compile_world(world_spec(lot, appearance, sc.robot))
-    cfg = sc.robot
-    backend_rng, sensor_rng = np.random.default_rng([sc.seed, 7, seed_offset]).spawn(2)
-    sensors = make_sensors(model, cfg, sensor_rng)
-    origin = (sc.origin.lat, sc.origin.lon)
-    robot = SimRobot(model, cfg, backend_rng, origin=origin, physics_dt=PHYSICS_DT, sensors=sensors)
-    substeps(CONTROL_DT, robot.physics_dt, "control period")
-    robot.set_pose(lot.start)
-    stack = Stack(cfg, stack_config_for(sc), lot.route, origin, lot.start, NullRecorder())
-    # the stack's own LRF inspector (occupancy lrf/fused), else one fed here: the laser points of every
-    # spot's vehicle are needed for the same-vehicle comparison whatever the occupancy source
-    own = getattr(stack, "inspector", None) is None
-    inspector = LrfInspector(InspectionConfig()) if own else stack.inspector
-    truth = []
-    wall0 = time.perf_counter()
-    physics = lrf_time = 0.0
-    t = robot.clock()
-    next_truth = next_progress = t
-    try:
-        while not stack.done and t < sc.duration_s:
-            frame = robot.read()
-            cmd = stack.step(frame)
-            if own and frame.lrf is not None:
-                l0 = time.perf_counter()
-                inspector.add(frame.lrf, stack.pose)
-                lrf_time += time.perf_counter() - l0
-            robot.send(cmd)
-            t += CONTROL_DT
-            p0 = time.perf_counter()
-            robot.sleep_until(t)
-            physics += time.perf_counter() - p0
-            if t >= next_truth - 1e-9:
-                gt = robot.ground_truth()
-                truth.append((gt.stamp, gt.pose.x, gt.pose.y, gt.pose.yaw, gt.speed))
-                next_truth += TRUTH_DT
-            if progress is not None and t >= next_progress:
-                progress(stack.patrol.progress().fraction, t)
-                next_progress += 1.0
-    finally:
-        robot.close()
-    wall = time.perf_counter() - wall0
-    snap = stack.snapshot()
-    timing = {"physics+sensors": physics, "lrf_inspection": lrf_time, **stack.timing.seconds}
-    result = RunResult(lot, stack, snap, np.asarray(truth, float).reshape(-1, 5), t, wall, timing)
+    extra = {"inspector": None, "seconds": 0.0}
+
+    def feed(frame, stack) -> None:
+        if stack.inspector is not None or frame.lrf is None:
+            return
+        if extra["inspector"] is None:
+            extra["inspector"] = LrfInspector(InspectionConfig())
+        t0 = time.perf_counter()
+        extra["inspector"].add(frame.lrf, stack.pose)
+        extra["seconds"] += time.perf_counter() - t0
+
+    result = simulate(sc, progress=progress, lot=p.lot, seed_offset=seed_offset, after_step=feed)
+    inspector = result.stack.inspector or extra["inspector"] or LrfInspector(InspectionConfig())
+    if extra["seconds"]:
+        result.timing["lrf_inspection"] = extra["seconds"]
     return PatrolRecord(p, result, inspector)
 
 

@@ -55,19 +55,30 @@ def stack_config_for(scenario: Scenario) -> StackConfig:
     return stack.model_copy(update={"patrol": p.model_copy(update={"laps": scenario.patrol.laps, "follower": follower})})
 
 
-def simulate(scenario: Scenario, recorder=None, progress=None, frame_hook=None) -> RunResult:
+def simulate(scenario: Scenario, recorder=None, progress=None, frame_hook=None, lot=None, seed_offset=None,
+             after_step=None) -> RunResult:
     """Run the patrol; ``progress(fraction, sim_t)`` is called now and then; ``frame_hook(frame)``, if
-    given, sees every SensorFrame the stack gets (``spr record`` writes them to a log)."""
+    given, sees every SensorFrame the stack gets (``spr record`` writes them to a log);
+    ``after_step(frame, stack)`` runs after each stack tick. ``lot``: patrol this lot (e.g. one patrol of
+    a timeline) instead of the scenario's; ``seed_offset`` gives its sensors their own noise."""
     from sim.backend import SimRobot
     from sim.commands.world import build_world
     from sim.sensors.factory import make_sensors
     from sim.world import compile_world
 
     rec = recorder or NullRecorder()
-    lot, _appearance, spec = build_world(scenario)
+    if lot is None:
+        lot, _appearance, spec = build_world(scenario)
+    else:
+        from sim.appearance import resolve_appearance
+        from sim.world import world_spec
+
+        _, app_rng = scenario.rngs()  # the same ground texture and stains for every patrol of a lot
+        spec = world_spec(lot, resolve_appearance(scenario.appearance, lot, app_rng), scenario.robot)
     model = compile_world(spec)
     cfg = scenario.robot
-    backend_rng, sensor_rng = np.random.default_rng([scenario.seed, 7]).spawn(2)
+    noise_seed = [scenario.seed, 7] + ([] if seed_offset is None else [seed_offset])
+    backend_rng, sensor_rng = np.random.default_rng(noise_seed).spawn(2)
     sensors = make_sensors(model, cfg, sensor_rng)
     robot = SimRobot(model, cfg, backend_rng, origin=(scenario.origin.lat, scenario.origin.lon),
                      physics_dt=PHYSICS_DT, sensors=sensors)
@@ -86,6 +97,8 @@ def simulate(scenario: Scenario, recorder=None, progress=None, frame_hook=None) 
             if frame_hook is not None:
                 frame_hook(frame)
             cmd = stack.step(frame)
+            if after_step is not None:
+                after_step(frame, stack)
             robot.send(cmd)
             t += CONTROL_DT
             p0 = time.perf_counter()

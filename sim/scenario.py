@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import Field, model_validator, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from robot.config import PATROL_CAMERAS, RobotConfig, SensorsConfig, Strict, load_toml, set_dotted, validate
 from robot.stack import StackConfig

@@ -25,7 +25,6 @@ def register(cli) -> None:
         report.md and patrol_<k>/ maps."""
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-        from rich.table import Table
 
         from robot.config import ConfigError
         from sim.commands.run import scenario_overrides

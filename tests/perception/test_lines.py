@@ -62,7 +62,6 @@ def _stripe(p0, p1, w):
     p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
     u = (p1 - p0) / np.hypot(*(p1 - p0))
     n = np.array([-u[1], u[0]]) * w / 2
-    rc = SPEC.base_to_bev(np.array([p0 + n, p1 + n, p1 - n, p0 - n]))
     bev = np.zeros(SPEC.shape, np.uint8)
     rr, cc = np.mgrid[0 : SPEC.shape[0], 0 : SPEC.shape[1]]
     xy = SPEC.bev_to_base(np.column_stack((rr.ravel(), cc.ravel())))

@@ -2,7 +2,6 @@
 
 import cv2
 import numpy as np
-import pytest
 
 from perception.camera import BevSpec
 from perception.mask_filter import MaskFilter, MaskFilterConfig

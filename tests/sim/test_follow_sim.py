@@ -3,7 +3,6 @@ LowLevelController + SafetyLayer), driven on the TRUE pose."""
 
 from __future__ import annotations
 
-import math
 import warnings
 
 import mujoco

@@ -11,7 +11,6 @@ import pytest
 from perception.geometry import R_BODY_FROM_OPTICAL
 from robot.config import CameraConfig, ConfigError, MountConfig, RobotConfig, SensorsConfig, validate
 from sim.robot_model import (
-    ASSETS,
     ROBOT_XML_PATH,
     SCENE_XML_PATH,
     ackermann_angles,
