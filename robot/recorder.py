@@ -61,10 +61,11 @@ class RerunRecorder(NullRecorder):
     """Writes a ``.rrd`` file with a blueprint: camera + mask, BEV with segments, map, poses.
 
     The file is written to a temporary name and renamed on :meth:`close`, so an interrupted run
-    leaves no half-written recording.
+    leaves no half-written recording. Images are kept small enough for a whole patrol: each camera and
+    the BEV are logged at most ``image_rate_hz``, at half resolution, RGB as JPEG.
     """
 
-    def __init__(self, path: str | Path, application_id: str = "spr-twin") -> None:
+    def __init__(self, path: str | Path, application_id: str = "spr-twin", image_rate_hz: float = 1.0) -> None:
         import rerun as rr
         import rerun.blueprint as rrb
 
@@ -89,20 +90,34 @@ class RerunRecorder(NullRecorder):
         )
         self.rec.log("/", annotation, static=True)
         self._trail: dict[str, list[tuple[float, float]]] = {}
+        self._image_period = 1.0 / image_rate_hz
+        self._last_image: dict[str, float] = {}
+        self._t = 0.0
 
     def set_time(self, t: float) -> None:
+        self._t = float(t)
         self.rec.set_time("sim_time", duration=float(t))
 
+    def _due(self, key: str) -> bool:
+        if self._t - self._last_image.get(key, -np.inf) < self._image_period - 1e-9:
+            return False
+        self._last_image[key] = self._t
+        return True
+
     def log_camera(self, name: str, rgb: np.ndarray, mask: np.ndarray | None = None) -> None:
+        if not self._due(f"camera/{name}"):
+            return
         rr = self._rr
-        self.rec.log(f"camera/{name}/rgb", rr.Image(rgb))
+        self.rec.log(f"camera/{name}/rgb", rr.Image(np.ascontiguousarray(rgb[::2, ::2])).compress(jpeg_quality=80))
         if mask is not None:
-            self.rec.log(f"camera/{name}/mask", rr.SegmentationImage(mask, opacity=0.5))
+            self.rec.log(f"camera/{name}/mask", rr.SegmentationImage(np.ascontiguousarray(mask[::2, ::2]), opacity=0.5))
 
     def log_bev(self, bev: np.ndarray, segments_px: Sequence[np.ndarray] = ()) -> None:
+        if not self._due("bev"):
+            return
         rr = self._rr
-        self.rec.log("bev/mask", rr.SegmentationImage(bev))
-        strips = [np.asarray(s, dtype=np.float32).reshape(-1, 2) for s in segments_px]
+        self.rec.log("bev/mask", rr.SegmentationImage(np.ascontiguousarray(bev[::2, ::2])))
+        strips = [0.5 * np.asarray(s, dtype=np.float32).reshape(-1, 2) for s in segments_px]
         self.rec.log("bev/segments", rr.LineStrips2D(strips, colors=[(255, 200, 0)] * len(strips), radii=1.5))
 
     def log_pose(self, entity: str, pose: Pose2) -> None:
