@@ -3,13 +3,15 @@
 The model I/O is fixed so that a model trained elsewhere (e.g. on real images) can be dropped in:
 
 * input ``"image"``: float32 ``[1, 3, H, W]``, RGB, values in 0..1 (no mean/std: any normalisation
-  belongs inside the model), at the model's own fixed resolution (default 320×240: the full-resolution
-  CNN is too slow for the frame budget, DESIGN.md §15);
+  belongs inside the model), at the model's own fixed resolution (the shipped v2 model runs at the
+  camera's 640×480: its U-Net works at half resolution inside the graph, with a 6×6 stride-2 first
+  conv and a sub-pixel head, see ``assets/models/MODEL_CARD.md``; v1 was 320×240);
 * output ``"logits"``: float32 ``[1, 4, H, W]``, one channel per :class:`perception.types.SegClass`
   (GROUND, MARKING, VEHICLE, OTHER), same H, W as the input.
 
-``OnnxSegmenter.segment`` resizes the camera image to the model resolution (area filter), runs the model,
-resizes the logits back bilinearly and takes the arg-max, so it returns a mask at the camera resolution
+``OnnxSegmenter.segment`` resizes the camera image to the model resolution (area filter) unless it is
+already that size, runs the model, resizes the logits back bilinearly if they are not at the image's
+size, and takes the arg-max, so it returns a mask at the camera resolution
 like every :class:`perception.segmentation.Segmenter`. A graph whose inputs/outputs do not match, or a
 file that is not a readable ONNX model, fails at load with a ``ValueError`` naming the file and the
 expected I/O.
@@ -28,11 +30,23 @@ from perception.types import SegClass
 INPUT_NAME = "image"
 OUTPUT_NAME = "logits"
 NUM_CLASSES = len(SegClass)
-DEFAULT_SIZE = (320, 240)  # (W, H) [px] of the shipped model
+DEFAULT_SIZE = (320, 240)  # (W, H) [px] fed to a model whose H, W are symbolic (unless input_size says)
 EXPECTED_IO = (
     f'input "{INPUT_NAME}" float32 [1,3,H,W] (RGB in 0..1) -> output "{OUTPUT_NAME}" float32 '
     f"[1,{NUM_CLASSES},H,W] (classes {', '.join(c.name for c in SegClass)})"
 )
+
+
+def _argmax0(lg: np.ndarray) -> np.ndarray:
+    """uint8 arg-max over axis 0 of (C, H, W) logits (first maximum wins, like ``np.argmax``; about twice
+    as fast for C = 4)."""
+    best = lg[0].copy()
+    idx = np.zeros(lg.shape[1:], np.uint8)
+    for c in range(1, lg.shape[0]):
+        better = lg[c] > best
+        idx[better] = c
+        np.maximum(best, lg[c], out=best)
+    return idx
 
 
 def _dim(d) -> int | None:
@@ -118,7 +132,7 @@ class OnnxSegmenter:
         H, W = np.asarray(rgb).shape[:2]
         lg = self.logits(rgb)
         if lg.shape[1:] == (H, W):
-            return np.argmax(lg, axis=0).astype(np.uint8)
+            return _argmax0(lg)
         if self.upsample == "labels":
             lab = np.argmax(lg, axis=0).astype(np.uint8)
             return cv2.resize(lab, (W, H), interpolation=cv2.INTER_NEAREST)

@@ -32,6 +32,7 @@ import numpy as np
 from perception.types import SegClass
 
 APPEARANCES = ("default", "hard", "mixed")
+CAMERA_SETS = ("front", "patrol", "all")  # robot's configured cameras | scenario side pair | both
 LAYOUTS = ("perpendicular", "angled", "parallel", "cluster2x2", "mixed")
 
 
@@ -45,8 +46,11 @@ class DatasetSpec:
     size: tuple[int, int] | None = (320, 240)
     seed: int = 0
     frames_per_lot: int = 20
+    cameras: str = "front"
 
     def __post_init__(self):
+        if self.cameras not in CAMERA_SETS:
+            raise ValueError(f"cameras must be one of {CAMERA_SETS}, got {self.cameras!r}")
         if self.appearance not in APPEARANCES:
             raise ValueError(f"appearance must be one of {APPEARANCES}, got {self.appearance!r}")
         if self.frames < 1 or self.frames_per_lot < 1:
@@ -84,8 +88,12 @@ def random_lot_params(rng: np.random.Generator):
     return LotParams()
 
 
-def _poses(lot, n: int, rng: np.random.Generator) -> list[tuple[float, float, float]]:
-    """n robot poses (x, y, yaw) near the route, clear of vehicles and structure by ~0.8 m."""
+def _poses(
+    lot, n: int, rng: np.random.Generator, turn_prob: float = 0.55, random_prob: float = 0.0
+) -> list[tuple[float, float, float]]:
+    """n robot poses (x, y, yaw) near the route, clear of vehicles and structure by ~0.8 m: heading along
+    the route (± noise), turned towards the stalls with ``turn_prob``, or any heading with
+    ``random_prob``."""
     route = np.asarray(lot.route, dtype=float)
     boxes = [(v.center, v.yaw, v.length / 2 + 0.8, v.width / 2 + 0.8) for v in lot.vehicles]
     boxes += [(s.center, s.yaw, s.size[0] / 2 + 0.8, s.size[1] / 2 + 0.8) for s in lot.statics]
@@ -107,7 +115,10 @@ def _poses(lot, n: int, rng: np.random.Generator) -> list[tuple[float, float, fl
         heading = math.atan2(t[1], t[0])
         normal = np.array([-math.sin(heading), math.cos(heading)])
         p = route[k] + normal * rng.normal(0.0, 0.4)
-        if rng.random() < 0.55:  # turned towards the stalls: most of the paint is there
+        u = rng.random()
+        if u < random_prob:
+            yaw = float(rng.uniform(-math.pi, math.pi))
+        elif u < random_prob + turn_prob:  # turned towards the stalls: most of the paint is there
             yaw = heading + float(rng.choice([-1.0, 1.0])) * math.pi / 2 + rng.normal(0.0, 0.35)
         else:
             yaw = heading + rng.normal(0.0, 0.3)
@@ -167,8 +178,15 @@ def generate(
         raise FileExistsError(f"{out}: already holds a dataset (meta.json); choose another --out")
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
+    from robot.config import PATROL_CAMERAS
+
     cfg = robot_cfg or RobotConfig()
-    cam_cfg = cfg.sensors.cameras[0]
+    if spec.cameras != "front":
+        extra = tuple(c for c in PATROL_CAMERAS if c.name not in {k.name for k in cfg.sensors.cameras})
+        cams = (*cfg.sensors.cameras, *extra) if spec.cameras == "all" else PATROL_CAMERAS
+        cfg = cfg.model_copy(update={"sensors": cfg.sensors.model_copy(update={"cameras": cams})})
+    cam_cfgs = list(cfg.sensors.cameras) if spec.cameras != "front" else [cfg.sensors.cameras[0]]
+    pose_kw = dict(turn_prob=0.55) if spec.cameras == "front" else dict(turn_prob=0.1, random_prob=0.2)
     root = np.random.default_rng(spec.seed)
     anonymizer = Anonymizer(cascades=())
     frames: list[dict] = []
@@ -191,11 +209,12 @@ def generate(
         plates = np.array(
             [g for g in range(model.ngeom) if "/plate/" in (model.geom(g).name or "")], dtype=np.int64
         )
-        cam = CameraSensor(model, cam_cfg, rng, shadows=appearance.shadows)
+        sensors = [CameraSensor(model, c, rng, shadows=appearance.shadows) for c in cam_cfgs]
         mapper = LabelMapper(model)
         try:
             n = min(spec.frames_per_lot, spec.frames - len(frames))
-            for x, y, yaw in _poses(lot, n, rng):
+            views = [(p, cam) for p in _poses(lot, math.ceil(n / len(sensors)), rng, **pose_kw) for cam in sensors]
+            for (x, y, yaw), cam in views[:n]:
                 data.qpos[qa : qa + 3] = (x, y, data.qpos[qa + 2])
                 data.qpos[qa + 3 : qa + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
                 mujoco.mj_forward(model, data)
@@ -221,6 +240,7 @@ def generate(
                         "image": f"images/{name}",
                         "label": f"labels/{name}",
                         "appearance": app_name,
+                        "camera": cam.name,
                         "lot_seed": lot_seed,
                         "layout": lot.params.layout,
                         "pose": [round(x, 4), round(y, 4), round(yaw, 5)],
@@ -230,15 +250,17 @@ def generate(
                 )
                 if progress is not None:
                     progress(len(frames), spec.frames)
-            _write_meta(out, spec, cam_cfg, frames, lot_k, (plate_tp, plate_fp, plate_fn), covered, complete=False)
+            _write_meta(out, spec, cam_cfgs, frames, lot_k, (plate_tp, plate_fp, plate_fn), covered, complete=False)
         finally:
-            cam.close()
-    return _write_meta(out, spec, cam_cfg, frames, lot_k, (plate_tp, plate_fp, plate_fn), covered, complete=True)
+            for cam in sensors:
+                cam.close()
+    return _write_meta(out, spec, cam_cfgs, frames, lot_k, (plate_tp, plate_fp, plate_fn), covered, complete=True)
 
 
-def _write_meta(out: Path, spec: DatasetSpec, cam_cfg, frames, lots, plate_counts, covered, complete: bool) -> dict:
+def _write_meta(out: Path, spec: DatasetSpec, cam_cfgs, frames, lots, plate_counts, covered, complete: bool) -> dict:
     """meta.json, rewritten atomically after every lot (``complete`` false until the last frame), so an
     interrupted run leaves a usable dataset of the frames written so far."""
+    cam_cfg = cam_cfgs[0]
     counts = np.zeros(len(SegClass), dtype=np.int64)
     if complete:
         for f in frames:
@@ -249,8 +271,9 @@ def _write_meta(out: Path, spec: DatasetSpec, cam_cfg, frames, lots, plate_count
         "complete": complete,
         "frames": frames,
         "spec": {"frames": spec.frames, "appearance": spec.appearance, "size": spec.size, "seed": spec.seed,
-                 "frames_per_lot": spec.frames_per_lot},
+                 "frames_per_lot": spec.frames_per_lot, "cameras": spec.cameras},
         "camera": {"name": cam_cfg.name, "width": cam_cfg.width, "height": cam_cfg.height, "hfov_deg": cam_cfg.hfov_deg},
+        "cameras": [c.name for c in cam_cfgs],
         "lots": lots,
         "class_share": {c.name: float(counts[c] / max(1, counts.sum())) for c in SegClass} if complete else None,
         "plate_detector": {

@@ -3,7 +3,11 @@
 Model: a small U-Net (:func:`build_model`, ~64 k parameters): four encoder stages of two 3×3
 conv + batch-norm + ReLU blocks at 1, 1/2, 1/4, 1/8 resolution (8, 16, 32, 48 channels; the 1/8 stage
 has one block), bilinear up-sampling with skip concatenation and one block per decoder stage, and a 1×1
-head to the four :class:`perception.types.SegClass` logits.
+head to the four :class:`perception.types.SegClass` logits (v1). v2 (the default, ``refine`` > 0) runs
+that U-Net at half the input resolution without batch-norm (6×6 stride-2 first conv on the full image,
+2×2 sub-pixel transposed-conv head + a small correction branch), so a 640×480 model costs about what
+v1 cost at 320×240 while every camera pixel reaches the net; it can start from v1's weights
+(:func:`load_v1_weights`) and is fine-tuned on camera-size crops.
 
 Training: random crops of the dataset frames (a fully convolutional net trains on crops and runs on
 whole frames), horizontal flips, brightness/contrast/colour jitter; loss = class-weighted cross-entropy
@@ -32,6 +36,7 @@ from perception.types import SegClass
 
 TORCH_HINT = 'torch is needed for training: pip install "spr-twin[train]" (torch==2.13.0, CPU)'
 CHANNELS = (8, 16, 32, 48)
+REFINE = 16  # hidden channels of the v2 sub-pixel correction (0: the v1 model)
 
 
 def _torch():
@@ -42,15 +47,30 @@ def _torch():
     return torch
 
 
-def build_model(channels: tuple[int, ...] = CHANNELS):
-    """The small U-Net (a ``torch.nn.Module``: float [B,3,H,W] in 0..1 → logits [B,4,H,W]; H, W
-    multiples of 8)."""
+def build_model(channels: tuple[int, ...] = CHANNELS, refine: int = REFINE):
+    """The U-Net (a ``torch.nn.Module``: float [B,3,H,W] in 0..1 → logits [B,4,H,W]).
+
+    ``refine`` = 0 (v1, H, W multiples of 8): the U-Net at the input resolution, conv + batch-norm + ReLU
+    blocks. ``refine`` > 0 (v2, H, W multiples of 16): the same U-Net (conv + bias + ReLU, no
+    batch-norm, so v1's fused weights load unchanged) at half the input resolution: its first conv is
+    6×6 with stride 2 on the full-resolution image (it sees every pixel, so 1-pixel lines are not
+    averaged away), and each half-resolution cell predicts the logits of its own 2×2 pixels with a 2×2
+    stride-2 transposed conv (a sub-pixel head) on the decoder features and a correction branch
+    (``refine`` channels: 1×1 conv of the decoder features + 2×2 stride-2 conv of the image, ReLU).
+    The correction's head weights start at zero. No convolution runs at full resolution."""
     torch = _torch()
     nn = torch.nn
     F = torch.nn.functional
+    bn = refine <= 0
+    k = len(SegClass)
 
     def block(cin, cout):
-        return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+        if bn:
+            return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+        return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.ReLU(inplace=True))
+
+    def up(t):
+        return F.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=False)
 
     class SmallUNet(nn.Module):
         def __init__(self):
@@ -58,14 +78,20 @@ def build_model(channels: tuple[int, ...] = CHANNELS):
             c1, c2, c3, c4 = channels
             self.register_buffer("mean", torch.tensor([0.45, 0.45, 0.45]).view(1, 3, 1, 1))
             self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1))
-            self.e1 = nn.Sequential(block(3, c1), block(c1, c1))
+            first = block(3, c1) if bn else nn.Sequential(nn.Conv2d(3, c1, 6, stride=2, padding=2), nn.ReLU(inplace=True))
+            self.e1 = nn.Sequential(first, block(c1, c1))
             self.e2 = nn.Sequential(block(c1, c2), block(c2, c2))
             self.e3 = nn.Sequential(block(c2, c3), block(c3, c3))
             self.e4 = block(c3, c4)
             self.d3 = block(c4 + c3, c3)
             self.d2 = block(c3 + c2, c2)
             self.d1 = block(c2 + c1, c1)
-            self.head = nn.Conv2d(c1, len(SegClass), 1)
+            if bn:
+                self.head = nn.Conv2d(c1, k, 1)
+            else:
+                self.rf = nn.Conv2d(c1, refine, 1)
+                self.rx = nn.Conv2d(3, refine, 2, stride=2, bias=False)
+                self.head = nn.ConvTranspose2d(c1 + refine, k, 2, stride=2)
 
         def forward(self, x):
             x = (x - self.mean) / self.std
@@ -73,13 +99,50 @@ def build_model(channels: tuple[int, ...] = CHANNELS):
             f2 = self.e2(F.max_pool2d(f1, 2))
             f3 = self.e3(F.max_pool2d(f2, 2))
             f4 = self.e4(F.max_pool2d(f3, 2))
-            up = lambda t: F.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=False)  # noqa: E731
             y = self.d3(torch.cat((up(f4), f3), 1))
             y = self.d2(torch.cat((up(y), f2), 1))
             y = self.d1(torch.cat((up(y), f1), 1))
-            return self.head(y)
+            if bn:
+                return self.head(y)
+            r = F.relu(self.rf(y) + self.rx(x))
+            return self.head(torch.cat((y, r), 1))
 
-    return SmallUNet()
+    model = SmallUNet()
+    if not bn:
+        with torch.no_grad():
+            model.head.weight[channels[0]:].zero_()
+    return model
+
+
+def load_v1_weights(model, onnx_path: Path) -> None:
+    """Start a v2 (``refine`` > 0) model as a v1 ``seg.onnx`` (batch-norm-fused convs in graph order e1,
+    e2, e3, e4, d3, d2, d1, head): the 6×6 stride-2 first conv is v1's 3×3 conv on the 2×2-averaged
+    image and the sub-pixel head repeats each v1 logit over its 2×2 pixels (the correction branch is
+    off: zero head weights)."""
+    torch = _torch()
+    import onnx
+    from onnx import numpy_helper
+
+    g = onnx.load(str(onnx_path)).graph
+    init = {i.name: numpy_helper.to_array(i) for i in g.initializer}
+    convs = [n for n in g.node if n.op_type == "Conv"]
+    mods = [m for name, m in model.named_modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.ConvTranspose2d))
+            and name not in ("rf", "rx")]
+    if len(convs) != len(mods):
+        raise ValueError(f"{onnx_path}: {len(convs)} convs, the model has {len(mods)}")
+    with torch.no_grad():
+        for j, (node, m) in enumerate(zip(convs, mods)):
+            w, b = init[node.input[1]].copy(), init[node.input[2]].copy()
+            if j == 0:  # [8, 3, 3, 3] -> [8, 3, 6, 6]: each tap covers a 2x2 pixel block
+                w = np.repeat(np.repeat(w, 2, axis=2), 2, axis=3) / 4.0
+            elif j == len(mods) - 1:  # head [4, 8, 1, 1] -> ConvTranspose [8 (+refine), 4, 2, 2]
+                full = np.zeros(tuple(m.weight.shape), np.float32)
+                full[: w.shape[1]] = np.repeat(np.repeat(w.transpose(1, 0, 2, 3), 2, axis=2), 2, axis=3)
+                w = full
+            if tuple(w.shape) != tuple(m.weight.shape):
+                raise ValueError(f"{onnx_path}: conv {node.input[1]} is {w.shape}, expected {tuple(m.weight.shape)}")
+            m.weight.copy_(torch.from_numpy(np.ascontiguousarray(w, dtype=np.float32)))
+            m.bias.copy_(torch.from_numpy(np.ascontiguousarray(b, dtype=np.float32)))
 
 
 @dataclass(frozen=True)
@@ -88,7 +151,8 @@ class TrainConfig:
     decay; stop at ``max_steps`` or after ``budget_s`` [s] of wall time, whichever first; torch CPU
     threads; class weights of the cross-entropy (GROUND, MARKING, VEHICLE, OTHER); Dice weight; seed;
     fraction of frames held out for validation; re-read the dataset folders every ``reload_every`` steps
-    (0: never) to use frames a running ``spr dataset`` adds."""
+    (0: never) to use frames a running ``spr dataset`` adds; ``refine``: see :func:`build_model` (0: v1
+    net); ``init``: a v1 ``.onnx`` whose weights start a v2 model (:func:`load_v1_weights`)."""
 
     crop: tuple[int, int] = (128, 96)
     batch: int = 8
@@ -102,6 +166,8 @@ class TrainConfig:
     seed: int = 0
     val_fraction: float = 0.05
     reload_every: int = 100
+    refine: int = REFINE
+    init: str | None = None
 
 
 class _FramePool:
@@ -109,9 +175,10 @@ class _FramePool:
     ``spr dataset`` has added to ``meta.json`` since (so training can start before rendering ends).
     Every ``1/val_fraction``-th frame of each folder is held out for validation."""
 
-    def __init__(self, folders: list[Path], val_fraction: float):
+    def __init__(self, folders: list[Path], val_fraction: float, multiple: int = 16):
         import cv2
 
+        self.multiple = multiple
         self._cv2 = cv2
         self.folders = folders
         self.every = max(2, int(round(1.0 / val_fraction))) if val_fraction > 0 else 0
@@ -139,8 +206,8 @@ class _FramePool:
                     raise ValueError(f"{folder}: cannot read {f['image']} or {f['label']}")
                 size = (bgr.shape[1], bgr.shape[0])
                 if self.size is None:
-                    if size[0] % 8 or size[1] % 8:
-                        raise ValueError(f"{folder}: frame size {size[0]}x{size[1]} must be a multiple of 8")
+                    if size[0] % self.multiple or size[1] % self.multiple:
+                        raise ValueError(f"{folder}: frame size {size[0]}x{size[1]} must be a multiple of {self.multiple}")
                     self.size = size
                 elif size != self.size:
                     raise ValueError(f"{folder}: frame size {size} differs from {self.size}")
@@ -184,10 +251,10 @@ def load_dataset(folder: Path) -> tuple[np.ndarray, np.ndarray, dict]:
     return np.stack(imgs), np.stack(labs), meta
 
 
-def _augment(img, lab, rng: np.random.Generator, crop: tuple[int, int]):
-    """Random crop (biased to contain markings), flip and photometric jitter of a batch."""
+def _augment(img, lab, rng: np.random.Generator, crop: tuple[int, int], multiple: int = 16):
+    """Random crop (W, H a multiple of ``multiple``), flip and photometric jitter of a batch."""
     n, h, w, _ = img.shape
-    cw, ch = min(crop[0], w) // 8 * 8, min(crop[1], h) // 8 * 8
+    cw, ch = min(crop[0], w) // multiple * multiple, min(crop[1], h) // multiple * multiple
     xs, ys = [], []
     for k in range(n):
         x0 = int(rng.integers(0, w - cw + 1))
@@ -240,13 +307,19 @@ def train(
     torch.set_num_threads(max(1, cfg.threads))
     rng = np.random.default_rng(cfg.seed)
     folders = [Path(data)] if isinstance(data, (str, Path)) else [Path(d) for d in data]
-    pool = _FramePool(folders, cfg.val_fraction)
+    multiple = 16 if cfg.refine > 0 else 8
+    pool = _FramePool(folders, cfg.val_fraction, multiple)
     pool.refresh()
     if not pool.train_idx:
         raise ValueError(f"{', '.join(map(str, folders))}: no training frames")
     log(f"training on {len(pool.train_idx)} frames ({pool.size[0]}x{pool.size[1]}), validating on {len(pool.val_idx)}")
 
-    model = build_model()
+    model = build_model(refine=cfg.refine)
+    if cfg.init:
+        if cfg.refine <= 0:
+            raise ValueError("init: only a v2 model (refine > 0) starts from v1 weights")
+        load_v1_weights(model, Path(cfg.init))
+        log(f"started from {cfg.init}")
     n_params = sum(p.numel() for p in model.parameters())
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     weights = torch.tensor(cfg.class_weights, dtype=torch.float32)
@@ -262,7 +335,7 @@ def train(
         for g in opt.param_groups:
             g["lr"] = lr
         b = rng.choice(pool.train_idx, size=cfg.batch, replace=len(pool.train_idx) < cfg.batch)
-        x, y = _augment(pool.images(b), pool.labels(b), rng, cfg.crop)
+        x, y = _augment(pool.images(b), pool.labels(b), rng, cfg.crop, multiple)
         xt, yt = torch.from_numpy(x), torch.from_numpy(y)
         logits = model(xt)
         loss = F.cross_entropy(logits, yt, weight=weights)
@@ -377,22 +450,25 @@ def write_model_card(path: Path, summary: dict, evals: dict[str, dict]) -> None:
         f"- input `image`: float32 `[1, 3, {h}, {w}]`, RGB, values 0..1 (normalisation is inside the model)",
         f"- output `logits`: float32 `[1, 4, {h}, {w}]`, channels GROUND, MARKING, VEHICLE, OTHER",
         "- `OnnxSegmenter` resizes the camera image to the model size (area filter) and the logits back",
-        "  (bilinear), then takes the arg-max.",
+        "  (bilinear) when they differ from the camera's, then takes the arg-max.",
         "",
         "## Model",
         "",
-        f"- small U-Net, channels {list(CHANNELS)}, {summary['params']:,} parameters, file {size_kb:.0f} KiB",
+        (f"- small U-Net, channels {list(CHANNELS)}, {summary['params']:,} parameters, file {size_kb:.0f} KiB"
+         + (f"; v2: runs at half the input resolution (6×6 stride-2 first conv, sub-pixel 2×2 transposed-conv"
+            f" head, {summary['config']['refine']}-channel correction branch)" if summary["config"].get("refine", 0) > 0 else "")),
         "",
         "## Data",
         "",
         f"- {summary['frames']} training + {summary['val_frames']} validation frames rendered by `spr dataset`"
-        f" at {w}×{h} (downsampled from the camera's resolution), appearances: {', '.join(summary['appearances'])}",
+        f" at {w}×{h}, appearances: {', '.join(summary['appearances'])}",
         f"- folders: {', '.join(summary['data'])}",
         "",
         "## Training",
         "",
         f"- {summary['steps']} steps, batch {summary['config']['batch']}, crops {summary['config']['crop']},"
-        f" {summary['train_seconds'] / 60:.1f} min wall on {summary['config']['threads']} CPU threads",
+        f" {summary['train_seconds'] / 60:.1f} min wall on {summary['config']['threads']} CPU threads"
+        + (f", started from {summary['config']['init']}" if summary["config"].get("init") else ""),
         f"- loss: weighted cross-entropy {summary['config']['class_weights']} + {summary['config']['dice_weight']}"
         " × Dice(MARKING); AdamW, warm-up + cosine, peak lr "
         f"{summary['config']['lr']}",

@@ -25,19 +25,28 @@ def register(cli) -> None:
         frames: int = typer.Option(..., "--frames", min=1, help="number of image/label pairs"),
         out: Path = typer.Option(..., "--out", help="output folder (images/, labels/, meta.json)"),
         appearance: str = typer.Option("mixed", "--appearance", help="default | hard | mixed (alternate per lot)"),
-        size: str = typer.Option("320x240", "--size", help="stored WxH (the CNN input), or 'camera' for full size"),
+        size: str = typer.Option(
+            "camera", "--size", help="stored WxH, or 'camera' for full size (the v2 CNN trains on camera-size crops)"
+        ),
         seed: int = typer.Option(0, "--seed"),
-        frames_per_lot: int = typer.Option(20, "--frames-per-lot", min=1, help="poses rendered per generated lot"),
+        frames_per_lot: int = typer.Option(20, "--frames-per-lot", min=1, help="frames rendered per generated lot"),
+        cameras: str = typer.Option(
+            "front", "--cameras",
+            help="front (robot config camera) | patrol (scenario left/right pair, poses along the route) | all",
+        ),
     ) -> None:
         """Render segmentation training pairs (plates blurred before writing)."""
         from sim.cli import fail
-        from sim.dataset import APPEARANCES, DatasetSpec, generate
+        from sim.dataset import APPEARANCES, CAMERA_SETS, DatasetSpec, generate
 
         if appearance not in APPEARANCES:
             fail(f"--appearance {appearance!r}: expected one of {', '.join(APPEARANCES)}")
+        if cameras not in CAMERA_SETS:
+            fail(f"--cameras {cameras!r}: expected one of {', '.join(CAMERA_SETS)}")
         if (out / "meta.json").exists():
             fail(f"{out}: already holds a dataset (meta.json); choose another --out")
-        spec = DatasetSpec(frames=frames, appearance=appearance, size=_size(size), seed=seed, frames_per_lot=frames_per_lot)
+        spec = DatasetSpec(frames=frames, appearance=appearance, size=_size(size), seed=seed, frames_per_lot=frames_per_lot,
+                           cameras=cameras)
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         with Progress(

@@ -18,6 +18,10 @@ def register(cli) -> None:
         seed: int = typer.Option(0, "--seed"),
         eval_dirs: list[Path] = typer.Option([], "--eval", help="held-out dataset folder(s) to score the ONNX model on"),
         card: Path = typer.Option(None, "--card", help="write a model card (Markdown) here"),
+        crop: str = typer.Option("256x192", "--crop", help="training crop WxH [px] of the stored frames"),
+        lr: float = typer.Option(4e-3, "--lr", min=1e-6, help="peak learning rate"),
+        init: Path = typer.Option(None, "--init", help="v1 .onnx whose weights start the v2 model"),
+        refine: int = typer.Option(16, "--refine", min=0, help="v2 sub-pixel branch channels (0: the v1 net)"),
     ) -> None:
         """Train the small U-Net segmenter, export it to ONNX, optionally score it and write a model card."""
         from sim.cli import fail
@@ -34,7 +38,14 @@ def register(cli) -> None:
             fail(f"--out {out}: expected a .onnx file name")
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-        cfg = train_seg.TrainConfig(max_steps=steps, budget_s=minutes * 60.0, threads=threads, seed=seed)
+        try:
+            cw, ch = (int(v) for v in crop.lower().split("x"))
+        except ValueError:
+            fail(f"--crop {crop!r}: expected WxH, e.g. 256x192")
+        if init is not None and not init.is_file():
+            fail(f"--init {init}: no such file")
+        cfg = train_seg.TrainConfig(max_steps=steps, budget_s=minutes * 60.0, threads=threads, seed=seed,
+                                    crop=(cw, ch), lr=lr, refine=refine, init=str(init) if init else None)
         with Progress(
             TextColumn("training"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
             TextColumn("loss {task.fields[loss]:.3f}"), TimeElapsedColumn(), transient=False,

@@ -109,7 +109,7 @@ SHIPPED = __import__("pathlib").Path(__file__).resolve().parents[2] / "assets" /
 @pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped model")
 def test_shipped_model_has_the_documented_io_and_segments_a_frame():
     seg = OnnxSegmenter(SHIPPED, threads=1)
-    assert seg.size == (320, 240)
+    assert seg.size == (640, 480)  # v2: camera resolution, no resizing
     assert SHIPPED.stat().st_size < 4 * 1024 * 1024
     rng = np.random.default_rng(0)
     img = rng.integers(40, 70, (480, 640, 3)).astype(np.uint8)  # dark asphalt-like noise
@@ -118,3 +118,13 @@ def test_shipped_model_has_the_documented_io_and_segments_a_frame():
     assert m.shape == (480, 640) and set(np.unique(m)) <= {int(c) for c in SegClass}
     assert (m[320:470, 302:310] == SegClass.MARKING).mean() > 0.5
     assert (m[320:470, 100:200] == SegClass.MARKING).mean() < 0.05
+
+
+def test_argmax_matches_numpy_including_ties():
+    from perception.cnn import _argmax0
+
+    rng = np.random.default_rng(1)
+    lg = rng.integers(0, 3, (4, 30, 40)).astype(np.float32)  # many ties: the first maximum must win
+    assert np.array_equal(_argmax0(lg), np.argmax(lg, axis=0).astype(np.uint8))
+    lg = rng.normal(size=(4, 30, 40)).astype(np.float32)
+    assert np.array_equal(_argmax0(lg), np.argmax(lg, axis=0))

@@ -32,6 +32,8 @@ def test_spec_is_validated():
         DatasetSpec(frames=1, appearance="night")
     with pytest.raises(ValueError):
         DatasetSpec(frames=0)
+    with pytest.raises(ValueError, match="cameras"):
+        DatasetSpec(frames=1, cameras="rear")
 
 
 def test_random_lots_and_poses_are_clear_of_vehicles():
@@ -73,3 +75,36 @@ def test_generate_writes_pairs_and_is_deterministic(tmp_path):
         a = cv2.imread(str(tmp_path / "a" / f["label"]), cv2.IMREAD_UNCHANGED)
         b = cv2.imread(str(tmp_path / "b" / f["label"]), cv2.IMREAD_UNCHANGED)
         assert np.array_equal(a, b)
+
+
+def test_patrol_cameras_render_the_side_pair_at_each_pose(tmp_path):
+    spec = DatasetSpec(frames=2, appearance="hard", size=(160, 120), seed=5, frames_per_lot=2, cameras="patrol")
+    meta = generate(spec, tmp_path / "p")
+    assert [f["camera"] for f in meta["frames"]] == ["left", "right"]
+    assert meta["frames"][0]["pose"] == meta["frames"][1]["pose"]
+    assert meta["cameras"] == ["left", "right"] and meta["spec"]["cameras"] == "patrol"
+    import cv2
+
+    a, b = (cv2.imread(str(tmp_path / "p" / f["image"])) for f in meta["frames"])
+    assert a.shape == (120, 160, 3) and not np.array_equal(a, b)  # two different views
+
+
+def test_poses_head_along_the_route_unless_turned():
+    from sim.lot import generate_lot
+
+    rng = np.random.default_rng(3)
+    lot = generate_lot(random_lot_params(rng), rng)
+    route = np.asarray(lot.route, float)
+
+    def off_route(poses):  # |yaw - route direction at the nearest route point| [rad], sign-free
+        out = []
+        for x, y, yaw in poses:
+            k = int(np.argmin(np.hypot(route[:, 0] - x, route[:, 1] - y)))
+            t = route[(k + 1) % len(route)] - route[k - 1]
+            out.append(abs(np.angle(np.exp(1j * (yaw - np.arctan2(t[1], t[0]))))))
+        return np.array(out)
+
+    along = off_route(_poses(lot, 40, rng, turn_prob=0.0, random_prob=0.0))
+    turned = off_route(_poses(lot, 40, rng, turn_prob=1.0, random_prob=0.0))
+    assert np.mean(along < 0.8) > 0.85
+    assert np.mean(np.abs(turned - np.pi / 2) < 0.8) > 0.85

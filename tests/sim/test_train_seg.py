@@ -58,3 +58,30 @@ def test_train_exports_a_model_with_the_fixed_io(tmp_path):
     write_model_card(card, summary, {"fake": ev})
     text = card.read_text()
     assert '`[1, 3, 48, 64]`' in text and "| fake |" in text
+
+
+def test_v2_starts_as_the_v1_model_on_the_pooled_image(tmp_path):
+    torch = pytest.importorskip("torch")
+    from perception.cnn import OnnxSegmenter
+    from sim.train_seg import build_model, export_onnx, load_v1_weights
+
+    torch.manual_seed(0)
+    v1 = build_model(refine=0)
+    with torch.no_grad():  # non-trivial batch-norm statistics, so the fused export differs from identity
+        for m in v1.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+    export_onnx(v1, tmp_path / "v1.onnx", (32, 24))
+    v2 = build_model(refine=8).eval()
+    load_v1_weights(v2, tmp_path / "v1.onnx")
+    x = torch.rand(1, 3, 48, 64)
+    with torch.no_grad():
+        ref = v1.eval()(torch.nn.functional.avg_pool2d(x, 2)).repeat_interleave(2, 2).repeat_interleave(2, 3)
+        got = v2(x)
+    assert got.shape == (1, 4, 48, 64)
+    assert torch.allclose(got, ref, atol=1e-4)
+    export_onnx(v2, tmp_path / "v2.onnx", (64, 48))
+    assert OnnxSegmenter(tmp_path / "v2.onnx").size == (64, 48)
+    with pytest.raises(ValueError, match="convs"):
+        load_v1_weights(build_model(channels=(8, 16, 32, 48), refine=8).e1, tmp_path / "v1.onnx")
