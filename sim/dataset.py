@@ -88,6 +88,23 @@ def random_lot_params(rng: np.random.Generator):
     return LotParams()
 
 
+def clearance_check(lot, margin: float = 0.8):
+    """``clear(p)``: True when the ground point p (x, y) [m] is at least ``margin`` outside every vehicle
+    and structure of ``lot`` (where a robot pose may be sampled)."""
+    boxes = [(np.asarray(v.center, float), v.yaw, v.length / 2 + margin, v.width / 2 + margin) for v in lot.vehicles]
+    boxes += [(np.asarray(s.center, float), s.yaw, s.size[0] / 2 + margin, s.size[1] / 2 + margin) for s in lot.statics]
+
+    def clear(p) -> bool:
+        for c, yaw, hl, hw in boxes:
+            d = np.asarray(p, float) - c
+            ca, sa = math.cos(yaw), math.sin(yaw)
+            if abs(ca * d[0] + sa * d[1]) < hl and abs(-sa * d[0] + ca * d[1]) < hw:
+                return False
+        return True
+
+    return clear
+
+
 def _poses(
     lot, n: int, rng: np.random.Generator, turn_prob: float = 0.55, random_prob: float = 0.0
 ) -> list[tuple[float, float, float]]:
@@ -95,16 +112,7 @@ def _poses(
     the route (± noise), turned towards the stalls with ``turn_prob``, or any heading with
     ``random_prob``."""
     route = np.asarray(lot.route, dtype=float)
-    boxes = [(v.center, v.yaw, v.length / 2 + 0.8, v.width / 2 + 0.8) for v in lot.vehicles]
-    boxes += [(s.center, s.yaw, s.size[0] / 2 + 0.8, s.size[1] / 2 + 0.8) for s in lot.statics]
-
-    def clear(p) -> bool:
-        for c, yaw, hl, hw in boxes:
-            d = p - c
-            ca, sa = math.cos(yaw), math.sin(yaw)
-            if abs(ca * d[0] + sa * d[1]) < hl and abs(-sa * d[0] + ca * d[1]) < hw:
-                return False
-        return True
+    clear = clearance_check(lot)
 
     out = []
     tries = 0

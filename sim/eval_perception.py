@@ -122,16 +122,9 @@ def patrol_poses(lot, n: int, rng: np.random.Generator) -> list[tuple[float, flo
     seg = np.roll(route, -1, axis=0) - route
     seg_len = np.linalg.norm(seg, axis=1)
     cum = np.r_[0.0, np.cumsum(seg_len)]
-    boxes = [(np.asarray(v.center), v.yaw, v.length / 2 + 0.8, v.width / 2 + 0.8) for v in lot.vehicles]
-    boxes += [(np.asarray(s.center), s.yaw, s.size[0] / 2 + 0.8, s.size[1] / 2 + 0.8) for s in lot.statics]
+    from sim.dataset import clearance_check
 
-    def clear(p) -> bool:
-        for c, yaw, hl, hw in boxes:
-            d = p - c
-            ca, sa = math.cos(yaw), math.sin(yaw)
-            if abs(ca * d[0] + sa * d[1]) < hl and abs(-sa * d[0] + ca * d[1]) < hw:
-                return False
-        return True
+    clear = clearance_check(lot)
 
     out, tries = [], 0
     while len(out) < n and tries < 200 * n:
