@@ -37,18 +37,24 @@ def backend_real_time_factor(physics_dt: float, sim_seconds: float) -> tuple[flo
     import numpy as np
 
     from robot.config import RobotConfig
-    from robot.lowlevel import LowLevelController
     from sim.backend import SimRobot
     from sim.robot_model import SCENE_XML_PATH
 
     cfg = RobotConfig()
     robot = SimRobot(SCENE_XML_PATH, cfg, np.random.default_rng(0), physics_dt=physics_dt)
+    return _drive_timed(robot, cfg, sim_seconds, 1.0, 0.3, time.thread_time)
+
+
+def _drive_timed(robot, cfg, sim_seconds: float, speed: float, steer: float, cpu_clock) -> tuple[float, float]:
+    """Drive ``robot`` through the low-level loops for ``sim_seconds``; (sim s per wall s, per CPU s)."""
+    from robot.lowlevel import LowLevelController
+
     ll = LowLevelController(cfg)
-    t0, c0 = time.perf_counter(), time.thread_time()
+    t0, c0 = time.perf_counter(), cpu_clock()
     while robot.clock() < sim_seconds:
         robot.sleep_until(ll.next_update_time())
-        robot.send(ll.update(robot.read(), 1.0, 0.3, robot.clock()))
-    wall, cpu = time.perf_counter() - t0, time.thread_time() - c0
+        robot.send(ll.update(robot.read(), speed, steer, robot.clock()))
+    wall, cpu = time.perf_counter() - t0, cpu_clock() - c0
     robot.close()
     return sim_seconds / wall, sim_seconds / cpu
 
@@ -91,7 +97,6 @@ def all_sensors_real_time_factor(sim_seconds: float) -> tuple[float, float]:
     may use more threads than one; the CPU figure counts them all."""
     import numpy as np
 
-    from robot.lowlevel import LowLevelController
     from sim.backend import SimRobot
     from sim.run import PHYSICS_DT as physics_dt
     from sim.sensors.factory import make_sensors
@@ -99,14 +104,7 @@ def all_sensors_real_time_factor(sim_seconds: float) -> tuple[float, float]:
     model, cfg = default_world()
     rng = np.random.default_rng(0)
     robot = SimRobot(model, cfg, rng, physics_dt=physics_dt, sensors=make_sensors(model, cfg, rng))
-    ll = LowLevelController(cfg)
-    t0, c0 = time.perf_counter(), time.process_time()
-    while robot.clock() < sim_seconds:
-        robot.sleep_until(ll.next_update_time())
-        robot.send(ll.update(robot.read(), 0.8, 0.2, robot.clock()))
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    robot.close()
-    return sim_seconds / wall, sim_seconds / cpu
+    return _drive_timed(robot, cfg, sim_seconds, 0.8, 0.2, time.process_time)
 
 
 def gl_renderer() -> str:
