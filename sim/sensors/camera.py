@@ -167,6 +167,7 @@ class CameraSensor:
         samples = int(model.vis.quality.offsamples)
         if msaa_samples is not None:
             model.vis.quality.offsamples = int(msaa_samples)  # read once, when the render context is made
+        self._msaa = int(msaa_samples) if msaa_samples is not None else samples
         try:
             self.renderer = mujoco.Renderer(model, height=src.height, width=src.width)
         finally:
@@ -240,6 +241,54 @@ class CameraSensor:
                 depth, self._map_x, self._map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT
             )
         return depth.copy()
+
+    def render_rgbd(self, data: mujoco.MjData, update: bool = True) -> tuple[np.ndarray, np.ndarray]:
+        """Noise-free RGB (H×W×3 uint8) and planar depth [m] (H×W float32) from ONE render pass.
+
+        A depth camera's colour and depth come from the same exposure; reading both buffers of one
+        ``mjr_render`` costs about half of :meth:`render_rgb` + :meth:`render_depth` on llvmpipe. The
+        depth buffer of the lit pass equals the one of MuJoCo's flat-colour depth pass wherever there is
+        geometry (tests/sim/test_sensors_camera.py); only the sky differs (far plane vs skybox), and the
+        sky is beyond the depth range. With multisampling the resolved depth is one sample's, a fraction of a
+        pixel off the pixel centre (a bias on slanted surfaces), so a multisampled camera renders twice.
+        """
+        r = self.renderer
+        if update:
+            self._update_scene(data)
+        ctx = getattr(r, "_mjr_context", None)
+        if self._msaa > 0 or ctx is None or not hasattr(r, "_rect") or not hasattr(r, "_scene"):
+            return self.render_rgb(data, update=False), self.render_depth(data, update=False)
+        if getattr(r, "_gl_context", None) is not None:
+            r._gl_context.make_current()
+        if self._depth_src is None:
+            self._depth_src = np.empty(self._rgb_src.shape[:2], dtype=np.float32)
+        mujoco.mjr_render(r._rect, r._scene, ctx)
+        mujoco.mjr_readPixels(self._rgb_src, self._depth_src, r._rect, ctx)
+        rgb, zbuf = self._rgb_src, self._depth_src
+        if getattr(r, "_gl_context", None) is not None:  # EGL/OSMesa/GLFW images are bottom-up
+            rgb, zbuf = np.flipud(rgb), np.flipud(zbuf)
+        depth = self._linear_depth(zbuf)
+        if self._distorted:
+            rgb = cv2.remap(rgb, self._map_x, self._map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            depth = cv2.remap(
+                depth, self._map_x, self._map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT
+            )
+        else:
+            rgb = rgb.copy()  # a frame must not alias the render buffer
+        return rgb, depth
+
+    def _linear_depth(self, zbuf: np.ndarray) -> np.ndarray:
+        """Reverse-Z depth-buffer values (``mjDEPTH_ZEROFAR``) to planar depth [m], as
+        ``mujoco.Renderer`` does it (float64 arithmetic, float32 result)."""
+        model = self.renderer.model
+        extent = model.stat.extent
+        znear = np.float32(model.vis.map.znear * extent)
+        zfar = np.float32(model.vis.map.zfar * extent)
+        c_coef = -(zfar + znear) / (zfar - znear)
+        d_coef = -(np.float32(2) * zfar * znear) / (zfar - znear)
+        c_coef = np.float32(-0.5) * c_coef - np.float32(0.5)
+        d_coef = np.float32(-0.5) * d_coef
+        return (float(d_coef) / (zbuf.astype(np.float64) + float(c_coef))).astype(np.float32)
 
     def render_segmentation(self, data: mujoco.MjData, update: bool = True) -> np.ndarray:
         """MuJoCo segmentation (H×W×2 int32: object id, object type; -1 = background), distortion applied."""
@@ -360,8 +409,11 @@ class CameraSensor:
     def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> CameraImage:
         """Render the camera now; ``stamp`` [s] goes into the image."""
         self._update_scene(data)
-        rgb = self._apply_photometric(self.render_rgb(data, update=False))
-        depth = self.depth_noise(self.render_depth(data, update=False)) if self.cfg.depth else None
+        if self.cfg.depth:
+            rgb, depth = self.render_rgbd(data, update=False)
+            rgb, depth = self._apply_photometric(rgb), self.depth_noise(depth)
+        else:
+            rgb, depth = self._apply_photometric(self.render_rgb(data, update=False)), None
         return CameraImage(
             stamp=stamp,
             name=self.name,

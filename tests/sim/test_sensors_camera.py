@@ -216,6 +216,29 @@ def test_image_carries_intrinsics_extrinsics_and_photometrics(world):
             s.close()
 
 
+@pytest.mark.parametrize("name", ["depth", "fisheyeish"])
+@pytest.mark.parametrize("msaa", [0, 4])
+def test_single_pass_rgbd_equals_separate_passes(world, name, msaa, monkeypatch):
+    """One lit pass gives the depth of MuJoCo's depth pass without multisampling; with it (a resolved
+    sample sits off the pixel centre) render_rgbd renders twice, so the result is the same either way."""
+    model, data, sensors = world
+    cam = CameraSensor(model, sensors[name].cfg, np.random.default_rng(0), msaa_samples=msaa)
+    passes = []
+    real = mujoco.mjr_render
+    monkeypatch.setattr(mujoco, "mjr_render", lambda *a: (passes.append(1), real(*a)))
+    try:
+        rgb, depth = cam.render_rgbd(data)
+        assert len(passes) == (1 if msaa == 0 else 2)
+        assert np.array_equal(rgb, cam.render_rgb(data))
+        ref = cam.render_depth(data)
+        near = (ref > 0.1) & (ref < 12.0)  # geometry in range (the sky differs: far plane vs skybox)
+        assert near.mean() > 0.5
+        assert np.allclose(depth[near], ref[near], rtol=1e-5, atol=1e-5)
+        assert not np.shares_memory(rgb, cam._rgb_src)
+    finally:
+        cam.close()
+
+
 def test_one_renderer_per_camera_reused(world, monkeypatch):
     model, data, _ = world
     made = []
