@@ -70,6 +70,11 @@ class SpotConfig:
     cluster_gap: tuple[float, float] = (0.3, 2.1)  # between the outer lines of neighbouring clusters
     row_extension_tol: float = 0.4  # closing line running on one pitch past a row's last line
     nms_iou: float = 0.3
+    # two pieces of one crossing line (occluded between them by parked cars) close a pair when they are
+    # this collinear: direction within collinear_angle_deg, the second piece within collinear_offset [m]
+    # of the first one's line
+    collinear_angle_deg: float = 4.0
+    collinear_offset: float = 0.2
 
 
 @dataclass(frozen=True, eq=False)
@@ -287,8 +292,11 @@ def _sections(lines: _Lines, i: int, j: int, cfg: SpotConfig) -> list[dict]:
     pj1 = lines.p0[j] + ((o + b1 * d - lines.p0[j]) @ lines.d[j]) * lines.d[j]
     bounds = [dict(ta=a0, tb=b0, pa=pi0, pb=pj0, closed=False, line=-1),
               dict(ta=a1, tb=b1, pa=pi1, pb=pj1, closed=False, line=-1)]
-    cuts = sorted((dict(ta=float(ta[k]), tb=float(tb[k]), pa=pa[k], pb=pb[k], closed=True, line=int(k))
-                   for k in np.nonzero(ok)[0]), key=lambda c: c["ta"] + c["tb"])
+    cuts = [dict(ta=float(ta[k]), tb=float(tb[k]), pa=pa[k], pb=pb[k], closed=True, line=int(k))
+            for k in np.nonzero(ok)[0]]
+    cuts += _split_cuts(lines, oka & (ta >= a0 - tol) & (ta <= a1 + tol) & ~ok, ta, pa,
+                        okb & (tb >= b0 - tol) & (tb <= b1 + tol) & ~ok, tb, pb, (i, j), cfg)
+    cuts.sort(key=lambda c: c["ta"] + c["tb"])
     inner = []
     for c in cuts:
         if abs(c["ta"] - a0) <= cfg.end_snap and abs(c["tb"] - b0) <= cfg.end_snap:
@@ -299,6 +307,27 @@ def _sections(lines: _Lines, i: int, j: int, cfg: SpotConfig) -> list[dict]:
             inner.append(c)
     seq = [bounds[0]] + [c for c in inner if bounds[0]["ta"] < c["ta"] < bounds[1]["ta"]] + [bounds[1]]
     return seq
+
+
+def _split_cuts(lines: _Lines, hit_a, ta, pa, hit_b, tb, pb, pair: tuple[int, int], cfg: SpotConfig) -> list[dict]:
+    """Crossings by one line seen in two collinear pieces, one piece on each line of the pair: the edge
+    line behind a row of parked cars is mapped only where it shows between them (around the ticks or
+    separators), so no single piece reaches both lines of a pair."""
+    ka = [k for k in np.nonzero(hit_a)[0] if k not in pair]
+    kb = [k for k in np.nonzero(hit_b)[0] if k not in pair]
+    if not ka or not kb:
+        return []
+    cos_tol = np.cos(np.radians(cfg.collinear_angle_deg))
+    out = []
+    for a in ka:
+        da, nrm = lines.d[a], np.array([-lines.d[a][1], lines.d[a][0]])
+        for b in kb:
+            if a == b or abs(float(lines.d[b] @ da)) < cos_tol:
+                continue
+            off = np.abs((np.array([lines.p0[b], lines.p1[b]]) - lines.p0[a]) @ nrm)
+            if off.max() <= cfg.collinear_offset:
+                out.append(dict(ta=float(ta[a]), tb=float(tb[b]), pa=pa[a], pb=pb[b], closed=True, line=int(a)))
+    return out
 
 
 def _quad(c0: dict, c1: dict) -> np.ndarray:

@@ -92,6 +92,20 @@ def pixel_to_ground(uv: np.ndarray, intr: CameraIntrinsics, mount: Mount) -> np.
     return out
 
 
+def ground_depth_map(intr: CameraIntrinsics, mount: Mount) -> np.ndarray:
+    """(H,W) float32 optical-axis depth [m] at which each pixel's ray meets the ground z = 0 of
+    ``base_link`` (what a depth camera sees of a flat, empty lot); inf at and above the horizon."""
+    vs, us = np.mgrid[0 : intr.height, 0 : intr.width]
+    rays = pixel_rays(np.column_stack((us.ravel(), vs.ravel())), intr)  # (x_n, y_n, 1): depth = ray scale
+    r_opt, _ = camera_extrinsics(mount)
+    dz = rays @ r_opt[:, 2]  # base-frame z of each ray
+    out = np.full(len(dz), np.inf)
+    down = dz < -1e-12
+    out[down] = -mount.translation[2] / dz[down]
+    out[out <= 0.0] = np.inf
+    return out.reshape(intr.height, intr.width).astype(np.float32)
+
+
 def ground_homography(intr: CameraIntrinsics, mount: Mount) -> np.ndarray:
     """3x3 H with ``[u, v, 1] ~ H @ [x, y, 1]``: ground (x, y) [m] on z = 0 to *undistorted* pixels [px].
 

@@ -18,7 +18,7 @@ from typing import Any, Callable, Protocol, Sequence, runtime_checkable
 import cv2
 import numpy as np
 
-from perception.camera import BevSpec, BevWarper
+from perception.camera import BevSpec, BevWarper, ground_depth_map
 from perception.clustering import ClusterConfig, cluster_fragments, snap_junctions
 from perception.geometry import CameraIntrinsics, Mount
 from perception.lines import HoughConfig, detect_fragments, fragment_components, refine_lines
@@ -60,6 +60,11 @@ class PerceptionConfig:
     clustering: ClusterConfig = ClusterConfig()
     warp_method: str = "auto"
     refine: bool = True
+    # With a depth image, marking pixels whose depth is shorter than the ground's along the same ray by
+    # more than ground_rel × ground depth + ground_abs [m] lie on something above the ground (a vehicle's
+    # bodywork, a kerb face): IPM would smear them across the lot, so they are dropped. None: off.
+    ground_rel: float | None = 0.15
+    ground_abs: float = 0.10
 
 
 @dataclass(frozen=True, eq=False)
@@ -124,6 +129,25 @@ class Pipeline:
             self._geometry_key = key
         return self._warper, self._filter
 
+    def _on_ground(self, mask, intrinsics: CameraIntrinsics, mount: Mount, depth) -> np.ndarray:
+        """uint8 0/255 image of the marking pixels, less those the depth image puts above the ground."""
+        marking = cv2.compare(mask, int(SegClass.MARKING), cv2.CMP_EQ)
+        rel = self.config.ground_rel
+        if rel is None or depth is None or np.shape(depth) != mask.shape:
+            return marking
+        key = (intrinsics, mount)
+        if key != getattr(self, "_ground_key", None):
+            self._ground = ground_depth_map(intrinsics, mount).ravel()
+            self._ground_key = key
+        idx = np.flatnonzero(marking)
+        if len(idx) == 0:
+            return marking
+        d = np.asarray(depth).ravel()[idx]
+        limit = self._ground[idx] * np.float32(1.0 - rel) - np.float32(self.config.ground_abs)
+        off = (d > 0.0) & (d < limit)  # NaN and invalid (0) depth compare False: kept
+        marking.ravel()[idx[off]] = 0
+        return marking
+
     def _vehicles(self, mask, intrinsics, mount, depth) -> tuple[Footprint, ...]:
         if self.vehicle_detector is None:
             return ()
@@ -170,7 +194,8 @@ class Pipeline:
             mask_intr = intrinsics.scaled(mask.shape[1], mask.shape[0])
         warper, mask_filter = self._geometry(mask_intr, mount)
         footprints = clock.run("vehicles", self._vehicles, mask, intrinsics, mount, depth)  # 2. 3D vehicles
-        bev = clock.run("ipm", warper.warp, cv2.compare(mask, int(SegClass.MARKING), cv2.CMP_EQ))  # 3. IPM
+        marking = clock.run("ground", self._on_ground, mask, mask_intr, mount, depth)  # 2b. depth check
+        bev = clock.run("ipm", warper.warp, marking)  # 3. IPM
         filtered, blobs = clock.run("filter", mask_filter.apply_labelled, bev)  # 4. mask filter
         fragments = clock.run("hough", detect_fragments, filtered, spec, self.config.hough)  # 5. PPHT
         lines = clock.run("cluster", self._cluster, fragments, blobs)  # 6. pose-based line clustering

@@ -132,6 +132,10 @@ class StackSnapshot:
     vehicles: tuple[Footprint, ...]
     path: np.ndarray  # (N, 4): t, x, y, yaw of the estimated base_link pose
     faults: tuple[tuple[float, str, str], ...]
+    # (N, 4) the EKF's own pose at the same ticks: dead reckoning when SLAM runs (the EKF then fuses no
+    # GNSS), the GNSS-fused estimate otherwise; ``path`` is the same without SLAM
+    ekf_path: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    slam: bool = False
 
 
 class Stack:
@@ -195,6 +199,7 @@ class Stack:
         self._wheel_speed: float | None = None
         self._steer: float | None = None
         self._path: list[tuple[float, float, float, float]] = []
+        self._ekf_path: list[tuple[float, float, float, float]] = []
         self.perception_frames = 0
 
     # ----------------------------------------------------------------------------- components
@@ -254,6 +259,8 @@ class Stack:
         cmd = self._control(frame, pose, now)  # 4. control
         self.timing.add("control", time.perf_counter() - t3)
         self._path.append((now, pose.x, pose.y, pose.yaw))
+        odom = self.ekf.pose()
+        self._ekf_path.append((now, odom.x, odom.y, odom.yaw))
         self.rec.log_pose("estimated", pose)
         return cmd
 
@@ -346,6 +353,8 @@ class Stack:
             vehicles=tuple(self.tracks.vehicles()),
             path=np.asarray(self._path, dtype=float).reshape(-1, 4),
             faults=tuple(self.faults.entries),
+            ekf_path=np.asarray(self._ekf_path, dtype=float).reshape(-1, 4),
+            slam=self.slam is not None,
         )
 
 

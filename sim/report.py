@@ -86,6 +86,15 @@ def occupancy_table(metrics: dict) -> str:
     return "\n".join(rows)
 
 
+def _dead_reckoning_line(metrics: dict) -> list[str]:
+    loc = metrics.get("localisation", {})
+    dr = loc.get("dead_reckoning")
+    if not dr:
+        return []
+    return [f"Dead reckoning alone (the EKF on odometry and IMU): ATE RMSE {_f(dr.get('ate_rmse_m'))} m, final drift "
+            f"{_f(dr.get('final_drift_m'))} m; SLAM is {_f(loc.get('ate_improvement'), 1)}× better."]
+
+
 def report_markdown(scenario, metrics: dict, result) -> str:
     mk = metrics.get("markings", {})
     loc = metrics.get("localisation", {}).get("stack", {})
@@ -121,6 +130,7 @@ def report_markdown(scenario, metrics: dict, result) -> str:
         "",
         f"ATE RMSE {_f(loc.get('ate_rmse_m'))} m, heading RMSE {_f(loc.get('heading_rmse_rad'), 4)} rad, final drift "
         f"{_f(loc.get('final_drift_m'))} m; cross-track RMSE (true path vs route) {_f(ctl.get('cross_track_rmse_m'))} m.",
+        *_dead_reckoning_line(metrics),
         "",
         "## Where the time went",
         "",

@@ -128,9 +128,15 @@ def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:
     metrics = score_files(map_path, gt_path)
     tr, path = result.truth, result.snapshot.path
     if len(tr) and len(path):
-        metrics["localisation"] = {
-            "stack": localisation_metrics(tr[:, 1:4], path[:, 1:4], t_true=tr[:, 0], t_est=path[:, 0]),
-        }
+        loc = {"stack": localisation_metrics(tr[:, 1:4], path[:, 1:4], t_true=tr[:, 0], t_est=path[:, 0])}
+        ekf = result.snapshot.ekf_path
+        if result.snapshot.slam and len(ekf):
+            # with SLAM the EKF fuses odometry and IMU only: the dead-reckoning baseline of DESIGN.md §12
+            dr = localisation_metrics(tr[:, 1:4], ekf[:, 1:4], t_true=tr[:, 0], t_est=ekf[:, 0])
+            loc["dead_reckoning"] = dr
+            a, b = loc["stack"]["ate_rmse_m"], dr["ate_rmse_m"]
+            loc["ate_improvement"] = (b / a) if a and b is not None else None
+        metrics["localisation"] = loc
     stack = result.stack
     if len(tr):
         metrics["control"] = control_metrics(positions=tr[:, 1:3], path=stack.patrol.path.points)

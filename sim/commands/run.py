@@ -83,6 +83,7 @@ def summary(result, out, console) -> None:
         ("markings recall / precision", f"{f(mk['recall'])} / {f(mk['precision'])}"),
         ("endpoint error median [m]", f(mk["endpoint_error_median_m"])),
         ("ATE RMSE [m]", f(loc.get("ate_rmse_m"))),
+        ("dead-reckoning ATE RMSE [m]", f(m.get("localisation", {}).get("dead_reckoning", {}).get("ate_rmse_m"))),
         ("cross-track RMSE [m]", f(m.get("control", {}).get("cross_track_rmse_m"))),
         ("sim / wall time [s]", f"{result.sim_time:.1f} / {result.wall_time:.1f}"),
         ("real-time factor", f(result.real_time_factor, 2)),

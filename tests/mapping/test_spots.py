@@ -149,6 +149,19 @@ def test_parallel_row():
         assert float((s.entrance.mean(axis=0) - o) @ v) == pytest.approx(2.5, abs=0.1)
 
 
+@pytest.mark.parametrize("heading", [0.0, 2.5])
+def test_parallel_row_behind_parked_cars(heading):
+    """The edge line is mapped only within ~1.2 m of each tick (parked cars hide the rest)."""
+    lines, truth = parallel_row((0, 0), heading, 4)
+    (e0, e1), ticks = lines[0], lines[1:]
+    u = (np.asarray(e1) - e0) / np.linalg.norm(np.asarray(e1) - e0)
+    pieces = [(np.asarray(a) - 1.2 * u, np.asarray(a) + 1.2 * u) for a, _ in ticks]
+    found = _check((ticks + pieces, truth), seed=7)
+    o, _, v = _frame((0, 0), heading)
+    for s in found:
+        assert float((s.entrance.mean(axis=0) - o) @ v) == pytest.approx(2.5, abs=0.1)
+
+
 def test_cluster_2x2():
     _check(cluster((4, 4), 0.9), seed=7)
 

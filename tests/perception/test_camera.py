@@ -8,6 +8,7 @@ from perception.camera import (
     BevWarper,
     camera_extrinsics,
     depth_to_points,
+    ground_depth_map,
     ground_homography,
     pixel_to_ground,
     project_points,
@@ -153,3 +154,18 @@ def test_warper_methods_agree_and_mark_view():
     assert not a.valid[-1, 250]  # 1 m ahead is below the lower image edge
     with pytest.raises(ValueError):
         BevWarper(INTR_DIST, MOUNT, method="perspective")
+
+
+@pytest.mark.parametrize("intr", [INTR, INTR_DIST], ids=["pinhole", "distorted"])
+def test_ground_depth_map_is_the_depth_of_the_ground_points(intr):
+    small = intr.scaled(64, 48)
+    g = ground_depth_map(small, MOUNT_TILTED)
+    assert g.shape == (48, 64) and g.dtype == np.float32
+    vs, us = np.mgrid[0:48, 0:64]
+    ground = pixel_to_ground(np.column_stack((us.ravel(), vs.ravel())).astype(float), small, MOUNT_TILTED)
+    sky = np.isnan(ground[:, 0])
+    assert sky.any() and not sky.all()
+    assert np.isinf(g.ravel()[sky]).all()
+    r_opt, t_opt = camera_extrinsics(MOUNT_TILTED)
+    z = (np.column_stack((ground[~sky], np.zeros((~sky).sum()))) @ r_opt.T + t_opt)[:, 2]
+    np.testing.assert_allclose(g.ravel()[~sky], z, rtol=1e-5)

@@ -89,7 +89,7 @@ def test_result_contents_and_timing(run):
     assert res.mask.shape == rgb.shape[:2] and (res.mask == SegClass.MARKING).any()
     assert res.bev.shape == PerceptionConfig().bev.shape
     assert res.fragments.ndim == 3 and res.fragments.shape[1:] == (2, 2)
-    stages = {"segment", "vehicles", "ipm", "filter", "hough", "cluster", "refine", "guidelines", "total"}
+    stages = {"segment", "vehicles", "ground", "ipm", "filter", "hough", "cluster", "refine", "guidelines", "total"}
     assert stages <= set(res.timing)
     assert all(v >= 0.0 for v in res.timing.values())
     assert res.footprints == () and res.guidelines == ()
@@ -149,3 +149,22 @@ def test_optional_detector_slots_and_bad_input():
     assert res.lines == ()  # plain asphalt: no lines
     with pytest.raises(ValueError):
         pipe.step(rgb[:240], INTR, LEVEL)
+
+
+def test_depth_drops_marking_pixels_above_the_ground(run):
+    """Marking-class pixels on something raised (the depth is shorter than the ground's) are not mapped;
+    those on the ground, or without valid depth, are."""
+    from perception.camera import ground_depth_map
+
+    mount, _, rgb, pipe, res = run
+    depth = ground_depth_map(INTR, mount).copy()
+    depth[~np.isfinite(depth)] = 0.0
+    flat = pipe.step(rgb, INTR, mount, depth)
+    assert [(s.p0, s.p1) for s in flat.lines] == [(s.p0, s.p1) for s in res.lines]  # a flat lot: no change
+    raised = depth * np.float32(0.6)  # everything seen is on a surface well above the ground
+    lifted = pipe.step(rgb, INTR, mount, raised)
+    assert lifted.lines == () and not lifted.bev.any()
+    invalid = pipe.step(rgb, INTR, mount, np.zeros_like(depth))  # no depth readings: nothing is dropped
+    assert len(invalid.lines) == len(res.lines)
+    off = Pipeline(PerceptionConfig(ground_rel=None), ClassicalSegmenter()).step(rgb, INTR, mount, raised)
+    assert len(off.lines) == len(res.lines)

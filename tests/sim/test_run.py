@@ -49,6 +49,9 @@ def test_short_run_metrics_are_plausible_and_independently_reproduced(short_run)
     assert m["run"]["sim_time_s"] == pytest.approx(25.0, abs=0.01)
     loc = m["localisation"]["stack"]
     assert loc["ate_rmse_m"] < 0.3 and loc["heading_rmse_rad"] < 0.05
+    dr = m["localisation"]["dead_reckoning"]  # the SLAM-free baseline, from the same run
+    assert dr["n"] == loc["n"] and dr["ate_rmse_m"] > 0
+    assert m["localisation"]["ate_improvement"] == pytest.approx(dr["ate_rmse_m"] / loc["ate_rmse_m"])
     assert m["control"]["cross_track_rmse_m"] < 0.3
     assert m["markings"]["n_mapped"] > 0 and m["markings"]["precision"] > 0.3
     theirs = independent_score(out / "map.geojson", out / "groundtruth.geojson")
