@@ -62,9 +62,10 @@ class PerceptionConfig:
     refine: bool = True
     # With a depth image, marking pixels whose depth is shorter than the ground's along the same ray by
     # more than ground_rel × ground depth + ground_abs [m] lie on something above the ground (a vehicle's
-    # bodywork, a kerb face): IPM would smear them across the lot, so they are dropped. None: off.
-    ground_rel: float | None = 0.15
-    ground_abs: float = 0.10
+    # bodywork, the top of a 0.15 m kerb: 14 % short seen from 1.1 m): IPM would move them metres away,
+    # so they are dropped. 0.08 is 2.4 σ of the D455's depth noise at 8 m (§6). None: off.
+    ground_rel: float | None = 0.08
+    ground_abs: float = 0.05
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,6 +119,7 @@ class Pipeline:
         if config.refine:  # junctions are snapped after the refit instead
             self._clustering = replace(self._clustering, snap_junctions=False)
         self._geometry_key: tuple | None = None
+        self._dilate_kernel = np.ones((5, 5), np.uint8)
 
     def _geometry(self, intrinsics: CameraIntrinsics, mount: Mount) -> tuple[BevWarper, MaskFilter]:
         """BEV warper and mask filter for this camera, rebuilt only when intrinsics or mount change."""
@@ -137,15 +139,19 @@ class Pipeline:
             return marking
         key = (intrinsics, mount)
         if key != getattr(self, "_ground_key", None):
-            self._ground = ground_depth_map(intrinsics, mount).ravel()
+            g = ground_depth_map(intrinsics, mount)
+            self._ground_limit = g * np.float32(1.0 - rel) - np.float32(self.config.ground_abs)
             self._ground_key = key
-        idx = np.flatnonzero(marking)
-        if len(idx) == 0:
+        if not marking.any():
             return marking
-        d = np.asarray(depth).ravel()[idx]
-        limit = self._ground[idx] * np.float32(1.0 - rel) - np.float32(self.config.ground_abs)
-        off = (d > 0.0) & (d < limit)  # NaN and invalid (0) depth compare False: kept
-        marking.ravel()[idx[off]] = 0
+        d = np.asarray(depth, dtype=np.float32)
+        off = ((d > 0.0) & (d < self._ground_limit)).view(np.uint8)  # NaN / invalid (0) compare False
+        # Invalid depth (flying pixels at the edges of a kerb top, far-range dropouts) next to raised
+        # pixels counts as raised too; invalid depth elsewhere keeps the pixel.
+        near = cv2.dilate(off, self._dilate_kernel)
+        invalid = ~((d > 0.0) & np.isfinite(d))
+        drop = off.astype(bool) | (invalid & near.astype(bool))
+        marking[drop] = 0
         return marking
 
     def _vehicles(self, mask, intrinsics, mount, depth) -> tuple[Footprint, ...]:

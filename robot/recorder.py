@@ -25,7 +25,10 @@ CLASS_COLORS = {
 
 
 class NullRecorder:
-    """Does nothing, with the recorder's interface."""
+    """Does nothing, with the recorder's interface. ``active`` tells callers whether logging anything is
+    worth computing."""
+
+    active = False
 
     def set_time(self, t: float) -> None:
         pass
@@ -64,6 +67,8 @@ class RerunRecorder(NullRecorder):
     leaves no half-written recording. Images are kept small enough for a whole patrol: each camera and
     the BEV are logged at most ``image_rate_hz``, at half resolution, RGB as JPEG.
     """
+
+    active = True
 
     def __init__(self, path: str | Path, application_id: str = "spr-twin", image_rate_hz: float = 1.0) -> None:
         import rerun as rr

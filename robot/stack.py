@@ -69,6 +69,9 @@ class LocalisationSettings(Strict):
 
 class MappingSettings(Strict):
     spot_period: float = Field(2.0, gt=0.0, description="[s] re-detect spots from the map this often")
+    live_spots: bool = Field(
+        False, description="re-detect spots every spot_period even when no recorder shows them "
+        "(they are always detected when a snapshot is taken)")
     min_support: int = Field(2, ge=1, description="map segments seen fewer times are not used for spots")
     occupancy_overlap: float = Field(0.2, gt=0.0, lt=1.0, description="vehicle/spot overlap fraction for occupied")
     occupancy: Literal["footprints", "lrf", "fused"] = Field(
@@ -251,8 +254,9 @@ class Stack:
             self._perceive(frame, pose)  # 2.+3. perception and mapping
             self._last_perception = now
         t2 = time.perf_counter()
-        if now - self._last_spots >= self.cfg.mapping.spot_period:
-            self.update_spots()  # 3b. spots from the map
+        live = getattr(self.rec, "active", True) or self.cfg.mapping.live_spots
+        if live and now - self._last_spots >= self.cfg.mapping.spot_period:
+            self.update_spots()  # 3b. spots from the map (for whoever watches; snapshot() detects anyway)
             self._last_spots = now
         t3 = time.perf_counter()
         self.timing.add("spots", t3 - t2)
@@ -308,6 +312,8 @@ class Stack:
     def update_spots(self) -> None:
         segs = self.line_map.segments(min_support=self.cfg.mapping.min_support)
         self.spots = detect_spots(segs, self.spot_config)
+        if not getattr(self.rec, "active", True):
+            return
         self.rec.log_map(
             [np.array([s.p0, s.p1]) for s in segs],
             [(s.polygon, o) for s, o in zip(self.spots, self.occupancy()[0])],

@@ -168,3 +168,21 @@ def test_depth_drops_marking_pixels_above_the_ground(run):
     assert len(invalid.lines) == len(res.lines)
     off = Pipeline(PerceptionConfig(ground_rel=None), ClassicalSegmenter()).step(rgb, INTR, mount, raised)
     assert len(off.lines) == len(res.lines)
+
+
+def test_invalid_depth_next_to_raised_pixels_counts_as_raised():
+    """A kerb top far away: its pixels have no depth (edge / range dropouts) but the kerb face beside
+    them is valid and raised; paint-coloured pixels there go, invalid pixels amid ground stay."""
+    from perception.camera import ground_depth_map
+
+    pipe = Pipeline(PerceptionConfig(), ClassicalSegmenter())
+    depth = ground_depth_map(INTR, LEVEL).copy()
+    depth[~np.isfinite(depth)] = 0.0
+    mask = np.zeros((480, 640), np.uint8)
+    mask[302:304, 100:300] = SegClass.MARKING  # kerb top, depth invalid
+    mask[300:304, 400:600] = SegClass.MARKING  # paint, depth invalid, ground around
+    depth[300:304, :] = 0.0
+    depth[304:306, 100:300] *= 0.7  # the kerb face below its top: raised
+    out = pipe._on_ground(mask, INTR, LEVEL, depth)
+    assert not out[302:304, 100:300].any()
+    assert out[300:304, 400:600].all()
