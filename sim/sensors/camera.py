@@ -350,6 +350,22 @@ class CameraSensor:
             self._xn = ((np.arange(w, dtype=np.float32) - intr.cx) / intr.fx)[None, :]
             self._yn = ((np.arange(h, dtype=np.float32) - intr.cy) / intr.fy)[:, None]
         self._r2 = (1.0 + self._xn**2 + self._yn**2).astype(np.float32)
+        # Full-image copies of xn, yn: a broadcast (1×W or H×1) operand makes a ufunc several times slower.
+        self._xn_img = np.ascontiguousarray(np.broadcast_to(self._xn, shape), dtype=np.float32)
+        self._yn_img = np.ascontiguousarray(np.broadcast_to(self._yn, shape), dtype=np.float32)
+        # Dropout test u >= pdrop[i] as i < k(u), k(u) = #{table entries <= u}: exact because the table is
+        # non-decreasing in depth (checked), and it saves a table look-up per pixel and frame.
+        lut = self._lut_pdrop
+        self._dbank_uidx = (
+            np.searchsorted(lut, self._dbank_uniform, side="right").astype(np.intp)
+            if np.all(lut[1:] >= lut[:-1])
+            else None
+        )
+        # Scratch images reused by every frame: 4 float32, 3 bool, 1 LUT index image (intp: np.take's type).
+        self._dbuf_shape = tuple(shape)
+        self._dbuf_f = tuple(np.empty(shape, np.float32) for _ in range(4))
+        self._dbuf_b = tuple(np.empty(shape, np.bool_) for _ in range(3))
+        self._dbuf_idx = np.empty(shape, np.intp)
 
     def _bank(self, bank: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
         off = int(self.rng.integers(0, self._dnoise_len))
@@ -360,48 +376,96 @@ class CameraSensor:
 
         Per-pixel noise is read from banks of N(0,1) and U(0,1) samples drawn once from the sensor's
         generator, at a random offset per frame (cheap, seeded, different every frame).
+
+        Every step is the plain float32 formula in the same operation order (bit-identical results, see
+        tests/sim/test_sensors_camera.py), computed in place in scratch buffers made once per image size.
         """
         m = self.depth_model
         z = np.ascontiguousarray(depth, dtype=np.float32)
-        if getattr(self, "_dnoise_len", None) != z.size:
+        if getattr(self, "_dnoise_len", None) != z.size or self._dbuf_shape != z.shape:
             self._depth_tables(z.shape)
-        valid = (z >= m.z_min) & (z <= m.z_max)
-        # Depth edges (flying pixels): relative jump to a 4-neighbour.
-        jump = np.zeros_like(valid)
+        t0, t1, t2, t3 = self._dbuf_f
+        keep, bad, tmp = self._dbuf_b
+        idx = self._dbuf_idx
+        # Valid range (False for NaN).
+        np.greater_equal(z, np.float32(m.z_min), out=keep)
+        np.less_equal(z, np.float32(m.z_max), out=tmp)
+        keep &= tmp
+        # Depth edges (flying pixels): relative jump |za - zb| > edge_rel_jump min(za, zb) to a 4-neighbour.
+        # Neighbour pairs as flat contiguous slices: (p, p + 1) and (p, p + w); a (p, p + 1) pair across a
+        # row end is no neighbour pair and is cleared.
+        w = z.shape[1]
+        n = z.size
+        zf, badf, tmpf = z.reshape(-1), bad.reshape(-1), tmp.reshape(-1)
+        d, lo = t0.reshape(-1), t1.reshape(-1)
         thr = np.float32(m.edge_rel_jump)
-        dzx = np.abs(z[:, 1:] - z[:, :-1]) > thr * np.minimum(z[:, 1:], z[:, :-1])
-        dzy = np.abs(z[1:, :] - z[:-1, :]) > thr * np.minimum(z[1:, :], z[:-1, :])
-        jump[:, 1:] |= dzx
-        jump[:, :-1] |= dzx
-        jump[1:, :] |= dzy
-        jump[:-1, :] |= dzy
+        bad.fill(False)
+        for k in (1, w):
+            za, zb, dk, lok, jump = zf[k:], zf[:-k], d[: n - k], lo[: n - k], tmpf[: n - k]
+            np.subtract(za, zb, out=dk)
+            np.abs(dk, out=dk)
+            np.minimum(za, zb, out=lok)
+            lok *= thr
+            np.greater(dk, lok, out=jump)
+            if k == 1:
+                jump[w - 1 :: w] = False
+            badf[k:] |= jump
+            badf[:-k] |= jump
+        np.invert(bad, out=bad)
+        keep &= bad
         # Grazing incidence. With P = z (xn, yn, 1) and gu = dz/dxn, gv = dz/dyn, the surface normal is
         # n ∝ (-gu, -gv, gu xn + gv yn + z) and cos(incidence) = z / (|n| |(xn, yn, 1)|).
+        # gu, gv = np.gradient(z) * (fx, fy): central differences d / 2, one-sided d on the border. The
+        # border d is doubled and everything scaled by f / 2: power-of-two factors, so d / 2 * f exactly.
         intr = self.intrinsics
-        gu = np.gradient(z, axis=1) * np.float32(intr.fx)
-        gv = np.gradient(z, axis=0) * np.float32(intr.fy)
-        nz = gu * self._xn + gv * self._yn + z
-        n2 = gu * gu + gv * gv + nz * nz
-        c2 = np.float32(m.grazing_cos**2)
-        grazing = z * z < c2 * n2 * self._r2
-        idx = (np.minimum(np.maximum(z, 0.0), m.z_max + _LUT_STEP) * np.float32(1.0 / _LUT_STEP)).astype(
-            np.int32
-        )
-        keep = (
-            valid
-            & ~jump
-            & ~grazing
-            & (self._bank(self._dbank_uniform, z.shape) >= np.take(self._lut_pdrop, idx))
-        )
-        noisy = np.take(self._lut_sigma, idx)
+        gu, gv, nz, scratch = t0, t1, t2, t3
+        for g, k, f in ((gu, 1, intr.fx), (gv, w, intr.fy)):
+            gf = g.reshape(-1)
+            np.subtract(zf[2 * k :], zf[: -2 * k], out=gf[k:-k])
+            g2, z2 = (g, z) if k == 1 else (g.T, z.T)  # border: first/last column (row)
+            np.subtract(z2[:, 1], z2[:, 0], out=g2[:, 0])
+            np.subtract(z2[:, -1], z2[:, -2], out=g2[:, -1])
+            g2[:, 0] *= np.float32(2.0)
+            g2[:, -1] *= np.float32(2.0)
+            g *= np.float32(f) * np.float32(0.5)
+        np.multiply(gu, self._xn_img, out=nz)
+        np.multiply(gv, self._yn_img, out=scratch)
+        nz += scratch
+        nz += z
+        np.multiply(gu, gu, out=gu)
+        np.multiply(gv, gv, out=gv)
+        gu += gv
+        np.multiply(nz, nz, out=nz)
+        gu += nz  # |n|^2
+        gu *= np.float32(m.grazing_cos**2)
+        gu *= self._r2
+        np.multiply(z, z, out=gv)
+        np.less(gv, gu, out=bad)  # grazing
+        np.invert(bad, out=bad)
+        keep &= bad
+        # Look-up tables at 1 mm steps. Pixels outside [z_min, z_max] are dropped anyway: their index is
+        # only kept inside the tables (upper clamp before the cast, lower clamp by np.take).
+        np.minimum(z, np.float32(m.z_max + _LUT_STEP), out=scratch)
+        scratch *= np.float32(1.0 / _LUT_STEP)
+        np.copyto(idx, scratch, casting="unsafe")
+        # Range-dependent dropout (the uniform bank is read before the normal bank).
+        if self._dbank_uidx is not None:
+            np.less(idx, self._bank(self._dbank_uidx, z.shape), out=bad)
+        else:
+            np.take(self._lut_pdrop, idx, out=scratch, mode="clip")
+            np.greater_equal(self._bank(self._dbank_uniform, z.shape), scratch, out=bad)
+        keep &= bad
+        # Bias and range-dependent noise, quantisation; 0 where invalid.
+        noisy = np.take(self._lut_sigma, idx, mode="clip")
         noisy *= self._bank(self._dbank_normal, z.shape)
-        noisy += np.take(self._lut_bias, idx)
+        np.take(self._lut_bias, idx, out=scratch, mode="clip")
+        noisy += scratch
         noisy += z
         if m.quantum > 0:
             noisy *= np.float32(1.0 / m.quantum)
             np.rint(noisy, out=noisy)
             noisy *= np.float32(m.quantum)
-        np.maximum(noisy, 0.0, out=noisy)
+        np.maximum(noisy, np.float32(0.0), out=noisy)
         noisy *= keep
         return noisy
 

@@ -2,8 +2,9 @@
 
 Beams leave the site ``spr/lidar`` (site frame = sensor body frame) in its x–y plane, beam angle measured
 from site x about site z, cast with one ``mujoco.mj_multiRay`` per scan. The robot's own geoms are
-never hit: the site's body is excluded in the ray call and any ray that still hits a robot geom (a
-wheel, a knuckle: another body of the robot) is continued past it.
+never hit: the site's body is excluded in the ray call, geom groups holding only robot geoms are
+dropped by ``geomgroup``, and any ray that still hits a robot geom (one in a group shared with the
+world) is continued past it.
 """
 
 from __future__ import annotations
@@ -30,8 +31,29 @@ def beam_angles(fov_deg: float, resolution_deg: float) -> tuple[float, float, in
     return -0.5 * inc * (n - 1), inc, n
 
 
+def robot_only_groups(model: mujoco.MjModel, robot_geom: np.ndarray) -> np.ndarray | None:
+    """``geomgroup`` mask for ``mj_ray``/``mj_multiRay`` that drops every geom group holding only robot geoms.
+
+    A group is dropped only if no other geom is in it (MuJoCo clamps a geom's group to 0..mjNGROUP-1, and
+    never drops planes and height fields by group), so the mask removes robot geoms and nothing else; robot
+    geoms in a shared group (say group 0) stay visible to MuJoCo and are passed through by the caster.
+    None when no group can be dropped. sim.robot_model puts the robot in groups 1–3, the lot is group 0.
+    """
+    group = np.clip(model.geom_group, 0, mujoco.mjNGROUP - 1)
+    mask = np.ones(mujoco.mjNGROUP, dtype=np.uint8)
+    for k in range(mujoco.mjNGROUP):
+        in_k = group == k
+        if in_k.any() and not (in_k & ~robot_geom).any():
+            mask[k] = 0
+    return mask if not mask.all() else None
+
+
 class PlanarRayCaster:
-    """Casts a fixed fan of rays in a site's x–y plane; preallocates every buffer once."""
+    """Casts a fixed fan of rays in a site's x–y plane; preallocates every buffer once.
+
+    Robot geoms are removed by MuJoCo through ``geomgroup`` where their groups hold only robot geoms
+    (:func:`robot_only_groups`); any robot geom a ray still hits is passed through in a Python loop.
+    """
 
     MAX_PASSES = 4  # robot geoms a single ray may pass through
 
@@ -52,6 +74,7 @@ class PlanarRayCaster:
         self.robot_geom = (
             (model.body_rootid[model.geom_bodyid] == root) if body > 0 else np.zeros(model.ngeom, bool)
         )
+        self.geomgroup = robot_only_groups(model, self.robot_geom)
         self._vec = np.empty(3 * n)
         self._dist = np.empty(n)
         self._geomid = np.empty(n, dtype=np.int32)
@@ -67,9 +90,9 @@ class PlanarRayCaster:
         rot = data.site_xmat[self.site_id].reshape(3, 3)
         origin = data.site_xpos[self.site_id].copy()
         dirs = self.local_dirs @ rot.T
-        self._vec[:] = dirs.ravel()
+        self._vec.reshape(self.n, 3)[:] = dirs
         mujoco.mj_multiRay(
-            model, data, origin, self._vec, None, 1, self.exclude_body,
+            model, data, origin, self._vec, self.geomgroup, 1, self.exclude_body,
             self._geomid, self._dist, self._normal, self.n, self.cutoff,
         )  # fmt: skip
         dist, gid = self._dist.copy(), self._geomid.copy()
@@ -81,8 +104,9 @@ class PlanarRayCaster:
             for _ in range(self.MAX_PASSES):
                 start = origin + (travelled + 1e-6) * dirs[i]
                 d = mujoco.mj_ray(
-                    model, data, start, dirs[i], None, 1, int(model.geom_bodyid[g]), self._gid1, self._nrm1
-                )
+                    model, data, start, dirs[i], self.geomgroup, 1, int(model.geom_bodyid[g]),
+                    self._gid1, self._nrm1,
+                )  # fmt: skip
                 if d < 0 or self._gid1[0] < 0:
                     break
                 travelled += 1e-6 + d

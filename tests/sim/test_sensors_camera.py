@@ -367,3 +367,54 @@ def test_depth_invalid_pixels():
         assert far > 0.2 and near < 0.01
     finally:
         cam.close()
+
+
+def _reference_depth_noise(cam: CameraSensor, depth: np.ndarray) -> np.ndarray:
+    """The depth model written plainly (np.gradient, full-size temporaries), same banks and offsets."""
+    from sim.sensors.camera import _LUT_STEP
+
+    m = cam.depth_model
+    z = np.asarray(depth, dtype=np.float32)
+    if getattr(cam, "_dnoise_len", None) != z.size:
+        cam._depth_tables(z.shape)  # the same banks, drawn from the generator at the same point
+    valid = (z >= m.z_min) & (z <= m.z_max)
+    jump = np.zeros_like(valid)
+    thr = np.float32(m.edge_rel_jump)
+    dzx = np.abs(z[:, 1:] - z[:, :-1]) > thr * np.minimum(z[:, 1:], z[:, :-1])
+    dzy = np.abs(z[1:, :] - z[:-1, :]) > thr * np.minimum(z[1:, :], z[:-1, :])
+    jump[:, 1:] |= dzx
+    jump[:, :-1] |= dzx
+    jump[1:, :] |= dzy
+    jump[:-1, :] |= dzy
+    gu = np.gradient(z, axis=1) * np.float32(cam.intrinsics.fx)
+    gv = np.gradient(z, axis=0) * np.float32(cam.intrinsics.fy)
+    nz = gu * cam._xn + gv * cam._yn + z
+    grazing = z * z < np.float32(m.grazing_cos**2) * (gu * gu + gv * gv + nz * nz) * cam._r2
+    idx = (np.minimum(np.maximum(z, 0.0), m.z_max + _LUT_STEP) * np.float32(1.0 / _LUT_STEP)).astype(np.int32)
+    u = cam._bank(cam._dbank_uniform, z.shape)  # same generator calls in the same order
+    keep = valid & ~jump & ~grazing & (u >= cam._lut_pdrop[idx])
+    noisy = cam._lut_sigma[idx] * cam._bank(cam._dbank_normal, z.shape) + cam._lut_bias[idx] + z
+    noisy = np.rint(noisy * np.float32(1.0 / m.quantum)) * np.float32(m.quantum)
+    return np.maximum(noisy, 0.0) * keep
+
+
+def test_depth_noise_matches_plain_reference(world):
+    """The in-place depth_noise equals the plain formulas (same seeds) on a rendered and a synthetic image."""
+    model, data, _ = world
+    cfg = CameraConfig(name="depth", width=160, height=120, depth=True, mount=MountConfig(x=0.5, z=1.0))
+    cams = [CameraSensor(model, cfg, np.random.default_rng(s)) for s in (11, 11)]
+    try:
+        rendered = cams[0].render_depth(data)
+        yy, xx = np.mgrid[0:120, 0:160]
+        synthetic = (2.0 + 0.05 * xx + 3.0 * (yy > 60) + 0.3 * np.sin(xx / 7.0)).astype(np.float32)
+        synthetic[:5] = 20.0
+        synthetic[5:9, :40] = 0.1
+        for z in (rendered, synthetic, rendered):
+            new, ref = cams[0].depth_noise(z), _reference_depth_noise(cams[1], z)
+            assert ((new > 0) & (ref > 0)).sum() > 1000
+            # Only the 1-pixel border may differ (gradient border rule); this implementation matches it too.
+            assert np.array_equal(new[1:-1, 1:-1], ref[1:-1, 1:-1])
+            assert np.mean(new != ref) < 0.05
+    finally:
+        for c in cams:
+            c.close()
