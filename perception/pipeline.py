@@ -120,6 +120,7 @@ class Pipeline:
             self._clustering = replace(self._clustering, snap_junctions=False)
         self._geometry_key: tuple | None = None
         self._dilate_kernel = np.ones((5, 5), np.uint8)
+        self._below_kernel = np.ones((9, 1), np.uint8)
 
     def _geometry(self, intrinsics: CameraIntrinsics, mount: Mount) -> tuple[BevWarper, MaskFilter]:
         """BEV warper and mask filter for this camera, rebuilt only when intrinsics or mount change."""
@@ -146,12 +147,12 @@ class Pipeline:
             return marking
         d = np.asarray(depth, dtype=np.float32)
         off = ((d > 0.0) & (d < self._ground_limit)).view(np.uint8)  # NaN / invalid (0) compare False
-        # Invalid depth (flying pixels at the edges of a kerb top, far-range dropouts) next to raised
-        # pixels counts as raised too; invalid depth elsewhere keeps the pixel.
+        # Pixels within 2 px of raised ones go too (invalid depth at the edges of a kerb top), and so do
+        # those up to 8 px below raised ones: the strip of ground seen under a car's sill, which the
+        # segmenter takes for a line along the car's bottom edge. Invalid depth elsewhere keeps the pixel.
         near = cv2.dilate(off, self._dilate_kernel)
-        invalid = ~((d > 0.0) & np.isfinite(d))
-        drop = off.astype(bool) | (invalid & near.astype(bool))
-        marking[drop] = 0
+        near |= cv2.dilate(off, self._below_kernel, anchor=(0, self._below_kernel.shape[0] - 1))
+        marking[near.view(bool)] = 0
         return marking
 
     def _vehicles(self, mask, intrinsics, mount, depth) -> tuple[Footprint, ...]:

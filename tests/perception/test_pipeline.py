@@ -186,3 +186,20 @@ def test_invalid_depth_next_to_raised_pixels_counts_as_raised():
     out = pipe._on_ground(mask, INTR, LEVEL, depth)
     assert not out[302:304, 100:300].any()
     assert out[300:304, 400:600].all()
+
+
+def test_paint_coloured_ground_just_below_a_raised_surface_is_dropped():
+    """The strip of ground seen under a car's sill (up to 8 px below the raised body) is not mapped;
+    the same strip above the body (ground beyond it) is."""
+    from perception.camera import ground_depth_map
+
+    pipe = Pipeline(PerceptionConfig(), ClassicalSegmenter())
+    depth = ground_depth_map(INTR, LEVEL).copy()
+    depth[~np.isfinite(depth)] = 0.0
+    depth[300:340, 200:400] *= 0.8  # a car's side
+    mask = np.zeros((480, 640), np.uint8)
+    mask[343:347, 200:400] = SegClass.MARKING  # 3-7 px below it
+    mask[292:296, 200:400] = SegClass.MARKING  # 4-8 px above it
+    out = pipe._on_ground(mask, INTR, LEVEL, depth)
+    assert not out[343:347].any()
+    assert out[292:296, 200:400].all()
