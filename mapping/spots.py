@@ -330,6 +330,26 @@ def _split_cuts(lines: _Lines, hit_a, ta, pa, hit_b, tb, pb, pair: tuple[int, in
     return out
 
 
+def _clip_overlong(c0: dict, c1: dict, la: float, lb: float, dmin: float, dmax: float):
+    """A section whose one line runs on past a plausible depth at an open end (a stray piece joined to
+    a tick or separator) while the other is of plausible depth: the open end of the longer line is
+    moved back to the shorter one's depth. Returns (c0, c1, clipped)."""
+    short, long_ = min(la, lb), max(la, lb)
+    if not (long_ > dmax and dmin <= short <= dmax):
+        return c0, c1, False
+    side = "a" if la > lb else "b"
+    excess = long_ - short
+    for end, other in ((c1, c0), (c0, c1)):  # prefer moving the far end
+        if end["closed"]:
+            continue
+        p_end, p_other = np.asarray(end[f"p{side}"], float), np.asarray(other[f"p{side}"], float)
+        u = (p_other - p_end) / max(float(np.linalg.norm(p_other - p_end)), 1e-9)
+        moved = dict(end, **{f"p{side}": p_end + excess * u,
+                             f"t{side}": end[f"t{side}"] + (excess if end is c0 else -excess)})
+        return (moved, c1, True) if end is c0 else (c0, moved, True)
+    return c0, c1, False
+
+
 def _quad(c0: dict, c1: dict) -> np.ndarray:
     return np.array([c0["pa"], c1["pa"], c1["pb"], c0["pb"]])
 
@@ -367,6 +387,9 @@ def _spots_from_pair(lines: _Lines, i: int, j: int, spacing: float, cfg: SpotCon
     out = []
     for c0, c1 in full:
         la, lb = c1["ta"] - c0["ta"], c1["tb"] - c0["tb"]
+        c0, c1, clipped = _clip_overlong(c0, c1, la, lb, dmin, dmax)
+        if clipped:
+            la = lb = min(la, lb)
         if not (dmin <= la <= dmax and dmin <= lb <= dmax) or abs(la - lb) > cfg.depth_mismatch:
             continue
         poly = _quad(c0, c1)
@@ -390,7 +413,7 @@ def _spots_from_pair(lines: _Lines, i: int, j: int, spacing: float, cfg: SpotCon
         conf = 0.95 if (c0["closed"] or c1["closed"]) else 0.8
         if c0.get("line") == -2 or c1.get("line") == -2:
             conf *= 0.8
-        conf *= float(np.exp(-((la - lb) / 0.8) ** 2))
+        conf *= float(np.exp(-((la - lb) / 0.8) ** 2)) * (0.9 if clipped else 1.0)
         if kind == "perpendicular" or kind == "parallel":
             conf *= float(np.exp(-((phi - 90.0) / 20.0) ** 2))
         bounding = tuple(k for k in (i, j, c0.get("line", -1), c1.get("line", -1)) if k >= 0)

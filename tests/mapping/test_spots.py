@@ -162,6 +162,15 @@ def test_parallel_row_behind_parked_cars(heading):
         assert float((s.entrance.mean(axis=0) - o) @ v) == pytest.approx(2.5, abs=0.1)
 
 
+def test_parallel_tick_running_on_past_its_depth():
+    """A stray piece joined to one tick makes it 1.2 m too long at the open side: the spot still comes
+    out at the other tick's depth."""
+    lines, truth = parallel_row((0, 0), 0.0, 3)
+    (a, b) = lines[1]
+    lines[1] = (a, np.asarray(b) + (0.0, 1.2))
+    _check((lines, truth), seed=8)
+
+
 def test_cluster_2x2():
     _check(cluster((4, 4), 0.9), seed=7)
 
