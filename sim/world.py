@@ -70,6 +70,9 @@ def world_spec(lot: Lot, appearance: Appearance, robot: RobotConfig | None = Non
     spec.visual.map.zfar = _r(400.0 / spec.stat.extent)
     spec.visual.quality.shadowsize = appearance.shadowsize
     spec.visual.quality.offsamples = 0  # no MSAA: a real sensor has none, and it costs ~2/3 of a frame on llvmpipe
+    # Boxes as 2 triangles a face instead of 4×4 quads: the lights are directional, so a flat face shades
+    # flat either way (the images differ in a few edge pixels) and an RGB-D frame renders ~25 % faster.
+    spec.visual.quality.numquads = 1
     spec.visual.headlight.ambient = [appearance.ambient] * 3
     spec.visual.headlight.diffuse = [0.1] * 3
     spec.visual.headlight.specular = [0.0] * 3
