@@ -1,7 +1,8 @@
 """The perception orchestrator (DESIGN.md §9): one camera frame in, metric line markings (and, when the
 optional detectors are plugged in, vehicle footprints and laser guidelines) out, with per-stage timing.
 
-``Pipeline.step`` reads like the method section: segment -> (vehicles) -> IPM -> filter -> detect (PPHT)
+``Pipeline.step`` reads like the method section: segment -> (vehicles) -> (depth check: with a depth image,
+marking pixels on raised surfaces are dropped) -> IPM -> filter -> detect (PPHT)
 -> cluster -> refine (re-fit each clustered line on the full-resolution BEV, then join lines that meet at
 their centre-line intersection) -> (laser guidelines). Each stage's wall time [s] is in ``timing``.
 

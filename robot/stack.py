@@ -60,6 +60,8 @@ class PerceptionSettings(Strict):
     vehicles: Literal["camera", "rgbd", "none"] = Field(
         "rgbd", description="vehicle footprints from the depth images (rgbd) or the segmentation mask (camera)"
     )
+    ground_check: bool = Field(
+        True, description="drop marking pixels that a camera's depth image puts above the ground (cars, kerbs)")
 
 
 class LocalisationSettings(Strict):
@@ -101,7 +103,8 @@ def perception_config_for(mount, p: PerceptionSettings) -> PerceptionConfig:
     lo, hi = xy.min(axis=0), xy.max(axis=0)
     spec = BevSpec(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), 0.02)
     lateral = float(np.abs(xy[:, 1]).max())
-    return PerceptionConfig(bev=spec, mask_filter=MaskFilterConfig(max_range=p.bev_far, max_lateral=lateral))
+    return PerceptionConfig(bev=spec, mask_filter=MaskFilterConfig(max_range=p.bev_far, max_lateral=lateral),
+                            **({} if p.ground_check else {"ground_rel": None}))
 
 
 def make_segmenter(p: PerceptionSettings):
