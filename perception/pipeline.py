@@ -148,12 +148,19 @@ class Pipeline:
             return marking
         d = np.asarray(depth, dtype=np.float32)
         off = ((d > 0.0) & (d < self._ground_limit)).view(np.uint8)  # NaN / invalid (0) compare False
-        # Pixels within 2 px of raised ones go too (invalid depth at the edges of a kerb top), and so do
-        # those up to 8 px below raised ones: the strip of ground seen under a car's sill, which the
-        # segmenter takes for a line along the car's bottom edge. Invalid depth elsewhere keeps the pixel.
-        near = cv2.dilate(off, self._dilate_kernel)
-        near |= cv2.dilate(off, self._below_kernel, anchor=(0, self._below_kernel.shape[0] - 1))
-        marking[near.view(bool)] = 0
+        drop = off.view(bool).copy()
+        # Invalid depth within 2 px of raised pixels counts as raised (the edges of a kerb top); invalid
+        # depth elsewhere keeps the pixel.
+        invalid = ~((d > 0.0) & np.isfinite(d))
+        drop |= invalid & cv2.dilate(off, self._dilate_kernel).view(bool)
+        # Ground seen under a car's sill: up to 8 px below a raised pixel of the same column and farther
+        # away than it (behind the car's face, so under the car). The segmenter takes that strip for a
+        # line along the car's bottom edge; paint in front of the car (nearer than its face) stays.
+        raised = np.where(off.view(bool), d, np.float32(np.inf))
+        above = cv2.erode(raised, self._below_kernel, anchor=(0, self._below_kernel.shape[0] - 1),
+                          borderType=cv2.BORDER_CONSTANT, borderValue=float("inf"))
+        drop |= ~invalid & (above < d - np.float32(self.config.ground_abs))
+        marking[drop] = 0
         return marking
 
     def _vehicles(self, mask, intrinsics, mount, depth) -> tuple[Footprint, ...]:

@@ -188,18 +188,24 @@ def test_invalid_depth_next_to_raised_pixels_counts_as_raised():
     assert out[300:304, 400:600].all()
 
 
-def test_paint_coloured_ground_just_below_a_raised_surface_is_dropped():
-    """The strip of ground seen under a car's sill (up to 8 px below the raised body) is not mapped;
-    the same strip above the body (ground beyond it) is."""
+def test_ground_seen_under_a_raised_surface_is_dropped():
+    """The strip of ground seen under a car's sill (a few px below the body in the image, but farther
+    than it) is not mapped; paint just below the body in the image but nearer (in front of the car),
+    and paint beyond the car (above it in the image), is."""
     from perception.camera import ground_depth_map
 
     pipe = Pipeline(PerceptionConfig(), ClassicalSegmenter())
-    depth = ground_depth_map(INTR, LEVEL).copy()
-    depth[~np.isfinite(depth)] = 0.0
-    depth[300:340, 200:400] *= 0.8  # a car's side
+    ground = ground_depth_map(INTR, LEVEL).copy()
+    ground[~np.isfinite(ground)] = 0.0
+    depth = ground.copy()
+    depth[300:340, 100:300] = ground[339, 100:300] * 0.8  # a car's face, nearer than the ground beside it
+    depth[340:346, 100:300] = ground[339, 100:300] * 1.05  # ground under the car, beyond its face
+    depth[300:340, 400:600] = ground[360, 400:600] * 1.1  # a car farther away than the paint below it
     mask = np.zeros((480, 640), np.uint8)
-    mask[343:347, 200:400] = SegClass.MARKING  # 3-7 px below it
-    mask[292:296, 200:400] = SegClass.MARKING  # 4-8 px above it
+    mask[341:345, 100:300] = SegClass.MARKING  # under the first car
+    mask[343:347, 400:600] = SegClass.MARKING  # in front of the second car
+    mask[292:296, 100:300] = SegClass.MARKING  # beyond the first car
     out = pipe._on_ground(mask, INTR, LEVEL, depth)
-    assert not out[343:347].any()
-    assert out[292:296, 200:400].all()
+    assert not out[341:345, 100:300].any()
+    assert out[343:347, 400:600].all()
+    assert out[292:296, 100:300].all()
