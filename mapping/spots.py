@@ -367,11 +367,18 @@ def _outside_markings(lines: _Lines, edge: np.ndarray, inward: np.ndarray) -> in
     return int(np.sum(np.linalg.norm(ends - c, axis=1) < 1.5))
 
 
-def _spots_from_pair(lines: _Lines, i: int, j: int, spacing: float, cfg: SpotConfig) -> list[Spot]:
+def _spots_from_pair(lines: _Lines, i: int, j: int, spacing: float, cfg: SpotConfig,
+                     allow_double: bool = False) -> list[Spot]:
     wide = cfg.stall_width[0] <= spacing <= cfg.stall_width[1]
     tick = cfg.parallel_length[0] <= spacing <= cfg.parallel_length[1]
-    if not (wide or tick):
+    # two stalls whose shared separator is hidden (a car parked over it, or in front of it from every
+    # view the robot had): only in a row (``allow_double``: one of the lines has a neighbour a stall
+    # width away) and where an end, middle or back line closes both lines
+    double = (allow_double and not (wide or tick)
+              and 2 * cfg.stall_width[0] <= spacing <= 2 * cfg.stall_width[1])
+    if not (wide or tick or double):
         return []
+    wide = wide or double
     dmin, dmax = cfg.stall_depth if wide else cfg.parallel_depth
     seq = _sections(lines, i, j, cfg)
     # split over-long sections without a middle line in half (back-to-back rows, middle line missing)
@@ -417,7 +424,14 @@ def _spots_from_pair(lines: _Lines, i: int, j: int, spacing: float, cfg: SpotCon
         if kind == "perpendicular" or kind == "parallel":
             conf *= float(np.exp(-((phi - 90.0) / 20.0) ** 2))
         bounding = tuple(k for k in (i, j, c0.get("line", -1), c1.get("line", -1)) if k >= 0)
-        out.append(Spot(_ccw(poly), kind, ent, round(conf, 4), bounding))
+        if not double:
+            out.append(Spot(_ccw(poly), kind, ent, round(conf, 4), bounding))
+        elif c0["closed"] or c1["closed"]:  # split across, halfway between the two lines
+            m0, m1 = 0.5 * (c0["pa"] + c0["pb"]), 0.5 * (c1["pa"] + c1["pb"])
+            em = 0.5 * (ent[0] + ent[1])
+            for half, e in ((np.array([c0["pa"], c1["pa"], m1, m0]), np.array([ent[0], em])),
+                            (np.array([m0, m1, c1["pb"], c0["pb"]]), np.array([em, ent[1]]))):
+                out.append(Spot(_ccw(half), kind, e, round(0.7 * conf, 4), bounding))
     return out
 
 
@@ -471,11 +485,16 @@ def _pair_spots(lines: _Lines, neigh, cfg: SpotConfig) -> list[tuple[int, int, f
     in between that bounds none is passed over)."""
     tried: dict[tuple[int, int], list[Spot]] = {}
     spacing: dict[tuple[int, int], float] = {}
+
+    def in_row(k: int) -> bool:  # a neighbour at a stall width: the line separates stalls of a row
+        return any(cfg.stall_width[0] <= d <= cfg.stall_width[1] for side in (1, -1) for d, _ in neigh.get((k, side), ()))
+
     for (i, _), cands in sorted(neigh.items()):
         for dist, j in cands:
             key = (min(i, j), max(i, j))
             if key not in tried:
-                tried[key] = _spots_from_pair(lines, key[0], key[1], dist, cfg)
+                tried[key] = _spots_from_pair(lines, key[0], key[1], dist, cfg,
+                                              allow_double=in_row(key[0]) or in_row(key[1]))
                 spacing[key] = dist
             if tried[key]:
                 break

@@ -171,6 +171,17 @@ def test_parallel_tick_running_on_past_its_depth():
     _check((lines, truth), seed=8)
 
 
+@pytest.mark.parametrize("hidden", [1, 3])
+def test_separator_hidden_by_a_car(hidden):
+    """A separator never seen (a car parked over it): its two stalls are still found, split halfway
+    between the separators around it, which the end line closes."""
+    lines, truth = perpendicular_row((0, 0), 0.3, 5)
+    seps = [k for k, (a, b) in enumerate(lines) if np.linalg.norm(np.asarray(b) - a) < 6.0]
+    del lines[seps[hidden]]
+    found = _check((lines, truth), seed=9)
+    assert sorted(s.confidence for s in found)[1] < 0.8  # the two inferred ones rank lower
+
+
 def test_cluster_2x2():
     _check(cluster((4, 4), 0.9), seed=7)
 
