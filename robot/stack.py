@@ -5,10 +5,11 @@
 
 1. state estimation: the EKF predicts on wheel speed, steering angle and IMU yaw rate (or an odometry
    twist) and fuses gated GNSS fixes; 2D LiDAR SLAM refines the pose when scans arrive;
-2. perception, at its own rate, on the configured cameras: segmentation → IPM → filter → PPHT →
-   clustering, and vehicle footprints (monocular or RGB-D);
+2. perception, at its own rate, on the configured cameras: segmentation → depth check → IPM → filter →
+   PPHT → clustering, and vehicle footprints (monocular or RGB-D);
 3. mapping: segments into the incremental line map at the estimated pose, footprints into the
-   vehicle tracks; spots re-detected from the map every ``spot_period`` seconds;
+   vehicle tracks; spots re-detected from the map every ``spot_period`` seconds while a recorder shows
+   them (``mapping.live_spots`` for always), and in every ``snapshot()``;
 4. control: the patrol driver follows the route on the *estimated* pose; the safety layer filters the
    set-points (watchdog, e-stop, speed limit, LiDAR obstacle stop); the low-level loops turn them into
    efforts.
