@@ -202,6 +202,9 @@ class CompareConfig:
     shift_tol: float = 0.12  # [m] the points' bounds across the stall may move this much (a re-park sideways
     # slides the face the laser sees along itself: the nearest-point distance hardly changes, its ends do)
     trim: float = 0.9  # share of nearest distances kept (drops stray returns)
+    min_depth_seen: float = 4.0  # [m] depths into the stall are compared only when both views saw this
+    # much of the vehicle's side: a neighbour leaving or arriving uncovers or hides it (1.7 m vs 4.8 m of
+    # the same car in two patrols of patrols_day), while its face, width and height stay in view
 
 
 @dataclass(frozen=True)
@@ -261,7 +264,11 @@ def compare_vehicles(before: np.ndarray, after: np.ndarray, axis: np.ndarray | N
         return Comparison("unknown", math.nan, math.nan, nb, na, f"too few points ({nb} before, {na} after; need {cfg.min_points})")
     dim = min(before.shape[1], after.shape[1])
     dist = mean_nearest_distance(before[:, :dim], after[:, :dim], cfg.trim)
-    size = float(np.abs(_extent(before[:, :dim], axis) - _extent(after[:, :dim], axis)).max())
+    eb, ea = _extent(before[:, :dim], axis), _extent(after[:, :dim], axis)
+    delta = np.abs(eb - ea)
+    if min(eb[0], ea[0]) < cfg.min_depth_seen:
+        delta[0] = 0.0  # one view saw the face only: depths are not comparable
+    size = float(delta.max())
     if size > cfg.size_tol:
         return Comparison("different", dist, size, nb, na, f"size differs by {size:.2f} m")
     shift = float(np.abs(_bounds(before, axis) - _bounds(after, axis)).max())
