@@ -38,6 +38,8 @@ class InspectionConfig:
     min_ground: int = 4  # ground cells in a spot for "seen empty"
     shrink: float = 0.3  # [m] spot polygon shrunk by this before counting: a neighbour parked up to 0.3 m over the line is not this spot's vehicle
     overhang: float = 0.9  # [m] and extended this far out of its entrance (the face the laser sees)
+    min_width: float = 0.8  # [m] the object points must spread this wide along the entrance: a vehicle's
+    # face, not the side of a neighbour parked over the line
 
 
 class LrfInspector:
@@ -131,7 +133,15 @@ class LrfInspector:
         ground = self.ground_cells()
         out = []
         for i, poly in enumerate(polygons):
-            n = len(self.points_in(poly, pts, None if entrances is None else entrances[i]))
+            ent = None if entrances is None else np.asarray(entrances[i], float)
+            inside = self.points_in(poly, pts, ent)
+            n = len(inside)
+            if n >= self.cfg.min_points and ent is not None:
+                u = ent[1] - ent[0]
+                u = u / max(float(np.linalg.norm(u)), 1e-9)
+                t = inside[:, :2] @ u
+                if np.percentile(t, 95) - np.percentile(t, 5) < self.cfg.min_width:
+                    n = 0  # a sliver along one side: a neighbour's flank, not this spot's vehicle
             shape = Polygon(poly).buffer(-self.cfg.shrink)
             ng = int(contains_xy(shape, ground[:, 0], ground[:, 1]).sum()) if len(ground) and not shape.is_empty else 0
             if n >= self.cfg.min_points:

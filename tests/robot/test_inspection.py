@@ -52,6 +52,20 @@ def test_laser_occupancy_and_vehicle_points():
     assert laser_only(res)[2] == (False, 0.0)
 
 
+def test_a_neighbours_flank_over_the_line_does_not_occupy_a_spot():
+    """The vehicle (x 2.0–3.8) sticks 0.5 m over the line into the stall beside it (x 3.3–6.0): its flank
+    is a sliver of object points in that stall, not a vehicle of its own."""
+    rng = np.random.default_rng(1)
+    ins = LrfInspector(InspectionConfig())
+    for x in np.arange(-1.0, 9.0, 0.05):
+        ins.add(scan_at(float(x), rng), Pose2(float(x), 0.0, 0.0))
+    own, beside = stall(1.55), stall(3.3)
+    entrance = lambda poly: poly[:2]  # noqa: E731  (the aisle side, y = 1.5)
+    assert len(ins.points_in(beside, entrance=entrance(beside))) >= InspectionConfig().min_points
+    res = ins.occupancy([own, beside], [entrance(own), entrance(beside)])
+    assert res[0][0] is True and res[1][0] is False
+
+
 def test_points_follow_the_pose():
     rng = np.random.default_rng(1)
     a, b = LrfInspector(), LrfInspector()
