@@ -15,7 +15,11 @@ grows. The method, one step per function:
    cuts inside split them. Every section of plausible depth is a spot: a quadrilateral with
    corners on the two lines (a rectangle for perpendicular stalls, a parallelogram whose short sides
    run along the aisle for angled ones). A section of twice the plausible depth with no middle line
-   is split in half (back-to-back rows whose middle line is missing).
+   is split in half (back-to-back rows whose middle line is missing). A crossing line seen in two
+   collinear pieces, one on each line of the pair (the edge line behind parked cars), closes it too;
+   a line that runs on past a plausible depth at an open end is clipped to its partner's depth; a pair
+   two stall widths apart in a row (one line has a neighbour a stall width away), closed by a crossing
+   line, is two stalls whose shared separator was never seen (split halfway, confidence × 0.7).
 4. type: from the spacing and from the angle between the lines and the entrance side
    (≈90°: perpendicular or parallel; 35–75°: angled, the spacing along the aisle being
    stall_width / sin θ); entrance: the open (uncrossed) side, else the side with no markings beyond.
