@@ -36,7 +36,8 @@ class InspectionConfig:
     ground_cell: float = 0.25  # [m] ground coverage grid
     min_points: int = 25  # object points in a spot for "occupied"
     min_ground: int = 4  # ground cells in a spot for "seen empty"
-    shrink: float = 0.3  # [m] spot polygon shrunk by this before counting: a neighbour parked up to 0.3 m over the line is not this spot's vehicle
+    shrink: float = 0.3  # [m] spot polygon shrunk by this before counting: a neighbour parked up to
+    # 0.3 m over the line is not this spot's vehicle
     overhang: float = 0.9  # [m] and extended this far out of its entrance (the face the laser sees)
     min_width: float = 0.8  # [m] the object points must spread this wide along the entrance: a vehicle's
     # face, not the side of a neighbour parked over the line
