@@ -54,7 +54,8 @@ def map_png(lot, snap, truth: np.ndarray, dpi: int = 110, max_px: int = 2600) ->
     return buf.getvalue()
 
 
-def _f(x, nd=3) -> str:
+def fmt(x, nd: int = 3) -> str:
+    """A table cell: floats to ``nd`` decimals, None as a dash, anything else as ``str``."""
     if x is None:
         return "–"
     if isinstance(x, float):
@@ -69,7 +70,7 @@ def spot_table(metrics: dict) -> str:
         m = sp.get("overall") if name == "overall" else sp.get("per_type", {}).get(name)
         if not m or (name != "overall" and m.get("tp", 0) + m.get("fn", 0) + m.get("fp", 0) == 0):
             continue
-        rows.append(f"| {name} | {m['tp']} | {m['fn']} | {m['fp']} | {_f(m['precision'])} | {_f(m['recall'])} | {_f(m['f1'])} |")
+        rows.append(f"| {name} | {m['tp']} | {m['fn']} | {m['fp']} | {fmt(m['precision'])} | {fmt(m['recall'])} | {fmt(m['f1'])} |")
     return "\n".join(rows)
 
 
@@ -81,8 +82,8 @@ def occupancy_table(metrics: dict) -> str:
         m = oc.get("overall") if name == "overall" else oc.get("per_type", {}).get(name)
         if not m or m.get("tp", 0) + m.get("tn", 0) + m.get("fp", 0) + m.get("fn", 0) == 0:
             continue
-        rows.append(f"| {name} | {m['tp']} | {m['tn']} | {m['fp']} | {m['fn']} | {_f(m['precision'])} | "
-                    f"{_f(m['recall'])} | {_f(m['accuracy'])} |")
+        rows.append(f"| {name} | {m['tp']} | {m['tn']} | {m['fp']} | {m['fn']} | {fmt(m['precision'])} | "
+                    f"{fmt(m['recall'])} | {fmt(m['accuracy'])} |")
     return "\n".join(rows)
 
 
@@ -91,8 +92,8 @@ def _dead_reckoning_line(metrics: dict) -> list[str]:
     dr = loc.get("dead_reckoning")
     if not dr:
         return []
-    return [f"Dead reckoning alone (the EKF on odometry and IMU): ATE RMSE {_f(dr.get('ate_rmse_m'))} m, final drift "
-            f"{_f(dr.get('final_drift_m'))} m; SLAM is {_f(loc.get('ate_improvement'), 1)}× better."]
+    return [f"Dead reckoning alone (the EKF on odometry and IMU): ATE RMSE {fmt(dr.get('ate_rmse_m'))} m, final drift "
+            f"{fmt(dr.get('final_drift_m'))} m; SLAM is {fmt(loc.get('ate_improvement'), 1)}× better."]
 
 
 def report_markdown(scenario, metrics: dict, result) -> str:
@@ -108,8 +109,8 @@ def report_markdown(scenario, metrics: dict, result) -> str:
         f"Lot: layout `{scenario.lot.layout}`, {len(result.lot.spots)} spots, {len(result.lot.vehicles)} vehicles; "
         f"appearance `{scenario.appearance.preset}`; segmenter `{scenario.stack.perception.segmenter}`; "
         f"SLAM {'on' if scenario.stack.localisation.slam else 'off'}.",
-        f"Simulated {_f(run.get('sim_time_s'), 1)} s in {_f(run.get('wall_time_s'), 1)} s wall "
-        f"(real-time factor {_f(run.get('real_time_factor'), 2)}); patrol completed: {run.get('patrol_completed')}.",
+        f"Simulated {fmt(run.get('sim_time_s'), 1)} s in {fmt(run.get('wall_time_s'), 1)} s wall "
+        f"(real-time factor {fmt(run.get('real_time_factor'), 2)}); patrol completed: {run.get('patrol_completed')}.",
         "",
         "![map](map.png)",
         "",
@@ -123,13 +124,13 @@ def report_markdown(scenario, metrics: dict, result) -> str:
         "",
         "## Markings",
         "",
-        f"Recall {_f(mk.get('recall'))}, precision {_f(mk.get('precision'))}, endpoint error median "
-        f"{_f(mk.get('endpoint_error_median_m'))} m, p95 {_f(mk.get('endpoint_error_p95_m'))} m.",
+        f"Recall {fmt(mk.get('recall'))}, precision {fmt(mk.get('precision'))}, endpoint error median "
+        f"{fmt(mk.get('endpoint_error_median_m'))} m, p95 {fmt(mk.get('endpoint_error_p95_m'))} m.",
         "",
         "## Localisation and control",
         "",
-        f"ATE RMSE {_f(loc.get('ate_rmse_m'))} m, heading RMSE {_f(loc.get('heading_rmse_rad'), 4)} rad, final drift "
-        f"{_f(loc.get('final_drift_m'))} m; cross-track RMSE (true path vs route) {_f(ctl.get('cross_track_rmse_m'))} m.",
+        f"ATE RMSE {fmt(loc.get('ate_rmse_m'))} m, heading RMSE {fmt(loc.get('heading_rmse_rad'), 4)} rad, final drift "
+        f"{fmt(loc.get('final_drift_m'))} m; cross-track RMSE (true path vs route) {fmt(ctl.get('cross_track_rmse_m'))} m.",
         *_dead_reckoning_line(metrics),
         "",
         "## Where the time went",

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import typer
 
+from sim.report import fmt
+
 
 def _progress(label: str):
     """A rich progress bar on stderr (so ``--json`` stdout stays one object)."""
@@ -18,14 +20,6 @@ def _progress(label: str):
 
     return Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                     TimeRemainingColumn(), console=Console(stderr=True))
-
-
-def _fmt(v, digits: int = 3) -> str:
-    if v is None:
-        return "-"
-    if isinstance(v, float):
-        return f"{v:.{digits}f}"
-    return str(v)
 
 
 def print_perception(r: dict) -> None:
@@ -49,7 +43,7 @@ def print_perception(r: dict) -> None:
     for c in classes:
         t.add_column(c, justify="right")
     for k, v in ok.items():
-        t.add_row(k, *[_fmt(v["iou"][c]) for c in classes])
+        t.add_row(k, *[fmt(v["iou"][c]) for c in classes])
     con.print(t)
     t = Table(title="line detection vs fully visible GT markings (DESIGN §12)")
     for c in ("segmenter", "visible", "recovered", "recall (length)", "precision", "endpoint med [m]",
@@ -59,9 +53,9 @@ def print_perception(r: dict) -> None:
     for k, v in ok.items():
         L = v["lines"]
         e, cut = L["endpoint_error_m"], L["endpoint_error_incl_view_cut_m"]
-        t.add_row(k, str(L["gt_visible"]), str(L["recovered"]), _fmt(L["recall"]), _fmt(L["precision"]),
-                  _fmt(e["median"]), _fmt(e["p95"]),
-                  f"{_fmt(cut['median'])} / {_fmt(cut['p95'])}")
+        t.add_row(k, str(L["gt_visible"]), str(L["recovered"]), fmt(L["recall"]), fmt(L["precision"]),
+                  fmt(e["median"]), fmt(e["p95"]),
+                  f"{fmt(cut['median'])} / {fmt(cut['p95'])}")
     con.print(t)
     t = Table(title="vehicle footprints vs visible GT vehicles (median / p95)")
     for c in ("segmenter", "source", "visible", "matched", "detections", "unmatched", "centre [m]",
@@ -70,7 +64,7 @@ def print_perception(r: dict) -> None:
     for k, v in ok.items():
         for src, s in v["vehicles"].items():
             def mp(x, d=2):
-                return f"{_fmt(x['median'], d)} / {_fmt(x['p95'], d)}"
+                return f"{fmt(x['median'], d)} / {fmt(x['p95'], d)}"
 
             t.add_row(k, src, str(s["gt_visible"]), str(s["matched"]), str(s["detections"]),
                       str(s["unmatched_detections"]), mp(s["centre_error_m"]), mp(s["heading_error_deg"], 1),
@@ -82,7 +76,7 @@ def print_perception(r: dict) -> None:
         t.add_column(k, justify="right")
     stages = list(next(iter(ok.values()))["latency_ms"]) if ok else []
     for st in stages:
-        t.add_row(st, *[f"{_fmt(v['latency_ms'][st]['median'], 2)} / {_fmt(v['latency_ms'][st]['p95'], 2)}"
+        t.add_row(st, *[f"{fmt(v['latency_ms'][st]['median'], 2)} / {fmt(v['latency_ms'][st]['p95'], 2)}"
                         for v in ok.values()])
     con.print(t)
 
@@ -107,7 +101,7 @@ def print_pitch(r: dict, png: Path | None) -> None:
             t.add_column(f"{d:g} m", justify="right")
         for o, row in r[part].items():
             vals = row["centre"] if part == "analytic" else row["median"]
-            t.add_row(o, *[_fmt(v) for v in vals])
+            t.add_row(o, *[fmt(v) for v in vals])
         con.print(t)
     if png is not None:
         con.print(f"plot: {png}")

@@ -66,13 +66,12 @@ def register(cli) -> None:
 def summary(result, out, console) -> None:
     from rich.table import Table
 
+    from sim.report import fmt as f
+
     m = result.metrics
     t = Table(title=f"spr run → {out}", show_header=True)
     t.add_column("metric")
     t.add_column("value", justify="right")
-
-    def f(x, nd=3):
-        return "–" if x is None else (f"{x:.{nd}f}" if isinstance(x, float) else str(x))
 
     sp, oc, mk = m["spots"]["overall"], m["occupancy"]["overall"], m["markings"]
     loc = m.get("localisation", {}).get("stack", {})
