@@ -11,13 +11,15 @@ grows. The method, one step per function:
    nothing). A neighbour at a stall width (2.2–3.2 m) is a separator pair of perpendicular or angled
    stalls; one at a parallel-stall length (5.8–7.8 m) is a pair of parallel-stall ticks.
 3. ``_sections``: the pair is cut where a crossing line (an end line, curb/edge line, or the shared
-   middle line of a double row) meets both of its lines; cuts close to the lines' ends close them,
-   cuts inside split them. Every section of plausible depth is a spot: a quadrilateral with
+   middle line of a double row) meets both of its lines (or passes up to 0.6 m beyond a line's end:
+   paint worn where the lines meet); cuts close to the lines' ends close them, cuts inside split them. Every section of plausible depth is a spot: a quadrilateral with
    corners on the two lines (a rectangle for perpendicular stalls, a parallelogram whose short sides
    run along the aisle for angled ones). A section of twice the plausible depth with no middle line
    is split in half (back-to-back rows whose middle line is missing). A crossing line seen in two
    collinear pieces, one on each line of the pair (the edge line behind parked cars), closes it too;
-   a line that runs on past a plausible depth at an open end is clipped to its partner's depth; a pair
+   a line that runs on past a plausible depth at an open end is clipped to its partner's depth, and
+   one that stops short at the open end of a section closed at the other (seen over at least half its
+   partner's depth) is extended to it (both with confidence × 0.9); a pair
    two stall widths apart in a row (one line has a neighbour a stall width away), closed by a crossing
    line, is two stalls whose shared separator was never seen (split halfway, confidence × 0.7).
 4. type: from the spacing and from the angle between the lines and the entrance side
@@ -67,6 +69,10 @@ class SpotConfig:
     cross_tol: float = 0.35  # how far a crossing line may miss a line's extent
     end_snap: float = 0.8  # a cut this close to the lines' ends closes them
     depth_mismatch: float = 1.2  # largest difference of the two sides of a section
+    end_reach: float = 0.6  # a crossing line this far past a pair line's end still closes it (paint
+    # worn or hidden where the lines meet); the crossing line itself must reach within cross_tol
+    short_frac: float = 0.5  # a separator seen over at least this fraction of its partner's depth is
+    # extended to it at an open end, where the other end is closed
     perpendicular_tol_deg: float = 15.0
     angled_range_deg: tuple[float, float] = (35.0, 75.0)
     cluster_width_arm: tuple[float, float] = (2.0, 3.4)
@@ -284,10 +290,10 @@ def _sections(lines: _Lines, i: int, j: int, cfg: SpotConfig) -> list[dict]:
     o = lines.mid[i]
     a0, a1 = _interval(lines, i, o, d)
     b0, b1 = _interval(lines, j, o, d)
-    tol = cfg.cross_tol
+    tol, reach = cfg.cross_tol, max(cfg.cross_tol, cfg.end_reach)
     ta, pa, oka = _line_hits(lines, i, o, d, tol)
     tb, pb, okb = _line_hits(lines, j, o, d, tol)
-    ok = oka & okb & (ta >= a0 - tol) & (ta <= a1 + tol) & (tb >= b0 - tol) & (tb <= b1 + tol)
+    ok = oka & okb & (ta >= a0 - reach) & (ta <= a1 + reach) & (tb >= b0 - reach) & (tb <= b1 + reach)
     ok[[i, j]] = False
 
     pi0 = lines.p0[i] + ((o + a0 * d - lines.p0[i]) @ lines.d[i]) * lines.d[i]
@@ -298,8 +304,8 @@ def _sections(lines: _Lines, i: int, j: int, cfg: SpotConfig) -> list[dict]:
               dict(ta=a1, tb=b1, pa=pi1, pb=pj1, closed=False, line=-1)]
     cuts = [dict(ta=float(ta[k]), tb=float(tb[k]), pa=pa[k], pb=pb[k], closed=True, line=int(k))
             for k in np.nonzero(ok)[0]]
-    cuts += _split_cuts(lines, oka & (ta >= a0 - tol) & (ta <= a1 + tol) & ~ok, ta, pa,
-                        okb & (tb >= b0 - tol) & (tb <= b1 + tol) & ~ok, tb, pb, (i, j), cfg)
+    cuts += _split_cuts(lines, oka & (ta >= a0 - reach) & (ta <= a1 + reach) & ~ok, ta, pa,
+                        okb & (tb >= b0 - reach) & (tb <= b1 + reach) & ~ok, tb, pb, (i, j), cfg)
     cuts.sort(key=lambda c: c["ta"] + c["tb"])
     inner = []
     for c in cuts:
@@ -354,6 +360,24 @@ def _clip_overlong(c0: dict, c1: dict, la: float, lb: float, dmin: float, dmax: 
     return c0, c1, False
 
 
+def _extend_short(c0: dict, c1: dict, la: float, lb: float, dmin: float, dmax: float, cfg: SpotConfig):
+    """A section closed at one end whose one line stops short at the open end (worn paint, or a car
+    hiding the last metres) while the other is of plausible depth: the short line's open end is moved
+    out to the long one's depth, if it was seen over ``short_frac`` of it. Returns (c0, c1, extended)."""
+    short, long_ = min(la, lb), max(la, lb)
+    if c0["closed"] == c1["closed"] or not dmin <= long_ <= dmax or short < cfg.short_frac * long_:
+        return c0, c1, False
+    if long_ - short <= cfg.depth_mismatch and short >= dmin:
+        return c0, c1, False
+    side = "a" if la < lb else "b"
+    end, other = (c1, c0) if c0["closed"] else (c0, c1)
+    p_end, p_other = np.asarray(end[f"p{side}"], float), np.asarray(other[f"p{side}"], float)
+    u = (p_end - p_other) / max(float(np.linalg.norm(p_end - p_other)), 1e-9)
+    excess = long_ - short
+    moved = dict(end, **{f"p{side}": p_end + excess * u, f"t{side}": end[f"t{side}"] + (-excess if end is c0 else excess)})
+    return (moved, c1, True) if end is c0 else (c0, moved, True)
+
+
 def _quad(c0: dict, c1: dict) -> np.ndarray:
     return np.array([c0["pa"], c1["pa"], c1["pb"], c0["pb"]])
 
@@ -401,6 +425,10 @@ def _spots_from_pair(lines: _Lines, i: int, j: int, spacing: float, cfg: SpotCon
         c0, c1, clipped = _clip_overlong(c0, c1, la, lb, dmin, dmax)
         if clipped:
             la = lb = min(la, lb)
+        else:
+            c0, c1, clipped = _extend_short(c0, c1, la, lb, dmin, dmax, cfg)
+            if clipped:
+                la = lb = max(la, lb)
         if not (dmin <= la <= dmax and dmin <= lb <= dmax) or abs(la - lb) > cfg.depth_mismatch:
             continue
         poly = _quad(c0, c1)

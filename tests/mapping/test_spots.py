@@ -171,6 +171,33 @@ def test_parallel_tick_running_on_past_its_depth():
     _check((lines, truth), seed=8)
 
 
+@pytest.mark.parametrize("heading", [0.0, 2.0])
+def test_separator_seen_short_at_the_open_end(heading):
+    """Worn paint: in back-to-back rows, one separator is mapped only over the last 3.2 of 5.4 m of
+    one row (from the middle line): both stalls beside that part still come out, full depth."""
+    lines, truth = double_row((0, 0), heading, 4)
+    a, b = (np.asarray(p, float) for p in lines[2])
+    lines[2] = (a + 2.2 * (b - a) / np.linalg.norm(b - a), b)
+    found = _check((lines, truth), seed=10)
+    assert sum(s.confidence < 0.9 for s in found) == 2  # the two with an extended side rank lower
+
+
+def test_parallel_tick_stopping_short_of_the_edge_line():
+    """A tick whose last 0.5 m at the edge line is worn away is still closed by the edge line."""
+    lines, truth = parallel_row((0, 0), 0.4, 3)
+    a, b = (np.asarray(p, float) for p in lines[2])
+    lines[2] = (a + 0.5 * (b - a) / np.linalg.norm(b - a), b)
+    _check((lines, truth), seed=11)
+
+
+def test_short_line_beside_a_separator_is_not_extended_into_a_spot():
+    """A lone short line (1.5 m, under half a stall's depth) next to a complete row's last separator
+    makes no spot."""
+    lines, truth = perpendicular_row((0, 0), 0.0, 3)
+    lines.append(((3 * 2.7 + 2.7, 4.0), (3 * 2.7 + 2.7, 5.5)))
+    _check((lines, truth), seed=12)
+
+
 @pytest.mark.parametrize("hidden", [1, 3])
 def test_separator_hidden_by_a_car(hidden):
     """A separator never seen (a car parked over it): its two stalls are still found, split halfway
