@@ -6,6 +6,9 @@ grows. The method, one step per function:
 1. ``_prepare``: join collinear pieces of worn lines (gaps up to 1.5 m); drop tiny fragments; fuse
    double (hairpin) lines, i.e. two near-parallel lines
    0.15–0.7 m apart that overlap, into their centre line.
+1b. ``_complete_rows``: a separator seen only in part (cars hide it from every view, as in the
+   vertical LRF's guideline map) between two neighbours a stall width away that are of one length is
+   extended to their mean extent (its spots get 0.85× confidence).
 2. ``_neighbours``/``_pair_spots``: every line's nearest near-parallel neighbour of similar length
    on either side that overlaps it along its direction (passing over stray lines that bound
    nothing). A neighbour at a stall width (2.2–3.2 m) is a separator pair of perpendicular or angled
@@ -85,6 +88,8 @@ class SpotConfig:
     # of the first one's line
     collinear_angle_deg: float = 4.0
     collinear_offset: float = 0.2
+    row_extent_tol: float = 0.4  # row completion: the two neighbours' lengths agree this well
+    row_min_frac: float = 0.3  # and the partly seen separator covers this much of their extent
 
 
 @dataclass(frozen=True, eq=False)
@@ -231,6 +236,63 @@ def _prepare(segments: Sequence[LineSegment], cfg: SpotConfig) -> _Lines:
     rest = [k for k in range(n) if k not in used]
     return _Lines(np.vstack([lines.p0[rest]] + ([np.array(q0)] if q0 else [])),
                   np.vstack([lines.p1[rest]] + ([np.array(q1)] if q1 else [])))
+
+
+def _complete_rows(lines: _Lines, cfg: SpotConfig) -> _Lines:
+    """A separator seen only in part (a car hiding some of it from every view, as the LRF sees the
+    rows) whose two neighbours a stall width away on either side are of one length (within
+    ``row_extent_tol``) is extended to their mean extent, if it lies within it and covers at least
+    ``row_min_frac`` of it; collinear pieces of it inside the extended line are dropped."""
+    n = len(lines)
+    if n < 3:
+        return lines
+    d, mid = lines.d, lines.mid
+    cos_tol = np.cos(np.radians(cfg.parallel_tol_deg))
+    p0, p1 = lines.p0.copy(), lines.p1.copy()
+    extended = np.zeros(n, dtype=bool)
+    for i in range(n):
+        nrm = np.array([-d[i, 1], d[i, 0]])
+        off = (mid - mid[i]) @ nrm
+        par = (np.abs(d @ d[i]) >= cos_tol) & (np.abs(off) >= cfg.stall_width[0]) & (np.abs(off) <= cfg.stall_width[1])
+        a0, a1 = _interval(lines, i, mid[i], d[i])
+        ext = []
+        for side in (1, -1):
+            best = None
+            for j in np.nonzero(par & (np.sign(off) == side))[0]:
+                b0, b1 = _interval(lines, j, mid[i], d[i])
+                if min(a1, b1) - max(a0, b0) > 0 and (best is None or abs(off[j]) < best[0]):
+                    best = (abs(off[j]), b0, b1)
+            if best is None:
+                break
+            ext.append(best[1:])
+        if len(ext) < 2:
+            continue
+        (l0, l1), (r0, r1) = ext
+        if abs((l1 - l0) - (r1 - r0)) > cfg.row_extent_tol:
+            continue  # not one row (in an angled row the neighbours' ends shift alike, the lengths agree)
+        c0, c1 = 0.5 * (l0 + r0), 0.5 * (l1 + r1)
+        if not (c0 - cfg.row_extent_tol <= a0 and a1 <= c1 + cfg.row_extent_tol) or a1 - a0 < cfg.row_min_frac * (c1 - c0):
+            continue
+        if a1 - a0 >= (c1 - c0) - cfg.row_extent_tol:
+            continue  # complete already
+        p0[i], p1[i] = mid[i] + c0 * d[i], mid[i] + c1 * d[i]
+        extended[i] = True
+    if not extended.any():
+        return lines
+    out = _Lines(p0, p1, lines.virtual | extended)  # inferred in part: their spots rank lower
+    drop = np.zeros(n, dtype=bool)
+    for i in np.nonzero(extended)[0]:  # pieces of an extended line
+        nrm = np.array([-out.d[i, 1], out.d[i, 0]])
+        a0, a1 = _interval(out, i, out.mid[i], out.d[i])
+        for j in range(n):
+            if j == i or drop[j] or extended[j] or abs(out.d[j] @ out.d[i]) < cos_tol:
+                continue
+            if np.abs((np.array([out.p0[j], out.p1[j]]) - out.p0[i]) @ nrm).max() > cfg.collinear_offset:
+                continue
+            b0, b1 = _interval(out, j, out.mid[i], out.d[i])
+            drop[j] = b0 >= a0 - cfg.row_extent_tol and b1 <= a1 + cfg.row_extent_tol
+    keep = ~drop
+    return _Lines(out.p0[keep], out.p1[keep], out.virtual[keep])
 
 
 def _neighbours(lines: _Lines, cfg: SpotConfig, k: int = 3) -> dict[tuple[int, int], list[tuple[float, int]]]:
@@ -611,6 +673,7 @@ def detect_spots(map_segments: Sequence[LineSegment], config: SpotConfig | None 
     """Spots from the mapped line segments (frame ``map``) alone; recomputed from scratch each call."""
     cfg = config or SpotConfig()
     lines = _prepare(map_segments, cfg)  # drop fragments, fuse double lines
+    lines = _complete_rows(lines, cfg)  # separators seen in part, between two that agree
     neigh = _neighbours(lines, cfg)  # near-parallel neighbours on each side
     found = _pair_spots(lines, neigh, cfg)  # cut pairs into sections, type, entrance
     extended = _extend_rows(lines, found, cfg)  # unpainted outermost separators

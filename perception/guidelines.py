@@ -353,3 +353,127 @@ def extract_spots(
     lines = detect_guidelines(cloud, params)
     spots = pair_guidelines(lines, cloud, params)
     return cloud, lines, spot_vehicle_points(cloud, spots, params)
+
+
+# ------------------------------------------------------------------------------------------------
+# The guideline map: every paint return of a patrol, in ``map``, as line segments (laser-only spots)
+
+
+class IntensityCurve:
+    """Asphalt intensity against range, learnt online in bounded memory (the guideline map's
+    generalisation of step 2's straight line: a real or simulated LRF's intensity falls with range
+    and incidence faster than linearly, so one line marks far asphalt as paint or misses far paint).
+
+    Per ``bin_m`` range bin, a histogram of ground-return intensities on ``levels`` levels over
+    [0, ``i_max``]; :meth:`fit` gives per bin the median and the spread σ of the returns *below*
+    it (paint is the bright minority), clipped at 3σ and refitted, as in :func:`fit_intensity_line`;
+    :meth:`residual` is (intensity − median(range)) / σ(range), interpolated between bins.
+    """
+
+    def __init__(self, bin_m: float = 0.25, max_range: float = 15.0, i_max: float = 1.0, levels: int = 1000,
+                 min_count: int = 50) -> None:
+        self.bin_m, self.i_max, self.levels, self.min_count = bin_m, i_max, levels, min_count
+        self._hist = np.zeros((int(np.ceil(max_range / bin_m)), levels), dtype=np.int64)
+        self._fit: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    @property
+    def count(self) -> int:
+        return int(self._hist.sum())
+
+    def add(self, ranges: np.ndarray, intensities: np.ndarray) -> None:
+        r, i = np.asarray(ranges, float).ravel(), np.asarray(intensities, float).ravel()
+        ok = np.isfinite(r) & np.isfinite(i) & (r >= 0)
+        rb = np.minimum((r[ok] / self.bin_m).astype(np.int64), len(self._hist) - 1)
+        ib = np.clip((i[ok] / self.i_max * self.levels).astype(np.int64), 0, self.levels - 1)
+        np.add.at(self._hist, (rb, ib), 1)
+
+    def fit(self, refresh: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(range bin centres [m], median intensity, σ) of the bins with ``min_count`` returns;
+        ``refresh`` False reuses the last fit (if any) while returns keep arriving."""
+        if self._fit is not None and not refresh:
+            return self._fit
+        v = (np.arange(self.levels) + 0.5) * self.i_max / self.levels
+        c, med, sig = [], [], []
+        floor = self.i_max / self.levels
+        for b, h in enumerate(self._hist):
+            if h.sum() < self.min_count:
+                continue
+            keep = np.ones(self.levels, bool)
+            for _ in range(3):
+                w = h * keep
+                cum = np.cumsum(w)
+                m = v[int(np.searchsorted(cum, 0.5 * cum[-1]))]
+                lo = w * (v <= m)
+                s = max(float(np.sqrt((lo * (v - m) ** 2).sum() / max(lo.sum(), 1))), floor)
+                keep = np.abs(v - m) <= 3.0 * s
+            c.append((b + 0.5) * self.bin_m)
+            med.append(m)
+            sig.append(s)
+        self._fit = (np.array(c), np.array(med), np.array(sig))
+        return self._fit
+
+    def residual(self, ranges: np.ndarray, intensities: np.ndarray, refresh: bool = True) -> np.ndarray:
+        """(intensity − asphalt median) / σ at each return's range; NaN before any bin is filled."""
+        c, med, sig = self.fit(refresh)
+        r, i = np.asarray(ranges, float), np.asarray(intensities, float)
+        if len(c) == 0:
+            return np.full(r.shape, np.nan)
+        return (i - np.interp(r, c, med)) / np.interp(r, c, sig)
+
+
+@dataclass(frozen=True)
+class PaintMapParams:
+    """The guideline map. ``paint_sigma``: a ground return is paint when its intensity lies this many
+    σ above the asphalt curve; ``candidate_sigma``: looser bound for keeping a return while the curve
+    is still being learnt; ``warmup``: returns the curve sees before it is trusted for that; ``max_z``:
+    |height| [m] of a paint return (kerb faces and tops, which can be brighter than asphalt, stay out);
+    ``cell`` [m]: raster of the paint returns (one return marks a cell: at 7 m to the side the beams
+    are ~0.17 m apart on the ground); Hough and clustering on that raster as in the camera pipeline
+    (``rho`` = ``cell``, 0.5°, ``threshold`` votes, fragments of ``min_length`` with gaps up to
+    ``max_gap``; lines shorter than ``min_line`` or of fewer than ``min_support`` fragments dropped)."""
+
+    paint_sigma: float = 4.0
+    candidate_sigma: float = 2.0
+    warmup: int = 20000
+    max_z: float = 0.05
+    cell: float = 0.05
+    threshold: int = 12
+    min_length: float = 0.4
+    max_gap: float = 0.3
+    min_line: float = 0.6
+    min_support: int = 2
+
+
+def paint_lines(points_xy: np.ndarray, params: PaintMapParams = PaintMapParams(), frame: str = "map") -> list:
+    """Line segments (``perception.types.LineSegment`` in ``frame``) through paint returns (N,2) [m]:
+    rasterised on a ``params.cell`` grid, dilated by one cell, then the camera pipeline's PPHT,
+    pose-based clustering and junction snapping (``perception.lines``, ``perception.clustering``).
+    Empty input: []."""
+    from perception.camera import BevSpec
+    from perception.clustering import ClusterConfig, cluster_fragments, snap_junctions
+    from perception.lines import HoughConfig, detect_fragments, fragment_components
+    from perception.types import LineSegment
+
+    pts = np.asarray(points_xy, float).reshape(-1, 2)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    if len(pts) < 2:
+        return []
+    lo, hi = pts.min(axis=0) - 1.0, pts.max(axis=0) + 1.0
+    spec = BevSpec(x_min=float(lo[0]), x_max=float(hi[0]), y_min=float(lo[1]), y_max=float(hi[1]), m_per_px=params.cell)
+    rows, cols = spec.shape
+    rc = np.floor(spec.base_to_bev(pts) + 0.5).astype(np.int64)
+    ok = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
+    mask = np.zeros((rows, cols), np.uint8)
+    mask[rc[ok, 0], rc[ok, 1]] = 255
+    mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
+    hough = HoughConfig(rho=params.cell, theta_deg=0.5, threshold=params.threshold, min_length=params.min_length,
+                        max_gap=params.max_gap)
+    fragments = detect_fragments(mask, spec, hough)
+    _, labels = cv2.connectedComponents(mask, connectivity=8)
+    clustering = ClusterConfig(max_offset=0.08, max_offset_connected=0.2, max_gap=0.6, pixel_size=params.cell,
+                               min_length=params.min_line, min_support=params.min_support)
+    lines = snap_junctions(cluster_fragments(fragments, clustering, fragment_components(fragments, labels, spec)),
+                           clustering)
+    # the 3×3 dilation widens every line by two cells
+    return [LineSegment(s.p0, s.p1, width=max(s.width - 2 * params.cell, params.cell), support=s.support, frame=frame)
+            for s in lines]

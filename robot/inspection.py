@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from perception.geometry import Pose2
-from perception.guidelines import GuidelineParams, split_scan
+from perception.guidelines import GuidelineParams, IntensityCurve, PaintMapParams, paint_lines, split_scan
 
 
 @dataclass(frozen=True)
@@ -41,6 +41,8 @@ class InspectionConfig:
     overhang: float = 0.9  # [m] and extended this far out of its entrance (the face the laser sees)
     min_width: float = 0.8  # [m] the object points must spread this wide along the entrance: a vehicle's
     # face, not the side of a neighbour parked over the line
+    paint: PaintMapParams = PaintMapParams()  # the guideline map (laser-only markings and spots)
+    refit_every: int = 100  # scans between refits of the asphalt intensity curve while driving
 
 
 class LrfInspector:
@@ -53,11 +55,21 @@ class LrfInspector:
         self._ground: set[tuple[int, int]] = set()
         self.scans = 0
         self._cache: np.ndarray | None = None
+        self.curve = IntensityCurve()
+        self._paint: list[np.ndarray] = []  # (K,4) float32 candidate paint returns: x, y [m, map], range, intensity
+        self._markings: list | None = None
 
     @classmethod
-    def from_points(cls, object_points: np.ndarray, ground_cells: np.ndarray, cfg: InspectionConfig = InspectionConfig()) -> "LrfInspector":
-        """An inspector holding already accumulated object points (N,3) and ground cell centres (M,2) [m]."""
+    def from_points(cls, object_points: np.ndarray, ground_cells: np.ndarray, cfg: InspectionConfig = InspectionConfig(),
+                    markings: np.ndarray | None = None) -> "LrfInspector":
+        """An inspector holding already accumulated object points (N,3) and ground cell centres (M,2) [m],
+        and the guideline map's segments as (K,5) rows x0, y0, x1, y1, width [m] (:meth:`markings_array`)."""
         ins = cls(cfg)
+        if markings is not None:
+            from perception.types import LineSegment
+
+            ins._markings = [LineSegment((float(m[0]), float(m[1])), (float(m[2]), float(m[3])), float(m[4]), 1, "map")
+                             for m in np.asarray(markings, float).reshape(-1, 5)]
         pts = np.asarray(object_points, float).reshape(-1, 3)
         ins._voxels = {tuple(k): tuple(p) for k, p in zip(np.floor(pts / cfg.voxel).astype(np.int64), pts)}
         ins._ground = {tuple(k) for k in np.floor(np.asarray(ground_cells, float).reshape(-1, 2) / cfg.ground_cell).astype(np.int64)}
@@ -80,7 +92,47 @@ class LrfInspector:
             self._cache = None
         g = np.floor(xy[ground] / self.cfg.ground_cell).astype(np.int64)
         self._ground.update(map(tuple, g))
+        self._add_paint(xy, pts[:, 2], sp.ranges[keep], sp.intensities[keep], ground)
         self.scans += 1
+
+    def _add_paint(self, xy, z, ranges, intensities, ground) -> None:
+        """Ground returns at paint height into the intensity curve; those that may be paint (above the
+        curve by ``candidate_sigma``, or all while it is learnt) kept for :meth:`marking_segments`."""
+        p = self.cfg.paint
+        flat = ground & (np.abs(z) <= p.max_z) & np.isfinite(intensities)
+        if not flat.any():
+            return
+        r, i = ranges[flat], intensities[flat]
+        self.curve.add(r, i)
+        if self.curve.count < p.warmup:
+            cand = np.ones(len(r), bool)
+        else:
+            res = self.curve.residual(r, i, refresh=self.scans % self.cfg.refit_every == 0)
+            cand = ~(res <= p.candidate_sigma)  # NaN (a range the curve has not seen yet) is kept
+        if cand.any():
+            self._paint.append(np.column_stack((xy[flat][cand], r[cand], i[cand])).astype(np.float32))
+            self._markings = None
+
+    def paint_points(self) -> np.ndarray:
+        """(N,2) [m] the returns classified as paint with the final intensity curve."""
+        if not self._paint:
+            return np.zeros((0, 2))
+        c = np.vstack(self._paint)
+        self._paint = [c]
+        res = self.curve.residual(c[:, 2], c[:, 3], refresh=True)
+        return c[res > self.cfg.paint.paint_sigma, :2].astype(np.float64)
+
+    def markings_array(self) -> np.ndarray:
+        """(K,5) [m] the guideline map's segments: x0, y0, x1, y1, width."""
+        return np.array([[*s.p0, *s.p1, s.width] for s in self.marking_segments()], float).reshape(-1, 5)
+
+    def marking_segments(self) -> list:
+        """The guideline map: line segments (frame ``map``) through the paint returns
+        (:func:`perception.guidelines.paint_lines`); laser-only markings, from which
+        ``mapping.spots.detect_spots`` finds laser-only spots."""
+        if self._markings is None:
+            self._markings = paint_lines(self.paint_points(), self.cfg.paint)
+        return list(self._markings)
 
     def object_points(self) -> np.ndarray:
         """(N,3) [m] object points in ``map`` (one per voxel)."""

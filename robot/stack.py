@@ -78,7 +78,8 @@ class MappingSettings(Strict):
     min_support: int = Field(2, ge=1, description="map segments seen fewer times are not used for spots")
     occupancy_overlap: float = Field(0.2, gt=0.0, lt=1.0, description="vehicle/spot overlap fraction for occupied")
     occupancy: Literal["footprints", "lrf", "fused"] = Field(
-        "fused", description="spot occupancy from vehicle footprints, the vertical LRF's object points, or both"
+        "fused", description="spot occupancy from vehicle footprints, the vertical LRF's object points, or both; "
+        "lrf is the laser inspection mode: markings and spots too come from the LRF alone (its paint returns)"
     )
     vehicle_eps: float = Field(0.5, gt=0.0, description="[m] DBSCAN neighbourhood of footprint centres")
     vehicle_min_detections: int = Field(3, ge=1, description="footprints that make a vehicle")
@@ -313,8 +314,19 @@ class Stack:
             self.rec.log_bev(res.bev, _segments_px(res.lines, pipeline.config.bev))
             self.timing.add("perception", t1 - t0)
 
+    @property
+    def laser_only(self) -> bool:
+        """The laser inspection mode: markings, spots and occupancy from the vertical LRF alone."""
+        return self.cfg.mapping.occupancy == "lrf" and self.inspector is not None
+
+    def map_segments(self) -> list[LineSegment]:
+        """The marking map in ``map``: the camera line map, or the LRF's guideline map in laser-only mode."""
+        if self.laser_only:
+            return self.inspector.marking_segments()
+        return self.line_map.segments(min_support=self.cfg.mapping.min_support)
+
     def update_spots(self) -> None:
-        segs = self.line_map.segments(min_support=self.cfg.mapping.min_support)
+        segs = self.map_segments()
         self.spots = detect_spots(segs, self.spot_config)
         if not getattr(self.rec, "active", True):
             return
@@ -356,7 +368,7 @@ class Stack:
         self.update_spots()
         occ, conf = self.occupancy()
         return StackSnapshot(
-            segments=tuple(self.line_map.segments(min_support=self.cfg.mapping.min_support)),
+            segments=tuple(self.map_segments()),
             spots=tuple(self.spots),
             occupied=tuple(occ),
             occupancy_confidence=tuple(conf),

@@ -8,14 +8,15 @@ multi-patrol inspection of Wanayuth et al. (issue 7; DESIGN.md §10 last item, �
 3. :func:`inspect` — patrol maps aligned to the one before by ICP on the line markings
    (:func:`mapping.patrols.align_maps`), chained into patrol 0's frame; reference spots = patrol 0's
    mapped spots plus those first seen later; per reference spot and patrol: occupancy from the chosen
-   source (``camera``/``rgbd``: vehicle footprint tracks; ``lrf``: laser object points alone; ``fused``:
+   source (``camera``/``rgbd``: vehicle footprint tracks; ``lrf``: the laser inspection mode, laser
+   alone: markings and spots from the LRF's paint returns, occupancy from its object points; ``fused``:
    the laser where it saw the spot, else the footprints), the laser points of its vehicle, the
    same-vehicle comparison, the state, long-term parking.
 4. :func:`run_patrols` — everything into ``out``: ``occupancy.csv``, ``map.geojson`` (spots with
    ``history``), ``violations.csv``, ``metrics.json`` (state accuracy vs the GT timeline, long-term
    precision/recall, alignments, same-vehicle distances, per-patrol map scores), ``occupancy.png``,
    ``report.md`` and per patrol ``patrol_<k>/map.geojson``, ``groundtruth.geojson`` and ``lrf_points.npz``
-   (the laser's object points and ground cells in that patrol's map frame).
+   (the laser's object points, ground cells and guideline-map segments in that patrol's map frame).
 """
 
 from __future__ import annotations
@@ -433,7 +434,8 @@ def write_outputs(sc: Scenario, timeline: Timeline, data: list[PatrolData], maps
             atomic_write_text(sub / "map.geojson", maps[k])
             buf = io.BytesIO()
             ground = d.inspector.ground_cells() if d.inspector is not None else np.zeros((0, 2))
-            np.savez_compressed(buf, object_points=d.lrf_points, ground_cells=ground)
+            marks = d.inspector.markings_array() if d.inspector is not None else np.zeros((0, 5))
+            np.savez_compressed(buf, object_points=d.lrf_points, ground_cells=ground, markings=marks)
             atomic_write_bytes(sub / "lrf_points.npz", buf.getvalue())
             metrics["patrols"].append(patrol_metrics(k, sub))
         metrics["history"] = history_metrics(ins, timeline, match)
@@ -459,8 +461,9 @@ class _Box:
         return self.polygon
 
 
-def read_patrol(folder: Path, proj: LocalProjection) -> tuple[PatrolData, str]:
-    """One ``patrol_<k>`` folder of an ``spr patrol`` output back into :class:`PatrolData` (+ its map text)."""
+def read_patrol(folder: Path, proj: LocalProjection, laser_only: bool = False) -> tuple[PatrolData, str]:
+    """One ``patrol_<k>`` folder of an ``spr patrol`` output back into :class:`PatrolData` (+ its map text);
+    ``laser_only``: markings and spots from the saved guideline map (the LRF's), not the patrol's map."""
     from mapping.spots import Spot
     from perception.types import LineSegment
 
@@ -478,7 +481,13 @@ def read_patrol(folder: Path, proj: LocalProjection) -> tuple[PatrolData, str]:
         elif f.kind == "vehicle":
             vehicles.append(_Box(g))
     z = np.load(folder / "lrf_points.npz")
-    ins = LrfInspector.from_points(z["object_points"], z["ground_cells"])
+    ins = LrfInspector.from_points(z["object_points"], z["ground_cells"],
+                                   markings=z["markings"] if "markings" in z.files else None)
+    if laser_only and "markings" in z.files:  # the laser inspection mode: the LRF's own markings and spots
+        from mapping.spots import detect_spots
+
+        segs = ins.marking_segments()
+        spots = detect_spots(segs)
     return PatrolData(tuple(segs), tuple(spots), tuple(vehicles), ins.object_points(), ins), text
 
 
@@ -499,7 +508,7 @@ def reinspect(folder: str | Path, out: str | Path, source: str) -> tuple[Inspect
     timeline = plan(sc)
     out = check_output_dir(out)
     proj = LocalProjection(sc.origin.lat, sc.origin.lon)
-    read = [read_patrol(folder / f"patrol_{k}", proj) for k in range(len(timeline.patrols))]
+    read = [read_patrol(folder / f"patrol_{k}", proj, laser_only=source == "lrf") for k in range(len(timeline.patrols))]
     path_feats = [f for f in geojson.read_collection(folder / "map.geojson")[1] if f.kind == "path"]
     path = np.column_stack((np.zeros(len(path_feats[0].geometry)), path_feats[0].geometry)) if path_feats else np.zeros((0, 3))
     return write_outputs(sc, timeline, [r[0] for r in read], [r[1] for r in read], out, source, path,

@@ -172,14 +172,32 @@ def test_parallel_tick_running_on_past_its_depth():
 
 
 @pytest.mark.parametrize("heading", [0.0, 2.0])
-def test_separator_seen_short_at_the_open_end(heading):
+@pytest.mark.parametrize("which, inferred", [(0, 1), (2, 4)])
+def test_separator_seen_short_at_the_open_end(heading, which, inferred):
     """Worn paint: in back-to-back rows, one separator is mapped only over the last 3.2 of 5.4 m of
-    one row (from the middle line): both stalls beside that part still come out, full depth."""
+    one row (from the middle line): the stalls beside that part still come out, full depth. The row's
+    first separator is extended within its section (closed by the middle line); one inside the row is
+    completed from its two neighbours first. Spots with an inferred side rank lower."""
     lines, truth = double_row((0, 0), heading, 4)
-    a, b = (np.asarray(p, float) for p in lines[2])
-    lines[2] = (a + 2.2 * (b - a) / np.linalg.norm(b - a), b)
+    a, b = (np.asarray(p, float) for p in lines[which])
+    lines[which] = (a + 2.2 * (b - a) / np.linalg.norm(b - a), b)
     found = _check((lines, truth), seed=10)
-    assert sum(s.confidence < 0.9 for s in found) == 2  # the two with an extended side rank lower
+    assert sum(s.confidence < 0.9 for s in found) == inferred
+
+
+@pytest.mark.parametrize("middle", [True, False])
+def test_separator_seen_in_part_between_two_whole_ones(middle):
+    """The LRF's view of back-to-back rows: one separator is seen only over 4.5 m of its 10.8 (cars
+    hide the rest), another in two pieces; the row completes them from their neighbours, with or
+    without the middle line."""
+    lines, truth = double_row((0, 0), 0.6, 5, middle_line=middle)
+    a, b = (np.asarray(p, float) for p in lines[2])
+    u = (b - a) / np.linalg.norm(b - a)
+    lines[2] = (a + 1.0 * u, a + 5.5 * u)
+    a, b = (np.asarray(p, float) for p in lines[4])
+    lines[4] = (a, a + 6.0 * u)
+    lines.append((a + 8.5 * u, b))
+    _check((lines, truth), seed=13)
 
 
 def test_parallel_tick_stopping_short_of_the_edge_line():

@@ -146,3 +146,59 @@ def test_no_paint_and_empty_input_give_nothing():
     assert lines == [] and spots == []
     with pytest.raises(ValueError, match="poses"):
         accumulate([s], [])
+
+
+def test_intensity_curve_follows_a_nonlinear_falloff():
+    """Asphalt intensity falling as range^-1.5 (a straight line cannot follow it); 3 % paint returns
+    3× brighter. The curve's median tracks the asphalt and paint lies far above it, asphalt not."""
+    from perception.guidelines import IntensityCurve
+
+    rng = np.random.default_rng(3)
+    r = rng.uniform(1.3, 9.0, 200_000)
+    paint = rng.random(len(r)) < 0.03
+    base = 0.25 * (1.3 / r) ** 1.5
+    i = np.where(paint, 3.0, 1.0) * base * (1 + rng.normal(0, 0.08, len(r)))
+    curve = IntensityCurve()
+    for k in range(0, len(r), 1000):  # in scan-sized batches
+        curve.add(r[k:k + 1000], i[k:k + 1000])
+    c, med, sig = curve.fit()
+    truth = 0.25 * (1.3 / c) ** 1.5
+    assert np.all(np.abs(med - truth) <= 0.04 * truth + 0.002)
+    res = curve.residual(r, i)
+    assert np.mean(res[paint] > 4.0) > 0.98 and np.mean(res[~paint] > 4.0) < 0.002
+    # the paper's straight line on the same returns marks far asphalt as paint or near paint as asphalt
+    line = guideline_mask(r, i)
+    assert np.mean(line[~paint]) > 0.01 or np.mean(line[paint]) < 0.9
+
+
+def test_paint_lines_from_scattered_returns():
+    """Paint returns along three lines, sparse (every 0.15 m, as the LRF's beams fall on the ground
+    7 m to the side) and jittered by 3 cm, plus false returns scattered away from them: the three
+    lines come back, endpoints within 12 cm (a false return in line with a line's end, within the gap
+    PPHT bridges, would extend it)."""
+    from perception.guidelines import paint_lines
+
+    rng = np.random.default_rng(4)
+    lines = [((0.0, 0.0), (0.0, 5.5)), ((2.7, 0.0), (2.7, 5.5)), ((-0.5, 5.5), (3.2, 5.5))]
+    pts = []
+    for a, b in lines:
+        a, b = np.array(a), np.array(b)
+        t = np.linspace(0.0, 1.0, int(np.linalg.norm(b - a) / 0.15) + 1)
+        pts.append(a + t[:, None] * (b - a) + rng.normal(0, 0.03, (len(t), 2)))
+    noise = rng.uniform(-3, 6, (40, 2))  # false returns, 0.3 per m², not within 0.5 m of a line
+
+    def dist(q, a, b):
+        a, b = np.array(a), np.array(b)
+        t = np.clip((q - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+        return float(np.linalg.norm(q - (a + t * (b - a))))
+
+    pts.append(np.array([q for q in noise if min(dist(q, a, b) for a, b in lines) > 0.5]))
+    found = paint_lines(np.vstack(pts))
+    assert len(found) == 3
+    for a, b in lines:
+        a, b = np.array(a), np.array(b)
+        err = min(max(np.linalg.norm(np.array(s.p0) - a), np.linalg.norm(np.array(s.p1) - b)) for s in found
+                  for s in (s, type(s)(s.p1, s.p0, s.width, s.support, s.frame)))
+        assert err < 0.12
+    assert all(s.frame == "map" for s in found)
+    assert paint_lines(np.zeros((0, 2))) == []

@@ -84,3 +84,51 @@ def test_fuse_prefers_the_laser_where_it_saw():
     out = fuse(cam, laser)
     assert [o for o, _ in out] == [True, True, True]
     assert out[0][1] > 0.9 and out[1][1] == 0.9 and out[2][1] == 0.7
+
+
+def _lot_scan(x: float, rng) -> LaserScan:
+    """One vertical scan from base_link at (x, 0, yaw 0) over a row of painted stalls on the left:
+    separators x = 0, 2.7, …, 10.8 from y = 3 to 8.5 and an end line at y = 8.5. Intensity falls as
+    range^-1.5 (paint 2.5× asphalt), with 6 % noise."""
+    n = 1081
+    ang = -math.radians(135) + math.radians(0.25) * np.arange(n)
+    d = np.column_stack((np.cos(ang), np.sin(ang), np.zeros(n))) @ MOUNT.rotation.T
+    o = np.array([x, 0.0, 0.0]) + MOUNT.translation
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(d[:, 2] < -1e-9, -o[2] / d[:, 2], np.nan)
+    t[t > 30] = np.nan
+    p = o + d * np.nan_to_num(t)[:, None]
+    seps = np.arange(0.0, 10.81, 2.7)
+    on_sep = (np.abs(p[:, 0][:, None] - seps[None, :]) <= 0.06).any(axis=1) & (p[:, 1] >= 3.0) & (p[:, 1] <= 8.5)
+    on_end = (np.abs(p[:, 1] - 8.5) <= 0.06) & (p[:, 0] >= -0.06) & (p[:, 0] <= 10.86)
+    inten = np.where(on_sep | on_end, 2.5, 1.0) * 0.2 * (1.3 / np.nan_to_num(t, nan=1.0)) ** 1.5
+    inten = inten * (1 + rng.normal(0, 0.06, n))
+    r = t + rng.normal(0, 0.01, n)
+    return LaserScan(0.0, "lrf", float(ang[0]), math.radians(0.25), r.astype(np.float32), 0.1, 30.0, MOUNT,
+                     inten.astype(np.float32))
+
+
+def test_laser_only_markings_and_spots():
+    """The guideline map: driving past the row at 1.5 m/s and 40 Hz (3.75 cm between scans), the paint
+    returns alone give the five separators and the end line, and the spot detector the four stalls."""
+    from mapping.spots import detect_spots
+
+    rng = np.random.default_rng(5)
+    ins = LrfInspector(InspectionConfig())
+    for x in np.arange(-3.0, 14.0, 0.0375):
+        ins.add(_lot_scan(float(x), rng), Pose2(float(x), 0.0, 0.0))
+    segs = ins.marking_segments()
+    seps = [s for s in segs if abs(s.p0[0] - s.p1[0]) < 0.1 and s.length > 4.0]
+    assert sorted(round((s.p0[0] + s.p1[0]) / 2 / 2.7) for s in seps) == [0, 1, 2, 3, 4]
+    for s in seps:
+        assert abs((s.p0[0] + s.p1[0]) / 2 - 2.7 * round((s.p0[0] + s.p1[0]) / 2 / 2.7)) < 0.05
+        # the far ends (8.5 m to the side, beams ~0.2 m apart on the ground there) may stop short
+        assert abs(min(s.p0[1], s.p1[1]) - 3.0) < 0.2 and abs(max(s.p0[1], s.p1[1]) - 8.5) < 0.4
+    # (a robot driving dead straight puts every scan's beams on the same ground points: the end line is
+    # sampled at the one beam that lands in its 0.12 m, 5 cm off its centre)
+    assert any(abs(s.p0[1] - 8.5) < 0.08 and abs(s.p1[1] - 8.5) < 0.08 and s.length > 9.0 for s in segs)
+    spots = detect_spots(segs)
+    assert len(spots) == 4 and all(s.type == "perpendicular" for s in spots)
+    # saved and restored (what `spr patrol --reinspect` reads)
+    back = LrfInspector.from_points(ins.object_points(), ins.ground_cells(), markings=ins.markings_array())
+    assert np.allclose(back.markings_array(), ins.markings_array())
