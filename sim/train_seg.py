@@ -7,7 +7,9 @@ head to the four :class:`perception.types.SegClass` logits (v1). v2 (the default
 that U-Net at half the input resolution without batch-norm (6×6 stride-2 first conv on the full image,
 2×2 sub-pixel transposed-conv head + a small correction branch), so a 640×480 model costs about what
 v1 cost at 320×240 while every camera pixel reaches the net; it can start from v1's weights
-(:func:`load_v1_weights`) and is fine-tuned on camera-size crops.
+(:func:`load_v1_weights`) and is fine-tuned on camera-size crops. v3 (``arch="fast"``,
+:func:`build_fast_model`) keeps v2's layout, slimmed for onnxruntime's CPU kernels (~1.7× faster).
+Any model can continue training from a file it exported (:func:`load_onnx_weights`).
 
 Training: random crops of the dataset frames (a fully convolutional net trains on crops and runs on
 whole frames), horizontal flips, brightness/contrast/colour jitter; loss = class-weighted cross-entropy
@@ -37,6 +39,8 @@ from perception.types import SegClass
 TORCH_HINT = 'torch is needed for training: pip install "spr-twin[train]" (torch==2.13.0, CPU)'
 CHANNELS = (8, 16, 32, 48)
 REFINE = 16  # hidden channels of the v2 sub-pixel correction (0: the v1 model)
+FAST_CHANNELS = (16, 32, 32, 48)
+ARCHS = ("unet", "fast")  # v3 ("fast") channels at 1/2, 1/4, 1/8, 1/16 of the input
 
 
 def _torch():
@@ -114,6 +118,78 @@ def build_model(channels: tuple[int, ...] = CHANNELS, refine: int = REFINE):
     return model
 
 
+def build_fast_model(channels: tuple[int, ...] = FAST_CHANNELS):
+    """The v3 net (``arch="fast"``): the v2 layout (everything at half the input resolution or below,
+    sub-pixel 2×2 head) slimmed for onnxruntime's CPU kernels, which block channels by 16 on AVX-512
+    (so an 8-channel layer costs what a 16-channel one does), at about half v2's multiply-adds:
+
+    - no normalisation layer (the first conv works on 0..1 RGB; two full-resolution passes saved);
+    - a 2×2 stride-2 first conv (space-to-depth: every pixel reaches the net once) and one 3×3 block at
+      half resolution (16 channels) as the only spatial filter there;
+    - encoder blocks at 1/4 (16→32), 1/8 (32→32 twice) and 1/16 (32→48);
+    - additive skips (sum, not concatenation) at 1/4 and 1/2, one 3×3 block at 1/8 and 1/4;
+    - at 1/2: ReLU(up(decoder) + skip + the first conv's output, i.e. the image's own 2×2 blocks) →
+      2×2 stride-2 transposed conv to the four class logits of each pixel.
+    H, W must be multiples of 16."""
+    torch = _torch()
+    nn = torch.nn
+    F = torch.nn.functional
+    k = len(SegClass)
+    c1, c2, c3, c4 = channels
+
+    def block(cin, cout):
+        return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.ReLU(inplace=True))
+
+    def up(t):
+        return F.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=False)
+
+    class FastUNet(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.s2d = nn.Conv2d(3, c1, 2, stride=2)
+            self.e1 = block(c1, c1)
+            self.e2 = block(c1, c2)
+            self.e3 = nn.Sequential(block(c2, c3), block(c3, c3))
+            self.e4 = block(c3, c4)
+            self.p4 = nn.Conv2d(c4, c3, 1)
+            self.d3 = block(c3, c2)
+            self.d2 = block(c2, c1)
+            self.head = nn.ConvTranspose2d(c1, k, 2, stride=2)
+            with torch.no_grad():  # a rough 0..1 → zero-mean input scaling for the first conv
+                self.s2d.bias.sub_(0.45 * self.s2d.weight.sum(dim=(1, 2, 3)))
+
+        def forward(self, x):
+            s0 = self.s2d(x)
+            f1 = self.e1(F.relu(s0))
+            f2 = self.e2(F.max_pool2d(f1, 2))
+            f3 = self.e3(F.max_pool2d(f2, 2))
+            f4 = self.e4(F.max_pool2d(f3, 2))
+            y = self.d3(up(self.p4(f4)) + f3)
+            y = self.d2(up(y) + f2)
+            y = F.relu(up(y) + f1 + s0)
+            return self.head(y)
+
+    return FastUNet()
+
+
+def load_onnx_weights(model, onnx_path: Path) -> bool:
+    """Copy an exported ``.onnx`` file's weights into ``model`` when the file is the same architecture
+    (every parameter found by name with the same shape: what :func:`export_onnx` writes); False, and
+    ``model`` unchanged, otherwise."""
+    import onnx
+    from onnx import numpy_helper
+
+    torch = _torch()
+    inits = {t.name: numpy_helper.to_array(t) for t in onnx.load(str(onnx_path)).graph.initializer}
+    params = dict(model.named_parameters())
+    if any(n not in inits or tuple(inits[n].shape) != tuple(p.shape) for n, p in params.items()):
+        return False
+    with torch.no_grad():
+        for n, p in params.items():
+            p.copy_(torch.from_numpy(np.array(inits[n], dtype=np.float32)))
+    return True
+
+
 def load_v1_weights(model, onnx_path: Path) -> None:
     """Start a v2 (``refine`` > 0) model as a v1 ``seg.onnx`` (batch-norm-fused convs in graph order e1,
     e2, e3, e4, d3, d2, d1, head): the 6×6 stride-2 first conv is v1's 3×3 conv on the 2×2-averaged
@@ -151,8 +227,11 @@ class TrainConfig:
     decay; stop at ``max_steps`` or after ``budget_s`` [s] of wall time, whichever first; torch CPU
     threads; class weights of the cross-entropy (GROUND, MARKING, VEHICLE, OTHER); Dice weight; seed;
     fraction of frames held out for validation; re-read the dataset folders every ``reload_every`` steps
-    (0: never) to use frames a running ``spr dataset`` adds; ``refine``: see :func:`build_model` (0: v1
-    net); ``init``: a v1 ``.onnx`` whose weights start a v2 model (:func:`load_v1_weights`)."""
+    (0: never) to use frames a running ``spr dataset`` adds; ``arch``: ``"unet"`` (:func:`build_model`,
+    v1 with ``refine`` 0, v2 otherwise) or ``"fast"`` (:func:`build_fast_model`, v3); ``refine``: see
+    :func:`build_model`; ``init``: an ``.onnx`` whose weights start the model: one this code exported
+    for the same architecture (:func:`load_onnx_weights`, to continue training), or a v1 file to start
+    a v2 model (:func:`load_v1_weights`)."""
 
     crop: tuple[int, int] = (128, 96)
     batch: int = 8
@@ -168,6 +247,11 @@ class TrainConfig:
     reload_every: int = 100
     refine: int = REFINE
     init: str | None = None
+    arch: str = "unet"
+
+    def __post_init__(self):
+        if self.arch not in ARCHS:
+            raise ValueError(f"arch: {self.arch!r} is not one of {', '.join(ARCHS)}")
 
 
 class _FramePool:
@@ -307,19 +391,23 @@ def train(
     torch.set_num_threads(max(1, cfg.threads))
     rng = np.random.default_rng(cfg.seed)
     folders = [Path(data)] if isinstance(data, (str, Path)) else [Path(d) for d in data]
-    multiple = 16 if cfg.refine > 0 else 8
+    fast = cfg.arch == "fast"
+    multiple = 16 if cfg.refine > 0 or fast else 8
     pool = _FramePool(folders, cfg.val_fraction, multiple)
     pool.refresh()
     if not pool.train_idx:
         raise ValueError(f"{', '.join(map(str, folders))}: no training frames")
     log(f"training on {len(pool.train_idx)} frames ({pool.size[0]}x{pool.size[1]}), validating on {len(pool.val_idx)}")
 
-    model = build_model(refine=cfg.refine)
+    model = build_fast_model() if fast else build_model(refine=cfg.refine)
     if cfg.init:
-        if cfg.refine <= 0:
-            raise ValueError("init: only a v2 model (refine > 0) starts from v1 weights")
-        load_v1_weights(model, Path(cfg.init))
-        log(f"started from {cfg.init}")
+        if load_onnx_weights(model, Path(cfg.init)):
+            log(f"continuing from {cfg.init}")
+        elif fast or cfg.refine <= 0:
+            raise ValueError(f"init: {cfg.init} is not a {cfg.arch} model exported by this code")
+        else:
+            load_v1_weights(model, Path(cfg.init))
+            log(f"started from {cfg.init} (v1 weights)")
     n_params = sum(p.numel() for p in model.parameters())
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     weights = torch.tensor(cfg.class_weights, dtype=torch.float32)
@@ -454,7 +542,11 @@ def write_model_card(path: Path, summary: dict, evals: dict[str, dict]) -> None:
         "",
         "## Model",
         "",
-        (f"- small U-Net, channels {list(CHANNELS)}, {summary['params']:,} parameters, file {size_kb:.0f} KiB"
+        (f"- v3 (`fast`): U-Net at 1/2…1/16 of the input, channels {list(FAST_CHANNELS)}, 2×2 stride-2 first conv,"
+         f" additive skips, sub-pixel 2×2 transposed-conv head (`sim.train_seg.build_fast_model`);"
+         f" {summary['params']:,} parameters, file {size_kb:.0f} KiB"
+         if summary["config"].get("arch") == "fast" else
+         f"- small U-Net, channels {list(CHANNELS)}, {summary['params']:,} parameters, file {size_kb:.0f} KiB"
          + (f"; v2: runs at half the input resolution (6×6 stride-2 first conv, sub-pixel 2×2 transposed-conv"
             f" head, {summary['config']['refine']}-channel correction branch)" if summary["config"].get("refine", 0) > 0 else "")),
         "",

@@ -20,7 +20,8 @@ def register(cli) -> None:
         card: Path = typer.Option(None, "--card", help="write a model card (Markdown) here"),
         crop: str = typer.Option("256x192", "--crop", help="training crop WxH [px] of the stored frames"),
         lr: float = typer.Option(4e-3, "--lr", min=1e-6, help="peak learning rate"),
-        init: Path = typer.Option(None, "--init", help="v1 .onnx whose weights start the v2 model"),
+        init: Path = typer.Option(None, "--init", help=".onnx whose weights start the model (same architecture: continue; v1: start v2)"),
+        arch: str = typer.Option("unet", "--arch", help="unet (v1/v2, see --refine) or fast (v3)"),
         refine: int = typer.Option(16, "--refine", min=0, help="v2 sub-pixel branch channels (0: the v1 net)"),
     ) -> None:
         """Train the small U-Net segmenter, export it to ONNX, optionally score it and write a model card."""
@@ -44,8 +45,11 @@ def register(cli) -> None:
             fail(f"--crop {crop!r}: expected WxH, e.g. 256x192")
         if init is not None and not init.is_file():
             fail(f"--init {init}: no such file")
+        if arch not in train_seg.ARCHS:
+            fail(f"--arch {arch!r}: expected one of {', '.join(train_seg.ARCHS)}")
         cfg = train_seg.TrainConfig(max_steps=steps, budget_s=minutes * 60.0, threads=threads, seed=seed,
-                                    crop=(cw, ch), lr=lr, refine=refine, init=str(init) if init else None)
+                                    crop=(cw, ch), lr=lr, refine=refine, init=str(init) if init else None,
+                                    arch=arch)
         with Progress(
             TextColumn("training"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
             TextColumn("loss {task.fields[loss]:.3f}"), TimeElapsedColumn(), transient=False,
