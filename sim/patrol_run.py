@@ -64,17 +64,24 @@ def plan(sc: Scenario) -> Timeline:
 
 
 def patrol_scenario(sc: Scenario, p: PatrolPlan, source: str) -> Scenario:
-    """The scenario of one patrol: the sun of its time of day; vehicle footprints for ``source``."""
+    """The scenario of one patrol: the sun of its time of day; vehicle footprints for ``source``. The
+    laser inspection mode (``lrf``) needs no camera: the robot's cameras are switched off (nothing is
+    rendered, no perception runs) and markings, spots and occupancy all come from the vertical LRF."""
     if source not in SOURCES:
         raise ConfigError(f"--occupancy-source: {source!r} is not one of {'|'.join(SOURCES)}")
     app = sc.appearance.model_copy(update={"randomize_sun": False, "sun_azimuth_deg": p.sun_azimuth_deg,
                                            "sun_elevation_deg": (p.sun_elevation_deg, p.sun_elevation_deg)})
     vehicles = {"camera": "camera", "rgbd": "rgbd", "lrf": "none", "fused": "rgbd"}[source]
     perception = sc.stack.perception.model_copy(update={"vehicles": vehicles})
+    robot = sc.robot
+    if source == "lrf":
+        perception = perception.model_copy(update={"cameras": ()})
+        cams = tuple(c.model_copy(update={"enabled": False}) for c in robot.sensors.cameras)
+        robot = robot.model_copy(update={"sensors": robot.sensors.model_copy(update={"cameras": cams})})
     occupancy = {"camera": "footprints", "rgbd": "footprints", "lrf": "lrf", "fused": "fused"}[source]
     mapping = sc.stack.mapping.model_copy(update={"occupancy": occupancy})
     stack = sc.stack.model_copy(update={"perception": perception, "mapping": mapping})
-    return sc.model_copy(update={"appearance": app, "stack": stack, "seed": sc.seed})
+    return sc.model_copy(update={"appearance": app, "stack": stack, "robot": robot, "seed": sc.seed})
 
 
 # ------------------------------------------------------------------------------------------ 2. one patrol

@@ -102,3 +102,17 @@ def test_outputs_and_reinspection_round_trip(tmp_path):
     ins2, metrics2, _ = reinspect(tmp_path / "a", tmp_path / "b", "camera")
     assert ins2.states == ins.states
     assert metrics2["history"]["states"] == metrics["history"]["states"]
+
+
+def test_laser_inspection_patrols_switch_the_cameras_off():
+    from sim.patrol_run import patrol_scenario, plan
+    from sim.scenario import load_scenario, resolve_path
+
+    sc = load_scenario(resolve_path("patrols_tiny"))
+    p = plan(sc).patrols[1]
+    lrf, fused = patrol_scenario(sc, p, "lrf"), patrol_scenario(sc, p, "fused")
+    assert lrf.stack.mapping.occupancy == "lrf" and lrf.stack.perception.cameras == ()
+    assert not any(c.enabled for c in lrf.robot.sensors.cameras) and lrf.robot.sensors.lrf.enabled
+    assert fused.stack.perception.cameras == sc.stack.perception.cameras
+    assert all(c.enabled for c in fused.robot.sensors.cameras)
+    assert lrf.appearance.sun_azimuth_deg == fused.appearance.sun_azimuth_deg == p.sun_azimuth_deg
