@@ -27,7 +27,8 @@ grows. The method, one step per function:
    line, is two stalls whose shared separator was never seen (split halfway, confidence × 0.7).
 4. type: from the spacing and from the angle between the lines and the entrance side
    (≈90°: perpendicular or parallel; 35–75°: angled, the spacing along the aisle being
-   stall_width / sin θ); entrance: the open (uncrossed) side, else the side with no markings beyond.
+   stall_width / sin θ); entrance: the open (uncrossed) side, the outer end of a back-to-back pair split
+   in half, else the side with no markings beyond.
 5. ``_extend_rows``: where a square row's last separator has stalls on one side only and the back
    line runs on by one pitch, a virtual separator closes the outermost stall (rows whose end
    separators are not painted); steps 2–4 are re-run with it (its spots get 0.85× confidence).
@@ -509,6 +510,8 @@ def _spots_from_pair(lines: _Lines, i: int, j: int, spacing: float, cfg: SpotCon
         e0, e1 = np.array([c0["pa"], c0["pb"]]), np.array([c1["pa"], c1["pb"]])
         if c0["closed"] != c1["closed"]:
             ent = e1 if c0["closed"] else e0
+        elif (c0.get("line") == -2) != (c1.get("line") == -2):  # half of a back-to-back pair: the outer end
+            ent = e1 if c0.get("line") == -2 else e0
         else:
             ent = e1 if _outside_markings(lines, e1, -along) < _outside_markings(lines, e0, along) else e0
         conf = 0.95 if (c0["closed"] or c1["closed"]) else 0.8

@@ -133,7 +133,11 @@ def test_perpendicular_row_with_double_lines():
 
 @pytest.mark.parametrize("middle", [True, False])
 def test_back_to_back_double_row(middle):
-    _check(double_row((-5, 2), -0.4, 5, middle_line=middle), seed=4)
+    found = _check(double_row((-5, 2), -0.4, 5, middle_line=middle), seed=4)
+    o, u, v = _frame((-5, 2), -0.4)
+    for s in found:  # each row's entrance is its aisle side, away from the shared middle
+        depth = float((s.entrance.mean(axis=0) - o) @ v)
+        assert min(abs(depth), abs(depth - 2 * 5.4)) < 0.2
 
 
 @pytest.mark.parametrize("theta", [45.0, 60.0])
