@@ -70,6 +70,11 @@ class LocalisationSettings(Strict):
     gnss: bool = Field(True, description="fuse GNSS fixes in the EKF (used when SLAM is off)")
 
 
+# ``--occupancy-source`` of `spr run` / `spr patrol` → (stack.perception.vehicles, stack.mapping.occupancy)
+OCCUPANCY_SOURCES = {"camera": ("camera", "footprints"), "rgbd": ("rgbd", "footprints"), "lrf": ("none", "lrf"),
+                     "fused": ("rgbd", "fused")}
+
+
 class MappingSettings(Strict):
     spot_period: float = Field(2.0, gt=0.0, description="[s] re-detect spots from the map this often")
     live_spots: bool = Field(

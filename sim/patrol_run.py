@@ -40,10 +40,11 @@ from mapping.patrols import (
 from perception.geometry import Pose2
 from robot.config import ConfigError
 from robot.inspection import InspectionConfig, LrfInspector, fuse, laser_only
+from robot.stack import OCCUPANCY_SOURCES
 from sim.scenario import Scenario
 from sim.timeline import PatrolPlan, Timeline, build_timeline, format_clock
 
-SOURCES = ("camera", "rgbd", "lrf", "fused")
+SOURCES = tuple(OCCUPANCY_SOURCES)
 SYMBOLS = {"empty": "■", "occupied": "●", "continuing": "↓"}
 
 
@@ -71,14 +72,13 @@ def patrol_scenario(sc: Scenario, p: PatrolPlan, source: str) -> Scenario:
         raise ConfigError(f"--occupancy-source: {source!r} is not one of {'|'.join(SOURCES)}")
     app = sc.appearance.model_copy(update={"randomize_sun": False, "sun_azimuth_deg": p.sun_azimuth_deg,
                                            "sun_elevation_deg": (p.sun_elevation_deg, p.sun_elevation_deg)})
-    vehicles = {"camera": "camera", "rgbd": "rgbd", "lrf": "none", "fused": "rgbd"}[source]
+    vehicles, occupancy = OCCUPANCY_SOURCES[source]
     perception = sc.stack.perception.model_copy(update={"vehicles": vehicles})
     robot = sc.robot
     if source == "lrf":
         perception = perception.model_copy(update={"cameras": ()})
         cams = tuple(c.model_copy(update={"enabled": False}) for c in robot.sensors.cameras)
         robot = robot.model_copy(update={"sensors": robot.sensors.model_copy(update={"cameras": cams})})
-    occupancy = {"camera": "footprints", "rgbd": "footprints", "lrf": "lrf", "fused": "fused"}[source]
     mapping = sc.stack.mapping.model_copy(update={"occupancy": occupancy})
     stack = sc.stack.model_copy(update={"perception": perception, "mapping": mapping})
     return sc.model_copy(update={"appearance": app, "stack": stack, "robot": robot, "seed": sc.seed})

@@ -8,9 +8,16 @@ from typing import Optional
 import typer
 
 
-def scenario_overrides(seed=None, layout=None, appearance=None, segmenter=None) -> dict:
+def scenario_overrides(seed=None, layout=None, appearance=None, segmenter=None, occupancy_source=None) -> dict:
     """Command-line options as dotted scenario overrides (shared by the jobs that run a scenario)."""
+    from robot.config import ConfigError
+    from robot.stack import OCCUPANCY_SOURCES
+
     o: dict = {}
+    if occupancy_source is not None:
+        if occupancy_source not in OCCUPANCY_SOURCES:
+            raise ConfigError(f"--occupancy-source: {occupancy_source!r} is not one of {'|'.join(OCCUPANCY_SOURCES)}")
+        o["stack.perception.vehicles"], o["stack.mapping.occupancy"] = OCCUPANCY_SOURCES[occupancy_source]
     if seed is not None:
         o["seed"] = seed
     if layout is not None:
@@ -33,6 +40,8 @@ def register(cli) -> None:
         layout: Optional[str] = typer.Option(None, "--layout", help="perpendicular|angled|parallel|cluster2x2|mixed"),
         appearance: Optional[str] = typer.Option(None, "--appearance", help="default|hard"),
         segmenter: Optional[str] = typer.Option(None, "--segmenter", help="cnn|classical"),
+        occupancy_source: Optional[str] = typer.Option(
+            None, "--occupancy-source", help="camera|rgbd|lrf|fused (lrf: markings, spots, occupancy from the LRF alone)"),
         rerun: Optional[Path] = typer.Option(None, "--rerun", help="also write a rerun recording (.rrd)"),
         quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
     ) -> None:
@@ -53,7 +62,7 @@ def register(cli) -> None:
             from robot.config import ConfigError
 
             raise ConfigError(f"{path}: no such scenario file")
-        sc = load_scenario(path, scenario_overrides(seed, layout, appearance, segmenter))
+        sc = load_scenario(path, scenario_overrides(seed, layout, appearance, segmenter, occupancy_source))
         console = Console(stderr=True)
         with Progress(TextColumn("[bold]patrol"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
                       TextColumn("sim {task.fields[t]:.0f} s"), TimeElapsedColumn(), TimeRemainingColumn(),

@@ -117,3 +117,15 @@ def test_laser_inspection_mode_maps_and_finds_spots_from_the_lrf_alone():
     taken = {v.spot_id for v in res.lot.vehicles}
     for g, d, iou in pairs:
         assert iou > 0.6 and snap.occupied[d] == (res.lot.spots[g].id in taken)
+
+
+def test_occupancy_source_option():
+    from robot.config import ConfigError
+    from sim.commands.run import scenario_overrides
+
+    o = scenario_overrides(occupancy_source="lrf")
+    assert o == {"stack.perception.vehicles": "none", "stack.mapping.occupancy": "lrf"}
+    sc = load_scenario(resolve_path("tiny"), scenario_overrides(occupancy_source="camera"))
+    assert sc.stack.perception.vehicles == "camera" and sc.stack.mapping.occupancy == "footprints"
+    with pytest.raises(ConfigError, match="occupancy-source"):
+        scenario_overrides(occupancy_source="sonar")
