@@ -13,6 +13,13 @@ that "the LRF looked here and saw asphalt" is known). From them:
   ``min_points`` object points lie inside it, unknown when the laser saw neither objects nor ground
   there (confidence 0).
 
+* :meth:`LrfInspector.marking_segments` — the guideline map (laser-only markings): ground returns at
+  paint height feed an asphalt intensity-vs-range curve learnt online
+  (:class:`perception.guidelines.IntensityCurve`); those far enough above it are paint, and their
+  points in ``map`` become line segments (:func:`perception.guidelines.paint_lines`). The spot detector
+  on them gives laser-only spots (the ``lrf`` occupancy mode). Memory stays bounded: only returns
+  above a looser bound are kept (4 % of the ground returns on the generated lots).
+
 Points farther than ``max_lateral`` from the robot or higher than ``max_height`` (trees, buildings) are
 dropped at the source.
 """
