@@ -51,6 +51,19 @@ def _torch():
     return torch
 
 
+def _block(torch, cin: int, cout: int, bn: bool = False):
+    """3×3 conv (+ batch-norm) + ReLU."""
+    nn = torch.nn
+    if bn:
+        return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.ReLU(inplace=True))
+
+
+def _up(t):
+    """Bilinear 2× up-sampling."""
+    return _torch().nn.functional.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=False)
+
+
 def build_model(channels: tuple[int, ...] = CHANNELS, refine: int = REFINE):
     """The U-Net (a ``torch.nn.Module``: float [B,3,H,W] in 0..1 → logits [B,4,H,W]).
 
@@ -69,12 +82,9 @@ def build_model(channels: tuple[int, ...] = CHANNELS, refine: int = REFINE):
     k = len(SegClass)
 
     def block(cin, cout):
-        if bn:
-            return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
-        return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.ReLU(inplace=True))
+        return _block(torch, cin, cout, bn)
 
-    def up(t):
-        return F.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=False)
+    up = _up
 
     class SmallUNet(nn.Module):
         def __init__(self):
@@ -138,10 +148,9 @@ def build_fast_model(channels: tuple[int, ...] = FAST_CHANNELS):
     c1, c2, c3, c4 = channels
 
     def block(cin, cout):
-        return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.ReLU(inplace=True))
+        return _block(torch, cin, cout)
 
-    def up(t):
-        return F.interpolate(t, scale_factor=2.0, mode="bilinear", align_corners=False)
+    up = _up
 
     class FastUNet(nn.Module):
         def __init__(self):
