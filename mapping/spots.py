@@ -393,11 +393,14 @@ def _split_cuts(lines: _Lines, hit_a, ta, pa, hit_b, tb, pb, pair: tuple[int, in
     cos_tol = np.cos(np.radians(cfg.collinear_angle_deg))
     out = []
     for a in ka:
-        da, nrm = lines.d[a], np.array([-lines.d[a][1], lines.d[a][0]])
         for b in kb:
-            if a == b or abs(float(lines.d[b] @ da)) < cos_tol:
+            if a == b or abs(float(lines.d[b] @ lines.d[a])) < cos_tol:
                 continue
-            off = np.abs((np.array([lines.p0[b], lines.p1[b]]) - lines.p0[a]) @ nrm)
+            # the shorter piece's ends against the longer piece's line (a short piece's own direction
+            # is the less certain one)
+            ref, other = (a, b) if lines.length[a] >= lines.length[b] else (b, a)
+            nrm = np.array([-lines.d[ref][1], lines.d[ref][0]])
+            off = np.abs((np.array([lines.p0[other], lines.p1[other]]) - lines.p0[ref]) @ nrm)
             if off.max() <= cfg.collinear_offset:
                 out.append(dict(ta=float(ta[a]), tb=float(tb[b]), pa=pa[a], pb=pb[b], closed=True, line=int(a)))
     return out

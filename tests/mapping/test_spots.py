@@ -166,6 +166,20 @@ def test_parallel_row_behind_parked_cars(heading):
         assert float((s.entrance.mean(axis=0) - o) @ v) == pytest.approx(2.5, abs=0.1)
 
 
+@pytest.mark.parametrize("seed", range(14, 22))  # input orders: either piece may come first
+def test_parallel_row_behind_parked_cars_with_a_short_tilted_piece(seed):
+    """The edge line seen only around the ticks, the last piece short (1.2 m) and 2° off: its own
+    direction would put the other piece 0.28 m off its line; judged on the longer piece's line, the
+    two are one edge line and close the stall."""
+    lines, truth = parallel_row((0, 0), 0.0, 3)
+    (e0, e1), ticks = lines[0], lines[1:]
+    pieces = [((a[0] - 1.2, a[1]), (a[0] + 1.2, a[1])) for a, _ in ticks[:-1]]
+    end = np.asarray(ticks[-1][0], float)
+    tilt = np.radians(2.0)
+    pieces.append((end - 1.2 * np.array([np.cos(tilt), np.sin(tilt)]), end))
+    _check((ticks + pieces, truth), seed=seed)
+
+
 def test_parallel_tick_running_on_past_its_depth():
     """A stray piece joined to one tick makes it 1.2 m too long at the open side: the spot still comes
     out at the other tick's depth."""
