@@ -468,9 +468,9 @@ class _Box:
         return self.polygon
 
 
-def read_patrol(folder: Path, proj: LocalProjection, laser_only: bool = False) -> tuple[PatrolData, str]:
+def read_patrol(folder: Path, proj: LocalProjection, lrf_only: bool = False) -> tuple[PatrolData, str]:
     """One ``patrol_<k>`` folder of an ``spr patrol`` output back into :class:`PatrolData` (+ its map text);
-    ``laser_only``: markings and spots from the saved guideline map (the LRF's), not the patrol's map."""
+    ``lrf_only``: markings and spots from the saved guideline map (the LRF's), not the patrol's map."""
     from mapping.spots import Spot
     from perception.types import LineSegment
 
@@ -490,7 +490,7 @@ def read_patrol(folder: Path, proj: LocalProjection, laser_only: bool = False) -
     z = np.load(folder / "lrf_points.npz")
     ins = LrfInspector.from_points(z["object_points"], z["ground_cells"],
                                    markings=z["markings"] if "markings" in z.files else None)
-    if laser_only and "markings" in z.files:  # the laser inspection mode: the LRF's own markings and spots
+    if lrf_only and "markings" in z.files:  # the laser inspection mode: the LRF's own markings and spots
         from mapping.spots import detect_spots
 
         segs = ins.marking_segments()
@@ -515,7 +515,7 @@ def reinspect(folder: str | Path, out: str | Path, source: str) -> tuple[Inspect
     timeline = plan(sc)
     out = check_output_dir(out)
     proj = LocalProjection(sc.origin.lat, sc.origin.lon)
-    read = [read_patrol(folder / f"patrol_{k}", proj, laser_only=source == "lrf") for k in range(len(timeline.patrols))]
+    read = [read_patrol(folder / f"patrol_{k}", proj, lrf_only=source == "lrf") for k in range(len(timeline.patrols))]
     path_feats = [f for f in geojson.read_collection(folder / "map.geojson")[1] if f.kind == "path"]
     path = np.column_stack((np.zeros(len(path_feats[0].geometry)), path_feats[0].geometry)) if path_feats else np.zeros((0, 3))
     return write_outputs(sc, timeline, [r[0] for r in read], [r[1] for r in read], out, source, path,
