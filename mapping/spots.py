@@ -15,11 +15,13 @@ grows. The method, one step per function:
    stalls; one at a parallel-stall length (5.8–7.8 m) is a pair of parallel-stall ticks.
 3. ``_sections``: the pair is cut where a crossing line (an end line, curb/edge line, or the shared
    middle line of a double row) meets both of its lines (or passes up to 0.6 m beyond a line's end:
-   paint worn where the lines meet); cuts close to the lines' ends close them, cuts inside split them. Every section of plausible depth is a spot: a quadrilateral with
-   corners on the two lines (a rectangle for perpendicular stalls, a parallelogram whose short sides
-   run along the aisle for angled ones). A section of twice the plausible depth with no middle line
+   paint worn where the lines meet); cuts close to the lines' ends close them, cuts inside split
+   them. Every section of plausible depth is a spot: a quadrilateral with corners on the two lines
+   (a rectangle for perpendicular stalls, a parallelogram whose short sides run along the aisle for
+   angled ones). A section of twice the plausible depth with no middle line
    is split in half (back-to-back rows whose middle line is missing). A crossing line seen in two
-   collinear pieces, one on each line of the pair (the edge line behind parked cars), closes it too;
+   collinear pieces, one on each line of the pair (the edge line behind parked cars; collinear as
+   judged on the longer piece's line), closes it too;
    a line that runs on past a plausible depth at an open end is clipped to its partner's depth, and
    one that stops short at the open end of a section closed at the other (seen over at least half its
    partner's depth) is extended to it (both with confidence × 0.9); a pair

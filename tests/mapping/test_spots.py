@@ -134,7 +134,7 @@ def test_perpendicular_row_with_double_lines():
 @pytest.mark.parametrize("middle", [True, False])
 def test_back_to_back_double_row(middle):
     found = _check(double_row((-5, 2), -0.4, 5, middle_line=middle), seed=4)
-    o, u, v = _frame((-5, 2), -0.4)
+    o, _, v = _frame((-5, 2), -0.4)
     for s in found:  # each row's entrance is its aisle side, away from the shared middle
         depth = float((s.entrance.mean(axis=0) - o) @ v)
         assert min(abs(depth), abs(depth - 2 * 5.4)) < 0.2
@@ -172,7 +172,7 @@ def test_parallel_row_behind_parked_cars_with_a_short_tilted_piece(seed):
     direction would put the other piece 0.28 m off its line; judged on the longer piece's line, the
     two are one edge line and close the stall."""
     lines, truth = parallel_row((0, 0), 0.0, 3)
-    (e0, e1), ticks = lines[0], lines[1:]
+    ticks = lines[1:]  # the edge line lines[0] is replaced by pieces
     pieces = [((a[0] - 1.2, a[1]), (a[0] + 1.2, a[1])) for a, _ in ticks[:-1]]
     end = np.asarray(ticks[-1][0], float)
     tilt = np.radians(2.0)

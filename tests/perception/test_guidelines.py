@@ -161,7 +161,7 @@ def test_intensity_curve_follows_a_nonlinear_falloff():
     curve = IntensityCurve()
     for k in range(0, len(r), 1000):  # in scan-sized batches
         curve.add(r[k:k + 1000], i[k:k + 1000])
-    c, med, sig = curve.fit()
+    c, med, _ = curve.fit()
     truth = 0.25 * (1.3 / c) ** 1.5
     assert np.all(np.abs(med - truth) <= 0.04 * truth + 0.002)
     res = curve.residual(r, i)

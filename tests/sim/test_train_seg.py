@@ -90,8 +90,15 @@ def test_v2_starts_as_the_v1_model_on_the_pooled_image(tmp_path):
 def test_fast_model_trains_exports_and_continues_from_its_own_file(tmp_path):
     torch = pytest.importorskip("torch")
     from perception.cnn import OnnxSegmenter
-    from sim.train_seg import (TrainConfig, build_fast_model, build_model, evaluate_onnx, export_onnx, load_onnx_weights,
-                               train)
+    from sim.train_seg import (
+        TrainConfig,
+        build_fast_model,
+        build_model,
+        evaluate_onnx,
+        export_onnx,
+        load_onnx_weights,
+        train,
+    )
 
     data = _fake_dataset(tmp_path / "d")
     out = tmp_path / "fast.onnx"
