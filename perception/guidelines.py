@@ -365,12 +365,14 @@ class IntensityCurve:
     and incidence faster than linearly, so one line marks far asphalt as paint or misses far paint).
 
     Per ``bin_m`` range bin, a histogram of ground-return intensities on ``levels`` levels over
-    [0, ``i_max``]; :meth:`fit` gives per bin the median and the spread σ of the returns *below*
+    [0, ``i_max``] (intensities are in the sensor's own units: 0–1 in the sim, raw counts from a Hokuyo;
+    ``i_max`` None takes 4× the 99th percentile of the first returns added; brighter returns count in
+    the top level, which only paint reaches); :meth:`fit` gives per bin the median and the spread σ of the returns *below*
     it (paint is the bright minority), clipped at 3σ and refitted, as in :func:`fit_intensity_line`;
     :meth:`residual` is (intensity − median(range)) / σ(range), interpolated between bins.
     """
 
-    def __init__(self, bin_m: float = 0.25, max_range: float = 15.0, i_max: float = 1.0, levels: int = 1000,
+    def __init__(self, bin_m: float = 0.25, max_range: float = 15.0, i_max: float | None = None, levels: int = 1000,
                  min_count: int = 50) -> None:
         self.bin_m, self.i_max, self.levels, self.min_count = bin_m, i_max, levels, min_count
         self._hist = np.zeros((int(np.ceil(max_range / bin_m)), levels), dtype=np.int64)
@@ -383,6 +385,10 @@ class IntensityCurve:
     def add(self, ranges: np.ndarray, intensities: np.ndarray) -> None:
         r, i = np.asarray(ranges, float).ravel(), np.asarray(intensities, float).ravel()
         ok = np.isfinite(r) & np.isfinite(i) & (r >= 0)
+        if not ok.any():
+            return
+        if self.i_max is None:
+            self.i_max = 4.0 * max(float(np.percentile(i[ok], 99)), 1e-9)
         rb = np.minimum((r[ok] / self.bin_m).astype(np.int64), len(self._hist) - 1)
         ib = np.clip((i[ok] / self.i_max * self.levels).astype(np.int64), 0, self.levels - 1)
         np.add.at(self._hist, (rb, ib), 1)
@@ -392,6 +398,8 @@ class IntensityCurve:
         ``refresh`` False reuses the last fit (if any) while returns keep arriving."""
         if self._fit is not None and not refresh:
             return self._fit
+        if self.i_max is None:  # nothing added yet
+            return np.zeros(0), np.zeros(0), np.zeros(0)
         v = (np.arange(self.levels) + 0.5) * self.i_max / self.levels
         c, med, sig = [], [], []
         floor = self.i_max / self.levels

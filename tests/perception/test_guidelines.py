@@ -169,6 +169,12 @@ def test_intensity_curve_follows_a_nonlinear_falloff():
     # the paper's straight line on the same returns marks far asphalt as paint or near paint as asphalt
     line = guideline_mask(r, i)
     assert np.mean(line[~paint]) > 0.01 or np.mean(line[paint]) < 0.9
+    # in a real sensor's raw units (a Hokuyo reports counts) the same returns classify the same way
+    raw = IntensityCurve()
+    for k in range(0, len(r), 1000):
+        raw.add(r[k:k + 1000], 5000.0 * i[k:k + 1000])
+    assert np.mean((raw.residual(r, 5000.0 * i) > 4.0) == (res > 4.0)) > 0.999
+    assert len(IntensityCurve().fit()[0]) == 0 and np.isnan(IntensityCurve().residual([2.0], [0.1])).all()
 
 
 def test_paint_lines_from_scattered_returns():

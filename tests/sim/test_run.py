@@ -101,22 +101,24 @@ def test_bad_input_fails_with_one_line_and_writes_nothing(tmp_path):
 
 def test_laser_inspection_mode_maps_and_finds_spots_from_the_lrf_alone():
     """occupancy = "lrf": the markings and spots of the snapshot come from the LRF's guideline map
-    (paint returns), not the camera line map; after 30 s of the tiny lot the stalls passed are found and
-    their occupancy is right."""
+    (paint returns), not the camera line map; after the whole patrol of the tiny lot (62 s) every stall
+    is found and its occupancy is right. (Part way through, a stall seen in part can come out too deep
+    and take the next row's car: the test runs the patrol to its end.)"""
     from sim.metrics import match_spots
 
-    sc = load_scenario(resolve_path("tiny"), {"duration_s": 30.0, "stack.perception.segmenter": "classical",
+    sc = load_scenario(resolve_path("tiny"), {"duration_s": 70.0, "stack.perception.segmenter": "classical",
                                               "stack.mapping.occupancy": "lrf"})
     res = simulate(sc)
     snap, stack = res.snapshot, res.stack
     assert stack.laser_only
     assert [(s.p0, s.p1) for s in snap.segments] == [(s.p0, s.p1) for s in stack.inspector.marking_segments()]
     assert len(stack.line_map.segments()) > 0  # the camera map exists but is not what the snapshot uses
+    assert stack.done
     pairs = match_spots([np.asarray(s.polygon) for s in res.lot.spots], [s.polygon for s in snap.spots])
-    assert len(pairs) >= 1
+    assert len(pairs) == len(res.lot.spots) == len(snap.spots) == 8
     taken = {v.spot_id for v in res.lot.vehicles}
     for g, d, iou in pairs:
-        assert iou > 0.6 and snap.occupied[d] == (res.lot.spots[g].id in taken)
+        assert iou > 0.9 and snap.occupied[d] == (res.lot.spots[g].id in taken)
 
 
 def test_occupancy_source_option():
