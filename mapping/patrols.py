@@ -135,10 +135,15 @@ def align_maps(source, target, cfg: AlignConfig = AlignConfig()) -> Alignment:
 
 
 def align_local(source, target, centre, radius: float = 6.0, max_correction: float = 0.3,
-                cfg: AlignConfig = AlignConfig(gates=(0.25, 0.12, 0.06), start_yaw_deg=(0.0,))) -> Alignment:
+                cfg: AlignConfig = AlignConfig(gates=(0.25, 0.12, 0.06), start_yaw_deg=(0.0,)),
+                min_constraint: float = 0.05) -> Alignment:
     """A local refinement of two already aligned maps: ICP on the markings within ``radius`` [m] of
     ``centre`` only (the pose drifts along a patrol, so one global transform leaves centimetres here and
-    there). Rejected (``ok`` false) when it would move more than ``max_correction`` [m]."""
+    there). Rejected (``ok`` false) when it would move more than ``max_correction`` [m]. Where the
+    markings there constrain one direction only (parallel separators whose crossing lines were not
+    mapped: the weaker eigenvalue of Σ n nᵀ over the target's line normals below ``min_constraint`` of
+    the stronger), the correction along the unconstrained direction is dropped and no rotation is made:
+    point-to-line ICP slides freely along such lines."""
     src, _ = sample_segments(source, cfg.step)
     dst, dst_n = sample_segments(target, cfg.step)
     c = np.asarray(centre, float)
@@ -148,6 +153,10 @@ def align_local(source, target, centre, radius: float = 6.0, max_correction: flo
     if len(src) < 20 or len(dst) < 20:
         return Alignment(Pose2(0.0, 0.0, 0.0), math.inf, 0, len(src), False)
     pose, rms, n_in = _icp(src - c, cKDTree(dst - c), dst_n, dst - c, np.zeros(3), cfg)
+    w, v = np.linalg.eigh(dst_n.T @ dst_n)
+    if w[0] < min_constraint * w[1]:  # degenerate: keep only the move across the lines
+        strong = v[:, 1]
+        pose = np.array([*((pose[:2] @ strong) * strong), 0.0])
     # back from centre-relative coordinates: p' = R (p - c) + t + c
     th = float(pose[2])
     R = np.array([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])

@@ -205,3 +205,20 @@ def test_local_refinement_removes_drift_near_a_spot():
     assert math.hypot(err.x, err.y) < 0.01 and abs(err.yaw) < math.radians(0.2)
     far = align_local(src, segs, centre=(200.0, 0.0))
     assert not far.ok
+
+
+def test_local_refinement_does_not_slide_along_parallel_lines():
+    """Only parallel separators near the spot (their crossing lines unmapped): the maps agree, yet ICP
+    alone could slide along the lines; the correction keeps only the constrained direction."""
+    from mapping.patrols import align_local
+    from perception.types import LineSegment
+
+    segs = [LineSegment((2.7 * k, 0.0), (2.7 * k, 5.5), 0.1, 5, "map") for k in range(5)]
+    drift = Pose2(0.03, 0.25, 0.0)  # 3 cm across the lines, 25 cm along them
+    rng = np.random.default_rng(8)
+    src = moved(segs, drift, rng, noise=0.005)
+    loc = align_local(src, segs, centre=(5.4, 2.75), radius=6.0)
+    assert loc.ok
+    fixed = loc.pose.compose(drift)
+    assert abs(fixed.x) < 0.01  # across: corrected
+    assert abs(fixed.y - 0.25) < 0.02 and loc.pose.yaw == 0.0  # along: left alone, not made up
