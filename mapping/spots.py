@@ -408,24 +408,25 @@ def _split_cuts(lines: _Lines, hit_a, ta, pa, hit_b, tb, pb, pair: tuple[int, in
     return out
 
 
+def _lengthen_open_end(c0: dict, c1: dict, side: str, amount: float, end_is_c0: bool):
+    """(c0, c1) with line ``side`` ("a"/"b")'s end at c0 (``end_is_c0``) or c1 moved ``amount`` [m] along
+    the line, away from the other end (negative: towards it)."""
+    end, other = (c0, c1) if end_is_c0 else (c1, c0)
+    p_end, p_other = np.asarray(end[f"p{side}"], float), np.asarray(other[f"p{side}"], float)
+    u = (p_end - p_other) / max(float(np.linalg.norm(p_end - p_other)), 1e-9)
+    moved = dict(end, **{f"p{side}": p_end + amount * u, f"t{side}": end[f"t{side}"] + (-amount if end_is_c0 else amount)})
+    return (moved, c1) if end_is_c0 else (c0, moved)
+
+
 def _clip_overlong(c0: dict, c1: dict, la: float, lb: float, dmin: float, dmax: float):
     """A section whose one line runs on past a plausible depth at an open end (a stray piece joined to
     a tick or separator) while the other is of plausible depth: the open end of the longer line is
-    moved back to the shorter one's depth. Returns (c0, c1, clipped)."""
+    moved back to the shorter one's depth (the far end if both are open). Returns (c0, c1, clipped)."""
     short, long_ = min(la, lb), max(la, lb)
-    if not (long_ > dmax and dmin <= short <= dmax):
+    if not (long_ > dmax and dmin <= short <= dmax) or (c0["closed"] and c1["closed"]):
         return c0, c1, False
     side = "a" if la > lb else "b"
-    excess = long_ - short
-    for end, other in ((c1, c0), (c0, c1)):  # prefer moving the far end
-        if end["closed"]:
-            continue
-        p_end, p_other = np.asarray(end[f"p{side}"], float), np.asarray(other[f"p{side}"], float)
-        u = (p_other - p_end) / max(float(np.linalg.norm(p_other - p_end)), 1e-9)
-        moved = dict(end, **{f"p{side}": p_end + excess * u,
-                             f"t{side}": end[f"t{side}"] + (excess if end is c0 else -excess)})
-        return (moved, c1, True) if end is c0 else (c0, moved, True)
-    return c0, c1, False
+    return (*_lengthen_open_end(c0, c1, side, short - long_, end_is_c0=c1["closed"]), True)
 
 
 def _extend_short(c0: dict, c1: dict, la: float, lb: float, dmin: float, dmax: float, cfg: SpotConfig):
@@ -438,12 +439,7 @@ def _extend_short(c0: dict, c1: dict, la: float, lb: float, dmin: float, dmax: f
     if long_ - short <= cfg.depth_mismatch and short >= dmin:
         return c0, c1, False
     side = "a" if la < lb else "b"
-    end, other = (c1, c0) if c0["closed"] else (c0, c1)
-    p_end, p_other = np.asarray(end[f"p{side}"], float), np.asarray(other[f"p{side}"], float)
-    u = (p_end - p_other) / max(float(np.linalg.norm(p_end - p_other)), 1e-9)
-    excess = long_ - short
-    moved = dict(end, **{f"p{side}": p_end + excess * u, f"t{side}": end[f"t{side}"] + (-excess if end is c0 else excess)})
-    return (moved, c1, True) if end is c0 else (c0, moved, True)
+    return (*_lengthen_open_end(c0, c1, side, long_ - short, end_is_c0=c1["closed"]), True)
 
 
 def _quad(c0: dict, c1: dict) -> np.ndarray:

@@ -376,11 +376,13 @@ class IntensityCurve:
                  min_count: int = 50) -> None:
         self.bin_m, self.i_max, self.levels, self.min_count = bin_m, i_max, levels, min_count
         self._hist = np.zeros((int(np.ceil(max_range / bin_m)), levels), dtype=np.int64)
+        self._count = 0
         self._fit: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
     def count(self) -> int:
-        return int(self._hist.sum())
+        """Returns added so far."""
+        return self._count
 
     def add(self, ranges: np.ndarray, intensities: np.ndarray) -> None:
         r, i = np.asarray(ranges, float).ravel(), np.asarray(intensities, float).ravel()
@@ -392,6 +394,7 @@ class IntensityCurve:
         rb = np.minimum((r[ok] / self.bin_m).astype(np.int64), len(self._hist) - 1)
         ib = np.clip((i[ok] / self.i_max * self.levels).astype(np.int64), 0, self.levels - 1)
         np.add.at(self._hist, (rb, ib), 1)
+        self._count += len(rb)
 
     def fit(self, refresh: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(range bin centres [m], median intensity, σ) of the bins with ``min_count`` returns;

@@ -260,7 +260,7 @@ class Stack:
             t2 = time.perf_counter()
             self.inspector.add(frame.lrf, pose)  # 1c. laser inspection points into map
             self.timing.add("lrf", time.perf_counter() - t2)
-        if frame.cameras and now - self._last_perception >= self._perception_period - 1e-9:
+        if frame.cameras and not self.laser_only and now - self._last_perception >= self._perception_period - 1e-9:
             self._perceive(frame, pose)  # 2.+3. perception and mapping
             self._last_perception = now
         t2 = time.perf_counter()
@@ -321,7 +321,8 @@ class Stack:
 
     @property
     def laser_only(self) -> bool:
-        """The laser inspection mode: markings, spots and occupancy from the vertical LRF alone."""
+        """The laser inspection mode: markings, spots and occupancy from the vertical LRF alone (camera
+        frames, if any arrive, are not processed)."""
         return self.cfg.mapping.occupancy == "lrf" and self.inspector is not None
 
     def map_segments(self) -> list[LineSegment]:

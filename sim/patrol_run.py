@@ -41,7 +41,7 @@ from perception.geometry import Pose2
 from robot.config import ConfigError
 from robot.inspection import InspectionConfig, LrfInspector, fuse, laser_only
 from robot.stack import OCCUPANCY_SOURCES
-from sim.scenario import Scenario
+from sim.scenario import Scenario, with_occupancy_source
 from sim.timeline import PatrolPlan, Timeline, build_timeline, format_clock
 
 SOURCES = tuple(OCCUPANCY_SOURCES)
@@ -65,23 +65,11 @@ def plan(sc: Scenario) -> Timeline:
 
 
 def patrol_scenario(sc: Scenario, p: PatrolPlan, source: str) -> Scenario:
-    """The scenario of one patrol: the sun of its time of day; vehicle footprints for ``source``. The
-    laser inspection mode (``lrf``) needs no camera: the robot's cameras are switched off (nothing is
-    rendered, no perception runs) and markings, spots and occupancy all come from the vertical LRF."""
-    if source not in SOURCES:
-        raise ConfigError(f"--occupancy-source: {source!r} is not one of {'|'.join(SOURCES)}")
+    """The scenario of one patrol: the sun of its time of day; vehicle footprints, occupancy (and, for
+    ``lrf``, no cameras) for ``source`` (:func:`sim.scenario.with_occupancy_source`)."""
     app = sc.appearance.model_copy(update={"randomize_sun": False, "sun_azimuth_deg": p.sun_azimuth_deg,
                                            "sun_elevation_deg": (p.sun_elevation_deg, p.sun_elevation_deg)})
-    vehicles, occupancy = OCCUPANCY_SOURCES[source]
-    perception = sc.stack.perception.model_copy(update={"vehicles": vehicles})
-    robot = sc.robot
-    if source == "lrf":
-        perception = perception.model_copy(update={"cameras": ()})
-        cams = tuple(c.model_copy(update={"enabled": False}) for c in robot.sensors.cameras)
-        robot = robot.model_copy(update={"sensors": robot.sensors.model_copy(update={"cameras": cams})})
-    mapping = sc.stack.mapping.model_copy(update={"occupancy": occupancy})
-    stack = sc.stack.model_copy(update={"perception": perception, "mapping": mapping})
-    return sc.model_copy(update={"appearance": app, "stack": stack, "robot": robot, "seed": sc.seed})
+    return with_occupancy_source(sc, source).model_copy(update={"appearance": app, "seed": sc.seed})
 
 
 # ------------------------------------------------------------------------------------------ 2. one patrol

@@ -108,6 +108,28 @@ class Scenario(Strict):
         return lot_rng, app_rng
 
 
+def with_occupancy_source(sc: Scenario, source: str) -> Scenario:
+    """``sc`` with the vehicle footprints and occupancy of ``--occupancy-source`` (``robot.stack.
+    OCCUPANCY_SOURCES``). The laser inspection mode (``lrf``) needs no camera: the robot's cameras are
+    switched off (nothing is rendered, no perception runs) and markings, spots and occupancy all come
+    from the vertical LRF. ConfigError on an unknown source."""
+    from robot.config import ConfigError
+    from robot.stack import OCCUPANCY_SOURCES
+
+    if source not in OCCUPANCY_SOURCES:
+        raise ConfigError(f"--occupancy-source: {source!r} is not one of {'|'.join(OCCUPANCY_SOURCES)}")
+    vehicles, occupancy = OCCUPANCY_SOURCES[source]
+    perception = sc.stack.perception.model_copy(update={"vehicles": vehicles})
+    robot = sc.robot
+    if source == "lrf":
+        perception = perception.model_copy(update={"cameras": ()})
+        cams = tuple(c.model_copy(update={"enabled": False}) for c in robot.sensors.cameras)
+        robot = robot.model_copy(update={"sensors": robot.sensors.model_copy(update={"cameras": cams})})
+    mapping = sc.stack.mapping.model_copy(update={"occupancy": occupancy})
+    stack = sc.stack.model_copy(update={"perception": perception, "mapping": mapping})
+    return sc.model_copy(update={"stack": stack, "robot": robot})
+
+
 def load_scenario(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Scenario:
     """The scenario in ``path`` (None: the embedded default) with dotted ``overrides`` applied."""
     if path is not None:

@@ -84,8 +84,6 @@ def build_model(channels: tuple[int, ...] = CHANNELS, refine: int = REFINE):
     def block(cin, cout):
         return _block(torch, cin, cout, bn)
 
-    up = _up
-
     class SmallUNet(nn.Module):
         def __init__(self):
             super().__init__()
@@ -113,9 +111,9 @@ def build_model(channels: tuple[int, ...] = CHANNELS, refine: int = REFINE):
             f2 = self.e2(F.max_pool2d(f1, 2))
             f3 = self.e3(F.max_pool2d(f2, 2))
             f4 = self.e4(F.max_pool2d(f3, 2))
-            y = self.d3(torch.cat((up(f4), f3), 1))
-            y = self.d2(torch.cat((up(y), f2), 1))
-            y = self.d1(torch.cat((up(y), f1), 1))
+            y = self.d3(torch.cat((_up(f4), f3), 1))
+            y = self.d2(torch.cat((_up(y), f2), 1))
+            y = self.d1(torch.cat((_up(y), f1), 1))
             if bn:
                 return self.head(y)
             r = F.relu(self.rf(y) + self.rx(x))
@@ -150,8 +148,6 @@ def build_fast_model(channels: tuple[int, ...] = FAST_CHANNELS):
     def block(cin, cout):
         return _block(torch, cin, cout)
 
-    up = _up
-
     class FastUNet(nn.Module):
         def __init__(self):
             super().__init__()
@@ -173,9 +169,9 @@ def build_fast_model(channels: tuple[int, ...] = FAST_CHANNELS):
             f2 = self.e2(F.max_pool2d(f1, 2))
             f3 = self.e3(F.max_pool2d(f2, 2))
             f4 = self.e4(F.max_pool2d(f3, 2))
-            y = self.d3(up(self.p4(f4)) + f3)
-            y = self.d2(up(y) + f2)
-            y = F.relu(up(y) + f1 + s0)
+            y = self.d3(_up(self.p4(f4)) + f3)
+            y = self.d2(_up(y) + f2)
+            y = F.relu(_up(y) + f1 + s0)
             return self.head(y)
 
     return FastUNet()

@@ -8,16 +8,9 @@ from typing import Optional
 import typer
 
 
-def scenario_overrides(seed=None, layout=None, appearance=None, segmenter=None, occupancy_source=None) -> dict:
+def scenario_overrides(seed=None, layout=None, appearance=None, segmenter=None) -> dict:
     """Command-line options as dotted scenario overrides (shared by the jobs that run a scenario)."""
-    from robot.config import ConfigError
-    from robot.stack import OCCUPANCY_SOURCES
-
     o: dict = {}
-    if occupancy_source is not None:
-        if occupancy_source not in OCCUPANCY_SOURCES:
-            raise ConfigError(f"--occupancy-source: {occupancy_source!r} is not one of {'|'.join(OCCUPANCY_SOURCES)}")
-        o["stack.perception.vehicles"], o["stack.mapping.occupancy"] = OCCUPANCY_SOURCES[occupancy_source]
     if seed is not None:
         o["seed"] = seed
     if layout is not None:
@@ -52,7 +45,7 @@ def register(cli) -> None:
 
         from sim.outputs import check_output_dir
         from sim.run import run as run_patrol
-        from sim.scenario import load_scenario, resolve_path
+        from sim.scenario import load_scenario, resolve_path, with_occupancy_source
 
         check_output_dir(out)
         if rerun is not None and rerun.exists() and rerun.is_dir():
@@ -62,7 +55,9 @@ def register(cli) -> None:
             from robot.config import ConfigError
 
             raise ConfigError(f"{path}: no such scenario file")
-        sc = load_scenario(path, scenario_overrides(seed, layout, appearance, segmenter, occupancy_source))
+        sc = load_scenario(path, scenario_overrides(seed, layout, appearance, segmenter))
+        if occupancy_source is not None:
+            sc = with_occupancy_source(sc, occupancy_source)
         console = Console(stderr=True)
         with Progress(TextColumn("[bold]patrol"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
                       TextColumn("sim {task.fields[t]:.0f} s"), TimeElapsedColumn(), TimeRemainingColumn(),

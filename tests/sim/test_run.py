@@ -105,14 +105,13 @@ def test_laser_inspection_mode_maps_and_finds_spots_from_the_lrf_alone():
     is found and its occupancy is right. (Part way through, a stall seen in part can come out too deep
     and take the next row's car: the test runs the patrol to its end.)"""
     from sim.metrics import match_spots
+    from sim.scenario import with_occupancy_source
 
-    sc = load_scenario(resolve_path("tiny"), {"duration_s": 70.0, "stack.perception.segmenter": "classical",
-                                              "stack.mapping.occupancy": "lrf"})
+    sc = with_occupancy_source(load_scenario(resolve_path("tiny"), {"duration_s": 70.0}), "lrf")
     res = simulate(sc)
     snap, stack = res.snapshot, res.stack
-    assert stack.laser_only
+    assert stack.laser_only and stack.perception_frames == 0  # no camera ran
     assert [(s.p0, s.p1) for s in snap.segments] == [(s.p0, s.p1) for s in stack.inspector.marking_segments()]
-    assert len(stack.line_map.segments()) > 0  # the camera map exists but is not what the snapshot uses
     assert stack.done
     pairs = match_spots([np.asarray(s.polygon) for s in res.lot.spots], [s.polygon for s in snap.spots])
     assert len(pairs) == len(res.lot.spots) == len(snap.spots) == 8
@@ -123,11 +122,14 @@ def test_laser_inspection_mode_maps_and_finds_spots_from_the_lrf_alone():
 
 def test_occupancy_source_option():
     from robot.config import ConfigError
-    from sim.commands.run import scenario_overrides
+    from sim.scenario import with_occupancy_source
 
-    o = scenario_overrides(occupancy_source="lrf")
-    assert o == {"stack.perception.vehicles": "none", "stack.mapping.occupancy": "lrf"}
-    sc = load_scenario(resolve_path("tiny"), scenario_overrides(occupancy_source="camera"))
+    base = load_scenario(resolve_path("tiny"))
+    sc = with_occupancy_source(base, "camera")
     assert sc.stack.perception.vehicles == "camera" and sc.stack.mapping.occupancy == "footprints"
+    assert sc.stack.perception.cameras == base.stack.perception.cameras
+    lrf = with_occupancy_source(base, "lrf")
+    assert lrf.stack.mapping.occupancy == "lrf" and lrf.stack.perception.vehicles == "none"
+    assert lrf.stack.perception.cameras == () and not any(c.enabled for c in lrf.robot.sensors.cameras)
     with pytest.raises(ConfigError, match="occupancy-source"):
-        scenario_overrides(occupancy_source="sonar")
+        with_occupancy_source(base, "sonar")
