@@ -13,15 +13,23 @@ MOUNT = LrfConfig().mount.to_mount()
 BOX = (2.0, 3.8, 2.0, 6.5, 1.45)  # x0, x1, y0, y1, height [m, map]: a vehicle left of the path
 
 
-def scan_at(x: float, rng) -> LaserScan:
-    """Ray-cast one vertical scan from base_link at (x, 0, yaw 0) against the ground and BOX."""
-    n = 1081
+def _beams(x: float, n: int = 1081):
+    """The LRF's beam angles, world directions and origin from base_link at (x, 0, yaw 0), and each
+    beam's range to the ground plane (inf where it points up)."""
     ang = -math.radians(135) + math.radians(0.25) * np.arange(n)
     d = np.column_stack((np.cos(ang), np.sin(ang), np.zeros(n))) @ MOUNT.rotation.T
     o = np.array([x, 0.0, 0.0]) + MOUNT.translation
-    r = np.full(n, np.nan)
     with np.errstate(divide="ignore", invalid="ignore"):
         tg = np.where(d[:, 2] < -1e-9, -o[2] / d[:, 2], np.inf)
+    return ang, d, o, tg
+
+
+def scan_at(x: float, rng) -> LaserScan:
+    """Ray-cast one vertical scan from base_link at (x, 0, yaw 0) against the ground and BOX."""
+    ang, d, o, tg = _beams(x)
+    n = len(ang)
+    r = np.full(n, np.nan)
+    with np.errstate(divide="ignore", invalid="ignore"):
         lo, hi = np.array([BOX[0], BOX[2], 0.0]), np.array([BOX[1], BOX[3], BOX[4]])
         t1, t2 = (lo - o) / d, (hi - o) / d
         tn, tf = np.nanmax(np.minimum(t1, t2), axis=1), np.nanmin(np.maximum(t1, t2), axis=1)
@@ -90,12 +98,8 @@ def _lot_scan(x: float, rng) -> LaserScan:
     """One vertical scan from base_link at (x, 0, yaw 0) over a row of painted stalls on the left:
     separators x = 0, 2.7, …, 10.8 from y = 3 to 8.5 and an end line at y = 8.5. Intensity falls as
     range^-1.5 (paint 2.5× asphalt), with 6 % noise."""
-    n = 1081
-    ang = -math.radians(135) + math.radians(0.25) * np.arange(n)
-    d = np.column_stack((np.cos(ang), np.sin(ang), np.zeros(n))) @ MOUNT.rotation.T
-    o = np.array([x, 0.0, 0.0]) + MOUNT.translation
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = np.where(d[:, 2] < -1e-9, -o[2] / d[:, 2], np.nan)
+    ang, d, o, t = _beams(x)
+    n = len(ang)
     t[t > 30] = np.nan
     p = o + d * np.nan_to_num(t)[:, None]
     seps = np.arange(0.0, 10.81, 2.7)
