@@ -213,7 +213,7 @@ def robot_xml(cfg: RobotConfig) -> str:
             '<freejoint name="spr/root"/>',
             f'<inertial pos="{_v((x_c, 0.0, z_c))}" mass="{_f(m_chassis)}" diaginertia="{_v((ixx, iyy, izz))}"/>',
             f'<geom name="spr/body" type="box" pos="{_v(box_c)}" size="{_v((bl / 2, bw / 2, bh / 2))}"'
-            f' contype="1" conaffinity="2" condim="3" mass="0" group="1" rgba="0.85 0.85 0.9 1"/>',
+            f' contype="1" conaffinity="2" condim="3" mass="0" group="2" rgba="0.85 0.85 0.9 1"/>',
             *sites,
             *cams,
             wheel("rl", (0.0, W / 2, r)),

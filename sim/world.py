@@ -8,8 +8,8 @@ on the ground, x along the vehicle) with geoms ``vehicle/<id>/body`` (the full f
 ``static/<kind>/<id>`` (trees add ``static/tree/<id>/crown``); the sun ``static/sun``. The robot is
 attached from ``sim.robot_model.robot_spec`` without a prefix, so its names stay ``spr/...``.
 
-Markings are visual only (contype = conaffinity = 0), thin boxes whose top is ``MARKING_TOP`` above the
-ground. A ground texture, when the appearance has one, is the PNG asset ``asphalt.png`` (written beside
+Markings are visual only (contype = conaffinity = 0) and alone in geom group ``MARKING_GROUP``, thin
+boxes whose top is ``MARKING_TOP`` above the ground. A ground texture, when the appearance has one, is the PNG asset ``asphalt.png`` (written beside
 ``world.xml`` by :func:`write_world`).
 """
 
@@ -30,6 +30,9 @@ TEXTURE_FILE = "asphalt.png"
 MARKING_HALF_THICKNESS = 0.001
 MARKING_TOP = 0.0025
 """[m] top face of the marking boxes above the ground plane"""
+MARKING_GROUP = 1
+"""geom group of the markings and nothing else (visible by default in MuJoCo's viewer, like group 0), so a
+range-only sensor can drop them by ``geomgroup``: sim.sensors.lidar"""
 VEHICLE_CLEARANCE = 0.12
 """[m] vehicle body box bottom above the ground"""
 PLATE_SIZE = (0.52, 0.12, 0.006)
@@ -148,7 +151,7 @@ def _add_markings(spec: mujoco.MjSpec, lot: Lot, appearance: Appearance) -> None
             name=name, type=mujoco.mjtGeom.mjGEOM_BOX,
             pos=[_r(c[0]), _r(c[1]), _r(MARKING_TOP - MARKING_HALF_THICKNESS)], quat=_quat_z(yaw),
             size=[_r(np.linalg.norm(b - a) / 2), _r(width / 2), MARKING_HALF_THICKNESS],
-            rgba=[_r(v) for v in rgb] + [1.0], contype=0, conaffinity=0,
+            rgba=[_r(v) for v in rgb] + [1.0], contype=0, conaffinity=0, group=MARKING_GROUP,
         )
 
 

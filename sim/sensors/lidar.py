@@ -5,6 +5,11 @@ from site x about site z, cast with one ``mujoco.mj_multiRay`` per scan. The rob
 never hit: the site's body is excluded in the ray call, geom groups holding only robot geoms are
 dropped by ``geomgroup``, and any ray that still hits a robot geom (one in a group shared with the
 world) is continued past it.
+
+The LiDAR, which measures range only, also drops the markings' group (``sim.world.MARKING_GROUP``, where
+it holds markings alone): paint is ground to it, and a beam that reaches the ground returns the plane's
+range, 2.5 mm farther than the paint's top. That takes 156 of the default lot's 365 world geoms out of
+every beam's test. The LRF keeps them: their reflectivity is what it measures.
 """
 
 from __future__ import annotations
@@ -31,34 +36,47 @@ def beam_angles(fov_deg: float, resolution_deg: float) -> tuple[float, float, in
     return -0.5 * inc * (n - 1), inc, n
 
 
-def robot_only_groups(model: mujoco.MjModel, robot_geom: np.ndarray) -> np.ndarray | None:
-    """``geomgroup`` mask for ``mj_ray``/``mj_multiRay`` that drops every geom group holding only robot geoms.
+def droppable_groups(model: mujoco.MjModel, skip_geom: np.ndarray) -> np.ndarray | None:
+    """``geomgroup`` mask for ``mj_ray``/``mj_multiRay`` that drops every geom group holding only geoms of
+    ``skip_geom`` (bool per geom).
 
     A group is dropped only if no other geom is in it (MuJoCo clamps a geom's group to 0..mjNGROUP-1, and
-    never drops planes and height fields by group), so the mask removes robot geoms and nothing else; robot
-    geoms in a shared group (say group 0) stay visible to MuJoCo and are passed through by the caster.
-    None when no group can be dropped. sim.robot_model puts the robot in groups 1–3, the lot is group 0.
+    never drops planes and height fields by group), so the mask removes those geoms and nothing else; any
+    in a shared group (say group 0) stay visible to MuJoCo. None when no group can be dropped.
+    sim.robot_model puts the robot in groups 2–3, sim.world the markings in group 1 and the rest in 0.
     """
     group = np.clip(model.geom_group, 0, mujoco.mjNGROUP - 1)
     mask = np.ones(mujoco.mjNGROUP, dtype=np.uint8)
     for k in range(mujoco.mjNGROUP):
         in_k = group == k
-        if in_k.any() and not (in_k & ~robot_geom).any():
+        if in_k.any() and not (in_k & ~skip_geom).any():
             mask[k] = 0
     return mask if not mask.all() else None
+
+
+def marking_geoms(model: mujoco.MjModel) -> np.ndarray:
+    """Bool per geom: named ``marking/...`` (painted lines, sim.world)."""
+    return np.array(
+        [(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or "").startswith("marking/")
+         for g in range(model.ngeom)], dtype=bool,
+    )  # fmt: skip
 
 
 class PlanarRayCaster:
     """Casts a fixed fan of rays in a site's x–y plane; preallocates every buffer once.
 
     Robot geoms are removed by MuJoCo through ``geomgroup`` where their groups hold only robot geoms
-    (:func:`robot_only_groups`); any robot geom a ray still hits is passed through in a Python loop.
+    (:func:`droppable_groups`); any robot geom a ray still hits is passed through in a Python loop.
+    ``ignore_geom`` (bool per geom) adds world geoms the caster may skip where their groups hold nothing
+    else (the LiDAR's markings); where they share a group with other geoms they are hit as usual.
+    ``normals=False`` skips MuJoCo's surface normals (a range-only sensor has no use for them).
     """
 
     MAX_PASSES = 4  # robot geoms a single ray may pass through
 
     def __init__(
-        self, model: mujoco.MjModel, site: str, angle_min: float, increment: float, n: int, cutoff: float
+        self, model: mujoco.MjModel, site: str, angle_min: float, increment: float, n: int, cutoff: float,
+        ignore_geom: np.ndarray | None = None, normals: bool = True,
     ):
         self.site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site)
         if self.site_id < 0:
@@ -74,18 +92,21 @@ class PlanarRayCaster:
         self.robot_geom = (
             (model.body_rootid[model.geom_bodyid] == root) if body > 0 else np.zeros(model.ngeom, bool)
         )
-        self.geomgroup = robot_only_groups(model, self.robot_geom)
+        skip = self.robot_geom if ignore_geom is None else self.robot_geom | ignore_geom
+        self.geomgroup = droppable_groups(model, skip)
         self._vec = np.empty(3 * n)
         self._dist = np.empty(n)
         self._geomid = np.empty(n, dtype=np.int32)
-        self._normal = np.empty(3 * n)
+        self._normal = np.empty(3 * n) if normals else None
         self._gid1 = np.empty(1, dtype=np.int32)
         self._nrm1 = np.empty(3)
 
     def cast(self, model: mujoco.MjModel, data: mujoco.MjData):
-        """Return (dist [m] (n,), geom id (n,), unit normals (n,3), world ray directions (n,3), origin (3,)).
+        """Return (dist [m] (n,), geom id (n,), unit normals (n,3) or None, world ray directions (n,3),
+        origin (3,)).
 
-        dist is -1 and geom id -1 where nothing is hit within ``cutoff``.
+        dist is -1 and geom id -1 where nothing is hit within ``cutoff``; normals are None when the caster
+        was made with ``normals=False``.
         """
         rot = data.site_xmat[self.site_id].reshape(3, 3)
         origin = data.site_xpos[self.site_id].copy()
@@ -96,7 +117,7 @@ class PlanarRayCaster:
             self._geomid, self._dist, self._normal, self.n, self.cutoff,
         )  # fmt: skip
         dist, gid = self._dist.copy(), self._geomid.copy()
-        normal = self._normal.reshape(self.n, 3).copy()
+        normal = None if self._normal is None else self._normal.reshape(self.n, 3).copy()
         hit_robot = np.flatnonzero((gid >= 0) & self.robot_geom[np.maximum(gid, 0)])
         for i in hit_robot:
             travelled, g = float(dist[i]), int(gid[i])
@@ -112,7 +133,9 @@ class PlanarRayCaster:
                 travelled += 1e-6 + d
                 g = int(self._gid1[0])
                 if not self.robot_geom[g]:
-                    dist[i], gid[i], normal[i] = travelled, g, self._nrm1
+                    dist[i], gid[i] = travelled, g
+                    if normal is not None:
+                        normal[i] = self._nrm1
                     break
         over = (gid < 0) | (dist < 0) | (dist > self.cutoff)
         dist[over], gid[over] = -1.0, -1
@@ -148,7 +171,10 @@ class LidarSensor:
         self.rng = rng
         self.mount = cfg.mount.to_mount()
         self.angle_min, self.angle_increment, n = beam_angles(cfg.fov_deg, cfg.resolution_deg)
-        self.caster = PlanarRayCaster(model, site, self.angle_min, self.angle_increment, n, cfg.range_max)
+        self.caster = PlanarRayCaster(
+            model, site, self.angle_min, self.angle_increment, n, cfg.range_max,
+            ignore_geom=marking_geoms(model), normals=False,
+        )
 
     def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> LaserScan:
         dist, _, _, _, _ = self.caster.cast(model, data)

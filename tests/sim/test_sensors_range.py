@@ -233,3 +233,33 @@ def test_robot_model_never_sees_itself():
         dist, gid, _, _, _ = s.caster.cast(model, data)
         assert not robot & set(gid[gid >= 0].tolist()), s.name
         assert (gid >= 0).sum() > 100
+
+
+def test_lidar_sees_paint_as_ground_lrf_sees_paint():
+    """With the markings alone in sim.world.MARKING_GROUP, the LiDAR's caster drops that group (a beam on
+    paint returns the plane's range); the LRF's caster, which needs the paint's reflectivity, keeps it."""
+    from sim.sensors.lidar import PlanarRayCaster
+    from sim.world import MARKING_GROUP
+
+    cfg = _cfg(mount={"x": 0.6, "z": 1.08, "roll_deg": -47.2})  # left beams reach the ground at the stripe
+    xml = f"""<mujoco><worldbody>
+<geom name="static/ground/0" type="plane" size="50 50 0.1"/>
+<geom name="marking/0" type="box" pos="3 {STRIPE_Y} 0.002" size="8 {STRIPE_HW} 0.002" group="{MARKING_GROUP}"/>
+{sensor_rig_xml(cfg)}
+</worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    marking = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "marking/0")
+    lidar = LidarSensor(model, cfg.sensors.lidar, np.random.default_rng(0)).caster
+    keep = PlanarRayCaster(model, "spr/lidar", -np.pi, 2 * np.pi / lidar.n, lidar.n, 30.0)
+    assert lidar.geomgroup is not None and lidar.geomgroup[MARKING_GROUP] == 0
+    d_lidar, g_lidar, n_lidar, dirs, origin = lidar.cast(model, data)
+    d_keep, g_keep, _, _, _ = keep.cast(model, data)
+    assert n_lidar is None
+    on_paint = g_keep == marking
+    assert on_paint.sum() > 5
+    assert (g_lidar[on_paint] == 0).all()  # the plane
+    hit = origin + d_lidar[on_paint, None] * dirs[on_paint]
+    assert np.allclose(hit[:, 2], 0.0, atol=1e-9)
+    assert np.all(d_lidar[on_paint] > d_keep[on_paint])

@@ -14,7 +14,7 @@ from robot.config import RobotConfig
 from sim.appearance import AppearanceParams, preset, resolve_appearance
 from sim.groundtruth import groundtruth_collection
 from sim.lot import LotParams, generate_lot
-from sim.world import MARKING_TOP, compile_world, world_spec, world_xml
+from sim.world import MARKING_GROUP, MARKING_TOP, compile_world, world_spec, world_xml
 
 LAYOUTS = ["perpendicular", "angled", "parallel", "cluster2x2", "mixed"]
 PROJ = LocalProjection(43.4723, -80.5449)
@@ -86,9 +86,11 @@ def test_groundtruth_agrees_with_compiled_model_within_1mm(layout):
     gt_veh = {f.id: f for f in feats if f.kind == "vehicle"}
     geoms = _names(model, mujoco.mjtObj.mjOBJ_GEOM, model.ngeom)
 
+    is_marking = np.array([n.startswith("marking/") for n in geoms])
+    assert (is_marking == (model.geom_group == MARKING_GROUP)).all()  # the markings' group holds them alone
     pieces: dict[str, list[tuple[int, np.ndarray, np.ndarray, float]]] = {}
     for gid, name in enumerate(geoms):
-        if not name.startswith("marking/"):
+        if not is_marking[gid]:
             continue
         parts = name.split("/")
         k = int(parts[2]) if len(parts) == 3 else -1
