@@ -270,6 +270,116 @@ class LineMap:
         return m
 
 
+@dataclass(frozen=True)
+class BridgeConfig:
+    """Joining collinear pieces of one painted line across a stretch hidden behind vehicles
+    (:func:`bridge_hidden_gaps`).
+
+    max_gap [m]: longest gap bridged (about one parked car's length plus margin).
+    angle_deg [deg]: largest direction difference of the two pieces.
+    offset [m]: largest distance of the shorter piece's ends from the longer piece's line (double lines
+        are 0.35 m apart by default, so they never join).
+    near [m]: a point of the gap counts as hidden when a vehicle footprint lies within this distance.
+    hidden_frac: share of the gap's points (every ``step`` m) that must be hidden.
+    min_piece [m]: both pieces must be at least this long (short ones have no reliable direction).
+    """
+
+    max_gap: float = 6.0
+    angle_deg: float = 2.0
+    offset: float = 0.07
+    near: float = 1.0
+    hidden_frac: float = 0.6
+    min_piece: float = 0.8
+    step: float = 0.25
+
+
+def bridge_hidden_gaps(
+    segments: Sequence[LineSegment], occluders: Sequence[np.ndarray], config: BridgeConfig = BridgeConfig()
+) -> list[LineSegment]:
+    """``segments`` with collinear pieces of one line joined across gaps that vehicles hide.
+
+    A camera on the aisle sees a row's back line, and a parallel row's kerb-side line, only between the
+    parked cars; the line map then holds it as pieces. Two pieces are joined when they are collinear
+    (``config`` gates), a gap of at most ``max_gap`` separates them, and most of that gap lies within
+    ``near`` of a vehicle footprint (``occluders``: (K,2) polygons [m] in the segments' frame). A gap with
+    no vehicle beside it (an aisle between two rows, a line that really ends) is kept. Joined pieces
+    become one segment on their support-weighted line, spanning all of them, with the summed support.
+    Segments that join nothing come back unchanged, in their order; each joined group takes the place of
+    its first member.
+    """
+    import shapely
+
+    segs = list(segments)
+    polys = [np.asarray(p, dtype=float).reshape(-1, 2) for p in occluders]
+    polys = [p for p in polys if len(p) >= 3]
+    if len(segs) < 2 or not polys:
+        return segs
+    c = config
+    p0 = np.array([s.p0 for s in segs], dtype=float)
+    p1 = np.array([s.p1 for s in segs], dtype=float)
+    length = np.linalg.norm(p1 - p0, axis=1)
+    ok = length >= c.min_piece
+    d = (p1 - p0) / np.maximum(length, 1e-12)[:, None]
+    hidden = shapely.union_all(shapely.polygons(polys))
+    lines = shapely.linestrings(np.stack([p0, p1], axis=1))
+    tree = shapely.STRtree(lines)
+    ii, jj = tree.query(lines, predicate="dwithin", distance=c.max_gap)
+    cos_gate = np.cos(np.radians(c.angle_deg))
+    parent = list(range(len(segs)))
+
+    def root(k: int) -> int:
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    for i, j in zip(ii.tolist(), jj.tolist()):
+        if i >= j or not (ok[i] and ok[j]) or abs(float(d[i] @ d[j])) < cos_gate:
+            continue
+        r, o = (i, j) if length[i] >= length[j] else (j, i)
+        u = d[r]
+        n = np.array([-u[1], u[0]])
+        ends_o = np.array([p0[o], p1[o]])
+        if np.abs((ends_o - p0[r]) @ n).max() > c.offset:
+            continue
+        tr = np.sort([0.0, length[r]])
+        to = np.sort((ends_o - p0[r]) @ u)
+        lo, hi = (tr[1], to[0]) if to[0] >= tr[1] else (to[1], tr[0])
+        gap = hi - lo
+        if not (0.0 < gap <= c.max_gap):
+            continue
+        t = np.linspace(lo, hi, max(2, int(np.ceil(gap / c.step)) + 1))
+        pts = shapely.points(p0[r] + t[:, None] * u)
+        if shapely.dwithin(pts, hidden, c.near).mean() >= c.hidden_frac:
+            parent[root(o)] = root(r)
+    groups: dict[int, list[int]] = {}
+    for k in range(len(segs)):
+        groups.setdefault(root(k), []).append(k)
+    out = []
+    for k in range(len(segs)):
+        g = groups[root(k)]
+        if g[0] != k:
+            continue
+        out.append(segs[k] if len(g) == 1 else _joined([segs[m] for m in g]))
+    return out
+
+
+def _joined(pieces: Sequence[LineSegment]) -> LineSegment:
+    """One segment on the support × length weighted line of ``pieces``, spanning all their endpoints."""
+    p0 = np.array([s.p0 for s in pieces], dtype=float)
+    p1 = np.array([s.p1 for s in pieces], dtype=float)
+    w = np.array([max(s.support, 1) * s.length for s in pieces], dtype=float)
+    th = np.arctan2(p1[:, 1] - p0[:, 1], p1[:, 0] - p0[:, 0])
+    th = 0.5 * np.arctan2((w * np.sin(2 * th)).sum(), (w * np.cos(2 * th)).sum())
+    u = np.array([np.cos(th), np.sin(th)])
+    centre = (w[:, None] * 0.5 * (p0 + p1)).sum(axis=0) / w.sum()
+    t = (np.vstack((p0, p1)) - centre) @ u
+    a, b = centre + t.min() * u, centre + t.max() * u
+    return LineSegment((float(a[0]), float(a[1])), (float(b[0]), float(b[1])),
+                       width=float((w * [s.width for s in pieces]).sum() / w.sum()),
+                       support=int(sum(s.support for s in pieces)), frame=pieces[0].frame)
+
+
 def _bulk_index(items: Iterable[tuple[int, tuple[float, float, float, float]]]) -> index.Index:
     items = list(items)
     if not items:

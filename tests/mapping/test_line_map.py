@@ -151,3 +151,41 @@ def test_bad_frame_and_degenerate_input():
     assert len(m) == 0
     with pytest.raises(ValueError):
         LineMapConfig(angle_gate_deg=0.0)
+
+
+# ------------------------------------------------------------------ bridging gaps hidden by vehicles
+def _car(cx: float, cy: float, length: float = 1.85, width: float = 4.6) -> np.ndarray:
+    """Axis-aligned footprint corners (a car parked perpendicular to a back line along x)."""
+    return np.array([[cx - length / 2, cy - width / 2], [cx + length / 2, cy - width / 2],
+                     [cx + length / 2, cy + width / 2], [cx - length / 2, cy + width / 2]])
+
+
+def _seg(x0, x1, y=0.0, y1=None, support=10):
+    return LineSegment((x0, y), (x1, y if y1 is None else y1), width=0.12, support=support, frame="map")
+
+
+def test_bridge_joins_pieces_across_a_gap_a_vehicle_hides():
+    from mapping.line_map import bridge_hidden_gaps
+
+    pieces = [_seg(0.0, 5.0, support=30), _seg(9.0, 14.0, y=0.02, support=10), _seg(0.0, 0.0, 3.0, 8.0)]
+    cars = [_car(7.0, 2.6)]  # its rear end 0.3 m from the line, across the whole gap
+    out = bridge_hidden_gaps(pieces, cars)
+    assert len(out) == 2 and out[1] == pieces[2]  # the separator is untouched
+    j = out[0]
+    assert sorted([j.p0[0], j.p1[0]]) == pytest.approx([0.0, 14.0], abs=0.02)
+    assert abs(j.p0[1]) < 0.02 and abs(j.p1[1]) < 0.02 and j.support == 40
+    # no vehicle beside the gap (an aisle, or a line that really ends): kept apart
+    assert bridge_hidden_gaps(pieces, []) == pieces
+    assert bridge_hidden_gaps(pieces, [_car(30.0, 2.6)]) == pieces
+
+
+def test_bridge_gates_offset_angle_gap_and_chains():
+    from mapping.line_map import BridgeConfig, bridge_hidden_gaps
+
+    cars = [_car(7.0, 2.6), _car(16.0, 2.6)]
+    a = _seg(0.0, 5.0)
+    assert len(bridge_hidden_gaps([a, _seg(9.0, 14.0, y=0.35)], cars)) == 2  # the other line of a double pair
+    assert len(bridge_hidden_gaps([a, _seg(9.0, 14.0, y=0.0, y1=0.45)], cars)) == 2  # 5° apart
+    assert len(bridge_hidden_gaps([a, _seg(9.0, 14.0)], cars, BridgeConfig(max_gap=3.5))) == 2  # gap too long
+    chain = bridge_hidden_gaps([_seg(9.0, 14.0), _seg(18.0, 22.0), a], cars)  # one line seen in three pieces
+    assert len(chain) == 1 and sorted([chain[0].p0[0], chain[0].p1[0]]) == pytest.approx([0.0, 22.0], abs=0.02)
