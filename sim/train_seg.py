@@ -40,7 +40,11 @@ TORCH_HINT = 'torch is needed for training: pip install "spr-twin[train]" (torch
 CHANNELS = (8, 16, 32, 48)
 REFINE = 16  # hidden channels of the v2 sub-pixel correction (0: the v1 model)
 FAST_CHANNELS = (16, 32, 32, 48)
-ARCHS = ("unet", "fast")  # v3 ("fast") channels at 1/2, 1/4, 1/8, 1/16 of the input
+QUARTER_CHANNELS = (16, 32, 48, 64)
+QUARTER_HIDDEN = 32
+ARCHS = ("unet", "fast", "quarter")  # v3 ("fast") channels at 1/2…1/16 of the input, v4 ("quarter") at 1/4…1/32
+# (first-conv stride, H/W multiple) of the fast-family nets
+_FAST_FAMILY = {"fast": (2, 16), "quarter": (4, 32)}
 
 
 def _torch():
@@ -126,8 +130,8 @@ def build_model(channels: tuple[int, ...] = CHANNELS, refine: int = REFINE):
     return model
 
 
-def build_fast_model(channels: tuple[int, ...] = FAST_CHANNELS):
-    """The v3 net (``arch="fast"``): the v2 layout (everything at half the input resolution or below,
+def build_fast_model(channels: tuple[int, ...] = FAST_CHANNELS, stride: int = 2, hidden: int = 0):
+    """The v3 net (``arch="fast"``; ``stride`` 2, ``hidden`` 0): the v2 layout (everything at half the input resolution or below,
     sub-pixel 2×2 head) slimmed for onnxruntime's CPU kernels, which block channels by 16 on AVX-512
     (so an 8-channel layer costs what a 16-channel one does), at about half v2's multiply-adds:
 
@@ -138,7 +142,12 @@ def build_fast_model(channels: tuple[int, ...] = FAST_CHANNELS):
     - additive skips (sum, not concatenation) at 1/4 and 1/2, one 3×3 block at 1/8 and 1/4;
     - at 1/2: ReLU(up(decoder) + skip + the first conv's output, i.e. the image's own 2×2 blocks) →
       2×2 stride-2 transposed conv to the four class logits of each pixel.
-    H, W must be multiples of 16."""
+    H, W must be multiples of 16.
+
+    v4 (``arch="quarter"``, :func:`build_quarter_model`) is the same net one octave down: a 4×4
+    stride-4 first conv, stages at 1/4…1/32, and a sub-pixel 4×4 head after a 1×1 ``hidden``-channel
+    layer with ReLU (the 16 features of a 4×4 block reach its 64 logits through one non-linearity);
+    H, W multiples of 32."""
     torch = _torch()
     nn = torch.nn
     F = torch.nn.functional
@@ -151,7 +160,7 @@ def build_fast_model(channels: tuple[int, ...] = FAST_CHANNELS):
     class FastUNet(nn.Module):
         def __init__(self):
             super().__init__()
-            self.s2d = nn.Conv2d(3, c1, 2, stride=2)
+            self.s2d = nn.Conv2d(3, c1, stride, stride=stride)
             self.e1 = block(c1, c1)
             self.e2 = block(c1, c2)
             self.e3 = nn.Sequential(block(c2, c3), block(c3, c3))
@@ -159,7 +168,9 @@ def build_fast_model(channels: tuple[int, ...] = FAST_CHANNELS):
             self.p4 = nn.Conv2d(c4, c3, 1)
             self.d3 = block(c3, c2)
             self.d2 = block(c2, c1)
-            self.head = nn.ConvTranspose2d(c1, k, 2, stride=2)
+            if hidden:
+                self.hid = nn.Conv2d(c1, hidden, 1)
+            self.head = nn.ConvTranspose2d(hidden or c1, k, stride, stride=stride)
             with torch.no_grad():  # a rough 0..1 → zero-mean input scaling for the first conv
                 self.s2d.bias.sub_(0.45 * self.s2d.weight.sum(dim=(1, 2, 3)))
 
@@ -172,9 +183,16 @@ def build_fast_model(channels: tuple[int, ...] = FAST_CHANNELS):
             y = self.d3(_up(self.p4(f4)) + f3)
             y = self.d2(_up(y) + f2)
             y = F.relu(_up(y) + f1 + s0)
+            if hidden:
+                y = F.relu(self.hid(y))
             return self.head(y)
 
     return FastUNet()
+
+
+def build_quarter_model():
+    """The v4 net (``arch="quarter"``): :func:`build_fast_model` at 1/4…1/32 of the input."""
+    return build_fast_model(QUARTER_CHANNELS, stride=4, hidden=QUARTER_HIDDEN)
 
 
 def load_onnx_weights(model, onnx_path: Path) -> bool:
@@ -233,7 +251,8 @@ class TrainConfig:
     threads; class weights of the cross-entropy (GROUND, MARKING, VEHICLE, OTHER); Dice weight; seed;
     fraction of frames held out for validation; re-read the dataset folders every ``reload_every`` steps
     (0: never) to use frames a running ``spr dataset`` adds; ``arch``: ``"unet"`` (:func:`build_model`,
-    v1 with ``refine`` 0, v2 otherwise) or ``"fast"`` (:func:`build_fast_model`, v3); ``refine``: see
+    v1 with ``refine`` 0, v2 otherwise), ``"fast"`` (:func:`build_fast_model`, v3) or ``"quarter"``
+    (:func:`build_quarter_model`, v4); ``refine``: see
     :func:`build_model`; ``init``: an ``.onnx`` whose weights start the model: one this code exported
     for the same architecture (:func:`load_onnx_weights`, to continue training), or a v1 file to start
     a v2 model (:func:`load_v1_weights`)."""
@@ -396,15 +415,15 @@ def train(
     torch.set_num_threads(max(1, cfg.threads))
     rng = np.random.default_rng(cfg.seed)
     folders = [Path(data)] if isinstance(data, (str, Path)) else [Path(d) for d in data]
-    fast = cfg.arch == "fast"
-    multiple = 16 if cfg.refine > 0 or fast else 8
+    fast = cfg.arch in _FAST_FAMILY
+    multiple = _FAST_FAMILY[cfg.arch][1] if fast else 16 if cfg.refine > 0 else 8
     pool = _FramePool(folders, cfg.val_fraction, multiple)
     pool.refresh()
     if not pool.train_idx:
         raise ValueError(f"{', '.join(map(str, folders))}: no training frames")
     log(f"training on {len(pool.train_idx)} frames ({pool.size[0]}x{pool.size[1]}), validating on {len(pool.val_idx)}")
 
-    model = build_fast_model() if fast else build_model(refine=cfg.refine)
+    model = {"fast": build_fast_model, "quarter": build_quarter_model}.get(cfg.arch, lambda: build_model(refine=cfg.refine))()
     if cfg.init:
         if load_onnx_weights(model, Path(cfg.init)):
             log(f"continuing from {cfg.init}")
@@ -551,6 +570,10 @@ def write_model_card(path: Path, summary: dict, evals: dict[str, dict]) -> None:
          f" additive skips, sub-pixel 2×2 transposed-conv head (`sim.train_seg.build_fast_model`);"
          f" {summary['params']:,} parameters, file {size_kb:.0f} KiB"
          if summary["config"].get("arch") == "fast" else
+         f"- v4 (`quarter`): U-Net at 1/4…1/32 of the input, channels {list(QUARTER_CHANNELS)}, 4×4 stride-4 first"
+         f" conv, additive skips, {QUARTER_HIDDEN}-channel 1×1 layer and sub-pixel 4×4 transposed-conv head"
+         f" (`sim.train_seg.build_quarter_model`); {summary['params']:,} parameters, file {size_kb:.0f} KiB"
+         if summary["config"].get("arch") == "quarter" else
          f"- small U-Net, channels {list(CHANNELS)}, {summary['params']:,} parameters, file {size_kb:.0f} KiB"
          + (f"; v2: runs at half the input resolution (6×6 stride-2 first conv, sub-pixel 2×2 transposed-conv"
             f" head, {summary['config']['refine']}-channel correction branch)" if summary["config"].get("refine", 0) > 0 else "")),

@@ -21,7 +21,7 @@ def register(cli) -> None:
         crop: str = typer.Option("256x192", "--crop", help="training crop WxH [px] of the stored frames"),
         lr: float = typer.Option(4e-3, "--lr", min=1e-6, help="peak learning rate"),
         init: Path = typer.Option(None, "--init", help=".onnx whose weights start the model (same architecture: continue; v1: start v2)"),
-        arch: str = typer.Option("unet", "--arch", help="unet (v1/v2, see --refine) or fast (v3)"),
+        arch: str = typer.Option("unet", "--arch", help="unet (v1/v2, see --refine), fast (v3) or quarter (v4)"),
         refine: int = typer.Option(16, "--refine", min=0, help="v2 sub-pixel branch channels (0: the v1 net)"),
     ) -> None:
         """Train the small U-Net segmenter, export it to ONNX, optionally score it and write a model card."""

@@ -87,30 +87,34 @@ def test_v2_starts_as_the_v1_model_on_the_pooled_image(tmp_path):
         load_v1_weights(build_model(channels=(8, 16, 32, 48), refine=8).e1, tmp_path / "v1.onnx")
 
 
-def test_fast_model_trains_exports_and_continues_from_its_own_file(tmp_path):
+@pytest.mark.parametrize("arch, size", [("fast", (64, 48)), ("quarter", (64, 64))])
+def test_fast_family_trains_exports_and_continues_from_its_own_file(tmp_path, arch, size):
     torch = pytest.importorskip("torch")
     from perception.cnn import OnnxSegmenter
     from sim.train_seg import (
         TrainConfig,
         build_fast_model,
         build_model,
+        build_quarter_model,
         evaluate_onnx,
         export_onnx,
         load_onnx_weights,
         train,
     )
 
-    data = _fake_dataset(tmp_path / "d")
-    out = tmp_path / "fast.onnx"
-    cfg = TrainConfig(crop=(64, 48), batch=4, max_steps=80, lr=1e-2, budget_s=600.0, val_fraction=0.2, arch="fast")
+    data = _fake_dataset(tmp_path / "d", w=size[0], h=size[1])  # v4: H, W multiples of 32
+    out = tmp_path / f"{arch}.onnx"
+    cfg = TrainConfig(crop=size, batch=4, max_steps=80, lr=1e-2, budget_s=600.0, val_fraction=0.2, arch=arch)
     summary = train(data, out, cfg, log=lambda *_: None)
     assert summary["steps"] == 80 and 30_000 < summary["params"] < 100_000
-    assert OnnxSegmenter(out).size == (64, 48)
+    assert OnnxSegmenter(out).size == size
     assert evaluate_onnx(out, data)["iou"]["MARKING"] > 0.5
     # the exported file restores the same network (what --init does to continue training) ...
-    again = build_fast_model().eval()
+    again = {"fast": build_fast_model, "quarter": build_quarter_model}[arch]().eval()
     assert load_onnx_weights(again, out)
-    x = torch.rand(1, 3, 48, 64)
+    other = {"fast": build_quarter_model, "quarter": build_fast_model}[arch]()
+    assert not load_onnx_weights(other, out)
+    x = torch.rand(1, 3, size[1], size[0])
     with torch.no_grad():
         got = again(x).numpy()[0]
     ref = OnnxSegmenter(out)._sess.run(["logits"], {"image": x.numpy()})[0][0]
@@ -120,6 +124,6 @@ def test_fast_model_trains_exports_and_continues_from_its_own_file(tmp_path):
     with pytest.raises(ValueError, match="arch"):
         TrainConfig(arch="resnet")
     export_onnx(build_model(), tmp_path / "v2.onnx", (64, 48))
-    with pytest.raises(ValueError, match="not a fast model"):
-        train(data, tmp_path / "x.onnx", TrainConfig(crop=(64, 48), max_steps=1, arch="fast", init=str(tmp_path / "v2.onnx")),
+    with pytest.raises(ValueError, match=f"not a {arch} model"):
+        train(data, tmp_path / "x.onnx", TrainConfig(crop=size, max_steps=1, arch=arch, init=str(tmp_path / "v2.onnx")),
               log=lambda *_: None)
