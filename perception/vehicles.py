@@ -10,9 +10,10 @@ Two routes to the same :class:`perception.types.Footprint` in ``base_link``:
   a bird's-eye occupancy grid) → oriented box fit.
 
 The box fit (:func:`fit_footprint`) is an L-shape fit of the visible outline (search over box angles,
-``cv2.minAreaRect`` as one candidate). A sensor that sees
-only one face of a vehicle gets a degenerate box; that side is completed with the prior vehicle size,
-extended away from the sensor, and the confidence drops.
+``cv2.minAreaRect`` as one candidate). A sensor sees a vehicle's near faces, and only part of what lies
+behind them (a car seen end-on shows its front and the bonnet up to the cabin): the side along the line
+of sight, or the one not seen at all, is completed with the prior vehicle size away from the sensor,
+from a near face found robustly through the range noise, and the confidence drops.
 """
 
 from __future__ import annotations
@@ -38,8 +39,12 @@ class VehicleParams:
     min_points: clusters with fewer points (or mono outlines with fewer contact pixels) are dropped.
     min_size / max_size: clusters whose longer side is outside this range are not vehicles (poles,
         walls, buildings).
-    degenerate: a box side shorter than this was not seen; it is completed with prior_width or
-        prior_length (whichever the seen side is not).
+    degenerate: a box side shorter than this was not seen (one face seen: it is the depth axis of
+        :func:`fit_footprint`); complete_frac: a depth extent shorter than this share of the prior size
+        (prior_width or prior_length, whichever the seen side is not) is completed to it, and one longer
+        than max_depth_frac of it cut to it (two vehicles one behind the other, e.g. nose to nose across a
+        back line, that range noise has smeared into one cluster: the near one is kept); face_slab /
+        face_quantile: how :func:`fit_footprint` finds the near face and far end through range noise.
     max_range: RGB-D points farther from the camera are ignored (depth noise grows with range).
     stride: RGB-D depth subsampling; min_mask_area: mono mask components smaller than this [px] are
         dropped; contact_max_slope: see :func:`contact_pixels`; full_points: points for full confidence.
@@ -58,6 +63,10 @@ class VehicleParams:
     min_size: float = 0.8
     max_size: float = 7.5
     degenerate: float = 0.5
+    complete_frac: float = 0.85
+    max_depth_frac: float = 1.25
+    face_slab: float = 0.5
+    face_quantile: float = 0.05
     prior_length: float = 4.6
     prior_width: float = 1.85
     max_range: float = 12.0
@@ -73,42 +82,55 @@ def fit_footprint(
 ) -> Footprint | None:
     """Oriented box [m] of a vehicle's visible ground outline or points ``xy`` (N,2) in ``base_link``.
 
-    ``yaw`` is along the box's long side, wrapped to (-π/2, π/2]. A side shorter than
-    ``params.degenerate`` is completed to the prior size away from ``sensor_xy``; confidence is
-    ``base_conf`` × point-count factor × (0.6 if completed). None if there are too few points or the
-    box is too small or too big for a vehicle.
+    A sensor sees a vehicle's near faces and, behind them, whatever the vehicle's own body does not
+    hide, so the box is fitted in the frame of the L-shape fit's axes with one of them, the *depth axis*,
+    taken as cut off at its far end: the axis whose extent is shorter than ``params.degenerate`` (one
+    face seen), else the axis closer to the line of sight. Along it the near face is the median of the
+    points within ``face_slab`` of the ``face_quantile`` point (range noise would pull a minimum 2–3 σ
+    towards the sensor, 0.5 m at 8 m for a D455; the near face of a car seen end-on is a wall of points)
+    and the far end that quantile from the other side (no face is seen there);
+    across it the points' extent is taken as seen. Is the depth extent shorter than ``complete_frac`` of
+    what the vehicle should have there (the prior width if the other side is a length, else the prior
+    length), the box is completed to that size away from the sensor; is it longer than ``max_depth_frac``
+    of it, the points are two vehicles one behind the other, merged by range noise, and the box is the
+    near one's, cut to that size.
+
+    ``yaw`` is along the box's long side, wrapped to (-π/2, π/2]. Confidence is ``base_conf`` ×
+    point-count factor × (0.6 if completed or cut). None if there are too few points or the box is too small or
+    too big for a vehicle.
     """
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     xy = xy[np.all(np.isfinite(xy), axis=1)]
     if len(xy) < max(3, params.min_points):
         return None
     a = _box_angle(xy)
-    axes = [np.array([np.cos(a), np.sin(a)]), np.array([-np.sin(a), np.cos(a)])]
-    c = xy.mean(axis=0)
-    ext = [0.0, 0.0]
-    for k in range(2):
-        t = (xy - c) @ axes[k]
-        c = c + axes[k] * (t.min() + t.max()) / 2.0
-        ext[k] = float(t.max() - t.min())
-    if max(ext) > params.max_size or max(ext) < params.min_size:
+    axes = np.array([[np.cos(a), np.sin(a)], [-np.sin(a), np.cos(a)]])
+    m = xy.mean(axis=0)
+    t = (xy - m) @ axes.T  # (N, 2) coordinates along the two axes
+    span = t.max(axis=0) - t.min(axis=0)
+    ray = m - np.asarray(sensor_xy, dtype=np.float64)
+    k = int(np.argmin(span)) if span.min() < params.degenerate else int(np.argmax(np.abs(axes @ ray)))
+    lat = 1 - k
+    away = np.sign(axes[k] @ ray) or 1.0
+    depth = away * t[:, k]  # grows away from the sensor
+    q_near, far = np.quantile(depth, [params.face_quantile, 1.0 - params.face_quantile])
+    near = float(np.median(depth[depth <= q_near + params.face_slab]))
+    ext = np.zeros(2)
+    ext[k], ext[lat] = max(float(far) - near, 0.0), span[lat]
+    if ext.max() > params.max_size or ext.max() < params.min_size:
         return None
-    completed = False
-    seen = int(np.argmax(ext))
-    other = 1 - seen
-    if ext[other] < params.degenerate:
-        is_length = ext[seen] > (params.prior_length + params.prior_width) / 2.0
-        target = params.prior_width if is_length else params.prior_length
-        away = np.sign((c - np.asarray(sensor_xy, dtype=np.float64)) @ axes[other]) or 1.0
-        c = c + axes[other] * away * (target - ext[other]) / 2.0
-        ext[other] = target
-        completed = True
+    expected = params.prior_width if ext[lat] > (params.prior_length + params.prior_width) / 2.0 else params.prior_length
+    completed = bool(not params.complete_frac * expected <= ext[k] <= params.max_depth_frac * expected)
+    if completed:
+        ext[k] = expected
+    c = m + axes[k] * away * (near + ext[k] / 2.0) + axes[lat] * (t[:, lat].max() + t[:, lat].min()) / 2.0
     long_ax = int(np.argmax(ext))
     d = axes[long_ax]
     yaw = float(wrap_angle(np.arctan2(d[1], d[0])))
     if yaw <= -np.pi / 2 or yaw > np.pi / 2:
         yaw = float(wrap_angle(yaw + np.pi))
     conf = base_conf * min(1.0, len(xy) / params.full_points) * (0.6 if completed else 1.0)
-    return Footprint((float(c[0]), float(c[1])), ext[long_ax], ext[1 - long_ax], yaw, float(conf))
+    return Footprint((float(c[0]), float(c[1])), float(ext[long_ax]), float(ext[1 - long_ax]), yaw, float(conf))
 
 
 def _box_angle(xy: np.ndarray, d0: float = 0.02) -> float:

@@ -76,23 +76,24 @@ def _heading_err(f: Footprint, yaw: float) -> float:
 
 
 @pytest.mark.parametrize(
-    "car",
+    "car, tol",
     [
-        (6.0, 2.2, 4.5, 1.8, np.radians(30.0), 1.5),
-        (5.5, -1.8, 4.2, 1.75, np.radians(-60.0), 1.45),
-        (7.5, 0.5, 4.8, 1.9, np.radians(75.0), 1.6),
+        ((6.0, 2.2, 4.5, 1.8, np.radians(30.0), 1.5), 0.2),
+        # its far end is outside the 90° view: completed with the 4.6 m prior, 0.4 m longer than the car
+        ((5.5, -1.8, 4.2, 1.75, np.radians(-60.0), 1.45), 0.25),
+        ((7.5, 0.5, 4.8, 1.9, np.radians(75.0), 1.6), 0.2),
     ],
 )
-def test_rgbd_footprint_within_20cm_and_5deg(car):
+def test_rgbd_footprint_within_20cm_and_5deg(car, tol):
     depth, _ = _render([car], pole=(4.0, -1.0, 0.1, 4.0))
     rng = np.random.default_rng(0)
     depth = depth * (1.0 + rng.normal(0.0, 0.005, depth.shape))  # ~0.5 % range noise
     fps = detect_vehicles_rgbd(depth, INTR, MOUNT)
     assert len(fps) == 1  # the pole is too small to be a vehicle
     f, err = _match(fps, car)
-    assert err < 0.2
+    assert err < tol
     assert np.degrees(_heading_err(f, car[4])) < 5.0
-    assert f.length == pytest.approx(car[2], abs=0.3)
+    assert f.length == pytest.approx(car[2], abs=0.3) or f.length == pytest.approx(VehicleParams().prior_length)
     assert f.width == pytest.approx(car[3], abs=0.3)
     assert 0.0 < f.confidence <= 1.0
 
@@ -199,3 +200,24 @@ def test_cluster_points_is_input_order_independent():
     perm = rng.permutation(len(xy))
     groups2 = cluster_points(xy[perm], params)
     assert sorted(sorted(perm[g].tolist()) for g in groups2) == sorted(sorted(g.tolist()) for g in groups)
+
+
+def test_fit_footprint_completes_an_end_on_car_from_its_near_face_through_range_noise():
+    # A car 7 m ahead, nose to the sensor: its front face (1.8 m wide) and what shows of the bonnet and
+    # cabin up to 1.9 m behind it; D455-like range noise σ = 0.2 m along the line of sight.
+    rng = np.random.default_rng(3)
+    face = np.column_stack((np.full(400, 4.65), rng.uniform(-0.9, 0.9, 400)))
+    top = np.column_stack((rng.uniform(4.65, 6.55, 300), rng.uniform(-0.9, 0.9, 300)))
+    xy = np.vstack((face, top))
+    xy[:, 0] += rng.normal(0.0, 0.2, len(xy))
+    f = fit_footprint(xy, (0.0, 0.0))
+    assert f.length == pytest.approx(VehicleParams().prior_length) and f.confidence < 0.7
+    assert abs(f.center[0] - (4.65 + 2.3)) < 0.1 and abs(f.center[1]) < 0.05  # the near face stays put
+    assert abs(f.yaw) < np.radians(3.0)
+    # what shows of a car parked nose to nose behind it, 1 m further, smeared into the same cluster: a
+    # 6.9 m deep "vehicle" is two, and the box is cut to the near one
+    behind = np.column_stack((rng.uniform(7.55, 11.5, 300), rng.uniform(-0.9, 0.9, 300)))
+    behind[:, 0] += rng.normal(0.0, 0.2, len(behind))
+    g = fit_footprint(np.vstack((xy, behind)), (0.0, 0.0))
+    assert g.length == pytest.approx(VehicleParams().prior_length)
+    assert abs(g.center[0] - (4.65 + 2.3)) < 0.1
