@@ -364,6 +364,60 @@ def bridge_hidden_gaps(
     return out
 
 
+@dataclass(frozen=True)
+class UnderVehicleConfig:
+    """Map segments that a mapped vehicle covers (:func:`drop_under_vehicles`).
+
+    shrink [m]: the footprint is shrunk by this much first (its sides are good to about 0.1 m, and real
+    lines run 0.3–0.5 m beside a parked car); min_inside: share of the segment's length inside it;
+    angle_deg [deg]: the segment runs along the vehicle's long axis within this; max_length /
+    max_width [m]: larger boxes are not one car (two merged) and cover nothing.
+    """
+
+    shrink: float = 0.1
+    min_inside: float = 0.9
+    angle_deg: float = 10.0
+    max_length: float = 5.6
+    max_width: float = 2.3
+
+
+def drop_under_vehicles(
+    segments: Sequence[LineSegment], vehicles: Sequence[np.ndarray], config: UnderVehicleConfig = UnderVehicleConfig()
+) -> list[LineSegment]:
+    """``segments`` less those lying inside a mapped car's footprint along its long axis.
+
+    Paint under a parked car cannot be seen, so a "line" mapped there is the car itself: the segmenter
+    takes the bright strip along a car's lower edge for paint, and IPM puts it inside the footprint.
+    ``vehicles``: (4,2) footprint corners [m] in the segments' frame, in order around the box.
+    """
+    import shapely
+
+    c = config
+    boxes = []
+    for v in vehicles:
+        q = np.asarray(v, dtype=float).reshape(-1, 2)[:4]
+        if len(q) < 4:
+            continue
+        e = np.linalg.norm(q[[1, 2]] - q[[0, 1]], axis=1)
+        if e.max() > c.max_length or e.min() > c.max_width or e.min() <= 2 * c.shrink:
+            continue
+        axis = q[1] - q[0] if e[0] >= e[1] else q[2] - q[1]
+        boxes.append((shapely.Polygon(q).buffer(-c.shrink, join_style="mitre"), axis / np.linalg.norm(axis)))
+    if not boxes:
+        return list(segments)
+    tree = shapely.STRtree([b for b, _ in boxes])
+    cos_gate = np.cos(np.radians(c.angle_deg))
+    out = []
+    for s in segments:
+        line = shapely.LineString([s.p0, s.p1])
+        u = (np.subtract(s.p1, s.p0) / s.length) if s.length > 0 else np.zeros(2)
+        inside = sum(line.intersection(boxes[i][0]).length for i in tree.query(line, predicate="intersects")
+                     if abs(float(u @ boxes[i][1])) >= cos_gate)
+        if inside < c.min_inside * s.length:
+            out.append(s)
+    return out
+
+
 def _joined(pieces: Sequence[LineSegment]) -> LineSegment:
     """One segment on the support × length weighted line of ``pieces``, spanning all their endpoints."""
     p0 = np.array([s.p0 for s in pieces], dtype=float)

@@ -32,7 +32,7 @@ from pydantic import Field
 from mapping import geojson
 from mapping.ekf import DeadReckoningEKF, EkfConfig, yaw_rate_in_base
 from mapping.geo import LocalProjection
-from mapping.line_map import LineMap, LineMapConfig, bridge_hidden_gaps
+from mapping.line_map import LineMap, LineMapConfig, bridge_hidden_gaps, drop_under_vehicles
 from mapping.spots import Spot, SpotConfig, detect_spots
 from perception.geometry import Pose2
 from perception.camera import BevSpec
@@ -82,9 +82,9 @@ class MappingSettings(Strict):
         "(they are always detected when a snapshot is taken)")
     min_support: int = Field(2, ge=1, description="map segments seen fewer times are not used for spots")
     occupancy_overlap: float = Field(0.2, gt=0.0, lt=1.0, description="vehicle/spot overlap fraction for occupied")
-    bridge_hidden: bool = Field(
-        True, description="join collinear pieces of a line across gaps that mapped vehicles hide "
-        "(mapping.line_map.bridge_hidden_gaps)")
+    vehicle_aware_lines: bool = Field(
+        True, description="read the marking map out with the mapped vehicles: drop 'lines' lying under a car "
+        "(mapping.line_map.drop_under_vehicles), join pieces of a line that cars hide in between (bridge_hidden_gaps)")
     occupancy: Literal["footprints", "lrf", "fused"] = Field(
         "fused", description="spot occupancy from vehicle footprints, the vertical LRF's object points, or both; "
         "lrf is the laser inspection mode: markings and spots too come from the LRF alone (its paint returns)"
@@ -329,15 +329,16 @@ class Stack:
         return self.cfg.mapping.occupancy == "lrf" and self.inspector is not None
 
     def map_segments(self) -> list[LineSegment]:
-        """The marking map in ``map``: the camera line map (pieces of a line that parked vehicles hide in
-        between joined, unless ``mapping.bridge_hidden`` is off), or the LRF's guideline map in laser-only
-        mode."""
+        """The marking map in ``map``: the camera line map (read out with the mapped vehicles unless
+        ``mapping.vehicle_aware_lines`` is off: no lines under a car, pieces a car hides joined), or the
+        LRF's guideline map in laser-only mode."""
         if self.laser_only:
             return self.inspector.marking_segments()
         segs = self.line_map.segments(min_support=self.cfg.mapping.min_support)
-        if not self.cfg.mapping.bridge_hidden:
+        if not self.cfg.mapping.vehicle_aware_lines:
             return segs
-        return bridge_hidden_gaps(segs, [v.corners() for v in self.tracks.vehicles()])
+        cars = [v.corners() for v in self.tracks.vehicles()]
+        return bridge_hidden_gaps(drop_under_vehicles(segs, cars), cars)
 
     def update_spots(self) -> None:
         segs = self.map_segments()

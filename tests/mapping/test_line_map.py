@@ -189,3 +189,18 @@ def test_bridge_gates_offset_angle_gap_and_chains():
     assert len(bridge_hidden_gaps([a, _seg(9.0, 14.0)], cars, BridgeConfig(max_gap=3.5))) == 2  # gap too long
     chain = bridge_hidden_gaps([_seg(9.0, 14.0), _seg(18.0, 22.0), a], cars)  # one line seen in three pieces
     assert len(chain) == 1 and sorted([chain[0].p0[0], chain[0].p1[0]]) == pytest.approx([0.0, 22.0], abs=0.02)
+
+
+def test_drop_under_vehicles_keeps_lines_beside_and_across_a_car():
+    from mapping.line_map import drop_under_vehicles
+
+    car = _car(7.0, 2.6)  # x 6.075..7.925, y 0.3..4.9: long axis along y
+    edge = _seg(6.25, 6.25, y=0.6, y1=4.6)  # along the car's side, just inside its footprint: the car itself
+    beside = _seg(5.6, 5.6, y=0.3, y1=4.9)  # the separator 0.45 m beside it
+    across = _seg(6.3, 7.7, y=2.0)  # across the car (not along its axis)
+    back = _seg(0.0, 14.0)  # the back line the car's end nearly touches
+    segs = [edge, beside, across, back]
+    assert drop_under_vehicles(segs, [car]) == [beside, across, back]
+    merged = _car(8.0, 2.6, length=4.0)  # 4 m wide: two cars fused into one box, covers nothing
+    assert drop_under_vehicles(segs, [merged]) == segs
+    assert drop_under_vehicles(segs, []) == segs
