@@ -30,6 +30,11 @@ load average of 11–13, so absolute times are inflated several-fold; the ratios
     with 2 % scale error and 0.004 rad/m heading drift): keyframe ATE 9.6 mm vs 29 m for the odometry,
     72 loop closures, no degenerate scan, update 21 ms median at a load average of ~12.
 
+On the default lot in closed loop (`spr run --occupancy-source lrf`, the SLAM pose driving the robot), the
+scan registered at 0.05 m voxels instead of 0.2 m gives an ATE of 3.8 mm instead of 9.4 mm (0.1 m: 7.1 mm;
+the map at 0.05 m instead of 0.1 m makes it worse, 15 mm: GICP's covariances from 8 neighbours that close
+are noise); the run's real-time factor did not drop (2.8 vs 2.5 without cameras).
+
 small_gicp GICP is the default: 6–7× more accurate than either point-to-point method, and it is faster than
 KISS-ICP's registration on these 2D scans; the target (local map) is rebuilt only once per keyframe.  Use
 ``backend="small_icp"`` where time matters more than millimetres (still far inside the 0.10 m ATE target).
@@ -65,7 +70,9 @@ class SlamConfig(BaseModel):
 
     backend: Literal["small_gicp", "small_icp", "kiss_icp"] = "small_gicp"
     voxel: float = Field(0.1, gt=0.0, description="[m] downsampling of keyframe scans and maps")
-    source_voxel: float = Field(0.2, gt=0.0, description="[m] downsampling of the scan being registered")
+    source_voxel: float = Field(
+        0.05, gt=0.0, description="[m] downsampling of the scan being registered (0.05: about every beam beyond 6 m)"
+    )
     extrude_heights: tuple[float, ...] = Field((-0.1, 0.1), description="[m] GICP: z of each copy of a point")
     gicp_neighbours: int = Field(8, ge=4, description="neighbours for GICP covariances")
     max_correspondence: float = Field(0.5, gt=0.0, description="[m] registration correspondence distance")
