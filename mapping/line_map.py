@@ -276,16 +276,17 @@ class BridgeConfig:
     (:func:`bridge_hidden_gaps`).
 
     max_gap [m]: longest gap bridged (about one parked car's length plus margin).
-    angle_deg [deg]: largest direction difference of the two pieces.
+    angle_deg [deg]: largest direction difference of the two pieces (a loose pre-gate: a 1 m piece's
+        direction is good to a few degrees; the offset gate is the tight one).
     offset [m]: largest distance of the shorter piece's ends from the longer piece's line (double lines
-        are 0.35 m apart by default, so they never join).
+        are 0.35 m apart by default, so they never join; on a 5 m piece it allows 1.6°).
     near [m]: a point of the gap counts as hidden when a vehicle footprint lies within this distance.
     hidden_frac: share of the gap's points (every ``step`` m) that must be hidden.
     min_piece [m]: both pieces must be at least this long (short ones have no reliable direction).
     """
 
     max_gap: float = 6.0
-    angle_deg: float = 2.0
+    angle_deg: float = 5.0
     offset: float = 0.07
     near: float = 1.0
     hidden_frac: float = 0.6

@@ -185,7 +185,9 @@ def test_bridge_gates_offset_angle_gap_and_chains():
     cars = [_car(7.0, 2.6), _car(16.0, 2.6)]
     a = _seg(0.0, 5.0)
     assert len(bridge_hidden_gaps([a, _seg(9.0, 14.0, y=0.35)], cars)) == 2  # the other line of a double pair
-    assert len(bridge_hidden_gaps([a, _seg(9.0, 14.0, y=0.0, y1=0.45)], cars)) == 2  # 5° apart
+    assert len(bridge_hidden_gaps([a, _seg(9.0, 14.0, y=0.0, y1=0.45)], cars)) == 2  # 5° apart: its far end 0.45 m off
+    assert len(bridge_hidden_gaps([a, _seg(9.0, 14.0, y=0.6, y1=0.6)], cars)) == 2  # parallel, 0.6 m aside
+    assert len(bridge_hidden_gaps([a, _seg(9.0, 10.2, y=0.0, y1=0.05)], cars)) == 1  # a short piece 2.4° off: joins
     assert len(bridge_hidden_gaps([a, _seg(9.0, 14.0)], cars, BridgeConfig(max_gap=3.5))) == 2  # gap too long
     chain = bridge_hidden_gaps([_seg(9.0, 14.0), _seg(18.0, 22.0), a], cars)  # one line seen in three pieces
     assert len(chain) == 1 and sorted([chain[0].p0[0], chain[0].p1[0]]) == pytest.approx([0.0, 22.0], abs=0.02)
