@@ -3,9 +3,9 @@
 The model I/O is fixed so that a model trained elsewhere (e.g. on real images) can be dropped in:
 
 * input ``"image"``: float32 ``[1, 3, H, W]``, RGB, values in 0..1 (no mean/std: any normalisation
-  belongs inside the model), at the model's own fixed resolution (the shipped v3 model runs at the
-  camera's 640×480: its U-Net works at half resolution and below inside the graph, with a 2×2
-  stride-2 first conv and a sub-pixel head, see ``assets/models/MODEL_CARD.md``; v1 was 320×240);
+  belongs inside the model), at the model's own fixed resolution (the shipped v4 model runs at the
+  camera's 640×480: its U-Net works at a quarter of the resolution and below inside the graph, with a
+  4×4 stride-4 first conv and a sub-pixel head, see ``assets/models/MODEL_CARD.md``; v1 was 320×240);
 * output ``"logits"``: float32 ``[1, 4, H, W]``, one channel per :class:`perception.types.SegClass`
   (GROUND, MARKING, VEHICLE, OTHER), same H, W as the input.
 

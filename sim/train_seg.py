@@ -8,7 +8,9 @@ that U-Net at half the input resolution without batch-norm (6×6 stride-2 first 
 2×2 sub-pixel transposed-conv head + a small correction branch), so a 640×480 model costs about what
 v1 cost at 320×240 while every camera pixel reaches the net; it can start from v1's weights
 (:func:`load_v1_weights`) and is fine-tuned on camera-size crops. v3 (``arch="fast"``,
-:func:`build_fast_model`) keeps v2's layout, slimmed for onnxruntime's CPU kernels (~1.7× faster).
+:func:`build_fast_model`) keeps v2's layout, slimmed for onnxruntime's CPU kernels (~1.7× faster);
+v4 (``arch="quarter"``, :func:`build_quarter_model`, the shipped model) is v3 one octave down (another
+~1.85×).
 Any model can continue training from a file it exported (:func:`load_onnx_weights`).
 
 Training: random crops of the dataset frames (a fully convolutional net trains on crops and runs on
