@@ -4,7 +4,7 @@
     <body name="spr/chassis" pos="0 0 0">
       <freejoint name="spr/root"/>
       <inertial pos="0.413528637 0 0.37235023" mass="75.95" diaginertia="6.37283792 14.6798692 11.4716146"/>
-      <geom name="spr/body" type="box" pos="0.425 0 0.585" size="0.625 0.25 0.435" contype="1" conaffinity="2" condim="3" mass="0" group="1" rgba="0.85 0.85 0.9 1"/>
+      <geom name="spr/body" type="box" pos="0.425 0 0.585" size="0.625 0.25 0.435" contype="1" conaffinity="2" condim="3" mass="0" group="2" rgba="0.85 0.85 0.9 1"/>
       <site name="spr/imu" pos="0.4 0 0.4" quat="1 0 0 0" size="0.02" type="box" group="3" rgba="0.9 0.3 0.1 1"/>
       <site name="spr/lidar" pos="0.6 0 1.08" quat="1 0 0 0" size="0.02" type="box" group="3" rgba="0.9 0.3 0.1 1"/>
       <site name="spr/lrf" pos="0.3 0 1.3" quat="0.707106781 0 0.707106781 0" size="0.02" type="box" group="3" rgba="0.9 0.3 0.1 1"/>
