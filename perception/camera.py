@@ -117,26 +117,28 @@ def ground_homography(intr: CameraIntrinsics, mount: Mount) -> np.ndarray:
     return h / h[2, 2] if abs(h[2, 2]) > 1e-12 else h
 
 
-def depth_to_points(depth: np.ndarray, intr: CameraIntrinsics, mount: Mount, stride: int = 1) -> np.ndarray:
-    """Depth image (H,W) [m] -> (N,3) points [m] in ``base_link``.
+def depth_to_points(
+    depth: np.ndarray, intr: CameraIntrinsics, mount: Mount, stride: int = 1, return_pixels: bool = False
+):
+    """Depth image (H,W) [m] -> (N,3) points [m] in ``base_link`` (and, with ``return_pixels``, the (N,2)
+    pixels (u, v) they came from).
 
     ``depth`` is the optical-axis depth (z in the optical frame, what MuJoCo's depth renderer and most RGB-D
     cameras give), not the ray length. Pixels with depth <= 0, NaN or inf are skipped; every ``stride``-th
     row and column is used. An empty or all-invalid image gives a (0,3) array.
     """
     depth = np.asarray(depth, dtype=np.float64)
-    if depth.size == 0:
-        return np.zeros((0, 3))
     stride = max(1, int(stride))
     vs, us = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
     z = depth[vs, us].ravel()
     ok = np.isfinite(z) & (z > 0.0)
-    if not ok.any():
-        return np.zeros((0, 3))
     uv = np.column_stack((us.ravel()[ok], vs.ravel()[ok])).astype(np.float64)
+    if not ok.any():
+        return (np.zeros((0, 3)), uv) if return_pixels else np.zeros((0, 3))
     p_opt = pixel_rays(uv, intr) * z[ok, None]
     r_opt, t_opt = camera_extrinsics(mount)
-    return (p_opt - t_opt) @ r_opt  # R_opt.T @ (p - t)
+    pts = (p_opt - t_opt) @ r_opt  # R_opt.T @ (p - t)
+    return (pts, uv) if return_pixels else pts
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,9 @@ class VehicleParams:
         (prior_width or prior_length, whichever the seen side is not) is completed to it, and one longer
         than max_depth_frac of it cut to it (two vehicles one behind the other, e.g. nose to nose across a
         back line, that range noise has smeared into one cluster: the near one is kept); face_slab /
-        face_quantile: how :func:`fit_footprint` finds the near face and far end through range noise.
+        face_quantile: how :func:`fit_footprint` finds the near face and far end through range noise;
+        edge_px: RGB-D clusters with a pixel this close to the image's left or right edge are cut off by
+        it, and their short side along the view is not completed.
     max_range: RGB-D points farther from the camera are ignored (depth noise grows with range).
     stride: RGB-D depth subsampling; min_mask_area: mono mask components smaller than this [px] are
         dropped; contact_max_slope: see :func:`contact_pixels`; full_points: points for full confidence.
@@ -65,6 +67,7 @@ class VehicleParams:
     degenerate: float = 0.5
     complete_frac: float = 0.85
     max_depth_frac: float = 1.25
+    edge_px: int = 4
     face_slab: float = 0.5
     face_quantile: float = 0.05
     prior_length: float = 4.6
@@ -78,7 +81,11 @@ class VehicleParams:
 
 
 def fit_footprint(
-    xy: np.ndarray, sensor_xy: tuple[float, float], params: VehicleParams = VehicleParams(), base_conf: float = 1.0
+    xy: np.ndarray,
+    sensor_xy: tuple[float, float],
+    params: VehicleParams = VehicleParams(),
+    base_conf: float = 1.0,
+    complete: bool = True,
 ) -> Footprint | None:
     """Oriented box [m] of a vehicle's visible ground outline or points ``xy`` (N,2) in ``base_link``.
 
@@ -95,6 +102,9 @@ def fit_footprint(
     of it, the points are two vehicles one behind the other, merged by range noise, and the box is the
     near one's, cut to that size.
 
+    ``complete=False`` (the view is cut by the image's edge, so a short side may be a cut one): only a side
+    not seen at all is completed.
+
     ``yaw`` is along the box's long side, wrapped to (-π/2, π/2]. Confidence is ``base_conf`` ×
     point-count factor × (0.6 if completed or cut). None if there are too few points or the box is too small or
     too big for a vehicle.
@@ -109,7 +119,8 @@ def fit_footprint(
     t = (xy - m) @ axes.T  # (N, 2) coordinates along the two axes
     span = t.max(axis=0) - t.min(axis=0)
     ray = m - np.asarray(sensor_xy, dtype=np.float64)
-    k = int(np.argmin(span)) if span.min() < params.degenerate else int(np.argmax(np.abs(axes @ ray)))
+    one_face = bool(span.min() < params.degenerate)
+    k = int(np.argmin(span)) if one_face else int(np.argmax(np.abs(axes @ ray)))
     lat = 1 - k
     away = np.sign(axes[k] @ ray) or 1.0
     depth = away * t[:, k]  # grows away from the sensor
@@ -120,7 +131,8 @@ def fit_footprint(
     if ext.max() > params.max_size or ext.max() < params.min_size:
         return None
     expected = params.prior_width if ext[lat] > (params.prior_length + params.prior_width) / 2.0 else params.prior_length
-    completed = bool(not params.complete_frac * expected <= ext[k] <= params.max_depth_frac * expected)
+    short, long_ = ext[k] < params.complete_frac * expected, ext[k] > params.max_depth_frac * expected
+    completed = bool(long_ or (short and (complete or one_face)))
     if completed:
         ext[k] = expected
     c = m + axes[k] * away * (near + ext[k] / 2.0) + axes[lat] * (t[:, lat].max() + t[:, lat].min()) / 2.0
@@ -306,17 +318,21 @@ def detect_vehicles_rgbd(
         vm = np.asarray(vehicle_mask)
         keep = vm if vm.dtype == bool else vm == SegClass.VEHICLE
         depth = np.where(keep, depth, np.nan)
-    pts = depth_to_points(depth, intr, mount, stride=params.stride)
+    pts, uv = depth_to_points(depth, intr, mount, stride=params.stride, return_pixels=True)
     if len(pts) == 0:
         return []
-    pts = pts[np.hypot(pts[:, 0] - mount.x, pts[:, 1] - mount.y) <= params.max_range]
+    near = np.hypot(pts[:, 0] - mount.x, pts[:, 1] - mount.y) <= params.max_range
+    pts, uv = pts[near], uv[near]
     if len(pts) == 0:
         return []
     hgt = ground_height(pts, params)
-    obj = pts[(hgt > params.min_height) & (hgt < params.max_height)]
+    keep = (hgt > params.min_height) & (hgt < params.max_height)
+    obj, u = pts[keep], uv[keep, 0]
+    # a vehicle the image's left or right edge cuts off: its extent along the view is not what it hides
+    at_edge = (u < params.edge_px) | (u >= w - params.edge_px)
     out = []
     for g in cluster_points(obj[:, :2], params):
-        fp = fit_footprint(obj[g, :2], (mount.x, mount.y), params)
+        fp = fit_footprint(obj[g, :2], (mount.x, mount.y), params, complete=not at_edge[g].any())
         if fp is not None:
             out.append(fp)
     return out

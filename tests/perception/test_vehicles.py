@@ -214,6 +214,12 @@ def test_fit_footprint_completes_an_end_on_car_from_its_near_face_through_range_
     assert f.length == pytest.approx(VehicleParams().prior_length) and f.confidence < 0.7
     assert abs(f.center[0] - (4.65 + 2.3)) < 0.1 and abs(f.center[1]) < 0.05  # the near face stays put
     assert abs(f.yaw) < np.radians(3.0)
+    # cut by the image's edge, the short side may be a cut one: not completed (a side never seen still is)
+    cut = fit_footprint(xy, (0.0, 0.0), complete=False)
+    assert 1.5 < cut.length < 2.6 and abs(cut.center[0] - 4.65) < 1.3
+    face_only = fit_footprint(np.column_stack((np.linspace(3.0, 7.5, 100), np.full(100, 2.1))), (0.0, 0.0),
+                              complete=False)
+    assert face_only.width == pytest.approx(VehicleParams().prior_width)
     # what shows of a car parked nose to nose behind it, 1 m further, smeared into the same cluster: a
     # 6.9 m deep "vehicle" is two, and the box is cut to the near one
     behind = np.column_stack((rng.uniform(7.55, 11.5, 300), rng.uniform(-0.9, 0.9, 300)))
