@@ -124,7 +124,10 @@ def make_segmenter(p: PerceptionSettings):
         return ClassicalSegmenter()
     from perception.cnn import OnnxSegmenter
 
-    return OnnxSegmenter(p.model or DEFAULT_MODEL, threads=p.threads)
+    try:
+        return OnnxSegmenter(p.model or DEFAULT_MODEL, threads=p.threads)
+    except ValueError as err:  # a missing, corrupt or wrong-shaped model file is a configuration error
+        raise ConfigError(f"stack.perception.model: {err}") from None
 
 
 @dataclass

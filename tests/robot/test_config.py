@@ -61,3 +61,13 @@ def test_cli_rejects_a_bad_scenario_before_running(tmp_path, body, field):
     lines = [ln for ln in r.stderr.strip().splitlines() if "empty prefix" not in ln and ln.strip()]
     assert len(lines) == 1 and field in lines[0]
     assert not (tmp_path / "o").exists()
+
+
+def test_a_bad_segmenter_model_file_is_a_config_error(tmp_path):
+    from robot.stack import PerceptionSettings, make_segmenter
+
+    bad = tmp_path / "seg.onnx"
+    bad.write_bytes(b"not an onnx file")
+    for path in (bad, tmp_path / "missing.onnx"):
+        with pytest.raises(ConfigError, match=r"stack\.perception\.model: .*seg\.onnx|missing\.onnx"):
+            make_segmenter(PerceptionSettings(model=str(path)))
