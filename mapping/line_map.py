@@ -414,7 +414,7 @@ def drop_under_vehicles(
         u = (np.subtract(s.p1, s.p0) / s.length) if s.length > 0 else np.zeros(2)
         inside = sum(line.intersection(boxes[i][0]).length for i in tree.query(line, predicate="intersects")
                      if abs(float(u @ boxes[i][1])) >= cos_gate)
-        if inside < c.min_inside * s.length:
+        if s.length == 0 or inside < c.min_inside * s.length:
             out.append(s)
     return out
 
