@@ -304,7 +304,7 @@ def bridge_hidden_gaps(
     (``config`` gates), a gap of at most ``max_gap`` separates them, and most of that gap lies within
     ``near`` of a vehicle footprint (``occluders``: (K,2) polygons [m] in the segments' frame). A gap with
     no vehicle beside it (an aisle between two rows, a line that really ends) is kept. Joined pieces
-    become one segment on their support-weighted line, spanning all of them, with the summed support.
+    become one segment as the map merges observations (support-weighted, spanning all of them).
     Segments that join nothing come back unchanged, in their order; each joined group takes the place of
     its first member.
     """
@@ -420,19 +420,13 @@ def drop_under_vehicles(
 
 
 def _joined(pieces: Sequence[LineSegment]) -> LineSegment:
-    """One segment on the support × length weighted line of ``pieces``, spanning all their endpoints."""
-    p0 = np.array([s.p0 for s in pieces], dtype=float)
-    p1 = np.array([s.p1 for s in pieces], dtype=float)
-    w = np.array([max(s.support, 1) * s.length for s in pieces], dtype=float)
-    th = np.arctan2(p1[:, 1] - p0[:, 1], p1[:, 0] - p0[:, 0])
-    th = 0.5 * np.arctan2((w * np.sin(2 * th)).sum(), (w * np.cos(2 * th)).sum())
-    u = np.array([np.cos(th), np.sin(th)])
-    centre = (w[:, None] * 0.5 * (p0 + p1)).sum(axis=0) / w.sum()
-    t = (np.vstack((p0, p1)) - centre) @ u
-    a, b = centre + t.min() * u, centre + t.max() * u
-    return LineSegment((float(a[0]), float(a[1])), (float(b[0]), float(b[1])),
-                       width=float((w * [s.width for s in pieces]).sum() / w.sum()),
-                       support=int(sum(s.support for s in pieces)), frame=pieces[0].frame)
+    """One segment from ``pieces`` merged as the map merges observations (:meth:`_Track.merged`: support-
+    weighted line, spanning all their endpoints, summed support)."""
+    tracks = [_Track.from_points(np.asarray(s.p0, float), np.asarray(s.p1, float), s.width, s.support) for s in pieces]
+    merged = tracks[0]
+    for t in tracks[1:]:
+        merged = merged.merged(t)
+    return merged.segment()
 
 
 def _bulk_index(items: Iterable[tuple[int, tuple[float, float, float, float]]]) -> index.Index:

@@ -343,16 +343,17 @@ class Stack:
         cars = [v.corners() for v in self.tracks.vehicles()]
         return bridge_hidden_gaps(drop_under_vehicles(segs, cars), cars)
 
-    def update_spots(self) -> None:
+    def update_spots(self) -> list[LineSegment]:
+        """Re-detect the spots from the marking map; returns the map segments they were detected on."""
         segs = self.map_segments()
         self.spots = detect_spots(segs, self.spot_config)
-        if not getattr(self.rec, "active", True):
-            return
-        self.rec.log_map(
-            [np.array([s.p0, s.p1]) for s in segs],
-            [(s.polygon, o) for s, o in zip(self.spots, self.occupancy()[0])],
-            [v.corners() for v in self.tracks.vehicles()],
-        )
+        if getattr(self.rec, "active", True):
+            self.rec.log_map(
+                [np.array([s.p0, s.p1]) for s in segs],
+                [(s.polygon, o) for s, o in zip(self.spots, self.occupancy()[0])],
+                [v.corners() for v in self.tracks.vehicles()],
+            )
+        return segs
 
     def occupancy(self) -> tuple[list[bool], list[float]]:
         """Per detected spot (occupied, confidence) from the configured source."""
@@ -383,10 +384,10 @@ class Stack:
         return self.patrol.done
 
     def snapshot(self) -> StackSnapshot:
-        self.update_spots()
+        segs = self.update_spots()
         occ, conf = self.occupancy()
         return StackSnapshot(
-            segments=tuple(self.map_segments()),
+            segments=tuple(segs),
             spots=tuple(self.spots),
             occupied=tuple(occ),
             occupancy_confidence=tuple(conf),

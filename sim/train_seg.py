@@ -45,8 +45,7 @@ FAST_CHANNELS = (16, 32, 32, 48)
 QUARTER_CHANNELS = (16, 32, 48, 64)
 QUARTER_HIDDEN = 32
 ARCHS = ("unet", "fast", "quarter")  # v3 ("fast") channels at 1/2…1/16 of the input, v4 ("quarter") at 1/4…1/32
-# (first-conv stride, H/W multiple) of the fast-family nets
-_FAST_FAMILY = {"fast": (2, 16), "quarter": (4, 32)}
+_FAST_MULTIPLE = {"fast": 16, "quarter": 32}  # H, W of the fast-family nets must be multiples of these
 
 
 def _torch():
@@ -417,8 +416,8 @@ def train(
     torch.set_num_threads(max(1, cfg.threads))
     rng = np.random.default_rng(cfg.seed)
     folders = [Path(data)] if isinstance(data, (str, Path)) else [Path(d) for d in data]
-    fast = cfg.arch in _FAST_FAMILY
-    multiple = _FAST_FAMILY[cfg.arch][1] if fast else 16 if cfg.refine > 0 else 8
+    fast = cfg.arch in _FAST_MULTIPLE
+    multiple = _FAST_MULTIPLE[cfg.arch] if fast else 16 if cfg.refine > 0 else 8
     pool = _FramePool(folders, cfg.val_fraction, multiple)
     pool.refresh()
     if not pool.train_idx:
