@@ -119,8 +119,10 @@ class ControlConfig(Strict):
     """Host-side loops on top of the HAL (DESIGN.md §7, §8)."""
 
     # Defaults tuned in the twin (flat ground, 90 kg): 0 -> 1.5 m/s and 0 -> 20 deg steps settle (2 %) in
-    # about 0.45 s and 0.35 s with < 2 % overshoot (tests/robot/test_lowlevel.py).
-    speed: PidGains = PidGains(kp=120.0, ki=120.0, kd=0.0, rate_hz=100.0, out_min=-40.0, out_max=40.0)
+    # about 0.45 s and 0.35 s with < 2 % overshoot (tests/robot/test_lowlevel.py). The speed loop brakes
+    # with at most 27 A: more locks the rear wheels on dry asphalt (about 32 A, 30 A in the twin; see
+    # robot.longitudinal), and a locked wheel neither stops the robot sooner nor measures its speed.
+    speed: PidGains = PidGains(kp=120.0, ki=120.0, kd=0.0, rate_hz=100.0, out_min=-27.0, out_max=40.0)
     steering: PidGains = PidGains(kp=10.0, ki=4.0, kd=0.3, rate_hz=250.0, out_min=-1.0, out_max=1.0)
     max_speed: float = Field(2.0, gt=0.0, le=10.0, description="[m/s] safety speed limit")
     watchdog_timeout: float = Field(0.5, gt=0.0, le=10.0, description="[s] no fresh command -> brake, latched")

@@ -287,6 +287,8 @@ class RealRobot:
         self._faulted: set[str] = set()
         self.last_sent: ActuatorCommand | None = None
         self._max_current = cfg.max_current_a or robot_cfg.drive.max_current_a
+        out_min = robot_cfg.control.speed.out_min  # the interlock brakes as hard as the speed loop may
+        self._brake_current = min(self._max_current, -out_min) if out_min < 0.0 else self._max_current
 
     # ------------------------------------------------------------------------------------ HAL
     def clock(self) -> float:
@@ -351,7 +353,7 @@ class RealRobot:
     def send(self, cmd: ActuatorCommand) -> None:
         tripped = any(r in self._faulted for r in self.cfg.interlock)
         if tripped and not cmd.estop and cmd.drive_mode != DriveMode.BRAKE:
-            cmd = ActuatorCommand(cmd.stamp, DriveMode.BRAKE, self._max_current, cmd.steering_pwm, False)
+            cmd = ActuatorCommand(cmd.stamp, DriveMode.BRAKE, self._brake_current, cmd.steering_pwm, False)
         self.last_sent = cmd
         if self.vesc is not None:
             v = float(cmd.drive_value) if math.isfinite(cmd.drive_value) else 0.0

@@ -9,8 +9,18 @@ It sits between the stack and the low-level loops, and again between the loops a
 
 What it enforces, each cause logged with time in a :class:`robot.hal.FaultLog` when it starts and ends:
 
-- **e-stop** (``SensorFrame.estop_pressed`` or :meth:`SafetyLayer.estop`): the relays open in the same
-  tick (``ActuatorCommand.estop``, steering PWM zero); latched until :meth:`reset`.
+- **e-stop** (``SensorFrame.estop_pressed`` or :meth:`SafetyLayer.estop`), latched until :meth:`reset`, as
+  an IEC 60204-1 stop of ``estop_category``:
+
+  - **0** (default, what the relays do in hardware): the relays open in the same tick
+    (``ActuatorCommand.estop``, steering PWM zero). Nothing brakes a cut drive, so the robot coasts: 7.8 m
+    from 1.5 m/s in the twin.
+  - **1** (controlled stop): in the same tick the drive brakes at ``brake_current`` and the speed set-point
+    is zero (steering still held by its loop); the relays open once the measured speed is below
+    ``estop_stop_speed``, or after ``estop_brake_time`` whatever the encoder says. 0.37 m from 1.5 m/s.
+
+  The category applies to the e-stops the stack handles (a teleop key, :meth:`SafetyLayer.estop`, a
+  backend's ``estop_pressed``). On the SPR the hardware button opens the relays itself: category 0.
 - **command watchdog**: no fresh set-point for ``control.watchdog_timeout`` [s] → speed set-point zero and
   regenerative braking; latched until :meth:`reset`.
 - **sensor watchdog**: the drive or steering encoder silent for ``sensor_timeout`` [s] after it first
@@ -28,6 +38,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from pydantic import Field
@@ -45,10 +56,17 @@ class SafetyParams(Strict):
     corridor_margin: float = Field(0.15, ge=0.0, description="[m] added to the robot half-width")
     clear_time: float = Field(0.5, ge=0.0, description="[s] zone clear this long before resuming")
     min_points: int = Field(2, ge=1, description="returns needed inside the zone (rejects lone noise)")
-    brake_current: float | None = Field(None, gt=0.0, description="[A] braking current; default drive.max_current_a")
+    brake_current: float | None = Field(
+        None, gt=0.0, description="[A] braking current; default the speed loop's braking limit, -control.speed.out_min"
+    )
     sensor_timeout: float = Field(0.5, gt=0.0, description="[s] encoder silence -> fault")
     overspeed_margin: float = Field(0.5, ge=0.0, description="[m/s] measured speed above max_speed -> brake")
     obstacle_stop: bool = True
+    estop_category: Literal[0, 1] = Field(
+        0, description="IEC 60204-1 stop category of the e-stop: 0 opens the relays at once, 1 brakes to a stop first"
+    )
+    estop_stop_speed: float = Field(0.05, gt=0.0, description="[m/s] category 1: relays open below this speed")
+    estop_brake_time: float = Field(3.0, gt=0.0, description="[s] category 1: relays open after this long regardless")
 
 
 @dataclass(frozen=True)
@@ -64,6 +82,7 @@ class SafetyState:
     obstacle_distance: float = math.inf  # nearest return in the corridor, from the front bumper
     stopping_distance: float = 0.0
     speed: float = 0.0
+    relays_open: bool = False  # the e-stop has cut the drive (at once in category 0, once stopped in 1)
 
     @property
     def latched(self) -> bool:
@@ -76,6 +95,8 @@ class SafetyState:
     def summary(self) -> str:
         active = [n for n in ("estop", "watchdog", "sensor_timeout", "obstacle", "overspeed", "speed_limited")
                   if getattr(self, n)]
+        if self.estop and not self.relays_open:
+            active[0] = "estop(braking)"
         return ",".join(active) if active else "ok"
 
 
@@ -127,10 +148,13 @@ class SafetyLayer:
         g = cfg.geometry
         self.front = g.body_length - g.rear_overhang  # [m] bumper ahead of the rear axle
         self.half_width = 0.5 * (g.track + g.tire_width) + params.corridor_margin
-        self.brake_current = params.brake_current or cfg.drive.max_current_a
+        loop_brake = -cfg.control.speed.out_min if cfg.control.speed.out_min < 0.0 else cfg.drive.max_current_a
+        self.brake_current = min(params.brake_current or loop_brake, cfg.drive.max_current_a)
         self._sp: tuple[float, float] | None = None
         self._sp_time = -math.inf
         self._estop = self._watchdog = self._sensor = False
+        self._estop_since: float | None = None
+        self._relays_open = False
         self._obstacle = False
         self._clear_since: float | None = None
         self._last_seen: dict[str, float] = {}
@@ -149,6 +173,9 @@ class SafetyLayer:
     def estop(self, now: float, cause: str = "e-stop requested") -> None:
         if not self._estop:
             self.log.add(now, "safety", f"estop: {cause}")
+            self._estop_since = float(now)
+            if self.p.estop_category == 0:
+                self._relays_open = True
         self._estop = True
 
     def reset(self, now: float) -> bool:
@@ -159,6 +186,7 @@ class SafetyLayer:
         if self._estop or self._watchdog or self._sensor:
             self.log.add(now, "safety", "reset: latches cleared")
         self._estop = self._watchdog = self._sensor = False
+        self._estop_since, self._relays_open = None, False
         self._sp = None
         self._sp_time = -math.inf
         self._last_seen.clear()
@@ -181,6 +209,13 @@ class SafetyLayer:
                 self.log.add(now, "safety", f"sensor timeout: no {name} encoder for {now - self._last_seen[name]:.3f} s")
         if frame.drive is not None:
             self._speed = speed_from_drive(frame.drive, self.cfg.geometry.tire_radius)
+        if self._estop and not self._relays_open and self._estop_since is not None:  # category 1: braking
+            braked = now - self._estop_since
+            if abs(self._speed) < self.p.estop_stop_speed or braked >= self.p.estop_brake_time - 1e-9:
+                self._relays_open = True
+                why = "stopped" if abs(self._speed) < self.p.estop_stop_speed else "brake time over"
+                self.log.add(now, "safety", f"estop: relays open after braking {braked:.2f} s ({why}, "
+                                            f"{self._speed:.2f} m/s)")
         # command watchdog (armed by the first set-point)
         if self._sp is not None and not self._watchdog and now - self._sp_time >= c.watchdog_timeout - 1e-9:
             self._watchdog = True
@@ -214,16 +249,19 @@ class SafetyLayer:
                     self._clear_since = None
                     self.log.add(now, "safety", "obstacle cleared: resuming")
         self.state = SafetyState(self._estop, self._watchdog, self._sensor, self._obstacle, limited, over,
-                                 d_obs, d_stop, self._speed)
+                                 d_obs, d_stop, self._speed, self._estop and self._relays_open)
         if not self.state.drive_allowed:
             speed = 0.0
         return SafeSetpoints(speed, steer, self.state)
 
     def filter(self, cmd: ActuatorCommand) -> ActuatorCommand:
-        """The last gate before ``Robot.send``: e-stop opens the relays; any other stop brakes."""
+        """The last gate before ``Robot.send``: e-stop opens the relays (category 1: brakes until stopped);
+        any other stop brakes."""
         st = self.state
         if st.estop or self._estop:  # an estop() call between update and filter counts too
-            return ActuatorCommand.stop(cmd.stamp, estop=True)
+            if self._relays_open:
+                return ActuatorCommand.stop(cmd.stamp, estop=True)
+            return ActuatorCommand(cmd.stamp, DriveMode.BRAKE, self.brake_current, cmd.steering_pwm, False)
         if not st.drive_allowed:
             steer_pwm = 0.0 if st.sensor_timeout else cmd.steering_pwm
             return ActuatorCommand(cmd.stamp, DriveMode.BRAKE, self.brake_current, steer_pwm, False)

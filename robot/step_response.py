@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["StepMetrics", "step_metrics", "tracking_rmse", "effort"]
+__all__ = ["StepMetrics", "step_metrics", "tracking_rmse", "effort", "slew_limited_response"]
 
 
 @dataclass(frozen=True)
@@ -101,3 +101,26 @@ def effort(u: np.ndarray, u_max: float) -> float:
     u = np.asarray(u, dtype=float) / float(u_max)
     du = np.diff(u) if len(u) > 1 else np.zeros(1)
     return float(np.sqrt(np.mean(u**2)) + np.sqrt(np.mean(du**2)))
+
+
+def slew_limited_response(t: np.ndarray, reference: np.ndarray, rise_rate: float, fall_rate: float,
+                          delay: float = 0.0, y0: float | None = None) -> np.ndarray:
+    """The closest any plant can follow ``reference`` when its output slews at most ``rise_rate`` up and
+    ``fall_rate`` down [unit/s] and it sees the reference ``delay`` [s] late: at each sample the output
+    moves as far toward the (delayed) reference as the rates allow. For a piecewise-constant reference
+    this is pointwise optimal, so the RMSE of ``reference`` against it is a floor for every controller
+    of that plant (e.g. the speed loop under the drive's acceleration and braking limits,
+    :func:`robot.longitudinal.longitudinal_limits`). t [s] increasing; y0 defaults to reference[0]."""
+    t = np.asarray(t, dtype=float)
+    r = np.asarray(reference, dtype=float)
+    if t.shape != r.shape or t.ndim != 1 or len(t) == 0:
+        raise ValueError(f"t and reference must be equal-length 1-D arrays, got {t.shape} and {r.shape}")
+    if not (rise_rate > 0.0 and fall_rate > 0.0 and delay >= 0.0):
+        raise ValueError(f"rates must be positive and delay non-negative, got {rise_rate}, {fall_rate}, {delay}")
+    seen = np.interp(t - delay, t, r, left=r[0]) if delay > 0.0 else r
+    y = np.empty_like(r)
+    y[0] = r[0] if y0 is None else float(y0)
+    dt = np.diff(t)
+    for i in range(1, len(t)):
+        y[i] = min(max(seen[i], y[i - 1] - fall_rate * dt[i - 1]), y[i - 1] + rise_rate * dt[i - 1])
+    return y

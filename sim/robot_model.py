@@ -49,6 +49,7 @@ The shipped ``assets/spr/robot.xml`` and ``scene.xml`` are this generator's outp
 from __future__ import annotations
 
 import math
+import sys
 import warnings
 from pathlib import Path
 
@@ -78,6 +79,19 @@ WHEEL_SOLREF = (0.01, 1.0)
 """Tyre contact: time constant [s], damping ratio (stands in for tyre compliance)."""
 ACKERMANN_FIT_TOL_DEG = 0.1
 """[deg] refuse a geometry whose quartic Ackermann fit is worse than this."""
+
+_EMPTY_PREFIX = "Attaching a spec with an empty prefix"
+
+
+def _mujoco_warning(message: str) -> None:
+    """MuJoCo's warning hook: the robot is attached without a prefix on purpose (its names stay spr/...),
+    so that one warning is dropped; any other is printed as MuJoCo would."""
+    if not message.startswith(_EMPTY_PREFIX):
+        sys.stderr.write(f"WARNING: {message}\n")
+
+
+if mujoco.get_mju_user_warning() is None:  # keep a hook the host program set
+    mujoco.set_mju_user_warning(_mujoco_warning)
 
 _CAM_FROM_OPTICAL = np.diag([1.0, -1.0, -1.0])  # MuJoCo camera frame (x right, y up, z back) vs optical
 

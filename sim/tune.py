@@ -9,12 +9,18 @@ loop itself measures (the HAL encoders).
 Tests (times [s] from the start of a trial, set-points in the loop's unit):
 
 * ``speed``: a step 0 → 1.0 m/s (step figures), then the cruise profile 1.0 → 1.5 → 1.0 → 0.5 → 1.0 m/s
-  (±0.5 m/s steps ramped at 2 m/s², tracking RMSE over the profile), steering held at 0.
+  (±0.5 m/s steps ramped at 2 m/s², or raw with ``raw_steps``; tracking RMSE over the profile), steering
+  held at 0.
 * ``steering``: rolling at 0.5 m/s on the VESC's own speed loop (``DriveMode.RPM``, so the result does
   not depend on the host speed gains), a step 0 → 20° (step figures), then a ±20° cosine at 0.5 Hz
   (tracking RMSE).
 * The speed test holds the steering at 0 with the config's steering loop; a speed snippet therefore
   reproduces its cost exactly with the same steering gains (``gains.toml`` records them in a comment).
+
+Each score also carries ``rmse_floor``: the RMSE of the best response the plant allows, the reference
+followed at the drive's acceleration and braking limits (``robot.longitudinal``, at the gains' current
+limits) or the steering's no-load rate, one loop period late (``robot.step_response.slew_limited_response``).
+No gains can beat it; on raw ±0.5 m/s speed steps it is 0.058 m/s for the shipped robot.
 
 The cost (dimensionless, lower is better) sums each figure over its target (BENCHMARKS.md):
 rise/0.3 s + overshoot/5 % + settling/0.6 s + |ss error|/tol + RMSE/tol + 0.1·effort, where a response
@@ -36,7 +42,8 @@ import numpy as np
 
 from robot.config import PidGains, RobotConfig
 from robot.hal import DriveMode
-from robot.step_response import StepMetrics, effort, step_metrics, tracking_rmse
+from robot.longitudinal import longitudinal_limits
+from robot.step_response import StepMetrics, effort, slew_limited_response, step_metrics, tracking_rmse
 
 Loop = Literal["speed", "steering"]
 FAIL_COST = 1.0e3
@@ -89,18 +96,23 @@ class TestPlan:
         return out
 
 
-def plan_for(loop: Loop, short: bool = False) -> TestPlan:
+def plan_for(loop: Loop, short: bool = False, raw_steps: bool = False) -> TestPlan:
     """The standard test of a loop; ``short`` halves the holds (for quick checks).
 
     speed: step 0 → 1.0 m/s (3 s), then 1.0 m/s cruise with ±0.5 m/s steps (1.5, 1.0, 0.5, 1.0; 4 s each)
-    ramped at 2 m/s² (well inside what the motor gives, ~4 m/s², and steeper than any patrol profile).
+    ramped at 2 m/s² (inside what the drive gives, 4.1 m/s² up and 3.0 m/s² braking at 27 A, and steeper
+    than any patrol profile), or raw steps with ``raw_steps`` (then the drive's limits, not the gains, set
+    most of the RMSE: see ``rmse_floor``).
     steering: rolling at 0.5 m/s, step 0 → 20° (2 s), then a ±20° cosine at 0.5 Hz for 4 s.
     """
     k = 0.5 if short else 1.0
     if loop == "speed":
         return TestPlan("speed", 0.0, 1.0, 3.0 * k, rmse_tol=0.05, sse_tol=0.02,
-                        profile=((1.5, 4.0 * k), (1.0, 4.0 * k), (0.5, 4.0 * k), (1.0, 4.0 * k)), ramp=2.0)
+                        profile=((1.5, 4.0 * k), (1.0, 4.0 * k), (0.5, 4.0 * k), (1.0, 4.0 * k)),
+                        ramp=math.inf if raw_steps else 2.0)
     if loop == "steering":
+        if raw_steps:
+            raise ValueError("raw_steps applies to the speed test only (the steering profile is a cosine)")
         d = math.radians
         return TestPlan("steering", 0.5, d(20.0), 2.0 * k, rmse_tol=d(2.0), sse_tol=d(0.5),
                         sine_amplitude=d(20.0), sine_hz=0.5, sine_duration=4.0 * k)
@@ -124,6 +136,7 @@ class Score:
     rmse: float
     effort: float
     failed: bool = False
+    rmse_floor: float = math.nan
 
     def row(self) -> dict[str, float]:
         s = self.step
@@ -135,6 +148,7 @@ class Score:
             "settling_time": s.settling_time if s else nan,
             "ss_error": s.steady_state_error if s else nan,
             "rmse": self.rmse,
+            "rmse_floor": self.rmse_floor,
             "effort": self.effort,
         }
 
@@ -230,10 +244,30 @@ def score(trace: Trace, plan: TestPlan, u_max: float) -> Score:
     return Score(float(cost), sm, rmse, eff)
 
 
+def tracking_floor(cfg: RobotConfig, plan: TestPlan, gains: PidGains, t: np.ndarray) -> float:
+    """The profile RMSE no gains can beat (see the module doc), on the sample times ``t`` [s]."""
+    if plan.loop == "speed":
+        lim = longitudinal_limits(cfg, drive_current=max(gains.out_max, 0.0), brake_current=max(-gains.out_min, 0.0))
+        rise, fall = lim.accel, lim.decel
+    else:
+        rise = fall = math.radians(cfg.steering.max_rate_deg_s)
+    if not (rise > 0.0 and fall > 0.0):
+        return math.nan
+    t = np.asarray(t, dtype=float)
+    tt = np.arange(0.0, plan.duration, 1e-3)  # fine grid: the floor of the continuous reference
+    ref = plan.reference(tt)
+    best = slew_limited_response(tt, ref, rise, fall, delay=1.0 / gains.rate_hz)
+    prof = tt >= plan.step_hold
+    if len(t):
+        prof &= (tt >= t[0]) & (tt <= t[-1])
+    return tracking_rmse(ref[prof], best[prof])
+
+
 def evaluate(cfg: RobotConfig, loop: Loop, gains: PidGains, plan: TestPlan, seed: int = 0) -> tuple[Score, Trace]:
     trace = run_trial(with_gains(cfg, loop, gains), plan, seed)
     u_max = max(abs(gains.out_min), abs(gains.out_max))
-    return score(trace, plan, u_max), trace
+    sc = score(trace, plan, u_max)
+    return replace(sc, rmse_floor=tracking_floor(cfg, plan, gains, trace.t)), trace
 
 
 # --------------------------------------------------------------------------------------------- search
@@ -290,9 +324,10 @@ def tune(
     seed: int = 0,
     short: bool = False,
     progress=None,
+    raw_steps: bool = False,
 ) -> TuneResult:
     """Search the gains of ``loop`` starting from ``cfg.control.<loop>``; trial 0 is the start gains."""
-    plan = plan_for(loop, short)
+    plan = plan_for(loop, short, raw_steps)
     base: PidGains = getattr(cfg.control, loop)
     tick = progress or (lambda trial: None)
 
@@ -379,19 +414,23 @@ def plot_step_response(path: Path, loop: Loop, traces: dict[str, Trace], plan: T
     plt.close(fig)
 
 
-def write_outputs(out: Path, cfg: RobotConfig, result: TuneResult, short: bool = False, seed: int = 0) -> dict[str, Path]:
+def write_outputs(out: Path, cfg: RobotConfig, result: TuneResult, short: bool = False, seed: int = 0,
+                  raw_steps: bool = False) -> dict[str, Path]:
     """gains.toml, trials.csv, step_response.png in ``out`` (atomic per file is not needed: new folder)."""
     out.mkdir(parents=True, exist_ok=True)
     loop = result.loop  # type: ignore[assignment]
-    plan = plan_for(loop, short)
+    plan = plan_for(loop, short, raw_steps)
     paths = {"gains": out / "gains.toml", "trials": out / "trials.csv", "plot": out / "step_response.png"}
     note = ""
     if loop == "speed":
         st = cfg.control.steering
         note = f"# steering loop during the test: kp={st.kp!r} ki={st.ki!r} kd={st.kd!r}\n"
+    test = "raw steps" if (loop == "speed" and not math.isfinite(plan.ramp)) else "standard"
     paths["gains"].write_text(
         f"# spr tune {loop}: best of {len(result.trials)} trials, cost {result.best.score.cost:.6g} "
-        f"(start {result.start.score.cost:.6g})\n" + note + gains_toml(loop, result.best.gains)
+        f"(start {result.start.score.cost:.6g}); test: {test}{', short' if short else ''}, seed {seed}; "
+        f"profile RMSE {result.best.score.rmse:.4g} (floor {result.best.score.rmse_floor:.4g})\n"
+        + note + gains_toml(loop, result.best.gains)
     )
     write_trials_csv(paths["trials"], result)
     def label(name: str, tr: Trial) -> str:

@@ -24,18 +24,20 @@ def status_line(now: float, speed_sp: float, speed: float | None, steer_sp: floa
 
 
 def drive_session(robot, cfg, read_keys: Callable[[], bytes], show: Callable[[str], None],
-                  t_max: float = math.inf, realtime: bool = True, clock: Callable[[], float] = time.monotonic) -> dict:
+                  t_max: float = math.inf, realtime: bool = True, clock: Callable[[], float] = time.monotonic,
+                  safety_params=None) -> dict:
     """The teleop loop on any :class:`robot.hal.Robot`: keys → :class:`robot.teleop.Teleop` set-points →
     :class:`robot.safety.SafetyLayer` → :class:`robot.lowlevel.LowLevelController` → ``robot.send``.
     ``read_keys`` returns the raw bytes typed since the last call (b"" if none). With ``realtime`` the sim
-    is paced to wall time. Returns the final teleop state, safety state and fault log."""
+    is paced to wall time. ``safety_params``: a :class:`robot.safety.SafetyParams` (default: the defaults).
+    Returns the final teleop state, safety state and fault log."""
     from robot.hal import ActuatorCommand
     from robot.lowlevel import LowLevelController
-    from robot.safety import SafetyLayer
+    from robot.safety import SafetyLayer, SafetyParams
     from robot.teleop import Teleop, TeleopConfig, decode_keys
 
     tele = Teleop(TeleopConfig(max_speed=cfg.control.max_speed, max_steer=cfg.geometry.max_steer))
-    safety = SafetyLayer(cfg)
+    safety = SafetyLayer(cfg, safety_params or SafetyParams())
     ll = LowLevelController(cfg)
     t0_sim, t0_wall = robot.clock(), clock()
     now = next_key = robot.clock()
@@ -74,6 +76,8 @@ def register(cli) -> None:
         seed: int = typer.Option(0, help="seed of the sensor noise (and of the lot with --lot)"),
         lot: bool = typer.Option(False, "--lot", help="drive in a small generated lot instead of the flat scene"),
         duration: float = typer.Option(0.0, min=0.0, help="[s] sim time limit (0 = until q)"),
+        estop_category: int = typer.Option(
+            0, min=0, max=1, help="e-stop stop category: 0 opens the relays at once, 1 brakes to a stop first"),
     ) -> None:
         """Drive the simulated SPR from the keyboard: w/s speed, a/d steer, space stop, e e-stop, r reset, q quit."""
         from robot.config import ConfigError
@@ -133,7 +137,10 @@ def register(cli) -> None:
         sys.stdout.write(HELP + "\r\n")
         try:
             tty.setcbreak(fd, termios.TCSANOW)  # keep keys typed during start-up
-            result = drive_session(robot, cfg, read_keys, show, t_max=duration or math.inf)
+            from robot.safety import SafetyParams
+
+            result = drive_session(robot, cfg, read_keys, show, t_max=duration or math.inf,
+                                   safety_params=SafetyParams(estop_category=estop_category))
         finally:
             termios.tcsetattr(fd, termios.TCSADRAIN, saved)
             robot.close()

@@ -18,6 +18,7 @@ def register(cli) -> None:
         out: Path = typer.Option(..., "--out", help="output folder (gains.toml, trials.csv, step_response.png)"),
         seed: int = typer.Option(0, help="sensor-noise seed, the same for every trial"),
         short: bool = typer.Option(False, help="halve the test lengths (quick look)"),
+        steps: str = typer.Option("ramped", help="speed profile: ramped (2 m/s² set-point ramps) or raw steps"),
     ) -> None:
         """Closed-loop step and profile tests in the full MuJoCo model; best gains as a TOML snippet."""
         from robot.config import ConfigError
@@ -26,6 +27,11 @@ def register(cli) -> None:
             raise ConfigError(f"tune: loop: expected speed or steering, got {loop!r}")
         if method not in ("grid", "optuna"):
             raise ConfigError(f"tune: --method: expected grid or optuna, got {method!r}")
+        if steps not in ("ramped", "raw"):
+            raise ConfigError(f"tune: --steps: expected ramped or raw, got {steps!r}")
+        if steps == "raw" and loop != "speed":
+            raise ConfigError("tune: --steps raw applies to the speed loop only (the steering profile is a cosine)")
+        raw = steps == "raw"
         from rich.console import Console
         from rich.progress import Progress
         from rich.table import Table
@@ -45,9 +51,9 @@ def register(cli) -> None:
                 best[0] = min(best[0], trial.score.cost)
                 bar.update(task, advance=1, description=f"tuning {loop} (best cost {best[0]:.3g})")
 
-            result = tune(cfg, loop, method, trials, seed=seed, short=short, progress=tick)
+            result = tune(cfg, loop, method, trials, seed=seed, short=short, progress=tick, raw_steps=raw)
         with output_dir(out) as tmp:
-            write_outputs(tmp, cfg, result, short=short, seed=seed)
+            write_outputs(tmp, cfg, result, short=short, seed=seed, raw_steps=raw)
         table = Table(title=f"spr tune {loop} ({method}, {len(result.trials)} trials)")
         table.add_column("")
         for name in ("start", "tuned"):

@@ -62,7 +62,7 @@ def test_watchdog_brakes_within_timeout_and_latches():
         if tripped is None and cmd.drive_mode is DriveMode.BRAKE:
             tripped = t
             assert sp.speed == 0.0 and sp.state.watchdog
-            assert cmd.drive_value == CFG.drive.max_current_a and cmd.steering_pwm == 0.3 and not cmd.estop
+            assert cmd.drive_value == -CFG.control.speed.out_min and cmd.steering_pwm == 0.3 and not cmd.estop
         t = round(t + dt, 6)
     assert tripped is not None and tripped <= CFG.control.watchdog_timeout + 1e-9
     assert tripped >= CFG.control.watchdog_timeout - dt
@@ -96,6 +96,37 @@ def test_estop_cuts_drive_in_the_same_tick_and_needs_reset():
     assert safety.filter(DRIVE).estop
     stamps = [e[0] for e in safety.log.entries]
     assert stamps == sorted(stamps) and stamps[0] == pytest.approx(0.01)
+
+
+def test_estop_category_1_brakes_then_opens_the_relays():
+    safety = SafetyLayer(CFG, SafetyParams(estop_category=1, estop_brake_time=2.0))
+    safety.setpoint(1.5, 0.1, 0.0)
+    safety.update(frame(0.0, 1.5), 0.0)
+    assert safety.filter(DRIVE) == DRIVE
+    safety.setpoint(1.5, 0.1, 0.01)
+    sp = safety.update(frame(0.01, 1.5, estop=True), 0.01)
+    cmd = safety.filter(ActuatorCommand(0.01, DriveMode.CURRENT, 20.0, 0.3))
+    # the same tick: no more drive, braking at the speed loop's limit, steering still held, relays closed
+    assert sp.speed == 0.0 and cmd.drive_mode is DriveMode.BRAKE and cmd.drive_value == -CFG.control.speed.out_min
+    assert cmd.steering_pwm == 0.3 and not cmd.estop and not sp.state.relays_open
+    assert sp.state.summary().startswith("estop(braking)")
+    t, v = 0.01, 1.5
+    while v > 0.0:  # slowing down at 3 m/s²: the relays open once below estop_stop_speed
+        t, v = round(t + 0.01, 6), max(0.0, v - 0.03)
+        st = safety.update(frame(t, v), t).state
+        if st.relays_open:
+            break
+    assert st.relays_open and abs(v) < 0.05 and safety.filter(DRIVE).estop
+    assert any("relays open" in c and "stopped" in c for _, _, c in safety.log.entries)
+    assert safety.reset(t + 0.01) and not safety.update(frame(t + 0.01), t + 0.01).state.relays_open
+    # an encoder that keeps reporting speed (a locked or lost reading) cannot hold the relays closed
+    safety.estop(1.0, "operator")
+    assert safety.filter(DRIVE).drive_mode is DriveMode.BRAKE
+    assert not safety.update(frame(2.9, 1.5), 2.9).state.relays_open
+    assert safety.update(frame(3.0, 1.5), 3.0).state.relays_open and safety.filter(DRIVE).estop
+    assert any("brake time over" in c for _, _, c in safety.log.entries)
+    with pytest.raises(ValueError):
+        SafetyParams(estop_category=2)
 
 
 def test_speed_and_steer_limits():

@@ -14,7 +14,7 @@ from robot.follower import FollowerConfig
 from robot.hal import DriveMode
 from robot.lowlevel import LowLevelController
 from robot.patrol import PatrolConfig, PatrolDriver
-from robot.safety import SafetyLayer
+from robot.safety import SafetyLayer, SafetyParams
 from sim.backend import SimRobot
 from sim.robot_model import flat_scene_spec
 
@@ -188,7 +188,39 @@ def test_estop_cuts_drive_in_the_same_tick():
     after = [r for r in log if r[0] > now]
     assert all(r[6] for r in after)  # latched
     assert abs(after[-1][3]) < abs([r for r in log if r[0] <= now][-1][3])  # coasting down
+    x_stop = [r for r in log if r[0] <= now][-1][1]
+    print(f"e-stop, category 0: {after[-1][1] - x_stop:.2f} m in the first {after[-1][0] - now:.1f} s, "
+          f"still at {after[-1][3]:.2f} m/s")
     robot.close()
+
+
+def test_estop_category_1_stops_the_robot_then_opens_the_relays():
+    cfg = cfg_with()
+    robot, _ = straight_robot(cfg)
+    ll, safety = LowLevelController(cfg), SafetyLayer(cfg, SafetyParams(estop_category=1))
+    t_stop, sent = 3.0, []
+
+    def tick(now, cmd):
+        if now >= t_stop and not safety.state.estop and not sent:
+            safety.estop(now, "test button")
+            cmd2 = safety.filter(cmd)  # the same tick: the command about to be sent
+            robot.send(cmd2)
+            sent.append((now, cmd2))
+
+    log = run(robot, ll, safety, 5.0, lambda now, tr: (1.5, 0.0), on_tick=tick)
+    robot.close()
+    now, cmd = sent[0]
+    assert cmd.drive_mode is DriveMode.BRAKE and not cmd.estop  # drive stopped in the same tick: braking
+    before = [r for r in log if r[0] <= now][-1]
+    assert before[3] == pytest.approx(1.5, abs=0.05)
+    after = [r for r in log if r[0] > now]
+    opened = next(r for r in after if r[6])  # the relays open once stopped...
+    assert abs(opened[3]) < 0.1 and opened[0] - now < 1.0
+    assert all(r[6] for r in after if r[0] >= opened[0])  # ...and stay open (latched)
+    dist = opened[1] - before[1]
+    print(f"e-stop, category 1: from {before[3]:.2f} m/s stopped over {dist:.2f} m in {opened[0] - now:.2f} s")
+    assert 0.0 < dist < 0.6
+    assert any("relays open" in c for _, _, c in safety.log.entries)
 
 
 def test_obstacle_stops_before_contact_and_resumes_when_removed():

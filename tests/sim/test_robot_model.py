@@ -134,3 +134,15 @@ def test_rendered_marker_lands_on_its_pinhole_pixel():
     po = R_BODY_FROM_OPTICAL.T @ p_body
     u_ref, v_ref = K.fx * po[0] / po[2] + K.cx, K.fy * po[1] / po[2] + K.cy
     assert abs(us.mean() - u_ref) < 1.0 and abs(vs.mean() - v_ref) < 1.0
+
+
+def test_mujoco_warning_hook_drops_only_the_empty_prefix_warning(capsys):
+    import mujoco
+
+    from sim.robot_model import _mujoco_warning
+
+    assert mujoco.get_mju_user_warning() is not None  # installed on import
+    _mujoco_warning("Attaching a spec with an empty prefix may prevent the model from being saved correctly.")
+    _mujoco_warning("Nan, Inf or huge value in QACC at DOF 0. The simulation is unstable.")
+    err = capsys.readouterr().err
+    assert "empty prefix" not in err and "WARNING: Nan, Inf" in err

@@ -15,7 +15,10 @@ from sim.commands import teleop as teleop_cmd
 from sim.robot_model import flat_scene_spec
 
 
-def test_session_with_scripted_keys():
+@pytest.mark.parametrize("category", [0, 1])
+def test_session_with_scripted_keys(category):
+    from robot.safety import SafetyParams
+
     cfg = RobotConfig()
     cfg = cfg.model_copy(update={"sensors": cfg.sensors.model_copy(update={"cameras": ()})})
     with warnings.catch_warnings():
@@ -40,14 +43,19 @@ def test_session_with_scripted_keys():
             if t >= mark and mark not in seen:
                 seen[mark] = (robot.ground_truth(), line)
 
-    res = teleop_cmd.drive_session(robot, cfg, keys, show, t_max=20.0, realtime=False, clock=robot.clock)
+    res = teleop_cmd.drive_session(robot, cfg, keys, show, t_max=20.0, realtime=False, clock=robot.clock,
+                                   safety_params=SafetyParams(estop_category=category))
     robot.close()
     assert res["teleop"].quit and robot.clock() < 7.0
     truth, line = seen[3.9]
     assert truth.speed == pytest.approx(1.0, abs=0.05) and truth.steer == pytest.approx(math.radians(10), abs=0.01)
     assert "safety ok" in line and "speed set +1.00" in line
     truth, line = seen[4.9]
-    assert "estop" in line and truth.speed < seen[3.9][0].speed - 0.05  # relays open: coasting down
+    assert "estop" in line and truth.speed < seen[3.9][0].speed - 0.05
+    if category == 0:  # relays open at once: coasting down
+        assert truth.speed > 0.3
+    else:  # braked to a stop within the second, then the relays opened
+        assert abs(truth.speed) < 0.05 and res["faults"] and any("relays open" in c for _, _, c in res["faults"])
     truth, line = seen[6.4]
     assert "safety ok" in line and "speed set +0.25" in line  # reset, then driving again
     assert any("estop" in c for _, _, c in res["faults"]) and any("reset" in c for _, _, c in res["faults"])

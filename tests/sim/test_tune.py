@@ -87,6 +87,23 @@ def test_cli(tmp_path):
     assert "[control.steering]" in (out / "gains.toml").read_text()
     r = CliRunner().invoke(app, ["tune", "yaw", "--out", str(out)])
     assert isinstance(r.exception, ConfigError)
+    for bad in (["speed", "--steps", "square"], ["steering", "--steps", "raw"]):
+        r = CliRunner().invoke(app, ["tune", *bad, "--out", str(tmp_path / "bad")])
+        assert isinstance(r.exception, ConfigError) and "--steps" in str(r.exception)
+        assert not (tmp_path / "bad").exists()
+
+
+def test_raw_speed_steps_report_the_floor(tmp_path):
+    res = tune(RobotConfig(), "speed", "grid", trials=1, short=True, raw_steps=True)
+    for tr in res.trials:
+        assert 0.04 < tr.score.rmse_floor <= tr.score.rmse
+    paths = write_outputs(tmp_path, RobotConfig(), res, short=True, raw_steps=True)
+    head = paths["gains"].read_text().splitlines()[0]
+    assert "raw steps, short" in head and "floor" in head
+    assert "rmse_floor" in paths["trials"].read_text().splitlines()[0]
+    assert math.isinf(plan_for("speed", raw_steps=True).ramp)
+    with pytest.raises(ValueError, match="speed test only"):
+        plan_for("steering", raw_steps=True)
 
 
 def test_gains_toml_round_trip(tmp_path):
