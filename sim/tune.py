@@ -244,23 +244,31 @@ def score(trace: Trace, plan: TestPlan, u_max: float) -> Score:
     return Score(float(cost), sm, rmse, eff)
 
 
-def tracking_floor(cfg: RobotConfig, plan: TestPlan, gains: PidGains, t: np.ndarray) -> float:
-    """The profile RMSE no gains can beat (see the module doc), on the sample times ``t`` [s]."""
+def best_response(cfg: RobotConfig, plan: TestPlan, gains: PidGains) -> Trace | None:
+    """The best response the plant allows (see the module doc) on a 1 ms grid; None without rate limits."""
     if plan.loop == "speed":
         lim = longitudinal_limits(cfg, drive_current=max(gains.out_max, 0.0), brake_current=max(-gains.out_min, 0.0))
         rise, fall = lim.accel, lim.decel
     else:
         rise = fall = math.radians(cfg.steering.max_rate_deg_s)
     if not (rise > 0.0 and fall > 0.0):
-        return math.nan
-    t = np.asarray(t, dtype=float)
+        return None
     tt = np.arange(0.0, plan.duration, 1e-3)  # fine grid: the floor of the continuous reference
     ref = plan.reference(tt)
     best = slew_limited_response(tt, ref, rise, fall, delay=1.0 / gains.rate_hz)
-    prof = tt >= plan.step_hold
+    return Trace(tt, ref, best, np.zeros_like(tt))
+
+
+def tracking_floor(cfg: RobotConfig, plan: TestPlan, gains: PidGains, t: np.ndarray) -> float:
+    """The profile RMSE no gains can beat (see the module doc), over the span of the sample times ``t`` [s]."""
+    best = best_response(cfg, plan, gains)
+    if best is None:
+        return math.nan
+    t = np.asarray(t, dtype=float)
+    prof = best.t >= plan.step_hold
     if len(t):
-        prof &= (tt >= t[0]) & (tt <= t[-1])
-    return tracking_rmse(ref[prof], best[prof])
+        prof &= (best.t >= t[0]) & (best.t <= t[-1])
+    return tracking_rmse(best.ref[prof], best.y[prof])
 
 
 def evaluate(cfg: RobotConfig, loop: Loop, gains: PidGains, plan: TestPlan, seed: int = 0) -> tuple[Score, Trace]:
@@ -387,8 +395,10 @@ def write_trials_csv(path: Path, result: TuneResult) -> None:
                         *(f"{row[c]:.6g}" for c in cols), int(tr.score.failed)])
 
 
-def plot_step_response(path: Path, loop: Loop, traces: dict[str, Trace], plan: TestPlan) -> None:
-    """Start vs tuned: the step (left) and the profile (right), reference dashed."""
+def plot_step_response(path: Path, loop: Loop, traces: dict[str, Trace], plan: TestPlan,
+                       best: Trace | None = None) -> None:
+    """Start vs tuned: the step (left) and the profile (right), reference dashed; ``best`` (the plant's
+    limit, :func:`best_response`) dotted on the profile."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -403,6 +413,11 @@ def plot_step_response(path: Path, loop: Loop, traces: dict[str, Trace], plan: T
         for name, tr in traces.items():
             m = (tr.t >= lo) & (tr.t <= hi)
             ax.plot(tr.t[m], tr.y[m] * scale, lw=1.3, label=name)
+        if best is not None and lo >= plan.step_hold:
+            m = best.t >= lo
+            ax.plot(best.t[m], best.y[m] * scale, ":", color="0.35", lw=1.2,
+                    label="best the plant allows (rate limits, one period late)")
+            ax.legend(fontsize=8)
         ax.set_xlabel("t [s]")
         ax.grid(alpha=0.3)
     axes[0].set_ylabel(f"{loop} [{unit}]")
@@ -441,5 +456,5 @@ def write_outputs(out: Path, cfg: RobotConfig, result: TuneResult, short: bool =
         label("start", result.start): evaluate(cfg, loop, result.start.gains, plan, seed)[1],
         label("tuned", result.best): evaluate(cfg, loop, result.best.gains, plan, seed)[1],
     }
-    plot_step_response(paths["plot"], loop, traces, plan)
+    plot_step_response(paths["plot"], loop, traces, plan, best_response(cfg, plan, result.best.gains))
     return paths
