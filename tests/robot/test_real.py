@@ -242,7 +242,8 @@ def test_lidar_silence_trips_the_interlock():
         n = len(dev["vesc"].commands)
         robot.send(ActuatorCommand(robot.clock(), DriveMode.CURRENT, 10.0, 0.0))
         assert robot.last_sent.drive_mode == DriveMode.BRAKE
-        assert dev["vesc"].wait_for(lambda: vesc.cmd_set_brake(40.0) in dev["vesc"].commands[n:])
+        brake = vesc.cmd_set_brake(-cfg.control.speed.out_min)  # the speed loop's braking limit, 27 A
+        assert dev["vesc"].wait_for(lambda: brake in dev["vesc"].commands[n:])
         robot.close()
 
 
@@ -332,7 +333,8 @@ def test_a_device_that_never_answers_trips_the_interlock():
         n = len(dev["vesc"].commands)
         robot.send(ActuatorCommand(robot.clock(), DriveMode.CURRENT, 10.0, 0.2))
         assert robot.last_sent.drive_mode == DriveMode.BRAKE and robot.last_sent.steering_pwm == 0.2
-        assert dev["vesc"].wait_for(lambda: vesc.cmd_set_brake(40.0) in dev["vesc"].commands[n:])
+        brake = vesc.cmd_set_brake(-cfg.control.speed.out_min)  # the speed loop's braking limit, 27 A
+        assert dev["vesc"].wait_for(lambda: brake in dev["vesc"].commands[n:])
         robot.close()
 
 
