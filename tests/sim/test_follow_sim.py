@@ -166,11 +166,12 @@ def test_watchdog_brakes_within_timeout_and_robot_stops():
     assert any("watchdog" in c for _, _, c in safety.log.entries)
 
 
-def test_estop_cuts_drive_in_the_same_tick():
+def estop_run(params: SafetyParams, t_stop: float, t_end: float):
+    """Cruise at 1.5 m/s on flat ground; press the software e-stop at ``t_stop``. Returns the robot (open),
+    the run's log and (time, command sent in that same tick)."""
     cfg = cfg_with()
     robot, _ = straight_robot(cfg)
-    ll, safety = LowLevelController(cfg), SafetyLayer(cfg)
-    t_stop = 3.0
+    ll, safety = LowLevelController(cfg), SafetyLayer(cfg, params)
     sent = []
 
     def tick(now, cmd):
@@ -180,8 +181,12 @@ def test_estop_cuts_drive_in_the_same_tick():
             robot.send(cmd2)
             sent.append((now, cmd2))
 
-    log = run(robot, ll, safety, 6.0, lambda now, tr: (1.5, 0.0), on_tick=tick)
-    now, cmd = sent[0]
+    log = run(robot, ll, safety, t_end, lambda now, tr: (1.5, 0.0), on_tick=tick)
+    return robot, safety, log, sent[0]
+
+
+def test_estop_cuts_drive_in_the_same_tick():
+    robot, _, log, (now, cmd) = estop_run(SafetyParams(), 3.0, 6.0)
     assert cmd.estop and cmd.drive_value == 0.0 and cmd.steering_pwm == 0.0
     robot.sleep_until(now + robot.physics_dt)
     assert robot.telemetry.current_a == 0.0  # relays open from the next physics step on
@@ -195,21 +200,8 @@ def test_estop_cuts_drive_in_the_same_tick():
 
 
 def test_estop_category_1_stops_the_robot_then_opens_the_relays():
-    cfg = cfg_with()
-    robot, _ = straight_robot(cfg)
-    ll, safety = LowLevelController(cfg), SafetyLayer(cfg, SafetyParams(estop_category=1))
-    t_stop, sent = 3.0, []
-
-    def tick(now, cmd):
-        if now >= t_stop and not safety.state.estop and not sent:
-            safety.estop(now, "test button")
-            cmd2 = safety.filter(cmd)  # the same tick: the command about to be sent
-            robot.send(cmd2)
-            sent.append((now, cmd2))
-
-    log = run(robot, ll, safety, 5.0, lambda now, tr: (1.5, 0.0), on_tick=tick)
+    robot, safety, log, (now, cmd) = estop_run(SafetyParams(estop_category=1), 3.0, 5.0)
     robot.close()
-    now, cmd = sent[0]
     assert cmd.drive_mode is DriveMode.BRAKE and not cmd.estop  # drive stopped in the same tick: braking
     before = [r for r in log if r[0] <= now][-1]
     assert before[3] == pytest.approx(1.5, abs=0.05)
