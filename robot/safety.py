@@ -261,8 +261,7 @@ class SafetyLayer:
         if st.estop or self._estop:  # an estop() call between update and filter counts too
             if self._relays_open:
                 return ActuatorCommand.stop(cmd.stamp, estop=True)
-            return ActuatorCommand(cmd.stamp, DriveMode.BRAKE, self.brake_current, cmd.steering_pwm, False)
-        if not st.drive_allowed:
+        if not st.drive_allowed or self._estop:  # any other stop, and a category-1 e-stop until stopped
             steer_pwm = 0.0 if st.sensor_timeout else cmd.steering_pwm
             return ActuatorCommand(cmd.stamp, DriveMode.BRAKE, self.brake_current, steer_pwm, False)
         return cmd
