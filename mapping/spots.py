@@ -630,8 +630,12 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
                 q0, q1 = lines.p0[a] + v, lines.p1[a] + v
                 qm = 0.5 * (q0 + q1)
                 off = np.abs((mid - qm) @ nrm)
-                if np.any((np.abs(d @ d[a]) >= cos_tol) & (off < 0.3) & (np.linalg.norm(mid - qm, axis=1) < 0.5 * ln[a] + 0.5 * ln)):
-                    continue  # a line is already there
+                # a line is already there when a parallel one covers half the virtual separator: a stub
+                # that only touches its end (a kerb corner, a car's edge) does not count
+                s0, s1 = (lines.p0 - q0) @ d[a], (lines.p1 - q0) @ d[a]
+                cover = np.clip(np.maximum(s0, s1), 0.0, ln[a]) - np.clip(np.minimum(s0, s1), 0.0, ln[a])
+                if np.any((np.abs(d @ d[a]) >= cos_tol) & (off < 0.3) & (cover >= 0.5 * ln[a])):
+                    continue
                 if any(np.linalg.norm(0.5 * (b0 + b1) - qm) < 0.3 for b0, b1 in zip(new0, new1)):
                     continue
                 new0.append(q0)

@@ -278,6 +278,31 @@ def test_spacing_outside_plausible_range_gives_no_spot():
     assert len(detect_spots(_segments(lines, np.random.default_rng(0)), cfg)) == 4
 
 
+def parallel_double_row_without_end_ticks(origin, heading, n, length=6.7, depth=2.5, stubs=False):
+    """Back-to-back parallel rows on a shared middle line whose outermost ticks are not painted (the
+    middle line runs one pitch past the last tick at each end); ``stubs``: a kerb-like 0.8 m stub
+    collinear with each missing tick at the rows' outer edge (0.3 m of it along the missing tick)."""
+    o, u, v = _frame(origin, heading)
+    lines = [(o, o + n * length * u)] + [(o + k * length * u - depth * v, o + k * length * u + depth * v)
+                                         for k in range(1, n)]
+    if stubs:
+        for k in (0, n):
+            for sv in (-1, 1):
+                a = o + k * length * u + sv * depth * v
+                lines.append((a - sv * 0.3 * v, a + sv * 0.5 * v))
+    spots = [("parallel", np.array([o + k * length * u, o + (k + 1) * length * u,
+                                    o + (k + 1) * length * u + sv * depth * v, o + k * length * u + sv * depth * v]))
+             for k in range(n) for sv in (-1, 1)]
+    return lines, spots
+
+
+@pytest.mark.parametrize("stubs", [False, True])
+def test_row_ends_without_painted_ticks(stubs):
+    """The end stalls are inferred from the middle line running on by one pitch, also when a short stub
+    (a kerb corner seen as paint) lies on the missing tick's line just outside the row."""
+    _check(parallel_double_row_without_end_ticks((2, 1), 0.4, 4, stubs=stubs), seed=21, min_iou=0.7)
+
+
 def test_stray_fragments_beside_lines_do_not_hide_spots():
     parts = [perpendicular_row((0, 0), 0.2, 6), parallel_row((0, -20), 0.2, 4)]
     lines = [l for p in parts for l in p[0]]
