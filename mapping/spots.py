@@ -33,7 +33,9 @@ grows. The method, one step per function:
    in half, else the side with no markings beyond.
 5. ``_extend_rows``: where a square row's last separator has stalls on one side only and the back
    line runs on by one pitch, a virtual separator closes the outermost stall (rows whose end
-   separators are not painted); steps 2–4 are re-run with it (its spots get 0.85× confidence).
+   separators are not painted); steps 2–4 are re-run with it (its spots get 0.85× confidence). Not
+   where that overhang bounds an angled stall across the line: an angled row's back line overhangs by
+   its lean.
 6. ``_retype_clusters``: runs of at most two perpendicular stalls whose outer line has a same-length
    neighbour a cluster gap (0.3–2.1 m) away are outlined 2×2 clusters; ``_clusters`` finds the
    unoutlined kind, four spots around a cross of two lines that bound no pair: a long line (two
@@ -49,7 +51,7 @@ from typing import Sequence
 
 import numpy as np
 from shapely import STRtree
-from shapely.geometry import Polygon
+from shapely.geometry import Point, Polygon
 
 from perception.types import LineSegment
 
@@ -611,6 +613,8 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
             nrm = np.array([-d[a, 1], d[a, 0]])
             sides.setdefault(a, []).append((1 if (mid[b] - mid[a]) @ nrm > 0 else -1, spacing))
     cos_tol = np.cos(np.radians(cfg.parallel_tol_deg))
+    # an angled row's back line, shared with a square row across it, overhangs that row by the lean
+    angled = [s.shape().boundary for *_, spots in found for s in spots if s.type == "angled"]
     new0, new1 = [], []
     for a, lst in sorted(sides.items()):
         if len({sd for sd, _ in lst}) != 1:
@@ -626,6 +630,9 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
                 v = e - pts[c]
                 h = float(v @ nrm)
                 if -side * h <= 0 or abs(abs(h) - spacing) > cfg.row_extension_tol:
+                    continue
+                over = Point(*(pts[c] + 0.5 * v))  # the middle of the overhang: bounds an angled stall?
+                if any(b.distance(over) < 0.3 for b in angled):
                     continue
                 q0, q1 = lines.p0[a] + v, lines.p1[a] + v
                 qm = 0.5 * (q0 + q1)

@@ -303,6 +303,17 @@ def test_row_ends_without_painted_ticks(stubs):
     _check(parallel_double_row_without_end_ticks((2, 1), 0.4, 4, stubs=stubs), seed=21, min_iou=0.7)
 
 
+def test_angled_rows_back_line_overhanging_a_square_row_adds_no_stall():
+    """A perpendicular row whose entrance line is the back line of an angled row across it: that line
+    runs on past the square row's last separator by the angled row's lean (here 2.4 m, within one
+    pitch), which is not an unpainted stall."""
+    th, length, n = np.radians(60.0), 5.5, 5
+    x0 = 0.3 - length * np.cos(th)  # the angled back line spans x 0.3 .. 15.9 at y = 0
+    ang_lines, ang_spots = angled_row((x0, -length * np.sin(th)), 0.0, n, 60.0, length=length)
+    perp_lines, perp_spots = perpendicular_row((0.0, 0.0), 0.0, 5)
+    _check((ang_lines + perp_lines, ang_spots + perp_spots), seed=23, min_iou=0.7)
+
+
 def test_stray_fragments_beside_lines_do_not_hide_spots():
     parts = [perpendicular_row((0, 0), 0.2, 6), parallel_row((0, -20), 0.2, 4)]
     lines = [l for p in parts for l in p[0]]
