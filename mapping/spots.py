@@ -31,11 +31,11 @@ grows. The method, one step per function:
    (≈90°: perpendicular or parallel; 35–75°: angled, the spacing along the aisle being
    stall_width / sin θ); entrance: the open (uncrossed) side, the outer end of a back-to-back pair split
    in half, else the side with no markings beyond.
-5. ``_extend_rows``: where a square row's last separator has stalls on one side only and the back
-   line runs on by one pitch, a virtual separator closes the outermost stall (rows whose end
-   separators are not painted); steps 2–4 are re-run with it (its spots get 0.85× confidence). Not
-   where that overhang bounds an angled stall across the line: an angled row's back line overhangs by
-   its lean.
+5. ``_extend_rows``: where a row's last separator has stalls on one side only and the back line
+   runs on by one pitch (an angled row's: by a pitch plus the separators' lean at the end they lean
+   away from), a virtual separator closes the outermost stall (rows whose end separators are not
+   painted); steps 2–4 are re-run with it (its spots get 0.85× confidence). Not where that overhang
+   bounds an angled stall across the line.
 6. ``_retype_clusters``: runs of at most two perpendicular stalls whose outer line has a same-length
    neighbour a cluster gap (0.3–2.1 m) away are outlined 2×2 clusters; ``_clusters`` finds the
    unoutlined kind, four spots around a cross of two lines that bound no pair: a long line (two
@@ -603,9 +603,14 @@ def _pair_spots(lines: _Lines, neigh, cfg: SpotConfig) -> list[tuple[int, int, f
 
 def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
     """Add a virtual outermost separator where a row's last line has stalls on one side only and a
-    line crossing it at a right angle (the end/back line) runs on by one stall pitch on the other
-    (rows whose outermost separator is not painted). Not for angled rows, whose back line overhangs
-    the last separator by the row's lean whether or not a separator is missing."""
+    line crossing it (the end/back line) runs on by one stall pitch on the other (rows whose outermost
+    separator is not painted).
+
+    An angled row's back line spans the row's whole extent, so it also overhangs the separators by their
+    lean along it (``La cos θ``) at the end they lean away from, painted or not: there the overhang of a
+    missing separator is a pitch *plus* the lean, and a lean alone (about a pitch at 60°) is not one.
+    Not where the overhang bounds an angled stall across the line either: an angled row's back line,
+    shared with a square row, overhangs that row by its lean."""
     d, mid, ln = lines.d, lines.mid, lines.length
     sides: dict[int, list[tuple[int, float]]] = {}
     for i, j, spacing, _ in found:
@@ -613,8 +618,8 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
             nrm = np.array([-d[a, 1], d[a, 0]])
             sides.setdefault(a, []).append((1 if (mid[b] - mid[a]) @ nrm > 0 else -1, spacing))
     cos_tol = np.cos(np.radians(cfg.parallel_tol_deg))
-    # an angled row's back line, shared with a square row across it, overhangs that row by the lean
     angled = [s.shape().boundary for *_, spots in found for s in spots if s.type == "angled"]
+    lo, hi = np.cos(np.radians(cfg.angled_range_deg[1])), np.cos(np.radians(cfg.angled_range_deg[0]))
     new0, new1 = [], []
     for a, lst in sorted(sides.items()):
         if len({sd for sd, _ in lst}) != 1:
@@ -624,17 +629,26 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
         t, pts, ok = _line_hits(lines, a, lines.p0[a], d[a], cfg.cross_tol)
         ok &= (t >= -cfg.cross_tol) & (t <= ln[a] + cfg.cross_tol)
         ok[a] = False
-        ok &= np.abs(d @ d[a]) <= np.sin(np.radians(cfg.perpendicular_tol_deg))
-        for c in np.nonzero(ok)[0]:  # only square rows: an angled row's back line overhangs anyway
+        cosang = np.abs(d @ d[a])
+        square = cosang <= np.sin(np.radians(cfg.perpendicular_tol_deg))
+        ok &= square | ((cosang >= lo) & (cosang <= hi))
+        for c in np.nonzero(ok)[0]:
+            dc, sin_th = d[c], float(np.sqrt(max(1.0 - cosang[c] ** 2, 1e-12)))
+            far = max((lines.p0[a], lines.p1[a]), key=lambda q: float(np.linalg.norm(q - pts[c])))
+            lean = float((pts[c] - far) @ dc)  # the separator's lean along the crossing line, signed
             for e in (lines.p0[c], lines.p1[c]):
                 v = e - pts[c]
-                h = float(v @ nrm)
-                if -side * h <= 0 or abs(abs(h) - spacing) > cfg.row_extension_tol:
+                h, along = float(v @ nrm), float(v @ dc)
+                expect = spacing
+                if not square[c] and along * lean < 0:  # against the lean: the line overhangs by it too
+                    expect += abs(lean) * sin_th
+                if -side * h <= 0 or abs(abs(h) - expect) > cfg.row_extension_tol:
                     continue
                 over = Point(*(pts[c] + 0.5 * v))  # the middle of the overhang: bounds an angled stall?
                 if any(b.distance(over) < 0.3 for b in angled):
                     continue
-                q0, q1 = lines.p0[a] + v, lines.p1[a] + v
+                shift = v if square[c] else dc * np.sign(along) * spacing / sin_th  # one pitch along the line
+                q0, q1 = lines.p0[a] + shift, lines.p1[a] + shift
                 qm = 0.5 * (q0 + q1)
                 off = np.abs((mid - qm) @ nrm)
                 # a line is already there when a parallel one covers half the virtual separator: a stub

@@ -314,6 +314,36 @@ def test_angled_rows_back_line_overhanging_a_square_row_adds_no_stall():
     _check((ang_lines + perp_lines, ang_spots + perp_spots), seed=23, min_iou=0.7)
 
 
+def angled_double_row(origin, heading, n, theta_deg, width=2.7, length=6.5, end_separators=True):
+    """Back-to-back angled rows as painted in many lots (and by sim.lot): one back line along the band's
+    whole extent, so it overhangs the separators' back ends by their lean (length·cos θ) at the end they
+    lean away from; ``end_separators`` False leaves each row's outermost separators unpainted."""
+    o, u, v = _frame(origin, heading)
+    th = np.radians(theta_deg)
+    pitch, lean, depth = width / np.sin(th), length * np.cos(th), length * np.sin(th)
+    back = o + depth * v  # the shared back line, at the band's middle
+    lines = [(back, back + (n * pitch + lean) * u)]
+    spots = []
+    for sv in (-1, 1):  # the south row's entrance at -depth, the north row's at +depth (mirrored)
+        entr = back - sv * depth * v
+        for k in range(n + 1):
+            a, b = entr + k * pitch * u, back + (k * pitch + lean) * u
+            if end_separators or 0 < k < n:
+                lines.append((a, b))
+        for k in range(n):
+            a0, a1 = entr + k * pitch * u, entr + (k + 1) * pitch * u
+            spots.append(("angled", np.array([a0, a1, back + ((k + 1) * pitch + lean) * u, back + (k * pitch + lean) * u])))
+    return lines, spots
+
+
+@pytest.mark.parametrize("theta", [45.0, 60.0])
+@pytest.mark.parametrize("end_separators", [True, False])
+def test_angled_double_row_with_a_full_back_line(theta, end_separators):
+    """The back line's overhang by the lean is no stall (at 60° it is about one pitch); with the outermost
+    separators unpainted, the end stalls are inferred at both ends."""
+    _check(angled_double_row((1, 2), 0.3, 4, theta, end_separators=end_separators), seed=31, min_iou=0.7)
+
+
 def test_stray_fragments_beside_lines_do_not_hide_spots():
     parts = [perpendicular_row((0, 0), 0.2, 6), parallel_row((0, -20), 0.2, 4)]
     lines = [l for p in parts for l in p[0]]
