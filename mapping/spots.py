@@ -314,7 +314,13 @@ def _neighbours(lines: _Lines, cfg: SpotConfig, k: int = 3) -> dict[tuple[int, i
         lo, hi = np.minimum(ta, tb), np.maximum(ta, tb)
         overlap = np.minimum(hi, hi[i]) - np.maximum(lo, lo[i])
         ok = (np.abs(d @ d[i]) >= cos_tol) & (np.abs(off) > 0.05) & (overlap >= cfg.min_overlap_frac * np.minimum(ln, ln[i]))
-        ok &= np.minimum(ln, ln[i]) >= cfg.min_neighbour_ratio * np.maximum(ln, ln[i])  # similar lengths
+        short, long_ = np.minimum(ln, ln[i]), np.maximum(ln, ln[i])
+        similar = short >= cfg.min_neighbour_ratio * long_
+        # or a separator beside one that runs on through a back-to-back row (two stall depths long, the
+        # shared back line crossing its middle): the short one a whole stall depth, lying along the long one
+        half = (short >= cfg.stall_depth[0]) & (np.abs(long_ / np.maximum(short, 1e-9) - 2.0) <= 0.3) & \
+            (overlap >= 0.9 * short)
+        ok &= similar | half
         for side, m in ((1, ok & (off > 0)), (-1, ok & (off < 0))):
             idx = np.nonzero(m)[0]
             if len(idx):

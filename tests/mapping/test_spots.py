@@ -344,6 +344,22 @@ def test_angled_double_row_with_a_full_back_line(theta, end_separators):
     _check(angled_double_row((1, 2), 0.3, 4, theta, end_separators=end_separators), seed=31, min_iou=0.7)
 
 
+def test_separator_beside_one_running_on_through_a_back_to_back_row():
+    """A row of 4 stalls whose first three separators run on through a second, shorter row behind it
+    (one line of two stall depths, crossed by the shared back line): the stall between a long and a short
+    separator is found although their lengths differ twofold."""
+    o, u, v = _frame((4, -3), 0.6)
+    w, depth = 2.7, 5.5
+    lines = [(o + k * w * u, o + k * w * u + 2 * depth * v) for k in range(3)]
+    lines += [(o + k * w * u, o + k * w * u + depth * v) for k in (3, 4)]
+    lines.append((o + depth * v, o + 4 * w * u + depth * v))  # the shared back line
+    spots = [("perpendicular", np.array([o + k * w * u, o + (k + 1) * w * u, o + (k + 1) * w * u + depth * v,
+                                         o + k * w * u + depth * v])) for k in range(4)]
+    spots += [("perpendicular", np.array([b, b + w * u, b + w * u + depth * v, b + depth * v]))
+              for b in (o + depth * v, o + w * u + depth * v)]
+    _check((lines, spots), seed=41)
+
+
 def test_stray_fragments_beside_lines_do_not_hide_spots():
     parts = [perpendicular_row((0, 0), 0.2, 6), parallel_row((0, -20), 0.2, 4)]
     lines = [l for p in parts for l in p[0]]
