@@ -4,7 +4,8 @@ Footprints perception reports in ``base_link`` are moved into ``map`` with the r
 ``VehicleTracker.vehicles()`` clusters their centres with DBSCAN (as the Remote Sens. 2021 paper
 clusters its vehicle detections; centres pooled into small grid cells first) and fuses each cluster into one oriented box: confidence-weighted
 mean centre, axial (π-periodic) mean heading, weighted median length and width, and the number of
-detections. ``occupancy`` marks a spot occupied when one vehicle covers more than a threshold fraction
+detections; a box lying mostly inside a larger, better-supported one is a fragment of that car and is
+dropped. ``occupancy`` marks a spot occupied when one vehicle covers more than a threshold fraction
 of the spot's area.
 """
 
@@ -26,14 +27,16 @@ from perception.types import Footprint
 class OccupancyConfig:
     """eps [m]: DBSCAN neighbourhood of footprint centres; min_samples: detections that make a vehicle;
     overlap_threshold: share of a spot's area a vehicle must cover to occupy it; min_confidence:
-    footprints below it are ignored. The 0.2 default sits between the shares measured with the true
-    footprints of generated lots (sim.lot, 30 % of vehicles over a line): occupied spots >= 0.34,
-    empty ones <= 0.08."""
+    footprints below it are ignored. The 0.2 default of overlap_threshold sits between the shares
+    measured with the true footprints of generated lots (sim.lot, 30 % of vehicles over a line):
+    occupied spots >= 0.34, empty ones <= 0.08. fragment_overlap: see :func:`drop_fragments` (1 keeps
+    every box)."""
 
     eps: float = 0.8
     min_samples: int = 3
     overlap_threshold: float = 0.2
     min_confidence: float = 0.0
+    fragment_overlap: float = 0.5
 
     def __post_init__(self) -> None:
         if self.eps <= 0 or self.min_samples < 1 or not (0.0 < self.overlap_threshold < 1.0):
@@ -131,8 +134,31 @@ class VehicleTracker:
             np.column_stack((cx, cy)), sample_weight=counts)
         labels = cell_labels[inv]
         out = [fuse(rows[labels == k]) for k in sorted(set(cell_labels.tolist()) - {-1})]
-        self._cache = sorted(out, key=lambda v: v.center)
+        self._cache = sorted(drop_fragments(out, self.config.fragment_overlap), key=lambda v: v.center)
         return list(self._cache)
+
+
+def drop_fragments(vehicles: Sequence[Vehicle], overlap: float = 0.5) -> list[Vehicle]:
+    """Drop a vehicle box that lies ``overlap`` or more of its area inside a larger box with at least as
+    many detections: a fragment of that car (its bonnet or a side, seen alone from some views, whose
+    centres DBSCAN kept apart), not a car of its own. ``overlap`` ≥ 1 keeps every box."""
+    if overlap >= 1.0 or len(vehicles) < 2:
+        return list(vehicles)
+    polys = [Polygon(v.corners()) for v in vehicles]
+    tree = STRtree(polys)
+    keep = []
+    for i, (v, p) in enumerate(zip(vehicles, polys)):
+        inside = False
+        for j in tree.query(p):
+            j = int(j)
+            q = polys[j]
+            if j != i and q.area > p.area and vehicles[j].detections >= v.detections and \
+                    p.intersection(q).area >= overlap * p.area:
+                inside = True
+                break
+        if not inside:
+            keep.append(v)
+    return keep
 
 
 def _polygon(spot) -> Polygon:

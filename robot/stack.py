@@ -92,6 +92,9 @@ class MappingSettings(Strict):
     vehicle_eps: float = Field(0.5, gt=0.0, description="[m] DBSCAN neighbourhood of footprint centres")
     vehicle_min_detections: int = Field(3, ge=1, description="footprints that make a vehicle")
     vehicle_min_confidence: float = Field(0.5, ge=0.0, le=1.0, description="weaker footprints are ignored")
+    vehicle_fragment_overlap: float = Field(
+        0.5, gt=0.0, le=1.0, description="a vehicle box this much inside a larger, better-seen one is a fragment "
+        "of that car and is dropped (mapping.occupancy.drop_fragments; 1 keeps every box)")
 
 
 class StackConfig(Strict):
@@ -234,7 +237,8 @@ class Stack:
         m = self.cfg.mapping
         return VehicleTracker(OccupancyConfig(eps=m.vehicle_eps, min_samples=m.vehicle_min_detections,
                                               overlap_threshold=m.occupancy_overlap,
-                                              min_confidence=m.vehicle_min_confidence))
+                                              min_confidence=m.vehicle_min_confidence,
+                                              fragment_overlap=m.vehicle_fragment_overlap))
 
     @property
     def pose(self) -> Pose2:

@@ -97,3 +97,25 @@ def test_dbscan_keeps_adjacent_cars_apart_and_drops_noise():
     assert len(tr.vehicles()) == 3
     with pytest.raises(ValueError):
         tr.add([Footprint((0, 0), 1, 1, 0, frame="lidar")], Pose2())
+
+
+def test_fragments_inside_a_better_seen_car_are_dropped():
+    """A car seen whole from many views and, from a few, only its front half (a separate DBSCAN cluster
+    1.3 m ahead): one vehicle. Two cars side by side stay two; overlap 1 keeps the fragment."""
+    rng = np.random.default_rng(7)
+
+    def track(overlap):
+        tr = VehicleTracker(OccupancyConfig(eps=0.5, min_samples=3, fragment_overlap=overlap))
+        for _ in range(12):  # the whole car at (0, 0), along y; its neighbour a stall width away
+            tr.add([Footprint((x + rng.normal(0, 0.05), rng.normal(0, 0.05)), 4.6, 1.8, np.pi / 2, frame="map")
+                    for x in (0.0, W)], Pose2())
+        for _ in range(5):  # the front half alone
+            tr.add([Footprint((rng.normal(0, 0.05), 1.3 + rng.normal(0, 0.05)), 1.9, 1.7, 0.0, frame="map")], Pose2())
+        return tr.vehicles()
+
+    kept = track(0.5)
+    assert len(kept) == 2 and all(v.length > 4.0 for v in kept)
+    assert len(track(1.0)) == 3
+    with_fragment = track(1.0)
+    small = min(with_fragment, key=lambda v: v.length * v.width)
+    assert small.detections == 5 and small.length < 2.5
