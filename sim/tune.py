@@ -20,7 +20,8 @@ Tests (times [s] from the start of a trial, set-points in the loop's unit):
 Each score also carries ``rmse_floor``: the RMSE of the best response the plant allows, the reference
 followed at the drive's acceleration and braking limits (``robot.longitudinal``, at the gains' current
 limits) or the steering's no-load rate, one loop period late (``robot.step_response.slew_limited_response``).
-No gains can beat it; on raw ±0.5 m/s speed steps it is 0.058 m/s for the shipped robot.
+No gains can beat it; on raw ±0.5 m/s speed steps it is 0.060 m/s for the shipped robot (braking at
+27 A; 0.058 at the tyres' limit).
 
 The cost (dimensionless, lower is better) sums each figure over its target (BENCHMARKS.md):
 rise/0.3 s + overshoot/5 % + settling/0.6 s + |ss error|/tol + RMSE/tol + 0.1·effort, where a response
