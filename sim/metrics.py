@@ -267,13 +267,20 @@ def localisation_metrics(true_xyyaw, est_xyyaw, t_true=None, t_est=None) -> dict
             "final_drift_m": float(e[-1]), "n": int(len(e))}
 
 
-def _point_polyline_distance(pts: np.ndarray, path: np.ndarray) -> np.ndarray:
+def _point_polyline_distance(pts: np.ndarray, path: np.ndarray, block: int = 2_000_000) -> np.ndarray:
+    """Distance [m] of each of the (N,2) points to the (K,2) polyline, in chunks of about ``block``
+    point-segment pairs (a whole patrol's 10⁵ poses against a 4,000-vertex route would need 7 GB at once)."""
     a, b = path[:-1], path[1:]
     ab = b - a
     L2 = np.maximum(np.sum(ab * ab, axis=1), 1e-18)
-    t = np.clip(np.einsum("nkd,kd->nk", pts[:, None, :] - a[None], ab) / L2, 0.0, 1.0)
-    proj = a[None] + t[..., None] * ab[None]
-    return np.min(np.linalg.norm(pts[:, None, :] - proj, axis=2), axis=1)
+    out = np.empty(len(pts))
+    step = max(1, block // max(len(a), 1))
+    for i in range(0, len(pts), step):
+        q = pts[i : i + step]
+        t = np.clip(np.einsum("nkd,kd->nk", q[:, None, :] - a[None], ab) / L2, 0.0, 1.0)
+        proj = a[None] + t[..., None] * ab[None]
+        out[i : i + step] = np.min(np.linalg.norm(q[:, None, :] - proj, axis=2), axis=1)
+    return out
 
 
 def control_metrics(speed_ref=None, speed_meas=None, positions=None, path=None) -> dict:

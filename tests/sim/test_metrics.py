@@ -136,3 +136,15 @@ def test_control_speed_and_cross_track():
     # the last point is 2 m past the path's end: distance 2
     assert r["cross_track_rmse_m"] == pytest.approx(np.sqrt((0.04 + 0.04 + 4.0) / 3))
     assert control_metrics() == {"speed_rmse_mps": None, "cross_track_rmse_m": None}
+
+
+def test_cross_track_in_chunks_equals_all_at_once():
+    """A whole patrol's poses are scored in blocks (memory); the distances do not depend on the block."""
+    from sim.metrics import _point_polyline_distance
+
+    rng = np.random.default_rng(3)
+    pts = rng.uniform(0.0, 40.0, (2500, 2))
+    path = np.cumsum(rng.normal(0.0, 1.0, (300, 2)), axis=0)
+    whole = _point_polyline_distance(pts, path, block=10**12)
+    assert np.array_equal(_point_polyline_distance(pts, path, block=1000), whole)
+    assert np.array_equal(_point_polyline_distance(pts, path, block=1), whole)
