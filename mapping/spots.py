@@ -10,7 +10,8 @@ grows. The method, one step per function:
    vertical LRF's guideline map) between two neighbours a stall width away that are of one length is
    extended to their mean extent (its spots get 0.85× confidence).
 2. ``_neighbours``/``_pair_spots``: every line's nearest near-parallel neighbour of similar length
-   on either side that overlaps it along its direction (passing over stray lines that bound
+   (or of twice a stall depth beside one stall depth: a separator running on through a back-to-back
+   row) on either side that overlaps it along its direction (passing over stray lines that bound
    nothing). A neighbour at a stall width (2.2–3.2 m) is a separator pair of perpendicular or angled
    stalls; one at a parallel-stall length (5.8–7.8 m) is a pair of parallel-stall ticks.
 3. ``_sections``: the pair is cut where a crossing line (an end line, curb/edge line, or the shared
