@@ -22,6 +22,7 @@ from dataclasses import asdict, dataclass
 from typing import Iterable, Sequence
 
 import numpy as np
+import shapely
 from rtree import index
 
 from perception.geometry import Pose2
@@ -308,8 +309,6 @@ def bridge_hidden_gaps(
     Segments that join nothing come back unchanged, in their order; each joined group takes the place of
     its first member.
     """
-    import shapely
-
     segs = list(segments)
     polys = [np.asarray(p, dtype=float).reshape(-1, 2) for p in occluders]
     polys = [p for p in polys if len(p) >= 3]
@@ -391,8 +390,6 @@ def drop_under_vehicles(
     takes the bright strip along a car's lower edge for paint, and IPM puts it inside the footprint.
     ``vehicles``: (4,2) footprint corners [m] in the segments' frame, in order around the box.
     """
-    import shapely
-
     c = config
     boxes = []
     for v in vehicles:

@@ -127,6 +127,11 @@ class ControlConfig(Strict):
     max_speed: float = Field(2.0, gt=0.0, le=10.0, description="[m/s] safety speed limit")
     watchdog_timeout: float = Field(0.5, gt=0.0, le=10.0, description="[s] no fresh command -> brake, latched")
 
+    def brake_current(self, max_current: float) -> float:
+        """[A] how hard a stop brakes: the speed loop's braking limit (-speed.out_min), within the drive's
+        ``max_current``; the whole current when the loop never brakes (out_min >= 0)."""
+        return min(-self.speed.out_min, max_current) if self.speed.out_min < 0.0 else max_current
+
 
 # --------------------------------------------------------------------------------------------- sensors
 class CameraConfig(Strict):

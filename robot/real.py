@@ -287,8 +287,7 @@ class RealRobot:
         self._faulted: set[str] = set()
         self.last_sent: ActuatorCommand | None = None
         self._max_current = cfg.max_current_a or robot_cfg.drive.max_current_a
-        out_min = robot_cfg.control.speed.out_min  # the interlock brakes as hard as the speed loop may
-        self._brake_current = min(self._max_current, -out_min) if out_min < 0.0 else self._max_current
+        self._brake_current = robot_cfg.control.brake_current(self._max_current)  # as hard as the speed loop may
 
     # ------------------------------------------------------------------------------------ HAL
     def clock(self) -> float:

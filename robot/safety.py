@@ -148,8 +148,8 @@ class SafetyLayer:
         g = cfg.geometry
         self.front = g.body_length - g.rear_overhang  # [m] bumper ahead of the rear axle
         self.half_width = 0.5 * (g.track + g.tire_width) + params.corridor_margin
-        loop_brake = -cfg.control.speed.out_min if cfg.control.speed.out_min < 0.0 else cfg.drive.max_current_a
-        self.brake_current = min(params.brake_current or loop_brake, cfg.drive.max_current_a)
+        self.brake_current = min(params.brake_current or cfg.control.brake_current(cfg.drive.max_current_a),
+                                 cfg.drive.max_current_a)
         self._sp: tuple[float, float] | None = None
         self._sp_time = -math.inf
         self._estop = self._watchdog = self._sensor = False
