@@ -27,7 +27,6 @@ Readings from MuJoCo's sensors and site poses are those computed at the start of
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Sequence
@@ -39,7 +38,10 @@ from perception.geometry import Pose2
 from robot.config import RobotConfig
 from robot.hal import ActuatorCommand, DriveMode, SensorFrame
 from sim.proprio import DriveEncoderSim, DriveTelemetry, GnssSim, ImuSim, SteeringEncoderSim
+from sim.streams import install_mujoco_hook
 from sim.timing import substeps
+
+install_mujoco_hook()
 
 MAX_DRIVE_CHUNK = 0.01
 """[s] the simulated VESC recomputes its current at least this often."""
@@ -82,9 +84,7 @@ def load_model(model_or_xml: Any) -> mujoco.MjModel:
     if isinstance(model_or_xml, mujoco.MjModel):
         return model_or_xml
     if isinstance(model_or_xml, mujoco.MjSpec):
-        with warnings.catch_warnings():  # worlds attach the robot with an empty prefix (names stay spr/...)
-            warnings.filterwarnings("ignore", "Attaching a spec with an empty prefix")
-            return model_or_xml.compile()
+        return model_or_xml.compile()
     if isinstance(model_or_xml, Path) or (isinstance(model_or_xml, str) and not model_or_xml.lstrip().startswith("<")):
         return mujoco.MjModel.from_xml_path(str(model_or_xml))
     if isinstance(model_or_xml, str):
@@ -129,7 +129,7 @@ class SimRobot:
         self._root_q = int(m.joint("spr/root").qposadr[0])
         self._root_v = int(m.joint("spr/root").dofadr[0])
         self._q = {n: int(m.joint(f"spr/{n}").qposadr[0]) for n in ("steer", "knuckle_fl", "knuckle_fr", "wheel_rl", "wheel_rr")}
-        self._v = {n: int(m.joint(f"spr/{n}").dofadr[0]) for n in ("steer", "wheel_rl", "wheel_rr")}
+        self._v = {n: int(m.joint(f"spr/{n}").dofadr[0]) for n in ("steer", "wheel_rl", "wheel_rr", "diff")}
         self._act_drive = int(m.actuator("spr/drive").id)
         self._act_steer = int(m.actuator("spr/steer_motor").id)
         self._chassis = int(m.body("spr/chassis").id)
@@ -261,8 +261,7 @@ class SimRobot:
     # ------------------------------------------------------------------------------------------ internals
     def motor_speed(self) -> float:
         """Drive motor shaft speed [rad/s] = gear ratio × carrier speed."""
-        v = self.data.qvel
-        return self.cfg.drive.gear_ratio * 0.5 * (v[self._v["wheel_rl"]] + v[self._v["wheel_rr"]])
+        return self.cfg.drive.gear_ratio * float(self.data.qvel[self._v["diff"]])
 
     def _drive_current(self) -> float:
         cmd = self._cmd

@@ -72,7 +72,9 @@ def fail(message: str, code: int = 2) -> None:
 
 def main() -> None:
     from robot.config import ConfigError
+    from sim.streams import configure_cli_logging
 
+    configure_cli_logging()
     try:
         app()
     except ConfigError as err:

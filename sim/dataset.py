@@ -179,7 +179,7 @@ def generate(
     from sim.lot import generate_lot
     from sim.sensors.camera import CameraSensor
     from sim.sensors.labels import LabelMapper
-    from sim.world import compile_world, world_spec
+    from sim.world import world_spec
 
     out = Path(out)
     if (out / "meta.json").exists():
@@ -210,7 +210,7 @@ def generate(
         lot_k += 1
         lot = generate_lot(random_lot_params(rng), rng)
         appearance = resolve_appearance(AppearanceParams(preset=app_name), lot, rng)
-        model = compile_world(world_spec(lot, appearance, cfg))
+        model = world_spec(lot, appearance, cfg).compile()
         data = mujoco.MjData(model)
         root_j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "spr/root")
         qa = int(model.jnt_qposadr[root_j])

@@ -152,7 +152,7 @@ def render_frames(spec: EvalSpec, cameras=None) -> Iterator[Frame]:
     from sim.dataset import random_lot_params
     from sim.lot import generate_lot
     from sim.sensors.camera import CameraSensor
-    from sim.world import compile_world, world_spec
+    from sim.world import world_spec
 
     cams = tuple(cameras or eval_cameras())
     base = RobotConfig()
@@ -168,7 +168,7 @@ def render_frames(spec: EvalSpec, cameras=None) -> Iterator[Frame]:
         params = (spec.lot_params or random_lot_params)(rng)
         lot = generate_lot(params, rng)
         app = resolve_appearance(AppearanceParams(preset=spec.appearance), lot, rng)
-        model = compile_world(world_spec(lot, app, cfg))
+        model = world_spec(lot, app, cfg).compile()
         data = mujoco.MjData(model)
         qa = int(model.jnt_qposadr[model.joint("spr/root").id])
         sensors = [CameraSensor(model, c, rng, shadows=app.shadows) for c in cams]

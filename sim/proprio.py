@@ -5,8 +5,8 @@ Each sensor follows the :class:`sim.sensors.base.SimSensor` shape (``name``, ``f
 its own ``numpy.random.Generator`` (spawned from the backend's). ``sample`` may return ``None`` (no reading,
 e.g. during a GNSS outage).
 
-* :class:`DriveEncoderSim` — AS5047P on the BLDC shaft: motor angle = gear_ratio × carrier angle (the mean of
-  the two rear wheel angles, as the open differential's carrier turns); cumulative signed counts
+* :class:`DriveEncoderSim` — AS5047P on the BLDC shaft: motor angle = gear_ratio × the differential carrier's
+  angle (joint ``spr/diff``, the mean of the two rear wheel angles); cumulative signed counts
   (``floor``, 14-bit = 16384 per rev), rpm from the count difference over the encoder period as the VESC
   reports it; the phase current the backend applied.
 * :class:`SteeringEncoderSim` — absolute encoder on the virtual steering axis, quantised to ``encoder_bits``
@@ -52,15 +52,14 @@ class DriveEncoderSim:
         self.period = 1.0 / cfg.sensors.encoders.rate_hz
         self.cpr = int(cfg.drive.encoder_counts_per_rev)
         self.gear = float(cfg.drive.gear_ratio)
-        self._adr = (_qadr(model, "spr/wheel_rl"), _qadr(model, "spr/wheel_rr"))
+        self._adr = _qadr(model, "spr/diff")
         self._rng = rng
         self._telemetry = telemetry
         self._prev: int | None = None
 
     def counts(self, data: mujoco.MjData) -> int:
         """Cumulative motor-shaft counts now."""
-        carrier = 0.5 * (data.qpos[self._adr[0]] + data.qpos[self._adr[1]])
-        return int(math.floor(self.gear * carrier / (2.0 * math.pi) * self.cpr))
+        return int(math.floor(self.gear * float(data.qpos[self._adr]) / (2.0 * math.pi) * self.cpr))
 
     def reset(self, data: mujoco.MjData) -> None:
         self._prev = self.counts(data)

@@ -3,7 +3,9 @@
 Structure (all names ``spr/...``)::
 
     spr/chassis            freejoint spr/root; body frame = base_link (rear-axle centre, ground level, x fwd)
-    ├─ spr/wheel_rl, _rr   rear wheels: hinges about y, driven through the fixed tendon spr/rear_diff
+    ├─ spr/wheel_rl, _rr   rear wheels: hinges about y
+    ├─ spr/diff            the differential's carrier (hinge about y at the rear axle), armature = the motor
+    │                      rotor reflected through the reduction; driven by spr/drive
     ├─ spr/steer           virtual (bicycle) steering hinge about z at the front-axle centre, ±max_steer,
     │                      armature = reflected steering-motor inertia, linkage damping; spr/steer_motor
     └─ spr/knuckle_fl, _fr knuckle hinges about z, coupled to spr/steer by joint equalities whose quartic
@@ -11,12 +13,17 @@ Structure (all names ``spr/...``)::
 
 Dynamics:
 
-* **Open differential**: the fixed tendon ``spr/rear_diff`` has length ½(q_rl + q_rr) = the carrier angle;
-  the drive actuator pushes on it, so each rear wheel gets half the torque and the wheels may turn at
-  different speeds. The motor rotor's inertia reflected through the 22:1 reduction, J_m·G², is the tendon
-  ``armature``.
-* **BLDC drive** ``spr/drive``: ctrl = motor phase current [A] (ctrlrange = current limit), force on the
-  tendon = Kt·G·I [N m at the carrier]. The back-EMF fall-off near no-load speed (the VESC's current loop
+* **Open differential**: the carrier is a joint of its own, ``spr/diff``, tied to the wheels by the
+  equality ``spr/open_diff``, which holds the fixed tendon ``spr/diff_balance`` = q_diff − ½(q_rl + q_rr)
+  at zero. The drive actuator turns the carrier; the constraint hands each rear wheel half its torque and
+  lets the wheels turn at different speeds. The motor rotor's inertia reflected through the 22:1
+  reduction, J_m·G², is the carrier joint's ``armature``, so the motor sees J_m·G² + 2·I_wheel when both
+  wheels turn together and the rotor stays still (no rotor inertia) when they turn against each other.
+  (An armature on a tendon over the two wheel hinges cannot say this: the wheels are separate branches
+  of the tree, and MuJoCo keeps only the diagonal of J_m·G²·JᵀJ, i.e. half the rotor in straight driving
+  and a quarter of it on each wheel against the differential's own motion.)
+* **BLDC drive** ``spr/drive``: ctrl = motor phase current [A] (ctrlrange = current limit), torque on the
+  carrier = Kt·G·I [N m]. The back-EMF fall-off near no-load speed (the VESC's current loop
   runs out of voltage) and the duty/brake modes are applied by the backend (``sim/backend.py``), which
   turns every command into a current before it reaches this actuator.
 * **Steering DC motor** ``spr/steer_motor`` (12 V motor, rack and pinion, Roboclaw PWM): ctrl = PWM in
@@ -49,8 +56,6 @@ The shipped ``assets/spr/robot.xml`` and ``scene.xml`` are this generator's outp
 from __future__ import annotations
 
 import math
-import sys
-import warnings
 from pathlib import Path
 
 import mujoco
@@ -58,6 +63,7 @@ import numpy as np
 
 from perception.geometry import R_BODY_FROM_OPTICAL, Mount
 from robot.config import ConfigError, RobotConfig
+from sim.streams import install_mujoco_hook
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets" / "spr"
 ROBOT_XML_PATH = ASSETS / "robot.xml"
@@ -71,6 +77,14 @@ STEER_ARMATURE = 0.02
 """[kg m²] reflected rotor inertia of the steering motor at the steering axis (must be ≥ ~0.01, §15)."""
 KNUCKLE_ARMATURE = 0.002
 """[kg m²] knuckle hinge armature (linkage inertia)."""
+LINK_BODY_MASS = 0.05
+"""[kg] each of the two linkage bodies (steering axis, differential carrier); their inertia is in the
+joints' armature."""
+DIFF_SOLREF = (0.005, 1.0)
+"""Open-differential constraint: time constant [s], damping ratio."""
+DIFF_SOLIMP = (0.99, 0.999, 0.001)
+"""Open-differential constraint impedance: the carrier stays within ~0.3 mrad of the wheels' mean at the
+full 40 A (the default 0.9–0.95 lets it wind up by 1.5 mrad), a stand-in for driveline compliance."""
 BODY_CLEARANCE = 0.15
 """[m] underside of the chassis box above the ground."""
 EQUALITY_SOLREF = (0.005, 1.0)
@@ -80,18 +94,10 @@ WHEEL_SOLREF = (0.01, 1.0)
 ACKERMANN_FIT_TOL_DEG = 0.1
 """[deg] refuse a geometry whose quartic Ackermann fit is worse than this."""
 
-_EMPTY_PREFIX = "Attaching a spec with an empty prefix"
+install_mujoco_hook()
 
-
-def _mujoco_warning(message: str) -> None:
-    """MuJoCo's warning hook: the robot is attached without a prefix on purpose (its names stay spr/...),
-    so that one warning is dropped; any other is printed as MuJoCo would."""
-    if not message.startswith(_EMPTY_PREFIX):
-        sys.stderr.write(f"WARNING: {message}\n")
-
-
-if mujoco.get_mju_user_warning() is None:  # keep a hook the host program set
-    mujoco.set_mju_user_warning(_mujoco_warning)
+NAME_PREFIX = "spr/"
+"""Every element of the robot is named ``spr/...``."""
 
 _CAM_FROM_OPTICAL = np.diag([1.0, -1.0, -1.0])  # MuJoCo camera frame (x right, y up, z back) vs optical
 
@@ -150,9 +156,12 @@ def camera_rotation(mount: Mount) -> np.ndarray:
     return mount.rotation @ R_BODY_FROM_OPTICAL @ _CAM_FROM_OPTICAL
 
 
-def robot_xml(cfg: RobotConfig) -> str:
+def robot_xml(cfg: RobotConfig, prefix: str = NAME_PREFIX) -> str:
     """The robot alone as MJCF text (a ``<mujoco>`` document with worldbody, tendon, equality,
-    actuator and sensor sections); deterministic for a given config."""
+    actuator and sensor sections); deterministic for a given config. Every name starts with ``prefix``:
+    the standalone ``robot.xml`` keeps ``spr/``; :func:`attach_robot` asks for bare names and attaches them
+    under the prefix."""
+    p = prefix
     g, dr, st, sen = cfg.geometry, cfg.drive, cfg.steering, cfg.sensors
     L, W, r, w = g.wheelbase, g.track, g.tire_radius, g.tire_width
     cl, cr, worst = ackermann_polycoef(L, W, g.max_steer)
@@ -162,13 +171,15 @@ def robot_xml(cfg: RobotConfig) -> str:
             f"{ACKERMANN_FIT_TOL_DEG} deg for max_steer_deg={g.max_steer_deg}"
         )
     grav = 9.81
-    n_small = 4 * WHEEL_MASS + 2 * KNUCKLE_MASS + 0.05
+    # the bodies below the chassis, (mass [kg], x [m]), all on the axle height r
+    small = [(2 * WHEEL_MASS + LINK_BODY_MASS, 0.0), (2 * WHEEL_MASS + 2 * KNUCKLE_MASS + LINK_BODY_MASS, L)]
+    n_small = sum(mk for mk, _ in small)
     m_chassis = g.mass - n_small
     if m_chassis <= 1.0:
         raise ConfigError(f"geometry.mass: {g.mass} kg is too light for wheels and knuckles ({n_small} kg)")
     # chassis inertial chosen so the whole robot's COM sits at (L/2, 0, com_height)
-    z_c = (g.mass * g.com_height - (4 * WHEEL_MASS + 2 * KNUCKLE_MASS) * r) / m_chassis
-    x_c = (g.mass * L / 2 - (2 * WHEEL_MASS + 2 * KNUCKLE_MASS) * L - 0.05 * L) / m_chassis
+    z_c = (g.mass * g.com_height - n_small * r) / m_chassis
+    x_c = (g.mass * L / 2 - sum(mk * xk for mk, xk in small)) / m_chassis
     bl, bw, bh = g.body_length, g.body_width, g.height - BODY_CLEARANCE
     ixx = m_chassis * (bw**2 + bh**2) / 12.0
     iyy = m_chassis * (bl**2 + bh**2) / 12.0
@@ -182,15 +193,15 @@ def robot_xml(cfg: RobotConfig) -> str:
 
     def wheel(name: str, pos, extra_joint: str = "") -> str:
         return (
-            f'<body name="spr/wheel_{name}" pos="{_v(pos)}">\n'
-            f'  <joint name="spr/wheel_{name}" type="hinge" axis="0 1 0" frictionloss="{_f(roll_torque)}"'
+            f'<body name="{p}wheel_{name}" pos="{_v(pos)}">\n'
+            f'  <joint name="{p}wheel_{name}" type="hinge" axis="0 1 0" frictionloss="{_f(roll_torque)}"'
             f' damping="0.01"{extra_joint}/>\n'
-            f'  <geom name="spr/wheel_{name}" type="ellipsoid" size="{_f(r)} {_f(w / 2)} {_f(r)}"'
+            f'  <geom name="{p}wheel_{name}" type="ellipsoid" size="{_f(r)} {_f(w / 2)} {_f(r)}"'
             f' mass="{_f(WHEEL_MASS)}" contype="1" conaffinity="0" condim="3" priority="1"'
             f' friction="{friction}" solref="{_v(WHEEL_SOLREF)}" group="3" rgba="0.1 0.1 0.1 1"/>\n'
-            f'  <geom name="spr/tyre_{name}" type="cylinder" size="{_f(r)} {_f(w / 2)}" zaxis="0 1 0"'
+            f'  <geom name="{p}tyre_{name}" type="cylinder" size="{_f(r)} {_f(w / 2)}" zaxis="0 1 0"'
             f' contype="0" conaffinity="0" mass="0" group="2" rgba="0.1 0.1 0.1 1"/>\n'
-            f'  <geom name="spr/hub_{name}" type="box" size="{_f(r * 0.6)} {_f(w / 2 + 0.002)} {_f(r * 0.08)}"'
+            f'  <geom name="{p}hub_{name}" type="box" size="{_f(r * 0.6)} {_f(w / 2 + 0.002)} {_f(r * 0.08)}"'
             f' contype="0" conaffinity="0" mass="0" group="2" rgba="0.7 0.7 0.7 1"/>\n'
             f"</body>"
         )
@@ -199,9 +210,9 @@ def robot_xml(cfg: RobotConfig) -> str:
         inner = wheel(side, (0.0, 0.0, 0.0))
         inner = "\n".join("  " + ln for ln in inner.splitlines())
         return (
-            f'<body name="spr/knuckle_{side}" pos="{_v((L, y, r))}">\n'
+            f'<body name="{p}knuckle_{side}" pos="{_v((L, y, r))}">\n'
             f'  <inertial pos="0 0 0" mass="{_f(KNUCKLE_MASS)}" diaginertia="0.004 0.004 0.004"/>\n'
-            f'  <joint name="spr/knuckle_{side}" type="hinge" axis="0 0 1" armature="{_f(KNUCKLE_ARMATURE)}"'
+            f'  <joint name="{p}knuckle_{side}" type="hinge" axis="0 0 1" armature="{_f(KNUCKLE_ARMATURE)}"'
             f' damping="0.05"/>\n'
             f"{inner}\n"
             f"</body>"
@@ -210,7 +221,7 @@ def robot_xml(cfg: RobotConfig) -> str:
     sites = []
     for name, mc in (("imu", sen.imu.mount), ("lidar", sen.lidar.mount), ("lrf", sen.lrf.mount), ("gnss", sen.gnss.mount)):
         sites.append(
-            f'<site name="spr/{name}" {_pose_attrs(mc.to_mount())} size="0.02" type="box" group="3"'
+            f'<site name="{p}{name}" {_pose_attrs(mc.to_mount())} size="0.02" type="box" group="3"'
             f' rgba="0.9 0.3 0.1 1"/>'
         )
     cams = []
@@ -218,23 +229,27 @@ def robot_xml(cfg: RobotConfig) -> str:
         mnt = c.mount.to_mount()
         fovy = math.degrees(c.intrinsics().vfov)
         cams.append(
-            f'<camera name="spr/camera_{c.name}" mode="fixed" {_pose_attrs(mnt, camera_rotation(mnt))}'
+            f'<camera name="{p}camera_{c.name}" mode="fixed" {_pose_attrs(mnt, camera_rotation(mnt))}'
             f' fovy="{_f(fovy)}" resolution="{c.width} {c.height}"/>'
         )
 
     chassis_inner = "\n".join(
         [
-            '<freejoint name="spr/root"/>',
+            f'<freejoint name="{p}root"/>',
             f'<inertial pos="{_v((x_c, 0.0, z_c))}" mass="{_f(m_chassis)}" diaginertia="{_v((ixx, iyy, izz))}"/>',
-            f'<geom name="spr/body" type="box" pos="{_v(box_c)}" size="{_v((bl / 2, bw / 2, bh / 2))}"'
+            f'<geom name="{p}body" type="box" pos="{_v(box_c)}" size="{_v((bl / 2, bw / 2, bh / 2))}"'
             f' contype="1" conaffinity="2" condim="3" mass="0" group="2" rgba="0.85 0.85 0.9 1"/>',
             *sites,
             *cams,
             wheel("rl", (0.0, W / 2, r)),
             wheel("rr", (0.0, -W / 2, r)),
-            f'<body name="spr/steer" pos="{_v((L, 0.0, r))}">',
-            '  <inertial pos="0 0 0" mass="0.05" diaginertia="1e-05 1e-05 1e-05"/>',
-            f'  <joint name="spr/steer" type="hinge" axis="0 0 1" range="{_f(-maxs)} {_f(maxs)}"'
+            f'<body name="{p}diff" pos="{_v((0.0, 0.0, r))}">',
+            f'  <inertial pos="0 0 0" mass="{_f(LINK_BODY_MASS)}" diaginertia="1e-05 1e-05 1e-05"/>',
+            f'  <joint name="{p}diff" type="hinge" axis="0 1 0" armature="{_f(dr.motor_inertia * dr.gear_ratio**2)}"/>',
+            "</body>",
+            f'<body name="{p}steer" pos="{_v((L, 0.0, r))}">',
+            f'  <inertial pos="0 0 0" mass="{_f(LINK_BODY_MASS)}" diaginertia="1e-05 1e-05 1e-05"/>',
+            f'  <joint name="{p}steer" type="hinge" axis="0 0 1" range="{_f(-maxs)} {_f(maxs)}"'
             f' armature="{_f(STEER_ARMATURE)}" damping="{_f(st.damping)}"/>',
             "</body>",
             knuckle("fl", W / 2),
@@ -245,35 +260,42 @@ def robot_xml(cfg: RobotConfig) -> str:
     return f"""<mujoco model="{cfg.name}">
   <!-- Generated by sim/robot_model.py from robot.config.RobotConfig; do not edit by hand. -->
   <worldbody>
-    <body name="spr/chassis" pos="0 0 0">
+    <body name="{p}chassis" pos="0 0 0">
 {chassis_inner}
     </body>
   </worldbody>
   <tendon>
-    <fixed name="spr/rear_diff" armature="{_f(dr.motor_inertia * dr.gear_ratio**2)}">
-      <joint joint="spr/wheel_rl" coef="0.5"/>
-      <joint joint="spr/wheel_rr" coef="0.5"/>
+    <fixed name="{p}diff_balance">
+      <joint joint="{p}diff" coef="1"/>
+      <joint joint="{p}wheel_rl" coef="-0.5"/>
+      <joint joint="{p}wheel_rr" coef="-0.5"/>
     </fixed>
   </tendon>
   <equality>
-    <joint name="spr/ackermann_fl" joint1="spr/knuckle_fl" joint2="spr/steer" polycoef="{_v(cl)}" solref="{_v(EQUALITY_SOLREF)}"/>
-    <joint name="spr/ackermann_fr" joint1="spr/knuckle_fr" joint2="spr/steer" polycoef="{_v(cr)}" solref="{_v(EQUALITY_SOLREF)}"/>
+    <tendon name="{p}open_diff" tendon1="{p}diff_balance" solref="{_v(DIFF_SOLREF)}" solimp="{_v(DIFF_SOLIMP)}"/>
+    <joint name="{p}ackermann_fl" joint1="{p}knuckle_fl" joint2="{p}steer" polycoef="{_v(cl)}" solref="{_v(EQUALITY_SOLREF)}"/>
+    <joint name="{p}ackermann_fr" joint1="{p}knuckle_fr" joint2="{p}steer" polycoef="{_v(cr)}" solref="{_v(EQUALITY_SOLREF)}"/>
   </equality>
   <actuator>
-    <general name="spr/drive" tendon="spr/rear_diff" gainprm="{_f(kt_g)}" ctrlrange="{_f(-dr.max_current_a)} {_f(dr.max_current_a)}"/>
-    <general name="spr/steer_motor" joint="spr/steer" gainprm="{_f(st.motor_stall_torque)}" biastype="affine" biasprm="0 0 {_f(-st.motor_stall_torque / w_nl_steer)}" ctrlrange="-1 1"/>
+    <general name="{p}drive" joint="{p}diff" gainprm="{_f(kt_g)}" ctrlrange="{_f(-dr.max_current_a)} {_f(dr.max_current_a)}"/>
+    <general name="{p}steer_motor" joint="{p}steer" gainprm="{_f(st.motor_stall_torque)}" biastype="affine" biasprm="0 0 {_f(-st.motor_stall_torque / w_nl_steer)}" ctrlrange="-1 1"/>
   </actuator>
   <sensor>
-    <gyro name="spr/imu_gyro" site="spr/imu"/>
-    <accelerometer name="spr/imu_accel" site="spr/imu"/>
+    <gyro name="{p}imu_gyro" site="{p}imu"/>
+    <accelerometer name="{p}imu_accel" site="{p}imu"/>
   </sensor>
 </mujoco>
 """
 
 
-def robot_spec(cfg: RobotConfig) -> mujoco.MjSpec:
-    """The robot alone as an MjSpec; worlds attach it without a prefix so names stay ``spr/...``."""
-    return mujoco.MjSpec.from_string(robot_xml(cfg))
+def robot_spec(cfg: RobotConfig, prefix: str = NAME_PREFIX) -> mujoco.MjSpec:
+    """The robot alone as an MjSpec, every name starting with ``prefix``."""
+    return mujoco.MjSpec.from_string(robot_xml(cfg, prefix))
+
+
+def attach_robot(spec: mujoco.MjSpec, cfg: RobotConfig, frame: mujoco.MjsFrame) -> None:
+    """Attach the robot to ``spec`` at ``frame``, its names under ``spr/`` (the idiom every world uses)."""
+    spec.attach(robot_spec(cfg, prefix=""), prefix=NAME_PREFIX, frame=frame)
 
 
 PHYSICS_DT = 0.002
@@ -303,7 +325,7 @@ def scene_xml() -> str:
 
 
 def flat_scene_spec(cfg: RobotConfig, physics_dt: float = PHYSICS_DT) -> mujoco.MjSpec:
-    """Ground + light with ``robot_spec(cfg)`` attached at the origin (the same idiom worlds use)."""
+    """Ground + light with the robot attached at the origin (:func:`attach_robot`, as worlds do)."""
     spec = mujoco.MjSpec()
     spec.modelname = "spr_flat"
     spec.option.timestep = physics_dt
@@ -312,10 +334,7 @@ def flat_scene_spec(cfg: RobotConfig, physics_dt: float = PHYSICS_DT) -> mujoco.
     spec.worldbody.add_geom(
         name="static/ground/0", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[100, 100, 0.1], rgba=[0.34, 0.34, 0.35, 1]
     )
-    frame = spec.worldbody.add_frame()
-    with warnings.catch_warnings():  # MuJoCo warns that an empty prefix may hinder saving; names must stay spr/
-        warnings.simplefilter("ignore", UserWarning)
-        spec.attach(robot_spec(cfg), prefix="", frame=frame)
+    attach_robot(spec, cfg, spec.worldbody.add_frame())
     return spec
 
 

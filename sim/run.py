@@ -64,7 +64,6 @@ def simulate(scenario: Scenario, recorder=None, progress=None, frame_hook=None, 
     from sim.backend import SimRobot
     from sim.commands.world import build_world
     from sim.sensors.factory import make_sensors
-    from sim.world import compile_world
 
     rec = recorder or NullRecorder()
     if lot is None:
@@ -75,7 +74,7 @@ def simulate(scenario: Scenario, recorder=None, progress=None, frame_hook=None, 
 
         _, app_rng = scenario.rngs()  # the same ground texture and stains for every patrol of a lot
         spec = world_spec(lot, resolve_appearance(scenario.appearance, lot, app_rng), scenario.robot)
-    model = compile_world(spec)
+    model = spec.compile()
     cfg = scenario.robot
     noise_seed = [scenario.seed, 7] + ([] if seed_offset is None else [seed_offset])
     backend_rng, sensor_rng = np.random.default_rng(noise_seed).spawn(2)

@@ -34,7 +34,6 @@ from __future__ import annotations
 import csv
 import itertools
 import math
-import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -179,9 +178,7 @@ def run_trial(cfg: RobotConfig, plan: TestPlan, seed: int = 0) -> Trace:
     from sim.robot_model import PHYSICS_DT, flat_scene_spec
 
     cfg = _test_config(cfg)
-    with warnings.catch_warnings():  # the empty attach prefix is intended (names stay spr/...)
-        warnings.simplefilter("ignore", UserWarning)
-        model = flat_scene_spec(cfg, PHYSICS_DT).compile()
+    model = flat_scene_spec(cfg, PHYSICS_DT).compile()
     robot = SimRobot(model, cfg, np.random.default_rng(seed), physics_dt=PHYSICS_DT)
     ll = LowLevelController(cfg)
     dur = plan.duration

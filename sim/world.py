@@ -1,12 +1,12 @@
 """Lot + RobotConfig → MuJoCo world (an ``MjSpec``, and a self-contained ``world.xml`` on disk).
 
-Names (TEAM.md): ground ``static/ground/0``; markings ``marking/<id>``, or ``marking/<id>/<k>`` for the
+Names: ground ``static/ground/0``; markings ``marking/<id>``, or ``marking/<id>/<k>`` for the
 pieces of a line split by wear gaps (k = 0… from p0 to p1; all pieces on the GT centre line, the first
 starting at p0 and the last ending at p1); vehicle bodies ``vehicle/<id>`` (body frame = footprint centre
 on the ground, x along the vehicle) with geoms ``vehicle/<id>/body`` (the full footprint box),
 ``vehicle/<id>/cabin`` and plates ``vehicle/<id>/plate/front`` / ``vehicle/<id>/plate/back``; structure
 ``static/<kind>/<id>`` (trees add ``static/tree/<id>/crown``); the sun ``static/sun``. The robot is
-attached from ``sim.robot_model.robot_spec`` without a prefix, so its names stay ``spr/...``.
+attached by ``sim.robot_model.attach_robot`` under ``spr/...``.
 
 Markings are visual only (contype = conaffinity = 0) and alone in geom group ``MARKING_GROUP``, thin
 boxes whose top is ``MARKING_TOP`` above the ground. A ground texture, when the appearance has one, is the PNG asset ``asphalt.png`` (written beside
@@ -16,7 +16,6 @@ boxes whose top is ``MARKING_TOP`` above the ground. A ground texture, when the 
 from __future__ import annotations
 
 import math
-import warnings
 from pathlib import Path
 
 import mujoco
@@ -114,12 +113,9 @@ def world_spec(lot: Lot, appearance: Appearance, robot: RobotConfig | None = Non
     _add_statics(spec, lot)
     _add_vehicles(spec, lot)
     if robot is not None:
-        from sim.robot_model import robot_spec
+        from sim.robot_model import attach_robot
 
-        frame = spec.worldbody.add_frame(pos=[_r(lot.start.x), _r(lot.start.y), 0.0], quat=_quat_z(lot.start.yaw))
-        with warnings.catch_warnings():
-            warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
-            spec.attach(robot_spec(robot), prefix="", frame=frame)
+        attach_robot(spec, robot, spec.worldbody.add_frame(pos=[_r(lot.start.x), _r(lot.start.y), 0.0], quat=_quat_z(lot.start.yaw)))
     return spec
 
 
@@ -220,18 +216,5 @@ def write_world(folder: str | Path, spec: mujoco.MjSpec) -> Path:
     folder = Path(folder)
     for name, data in (spec.assets or {}).items():
         atomic_write_bytes(folder / name, data)
-    return atomic_write_text(folder / "world.xml", world_xml(spec))
+    return atomic_write_text(folder / "world.xml", spec.to_xml())
 
-
-def world_xml(spec: mujoco.MjSpec) -> str:
-    """``spec.to_xml()`` without the empty-prefix attach warning (the robot's names are meant to stay)."""
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
-        return spec.to_xml()
-
-
-def compile_world(spec: mujoco.MjSpec) -> mujoco.MjModel:
-    """``spec.compile()`` without the empty-prefix attach warning."""
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
-        return spec.compile()

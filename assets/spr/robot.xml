@@ -3,7 +3,7 @@
   <worldbody>
     <body name="spr/chassis" pos="0 0 0">
       <freejoint name="spr/root"/>
-      <inertial pos="0.413528637 0 0.37235023" mass="75.95" diaginertia="6.37283792 14.6798692 11.4716146"/>
+      <inertial pos="0.413801054 0 0.37229249" mass="75.9" diaginertia="6.3686425 14.670205 11.4640625"/>
       <geom name="spr/body" type="box" pos="0.425 0 0.585" size="0.625 0.25 0.435" contype="1" conaffinity="2" condim="3" mass="0" group="2" rgba="0.85 0.85 0.9 1"/>
       <site name="spr/imu" pos="0.4 0 0.4" quat="1 0 0 0" size="0.02" type="box" group="3" rgba="0.9 0.3 0.1 1"/>
       <site name="spr/lidar" pos="0.6 0 1.08" quat="1 0 0 0" size="0.02" type="box" group="3" rgba="0.9 0.3 0.1 1"/>
@@ -21,6 +21,10 @@
         <geom name="spr/wheel_rr" type="ellipsoid" size="0.23 0.045 0.23" mass="3" contype="1" conaffinity="0" condim="3" priority="1" friction="1 0.005 0.0001" solref="0.01 1" group="3" rgba="0.1 0.1 0.1 1"/>
         <geom name="spr/tyre_rr" type="cylinder" size="0.23 0.045" zaxis="0 1 0" contype="0" conaffinity="0" mass="0" group="2" rgba="0.1 0.1 0.1 1"/>
         <geom name="spr/hub_rr" type="box" size="0.138 0.047 0.0184" contype="0" conaffinity="0" mass="0" group="2" rgba="0.7 0.7 0.7 1"/>
+      </body>
+      <body name="spr/diff" pos="0 0 0.23">
+        <inertial pos="0 0 0" mass="0.05" diaginertia="1e-05 1e-05 1e-05"/>
+        <joint name="spr/diff" type="hinge" axis="0 1 0" armature="0.1936"/>
       </body>
       <body name="spr/steer" pos="0.85 0 0.23">
         <inertial pos="0 0 0" mass="0.05" diaginertia="1e-05 1e-05 1e-05"/>
@@ -49,17 +53,19 @@
     </body>
   </worldbody>
   <tendon>
-    <fixed name="spr/rear_diff" armature="0.1936">
-      <joint joint="spr/wheel_rl" coef="0.5"/>
-      <joint joint="spr/wheel_rr" coef="0.5"/>
+    <fixed name="spr/diff_balance">
+      <joint joint="spr/diff" coef="1"/>
+      <joint joint="spr/wheel_rl" coef="-0.5"/>
+      <joint joint="spr/wheel_rr" coef="-0.5"/>
     </fixed>
   </tendon>
   <equality>
+    <tendon name="spr/open_diff" tendon1="spr/diff_balance" solref="0.005 1" solimp="0.99 0.999 0.001"/>
     <joint name="spr/ackermann_fl" joint1="spr/knuckle_fl" joint2="spr/steer" polycoef="0 1.00352343 0.346265862 0.0752986564 -0.0964536089" solref="0.005 1"/>
     <joint name="spr/ackermann_fr" joint1="spr/knuckle_fr" joint2="spr/steer" polycoef="0 1.00352343 -0.346265862 0.0752986564 0.0964536089" solref="0.005 1"/>
   </equality>
   <actuator>
-    <general name="spr/drive" tendon="spr/rear_diff" gainprm="2.42" ctrlrange="-40 40"/>
+    <general name="spr/drive" joint="spr/diff" gainprm="2.42" ctrlrange="-40 40"/>
     <general name="spr/steer_motor" joint="spr/steer" gainprm="6" biastype="affine" biasprm="0 0 -2.86478898" ctrlrange="-1 1"/>
   </actuator>
   <sensor>

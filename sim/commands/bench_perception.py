@@ -4,9 +4,10 @@ classical segmenter and the CNN with 1 and 2 onnxruntime threads; OpenCV limited
 
 from __future__ import annotations
 
-import json
 
 import typer
+
+from sim.streams import emit_json, machine_readable
 
 
 def bench_frames(n: int, seed: int = 0):
@@ -74,6 +75,7 @@ def bench_pipeline(segmenter, frames, repeats: int) -> dict:
 
 def register(cli) -> None:
     @cli.bench.command("perception")
+    @machine_readable()
     def bench_perception(
         as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
         frames: int = typer.Option(6, "--frames", min=1, help="rendered frames to cycle through"),
@@ -105,7 +107,7 @@ def register(cli) -> None:
                   "load_average_1min": round(os.getloadavg()[0], 2), "model": path, "latency_ms": runs,
                   "targets_ms": {"total": 30.0, "segment(cnn)": 15.0, "ipm": 1.0, "hough": 5.0}}
         if as_json:
-            typer.echo(json.dumps(result))
+            emit_json(result)
             return
         from rich.console import Console
         from rich.table import Table

@@ -4,11 +4,12 @@ size (10² … 10⁵ segments, log-log slope). A table, or one JSON object with 
 
 from __future__ import annotations
 
-import json
 import time
 from typing import Optional
 
 import typer
+
+from sim.streams import emit_json, machine_readable
 
 
 def bench_patrol(scenario_name: Optional[str], seconds: float, segmenter: Optional[str]) -> dict:
@@ -40,6 +41,7 @@ def bench_patrol(scenario_name: Optional[str], seconds: float, segmenter: Option
 
 def register(cli) -> None:
     @cli.bench.command("run")
+    @machine_readable("json_out")
     def bench_run(
         scenario: Optional[str] = typer.Argument(None, help="scenario (default: the built-in lot)"),
         seconds: float = typer.Option(60.0, "--seconds", help="sim seconds of patrol to time"),
@@ -54,7 +56,7 @@ def register(cli) -> None:
         if not skip_map:
             out["line_map"] = bench_line_map()
         if json_out:
-            typer.echo(json.dumps(out))
+            emit_json(out)
             return
         from rich.console import Console
         from rich.table import Table

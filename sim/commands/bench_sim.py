@@ -6,11 +6,12 @@ scenario's lot ('hard' appearance, which casts shadows): per camera RGB render w
 
 from __future__ import annotations
 
-import json
 import os
 import time
 
 import typer
+
+from sim.streams import emit_json, machine_readable
 
 
 def physics_steps_per_s(physics_dt: float, steps: int) -> tuple[float, float]:
@@ -64,11 +65,10 @@ def default_world(overrides: dict | None = None):
     with optional dotted ``overrides`` (e.g. ``{"appearance.preset": "hard"}``)."""
     from sim.commands.world import build_world
     from sim.scenario import load_scenario
-    from sim.world import compile_world
 
     scenario = load_scenario(None, overrides or {})
     _, _, spec = build_world(scenario)
-    return compile_world(spec), scenario.robot
+    return spec.compile(), scenario.robot
 
 
 def sensor_timings(repeats: int) -> dict:
@@ -129,6 +129,7 @@ def gl_renderer() -> str:
 
 def register(cli) -> None:
     @cli.bench.command("sim")
+    @machine_readable()
     def bench_sim(
         as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
         steps: int = typer.Option(50_000, "--steps", min=1000, help="physics steps to time"),
@@ -165,7 +166,7 @@ def register(cli) -> None:
             result["all_sensors_real_time_factor"] = round(rtf_s, 3)
             result["all_sensors_real_time_factor_cpu"] = round(rtf_s_cpu, 3)
         if as_json:
-            typer.echo(json.dumps(result))
+            emit_json(result)
             return
         from rich.console import Console
         from rich.table import Table

@@ -4,10 +4,11 @@ plot). Tables by default, one JSON object on stdout with ``--json`` (DESIGN.md Â
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import typer
+
+from sim.streams import emit_json, machine_readable
 
 from sim.report import fmt
 
@@ -109,6 +110,7 @@ def print_pitch(r: dict, png: Path | None) -> None:
 
 def register(cli) -> None:
     @cli.eval.command("perception")
+    @machine_readable()
     def eval_perception(
         appearance: str = typer.Option("default", "--appearance", help="default | hard"),
         frames: int = typer.Option(60, "--frames", min=1, help="camera images to score"),
@@ -135,11 +137,12 @@ def register(cli) -> None:
             except ValueError as err:  # e.g. an unreadable ONNX model
                 fail(str(err))
         if as_json:
-            typer.echo(json.dumps(r))
+            emit_json(r)
         else:
             print_perception(r)
 
     @cli.eval.command("ipm-pitch")
+    @machine_readable()
     def eval_ipm_pitch(
         frames: int = typer.Option(20, "--frames", min=1, help="rendered camera images"),
         seed: int = typer.Option(0, "--seed"),
@@ -168,6 +171,6 @@ def register(cli) -> None:
         plot_ipm_pitch(r, out)
         r["plot"] = str(out)
         if as_json:
-            typer.echo(json.dumps(r))
+            emit_json(r)
         else:
             print_pitch(r, out)

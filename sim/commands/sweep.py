@@ -8,6 +8,8 @@ from typing import Optional
 
 import typer
 
+from sim.streams import emit_json, machine_readable
+
 
 def _run(file: Path, out: Path, workers: Optional[int], backend: str, address: Optional[str], retry_failed: bool) -> None:
     from rich.console import Console
@@ -82,6 +84,7 @@ def register(cli) -> None:
         _run(Path(file), out, workers, backend, address, retry_failed)
 
     @cli.bench.command("sweep")
+    @machine_readable("json_out")
     def bench_cmd(
         runs: int = typer.Option(6, min=2, max=1000, help="runs per measurement"),
         job: str = typer.Option("drive", help="job of the benchmark sweep (drive, tune or run)"),
@@ -91,7 +94,6 @@ def register(cli) -> None:
         json_out: bool = typer.Option(False, "--json", help="print one JSON object"),
     ) -> None:
         """Scaling efficiency speedup(n)/n at 1 and 2 workers, Ray vs local throughput, per-run overhead."""
-        import json
 
         from rich.console import Console
         from rich.table import Table
@@ -100,7 +102,7 @@ def register(cli) -> None:
 
         res = bench_sweep(runs=runs, job=job, seconds=seconds, with_ray=ray, rounds=rounds)
         if json_out:
-            typer.echo(json.dumps(res))
+            emit_json(res)
             return
         table = Table(title=f"spr bench sweep ({res['runs']} {res['job']} runs per measurement, {res['rounds']} rounds)")
         table.add_column("figure")

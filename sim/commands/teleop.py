@@ -87,7 +87,6 @@ def register(cli) -> None:
         import select
         import termios
         import tty
-        import warnings
 
         import numpy as np
 
@@ -100,20 +99,18 @@ def register(cli) -> None:
         s = cfg.sensors
         cfg = cfg.model_copy(update={"sensors": s.model_copy(update={
             "cameras": (), "lrf": s.lrf.model_copy(update={"enabled": False})})})
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            if lot:
-                from sim.appearance import AppearanceParams, resolve_appearance
-                from sim.lot import LotParams, generate_lot
-                from sim.world import world_spec
+        if lot:
+            from sim.appearance import AppearanceParams, resolve_appearance
+            from sim.lot import LotParams, generate_lot
+            from sim.world import world_spec
 
-                the_lot = generate_lot(LotParams(), np.random.default_rng(seed))
-                app = resolve_appearance(AppearanceParams(), the_lot, np.random.default_rng(seed))
-                model = world_spec(the_lot, app, cfg).compile()
-            else:
-                from sim.robot_model import flat_scene_spec
+            the_lot = generate_lot(LotParams(), np.random.default_rng(seed))
+            app = resolve_appearance(AppearanceParams(), the_lot, np.random.default_rng(seed))
+            model = world_spec(the_lot, app, cfg).compile()
+        else:
+            from sim.robot_model import flat_scene_spec
 
-                model = flat_scene_spec(cfg).compile()
+            model = flat_scene_spec(cfg).compile()
         from sim.sensors.factory import make_sensors
 
         rng = np.random.default_rng(seed)

@@ -12,7 +12,7 @@ def build_world(scenario):
     """(lot, appearance, spec) of a scenario; raises ConfigError before anything is written."""
     from sim.appearance import resolve_appearance
     from sim.lot import generate_lot
-    from sim.world import compile_world, world_spec
+    from sim.world import world_spec
 
     lot_rng, app_rng = scenario.rngs()
     if scenario.layout_file:
@@ -23,7 +23,7 @@ def build_world(scenario):
         lot = generate_lot(scenario.lot, lot_rng)
     appearance = resolve_appearance(scenario.appearance, lot, app_rng)
     spec = world_spec(lot, appearance, scenario.robot)
-    compile_world(spec)  # fail here, not in the user's loader
+    spec.compile()  # fail here, not in the user's loader
     return lot, appearance, spec
 
 
@@ -36,9 +36,8 @@ def render_start_views(spec, scenario, lot) -> dict[str, bytes]:
     from perception.anonymize import Anonymizer
     from sim.backend import SimRobot
     from sim.sensors.factory import make_sensors
-    from sim.world import compile_world
 
-    model = compile_world(spec)
+    model = spec.compile()
     rng_backend, rng_sensors = np.random.default_rng([scenario.seed, 11]).spawn(2)
     cams = [s for s in make_sensors(model, scenario.robot, rng_sensors) if s.field == "cameras"]
     robot = SimRobot(model, scenario.robot, rng_backend, (scenario.origin.lat, scenario.origin.lon),
@@ -81,7 +80,6 @@ def register(cli) -> None:
         from sim.outputs import atomic_write_bytes, check_output_dir
         from sim.scenario import load_scenario, resolve_path
         from sim.topview import top_png
-        from sim.world import world_xml
 
         overrides: dict = {}
         if seed is not None:
@@ -105,7 +103,7 @@ def register(cli) -> None:
         proj = LocalProjection(sc.origin.lat, sc.origin.lon)
         # everything is computed before the first byte is written
         files: dict[str, bytes] = {name: data for name, data in (spec.assets or {}).items()}
-        files["world.xml"] = world_xml(spec).encode()
+        files["world.xml"] = spec.to_xml().encode()
         files["groundtruth.geojson"] = groundtruth_text(lot, proj).encode()
         files["route.json"] = route_text(lot).encode()
         if sc.layout_file:

@@ -58,7 +58,7 @@ def test_cli_rejects_a_bad_scenario_before_running(tmp_path, body, field):
     r = subprocess.run([sys.executable, "-m", "sim.cli", "world", str(sc), "--out", str(tmp_path / "o")],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2, r.stderr
-    lines = [ln for ln in r.stderr.strip().splitlines() if "empty prefix" not in ln and ln.strip()]
+    lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and field in lines[0]
     assert not (tmp_path / "o").exists()
 

@@ -154,7 +154,7 @@ def test_gnss_outage_and_encoder_counts():
     assert fixes and not any(0.5 <= t < 1.5 for t in fixes) and any(t >= 1.5 for t in fixes)
     assert counts[-1] > counts[0] and all(isinstance(c, int) for c in counts)
     s = r.ground_truth()
-    motor_angle = 22.0 * 0.5 * (r.data.qpos[r._q["wheel_rl"]] + r.data.qpos[r._q["wheel_rr"]])
+    motor_angle = 22.0 * r.data.qpos[r.model.joint("spr/diff").qposadr[0]]  # the encoder sits on the motor
     assert counts[-1] == math.floor(motor_angle / (2 * math.pi) * 16384)
     assert s.speed > 0.5
 

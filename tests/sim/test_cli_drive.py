@@ -14,7 +14,7 @@ def test_drive_writes_trajectory_csv_and_png(tmp_path):
     out = tmp_path / "run"
     res = runner.invoke(app, ["drive", "--speed", "1.0", "--steer-deg", "20", "--seconds", "3", "--out", str(out)])
     assert res.exit_code == 0, res.output
-    rows = list(csv.DictReader((out / "trajectory.csv").open()))
+    rows = list(csv.DictReader((out / "trajectory.csv").read_text().splitlines()))
     assert list(rows[0]) == ["t", "x", "y", "yaw", "speed", "steer", "wheel_angle_fl", "wheel_angle_fr",
                              "encoder_counts", "encoder_rpm", "steering_encoder", "drive_current_a", "steering_pwm"]
     assert len(rows) == 151 and float(rows[-1]["t"]) == pytest.approx(3.0)
@@ -44,6 +44,6 @@ def test_drive_rejects_a_bad_config_file(tmp_path):
 def test_bench_sim_json(tmp_path):
     res = runner.invoke(app, ["bench", "sim", "--json", "--steps", "2000", "--sim-seconds", "0.5"])
     assert res.exit_code == 0, res.output
-    data = json.loads(res.output.strip().splitlines()[-1])
+    data = json.loads(res.stdout)  # the whole of stdout (tests/sim/test_streams.py runs it in a process)
     assert data["physics_steps_per_s"] > 0 and data["physics_real_time_factor"] > 0
     assert "gl_renderer" in data

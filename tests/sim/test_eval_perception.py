@@ -149,7 +149,7 @@ def test_mujoco_camera_ground_points_land_where_ipm_says_within_1cm_up_to_8m():
     from sim.eval_perception import eval_cameras
     from sim.lot import generate_lot
     from sim.sensors.camera import CameraSensor
-    from sim.world import compile_world, world_spec
+    from sim.world import world_spec
 
     cams = eval_cameras() + (
         CameraConfig(name="front", mount=MountConfig(x=0.95, y=0.0, z=1.0, pitch_deg=30.0)),
@@ -161,7 +161,7 @@ def test_mujoco_camera_ground_points_land_where_ipm_says_within_1cm_up_to_8m():
     rng = np.random.default_rng(0)
     lot = generate_lot(LotParams(rows=1, spots_per_row=3, occupancy=0.0, buildings=0, lamp_posts=False), rng)
     app = resolve_appearance(AppearanceParams(preset="default"), lot, rng)
-    model = compile_world(world_spec(lot, app, cfg))
+    model = world_spec(lot, app, cfg).compile()
     data = mujoco.MjData(model)
     qa = int(model.jnt_qposadr[model.joint("spr/root").id])
     s = lot.start

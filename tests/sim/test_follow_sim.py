@@ -3,7 +3,6 @@ LowLevelController + SafetyLayer), driven on the TRUE pose."""
 
 from __future__ import annotations
 
-import warnings
 
 import mujoco
 import numpy as np
@@ -31,12 +30,6 @@ def cfg_with(lidar: bool = False) -> RobotConfig:
         "gnss": s.gnss.model_copy(update={"enabled": False}),
     })
     return BASE.model_copy(update={"sensors": sensors})
-
-
-def compile_spec(spec: mujoco.MjSpec) -> mujoco.MjModel:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        return spec.compile()
 
 
 class Contacts:
@@ -94,7 +87,7 @@ def lot_run():
     rng = np.random.default_rng(1)
     lot = generate_lot(LotParams(rows=1, spots_per_row=4), rng)
     app = resolve_appearance(AppearanceParams(), lot, np.random.default_rng(1))
-    model = compile_spec(world_spec(lot, app, cfg))
+    model = world_spec(lot, app, cfg).compile()
     robot = SimRobot(model, cfg, np.random.default_rng(0))
     pc = PatrolConfig(laps=1, follower=FollowerConfig(v_max=1.5))
     drv = PatrolDriver(lot.route, pc, cfg.geometry.wheelbase, cfg.geometry.max_steer)
@@ -131,7 +124,7 @@ def straight_robot(cfg, obstacle_x: float | None = None):
     if obstacle_x is not None:  # a parked-car-sized box on the route (tall enough for the 1.08 m LiDAR)
         spec.worldbody.add_geom(name="vehicle/obstacle/body", type=mujoco.mjtGeom.mjGEOM_BOX,
                                 size=[0.5, 0.8, 0.8], pos=[obstacle_x + 0.5, 0.0, 0.8])
-    model = compile_spec(spec)
+    model = spec.compile()
     sensors = []
     if cfg.sensors.lidar.enabled:
         from sim.sensors.factory import make_sensors

@@ -9,6 +9,7 @@ files are written with the shared schema builders (mapping.geojson), as the run 
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,7 +33,7 @@ def _local(lonlat, lat0, lon0):
 
 
 def _read(path, origin=None):
-    fc = json.loads(open(path).read())
+    fc = json.loads(Path(path).read_text())
     lat0, lon0 = (fc["origin"]["lat"], fc["origin"]["lon"]) if origin is None else origin
     marks, spots = [], []
     for f in fc["features"]:

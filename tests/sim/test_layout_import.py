@@ -137,14 +137,13 @@ def _same_ring(a, b, tol):
 
 def test_hand_layout_imports_compiles_steps_and_ground_truth_matches(tmp_path):
     from sim.groundtruth import groundtruth_collection, layout_collection
-    from sim.world import compile_world
     from mapping import geojson
 
     layout = hand_layout()
     sc = _scenario(tmp_path, layout, extra='[origin]\nlat = 10.0\nlon = 10.0\n')
     assert (sc.origin.lat, sc.origin.lon) == ORIGIN  # the layout's origin is the map origin
     lot, _, spec = _build(sc)
-    model = compile_world(spec)
+    model = spec.compile()
     data = mujoco.MjData(model)
     for _ in range(int(round(0.5 / model.opt.timestep))):
         mujoco.mj_step(model, data)
@@ -231,13 +230,13 @@ def test_round_trip_gives_byte_identical_mjcf():
     from sim.appearance import AppearanceParams, resolve_appearance
     from sim.groundtruth import layout_collection
     from sim.layout_import import lot_from_geojson
-    from sim.world import world_spec, world_xml
+    from sim.world import world_spec
 
     def xml(src, seed):
         lot_rng, app_rng = np.random.default_rng(seed).spawn(2)
         lot = lot_from_geojson(src, LotParams(), lot_rng)
         app = resolve_appearance(AppearanceParams(asphalt_texture=False), lot, app_rng)
-        return lot, world_xml(world_spec(lot, app, None))
+        return lot, world_spec(lot, app, None).to_xml()
 
     texts = []
     for seed in (0, 5):
@@ -356,7 +355,7 @@ def test_generated_lot_layout_round_trips_with_fences_and_trees():
     from sim.groundtruth import layout_collection
     from sim.layout_import import lot_from_geojson
     from sim.lot import generate_lot
-    from sim.world import world_spec, world_xml
+    from sim.world import world_spec
 
     params = LotParams(layout="angled", rows=2, spots_per_row=4, trees=True, buildings=1)
     gen = generate_lot(params, np.random.default_rng(2))
@@ -365,7 +364,7 @@ def test_generated_lot_layout_round_trips_with_fences_and_trees():
     for _ in range(2):
         lot_rng, app_rng = np.random.default_rng(9).spawn(2)
         lot = lot_from_geojson(src, params, lot_rng)
-        texts.append(world_xml(world_spec(lot, resolve_appearance(AppearanceParams(asphalt_texture=False), lot, app_rng))))
+        texts.append(world_spec(lot, resolve_appearance(AppearanceParams(asphalt_texture=False), lot, app_rng)).to_xml())
         src = json.loads(json.dumps(layout_collection(lot, PROJ)))
     assert texts[0] == texts[1]
     kinds = {s.kind for s in lot.statics}

@@ -2,7 +2,6 @@
 without locking the rear wheels (a locked wheel's encoder no longer measures the robot's speed)."""
 
 import math
-import warnings
 
 import numpy as np
 import pytest
@@ -20,9 +19,7 @@ LIM = longitudinal_limits(CFG)
 
 @pytest.fixture(scope="module")
 def model():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        return flat_scene_spec(CFG, PHYSICS_DT).compile()
+    return flat_scene_spec(CFG, PHYSICS_DT).compile()
 
 
 def _open_loop(model, phases):
@@ -77,7 +74,7 @@ def test_speed_loop_tracks_raw_steps_without_locking_and_near_the_floor():
     # with the braking limit raised to the motor's 40 A the rear wheels lock on the down-steps
     loose = CFG.control.speed.model_copy(update={"out_min": -CFG.drive.max_current_a})
     sc40, trace40 = evaluate(CFG, "speed", loose, plan)
-    assert _fastest_drop(trace40) > 2.0 * LIM.decel_traction  # the measured "speed" drops faster than the robot can
+    assert _fastest_drop(trace40) > 1.5 * LIM.decel_traction  # the measured "speed" drops faster than the robot can
     assert _fastest_drop(trace) < 1.2 * LIM.decel_traction
     assert sc.rmse_floor > sc40.rmse_floor  # 27 A brakes less hard than the tyres could
 

@@ -92,7 +92,7 @@ def test_outputs_and_reinspection_round_trip(tmp_path):
     path = np.array([[0.0, 0.0, -2.0], [1.0, 10.0, -2.0]])
     ins, metrics, files = write_outputs(sc, timeline, data, maps, tmp_path / "a", "camera", path, lambda k, sub: {"wall_time_s": 1.0, "sim_time_s": 1.0})
     assert {"occupancy.csv", "violations.csv", "map.geojson", "metrics.json", "report.md", "occupancy.png", "patrol_0"} <= set(files)
-    rows = list(csv.reader((tmp_path / "a" / "occupancy.csv").open()))
+    rows = list(csv.reader((tmp_path / "a" / "occupancy.csv").read_text().splitlines()))
     assert len(rows) == 5 and len(rows[0]) == 6
     hist = [f["properties"]["history"] for f in json.loads((tmp_path / "a" / "map.geojson").read_text())["features"]
             if f["properties"]["kind"] == "spot"]

@@ -1,5 +1,6 @@
 import math
 import os
+import warnings
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -13,6 +14,7 @@ from robot.config import CameraConfig, ConfigError, MountConfig, RobotConfig, Se
 from sim.robot_model import (
     ROBOT_XML_PATH,
     SCENE_XML_PATH,
+    WHEEL_MASS,
     ackermann_angles,
     ackermann_polycoef,
     flat_scene_spec,
@@ -32,7 +34,9 @@ def test_shipped_assets_equal_the_generator_output():
 
 @pytest.mark.parametrize("path", SCENES, ids=[str(p.relative_to(ROOT)) for p in SCENES])
 def test_every_shipped_scene_compiles_and_steps_2s_without_warnings(path):
-    model = mujoco.MjModel.from_xml_path(str(path))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a compiler warning fails the test
+        model = mujoco.MjModel.from_xml_path(str(path))
     data = mujoco.MjData(model)
     rng = np.random.default_rng(0)
     lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
@@ -94,9 +98,10 @@ def test_ackermann_fit_is_within_a_tenth_of_a_degree():
     np.testing.assert_allclose(np.polyval(cl[::-1], d), left, atol=math.radians(0.08))
 
 
-@pytest.mark.filterwarnings("ignore:Attaching a spec with an empty prefix")
 def test_flat_scene_attach_keeps_names_and_compiles():
-    model = flat_scene_spec(RobotConfig()).compile()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # attaching and compiling say nothing
+        model = flat_scene_spec(RobotConfig()).compile()
     assert model.body("spr/chassis").id > 0 and model.geom("static/ground/0").id >= 0
     assert model.opt.timestep == 0.002
 
@@ -107,7 +112,6 @@ def test_generator_refuses_impossible_mass():
         robot_xml(cfg)
 
 
-@pytest.mark.filterwarnings("ignore:Attaching a spec with an empty prefix")
 def test_rendered_marker_lands_on_its_pinhole_pixel():
     """Render a red ball with MuJoCo and find it where CameraIntrinsics.from_fov projects it."""
     cam_cfg = CameraConfig(name="t", width=160, height=120, hfov_deg=80.0, mount=MountConfig(x=0.9, z=1.0, pitch_deg=20.0, yaw_deg=10.0))
@@ -136,13 +140,39 @@ def test_rendered_marker_lands_on_its_pinhole_pixel():
     assert abs(us.mean() - u_ref) < 1.0 and abs(vs.mean() - v_ref) < 1.0
 
 
-def test_mujoco_warning_hook_drops_only_the_empty_prefix_warning(capsys):
-    import mujoco
+def _inertia_at_the_rear_axle(common: bool) -> float:
+    """Inertia [kg m²] that a torque meets at the rear axle of the robot held in the air, with rolling
+    resistance and damping taken out: applied to the carrier by the motor (``common``: both wheels turn
+    together), or to the two wheels against each other (the differential's own motion)."""
+    import re
 
-    from sim.robot_model import _mujoco_warning
+    cfg = RobotConfig()
+    xml = re.sub(r'(frictionloss|damping)="[^"]*"', r'\1="0"', robot_xml(cfg, prefix=""))
+    spec = mujoco.MjSpec()
+    spec.option.timestep = 0.001
+    robot = mujoco.MjSpec.from_string(xml)
+    robot.delete(robot.body("chassis").first_joint())  # the chassis held: no freejoint
+    spec.attach(robot, prefix="spr/", frame=spec.worldbody.add_frame(pos=[0, 0, 1.0]))
+    model = spec.compile()
+    data = mujoco.MjData(model)
+    left, right = model.joint("spr/wheel_rl").dofadr[0], model.joint("spr/wheel_rr").dofadr[0]
+    n, tau = 100, 5.0
+    for _ in range(n):
+        if common:
+            data.ctrl[model.actuator("spr/drive").id] = tau / (cfg.drive.torque_constant * cfg.drive.gear_ratio)
+        else:
+            data.qfrc_applied[left], data.qfrc_applied[right] = tau, -tau
+        mujoco.mj_step(model, data)
+    t = n * model.opt.timestep
+    rate = 0.5 * (data.qvel[left] + data.qvel[right]) if common else 0.5 * (data.qvel[left] - data.qvel[right])
+    return tau / (rate / t)
 
-    assert mujoco.get_mju_user_warning() is not None  # installed on import
-    _mujoco_warning("Attaching a spec with an empty prefix may prevent the model from being saved correctly.")
-    _mujoco_warning("Nan, Inf or huge value in QACC at DOF 0. The simulation is unstable.")
-    err = capsys.readouterr().err
-    assert "empty prefix" not in err and "WARNING: Nan, Inf" in err
+
+def test_open_differential_inertia():
+    """The motor sees its rotor reflected through the gear plus both wheels when they turn together; when
+    they turn against each other the rotor stays still and each wheel meets only its own inertia."""
+    cfg = RobotConfig()
+    rotor = cfg.drive.motor_inertia * cfg.drive.gear_ratio**2
+    wheel = WHEEL_MASS * 2.0 * cfg.geometry.tire_radius**2 / 5.0  # the ellipsoid tyre about its axle
+    assert _inertia_at_the_rear_axle(common=True) == pytest.approx(rotor + 2.0 * wheel, rel=0.01)
+    assert _inertia_at_the_rear_axle(common=False) == pytest.approx(wheel, rel=0.01)

@@ -133,3 +133,39 @@ def test_occupancy_source_option():
     assert lrf.stack.perception.cameras == () and not any(c.enabled for c in lrf.robot.sensors.cameras)
     with pytest.raises(ConfigError, match="occupancy-source"):
         with_occupancy_source(base, "sonar")
+
+
+SHORT_TINY = """name = "tiny-short"
+duration_s = 4.0
+[lot]
+layout = "perpendicular"
+rows = 2
+spots_per_row = 4
+occupancy = 0.5
+buildings = 1
+end_aisle_width = 7.5
+"""
+
+TIMING = ("wall_time_s", "real_time_factor", "timing_s")
+
+
+def test_same_seed_same_outputs_and_no_warning(tmp_path):
+    """``spr run`` twice with the same seed, each in a fresh process: identical map.geojson and metrics.json
+    (timing fields apart), and neither run prints a warning of any kind."""
+    sc = tmp_path / "short.toml"
+    sc.write_text(SHORT_TINY)
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"out{k}"
+        r = subprocess.run([sys.executable, "-m", "sim.cli", "run", str(sc), "--seed", "7", "--out", str(out), "--quiet"],
+                           capture_output=True, text=True, timeout=300, cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        assert "warning" not in (r.stdout + r.stderr).lower(), r.stdout + r.stderr
+        outs.append(out)
+    a, b = outs
+    assert (a / "map.geojson").read_bytes() == (b / "map.geojson").read_bytes()
+    ma, mb = (json.loads((o / "metrics.json").read_text()) for o in outs)
+    for m in (ma, mb):
+        for key in TIMING:
+            m["run"].pop(key)
+    assert ma == mb

@@ -158,11 +158,8 @@ def test_robot_model_cameras_follow_the_convention():
     robot_model = pytest.importorskip("sim.robot_model")
     cfg = _cfg(CAMS[:2])
     spec = mujoco.MjSpec.from_string(_scene(cfg, rig=False))
-    frame = spec.worldbody.add_frame(pos=[0.0, 0.0, 0.0])
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
-        spec.attach(robot_model.robot_spec(cfg), prefix="", frame=frame)
-        model = spec.compile()
+    robot_model.attach_robot(spec, cfg, spec.worldbody.add_frame(pos=[0.0, 0.0, 0.0]))
+    model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     for c in cfg.sensors.cameras:

@@ -205,7 +205,6 @@ def test_factory_children_are_deterministic_and_independent(seed):
 
 def test_robot_model_never_sees_itself():
     """On sim.robot_model's multi-body robot (chassis, knuckles, wheels), no beam returns a robot geom."""
-    import warnings
 
     robot_model = pytest.importorskip("sim.robot_model")
     cfg = RobotConfig(sensors=SensorsConfig(cameras=()))
@@ -215,12 +214,8 @@ def test_robot_model_never_sees_itself():
 <geom name="static/building/0" type="box" pos="{WALL_FACE + 0.2} 0 2" size="0.2 30 2"/>
 <geom name="static/building/1" type="box" pos="{BACK_FACE - 0.2} 0 2" size="0.2 30 2"/></worldbody></mujoco>"""
     )
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
-        spec.attach(
-            robot_model.robot_spec(cfg), prefix="", frame=spec.worldbody.add_frame(pos=[0.0, 0.0, 0.0])
-        )
-        model = spec.compile()
+    robot_model.attach_robot(spec, cfg, spec.worldbody.add_frame(pos=[0.0, 0.0, 0.0]))
+    model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     robot = {

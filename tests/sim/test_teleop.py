@@ -2,7 +2,6 @@
 a tty the command exits with a one-line error."""
 
 import math
-import warnings
 
 import numpy as np
 import pytest
@@ -21,9 +20,7 @@ def test_session_with_scripted_keys(category):
 
     cfg = RobotConfig()
     cfg = cfg.model_copy(update={"sensors": cfg.sensors.model_copy(update={"cameras": ()})})
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)
-        model = flat_scene_spec(cfg).compile()
+    model = flat_scene_spec(cfg).compile()
     robot = SimRobot(model, cfg, np.random.default_rng(0))
     script = {0.0: b"wwww", 2.0: b"\x1b[D\x1b[D", 4.0: b"e", 5.0: b"r", 5.5: b"w", 6.5: b"q"}
     sent, lines, seen = set(), [], {}

@@ -3,6 +3,7 @@ reproduces it (short tests in the full MuJoCo model)."""
 
 import csv
 import math
+from pathlib import Path
 
 import pytest
 import typer
@@ -58,7 +59,7 @@ def test_optuna_from_poor_gains_improves_and_toml_reproduces(poor_cfg, tmp_path)
     assert cfg2.control.steering == res.best.gains
     again, _ = evaluate(cfg2, "steering", cfg2.control.steering, plan)
     assert again.cost == pytest.approx(res.best.score.cost, rel=1e-9)
-    rows = list(csv.DictReader(open(paths["trials"])))
+    rows = list(csv.DictReader(Path(paths["trials"]).read_text().splitlines()))
     assert len(rows) == 7 and float(rows[0]["kp"]) == 0.6
     assert min(float(r["cost"]) for r in rows) == pytest.approx(res.best.score.cost, rel=1e-5)
 

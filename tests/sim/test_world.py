@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import mujoco
 import numpy as np
@@ -14,7 +15,7 @@ from robot.config import RobotConfig
 from sim.appearance import AppearanceParams, preset, resolve_appearance
 from sim.groundtruth import groundtruth_collection
 from sim.lot import LotParams, generate_lot
-from sim.world import MARKING_GROUP, MARKING_TOP, compile_world, world_spec, world_xml
+from sim.world import MARKING_GROUP, MARKING_TOP, world_spec
 
 LAYOUTS = ["perpendicular", "angled", "parallel", "cluster2x2", "mixed"]
 PROJ = LocalProjection(43.4723, -80.5449)
@@ -38,7 +39,9 @@ def _names(model, obj, n):
 def test_compiles_and_steps_one_second_without_warnings(layout):
     for seed in (0, 1):
         lot, _, spec = _build(layout, seed)
-        model = compile_world(spec)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # a compiler warning (the robot's or the lot's) fails the test
+            model = spec.compile()
         data = mujoco.MjData(model)
         mujoco.mj_step(model, data, int(round(1.0 / model.opt.timestep)))
         assert all(w.number == 0 for w in data.warning), [w.number for w in data.warning]
@@ -51,9 +54,9 @@ def test_compiles_and_steps_one_second_without_warnings(layout):
 
 
 def test_same_seed_byte_identical_xml_different_seed_differs():
-    a = world_xml(_build("mixed", 3, rows=3)[2])
-    b = world_xml(_build("mixed", 3, rows=3)[2])
-    c = world_xml(_build("mixed", 4, rows=3)[2])
+    a = _build("mixed", 3, rows=3)[2].to_xml()
+    b = _build("mixed", 3, rows=3)[2].to_xml()
+    c = _build("mixed", 4, rows=3)[2].to_xml()
     assert a == b and a != c
     ta = _build("mixed", 3, rows=3)[2].assets
     tb = _build("mixed", 3, rows=3)[2].assets
@@ -66,7 +69,7 @@ def test_xml_on_disk_is_self_contained(tmp_path):
     _, _, spec = _build("angled", 2)
     path = write_world(tmp_path, spec)
     model = mujoco.MjModel.from_xml_path(str(path))
-    assert model.ngeom == compile_world(spec).ngeom and model.ntex >= 2
+    assert model.ngeom == spec.compile().ngeom and model.ntex >= 2
     assert not list(tmp_path.glob("*.part"))
 
 
@@ -78,7 +81,7 @@ def _yaw_from_quat(q):
 def test_groundtruth_agrees_with_compiled_model_within_1mm(layout):
     app = AppearanceParams(preset="hard", texture_px_per_m=4.0)  # heavy wear: many split markings
     lot, appearance, spec = _build(layout, 5, app=app, double_lines=layout == "perpendicular")
-    model = compile_world(spec)
+    model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     _, feats = geojson.read_collection(groundtruth_collection(lot, PROJ))
@@ -149,7 +152,7 @@ def test_groundtruth_agrees_with_compiled_model_within_1mm(layout):
 
 def test_structure_geoms_are_named_by_kind():
     lot, _, spec = _build("mixed", 1, rows=3, trees=True, robot=False)
-    model = compile_world(spec)
+    model = spec.compile()
     geoms = set(_names(model, mujoco.mjtObj.mjOBJ_GEOM, model.ngeom))
     assert "static/ground/0" in geoms
     for s in lot.statics:
@@ -160,7 +163,7 @@ def test_structure_geoms_are_named_by_kind():
 def test_appearance_switches_reach_the_model():
     base = AppearanceParams(texture_px_per_m=4.0, randomize_sun=False, sun_azimuth_deg=90.0, sun_elevation_deg=(30.0, 40.0), shadows=True)
     _, _, spec = _build(app=base, robot=False)
-    m = compile_world(spec)
+    m = spec.compile()
     lid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_LIGHT, "static/sun")
     d = m.light_dir[lid]
     assert m.light_type[lid] == mujoco.mjtLightType.mjLIGHT_DIRECTIONAL and m.light_castshadow[lid]
@@ -168,7 +171,7 @@ def test_appearance_switches_reach_the_model():
     assert d[1] < 0 and abs(d[0]) < 1e-6  # the sun in the north shines southwards
     off = base.model_copy(update={"shadows": False, "asphalt_texture": False, "line_wear": False, "shadowsize": 1024, "sky": False})
     lot, app, spec = _build(app=off, robot=False)
-    m = compile_world(spec)
+    m = spec.compile()
     assert not m.light_castshadow[lid] and m.vis.quality.shadowsize == 1024
     assert not spec.assets and m.ntex == 0
     geoms = _names(m, mujoco.mjtObj.mjOBJ_GEOM, m.ngeom)
@@ -188,5 +191,5 @@ def test_appearance_switches_reach_the_model():
 
 def test_lean_geometry_for_a_4x16_lot():
     _, _, spec = _build("perpendicular", 0, rows=4, spots_per_row=16, occupancy=0.65, robot=False)
-    model = compile_world(spec)
+    model = spec.compile()
     assert model.ngeom <= 420
