@@ -28,7 +28,7 @@ class OccupancyConfig:
     """eps [m]: DBSCAN neighbourhood of footprint centres; min_samples: detections that make a vehicle;
     overlap_threshold: share of a spot's area a vehicle must cover to occupy it; min_confidence:
     footprints below it are ignored. The 0.2 default of overlap_threshold sits between the shares
-    measured with the true footprints of generated lots (sim.lot, 30 % of vehicles over a line):
+    measured with the true footprints of generated lots (sim.world.lot, 30 % of vehicles over a line):
     occupied spots >= 0.34, empty ones <= 0.08. fragment_overlap: see :func:`drop_fragments` (1 keeps
     every box)."""
 

@@ -51,7 +51,7 @@ class VehicleParams:
     stride: RGB-D depth subsampling; min_mask_area: mono mask components smaller than this [px] are
         dropped; contact_max_slope: see :func:`contact_pixels`; full_points: points for full confidence.
     contact_height: height [m] of a vehicle's lowest visible edge, where the mono contact rays are
-        intersected: the twin's box vehicles have 0.12 m ground clearance (``sim.world``); a real car
+        intersected: the twin's box vehicles have 0.12 m ground clearance (``sim.world.mjcf``); a real car
         shows tyres (0) and sills/bumpers (~0.15–0.3 m) as its lowest pixels.
     """
 

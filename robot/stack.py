@@ -207,7 +207,7 @@ class Stack:
         if cfg.mapping.occupancy in ("lrf", "fused"):
             if not robot_cfg.sensors.lrf.enabled:
                 raise ConfigError(f"stack.mapping.occupancy = {cfg.mapping.occupancy!r} needs robot.sensors.lrf.enabled")
-            from robot.inspection import LrfInspector
+            from mapping.laser_inspection import LrfInspector
 
             self.inspector = LrfInspector()
         self._last_spots = -math.inf
@@ -366,7 +366,7 @@ class Stack:
         source = self.cfg.mapping.occupancy
         res = occupancy(self.spots, self.tracks.vehicles(), self.cfg.mapping.occupancy_overlap)
         if self.inspector is not None and self.spots:
-            from robot.inspection import fuse, laser_only
+            from mapping.laser_inspection import fuse, laser_only
 
             laser = self.inspector.occupancy([s.polygon for s in self.spots], [s.entrance for s in self.spots])
             res = laser_only(laser) if source == "lrf" else fuse(res, laser)

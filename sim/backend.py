@@ -1,7 +1,7 @@
 """The sim backend of the HAL: :class:`SimRobot` implements :class:`robot.hal.Robot` on MuJoCo (DESIGN.md §7).
 
 Time is the physics step count × ``physics_dt``. Every sensor (the proprioceptive ones of
-``sim/proprio.py`` and the plug-ins of ``sim/sensors``) has a period that must be a whole multiple of the
+``sim/sensors/proprio.py`` and the plug-ins of ``sim/sensors``) has a period that must be a whole multiple of the
 physics step (:func:`sim.timing.substeps`); it is sampled at t = 0, period, 2·period, ... and its latest
 reading waits in a buffer until :meth:`SimRobot.read`. :meth:`sleep_until` steps physics with ``mj_step``
 in chunks that end at the next sensor due time (and at most ``MAX_DRIVE_CHUNK`` steps, the rate at which the
@@ -37,7 +37,7 @@ import numpy as np
 from perception.geometry import Pose2
 from robot.config import RobotConfig
 from robot.hal import ActuatorCommand, DriveMode, SensorFrame
-from sim.proprio import DriveEncoderSim, DriveTelemetry, GnssSim, ImuSim, SteeringEncoderSim
+from sim.sensors.proprio import DriveEncoderSim, DriveTelemetry, GnssSim, ImuSim, SteeringEncoderSim
 from sim.streams import install_mujoco_hook
 from sim.timing import substeps
 

@@ -37,7 +37,7 @@ from mapping.geo import LocalProjection
 from robot.config import ConfigError, RobotConfig
 from robot.lowlevel import LowLevelController
 from sim.backend import SimRobot, load_model
-from sim.robot_model import SCENE_XML_PATH
+from sim.world.robot_model import SCENE_XML_PATH
 
 _BIG = 1.0e7
 _NO_FIX_AGE = 1.0e6

@@ -16,9 +16,9 @@ from pydantic import Field, field_validator, model_validator
 
 from robot.config import PATROL_CAMERAS, RobotConfig, SensorsConfig, Strict, load_toml, set_dotted, validate
 from robot.stack import StackConfig
-from sim.appearance import AppearanceParams
-from sim.lot import LotParams
-from sim.timeline import TimelineSettings
+from sim.world.appearance import AppearanceParams
+from sim.world.lot import LotParams
+from sim.world.timeline import TimelineSettings
 
 SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -73,7 +73,7 @@ class Scenario(Strict):
         """With a layout file, ``origin`` is the file's (the layout's local metres are relative to it)."""
         if not isinstance(data, dict) or not data.get("layout_file"):
             return data
-        from sim.layout_import import layout_origin
+        from sim.world.layout import layout_origin
 
         try:
             lat, lon = layout_origin(str(data["layout_file"]))
@@ -85,7 +85,7 @@ class Scenario(Strict):
     @classmethod
     def _layout_readable(cls, v: str | None) -> str | None:
         if v:
-            from sim.layout_import import layout_origin
+            from sim.world.layout import layout_origin
 
             layout_origin(v)  # a ConfigError (ValueError) names the file and the problem
         return v

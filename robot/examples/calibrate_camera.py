@@ -112,7 +112,7 @@ def mount_toml(m: Mount) -> str:
 def main(argv=None) -> int:
     import cv2
 
-    from robot.robot_config import load_run_config
+    from robot.runner import load_run_config
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--config", required=True, help="robot.toml with the camera's intrinsics")

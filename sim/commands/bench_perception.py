@@ -12,7 +12,7 @@ from sim.streams import emit_json, machine_readable
 
 def bench_frames(n: int, seed: int = 0):
     """n rendered 640×480 frames (RGB, intrinsics, mount) of the patrol cameras in held-out lots."""
-    from sim.eval_perception import EvalSpec, render_frames
+    from sim.eval.perception import EvalSpec, render_frames
 
     spec = EvalSpec(frames=n, seed=seed, frames_per_lot=n)
     return [(f.image, f.intrinsics, f.mount) for f in render_frames(spec)]

@@ -14,7 +14,7 @@ from sim.streams import emit_json, machine_readable
 
 def bench_patrol(scenario_name: Optional[str], seconds: float, segmenter: Optional[str]) -> dict:
     from sim.commands.run import scenario_overrides
-    from sim.run import simulate
+    from sim.runs.patrol import simulate
     from sim.scenario import load_scenario, resolve_path
 
     overrides = {**scenario_overrides(segmenter=segmenter), "duration_s": seconds}

@@ -1,7 +1,7 @@
 """``spr bench sim``: physics throughput of the SPR on flat ground, the HAL + low-level loops' real-time
 factor, the OpenGL renderer MuJoCo gets, and (with ``--sensors``) the sensor costs in the default
 scenario's lot ('hard' appearance, which casts shadows): per camera RGB render with/without shadows, label image, depth, LiDAR and LRF scans
-(``sim.sensors.bench.bench_sensors``), and the real-time factor with every default sensor at its rate
+(``sim.bench.sensors.bench_sensors``), and the real-time factor with every default sensor at its rate
 (a table, or one JSON object with ``--json``)."""
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ def physics_steps_per_s(physics_dt: float, steps: int) -> tuple[float, float]:
     (steps per wall second, steps per CPU second of this thread — the fairer figure on a loaded machine)."""
     import mujoco
 
-    from sim.robot_model import SCENE_XML_PATH
+    from sim.world.robot_model import SCENE_XML_PATH
 
     m = mujoco.MjModel.from_xml_path(str(SCENE_XML_PATH))
     m.opt.timestep = physics_dt
@@ -39,7 +39,7 @@ def backend_real_time_factor(physics_dt: float, sim_seconds: float) -> tuple[flo
 
     from robot.config import RobotConfig
     from sim.backend import SimRobot
-    from sim.robot_model import SCENE_XML_PATH
+    from sim.world.robot_model import SCENE_XML_PATH
 
     cfg = RobotConfig()
     robot = SimRobot(SCENE_XML_PATH, cfg, np.random.default_rng(0), physics_dt=physics_dt)
@@ -85,7 +85,7 @@ def sensor_timings(repeats: int) -> dict:
 
 
 def bench_sensors_of(model, data, cfg, repeats: int) -> dict:
-    from sim.sensors.bench import bench_sensors
+    from sim.bench.sensors import bench_sensors
 
     return bench_sensors(model, data, cfg, repeats=repeats)
 
@@ -98,7 +98,7 @@ def all_sensors_real_time_factor(sim_seconds: float) -> tuple[float, float]:
     import numpy as np
 
     from sim.backend import SimRobot
-    from sim.run import PHYSICS_DT as physics_dt
+    from sim.runs.patrol import PHYSICS_DT as physics_dt
     from sim.sensors.factory import make_sensors
 
     model, cfg = default_world()

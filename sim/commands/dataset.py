@@ -37,7 +37,7 @@ def register(cli) -> None:
     ) -> None:
         """Render segmentation training pairs (plates blurred before writing)."""
         from sim.cli import fail
-        from sim.dataset import APPEARANCES, CAMERA_SETS, DatasetSpec, generate
+        from sim.learn.dataset import APPEARANCES, CAMERA_SETS, DatasetSpec, generate
 
         if appearance not in APPEARANCES:
             fail(f"--appearance {appearance!r}: expected one of {', '.join(APPEARANCES)}")

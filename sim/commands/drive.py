@@ -37,7 +37,7 @@ def run_drive(cfg, speed: float, steer: float, seconds: float, seed: int = 0, ph
 
     from robot.lowlevel import LowLevelController
     from sim.backend import SimRobot
-    from sim.robot_model import SCENE_XML_PATH
+    from sim.world.robot_model import SCENE_XML_PATH
 
     robot = SimRobot(SCENE_XML_PATH, cfg, np.random.default_rng(seed), physics_dt=physics_dt)
     ll = LowLevelController(cfg)
@@ -87,7 +87,7 @@ def run_drive(cfg, speed: float, steer: float, seconds: float, seed: int = 0, ph
 
 
 def write_csv(path: Path, rows) -> None:
-    from sim.outputs import atomic_write_text
+    from sim.runs.outputs import atomic_write_text
 
     lines = [",".join(COLUMNS)]
     for r in rows:
@@ -142,7 +142,7 @@ def register(cli) -> None:
         from rich.progress import Progress
 
         from robot.config import ConfigError, RobotConfig, dump_toml, load_toml
-        from sim.outputs import atomic_write_text, check_output_dir, output_dir
+        from sim.runs.outputs import atomic_write_text, check_output_dir, output_dir
 
         cfg = load_toml(RobotConfig, config) if config else RobotConfig()
         if not (seconds > 0 and math.isfinite(seconds)):

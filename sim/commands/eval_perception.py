@@ -10,7 +10,7 @@ import typer
 
 from sim.streams import emit_json, machine_readable
 
-from sim.report import fmt
+from sim.eval.report import fmt
 
 
 def _progress(label: str):
@@ -122,7 +122,7 @@ def register(cli) -> None:
     ) -> None:
         """Score segmentation, line detection and vehicle footprints against ground truth."""
         from sim.cli import fail
-        from sim.eval_perception import APPEARANCES, EvalSpec, evaluate
+        from sim.eval.perception import APPEARANCES, EvalSpec, evaluate
 
         if appearance not in APPEARANCES:
             fail(f"--appearance {appearance!r}: expected one of {', '.join(APPEARANCES)}")
@@ -153,7 +153,7 @@ def register(cli) -> None:
     ) -> None:
         """Marking position error vs camera pitch offset and distance (analytic and rendered), with a plot."""
         from sim.cli import fail
-        from sim.eval_perception import PitchSpec, ipm_pitch, plot_ipm_pitch
+        from sim.eval.perception import PitchSpec, ipm_pitch, plot_ipm_pitch
 
         if segmenter not in ("classical", "cnn", "gt"):
             fail(f"--segmenter {segmenter!r}: expected classical, cnn or gt")

@@ -28,9 +28,9 @@ def register(cli) -> None:
 
         from robot.config import ConfigError
         from sim.commands.run import scenario_overrides
-        from sim.outputs import check_output_dir
-        from sim.patrol_run import SOURCES, plan, run_patrols
-        from sim.patrol_run import reinspect as redo
+        from sim.runs.outputs import check_output_dir
+        from sim.runs.patrols import SOURCES, plan, run_patrols
+        from sim.runs.patrols import reinspect as redo
         from sim.scenario import load_scenario, resolve_path
 
         if occupancy_source not in SOURCES:

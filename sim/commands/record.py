@@ -1,9 +1,9 @@
 """``spr record``: a sim patrol written to a ROS log, for the replay backend (DESIGN.md §7).
 
-The patrol runs exactly as in ``spr run`` (:func:`sim.run.simulate`); every :class:`SensorFrame` the stack
+The patrol runs exactly as in ``spr run`` (:func:`sim.runs.patrol.simulate`); every :class:`SensorFrame` the stack
 received is written with :class:`robot.logwriter.LogWriter`. Beside the log go
 
-* ``<log>.robot.toml`` — a ``robot.toml`` (:mod:`robot.robot_config`) with the scenario's robot and stack
+* ``<log>.robot.toml`` — a ``robot.toml`` (:mod:`robot.runner`) with the scenario's robot and stack
   config, origin, route and start pose, so that
   ``spr robot run --config <log>.robot.toml --backend replay --log <log>`` replays the run through the
   same stack;
@@ -31,8 +31,8 @@ def sidecar(log: Path, what: str) -> Path:
 def run_config_text(sc, lot) -> str:
     """The ``robot.toml`` that replays a recording of scenario ``sc`` on ``lot``."""
     from robot.config import dump_toml
-    from robot.robot_config import OriginConfig, RobotRunConfig, RouteConfig, StartPose
-    from sim.run import CONTROL_DT, stack_config_for
+    from robot.runner import OriginConfig, RobotRunConfig, RouteConfig, StartPose
+    from sim.runs.patrol import CONTROL_DT, stack_config_for
 
     cfg = RobotRunConfig(
         name=sc.name, robot=sc.robot, stack=stack_config_for(sc),
@@ -51,9 +51,9 @@ def record(sc, log: Path, fmt: str = "mcap", progress=None) -> dict:
     from mapping import geojson
     from mapping.geo import LocalProjection
     from robot.logwriter import LogWriter
-    from sim.outputs import atomic_write_text
+    from sim.runs.outputs import atomic_write_text
     from robot.stack import map_collection
-    from sim.run import simulate
+    from sim.runs.patrol import simulate
 
     log = Path(log)
     log.parent.mkdir(parents=True, exist_ok=True)

@@ -1,6 +1,6 @@
 """``spr robot run``: the stack of ``spr run`` on the real robot or on a recorded log (DESIGN.md §7, §13).
 
-The same :class:`robot.stack.Stack`, built from ``robot.toml`` (:mod:`robot.robot_config`), runs on the
+The same :class:`robot.stack.Stack`, built from ``robot.toml`` (:mod:`robot.runner`), runs on the
 ``real`` backend (:class:`robot.real.RealRobot`, the drivers) or the ``replay`` backend
 (:class:`robot.replay.ReplayRobot`); nothing else changes. Only robot-side modules are imported (no
 MuJoCo). ``--record`` writes every frame the stack received to a log; at the end ``map.geojson`` and
@@ -43,7 +43,7 @@ def register(cli) -> None:
             fail("--backend replay needs --log FILE")
         if record_format not in ("mcap", "sqlite3", "rosbag1"):
             fail(f"--record-format: {record_format!r} is not one of mcap, sqlite3, rosbag1")
-        from sim.outputs import check_output_dir
+        from sim.runs.outputs import check_output_dir
 
         from robot.hal import HardwareFault
 
@@ -62,7 +62,7 @@ def register(cli) -> None:
 
 def check_config(config: Path) -> str:
     """Validate ``config`` as far as possible without hardware: the file, the route, the stack."""
-    from robot.robot_config import load_route, load_run_config
+    from robot.runner import load_route, load_run_config
     from robot.stack import Stack
 
     cfg = load_run_config(config)
@@ -81,9 +81,9 @@ def run_robot(config: Path, backend: str, log: Path | None, record: Path | None,
 
     from mapping import geojson
     from mapping.geo import LocalProjection
-    from robot.robot_config import TickReplay, load_route, load_run_config, replay_config, run_stack
+    from robot.runner import TickReplay, load_route, load_run_config, replay_config, run_stack
     from robot.stack import Stack
-    from sim.outputs import atomic_write_text, output_dir
+    from sim.runs.outputs import atomic_write_text, output_dir
     from robot.stack import map_collection
 
     cfg = load_run_config(config)

@@ -43,8 +43,8 @@ def register(cli) -> None:
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-        from sim.outputs import check_output_dir
-        from sim.run import run as run_patrol
+        from sim.runs.outputs import check_output_dir
+        from sim.runs.patrol import run as run_patrol
         from sim.scenario import load_scenario, resolve_path, with_occupancy_source
 
         check_output_dir(out)
@@ -70,7 +70,7 @@ def register(cli) -> None:
 def summary(result, out, console) -> None:
     from rich.table import Table
 
-    from sim.report import fmt as f
+    from sim.eval.report import fmt as f
 
     m = result.metrics
     t = Table(title=f"spr run → {out}", show_header=True)

@@ -98,7 +98,7 @@ def register(cli) -> None:
         from rich.console import Console
         from rich.table import Table
 
-        from sim.sweep.bench import bench_sweep
+        from sim.bench.sweep import bench_sweep
 
         res = bench_sweep(runs=runs, job=job, seconds=seconds, with_ray=ray, rounds=rounds)
         if json_out:

@@ -100,15 +100,15 @@ def register(cli) -> None:
         cfg = cfg.model_copy(update={"sensors": s.model_copy(update={
             "cameras": (), "lrf": s.lrf.model_copy(update={"enabled": False})})})
         if lot:
-            from sim.appearance import AppearanceParams, resolve_appearance
-            from sim.lot import LotParams, generate_lot
-            from sim.world import world_spec
+            from sim.world.appearance import AppearanceParams, resolve_appearance
+            from sim.world.lot import LotParams, generate_lot
+            from sim.world.mjcf import world_spec
 
             the_lot = generate_lot(LotParams(), np.random.default_rng(seed))
             app = resolve_appearance(AppearanceParams(), the_lot, np.random.default_rng(seed))
             model = world_spec(the_lot, app, cfg).compile()
         else:
-            from sim.robot_model import flat_scene_spec
+            from sim.world.robot_model import flat_scene_spec
 
             model = flat_scene_spec(cfg).compile()
         from sim.sensors.factory import make_sensors

@@ -37,8 +37,8 @@ def register(cli) -> None:
         from rich.table import Table
 
         from robot.config import RobotConfig, load_toml
-        from sim.outputs import check_output_dir, output_dir
-        from sim.tune import tune, write_outputs
+        from sim.runs.outputs import check_output_dir, output_dir
+        from sim.tune.trials import tune, write_outputs
 
         check_output_dir(out)
         cfg = load_toml(RobotConfig, from_) if from_ is not None else RobotConfig()

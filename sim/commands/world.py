@@ -10,13 +10,13 @@ import typer
 
 def build_world(scenario):
     """(lot, appearance, spec) of a scenario; raises ConfigError before anything is written."""
-    from sim.appearance import resolve_appearance
-    from sim.lot import generate_lot
-    from sim.world import world_spec
+    from sim.world.appearance import resolve_appearance
+    from sim.world.lot import generate_lot
+    from sim.world.mjcf import world_spec
 
     lot_rng, app_rng = scenario.rngs()
     if scenario.layout_file:
-        from sim.layout_import import lot_from_geojson
+        from sim.world.layout import lot_from_geojson
 
         lot = lot_from_geojson(scenario.layout_file, scenario.lot, lot_rng)
     else:
@@ -76,10 +76,10 @@ def register(cli) -> None:
         """
         from mapping.geo import LocalProjection
         from robot.config import ConfigError
-        from sim.groundtruth import groundtruth_text, layout_text, route_text
-        from sim.outputs import atomic_write_bytes, check_output_dir
+        from sim.world.groundtruth import groundtruth_text, layout_text, route_text
+        from sim.runs.outputs import atomic_write_bytes, check_output_dir
         from sim.scenario import load_scenario, resolve_path
-        from sim.topview import top_png
+        from sim.world.topview import top_png
 
         overrides: dict = {}
         if seed is not None:
@@ -93,7 +93,7 @@ def register(cli) -> None:
         if from_geojson is not None:
             if layout is not None:
                 raise ConfigError("--layout and --from-geojson exclude each other")
-            from sim.layout_import import read_layout
+            from sim.world.layout import read_layout
 
             read_layout(from_geojson)  # a clean one-line error naming the file and feature, before anything else
             overrides["layout_file"] = str(from_geojson.resolve())

@@ -248,7 +248,7 @@ class CameraSensor:
         A depth camera's colour and depth come from the same exposure; reading both buffers of one
         ``mjr_render`` costs about half of :meth:`render_rgb` + :meth:`render_depth` on llvmpipe. The
         depth buffer of the lit pass equals the one of MuJoCo's flat-colour depth pass wherever there is
-        geometry (tests/sim/test_sensors_camera.py); only the sky differs (far plane vs skybox), and the
+        geometry (tests/sim/sensors/test_camera.py); only the sky differs (far plane vs skybox), and the
         sky is beyond the depth range. With multisampling the resolved depth is one sample's, a fraction of a
         pixel off the pixel centre (a bias on slanted surfaces), so a multisampled camera renders twice.
         """
@@ -378,7 +378,7 @@ class CameraSensor:
         generator, at a random offset per frame (cheap, seeded, different every frame).
 
         Every step is the plain float32 formula in the same operation order (bit-identical results, see
-        tests/sim/test_sensors_camera.py), computed in place in scratch buffers made once per image size.
+        tests/sim/sensors/test_camera.py), computed in place in scratch buffers made once per image size.
         """
         m = self.depth_model
         z = np.ascontiguousarray(depth, dtype=np.float32)

@@ -6,7 +6,7 @@ never hit: the site's body is excluded in the ray call, geom groups holding only
 dropped by ``geomgroup``, and any ray that still hits a robot geom (one in a group shared with the
 world) is continued past it.
 
-The LiDAR, which measures range only, also drops the markings' group (``sim.world.MARKING_GROUP``, where
+The LiDAR, which measures range only, also drops the markings' group (``sim.world.mjcf.MARKING_GROUP``, where
 it holds markings alone): paint is ground to it, and a beam that reaches the ground returns the plane's
 range, 2.5 mm farther than the paint's top. That takes 156 of the default lot's 365 world geoms out of
 every beam's test. The LRF keeps them: their reflectivity is what it measures.
@@ -43,7 +43,7 @@ def droppable_groups(model: mujoco.MjModel, skip_geom: np.ndarray) -> np.ndarray
     A group is dropped only if no other geom is in it (MuJoCo clamps a geom's group to 0..mjNGROUP-1, and
     never drops planes and height fields by group), so the mask removes those geoms and nothing else; any
     in a shared group (say group 0) stay visible to MuJoCo. None when no group can be dropped.
-    sim.robot_model puts the robot in groups 2–3, sim.world the markings in group 1 and the rest in 0.
+    sim.world.robot_model puts the robot in groups 2–3, sim.world.mjcf the markings in group 1 and the rest in 0.
     """
     group = np.clip(model.geom_group, 0, mujoco.mjNGROUP - 1)
     mask = np.ones(mujoco.mjNGROUP, dtype=np.uint8)
@@ -55,7 +55,7 @@ def droppable_groups(model: mujoco.MjModel, skip_geom: np.ndarray) -> np.ndarray
 
 
 def marking_geoms(model: mujoco.MjModel) -> np.ndarray:
-    """Bool per geom: named ``marking/...`` (painted lines, sim.world)."""
+    """Bool per geom: named ``marking/...`` (painted lines, sim.world.mjcf)."""
     return np.array(
         [(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, g) or "").startswith("marking/")
          for g in range(model.ngeom)], dtype=bool,

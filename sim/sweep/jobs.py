@@ -2,7 +2,7 @@
 
 Built-in jobs (``job = ...`` in the sweep file):
 
-* ``run`` — the closed-loop patrol of ``spr run`` (:func:`sim.run.run`), §12 metrics; its outputs go to
+* ``run`` — the closed-loop patrol of ``spr run`` (:func:`sim.runs.patrol.run`), §12 metrics; its outputs go to
   ``<out>/runs/<key>/`` (``job_options.keep_outputs = false``: a temporary folder, deleted).
 * ``drive`` — open-loop drive on flat ground through the low-level loops (``spr drive``) at the scenario's
   ``patrol.speed``; options ``seconds`` (2.0), ``steer_deg`` (0.0), ``physics_dt`` (0.002). Cheap: for
@@ -37,7 +37,7 @@ DEFAULT_METRICS = {
 
 
 def job_run(scenario, options: dict, run_dir: Path) -> dict:
-    from sim.run import run
+    from sim.runs.patrol import run
 
     if not options.get("keep_outputs", True):
         import shutil
@@ -66,7 +66,7 @@ def job_drive(scenario, options: dict, run_dir: Path) -> dict:
 
 
 def job_tune(scenario, options: dict, run_dir: Path) -> dict:
-    from sim.tune import evaluate, plan_for
+    from sim.tune.trials import evaluate, plan_for
 
     loop = options.get("loop", "speed")
     cfg = scenario.robot

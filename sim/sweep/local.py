@@ -41,9 +41,9 @@ def _child_env():
 
 
 WARM_MODULES = {
-    "run": ("sim.run", "sim.backend", "sim.commands.world", "sim.sensors.factory", "sim.world", "sim.groundtruth", "sim.report"),
-    "drive": ("sim.commands.drive", "sim.backend", "sim.robot_model"),
-    "tune": ("sim.tune", "sim.backend", "sim.robot_model", "robot.lowlevel"),
+    "run": ("sim.runs.patrol", "sim.backend", "sim.commands.world", "sim.sensors.factory", "sim.world.mjcf", "sim.world.groundtruth", "sim.eval.report"),
+    "drive": ("sim.commands.drive", "sim.backend", "sim.world.robot_model"),
+    "tune": ("sim.tune.trials", "sim.backend", "sim.world.robot_model", "robot.lowlevel"),
 }
 
 

@@ -1,4 +1,4 @@
-"""Spot detection on synthetic line maps of every layout type (built here, independent of sim/lot.py)."""
+"""Spot detection on synthetic line maps of every layout type (built here, independent of sim/world/lot.py)."""
 
 import numpy as np
 import pytest
@@ -315,7 +315,7 @@ def test_angled_rows_back_line_overhanging_a_square_row_adds_no_stall():
 
 
 def angled_double_row(origin, heading, n, theta_deg, width=2.7, length=6.5, end_separators=True):
-    """Back-to-back angled rows as painted in many lots (and by sim.lot): one back line along the band's
+    """Back-to-back angled rows as painted in many lots (and by sim.world.lot): one back line along the band's
     whole extent, so it overhangs the separators' back ends by their lean (length·cos θ) at the end they
     lean away from; ``end_separators`` False leaves each row's outermost separators unpainted."""
     o, u, v = _frame(origin, heading)
@@ -378,7 +378,7 @@ def test_stray_fragments_beside_lines_do_not_hide_spots():
 def test_generated_lots_through_the_line_map():
     """One extra check on H2's generator: noisy, fragmented observations of every marking go through the
     line map, then spot detection recovers every spot of a mixed lot."""
-    lot_mod = pytest.importorskip("sim.lot")
+    lot_mod = pytest.importorskip("sim.world.lot")
     from mapping.line_map import LineMap
     from perception.geometry import Pose2
 

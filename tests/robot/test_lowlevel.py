@@ -20,7 +20,7 @@ def step_metrics(t, y, target):
 
 def _run_step(speed_sp, steer_sp, seconds=3.0):
     from sim.backend import SimRobot
-    from sim.robot_model import SCENE_XML_PATH
+    from sim.world.robot_model import SCENE_XML_PATH
 
     cfg = RobotConfig()
     robot = SimRobot(SCENE_XML_PATH, cfg, np.random.default_rng(1))

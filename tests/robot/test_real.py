@@ -17,7 +17,7 @@ from robot.drivers.nmea import format_imu_line, nmea_checksum
 from robot.hal import ActuatorCommand, DriveMode, HardwareFault
 from robot.lowlevel import LowLevelController
 from robot.real import RealConfig, RealRobot, ScipPort, open_stream
-from robot.robot_config import RobotRunConfig, load_route, load_run_config
+from robot.runner import RobotRunConfig, load_route, load_run_config
 from robot.safety import SafetyLayer
 from tests.robot.emulators import PtyDevice
 from tests.robot.test_scip import UtmEmulator

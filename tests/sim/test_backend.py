@@ -12,7 +12,7 @@ from robot.config import ConfigError, RobotConfig, validate
 from robot.hal import ActuatorCommand, DriveMode, Robot
 from robot.lowlevel import LowLevelController
 from sim.backend import SimRobot, SimulationUnstable
-from sim.robot_model import SCENE_XML_PATH, ackermann_angles
+from sim.world.robot_model import SCENE_XML_PATH, ackermann_angles
 
 ROOT = Path(__file__).resolve().parents[2]
 

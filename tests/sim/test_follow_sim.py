@@ -15,7 +15,7 @@ from robot.lowlevel import LowLevelController
 from robot.patrol import PatrolConfig, PatrolDriver
 from robot.safety import SafetyLayer, SafetyParams
 from sim.backend import SimRobot
-from sim.robot_model import flat_scene_spec
+from sim.world.robot_model import flat_scene_spec
 
 BASE = RobotConfig()
 PATROL_PERIOD = 0.02  # [s] follower / patrol rate (50 Hz); the low-level loops run at their own rates
@@ -79,9 +79,9 @@ def run(robot, ll, safety, t_end, setpoint_fn, patrol=None, on_tick=None, stop_w
 
 @pytest.fixture(scope="module")
 def lot_run():
-    from sim.appearance import AppearanceParams, resolve_appearance
-    from sim.lot import LotParams, generate_lot
-    from sim.world import world_spec
+    from sim.world.appearance import AppearanceParams, resolve_appearance
+    from sim.world.lot import LotParams, generate_lot
+    from sim.world.mjcf import world_spec
 
     cfg = cfg_with()
     rng = np.random.default_rng(1)

@@ -10,8 +10,8 @@ from robot.config import RobotConfig
 from robot.hal import ActuatorCommand, DriveMode
 from robot.longitudinal import longitudinal_limits
 from sim.backend import SimRobot
-from sim.robot_model import PHYSICS_DT, flat_scene_spec
-from sim.tune import _test_config, evaluate, plan_for
+from sim.world.robot_model import PHYSICS_DT, flat_scene_spec
+from sim.tune.trials import _test_config, evaluate, plan_for
 
 CFG = _test_config(RobotConfig())
 LIM = longitudinal_limits(CFG)

@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 from robot.config import ConfigError, RobotConfig
 from sim.backend import SimRobot
 from sim.commands import teleop as teleop_cmd
-from sim.robot_model import flat_scene_spec
+from sim.world.robot_model import flat_scene_spec
 
 
 @pytest.mark.parametrize("category", [0, 1])

@@ -1,0 +1,1 @@
+"""Benchmarks: physics, sensors, perception, the closed loop and sweeps on this machine."""

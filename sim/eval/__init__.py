@@ -1,0 +1,1 @@
+"""Scoring against ground truth: the metrics, the perception evaluation, the human-readable report."""

@@ -1,0 +1,129 @@
+"""Training loop, ONNX export with the fixed I/O, metrics and model card (skipped without torch)."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from perception.types import SegClass
+from sim.learn.train import confusion, iou_from_confusion
+
+
+def test_iou_from_confusion():
+    gt = np.array([0, 0, 1, 1, 2, 2])
+    pr = np.array([0, 1, 1, 1, 2, 0])
+    iou = iou_from_confusion(confusion(pr, gt))
+    assert iou["GROUND"] == pytest.approx(1 / 3)
+    assert iou["MARKING"] == pytest.approx(2 / 3)
+    assert iou["VEHICLE"] == pytest.approx(1 / 2)
+    assert np.isnan(iou["OTHER"])
+
+
+def _fake_dataset(folder, n=6, w=64, h=48, seed=0):
+    rng = np.random.default_rng(seed)
+    (folder / "images").mkdir(parents=True)
+    (folder / "labels").mkdir()
+    frames = []
+    for k in range(n):
+        img = np.full((h, w, 3), 70, np.uint8)
+        lab = np.zeros((h, w), np.uint8)
+        x = int(rng.integers(5, w - 10))
+        img[:, x : x + 4] = 230
+        lab[:, x : x + 4] = SegClass.MARKING
+        name = f"{k:05d}.png"
+        cv2.imwrite(str(folder / "images" / name), img)
+        cv2.imwrite(str(folder / "labels" / name), lab)
+        frames.append({"image": f"images/{name}", "label": f"labels/{name}", "appearance": "default"})
+    (folder / "meta.json").write_text(json.dumps({"frames": frames}))
+    return folder
+
+
+def test_train_exports_a_model_with_the_fixed_io(tmp_path):
+    pytest.importorskip("torch")
+    from perception.cnn import OnnxSegmenter
+    from sim.learn.train import TrainConfig, evaluate_onnx, train, write_model_card
+
+    data = _fake_dataset(tmp_path / "d")
+    out = tmp_path / "m.onnx"
+    cfg = TrainConfig(crop=(64, 48), batch=4, max_steps=60, lr=1e-2, budget_s=600.0, val_fraction=0.2)
+    summary = train(data, out, cfg, log=lambda *_: None)
+    assert summary["steps"] == 60 and 30_000 < summary["params"] < 150_000
+    seg = OnnxSegmenter(out)
+    assert seg.size == (64, 48)
+    ev = evaluate_onnx(out, data)
+    assert ev["iou"]["MARKING"] > 0.5  # it learned the stripe, not just the background
+    summary["onnx"] = str(out)
+    card = tmp_path / "MODEL_CARD.md"
+    write_model_card(card, summary, {"fake": ev})
+    text = card.read_text()
+    assert '`[1, 3, 48, 64]`' in text and "| fake |" in text
+
+
+def test_v2_starts_as_the_v1_model_on_the_pooled_image(tmp_path):
+    torch = pytest.importorskip("torch")
+    from perception.cnn import OnnxSegmenter
+    from sim.learn.train import build_model, export_onnx, load_v1_weights
+
+    torch.manual_seed(0)
+    v1 = build_model(refine=0)
+    with torch.no_grad():  # non-trivial batch-norm statistics, so the fused export differs from identity
+        for m in v1.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                m.running_mean.uniform_(-0.2, 0.2)
+                m.running_var.uniform_(0.5, 2.0)
+    export_onnx(v1, tmp_path / "v1.onnx", (32, 24))
+    v2 = build_model(refine=8).eval()
+    load_v1_weights(v2, tmp_path / "v1.onnx")
+    x = torch.rand(1, 3, 48, 64)
+    with torch.no_grad():
+        ref = v1.eval()(torch.nn.functional.avg_pool2d(x, 2)).repeat_interleave(2, 2).repeat_interleave(2, 3)
+        got = v2(x)
+    assert got.shape == (1, 4, 48, 64)
+    assert torch.allclose(got, ref, atol=1e-4)
+    export_onnx(v2, tmp_path / "v2.onnx", (64, 48))
+    assert OnnxSegmenter(tmp_path / "v2.onnx").size == (64, 48)
+    with pytest.raises(ValueError, match="convs"):
+        load_v1_weights(build_model(channels=(8, 16, 32, 48), refine=8).e1, tmp_path / "v1.onnx")
+
+
+@pytest.mark.parametrize("arch, size", [("fast", (64, 48)), ("quarter", (64, 64))])
+def test_fast_family_trains_exports_and_continues_from_its_own_file(tmp_path, arch, size):
+    torch = pytest.importorskip("torch")
+    from perception.cnn import OnnxSegmenter
+    from sim.learn.train import (
+        TrainConfig,
+        build_fast_model,
+        build_model,
+        build_quarter_model,
+        evaluate_onnx,
+        export_onnx,
+        load_onnx_weights,
+        train,
+    )
+
+    data = _fake_dataset(tmp_path / "d", w=size[0], h=size[1])  # v4: H, W multiples of 32
+    out = tmp_path / f"{arch}.onnx"
+    cfg = TrainConfig(crop=size, batch=4, max_steps=80, lr=1e-2, budget_s=600.0, val_fraction=0.2, arch=arch)
+    summary = train(data, out, cfg, log=lambda *_: None)
+    assert summary["steps"] == 80 and 30_000 < summary["params"] < 100_000
+    assert OnnxSegmenter(out).size == size
+    assert evaluate_onnx(out, data)["iou"]["MARKING"] > 0.5
+    # the exported file restores the same network (what --init does to continue training) ...
+    again = {"fast": build_fast_model, "quarter": build_quarter_model}[arch]().eval()
+    assert load_onnx_weights(again, out)
+    other = {"fast": build_quarter_model, "quarter": build_fast_model}[arch]()
+    assert not load_onnx_weights(other, out)
+    x = torch.rand(1, 3, size[1], size[0])
+    with torch.no_grad():
+        got = again(x).numpy()[0]
+    ref = OnnxSegmenter(out)._sess.run(["logits"], {"image": x.numpy()})[0][0]
+    assert np.allclose(got, ref, atol=1e-4)
+    # ... and refuses another architecture's file
+    assert not load_onnx_weights(build_model(), out)
+    with pytest.raises(ValueError, match="arch"):
+        TrainConfig(arch="resnet")
+    export_onnx(build_model(), tmp_path / "v2.onnx", (64, 48))
+    with pytest.raises(ValueError, match=f"not a {arch} model"):
+        train(data, tmp_path / "x.onnx", TrainConfig(crop=size, max_steps=1, arch=arch, init=str(tmp_path / "v2.onnx")),
+              log=lambda *_: None)

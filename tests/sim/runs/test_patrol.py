@@ -1,0 +1,171 @@
+"""`spr run` end to end on a tiny lot, kept short (a few tens of sim seconds): every output of DESIGN.md §11,
+valid GeoJSON, plausible metrics that an independent scorer reproduces from the two files; bad input."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mapping import geojson
+from sim.runs.patrol import run, simulate
+from sim.scenario import load_scenario, resolve_path
+from tests.sim.eval.test_independent_scorer import independent_score
+
+SHORT = {"duration_s": 25.0, "stack.perception.segmenter": "classical"}
+
+
+@pytest.fixture(scope="module")
+def short_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("run") / "out"
+    sc = load_scenario(resolve_path("tiny"), SHORT)
+    return out, run(sc, out, rerun=out.parent / "run.rrd")
+
+
+def test_short_run_writes_every_output(short_run):
+    out, res = short_run
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["config.resolved.toml", "groundtruth.geojson", "map.geojson", "map.png", "metrics.json", "report.md"]
+    assert (out.parent / "run.rrd").read_bytes()[:4] == b"RRF2"
+    for name in ("map.geojson", "groundtruth.geojson"):
+        fc = json.loads((out / name).read_text())
+        assert geojson.problems(fc) == [], name
+        assert fc["origin"] == {"lat": pytest.approx(43.4723), "lon": pytest.approx(-80.5449)}
+    fc = json.loads((out / "map.geojson").read_text())
+    kinds = {f["properties"]["kind"] for f in fc["features"]}
+    assert {"marking", "path"} <= kinds
+    assert (out / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = (out / "report.md").read_text()
+    assert "## Spots" in report and "map.png" in report
+    # the resolved config is a valid scenario that reproduces this one
+    again = load_scenario(out / "config.resolved.toml")
+    assert again.duration_s == 25.0 and again.stack.perception.segmenter == "classical"
+
+
+def test_short_run_metrics_are_plausible_and_independently_reproduced(short_run):
+    out, res = short_run
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["run"]["sim_time_s"] == pytest.approx(25.0, abs=0.01)
+    loc = m["localisation"]["stack"]
+    assert loc["ate_rmse_m"] < 0.3 and loc["heading_rmse_rad"] < 0.05
+    dr = m["localisation"]["dead_reckoning"]  # the SLAM-free baseline, from the same run
+    assert dr["n"] == loc["n"] and dr["ate_rmse_m"] > 0
+    assert m["localisation"]["ate_improvement"] == pytest.approx(dr["ate_rmse_m"] / loc["ate_rmse_m"])
+    assert m["control"]["cross_track_rmse_m"] < 0.3
+    assert m["markings"]["n_mapped"] > 0 and m["markings"]["precision"] > 0.3
+    theirs = independent_score(out / "map.geojson", out / "groundtruth.geojson")
+    assert theirs["markings"]["recall"] == pytest.approx(m["markings"]["recall"], abs=1e-6)
+    assert theirs["markings"]["precision"] == pytest.approx(m["markings"]["precision"], abs=1e-6)
+    for k in ("tp", "fp", "fn"):
+        assert theirs["spots"]["overall"][k] == m["spots"]["overall"][k]
+
+
+def test_interrupted_run_leaves_no_outputs(tmp_path):
+    sc = load_scenario(resolve_path("tiny"), {**SHORT, "duration_s": 5.0})
+
+    def interrupt(fraction, t):
+        if t > 1.0:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run(sc, tmp_path / "out", progress=interrupt)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_same_seed_same_patrol_and_map():
+    sc = load_scenario(resolve_path("tiny"), {**SHORT, "duration_s": 4.0})
+    a, b = simulate(sc), simulate(sc)
+    np.testing.assert_array_equal(a.truth, b.truth)
+    np.testing.assert_array_equal(a.snapshot.path, b.snapshot.path)
+    assert [(s.p0, s.p1) for s in a.snapshot.segments] == [(s.p0, s.p1) for s in b.snapshot.segments]
+
+
+def _spr(*args, cwd):
+    return subprocess.run([sys.executable, "-m", "sim.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def test_bad_input_fails_with_one_line_and_writes_nothing(tmp_path):
+    r = _spr("run", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o1"), cwd=tmp_path)
+    assert r.returncode != 0 and "nope.toml" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[lot]\nlayout = "hexagonal"\n')
+    r = _spr("run", str(bad), "--out", str(tmp_path / "o2"), cwd=tmp_path)
+    assert r.returncode != 0 and "lot.layout" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    f = tmp_path / "afile"
+    f.write_text("x")
+    r = _spr("run", "tiny", "--out", str(f), cwd=tmp_path)
+    assert r.returncode != 0 and "not a folder" in r.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "bad.toml"]
+
+
+def test_laser_inspection_mode_maps_and_finds_spots_from_the_lrf_alone():
+    """occupancy = "lrf": the markings and spots of the snapshot come from the LRF's guideline map
+    (paint returns), not the camera line map; after the whole patrol of the tiny lot (62 s) every stall
+    is found and its occupancy is right. (Part way through, a stall seen in part can come out too deep
+    and take the next row's car: the test runs the patrol to its end.)"""
+    from sim.eval.metrics import match_spots
+    from sim.scenario import with_occupancy_source
+
+    sc = with_occupancy_source(load_scenario(resolve_path("tiny"), {"duration_s": 70.0}), "lrf")
+    res = simulate(sc)
+    snap, stack = res.snapshot, res.stack
+    assert stack.laser_only and stack.perception_frames == 0  # no camera ran
+    assert [(s.p0, s.p1) for s in snap.segments] == [(s.p0, s.p1) for s in stack.inspector.marking_segments()]
+    assert stack.done
+    pairs = match_spots([np.asarray(s.polygon) for s in res.lot.spots], [s.polygon for s in snap.spots])
+    assert len(pairs) == len(res.lot.spots) == len(snap.spots) == 8
+    taken = {v.spot_id for v in res.lot.vehicles}
+    for g, d, iou in pairs:
+        assert iou > 0.9 and snap.occupied[d] == (res.lot.spots[g].id in taken)
+
+
+def test_occupancy_source_option():
+    from robot.config import ConfigError
+    from sim.scenario import with_occupancy_source
+
+    base = load_scenario(resolve_path("tiny"))
+    sc = with_occupancy_source(base, "camera")
+    assert sc.stack.perception.vehicles == "camera" and sc.stack.mapping.occupancy == "footprints"
+    assert sc.stack.perception.cameras == base.stack.perception.cameras
+    lrf = with_occupancy_source(base, "lrf")
+    assert lrf.stack.mapping.occupancy == "lrf" and lrf.stack.perception.vehicles == "none"
+    assert lrf.stack.perception.cameras == () and not any(c.enabled for c in lrf.robot.sensors.cameras)
+    with pytest.raises(ConfigError, match="occupancy-source"):
+        with_occupancy_source(base, "sonar")
+
+
+SHORT_TINY = """name = "tiny-short"
+duration_s = 4.0
+[lot]
+layout = "perpendicular"
+rows = 2
+spots_per_row = 4
+occupancy = 0.5
+buildings = 1
+end_aisle_width = 7.5
+"""
+
+TIMING = ("wall_time_s", "real_time_factor", "timing_s")
+
+
+def test_same_seed_same_outputs_and_no_warning(tmp_path):
+    """``spr run`` twice with the same seed, each in a fresh process: identical map.geojson and metrics.json
+    (timing fields apart), and neither run prints a warning of any kind."""
+    sc = tmp_path / "short.toml"
+    sc.write_text(SHORT_TINY)
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"out{k}"
+        r = subprocess.run([sys.executable, "-m", "sim.cli", "run", str(sc), "--seed", "7", "--out", str(out), "--quiet"],
+                           capture_output=True, text=True, timeout=300, cwd=tmp_path)
+        assert r.returncode == 0, r.stderr
+        assert "warning" not in (r.stdout + r.stderr).lower(), r.stdout + r.stderr
+        outs.append(out)
+    a, b = outs
+    assert (a / "map.geojson").read_bytes() == (b / "map.geojson").read_bytes()
+    ma, mb = (json.loads((o / "metrics.json").read_text()) for o in outs)
+    for m in (ma, mb):
+        for key in TIMING:
+            m["run"].pop(key)
+    assert ma == mb

@@ -1,0 +1,260 @@
+"""``spr record`` → ``spr robot run --backend replay``: the same map from the same frames; bad logs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import typer
+from typer.testing import CliRunner
+
+from mapping.geo import LocalProjection
+from robot.config import ConfigError
+from robot.logwriter import recorded_log_config
+from robot.replay import ReplayConfig, ReplayRobot, ReplayTopics
+
+SCENARIO = """
+name = "tiny-rr"
+seed = 1
+duration_s = 4.0
+
+[lot]
+layout = "perpendicular"
+rows = 2
+spots_per_row = 4
+occupancy = 0.5
+buildings = 1
+end_aisle_width = 7.5
+
+[[robot.sensors.cameras]]
+name = "left"
+width = 320
+height = 240
+rate_hz = 5.0
+mount = { x = 0.5, y = 0.26, z = 1.0, pitch_deg = 28.0, yaw_deg = 90.0 }
+
+[[robot.sensors.cameras]]
+name = "right"
+width = 320
+height = 240
+rate_hz = 5.0
+mount = { x = 0.5, y = -0.26, z = 1.0, pitch_deg = 28.0, yaw_deg = -90.0 }
+
+[stack.perception]
+segmenter = "classical"
+"""
+
+
+def _app():
+    from sim.commands import record, robot
+
+    app, robot_app = typer.Typer(), typer.Typer()
+    app.add_typer(robot_app, name="robot")
+
+    class Groups:
+        pass
+
+    Groups.app, Groups.robot = app, robot_app
+    record.register(Groups)
+    robot.register(Groups)
+
+    @app.callback()
+    def _root() -> None:
+        pass
+
+    return app
+
+
+def _invoke(*args):
+    return CliRunner().invoke(_app(), [str(a) for a in args])
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rr")
+    (d / "tiny.toml").write_text(SCENARIO)
+    res = _invoke("record", d / "tiny.toml", "--out", d / "log", "--quiet")
+    assert res.exit_code == 0, res.output
+    return d
+
+
+def _map(path: Path, proj: LocalProjection):
+    """Markings as (N, 2, 2) endpoints [m] and spots as (type, occupied, (4, 2) polygon [m])."""
+    feats = json.loads(path.read_text())["features"]
+    kind = lambda f: f["properties"]["kind"]  # noqa: E731
+    marks = [proj.to_local(f["geometry"]["coordinates"]) for f in feats if kind(f) == "marking"]
+    spots = [(f["properties"]["type"], f["properties"]["occupied"], proj.to_local(f["geometry"]["coordinates"][0]))
+             for f in feats if kind(f) == "spot"]
+    return marks, spots
+
+
+def test_recorded_sim_run_replays_to_the_same_map(recorded):
+    d = recorded
+    assert (d / "log" / "metadata.yaml").is_file() and (d / "log.robot.toml").is_file()
+    res = _invoke("robot", "run", "--config", d / "log.robot.toml", "--backend", "replay", "--log", d / "log",
+                  "--out", d / "replay", "--quiet")
+    assert res.exit_code == 0, res.output
+    run = json.loads((d / "replay" / "run.json").read_text())
+    assert run["stopped_by"] == "log end" and run["perception_frames"] > 0
+    from robot.runner import load_run_config
+
+    cfg = load_run_config(d / "log.robot.toml")
+    proj = LocalProjection(cfg.origin.lat, cfg.origin.lon)
+    marks_sim, spots_sim = _map(d / "log.map.geojson", proj)
+    marks_rep, spots_rep = _map(d / "replay" / "map.geojson", proj)
+    assert len(marks_sim) >= 4 and len(spots_sim) >= 1  # the run saw something worth comparing
+    assert len(marks_rep) == len(marks_sim) and len(spots_rep) == len(spots_sim)
+    for a, b in zip(marks_sim, marks_rep):
+        assert np.abs(a - b).max() < 0.01  # endpoints within 1 cm
+    for (ta, oa, pa), (tb, ob, pb) in zip(spots_sim, spots_rep):
+        assert ta == tb and oa == ob and np.abs(pa - pb).max() < 0.01
+
+
+def test_a_log_without_the_cameras_degrades_and_says_so(recorded, tmp_path):
+    d = recorded
+    cfg_text = (d / "log.robot.toml").read_text()
+    cfg_text += '\n[replay]\noptional = ["/camera/left/image_raw", "/nocam"]\n' \
+                '[replay.topics]\nlidar = "/scan"\nimu = "/imu/data"\njoints = "/joint_states"\n' \
+                'cameras = { left = "/nocam" }\n'
+    (tmp_path / "robot.toml").write_text(cfg_text)
+    res = _invoke("robot", "run", "--config", tmp_path / "robot.toml", "--backend", "replay",
+                  "--log", d / "log", "--out", tmp_path / "out", "--quiet", "--duration", "1.0")
+    assert res.exit_code == 0, res.output
+    run = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert run["stopped_by"] == "duration" and run["perception_frames"] == 0 and run["segments"] == 0
+    assert any("/nocam" in f[2] and "running without it" in f[2] for f in run["faults"])
+
+
+def test_unknown_message_type_is_named(tmp_path):
+    from robot.logwriter import LogWriter
+
+    w = LogWriter(tmp_path / "chat", "mcap")
+    T = w.typestore.types["std_msgs/msg/String"]
+    w._write("/chatter", "std_msgs/msg/String", T(data="hello"), 0.1)
+    path = w.close()
+    with pytest.raises(ConfigError, match="/chatter has unsupported type std_msgs/msg/String"):
+        ReplayRobot(ReplayConfig(topics=ReplayTopics(imu="/chatter")), path)
+
+
+def test_truncated_recording_fails_clearly_or_degrades(recorded, tmp_path):
+    import shutil
+
+    d = recorded
+    cut = tmp_path / "cut"
+    shutil.copytree(d / "log", cut)
+    (mcap,) = cut.glob("*.mcap")
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 3])
+    res = _invoke("robot", "run", "--config", d / "log.robot.toml", "--backend", "replay", "--log", cut,
+                  "--out", tmp_path / "out", "--quiet", "--duration", "2.0")
+    if res.exit_code == 0:  # degraded: the frames before the cut were replayed, the cut is reported
+        run = json.loads((tmp_path / "out" / "run.json").read_text())
+        assert run["ticks"] > 0 and any("log ends early" in f[2] for f in run["faults"]), run["faults"]
+    else:
+        assert isinstance(res.exception, (ConfigError, SystemExit))
+        assert "cut" in str(res.exception) + res.output
+
+
+def test_record_refuses_a_bad_format(tmp_path):
+    res = _invoke("record", "tiny", "--out", tmp_path / "x", "--format", "zip")
+    assert res.exit_code != 0 and "zip" in res.output
+    res = _invoke("robot", "run", "--config", tmp_path / "none.toml", "--backend", "replay")
+    assert res.exit_code != 0 and "--log" in res.output
+
+
+def test_check_validates_a_config_without_hardware(tmp_path):
+    example = Path(__file__).resolve().parents[3] / "robot" / "examples" / "robot.toml"
+    res = _invoke("robot", "run", "--config", example, "--check")
+    assert res.exit_code == 0 and "is valid" in res.output and "vesc" in res.output, res.output
+    bad = tmp_path / "robot.toml"
+    bad.write_text(example.read_text().replace("pole_pairs = 7", "pole_pairs = 0"))
+    res = _invoke("robot", "run", "--config", bad, "--check")
+    assert isinstance(res.exception, ConfigError) and "real.vesc.pole_pairs" in str(res.exception)
+    assert "\n" not in str(res.exception)
+
+
+def test_robot_run_on_the_real_backend_against_emulated_devices(tmp_path):
+    """`spr robot run --backend real` opens the ports (pyserial on pseudo-terminals), runs the stack,
+    commands reach the VESC and the MCU, and --record writes a log that replays."""
+    from robot.drivers import steering_mcu as mcu
+    from robot.drivers import vesc
+    from tests.robot.test_scip import UtmEmulator
+    from tests.robot.test_steering_mcu import McuEmulator
+    from tests.robot.test_vesc import VescEmulator
+
+    with VescEmulator() as v, McuEmulator() as m, UtmEmulator() as lidar:
+        v.rpm = 0.0
+        (tmp_path / "robot.toml").write_text(
+            '[robot.sensors]\ncameras = []\n'
+            '[stack.perception]\ncameras = []\nsegmenter = "classical"\n'
+            f'[real.vesc]\nport = "{v.port}"\n[real.steering]\nport = "{m.port}"\n'
+            f'[real.lidar]\nport = "{lidar.port}"\n'
+            '[route]\nwaypoints = [[0.0, 0.0], [20.0, 0.0]]\n')
+        res = _invoke("robot", "run", "--config", tmp_path / "robot.toml", "--duration", "1.0",
+                      "--record", tmp_path / "rec", "--out", tmp_path / "out", "--quiet")
+        assert res.exit_code == 0, res.output
+    run = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert run["backend"] == "real" and run["stopped_by"] == "duration" and run["ticks"] > 20
+    # (a device may be reported silent for a moment at start-up on a loaded machine: not asserted)
+    ids = (vesc.CommPacketId.COMM_SET_CURRENT, vesc.CommPacketId.COMM_SET_CURRENT_BRAKE)
+    sets = [c for c in v.commands if c[0] in ids]
+    assert len(sets) > 20 and sets[-1][0] == vesc.CommPacketId.COMM_SET_CURRENT  # the last: close() -> 0 A
+    assert any(c[0] == vesc.CommPacketId.COMM_SET_CURRENT and c != vesc.cmd_set_current(0.0) for c in sets)
+    assert sum(f[0] == mcu.MsgType.SET_PWM for f in m.frames) > 20
+    assert b"QT" in lidar.lines  # laser off on close
+    r = ReplayRobot(recorded_log_config(()), tmp_path / "rec")
+    r.sleep_until(r.clock() + 10.0)
+    f = r.read()
+    r.close()
+    assert f.drive is not None and f.steering is not None and f.lidar is not None
+
+
+HUSKY = Path(__file__).resolve().parents[4] / "shared" / "realdata" / "robot_localization_test1_husky.bag"
+
+
+@pytest.mark.skipif(not HUSKY.exists(), reason=f"real data not found at {HUSKY}")
+def test_the_stack_runs_on_a_real_robot_log(tmp_path):
+    """robot/examples/husky_replay.toml: odometry + IMU + GNSS of a Husky; the estimate follows GNSS."""
+    example = Path(__file__).resolve().parents[3] / "robot" / "examples" / "husky_replay.toml"
+    res = _invoke("robot", "run", "--config", example, "--backend", "replay", "--log", HUSKY,
+                  "--out", tmp_path / "out", "--duration", "30", "--quiet")
+    assert res.exit_code == 0, res.output
+    run = json.loads((tmp_path / "out" / "run.json").read_text())
+    assert run["stopped_by"] == "duration" and run["faults"] == []
+    from robot.runner import load_run_config
+
+    cfg = load_run_config(example)
+    proj = LocalProjection(cfg.origin.lat, cfg.origin.lon)
+    feats = json.loads((tmp_path / "out" / "map.geojson").read_text())["features"]
+    (path_feature,) = [f for f in feats if f["properties"]["kind"] == "path"]
+    path = proj.to_local(path_feature["geometry"]["coordinates"])
+    r = ReplayRobot(ReplayConfig(topics=ReplayTopics(gnss="/fix")), HUSKY)
+    t0, fix = r.clock(), None
+    r.sleep_until(t0 + 30.0)
+    fix = r.read().gnss
+    r.close()
+    end_gnss = proj.to_local([[fix.lon, fix.lat]])[0]
+    assert np.linalg.norm(path[-1] - path[0]) > 20.0  # it moved with the log
+    assert np.linalg.norm(path[-1] - end_gnss) < 5.0, (path[-1], end_gnss)
+
+
+def test_robot_run_does_not_need_mujoco(recorded, tmp_path):
+    """The robot side starts without the simulator: replaying a log imports no MuJoCo."""
+    import subprocess
+    import sys
+
+    d = recorded
+    code = (
+        "import sys\n"
+        "from pathlib import Path\n"
+        "from sim.commands.robot import run_robot\n"
+        f"r = run_robot(Path({str(d / 'log.robot.toml')!r}), 'replay', Path({str(d / 'log')!r}), None, 'mcap',\n"
+        f"              Path({str(tmp_path / 'out')!r}), 0.5)\n"
+        "assert r['ticks'] > 100, r\n"
+        "print('mujoco' in sys.modules)\n"
+    )
+    res = subprocess.run([sys.executable, "-W", "ignore", "-c", code], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[3], timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip().splitlines()[-1] == "False"
