@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+import time
+from typing import Callable
 
 __all__ = ["TeleopConfig", "TeleopState", "Teleop", "decode_keys", "HELP"]
 
@@ -101,3 +103,64 @@ class Teleop:
             est, rst = est or st.estop, rst or st.reset
         self.state = replace(self.state, estop=est, reset=rst)
         return self.state
+
+
+STATUS_PERIOD = 0.1  # [s] wall time between status-line refreshes
+
+
+KEY_PERIOD = 0.02  # [s] sim time between keyboard polls / set-points (50 Hz)
+
+
+def status_line(now: float, speed_sp: float, speed: float | None, steer_sp: float, steer: float | None,
+                safety: str) -> str:
+    v = f"{speed:+.2f}" if speed is not None else "  n/a"
+    d = f"{math.degrees(steer):+5.1f}" if steer is not None else "  n/a"
+    return (f"t {now:7.2f} s | speed set {speed_sp:+.2f} meas {v} m/s | steer set {math.degrees(steer_sp):+5.1f} "
+            f"meas {d} deg | safety {safety}")
+
+
+def drive_session(robot, cfg, read_keys: Callable[[], bytes], show: Callable[[str], None],
+                  t_max: float = math.inf, realtime: bool = True, clock: Callable[[], float] = time.monotonic,
+                  safety_params=None) -> dict:
+    """The teleop loop on any :class:`robot.hal.Robot`: keys → :class:`robot.teleop.Teleop` set-points →
+    :class:`robot.safety.SafetyLayer` → :class:`robot.lowlevel.LowLevelController` → ``robot.send``.
+    ``read_keys`` returns the raw bytes typed since the last call (b"" if none). With ``realtime`` the sim
+    is paced to wall time. ``safety_params``: a :class:`robot.safety.SafetyParams` (default: the defaults).
+    Returns the final teleop state, safety state and fault log."""
+    from robot.hal import ActuatorCommand
+    from robot.lowlevel import LowLevelController
+    from robot.safety import SafetyLayer, SafetyParams
+    from robot.teleop import Teleop, TeleopConfig, decode_keys
+
+    tele = Teleop(TeleopConfig(max_speed=cfg.control.max_speed, max_steer=cfg.geometry.max_steer))
+    safety = SafetyLayer(cfg, safety_params or SafetyParams())
+    ll = LowLevelController(cfg)
+    t0_sim, t0_wall = robot.clock(), clock()
+    now = next_key = robot.clock()
+    last_show = -math.inf
+    while now - t0_sim < t_max:
+        frame = robot.read()
+        if now >= next_key - 1e-9:
+            st = tele.handle_all(decode_keys(read_keys()))
+            if st.quit:
+                break
+            if st.estop:
+                safety.estop(now, "teleop key")
+            if st.reset:
+                safety.reset(now)
+            safety.setpoint(st.speed, st.steer, now)
+            next_key += KEY_PERIOD
+        safe = safety.update(frame, now)
+        robot.send(safety.filter(ll.update(frame, safe.speed, safe.steer, now)))
+        wall = clock()
+        if wall - last_show >= STATUS_PERIOD:
+            show(status_line(now, tele.state.speed, ll.speed, tele.state.steer, ll.steering, safe.state.summary()))
+            last_show = wall
+        now = min(ll.next_update_time(), next_key)
+        if realtime:
+            lag = (now - t0_sim) - (clock() - t0_wall)
+            if lag > 0:
+                time.sleep(lag)
+        robot.sleep_until(now)
+    robot.send(ActuatorCommand.stop(robot.clock()))  # leave the robot braked
+    return {"teleop": tele.state, "safety": safety.state, "faults": list(safety.log.entries)}

@@ -161,3 +161,19 @@ def resolve_path(name: str) -> Path:
     if p.is_file() or p.suffix == ".toml":
         return p
     return SCENARIOS_DIR / f"{name}.toml"
+
+
+def scenario_overrides(seed=None, layout=None, appearance=None, segmenter=None) -> dict:
+    """Command-line options as dotted scenario overrides (shared by the jobs that run a scenario)."""
+    o: dict = {}
+    if seed is not None:
+        o["seed"] = seed
+    if layout is not None:
+        o["lot.layout"] = layout
+        if layout != "mixed":
+            o["lot.row_types"] = None
+    if appearance is not None:
+        o["appearance.preset"] = appearance
+    if segmenter is not None:
+        o["stack.perception.segmenter"] = segmenter
+    return o

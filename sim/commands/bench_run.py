@@ -4,39 +4,12 @@ size (10² … 10⁵ segments, log-log slope). A table, or one JSON object with 
 
 from __future__ import annotations
 
-import time
 from typing import Optional
 
 import typer
 
+
 from sim.streams import emit_json, machine_readable
-
-
-def bench_patrol(scenario_name: Optional[str], seconds: float, segmenter: Optional[str]) -> dict:
-    from sim.commands.run import scenario_overrides
-    from sim.runs.patrol import simulate
-    from sim.scenario import load_scenario, resolve_path
-
-    overrides = {**scenario_overrides(segmenter=segmenter), "duration_s": seconds}
-    sc = load_scenario(resolve_path(scenario_name) if scenario_name else None, overrides)
-    c0 = time.process_time()
-    res = simulate(sc)
-    cpu = time.process_time() - c0
-    timing = {k: v for k, v in res.timing.items() if "." not in k}
-    total = sum(timing.values())
-    return {
-        "scenario": sc.name,
-        "segmenter": sc.stack.perception.segmenter,
-        "sim_seconds": res.sim_time,
-        "wall_seconds": res.wall_time,
-        "cpu_seconds": cpu,
-        "real_time_factor_wall": res.real_time_factor,
-        "real_time_factor_cpu": res.sim_time / cpu if cpu > 0 else None,
-        "share": {k: v / total for k, v in sorted(timing.items(), key=lambda kv: -kv[1])},
-        "seconds": timing,
-        "perception_stages_s": {k: v for k, v in res.timing.items() if k.startswith("perception.")},
-        "perception_frames": res.stack.perception_frames,
-    }
 
 
 def register(cli) -> None:
@@ -50,6 +23,7 @@ def register(cli) -> None:
         skip_map: bool = typer.Option(False, "--skip-map-scaling", help="leave out the 10^5-segment map test"),
     ) -> None:
         """Closed-loop real-time factor per component, and line-map update cost vs map size."""
+        from sim.bench.run import bench_patrol
         from mapping.line_map import bench_line_map
 
         out = {"patrol": bench_patrol(scenario, seconds, segmenter)}

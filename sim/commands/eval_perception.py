@@ -10,7 +10,6 @@ import typer
 
 from sim.streams import emit_json, machine_readable
 
-from sim.eval.report import fmt
 
 
 def _progress(label: str):
@@ -24,6 +23,7 @@ def _progress(label: str):
 
 
 def print_perception(r: dict) -> None:
+    from sim.eval.report import fmt
     from rich.console import Console
     from rich.markup import escape
     from rich.table import Table
@@ -65,6 +65,7 @@ def print_perception(r: dict) -> None:
     for k, v in ok.items():
         for src, s in v["vehicles"].items():
             def mp(x, d=2):
+                from sim.eval.report import fmt
                 return f"{fmt(x['median'], d)} / {fmt(x['p95'], d)}"
 
             t.add_row(k, src, str(s["gt_visible"]), str(s["matched"]), str(s["detections"]),
@@ -83,6 +84,7 @@ def print_perception(r: dict) -> None:
 
 
 def print_pitch(r: dict, png: Path | None) -> None:
+    from sim.eval.report import fmt
     from rich.console import Console
     from rich.markup import escape
     from rich.table import Table

@@ -27,7 +27,7 @@ def register(cli) -> None:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         from robot.config import ConfigError
-        from sim.commands.run import scenario_overrides
+        from sim.scenario import scenario_overrides
         from sim.runs.outputs import check_output_dir
         from sim.runs.patrols import SOURCES, plan, run_patrols
         from sim.runs.patrols import reinspect as redo

@@ -15,73 +15,11 @@ motion, so with deterministic perception and mapping the replayed map equals the
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-
-def sidecar(log: Path, what: str) -> Path:
-    """``<log>.<what>`` with a ``.bag`` suffix dropped (``run.bag`` -> ``run.robot.toml``)."""
-    base = log.with_suffix("") if log.suffix == ".bag" else log
-    return base.with_name(f"{base.name}.{what}")
-
-
-def run_config_text(sc, lot) -> str:
-    """The ``robot.toml`` that replays a recording of scenario ``sc`` on ``lot``."""
-    from robot.config import dump_toml
-    from robot.runner import OriginConfig, RobotRunConfig, RouteConfig, StartPose
-    from sim.runs.patrol import CONTROL_DT, stack_config_for
-
-    cfg = RobotRunConfig(
-        name=sc.name, robot=sc.robot, stack=stack_config_for(sc),
-        origin=OriginConfig(lat=sc.origin.lat, lon=sc.origin.lon),
-        route=RouteConfig(waypoints=tuple((float(x), float(y)) for x, y in lot.route)),
-        start=StartPose(x=lot.start.x, y=lot.start.y, yaw_deg=math.degrees(lot.start.yaw)),
-        control_dt=CONTROL_DT,
-    )
-    head = f"# written by spr record from scenario {sc.name!r} (seed {sc.seed}); replay with\n" \
-           f"# spr robot run --config THIS --backend replay --log LOG\n"
-    return head + dump_toml(cfg)
-
-
-def record(sc, log: Path, fmt: str = "mcap", progress=None) -> dict:
-    """Simulate ``sc``, write the log and its two sidecars; returns a small summary."""
-    from mapping import geojson
-    from mapping.geo import LocalProjection
-    from robot.logwriter import LogWriter
-    from sim.runs.outputs import atomic_write_text
-    from robot.stack import map_collection
-    from sim.runs.patrol import simulate
-
-    log = Path(log)
-    log.parent.mkdir(parents=True, exist_ok=True)
-    writer = LogWriter(log, fmt)
-    frames = 0
-
-    def hook(frame) -> None:
-        nonlocal frames
-        writer.write_frame(frame)
-        frames += 1
-
-    try:
-        result = simulate(sc, progress=progress, frame_hook=hook)
-    except BaseException:
-        import shutil
-
-        writer._writer.close()  # no half-written log: drop the temporary file
-        if writer._tmp.is_dir():
-            shutil.rmtree(writer._tmp, ignore_errors=True)
-        else:
-            writer._tmp.unlink(missing_ok=True)
-        raise
-    writer.close()
-    proj = LocalProjection(sc.origin.lat, sc.origin.lon)
-    atomic_write_text(sidecar(log, "robot.toml"), run_config_text(sc, result.lot))
-    atomic_write_text(sidecar(log, "map.geojson"), geojson.dumps(map_collection(result.snapshot, proj)))
-    return {"frames": frames, "sim_time": result.sim_time, "wall_time": result.wall_time,
-            "spots": len(result.snapshot.spots), "segments": len(result.snapshot.segments)}
 
 
 def register(cli) -> None:
@@ -95,6 +33,7 @@ def register(cli) -> None:
         quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
     ) -> None:
         """Run a sim patrol and write every sensor frame the stack got to a ROS log (+ robot.toml, map)."""
+        from sim.runs.record import record, sidecar
         from robot.config import ConfigError
         from sim.cli import fail
         from sim.scenario import load_scenario, resolve_path

@@ -8,21 +8,6 @@ from typing import Optional
 import typer
 
 
-def scenario_overrides(seed=None, layout=None, appearance=None, segmenter=None) -> dict:
-    """Command-line options as dotted scenario overrides (shared by the jobs that run a scenario)."""
-    o: dict = {}
-    if seed is not None:
-        o["seed"] = seed
-    if layout is not None:
-        o["lot.layout"] = layout
-        if layout != "mixed":
-            o["lot.row_types"] = None
-    if appearance is not None:
-        o["appearance.preset"] = appearance
-    if segmenter is not None:
-        o["stack.perception.segmenter"] = segmenter
-    return o
-
 
 def register(cli) -> None:
     @cli.app.command("run")
@@ -40,6 +25,7 @@ def register(cli) -> None:
     ) -> None:
         """Patrol the scenario's lot on the estimated pose; write map.geojson, groundtruth.geojson, map.png,
         metrics.json, config.resolved.toml, report.md (and the .rrd with --rerun)."""
+        from sim.scenario import scenario_overrides
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 

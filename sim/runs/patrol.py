@@ -62,7 +62,7 @@ def simulate(scenario: Scenario, recorder=None, progress=None, frame_hook=None, 
     ``after_step(frame, stack)`` runs after each stack tick. ``lot``: patrol this lot (e.g. one patrol of
     a timeline) instead of the scenario's; ``seed_offset`` gives its sensors their own noise."""
     from sim.backend import SimRobot
-    from sim.commands.world import build_world
+    from sim.world.build import build_world
     from sim.sensors.factory import make_sensors
 
     rec = recorder or NullRecorder()

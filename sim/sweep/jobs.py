@@ -52,7 +52,7 @@ def job_run(scenario, options: dict, run_dir: Path) -> dict:
 
 
 def job_drive(scenario, options: dict, run_dir: Path) -> dict:
-    from sim.commands.drive import run_drive
+    from sim.runs.drive import run_drive
 
     seconds = float(options.get("seconds", 2.0))
     steer = math.radians(float(options.get("steer_deg", 0.0)))

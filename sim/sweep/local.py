@@ -41,8 +41,8 @@ def _child_env():
 
 
 WARM_MODULES = {
-    "run": ("sim.runs.patrol", "sim.backend", "sim.commands.world", "sim.sensors.factory", "sim.world.mjcf", "sim.world.groundtruth", "sim.eval.report"),
-    "drive": ("sim.commands.drive", "sim.backend", "sim.world.robot_model"),
+    "run": ("sim.runs.patrol", "sim.backend", "sim.world.build", "sim.sensors.factory", "sim.world.mjcf", "sim.world.groundtruth", "sim.eval.report"),
+    "drive": ("sim.runs.drive", "sim.backend", "sim.world.robot_model"),
     "tune": ("sim.tune.trials", "sim.backend", "sim.world.robot_model", "robot.lowlevel"),
 }
 

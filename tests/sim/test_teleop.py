@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 
 from robot.config import ConfigError, RobotConfig
 from sim.backend import SimRobot
+from robot.teleop import drive_session
 from sim.commands import teleop as teleop_cmd
 from sim.world.robot_model import flat_scene_spec
 
@@ -40,7 +41,7 @@ def test_session_with_scripted_keys(category):
             if t >= mark and mark not in seen:
                 seen[mark] = (robot.ground_truth(), line)
 
-    res = teleop_cmd.drive_session(robot, cfg, keys, show, t_max=20.0, realtime=False, clock=robot.clock,
+    res = drive_session(robot, cfg, keys, show, t_max=20.0, realtime=False, clock=robot.clock,
                                    safety_params=SafetyParams(estop_category=category))
     robot.close()
     assert res["teleop"].quit and robot.clock() < 7.0

@@ -248,7 +248,7 @@ def test_robot_run_does_not_need_mujoco(recorded, tmp_path):
     code = (
         "import sys\n"
         "from pathlib import Path\n"
-        "from sim.commands.robot import run_robot\n"
+        "from sim.runs.robot import run_robot\n"
         f"r = run_robot(Path({str(d / 'log.robot.toml')!r}), 'replay', Path({str(d / 'log')!r}), None, 'mcap',\n"
         f"              Path({str(tmp_path / 'out')!r}), 0.5)\n"
         "assert r['ticks'] > 100, r\n"

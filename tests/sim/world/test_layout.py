@@ -112,7 +112,7 @@ def _scenario(tmp_path, fc, seed=0, extra=""):
 
 
 def _build(sc):
-    from sim.commands.world import build_world
+    from sim.world.build import build_world
 
     return build_world(sc)  # the function `spr run` calls
 
