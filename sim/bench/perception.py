@@ -6,7 +6,7 @@ from __future__ import annotations
 
 def bench_frames(n: int, seed: int = 0):
     """n rendered 640×480 frames (RGB, intrinsics, mount) of the patrol cameras in held-out lots."""
-    from sim.eval.perception import EvalSpec, render_frames
+    from sim.eval.frames import EvalSpec, render_frames
 
     spec = EvalSpec(frames=n, seed=seed, frames_per_lot=n)
     return [(f.image, f.intrinsics, f.mount) for f in render_frames(spec)]

@@ -124,7 +124,8 @@ def register(cli) -> None:
     ) -> None:
         """Score segmentation, line detection and vehicle footprints against ground truth."""
         from sim.cli import fail
-        from sim.eval.perception import APPEARANCES, EvalSpec, evaluate
+        from sim.eval.frames import APPEARANCES, EvalSpec
+        from sim.eval.perception import evaluate
 
         if appearance not in APPEARANCES:
             fail(f"--appearance {appearance!r}: expected one of {', '.join(APPEARANCES)}")
@@ -155,7 +156,7 @@ def register(cli) -> None:
     ) -> None:
         """Marking position error vs camera pitch offset and distance (analytic and rendered), with a plot."""
         from sim.cli import fail
-        from sim.eval.perception import PitchSpec, ipm_pitch, plot_ipm_pitch
+        from sim.eval.ipm_pitch import PitchSpec, ipm_pitch, plot_ipm_pitch
 
         if segmenter not in ("classical", "cnn", "gt"):
             fail(f"--segmenter {segmenter!r}: expected classical, cnn or gt")

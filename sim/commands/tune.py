@@ -38,7 +38,8 @@ def register(cli) -> None:
 
         from robot.config import RobotConfig, load_toml
         from sim.runs.outputs import check_output_dir, output_dir
-        from sim.tune.trials import tune, write_outputs
+        from sim.tune.outputs import write_outputs
+        from sim.tune.search import tune
 
         check_output_dir(out)
         cfg = load_toml(RobotConfig, from_) if from_ is not None else RobotConfig()

@@ -337,3 +337,24 @@ def score_files(map_geojson: str | Path, groundtruth_geojson: str | Path) -> dic
     out["counts"] = {"map": {k: sum(f.kind == k for f in mp) for k in ("marking", "spot", "vehicle", "path")},
                      "groundtruth": {k: sum(f.kind == k for f in gt) for k in ("marking", "spot", "vehicle", "path")}}
     return out
+
+
+# ------------------------------------------------------------------------------------ segmentation
+def confusion_matrix(pred: np.ndarray, gt: np.ndarray, n: int | None = None) -> np.ndarray:
+    """n×n pixel confusion matrix (rows = ground truth, columns = prediction) of two label arrays of
+    :class:`perception.types.SegClass` ids; accumulate matrices of several images by adding them."""
+    from perception.types import SegClass
+
+    n = len(SegClass) if n is None else n
+    g, p = gt.ravel().astype(np.int64), pred.ravel().astype(np.int64)
+    return np.bincount(g * n + p, minlength=n * n).reshape(n, n)
+
+
+def class_iou(cm: np.ndarray) -> dict[str, float | None]:
+    """Per-class IoU = TP / (TP + FP + FN) from a confusion matrix, keyed by lower-case
+    :class:`perception.types.SegClass` name; ``None`` for a class absent from both prediction and truth."""
+    from perception.types import SegClass
+
+    tp = np.diag(cm).astype(float)
+    union = cm.sum(0) + cm.sum(1) - tp
+    return {c.name.lower(): (float(tp[c] / union[c]) if union[c] else None) for c in SegClass}

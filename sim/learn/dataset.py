@@ -295,3 +295,26 @@ def _write_meta(out: Path, spec: DatasetSpec, cam_cfgs, frames, lots, plate_coun
     tmp.write_text(json.dumps(meta, indent=1))
     tmp.replace(out / "meta.json")
     return meta
+
+
+def load_dataset(folder: Path) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(images N×H×W×3 uint8, labels N×H×W uint8 SegClass, meta) of an ``spr dataset`` folder."""
+    import cv2
+
+    folder = Path(folder)
+    meta_path = folder / "meta.json"
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"{folder}: no meta.json (not an `spr dataset` folder)")
+    meta = json.loads(meta_path.read_text())
+    frames = meta["frames"]
+    if not frames:
+        raise ValueError(f"{folder}: the dataset has no frames")
+    imgs, labs = [], []
+    for f in frames:
+        bgr = cv2.imread(str(folder / f["image"]), cv2.IMREAD_COLOR)
+        lab = cv2.imread(str(folder / f["label"]), cv2.IMREAD_UNCHANGED)
+        if bgr is None or lab is None:
+            raise ValueError(f"{folder}: cannot read {f['image']} or {f['label']}")
+        imgs.append(bgr[:, :, ::-1])
+        labs.append(lab)
+    return np.stack(imgs), np.stack(labs), meta

@@ -26,26 +26,23 @@ No gains can beat it; on raw ±0.5 m/s speed steps it is 0.060 m/s for the shipp
 The cost (dimensionless, lower is better) sums each figure over its target (BENCHMARKS.md):
 rise/0.3 s + overshoot/5 % + settling/0.6 s + |ss error|/tol + RMSE/tol + 0.1·effort, where a response
 that never settles or never rises is charged the whole test length; an unstable or diverging run costs
-``FAIL_COST``. Every trial is seeded identically, so a gain set always gets the same cost.
-"""
+``FAIL_COST``. Every trial is seeded identically, so a gain set always gets the same cost."""
 
 from __future__ import annotations
 
-import csv
-import itertools
 import math
-from dataclasses import dataclass, field, replace
-from pathlib import Path
+from dataclasses import dataclass, replace
 from typing import Literal
-
 import numpy as np
-
 from robot.config import PidGains, RobotConfig
 from robot.hal import DriveMode
 from robot.longitudinal import longitudinal_limits
 from robot.step_response import StepMetrics, effort, slew_limited_response, step_metrics, tracking_rmse
 
+
 Loop = Literal["speed", "steering"]
+
+
 FAIL_COST = 1.0e3
 
 
@@ -274,185 +271,3 @@ def evaluate(cfg: RobotConfig, loop: Loop, gains: PidGains, plan: TestPlan, seed
     u_max = max(abs(gains.out_min), abs(gains.out_max))
     sc = score(trace, plan, u_max)
     return replace(sc, rmse_floor=tracking_floor(cfg, plan, gains, trace.t)), trace
-
-
-# --------------------------------------------------------------------------------------------- search
-TUNED = {"speed": ("kp", "ki"), "steering": ("kp", "ki", "kd")}
-"""Gains the search varies per loop (the speed loop, a current loop on a big inertia, needs no D)."""
-SPAN = 10.0
-"""Each gain is searched on a log scale over [min(start, default) / SPAN, max(start, default) · SPAN], where
-default is the gain of the shipped ``ControlConfig``: the box always holds both the start and a known-good
-point, so a search from poor gains can reach good ones."""
-
-
-@dataclass
-class Trial:
-    number: int
-    gains: PidGains
-    score: Score
-
-
-@dataclass
-class TuneResult:
-    loop: str
-    start: Trial
-    best: Trial
-    trials: list[Trial] = field(default_factory=list)
-
-
-def _bounds(loop: Loop, base: PidGains) -> dict[str, tuple[float, float]]:
-    from robot.config import ControlConfig
-
-    default = getattr(ControlConfig(), loop)
-    out = {}
-    for name in TUNED[loop]:
-        vals = [v for v in (getattr(base, name), getattr(default, name)) if v > 0]
-        out[name] = (min(vals) / SPAN, max(vals) * SPAN)
-    return out
-
-
-def grid_candidates(loop: Loop, base: PidGains, trials: int) -> list[dict[str, float]]:
-    """A log-spaced grid with about ``trials`` points over the search bounds."""
-    bounds = _bounds(loop, base)
-    n = max(2, int(math.floor(trials ** (1.0 / len(bounds)) + 1e-9)))
-    axes = [np.geomspace(lo, hi, n) for lo, hi in bounds.values()]
-    grid = [dict(zip(bounds, map(float, combo))) for combo in itertools.product(*axes)]
-    if len(grid) > trials:  # fewer trials than the smallest grid: an even subset of it
-        grid = [grid[i] for i in np.unique(np.round(np.linspace(0, len(grid) - 1, trials)).astype(int))]
-    return grid
-
-
-def tune(
-    cfg: RobotConfig,
-    loop: Loop,
-    method: Literal["grid", "optuna"] = "grid",
-    trials: int = 16,
-    seed: int = 0,
-    short: bool = False,
-    progress=None,
-    raw_steps: bool = False,
-) -> TuneResult:
-    """Search the gains of ``loop`` starting from ``cfg.control.<loop>``; trial 0 is the start gains."""
-    plan = plan_for(loop, short, raw_steps)
-    base: PidGains = getattr(cfg.control, loop)
-    tick = progress or (lambda trial: None)
-
-    def run(number: int, values: dict[str, float]) -> Trial:
-        gains = base.model_copy(update=values)
-        sc, _ = evaluate(cfg, loop, gains, plan, seed)
-        tr = Trial(number, gains, sc)
-        tick(tr)
-        return tr
-
-    start = run(0, {})
-    done = [start]
-    if method == "grid":
-        for i, values in enumerate(grid_candidates(loop, base, trials), start=1):
-            done.append(run(i, values))
-    elif method == "optuna":
-        try:
-            import optuna
-        except ImportError as err:  # pragma: no cover - optuna is in the 'tune' extra
-            raise RuntimeError('optuna is not installed: pip install ".[tune]"') from err
-        optuna.logging.set_verbosity(optuna.logging.WARNING)
-        bounds = _bounds(loop, base)
-        study = optuna.create_study(direction="minimize", sampler=optuna.samplers.TPESampler(seed=seed))
-        study.enqueue_trial({k: min(max(getattr(base, k), lo), hi) for k, (lo, hi) in bounds.items()})
-
-        def objective(tr) -> float:
-            values = {k: tr.suggest_float(k, lo, hi, log=True) for k, (lo, hi) in bounds.items()}
-            t = run(len(done), values)
-            done.append(t)
-            return t.score.cost
-
-        study.optimize(objective, n_trials=trials)
-    else:
-        raise ValueError(f"unknown method {method!r}: expected grid or optuna")
-    best = min(done, key=lambda t: t.score.cost)
-    return TuneResult(loop, start, best, done)
-
-
-# --------------------------------------------------------------------------------------------- outputs
-def gains_toml(loop: Loop, gains: PidGains) -> str:
-    """The ``[control.<loop>]`` snippet for a robot config (load with ``robot.config.load_toml``)."""
-    import tomli_w
-
-    data = {k: v for k, v in gains.model_dump().items() if not (isinstance(v, float) and math.isinf(v))}
-    return tomli_w.dumps({"control": {loop: data}})
-
-
-def write_trials_csv(path: Path, result: TuneResult) -> None:
-    names = TUNED[result.loop]
-    with open(path, "w", newline="") as fh:
-        w = csv.writer(fh)
-        cols = list(Score(0.0, None, 0.0, 0.0).row())
-        w.writerow(["trial", *names, *cols, "failed"])
-        for tr in result.trials:
-            row = tr.score.row()
-            w.writerow([tr.number, *(f"{getattr(tr.gains, n):.6g}" for n in names),
-                        *(f"{row[c]:.6g}" for c in cols), int(tr.score.failed)])
-
-
-def plot_step_response(path: Path, loop: Loop, traces: dict[str, Trace], plan: TestPlan,
-                       best: Trace | None = None) -> None:
-    """Start vs tuned: the step (left) and the profile (right), reference dashed; ``best`` (the plant's
-    limit, :func:`best_response`) dotted on the profile."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    scale, unit = (1.0, "m/s") if loop == "speed" else (180.0 / math.pi, "deg")
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
-    for ax, (lo, hi) in zip(axes, ((0.0, plan.step_hold), (plan.step_hold, plan.duration))):
-        first = next(iter(traces.values()))
-        m = (first.t >= lo) & (first.t <= hi)
-        ax.plot(first.t[m], first.ref[m] * scale, "k--", lw=1, label="set-point")
-        for name, tr in traces.items():
-            m = (tr.t >= lo) & (tr.t <= hi)
-            ax.plot(tr.t[m], tr.y[m] * scale, lw=1.3, label=name)
-        if best is not None and lo >= plan.step_hold:
-            m = best.t >= lo
-            ax.plot(best.t[m], best.y[m] * scale, ":", color="0.35", lw=1.2,
-                    label="best the plant allows (rate limits, one period late)")
-            ax.legend(fontsize=8)
-        ax.set_xlabel("t [s]")
-        ax.grid(alpha=0.3)
-    axes[0].set_ylabel(f"{loop} [{unit}]")
-    axes[0].set_title("step")
-    axes[1].set_title("profile")
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def write_outputs(out: Path, cfg: RobotConfig, result: TuneResult, short: bool = False, seed: int = 0,
-                  raw_steps: bool = False) -> dict[str, Path]:
-    """gains.toml, trials.csv, step_response.png in ``out`` (atomic per file is not needed: new folder)."""
-    out.mkdir(parents=True, exist_ok=True)
-    loop = result.loop  # type: ignore[assignment]
-    plan = plan_for(loop, short, raw_steps)
-    paths = {"gains": out / "gains.toml", "trials": out / "trials.csv", "plot": out / "step_response.png"}
-    note = ""
-    if loop == "speed":
-        st = cfg.control.steering
-        note = f"# steering loop during the test: kp={st.kp!r} ki={st.ki!r} kd={st.kd!r}\n"
-    test = "raw steps" if (loop == "speed" and not math.isfinite(plan.ramp)) else "standard"
-    paths["gains"].write_text(
-        f"# spr tune {loop}: best of {len(result.trials)} trials, cost {result.best.score.cost:.6g} "
-        f"(start {result.start.score.cost:.6g}); test: {test}{', short' if short else ''}, seed {seed}; "
-        f"profile RMSE {result.best.score.rmse:.4g} (floor {result.best.score.rmse_floor:.4g})\n"
-        + note + gains_toml(loop, result.best.gains)
-    )
-    write_trials_csv(paths["trials"], result)
-    def label(name: str, tr: Trial) -> str:
-        g = tr.gains
-        return f"{name}: kp {g.kp:.3g}, ki {g.ki:.3g}, kd {g.kd:.3g} (cost {tr.score.cost:.3g})"
-
-    traces = {
-        label("start", result.start): evaluate(cfg, loop, result.start.gains, plan, seed)[1],
-        label("tuned", result.best): evaluate(cfg, loop, result.best.gains, plan, seed)[1],
-    }
-    plot_step_response(paths["plot"], loop, traces, plan, best_response(cfg, plan, result.best.gains))
-    return paths

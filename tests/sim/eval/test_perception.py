@@ -21,14 +21,15 @@ def tiny_lot(rng):
 
 @pytest.fixture(scope="module")
 def frames():
-    from sim.eval.perception import EvalSpec, render_frames
+    from sim.eval.frames import EvalSpec, render_frames
 
     return list(render_frames(EvalSpec(frames=2, frames_per_lot=2, seed=1, lot_params=tiny_lot)))
 
 
 @pytest.fixture(scope="module")
 def result(frames):
-    from sim.eval.perception import EvalSpec, evaluate
+    from sim.eval.frames import EvalSpec
+    from sim.eval.perception import evaluate
 
     return evaluate(EvalSpec(frames=2, frames_per_lot=2, seed=1, lot_params=tiny_lot), frames=frames)
 
@@ -63,7 +64,7 @@ def test_tables_print(result, capsys):
 
 
 def test_frames_are_held_out_and_deterministic(frames):
-    from sim.eval.perception import HELD_OUT_SEED_LO, EvalSpec, render_frames
+    from sim.eval.frames import HELD_OUT_SEED_LO, EvalSpec, render_frames
 
     a = frames[0]
     b = next(render_frames(EvalSpec(frames=1, frames_per_lot=2, seed=1, lot_params=tiny_lot)))
@@ -96,11 +97,11 @@ def test_endpoint_errors_and_footprint_matching():
 def test_cli_json_parses(monkeypatch):
     from typer.testing import CliRunner
 
-    import sim.eval.perception as ev
+    import sim.eval.frames as frames
     from sim.cli import app
 
-    orig = ev.EvalSpec
-    monkeypatch.setattr(ev, "EvalSpec", lambda **kw: orig(**kw, lot_params=tiny_lot))
+    orig = frames.EvalSpec
+    monkeypatch.setattr(frames, "EvalSpec", lambda **kw: orig(**kw, lot_params=tiny_lot))
     res = CliRunner().invoke(app, ["eval", "perception", "--frames", "1", "--json", "--seed", "1"])
     assert res.exit_code == 0, res.output
     r = json.loads(res.stdout)
@@ -110,7 +111,7 @@ def test_cli_json_parses(monkeypatch):
 
 
 def test_pitch_error_analytic_matches_closed_form_and_grows():
-    from sim.eval.perception import pitch_error_analytic, pitch_error_closed_form
+    from sim.eval.ipm_pitch import pitch_error_analytic, pitch_error_closed_form
 
     intr = CameraIntrinsics.from_fov(640, 480, 90.0)
     mount = Mount(0.5, 0.26, 1.0, 0.0, math.radians(28.0), math.radians(90.0))
@@ -123,7 +124,7 @@ def test_pitch_error_analytic_matches_closed_form_and_grows():
 
 
 def test_ipm_pitch_rendered_agrees_with_the_camera_model(frames):
-    import sim.eval.perception as ev
+    import sim.eval.ipm_pitch as ev
 
     r = ev.ipm_pitch(ev.PitchSpec(offsets_deg=(0.0, 2.0), frames=2, seed=1, segmenter="gt"), frames=frames)
     zero, two = r["rendered"]["+0.0"], r["rendered"]["+2.0"]
@@ -146,7 +147,7 @@ def test_mujoco_camera_ground_points_land_where_ipm_says_within_1cm_up_to_8m():
 
     from robot.config import CameraConfig, MountConfig, RobotConfig
     from sim.world.appearance import AppearanceParams, resolve_appearance
-    from sim.eval.perception import eval_cameras
+    from sim.eval.frames import eval_cameras
     from sim.world.lot import generate_lot
     from sim.sensors.camera import CameraSensor
     from sim.world.mjcf import world_spec

@@ -7,17 +7,17 @@ import numpy as np
 import pytest
 
 from perception.types import SegClass
-from sim.learn.train import confusion, iou_from_confusion
+from sim.eval.metrics import class_iou, confusion_matrix
 
 
-def test_iou_from_confusion():
+def test_class_iou_from_the_confusion_matrix():
     gt = np.array([0, 0, 1, 1, 2, 2])
     pr = np.array([0, 1, 1, 1, 2, 0])
-    iou = iou_from_confusion(confusion(pr, gt))
-    assert iou["GROUND"] == pytest.approx(1 / 3)
-    assert iou["MARKING"] == pytest.approx(2 / 3)
-    assert iou["VEHICLE"] == pytest.approx(1 / 2)
-    assert np.isnan(iou["OTHER"])
+    iou = class_iou(confusion_matrix(pr, gt))
+    assert iou["ground"] == pytest.approx(1 / 3)
+    assert iou["marking"] == pytest.approx(2 / 3)
+    assert iou["vehicle"] == pytest.approx(1 / 2)
+    assert iou["other"] is None
 
 
 def _fake_dataset(folder, n=6, w=64, h=48, seed=0):
@@ -42,7 +42,8 @@ def _fake_dataset(folder, n=6, w=64, h=48, seed=0):
 def test_train_exports_a_model_with_the_fixed_io(tmp_path):
     pytest.importorskip("torch")
     from perception.cnn import OnnxSegmenter
-    from sim.learn.train import TrainConfig, evaluate_onnx, train, write_model_card
+    from sim.learn.export import evaluate_onnx, write_model_card
+    from sim.learn.train import TrainConfig, train
 
     data = _fake_dataset(tmp_path / "d")
     out = tmp_path / "m.onnx"
@@ -52,7 +53,7 @@ def test_train_exports_a_model_with_the_fixed_io(tmp_path):
     seg = OnnxSegmenter(out)
     assert seg.size == (64, 48)
     ev = evaluate_onnx(out, data)
-    assert ev["iou"]["MARKING"] > 0.5  # it learned the stripe, not just the background
+    assert ev["iou"]["marking"] > 0.5  # it learned the stripe, not just the background
     summary["onnx"] = str(out)
     card = tmp_path / "MODEL_CARD.md"
     write_model_card(card, summary, {"fake": ev})
@@ -63,7 +64,8 @@ def test_train_exports_a_model_with_the_fixed_io(tmp_path):
 def test_v2_starts_as_the_v1_model_on_the_pooled_image(tmp_path):
     torch = pytest.importorskip("torch")
     from perception.cnn import OnnxSegmenter
-    from sim.learn.train import build_model, export_onnx, load_v1_weights
+    from sim.learn.export import export_onnx
+    from sim.learn.nets import build_model, load_v1_weights
 
     torch.manual_seed(0)
     v1 = build_model(refine=0)
@@ -91,16 +93,9 @@ def test_v2_starts_as_the_v1_model_on_the_pooled_image(tmp_path):
 def test_fast_family_trains_exports_and_continues_from_its_own_file(tmp_path, arch, size):
     torch = pytest.importorskip("torch")
     from perception.cnn import OnnxSegmenter
-    from sim.learn.train import (
-        TrainConfig,
-        build_fast_model,
-        build_model,
-        build_quarter_model,
-        evaluate_onnx,
-        export_onnx,
-        load_onnx_weights,
-        train,
-    )
+    from sim.learn.export import evaluate_onnx, export_onnx
+    from sim.learn.nets import build_fast_model, build_model, build_quarter_model, load_onnx_weights
+    from sim.learn.train import TrainConfig, train
 
     data = _fake_dataset(tmp_path / "d", w=size[0], h=size[1])  # v4: H, W multiples of 32
     out = tmp_path / f"{arch}.onnx"
@@ -108,7 +103,7 @@ def test_fast_family_trains_exports_and_continues_from_its_own_file(tmp_path, ar
     summary = train(data, out, cfg, log=lambda *_: None)
     assert summary["steps"] == 80 and 30_000 < summary["params"] < 100_000
     assert OnnxSegmenter(out).size == size
-    assert evaluate_onnx(out, data)["iou"]["MARKING"] > 0.5
+    assert evaluate_onnx(out, data)["iou"]["marking"] > 0.5
     # the exported file restores the same network (what --init does to continue training) ...
     again = {"fast": build_fast_model, "quarter": build_quarter_model}[arch]().eval()
     assert load_onnx_weights(again, out)

@@ -10,7 +10,9 @@ import typer
 from typer.testing import CliRunner
 
 from robot.config import ConfigError, RobotConfig, load_toml
-from sim.tune.trials import evaluate, gains_toml, grid_candidates, plan_for, tune, write_outputs
+from sim.tune.outputs import gains_toml, write_outputs
+from sim.tune.search import grid_candidates, tune
+from sim.tune.trials import evaluate, plan_for
 
 POOR = """
 [control.steering]
