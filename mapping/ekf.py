@@ -162,7 +162,10 @@ class DeadReckoningEKF:
 
     # ------------------------------------------------------------ prediction
     def predict(
-        self, dt: float, yaw_rate: float | None = None, steering: float | None = None,
+        self,
+        dt: float,
+        yaw_rate: float | None = None,
+        steering: float | None = None,
         odom_yaw_rate: float | None = None,
     ) -> None:
         """Propagate over ``dt`` [s] with the IMU yaw rate [rad/s] (bias-corrected inside) or, failing that,
@@ -205,8 +208,13 @@ class DeadReckoningEKF:
         G = np.array([-v * sm * 0.5 * dt * dt, v * cm * 0.5 * dt * dt, dt, 0.0, 0.0])
         Q = np.outer(G, G) * q_w
         Q += np.diag(
-            [c.position_walk**2 * dt, c.position_walk**2 * dt, c.yaw_walk**2 * dt, c.accel_std**2 * dt,
-             (c.gyro_bias_walk**2 * dt) if yaw_rate is not None else 0.0]
+            [
+                c.position_walk**2 * dt,
+                c.position_walk**2 * dt,
+                c.yaw_walk**2 * dt,
+                c.accel_std**2 * dt,
+                (c.gyro_bias_walk**2 * dt) if yaw_rate is not None else 0.0,
+            ]
         )
         self._kf.F = F
         self._kf.P = F @ self._kf.P @ F.T + Q
@@ -283,7 +291,8 @@ class DeadReckoningEKF:
             k = np.tan(steering) / c.wheelbase
             dk_ddelta = 1.0 / (c.wheelbase * np.cos(steering) ** 2)
             ref_std = np.sqrt(
-                (k * c.wheel_speed_std) ** 2 + (wheel_speed * c.steering_std * dk_ddelta) ** 2
+                (k * c.wheel_speed_std) ** 2
+                + (wheel_speed * c.steering_std * dk_ddelta) ** 2
                 + c.kinematic_yaw_rate_std**2
             )
             self.update_bias(yaw_rate, wheel_speed * k, float(ref_std))

@@ -19,9 +19,10 @@ right-hand rule of RFC 7946 §3.1.6). Coordinates are rounded to ``DECIMALS`` de
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -62,10 +63,17 @@ def _polygon(proj: LocalProjection, xy) -> dict[str, Any]:
 
 
 def _feature(fid: str, kind: str, geometry: dict[str, Any], props: dict[str, Any]) -> dict[str, Any]:
-    return {"type": "Feature", "id": fid, "geometry": geometry, "properties": {"kind": kind, "id": fid, **props}}
+    return {
+        "type": "Feature",
+        "id": fid,
+        "geometry": geometry,
+        "properties": {"kind": kind, "id": fid, **props},
+    }
 
 
-def marking_feature(fid: str, p0, p1, width_m: float, color: str, proj: LocalProjection, **extra) -> dict[str, Any]:
+def marking_feature(
+    fid: str, p0, p1, width_m: float, color: str, proj: LocalProjection, **extra
+) -> dict[str, Any]:
     """A marking: centre line p0 → p1 [m, local], width [m], colour name."""
     geom = {"type": "LineString", "coordinates": _ll(proj, np.array([p0, p1], float))}
     return _feature(fid, "marking", geom, {"width_m": float(width_m), "color": str(color), **extra})
@@ -98,7 +106,9 @@ def spot_feature(
     return _feature(fid, "spot", _polygon(proj, polygon), {**props, **extra})
 
 
-def vehicle_feature(fid: str, polygon, proj: LocalProjection, vehicle_id: str | None = None, **extra) -> dict[str, Any]:
+def vehicle_feature(
+    fid: str, polygon, proj: LocalProjection, vehicle_id: str | None = None, **extra
+) -> dict[str, Any]:
     """A vehicle footprint polygon (N,2) [m, local]; ``vehicle_id`` = identity across patrols (GT)."""
     props = {} if vehicle_id is None else {"vehicle_id": str(vehicle_id)}
     return _feature(fid, "vehicle", _polygon(proj, polygon), {**props, **extra})
@@ -114,7 +124,11 @@ def path_feature(fid: str, xy, proj: LocalProjection, **extra) -> dict[str, Any]
 
 def feature_collection(features: Iterable[dict[str, Any]], proj: LocalProjection) -> dict[str, Any]:
     """The FeatureCollection with the ``origin`` member of ``proj``."""
-    return {"type": "FeatureCollection", "origin": {"lat": proj.lat0, "lon": proj.lon0}, "features": list(features)}
+    return {
+        "type": "FeatureCollection",
+        "origin": {"lat": proj.lat0, "lon": proj.lon0},
+        "features": list(features),
+    }
 
 
 def dumps(fc: dict[str, Any]) -> str:
@@ -142,7 +156,11 @@ def read_collection(source: str | Path | dict[str, Any]) -> tuple[LocalProjectio
     if isinstance(source, dict):
         fc = source
     else:
-        text = Path(source).read_text() if isinstance(source, Path) or not str(source).lstrip().startswith("{") else str(source)
+        text = (
+            Path(source).read_text()
+            if isinstance(source, Path) or not str(source).lstrip().startswith("{")
+            else str(source)
+        )
         fc = json.loads(text)
     errs = problems(fc)
     if errs:

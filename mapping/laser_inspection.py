@@ -63,28 +63,50 @@ class LrfInspector:
         self.scans = 0
         self._cache: np.ndarray | None = None
         self.curve = IntensityCurve()
-        self._paint: list[np.ndarray] = []  # (K,4) float32 candidate paint returns: x, y [m, map], range, intensity
+        self._paint: list[
+            np.ndarray
+        ] = []  # (K,4) float32 candidate paint returns: x, y [m, map], range, intensity
         self._markings: list | None = None
 
     @classmethod
-    def from_points(cls, object_points: np.ndarray, ground_cells: np.ndarray, cfg: InspectionConfig = InspectionConfig(),
-                    markings: np.ndarray | None = None) -> "LrfInspector":
+    def from_points(
+        cls,
+        object_points: np.ndarray,
+        ground_cells: np.ndarray,
+        cfg: InspectionConfig = InspectionConfig(),
+        markings: np.ndarray | None = None,
+    ) -> LrfInspector:
         """An inspector holding already accumulated object points (N,3) and ground cell centres (M,2) [m],
         and the guideline map's segments as (K,5) rows x0, y0, x1, y1, width [m] (:meth:`markings_array`)."""
         ins = cls(cfg)
         if markings is not None:
             from perception.types import LineSegment
 
-            ins._markings = [LineSegment((float(m[0]), float(m[1])), (float(m[2]), float(m[3])), float(m[4]), 1, "map")
-                             for m in np.asarray(markings, float).reshape(-1, 5)]
+            ins._markings = [
+                LineSegment((float(m[0]), float(m[1])), (float(m[2]), float(m[3])), float(m[4]), 1, "map")
+                for m in np.asarray(markings, float).reshape(-1, 5)
+            ]
         pts = np.asarray(object_points, float).reshape(-1, 3)
         ins._voxels = {tuple(k): tuple(p) for k, p in zip(np.floor(pts / cfg.voxel).astype(np.int64), pts)}
-        ins._ground = {tuple(k) for k in np.floor(np.asarray(ground_cells, float).reshape(-1, 2) / cfg.ground_cell).astype(np.int64)}
+        ins._ground = {
+            tuple(k)
+            for k in np.floor(np.asarray(ground_cells, float).reshape(-1, 2) / cfg.ground_cell).astype(
+                np.int64
+            )
+        }
         return ins
 
     def add(self, scan, pose: Pose2) -> None:
         """One ``robot.hal.LaserScan`` of the vertical LRF with ``base_link`` at ``pose`` in ``map``."""
-        sp = split_scan(scan.ranges, scan.angles, scan.mount, scan.intensities, self._params, scan.range_min, scan.range_max)
+        sp = split_scan(
+            scan.ranges,
+            scan.angles,
+            scan.mount,
+            scan.intensities,
+            self._params,
+            scan.range_min,
+            scan.range_max,
+        )
         pts = sp.points
         keep = (np.abs(pts[:, 1]) <= self.cfg.max_lateral) & (pts[:, 2] <= self.cfg.max_height)
         pts, ground = pts[keep], sp.ground[keep]
@@ -165,10 +187,14 @@ class LrfInspector:
             n = np.array([-u[1], u[0]]) / max(float(np.linalg.norm(u)), 1e-9)
             if (e.mean(axis=0) - np.asarray(polygon).mean(axis=0)) @ n < 0:
                 n = -n
-            poly = poly.union(Polygon([e[0], e[1], e[1] + self.cfg.overhang * n, e[0] + self.cfg.overhang * n]))
+            poly = poly.union(
+                Polygon([e[0], e[1], e[1] + self.cfg.overhang * n, e[0] + self.cfg.overhang * n])
+            )
         return poly.buffer(-self.cfg.shrink)
 
-    def points_in(self, polygon: np.ndarray, pts: np.ndarray | None = None, entrance: np.ndarray | None = None) -> np.ndarray:
+    def points_in(
+        self, polygon: np.ndarray, pts: np.ndarray | None = None, entrance: np.ndarray | None = None
+    ) -> np.ndarray:
         """Object points (K,3) of the spot ``polygon`` (4,2) [m, map] (see :meth:`region`)."""
         from shapely import contains_xy
 
@@ -203,7 +229,11 @@ class LrfInspector:
                 if np.percentile(t, 95) - np.percentile(t, 5) < self.cfg.min_width:
                     n = 0  # a sliver along one side: a neighbour's flank, not this spot's vehicle
             shape = Polygon(poly).buffer(-self.cfg.shrink)
-            ng = int(contains_xy(shape, ground[:, 0], ground[:, 1]).sum()) if len(ground) and not shape.is_empty else 0
+            ng = (
+                int(contains_xy(shape, ground[:, 0], ground[:, 1]).sum())
+                if len(ground) and not shape.is_empty
+                else 0
+            )
             if n >= self.cfg.min_points:
                 out.append((True, float(min(1.0, 0.5 + 0.5 * n / (4 * self.cfg.min_points)))))
             elif ng >= self.cfg.min_ground:
@@ -213,7 +243,9 @@ class LrfInspector:
         return out
 
 
-def fuse(camera: list[tuple[bool, float]], laser: list[tuple[bool | None, float]]) -> list[tuple[bool, float]]:
+def fuse(
+    camera: list[tuple[bool, float]], laser: list[tuple[bool | None, float]]
+) -> list[tuple[bool, float]]:
     """Fused occupancy: the laser where it saw the spot (it measures the vehicle directly), else the
     camera; agreeing sources raise the confidence."""
     out = []

@@ -18,8 +18,8 @@ of the new segment, so its cost does not grow with the map (``bench_line_map`` m
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
-from typing import Iterable, Sequence
 
 import numpy as np
 import shapely
@@ -51,8 +51,10 @@ class LineMapConfig:
         if not (0.0 < self.angle_gate_deg < 45.0):
             raise ValueError(f"angle_gate_deg={self.angle_gate_deg} must be in (0, 45)")
         if self.offset_gate <= 0.0 or self.gap_gate < 0.0 or self.index_pad < 0.0:
-            raise ValueError(f"offset_gate={self.offset_gate} must be > 0, gap_gate={self.gap_gate} and "
-                             f"index_pad={self.index_pad} >= 0")
+            raise ValueError(
+                f"offset_gate={self.offset_gate} must be > 0, gap_gate={self.gap_gate} and "
+                f"index_pad={self.index_pad} >= 0"
+            )
 
 
 @dataclass
@@ -66,12 +68,17 @@ class _Track:
     ends: np.ndarray  # (2,2) extreme observed endpoints (raw points, not projected)
 
     @staticmethod
-    def from_points(p0: np.ndarray, p1: np.ndarray, width: float, support: float) -> "_Track":
+    def from_points(p0: np.ndarray, p1: np.ndarray, width: float, support: float) -> _Track:
         d = p1 - p0
         th = np.arctan2(d[1], d[0])
         w = float(max(support, 1))
-        return _Track(w, w * 0.5 * (p0 + p1), w * np.array([np.cos(2 * th), np.sin(2 * th)]), w * width,
-                      np.array([p0, p1], dtype=float))
+        return _Track(
+            w,
+            w * 0.5 * (p0 + p1),
+            w * np.array([np.cos(2 * th), np.sin(2 * th)]),
+            w * width,
+            np.array([p0, p1], dtype=float),
+        )
 
     # geometry derived from the sums ------------------------------------------------------------
     def centre(self) -> np.ndarray:
@@ -92,7 +99,7 @@ class _Track:
         lo, hi = e.min(axis=0), e.max(axis=0)
         return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
-    def merged(self, other: "_Track") -> "_Track":
+    def merged(self, other: _Track) -> _Track:
         t = _Track(self.w + other.w, self.sm + other.sm, self.s2 + other.s2, self.sw + other.sw, self.ends)
         c, d = t.centre(), t.direction()
         pts = np.vstack((self.ends, other.ends))
@@ -102,8 +109,13 @@ class _Track:
 
     def segment(self) -> LineSegment:
         e = self.endpoints()
-        return LineSegment((float(e[0, 0]), float(e[0, 1])), (float(e[1, 0]), float(e[1, 1])),
-                           width=float(self.sw / self.w), support=int(round(self.w)), frame="map")
+        return LineSegment(
+            (float(e[0, 0]), float(e[0, 1])),
+            (float(e[1, 0]), float(e[1, 1])),
+            width=float(self.sw / self.w),
+            support=int(round(self.w)),
+            frame="map",
+        )
 
 
 def _gates_pass(a: _Track, b: _Track, cos_gate: float, offset_gate: float, gap_gate: float) -> bool:
@@ -180,7 +192,9 @@ class LineMap:
     def query_brute_force(self, bbox: tuple[float, float, float, float]) -> list[int]:
         """Same answer as ``query`` by scanning every segment (reference for tests)."""
         x0, y0, x1, y1 = bbox
-        return sorted(i for i, b in self._bbox.items() if b[0] <= x1 and b[2] >= x0 and b[1] <= y1 and b[3] >= y0)
+        return sorted(
+            i for i, b in self._bbox.items() if b[0] <= x1 and b[2] >= x0 and b[1] <= y1 and b[3] >= y0
+        )
 
     # the update ----------------------------------------------------------------------------------
     def update(self, segments_base: Sequence[LineSegment], pose: Pose2) -> list[int]:
@@ -207,10 +221,16 @@ class LineMap:
             keep = -1
             while True:  # merge until the grown segment associates with nothing more
                 x0, y0, x1, y1 = track.bbox()
-                cands = [i for i in self._index.intersection((x0 - margin, y0 - margin, x1 + margin, y1 + margin))
-                         if i != keep]
-                hits = [i for i in sorted(cands)
-                        if _gates_pass(track, self._tracks[i], self._cos_gate, cfg.offset_gate, cfg.gap_gate)]
+                cands = [
+                    i
+                    for i in self._index.intersection((x0 - margin, y0 - margin, x1 + margin, y1 + margin))
+                    if i != keep
+                ]
+                hits = [
+                    i
+                    for i in sorted(cands)
+                    if _gates_pass(track, self._tracks[i], self._cos_gate, cfg.offset_gate, cfg.gap_gate)
+                ]
                 if not hits:
                     break
                 for i in hits:
@@ -252,19 +272,31 @@ class LineMap:
             "config": asdict(self.config),
             "next_id": self._next_id,
             "segments": [
-                {"id": i, "w": t.w, "sm": t.sm.tolist(), "s2": t.s2.tolist(), "sw": t.sw, "ends": t.ends.tolist()}
+                {
+                    "id": i,
+                    "w": t.w,
+                    "sm": t.sm.tolist(),
+                    "s2": t.s2.tolist(),
+                    "sw": t.sw,
+                    "ends": t.ends.tolist(),
+                }
                 for i, t in sorted(self._tracks.items())
             ],
         }
 
     @classmethod
-    def from_dict(cls, data: dict) -> "LineMap":
+    def from_dict(cls, data: dict) -> LineMap:
         """Inverse of ``to_dict``; the R-tree is bulk-loaded."""
         m = cls(LineMapConfig(**data["config"]))
         m._next_id = int(data["next_id"])
         for s in data["segments"]:
-            t = _Track(float(s["w"]), np.asarray(s["sm"], float), np.asarray(s["s2"], float), float(s["sw"]),
-                       np.asarray(s["ends"], float))
+            t = _Track(
+                float(s["w"]),
+                np.asarray(s["sm"], float),
+                np.asarray(s["s2"], float),
+                float(s["sw"]),
+                np.asarray(s["ends"], float),
+            )
             m._tracks[int(s["id"])] = t
             m._bbox[int(s["id"])] = m._padded_bbox(t)
         m._index = _bulk_index(m._bbox.items())
@@ -382,7 +414,9 @@ class UnderVehicleConfig:
 
 
 def drop_under_vehicles(
-    segments: Sequence[LineSegment], vehicles: Sequence[np.ndarray], config: UnderVehicleConfig = UnderVehicleConfig()
+    segments: Sequence[LineSegment],
+    vehicles: Sequence[np.ndarray],
+    config: UnderVehicleConfig = UnderVehicleConfig(),
 ) -> list[LineSegment]:
     """``segments`` less those lying inside a mapped car's footprint along its long axis.
 
@@ -409,8 +443,11 @@ def drop_under_vehicles(
     for s in segments:
         line = shapely.LineString([s.p0, s.p1])
         u = (np.subtract(s.p1, s.p0) / s.length) if s.length > 0 else np.zeros(2)
-        inside = sum(line.intersection(boxes[i][0]).length for i in tree.query(line, predicate="intersects")
-                     if abs(float(u @ boxes[i][1])) >= cos_gate)
+        inside = sum(
+            line.intersection(boxes[i][0]).length
+            for i in tree.query(line, predicate="intersects")
+            if abs(float(u @ boxes[i][1])) >= cos_gate
+        )
         if s.length == 0 or inside < c.min_inside * s.length:
             out.append(s)
     return out
@@ -419,7 +456,10 @@ def drop_under_vehicles(
 def _joined(pieces: Sequence[LineSegment]) -> LineSegment:
     """One segment from ``pieces`` merged as the map merges observations (:meth:`_Track.merged`: support-
     weighted line, spanning all their endpoints, summed support)."""
-    tracks = [_Track.from_points(np.asarray(s.p0, float), np.asarray(s.p1, float), s.width, s.support) for s in pieces]
+    tracks = [
+        _Track.from_points(np.asarray(s.p0, float), np.asarray(s.p1, float), s.width, s.support)
+        for s in pieces
+    ]
     merged = tracks[0]
     for t in tracks[1:]:
         merged = merged.merged(t)
@@ -433,8 +473,11 @@ def _bulk_index(items: Iterable[tuple[int, tuple[float, float, float, float]]]) 
     return index.Index(((i, bb, None) for i, bb in items), interleaved=True)
 
 
-def bench_line_map(sizes: Sequence[int] = (100, 1_000, 10_000, 100_000), n_updates: int = 300,
-                   rng: np.random.Generator | None = None) -> dict:
+def bench_line_map(
+    sizes: Sequence[int] = (100, 1_000, 10_000, 100_000),
+    n_updates: int = 300,
+    rng: np.random.Generator | None = None,
+) -> dict:
     """Mapping update cost against map size (a benchmark, not a test).
 
     For each size N a map of N separate segments (a grid of 2 m dashes, 3 m apart) is bulk-loaded,
@@ -477,5 +520,10 @@ def bench_line_map(sizes: Sequence[int] = (100, 1_000, 10_000, 100_000), n_updat
     ns = np.array(sorted(per_update), dtype=float)
     cost = np.array([per_update[int(k)] for k in ns])
     slope = float(np.polyfit(np.log(ns), np.log(cost), 1)[0]) if len(ns) > 1 else float("nan")
-    return {"sizes": [int(k) for k in ns], "seconds_per_update": cost.tolist(), "loglog_slope": slope,
-            "target_slope": 0.3, "ok": bool(slope <= 0.3)}
+    return {
+        "sizes": [int(k) for k in ns],
+        "seconds_per_update": cost.tolist(),
+        "loglog_slope": slope,
+        "target_slope": 0.3,
+        "ok": bool(slope <= 0.3),
+    }

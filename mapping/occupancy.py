@@ -11,8 +11,8 @@ of the spot's area.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 from shapely import STRtree
@@ -40,8 +40,10 @@ class OccupancyConfig:
 
     def __post_init__(self) -> None:
         if self.eps <= 0 or self.min_samples < 1 or not (0.0 < self.overlap_threshold < 1.0):
-            raise ValueError(f"bad occupancy config: eps={self.eps}, min_samples={self.min_samples}, "
-                             f"overlap_threshold={self.overlap_threshold}")
+            raise ValueError(
+                f"bad occupancy config: eps={self.eps}, min_samples={self.min_samples}, "
+                f"overlap_threshold={self.overlap_threshold}"
+            )
 
 
 @dataclass(frozen=True)
@@ -79,7 +81,9 @@ def fuse(rows: np.ndarray) -> Vehicle:
     yaw = 0.5 * np.arctan2(np.sum(w * np.sin(2 * rows[:, 4])), np.sum(w * np.cos(2 * rows[:, 4])))
     length, width = _weighted_median(rows[:, 2], w), _weighted_median(rows[:, 3], w)
     conf = float(1.0 - np.prod(1.0 - np.clip(rows[:, 5], 0.0, 0.999)))  # at least one detection right
-    return Vehicle((float(cx), float(cy)), float(length), float(width), float(wrap_angle(yaw)), len(rows), conf)
+    return Vehicle(
+        (float(cx), float(cy)), float(length), float(width), float(wrap_angle(yaw)), len(rows), conf
+    )
 
 
 class VehicleTracker:
@@ -131,7 +135,8 @@ class VehicleTracker:
         cx = np.bincount(inv, weights=rows[:, 0]) / counts
         cy = np.bincount(inv, weights=rows[:, 1]) / counts
         cell_labels = DBSCAN(eps=self.config.eps, min_samples=self.config.min_samples).fit_predict(
-            np.column_stack((cx, cy)), sample_weight=counts)
+            np.column_stack((cx, cy)), sample_weight=counts
+        )
         labels = cell_labels[inv]
         out = [fuse(rows[labels == k]) for k in sorted(set(cell_labels.tolist()) - {-1})]
         self._cache = sorted(drop_fragments(out, self.config.fragment_overlap), key=lambda v: v.center)
@@ -152,8 +157,12 @@ def drop_fragments(vehicles: Sequence[Vehicle], overlap: float = 0.5) -> list[Ve
         for j in tree.query(p):
             j = int(j)
             q = polys[j]
-            if j != i and q.area > p.area and vehicles[j].detections >= v.detections and \
-                    p.intersection(q).area >= overlap * p.area:
+            if (
+                j != i
+                and q.area > p.area
+                and vehicles[j].detections >= v.detections
+                and p.intersection(q).area >= overlap * p.area
+            ):
                 inside = True
                 break
         if not inside:
@@ -182,7 +191,9 @@ def overlap_fractions(spots: Sequence, vehicles: Sequence[Vehicle]) -> list[tupl
     return out
 
 
-def occupancy(spots: Sequence, vehicles: Sequence[Vehicle], overlap_threshold: float = 0.2) -> list[tuple[bool, float]]:
+def occupancy(
+    spots: Sequence, vehicles: Sequence[Vehicle], overlap_threshold: float = 0.2
+) -> list[tuple[bool, float]]:
     """Per spot (a ``Spot`` or a (4,2) polygon [m]): (occupied, confidence in [0, 1]).
 
     Occupied when one vehicle covers more than ``overlap_threshold`` of the spot's area. Confidence

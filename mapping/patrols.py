@@ -22,8 +22,8 @@ Pure functions on maps and point clouds of several patrols of one lot:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -70,8 +70,15 @@ class Alignment:
     ok: bool
 
     def as_dict(self) -> dict:
-        return {"dx_m": self.pose.x, "dy_m": self.pose.y, "dyaw_deg": math.degrees(self.pose.yaw),
-                "residual_m": self.residual, "inliers": self.inliers, "points": self.points, "ok": self.ok}
+        return {
+            "dx_m": self.pose.x,
+            "dy_m": self.pose.y,
+            "dyaw_deg": math.degrees(self.pose.yaw),
+            "residual_m": self.residual,
+            "inliers": self.inliers,
+            "points": self.points,
+            "ok": self.ok,
+        }
 
 
 @dataclass(frozen=True)
@@ -83,7 +90,9 @@ class AlignConfig:
     min_inlier_share: float = 0.3
 
 
-def _icp(src: np.ndarray, tree: cKDTree, dst_n: np.ndarray, dst: np.ndarray, pose: np.ndarray, cfg: AlignConfig):
+def _icp(
+    src: np.ndarray, tree: cKDTree, dst_n: np.ndarray, dst: np.ndarray, pose: np.ndarray, cfg: AlignConfig
+):
     """Point-to-line ICP from ``pose`` = (x, y, yaw); returns (pose, rms, inliers)."""
     x, y, th = pose
     rms, n_in = math.inf, 0
@@ -103,7 +112,9 @@ def _icp(src: np.ndarray, tree: cKDTree, dst_n: np.ndarray, dst: np.ndarray, pos
             # a weak point-to-point term keeps sliding along parallel lines determined
             w = 1e-3
             JtJ = J.T @ J + w * np.diag([len(r), len(r), float((dp**2).sum())])
-            Jtr = J.T @ r + w * np.array([(ps - q)[:, 0].sum(), (ps - q)[:, 1].sum(), float(((ps - q) * dp).sum())])
+            Jtr = J.T @ r + w * np.array(
+                [(ps - q)[:, 0].sum(), (ps - q)[:, 1].sum(), float(((ps - q) * dp).sum())]
+            )
             delta = -np.linalg.solve(JtJ, Jtr)
             x, y, th = x + delta[0], y + delta[1], th + delta[2]
             rms, n_in = float(np.sqrt(np.mean(r**2))), int(ok.sum())
@@ -131,12 +142,24 @@ def align_maps(source, target, cfg: AlignConfig = AlignConfig()) -> Alignment:
             best = (score, pose, rms, n_in)
     _, pose, rms, n_in = best
     ok = n_in >= cfg.min_inlier_share * len(src)
-    return Alignment(Pose2(float(pose[0]), float(pose[1]), math.atan2(math.sin(pose[2]), math.cos(pose[2]))), rms, n_in, len(src), ok)
+    return Alignment(
+        Pose2(float(pose[0]), float(pose[1]), math.atan2(math.sin(pose[2]), math.cos(pose[2]))),
+        rms,
+        n_in,
+        len(src),
+        ok,
+    )
 
 
-def align_local(source, target, centre, radius: float = 6.0, max_correction: float = 0.3,
-                cfg: AlignConfig = AlignConfig(gates=(0.25, 0.12, 0.06), start_yaw_deg=(0.0,)),
-                min_constraint: float = 0.05) -> Alignment:
+def align_local(
+    source,
+    target,
+    centre,
+    radius: float = 6.0,
+    max_correction: float = 0.3,
+    cfg: AlignConfig = AlignConfig(gates=(0.25, 0.12, 0.06), start_yaw_deg=(0.0,)),
+    min_constraint: float = 0.05,
+) -> Alignment:
     """A local refinement of two already aligned maps: ICP on the markings within ``radius`` [m] of
     ``centre`` only (the pose drifts along a patrol, so one global transform leaves centimetres here and
     there). Rejected (``ok`` false) when it would move more than ``max_correction`` [m]. Where the
@@ -177,8 +200,12 @@ def transform_xy(pose: Pose2, pts: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------------------ spots
-def match_spots(reference: Sequence[np.ndarray], polygons: Sequence[np.ndarray], pose: Pose2 | None = None,
-                min_iou: float = 0.5) -> list[tuple[int, int, float]]:
+def match_spots(
+    reference: Sequence[np.ndarray],
+    polygons: Sequence[np.ndarray],
+    pose: Pose2 | None = None,
+    min_iou: float = 0.5,
+) -> list[tuple[int, int, float]]:
     """One-to-one (i_reference, j_polygon, IoU) pairs, highest IoU first; ``polygons`` moved by ``pose``."""
     from shapely.geometry import Polygon
 
@@ -256,6 +283,7 @@ def mean_nearest_distance(a: np.ndarray, b: np.ndarray, trim: float = 1.0) -> fl
     vehicle than the one before (a neighbour left and uncovered its side): the extra points have no
     counterpart, but the points seen in both patrols match, so the direction from the lesser view
     into the fuller one measures the change."""
+
     def one(p, q):
         d, _ = cKDTree(q).query(p)
         d = np.sort(d)[: max(1, int(round(trim * len(d))))]
@@ -264,13 +292,24 @@ def mean_nearest_distance(a: np.ndarray, b: np.ndarray, trim: float = 1.0) -> fl
     return min(one(a, b), one(b, a))
 
 
-def compare_vehicles(before: np.ndarray, after: np.ndarray, axis: np.ndarray | None = None,
-                     cfg: CompareConfig = CompareConfig()) -> Comparison:
+def compare_vehicles(
+    before: np.ndarray,
+    after: np.ndarray,
+    axis: np.ndarray | None = None,
+    cfg: CompareConfig = CompareConfig(),
+) -> Comparison:
     """Is the vehicle seen ``after`` (points aligned into the ``before`` frame) the one seen ``before``?"""
     before, after = np.asarray(before, float), np.asarray(after, float)
     nb, na = len(before), len(after)
     if nb < cfg.min_points or na < cfg.min_points:
-        return Comparison("unknown", math.nan, math.nan, nb, na, f"too few points ({nb} before, {na} after; need {cfg.min_points})")
+        return Comparison(
+            "unknown",
+            math.nan,
+            math.nan,
+            nb,
+            na,
+            f"too few points ({nb} before, {na} after; need {cfg.min_points})",
+        )
     dim = min(before.shape[1], after.shape[1])
     dist = mean_nearest_distance(before[:, :dim], after[:, :dim], cfg.trim)
     eb, ea = _extent(before[:, :dim], axis), _extent(after[:, :dim], axis)
@@ -301,10 +340,13 @@ class SpotObservation:
     """the points once more, locally refined onto the patrol before (None: use ``points``)"""
 
 
-def compare_footprints(before: np.ndarray, after: np.ndarray, center_tol: float = 0.3, size_tol: float = 0.3) -> Comparison:
+def compare_footprints(
+    before: np.ndarray, after: np.ndarray, center_tol: float = 0.3, size_tol: float = 0.3
+) -> Comparison:
     """The fallback when the points cannot tell: two footprint boxes (4,2) [m] are the same vehicle when
     their centres lie within ``center_tol`` and their side lengths within ``size_tol``. Footprints from
     cameras are decimetre-accurate, so a same-model re-park by less than ``center_tol`` is missed."""
+
     def dims(c):
         c = np.asarray(c, float)
         sides = np.linalg.norm(np.roll(c, -1, axis=0) - c, axis=1)
@@ -313,13 +355,22 @@ def compare_footprints(before: np.ndarray, after: np.ndarray, center_tol: float 
     d = float(np.linalg.norm(np.mean(before, axis=0) - np.mean(after, axis=0)))
     size = float(np.abs(dims(before) - dims(after)).max())
     same = d < center_tol and size < size_tol
-    return Comparison("same" if same else "different", d, size, 4, 4,
-                      f"footprints: centres {d:.2f} m apart, sizes differ by {size:.2f} m (points too few)")
+    return Comparison(
+        "same" if same else "different",
+        d,
+        size,
+        4,
+        4,
+        f"footprints: centres {d:.2f} m apart, sizes differ by {size:.2f} m (points too few)",
+    )
 
 
-def spot_histories(observations: Sequence[Sequence[SpotObservation]], axes: Sequence[np.ndarray | None] | None = None,
-                   cfg: CompareConfig = CompareConfig(), unknown_as: str = "continuing"
-                   ) -> tuple[list[list[str]], list[list[Comparison | None]]]:
+def spot_histories(
+    observations: Sequence[Sequence[SpotObservation]],
+    axes: Sequence[np.ndarray | None] | None = None,
+    cfg: CompareConfig = CompareConfig(),
+    unknown_as: str = "continuing",
+) -> tuple[list[list[str]], list[list[Comparison | None]]]:
     """States [spot][patrol] and comparisons [spot][patrol] (None where nothing was compared) from
     ``observations[patrol][spot]``. Occupied after occupied is ``continuing`` when the comparison says
     same, ``occupied`` when it says different; when the points cannot tell, the footprints decide
@@ -338,7 +389,9 @@ def spot_histories(observations: Sequence[Sequence[SpotObservation]], axes: Sequ
                 states[s][k] = "occupied"
                 continue
             prev = observations[k - 1][s]
-            c = compare_vehicles(prev.points, o.points if o.points_vs_before is None else o.points_vs_before, axis, cfg)
+            c = compare_vehicles(
+                prev.points, o.points if o.points_vs_before is None else o.points_vs_before, axis, cfg
+            )
             if c.verdict == "unknown" and prev.footprint is not None and o.footprint is not None:
                 c = compare_footprints(prev.footprint, o.footprint)
             comps[s][k] = c
@@ -358,8 +411,12 @@ class Violation:
     duration_s: float
 
 
-def long_term(states: Sequence[Sequence[str]], times_s: Sequence[float], max_patrols: int,
-              max_duration_s: float | None = None) -> list[Violation]:
+def long_term(
+    states: Sequence[Sequence[str]],
+    times_s: Sequence[float],
+    max_patrols: int,
+    max_duration_s: float | None = None,
+) -> list[Violation]:
     """One violation per stay (occupied, then continuing…) seen in ``max_patrols`` patrols or more, or
     longer than ``max_duration_s``; flagged at the first patrol that crosses the limit."""
     out = []
@@ -397,5 +454,9 @@ def state_accuracy(predicted: dict[str, Sequence[str]], truth: dict[str, Sequenc
             per[t][1] += 1
             confusion.setdefault(t, {}).setdefault(p, 0)
             confusion[t][p] += 1
-    return {"accuracy": hit / n if n else math.nan, "n": n,
-            "per_state": {k: v[0] / v[1] for k, v in per.items()}, "confusion": confusion}
+    return {
+        "accuracy": hit / n if n else math.nan,
+        "n": n,
+        "per_state": {k: v[0] / v[1] for k, v in per.items()},
+        "confusion": confusion,
+    }

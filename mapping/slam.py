@@ -71,7 +71,9 @@ class SlamConfig(BaseModel):
     backend: Literal["small_gicp", "small_icp", "kiss_icp"] = "small_gicp"
     voxel: float = Field(0.1, gt=0.0, description="[m] downsampling of keyframe scans and maps")
     source_voxel: float = Field(
-        0.05, gt=0.0, description="[m] downsampling of the scan being registered (0.05: about every beam beyond 6 m)"
+        0.05,
+        gt=0.0,
+        description="[m] downsampling of the scan being registered (0.05: about every beam beyond 6 m)",
     )
     extrude_heights: tuple[float, ...] = Field((-0.1, 0.1), description="[m] GICP: z of each copy of a point")
     gicp_neighbours: int = Field(8, ge=4, description="neighbours for GICP covariances")
@@ -219,8 +221,12 @@ class SmallGicpRegistrar:
     def align(self, src_xy: np.ndarray, init: Pose2) -> Pose2:
         src, _ = self._cloud(src_xy)
         res = small_gicp.align(
-            self._target, src, self._tree, init_T_target_source=pose_to_matrix(init),
-            registration_type=self.kind, max_correspondence_distance=self.cfg.max_correspondence,
+            self._target,
+            src,
+            self._tree,
+            init_T_target_source=pose_to_matrix(init),
+            registration_type=self.kind,
+            max_correspondence_distance=self.cfg.max_correspondence,
             max_iterations=self.cfg.max_iterations,
         )
         return matrix_to_pose(np.asarray(res.T_target_source))
@@ -246,8 +252,11 @@ class KissIcpRegistrar:
 
     def align(self, src_xy: np.ndarray, init: Pose2) -> Pose2:
         t = self._reg.align_points_to_map(
-            np.column_stack((src_xy, np.zeros(len(src_xy)))), self._map, pose_to_matrix(init),
-            self.cfg.max_correspondence, self.cfg.kiss_kernel,
+            np.column_stack((src_xy, np.zeros(len(src_xy)))),
+            self._map,
+            pose_to_matrix(init),
+            self.cfg.max_correspondence,
+            self.cfg.kiss_kernel,
         )
         return matrix_to_pose(np.asarray(t))
 
@@ -455,7 +464,8 @@ class LidarSlam:
             return None
         travelled = self._keyframes[k].travelled
         cands = [
-            j for j in range(k)
+            j
+            for j in range(k)
             if travelled - self._keyframes[j].travelled >= c.loop_min_travel
             and np.hypot(self._kf_poses[j].x - pose.x, self._kf_poses[j].y - pose.y) <= c.loop_radius
         ]

@@ -46,9 +46,10 @@ grows. The method, one step per function:
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from functools import cached_property
-from typing import Sequence
 
 import numpy as np
 from shapely import STRtree
@@ -175,8 +176,13 @@ def _join_collinear(p0: np.ndarray, p1: np.ndarray, cfg: SpotConfig) -> tuple[np
         ta, tb = (p0 - mid[i]) @ d[i], (p1 - mid[i]) @ d[i]
         gap = np.maximum(np.minimum(ta, tb) - ln[i] / 2, -ln[i] / 2 - np.maximum(ta, tb))
         shorter = (ln < ln[i]) | ((ln == ln[i]) & (np.arange(n) > i))
-        ok = (shorter & (np.abs(d @ d[i]) >= cos_tol) & (np.abs((p0 - mid[i]) @ nrm) <= cfg.join_offset)
-              & (np.abs((p1 - mid[i]) @ nrm) <= cfg.join_offset) & (gap <= cfg.join_gap))
+        ok = (
+            shorter
+            & (np.abs(d @ d[i]) >= cos_tol)
+            & (np.abs((p0 - mid[i]) @ nrm) <= cfg.join_offset)
+            & (np.abs((p1 - mid[i]) @ nrm) <= cfg.join_offset)
+            & (gap <= cfg.join_gap)
+        )
         for j in np.nonzero(ok)[0]:
             parent[root(int(j))] = root(i)
     groups: dict[int, list[int]] = {}
@@ -189,8 +195,10 @@ def _join_collinear(p0: np.ndarray, p1: np.ndarray, cfg: SpotConfig) -> tuple[np
             q1.append(p1[idx[0]])
             continue
         w = ln[idx]
-        th = 0.5 * np.arctan2(np.sum(w * np.sin(2 * np.arctan2(d[idx, 1], d[idx, 0]))),
-                              np.sum(w * np.cos(2 * np.arctan2(d[idx, 1], d[idx, 0]))))
+        th = 0.5 * np.arctan2(
+            np.sum(w * np.sin(2 * np.arctan2(d[idx, 1], d[idx, 0]))),
+            np.sum(w * np.cos(2 * np.arctan2(d[idx, 1], d[idx, 0]))),
+        )
         u = np.array([np.cos(th), np.sin(th)])
         c = np.average(mid[idx], axis=0, weights=w)
         t = np.concatenate(((p0[idx] - c) @ u, (p1[idx] - c) @ u))
@@ -218,7 +226,9 @@ def _prepare(segments: Sequence[LineSegment], cfg: SpotConfig) -> _Lines:
         cosd = np.abs(d @ d[i])
         nrm = np.array([-d[i, 1], d[i, 0]])
         off = np.abs((mid - mid[i]) @ nrm)
-        for j in np.nonzero((cosd >= cos_tol) & (off >= cfg.double_line_gap[0]) & (off <= cfg.double_line_gap[1]))[0]:
+        for j in np.nonzero(
+            (cosd >= cos_tol) & (off >= cfg.double_line_gap[0]) & (off <= cfg.double_line_gap[1])
+        )[0]:
             if j <= i:
                 continue
             a0, a1 = _interval(lines, i, mid[i], d[i])
@@ -240,8 +250,10 @@ def _prepare(segments: Sequence[LineSegment], cfg: SpotConfig) -> _Lines:
         q0.append(c + t.min() * dm)
         q1.append(c + t.max() * dm)
     rest = [k for k in range(n) if k not in used]
-    return _Lines(np.vstack([lines.p0[rest]] + ([np.array(q0)] if q0 else [])),
-                  np.vstack([lines.p1[rest]] + ([np.array(q1)] if q1 else [])))
+    return _Lines(
+        np.vstack([lines.p0[rest]] + ([np.array(q0)] if q0 else [])),
+        np.vstack([lines.p1[rest]] + ([np.array(q1)] if q1 else [])),
+    )
 
 
 def _complete_rows(lines: _Lines, cfg: SpotConfig) -> _Lines:
@@ -259,7 +271,11 @@ def _complete_rows(lines: _Lines, cfg: SpotConfig) -> _Lines:
     for i in range(n):
         nrm = np.array([-d[i, 1], d[i, 0]])
         off = (mid - mid[i]) @ nrm
-        par = (np.abs(d @ d[i]) >= cos_tol) & (np.abs(off) >= cfg.stall_width[0]) & (np.abs(off) <= cfg.stall_width[1])
+        par = (
+            (np.abs(d @ d[i]) >= cos_tol)
+            & (np.abs(off) >= cfg.stall_width[0])
+            & (np.abs(off) <= cfg.stall_width[1])
+        )
         a0, a1 = _interval(lines, i, mid[i], d[i])
         ext = []
         for side in (1, -1):
@@ -277,7 +293,9 @@ def _complete_rows(lines: _Lines, cfg: SpotConfig) -> _Lines:
         if abs((l1 - l0) - (r1 - r0)) > cfg.row_extent_tol:
             continue  # not one row (in an angled row the neighbours' ends shift alike, the lengths agree)
         c0, c1 = 0.5 * (l0 + r0), 0.5 * (l1 + r1)
-        if not (c0 - cfg.row_extent_tol <= a0 and a1 <= c1 + cfg.row_extent_tol) or a1 - a0 < cfg.row_min_frac * (c1 - c0):
+        if not (
+            c0 - cfg.row_extent_tol <= a0 and a1 <= c1 + cfg.row_extent_tol
+        ) or a1 - a0 < cfg.row_min_frac * (c1 - c0):
             continue
         if a1 - a0 >= (c1 - c0) - cfg.row_extent_tol:
             continue  # complete already
@@ -314,13 +332,20 @@ def _neighbours(lines: _Lines, cfg: SpotConfig, k: int = 3) -> dict[tuple[int, i
         ta, tb = (lines.p0 - mid[i]) @ d[i], (lines.p1 - mid[i]) @ d[i]
         lo, hi = np.minimum(ta, tb), np.maximum(ta, tb)
         overlap = np.minimum(hi, hi[i]) - np.maximum(lo, lo[i])
-        ok = (np.abs(d @ d[i]) >= cos_tol) & (np.abs(off) > 0.05) & (overlap >= cfg.min_overlap_frac * np.minimum(ln, ln[i]))
+        ok = (
+            (np.abs(d @ d[i]) >= cos_tol)
+            & (np.abs(off) > 0.05)
+            & (overlap >= cfg.min_overlap_frac * np.minimum(ln, ln[i]))
+        )
         short, long_ = np.minimum(ln, ln[i]), np.maximum(ln, ln[i])
         similar = short >= cfg.min_neighbour_ratio * long_
         # or a separator beside one that runs on through a back-to-back row (two stall depths long, the
         # shared back line crossing its middle): the short one a whole stall depth, lying along the long one
-        half = (short >= cfg.stall_depth[0]) & (np.abs(long_ / np.maximum(short, 1e-9) - 2.0) <= 0.3) & \
-            (overlap >= 0.9 * short)
+        half = (
+            (short >= cfg.stall_depth[0])
+            & (np.abs(long_ / np.maximum(short, 1e-9) - 2.0) <= 0.3)
+            & (overlap >= 0.9 * short)
+        )
         ok &= similar | half
         for side, m in ((1, ok & (off > 0)), (-1, ok & (off < 0))):
             idx = np.nonzero(m)[0]
@@ -374,12 +399,25 @@ def _sections(lines: _Lines, i: int, j: int, cfg: SpotConfig) -> list[dict]:
     pi1 = lines.p0[i] + ((o + a1 * d - lines.p0[i]) @ lines.d[i]) * lines.d[i]
     pj0 = lines.p0[j] + ((o + b0 * d - lines.p0[j]) @ lines.d[j]) * lines.d[j]
     pj1 = lines.p0[j] + ((o + b1 * d - lines.p0[j]) @ lines.d[j]) * lines.d[j]
-    bounds = [dict(ta=a0, tb=b0, pa=pi0, pb=pj0, closed=False, line=-1),
-              dict(ta=a1, tb=b1, pa=pi1, pb=pj1, closed=False, line=-1)]
-    cuts = [dict(ta=float(ta[k]), tb=float(tb[k]), pa=pa[k], pb=pb[k], closed=True, line=int(k))
-            for k in np.nonzero(ok)[0]]
-    cuts += _split_cuts(lines, oka & (ta >= a0 - reach) & (ta <= a1 + reach) & ~ok, ta, pa,
-                        okb & (tb >= b0 - reach) & (tb <= b1 + reach) & ~ok, tb, pb, (i, j), cfg)
+    bounds = [
+        dict(ta=a0, tb=b0, pa=pi0, pb=pj0, closed=False, line=-1),
+        dict(ta=a1, tb=b1, pa=pi1, pb=pj1, closed=False, line=-1),
+    ]
+    cuts = [
+        dict(ta=float(ta[k]), tb=float(tb[k]), pa=pa[k], pb=pb[k], closed=True, line=int(k))
+        for k in np.nonzero(ok)[0]
+    ]
+    cuts += _split_cuts(
+        lines,
+        oka & (ta >= a0 - reach) & (ta <= a1 + reach) & ~ok,
+        ta,
+        pa,
+        okb & (tb >= b0 - reach) & (tb <= b1 + reach) & ~ok,
+        tb,
+        pb,
+        (i, j),
+        cfg,
+    )
     cuts.sort(key=lambda c: c["ta"] + c["tb"])
     inner = []
     for c in cuts:
@@ -393,7 +431,9 @@ def _sections(lines: _Lines, i: int, j: int, cfg: SpotConfig) -> list[dict]:
     return seq
 
 
-def _split_cuts(lines: _Lines, hit_a, ta, pa, hit_b, tb, pb, pair: tuple[int, int], cfg: SpotConfig) -> list[dict]:
+def _split_cuts(
+    lines: _Lines, hit_a, ta, pa, hit_b, tb, pb, pair: tuple[int, int], cfg: SpotConfig
+) -> list[dict]:
     """Crossings by one line seen in two collinear pieces, one piece on each line of the pair: the edge
     line behind a row of parked cars is mapped only where it shows between them (around the ticks or
     separators), so no single piece reaches both lines of a pair."""
@@ -413,7 +453,9 @@ def _split_cuts(lines: _Lines, hit_a, ta, pa, hit_b, tb, pb, pair: tuple[int, in
             nrm = np.array([-lines.d[ref][1], lines.d[ref][0]])
             off = np.abs((np.array([lines.p0[other], lines.p1[other]]) - lines.p0[ref]) @ nrm)
             if off.max() <= cfg.collinear_offset:
-                out.append(dict(ta=float(ta[a]), tb=float(tb[b]), pa=pa[a], pb=pb[b], closed=True, line=int(a)))
+                out.append(
+                    dict(ta=float(ta[a]), tb=float(tb[b]), pa=pa[a], pb=pb[b], closed=True, line=int(a))
+                )
     return out
 
 
@@ -423,7 +465,10 @@ def _lengthen_open_end(c0: dict, c1: dict, side: str, amount: float, end_is_c0: 
     end, other = (c0, c1) if end_is_c0 else (c1, c0)
     p_end, p_other = np.asarray(end[f"p{side}"], float), np.asarray(other[f"p{side}"], float)
     u = (p_end - p_other) / max(float(np.linalg.norm(p_end - p_other)), 1e-9)
-    moved = dict(end, **{f"p{side}": p_end + amount * u, f"t{side}": end[f"t{side}"] + (-amount if end_is_c0 else amount)})
+    moved = dict(
+        end,
+        **{f"p{side}": p_end + amount * u, f"t{side}": end[f"t{side}"] + (-amount if end_is_c0 else amount)},
+    )
     return (moved, c1) if end_is_c0 else (c0, moved)
 
 
@@ -468,15 +513,17 @@ def _outside_markings(lines: _Lines, edge: np.ndarray, inward: np.ndarray) -> in
     return int(np.sum(np.linalg.norm(ends - c, axis=1) < 1.5))
 
 
-def _spots_from_pair(lines: _Lines, i: int, j: int, spacing: float, cfg: SpotConfig,
-                     allow_double: bool = False) -> list[Spot]:
+def _spots_from_pair(
+    lines: _Lines, i: int, j: int, spacing: float, cfg: SpotConfig, allow_double: bool = False
+) -> list[Spot]:
     wide = cfg.stall_width[0] <= spacing <= cfg.stall_width[1]
     tick = cfg.parallel_length[0] <= spacing <= cfg.parallel_length[1]
     # two stalls whose shared separator is hidden (a car parked over it, or in front of it from every
     # view the robot had): only in a row (``allow_double``: one of the lines has a neighbour a stall
     # width away) and where an end, middle or back line closes both lines
-    double = (allow_double and not (wide or tick)
-              and 2 * cfg.stall_width[0] <= spacing <= 2 * cfg.stall_width[1])
+    double = (
+        allow_double and not (wide or tick) and 2 * cfg.stall_width[0] <= spacing <= 2 * cfg.stall_width[1]
+    )
     if not (wide or tick or double):
         return []
     wide = wide or double
@@ -484,11 +531,22 @@ def _spots_from_pair(lines: _Lines, i: int, j: int, spacing: float, cfg: SpotCon
     seq = _sections(lines, i, j, cfg)
     # split over-long sections without a middle line in half (back-to-back rows, middle line missing)
     full = []
-    for c0, c1 in zip(seq[:-1], seq[1:]):
+    for c0, c1 in itertools.pairwise(seq):
         la, lb = c1["ta"] - c0["ta"], c1["tb"] - c0["tb"]
-        if wide and 2 * dmin <= min(la, lb) and max(la, lb) <= 2 * dmax and not (c0["closed"] and c1["closed"]):
-            m = dict(ta=0.5 * (c0["ta"] + c1["ta"]), tb=0.5 * (c0["tb"] + c1["tb"]), pa=0.5 * (c0["pa"] + c1["pa"]),
-                     pb=0.5 * (c0["pb"] + c1["pb"]), closed=False, line=-2)
+        if (
+            wide
+            and 2 * dmin <= min(la, lb)
+            and max(la, lb) <= 2 * dmax
+            and not (c0["closed"] and c1["closed"])
+        ):
+            m = dict(
+                ta=0.5 * (c0["ta"] + c1["ta"]),
+                tb=0.5 * (c0["tb"] + c1["tb"]),
+                pa=0.5 * (c0["pa"] + c1["pa"]),
+                pb=0.5 * (c0["pb"] + c1["pb"]),
+                closed=False,
+                line=-2,
+            )
             full += [(c0, m), (m, c1)]
         else:
             full.append((c0, c1))
@@ -507,7 +565,9 @@ def _spots_from_pair(lines: _Lines, i: int, j: int, spacing: float, cfg: SpotCon
         poly = _quad(c0, c1)
         along = 0.5 * ((c1["pa"] - c0["pa"]) + (c1["pb"] - c0["pb"]))
         across = 0.5 * ((c0["pb"] - c0["pa"]) + (c1["pb"] - c1["pa"]))
-        phi = np.degrees(np.arccos(min(1.0, abs(along @ across) / (np.linalg.norm(along) * np.linalg.norm(across)))))
+        phi = np.degrees(
+            np.arccos(min(1.0, abs(along @ across) / (np.linalg.norm(along) * np.linalg.norm(across))))
+        )
         if abs(phi - 90.0) <= cfg.perpendicular_tol_deg:
             kind = "perpendicular" if wide else "parallel"
         elif wide and cfg.angled_range_deg[0] <= phi <= cfg.angled_range_deg[1]:
@@ -527,17 +587,19 @@ def _spots_from_pair(lines: _Lines, i: int, j: int, spacing: float, cfg: SpotCon
         conf = 0.95 if (c0["closed"] or c1["closed"]) else 0.8
         if c0.get("line") == -2 or c1.get("line") == -2:
             conf *= 0.8
-        conf *= float(np.exp(-((la - lb) / 0.8) ** 2)) * (0.9 if clipped else 1.0)
+        conf *= float(np.exp(-(((la - lb) / 0.8) ** 2))) * (0.9 if clipped else 1.0)
         if kind == "perpendicular" or kind == "parallel":
-            conf *= float(np.exp(-((phi - 90.0) / 20.0) ** 2))
+            conf *= float(np.exp(-(((phi - 90.0) / 20.0) ** 2)))
         bounding = tuple(k for k in (i, j, c0.get("line", -1), c1.get("line", -1)) if k >= 0)
         if not double:
             out.append(Spot(_ccw(poly), kind, ent, round(conf, 4), bounding))
         elif c0["closed"] or c1["closed"]:  # split across, halfway between the two lines
             m0, m1 = 0.5 * (c0["pa"] + c0["pb"]), 0.5 * (c1["pa"] + c1["pb"])
             em = 0.5 * (ent[0] + ent[1])
-            for half, e in ((np.array([c0["pa"], c1["pa"], m1, m0]), np.array([ent[0], em])),
-                            (np.array([m0, m1, c1["pb"], c0["pb"]]), np.array([em, ent[1]]))):
+            for half, e in (
+                (np.array([c0["pa"], c1["pa"], m1, m0]), np.array([ent[0], em])),
+                (np.array([m0, m1, c1["pb"], c0["pb"]]), np.array([em, ent[1]])),
+            ):
                 out.append(Spot(_ccw(half), kind, e, round(0.7 * conf, 4), bounding))
     return out
 
@@ -558,8 +620,10 @@ def _clusters(lines: _Lines, separators: set[int], cfg: SpotConfig) -> list[Spot
             s = float(_cross(w, d[q])) / den
             u = float(_cross(w, d[p])) / den
             arms_p, arms_q = (s, ln[p] - s), (u, ln[q] - u)
-            if not (all(cfg.cluster_depth_arm[0] <= a <= cfg.cluster_depth_arm[1] for a in arms_p)
-                    and all(cfg.cluster_width_arm[0] <= a <= cfg.cluster_width_arm[1] for a in arms_q)):
+            if not (
+                all(cfg.cluster_depth_arm[0] <= a <= cfg.cluster_depth_arm[1] for a in arms_p)
+                and all(cfg.cluster_width_arm[0] <= a <= cfg.cluster_width_arm[1] for a in arms_q)
+            ):
                 continue
             x = lines.p0[p] + s * d[p]
             for sp, ap in ((1.0, arms_p[1]), (-1.0, arms_p[0])):
@@ -568,14 +632,16 @@ def _clusters(lines: _Lines, separators: set[int], cfg: SpotConfig) -> list[Spot
                     poly = np.array([x, x + vp, x + vp + vq, x + vq])
                     ent = np.array([x + vp, x + vp + vq])
                     sym = abs(arms_p[0] - arms_p[1]) + abs(arms_q[0] - arms_q[1])
-                    conf = 0.9 * float(np.exp(-(sym / 1.5) ** 2))
+                    conf = 0.9 * float(np.exp(-((sym / 1.5) ** 2)))
                     out.append(Spot(_ccw(poly), "cluster2x2", ent, round(conf, 4), (p, q)))
     return out
 
 
 def _suppress(spots: list[Spot], iou_max: float) -> list[Spot]:
     """Keep spots in decreasing confidence unless they overlap a kept one by IoU > ``iou_max``."""
-    spots = [s for s in sorted(spots, key=lambda s: -s.confidence) if s.shape().is_valid and s.shape().area > 0]
+    spots = [
+        s for s in sorted(spots, key=lambda s: -s.confidence) if s.shape().is_valid and s.shape().area > 0
+    ]
     shapes = [s.shape() for s in spots]
     tree = STRtree(shapes)
     kept_flag = np.zeros(len(spots), dtype=bool)
@@ -594,14 +660,19 @@ def _pair_spots(lines: _Lines, neigh, cfg: SpotConfig) -> list[tuple[int, int, f
     spacing: dict[tuple[int, int], float] = {}
 
     def in_row(k: int) -> bool:  # a neighbour at a stall width: the line separates stalls of a row
-        return any(cfg.stall_width[0] <= d <= cfg.stall_width[1] for side in (1, -1) for d, _ in neigh.get((k, side), ()))
+        return any(
+            cfg.stall_width[0] <= d <= cfg.stall_width[1]
+            for side in (1, -1)
+            for d, _ in neigh.get((k, side), ())
+        )
 
     for (i, _), cands in sorted(neigh.items()):
         for dist, j in cands:
             key = (min(i, j), max(i, j))
             if key not in tried:
-                tried[key] = _spots_from_pair(lines, key[0], key[1], dist, cfg,
-                                              allow_double=in_row(key[0]) or in_row(key[1]))
+                tried[key] = _spots_from_pair(
+                    lines, key[0], key[1], dist, cfg, allow_double=in_row(key[0]) or in_row(key[1])
+                )
                 spacing[key] = dist
             if tried[key]:
                 break
@@ -670,16 +741,23 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
                 new1.append(q1)
     if not new0:
         return lines
-    return _Lines(np.vstack((lines.p0, new0)), np.vstack((lines.p1, new1)),
-                  np.concatenate((lines.virtual, np.ones(len(new0), dtype=bool))))
+    return _Lines(
+        np.vstack((lines.p0, new0)),
+        np.vstack((lines.p1, new1)),
+        np.concatenate((lines.virtual, np.ones(len(new0), dtype=bool))),
+    )
 
 
 def _retype_clusters(lines: _Lines, found, pairs: list[tuple[int, int, float]], cfg: SpotConfig):
     """Perpendicular stalls in runs of at most two whose outer line has a neighbour a cluster gap
     away are 2×2 clusters (clusters drawn with full outlines)."""
     ln = lines.length
-    gap_adjacent = {k for i, j, sp in pairs if cfg.cluster_gap[0] <= sp <= cfg.cluster_gap[1]
-                    and min(ln[i], ln[j]) >= 0.8 * max(ln[i], ln[j]) for k in (i, j)}
+    gap_adjacent = {
+        k
+        for i, j, sp in pairs
+        if cfg.cluster_gap[0] <= sp <= cfg.cluster_gap[1] and min(ln[i], ln[j]) >= 0.8 * max(ln[i], ln[j])
+        for k in (i, j)
+    }
     edges = [(i, j) for i, j, _, spots in found if all(s.type == "perpendicular" for s in spots)]
     parent: dict[int, int] = {}
 
@@ -721,7 +799,11 @@ def detect_spots(map_segments: Sequence[LineSegment], config: SpotConfig | None 
     spots = [s for *_, ss in found for s in ss]
     separators = {k for i, j, *_ in found for k in (i, j)}
     spots += _clusters(lines, separators, cfg)  # 2x2 crosses
-    spots = [replace(s, confidence=round(s.confidence * 0.85, 4)) if any(lines.virtual[k] for k in s.lines) else s
-             for s in spots]
+    spots = [
+        replace(s, confidence=round(s.confidence * 0.85, 4)) if any(lines.virtual[k] for k in s.lines) else s
+        for s in spots
+    ]
     kept = _suppress(spots, cfg.nms_iou)
-    return sorted(kept, key=lambda s: (round(float(s.polygon[:, 0].mean()), 3), round(float(s.polygon[:, 1].mean()), 3)))
+    return sorted(
+        kept, key=lambda s: (round(float(s.polygon[:, 0].mean()), 3), round(float(s.polygon[:, 1].mean()), 3))
+    )

@@ -95,7 +95,9 @@ class PlateDetector:
         hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
         val = hsv[:, :, 2]
         k = max(3, int(p.window_frac * h) | 1)
-        bg = cv2.morphologyEx(val, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))).astype(np.float32)
+        bg = cv2.morphologyEx(val, cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_RECT, (k, k))).astype(
+            np.float32
+        )
         v = val.astype(np.float32)
         cand = (v - bg >= p.min_contrast) & (v >= p.min_ratio * bg) & (val >= p.min_value)
         cand &= hsv[:, :, 1] <= p.max_saturation
@@ -243,7 +245,12 @@ class BoxScore:
 
 
 def evaluate_boxes(
-    pred: list[Box], gt: list[Box], shape: tuple[int, int], iou: float = 0.3, margin: float = 0.15, min_height: int = 0
+    pred: list[Box],
+    gt: list[Box],
+    shape: tuple[int, int],
+    iou: float = 0.3,
+    margin: float = 0.15,
+    min_height: int = 0,
 ) -> BoxScore:
     """Greedy one-to-one matching by IoU ≥ ``iou``; ``covered`` = blurred GT pixels / GT pixels, with the
     blur region of :func:`blur_boxes` (boxes grown by ``margin``) in an image of ``shape`` (H, W).
@@ -253,8 +260,14 @@ def evaluate_boxes(
     """
     small = [g for g in gt if g[3] < min_height]
     gt = [g for g in gt if g[3] >= min_height]
-    pred = [q for q in pred if not any(box_iou(q, g) >= iou for g in small) or any(box_iou(q, g) >= iou for g in gt)]
-    pairs = sorted(((box_iou(p, g), i, j) for i, p in enumerate(pred) for j, g in enumerate(gt)), reverse=True)
+    pred = [
+        q
+        for q in pred
+        if not any(box_iou(q, g) >= iou for g in small) or any(box_iou(q, g) >= iou for g in gt)
+    ]
+    pairs = sorted(
+        ((box_iou(p, g), i, j) for i, p in enumerate(pred) for j, g in enumerate(gt)), reverse=True
+    )
     used_p, used_g = set(), set()
     for v, i, j in pairs:
         if v < iou:

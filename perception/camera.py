@@ -229,7 +229,11 @@ class BevWarper:
         rows, cols = self.spec.shape
         if self.method == "perspective":
             out = cv2.warpPerspective(
-                img, self.H_bev_from_img, (cols, rows), flags=interpolation, borderMode=cv2.BORDER_CONSTANT,
+                img,
+                self.H_bev_from_img,
+                (cols, rows),
+                flags=interpolation,
+                borderMode=cv2.BORDER_CONSTANT,
                 borderValue=border,
             )
             # a homography also "sees" ground behind the camera (mirrored through the horizon): blank it.
@@ -237,10 +241,17 @@ class BevWarper:
                 out[self._behind] = border
             return out
         if interpolation == cv2.INTER_NEAREST:
-            return cv2.remap(img, self._map1, self._map2, interpolation, borderMode=cv2.BORDER_CONSTANT,
-                             borderValue=border)
-        return cv2.remap(img, self._map_f[..., 0], self._map_f[..., 1], interpolation,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=border)
+            return cv2.remap(
+                img, self._map1, self._map2, interpolation, borderMode=cv2.BORDER_CONSTANT, borderValue=border
+            )
+        return cv2.remap(
+            img,
+            self._map_f[..., 0],
+            self._map_f[..., 1],
+            interpolation,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=border,
+        )
 
     def bev_to_base(self, rc: np.ndarray) -> np.ndarray:
         """(N,2) BEV (row, col) [px] -> (N,2) ``base_link`` (x, y) [m]."""

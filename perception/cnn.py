@@ -80,10 +80,14 @@ class OnnxSegmenter:
         opts.inter_op_num_threads = 1
         opts.log_severity_level = 3
         try:
-            self._sess = ort.InferenceSession(str(self.path), sess_options=opts, providers=["CPUExecutionProvider"])
+            self._sess = ort.InferenceSession(
+                str(self.path), sess_options=opts, providers=["CPUExecutionProvider"]
+            )
         except Exception as err:  # onnxruntime raises several types for unreadable models
             first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise ValueError(f"{self.path}: not a readable ONNX model ({first}); expected {EXPECTED_IO}") from None
+            raise ValueError(
+                f"{self.path}: not a readable ONNX model ({first}); expected {EXPECTED_IO}"
+            ) from None
         self.size = self._validate(input_size)
 
     def _bad(self, what: str) -> ValueError:
@@ -124,7 +128,9 @@ class OnnxSegmenter:
         x = np.ascontiguousarray(small.transpose(2, 0, 1)[None], dtype=np.float32) * np.float32(1.0 / 255.0)
         out = self._sess.run([OUTPUT_NAME], {INPUT_NAME: x})[0]
         if out.shape != (1, NUM_CLASSES, h, w):
-            raise ValueError(f"{self.path}: model returned {out.shape}, expected (1, {NUM_CLASSES}, {h}, {w})")
+            raise ValueError(
+                f"{self.path}: model returned {out.shape}, expected (1, {NUM_CLASSES}, {h}, {w})"
+            )
         return out[0]
 
     def segment(self, rgb: np.ndarray) -> np.ndarray:

@@ -27,7 +27,7 @@ class Pose2:
     y: float = 0.0
     yaw: float = 0.0
 
-    def compose(self, other: "Pose2") -> "Pose2":
+    def compose(self, other: Pose2) -> Pose2:
         """self ∘ other: ``other`` expressed in self's parent frame."""
         c, s = np.cos(self.yaw), np.sin(self.yaw)
         return Pose2(
@@ -36,15 +36,19 @@ class Pose2:
             float(wrap_angle(self.yaw + other.yaw)),
         )
 
-    def inverse(self) -> "Pose2":
+    def inverse(self) -> Pose2:
         c, s = np.cos(self.yaw), np.sin(self.yaw)
-        return Pose2(float(-c * self.x - s * self.y), float(s * self.x - c * self.y), float(wrap_angle(-self.yaw)))
+        return Pose2(
+            float(-c * self.x - s * self.y), float(s * self.x - c * self.y), float(wrap_angle(-self.yaw))
+        )
 
     def transform_points(self, pts: np.ndarray) -> np.ndarray:
         """Map (N,2) points from the child frame into the parent frame."""
         pts = np.asarray(pts, dtype=float).reshape(-1, 2)
         c, s = np.cos(self.yaw), np.sin(self.yaw)
-        return np.column_stack((self.x + c * pts[:, 0] - s * pts[:, 1], self.y + s * pts[:, 0] + c * pts[:, 1]))
+        return np.column_stack(
+            (self.x + c * pts[:, 0] - s * pts[:, 1], self.y + s * pts[:, 0] + c * pts[:, 1])
+        )
 
     def inverse_transform_points(self, pts: np.ndarray) -> np.ndarray:
         """Map (N,2) points from the parent frame into the child frame (inverse of ``transform_points``)."""
@@ -115,10 +119,14 @@ class CameraIntrinsics:
     dist: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
 
     @classmethod
-    def from_fov(cls, width: int, height: int, hfov_deg: float, dist=(0.0, 0.0, 0.0, 0.0, 0.0)) -> "CameraIntrinsics":
+    def from_fov(
+        cls, width: int, height: int, hfov_deg: float, dist=(0.0, 0.0, 0.0, 0.0, 0.0)
+    ) -> CameraIntrinsics:
         """Square pixels; fx from the horizontal field of view [deg]; principal point at the image centre."""
         fx = (width / 2.0) / np.tan(np.radians(hfov_deg) / 2.0)
-        return cls(width, height, fx, fx, (width - 1) / 2.0, (height - 1) / 2.0, tuple(float(d) for d in dist))
+        return cls(
+            width, height, fx, fx, (width - 1) / 2.0, (height - 1) / 2.0, tuple(float(d) for d in dist)
+        )
 
     @property
     def K(self) -> np.ndarray:
@@ -129,9 +137,15 @@ class CameraIntrinsics:
         """Vertical field of view [rad]."""
         return 2.0 * np.arctan((self.height / 2.0) / self.fy)
 
-    def scaled(self, width: int, height: int) -> "CameraIntrinsics":
+    def scaled(self, width: int, height: int) -> CameraIntrinsics:
         """Intrinsics of the same camera resampled to width x height (pixel centres kept consistent)."""
         sx, sy = width / self.width, height / self.height
         return CameraIntrinsics(
-            width, height, self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, self.dist
+            width,
+            height,
+            self.fx * sx,
+            self.fy * sy,
+            (self.cx + 0.5) * sx - 0.5,
+            (self.cy + 0.5) * sy - 0.5,
+            self.dist,
         )

@@ -23,6 +23,7 @@ beams are in the sensor body x–y plane at ``angle`` about body z (``robot.hal.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import cv2
@@ -174,7 +175,9 @@ def split_scan(
     return ScanSplit(pts, r, inten, pts[:, 2] < params.height_threshold)
 
 
-def fit_intensity_line(ranges: np.ndarray, intensities: np.ndarray, iterations: int = 5) -> tuple[float, float, float]:
+def fit_intensity_line(
+    ranges: np.ndarray, intensities: np.ndarray, iterations: int = 5
+) -> tuple[float, float, float]:
     """Step 2: robust straight line intensity = a·range + b through the asphalt returns.
 
     Paint is the bright minority, so the start is a line through per-range-bin medians (asphalt in every
@@ -309,7 +312,9 @@ def detect_guidelines(cloud: LrfCloud, params: GuidelineParams = GuidelineParams
                 continue
             if abs(a[1]) > abs(b[1]):  # p0 is the end nearer the path (smaller |y| in the path frame)
                 a, b = b, a
-            out.append(Guideline(tuple(map(float, a)), tuple(map(float, b)), tuple(map(float, c)), side, len(g)))
+            out.append(
+                Guideline(tuple(map(float, a)), tuple(map(float, b)), tuple(map(float, c)), side, len(g))
+            )
     out.sort(key=lambda g: (-g.side, g.centroid[0]))
     return out
 
@@ -323,13 +328,15 @@ def pair_guidelines(
     for side in (1, -1):
         lines = sorted((g for g in guidelines if g.side == side), key=lambda g: g.centroid[0])
         start = _band_start(cloud, side, params)
-        for lo, hi in zip(lines, lines[1:]):
+        for lo, hi in itertools.pairwise(lines):
             if params.spot_width[0] <= hi.centroid[0] - lo.centroid[0] <= params.spot_width[1]:
                 spots.append(SpotBounds(lo, hi, side, float(start)))
     return spots
 
 
-def spot_vehicle_points(cloud: LrfCloud, spots: list[SpotBounds], params: GuidelineParams = GuidelineParams()) -> list[SpotScan]:
+def spot_vehicle_points(
+    cloud: LrfCloud, spots: list[SpotBounds], params: GuidelineParams = GuidelineParams()
+) -> list[SpotScan]:
     """Step 6: object points between each pair of guidelines (on the spot's side, from
     ``aisle_overhang`` before the band start to ``spot_depth`` beyond it, at least
     ``vehicle_min_height`` high) are that spot's vehicle; ``min_vehicle_points`` of them make it occupied."""
@@ -372,8 +379,14 @@ class IntensityCurve:
     :meth:`residual` is (intensity − median(range)) / σ(range), interpolated between bins.
     """
 
-    def __init__(self, bin_m: float = 0.25, max_range: float = 15.0, i_max: float | None = None, levels: int = 1000,
-                 min_count: int = 50) -> None:
+    def __init__(
+        self,
+        bin_m: float = 0.25,
+        max_range: float = 15.0,
+        i_max: float | None = None,
+        levels: int = 1000,
+        min_count: int = 50,
+    ) -> None:
         self.bin_m, self.i_max, self.levels, self.min_count = bin_m, i_max, levels, min_count
         self._hist = np.zeros((int(np.ceil(max_range / bin_m)), levels), dtype=np.int64)
         self._count = 0
@@ -470,21 +483,39 @@ def paint_lines(points_xy: np.ndarray, params: PaintMapParams = PaintMapParams()
     if len(pts) < 2:
         return []
     lo, hi = pts.min(axis=0) - 1.0, pts.max(axis=0) + 1.0
-    spec = BevSpec(x_min=float(lo[0]), x_max=float(hi[0]), y_min=float(lo[1]), y_max=float(hi[1]), m_per_px=params.cell)
+    spec = BevSpec(
+        x_min=float(lo[0]), x_max=float(hi[0]), y_min=float(lo[1]), y_max=float(hi[1]), m_per_px=params.cell
+    )
     rows, cols = spec.shape
     rc = np.floor(spec.base_to_bev(pts) + 0.5).astype(np.int64)
     ok = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
     mask = np.zeros((rows, cols), np.uint8)
     mask[rc[ok, 0], rc[ok, 1]] = 255
     mask = cv2.dilate(mask, np.ones((3, 3), np.uint8))
-    hough = HoughConfig(rho=params.cell, theta_deg=0.5, threshold=params.threshold, min_length=params.min_length,
-                        max_gap=params.max_gap)
+    hough = HoughConfig(
+        rho=params.cell,
+        theta_deg=0.5,
+        threshold=params.threshold,
+        min_length=params.min_length,
+        max_gap=params.max_gap,
+    )
     fragments = detect_fragments(mask, spec, hough)
     _, labels = cv2.connectedComponents(mask, connectivity=8)
-    clustering = ClusterConfig(max_offset=0.08, max_offset_connected=0.2, max_gap=0.6, pixel_size=params.cell,
-                               min_length=params.min_line, min_support=params.min_support)
-    lines = snap_junctions(cluster_fragments(fragments, clustering, fragment_components(fragments, labels, spec)),
-                           clustering)
+    clustering = ClusterConfig(
+        max_offset=0.08,
+        max_offset_connected=0.2,
+        max_gap=0.6,
+        pixel_size=params.cell,
+        min_length=params.min_line,
+        min_support=params.min_support,
+    )
+    lines = snap_junctions(
+        cluster_fragments(fragments, clustering, fragment_components(fragments, labels, spec)), clustering
+    )
     # the 3×3 dilation widens every line by two cells
-    return [LineSegment(s.p0, s.p1, width=max(s.width - 2 * params.cell, params.cell), support=s.support, frame=frame)
-            for s in lines]
+    return [
+        LineSegment(
+            s.p0, s.p1, width=max(s.width - 2 * params.cell, params.cell), support=s.support, frame=frame
+        )
+        for s in lines
+    ]

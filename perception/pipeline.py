@@ -13,8 +13,9 @@ below); without them the pipeline returns no footprints / guidelines.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, Callable, Protocol, Sequence, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import cv2
 import numpy as np
@@ -157,8 +158,13 @@ class Pipeline:
         # away than it (behind the car's face, so under the car). The segmenter takes that strip for a
         # line along the car's bottom edge; paint in front of the car (nearer than its face) stays.
         raised = np.where(off.view(bool), d, np.float32(np.inf))
-        above = cv2.erode(raised, self._below_kernel, anchor=(0, self._below_kernel.shape[0] - 1),
-                          borderType=cv2.BORDER_CONSTANT, borderValue=float("inf"))
+        above = cv2.erode(
+            raised,
+            self._below_kernel,
+            anchor=(0, self._below_kernel.shape[0] - 1),
+            borderType=cv2.BORDER_CONSTANT,
+            borderValue=float("inf"),
+        )
         drop |= ~invalid & (above < d - np.float32(self.config.ground_abs))
         marking[drop] = 0
         return marking

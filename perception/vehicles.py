@@ -130,7 +130,11 @@ def fit_footprint(
     ext[k], ext[lat] = max(float(far) - near, 0.0), span[lat]
     if ext.max() > params.max_size or ext.max() < params.min_size:
         return None
-    expected = params.prior_width if ext[lat] > (params.prior_length + params.prior_width) / 2.0 else params.prior_length
+    expected = (
+        params.prior_width
+        if ext[lat] > (params.prior_length + params.prior_width) / 2.0
+        else params.prior_length
+    )
     short, long_ = ext[k] < params.complete_frac * expected, ext[k] > params.max_depth_frac * expected
     completed = bool(long_ or (short and (complete or one_face)))
     if completed:
@@ -142,7 +146,9 @@ def fit_footprint(
     if yaw <= -np.pi / 2 or yaw > np.pi / 2:
         yaw = float(wrap_angle(yaw + np.pi))
     conf = base_conf * min(1.0, len(xy) / params.full_points) * (0.6 if completed else 1.0)
-    return Footprint((float(c[0]), float(c[1])), float(ext[long_ax]), float(ext[1 - long_ax]), yaw, float(conf))
+    return Footprint(
+        (float(c[0]), float(c[1])), float(ext[long_ax]), float(ext[1 - long_ax]), yaw, float(conf)
+    )
 
 
 def _box_angle(xy: np.ndarray, d0: float = 0.02) -> float:
@@ -242,7 +248,9 @@ def detect_vehicles_mono(
 
 def _mono_params(p: VehicleParams) -> VehicleParams:
     # a contact outline has one point per image column: fewer points than a cloud
-    return VehicleParams(**{**p.__dict__, "min_points": min(p.min_points, 10), "full_points": min(p.full_points, 60)})
+    return VehicleParams(
+        **{**p.__dict__, "min_points": min(p.min_points, 10), "full_points": min(p.full_points, 60)}
+    )
 
 
 # --------------------------------------------------------------------------------------------- RGB-D
@@ -284,7 +292,9 @@ def cluster_points(xy: np.ndarray, params: VehicleParams = VehicleParams()) -> l
     idx += pad
     shape = idx.max(axis=0) + 1 + pad
     if shape[0] * shape[1] > 4_000_000:
-        raise ValueError(f"cluster grid too large ({shape[0]}x{shape[1]} cells): limit max_range or raise cell")
+        raise ValueError(
+            f"cluster grid too large ({shape[0]}x{shape[1]} cells): limit max_range or raise cell"
+        )
     grid = np.zeros((int(shape[1]), int(shape[0])), dtype=np.uint8)
     grid[idx[:, 1], idx[:, 0]] = 255
     k = 2 * int(np.ceil(params.gap / (2 * params.cell))) + 1

@@ -40,7 +40,12 @@ class MountConfig(Strict):
 
     def to_mount(self) -> Mount:
         return Mount(
-            self.x, self.y, self.z, math.radians(self.roll_deg), math.radians(self.pitch_deg), math.radians(self.yaw_deg)
+            self.x,
+            self.y,
+            self.z,
+            math.radians(self.roll_deg),
+            math.radians(self.pitch_deg),
+            math.radians(self.yaw_deg),
         )
 
 
@@ -65,7 +70,7 @@ class GeometryConfig(Strict):
         return math.radians(self.max_steer_deg)
 
     @model_validator(mode="after")
-    def _check(self) -> "GeometryConfig":
+    def _check(self) -> GeometryConfig:
         if self.body_width >= self.track:
             raise ValueError(f"body_width {self.body_width} must be narrower than track {self.track}")
         return self
@@ -77,20 +82,28 @@ class DriveConfig(Strict):
     gear_ratio: float = Field(22.0, gt=1.0, le=200.0, description="motor revs per wheel rev")
     max_current_a: float = Field(40.0, gt=0.0, le=500.0, description="[A] motor phase current limit")
     torque_constant: float = Field(0.11, gt=0.0, le=5.0, description="[N m/A] motor Kt")
-    max_motor_rpm: float = Field(5800.0, gt=100.0, le=50000.0, description="[rpm] no-load speed at battery voltage")
+    max_motor_rpm: float = Field(
+        5800.0, gt=100.0, le=50000.0, description="[rpm] no-load speed at battery voltage"
+    )
     motor_inertia: float = Field(4.0e-4, gt=0.0, le=1.0, description="[kg m²] rotor inertia")
     battery_voltage: float = Field(46.8, gt=0.0, le=100.0, description="[V] 13S Li-ion nominal")
     encoder_counts_per_rev: int = Field(16384, ge=4, description="AS5047P 14-bit")
     rolling_resistance: float = Field(0.015, ge=0.0, le=0.5, description="rolling resistance coefficient")
     wheel_friction: float = Field(1.0, gt=0.05, le=3.0, description="tyre–asphalt sliding friction")
-    phase_resistance: float = Field(0.05, gt=0.0, le=10.0, description="[Ω] motor phase resistance (voltage limit)")
+    phase_resistance: float = Field(
+        0.05, gt=0.0, le=10.0, description="[Ω] motor phase resistance (voltage limit)"
+    )
 
 
 class SteeringConfig(Strict):
     """12 V DC motor through a rack and pinion, Roboclaw PWM, absolute encoder on the Teensy."""
 
-    motor_stall_torque: float = Field(6.0, gt=0.0, le=100.0, description="[N m] at the steering axis, full PWM")
-    max_rate_deg_s: float = Field(120.0, gt=1.0, le=2000.0, description="[deg/s] no-load steering rate, full PWM")
+    motor_stall_torque: float = Field(
+        6.0, gt=0.0, le=100.0, description="[N m] at the steering axis, full PWM"
+    )
+    max_rate_deg_s: float = Field(
+        120.0, gt=1.0, le=2000.0, description="[deg/s] no-load steering rate, full PWM"
+    )
     encoder_bits: int = Field(12, ge=6, le=20, description="absolute encoder resolution over one turn")
     damping: float = Field(0.5, ge=0.0, le=100.0, description="[N m s/rad] linkage viscous damping")
 
@@ -109,7 +122,7 @@ class PidGains(Strict):
     feedforward: float = Field(0.0, description="output per unit set-point, added to the PID output")
 
     @model_validator(mode="after")
-    def _check(self) -> "PidGains":
+    def _check(self) -> PidGains:
         if self.out_min >= self.out_max:
             raise ValueError(f"out_min {self.out_min} must be below out_max {self.out_max}")
         return self
@@ -125,7 +138,9 @@ class ControlConfig(Strict):
     speed: PidGains = PidGains(kp=120.0, ki=120.0, kd=0.0, rate_hz=100.0, out_min=-27.0, out_max=40.0)
     steering: PidGains = PidGains(kp=10.0, ki=4.0, kd=0.3, rate_hz=250.0, out_min=-1.0, out_max=1.0)
     max_speed: float = Field(2.0, gt=0.0, le=10.0, description="[m/s] safety speed limit")
-    watchdog_timeout: float = Field(0.5, gt=0.0, le=10.0, description="[s] no fresh command -> brake, latched")
+    watchdog_timeout: float = Field(
+        0.5, gt=0.0, le=10.0, description="[s] no fresh command -> brake, latched"
+    )
 
     def brake_current(self, max_current: float) -> float:
         """[A] how hard a stop brakes: the speed loop's braking limit (-speed.out_min), within the drive's
@@ -154,8 +169,18 @@ class CameraConfig(Strict):
 # The patrol's cameras: one each side, looking across the stalls the route passes (DESIGN.md §6 allows
 # "one or more monocular cameras"; a forward camera sees the stalls beside an aisle only at long range).
 PATROL_CAMERAS = (
-    CameraConfig(name="left", rate_hz=5.0, depth=True, mount=MountConfig(x=0.5, y=0.26, z=1.0, pitch_deg=28.0, yaw_deg=90.0)),
-    CameraConfig(name="right", rate_hz=5.0, depth=True, mount=MountConfig(x=0.5, y=-0.26, z=1.0, pitch_deg=28.0, yaw_deg=-90.0)),
+    CameraConfig(
+        name="left",
+        rate_hz=5.0,
+        depth=True,
+        mount=MountConfig(x=0.5, y=0.26, z=1.0, pitch_deg=28.0, yaw_deg=90.0),
+    ),
+    CameraConfig(
+        name="right",
+        rate_hz=5.0,
+        depth=True,
+        mount=MountConfig(x=0.5, y=-0.26, z=1.0, pitch_deg=28.0, yaw_deg=-90.0),
+    ),
 )
 
 
@@ -231,7 +256,7 @@ class SensorsConfig(Strict):
     encoders: EncoderConfig = EncoderConfig()
 
     @model_validator(mode="after")
-    def _unique_names(self) -> "SensorsConfig":
+    def _unique_names(self) -> SensorsConfig:
         names = [c.name for c in self.cameras]
         if len(set(names)) != len(names):
             raise ValueError(f"camera names must be unique, got {names}")
@@ -260,7 +285,9 @@ def _format_error(source: str, err: ValidationError) -> str:
     if e["type"] == "extra_forbidden":
         msg = "unknown key"
     value = e.get("input")
-    shown = "" if e["type"] in ("extra_forbidden", "missing") or isinstance(value, dict) else f" (got {value!r})"
+    shown = (
+        "" if e["type"] in ("extra_forbidden", "missing") or isinstance(value, dict) else f" (got {value!r})"
+    )
     more = f" [+{len(err.errors()) - 1} more]" if len(err.errors()) > 1 else ""
     return f"{source}: {loc}: {msg}{shown}{more}"
 
@@ -313,7 +340,11 @@ def dump_toml(model: BaseModel) -> str:
 
     def clean(v):
         if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items() if x is not None and not (isinstance(x, float) and math.isinf(x))}
+            return {
+                k: clean(x)
+                for k, x in v.items()
+                if x is not None and not (isinstance(x, float) and math.isinf(x))
+            }
         if isinstance(v, (list, tuple)):
             return [clean(x) for x in v]
         return v

@@ -18,16 +18,16 @@ from perception.geometry import Pose2, wrap_angle
 from robot.config import Strict
 
 __all__ = [
+    "FollowerConfig",
     "Path",
     "Projection",
-    "fillet_corners",
-    "speed_profile",
-    "FollowerConfig",
-    "SteerCommand",
     "PurePursuit",
     "Stanley",
-    "make_follower",
+    "SteerCommand",
     "cross_track_error",
+    "fillet_corners",
+    "make_follower",
+    "speed_profile",
 ]
 
 
@@ -85,7 +85,9 @@ class Path:
     def points_at(self, s: np.ndarray) -> np.ndarray:
         """(N,2) points [m] at the arc lengths s (N,), clamped to the path's ends."""
         s = np.clip(np.asarray(s, dtype=float), 0.0, self.length)
-        return np.column_stack((np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1])))
+        return np.column_stack(
+            (np.interp(s, self.s, self.points[:, 0]), np.interp(s, self.s, self.points[:, 1]))
+        )
 
     def point_at(self, s: float) -> np.ndarray:
         """Point [m] at arc length s; beyond the ends it extends along the end segments."""
@@ -123,7 +125,7 @@ class Path:
         s = float(self.s[i] + tt[j])
         return Projection(s, foot[j], float(self.seg_heading[i]), cross, self.curvature_at(s), i)
 
-    def resample(self, ds: float) -> "Path":
+    def resample(self, ds: float) -> Path:
         """The same path with vertices every ds [m] (the ends kept)."""
         n = max(2, int(math.ceil(self.length / ds)) + 1)
         return Path(self.points_at(np.linspace(0.0, self.length, n)))
@@ -216,9 +218,13 @@ class FollowerConfig(Strict):
     lookahead_min: float = Field(0.6, gt=0.0, description="[m] pure pursuit look-ahead at standstill")
     lookahead_gain: float = Field(0.35, ge=0.0, description="[s] look-ahead added per m/s of speed")
     lookahead_max: float = Field(4.0, gt=0.0, description="[m]")
-    stanley_gain: float = Field(2.0, gt=0.0, description="[1/s] cross-track gain k of atan(k e / (v + v_soft))")
+    stanley_gain: float = Field(
+        2.0, gt=0.0, description="[1/s] cross-track gain k of atan(k e / (v + v_soft))"
+    )
     stanley_softening: float = Field(0.5, gt=0.0, description="[m/s] v_soft")
-    curvature_feedforward: bool = Field(False, description="Stanley: add atan(L κ) of the path (kinematic steady state needs none)")
+    curvature_feedforward: bool = Field(
+        False, description="Stanley: add atan(L κ) of the path (kinematic steady state needs none)"
+    )
     v_max: float = Field(1.5, gt=0.0, le=10.0, description="[m/s] cruise speed")
     a_lat_max: float = Field(0.8, gt=0.0, description="[m/s²] lateral acceleration limit in turns")
     accel: float = Field(0.6, gt=0.0, description="[m/s²] acceleration limit of the profile")
@@ -259,7 +265,9 @@ class PurePursuit:
         dist = float(np.hypot(*local))
         alpha = math.atan2(local[1], local[0])
         delta = math.atan2(2.0 * self.L * math.sin(alpha), max(dist, 1e-6))
-        return SteerCommand(float(np.clip(delta, -self.max_steer, self.max_steer)), proj.s, proj.cross_track, target)
+        return SteerCommand(
+            float(np.clip(delta, -self.max_steer, self.max_steer)), proj.s, proj.cross_track, target
+        )
 
 
 class Stanley:
@@ -275,13 +283,17 @@ class Stanley:
         front_xy = (pose.x + self.L * math.cos(pose.yaw), pose.y + self.L * math.sin(pose.yaw))
         front = path.project(front_xy, rear.s + self.L, c.projection_window)
         heading = front.heading
-        if front.s >= path.length - 1e-9:  # past the end: keep the last heading, measure against its extension
+        if (
+            front.s >= path.length - 1e-9
+        ):  # past the end: keep the last heading, measure against its extension
             heading = float(path.seg_heading[-1])
         psi_e = float(wrap_angle(heading - pose.yaw))
         delta = psi_e + math.atan2(-c.stanley_gain * front.cross_track, abs(v) + c.stanley_softening)
         if c.curvature_feedforward:
             delta += math.atan(self.L * front.curvature)
-        return SteerCommand(float(np.clip(delta, -self.max_steer, self.max_steer)), rear.s, rear.cross_track, front.point)
+        return SteerCommand(
+            float(np.clip(delta, -self.max_steer, self.max_steer)), rear.s, rear.cross_track, front.point
+        )
 
 
 def make_follower(cfg: FollowerConfig, wheelbase: float, max_steer: float) -> Follower:

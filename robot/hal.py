@@ -12,7 +12,7 @@ Ground truth never appears here: the sim backend offers it through a separate ac
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -20,20 +20,20 @@ import numpy as np
 from perception.geometry import CameraIntrinsics, Mount
 
 __all__ = [
-    "CameraIntrinsics",
-    "Mount",
-    "CameraImage",
-    "LaserScan",
-    "DriveEncoder",
-    "SteeringEncoder",
-    "ImuReading",
-    "GnssFix",
-    "OdometryTwist",
-    "SensorFrame",
-    "DriveMode",
     "ActuatorCommand",
-    "Robot",
+    "CameraImage",
+    "CameraIntrinsics",
+    "DriveEncoder",
+    "DriveMode",
+    "GnssFix",
     "HardwareFault",
+    "ImuReading",
+    "LaserScan",
+    "Mount",
+    "OdometryTwist",
+    "Robot",
+    "SensorFrame",
+    "SteeringEncoder",
 ]
 
 
@@ -162,7 +162,7 @@ class SensorFrame:
         return None
 
 
-class DriveMode(str, Enum):
+class DriveMode(StrEnum):
     """How ``ActuatorCommand.drive_value`` is to be read by the drive motor controller."""
 
     CURRENT = "current"  # motor phase current [A], signed (VESC SET_CURRENT)
@@ -186,7 +186,7 @@ class ActuatorCommand:
     estop: bool = False
 
     @classmethod
-    def stop(cls, stamp: float, estop: bool = False) -> "ActuatorCommand":
+    def stop(cls, stamp: float, estop: bool = False) -> ActuatorCommand:
         return cls(stamp=stamp, drive_mode=DriveMode.BRAKE, drive_value=0.0, steering_pwm=0.0, estop=estop)
 
 
@@ -214,8 +214,7 @@ class Robot(Protocol):
         """Advance to time ``t`` [s]: step physics (sim), advance the log (replay) or wait (real)."""
         ...
 
-    def close(self) -> None:
-        ...
+    def close(self) -> None: ...
 
 
 @dataclass

@@ -20,16 +20,16 @@ import numpy as np
 from perception.geometry import Pose2, wrap_angle
 
 __all__ = [
+    "BicycleInput",
     "BicycleParams",
     "BicycleState",
-    "BicycleInput",
-    "step",
     "curvature_from_steer",
-    "steer_from_curvature",
-    "yaw_rate",
+    "jacobians",
     "min_turning_radius",
     "min_turning_radius_midpoint",
-    "jacobians",
+    "steer_from_curvature",
+    "step",
+    "yaw_rate",
 ]
 
 
@@ -42,7 +42,7 @@ class BicycleParams:
     max_speed: float = math.inf
 
     @classmethod
-    def from_config(cls, cfg) -> "BicycleParams":
+    def from_config(cls, cfg) -> BicycleParams:
         """From a :class:`robot.config.RobotConfig` (geometry.wheelbase, geometry.max_steer_deg)."""
         return cls(wheelbase=cfg.geometry.wheelbase, max_steer=cfg.geometry.max_steer)
 
@@ -105,7 +105,9 @@ def min_turning_radius_midpoint(wheelbase: float, max_steer: float) -> float:
     return math.hypot(min_turning_radius(wheelbase, max_steer), wheelbase / 2.0)
 
 
-def step(state: BicycleState, u: BicycleInput, dt: float, params: BicycleParams = BicycleParams()) -> BicycleState:
+def step(
+    state: BicycleState, u: BicycleInput, dt: float, params: BicycleParams = BicycleParams()
+) -> BicycleState:
     """Advance the bicycle by dt [s], steer clipped to ±max_steer and |v| to max_speed.
 
     Speed input: v held over dt, the rear axle moves on the exact arc of curvature tan(steer)/L.

@@ -24,7 +24,12 @@ def default_topics(camera_names=("front",), depth_names=()) -> ReplayTopics:
         cameras={n: f"/camera/{n}/image_raw" for n in camera_names},
         camera_info={n: f"/camera/{n}/camera_info" for n in camera_names},
         depth={n: f"/camera/{n}/depth" for n in depth_names},
-        lidar="/scan", lrf="/lrf/scan", imu="/imu/data", gnss="/fix", odom="/odom", joints="/joint_states",
+        lidar="/scan",
+        lrf="/lrf/scan",
+        imu="/imu/data",
+        gnss="/fix",
+        odom="/odom",
+        joints="/joint_states",
         tf="/tf_static",
     )
 
@@ -73,7 +78,9 @@ class LogWriter:
         self._writer.write(conn, int(round(stamp * 1e9)), self._serialize(msg, msgtype))
 
     def write_mounts(self, stamp: float, mounts: dict[str, Mount]) -> None:
-        self._write("/tf_static", "tf2_msgs/msg/TFMessage", rosmsg.mounts_to_tf(self.typestore, stamp, mounts), stamp)
+        self._write(
+            "/tf_static", "tf2_msgs/msg/TFMessage", rosmsg.mounts_to_tf(self.typestore, stamp, mounts), stamp
+        )
         self._mounts_written = True
 
     def write_frame(self, frame: SensorFrame) -> None:
@@ -81,25 +88,47 @@ class LogWriter:
         for cam in frame.cameras:
             if not self._mounts_written:
                 self.write_mounts(cam.stamp, {cam.name: cam.extrinsics})
-            self._write(f"/camera/{cam.name}/camera_info", "sensor_msgs/msg/CameraInfo",
-                        rosmsg.intrinsics_to_msg(ts, cam.stamp, cam.name, cam.intrinsics), cam.stamp)
-            self._write(f"/camera/{cam.name}/image_raw", "sensor_msgs/msg/Image",
-                        rosmsg.image_to_msg(ts, cam.stamp, cam.name, cam.image), cam.stamp)
+            self._write(
+                f"/camera/{cam.name}/camera_info",
+                "sensor_msgs/msg/CameraInfo",
+                rosmsg.intrinsics_to_msg(ts, cam.stamp, cam.name, cam.intrinsics),
+                cam.stamp,
+            )
+            self._write(
+                f"/camera/{cam.name}/image_raw",
+                "sensor_msgs/msg/Image",
+                rosmsg.image_to_msg(ts, cam.stamp, cam.name, cam.image),
+                cam.stamp,
+            )
             if cam.depth is not None:
-                self._write(f"/camera/{cam.name}/depth", "sensor_msgs/msg/Image",
-                            rosmsg.image_to_msg(ts, cam.stamp, cam.name, cam.depth), cam.stamp)
+                self._write(
+                    f"/camera/{cam.name}/depth",
+                    "sensor_msgs/msg/Image",
+                    rosmsg.image_to_msg(ts, cam.stamp, cam.name, cam.depth),
+                    cam.stamp,
+                )
         if frame.lidar is not None:
-            self._write("/scan", "sensor_msgs/msg/LaserScan", rosmsg.scan_to_msg(ts, frame.lidar), frame.lidar.stamp)
+            self._write(
+                "/scan", "sensor_msgs/msg/LaserScan", rosmsg.scan_to_msg(ts, frame.lidar), frame.lidar.stamp
+            )
         if frame.lrf is not None:
-            self._write("/lrf/scan", "sensor_msgs/msg/LaserScan", rosmsg.scan_to_msg(ts, frame.lrf), frame.lrf.stamp)
+            self._write(
+                "/lrf/scan", "sensor_msgs/msg/LaserScan", rosmsg.scan_to_msg(ts, frame.lrf), frame.lrf.stamp
+            )
         if frame.imu is not None:
             self._write("/imu/data", "sensor_msgs/msg/Imu", rosmsg.imu_to_msg(ts, frame.imu), frame.imu.stamp)
         if frame.gnss is not None:
-            self._write("/fix", "sensor_msgs/msg/NavSatFix", rosmsg.gnss_to_msg(ts, frame.gnss), frame.gnss.stamp)
+            self._write(
+                "/fix", "sensor_msgs/msg/NavSatFix", rosmsg.gnss_to_msg(ts, frame.gnss), frame.gnss.stamp
+            )
         if frame.drive is not None or frame.steering is not None:
             t = (frame.drive or frame.steering).stamp
-            self._write("/joint_states", "sensor_msgs/msg/JointState",
-                        rosmsg.joints_to_msg(ts, t, frame.drive, frame.steering), t)
+            self._write(
+                "/joint_states",
+                "sensor_msgs/msg/JointState",
+                rosmsg.joints_to_msg(ts, t, frame.drive, frame.steering),
+                t,
+            )
 
     def close(self) -> Path:
         self._writer.close()

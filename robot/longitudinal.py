@@ -19,7 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["LongitudinalLimits", "longitudinal_limits", "GRAVITY", "WHEEL_INERTIA"]
+__all__ = ["GRAVITY", "WHEEL_INERTIA", "LongitudinalLimits", "longitudinal_limits"]
 
 GRAVITY = 9.81
 """[m/s²]"""

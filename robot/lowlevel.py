@@ -102,5 +102,8 @@ class LowLevelController:
         self._speed.run(v_sp, self._v, now)
         self._steer.run(d_sp, self._delta, now)
         return ActuatorCommand(
-            stamp=now, drive_mode=DriveMode.CURRENT, drive_value=self._speed.output, steering_pwm=self._steer.output
+            stamp=now,
+            drive_mode=DriveMode.CURRENT,
+            drive_value=self._speed.output,
+            steering_pwm=self._steer.output,
         )

@@ -16,7 +16,7 @@ from perception.geometry import Pose2
 from robot.config import Strict
 from robot.follower import FollowerConfig, Path, fillet_corners, make_follower, speed_profile
 
-__all__ = ["PatrolConfig", "PatrolProgress", "PatrolSetpoints", "PatrolDriver"]
+__all__ = ["PatrolConfig", "PatrolDriver", "PatrolProgress", "PatrolSetpoints"]
 
 
 class PatrolConfig(Strict):
@@ -52,8 +52,13 @@ class PatrolSetpoints:
 class PatrolDriver:
     """Drives ``route`` with the configured follower; ``update`` once per control tick."""
 
-    def __init__(self, route: np.ndarray, config: PatrolConfig = PatrolConfig(), wheelbase: float = 0.85,
-                 max_steer: float = np.radians(35.0)):
+    def __init__(
+        self,
+        route: np.ndarray,
+        config: PatrolConfig = PatrolConfig(),
+        wheelbase: float = 0.85,
+        max_steer: float = np.radians(35.0),
+    ):
         route = np.asarray(route, dtype=float).reshape(-1, 2)
         if len(route) < 2:
             raise ValueError("a patrol route needs at least two waypoints")

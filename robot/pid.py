@@ -62,10 +62,7 @@ class PID:
         g = self.gains
         err = setpoint - measurement
         # derivative on measurement, first-order low-pass (exact discretisation of 1/(tau s + 1))
-        if self._prev_meas is None:
-            raw_d = 0.0
-        else:
-            raw_d = -(measurement - self._prev_meas) / dt
+        raw_d = 0.0 if self._prev_meas is None else -(measurement - self._prev_meas) / dt
         alpha = 1.0 - math.exp(-2.0 * math.pi * g.d_filter_hz * dt)
         self._d += alpha * (raw_d - self._d)
         self._prev_meas = measurement

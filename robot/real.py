@@ -46,7 +46,7 @@ import math
 import socket
 import threading
 import time
-from typing import Callable
+from collections.abc import Callable
 
 from pydantic import Field
 
@@ -106,8 +106,14 @@ class ScipPort(PortConfig):
     scan_timeout: float = Field(0.2, gt=0.0, description="[s] no scan -> silent")
 
     def geometry(self) -> ScanGeometry:
-        return ScanGeometry(self.steps_per_rev, self.first_step, self.last_step, self.front_step,
-                            self.range_min_mm, self.range_max_mm)
+        return ScanGeometry(
+            self.steps_per_rev,
+            self.first_step,
+            self.last_step,
+            self.front_step,
+            self.range_min_mm,
+            self.range_max_mm,
+        )
 
 
 class GnssPort(PortConfig):
@@ -136,9 +142,12 @@ class RealConfig(Strict):
     gnss: GnssPort = GnssPort()
     imu: ImuPort = ImuPort()
     cameras: tuple[CameraSource, ...] = ()
-    interlock: tuple[str, ...] = Field(("vesc", "steering", "lidar"),
-                                       description="roles whose silence brakes the drive in send()")
-    max_current_a: float | None = Field(None, gt=0.0, description="[A] drive current clip; default drive.max_current_a")
+    interlock: tuple[str, ...] = Field(
+        ("vesc", "steering", "lidar"), description="roles whose silence brakes the drive in send()"
+    )
+    max_current_a: float | None = Field(
+        None, gt=0.0, description="[A] drive current clip; default drive.max_current_a"
+    )
 
 
 # --------------------------------------------------------------------------------------------- streams
@@ -167,7 +176,7 @@ def open_stream(role: str, cfg: PortConfig) -> Stream:
     """Open ``cfg.port`` non-blocking; raise :class:`HardwareFault` naming the role and port."""
     try:
         if cfg.port.startswith("tcp://"):
-            host, _, port = cfg.port[len("tcp://"):].rpartition(":")
+            host, _, port = cfg.port[len("tcp://") :].rpartition(":")
             return TcpStream(host, int(port))
         import serial
 
@@ -244,13 +253,20 @@ class RealRobot:
         self.vesc = self.mcu = self.lidar = self.lrf = self.gnss = self.imu = None
         if "vesc" in streams:
             v = cfg.vesc
-            self.vesc = VescDriver(streams["vesc"], clock, v.pole_pairs, v.keepalive, v.telemetry_rate_hz,
-                                   v.telemetry_timeout)
+            self.vesc = VescDriver(
+                streams["vesc"], clock, v.pole_pairs, v.keepalive, v.telemetry_rate_hz, v.telemetry_timeout
+            )
             self.vesc.set_current(0.0)
         if "steering" in streams:
             m = cfg.steering
-            self.mcu = SteeringMcuDriver(streams["steering"], clock, robot_cfg.steering.encoder_bits,
-                                         m.zero_counts, m.counts_sign, m.status_timeout)
+            self.mcu = SteeringMcuDriver(
+                streams["steering"],
+                clock,
+                robot_cfg.steering.encoder_bits,
+                m.zero_counts,
+                m.counts_sign,
+                m.status_timeout,
+            )
             self.mcu.set_pwm(0.0)
         self._scan_mounts = {"lidar": s.lidar.mount.to_mount(), "lrf": s.lrf.mount.to_mount()}
         for role in ("lidar", "lrf"):
@@ -269,8 +285,9 @@ class RealRobot:
         for src in cfg.cameras:
             if src.name not in by_name:
                 self.close()
-                raise ConfigError(f"real.cameras: {src.name!r} is not an enabled camera of the robot "
-                                  f"({sorted(by_name)})")
+                raise ConfigError(
+                    f"real.cameras: {src.name!r} is not an enabled camera of the robot ({sorted(by_name)})"
+                )
             if src.name not in captures:
                 captures[src.name] = open_capture(src.source)
         timeouts = {c.name: c.timeout for c in cfg.cameras}
@@ -279,15 +296,18 @@ class RealRobot:
             if cc is None:
                 self.close()
                 raise ConfigError(f"real backend: capture {name!r} is not an enabled camera of the robot")
-            cam = OpenCvCamera(cap, name, cc.intrinsics(), cc.mount.to_mount(), clock,
-                               timeouts.get(name, 0.5))
+            cam = OpenCvCamera(
+                cap, name, cc.intrinsics(), cc.mount.to_mount(), clock, timeouts.get(name, 0.5)
+            )
             self.cameras[name] = _CameraThread(cam, cc.rate_hz)
         self._errors: dict[str, int] = {}
         self._active: set[str] = set()
         self._faulted: set[str] = set()
         self.last_sent: ActuatorCommand | None = None
         self._max_current = cfg.max_current_a or robot_cfg.drive.max_current_a
-        self._brake_current = robot_cfg.control.brake_current(self._max_current)  # as hard as the speed loop may
+        self._brake_current = robot_cfg.control.brake_current(
+            self._max_current
+        )  # as hard as the speed loop may
 
     # ------------------------------------------------------------------------------------ HAL
     def clock(self) -> float:
@@ -346,8 +366,17 @@ class RealRobot:
             self._health(name, th.cam.silent(), th.cam.failures, "no frame from the capture", faults)
             if img is not None:
                 cams.append(img)
-        return SensorFrame(stamp=now, cameras=tuple(cams), lidar=lidar, lrf=lrf, drive=drive,
-                           steering=steering, imu=imu, gnss=gnss, faults=tuple(faults))
+        return SensorFrame(
+            stamp=now,
+            cameras=tuple(cams),
+            lidar=lidar,
+            lrf=lrf,
+            drive=drive,
+            steering=steering,
+            imu=imu,
+            gnss=gnss,
+            faults=tuple(faults),
+        )
 
     def send(self, cmd: ActuatorCommand) -> None:
         tripped = any(r in self._faulted for r in self.cfg.interlock)
@@ -393,16 +422,30 @@ class RealRobot:
         d = self.robot_cfg.drive
         pp, steps = self.cfg.vesc.pole_pairs, self.cfg.vesc.tacho_per_erev
         counts = int(round(v.tachometer / (steps * pp) * d.encoder_counts_per_rev))
-        return DriveEncoder(stamp=self.vesc.values_stamp, position_counts=counts, rpm=v.rpm / pp,
-                            counts_per_rev=d.encoder_counts_per_rev, gear_ratio=d.gear_ratio,
-                            current_a=v.avg_motor_current, voltage_v=v.v_in, fault=int(v.fault_code))
+        return DriveEncoder(
+            stamp=self.vesc.values_stamp,
+            position_counts=counts,
+            rpm=v.rpm / pp,
+            counts_per_rev=d.encoder_counts_per_rev,
+            gear_ratio=d.gear_ratio,
+            current_a=v.avg_motor_current,
+            voltage_v=v.v_in,
+            fault=int(v.fault_code),
+        )
 
     def _laser_scan(self, role: str, drv: ScipDriver, scan) -> LaserScan:
         g = drv.geometry
-        return LaserScan(stamp=drv.last_scan_stamp, frame=role, angle_min=g.angle(scan.first_step),
-                         angle_increment=2.0 * math.pi / g.steps_per_rev, ranges=scan.ranges_m,
-                         range_min=g.range_min_mm / 1000.0, range_max=g.range_max_mm / 1000.0,
-                         mount=self._scan_mounts[role], intensities=scan.intensities)
+        return LaserScan(
+            stamp=drv.last_scan_stamp,
+            frame=role,
+            angle_min=g.angle(scan.first_step),
+            angle_increment=2.0 * math.pi / g.steps_per_rev,
+            ranges=scan.ranges_m,
+            range_min=g.range_min_mm / 1000.0,
+            range_max=g.range_max_mm / 1000.0,
+            mount=self._scan_mounts[role],
+            intensities=scan.intensities,
+        )
 
     def _health(self, role: str, silent: bool, errors: int, last_error: str, faults: list[str]) -> None:
         """Add this tick's fault strings for ``role`` and log when its faulted state starts or ends."""

@@ -7,8 +7,8 @@ nothing, so there is no ``if visualize:`` anywhere else. rerun is imported only 
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -70,7 +70,9 @@ class RerunRecorder(NullRecorder):
 
     active = True
 
-    def __init__(self, path: str | Path, application_id: str = "spr-twin", image_rate_hz: float = 1.0) -> None:
+    def __init__(
+        self, path: str | Path, application_id: str = "spr-twin", image_rate_hz: float = 1.0
+    ) -> None:
         import rerun as rr
         import rerun.blueprint as rrb
 
@@ -90,9 +92,7 @@ class RerunRecorder(NullRecorder):
             collapse_panels=True,
         )
         self.rec.save(self._tmp, default_blueprint=blueprint)
-        annotation = rr.AnnotationContext(
-            [(int(c), c.name.lower(), CLASS_COLORS[c]) for c in SegClass]
-        )
+        annotation = rr.AnnotationContext([(int(c), c.name.lower(), CLASS_COLORS[c]) for c in SegClass])
         self.rec.log("/", annotation, static=True)
         self._trail: dict[str, list[tuple[float, float]]] = {}
         self._image_period = 1.0 / image_rate_hz
@@ -113,9 +113,13 @@ class RerunRecorder(NullRecorder):
         if not self._due(f"camera/{name}"):
             return
         rr = self._rr
-        self.rec.log(f"camera/{name}/rgb", rr.Image(np.ascontiguousarray(rgb[::2, ::2])).compress(jpeg_quality=80))
+        self.rec.log(
+            f"camera/{name}/rgb", rr.Image(np.ascontiguousarray(rgb[::2, ::2])).compress(jpeg_quality=80)
+        )
         if mask is not None:
-            self.rec.log(f"camera/{name}/mask", rr.SegmentationImage(np.ascontiguousarray(mask[::2, ::2]), opacity=0.5))
+            self.rec.log(
+                f"camera/{name}/mask", rr.SegmentationImage(np.ascontiguousarray(mask[::2, ::2]), opacity=0.5)
+            )
 
     def log_bev(self, bev: np.ndarray, segments_px: Sequence[np.ndarray] = ()) -> None:
         if not self._due("bev"):
@@ -130,9 +134,17 @@ class RerunRecorder(NullRecorder):
         trail = self._trail.setdefault(entity, [])
         trail.append((pose.x, pose.y))
         colour = (0, 200, 0) if "true" in entity else (255, 120, 0)
-        self.rec.log(f"map/{entity}/trail", rr.LineStrips2D([np.asarray(trail, np.float32)], colors=[colour], radii=0.04))
-        heading = np.array([[pose.x, pose.y], [pose.x + 0.8 * np.cos(pose.yaw), pose.y + 0.8 * np.sin(pose.yaw)]])
-        self.rec.log(f"map/{entity}/heading", rr.LineStrips2D([heading.astype(np.float32)], colors=[colour], radii=0.06))
+        self.rec.log(
+            f"map/{entity}/trail",
+            rr.LineStrips2D([np.asarray(trail, np.float32)], colors=[colour], radii=0.04),
+        )
+        heading = np.array(
+            [[pose.x, pose.y], [pose.x + 0.8 * np.cos(pose.yaw), pose.y + 0.8 * np.sin(pose.yaw)]]
+        )
+        self.rec.log(
+            f"map/{entity}/heading",
+            rr.LineStrips2D([heading.astype(np.float32)], colors=[colour], radii=0.06),
+        )
 
     def log_map(self, segments=(), spots=(), vehicles=()) -> None:
         rr = self._rr
@@ -143,7 +155,9 @@ class RerunRecorder(NullRecorder):
         cols = [(230, 60, 60) if occ else (60, 200, 90) for _, occ in spots]
         self.rec.log("map/spots", rr.LineStrips2D(rings, colors=cols, radii=0.04))
         vrings = [np.vstack([np.asarray(v, np.float32), np.asarray(v, np.float32)[:1]]) for v in vehicles]
-        self.rec.log("map/vehicles", rr.LineStrips2D(vrings, colors=[(120, 160, 255)] * len(vrings), radii=0.03))
+        self.rec.log(
+            "map/vehicles", rr.LineStrips2D(vrings, colors=[(120, 160, 255)] * len(vrings), radii=0.03)
+        )
 
     def log_points(self, entity: str, pts: np.ndarray) -> None:
         self.rec.log(entity, self._rr.Points2D(np.asarray(pts, np.float32).reshape(-1, 2), radii=0.03))

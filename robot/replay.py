@@ -27,7 +27,9 @@ from robot.hal import ActuatorCommand, CameraImage, SensorFrame
 class ReplayTopics(Strict):
     """Topic names per role; leave a role empty when the log lacks it."""
 
-    cameras: dict[str, str] = Field(default_factory=dict, description="camera name -> Image/CompressedImage topic")
+    cameras: dict[str, str] = Field(
+        default_factory=dict, description="camera name -> Image/CompressedImage topic"
+    )
     camera_info: dict[str, str] = Field(default_factory=dict, description="camera name -> CameraInfo topic")
     depth: dict[str, str] = Field(default_factory=dict, description="camera name -> depth Image topic")
     lidar: str = ""
@@ -72,8 +74,15 @@ class ReplayRobot:
         by_topic = {c.topic: c for c in self._reader.connections}
         self._roles: dict[str, tuple[str, str | None]] = {}  # topic -> (role, camera name)
         t = cfg.topics
-        wanted = [("lidar", t.lidar, None), ("lrf", t.lrf, None), ("imu", t.imu, None), ("gnss", t.gnss, None),
-                  ("odom", t.odom, None), ("joints", t.joints, None), ("tf", t.tf, None)]
+        wanted = [
+            ("lidar", t.lidar, None),
+            ("lrf", t.lrf, None),
+            ("imu", t.imu, None),
+            ("gnss", t.gnss, None),
+            ("odom", t.odom, None),
+            ("joints", t.joints, None),
+            ("tf", t.tf, None),
+        ]
         wanted += [("camera", topic, name) for name, topic in t.cameras.items()]
         wanted += [("camera_info", topic, name) for name, topic in t.camera_info.items()]
         wanted += [("depth", topic, name) for name, topic in t.depth.items()]
@@ -82,7 +91,9 @@ class ReplayRobot:
                 continue
             if topic not in by_topic:
                 if topic in cfg.optional:
-                    self.warnings.append(f"{path}: optional topic {topic} ({role}) not in log; running without it")
+                    self.warnings.append(
+                        f"{path}: optional topic {topic} ({role}) not in log; running without it"
+                    )
                     warnings.warn(self.warnings[-1], stacklevel=2)
                     continue
                 have = ", ".join(sorted(by_topic)) or "none"
@@ -204,7 +215,9 @@ class ReplayRobot:
                 self.warnings.append(f"camera {name}: image at {stamp:.3f} s without {what}; skipped")
                 continue
             img = rosmsg.camera_image(name, stamp, rgb, intr, mount)
-            images.append(CameraImage(img.stamp, name, img.image, img.intrinsics, img.extrinsics, depth.get(name)))
+            images.append(
+                CameraImage(img.stamp, name, img.image, img.intrinsics, img.extrinsics, depth.get(name))
+            )
         return SensorFrame(stamp=self._now, cameras=tuple(images), **b)
 
     def close(self) -> None:

@@ -18,7 +18,15 @@ import cv2
 import numpy as np
 
 from perception.geometry import CameraIntrinsics, Mount
-from robot.hal import CameraImage, DriveEncoder, GnssFix, ImuReading, LaserScan, OdometryTwist, SteeringEncoder
+from robot.hal import (
+    CameraImage,
+    DriveEncoder,
+    GnssFix,
+    ImuReading,
+    LaserScan,
+    OdometryTwist,
+    SteeringEncoder,
+)
 
 SUPPORTED_TYPES = {
     "sensor_msgs/msg/Image",
@@ -39,7 +47,9 @@ def typestore_for(ros1: bool):
 
     ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     if "tf2_msgs/msg/TFMessage" not in ts.types:
-        ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
+        ts.register(
+            get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage")
+        )
     return ts
 
 
@@ -79,7 +89,10 @@ def _types(typestore):
 
 def _header(T, stamp: float, frame: str):
     sec = int(math.floor(stamp))
-    return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((stamp - sec) * 1e9))), frame_id=frame)
+    return T["std_msgs/msg/Header"](
+        stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((stamp - sec) * 1e9))),
+        frame_id=frame,
+    )
 
 
 # ------------------------------------------------------------------------------------------ images
@@ -107,12 +120,22 @@ def image_to_msg(typestore, stamp: float, frame: str, img: np.ndarray):
     if img.ndim == 3:
         h, w = img.shape[:2]
         return T["sensor_msgs/msg/Image"](
-            header=_header(T, stamp, frame), height=h, width=w, encoding="rgb8", is_bigendian=0, step=w * 3,
+            header=_header(T, stamp, frame),
+            height=h,
+            width=w,
+            encoding="rgb8",
+            is_bigendian=0,
+            step=w * 3,
             data=np.ascontiguousarray(img, dtype=np.uint8).reshape(-1),
         )
     h, w = img.shape
     return T["sensor_msgs/msg/Image"](
-        header=_header(T, stamp, frame), height=h, width=w, encoding="32FC1", is_bigendian=0, step=w * 4,
+        header=_header(T, stamp, frame),
+        height=h,
+        width=w,
+        encoding="32FC1",
+        is_bigendian=0,
+        step=w * 4,
         data=np.ascontiguousarray(img, dtype="<f4").view(np.uint8).reshape(-1),
     )
 
@@ -127,7 +150,9 @@ def compressed_from_msg(msg) -> np.ndarray:
 def intrinsics_from_msg(msg) -> CameraIntrinsics:
     k = list(_get(msg, "k"))
     d = list(_get(msg, "d")) + [0.0] * 5
-    return CameraIntrinsics(int(msg.width), int(msg.height), k[0], k[4], k[2], k[5], tuple(float(x) for x in d[:5]))
+    return CameraIntrinsics(
+        int(msg.width), int(msg.height), k[0], k[4], k[2], k[5], tuple(float(x) for x in d[:5])
+    )
 
 
 def intrinsics_to_msg(typestore, stamp: float, frame: str, intr: CameraIntrinsics):
@@ -135,13 +160,25 @@ def intrinsics_to_msg(typestore, stamp: float, frame: str, intr: CameraIntrinsic
     k = np.array([intr.fx, 0, intr.cx, 0, intr.fy, intr.cy, 0, 0, 1], dtype=np.float64)
     p = np.array([intr.fx, 0, intr.cx, 0, 0, intr.fy, intr.cy, 0, 0, 0, 1, 0], dtype=np.float64)
     return T["sensor_msgs/msg/CameraInfo"](
-        header=_header(T, stamp, frame), height=intr.height, width=intr.width, distortion_model="plumb_bob",
-        d=np.array(intr.dist, dtype=np.float64), k=k, r=np.eye(3).reshape(-1), p=p, binning_x=0, binning_y=0,
-        roi=T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+        header=_header(T, stamp, frame),
+        height=intr.height,
+        width=intr.width,
+        distortion_model="plumb_bob",
+        d=np.array(intr.dist, dtype=np.float64),
+        k=k,
+        r=np.eye(3).reshape(-1),
+        p=p,
+        binning_x=0,
+        binning_y=0,
+        roi=T["sensor_msgs/msg/RegionOfInterest"](
+            x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
+        ),
     )
 
 
-def camera_image(name: str, stamp: float, rgb: np.ndarray, intr: CameraIntrinsics, mount: Mount, depth=None) -> CameraImage:
+def camera_image(
+    name: str, stamp: float, rgb: np.ndarray, intr: CameraIntrinsics, mount: Mount, depth=None
+) -> CameraImage:
     if (rgb.shape[1], rgb.shape[0]) != (intr.width, intr.height):
         intr = intr.scaled(rgb.shape[1], rgb.shape[0])
     return CameraImage(stamp=stamp, name=name, image=rgb, intrinsics=intr, extrinsics=mount, depth=depth)
@@ -153,8 +190,14 @@ def scan_from_msg(msg, frame: str, mount: Mount) -> LaserScan:
     r[~np.isfinite(r) | (r < msg.range_min) | (r > msg.range_max)] = np.nan
     inten = np.asarray(msg.intensities, dtype=np.float32)
     return LaserScan(
-        stamp=stamp_of(msg), frame=frame, angle_min=float(msg.angle_min), angle_increment=float(msg.angle_increment),
-        ranges=r, range_min=float(msg.range_min), range_max=float(msg.range_max), mount=mount,
+        stamp=stamp_of(msg),
+        frame=frame,
+        angle_min=float(msg.angle_min),
+        angle_increment=float(msg.angle_increment),
+        ranges=r,
+        range_min=float(msg.range_min),
+        range_max=float(msg.range_max),
+        mount=mount,
         intensities=inten.copy() if len(inten) == len(r) else None,
     )
 
@@ -164,10 +207,18 @@ def scan_to_msg(typestore, scan: LaserScan):
     n = len(scan.ranges)
     r = np.where(np.isfinite(scan.ranges), scan.ranges, np.inf).astype(np.float32)
     return T["sensor_msgs/msg/LaserScan"](
-        header=_header(T, scan.stamp, scan.frame), angle_min=scan.angle_min,
-        angle_max=scan.angle_min + scan.angle_increment * (n - 1), angle_increment=scan.angle_increment,
-        time_increment=0.0, scan_time=0.0, range_min=scan.range_min, range_max=scan.range_max, ranges=r,
-        intensities=(np.zeros(0, np.float32) if scan.intensities is None else scan.intensities.astype(np.float32)),
+        header=_header(T, scan.stamp, scan.frame),
+        angle_min=scan.angle_min,
+        angle_max=scan.angle_min + scan.angle_increment * (n - 1),
+        angle_increment=scan.angle_increment,
+        time_increment=0.0,
+        scan_time=0.0,
+        range_min=scan.range_min,
+        range_max=scan.range_max,
+        ranges=r,
+        intensities=(
+            np.zeros(0, np.float32) if scan.intensities is None else scan.intensities.astype(np.float32)
+        ),
     )
 
 
@@ -184,9 +235,13 @@ def imu_to_msg(typestore, imu: ImuReading, frame: str = "imu"):
     unknown = cov.copy()
     unknown[0] = -1.0  # orientation not provided (REP-145)
     return T["sensor_msgs/msg/Imu"](
-        header=_header(T, imu.stamp, frame), orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0), orientation_covariance=unknown,
-        angular_velocity=V(x=imu.gyro[0], y=imu.gyro[1], z=imu.gyro[2]), angular_velocity_covariance=cov,
-        linear_acceleration=V(x=imu.accel[0], y=imu.accel[1], z=imu.accel[2]), linear_acceleration_covariance=cov,
+        header=_header(T, imu.stamp, frame),
+        orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0),
+        orientation_covariance=unknown,
+        angular_velocity=V(x=imu.gyro[0], y=imu.gyro[1], z=imu.gyro[2]),
+        angular_velocity_covariance=cov,
+        linear_acceleration=V(x=imu.accel[0], y=imu.accel[1], z=imu.accel[2]),
+        linear_acceleration_covariance=cov,
     )
 
 
@@ -195,24 +250,39 @@ def gnss_from_msg(msg) -> GnssFix | None:
         return None  # STATUS_NO_FIX
     cov = np.asarray(msg.position_covariance, dtype=float)
     std = math.sqrt(max(0.5 * (cov[0] + cov[4]), 1e-6)) if int(msg.position_covariance_type) > 0 else 2.5
-    return GnssFix(stamp=stamp_of(msg), lat=float(msg.latitude), lon=float(msg.longitude), alt=float(msg.altitude),
-                   std_m=std, quality=int(msg.status.status) + 1)
+    return GnssFix(
+        stamp=stamp_of(msg),
+        lat=float(msg.latitude),
+        lon=float(msg.longitude),
+        alt=float(msg.altitude),
+        std_m=std,
+        quality=int(msg.status.status) + 1,
+    )
 
 
 def gnss_to_msg(typestore, fix: GnssFix, frame: str = "gnss"):
     T = _types(typestore)
     cov = np.diag([fix.std_m**2, fix.std_m**2, (2 * fix.std_m) ** 2]).reshape(-1)
     return T["sensor_msgs/msg/NavSatFix"](
-        header=_header(T, fix.stamp, frame), status=T["sensor_msgs/msg/NavSatStatus"](status=fix.quality - 1, service=1),
-        latitude=fix.lat, longitude=fix.lon, altitude=fix.alt, position_covariance=cov, position_covariance_type=2,
+        header=_header(T, fix.stamp, frame),
+        status=T["sensor_msgs/msg/NavSatStatus"](status=fix.quality - 1, service=1),
+        latitude=fix.lat,
+        longitude=fix.lon,
+        altitude=fix.alt,
+        position_covariance=cov,
+        position_covariance_type=2,
     )
 
 
 def odom_from_msg(msg) -> OdometryTwist:
-    return OdometryTwist(stamp=stamp_of(msg), v=float(msg.twist.twist.linear.x), yaw_rate=float(msg.twist.twist.angular.z))
+    return OdometryTwist(
+        stamp=stamp_of(msg), v=float(msg.twist.twist.linear.x), yaw_rate=float(msg.twist.twist.angular.z)
+    )
 
 
-def joints_from_msg(msg, counts_per_rev: int, gear_ratio: float) -> tuple[DriveEncoder | None, SteeringEncoder | None]:
+def joints_from_msg(
+    msg, counts_per_rev: int, gear_ratio: float
+) -> tuple[DriveEncoder | None, SteeringEncoder | None]:
     names = list(msg.name)
     t = stamp_of(msg)
     drive = steer = None
@@ -220,7 +290,9 @@ def joints_from_msg(msg, counts_per_rev: int, gear_ratio: float) -> tuple[DriveE
         i = names.index("drive_motor")
         counts = int(round(msg.position[i] / (2 * math.pi) * counts_per_rev))
         rpm = float(msg.velocity[i]) * 60.0 / (2 * math.pi) if len(msg.velocity) > i else 0.0
-        drive = DriveEncoder(stamp=t, position_counts=counts, rpm=rpm, counts_per_rev=counts_per_rev, gear_ratio=gear_ratio)
+        drive = DriveEncoder(
+            stamp=t, position_counts=counts, rpm=rpm, counts_per_rev=counts_per_rev, gear_ratio=gear_ratio
+        )
     if "steering" in names:
         steer = SteeringEncoder(stamp=t, angle=float(msg.position[names.index("steering")]))
     return drive, steer
@@ -238,7 +310,10 @@ def joints_to_msg(typestore, stamp: float, drive: DriveEncoder | None, steer: St
         pos.append(steer.angle)
         vel.append(0.0)
     return T["sensor_msgs/msg/JointState"](
-        header=_header(T, stamp, "base_link"), name=names, position=np.array(pos, float), velocity=np.array(vel, float),
+        header=_header(T, stamp, "base_link"),
+        name=names,
+        position=np.array(pos, float),
+        velocity=np.array(vel, float),
         effort=np.zeros(0, float),
     )
 
@@ -266,12 +341,18 @@ def mounts_to_tf(typestore, stamp: float, mounts: dict[str, Mount], base_frame: 
         cp, sp = math.cos(m.pitch / 2), math.sin(m.pitch / 2)
         cy, sy = math.cos(m.yaw / 2), math.sin(m.yaw / 2)
         q = T["geometry_msgs/msg/Quaternion"](
-            x=sr * cp * cy - cr * sp * sy, y=cr * sp * cy + sr * cp * sy, z=cr * cp * sy - sr * sp * cy, w=cr * cp * cy + sr * sp * sy
+            x=sr * cp * cy - cr * sp * sy,
+            y=cr * sp * cy + sr * cp * sy,
+            z=cr * cp * sy - sr * sp * cy,
+            w=cr * cp * cy + sr * sp * sy,
         )
         trs.append(
             T["geometry_msgs/msg/TransformStamped"](
-                header=_header(T, stamp, base_frame), child_frame_id=child,
-                transform=T["geometry_msgs/msg/Transform"](translation=T["geometry_msgs/msg/Vector3"](x=m.x, y=m.y, z=m.z), rotation=q),
+                header=_header(T, stamp, base_frame),
+                child_frame_id=child,
+                transform=T["geometry_msgs/msg/Transform"](
+                    translation=T["geometry_msgs/msg/Vector3"](x=m.x, y=m.y, z=m.z), rotation=q
+                ),
             )
         )
     return T["tf2_msgs/msg/TFMessage"](transforms=trs)

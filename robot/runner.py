@@ -22,8 +22,9 @@ import csv
 import dataclasses
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -50,7 +51,7 @@ class RouteConfig(Strict):
     file: str = Field("", description="CSV (x,y [m]) or GeoJSON LineString (lon/lat) route file")
 
     @model_validator(mode="after")
-    def _one_source(self) -> "RouteConfig":
+    def _one_source(self) -> RouteConfig:
         if bool(self.waypoints) == bool(self.file):
             raise ValueError("give exactly one of route.waypoints or route.file")
         if self.waypoints and len(self.waypoints) < 2:
@@ -104,8 +105,11 @@ def load_route(cfg: RobotRunConfig, base: Path = Path(".")) -> np.ndarray:
 
             data = json.loads(path.read_text())
             feats = data.get("features", [data]) if isinstance(data, dict) else []
-            lines = [f["geometry"]["coordinates"] for f in feats
-                     if isinstance(f, dict) and (f.get("geometry") or {}).get("type") == "LineString"]
+            lines = [
+                f["geometry"]["coordinates"]
+                for f in feats
+                if isinstance(f, dict) and (f.get("geometry") or {}).get("type") == "LineString"
+            ]
             if not lines:
                 raise ConfigError(f"route.file: {path}: no LineString feature")
             lonlat = np.asarray(lines[0], dtype=float)[:, :2]
@@ -143,11 +147,16 @@ def replay_config(cfg: RobotRunConfig) -> ReplayConfig:
     rc = cfg.replay or recorded_log_config(cams, tuple(c.name for c in s.cameras if c.enabled and c.depth))
     if not cfg.replay_mounts_from_robot:
         return rc
-    return rc.model_copy(update={
-        "imu_mount": s.imu.mount, "lidar_mount": s.lidar.mount, "lrf_mount": s.lrf.mount,
-        "camera_mounts": {c.name: c.mount for c in s.cameras} | dict(rc.camera_mounts),
-        "counts_per_rev": cfg.robot.drive.encoder_counts_per_rev, "gear_ratio": cfg.robot.drive.gear_ratio,
-    })
+    return rc.model_copy(
+        update={
+            "imu_mount": s.imu.mount,
+            "lidar_mount": s.lidar.mount,
+            "lrf_mount": s.lrf.mount,
+            "camera_mounts": {c.name: c.mount for c in s.cameras} | dict(rc.camera_mounts),
+            "counts_per_rev": cfg.robot.drive.encoder_counts_per_rev,
+            "gear_ratio": cfg.robot.drive.gear_ratio,
+        }
+    )
 
 
 class TickReplay:
@@ -186,9 +195,14 @@ class LoopResult:
     stopped_by: str  # "patrol done", "log end", "duration", "interrupted"
 
 
-def run_stack(robot, stack, dt: float, duration: float = 0.0,
-              frame_hook: Callable[[SensorFrame], None] | None = None,
-              progress: Callable[[float], None] | None = None) -> LoopResult:
+def run_stack(
+    robot,
+    stack,
+    dt: float,
+    duration: float = 0.0,
+    frame_hook: Callable[[SensorFrame], None] | None = None,
+    progress: Callable[[float], None] | None = None,
+) -> LoopResult:
     """read → step → send → sleep until the next tick, until the patrol is done, the log ends
     (``robot.finished``) or ``duration`` [s] (0 = no limit) has passed. A KeyboardInterrupt stops the
     loop after sending a stop command."""
@@ -220,4 +234,3 @@ def run_stack(robot, stack, dt: float, duration: float = 0.0,
         why = "interrupted"
     robot.send(ActuatorCommand.stop(robot.clock()))
     return LoopResult(ticks, t - t0, why)
-

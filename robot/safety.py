@@ -46,27 +46,43 @@ from pydantic import Field
 from robot.config import RobotConfig, Strict
 from robot.hal import ActuatorCommand, DriveEncoder, DriveMode, FaultLog, LaserScan, SensorFrame
 
-__all__ = ["SafetyParams", "SafetyState", "SafeSetpoints", "SafetyLayer", "scan_points_base", "speed_from_drive"]
+__all__ = [
+    "SafeSetpoints",
+    "SafetyLayer",
+    "SafetyParams",
+    "SafetyState",
+    "scan_points_base",
+    "speed_from_drive",
+]
 
 
 class SafetyParams(Strict):
-    brake_decel: float = Field(1.5, gt=0.0, description="[m/s²] deceleration assumed for the stopping distance")
+    brake_decel: float = Field(
+        1.5, gt=0.0, description="[m/s²] deceleration assumed for the stopping distance"
+    )
     reaction_time: float = Field(0.2, ge=0.0, description="[s] detection + actuation delay")
     stop_margin: float = Field(0.5, ge=0.0, description="[m] clearance left in front of the bumper")
     corridor_margin: float = Field(0.15, ge=0.0, description="[m] added to the robot half-width")
     clear_time: float = Field(0.5, ge=0.0, description="[s] zone clear this long before resuming")
     min_points: int = Field(2, ge=1, description="returns needed inside the zone (rejects lone noise)")
     brake_current: float | None = Field(
-        None, gt=0.0, description="[A] braking current; default the speed loop's braking limit, -control.speed.out_min"
+        None,
+        gt=0.0,
+        description="[A] braking current; default the speed loop's braking limit, -control.speed.out_min",
     )
     sensor_timeout: float = Field(0.5, gt=0.0, description="[s] encoder silence -> fault")
     overspeed_margin: float = Field(0.5, ge=0.0, description="[m/s] measured speed above max_speed -> brake")
     obstacle_stop: bool = True
     estop_category: Literal[0, 1] = Field(
-        0, description="IEC 60204-1 stop category of the e-stop: 0 opens the relays at once, 1 brakes to a stop first"
+        0,
+        description="IEC 60204-1 stop category of the e-stop: 0 opens the relays at once, 1 brakes to a stop first",
     )
-    estop_stop_speed: float = Field(0.05, gt=0.0, description="[m/s] category 1: relays open below this speed")
-    estop_brake_time: float = Field(3.0, gt=0.0, description="[s] category 1: relays open after this long regardless")
+    estop_stop_speed: float = Field(
+        0.05, gt=0.0, description="[m/s] category 1: relays open below this speed"
+    )
+    estop_brake_time: float = Field(
+        3.0, gt=0.0, description="[s] category 1: relays open after this long regardless"
+    )
 
 
 @dataclass(frozen=True)
@@ -93,8 +109,11 @@ class SafetyState:
         return not (self.latched or self.obstacle or self.overspeed)
 
     def summary(self) -> str:
-        active = [n for n in ("estop", "watchdog", "sensor_timeout", "obstacle", "overspeed", "speed_limited")
-                  if getattr(self, n)]
+        active = [
+            n
+            for n in ("estop", "watchdog", "sensor_timeout", "obstacle", "overspeed", "speed_limited")
+            if getattr(self, n)
+        ]
         if self.estop and not self.relays_open:
             active[0] = "estop(braking)"
         return ",".join(active) if active else "ok"
@@ -148,8 +167,10 @@ class SafetyLayer:
         g = cfg.geometry
         self.front = g.body_length - g.rear_overhang  # [m] bumper ahead of the rear axle
         self.half_width = 0.5 * (g.track + g.tire_width) + params.corridor_margin
-        self.brake_current = min(params.brake_current or cfg.control.brake_current(cfg.drive.max_current_a),
-                                 cfg.drive.max_current_a)
+        self.brake_current = min(
+            params.brake_current or cfg.control.brake_current(cfg.drive.max_current_a),
+            cfg.drive.max_current_a,
+        )
         self._sp: tuple[float, float] | None = None
         self._sp_time = -math.inf
         self._estop = self._watchdog = self._sensor = False
@@ -204,9 +225,17 @@ class SafetyLayer:
         for name, msg in (("drive", frame.drive), ("steering", frame.steering)):
             if msg is not None:
                 self._last_seen[name] = float(now)
-            elif name in self._last_seen and now - self._last_seen[name] >= self.p.sensor_timeout and not self._sensor:
+            elif (
+                name in self._last_seen
+                and now - self._last_seen[name] >= self.p.sensor_timeout
+                and not self._sensor
+            ):
                 self._sensor = True
-                self.log.add(now, "safety", f"sensor timeout: no {name} encoder for {now - self._last_seen[name]:.3f} s")
+                self.log.add(
+                    now,
+                    "safety",
+                    f"sensor timeout: no {name} encoder for {now - self._last_seen[name]:.3f} s",
+                )
         if frame.drive is not None:
             self._speed = speed_from_drive(frame.drive, self.cfg.geometry.tire_radius)
         if self._estop and not self._relays_open and self._estop_since is not None:  # category 1: braking
@@ -214,8 +243,11 @@ class SafetyLayer:
             if abs(self._speed) < self.p.estop_stop_speed or braked >= self.p.estop_brake_time - 1e-9:
                 self._relays_open = True
                 why = "stopped" if abs(self._speed) < self.p.estop_stop_speed else "brake time over"
-                self.log.add(now, "safety", f"estop: relays open after braking {braked:.2f} s ({why}, "
-                                            f"{self._speed:.2f} m/s)")
+                self.log.add(
+                    now,
+                    "safety",
+                    f"estop: relays open after braking {braked:.2f} s ({why}, {self._speed:.2f} m/s)",
+                )
         # command watchdog (armed by the first set-point)
         if self._sp is not None and not self._watchdog and now - self._sp_time >= c.watchdog_timeout - 1e-9:
             self._watchdog = True
@@ -223,7 +255,9 @@ class SafetyLayer:
         speed, steer = self._sp if self._sp is not None else (0.0, 0.0)
         limited = abs(speed) > c.max_speed
         if limited and not self._limited:
-            self.log.add(now, "safety", f"speed limit: set-point {speed:.2f} m/s clipped to {c.max_speed:.2f}")
+            self.log.add(
+                now, "safety", f"speed limit: set-point {speed:.2f} m/s clipped to {c.max_speed:.2f}"
+            )
         self._limited = limited
         speed = float(np.clip(speed, -c.max_speed, c.max_speed))
         max_steer = self.cfg.geometry.max_steer
@@ -233,13 +267,20 @@ class SafetyLayer:
             self.log.add(now, "safety", f"overspeed: measured {self._speed:.2f} m/s")
         self._overspeed = over
         # obstacle stop
-        d_obs, d_stop = math.inf, self.stopping_distance(max(abs(self._speed), abs(speed) if self._obstacle else 0.0))
+        d_obs, d_stop = (
+            math.inf,
+            self.stopping_distance(max(abs(self._speed), abs(speed) if self._obstacle else 0.0)),
+        )
         if self.p.obstacle_stop and frame.lidar is not None:
             d_obs = self._nearest_in_corridor(frame.lidar, steer, speed, d_stop, path_ahead)
             blocked = d_obs <= d_stop and speed >= 0.0
             if blocked:
                 if not self._obstacle:
-                    self.log.add(now, "safety", f"obstacle stop: return {d_obs:.2f} m ahead, stopping distance {d_stop:.2f} m")
+                    self.log.add(
+                        now,
+                        "safety",
+                        f"obstacle stop: return {d_obs:.2f} m ahead, stopping distance {d_stop:.2f} m",
+                    )
                 self._obstacle = True
                 self._clear_since = None
             elif self._obstacle:
@@ -248,8 +289,18 @@ class SafetyLayer:
                     self._obstacle = False
                     self._clear_since = None
                     self.log.add(now, "safety", "obstacle cleared: resuming")
-        self.state = SafetyState(self._estop, self._watchdog, self._sensor, self._obstacle, limited, over,
-                                 d_obs, d_stop, self._speed, self._estop and self._relays_open)
+        self.state = SafetyState(
+            self._estop,
+            self._watchdog,
+            self._sensor,
+            self._obstacle,
+            limited,
+            over,
+            d_obs,
+            d_stop,
+            self._speed,
+            self._estop and self._relays_open,
+        )
         if not self.state.drive_allowed:
             speed = 0.0
         return SafeSetpoints(speed, steer, self.state)
@@ -271,8 +322,9 @@ class SafetyLayer:
         """[m] from the front bumper: v²/(2 a) + v t_react + margin, for speed v [m/s]."""
         return v * v / (2.0 * self.p.brake_decel) + abs(v) * self.p.reaction_time + self.p.stop_margin
 
-    def _nearest_in_corridor(self, scan: LaserScan, steer: float, speed: float, d_stop: float,
-                             path_ahead: np.ndarray | None) -> float:
+    def _nearest_in_corridor(
+        self, scan: LaserScan, steer: float, speed: float, d_stop: float, path_ahead: np.ndarray | None
+    ) -> float:
         pts = scan_points_base(scan)
         if len(pts) == 0:
             return math.inf

@@ -34,8 +34,8 @@ from mapping.ekf import DeadReckoningEKF, EkfConfig, yaw_rate_in_base
 from mapping.geo import LocalProjection
 from mapping.line_map import LineMap, LineMapConfig, bridge_hidden_gaps, drop_under_vehicles
 from mapping.spots import Spot, SpotConfig, detect_spots
-from perception.geometry import Pose2
 from perception.camera import BevSpec
+from perception.geometry import Pose2
 from perception.mask_filter import MaskFilterConfig
 from perception.pipeline import PerceptionConfig, Pipeline
 from perception.types import Footprint, LineSegment
@@ -57,44 +57,66 @@ class PerceptionSettings(Strict):
     model: str = Field("", description="ONNX segmenter path; empty = the shipped assets/models/seg.onnx")
     threads: int = Field(1, ge=1, le=64, description="onnxruntime intra-op threads")
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="camera frames processed per second (at most)")
-    cameras: tuple[str, ...] = Field(("left", "right"), description="cameras whose images feed lines and vehicles")
+    cameras: tuple[str, ...] = Field(
+        ("left", "right"), description="cameras whose images feed lines and vehicles"
+    )
     vehicles: Literal["camera", "rgbd", "none"] = Field(
-        "rgbd", description="vehicle footprints from the depth images (rgbd) or the segmentation mask (camera)"
+        "rgbd",
+        description="vehicle footprints from the depth images (rgbd) or the segmentation mask (camera)",
     )
     ground_check: bool = Field(
-        True, description="drop marking pixels that a camera's depth image puts above the ground (cars, kerbs)")
+        True,
+        description="drop marking pixels that a camera's depth image puts above the ground (cars, kerbs)",
+    )
 
 
 class LocalisationSettings(Strict):
-    slam: bool = Field(True, description="2D LiDAR SLAM gives the pose (the EKF seeds it and covers degenerate scans)")
+    slam: bool = Field(
+        True, description="2D LiDAR SLAM gives the pose (the EKF seeds it and covers degenerate scans)"
+    )
     gnss: bool = Field(True, description="fuse GNSS fixes in the EKF (used when SLAM is off)")
 
 
 # ``--occupancy-source`` of `spr run` / `spr patrol` → (stack.perception.vehicles, stack.mapping.occupancy)
-OCCUPANCY_SOURCES = {"camera": ("camera", "footprints"), "rgbd": ("rgbd", "footprints"), "lrf": ("none", "lrf"),
-                     "fused": ("rgbd", "fused")}
+OCCUPANCY_SOURCES = {
+    "camera": ("camera", "footprints"),
+    "rgbd": ("rgbd", "footprints"),
+    "lrf": ("none", "lrf"),
+    "fused": ("rgbd", "fused"),
+}
 
 
 class MappingSettings(Strict):
     spot_period: float = Field(2.0, gt=0.0, description="[s] re-detect spots from the map this often")
     live_spots: bool = Field(
-        False, description="re-detect spots every spot_period even when no recorder shows them "
-        "(they are always detected when a snapshot is taken)")
+        False,
+        description="re-detect spots every spot_period even when no recorder shows them "
+        "(they are always detected when a snapshot is taken)",
+    )
     min_support: int = Field(2, ge=1, description="map segments seen fewer times are not used for spots")
-    occupancy_overlap: float = Field(0.2, gt=0.0, lt=1.0, description="vehicle/spot overlap fraction for occupied")
+    occupancy_overlap: float = Field(
+        0.2, gt=0.0, lt=1.0, description="vehicle/spot overlap fraction for occupied"
+    )
     vehicle_aware_lines: bool = Field(
-        True, description="read the marking map out with the mapped vehicles: drop 'lines' lying under a car "
-        "(mapping.line_map.drop_under_vehicles), join pieces of a line that cars hide in between (bridge_hidden_gaps)")
+        True,
+        description="read the marking map out with the mapped vehicles: drop 'lines' lying under a car "
+        "(mapping.line_map.drop_under_vehicles), join pieces of a line that cars hide in between (bridge_hidden_gaps)",
+    )
     occupancy: Literal["footprints", "lrf", "fused"] = Field(
-        "fused", description="spot occupancy from vehicle footprints, the vertical LRF's object points, or both; "
-        "lrf is the laser inspection mode: markings and spots too come from the LRF alone (its paint returns)"
+        "fused",
+        description="spot occupancy from vehicle footprints, the vertical LRF's object points, or both; "
+        "lrf is the laser inspection mode: markings and spots too come from the LRF alone (its paint returns)",
     )
     vehicle_eps: float = Field(0.5, gt=0.0, description="[m] DBSCAN neighbourhood of footprint centres")
     vehicle_min_detections: int = Field(3, ge=1, description="footprints that make a vehicle")
     vehicle_min_confidence: float = Field(0.5, ge=0.0, le=1.0, description="weaker footprints are ignored")
     vehicle_fragment_overlap: float = Field(
-        0.5, gt=0.0, le=1.0, description="a vehicle box this much inside a larger, better-seen one is a fragment "
-        "of that car and is dropped (mapping.occupancy.drop_fragments; 1 keeps every box)")
+        0.5,
+        gt=0.0,
+        le=1.0,
+        description="a vehicle box this much inside a larger, better-seen one is a fragment "
+        "of that car and is dropped (mapping.occupancy.drop_fragments; 1 keeps every box)",
+    )
 
 
 class StackConfig(Strict):
@@ -102,7 +124,9 @@ class StackConfig(Strict):
     localisation: LocalisationSettings = LocalisationSettings()
     mapping: MappingSettings = MappingSettings()
     patrol: PatrolConfig = PatrolConfig()
-    follow_rate_hz: float = Field(50.0, gt=0.0, le=1000.0, description="path follower rate (loops run every tick)")
+    follow_rate_hz: float = Field(
+        50.0, gt=0.0, le=1000.0, description="path follower rate (loops run every tick)"
+    )
     safety: SafetyParams = SafetyParams()
 
 
@@ -110,14 +134,23 @@ def perception_config_for(mount, p: PerceptionSettings) -> PerceptionConfig:
     """Pipeline config of one camera: the BEV box from ``bev_near`` to ``bev_far`` ahead of the camera's
     ground point and ``bev_half_width`` across, as the axis-aligned ``base_link`` box around it."""
     c, s = math.cos(mount.yaw), math.sin(mount.yaw)
-    local = np.array([[p.bev_near, -p.bev_half_width], [p.bev_near, p.bev_half_width],
-                      [p.bev_far, -p.bev_half_width], [p.bev_far, p.bev_half_width]])
+    local = np.array(
+        [
+            [p.bev_near, -p.bev_half_width],
+            [p.bev_near, p.bev_half_width],
+            [p.bev_far, -p.bev_half_width],
+            [p.bev_far, p.bev_half_width],
+        ]
+    )
     xy = np.array([mount.x, mount.y]) + local @ np.array([[c, s], [-s, c]])
     lo, hi = xy.min(axis=0), xy.max(axis=0)
     spec = BevSpec(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), 0.02)
     lateral = float(np.abs(xy[:, 1]).max())
-    return PerceptionConfig(bev=spec, mask_filter=MaskFilterConfig(max_range=p.bev_far, max_lateral=lateral),
-                            **({} if p.ground_check else {"ground_rel": None}))
+    return PerceptionConfig(
+        bev=spec,
+        mask_filter=MaskFilterConfig(max_range=p.bev_far, max_lateral=lateral),
+        **({} if p.ground_check else {"ground_rel": None}),
+    )
 
 
 def make_segmenter(p: PerceptionSettings):
@@ -191,9 +224,15 @@ class Stack:
         mounts = {c.name: c.mount.to_mount() for c in robot_cfg.sensors.cameras if c.enabled}
         missing = [n for n in cfg.perception.cameras if n not in mounts]
         if missing:
-            raise ConfigError(f"stack.perception.cameras: {missing} not among the robot's enabled cameras {sorted(mounts)}")
+            raise ConfigError(
+                f"stack.perception.cameras: {missing} not among the robot's enabled cameras {sorted(mounts)}"
+            )
         self.pipelines = {
-            n: Pipeline(perception_config_for(mounts[n], cfg.perception), segmenter, vehicle_detector=self._vehicle_detector())
+            n: Pipeline(
+                perception_config_for(mounts[n], cfg.perception),
+                segmenter,
+                vehicle_detector=self._vehicle_detector(),
+            )
             for n in cfg.perception.cameras
         }
         self._perception_period = 1.0 / cfg.perception.rate_hz
@@ -206,7 +245,9 @@ class Stack:
         self.inspector = None
         if cfg.mapping.occupancy in ("lrf", "fused"):
             if not robot_cfg.sensors.lrf.enabled:
-                raise ConfigError(f"stack.mapping.occupancy = {cfg.mapping.occupancy!r} needs robot.sensors.lrf.enabled")
+                raise ConfigError(
+                    f"stack.mapping.occupancy = {cfg.mapping.occupancy!r} needs robot.sensors.lrf.enabled"
+                )
             from mapping.laser_inspection import LrfInspector
 
             self.inspector = LrfInspector()
@@ -235,10 +276,15 @@ class Stack:
         from mapping.occupancy import OccupancyConfig, VehicleTracker
 
         m = self.cfg.mapping
-        return VehicleTracker(OccupancyConfig(eps=m.vehicle_eps, min_samples=m.vehicle_min_detections,
-                                              overlap_threshold=m.occupancy_overlap,
-                                              min_confidence=m.vehicle_min_confidence,
-                                              fragment_overlap=m.vehicle_fragment_overlap))
+        return VehicleTracker(
+            OccupancyConfig(
+                eps=m.vehicle_eps,
+                min_samples=m.vehicle_min_detections,
+                overlap_threshold=m.occupancy_overlap,
+                min_confidence=m.vehicle_min_confidence,
+                fragment_overlap=m.vehicle_fragment_overlap,
+            )
+        )
 
     @property
     def pose(self) -> Pose2:
@@ -261,7 +307,9 @@ class Stack:
             from mapping.slam import scan_points_of
 
             self._slam_odom = self.ekf.pose()
-            self._slam_pose = self.slam.update(scan_points_of(frame.lidar), self._slam_odom, now).pose  # 1b. SLAM
+            self._slam_pose = self.slam.update(
+                scan_points_of(frame.lidar), self._slam_odom, now
+            ).pose  # 1b. SLAM
             t2 = time.perf_counter()
             self.timing.add("slam", t2 - t1)
             t1 = t2
@@ -270,7 +318,11 @@ class Stack:
             t2 = time.perf_counter()
             self.inspector.add(frame.lrf, pose)  # 1c. laser inspection points into map
             self.timing.add("lrf", time.perf_counter() - t2)
-        if frame.cameras and not self.laser_only and now - self._last_perception >= self._perception_period - 1e-9:
+        if (
+            frame.cameras
+            and not self.laser_only
+            and now - self._last_perception >= self._perception_period - 1e-9
+        ):
             self._perceive(frame, pose)  # 2.+3. perception and mapping
             self._last_perception = now
         t2 = time.perf_counter()
@@ -305,7 +357,12 @@ class Stack:
             self.ekf.step(dt, self._wheel_speed if frame.drive is not None else None, self._steer, yaw_rate)
         # With SLAM the EKF is pure dead reckoning: it seeds scan registration with relative motion, and
         # GNSS jumps (0.5 m noise) would only be motion SLAM has to undo. Without SLAM, GNSS is fused.
-        if frame.gnss is not None and self.cfg.localisation.gnss and self.slam is None and frame.gnss.quality > 0:
+        if (
+            frame.gnss is not None
+            and self.cfg.localisation.gnss
+            and self.slam is None
+            and frame.gnss.quality > 0
+        ):
             xy = self.projection.to_local([[frame.gnss.lon, frame.gnss.lat]])[0]
             self.ekf.update_gnss(xy, frame.gnss.std_m)
 
@@ -368,7 +425,9 @@ class Stack:
         if self.inspector is not None and self.spots:
             from mapping.laser_inspection import fuse, laser_only
 
-            laser = self.inspector.occupancy([s.polygon for s in self.spots], [s.entrance for s in self.spots])
+            laser = self.inspector.occupancy(
+                [s.polygon for s in self.spots], [s.entrance for s in self.spots]
+            )
             res = laser_only(laser) if source == "lrf" else fuse(res, laser)
         return [r[0] for r in res], [r[1] for r in res]
 
@@ -407,10 +466,21 @@ def map_collection(snap: StackSnapshot, proj: LocalProjection) -> dict:
     """``map.geojson``: markings, spots (type, occupied, confidence), vehicles, the robot's path."""
     feats = []
     for i, s in enumerate(snap.segments):
-        feats.append(geojson.marking_feature(f"m{i}", s.p0, s.p1, s.width, "white", proj, support=int(s.support)))
+        feats.append(
+            geojson.marking_feature(f"m{i}", s.p0, s.p1, s.width, "white", proj, support=int(s.support))
+        )
     for i, (sp, occ, conf) in enumerate(zip(snap.spots, snap.occupied, snap.occupancy_confidence)):
-        feats.append(geojson.spot_feature(f"s{i}", sp.polygon, sp.type, occ, proj, entrance=sp.entrance,
-                                          confidence=float(min(sp.confidence, conf) if occ else sp.confidence)))
+        feats.append(
+            geojson.spot_feature(
+                f"s{i}",
+                sp.polygon,
+                sp.type,
+                occ,
+                proj,
+                entrance=sp.entrance,
+                confidence=float(min(sp.confidence, conf) if occ else sp.confidence),
+            )
+        )
     for i, v in enumerate(snap.vehicles):
         feats.append(geojson.vehicle_feature(f"v{i}", v.corners(), proj, detections=int(v.detections)))
     if len(snap.path) >= 2:

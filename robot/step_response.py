@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["StepMetrics", "step_metrics", "tracking_rmse", "effort", "slew_limited_response"]
+__all__ = ["StepMetrics", "effort", "slew_limited_response", "step_metrics", "tracking_rmse"]
 
 
 @dataclass(frozen=True)
@@ -103,8 +103,14 @@ def effort(u: np.ndarray, u_max: float) -> float:
     return float(np.sqrt(np.mean(u**2)) + np.sqrt(np.mean(du**2)))
 
 
-def slew_limited_response(t: np.ndarray, reference: np.ndarray, rise_rate: float, fall_rate: float,
-                          delay: float = 0.0, y0: float | None = None) -> np.ndarray:
+def slew_limited_response(
+    t: np.ndarray,
+    reference: np.ndarray,
+    rise_rate: float,
+    fall_rate: float,
+    delay: float = 0.0,
+    y0: float | None = None,
+) -> np.ndarray:
     """The closest any plant can follow ``reference`` when its output slews at most ``rise_rate`` up and
     ``fall_rate`` down [unit/s] and it sees the reference ``delay`` [s] late: at each sample the output
     moves as far toward the (delayed) reference as the rates allow. For a piecewise-constant reference
@@ -116,7 +122,9 @@ def slew_limited_response(t: np.ndarray, reference: np.ndarray, rise_rate: float
     if t.shape != r.shape or t.ndim != 1 or len(t) == 0:
         raise ValueError(f"t and reference must be equal-length 1-D arrays, got {t.shape} and {r.shape}")
     if not (rise_rate > 0.0 and fall_rate > 0.0 and delay >= 0.0):
-        raise ValueError(f"rates must be positive and delay non-negative, got {rise_rate}, {fall_rate}, {delay}")
+        raise ValueError(
+            f"rates must be positive and delay non-negative, got {rise_rate}, {fall_rate}, {delay}"
+        )
     seen = np.interp(t - delay, t, r, left=r[0]) if delay > 0.0 else r
     y = np.empty_like(r)
     y[0] = r[0] if y0 is None else float(y0)

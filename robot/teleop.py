@@ -11,18 +11,37 @@ space stop (speed 0), e e-stop, r reset the safety latches, q / Ctrl-C quit.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
 import time
-from typing import Callable
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 
-__all__ = ["TeleopConfig", "TeleopState", "Teleop", "decode_keys", "HELP"]
+__all__ = ["HELP", "Teleop", "TeleopConfig", "TeleopState", "decode_keys"]
 
 HELP = "w/s or ↑/↓ speed, a/d or ←/→ steer, c centre, space stop, e e-stop, r reset, q quit"
 
-_ESCAPES = {b"\x1b[A": "up", b"\x1b[B": "down", b"\x1b[C": "right", b"\x1b[D": "left",
-            b"\x1bOA": "up", b"\x1bOB": "down", b"\x1bOC": "right", b"\x1bOD": "left"}
-_KEYS = {"w": "up", "s": "down", "a": "left", "d": "right", "c": "centre", " ": "stop",
-         "e": "estop", "r": "reset", "q": "quit", "\x03": "quit", "\x04": "quit"}
+_ESCAPES = {
+    b"\x1b[A": "up",
+    b"\x1b[B": "down",
+    b"\x1b[C": "right",
+    b"\x1b[D": "left",
+    b"\x1bOA": "up",
+    b"\x1bOB": "down",
+    b"\x1bOC": "right",
+    b"\x1bOD": "left",
+}
+_KEYS = {
+    "w": "up",
+    "s": "down",
+    "a": "left",
+    "d": "right",
+    "c": "centre",
+    " ": "stop",
+    "e": "estop",
+    "r": "reset",
+    "q": "quit",
+    "\x03": "quit",
+    "\x04": "quit",
+}
 
 
 def decode_keys(data: bytes) -> list[str]:
@@ -30,7 +49,7 @@ def decode_keys(data: bytes) -> list[str]:
     out: list[str] = []
     i = 0
     while i < len(data):
-        seq = data[i:i + 3]
+        seq = data[i : i + 3]
         if seq in _ESCAPES:
             out.append(_ESCAPES[seq])
             i += 3
@@ -111,17 +130,27 @@ STATUS_PERIOD = 0.1  # [s] wall time between status-line refreshes
 KEY_PERIOD = 0.02  # [s] sim time between keyboard polls / set-points (50 Hz)
 
 
-def status_line(now: float, speed_sp: float, speed: float | None, steer_sp: float, steer: float | None,
-                safety: str) -> str:
+def status_line(
+    now: float, speed_sp: float, speed: float | None, steer_sp: float, steer: float | None, safety: str
+) -> str:
     v = f"{speed:+.2f}" if speed is not None else "  n/a"
     d = f"{math.degrees(steer):+5.1f}" if steer is not None else "  n/a"
-    return (f"t {now:7.2f} s | speed set {speed_sp:+.2f} meas {v} m/s | steer set {math.degrees(steer_sp):+5.1f} "
-            f"meas {d} deg | safety {safety}")
+    return (
+        f"t {now:7.2f} s | speed set {speed_sp:+.2f} meas {v} m/s | steer set {math.degrees(steer_sp):+5.1f} "
+        f"meas {d} deg | safety {safety}"
+    )
 
 
-def drive_session(robot, cfg, read_keys: Callable[[], bytes], show: Callable[[str], None],
-                  t_max: float = math.inf, realtime: bool = True, clock: Callable[[], float] = time.monotonic,
-                  safety_params=None) -> dict:
+def drive_session(
+    robot,
+    cfg,
+    read_keys: Callable[[], bytes],
+    show: Callable[[str], None],
+    t_max: float = math.inf,
+    realtime: bool = True,
+    clock: Callable[[], float] = time.monotonic,
+    safety_params=None,
+) -> dict:
     """The teleop loop on any :class:`robot.hal.Robot`: keys → :class:`robot.teleop.Teleop` set-points →
     :class:`robot.safety.SafetyLayer` → :class:`robot.lowlevel.LowLevelController` → ``robot.send``.
     ``read_keys`` returns the raw bytes typed since the last call (b"" if none). With ``realtime`` the sim
@@ -154,7 +183,11 @@ def drive_session(robot, cfg, read_keys: Callable[[], bytes], show: Callable[[st
         robot.send(safety.filter(ll.update(frame, safe.speed, safe.steer, now)))
         wall = clock()
         if wall - last_show >= STATUS_PERIOD:
-            show(status_line(now, tele.state.speed, ll.speed, tele.state.steer, ll.steering, safe.state.summary()))
+            show(
+                status_line(
+                    now, tele.state.speed, ll.speed, tele.state.steer, ll.steering, safe.state.summary()
+                )
+            )
             last_show = wall
         now = min(ll.next_update_time(), next_key)
         if realtime:

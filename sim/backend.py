@@ -27,9 +27,10 @@ Readings from MuJoCo's sensors and site poses are those computed at the start of
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -85,7 +86,9 @@ def load_model(model_or_xml: Any) -> mujoco.MjModel:
         return model_or_xml
     if isinstance(model_or_xml, mujoco.MjSpec):
         return model_or_xml.compile()
-    if isinstance(model_or_xml, Path) or (isinstance(model_or_xml, str) and not model_or_xml.lstrip().startswith("<")):
+    if isinstance(model_or_xml, Path) or (
+        isinstance(model_or_xml, str) and not model_or_xml.lstrip().startswith("<")
+    ):
         return mujoco.MjModel.from_xml_path(str(model_or_xml))
     if isinstance(model_or_xml, str):
         return mujoco.MjModel.from_xml_string(model_or_xml)
@@ -93,7 +96,7 @@ def load_model(model_or_xml: Any) -> mujoco.MjModel:
 
 
 class _Scheduled:
-    __slots__ = ("sensor", "every", "due")
+    __slots__ = ("due", "every", "sensor")
 
     def __init__(self, sensor, every: int):
         self.sensor = sensor
@@ -128,7 +131,10 @@ class SimRobot:
         m = self.model
         self._root_q = int(m.joint("spr/root").qposadr[0])
         self._root_v = int(m.joint("spr/root").dofadr[0])
-        self._q = {n: int(m.joint(f"spr/{n}").qposadr[0]) for n in ("steer", "knuckle_fl", "knuckle_fr", "wheel_rl", "wheel_rr")}
+        self._q = {
+            n: int(m.joint(f"spr/{n}").qposadr[0])
+            for n in ("steer", "knuckle_fl", "knuckle_fr", "wheel_rl", "wheel_rr")
+        }
         self._v = {n: int(m.joint(f"spr/{n}").dofadr[0]) for n in ("steer", "wheel_rl", "wheel_rr", "diff")}
         self._act_drive = int(m.actuator("spr/drive").id)
         self._act_steer = int(m.actuator("spr/steer_motor").id)
@@ -240,12 +246,18 @@ class SimRobot:
         """Ground-truth label images (:class:`sim.sensors.labels.LabelImage`) of every camera plug-in at
         the current state, by camera name. For scoring and datasets only; never part of a SensorFrame."""
         return {
-            s.name: s.label_image(self.model, self.data, self.clock()) for s in self._plugins if hasattr(s, "label_image")
+            s.name: s.label_image(self.model, self.data, self.clock())
+            for s in self._plugins
+            if hasattr(s, "label_image")
         }
 
     def camera_images(self) -> dict[str, Any]:
         """Render every camera plug-in now (outside the sensor schedule): for start views and datasets."""
-        return {s.name: s.sample(self.model, self.data, self.clock()) for s in self._plugins if s.field == "cameras"}
+        return {
+            s.name: s.sample(self.model, self.data, self.clock())
+            for s in self._plugins
+            if s.field == "cameras"
+        }
 
     def set_pose(self, pose: Pose2) -> None:
         """Place base_link at ``pose`` on the ground, at rest (velocities zeroed, steering kept)."""
@@ -299,7 +311,11 @@ class SimRobot:
     def _check_stable(self) -> None:
         d = self.data
         w = mujoco.mjtWarning
-        bad = d.warning[w.mjWARN_BADQACC].number + d.warning[w.mjWARN_BADQVEL].number + d.warning[w.mjWARN_BADQPOS].number
+        bad = (
+            d.warning[w.mjWARN_BADQACC].number
+            + d.warning[w.mjWARN_BADQVEL].number
+            + d.warning[w.mjWARN_BADQPOS].number
+        )
         if bad > 0 or not np.all(np.isfinite(d.qpos)):
             raise SimulationUnstable(
                 f"physics diverged at t={self.clock():.3f} s (bad qacc / non-finite state); "

@@ -23,7 +23,9 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-bench_app = typer.Typer(help="Benchmarks: print a table, or one JSON object with --json.", no_args_is_help=True)
+bench_app = typer.Typer(
+    help="Benchmarks: print a table, or one JSON object with --json.", no_args_is_help=True
+)
 eval_app = typer.Typer(help="Evaluate a stage against ground truth.", no_args_is_help=True)
 train_app = typer.Typer(help="Train models in the twin (extra 'train').", no_args_is_help=True)
 robot_app = typer.Typer(help="Run the stack on the real robot or on a recorded log.", no_args_is_help=True)
@@ -40,12 +42,14 @@ COMMAND_MODULES = [
     "sim.commands.tune",
     "sim.commands.teleop",
     "sim.commands.bench_sim",
-    "sim.commands.eval_perception", "sim.commands.bench_perception",
+    "sim.commands.eval_perception",
+    "sim.commands.bench_perception",
     "sim.commands.bench_run",
     "sim.commands.dataset",
     "sim.commands.train",
     "sim.commands.sweep",
-    "sim.commands.record", "sim.commands.robot",
+    "sim.commands.record",
+    "sim.commands.robot",
     "sim.commands.patrol",
 ]
 

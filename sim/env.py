@@ -26,7 +26,8 @@ Terminated when the chassis tilts beyond 45° (it rolled over); truncated after 
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import gymnasium as gym
 import mujoco
@@ -72,7 +73,9 @@ class PatrolEnv(gym.Env):
         self.observe_cameras = observe_cameras
         self.sensors_factory = sensors_factory
         if observe_cameras and sensors_factory is None:
-            raise ConfigError("PatrolEnv: observe_cameras=True needs a sensors_factory that builds the cameras")
+            raise ConfigError(
+                "PatrolEnv: observe_cameras=True needs a sensors_factory that builds the cameras"
+            )
         c = self.cfg
         hi = np.array([c.control.max_speed, c.geometry.max_steer], dtype=np.float32)
         self.action_space = spaces.Box(-hi, hi, dtype=np.float32)
@@ -89,7 +92,9 @@ class PatrolEnv(gym.Env):
         self._cam_names = [cam.name for cam in c.sensors.cameras if cam.enabled] if observe_cameras else []
         for cam in c.sensors.cameras:
             if cam.name in self._cam_names:
-                obs[f"camera_{cam.name}"] = spaces.Box(0, 255, shape=(cam.height, cam.width, 3), dtype=np.uint8)
+                obs[f"camera_{cam.name}"] = spaces.Box(
+                    0, 255, shape=(cam.height, cam.width, 3), dtype=np.uint8
+                )
         self.observation_space = spaces.Dict(obs)
         self.robot: SimRobot | None = None
         self.controller = LowLevelController(c)
@@ -120,7 +125,9 @@ class PatrolEnv(gym.Env):
     def step(self, action):
         if self.robot is None:
             raise RuntimeError("call reset() before step()")
-        a = np.clip(np.asarray(action, dtype=np.float32).reshape(2), self.action_space.low, self.action_space.high)
+        a = np.clip(
+            np.asarray(action, dtype=np.float32).reshape(2), self.action_space.low, self.action_space.high
+        )
         r, ll = self.robot, self.controller
         before = r.ground_truth()
         t_end = r.clock() + self.action_period
@@ -135,9 +142,9 @@ class PatrolEnv(gym.Env):
         r.sleep_until(t_end)
         self._absorb(r.read(), a)
         after = r.ground_truth()
-        reward = (after.pose.x - before.pose.x) * math.cos(before.pose.yaw) + (after.pose.y - before.pose.y) * math.sin(
-            before.pose.yaw
-        )
+        reward = (after.pose.x - before.pose.x) * math.cos(before.pose.yaw) + (
+            after.pose.y - before.pose.y
+        ) * math.sin(before.pose.yaw)
         terminated = bool(self._tilt() > math.radians(45.0))
         truncated = bool(r.clock() >= self.episode_seconds - 1e-9)
         return self._observation(), float(reward), terminated, truncated, {"truth": after}
@@ -180,4 +187,3 @@ class PatrolEnv(gym.Env):
 def make_env(**kwargs) -> PatrolEnv:
     """Entry point of ``spr/Patrol-v0`` (keyword arguments as :class:`PatrolEnv`)."""
     return PatrolEnv(**kwargs)
-

@@ -62,9 +62,12 @@ class Scenario(Strict):
     duration_s: float = Field(600.0, gt=0.0, le=86400.0, description="[s] sim time limit of a run")
     patrol: PatrolSettings = PatrolSettings()
     stack: StackConfig = StackConfig()
-    timeline: TimelineSettings = Field(TimelineSettings(), description="multi-patrol runs (spr patrol): times, vehicle changes")
+    timeline: TimelineSettings = Field(
+        TimelineSettings(), description="multi-patrol runs (spr patrol): times, vehicle changes"
+    )
     layout_file: str | None = Field(
-        None, description="GeoJSON layout (docs/layout.md) built instead of the generator's lot; its origin is the map origin"
+        None,
+        description="GeoJSON layout (docs/layout.md) built instead of the generator's lot; its origin is the map origin",
     )
 
     @model_validator(mode="before")

@@ -28,7 +28,14 @@ from collections.abc import Callable, Iterator
 from contextvars import ContextVar
 from typing import Any, TextIO
 
-__all__ = ["configure_cli_logging", "emit", "emit_json", "install_mujoco_hook", "machine_readable", "reserve_stdout"]
+__all__ = [
+    "configure_cli_logging",
+    "emit",
+    "emit_json",
+    "install_mujoco_hook",
+    "machine_readable",
+    "reserve_stdout",
+]
 
 MUJOCO_LOGGER = "spr.mujoco"
 

@@ -42,7 +42,7 @@ def test_rule_checker_catches_a_forbidden_import(tmp_path):
     f = tmp_path / "m.py"
     f.write_text("import numpy\nfrom mujoco import MjModel\nif True:\n    import rerun as rr\n")
     names = [n for _, n in _imports(f)]
-    assert [n for n in names if n.split('.')[0] in FORBIDDEN] == ["mujoco", "rerun"]
+    assert [n for n in names if n.split(".")[0] in FORBIDDEN] == ["mujoco", "rerun"]
 
 
 def _violations(packages, forbidden_prefixes, allowed=lambda f: False):
@@ -64,6 +64,9 @@ def test_robot_does_not_import_the_twin():
 
 def test_only_the_cli_imports_the_commands():
     commands = ROOT / "sim" / "commands"
-    bad = _violations(["sim", "robot", "perception", "mapping"], ["sim.commands"],
-                      allowed=lambda f: f == ROOT / "sim" / "cli.py" or commands in f.parents)
+    bad = _violations(
+        ["sim", "robot", "perception", "mapping"],
+        ["sim.commands"],
+        allowed=lambda f: f == ROOT / "sim" / "cli.py" or commands in f.parents,
+    )
     assert not bad, "library code imports the command line:\n" + "\n".join(bad)

@@ -8,7 +8,8 @@ out as :class:`robot.hal.CameraImage` in RGB with the calibrated intrinsics from
 
 from __future__ import annotations
 
-from typing import Callable, Protocol
+from collections.abc import Callable
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -63,10 +64,16 @@ class OpenCvCamera:
             self.failures += 1
             return None
         h, w = frame.shape[:2]
-        intr = self.intrinsics if (w, h) == (self.intrinsics.width, self.intrinsics.height) else self.intrinsics.scaled(w, h)
+        intr = (
+            self.intrinsics
+            if (w, h) == (self.intrinsics.width, self.intrinsics.height)
+            else self.intrinsics.scaled(w, h)
+        )
         self.last_stamp = self.clock()
         rgb = cv2.cvtColor(frame, cv2.COLOR_BGR2RGB)
-        return CameraImage(stamp=self.last_stamp, name=self.name, image=rgb, intrinsics=intr, extrinsics=self.mount)
+        return CameraImage(
+            stamp=self.last_stamp, name=self.name, image=rgb, intrinsics=intr, extrinsics=self.mount
+        )
 
     def silent(self) -> bool:
         ref = self.last_stamp if self.last_stamp >= 0 else self._start

@@ -14,8 +14,8 @@ checksum is the XOR of every byte between ``$`` and ``*``, as in NMEA 0183.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import pynmea2
 
@@ -114,7 +114,9 @@ def format_imu_line(t_us: int, gyro, accel) -> bytes:
 class SerialImuDriver:
     """The IMU board on ``stream`` in the ``$PIMU`` format above."""
 
-    def __init__(self, stream: Stream, clock: Callable[[], float], mount: Mount = Mount(), timeout: float = 0.1):
+    def __init__(
+        self, stream: Stream, clock: Callable[[], float], mount: Mount = Mount(), timeout: float = 0.1
+    ):
         self.reader = LineReader(stream)
         self.clock = clock
         self.mount = mount

@@ -18,8 +18,8 @@ revolution (0.25°), steps 0..1080, front at step 540.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import numpy as np
 

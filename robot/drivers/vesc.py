@@ -23,9 +23,10 @@ predates firmware 3.x; this module is the small codec the DESIGN notes recommend
 from __future__ import annotations
 
 import struct
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Callable, Protocol
+from typing import Protocol
 
 import crcmod.predefined
 
@@ -220,7 +221,9 @@ def decode_values(payload: bytes) -> VescValues:
     if len(body) < _VALUES_SIZE:
         raise PacketError(f"COMM_GET_VALUES reply too short: {len(body)} < {_VALUES_SIZE} bytes")
     raw = struct.unpack(_VALUES_FMT, body[:_VALUES_SIZE])
-    vals = {name: (int(r) if name in _INT_FIELDS else r / div) for (name, _, div), r in zip(VALUES_LAYOUT, raw)}
+    vals = {
+        name: (int(r) if name in _INT_FIELDS else r / div) for (name, _, div), r in zip(VALUES_LAYOUT, raw)
+    }
     return VescValues(**vals)
 
 

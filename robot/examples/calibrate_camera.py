@@ -52,8 +52,9 @@ def mount_from_pnp(rvec, tvec) -> Mount:
     return Mount(float(pos[0]), float(pos[1]), float(pos[2]), roll, pitch, yaw)
 
 
-def solve_mount(image_points: np.ndarray, object_points: np.ndarray,
-                intr: CameraIntrinsics) -> tuple[Mount, float]:
+def solve_mount(
+    image_points: np.ndarray, object_points: np.ndarray, intr: CameraIntrinsics
+) -> tuple[Mount, float]:
     """Mount and RMS reprojection error [px] from matched corners (pixels, ``base_link`` points)."""
     import cv2
 
@@ -68,14 +69,21 @@ def solve_mount(image_points: np.ndarray, object_points: np.ndarray,
     return mount_from_pnp(rvec, tvec), err
 
 
-def solve_board(corners: np.ndarray, cols: int, rows: int, object_points: np.ndarray,
-                intr: CameraIntrinsics, nominal: Mount | None = None) -> tuple[Mount, float]:
+def solve_board(
+    corners: np.ndarray,
+    cols: int,
+    rows: int,
+    object_points: np.ndarray,
+    intr: CameraIntrinsics,
+    nominal: Mount | None = None,
+) -> tuple[Mount, float]:
     """Mount from detected corners whatever corner OpenCV listed first. The corner grid alone is
     symmetric under a half turn, so of the four orderings those that put the camera above the ground
     are kept and the one nearest the ``nominal`` (tape-measured) camera position wins (the smallest
     reprojection error without one)."""
     grid = np.asarray(corners, float).reshape(rows, cols, 2)
     best = None
+
     def key(m: Mount, err: float) -> float:
         return math.dist((m.x, m.y, m.z), (nominal.x, nominal.y, nominal.z)) if nominal else err
 
@@ -105,8 +113,10 @@ def find_corners(gray: np.ndarray, cols: int, rows: int) -> np.ndarray:
 
 
 def mount_toml(m: Mount) -> str:
-    return (f"mount = {{ x = {m.x:.4f}, y = {m.y:.4f}, z = {m.z:.4f}, roll_deg = {math.degrees(m.roll):.3f}, "
-            f"pitch_deg = {math.degrees(m.pitch):.3f}, yaw_deg = {math.degrees(m.yaw):.3f} }}")
+    return (
+        f"mount = {{ x = {m.x:.4f}, y = {m.y:.4f}, z = {m.z:.4f}, roll_deg = {math.degrees(m.roll):.3f}, "
+        f"pitch_deg = {math.degrees(m.pitch):.3f}, yaw_deg = {math.degrees(m.yaw):.3f} }}"
+    )
 
 
 def main(argv=None) -> int:

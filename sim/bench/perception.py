@@ -63,5 +63,7 @@ def bench_pipeline(segmenter, frames, repeats: int) -> dict:
                 continue
             for st, v in dict(res.timing, segment_cpu=segmenter.cpu, total_cpu=cpu).items():
                 times.setdefault(st, []).append(1e3 * v)
-    return {st: {"median": round(float(np.median(v)), 3), "p95": round(float(np.percentile(v, 95)), 3)}
-            for st, v in times.items()}
+    return {
+        st: {"median": round(float(np.median(v)), 3), "p95": round(float(np.percentile(v, 95)), 3)}
+        for st, v in times.items()
+    }

@@ -1,14 +1,13 @@
 """Closed-loop real-time factor of a patrol with the share of time per component (``spr bench run``)."""
 
 from __future__ import annotations
+
 import time
-from typing import Optional
 
 
-def bench_patrol(scenario_name: Optional[str], seconds: float, segmenter: Optional[str]) -> dict:
-    from sim.scenario import scenario_overrides
+def bench_patrol(scenario_name: str | None, seconds: float, segmenter: str | None) -> dict:
     from sim.runs.patrol import simulate
-    from sim.scenario import load_scenario, resolve_path
+    from sim.scenario import load_scenario, resolve_path, scenario_overrides
 
     overrides = {**scenario_overrides(segmenter=segmenter), "duration_s": seconds}
     sc = load_scenario(resolve_path(scenario_name) if scenario_name else None, overrides)

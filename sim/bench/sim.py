@@ -2,6 +2,7 @@
 renderer MuJoCo gets, and the sensor costs in the default scenario's lot (``spr bench sim``)."""
 
 from __future__ import annotations
+
 import os
 import time
 
@@ -38,7 +39,9 @@ def backend_real_time_factor(physics_dt: float, sim_seconds: float) -> tuple[flo
     return _drive_timed(robot, cfg, sim_seconds, 1.0, 0.3, time.thread_time)
 
 
-def _drive_timed(robot, cfg, sim_seconds: float, speed: float, steer: float, cpu_clock) -> tuple[float, float]:
+def _drive_timed(
+    robot, cfg, sim_seconds: float, speed: float, steer: float, cpu_clock
+) -> tuple[float, float]:
     """Drive ``robot`` through the low-level loops for ``sim_seconds``; (sim s per wall s, per CPU s)."""
     from robot.lowlevel import LowLevelController
 
@@ -55,8 +58,8 @@ def _drive_timed(robot, cfg, sim_seconds: float, speed: float, steer: float, cpu
 def default_world(overrides: dict | None = None):
     """(compiled model, robot config) of the default scenario (its lot, appearance and patrol cameras),
     with optional dotted ``overrides`` (e.g. ``{"appearance.preset": "hard"}``)."""
-    from sim.world.build import build_world
     from sim.scenario import load_scenario
+    from sim.world.build import build_world
 
     scenario = load_scenario(None, overrides or {})
     _, _, spec = build_world(scenario)
@@ -72,8 +75,10 @@ def sensor_timings(repeats: int) -> dict:
     model, cfg = default_world({"appearance.preset": "hard"})
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    return {f"sensors/{k}": (round(v, 3) if isinstance(v, float) else v)
-            for k, v in bench_sensors_of(model, data, cfg, repeats).items()}
+    return {
+        f"sensors/{k}": (round(v, 3) if isinstance(v, float) else v)
+        for k, v in bench_sensors_of(model, data, cfg, repeats).items()
+    }
 
 
 def bench_sensors_of(model, data, cfg, repeats: int) -> dict:

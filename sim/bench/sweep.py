@@ -30,10 +30,22 @@ TARGETS = {"efficiency_2": 0.8, "ray_vs_local": 0.9, "overhead": 0.02}
 
 
 def bench_sweep_file(runs: int, job: str, seconds: float) -> dict:
-    options = {"seconds": seconds} if job == "drive" else {"loop": "speed", "short": True} if job == "tune" else {"keep_outputs": False}
+    options = (
+        {"seconds": seconds}
+        if job == "drive"
+        else {"loop": "speed", "short": True}
+        if job == "tune"
+        else {"keep_outputs": False}
+    )
     speeds = [round(0.5 + 0.05 * i, 3) for i in range(runs)]
-    return {"name": f"bench_{job}", "job": job, "job_options": options, "base": {"path": "tiny"},
-            "time_limit_s": 3600.0, "axes": [{"path": "patrol.speed", "values": speeds}]}
+    return {
+        "name": f"bench_{job}",
+        "job": job,
+        "job_options": options,
+        "base": {"path": "tiny"},
+        "time_limit_s": 3600.0,
+        "axes": [{"path": "patrol.speed", "values": speeds}],
+    }
 
 
 def _measure(sweep, backend: str, workers: int) -> dict:
@@ -45,18 +57,30 @@ def _measure(sweep, backend: str, workers: int) -> dict:
     if o.failed:
         raise RuntimeError(f"bench sweep: {len(o.failed)} runs failed on {backend} with {workers} workers")
     n = len(o.executed)
-    return {"backend": backend, "workers": workers, "runs": n, "busy_wall_s": o.busy_wall_s, "wall_s": o.wall_s,
-            "startup_s": o.wall_s - o.busy_wall_s, "throughput_runs_per_s": n / o.busy_wall_s,
-            "run_s": o.run_s, "slot_s": o.slot_s, "overhead": (o.slot_s - o.run_s) / o.slot_s,
-            "mean_run_s": o.run_s / n, "mean_cpu_s": o.cpu_s / n, "overhead_ms": 1e3 * (o.slot_s - o.run_s) / n}
+    return {
+        "backend": backend,
+        "workers": workers,
+        "runs": n,
+        "busy_wall_s": o.busy_wall_s,
+        "wall_s": o.wall_s,
+        "startup_s": o.wall_s - o.busy_wall_s,
+        "throughput_runs_per_s": n / o.busy_wall_s,
+        "run_s": o.run_s,
+        "slot_s": o.slot_s,
+        "overhead": (o.slot_s - o.run_s) / o.slot_s,
+        "mean_run_s": o.run_s / n,
+        "mean_cpu_s": o.cpu_s / n,
+        "overhead_ms": 1e3 * (o.slot_s - o.run_s) / n,
+    }
 
 
 def _median(ms: list[dict], key: str) -> float:
     return float(statistics.median(m[key] for m in ms))
 
 
-def bench_sweep(runs: int = 6, job: str = "drive", seconds: float = 30.0, with_ray: bool = True,
-                rounds: int = 3) -> dict:
+def bench_sweep(
+    runs: int = 6, job: str = "drive", seconds: float = 30.0, with_ray: bool = True, rounds: int = 3
+) -> dict:
     """Alternate local-1, local-2 (and Ray-2) measurements ``rounds`` times; figures are medians over
     the rounds (the ratios per round, so a load swing during one round does not bias both sides)."""
     sweep = sweep_from_dict(bench_sweep_file(runs, job, seconds), "<bench sweep>")
@@ -79,21 +103,57 @@ def bench_sweep(runs: int = 6, job: str = "drive", seconds: float = 30.0, with_r
             m["utilisation"] = m["mean_cpu_s"] * m["runs"] / (m["busy_wall_s"] * m["workers"])
     speedups = [a["busy_wall_s"] / b["busy_wall_s"] for a, b in zip(per["local_1"], per["local_2"])]
     speedup = float(statistics.median(speedups))
-    res = {"runs": runs, "job": job, "seconds": seconds, "rounds": rounds, "measurements": per,
-           "speedup_2": speedup, "speedup_2_rounds": speedups, "efficiency_2": speedup / 2.0,
-           "overhead": max(_median(ms, "overhead") for ms in per.values() if ms), "targets": TARGETS}
+    res = {
+        "runs": runs,
+        "job": job,
+        "seconds": seconds,
+        "rounds": rounds,
+        "measurements": per,
+        "speedup_2": speedup,
+        "speedup_2_rounds": speedups,
+        "efficiency_2": speedup / 2.0,
+        "overhead": max(_median(ms, "overhead") for ms in per.values() if ms),
+        "targets": TARGETS,
+    }
     l1, l2 = per["local_1"], per["local_2"]
     rows = [
-        ("mean CPU time per run, local 1 / 2 workers [s]", f"{_median(l1, 'mean_cpu_s'):.2f} / {_median(l2, 'mean_cpu_s'):.2f}", ""),
-        ("mean wall time per run, local 1 / 2 workers [s]", f"{_median(l1, 'mean_run_s'):.2f} / {_median(l2, 'mean_run_s'):.2f}", ""),
-        ("worker CPU utilisation, local 1 / 2 workers", f"{_median(l1, 'utilisation'):.0%} / {_median(l2, 'utilisation'):.0%}", ""),
-        ("local busy wall, 1 / 2 workers [s]", f"{_median(l1, 'busy_wall_s'):.1f} / {_median(l2, 'busy_wall_s'):.1f}", ""),
-        ("pool start-up, 1 / 2 workers [s]", f"{_median(l1, 'startup_s'):.1f} / {_median(l2, 'startup_s'):.1f}", ""),
+        (
+            "mean CPU time per run, local 1 / 2 workers [s]",
+            f"{_median(l1, 'mean_cpu_s'):.2f} / {_median(l2, 'mean_cpu_s'):.2f}",
+            "",
+        ),
+        (
+            "mean wall time per run, local 1 / 2 workers [s]",
+            f"{_median(l1, 'mean_run_s'):.2f} / {_median(l2, 'mean_run_s'):.2f}",
+            "",
+        ),
+        (
+            "worker CPU utilisation, local 1 / 2 workers",
+            f"{_median(l1, 'utilisation'):.0%} / {_median(l2, 'utilisation'):.0%}",
+            "",
+        ),
+        (
+            "local busy wall, 1 / 2 workers [s]",
+            f"{_median(l1, 'busy_wall_s'):.1f} / {_median(l2, 'busy_wall_s'):.1f}",
+            "",
+        ),
+        (
+            "pool start-up, 1 / 2 workers [s]",
+            f"{_median(l1, 'startup_s'):.1f} / {_median(l2, 'startup_s'):.1f}",
+            "",
+        ),
         ("speedup(2) per round", " ".join(f"{x:.2f}" for x in speedups), ""),
         ("scaling efficiency speedup(2)/2 (median)", f"{speedup / 2:.2f}", f">= {TARGETS['efficiency_2']}"),
-        ("per-run overhead outside the run, local 1 / 2", f"{_median(l1, 'overhead'):.2%} / {_median(l2, 'overhead'):.2%}",
-         f"<= {TARGETS['overhead']:.0%}"),
-        ("per-run overhead outside the run, local 1 / 2 [ms]", f"{_median(l1, 'overhead_ms'):.1f} / {_median(l2, 'overhead_ms'):.1f}", ""),
+        (
+            "per-run overhead outside the run, local 1 / 2",
+            f"{_median(l1, 'overhead'):.2%} / {_median(l2, 'overhead'):.2%}",
+            f"<= {TARGETS['overhead']:.0%}",
+        ),
+        (
+            "per-run overhead outside the run, local 1 / 2 [ms]",
+            f"{_median(l1, 'overhead_ms'):.1f} / {_median(l2, 'overhead_ms'):.1f}",
+            "",
+        ),
     ]
     if ray_ok:
         rr = per["ray_2"]
@@ -101,11 +161,23 @@ def bench_sweep(runs: int = 6, job: str = "drive", seconds: float = 30.0, with_r
         res["ray_vs_local"] = float(statistics.median(ratios))
         res["ray_vs_local_rounds"] = ratios
         rows += [
-            ("Ray busy wall, 2 workers [s] (start-up [s])", f"{_median(rr, 'busy_wall_s'):.1f} ({_median(rr, 'startup_s'):.1f})", ""),
+            (
+                "Ray busy wall, 2 workers [s] (start-up [s])",
+                f"{_median(rr, 'busy_wall_s'):.1f} ({_median(rr, 'startup_s'):.1f})",
+                "",
+            ),
             ("worker CPU utilisation, Ray 2 workers", f"{_median(rr, 'utilisation'):.0%}", ""),
             ("Ray / local throughput per round", " ".join(f"{x:.2f}" for x in ratios), ""),
-            ("Ray / local throughput, 2 workers (median)", f"{res['ray_vs_local']:.2f}", f">= {TARGETS['ray_vs_local']}"),
-            ("per-run overhead outside the run, Ray", f"{_median(rr, 'overhead'):.2%}", f"<= {TARGETS['overhead']:.0%}"),
+            (
+                "Ray / local throughput, 2 workers (median)",
+                f"{res['ray_vs_local']:.2f}",
+                f">= {TARGETS['ray_vs_local']}",
+            ),
+            (
+                "per-run overhead outside the run, Ray",
+                f"{_median(rr, 'overhead'):.2%}",
+                f"<= {TARGETS['overhead']:.0%}",
+            ),
             ("per-run overhead outside the run, Ray [ms]", f"{_median(rr, 'overhead_ms'):.1f}", ""),
         ]
     elif with_ray:

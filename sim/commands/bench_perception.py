@@ -4,9 +4,7 @@ classical segmenter and the CNN with 1 and 2 onnxruntime threads; OpenCV limited
 
 from __future__ import annotations
 
-
 import typer
-
 
 from sim.streams import emit_json, machine_readable
 
@@ -21,13 +19,13 @@ def register(cli) -> None:
         model: str = typer.Option("", "--model", help="ONNX segmenter; empty = assets/models/seg.onnx"),
     ) -> None:
         """Per-stage perception latency at 640x480: classical, CNN with 1 and 2 onnxruntime threads."""
-        from sim.bench.perception import bench_frames, bench_pipeline
         import os
 
         import cv2
 
         from perception.segmentation import ClassicalSegmenter
         from robot.stack import DEFAULT_MODEL
+        from sim.bench.perception import bench_frames, bench_pipeline
 
         cv2.setNumThreads(1)
         path = model or str(DEFAULT_MODEL)
@@ -41,10 +39,17 @@ def register(cli) -> None:
                 runs[f"cnn_threads{t}"] = bench_pipeline(OnnxSegmenter(path, threads=t), fr, repeats)
         else:
             runs["cnn"] = f"model missing ({path})"
-        result = {"resolution": f"{w}x{h}", "frames": len(fr), "repeats": repeats, "cv2_threads": 1,
-                  "cpu_count": os.cpu_count(),
-                  "load_average_1min": round(os.getloadavg()[0], 2), "model": path, "latency_ms": runs,
-                  "targets_ms": {"total": 30.0, "segment(cnn)": 15.0, "ipm": 1.0, "hough": 5.0}}
+        result = {
+            "resolution": f"{w}x{h}",
+            "frames": len(fr),
+            "repeats": repeats,
+            "cv2_threads": 1,
+            "cpu_count": os.cpu_count(),
+            "load_average_1min": round(os.getloadavg()[0], 2),
+            "model": path,
+            "latency_ms": runs,
+            "targets_ms": {"total": 30.0, "segment(cnn)": 15.0, "ipm": 1.0, "hough": 5.0},
+        }
         if as_json:
             emit_json(result)
             return
@@ -52,8 +57,9 @@ def register(cli) -> None:
         from rich.table import Table
 
         ok = {k: v for k, v in runs.items() if isinstance(v, dict)}
-        table = Table(title=f"spr bench perception ({w}x{h}, cv2 1 thread; median / p95 ms)",
-                      title_justify="left")
+        table = Table(
+            title=f"spr bench perception ({w}x{h}, cv2 1 thread; median / p95 ms)", title_justify="left"
+        )
         table.add_column("stage")
         for k in ok:
             table.add_column(k, justify="right")

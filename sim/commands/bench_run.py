@@ -4,10 +4,7 @@ size (10² … 10⁵ segments, log-log slope). A table, or one JSON object with 
 
 from __future__ import annotations
 
-from typing import Optional
-
 import typer
-
 
 from sim.streams import emit_json, machine_readable
 
@@ -16,15 +13,17 @@ def register(cli) -> None:
     @cli.bench.command("run")
     @machine_readable("json_out")
     def bench_run(
-        scenario: Optional[str] = typer.Argument(None, help="scenario (default: the built-in lot)"),
+        scenario: str | None = typer.Argument(None, help="scenario (default: the built-in lot)"),
         seconds: float = typer.Option(60.0, "--seconds", help="sim seconds of patrol to time"),
-        segmenter: Optional[str] = typer.Option(None, "--segmenter", help="cnn|classical"),
+        segmenter: str | None = typer.Option(None, "--segmenter", help="cnn|classical"),
         json_out: bool = typer.Option(False, "--json", help="print one JSON object"),
-        skip_map: bool = typer.Option(False, "--skip-map-scaling", help="leave out the 10^5-segment map test"),
+        skip_map: bool = typer.Option(
+            False, "--skip-map-scaling", help="leave out the 10^5-segment map test"
+        ),
     ) -> None:
         """Closed-loop real-time factor per component, and line-map update cost vs map size."""
-        from sim.bench.run import bench_patrol
         from mapping.line_map import bench_line_map
+        from sim.bench.run import bench_patrol
 
         out = {"patrol": bench_patrol(scenario, seconds, segmenter)}
         if not skip_map:
@@ -42,7 +41,11 @@ def register(cli) -> None:
         t.add_column("share", justify="right")
         for k, share in p["share"].items():
             t.add_row(k, f"{p['seconds'][k]:.2f}", f"{100 * share:.0f} %")
-        t.add_row("real-time factor (wall / CPU)", f"{p['real_time_factor_wall']:.2f}", f"{p['real_time_factor_cpu']:.2f}")
+        t.add_row(
+            "real-time factor (wall / CPU)",
+            f"{p['real_time_factor_wall']:.2f}",
+            f"{p['real_time_factor_cpu']:.2f}",
+        )
         Console().print(t)
         if "line_map" in out:
             lm = out["line_map"]

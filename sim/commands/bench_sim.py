@@ -10,7 +10,6 @@ import os
 
 import typer
 
-
 from sim.streams import emit_json, machine_readable
 
 
@@ -21,16 +20,27 @@ def register(cli) -> None:
         as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
         steps: int = typer.Option(50_000, "--steps", min=1000, help="physics steps to time"),
         physics_dt: float = typer.Option(0.002, "--physics-dt", help="physics step [s]"),
-        sim_seconds: float = typer.Option(20.0, "--sim-seconds", help="sim time for the HAL + loops figure [s]"),
-        sensors: bool = typer.Option(False, "--sensors/--no-sensors",
-                                     help="also time the sensors in the default lot (about a minute)"),
-        sensor_seconds: float = typer.Option(5.0, "--sensor-seconds", min=0.5,
-                                             help="sim time with all sensors [s]"),
+        sim_seconds: float = typer.Option(
+            20.0, "--sim-seconds", help="sim time for the HAL + loops figure [s]"
+        ),
+        sensors: bool = typer.Option(
+            False, "--sensors/--no-sensors", help="also time the sensors in the default lot (about a minute)"
+        ),
+        sensor_seconds: float = typer.Option(
+            5.0, "--sensor-seconds", min=0.5, help="sim time with all sensors [s]"
+        ),
         repeats: int = typer.Option(10, "--repeats", min=1, help="repetitions per sensor timing"),
     ) -> None:
         """Physics steps/s on one core, real-time factors, GL renderer."""
-        from sim.bench.sim import all_sensors_real_time_factor, backend_real_time_factor, gl_renderer, physics_steps_per_s, sensor_timings
         import mujoco
+
+        from sim.bench.sim import (
+            all_sensors_real_time_factor,
+            backend_real_time_factor,
+            gl_renderer,
+            physics_steps_per_s,
+            sensor_timings,
+        )
 
         sps, sps_cpu = physics_steps_per_s(physics_dt, steps)
         rtf, rtf_cpu = backend_real_time_factor(physics_dt, sim_seconds)

@@ -24,14 +24,21 @@ def register(cli) -> None:
     def dataset(
         frames: int = typer.Option(..., "--frames", min=1, help="number of image/label pairs"),
         out: Path = typer.Option(..., "--out", help="output folder (images/, labels/, meta.json)"),
-        appearance: str = typer.Option("mixed", "--appearance", help="default | hard | mixed (alternate per lot)"),
+        appearance: str = typer.Option(
+            "mixed", "--appearance", help="default | hard | mixed (alternate per lot)"
+        ),
         size: str = typer.Option(
-            "camera", "--size", help="stored WxH, or 'camera' for full size (the v2 CNN trains on camera-size crops)"
+            "camera",
+            "--size",
+            help="stored WxH, or 'camera' for full size (the v2 CNN trains on camera-size crops)",
         ),
         seed: int = typer.Option(0, "--seed"),
-        frames_per_lot: int = typer.Option(20, "--frames-per-lot", min=1, help="frames rendered per generated lot"),
+        frames_per_lot: int = typer.Option(
+            20, "--frames-per-lot", min=1, help="frames rendered per generated lot"
+        ),
         cameras: str = typer.Option(
-            "front", "--cameras",
+            "front",
+            "--cameras",
             help="front (robot config camera) | patrol (scenario left/right pair, poses along the route) | all",
         ),
     ) -> None:
@@ -45,19 +52,40 @@ def register(cli) -> None:
             fail(f"--cameras {cameras!r}: expected one of {', '.join(CAMERA_SETS)}")
         if (out / "meta.json").exists():
             fail(f"{out}: already holds a dataset (meta.json); choose another --out")
-        spec = DatasetSpec(frames=frames, appearance=appearance, size=_size(size), seed=seed, frames_per_lot=frames_per_lot,
-                           cameras=cameras)
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        spec = DatasetSpec(
+            frames=frames,
+            appearance=appearance,
+            size=_size(size),
+            seed=seed,
+            frames_per_lot=frames_per_lot,
+            cameras=cameras,
+        )
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         with Progress(
-            TextColumn("rendering"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), TimeRemainingColumn()
+            TextColumn("rendering"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
         ) as bar:
             task = bar.add_task("frames", total=frames)
             meta = generate(spec, out, progress=lambda k, n: bar.update(task, completed=k))
         share = ", ".join(f"{k.lower()} {v:.3f}" for k, v in meta["class_share"].items())
         pd = meta["plate_detector"]
-        typer.echo(f"wrote {len(meta['frames'])} frames from {meta['lots']} lots to {out}; pixel share: {share}")
+        typer.echo(
+            f"wrote {len(meta['frames'])} frames from {meta['lots']} lots to {out}; pixel share: {share}"
+        )
         if pd["recall"] is not None:
-            typer.echo(f"plate detector vs known plates: recall {pd['recall']:.2f}, precision "
-                       f"{pd['precision'] if pd['precision'] is None else round(pd['precision'], 2)}; "
-                       "known plate boxes are always blurred")
+            typer.echo(
+                f"plate detector vs known plates: recall {pd['recall']:.2f}, precision "
+                f"{pd['precision'] if pd['precision'] is None else round(pd['precision'], 2)}; "
+                "known plate boxes are always blurred"
+            )

@@ -9,7 +9,6 @@ from pathlib import Path
 import typer
 
 
-
 def register(cli) -> None:
     @cli.app.command("drive")
     def drive(
@@ -22,10 +21,10 @@ def register(cli) -> None:
         physics_dt: float = typer.Option(0.002, "--physics-dt", help="physics step [s]"),
     ) -> None:
         """Drive open loop (constant set-points, closed low-level loops) on flat ground; write the trajectory."""
-        from sim.runs.drive import run_drive, write_csv, write_png
         from rich.progress import Progress
 
         from robot.config import ConfigError, RobotConfig, dump_toml, load_toml
+        from sim.runs.drive import run_drive, write_csv, write_png
         from sim.runs.outputs import atomic_write_text, check_output_dir, output_dir
 
         cfg = load_toml(RobotConfig, config) if config else RobotConfig()
@@ -34,17 +33,28 @@ def register(cli) -> None:
         if abs(speed) > cfg.control.max_speed:
             raise ConfigError(f"--speed {speed}: beyond control.max_speed {cfg.control.max_speed} m/s")
         if abs(steer_deg) > cfg.geometry.max_steer_deg:
-            raise ConfigError(f"--steer-deg {steer_deg}: beyond geometry.max_steer_deg {cfg.geometry.max_steer_deg}")
+            raise ConfigError(
+                f"--steer-deg {steer_deg}: beyond geometry.max_steer_deg {cfg.geometry.max_steer_deg}"
+            )
         check_output_dir(out)
         with Progress(transient=True) as prog:
             task = prog.add_task("driving", total=seconds)
             rows = run_drive(
-                cfg, speed, math.radians(steer_deg), seconds, seed, physics_dt,
+                cfg,
+                speed,
+                math.radians(steer_deg),
+                seconds,
+                seed,
+                physics_dt,
                 progress=lambda t: prog.update(task, completed=t),
             )
         with output_dir(out) as tmp:
             write_csv(tmp / "trajectory.csv", rows)
-            write_png(tmp / "trajectory.png", rows, f"spr drive --speed {speed} --steer-deg {steer_deg} --seconds {seconds}")
+            write_png(
+                tmp / "trajectory.png",
+                rows,
+                f"spr drive --speed {speed} --steer-deg {steer_deg} --seconds {seconds}",
+            )
             atomic_write_text(tmp / "config.resolved.toml", dump_toml(cfg))
         last = rows[-1]
         typer.echo(

@@ -11,29 +11,43 @@ import typer
 from sim.streams import emit_json, machine_readable
 
 
-
 def _progress(label: str):
     """A rich progress bar on stderr (so ``--json`` stdout stays one object)."""
     from rich.console import Console
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                               TimeRemainingColumn)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
-    return Progress(TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TimeRemainingColumn(), console=Console(stderr=True))
+    return Progress(
+        TextColumn(label),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+    )
 
 
 def print_perception(r: dict) -> None:
-    from sim.eval.report import fmt
     from rich.console import Console
     from rich.markup import escape
     from rich.table import Table
 
+    from sim.eval.report import fmt
+
     con = Console()
     ok = {k: v for k, v in r["segmenters"].items() if v.get("status") == "ok"}
-    head = (f"spr eval perception: {r['frames']} frames ({r['resolution']}, cameras "
-            f"{', '.join(r['cameras'])}), appearance {r['appearance']}, seed {r['seed']}; "
-            f"{r['visible_markings']} fully visible markings, "
-            f"{r['visible_vehicles']} visible vehicles within {r['rules']['visible_range_m']} m")
+    head = (
+        f"spr eval perception: {r['frames']} frames ({r['resolution']}, cameras "
+        f"{', '.join(r['cameras'])}), appearance {r['appearance']}, seed {r['seed']}; "
+        f"{r['visible_markings']} fully visible markings, "
+        f"{r['visible_vehicles']} visible vehicles within {r['rules']['visible_range_m']} m"
+    )
     con.print(head)
     for k, v in r["segmenters"].items():
         if v.get("status") != "ok":
@@ -47,30 +61,65 @@ def print_perception(r: dict) -> None:
         t.add_row(k, *[fmt(v["iou"][c]) for c in classes])
     con.print(t)
     t = Table(title="line detection vs fully visible GT markings (DESIGN §12)")
-    for c in ("segmenter", "visible", "recovered", "recall (length)", "precision", "endpoint med [m]",
-              "p95 [m]",
-              "incl. view cut med / p95 [m]"):
+    for c in (
+        "segmenter",
+        "visible",
+        "recovered",
+        "recall (length)",
+        "precision",
+        "endpoint med [m]",
+        "p95 [m]",
+        "incl. view cut med / p95 [m]",
+    ):
         t.add_column(escape(c), justify="right")
     for k, v in ok.items():
         L = v["lines"]
         e, cut = L["endpoint_error_m"], L["endpoint_error_incl_view_cut_m"]
-        t.add_row(k, str(L["gt_visible"]), str(L["recovered"]), fmt(L["recall"]), fmt(L["precision"]),
-                  fmt(e["median"]), fmt(e["p95"]),
-                  f"{fmt(cut['median'])} / {fmt(cut['p95'])}")
+        t.add_row(
+            k,
+            str(L["gt_visible"]),
+            str(L["recovered"]),
+            fmt(L["recall"]),
+            fmt(L["precision"]),
+            fmt(e["median"]),
+            fmt(e["p95"]),
+            f"{fmt(cut['median'])} / {fmt(cut['p95'])}",
+        )
     con.print(t)
     t = Table(title="vehicle footprints vs visible GT vehicles (median / p95)")
-    for c in ("segmenter", "source", "visible", "matched", "detections", "unmatched", "centre [m]",
-              "heading [deg]", "length [m]", "width [m]"):
+    for c in (
+        "segmenter",
+        "source",
+        "visible",
+        "matched",
+        "detections",
+        "unmatched",
+        "centre [m]",
+        "heading [deg]",
+        "length [m]",
+        "width [m]",
+    ):
         t.add_column(escape(c), justify="right")
     for k, v in ok.items():
         for src, s in v["vehicles"].items():
+
             def mp(x, d=2):
                 from sim.eval.report import fmt
+
                 return f"{fmt(x['median'], d)} / {fmt(x['p95'], d)}"
 
-            t.add_row(k, src, str(s["gt_visible"]), str(s["matched"]), str(s["detections"]),
-                      str(s["unmatched_detections"]), mp(s["centre_error_m"]), mp(s["heading_error_deg"], 1),
-                      mp(s["length_error_m"]), mp(s["width_error_m"]))
+            t.add_row(
+                k,
+                src,
+                str(s["gt_visible"]),
+                str(s["matched"]),
+                str(s["detections"]),
+                str(s["unmatched_detections"]),
+                mp(s["centre_error_m"]),
+                mp(s["heading_error_deg"], 1),
+                mp(s["length_error_m"]),
+                mp(s["width_error_m"]),
+            )
     con.print(t)
     t = Table(title=escape("per-stage latency [ms] (median / p95)"))
     t.add_column("stage")
@@ -78,22 +127,30 @@ def print_perception(r: dict) -> None:
         t.add_column(k, justify="right")
     stages = list(next(iter(ok.values()))["latency_ms"]) if ok else []
     for st in stages:
-        t.add_row(st, *[f"{fmt(v['latency_ms'][st]['median'], 2)} / {fmt(v['latency_ms'][st]['p95'], 2)}"
-                        for v in ok.values()])
+        t.add_row(
+            st,
+            *[
+                f"{fmt(v['latency_ms'][st]['median'], 2)} / {fmt(v['latency_ms'][st]['p95'], 2)}"
+                for v in ok.values()
+            ],
+        )
     con.print(t)
 
 
 def print_pitch(r: dict, png: Path | None) -> None:
-    from sim.eval.report import fmt
     from rich.console import Console
     from rich.markup import escape
     from rich.table import Table
 
+    from sim.eval.report import fmt
+
     con = Console()
     cam = r["camera"]
-    con.print(f"spr eval ipm-pitch: camera {cam['name']} h = {cam['height_m']} m, "
-              f"pitch {cam['pitch_deg']} deg, "
-              f"{cam['resolution']}; rendered: {r['frames']} frames, segmenter {r['segmenter']}")
+    con.print(
+        f"spr eval ipm-pitch: camera {cam['name']} h = {cam['height_m']} m, "
+        f"pitch {cam['pitch_deg']} deg, "
+        f"{cam['resolution']}; rendered: {r['frames']} frames, segmenter {r['segmenter']}"
+    )
     for part, title in (
         ("analytic", "analytic error [m] (centre column, project true / back-project offset)"),
         ("rendered", "rendered error [m] (median per distance bin; pipeline IPM with the offset)"),
@@ -131,8 +188,14 @@ def register(cli) -> None:
             fail(f"--appearance {appearance!r}: expected one of {', '.join(APPEARANCES)}")
         if model and not Path(model).is_file():
             fail(f"--model {model}: no such file")
-        spec = EvalSpec(frames=frames, appearance=appearance, seed=seed, frames_per_lot=frames_per_lot,
-                        model=model, threads=threads)
+        spec = EvalSpec(
+            frames=frames,
+            appearance=appearance,
+            seed=seed,
+            frames_per_lot=frames_per_lot,
+            model=model,
+            threads=threads,
+        )
         with _progress("evaluating") as bar:
             task = bar.add_task("frames", total=frames)
             try:
@@ -162,8 +225,9 @@ def register(cli) -> None:
             fail(f"--segmenter {segmenter!r}: expected classical, cnn or gt")
         m = max_offset
         offsets = tuple(sorted({-m, -2 * m / 3, -m / 3, -m / 6, 0.0, m / 6, m / 3, 2 * m / 3, m}))
-        spec = PitchSpec(offsets_deg=tuple(round(o, 3) for o in offsets), frames=frames, seed=seed,
-                         segmenter=segmenter)
+        spec = PitchSpec(
+            offsets_deg=tuple(round(o, 3) for o in offsets), frames=frames, seed=seed, segmenter=segmenter
+        )
         with _progress("rendering") as bar:
             task = bar.add_task("frames", total=frames)
             try:

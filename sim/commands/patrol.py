@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -11,14 +10,22 @@ import typer
 def register(cli) -> None:
     @cli.app.command("patrol")
     def patrol(
-        scenario: str = typer.Argument("patrols_tiny", help="scenario TOML (or a name in scenarios/) with a [timeline]"),
-        out: Path = typer.Option(Path("out/patrol"), "--out", help="output folder (replaced when all patrols finished)"),
+        scenario: str = typer.Argument(
+            "patrols_tiny", help="scenario TOML (or a name in scenarios/) with a [timeline]"
+        ),
+        out: Path = typer.Option(
+            Path("out/patrol"), "--out", help="output folder (replaced when all patrols finished)"
+        ),
         occupancy_source: str = typer.Option("fused", "--occupancy-source", help="camera|rgbd|lrf|fused"),
-        patrols: Optional[int] = typer.Option(None, "--patrols", help="override patrol.patrols"),
-        seed: Optional[int] = typer.Option(None, "--seed", help="override the scenario seed"),
-        segmenter: Optional[str] = typer.Option(None, "--segmenter", help="cnn|classical"),
+        patrols: int | None = typer.Option(None, "--patrols", help="override patrol.patrols"),
+        seed: int | None = typer.Option(None, "--seed", help="override the scenario seed"),
+        segmenter: str | None = typer.Option(None, "--segmenter", help="cnn|classical"),
         quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
-        reinspect: Optional[Path] = typer.Option(None, "--reinspect", help="redo the inspection of this spr patrol output (no simulation; SCENARIO ignored)"),
+        reinspect: Path | None = typer.Option(
+            None,
+            "--reinspect",
+            help="redo the inspection of this spr patrol output (no simulation; SCENARIO ignored)",
+        ),
     ) -> None:
         """Run all patrols (each its own map, the lot's vehicles and sun at that time), align the maps, compare
         vehicles; write occupancy.csv, map.geojson (spot history), violations.csv, metrics.json, occupancy.png,
@@ -27,11 +34,10 @@ def register(cli) -> None:
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         from robot.config import ConfigError
-        from sim.scenario import scenario_overrides
         from sim.runs.outputs import check_output_dir
         from sim.runs.patrols import SOURCES, plan, run_patrols
         from sim.runs.patrols import reinspect as redo
-        from sim.scenario import load_scenario, resolve_path
+        from sim.scenario import load_scenario, resolve_path, scenario_overrides
 
         if occupancy_source not in SOURCES:
             raise ConfigError(f"--occupancy-source: {occupancy_source!r} is not one of {'|'.join(SOURCES)}")
@@ -49,11 +55,21 @@ def register(cli) -> None:
             overrides["patrol.patrols"] = patrols
         sc = load_scenario(path, overrides)
         plan(sc)  # validate the timeline before the progress bar appears
-        with Progress(TextColumn("[bold]patrol {task.fields[k]}"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                      TextColumn("sim {task.fields[t]:.0f} s"), TimeElapsedColumn(), TimeRemainingColumn(),
-                      console=console, disable=quiet, transient=True) as bar:
+        with Progress(
+            TextColumn("[bold]patrol {task.fields[k]}"),
+            BarColumn(),
+            TextColumn("{task.percentage:>3.0f}%"),
+            TextColumn("sim {task.fields[t]:.0f} s"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=console,
+            disable=quiet,
+            transient=True,
+        ) as bar:
             task = bar.add_task("patrols", total=1.0, t=0.0, k=0)
-            res = run_patrols(sc, out, occupancy_source, progress=lambda f, k, t: bar.update(task, completed=f, k=k, t=t))
+            res = run_patrols(
+                sc, out, occupancy_source, progress=lambda f, k, t: bar.update(task, completed=f, k=k, t=t)
+            )
         _summary(console, out, occupancy_source, res.inspection, res.metrics, res.files)
 
 
@@ -66,16 +82,23 @@ def _summary(console, out, source, ins, metrics, files) -> None:
     t.add_column("value", justify="right")
     st, lt = h["states"], h["long_term"]
     t.add_row("patrols", str(len(metrics["patrols"])))
-    t.add_row("spots mapped / matched / GT", f"{len(ins.ref_polygons)} / {st['matched_spots']} / {st['gt_spots']}")
+    t.add_row(
+        "spots mapped / matched / GT", f"{len(ins.ref_polygons)} / {st['matched_spots']} / {st['gt_spots']}"
+    )
     t.add_row(f"state accuracy ({source})", f"{st['accuracy']:.3f}")
     t.add_row("long-term precision / recall", f"{lt['precision']:.2f} / {lt['recall']:.2f}")
     for kind, v in h["same_vehicle_distance"].items():
         if v["n"]:
-            t.add_row(f"same-vehicle distance, GT {kind} [m]", f"{v['mean_m']:.3f} (n={v['n']}, unknown {v['unknown']})")
+            t.add_row(
+                f"same-vehicle distance, GT {kind} [m]",
+                f"{v['mean_m']:.3f} (n={v['n']}, unknown {v['unknown']})",
+            )
     for k, a in enumerate(metrics["alignment"]):
         if a:
-            t.add_row(f"alignment {k}→{k - 1} dx,dy [m] dyaw [°] res [m]",
-                      f"{a['dx_m']:+.3f},{a['dy_m']:+.3f} {a['dyaw_deg']:+.2f} {a['residual_m']:.3f}")
+            t.add_row(
+                f"alignment {k}→{k - 1} dx,dy [m] dyaw [°] res [m]",
+                f"{a['dx_m']:+.3f},{a['dy_m']:+.3f} {a['dyaw_deg']:+.2f} {a['residual_m']:.3f}",
+            )
     wall = sum(p["wall_time_s"] for p in metrics["patrols"])
     t.add_row("wall time [s]", f"{wall:.0f}")
     console.print(t)

@@ -16,26 +16,32 @@ motion, so with deterministic perception and mapping the replayed map equals the
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
-
 
 
 def register(cli) -> None:
     @cli.app.command("record")
     def record_cmd(
-        scenario: Optional[str] = typer.Argument(None, help="scenario TOML (or a name in scenarios/); default: built in"),
-        out: Path = typer.Option(..., "--out", help="log to write: a rosbag2 folder (mcap/sqlite3) or a .bag file"),
-        fmt: Optional[str] = typer.Option(None, "--format", help="mcap|sqlite3|rosbag1 (default: rosbag1 for .bag, else mcap)"),
-        seed: Optional[int] = typer.Option(None, "--seed", help="override the scenario seed"),
-        duration: Optional[float] = typer.Option(None, "--duration", help="[s] override the scenario's sim time limit"),
+        scenario: str | None = typer.Argument(
+            None, help="scenario TOML (or a name in scenarios/); default: built in"
+        ),
+        out: Path = typer.Option(
+            ..., "--out", help="log to write: a rosbag2 folder (mcap/sqlite3) or a .bag file"
+        ),
+        fmt: str | None = typer.Option(
+            None, "--format", help="mcap|sqlite3|rosbag1 (default: rosbag1 for .bag, else mcap)"
+        ),
+        seed: int | None = typer.Option(None, "--seed", help="override the scenario seed"),
+        duration: float | None = typer.Option(
+            None, "--duration", help="[s] override the scenario's sim time limit"
+        ),
         quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
     ) -> None:
         """Run a sim patrol and write every sensor frame the stack got to a ROS log (+ robot.toml, map)."""
-        from sim.runs.record import record, sidecar
         from robot.config import ConfigError
         from sim.cli import fail
+        from sim.runs.record import record, sidecar
         from sim.scenario import load_scenario, resolve_path
 
         fmt = fmt or ("rosbag1" if out.suffix == ".bag" else "mcap")
@@ -59,7 +65,9 @@ def register(cli) -> None:
         s = record(sc, out, fmt, progress=None if quiet else prog)
         if not quiet:
             typer.echo("", err=True)
-        typer.echo(f"spr record: {s['frames']} frames, {s['sim_time']:.1f} s sim in {s['wall_time']:.1f} s "
-                   f"-> {out} "
-                   f"(+ {sidecar(out, 'robot.toml').name}, {sidecar(out, 'map.geojson').name}); "
-                   f"{s['spots']} spots, {s['segments']} markings")
+        typer.echo(
+            f"spr record: {s['frames']} frames, {s['sim_time']:.1f} s sim in {s['wall_time']:.1f} s "
+            f"-> {out} "
+            f"(+ {sidecar(out, 'robot.toml').name}, {sidecar(out, 'map.geojson').name}); "
+            f"{s['spots']} spots, {s['segments']} markings"
+        )

@@ -10,29 +10,39 @@ MuJoCo). ``--record`` writes every frame the stack received to a log; at the end
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
-
 
 
 def register(cli) -> None:
     @cli.robot.command("run")
     def run(
-        config: Path = typer.Option(..., "--config", help="robot.toml: robot, ports, stack, route, origin, start"),
+        config: Path = typer.Option(
+            ..., "--config", help="robot.toml: robot, ports, stack, route, origin, start"
+        ),
         backend: str = typer.Option("real", "--backend", help="real|replay"),
-        log: Optional[Path] = typer.Option(None, "--log", help="log to replay (rosbag1 .bag, rosbag2 folder / MCAP)"),
-        record: Optional[Path] = typer.Option(None, "--record", help="write the frames the stack got to this log"),
+        log: Path | None = typer.Option(
+            None, "--log", help="log to replay (rosbag1 .bag, rosbag2 folder / MCAP)"
+        ),
+        record: Path | None = typer.Option(
+            None, "--record", help="write the frames the stack got to this log"
+        ),
         record_format: str = typer.Option("mcap", "--record-format", help="mcap|sqlite3|rosbag1"),
         out: Path = typer.Option(Path("out/robot"), "--out", help="output folder: map.geojson, run.json"),
-        duration: Optional[float] = typer.Option(None, "--duration", help="[s] stop after this long (0: no limit)"),
-        realtime: bool = typer.Option(False, "--realtime", help="replay at the log's rate instead of flat out"),
+        duration: float | None = typer.Option(
+            None, "--duration", help="[s] stop after this long (0: no limit)"
+        ),
+        realtime: bool = typer.Option(
+            False, "--realtime", help="replay at the log's rate instead of flat out"
+        ),
         quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
-        check: bool = typer.Option(False, "--check", help="validate the config, route and stack; open no device"),
+        check: bool = typer.Option(
+            False, "--check", help="validate the config, route and stack; open no device"
+        ),
     ) -> None:
         """Run the patrol stack on the robot (--backend real) or a log (--backend replay --log FILE)."""
-        from sim.runs.robot import check_config, run_robot
         from sim.cli import fail
+        from sim.runs.robot import check_config, run_robot
 
         if check:
             s = check_config(config)
@@ -45,9 +55,8 @@ def register(cli) -> None:
             fail("--backend replay needs --log FILE")
         if record_format not in ("mcap", "sqlite3", "rosbag1"):
             fail(f"--record-format: {record_format!r} is not one of mcap, sqlite3, rosbag1")
-        from sim.runs.outputs import check_output_dir
-
         from robot.hal import HardwareFault
+        from sim.runs.outputs import check_output_dir
 
         check_output_dir(out)
         try:
@@ -58,7 +67,7 @@ def register(cli) -> None:
         if not quiet:
             typer.echo("", err=True)
         r = result
-        typer.echo(f"spr robot run: {r['ticks']} ticks, {r['time_s']:.1f} s, stopped: {r['stopped_by']}; "
-                   f"{r['spots']} spots, {r['segments']} markings, {len(r['faults'])} faults -> {out}")
-
-
+        typer.echo(
+            f"spr robot run: {r['ticks']} ticks, {r['time_s']:.1f} s, stopped: {r['stopped_by']}; "
+            f"{r['spots']} spots, {r['segments']} markings, {len(r['faults'])} faults -> {out}"
+        )

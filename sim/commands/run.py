@@ -3,35 +3,41 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
-
 
 
 def register(cli) -> None:
     @cli.app.command("run")
     def run(
-        scenario: Optional[str] = typer.Argument(None, help="scenario TOML (or a name in scenarios/); default: built in"),
-        out: Path = typer.Option(Path("out/run"), "--out", help="output folder (replaced when the run finishes)"),
-        seed: Optional[int] = typer.Option(None, "--seed", help="override the scenario seed"),
-        layout: Optional[str] = typer.Option(None, "--layout", help="perpendicular|angled|parallel|cluster2x2|mixed"),
-        appearance: Optional[str] = typer.Option(None, "--appearance", help="default|hard"),
-        segmenter: Optional[str] = typer.Option(None, "--segmenter", help="cnn|classical"),
-        occupancy_source: Optional[str] = typer.Option(
-            None, "--occupancy-source", help="camera|rgbd|lrf|fused (lrf: markings, spots, occupancy from the LRF alone)"),
-        rerun: Optional[Path] = typer.Option(None, "--rerun", help="also write a rerun recording (.rrd)"),
+        scenario: str | None = typer.Argument(
+            None, help="scenario TOML (or a name in scenarios/); default: built in"
+        ),
+        out: Path = typer.Option(
+            Path("out/run"), "--out", help="output folder (replaced when the run finishes)"
+        ),
+        seed: int | None = typer.Option(None, "--seed", help="override the scenario seed"),
+        layout: str | None = typer.Option(
+            None, "--layout", help="perpendicular|angled|parallel|cluster2x2|mixed"
+        ),
+        appearance: str | None = typer.Option(None, "--appearance", help="default|hard"),
+        segmenter: str | None = typer.Option(None, "--segmenter", help="cnn|classical"),
+        occupancy_source: str | None = typer.Option(
+            None,
+            "--occupancy-source",
+            help="camera|rgbd|lrf|fused (lrf: markings, spots, occupancy from the LRF alone)",
+        ),
+        rerun: Path | None = typer.Option(None, "--rerun", help="also write a rerun recording (.rrd)"),
         quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
     ) -> None:
         """Patrol the scenario's lot on the estimated pose; write map.geojson, groundtruth.geojson, map.png,
         metrics.json, config.resolved.toml, report.md (and the .rrd with --rerun)."""
-        from sim.scenario import scenario_overrides
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         from sim.runs.outputs import check_output_dir
         from sim.runs.patrol import run as run_patrol
-        from sim.scenario import load_scenario, resolve_path, with_occupancy_source
+        from sim.scenario import load_scenario, resolve_path, scenario_overrides, with_occupancy_source
 
         check_output_dir(out)
         if rerun is not None and rerun.exists() and rerun.is_dir():
@@ -45,9 +51,17 @@ def register(cli) -> None:
         if occupancy_source is not None:
             sc = with_occupancy_source(sc, occupancy_source)
         console = Console(stderr=True)
-        with Progress(TextColumn("[bold]patrol"), BarColumn(), TextColumn("{task.percentage:>3.0f}%"),
-                      TextColumn("sim {task.fields[t]:.0f} s"), TimeElapsedColumn(), TimeRemainingColumn(),
-                      console=console, disable=quiet, transient=True) as bar:
+        with Progress(
+            TextColumn("[bold]patrol"),
+            BarColumn(),
+            TextColumn("{task.percentage:>3.0f}%"),
+            TextColumn("sim {task.fields[t]:.0f} s"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=console,
+            disable=quiet,
+            transient=True,
+        ) as bar:
             task = bar.add_task("patrol", total=1.0, t=0.0)
             result = run_patrol(sc, out, rerun, progress=lambda f, t: bar.update(task, completed=f, t=t))
         summary(result, out, console)
@@ -72,7 +86,10 @@ def summary(result, out, console) -> None:
         ("markings recall / precision", f"{f(mk['recall'])} / {f(mk['precision'])}"),
         ("endpoint error median [m]", f(mk["endpoint_error_median_m"])),
         ("ATE RMSE [m]", f(loc.get("ate_rmse_m"))),
-        ("dead-reckoning ATE RMSE [m]", f(m.get("localisation", {}).get("dead_reckoning", {}).get("ate_rmse_m"))),
+        (
+            "dead-reckoning ATE RMSE [m]",
+            f(m.get("localisation", {}).get("dead_reckoning", {}).get("ate_rmse_m")),
+        ),
         ("cross-track RMSE [m]", f(m.get("control", {}).get("cross_track_rmse_m"))),
         ("sim / wall time [s]", f"{result.sim_time:.1f} / {result.wall_time:.1f}"),
         ("real-time factor", f(result.real_time_factor, 2)),

@@ -4,16 +4,24 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
 from sim.streams import emit_json, machine_readable
 
 
-def _run(file: Path, out: Path, workers: Optional[int], backend: str, address: Optional[str], retry_failed: bool) -> None:
+def _run(
+    file: Path, out: Path, workers: int | None, backend: str, address: str | None, retry_failed: bool
+) -> None:
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     from sim.cli import fail
     from sim.sweep.runner import run_sweep
@@ -24,14 +32,24 @@ def _run(file: Path, out: Path, workers: Optional[int], backend: str, address: O
     import os
     import sys
 
-    if os.getcwd() not in sys.path:  # jobs given as package.module:function import from here, as with python -m
+    if (
+        os.getcwd() not in sys.path
+    ):  # jobs given as package.module:function import from here, as with python -m
         sys.path.insert(0, os.getcwd())
     sweep = load_sweep(file)
     console = Console(stderr=True)
     failed = [0]
-    with Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.fields[note]}"), TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-                  console=console, transient=False) as bar:
+    with Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[note]}"),
+        TimeElapsedColumn(),
+        TextColumn("ETA"),
+        TimeRemainingColumn(),
+        console=console,
+        transient=False,
+    ) as bar:
         task = bar.add_task(f"sweep {sweep.file.name}", total=len(sweep.runs), note="")
 
         def tick(done: int, total: int, row: dict | None) -> None:
@@ -43,14 +61,26 @@ def _run(file: Path, out: Path, workers: Optional[int], backend: str, address: O
                 console.print(f"run {row['index']} ({row['key']}) failed: {row['error']}")
             bar.update(task, completed=done, note=f"{failed[0]} failed" if failed[0] else "")
 
-        outcome = run_sweep(sweep, out, backend=backend, workers=workers, address=address,
-                            retry_failed=retry_failed, progress=tick)
+        outcome = run_sweep(
+            sweep,
+            out,
+            backend=backend,
+            workers=workers,
+            address=address,
+            retry_failed=retry_failed,
+            progress=tick,
+        )
     if outcome.interrupted:
-        typer.echo(f"spr: interrupted: {outcome.skipped + len(outcome.executed)} of {outcome.total} runs recorded "
-                   f"in {out / 'results.csv'}; run the same command again to resume", err=True)
+        typer.echo(
+            f"spr: interrupted: {outcome.skipped + len(outcome.executed)} of {outcome.total} runs recorded "
+            f"in {out / 'results.csv'}; run the same command again to resume",
+            err=True,
+        )
         raise typer.Exit(130)
-    typer.echo(f"{outcome.total} runs: {outcome.skipped} already done, {outcome.ok} ok, {len(outcome.failed)} failed "
-               f"this time ({outcome.wall_s:.1f} s); results in {out / 'results.csv'}")
+    typer.echo(
+        f"{outcome.total} runs: {outcome.skipped} already done, {outcome.ok} ok, {len(outcome.failed)} failed "
+        f"this time ({outcome.wall_s:.1f} s); results in {out / 'results.csv'}"
+    )
     if outcome.failed:
         raise typer.Exit(1)
 
@@ -59,11 +89,21 @@ def register(cli) -> None:
     @cli.app.command("sweep")
     def sweep_cmd(
         file: str = typer.Argument(..., help="sweep file (TOML, see scenarios/sweeps/), or `report`"),
-        report_dir: Optional[Path] = typer.Argument(None, metavar="[DIR]", help="with `report`: a results folder"),
-        out: Optional[Path] = typer.Option(None, "--out", help="results folder (re-run the command to resume)"),
-        workers: Optional[int] = typer.Option(None, "--workers", min=1, max=4096, help="parallel runs (default: CPUs)"),
-        backend: str = typer.Option("local", "--backend", help="local (process pool) or ray (extra 'cluster')"),
-        address: Optional[str] = typer.Option(None, "--address", help="Ray cluster address (default: start a local Ray)"),
+        report_dir: Path | None = typer.Argument(
+            None, metavar="[DIR]", help="with `report`: a results folder"
+        ),
+        out: Path | None = typer.Option(
+            None, "--out", help="results folder (re-run the command to resume)"
+        ),
+        workers: int | None = typer.Option(
+            None, "--workers", min=1, max=4096, help="parallel runs (default: CPUs)"
+        ),
+        backend: str = typer.Option(
+            "local", "--backend", help="local (process pool) or ray (extra 'cluster')"
+        ),
+        address: str | None = typer.Option(
+            None, "--address", help="Ray cluster address (default: start a local Ray)"
+        ),
         retry_failed: bool = typer.Option(False, "--retry-failed", help="re-run runs recorded as failed"),
     ) -> None:
         """Run every run of a sweep FILE not yet in DIR/results.csv (one row per run; Ctrl-C keeps them).
@@ -104,7 +144,9 @@ def register(cli) -> None:
         if json_out:
             emit_json(res)
             return
-        table = Table(title=f"spr bench sweep ({res['runs']} {res['job']} runs per measurement, {res['rounds']} rounds)")
+        table = Table(
+            title=f"spr bench sweep ({res['runs']} {res['job']} runs per measurement, {res['rounds']} rounds)"
+        )
         table.add_column("figure")
         table.add_column("value", justify="right")
         table.add_column("target", justify="right")

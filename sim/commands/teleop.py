@@ -10,19 +10,21 @@ import sys
 import typer
 
 
-
 def register(cli) -> None:
     @cli.app.command("teleop")
     def teleop_cmd(
         seed: int = typer.Option(0, help="seed of the sensor noise (and of the lot with --lot)"),
-        lot: bool = typer.Option(False, "--lot", help="drive in a small generated lot instead of the flat scene"),
+        lot: bool = typer.Option(
+            False, "--lot", help="drive in a small generated lot instead of the flat scene"
+        ),
         duration: float = typer.Option(0.0, min=0.0, help="[s] sim time limit (0 = until q)"),
         estop_category: int = typer.Option(
-            0, min=0, max=1, help="e-stop stop category: 0 opens the relays at once, 1 brakes to a stop first"),
+            0, min=0, max=1, help="e-stop stop category: 0 opens the relays at once, 1 brakes to a stop first"
+        ),
     ) -> None:
         """Drive the simulated SPR from the keyboard: w/s speed, a/d steer, space stop, e e-stop, r reset, q quit."""
-        from robot.teleop import drive_session
         from robot.config import ConfigError
+        from robot.teleop import drive_session
 
         if not (sys.stdin.isatty() and sys.stdout.isatty()):
             raise ConfigError("teleop: needs an interactive terminal (stdin/stdout is not a tty)")
@@ -39,8 +41,13 @@ def register(cli) -> None:
         cfg = RobotConfig()
         # teleop needs the encoders and the LiDAR (obstacle stop); no cameras or LRF
         s = cfg.sensors
-        cfg = cfg.model_copy(update={"sensors": s.model_copy(update={
-            "cameras": (), "lrf": s.lrf.model_copy(update={"enabled": False})})})
+        cfg = cfg.model_copy(
+            update={
+                "sensors": s.model_copy(
+                    update={"cameras": (), "lrf": s.lrf.model_copy(update={"enabled": False})}
+                )
+            }
+        )
         if lot:
             from sim.world.appearance import AppearanceParams, resolve_appearance
             from sim.world.lot import LotParams, generate_lot
@@ -78,8 +85,14 @@ def register(cli) -> None:
             tty.setcbreak(fd, termios.TCSANOW)  # keep keys typed during start-up
             from robot.safety import SafetyParams
 
-            result = drive_session(robot, cfg, read_keys, show, t_max=duration or math.inf,
-                                   safety_params=SafetyParams(estop_category=estop_category))
+            result = drive_session(
+                robot,
+                cfg,
+                read_keys,
+                show,
+                t_max=duration or math.inf,
+                safety_params=SafetyParams(estop_category=estop_category),
+            )
         finally:
             termios.tcsetattr(fd, termios.TCSADRAIN, saved)
             robot.close()

@@ -16,19 +16,30 @@ def register(cli) -> None:
         steps: int = typer.Option(4000, "--steps", min=1, help="maximum optimiser steps"),
         threads: int = typer.Option(1, "--threads", min=1, help="torch CPU threads"),
         seed: int = typer.Option(0, "--seed"),
-        eval_dirs: list[Path] = typer.Option([], "--eval", help="held-out dataset folder(s) to score the ONNX model on"),
+        eval_dirs: list[Path] = typer.Option(
+            [], "--eval", help="held-out dataset folder(s) to score the ONNX model on"
+        ),
         card: Path = typer.Option(None, "--card", help="write a model card (Markdown) here"),
         crop: str = typer.Option("256x192", "--crop", help="training crop WxH [px] of the stored frames"),
         lr: float = typer.Option(4e-3, "--lr", min=1e-6, help="peak learning rate"),
-        init: Path = typer.Option(None, "--init", help=".onnx whose weights start the model (same architecture: continue; v1: start v2)"),
-        arch: str = typer.Option("unet", "--arch", help="unet (v1/v2, see --refine), fast (v3) or quarter (v4)"),
-        refine: int = typer.Option(16, "--refine", min=0, help="v2 sub-pixel branch channels (0: the v1 net)"),
+        init: Path = typer.Option(
+            None,
+            "--init",
+            help=".onnx whose weights start the model (same architecture: continue; v1: start v2)",
+        ),
+        arch: str = typer.Option(
+            "unet", "--arch", help="unet (v1/v2, see --refine), fast (v3) or quarter (v4)"
+        ),
+        refine: int = typer.Option(
+            16, "--refine", min=0, help="v2 sub-pixel branch channels (0: the v1 net)"
+        ),
     ) -> None:
         """Train the small U-Net segmenter, export it to ONNX, optionally score it and write a model card."""
         from sim.cli import fail
 
         try:
             from sim import train_seg
+
             train_seg._torch()
         except ImportError as err:
             fail(str(err))
@@ -47,12 +58,24 @@ def register(cli) -> None:
             fail(f"--init {init}: no such file")
         if arch not in train_seg.ARCHS:
             fail(f"--arch {arch!r}: expected one of {', '.join(train_seg.ARCHS)}")
-        cfg = train_seg.TrainConfig(max_steps=steps, budget_s=minutes * 60.0, threads=threads, seed=seed,
-                                    crop=(cw, ch), lr=lr, refine=refine, init=str(init) if init else None,
-                                    arch=arch)
+        cfg = train_seg.TrainConfig(
+            max_steps=steps,
+            budget_s=minutes * 60.0,
+            threads=threads,
+            seed=seed,
+            crop=(cw, ch),
+            lr=lr,
+            refine=refine,
+            init=str(init) if init else None,
+            arch=arch,
+        )
         with Progress(
-            TextColumn("training"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
-            TextColumn("loss {task.fields[loss]:.3f}"), TimeElapsedColumn(), transient=False,
+            TextColumn("training"),
+            BarColumn(),
+            TextColumn("{task.completed}/{task.total} steps"),
+            TextColumn("loss {task.fields[loss]:.3f}"),
+            TimeElapsedColumn(),
+            transient=False,
         ) as bar:
             task = bar.add_task("train", total=steps, loss=float("nan"))
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
 
@@ -14,11 +13,15 @@ def register(cli) -> None:
         loop: str = typer.Argument(..., help="speed or steering"),
         method: str = typer.Option("grid", help="grid or optuna"),
         trials: int = typer.Option(16, min=1, max=10000, help="gain sets to try (besides the start gains)"),
-        from_: Optional[Path] = typer.Option(None, "--from", help="robot config / gains TOML to start from"),
-        out: Path = typer.Option(..., "--out", help="output folder (gains.toml, trials.csv, step_response.png)"),
+        from_: Path | None = typer.Option(None, "--from", help="robot config / gains TOML to start from"),
+        out: Path = typer.Option(
+            ..., "--out", help="output folder (gains.toml, trials.csv, step_response.png)"
+        ),
         seed: int = typer.Option(0, help="sensor-noise seed, the same for every trial"),
         short: bool = typer.Option(False, help="halve the test lengths (quick look)"),
-        steps: str = typer.Option("ramped", help="speed profile: ramped (2 m/s² set-point ramps) or raw steps"),
+        steps: str = typer.Option(
+            "ramped", help="speed profile: ramped (2 m/s² set-point ramps) or raw steps"
+        ),
     ) -> None:
         """Closed-loop step and profile tests in the full MuJoCo model; best gains as a TOML snippet."""
         from robot.config import ConfigError
@@ -30,7 +33,9 @@ def register(cli) -> None:
         if steps not in ("ramped", "raw"):
             raise ConfigError(f"tune: --steps: expected ramped or raw, got {steps!r}")
         if steps == "raw" and loop != "speed":
-            raise ConfigError("tune: --steps raw applies to the speed loop only (the steering profile is a cosine)")
+            raise ConfigError(
+                "tune: --steps raw applies to the speed loop only (the steering profile is a cosine)"
+            )
         raw = steps == "raw"
         from rich.console import Console
         from rich.progress import Progress

@@ -3,22 +3,26 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
 
 import typer
-
 
 
 def register(cli) -> None:
     @cli.app.command("world")
     def world(
-        scenario: Optional[str] = typer.Argument(None, help="scenario TOML (or a name in scenarios/); default: built in"),
+        scenario: str | None = typer.Argument(
+            None, help="scenario TOML (or a name in scenarios/); default: built in"
+        ),
         out: Path = typer.Option(..., "--out", help="output folder"),
-        seed: Optional[int] = typer.Option(None, "--seed", help="override the scenario seed"),
-        layout: Optional[str] = typer.Option(None, "--layout", help="perpendicular|angled|parallel|cluster2x2|mixed"),
-        appearance: Optional[str] = typer.Option(None, "--appearance", help="default|hard"),
-        from_geojson: Optional[Path] = typer.Option(
-            None, "--from-geojson", help="build the lot from this GeoJSON layout (docs/layout.md) instead of the generator"
+        seed: int | None = typer.Option(None, "--seed", help="override the scenario seed"),
+        layout: str | None = typer.Option(
+            None, "--layout", help="perpendicular|angled|parallel|cluster2x2|mixed"
+        ),
+        appearance: str | None = typer.Option(None, "--appearance", help="default|hard"),
+        from_geojson: Path | None = typer.Option(
+            None,
+            "--from-geojson",
+            help="build the lot from this GeoJSON layout (docs/layout.md) instead of the generator",
         ),
     ) -> None:
         """Generate the scenario's lot: world.xml (+ asphalt.png), groundtruth.geojson, route.json, top.png.
@@ -26,12 +30,12 @@ def register(cli) -> None:
         With a layout (``--from-geojson`` or the scenario's ``layout_file``) also ``layout.geojson``: the
         world's full layout (ground truth + structure + route), which imports back to the same world.
         """
-        from sim.world.build import build_world, render_start_views
         from mapping.geo import LocalProjection
         from robot.config import ConfigError
-        from sim.world.groundtruth import groundtruth_text, layout_text, route_text
         from sim.runs.outputs import atomic_write_bytes, check_output_dir
         from sim.scenario import load_scenario, resolve_path
+        from sim.world.build import build_world, render_start_views
+        from sim.world.groundtruth import groundtruth_text, layout_text, route_text
         from sim.world.topview import top_png
 
         overrides: dict = {}
@@ -48,7 +52,9 @@ def register(cli) -> None:
                 raise ConfigError("--layout and --from-geojson exclude each other")
             from sim.world.layout import read_layout
 
-            read_layout(from_geojson)  # a clean one-line error naming the file and feature, before anything else
+            read_layout(
+                from_geojson
+            )  # a clean one-line error naming the file and feature, before anything else
             overrides["layout_file"] = str(from_geojson.resolve())
         check_output_dir(out)
         sc = load_scenario(resolve_path(scenario) if scenario else None, overrides)

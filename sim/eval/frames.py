@@ -4,14 +4,15 @@ the images with their ground truth, and what of the ground truth each frame can 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Callable, Iterator
+
 import cv2
 import numpy as np
+
 from perception.camera import project_points
 from perception.geometry import CameraIntrinsics, Mount, Pose2
 from perception.types import Footprint
-
 
 APPEARANCES = ("default", "hard")
 
@@ -117,10 +118,10 @@ def render_frames(spec: EvalSpec, cameras=None) -> Iterator[Frame]:
     import mujoco
 
     from robot.config import RobotConfig
-    from sim.world.appearance import AppearanceParams, resolve_appearance
     from sim.learn.dataset import random_lot_params
-    from sim.world.lot import generate_lot
     from sim.sensors.camera import CameraSensor
+    from sim.world.appearance import AppearanceParams, resolve_appearance
+    from sim.world.lot import generate_lot
     from sim.world.mjcf import world_spec
 
     cams = tuple(cameras or eval_cameras())
@@ -154,8 +155,19 @@ def render_frames(spec: EvalSpec, cameras=None) -> Iterator[Frame]:
                     img = cam.sample(model, data, 0.0)
                     lab = cam.label_image(model, data)
                     made += 1
-                    yield Frame(cam.name, img.image, img.depth, lab.to_seg_classes(), lab, cam.intrinsics,
-                                cam.mount, pose, lot, app, lot_seed)
+                    yield Frame(
+                        cam.name,
+                        img.image,
+                        img.depth,
+                        lab.to_seg_classes(),
+                        lab,
+                        cam.intrinsics,
+                        cam.mount,
+                        pose,
+                        lot,
+                        app,
+                        lot_seed,
+                    )
         finally:
             for cam in sensors:
                 cam.close()
@@ -163,8 +175,13 @@ def render_frames(spec: EvalSpec, cameras=None) -> Iterator[Frame]:
 
 # ------------------------------------------------------------------------------------------ visibility
 def _in_image(uv: np.ndarray, intr: CameraIntrinsics, margin: float = 1.0) -> np.ndarray:
-    return (np.isfinite(uv).all(axis=1) & (uv[:, 0] >= margin) & (uv[:, 0] <= intr.width - 1 - margin)
-            & (uv[:, 1] >= margin) & (uv[:, 1] <= intr.height - 1 - margin))
+    return (
+        np.isfinite(uv).all(axis=1)
+        & (uv[:, 0] >= margin)
+        & (uv[:, 0] <= intr.width - 1 - margin)
+        & (uv[:, 1] >= margin)
+        & (uv[:, 1] <= intr.height - 1 - margin)
+    )
 
 
 def _rect(p0: np.ndarray, p1: np.ndarray, width: float) -> np.ndarray:
@@ -192,8 +209,12 @@ def visible_markings(
     for m in frame.lot.markings:
         seg = pose.inverse_transform_points(np.array([m.p0, m.p1], dtype=float))
         everything.append(seg)
-        inside = ((seg[:, 0] >= bev.x_min) & (seg[:, 0] <= bev.x_max) & (seg[:, 1] >= bev.y_min)
-                  & (seg[:, 1] <= bev.y_max)).all()
+        inside = (
+            (seg[:, 0] >= bev.x_min)
+            & (seg[:, 0] <= bev.x_max)
+            & (seg[:, 1] >= bev.y_min)
+            & (seg[:, 1] <= bev.y_max)
+        ).all()
         if not inside or np.linalg.norm(seg - cam_xy, axis=1).max() > visible_range:
             continue
         corners = np.c_[_rect(seg[0], seg[1], m.width), np.full(4, MARKING_TOP)]
@@ -263,8 +284,12 @@ def view_interior(frame: Frame, bev, visible_range: float, margin: float = 0.3, 
 
     def inside(xy: np.ndarray) -> np.ndarray:
         xy = np.asarray(xy, dtype=float).reshape(-1, 2)
-        ok = ((xy[:, 0] >= bev.x_min + margin) & (xy[:, 0] <= bev.x_max - margin)
-              & (xy[:, 1] >= bev.y_min + margin) & (xy[:, 1] <= bev.y_max - margin))
+        ok = (
+            (xy[:, 0] >= bev.x_min + margin)
+            & (xy[:, 0] <= bev.x_max - margin)
+            & (xy[:, 1] >= bev.y_min + margin)
+            & (xy[:, 1] <= bev.y_max - margin)
+        )
         ok &= np.hypot(xy[:, 0] - mount.x, xy[:, 1] - mount.y) <= visible_range - margin
         return ok & _in_image(project_points(np.c_[xy, np.zeros(len(xy))], intr, mount), intr, px)
 

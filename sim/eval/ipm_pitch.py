@@ -4,9 +4,11 @@ and on rendered frames (``spr eval ipm-pitch``)."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
-from typing import Callable, Sequence
+
 import numpy as np
+
 from perception.camera import pixel_to_ground, project_points
 from perception.geometry import CameraIntrinsics, Mount
 from sim.eval.frames import EvalSpec, _in_image, eval_cameras, render_frames, visible_endpoints
@@ -14,8 +16,9 @@ from sim.eval.perception import _FixedMask, make_segmenters
 
 
 # ------------------------------------------------------------------------------------------ IPM pitch
-def pitch_error_analytic(mount: Mount, intr: CameraIntrinsics, offset_deg: float, distances: Sequence[float],
-                         lateral: float = 0.0) -> np.ndarray:
+def pitch_error_analytic(
+    mount: Mount, intr: CameraIntrinsics, offset_deg: float, distances: Sequence[float], lateral: float = 0.0
+) -> np.ndarray:
     """Ground position error [m] of points ``distances`` [m] ahead of the camera's ground point (and
     ``lateral`` [m] to its left) when IPM uses a mount pitched ``offset_deg`` more than the true one; NaN
     where the point is off the image or the offset ray misses the ground."""
@@ -72,10 +75,14 @@ def ipm_pitch(spec: PitchSpec, progress: Callable[[int, int], None] | None = Non
     mount0, intr0 = cams[0].mount.to_mount(), cams[0].intrinsics()
     analytic = {
         f"{o:+.1f}": {
-            "centre": [None if not np.isfinite(e) else round(float(e), 4)
-                       for e in pitch_error_analytic(mount0, intr0, o, mids)],
-            "closed_form": [None if not np.isfinite(e) else round(float(e), 4)
-                            for e in pitch_error_closed_form(mount0.z, o, mids)],
+            "centre": [
+                None if not np.isfinite(e) else round(float(e), 4)
+                for e in pitch_error_analytic(mount0, intr0, o, mids)
+            ],
+            "closed_form": [
+                None if not np.isfinite(e) else round(float(e), 4)
+                for e in pitch_error_closed_form(mount0.z, o, mids)
+            ],
         }
         for o in spec.offsets_deg
     }
@@ -133,23 +140,29 @@ def ipm_pitch(spec: PitchSpec, progress: Callable[[int, int], None] | None = Non
             "median": [round(float(np.median(e)), 4) if e else None for e in errs[o]],
             "analytic_same_points": [round(float(np.median(e)), 4) if e else None for e in model_errs[o]],
             "n": [len(e) for e in errs[o]],
-            "found": [round(float(found[o][i] / total[i]), 3) if total[i] else None
-                      for i in range(len(edges))],
+            "found": [
+                round(float(found[o][i] / total[i]), 3) if total[i] else None for i in range(len(edges))
+            ],
         }
         for o in spec.offsets_deg
     }
     return {
-        "camera": {"name": cams[0].name, "height_m": mount0.z,
-                   "pitch_deg": round(math.degrees(mount0.pitch), 2),
-                   "resolution": f"{intr0.width}x{intr0.height}", "hfov_deg": cams[0].hfov_deg},
+        "camera": {
+            "name": cams[0].name,
+            "height_m": mount0.z,
+            "pitch_deg": round(math.degrees(mount0.pitch), 2),
+            "resolution": f"{intr0.width}x{intr0.height}",
+            "hfov_deg": cams[0].hfov_deg,
+        },
         "segmenter": spec.segmenter,
         "frames": done,
         "distances_m": list(map(float, edges)),
         "distance_bins": "rendered: GT endpoint distance d from the camera ground point, "
-                         "bin = first edge >= d",
+        "bin = first edge >= d",
         "gt_endpoints_per_bin": total.tolist(),
-        "mean_distance_m": [round(float(dist_sum[i] / total[i]), 3) if total[i] else None
-                            for i in range(len(edges))],
+        "mean_distance_m": [
+            round(float(dist_sum[i] / total[i]), 3) if total[i] else None for i in range(len(edges))
+        ],
         "analytic": analytic,
         "rendered": rendered,
     }
@@ -177,8 +190,11 @@ def plot_ipm_pitch(result: dict, path) -> None:
     ax.set_xlabel("distance from the camera's ground point [m]")
     ax.set_ylabel("marking position error [m]")
     cam = result["camera"]
-    ax.set_title(f"IPM pitch sensitivity (h = {cam['height_m']} m, pitch {cam['pitch_deg']}°): "
-                 "lines analytic, dots rendered", fontsize=9)
+    ax.set_title(
+        f"IPM pitch sensitivity (h = {cam['height_m']} m, pitch {cam['pitch_deg']}°): "
+        "lines analytic, dots rendered",
+        fontsize=9,
+    )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(title="pitch offset", fontsize=7, ncol=2)
     fig.tight_layout()

@@ -23,9 +23,10 @@ A ratio whose denominator is zero is ``None`` (JSON null).
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 from shapely import STRtree
@@ -48,7 +49,7 @@ def _segments(polylines: Sequence) -> np.ndarray:
     segs = []
     for pl in polylines:
         pl = np.asarray(pl, dtype=float).reshape(-1, 2)
-        for a, b in zip(pl[:-1], pl[1:]):
+        for a, b in itertools.pairwise(pl):
             if np.hypot(*(b - a)) > 1e-9:
                 segs.append((a, b))
     return np.array(segs, dtype=float).reshape(-1, 2, 2)
@@ -85,7 +86,7 @@ def _disc_interval(p, q, c, r):
     vv = float(v @ v)
     w = p - c
     bq = w @ v
-    disc = bq ** 2 - vv * (np.sum(w * w, axis=1) - r * r)
+    disc = bq**2 - vv * (np.sum(w * w, axis=1) - r * r)
     ok = disc >= 0
     sq = np.sqrt(np.where(ok, disc, 0.0))
     lo = np.where(ok, np.maximum((-bq - sq) / vv, 0.0), np.inf)
@@ -109,8 +110,13 @@ def _union_length(lo: np.ndarray, hi: np.ndarray) -> float:
     return float(total + cur_hi - cur_lo)
 
 
-def marking_metrics(gt: Sequence, mapped: Sequence, offset: float = MARKING_OFFSET,
-                    angle_deg: float = MARKING_ANGLE_DEG, cover: float = MARKING_COVER) -> dict:
+def marking_metrics(
+    gt: Sequence,
+    mapped: Sequence,
+    offset: float = MARKING_OFFSET,
+    angle_deg: float = MARKING_ANGLE_DEG,
+    cover: float = MARKING_COVER,
+) -> dict:
     """§12 marking scores. ``gt``, ``mapped``: polylines ((K,2) arrays [m]) along the paint centre."""
     G, M = _segments(gt), _segments(mapped)
     g_len = np.linalg.norm(G[:, 1] - G[:, 0], axis=1) if len(G) else np.zeros(0)
@@ -144,8 +150,12 @@ def marking_metrics(gt: Sequence, mapped: Sequence, offset: float = MARKING_OFFS
                 cover_lo[g].append(min(t0, t1))
                 cover_hi[g].append(max(t0, t1))
                 matched[k] = True
-    covered = np.array([_union_length(np.array(cover_lo[g]), np.array(cover_hi[g])) if cover_lo[g] else 0.0
-                        for g in range(len(G))])
+    covered = np.array(
+        [
+            _union_length(np.array(cover_lo[g]), np.array(cover_hi[g])) if cover_lo[g] else 0.0
+            for g in range(len(G))
+        ]
+    )
     recovered = covered >= cover * g_len - 1e-9 if len(G) else np.zeros(0, bool)
     gt_ends = G.reshape(-1, 2)
     ends = M[matched].reshape(-1, 2)
@@ -181,7 +191,9 @@ class ScoredSpot:
     occupied: bool | None = None
 
 
-def match_spots(gt_polys: Sequence, det_polys: Sequence, min_iou: float = SPOT_MIN_IOU) -> list[tuple[int, int, float]]:
+def match_spots(
+    gt_polys: Sequence, det_polys: Sequence, min_iou: float = SPOT_MIN_IOU
+) -> list[tuple[int, int, float]]:
     """One-to-one greedy matching, highest IoU first, pairs with IoU >= ``min_iou``: (gt, det, IoU)."""
     g = [Polygon(np.asarray(p, float)) for p in gt_polys]
     d = [Polygon(np.asarray(p, float)) for p in det_polys]
@@ -208,15 +220,24 @@ def match_spots(gt_polys: Sequence, det_polys: Sequence, min_iou: float = SPOT_M
 
 
 def _prf(tp: int, fp: int, fn: int) -> dict:
-    return {"tp": tp, "fp": fp, "fn": fn, "precision": _ratio(tp, tp + fp), "recall": _ratio(tp, tp + fn),
-            "f1": _ratio(2 * tp, 2 * tp + fp + fn)}
+    return {
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+        "precision": _ratio(tp, tp + fp),
+        "recall": _ratio(tp, tp + fn),
+        "f1": _ratio(2 * tp, 2 * tp + fp + fn),
+    }
 
 
 def spot_metrics(gt: Sequence[ScoredSpot], det: Sequence[ScoredSpot], min_iou: float = SPOT_MIN_IOU) -> dict:
     """§12 spot scores: overall (type-agnostic matching) and per type (matching within the type)."""
     matches = match_spots([s.polygon for s in gt], [s.polygon for s in det], min_iou)
-    out = {"overall": _prf(len(matches), len(det) - len(matches), len(gt) - len(matches)), "per_type": {},
-           "mean_iou": float(np.mean([m[2] for m in matches])) if matches else None}
+    out = {
+        "overall": _prf(len(matches), len(det) - len(matches), len(gt) - len(matches)),
+        "per_type": {},
+        "mean_iou": float(np.mean([m[2] for m in matches])) if matches else None,
+    }
     for t in SPOT_TYPES:
         gi = [s for s in gt if s.type == t]
         di = [s for s in det if s.type == t]
@@ -230,18 +251,32 @@ def _confusion(pairs: Sequence[tuple[bool, bool]]) -> dict:
     tn = sum(1 for g, d in pairs if not g and not d)
     fp = sum(1 for g, d in pairs if not g and d)
     fn = sum(1 for g, d in pairs if g and not d)
-    return {"tp": tp, "tn": tn, "fp": fp, "fn": fn, "n": tp + tn + fp + fn, "precision": _ratio(tp, tp + fp),
-            "recall": _ratio(tp, tp + fn), "accuracy": _ratio(tp + tn, tp + tn + fp + fn)}
+    return {
+        "tp": tp,
+        "tn": tn,
+        "fp": fp,
+        "fn": fn,
+        "n": tp + tn + fp + fn,
+        "precision": _ratio(tp, tp + fp),
+        "recall": _ratio(tp, tp + fn),
+        "accuracy": _ratio(tp + tn, tp + tn + fp + fn),
+    }
 
 
-def occupancy_metrics(gt: Sequence[ScoredSpot], det: Sequence[ScoredSpot], min_iou: float = SPOT_MIN_IOU) -> dict:
+def occupancy_metrics(
+    gt: Sequence[ScoredSpot], det: Sequence[ScoredSpot], min_iou: float = SPOT_MIN_IOU
+) -> dict:
     """§12 occupancy scores on the spots matched overall (occupied = positive), overall and per GT type.
     Matched pairs where either side has no occupancy are left out."""
     matches = match_spots([s.polygon for s in gt], [s.polygon for s in det], min_iou)
-    pairs = [(gt[i], det[j]) for i, j, _ in matches if gt[i].occupied is not None and det[j].occupied is not None]
+    pairs = [
+        (gt[i], det[j]) for i, j, _ in matches if gt[i].occupied is not None and det[j].occupied is not None
+    ]
     out = {"overall": _confusion([(bool(g.occupied), bool(d.occupied)) for g, d in pairs]), "per_type": {}}
     for t in SPOT_TYPES:
-        out["per_type"][t] = _confusion([(bool(g.occupied), bool(d.occupied)) for g, d in pairs if g.type == t])
+        out["per_type"][t] = _confusion(
+            [(bool(g.occupied), bool(d.occupied)) for g, d in pairs if g.type == t]
+        )
     return out
 
 
@@ -256,15 +291,21 @@ def localisation_metrics(true_xyyaw, est_xyyaw, t_true=None, t_est=None) -> dict
         inside = (tt >= te[0]) & (tt <= te[-1])
         tr, tt = tr[inside], tt[inside]
         yaw = np.unwrap(es[:, 2])
-        es = np.column_stack([np.interp(tt, te, es[:, 0]), np.interp(tt, te, es[:, 1]), np.interp(tt, te, yaw)])
+        es = np.column_stack(
+            [np.interp(tt, te, es[:, 0]), np.interp(tt, te, es[:, 1]), np.interp(tt, te, yaw)]
+        )
     if len(tr) != len(es):
         raise ValueError(f"trajectories have {len(tr)} and {len(es)} samples; pass times to align them")
     if not len(tr):
         return {"ate_rmse_m": None, "heading_rmse_rad": None, "final_drift_m": None, "n": 0}
     e = np.linalg.norm(es[:, :2] - tr[:, :2], axis=1)
     dyaw = np.angle(np.exp(1j * (es[:, 2] - tr[:, 2])))
-    return {"ate_rmse_m": float(np.sqrt(np.mean(e ** 2))), "heading_rmse_rad": float(np.sqrt(np.mean(dyaw ** 2))),
-            "final_drift_m": float(e[-1]), "n": int(len(e))}
+    return {
+        "ate_rmse_m": float(np.sqrt(np.mean(e**2))),
+        "heading_rmse_rad": float(np.sqrt(np.mean(dyaw**2))),
+        "final_drift_m": float(e[-1]),
+        "n": int(len(e)),
+    }
 
 
 def _point_polyline_distance(pts: np.ndarray, path: np.ndarray, block: int = 2_000_000) -> np.ndarray:
@@ -297,17 +338,25 @@ def control_metrics(speed_ref=None, speed_meas=None, positions=None, path=None) 
         pl = np.asarray(path, float).reshape(-1, 2)
         if len(pl) < 2:
             raise ValueError("the reference path needs at least two points")
-        out["cross_track_rmse_m"] = float(np.sqrt(np.mean(_point_polyline_distance(p, pl) ** 2))) if len(p) else None
+        out["cross_track_rmse_m"] = (
+            float(np.sqrt(np.mean(_point_polyline_distance(p, pl) ** 2))) if len(p) else None
+        )
     return out
 
 
 # --------------------------------------------------------------------------------------- from files
-def score_geometry(map_markings: Sequence, gt_markings: Sequence, map_spots: Sequence[ScoredSpot],
-                   gt_spots: Sequence[ScoredSpot]) -> dict:
+def score_geometry(
+    map_markings: Sequence,
+    gt_markings: Sequence,
+    map_spots: Sequence[ScoredSpot],
+    gt_spots: Sequence[ScoredSpot],
+) -> dict:
     """Markings, spots and occupancy scores from local-metre geometry."""
-    return {"markings": marking_metrics(gt_markings, map_markings),
-            "spots": spot_metrics(gt_spots, map_spots),
-            "occupancy": occupancy_metrics(gt_spots, map_spots)}
+    return {
+        "markings": marking_metrics(gt_markings, map_markings),
+        "spots": spot_metrics(gt_spots, map_spots),
+        "occupancy": occupancy_metrics(gt_spots, map_spots),
+    }
 
 
 def _features_local(path: str | Path, proj_to=None):
@@ -316,14 +365,22 @@ def _features_local(path: str | Path, proj_to=None):
 
     proj, feats = read_collection(Path(path))
     if proj_to is not None and (proj_to.lat0, proj_to.lon0) != (proj.lat0, proj.lon0):
-        feats = [type(f)(f.kind, f.id, proj_to.to_local(proj.to_lonlat(f.geometry)), f.properties) for f in feats]
+        feats = [
+            type(f)(f.kind, f.id, proj_to.to_local(proj.to_lonlat(f.geometry)), f.properties) for f in feats
+        ]
     return proj, feats
 
 
 def _scored_spots(feats) -> list[ScoredSpot]:
-    return [ScoredSpot(f.geometry, str(f.properties["type"]),
-                       None if f.properties.get("occupied") is None else bool(f.properties["occupied"]))
-            for f in feats if f.kind == "spot"]
+    return [
+        ScoredSpot(
+            f.geometry,
+            str(f.properties["type"]),
+            None if f.properties.get("occupied") is None else bool(f.properties["occupied"]),
+        )
+        for f in feats
+        if f.kind == "spot"
+    ]
 
 
 def score_files(map_geojson: str | Path, groundtruth_geojson: str | Path) -> dict:
@@ -332,10 +389,16 @@ def score_files(map_geojson: str | Path, groundtruth_geojson: str | Path) -> dic
     when the origins differ)."""
     gt_proj, gt = _features_local(groundtruth_geojson)
     _, mp = _features_local(map_geojson, gt_proj)
-    out = score_geometry([f.geometry for f in mp if f.kind == "marking"], [f.geometry for f in gt if f.kind == "marking"],
-                         _scored_spots(mp), _scored_spots(gt))
-    out["counts"] = {"map": {k: sum(f.kind == k for f in mp) for k in ("marking", "spot", "vehicle", "path")},
-                     "groundtruth": {k: sum(f.kind == k for f in gt) for k in ("marking", "spot", "vehicle", "path")}}
+    out = score_geometry(
+        [f.geometry for f in mp if f.kind == "marking"],
+        [f.geometry for f in gt if f.kind == "marking"],
+        _scored_spots(mp),
+        _scored_spots(gt),
+    )
+    out["counts"] = {
+        "map": {k: sum(f.kind == k for f in mp) for k in ("marking", "spot", "vehicle", "path")},
+        "groundtruth": {k: sum(f.kind == k for f in gt) for k in ("marking", "spot", "vehicle", "path")},
+    }
     return out
 
 

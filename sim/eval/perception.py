@@ -37,12 +37,14 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+
 import numpy as np
+
 from perception.types import Footprint, LineSegment, SegClass
-from sim.eval.metrics import class_iou, confusion_matrix, marking_metrics
 from sim.eval.frames import EvalSpec, render_frames, view_interior, visible_markings, visible_vehicles
+from sim.eval.metrics import class_iou, confusion_matrix, marking_metrics
 
 
 # ------------------------------------------------------------------------------------------ scoring
@@ -76,9 +78,7 @@ def match_footprints(
     gt: Sequence[Footprint], det: Sequence[Footprint], radius: float
 ) -> list[tuple[Footprint, Footprint]]:
     """Greedy one-to-one matching by centre distance [m] (closest pairs first) within ``radius``."""
-    pairs = sorted(
-        (math.dist(g.center, d.center), i, j) for i, g in enumerate(gt) for j, d in enumerate(det)
-    )
+    pairs = sorted((math.dist(g.center, d.center), i, j) for i, g in enumerate(gt) for j, d in enumerate(det))
     used_g, used_d, out = set(), set(), []
     for dist, i, j in pairs:
         if dist > radius:
@@ -95,8 +95,12 @@ def _stats(xs: Sequence[float], scale: float = 1.0, digits: int = 4) -> dict:
     a = np.asarray(xs, dtype=float) * scale
     if not len(a):
         return {"n": 0, "median": None, "p95": None, "mean": None}
-    return {"n": int(len(a)), "median": round(float(np.median(a)), digits),
-            "p95": round(float(np.percentile(a, 95)), digits), "mean": round(float(np.mean(a)), digits)}
+    return {
+        "n": int(len(a)),
+        "median": round(float(np.median(a)), digits),
+        "p95": round(float(np.percentile(a, 95)), digits),
+        "mean": round(float(np.mean(a)), digits),
+    }
 
 
 @dataclass
@@ -110,8 +114,9 @@ class _VehicleScore:
     length: list = field(default_factory=list)
     width: list = field(default_factory=list)
 
-    def add(self, gt: Sequence[Footprint], all_gt: Sequence[Footprint], det: Sequence[Footprint],
-            radius: float) -> None:
+    def add(
+        self, gt: Sequence[Footprint], all_gt: Sequence[Footprint], det: Sequence[Footprint], radius: float
+    ) -> None:
         self.gt += len(gt)
         self.detections += len(det)
         pairs = match_footprints(gt, det, radius)
@@ -127,11 +132,15 @@ class _VehicleScore:
 
     def result(self) -> dict:
         return {
-            "gt_visible": self.gt, "matched": self.matched, "detections": self.detections,
+            "gt_visible": self.gt,
+            "matched": self.matched,
+            "detections": self.detections,
             "unmatched_detections": self.false,
             "recall": round(self.matched / self.gt, 4) if self.gt else None,
-            "centre_error_m": _stats(self.centre), "heading_error_deg": _stats(self.heading, digits=2),
-            "length_error_m": _stats(self.length), "width_error_m": _stats(self.width),
+            "centre_error_m": _stats(self.centre),
+            "heading_error_deg": _stats(self.heading, digits=2),
+            "length_error_m": _stats(self.length),
+            "width_error_m": _stats(self.width),
         }
 
 
@@ -175,7 +184,8 @@ class _SegScore:
             "status": "ok",
             "iou": iou,
             "lines": {
-                "gt_visible": self.n_gt, "recovered": self.n_rec,
+                "gt_visible": self.n_gt,
+                "recovered": self.n_rec,
                 "recall": round(self.rec_len / self.gt_len, 4) if self.gt_len else None,
                 "recall_count": round(self.n_rec / self.n_gt, 4) if self.n_gt else None,
                 "precision": round(self.near_len / self.map_len, 4) if self.map_len else None,
@@ -252,8 +262,12 @@ def evaluate(spec: EvalSpec, progress: Callable[[int, int], None] | None = None,
         vis, everything = visible_markings(fr, cfg.bev, spec.visible_range, spec.visible_fraction)
         gt_veh = visible_vehicles(fr, spec.visible_range)
         all_veh = [
-            Footprint(tuple(fr.pose.inverse_transform_points(np.asarray(v.center, float)[None])[0]), v.length,
-                      v.width, v.yaw - fr.pose.yaw)
+            Footprint(
+                tuple(fr.pose.inverse_transform_points(np.asarray(v.center, float)[None])[0]),
+                v.length,
+                v.width,
+                v.yaw - fr.pose.yaw,
+            )
             for v in fr.lot.vehicles
         ]
         interior = view_interior(fr, cfg.bev, spec.visible_range)
@@ -285,8 +299,11 @@ def evaluate(spec: EvalSpec, progress: Callable[[int, int], None] | None = None,
         "resolution": resolution,
         "visible_markings": n_vis_lines,
         "visible_vehicles": n_vis_veh,
-        "rules": {"visible_range_m": spec.visible_range, "visible_fraction": spec.visible_fraction,
-                  "footprint_match_radius_m": spec.match_radius},
+        "rules": {
+            "visible_range_m": spec.visible_range,
+            "visible_fraction": spec.visible_fraction,
+            "footprint_match_radius_m": spec.match_radius,
+        },
         "segmenters": {},
         "wall_s": round(time.perf_counter() - t0, 1),
     }

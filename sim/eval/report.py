@@ -26,12 +26,26 @@ def map_png(lot, snap, truth: np.ndarray, dpi: int = 110, max_px: int = 2600) ->
     for s in lot.spots:
         ax.add_patch(MplPolygon(s.polygon, closed=True, fill=False, ec="#777777", lw=0.6, ls="--"))
     for m in lot.markings:
-        ax.plot([m.p0[0], m.p1[0]], [m.p0[1], m.p1[1]], color="#8a8a8a", lw=2.5, solid_capstyle="butt", zorder=1)
+        ax.plot(
+            [m.p0[0], m.p1[0]], [m.p0[1], m.p1[1]], color="#8a8a8a", lw=2.5, solid_capstyle="butt", zorder=1
+        )
     for v in lot.vehicles:
-        ax.add_patch(MplPolygon(v.footprint(), closed=True, fill=True, fc="#555555", ec="none", alpha=0.6, zorder=1))
+        ax.add_patch(
+            MplPolygon(v.footprint(), closed=True, fill=True, fc="#555555", ec="none", alpha=0.6, zorder=1)
+        )
     for sp, occ in zip(snap.spots, snap.occupied):
-        ax.add_patch(MplPolygon(sp.polygon, closed=True, fill=True, fc=("#d9534f" if occ else "#5cb85c"), alpha=0.45,
-                                ec=("#d9534f" if occ else "#5cb85c"), lw=1.0, zorder=2))
+        ax.add_patch(
+            MplPolygon(
+                sp.polygon,
+                closed=True,
+                fill=True,
+                fc=("#d9534f" if occ else "#5cb85c"),
+                alpha=0.45,
+                ec=("#d9534f" if occ else "#5cb85c"),
+                lw=1.0,
+                zorder=2,
+            )
+        )
     for s in snap.segments:
         ax.plot([s.p0[0], s.p1[0]], [s.p0[1], s.p1[1]], color="white", lw=1.2, zorder=3)
     for v in snap.vehicles:
@@ -39,7 +53,15 @@ def map_png(lot, snap, truth: np.ndarray, dpi: int = 110, max_px: int = 2600) ->
     if len(truth):
         ax.plot(truth[:, 1], truth[:, 2], color="#7CFC00", lw=0.9, label="true path", zorder=4)
     if len(snap.path):
-        ax.plot(snap.path[:, 1], snap.path[:, 2], color="#ff9900", lw=0.9, ls="--", label="estimated path", zorder=4)
+        ax.plot(
+            snap.path[:, 1],
+            snap.path[:, 2],
+            color="#ff9900",
+            lw=0.9,
+            ls="--",
+            label="estimated path",
+            zorder=4,
+        )
     ax.set_xlim(x0 - 2, x1 + 2)
     ax.set_ylim(y0 - 2, y1 + 2)
     ax.set_aspect("equal")
@@ -64,26 +86,35 @@ def fmt(x, nd: int = 3) -> str:
 
 
 def spot_table(metrics: dict) -> str:
-    rows = ["| type | TP | FN | FP | precision | recall | F1 |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    rows = [
+        "| type | TP | FN | FP | precision | recall | F1 |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
     sp = metrics.get("spots", {})
     for name in (*SPOT_TYPES, "overall"):
         m = sp.get("overall") if name == "overall" else sp.get("per_type", {}).get(name)
         if not m or (name != "overall" and m.get("tp", 0) + m.get("fn", 0) + m.get("fp", 0) == 0):
             continue
-        rows.append(f"| {name} | {m['tp']} | {m['fn']} | {m['fp']} | {fmt(m['precision'])} | {fmt(m['recall'])} | {fmt(m['f1'])} |")
+        rows.append(
+            f"| {name} | {m['tp']} | {m['fn']} | {m['fp']} | {fmt(m['precision'])} | {fmt(m['recall'])} | {fmt(m['f1'])} |"
+        )
     return "\n".join(rows)
 
 
 def occupancy_table(metrics: dict) -> str:
-    rows = ["| type | TP | TN | FP | FN | precision | recall | accuracy |",
-            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    rows = [
+        "| type | TP | TN | FP | FN | precision | recall | accuracy |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
+    ]
     oc = metrics.get("occupancy", {})
     for name in (*SPOT_TYPES, "overall"):
         m = oc.get("overall") if name == "overall" else oc.get("per_type", {}).get(name)
         if not m or m.get("tp", 0) + m.get("tn", 0) + m.get("fp", 0) + m.get("fn", 0) == 0:
             continue
-        rows.append(f"| {name} | {m['tp']} | {m['tn']} | {m['fp']} | {m['fn']} | {fmt(m['precision'])} | "
-                    f"{fmt(m['recall'])} | {fmt(m['accuracy'])} |")
+        rows.append(
+            f"| {name} | {m['tp']} | {m['tn']} | {m['fp']} | {m['fn']} | {fmt(m['precision'])} | "
+            f"{fmt(m['recall'])} | {fmt(m['accuracy'])} |"
+        )
     return "\n".join(rows)
 
 
@@ -92,8 +123,10 @@ def _dead_reckoning_line(metrics: dict) -> list[str]:
     dr = loc.get("dead_reckoning")
     if not dr:
         return []
-    return [f"Dead reckoning alone (the EKF on odometry and IMU): ATE RMSE {fmt(dr.get('ate_rmse_m'))} m, final drift "
-            f"{fmt(dr.get('final_drift_m'))} m; SLAM is {fmt(loc.get('ate_improvement'), 1)}× better."]
+    return [
+        f"Dead reckoning alone (the EKF on odometry and IMU): ATE RMSE {fmt(dr.get('ate_rmse_m'))} m, final drift "
+        f"{fmt(dr.get('final_drift_m'))} m; SLAM is {fmt(loc.get('ate_improvement'), 1)}× better."
+    ]
 
 
 def report_markdown(scenario, metrics: dict, result) -> str:

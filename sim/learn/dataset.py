@@ -22,9 +22,9 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import cv2
 import numpy as np
@@ -91,8 +91,14 @@ def random_lot_params(rng: np.random.Generator):
 def clearance_check(lot, margin: float = 0.8):
     """``clear(p)``: True when the ground point p (x, y) [m] is at least ``margin`` outside every vehicle
     and structure of ``lot`` (where a robot pose may be sampled)."""
-    boxes = [(np.asarray(v.center, float), v.yaw, v.length / 2 + margin, v.width / 2 + margin) for v in lot.vehicles]
-    boxes += [(np.asarray(s.center, float), s.yaw, s.size[0] / 2 + margin, s.size[1] / 2 + margin) for s in lot.statics]
+    boxes = [
+        (np.asarray(v.center, float), v.yaw, v.length / 2 + margin, v.width / 2 + margin)
+        for v in lot.vehicles
+    ]
+    boxes += [
+        (np.asarray(s.center, float), s.yaw, s.size[0] / 2 + margin, s.size[1] / 2 + margin)
+        for s in lot.statics
+    ]
 
     def clear(p) -> bool:
         for c, yaw, hl, hw in boxes:
@@ -175,10 +181,10 @@ def generate(
 
     from perception.anonymize import Anonymizer, evaluate_boxes
     from robot.config import RobotConfig
-    from sim.world.appearance import AppearanceParams, resolve_appearance
-    from sim.world.lot import generate_lot
     from sim.sensors.camera import CameraSensor
     from sim.sensors.labels import LabelMapper
+    from sim.world.appearance import AppearanceParams, resolve_appearance
+    from sim.world.lot import generate_lot
     from sim.world.mjcf import world_spec
 
     out = Path(out)
@@ -203,7 +209,9 @@ def generate(
     lot_k = 0
     while len(frames) < spec.frames:
         if lot_k >= 10 + 5 * math.ceil(spec.frames / spec.frames_per_lot):
-            raise RuntimeError(f"only {len(frames)} of {spec.frames} frames after {lot_k} lots: no clear robot poses")
+            raise RuntimeError(
+                f"only {len(frames)} of {spec.frames} frames after {lot_k} lots: no clear robot poses"
+            )
         lot_seed = int(root.integers(0, 2**31 - 1))
         rng = np.random.default_rng(lot_seed)
         app_name = spec.appearance if spec.appearance != "mixed" else ("default", "hard")[lot_k % 2]
@@ -221,7 +229,9 @@ def generate(
         mapper = LabelMapper(model)
         try:
             n = min(spec.frames_per_lot, spec.frames - len(frames))
-            views = [(p, cam) for p in _poses(lot, math.ceil(n / len(sensors)), rng, **pose_kw) for cam in sensors]
+            views = [
+                (p, cam) for p in _poses(lot, math.ceil(n / len(sensors)), rng, **pose_kw) for cam in sensors
+            ]
             for (x, y, yaw), cam in views[:n]:
                 data.qpos[qa : qa + 3] = (x, y, data.qpos[qa + 2])
                 data.qpos[qa + 3 : qa + 7] = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
@@ -258,14 +268,20 @@ def generate(
                 )
                 if progress is not None:
                     progress(len(frames), spec.frames)
-            _write_meta(out, spec, cam_cfgs, frames, lot_k, (plate_tp, plate_fp, plate_fn), covered, complete=False)
+            _write_meta(
+                out, spec, cam_cfgs, frames, lot_k, (plate_tp, plate_fp, plate_fn), covered, complete=False
+            )
         finally:
             for cam in sensors:
                 cam.close()
-    return _write_meta(out, spec, cam_cfgs, frames, lot_k, (plate_tp, plate_fp, plate_fn), covered, complete=True)
+    return _write_meta(
+        out, spec, cam_cfgs, frames, lot_k, (plate_tp, plate_fp, plate_fn), covered, complete=True
+    )
 
 
-def _write_meta(out: Path, spec: DatasetSpec, cam_cfgs, frames, lots, plate_counts, covered, complete: bool) -> dict:
+def _write_meta(
+    out: Path, spec: DatasetSpec, cam_cfgs, frames, lots, plate_counts, covered, complete: bool
+) -> dict:
     """meta.json, rewritten atomically after every lot (``complete`` false until the last frame), so an
     interrupted run leaves a usable dataset of the frames written so far."""
     cam_cfg = cam_cfgs[0]
@@ -278,14 +294,29 @@ def _write_meta(out: Path, spec: DatasetSpec, cam_cfgs, frames, lots, plate_coun
     meta = {
         "complete": complete,
         "frames": frames,
-        "spec": {"frames": spec.frames, "appearance": spec.appearance, "size": spec.size, "seed": spec.seed,
-                 "frames_per_lot": spec.frames_per_lot, "cameras": spec.cameras},
-        "camera": {"name": cam_cfg.name, "width": cam_cfg.width, "height": cam_cfg.height, "hfov_deg": cam_cfg.hfov_deg},
+        "spec": {
+            "frames": spec.frames,
+            "appearance": spec.appearance,
+            "size": spec.size,
+            "seed": spec.seed,
+            "frames_per_lot": spec.frames_per_lot,
+            "cameras": spec.cameras,
+        },
+        "camera": {
+            "name": cam_cfg.name,
+            "width": cam_cfg.width,
+            "height": cam_cfg.height,
+            "hfov_deg": cam_cfg.hfov_deg,
+        },
         "cameras": [c.name for c in cam_cfgs],
         "lots": lots,
-        "class_share": {c.name: float(counts[c] / max(1, counts.sum())) for c in SegClass} if complete else None,
+        "class_share": {c.name: float(counts[c] / max(1, counts.sum())) for c in SegClass}
+        if complete
+        else None,
         "plate_detector": {
-            "tp": tp, "fp": fp, "fn": fn,
+            "tp": tp,
+            "fp": fp,
+            "fn": fn,
             "recall": tp / (tp + fn) if tp + fn else None,
             "precision": tp / (tp + fp) if tp + fp else None,
             "mean_covered": float(np.mean(covered)) if covered else None,

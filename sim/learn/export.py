@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+
 import numpy as np
+
 from perception.types import SegClass
-from sim.learn.nets import CHANNELS, FAST_CHANNELS, QUARTER_CHANNELS, QUARTER_HIDDEN, _torch
 from sim.eval.metrics import class_iou, confusion_matrix
 from sim.learn.dataset import load_dataset
+from sim.learn.nets import CHANNELS, FAST_CHANNELS, QUARTER_CHANNELS, QUARTER_HIDDEN, _torch
 
 
 def export_onnx(model, out: Path, size: tuple[int, int]) -> None:
@@ -40,7 +42,9 @@ def export_onnx(model, out: Path, size: tuple[int, int]) -> None:
         ref = model(dummy).numpy()[0]
     got = seg._sess.run(["logits"], {"image": dummy.numpy()})[0][0]
     if not np.allclose(ref, got, atol=1e-3, rtol=1e-3):
-        raise RuntimeError(f"{out}: exported ONNX disagrees with torch (max |diff| {np.abs(ref - got).max():.3g})")
+        raise RuntimeError(
+            f"{out}: exported ONNX disagrees with torch (max |diff| {np.abs(ref - got).max():.3g})"
+        )
     tmp.replace(out)
 
 
@@ -58,7 +62,7 @@ def evaluate_onnx(model_path: Path, folder: Path, threads: int = 1) -> dict:
     from perception.cnn import OnnxSegmenter
 
     seg = OnnxSegmenter(model_path, threads=threads)
-    imgs, labs, meta = load_dataset(folder)
+    imgs, labs, _meta = load_dataset(folder)
     cm = np.zeros((len(SegClass),) * 2, dtype=np.int64)
     times = []
     for img, lab in zip(imgs, labs):
@@ -66,7 +70,12 @@ def evaluate_onnx(model_path: Path, folder: Path, threads: int = 1) -> dict:
         pred = seg.segment(img)
         times.append(time.perf_counter() - t)
         cm += confusion_matrix(pred, lab)
-    return {"iou": class_iou(cm), "ms": 1000.0 * float(np.median(times)), "frames": len(imgs), "size": list(imgs.shape[2:0:-1])}
+    return {
+        "iou": class_iou(cm),
+        "ms": 1000.0 * float(np.median(times)),
+        "frames": len(imgs),
+        "size": list(imgs.shape[2:0:-1]),
+    }
 
 
 def write_model_card(path: Path, summary: dict, evals: dict[str, dict]) -> None:
@@ -88,17 +97,23 @@ def write_model_card(path: Path, summary: dict, evals: dict[str, dict]) -> None:
         "",
         "## Model",
         "",
-        (f"- v3 (`fast`): U-Net at 1/2…1/16 of the input, channels {list(FAST_CHANNELS)}, 2×2 stride-2 first conv,"
-         f" additive skips, sub-pixel 2×2 transposed-conv head (`sim.learn.train.build_fast_model`);"
-         f" {summary['params']:,} parameters, file {size_kb:.0f} KiB"
-         if summary["config"].get("arch") == "fast" else
-         f"- v4 (`quarter`): U-Net at 1/4…1/32 of the input, channels {list(QUARTER_CHANNELS)}, 4×4 stride-4 first"
-         f" conv, additive skips, {QUARTER_HIDDEN}-channel 1×1 layer and sub-pixel 4×4 transposed-conv head"
-         f" (`sim.learn.train.build_quarter_model`); {summary['params']:,} parameters, file {size_kb:.0f} KiB"
-         if summary["config"].get("arch") == "quarter" else
-         f"- small U-Net, channels {list(CHANNELS)}, {summary['params']:,} parameters, file {size_kb:.0f} KiB"
-         + (f"; v2: runs at half the input resolution (6×6 stride-2 first conv, sub-pixel 2×2 transposed-conv"
-            f" head, {summary['config']['refine']}-channel correction branch)" if summary["config"].get("refine", 0) > 0 else "")),
+        (
+            f"- v3 (`fast`): U-Net at 1/2…1/16 of the input, channels {list(FAST_CHANNELS)}, 2×2 stride-2 first conv,"
+            f" additive skips, sub-pixel 2×2 transposed-conv head (`sim.learn.train.build_fast_model`);"
+            f" {summary['params']:,} parameters, file {size_kb:.0f} KiB"
+            if summary["config"].get("arch") == "fast"
+            else f"- v4 (`quarter`): U-Net at 1/4…1/32 of the input, channels {list(QUARTER_CHANNELS)}, 4×4 stride-4 first"
+            f" conv, additive skips, {QUARTER_HIDDEN}-channel 1×1 layer and sub-pixel 4×4 transposed-conv head"
+            f" (`sim.learn.train.build_quarter_model`); {summary['params']:,} parameters, file {size_kb:.0f} KiB"
+            if summary["config"].get("arch") == "quarter"
+            else f"- small U-Net, channels {list(CHANNELS)}, {summary['params']:,} parameters, file {size_kb:.0f} KiB"
+            + (
+                f"; v2: runs at half the input resolution (6×6 stride-2 first conv, sub-pixel 2×2 transposed-conv"
+                f" head, {summary['config']['refine']}-channel correction branch)"
+                if summary["config"].get("refine", 0) > 0
+                else ""
+            )
+        ),
         "",
         "## Data",
         "",

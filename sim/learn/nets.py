@@ -4,9 +4,10 @@ loading weights back from an exported ``.onnx`` file."""
 from __future__ import annotations
 
 from pathlib import Path
-import numpy as np
-from perception.types import SegClass
 
+import numpy as np
+
+from perception.types import SegClass
 
 TORCH_HINT = 'torch is needed for training: pip install "spr-twin[train]" (torch==2.13.0, CPU)'
 
@@ -26,7 +27,11 @@ QUARTER_CHANNELS = (16, 32, 48, 64)
 QUARTER_HIDDEN = 32
 
 
-ARCHS = ("unet", "fast", "quarter")  # v3 ("fast") channels at 1/2…1/16 of the input, v4 ("quarter") at 1/4…1/32
+ARCHS = (
+    "unet",
+    "fast",
+    "quarter",
+)  # v3 ("fast") channels at 1/2…1/16 of the input, v4 ("quarter") at 1/4…1/32
 
 
 _FAST_MULTIPLE = {"fast": 16, "quarter": 32}  # H, W of the fast-family nets must be multiples of these
@@ -44,7 +49,9 @@ def _block(torch, cin: int, cout: int, bn: bool = False):
     """3×3 conv (+ batch-norm) + ReLU."""
     nn = torch.nn
     if bn:
-        return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+        return nn.Sequential(
+            nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)
+        )
     return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.ReLU(inplace=True))
 
 
@@ -79,7 +86,11 @@ def build_model(channels: tuple[int, ...] = CHANNELS, refine: int = REFINE):
             c1, c2, c3, c4 = channels
             self.register_buffer("mean", torch.tensor([0.45, 0.45, 0.45]).view(1, 3, 1, 1))
             self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1))
-            first = block(3, c1) if bn else nn.Sequential(nn.Conv2d(3, c1, 6, stride=2, padding=2), nn.ReLU(inplace=True))
+            first = (
+                block(3, c1)
+                if bn
+                else nn.Sequential(nn.Conv2d(3, c1, 6, stride=2, padding=2), nn.ReLU(inplace=True))
+            )
             self.e1 = nn.Sequential(first, block(c1, c1))
             self.e2 = nn.Sequential(block(c1, c2), block(c2, c2))
             self.e3 = nn.Sequential(block(c2, c3), block(c3, c3))
@@ -111,7 +122,7 @@ def build_model(channels: tuple[int, ...] = CHANNELS, refine: int = REFINE):
     model = SmallUNet()
     if not bn:
         with torch.no_grad():
-            model.head.weight[channels[0]:].zero_()
+            model.head.weight[channels[0] :].zero_()
     return model
 
 
@@ -210,8 +221,11 @@ def load_v1_weights(model, onnx_path: Path) -> None:
     g = onnx.load(str(onnx_path)).graph
     init = {i.name: numpy_helper.to_array(i) for i in g.initializer}
     convs = [n for n in g.node if n.op_type == "Conv"]
-    mods = [m for name, m in model.named_modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.ConvTranspose2d))
-            and name not in ("rf", "rx")]
+    mods = [
+        m
+        for name, m in model.named_modules()
+        if isinstance(m, (torch.nn.Conv2d, torch.nn.ConvTranspose2d)) and name not in ("rf", "rx")
+    ]
     if len(convs) != len(mods):
         raise ValueError(f"{onnx_path}: {len(convs)} convs, the model has {len(mods)}")
     with torch.no_grad():
@@ -224,6 +238,8 @@ def load_v1_weights(model, onnx_path: Path) -> None:
                 full[: w.shape[1]] = np.repeat(np.repeat(w.transpose(1, 0, 2, 3), 2, axis=2), 2, axis=3)
                 w = full
             if tuple(w.shape) != tuple(m.weight.shape):
-                raise ValueError(f"{onnx_path}: conv {node.input[1]} is {w.shape}, expected {tuple(m.weight.shape)}")
+                raise ValueError(
+                    f"{onnx_path}: conv {node.input[1]} is {w.shape}, expected {tuple(m.weight.shape)}"
+                )
             m.weight.copy_(torch.from_numpy(np.ascontiguousarray(w, dtype=np.float32)))
             m.bias.copy_(torch.from_numpy(np.ascontiguousarray(b, dtype=np.float32)))

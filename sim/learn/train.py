@@ -32,11 +32,23 @@ import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+
 import numpy as np
+
 from perception.types import SegClass
 from sim.eval.metrics import class_iou, confusion_matrix
 from sim.learn.export import _fmt_iou, export_onnx
-from sim.learn.nets import ARCHS, REFINE, _FAST_MULTIPLE, _torch, build_fast_model, build_model, build_quarter_model, load_onnx_weights, load_v1_weights
+from sim.learn.nets import (
+    _FAST_MULTIPLE,
+    ARCHS,
+    REFINE,
+    _torch,
+    build_fast_model,
+    build_model,
+    build_quarter_model,
+    load_onnx_weights,
+    load_v1_weights,
+)
 
 
 @dataclass(frozen=True)
@@ -110,12 +122,16 @@ class _FramePool:
                 size = (bgr.shape[1], bgr.shape[0])
                 if self.size is None:
                     if size[0] % self.multiple or size[1] % self.multiple:
-                        raise ValueError(f"{folder}: frame size {size[0]}x{size[1]} must be a multiple of {self.multiple}")
+                        raise ValueError(
+                            f"{folder}: frame size {size[0]}x{size[1]} must be a multiple of {self.multiple}"
+                        )
                     self.size = size
                 elif size != self.size:
                     raise ValueError(f"{folder}: frame size {size} differs from {self.size}")
                 self.seen[fi].add(f["image"])
-                (self.val_idx if self.every and k % self.every == self.every - 1 else self.train_idx).append(len(self._img))
+                (self.val_idx if self.every and k % self.every == self.every - 1 else self.train_idx).append(
+                    len(self._img)
+                )
                 self._img.append(bgr[:, :, ::-1].copy())
                 self._lab.append(lab)
                 self.appearances.add(f.get("appearance", "?"))
@@ -152,7 +168,9 @@ def _augment(img, lab, rng: np.random.Generator, crop: tuple[int, int], multiple
     mean = x.mean(axis=(1, 2, 3), keepdims=True)
     contrast = rng.uniform(0.7, 1.3, (n, 1, 1, 1)).astype(np.float32)
     x = ((x - mean) * contrast + mean) * gain * tint + bias
-    x += rng.normal(0.0, 0.01, x.shape).astype(np.float32) * rng.uniform(0, 2, (n, 1, 1, 1)).astype(np.float32)
+    x += rng.normal(0.0, 0.01, x.shape).astype(np.float32) * rng.uniform(0, 2, (n, 1, 1, 1)).astype(
+        np.float32
+    )
     return np.clip(x, 0.0, 1.0).transpose(0, 3, 1, 2).copy(), y.copy()
 
 
@@ -179,9 +197,13 @@ def train(
     pool.refresh()
     if not pool.train_idx:
         raise ValueError(f"{', '.join(map(str, folders))}: no training frames")
-    log(f"training on {len(pool.train_idx)} frames ({pool.size[0]}x{pool.size[1]}), validating on {len(pool.val_idx)}")
+    log(
+        f"training on {len(pool.train_idx)} frames ({pool.size[0]}x{pool.size[1]}), validating on {len(pool.val_idx)}"
+    )
 
-    model = {"fast": build_fast_model, "quarter": build_quarter_model}.get(cfg.arch, lambda: build_model(refine=cfg.refine))()
+    model = {"fast": build_fast_model, "quarter": build_quarter_model}.get(
+        cfg.arch, lambda: build_model(refine=cfg.refine)
+    )()
     if cfg.init:
         if load_onnx_weights(model, Path(cfg.init)):
             log(f"continuing from {cfg.init}")
@@ -201,7 +223,9 @@ def train(
             log(f"step {step}: now {len(pool.train_idx)} training frames")
         # schedule on the larger of step and time progress: warm-up, then cosine to 2 % of lr
         prog = max(step / cfg.max_steps, (time.monotonic() - t0) / cfg.budget_s)
-        lr = cfg.lr * (prog / 0.05 if prog < 0.05 else 0.02 + 0.98 * 0.5 * (1 + np.cos(np.pi * (prog - 0.05) / 0.95)))
+        lr = cfg.lr * (
+            prog / 0.05 if prog < 0.05 else 0.02 + 0.98 * 0.5 * (1 + np.cos(np.pi * (prog - 0.05) / 0.95))
+        )
         for g in opt.param_groups:
             g["lr"] = lr
         b = rng.choice(pool.train_idx, size=cfg.batch, replace=len(pool.train_idx) < cfg.batch)

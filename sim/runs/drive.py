@@ -2,8 +2,8 @@
 steering loops on the HAL, the true trajectory as CSV and a plot (``spr drive``)."""
 
 from __future__ import annotations
-from pathlib import Path
 
+from pathlib import Path
 
 COLUMNS = (
     "t",
@@ -29,7 +29,9 @@ RECORD_PERIOD = 0.02
 """[s] one trajectory row every 20 ms of sim time."""
 
 
-def run_drive(cfg, speed: float, steer: float, seconds: float, seed: int = 0, physics_dt: float = 0.002, progress=None):
+def run_drive(
+    cfg, speed: float, steer: float, seconds: float, seed: int = 0, physics_dt: float = 0.002, progress=None
+):
     """Drive for ``seconds`` [s] at set-points speed [m/s], steer [rad]; return the rows (tuples, COLUMNS)."""
     import numpy as np
 

@@ -52,18 +52,27 @@ def stack_config_for(scenario: Scenario) -> StackConfig:
     stack = scenario.stack
     p = stack.patrol
     follower = p.follower.model_copy(update={"v_max": scenario.patrol.speed})
-    return stack.model_copy(update={"patrol": p.model_copy(update={"laps": scenario.patrol.laps, "follower": follower})})
+    return stack.model_copy(
+        update={"patrol": p.model_copy(update={"laps": scenario.patrol.laps, "follower": follower})}
+    )
 
 
-def simulate(scenario: Scenario, recorder=None, progress=None, frame_hook=None, lot=None, seed_offset=None,
-             after_step=None) -> RunResult:
+def simulate(
+    scenario: Scenario,
+    recorder=None,
+    progress=None,
+    frame_hook=None,
+    lot=None,
+    seed_offset=None,
+    after_step=None,
+) -> RunResult:
     """Run the patrol; ``progress(fraction, sim_t)`` is called now and then; ``frame_hook(frame)``, if
     given, sees every SensorFrame the stack gets (``spr record`` writes them to a log);
     ``after_step(frame, stack)`` runs after each stack tick. ``lot``: patrol this lot (e.g. one patrol of
     a timeline) instead of the scenario's; ``seed_offset`` gives its sensors their own noise."""
     from sim.backend import SimRobot
-    from sim.world.build import build_world
     from sim.sensors.factory import make_sensors
+    from sim.world.build import build_world
 
     rec = recorder or NullRecorder()
     if lot is None:
@@ -79,11 +88,19 @@ def simulate(scenario: Scenario, recorder=None, progress=None, frame_hook=None, 
     noise_seed = [scenario.seed, 7] + ([] if seed_offset is None else [seed_offset])
     backend_rng, sensor_rng = np.random.default_rng(noise_seed).spawn(2)
     sensors = make_sensors(model, cfg, sensor_rng)
-    robot = SimRobot(model, cfg, backend_rng, origin=(scenario.origin.lat, scenario.origin.lon),
-                     physics_dt=PHYSICS_DT, sensors=sensors)
+    robot = SimRobot(
+        model,
+        cfg,
+        backend_rng,
+        origin=(scenario.origin.lat, scenario.origin.lon),
+        physics_dt=PHYSICS_DT,
+        sensors=sensors,
+    )
     substeps(CONTROL_DT, robot.physics_dt, "control period")
     robot.set_pose(lot.start)
-    stack = Stack(cfg, stack_config_for(scenario), lot.route, (scenario.origin.lat, scenario.origin.lon), lot.start, rec)
+    stack = Stack(
+        cfg, stack_config_for(scenario), lot.route, (scenario.origin.lat, scenario.origin.lon), lot.start, rec
+    )
     truth: list[tuple[float, float, float, float, float]] = []
     wall0 = time.perf_counter()
     physics = 0.0
@@ -152,8 +169,8 @@ def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:
 
 def run(sc: Scenario, out: str | Path, rerun: str | Path | None = None, progress=None) -> RunResult:
     """Run and write every output of DESIGN.md §11 into ``out`` (atomically)."""
-    from sim.world.groundtruth import groundtruth_text
     from sim.eval.report import map_png, report_markdown
+    from sim.world.groundtruth import groundtruth_text
 
     out = check_output_dir(out)
     proj = LocalProjection(sc.origin.lat, sc.origin.lon)

@@ -13,6 +13,7 @@ received is written with :class:`robot.logwriter.LogWriter`. Beside the log go
 motion, so with deterministic perception and mapping the replayed map equals the recorded one."""
 
 from __future__ import annotations
+
 import math
 from pathlib import Path
 
@@ -30,14 +31,18 @@ def run_config_text(sc, lot) -> str:
     from sim.runs.patrol import CONTROL_DT, stack_config_for
 
     cfg = RobotRunConfig(
-        name=sc.name, robot=sc.robot, stack=stack_config_for(sc),
+        name=sc.name,
+        robot=sc.robot,
+        stack=stack_config_for(sc),
         origin=OriginConfig(lat=sc.origin.lat, lon=sc.origin.lon),
         route=RouteConfig(waypoints=tuple((float(x), float(y)) for x, y in lot.route)),
         start=StartPose(x=lot.start.x, y=lot.start.y, yaw_deg=math.degrees(lot.start.yaw)),
         control_dt=CONTROL_DT,
     )
-    head = f"# written by spr record from scenario {sc.name!r} (seed {sc.seed}); replay with\n" \
-           f"# spr robot run --config THIS --backend replay --log LOG\n"
+    head = (
+        f"# written by spr record from scenario {sc.name!r} (seed {sc.seed}); replay with\n"
+        f"# spr robot run --config THIS --backend replay --log LOG\n"
+    )
     return head + dump_toml(cfg)
 
 
@@ -46,8 +51,8 @@ def record(sc, log: Path, fmt: str = "mcap", progress=None) -> dict:
     from mapping import geojson
     from mapping.geo import LocalProjection
     from robot.logwriter import LogWriter
-    from sim.runs.outputs import atomic_write_text
     from robot.stack import map_collection
+    from sim.runs.outputs import atomic_write_text
     from sim.runs.patrol import simulate
 
     log = Path(log)
@@ -75,5 +80,10 @@ def record(sc, log: Path, fmt: str = "mcap", progress=None) -> dict:
     proj = LocalProjection(sc.origin.lat, sc.origin.lon)
     atomic_write_text(sidecar(log, "robot.toml"), run_config_text(sc, result.lot))
     atomic_write_text(sidecar(log, "map.geojson"), geojson.dumps(map_collection(result.snapshot, proj)))
-    return {"frames": frames, "sim_time": result.sim_time, "wall_time": result.wall_time,
-            "spots": len(result.snapshot.spots), "segments": len(result.snapshot.segments)}
+    return {
+        "frames": frames,
+        "sim_time": result.sim_time,
+        "wall_time": result.wall_time,
+        "spots": len(result.snapshot.spots),
+        "segments": len(result.snapshot.segments),
+    }

@@ -4,6 +4,7 @@ from ``robot.toml`` (:mod:`robot.runner`), runs it and writes ``map.geojson`` an
 robot-side modules are imported (no MuJoCo)."""
 
 from __future__ import annotations
+
 from pathlib import Path
 
 
@@ -21,17 +22,25 @@ def check_config(config: Path) -> str:
     return f"route of {len(route)} points; devices: {', '.join(devices) or 'none'}"
 
 
-def run_robot(config: Path, backend: str, log: Path | None, record: Path | None, record_format: str,
-              out: Path, duration: float | None, realtime: bool = False, progress=None) -> dict:
+def run_robot(
+    config: Path,
+    backend: str,
+    log: Path | None,
+    record: Path | None,
+    record_format: str,
+    out: Path,
+    duration: float | None,
+    realtime: bool = False,
+    progress=None,
+) -> dict:
     """Build the backend and the stack from ``config``, run, write ``out``/map.geojson and run.json."""
     import json
 
     from mapping import geojson
     from mapping.geo import LocalProjection
     from robot.runner import TickReplay, load_route, load_run_config, replay_config, run_stack
-    from robot.stack import Stack
+    from robot.stack import Stack, map_collection
     from sim.runs.outputs import atomic_write_text, output_dir
-    from robot.stack import map_collection
 
     cfg = load_run_config(config)
     route = load_route(cfg, Path(config).parent)
@@ -52,8 +61,14 @@ def run_robot(config: Path, backend: str, log: Path | None, record: Path | None,
 
         writer = LogWriter(record, record_format)
     try:
-        res = run_stack(robot, stack, cfg.control_dt, cfg.duration_s if duration is None else duration,
-                        frame_hook=None if writer is None else writer.write_frame, progress=progress)
+        res = run_stack(
+            robot,
+            stack,
+            cfg.control_dt,
+            cfg.duration_s if duration is None else duration,
+            frame_hook=None if writer is None else writer.write_frame,
+            progress=progress,
+        )
     finally:
         robot.close()
         if writer is not None:
@@ -64,10 +79,18 @@ def run_robot(config: Path, backend: str, log: Path | None, record: Path | None,
     faults = [list(f) for f in snap.faults] + [list(f) for f in device_faults]
     if backend == "replay":
         faults += [[0.0, "replay", w] for w in robot.inner.warnings]
-    summary = {"backend": backend, "ticks": res.ticks, "time_s": res.sim_time, "stopped_by": res.stopped_by,
-               "patrol_completed": bool(stack.done), "spots": len(snap.spots), "segments": len(snap.segments),
-               "perception_frames": stack.perception_frames, "faults": faults,
-               "timing_s": stack.timing.seconds}
+    summary = {
+        "backend": backend,
+        "ticks": res.ticks,
+        "time_s": res.sim_time,
+        "stopped_by": res.stopped_by,
+        "patrol_completed": bool(stack.done),
+        "spots": len(snap.spots),
+        "segments": len(snap.segments),
+        "perception_frames": stack.perception_frames,
+        "faults": faults,
+        "timing_s": stack.timing.seconds,
+    }
     with output_dir(out) as tmp:
         atomic_write_text(tmp / "map.geojson", geojson.dumps(map_collection(snap, proj)))
         atomic_write_text(tmp / "run.json", json.dumps(summary, indent=2, default=str) + "\n")

@@ -203,7 +203,7 @@ class CameraSensor:
         )
         if np.abs(pos - model.cam_pos[self.cam_id]).max() > 1e-6 or same_q > 1e-6:
             warnings.warn(
-                f"camera {self.camera_name}: model pose differs from the configured mount {self.mount}"
+                f"camera {self.camera_name}: model pose differs from the configured mount {self.mount}", stacklevel=2
             )
 
     # ------------------------------------------------------------------ rendering

@@ -75,8 +75,15 @@ class PlanarRayCaster:
     MAX_PASSES = 4  # robot geoms a single ray may pass through
 
     def __init__(
-        self, model: mujoco.MjModel, site: str, angle_min: float, increment: float, n: int, cutoff: float,
-        ignore_geom: np.ndarray | None = None, normals: bool = True,
+        self,
+        model: mujoco.MjModel,
+        site: str,
+        angle_min: float,
+        increment: float,
+        n: int,
+        cutoff: float,
+        ignore_geom: np.ndarray | None = None,
+        normals: bool = True,
     ):
         self.site_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site)
         if self.site_id < 0:
@@ -172,8 +179,14 @@ class LidarSensor:
         self.mount = cfg.mount.to_mount()
         self.angle_min, self.angle_increment, n = beam_angles(cfg.fov_deg, cfg.resolution_deg)
         self.caster = PlanarRayCaster(
-            model, site, self.angle_min, self.angle_increment, n, cfg.range_max,
-            ignore_geom=marking_geoms(model), normals=False,
+            model,
+            site,
+            self.angle_min,
+            self.angle_increment,
+            n,
+            cfg.range_max,
+            ignore_geom=marking_geoms(model),
+            normals=False,
         )
 
     def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> LaserScan:

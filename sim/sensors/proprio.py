@@ -47,7 +47,9 @@ class DriveEncoderSim:
 
     field = "drive"
 
-    def __init__(self, model: mujoco.MjModel, cfg: RobotConfig, rng: np.random.Generator, telemetry: DriveTelemetry):
+    def __init__(
+        self, model: mujoco.MjModel, cfg: RobotConfig, rng: np.random.Generator, telemetry: DriveTelemetry
+    ):
         self.name = "drive_encoder"
         self.period = 1.0 / cfg.sensors.encoders.rate_hz
         self.cpr = int(cfg.drive.encoder_counts_per_rev)
@@ -122,9 +124,19 @@ class ImuSim:
 
     def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> ImuReading:
         c = self.cfg
-        g = data.sensordata[self._gyro : self._gyro + 3] + self.gyro_bias + self._rng.normal(0.0, 1.0, 3) * c.gyro_noise_std
-        a = data.sensordata[self._accel : self._accel + 3] + self.accel_bias + self._rng.normal(0.0, 1.0, 3) * c.accel_noise_std
-        return ImuReading(stamp=stamp, gyro=tuple(float(x) for x in g), accel=tuple(float(x) for x in a), mount=self.mount)
+        g = (
+            data.sensordata[self._gyro : self._gyro + 3]
+            + self.gyro_bias
+            + self._rng.normal(0.0, 1.0, 3) * c.gyro_noise_std
+        )
+        a = (
+            data.sensordata[self._accel : self._accel + 3]
+            + self.accel_bias
+            + self._rng.normal(0.0, 1.0, 3) * c.accel_noise_std
+        )
+        return ImuReading(
+            stamp=stamp, gyro=tuple(float(x) for x in g), accel=tuple(float(x) for x in a), mount=self.mount
+        )
 
     def close(self) -> None:
         pass
@@ -135,7 +147,9 @@ class GnssSim:
 
     field = "gnss"
 
-    def __init__(self, model: mujoco.MjModel, cfg: RobotConfig, rng: np.random.Generator, origin: tuple[float, float]):
+    def __init__(
+        self, model: mujoco.MjModel, cfg: RobotConfig, rng: np.random.Generator, origin: tuple[float, float]
+    ):
         c = cfg.sensors.gnss
         self.name = "gnss"
         self.period = 1.0 / c.rate_hz
@@ -152,7 +166,9 @@ class GnssSim:
     def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> GnssFix | None:
         c = self.cfg
         # the bias wanders whether or not a fix comes out; draws happen in a fixed order (determinism)
-        self.bias = self._phi * self.bias + math.sqrt(1.0 - self._phi**2) * c.bias_std * self._rng.normal(0.0, 1.0, 2)
+        self.bias = self._phi * self.bias + math.sqrt(1.0 - self._phi**2) * c.bias_std * self._rng.normal(
+            0.0, 1.0, 2
+        )
         noise = self._rng.normal(0.0, 1.0, 2) * c.noise_std
         jump = np.zeros(2)
         if c.multipath_prob > 0.0 and self._rng.random() < c.multipath_prob:
@@ -164,7 +180,9 @@ class GnssSim:
         xy = p[:2] + self.bias + noise + jump
         lon, lat = self.projection.to_lonlat(xy)[0]
         std = math.hypot(c.noise_std, c.bias_std)
-        return GnssFix(stamp=stamp, lat=float(lat), lon=float(lon), alt=float(p[2]), std_m=max(std, 0.01), quality=1)
+        return GnssFix(
+            stamp=stamp, lat=float(lat), lon=float(lon), alt=float(p[2]), std_m=max(std, 0.01), quality=1
+        )
 
     def close(self) -> None:
         pass

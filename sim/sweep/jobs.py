@@ -20,8 +20,9 @@ import importlib
 import math
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from robot.config import ConfigError
 
@@ -29,10 +30,24 @@ JobFn = Callable[[Any, dict, Path], dict]
 """``fn(scenario: sim.scenario.Scenario, options: dict, run_dir: Path) -> metrics (nested dict)``."""
 
 DEFAULT_METRICS = {
-    "run": ["markings.recall", "markings.precision", "spots.overall.f1", "occupancy.overall.accuracy",
-            "localisation.stack.ate_rmse_m", "control.cross_track_rmse_m", "run.real_time_factor"],
+    "run": [
+        "markings.recall",
+        "markings.precision",
+        "spots.overall.f1",
+        "occupancy.overall.accuracy",
+        "localisation.stack.ate_rmse_m",
+        "control.cross_track_rmse_m",
+        "run.real_time_factor",
+    ],
     "drive": ["drive.x_m", "drive.y_m", "drive.yaw_rad", "drive.distance_m", "drive.mean_speed_mps"],
-    "tune": ["tune.cost", "tune.rise_time", "tune.overshoot_pct", "tune.settling_time", "tune.rmse", "tune.effort"],
+    "tune": [
+        "tune.cost",
+        "tune.rise_time",
+        "tune.overshoot_pct",
+        "tune.settling_time",
+        "tune.rmse",
+        "tune.effort",
+    ],
 }
 
 
@@ -56,13 +71,27 @@ def job_drive(scenario, options: dict, run_dir: Path) -> dict:
 
     seconds = float(options.get("seconds", 2.0))
     steer = math.radians(float(options.get("steer_deg", 0.0)))
-    rows = run_drive(scenario.robot, scenario.patrol.speed, steer, seconds, seed=scenario.seed,
-                     physics_dt=float(options.get("physics_dt", 0.002)))
+    rows = run_drive(
+        scenario.robot,
+        scenario.patrol.speed,
+        steer,
+        seconds,
+        seed=scenario.seed,
+        physics_dt=float(options.get("physics_dt", 0.002)),
+    )
     xs = [r[1] for r in rows]
     ys = [r[2] for r in rows]
     dist = sum(math.hypot(x1 - x0, y1 - y0) for x0, y0, x1, y1 in zip(xs, ys, xs[1:], ys[1:]))
-    return {"drive": {"x_m": xs[-1], "y_m": ys[-1], "yaw_rad": rows[-1][3], "distance_m": dist,
-                      "mean_speed_mps": dist / seconds if seconds > 0 else math.nan, "final_speed_mps": rows[-1][4]}}
+    return {
+        "drive": {
+            "x_m": xs[-1],
+            "y_m": ys[-1],
+            "yaw_rad": rows[-1][3],
+            "distance_m": dist,
+            "mean_speed_mps": dist / seconds if seconds > 0 else math.nan,
+            "final_speed_mps": rows[-1][4],
+        }
+    }
 
 
 def job_tune(scenario, options: dict, run_dir: Path) -> dict:
@@ -71,7 +100,9 @@ def job_tune(scenario, options: dict, run_dir: Path) -> dict:
     loop = options.get("loop", "speed")
     cfg = scenario.robot
     gains = getattr(cfg.control, loop)
-    score, _trace = evaluate(cfg, loop, gains, plan_for(loop, bool(options.get("short", False))), seed=scenario.seed)
+    score, _trace = evaluate(
+        cfg, loop, gains, plan_for(loop, bool(options.get("short", False))), seed=scenario.seed
+    )
     return {"tune": {**score.row(), "failed": bool(score.failed)}}
 
 
@@ -97,7 +128,9 @@ def check_job(name: str, source: str) -> None:
     if name in BUILTIN:
         return
     if ":" not in name:
-        raise ConfigError(f"{source}: job: unknown job {name!r} (expected {', '.join(BUILTIN)} or package.module:function)")
+        raise ConfigError(
+            f"{source}: job: unknown job {name!r} (expected {', '.join(BUILTIN)} or package.module:function)"
+        )
     try:
         resolve_job(name)
     except (ImportError, AttributeError, TypeError) as err:
@@ -129,8 +162,15 @@ def execute(task: dict) -> dict:
     from sim.scenario import Scenario
 
     t0, c0 = time.perf_counter(), time.process_time()
-    rec = {"key": task["key"], "status": "ok", "error": "", "metrics": {}, "missing": [], "run_s": math.nan,
-           "cpu_s": math.nan}
+    rec = {
+        "key": task["key"],
+        "status": "ok",
+        "error": "",
+        "metrics": {},
+        "missing": [],
+        "run_s": math.nan,
+        "cpu_s": math.nan,
+    }
     try:
         sc = validate(Scenario, task["scenario"], f"run {task['key']}")
         fn = resolve_job(task["job"])

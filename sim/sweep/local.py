@@ -41,7 +41,15 @@ def _child_env():
 
 
 WARM_MODULES = {
-    "run": ("sim.runs.patrol", "sim.backend", "sim.world.build", "sim.sensors.factory", "sim.world.mjcf", "sim.world.groundtruth", "sim.eval.report"),
+    "run": (
+        "sim.runs.patrol",
+        "sim.backend",
+        "sim.world.build",
+        "sim.sensors.factory",
+        "sim.world.mjcf",
+        "sim.world.groundtruth",
+        "sim.eval.report",
+    ),
     "drive": ("sim.runs.drive", "sim.backend", "sim.world.robot_model"),
     "tune": ("sim.tune.trials", "sim.backend", "sim.world.robot_model", "robot.lowlevel"),
 }
@@ -53,7 +61,7 @@ def warm_up(job: str = "") -> None:
     machine)."""
     import importlib
 
-    import sim.scenario  # noqa: F401  (pulls in the robot stack, perception and mapping)
+    import sim.scenario
     import sim.sweep.jobs  # noqa: F401
 
     for name in WARM_MODULES.get(job, (job.partition(":")[0],) if ":" in job else ()):
@@ -69,10 +77,8 @@ def _worker_main(conn, job: str) -> None:
     # (sched_autogroup_enabled) each worker is scheduled as a job of its own, as Ray's workers are, instead
     # of all workers sharing the CPU share of the parent's session (measured: 2 workers got no speedup).
     if hasattr(os, "setsid"):
-        try:
+        with contextlib.suppress(OSError):
             os.setsid()
-        except OSError:
-            pass
     warm_up(job)
     from sim.sweep.jobs import execute
 
@@ -154,8 +160,15 @@ class LocalPool:
 
     def _fail(self, i: int, reason: str) -> dict:
         w = self._pool[i]
-        rec = {"key": w.task["key"], "status": "error", "error": reason, "metrics": {}, "missing": [],
-               "run_s": float("nan"), "wall_s": time.perf_counter() - w.t0}
+        rec = {
+            "key": w.task["key"],
+            "status": "error",
+            "error": reason,
+            "metrics": {},
+            "missing": [],
+            "run_s": float("nan"),
+            "wall_s": time.perf_counter() - w.t0,
+        }
         w.task = None
         self._replace(i)
         return rec
@@ -163,7 +176,11 @@ class LocalPool:
     @staticmethod
     def _death(w: _Worker) -> str:
         code = w.proc.exitcode
-        return f"worker died (killed by signal {-code})" if code is not None and code < 0 else f"worker died (exit code {code})"
+        return (
+            f"worker died (killed by signal {-code})"
+            if code is not None and code < 0
+            else f"worker died (exit code {code})"
+        )
 
     def wait(self, timeout: float) -> list[dict]:
         """Records of runs that finished, failed or timed out within ``timeout`` [s] (maybe none)."""

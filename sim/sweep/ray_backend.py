@@ -11,6 +11,7 @@ recorded the same way.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import sys
@@ -78,16 +79,28 @@ class RayPool:
         self._ray = ray
         from sim.sweep.local import SINGLE_THREAD
 
-        env = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), **{k: os.environ.get(k, "1") for k in SINGLE_THREAD}}
+        env = {
+            "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+            **{k: os.environ.get(k, "1") for k in SINGLE_THREAD},
+        }
         self._started = False
         if not ray.is_initialized():
             if address is None:
                 env["PYTHONPATH"] = _local_pythonpath()
-                ray.init(num_cpus=workers or os.cpu_count(), include_dashboard=False, log_to_driver=False,
-                         configure_logging=False, runtime_env={"env_vars": env})
+                ray.init(
+                    num_cpus=workers or os.cpu_count(),
+                    include_dashboard=False,
+                    log_to_driver=False,
+                    configure_logging=False,
+                    runtime_env={"env_vars": env},
+                )
             else:
-                ray.init(address=address, log_to_driver=False, configure_logging=False,
-                         runtime_env={"env_vars": env})
+                ray.init(
+                    address=address,
+                    log_to_driver=False,
+                    configure_logging=False,
+                    runtime_env={"env_vars": env},
+                )
             self._started = True
         self.workers = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
         self._cls = _runner_class(ray)
@@ -112,16 +125,21 @@ class RayPool:
         raise RuntimeError("no idle worker")
 
     def _replace(self, i: int) -> None:
-        try:
+        with contextlib.suppress(Exception):
             self._ray.kill(self._slots[i].actor, no_restart=True)
-        except Exception:
-            pass
         self._slots[i] = _Slot(self._cls, self._job)
 
     def _fail(self, i: int, reason: str) -> dict:
         s = self._slots[i]
-        rec = {"key": s.task["key"], "status": "error", "error": reason, "metrics": {}, "missing": [],
-               "run_s": math.nan, "wall_s": time.perf_counter() - s.t0}
+        rec = {
+            "key": s.task["key"],
+            "status": "error",
+            "error": reason,
+            "metrics": {},
+            "missing": [],
+            "run_s": math.nan,
+            "wall_s": time.perf_counter() - s.t0,
+        }
         self._replace(i)
         return rec
 
@@ -149,7 +167,9 @@ class RayPool:
                 except ray.exceptions.RayError as err:
                     self._deaths += 1
                     if self._deaths > self.MAX_WARMUP_DEATHS:
-                        raise RuntimeError(f"Ray sweep actors keep dying before any run: {str(err).splitlines()[0]}")
+                        raise RuntimeError(
+                            f"Ray sweep actors keep dying before any run: {str(err).splitlines()[0]}"
+                        )
                     self._replace(i)
             elif s.ref is not None and s.ref in ready:
                 try:
@@ -167,10 +187,8 @@ class RayPool:
     def close(self, kill: bool = False) -> None:
         ray = self._ray
         for s in self._slots:
-            try:
+            with contextlib.suppress(Exception):
                 ray.kill(s.actor, no_restart=True)
-            except Exception:
-                pass
         self._slots = []
         if self._started:
             ray.shutdown()

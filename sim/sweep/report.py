@@ -55,7 +55,11 @@ def group_stats(rows: list[dict], by: list[str], metrics: list[str]) -> list[dic
         entry: dict[str, Any] = {"values": [rs[0].get(b) for b in by], "n": len(rs)}
         for m in metrics:
             xs = np.array([x for x in (_num(r.get(m)) for r in rs) if x is not None and math.isfinite(x)])
-            entry[m] = (float(xs.mean()) if len(xs) else math.nan, float(xs.std(ddof=1)) if len(xs) > 1 else 0.0 if len(xs) else math.nan, len(xs))
+            entry[m] = (
+                float(xs.mean()) if len(xs) else math.nan,
+                float(xs.std(ddof=1)) if len(xs) > 1 else 0.0 if len(xs) else math.nan,
+                len(xs),
+            )
         out.append(entry)
     return out
 
@@ -102,7 +106,9 @@ def plot_metric(path: Path, rows: list[dict], x: str, metric: str, line_by: str 
         std = [e[metric][1] for e in st if e[metric][2] > 0]
         if not px:
             continue
-        ax.errorbar(px, mean, yerr=std, marker="o", capsize=3, label=None if line_by is None else f"{line_by}={lv}")
+        ax.errorbar(
+            px, mean, yerr=std, marker="o", capsize=3, label=None if line_by is None else f"{line_by}={lv}"
+        )
     if not numeric:
         ax.set_xticks(range(len(xs_all)), [_fmt(v) for v in xs_all])
     ax.set_xlabel(x)
@@ -126,14 +132,26 @@ def write_report(out: str | Path) -> Path:
     latest = list(latest_by_key(read_rows(res_path)).values())
     ok = [r for r in latest if r["status"] == "ok"]
     bad = [r for r in latest if r["status"] != "ok"]
-    md = [f"# Sweep report: {desc['name']}", "",
-          f"Sweep file `{desc['source']}`, job `{desc['job']}`; {desc['runs']} runs planned "
-          f"({len(desc['seeds'])} seed(s) × {desc['repeats']} repeat(s) per point), {len(latest)} recorded: "
-          f"{len(ok)} ok, {len(bad)} failed. Cells: mean ± standard deviation over seeds and repeats"
-          " (n = successful runs with that metric when fewer than the group's runs).", ""]
+    md = [
+        f"# Sweep report: {desc['name']}",
+        "",
+        f"Sweep file `{desc['source']}`, job `{desc['job']}`; {desc['runs']} runs planned "
+        f"({len(desc['seeds'])} seed(s) × {desc['repeats']} repeat(s) per point), {len(latest)} recorded: "
+        f"{len(ok)} ok, {len(bad)} failed. Cells: mean ± standard deviation over seeds and repeats"
+        " (n = successful runs with that metric when fewer than the group's runs).",
+        "",
+    ]
     if desc.get("axes"):
-        md += ["Axes: " + "; ".join(f"`{a['path']}`" + (" (offset from the base value)" if a["offset"] else "")
-                                    + f" = {a['values']}" for a in desc["axes"]), ""]
+        md += [
+            "Axes: "
+            + "; ".join(
+                f"`{a['path']}`"
+                + (" (offset from the base value)" if a["offset"] else "")
+                + f" = {a['values']}"
+                for a in desc["axes"]
+            ),
+            "",
+        ]
     by = params or []
     if ok:
         md += ["## All parameter combinations", ""] + _table(group_stats(ok, by, metrics), by, metrics) + [""]
@@ -155,11 +173,18 @@ def write_report(out: str | Path) -> Path:
     else:
         md += ["No successful runs yet.", ""]
     if bad:
-        md += ["## Failed runs", "", "| index | key | " + " | ".join(by) + " | seed | error |",
-               "|" + "---|" * (len(by) + 4)]
+        md += [
+            "## Failed runs",
+            "",
+            "| index | key | " + " | ".join(by) + " | seed | error |",
+            "|" + "---|" * (len(by) + 4),
+        ]
         for r in sorted(bad, key=lambda r: r["index"]):
-            md.append(f"| {r['index']} | {r['key']} | " + " | ".join(_fmt(r.get(p)) for p in by)
-                      + f" | {r['seed']} | {str(r['error']).replace('|', '/')} |")
+            md.append(
+                f"| {r['index']} | {r['key']} | "
+                + " | ".join(_fmt(r.get(p)) for p in by)
+                + f" | {r['seed']} | {str(r['error']).replace('|', '/')} |"
+            )
         md.append("")
     path = out / "report.md"
     path.write_text("\n".join(md))

@@ -82,8 +82,10 @@ class ResultsTable:
             repair(self.path)
             header = self.path.read_text().split("\n", 1)[0]
             if header != _line(cols).decode().rstrip("\n"):
-                raise ConfigError(f"{self.path}: was written by a sweep with other parameters or metrics; "
-                                  f"use another --out or delete it")
+                raise ConfigError(
+                    f"{self.path}: was written by a sweep with other parameters or metrics; "
+                    f"use another --out or delete it"
+                )
         else:
             tmp = self.path.with_suffix(".csv.part")
             tmp.write_bytes(_line(cols))

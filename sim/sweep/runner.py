@@ -13,9 +13,9 @@ import json
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
 
 from robot.config import ConfigError
 from sim.sweep.results import ResultsTable, columns, latest_by_key
@@ -61,18 +61,35 @@ def make_backend(backend: str, workers: int | None, address: str | None, job: st
 
 
 def task_of(sweep: Sweep, run: RunSpec, out: Path) -> dict:
-    return {"key": run.key, "job": sweep.file.job, "options": dict(sweep.file.job_options),
-            "scenario": run.scenario_data, "metrics": sweep.metric_names,
-            "time_limit_s": sweep.file.time_limit_s, "run_dir": str(Path(out).resolve() / "runs" / run.key)}
+    return {
+        "key": run.key,
+        "job": sweep.file.job,
+        "options": dict(sweep.file.job_options),
+        "scenario": run.scenario_data,
+        "metrics": sweep.metric_names,
+        "time_limit_s": sweep.file.time_limit_s,
+        "run_dir": str(Path(out).resolve() / "runs" / run.key),
+    }
 
 
 def row_of(run: RunSpec, rec: dict, backend: str) -> dict:
     err = rec.get("error", "")
     if rec["status"] == "ok" and rec.get("missing"):
         err = "missing metrics: " + ", ".join(rec["missing"])
-    return {"key": run.key, "index": run.index, "status": rec["status"], "error": err, "seed": run.seed,
-            "repeat": run.repeat, **run.params, **rec.get("metrics", {}), "run_s": rec.get("run_s"), "cpu_s": rec.get("cpu_s"),
-            "wall_s": rec.get("wall_s"), "backend": backend}
+    return {
+        "key": run.key,
+        "index": run.index,
+        "status": rec["status"],
+        "error": err,
+        "seed": run.seed,
+        "repeat": run.repeat,
+        **run.params,
+        **rec.get("metrics", {}),
+        "run_s": rec.get("run_s"),
+        "cpu_s": rec.get("cpu_s"),
+        "wall_s": rec.get("wall_s"),
+        "backend": backend,
+    }
 
 
 def pending_runs(sweep: Sweep, rows: list[dict], retry_failed: bool = False) -> list[RunSpec]:
@@ -85,10 +102,16 @@ def pending_runs(sweep: Sweep, rows: list[dict], retry_failed: bool = False) -> 
     return keep
 
 
-def run_sweep(sweep: Sweep, out: str | Path, backend: str = "local", workers: int | None = None,
-              address: str | None = None, retry_failed: bool = False,
-              progress: Callable[[int, int, dict | None], None] | None = None,
-              warm_all: bool = False) -> SweepOutcome:
+def run_sweep(
+    sweep: Sweep,
+    out: str | Path,
+    backend: str = "local",
+    workers: int | None = None,
+    address: str | None = None,
+    retry_failed: bool = False,
+    progress: Callable[[int, int, dict | None], None] | None = None,
+    warm_all: bool = False,
+) -> SweepOutcome:
     """Run every missing run of ``sweep`` into ``out`` (``results.csv``, ``sweep.json``, ``runs/``).
 
     ``progress(done, total, row)`` is called once at the start (row None) and after every run.

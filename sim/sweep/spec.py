@@ -62,7 +62,7 @@ class RangeSpec(Strict):
     num: int | None = Field(None, ge=1, le=100000, description="number of evenly spaced values")
 
     @model_validator(mode="after")
-    def _one_of(self) -> "RangeSpec":
+    def _one_of(self) -> RangeSpec:
         if (self.step is None) == (self.num is None):
             raise ValueError("give exactly one of step or num")
         if self.step is not None and (self.step == 0 or (self.stop - self.start) * self.step < 0):
@@ -82,16 +82,23 @@ class RandomSpec(Strict):
     distribution: Literal["uniform", "loguniform", "normal", "integers", "choice"]
     samples: int = Field(ge=1, le=100000)
     low: float | None = None
-    high: float | None = Field(None, description="uniform/loguniform/integers upper bound (integers: inclusive)")
+    high: float | None = Field(
+        None, description="uniform/loguniform/integers upper bound (integers: inclusive)"
+    )
     mean: float | None = None
     std: float | None = Field(None, ge=0.0)
     choices: list[Any] | None = None
 
     @model_validator(mode="after")
-    def _params(self) -> "RandomSpec":
+    def _params(self) -> RandomSpec:
         d = self.distribution
-        need = {"uniform": ("low", "high"), "loguniform": ("low", "high"), "integers": ("low", "high"),
-                "normal": ("mean", "std"), "choice": ("choices",)}[d]
+        need = {
+            "uniform": ("low", "high"),
+            "loguniform": ("low", "high"),
+            "integers": ("low", "high"),
+            "normal": ("mean", "std"),
+            "choice": ("choices",),
+        }[d]
         missing = [k for k in need if getattr(self, k) is None]
         if missing:
             raise ValueError(f"{d} needs {', '.join(missing)}")
@@ -127,10 +134,12 @@ class Axis(Strict):
     label: str = Field("", description="column name in tables and plots (default: the path)")
 
     @model_validator(mode="after")
-    def _one_kind(self) -> "Axis":
+    def _one_kind(self) -> Axis:
         given = [k for k in ("values", "range", "random") if getattr(self, k) is not None]
         if len(given) != 1:
-            raise ValueError(f"axis {self.path!r}: give exactly one of values, range or random (got {given or 'none'})")
+            raise ValueError(
+                f"axis {self.path!r}: give exactly one of values, range or random (got {given or 'none'})"
+            )
         if self.values is not None and len(self.values) == 0:
             raise ValueError(f"axis {self.path!r} is empty")
         return self
@@ -142,7 +151,9 @@ class Axis(Strict):
 
 class BaseSpec(Strict):
     path: str | None = Field(None, description="scenario file (relative to the sweep file) or scenario name")
-    scenario: dict[str, Any] = Field(default_factory=dict, description="inline scenario values (on top of path)")
+    scenario: dict[str, Any] = Field(
+        default_factory=dict, description="inline scenario values (on top of path)"
+    )
 
 
 class SweepFile(Strict):
@@ -153,12 +164,14 @@ class SweepFile(Strict):
     seeds: list[int] | int | None = Field(None, description="scenario seeds, or a count derived from seed")
     repeats: int = Field(1, ge=1, le=1000)
     time_limit_s: float = Field(1800.0, gt=0.0, le=7 * 86400.0, description="[s] wall clock per run")
-    metrics: list[str] = Field(default_factory=list, description="dotted metric paths (empty: the job's defaults)")
+    metrics: list[str] = Field(
+        default_factory=list, description="dotted metric paths (empty: the job's defaults)"
+    )
     base: BaseSpec = BaseSpec()
     axes: list[Axis] = Field(default_factory=list)
 
     @model_validator(mode="after")
-    def _check(self) -> "SweepFile":
+    def _check(self) -> SweepFile:
         if isinstance(self.seeds, int) and not 1 <= self.seeds <= 100000:
             raise ValueError(f"seeds: a count must be 1..100000, got {self.seeds}")
         if isinstance(self.seeds, list) and (not self.seeds or any(s < 0 for s in self.seeds)):
@@ -207,12 +220,22 @@ class Sweep:
 
     def describe(self) -> dict:
         """What the report needs: names, axes (with values), metrics, job."""
-        return {"name": self.file.name, "source": self.source, "job": self.file.job,
-                "job_options": self.file.job_options, "params": self.param_names,
-                "axes": [{"name": a.name, "path": a.path, "offset": a.offset, "values": self.axis_values[a.name]}
-                         for a in self.file.axes],
-                "metrics": self.metric_names, "seeds": sorted({r.seed for r in self.runs}),
-                "repeats": self.file.repeats, "runs": len(self.runs), "time_limit_s": self.file.time_limit_s}
+        return {
+            "name": self.file.name,
+            "source": self.source,
+            "job": self.file.job,
+            "job_options": self.file.job_options,
+            "params": self.param_names,
+            "axes": [
+                {"name": a.name, "path": a.path, "offset": a.offset, "values": self.axis_values[a.name]}
+                for a in self.file.axes
+            ],
+            "metrics": self.metric_names,
+            "seeds": sorted({r.seed for r in self.runs}),
+            "repeats": self.file.repeats,
+            "runs": len(self.runs),
+            "time_limit_s": self.file.time_limit_s,
+        }
 
 
 # --------------------------------------------------------------------------------------------- paths
@@ -231,8 +254,9 @@ def check_path(full: dict, dotted: str, source: str) -> Any:
             node = node[p]
         elif isinstance(node, list):
             if not isinstance(p, int) or not -len(node) <= p < len(node):
-                raise ConfigError(f"{source}: axis path {dotted!r}: {where} is a list of {len(node)}, "
-                                  f"{p!r} is not an index")
+                raise ConfigError(
+                    f"{source}: axis path {dotted!r}: {where} is a list of {len(node)}, {p!r} is not an index"
+                )
             node = node[p]
         else:
             raise ConfigError(f"{source}: axis path {dotted!r}: {where} is a value, not a table")
@@ -270,17 +294,19 @@ def set_path(raw: dict, full: dict, dotted: str, value: Any) -> dict:
             model = _model_in(model.model_fields[p].annotation)
         elif not isinstance(p, int):
             model = None
-        if isinstance(node, dict):
-            if p not in node or not isinstance(node[p], (dict, list)):
-                node[p] = copy.deepcopy(fnode) if isinstance(fnode, list) or _needs_full(model) else {}
+        if isinstance(node, dict) and (p not in node or not isinstance(node[p], (dict, list))):
+            node[p] = copy.deepcopy(fnode) if isinstance(fnode, list) or _needs_full(model) else {}
         node = node[p]
     node[parts[-1]] = value
     return out
 
 
 def scenario_key(scenario_toml: str, job: str, options: dict, repeat: int) -> str:
-    blob = json.dumps({"scenario": scenario_toml, "job": job, "options": options, "repeat": repeat},
-                      sort_keys=True, default=str)
+    blob = json.dumps(
+        {"scenario": scenario_toml, "job": job, "options": options, "repeat": repeat},
+        sort_keys=True,
+        default=str,
+    )
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
 
@@ -300,7 +326,9 @@ def _base_raw(spec: BaseSpec, sweep_dir: Path, source: str) -> dict:
         elif not p.is_file():
             p = resolve_path(spec.path)
         if not p.is_file():
-            raise ConfigError(f"{source}: base.path: no such scenario {spec.path!r} (looked in {sweep_dir} and {SCENARIOS_DIR})")
+            raise ConfigError(
+                f"{source}: base.path: no such scenario {spec.path!r} (looked in {sweep_dir} and {SCENARIOS_DIR})"
+            )
         data = read_toml(p)
     return _merge(data, spec.scenario)
 
@@ -308,7 +336,9 @@ def _base_raw(spec: BaseSpec, sweep_dir: Path, source: str) -> dict:
 def _merge(a: dict, b: dict) -> dict:
     out = copy.deepcopy(a)
     for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+        out[k] = (
+            _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else copy.deepcopy(v)
+        )
     return out
 
 
@@ -336,7 +366,9 @@ def build(sweep: SweepFile, source: str, sweep_dir: Path) -> Sweep:
     for a in sweep.axes:
         bases[a.name] = check_path(full, a.path, source)
         if a.offset and not (isinstance(bases[a.name], (int, float)) and not isinstance(bases[a.name], bool)):
-            raise ConfigError(f"{source}: axis {a.path!r}: offset needs a numeric field (base value {bases[a.name]!r})")
+            raise ConfigError(
+                f"{source}: axis {a.path!r}: offset needs a numeric field (base value {bases[a.name]!r})"
+            )
     values = axis_values(sweep)
     for a in sweep.axes:
         if not values[a.name]:
@@ -365,8 +397,10 @@ def build(sweep: SweepFile, source: str, sweep_dir: Path) -> Sweep:
             for r in range(sweep.repeats):
                 key = scenario_key(toml, sweep.job, options, r)
                 if key in seen:
-                    raise ConfigError(f"{source}: run ({label}, seed={seed}) resolves to the same scenario as run "
-                                      f"{seen[key]} (duplicate axis values?)")
+                    raise ConfigError(
+                        f"{source}: run ({label}, seed={seed}) resolves to the same scenario as run "
+                        f"{seen[key]} (duplicate axis values?)"
+                    )
                 seen[key] = len(runs)
                 runs.append(RunSpec(key, len(runs), dict(zip(names, point)), seed, r, toml, d))
     return Sweep(sweep, source, raw, values, tuple(runs))

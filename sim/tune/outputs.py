@@ -6,6 +6,7 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
+
 from robot.config import PidGains, RobotConfig
 from sim.tune.search import TUNED, Trial, TuneResult
 from sim.tune.trials import Loop, Score, TestPlan, Trace, best_response, evaluate, plan_for
@@ -28,12 +29,19 @@ def write_trials_csv(path: Path, result: TuneResult) -> None:
         w.writerow(["trial", *names, *cols, "failed"])
         for tr in result.trials:
             row = tr.score.row()
-            w.writerow([tr.number, *(f"{getattr(tr.gains, n):.6g}" for n in names),
-                        *(f"{row[c]:.6g}" for c in cols), int(tr.score.failed)])
+            w.writerow(
+                [
+                    tr.number,
+                    *(f"{getattr(tr.gains, n):.6g}" for n in names),
+                    *(f"{row[c]:.6g}" for c in cols),
+                    int(tr.score.failed),
+                ]
+            )
 
 
-def plot_step_response(path: Path, loop: Loop, traces: dict[str, Trace], plan: TestPlan,
-                       best: Trace | None = None) -> None:
+def plot_step_response(
+    path: Path, loop: Loop, traces: dict[str, Trace], plan: TestPlan, best: Trace | None = None
+) -> None:
     """Start vs tuned: the step (left) and the profile (right), reference dashed; ``best`` (the plant's
     limit, :func:`best_response`) dotted on the profile."""
     import matplotlib
@@ -52,8 +60,14 @@ def plot_step_response(path: Path, loop: Loop, traces: dict[str, Trace], plan: T
             ax.plot(tr.t[m], tr.y[m] * scale, lw=1.3, label=name)
         if best is not None and lo >= plan.step_hold:
             m = best.t >= lo
-            ax.plot(best.t[m], best.y[m] * scale, ":", color="0.35", lw=1.2,
-                    label="best the plant allows (rate limits, one period late)")
+            ax.plot(
+                best.t[m],
+                best.y[m] * scale,
+                ":",
+                color="0.35",
+                lw=1.2,
+                label="best the plant allows (rate limits, one period late)",
+            )
             ax.legend(fontsize=8)
         ax.set_xlabel("t [s]")
         ax.grid(alpha=0.3)
@@ -66,8 +80,14 @@ def plot_step_response(path: Path, loop: Loop, traces: dict[str, Trace], plan: T
     plt.close(fig)
 
 
-def write_outputs(out: Path, cfg: RobotConfig, result: TuneResult, short: bool = False, seed: int = 0,
-                  raw_steps: bool = False) -> dict[str, Path]:
+def write_outputs(
+    out: Path,
+    cfg: RobotConfig,
+    result: TuneResult,
+    short: bool = False,
+    seed: int = 0,
+    raw_steps: bool = False,
+) -> dict[str, Path]:
     """gains.toml, trials.csv, step_response.png in ``out`` (atomic per file is not needed: new folder)."""
     out.mkdir(parents=True, exist_ok=True)
     loop = result.loop  # type: ignore[assignment]
@@ -82,9 +102,11 @@ def write_outputs(out: Path, cfg: RobotConfig, result: TuneResult, short: bool =
         f"# spr tune {loop}: best of {len(result.trials)} trials, cost {result.best.score.cost:.6g} "
         f"(start {result.start.score.cost:.6g}); test: {test}{', short' if short else ''}, seed {seed}; "
         f"profile RMSE {result.best.score.rmse:.4g} (floor {result.best.score.rmse_floor:.4g})\n"
-        + note + gains_toml(loop, result.best.gains)
+        + note
+        + gains_toml(loop, result.best.gains)
     )
     write_trials_csv(paths["trials"], result)
+
     def label(name: str, tr: Trial) -> str:
         g = tr.gains
         return f"{name}: kp {g.kp:.3g}, ki {g.ki:.3g}, kd {g.kd:.3g} (cost {tr.score.cost:.3g})"

@@ -7,10 +7,11 @@ import itertools
 import math
 from dataclasses import dataclass, field
 from typing import Literal
+
 import numpy as np
+
 from robot.config import PidGains, RobotConfig
 from sim.tune.trials import Loop, Score, evaluate, plan_for
-
 
 # --------------------------------------------------------------------------------------------- search
 TUNED = {"speed": ("kp", "ki"), "steering": ("kp", "ki", "kd")}

@@ -33,12 +33,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from typing import Literal
+
 import numpy as np
+
 from robot.config import PidGains, RobotConfig
 from robot.hal import DriveMode
 from robot.longitudinal import longitudinal_limits
 from robot.step_response import StepMetrics, effort, slew_limited_response, step_metrics, tracking_rmse
-
 
 Loop = Literal["speed", "steering"]
 
@@ -104,15 +105,31 @@ def plan_for(loop: Loop, short: bool = False, raw_steps: bool = False) -> TestPl
     """
     k = 0.5 if short else 1.0
     if loop == "speed":
-        return TestPlan("speed", 0.0, 1.0, 3.0 * k, rmse_tol=0.05, sse_tol=0.02,
-                        profile=((1.5, 4.0 * k), (1.0, 4.0 * k), (0.5, 4.0 * k), (1.0, 4.0 * k)),
-                        ramp=math.inf if raw_steps else 2.0)
+        return TestPlan(
+            "speed",
+            0.0,
+            1.0,
+            3.0 * k,
+            rmse_tol=0.05,
+            sse_tol=0.02,
+            profile=((1.5, 4.0 * k), (1.0, 4.0 * k), (0.5, 4.0 * k), (1.0, 4.0 * k)),
+            ramp=math.inf if raw_steps else 2.0,
+        )
     if loop == "steering":
         if raw_steps:
             raise ValueError("raw_steps applies to the speed test only (the steering profile is a cosine)")
         d = math.radians
-        return TestPlan("steering", 0.5, d(20.0), 2.0 * k, rmse_tol=d(2.0), sse_tol=d(0.5),
-                        sine_amplitude=d(20.0), sine_hz=0.5, sine_duration=4.0 * k)
+        return TestPlan(
+            "steering",
+            0.5,
+            d(20.0),
+            2.0 * k,
+            rmse_tol=d(2.0),
+            sse_tol=d(0.5),
+            sine_amplitude=d(20.0),
+            sine_hz=0.5,
+            sine_duration=4.0 * k,
+        )
     raise ValueError(f"unknown loop {loop!r}: expected speed or steering")
 
 
@@ -158,13 +175,15 @@ def with_gains(cfg: RobotConfig, loop: Loop, gains: PidGains) -> RobotConfig:
 def _test_config(cfg: RobotConfig) -> RobotConfig:
     """The robot with only the encoders (cameras, LiDAR, LRF, GNSS off): tuning needs nothing else."""
     s = cfg.sensors
-    sensors = s.model_copy(update={
-        "cameras": (),
-        "lidar": s.lidar.model_copy(update={"enabled": False}),
-        "lrf": s.lrf.model_copy(update={"enabled": False}),
-        "gnss": s.gnss.model_copy(update={"enabled": False}),
-        "imu": s.imu.model_copy(update={"enabled": False}),
-    })
+    sensors = s.model_copy(
+        update={
+            "cameras": (),
+            "lidar": s.lidar.model_copy(update={"enabled": False}),
+            "lrf": s.lrf.model_copy(update={"enabled": False}),
+            "gnss": s.gnss.model_copy(update={"enabled": False}),
+            "imu": s.imu.model_copy(update={"enabled": False}),
+        }
+    )
     return cfg.model_copy(update={"sensors": sensors})
 
 
@@ -195,7 +214,9 @@ def run_trial(cfg: RobotConfig, plan: TestPlan, seed: int = 0) -> Trace:
             else:
                 # the roll comes from the VESC's own speed loop (RPM mode), so the steering figures do not
                 # depend on the host speed gains and a tuned steering snippet reproduces on any config
-                cmd = replace(ll.update(frame, 0.0, ref, now), drive_mode=DriveMode.RPM, drive_value=cruise_rpm)
+                cmd = replace(
+                    ll.update(frame, 0.0, ref, now), drive_mode=DriveMode.RPM, drive_value=cruise_rpm
+                )
                 y, u = ll.steering, cmd.steering_pwm
             robot.send(cmd)
             if y is not None:
@@ -217,8 +238,15 @@ def score(trace: Trace, plan: TestPlan, u_max: float) -> Score:
     if len(trace.t) < 10 or not np.all(np.isfinite(trace.y)) or trace.t[-1] < plan.duration - 0.1:
         return Score(FAIL_COST, None, math.nan, math.nan, failed=True)
     step_mask = trace.t < plan.step_hold
-    sm = step_metrics(trace.t[step_mask], trace.y[step_mask], plan.step_value, y0=0.0,
-                      y_final=None, final_fraction=0.1, settle_band=plan.settle_band)
+    sm = step_metrics(
+        trace.t[step_mask],
+        trace.y[step_mask],
+        plan.step_value,
+        y0=0.0,
+        y_final=None,
+        final_fraction=0.1,
+        settle_band=plan.settle_band,
+    )
     prof = trace.t >= plan.step_hold
     rmse = tracking_rmse(trace.ref[prof], trace.y[prof])
     eff = effort(trace.u, u_max)
@@ -242,7 +270,9 @@ def score(trace: Trace, plan: TestPlan, u_max: float) -> Score:
 def best_response(cfg: RobotConfig, plan: TestPlan, gains: PidGains) -> Trace | None:
     """The best response the plant allows (see the module doc) on a 1 ms grid; None without rate limits."""
     if plan.loop == "speed":
-        lim = longitudinal_limits(cfg, drive_current=max(gains.out_max, 0.0), brake_current=max(-gains.out_min, 0.0))
+        lim = longitudinal_limits(
+            cfg, drive_current=max(gains.out_max, 0.0), brake_current=max(-gains.out_min, 0.0)
+        )
         rise, fall = lim.accel, lim.decel
     else:
         rise = fall = math.radians(cfg.steering.max_rate_deg_s)
@@ -266,7 +296,9 @@ def tracking_floor(cfg: RobotConfig, plan: TestPlan, gains: PidGains, t: np.ndar
     return tracking_rmse(best.ref[prof], best.y[prof])
 
 
-def evaluate(cfg: RobotConfig, loop: Loop, gains: PidGains, plan: TestPlan, seed: int = 0) -> tuple[Score, Trace]:
+def evaluate(
+    cfg: RobotConfig, loop: Loop, gains: PidGains, plan: TestPlan, seed: int = 0
+) -> tuple[Score, Trace]:
     trace = run_trial(with_gains(cfg, loop, gains), plan, seed)
     u_max = max(abs(gains.out_min), abs(gains.out_max))
     sc = score(trace, plan, u_max)

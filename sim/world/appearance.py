@@ -45,10 +45,14 @@ class AppearanceParams(Strict):
     preset: Literal["default", "hard"] = "default"
     randomize_sun: bool = True
     sun_azimuth_deg: float = Field(135.0, description="[deg] from east, counter-clockwise, when not random")
-    sun_elevation_deg: tuple[float, float] = Field((35.0, 70.0), description="[deg] range (lo = value when fixed)")
+    sun_elevation_deg: tuple[float, float] = Field(
+        (35.0, 70.0), description="[deg] range (lo = value when fixed)"
+    )
     sun_intensity: tuple[float, float] = Field((0.6, 0.85), description="directional diffuse, range")
     ambient: float = Field(0.35, ge=0.0, le=1.0)
-    shadows: bool = Field(False, description="cast shadows (about 3x the render cost on a CPU renderer; on in 'hard')")
+    shadows: bool = Field(
+        False, description="cast shadows (about 3x the render cost on a CPU renderer; on in 'hard')"
+    )
     shadowsize: int = Field(2048, ge=256, le=8192)
     sky: bool = Field(True, description="gradient skybox (else a black background; ~10 % faster renders)")
     asphalt_texture: bool = True
@@ -116,7 +120,13 @@ def resolve_appearance(params: AppearanceParams, lot: Lot, rng: np.random.Genera
     to_sun = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
     rgb = np.array(params.asphalt_rgb)
     if params.randomize_tint:
-        rgb = np.clip(rgb + rng.uniform(-1, 1) * params.tint_jitter + rng.uniform(-0.5, 0.5, 3) * params.tint_jitter * 0.5, 0, 1)
+        rgb = np.clip(
+            rgb
+            + rng.uniform(-1, 1) * params.tint_jitter
+            + rng.uniform(-0.5, 0.5, 3) * params.tint_jitter * 0.5,
+            0,
+            1,
+        )
     fade: dict[str, float] = {}
     gaps: dict[str, tuple[tuple[float, float], ...]] = {}
     for m in lot.markings:
@@ -129,8 +139,17 @@ def resolve_appearance(params: AppearanceParams, lot: Lot, rng: np.random.Genera
     gb = ground_bounds(lot)
     tex = _texture(lot, params, rgb, gb, rng) if params.asphalt_texture else None
     return Appearance(
-        -to_sun, inten, params.ambient, params.shadows, params.shadowsize, params.sky, tuple(float(c) for c in rgb), tex, gb,
-        fade, gaps,
+        -to_sun,
+        inten,
+        params.ambient,
+        params.shadows,
+        params.shadowsize,
+        params.sky,
+        tuple(float(c) for c in rgb),
+        tex,
+        gb,
+        fade,
+        gaps,
     )
 
 
@@ -176,7 +195,11 @@ def _texture(lot: Lot, p: AppearanceParams, rgb: np.ndarray, gb, rng: np.random.
     def px(x, y):  # map metres -> pixel (col, row), row 0 at the north edge
         return (x - gx0) * sx, (gy1 - y) * sy
 
-    grain = 0.5 * _noise((h, w), max(w, h) // 3, rng) + 0.3 * _noise((h, w), max(w, h) // 12, rng) + 0.2 * _noise((h, w), 12, rng)
+    grain = (
+        0.5 * _noise((h, w), max(w, h) // 3, rng)
+        + 0.3 * _noise((h, w), max(w, h) // 12, rng)
+        + 0.2 * _noise((h, w), 12, rng)
+    )
     outside = np.array([0.42, 0.47, 0.36])
     img = outside[None, None, :] * (1.0 + 0.08 * grain[..., None])
     bx0, by0, bx1, by1 = lot.bounds
@@ -192,8 +215,16 @@ def _texture(lot: Lot, p: AppearanceParams, rgb: np.ndarray, gb, rng: np.random.
             x, y = rng.uniform(bx0 + 0.5, bx1 - 0.5), rng.uniform(by0 + 0.5, by1 - 0.5)
             ax, ay = rng.uniform(0.2, 1.2, 2)
             c, r = px(x, y)
-            cv2.ellipse(layer, (int(c), int(r)), (max(1, int(ax * sx)), max(1, int(ay * sy))),
-                        float(rng.uniform(0, 180)), 0, 360, float(rng.uniform(0.25, 0.6)), -1)
+            cv2.ellipse(
+                layer,
+                (int(c), int(r)),
+                (max(1, int(ax * sx)), max(1, int(ay * sy))),
+                float(rng.uniform(0, 180)),
+                0,
+                360,
+                float(rng.uniform(0.25, 0.6)),
+                -1,
+            )
         layer = cv2.GaussianBlur(layer, (0, 0), 1.5)
         img *= (1.0 - layer)[..., None]
     if p.cracks:

@@ -36,8 +36,14 @@ def render_start_views(spec, scenario, lot) -> dict[str, bytes]:
     model = spec.compile()
     rng_backend, rng_sensors = np.random.default_rng([scenario.seed, 11]).spawn(2)
     cams = [s for s in make_sensors(model, scenario.robot, rng_sensors) if s.field == "cameras"]
-    robot = SimRobot(model, scenario.robot, rng_backend, (scenario.origin.lat, scenario.origin.lon),
-                     physics_dt=0.001, sensors=cams)
+    robot = SimRobot(
+        model,
+        scenario.robot,
+        rng_backend,
+        (scenario.origin.lat, scenario.origin.lon),
+        physics_dt=0.001,
+        sensors=cams,
+    )
     try:
         robot.set_pose(lot.start)
         labels = robot.label_images()
@@ -46,7 +52,7 @@ def render_start_views(spec, scenario, lot) -> dict[str, bytes]:
         for name, img in robot.camera_images().items():
             seg = labels[name].to_seg_classes() if name in labels else None
             rgb, _ = anonymize(img.image, seg)
-            ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            _ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             out[f"camera_{name}.png"] = png.tobytes()
         return out
     finally:

@@ -31,7 +31,8 @@ def groundtruth_collection(lot: Lot, proj: LocalProjection) -> dict[str, Any]:
     occupied = {v.spot_id for v in lot.vehicles if v.spot_id is not None}
     feats = [geojson.marking_feature(m.id, m.p0, m.p1, m.width, m.color, proj) for m in lot.markings]
     feats += [
-        geojson.spot_feature(s.id, s.polygon, s.type, s.id in occupied, proj, entrance=s.entrance) for s in lot.spots
+        geojson.spot_feature(s.id, s.polygon, s.type, s.id in occupied, proj, entrance=s.entrance)
+        for s in lot.spots
     ]
     feats += [geojson.vehicle_feature(v.id, v.footprint(), proj, vehicle_id=v.id) for v in lot.vehicles]
     return geojson.feature_collection(feats, proj)
@@ -94,7 +95,11 @@ def structure_feature(s, proj: LocalProjection) -> dict[str, Any]:
         f["geometry"] = {"type": "Point", "coordinates": f["geometry"]["coordinates"][0]}
         return _relabel(f, s.kind, height_m=float(s.height), diameter_m=float(s.size[0]))
     if s.kind == "curb":
-        length, width, yaw = (s.size[0], s.size[1], s.yaw) if s.size[0] >= s.size[1] else (s.size[1], s.size[0], s.yaw + math.pi / 2)
+        length, width, yaw = (
+            (s.size[0], s.size[1], s.yaw)
+            if s.size[0] >= s.size[1]
+            else (s.size[1], s.size[0], s.yaw + math.pi / 2)
+        )
         d = np.array([math.cos(yaw), math.sin(yaw)]) * (length / 2)
         f = geojson.path_feature(fid, [s.center - d, s.center + d], proj)
         return _relabel(f, "curb", width_m=float(width), height_m=float(s.height))
@@ -113,7 +118,9 @@ def layout_collection(lot: Lot, proj: LocalProjection) -> dict[str, Any]:
     feats = fc["features"]
     feats += [structure_feature(s, proj) for s in lot.statics]
     x0, y0, x1, y1 = lot.bounds
-    feats.append(_relabel(geojson.vehicle_feature("lot", [[x0, y0], [x1, y0], [x1, y1], [x0, y1]], proj), "lot"))
+    feats.append(
+        _relabel(geojson.vehicle_feature("lot", [[x0, y0], [x1, y0], [x1, y1], [x0, y1]], proj), "lot")
+    )
     feats.append(_relabel(geojson.path_feature("route", lot.route, proj), "route"))
     return fc
 

@@ -51,7 +51,15 @@ SpotType = Literal["perpendicular", "angled", "parallel", "cluster2x2"]
 Layout = Literal["perpendicular", "angled", "parallel", "cluster2x2", "mixed"]
 VehicleClass = Literal["compact", "sedan", "suv", "van", "pickup"]
 
-MIXED_CYCLE: tuple[str, ...] = ("perpendicular", "perpendicular", "angled", "angled", "cluster2x2", "cluster2x2", "parallel")
+MIXED_CYCLE: tuple[str, ...] = (
+    "perpendicular",
+    "perpendicular",
+    "angled",
+    "angled",
+    "cluster2x2",
+    "cluster2x2",
+    "parallel",
+)
 """Row types of a ``mixed`` lot when ``row_types`` is not given (repeated as needed)."""
 
 VEHICLE_SIZES: dict[str, tuple[float, float, float, float]] = {
@@ -64,8 +72,16 @@ VEHICLE_SIZES: dict[str, tuple[float, float, float, float]] = {
 }
 
 VEHICLE_COLOURS: tuple[tuple[float, float, float], ...] = (
-    (0.85, 0.85, 0.86), (0.12, 0.12, 0.13), (0.55, 0.56, 0.58), (0.62, 0.08, 0.08), (0.10, 0.20, 0.45),
-    (0.80, 0.78, 0.70), (0.25, 0.30, 0.25), (0.40, 0.40, 0.42), (0.92, 0.92, 0.90), (0.30, 0.15, 0.10),
+    (0.85, 0.85, 0.86),
+    (0.12, 0.12, 0.13),
+    (0.55, 0.56, 0.58),
+    (0.62, 0.08, 0.08),
+    (0.10, 0.20, 0.45),
+    (0.80, 0.78, 0.70),
+    (0.25, 0.30, 0.25),
+    (0.40, 0.40, 0.42),
+    (0.92, 0.92, 0.90),
+    (0.30, 0.15, 0.10),
 )
 
 CURB_WIDTH = 0.2
@@ -80,9 +96,13 @@ class LotParams(Strict):
     """Lot generator parameters [m, deg]. Defaults: a small two-row perpendicular lot."""
 
     layout: Layout = "perpendicular"
-    row_types: tuple[SpotType, ...] | None = Field(None, description="mixed only: type per row, south to north")
+    row_types: tuple[SpotType, ...] | None = Field(
+        None, description="mixed only: type per row, south to north"
+    )
     rows: int = Field(2, ge=0, le=20)
-    spots_per_row: int = Field(8, ge=0, le=200, description="per row; mixed: perpendicular stalls' worth of length")
+    spots_per_row: int = Field(
+        8, ge=0, le=200, description="per row; mixed: perpendicular stalls' worth of length"
+    )
     stall_width: float = Field(2.7, gt=0.0, le=50.0)
     stall_length: float = Field(5.5, gt=0.0, le=50.0)
     angle_deg: float = Field(60.0, ge=30.0, le=80.0, description="[deg] angled stalls, separator to aisle")
@@ -102,7 +122,9 @@ class LotParams(Strict):
     width: float | None = Field(None, gt=0.0, description="[m] paved y extent; None = fit the rows")
     # vehicles
     occupancy: float = Field(0.7, ge=0.0, le=1.0)
-    occupied: tuple[str, ...] | None = Field(None, description="explicit occupied spot ids (overrides occupancy)")
+    occupied: tuple[str, ...] | None = Field(
+        None, description="explicit occupied spot ids (overrides occupancy)"
+    )
     vehicle_classes: tuple[VehicleClass, ...] = ("compact", "sedan", "suv", "van", "pickup")
     position_noise: float = Field(0.12, ge=0.0, le=1.0, description="[m] 1σ lateral")
     heading_noise_deg: float = Field(2.0, ge=0.0, le=15.0, description="[deg] 1σ")
@@ -124,13 +146,15 @@ class LotParams(Strict):
     route_spacing: float = Field(0.5, gt=0.05, le=5.0, description="[m] waypoint spacing")
 
     @model_validator(mode="after")
-    def _feasible(self) -> "LotParams":
+    def _feasible(self) -> LotParams:
         plan = _plan(self)  # raises ValueError with the reason
         if self.occupied is not None:
             ids = {sid for r in plan.rows for sid in r.spot_ids}
             unknown = [s for s in self.occupied if s not in ids]
             if unknown:
-                raise ValueError(f"occupied: unknown spot id(s) {unknown[:3]} (lot has {min(ids)}..{max(ids)})")
+                raise ValueError(
+                    f"occupied: unknown spot id(s) {unknown[:3]} (lot has {min(ids)}..{max(ids)})"
+                )
         return self
 
 
@@ -345,7 +369,9 @@ def _plan(p: LotParams) -> _Plan:
     need_len = x0 + max(r.extent for r in rows) + island + p.end_aisle_width
     need_wid = y
     if p.stall_width > (p.length or math.inf) or p.stall_length > (p.width or math.inf):
-        raise ValueError(f"stall {p.stall_width} x {p.stall_length} m is larger than the lot {p.length} x {p.width} m")
+        raise ValueError(
+            f"stall {p.stall_width} x {p.stall_length} m is larger than the lot {p.length} x {p.width} m"
+        )
     if p.length is not None and need_len > p.length + 1e-9:
         raise ValueError(f"rows need a lot {need_len:.2f} m long but length is {p.length} m")
     if p.width is not None and need_wid > p.width + 1e-9:
@@ -548,7 +574,15 @@ def _fits(p: LotParams, t: str, cls: str) -> bool:
     return length + p.back_gap[1] <= p.stall_length + MAX_PROTRUSION
 
 
-def _place(p: LotParams, spot: Spot, cls: str, scale: float, over: bool, rng: np.random.Generator, shift: float | None = None):
+def _place(
+    p: LotParams,
+    spot: Spot,
+    cls: str,
+    scale: float,
+    over: bool,
+    rng: np.random.Generator,
+    shift: float | None = None,
+):
     """Centre (2,) and yaw [rad] of a vehicle of ``cls`` in ``spot``; noise scaled by ``scale``.
 
     ``shift`` in [-1, 1] replaces the random lateral offset by that share of the free width.
@@ -607,7 +641,9 @@ def park_vehicle(p: LotParams, spot: Spot, avoid: list, rng: np.random.Generator
 
     classes = [c for c in p.vehicle_classes if _fits(p, spot.type, c)]
     if not classes:
-        raise ConfigError(f"lot: no vehicle class in {list(p.vehicle_classes)} fits a {spot.type} stall of this size")
+        raise ConfigError(
+            f"lot: no vehicle class in {list(p.vehicle_classes)} fits a {spot.type} stall of this size"
+        )
     weights = np.array([VEHICLE_SIZES[c][3] for c in classes])
     cls = classes[int(rng.choice(len(classes), p=weights / weights.sum()))]
     over = bool(rng.random() < p.over_line_prob)
@@ -630,7 +666,9 @@ def vehicle_looks(rng: np.random.Generator) -> tuple[tuple[float, float, float],
     return colour, _plate(rng)
 
 
-def _vehicles(p: LotParams, spots: list[Spot], statics: list[Static], rng: np.random.Generator) -> list[Vehicle]:
+def _vehicles(
+    p: LotParams, spots: list[Spot], statics: list[Static], rng: np.random.Generator
+) -> list[Vehicle]:
     from shapely.geometry import Polygon
 
     if p.occupied is not None:
@@ -647,7 +685,21 @@ def _vehicles(p: LotParams, spots: list[Spot], statics: list[Static], rng: np.ra
         placed.append(poly)
         colour, plate = vehicle_looks(rng)
         plates = ("front", "back") if p.plates == "both" else (p.plates,)
-        out.append(Vehicle(f"V{len(out) + 1:03d}", spot.id, np.asarray(c, float), float(yaw), vl, vw, vh, cls, plate, colour, plates))
+        out.append(
+            Vehicle(
+                f"V{len(out) + 1:03d}",
+                spot.id,
+                np.asarray(c, float),
+                float(yaw),
+                vl,
+                vw,
+                vh,
+                cls,
+                plate,
+                colour,
+                plates,
+            )
+        )
     return out
 
 
@@ -671,7 +723,9 @@ def generate_lot(params: LotParams, rng: np.random.Generator) -> Lot:
     return Lot(params, tuple(markings), tuple(spots), tuple(vehicles), tuple(statics), bounds, route, start)
 
 
-def lot_route(params: LotParams, spots, vehicles, statics, bounds: tuple[float, float, float, float]) -> tuple[np.ndarray, Pose2]:
+def lot_route(
+    params: LotParams, spots, vehicles, statics, bounds: tuple[float, float, float, float]
+) -> tuple[np.ndarray, Pose2]:
     """(route (N,2) [m], start pose) of a lot's patrol past ``spots``, clear of ``vehicles`` and ``statics``
     (used by :func:`generate_lot`, and by ``sim.world.timeline`` for a lot whose vehicles changed)."""
     from sim.world.route import Pass, propose_route, row_passes
@@ -680,7 +734,9 @@ def lot_route(params: LotParams, spots, vehicles, statics, bounds: tuple[float, 
     if len(passes) % 2 == 1:
         # an odd pass count ends eastwards: come back west along the south side of aisle 0
         y = params.route_offset
-        passes.append(Pass((bounds[2] - params.end_aisle_width / 2, y), (params.end_aisle_width, y), transit=True))
+        passes.append(
+            Pass((bounds[2] - params.end_aisle_width / 2, y), (params.end_aisle_width, y), transit=True)
+        )
     route, start = propose_route(
         passes,
         obstacles=[v.footprint() for v in vehicles] + [s.footprint for s in statics],

@@ -39,8 +39,12 @@ PLATE_SIZE = (0.52, 0.12, 0.006)
 
 LINE_RGB = {"white": (0.93, 0.93, 0.90), "yellow": (0.93, 0.76, 0.12)}
 STATIC_RGBA = {
-    "curb": (0.62, 0.62, 0.60, 1.0), "island": (0.45, 0.55, 0.38, 1.0), "pole": (0.35, 0.36, 0.38, 1.0),
-    "building": (0.72, 0.64, 0.54, 1.0), "fence": (0.30, 0.31, 0.30, 1.0), "tree": (0.36, 0.25, 0.15, 1.0),
+    "curb": (0.62, 0.62, 0.60, 1.0),
+    "island": (0.45, 0.55, 0.38, 1.0),
+    "pole": (0.35, 0.36, 0.38, 1.0),
+    "building": (0.72, 0.64, 0.54, 1.0),
+    "fence": (0.30, 0.31, 0.30, 1.0),
+    "tree": (0.36, 0.25, 0.15, 1.0),
 }
 
 
@@ -53,7 +57,9 @@ def _r(x: float) -> float:
     return float(round(x, 5))
 
 
-def world_spec(lot: Lot, appearance: Appearance, robot: RobotConfig | None = None, physics_dt: float | None = None) -> mujoco.MjSpec:
+def world_spec(
+    lot: Lot, appearance: Appearance, robot: RobotConfig | None = None, physics_dt: float | None = None
+) -> mujoco.MjSpec:
     """The world as an MjSpec; ``robot`` attached at ``lot.start`` when given. ``spec.assets`` holds the texture.
 
     ``physics_dt`` [s] defaults to ``sim.world.robot_model.PHYSICS_DT``.
@@ -71,7 +77,9 @@ def world_spec(lot: Lot, appearance: Appearance, robot: RobotConfig | None = Non
     spec.visual.map.znear = _r(0.02 / spec.stat.extent)  # 2 cm near plane
     spec.visual.map.zfar = _r(400.0 / spec.stat.extent)
     spec.visual.quality.shadowsize = appearance.shadowsize
-    spec.visual.quality.offsamples = 0  # no MSAA: a real sensor has none, and it costs ~2/3 of a frame on llvmpipe
+    spec.visual.quality.offsamples = (
+        0  # no MSAA: a real sensor has none, and it costs ~2/3 of a frame on llvmpipe
+    )
     # Boxes as 2 triangles a face instead of 4×4 quads: the lights are directional, so a flat face shades
     # flat either way (the images differ in a few edge pixels) and an RGB-D frame renders ~25 % faster.
     spec.visual.quality.numquads = 1
@@ -84,15 +92,23 @@ def world_spec(lot: Lot, appearance: Appearance, robot: RobotConfig | None = Non
     # sun
     d = appearance.sun_dir
     spec.worldbody.add_light(
-        name="static/sun", type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
+        name="static/sun",
+        type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
         pos=[_r(spec.stat.center[0] - 50 * d[0]), _r(spec.stat.center[1] - 50 * d[1]), _r(-50 * d[2])],
-        dir=[_r(c) for c in d], diffuse=[_r(appearance.sun_diffuse)] * 3, specular=[0.1] * 3,
+        dir=[_r(c) for c in d],
+        diffuse=[_r(appearance.sun_diffuse)] * 3,
+        specular=[0.1] * 3,
         castshadow=appearance.shadows,
     )
     if appearance.sky:
         spec.add_texture(
-            name="static/sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
-            rgb1=[0.62, 0.74, 0.88], rgb2=[0.95, 0.96, 0.98], width=256, height=256,
+            name="static/sky",
+            type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
+            builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+            rgb1=[0.62, 0.74, 0.88],
+            rgb2=[0.95, 0.96, 0.98],
+            width=256,
+            height=256,
         )
     # ground
     ground = spec.add_material(name="static/asphalt", specular=0.05, shininess=0.1, reflectance=0.0)
@@ -105,8 +121,11 @@ def world_spec(lot: Lot, appearance: Appearance, robot: RobotConfig | None = Non
     else:
         ground.rgba = [*appearance.asphalt_rgb, 1.0]
     spec.worldbody.add_geom(
-        name="static/ground/0", type=mujoco.mjtGeom.mjGEOM_PLANE, material="static/asphalt",
-        pos=[_r((gx0 + gx1) / 2), _r((gy0 + gy1) / 2), 0.0], size=[_r((gx1 - gx0) / 2), _r((gy1 - gy0) / 2), 0.1],
+        name="static/ground/0",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        material="static/asphalt",
+        pos=[_r((gx0 + gx1) / 2), _r((gy0 + gy1) / 2), 0.0],
+        size=[_r((gx1 - gx0) / 2), _r((gy1 - gy0) / 2), 0.1],
         friction=[1.0, 0.005, 0.0001],
     )
     _add_markings(spec, lot, appearance)
@@ -115,7 +134,13 @@ def world_spec(lot: Lot, appearance: Appearance, robot: RobotConfig | None = Non
     if robot is not None:
         from sim.world.robot_model import attach_robot
 
-        attach_robot(spec, robot, spec.worldbody.add_frame(pos=[_r(lot.start.x), _r(lot.start.y), 0.0], quat=_quat_z(lot.start.yaw)))
+        attach_robot(
+            spec,
+            robot,
+            spec.worldbody.add_frame(
+                pos=[_r(lot.start.x), _r(lot.start.y), 0.0], quat=_quat_z(lot.start.yaw)
+            ),
+        )
     return spec
 
 
@@ -144,10 +169,15 @@ def _add_markings(spec: mujoco.MjSpec, lot: Lot, appearance: Appearance) -> None
         c = (a + b) / 2
         yaw = math.atan2(b[1] - a[1], b[0] - a[0])
         spec.worldbody.add_geom(
-            name=name, type=mujoco.mjtGeom.mjGEOM_BOX,
-            pos=[_r(c[0]), _r(c[1]), _r(MARKING_TOP - MARKING_HALF_THICKNESS)], quat=_quat_z(yaw),
+            name=name,
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            pos=[_r(c[0]), _r(c[1]), _r(MARKING_TOP - MARKING_HALF_THICKNESS)],
+            quat=_quat_z(yaw),
             size=[_r(np.linalg.norm(b - a) / 2), _r(width / 2), MARKING_HALF_THICKNESS],
-            rgba=[_r(v) for v in rgb] + [1.0], contype=0, conaffinity=0, group=MARKING_GROUP,
+            rgba=[_r(v) for v in rgb] + [1.0],
+            contype=0,
+            conaffinity=0,
+            group=MARKING_GROUP,
         )
 
 
@@ -157,18 +187,27 @@ def _add_statics(spec: mujoco.MjSpec, lot: Lot) -> None:
         rgba = list(STATIC_RGBA.get(s.kind, (0.5, 0.5, 0.5, 1.0)))
         if s.shape == "box":
             spec.worldbody.add_geom(
-                name=name, type=mujoco.mjtGeom.mjGEOM_BOX, pos=[_r(s.center[0]), _r(s.center[1]), _r(s.height / 2)],
-                quat=_quat_z(s.yaw), size=[_r(s.size[0] / 2), _r(s.size[1] / 2), _r(s.height / 2)], rgba=rgba,
+                name=name,
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                pos=[_r(s.center[0]), _r(s.center[1]), _r(s.height / 2)],
+                quat=_quat_z(s.yaw),
+                size=[_r(s.size[0] / 2), _r(s.size[1] / 2), _r(s.height / 2)],
+                rgba=rgba,
             )
         else:
             spec.worldbody.add_geom(
-                name=name, type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=[_r(s.center[0]), _r(s.center[1]), _r(s.height / 2)],
-                size=[_r(s.size[0] / 2), _r(s.height / 2), 0.0], rgba=rgba,
+                name=name,
+                type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                pos=[_r(s.center[0]), _r(s.center[1]), _r(s.height / 2)],
+                size=[_r(s.size[0] / 2), _r(s.height / 2), 0.0],
+                rgba=rgba,
             )
             if s.kind == "tree":
                 spec.worldbody.add_geom(
-                    name=f"{name}/crown", type=mujoco.mjtGeom.mjGEOM_ELLIPSOID,
-                    pos=[_r(s.center[0]), _r(s.center[1]), _r(s.height + 1.0)], size=[1.6, 1.6, 1.4],
+                    name=f"{name}/crown",
+                    type=mujoco.mjtGeom.mjGEOM_ELLIPSOID,
+                    pos=[_r(s.center[0]), _r(s.center[1]), _r(s.height + 1.0)],
+                    size=[1.6, 1.6, 1.4],
                     rgba=[0.20, 0.40, 0.18, 1.0],
                 )
 
@@ -176,26 +215,36 @@ def _add_statics(spec: mujoco.MjSpec, lot: Lot) -> None:
 def _add_vehicles(spec: mujoco.MjSpec, lot: Lot) -> None:
     pw, ph, pt = PLATE_SIZE
     for v in lot.vehicles:
-        body = spec.worldbody.add_body(name=f"vehicle/{v.id}", pos=[_r(v.center[0]), _r(v.center[1]), 0.0], quat=_quat_z(v.yaw))
+        body = spec.worldbody.add_body(
+            name=f"vehicle/{v.id}", pos=[_r(v.center[0]), _r(v.center[1]), 0.0], quat=_quat_z(v.yaw)
+        )
         hb = 0.55 * (v.height - VEHICLE_CLEARANCE)
         body.add_geom(
-            name=f"vehicle/{v.id}/body", type=mujoco.mjtGeom.mjGEOM_BOX,
-            pos=[0.0, 0.0, _r(VEHICLE_CLEARANCE + hb / 2)], size=[_r(v.length / 2), _r(v.width / 2), _r(hb / 2)],
+            name=f"vehicle/{v.id}/body",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            pos=[0.0, 0.0, _r(VEHICLE_CLEARANCE + hb / 2)],
+            size=[_r(v.length / 2), _r(v.width / 2), _r(hb / 2)],
             rgba=[*v.color, 1.0],
         )
         hc = v.height - VEHICLE_CLEARANCE - hb
         body.add_geom(
-            name=f"vehicle/{v.id}/cabin", type=mujoco.mjtGeom.mjGEOM_BOX,
+            name=f"vehicle/{v.id}/cabin",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
             pos=[_r(-0.06 * v.length), 0.0, _r(VEHICLE_CLEARANCE + hb + hc / 2)],
-            size=[_r(0.27 * v.length), _r(0.45 * v.width), _r(hc / 2)], rgba=[0.10, 0.12, 0.15, 1.0],
+            size=[_r(0.27 * v.length), _r(0.45 * v.width), _r(hc / 2)],
+            rgba=[0.10, 0.12, 0.15, 1.0],
         )
         zp = VEHICLE_CLEARANCE + 0.35 * hb
         for side in v.plates:
             sgn = 1.0 if side == "front" else -1.0
             body.add_geom(
-                name=f"vehicle/{v.id}/plate/{side}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                pos=[_r(sgn * (v.length / 2 + pt / 2)), 0.0, _r(zp)], size=[pt / 2, pw / 2, ph / 2],
-                rgba=[0.95, 0.95, 0.92, 1.0], contype=0, conaffinity=0,
+                name=f"vehicle/{v.id}/plate/{side}",
+                type=mujoco.mjtGeom.mjGEOM_BOX,
+                pos=[_r(sgn * (v.length / 2 + pt / 2)), 0.0, _r(zp)],
+                size=[pt / 2, pw / 2, ph / 2],
+                rgba=[0.95, 0.95, 0.92, 1.0],
+                contype=0,
+                conaffinity=0,
             )
 
 
@@ -217,4 +266,3 @@ def write_world(folder: str | Path, spec: mujoco.MjSpec) -> Path:
     for name, data in (spec.assets or {}).items():
         atomic_write_bytes(folder / name, data)
     return atomic_write_text(folder / "world.xml", spec.to_xml())
-

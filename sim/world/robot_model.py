@@ -113,7 +113,9 @@ def ackermann_angles(delta, wheelbase: float, track: float) -> tuple[np.ndarray,
     return np.arctan2(wheelbase * t, wheelbase - half * t), np.arctan2(wheelbase * t, wheelbase + half * t)
 
 
-def ackermann_polycoef(wheelbase: float, track: float, max_steer: float) -> tuple[np.ndarray, np.ndarray, float]:
+def ackermann_polycoef(
+    wheelbase: float, track: float, max_steer: float
+) -> tuple[np.ndarray, np.ndarray, float]:
     """Quartic fits q_wheel = Σ c_k δ^k (k = 0..4) for the left and right knuckles over ±max_steer.
 
     Returns (left coefficients, right coefficients, worst fit error [rad]); c_0 is forced to 0.
@@ -219,7 +221,12 @@ def robot_xml(cfg: RobotConfig, prefix: str = NAME_PREFIX) -> str:
         )
 
     sites = []
-    for name, mc in (("imu", sen.imu.mount), ("lidar", sen.lidar.mount), ("lrf", sen.lrf.mount), ("gnss", sen.gnss.mount)):
+    for name, mc in (
+        ("imu", sen.imu.mount),
+        ("lidar", sen.lidar.mount),
+        ("lrf", sen.lrf.mount),
+        ("gnss", sen.gnss.mount),
+    ):
         sites.append(
             f'<site name="{p}{name}" {_pose_attrs(mc.to_mount())} size="0.02" type="box" group="3"'
             f' rgba="0.9 0.3 0.1 1"/>'
@@ -330,9 +337,14 @@ def flat_scene_spec(cfg: RobotConfig, physics_dt: float = PHYSICS_DT) -> mujoco.
     spec.modelname = "spr_flat"
     spec.option.timestep = physics_dt
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
-    spec.worldbody.add_light(name="static/sun", pos=[0, 0, 20], dir=[0.3, 0.2, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL)
+    spec.worldbody.add_light(
+        name="static/sun", pos=[0, 0, 20], dir=[0.3, 0.2, -1], type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL
+    )
     spec.worldbody.add_geom(
-        name="static/ground/0", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[100, 100, 0.1], rgba=[0.34, 0.34, 0.35, 1]
+        name="static/ground/0",
+        type=mujoco.mjtGeom.mjGEOM_PLANE,
+        size=[100, 100, 0.1],
+        rgba=[0.34, 0.34, 0.35, 1],
     )
     attach_robot(spec, cfg, spec.worldbody.add_frame())
     return spec

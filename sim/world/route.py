@@ -41,10 +41,14 @@ class Pass:
     def length(self) -> float:
         return math.hypot(self.p1[0] - self.p0[0], self.p1[1] - self.p0[1])
 
-    def extended(self, d0: float, d1: float) -> "Pass":
+    def extended(self, d0: float, d1: float) -> Pass:
         """Longer by ``d0`` before p0 and ``d1`` after p1 [m] (negative: shorter)."""
         c, s = math.cos(self.yaw), math.sin(self.yaw)
-        return Pass((self.p0[0] - d0 * c, self.p0[1] - d0 * s), (self.p1[0] + d1 * c, self.p1[1] + d1 * s), self.transit)
+        return Pass(
+            (self.p0[0] - d0 * c, self.p0[1] - d0 * s),
+            (self.p1[0] + d1 * c, self.p1[1] + d1 * s),
+            self.transit,
+        )
 
 
 def row_passes(spots, offset: float, lead: float = 1.0) -> list[Pass]:
@@ -80,7 +84,9 @@ def _mod2pi(a: float) -> float:
     return a % (2 * math.pi)
 
 
-def dubins_words(q0: tuple[float, float, float], q1: tuple[float, float, float], r: float) -> list[tuple[str, tuple[float, float, float]]]:
+def dubins_words(
+    q0: tuple[float, float, float], q1: tuple[float, float, float], r: float
+) -> list[tuple[str, tuple[float, float, float]]]:
     """All feasible Dubins words from pose q0 to q1 (x, y, yaw) with radius r, shortest first.
 
     Each entry is (word, (t, p, q)) with segment lengths normalised by r (multiply by r for metres).
@@ -188,7 +194,7 @@ def _connect(a: Pass, b: Pass, chk: _Checker, r: float, step: float):
     ext_b = _EXT_TRANSIT if b.transit else _EXT_ROW
     combos = sorted(((ea, eb) for ea in ext_a for eb in ext_b), key=lambda e: (abs(e[0]) + abs(e[1]), e))
     for ea, eb in combos:
-        if a.transit and a.length + ea < 1.0 or b.transit and b.length + eb < 1.0:
+        if (a.transit and a.length + ea < 1.0) or (b.transit and b.length + eb < 1.0):
             continue
         a2, b2 = a.extended(0.0, ea), b.extended(eb, 0.0)
         if not (chk.ok(_straight(a.p1, a2.p1, step)) and chk.ok(_straight(b2.p0, b.p0, step))):
@@ -223,7 +229,9 @@ def propose_route(
     ps = list(passes)
     for i, p in enumerate(ps):
         if not chk.ok(_straight(p.p0, p.p1, step)):
-            raise ConfigError(f"route: pass {i} from {p.p0} to {p.p1} is blocked (aisle too narrow for route_offset?)")
+            raise ConfigError(
+                f"route: pass {i} from {p.p0} to {p.p1} is blocked (aisle too narrow for route_offset?)"
+            )
     curves: list[np.ndarray | None] = [None] * len(ps)
     for i in range(len(ps)):
         j = (i + 1) % len(ps)

@@ -33,7 +33,16 @@ import numpy as np
 from pydantic import Field
 
 from robot.config import ConfigError, Strict
-from sim.world.lot import VEHICLE_SIZES, Lot, Vehicle, VehicleClass, box_corners, lot_route, park_vehicle, vehicle_looks
+from sim.world.lot import (
+    VEHICLE_SIZES,
+    Lot,
+    Vehicle,
+    VehicleClass,
+    box_corners,
+    lot_route,
+    park_vehicle,
+    vehicle_looks,
+)
 
 STATES = ("empty", "occupied", "continuing")
 
@@ -59,19 +68,35 @@ class TimelineSettings(Strict):
     """When the patrols happen and how vehicles change between them; what counts as long-term parking."""
 
     start_time: str = Field("08:00", description="local time of day (HH:MM) of the first patrol")
-    times: tuple[str, ...] | None = Field(None, description="explicit HH:MM of every patrol (else start + k·interval)")
+    times: tuple[str, ...] | None = Field(
+        None, description="explicit HH:MM of every patrol (else start + k·interval)"
+    )
     day_of_year: int = Field(172, ge=1, le=366)
-    min_sun_elevation_deg: float = Field(8.0, ge=1.0, le=60.0, description="[deg] lower sun is rendered at this elevation")
+    min_sun_elevation_deg: float = Field(
+        8.0, ge=1.0, le=60.0, description="[deg] lower sun is rendered at this elevation"
+    )
     random: bool = Field(True, description="draw changes at the rates below (explicit events always apply)")
     leave_per_h: float = Field(0.25, ge=0.0, le=50.0, description="[1/h] departures of a parked vehicle")
-    replace_per_h: float = Field(0.10, ge=0.0, le=50.0, description="[1/h] departure followed by another arrival")
+    replace_per_h: float = Field(
+        0.10, ge=0.0, le=50.0, description="[1/h] departure followed by another arrival"
+    )
     arrive_per_h: float = Field(0.30, ge=0.0, le=50.0, description="[1/h] arrivals in an empty spot")
-    same_model_share: float = Field(0.3, ge=0.0, le=1.0, description="share of replacements by the same model")
-    replace_shift: tuple[float, float] = Field((0.15, 0.35), description="[m] same-model replacement: offset range")
+    same_model_share: float = Field(
+        0.3, ge=0.0, le=1.0, description="share of replacements by the same model"
+    )
+    replace_shift: tuple[float, float] = Field(
+        (0.15, 0.35), description="[m] same-model replacement: offset range"
+    )
     events: tuple[VehicleEvent, ...] = ()
-    long_term_patrols: int = Field(3, ge=1, description="flag a vehicle seen continuing in this many patrols in a row")
-    long_term_s: float | None = Field(None, gt=0.0, description="[s] or parked longer than this (None: patrol count only)")
-    same_vehicle_m: float = Field(0.1, gt=0.0, le=1.0, description="[m] mean nearest-point distance: same vehicle below")
+    long_term_patrols: int = Field(
+        3, ge=1, description="flag a vehicle seen continuing in this many patrols in a row"
+    )
+    long_term_s: float | None = Field(
+        None, gt=0.0, description="[s] or parked longer than this (None: patrol count only)"
+    )
+    same_vehicle_m: float = Field(
+        0.1, gt=0.0, le=1.0, description="[m] mean nearest-point distance: same vehicle below"
+    )
 
 
 @dataclass(frozen=True)
@@ -141,7 +166,10 @@ def sun_position(time_s: float, lat_deg: float, day_of_year: int = 172) -> tuple
     h = math.radians(15.0 * ((time_s % 86400.0) / 3600.0 - 12.0))
     sin_e = math.sin(phi) * math.sin(dec) + math.cos(phi) * math.cos(dec) * math.cos(h)
     el = math.degrees(math.asin(max(-1.0, min(1.0, sin_e))))
-    az = math.degrees(math.atan2(math.sin(h), math.cos(h) * math.sin(phi) - math.tan(dec) * math.cos(phi))) + 180.0
+    az = (
+        math.degrees(math.atan2(math.sin(h), math.cos(h) * math.sin(phi) - math.tan(dec) * math.cos(phi)))
+        + 180.0
+    )
     return az % 360.0, el
 
 
@@ -159,7 +187,9 @@ def patrol_times(settings: TimelineSettings, patrols: int, interval_s: float) ->
         t = [parse_clock(x, f"timeline.times[{i}]") for i, x in enumerate(settings.times)]
         for i in range(1, len(t)):
             if t[i] <= t[i - 1]:
-                raise ConfigError(f"timeline.times: patrol {i} at {settings.times[i]} is not after {settings.times[i - 1]}")
+                raise ConfigError(
+                    f"timeline.times: patrol {i} at {settings.times[i]} is not after {settings.times[i - 1]}"
+                )
         return t
     if patrols > 1 and interval_s <= 0:
         raise ConfigError(f"patrol.interval_s: {interval_s} must be > 0 for {patrols} patrols")
@@ -168,7 +198,9 @@ def patrol_times(settings: TimelineSettings, patrols: int, interval_s: float) ->
 
 
 # ------------------------------------------------------------------------------------------ vehicles
-def _new_vehicle(vid: str, spot_id: str, cls: str, c, yaw: float, rng: np.random.Generator, plates) -> Vehicle:
+def _new_vehicle(
+    vid: str, spot_id: str, cls: str, c, yaw: float, rng: np.random.Generator, plates
+) -> Vehicle:
     vl, vw, vh, _ = VEHICLE_SIZES[cls]
     colour, plate = vehicle_looks(rng)
     return Vehicle(vid, spot_id, np.asarray(c, float), float(yaw), vl, vw, vh, cls, plate, colour, plates)
@@ -199,8 +231,15 @@ def _repark(old: Vehicle, spot, shift: tuple[float, float], avoid: list, rng: np
     return None
 
 
-def build_timeline(lot: Lot, settings: TimelineSettings, patrols: int, interval_s: float, lat_deg: float,
-                   rng: np.random.Generator, keep_route: bool = False) -> Timeline:
+def build_timeline(
+    lot: Lot,
+    settings: TimelineSettings,
+    patrols: int,
+    interval_s: float,
+    lat_deg: float,
+    rng: np.random.Generator,
+    keep_route: bool = False,
+) -> Timeline:
     """Per patrol a lot (``lot``'s vehicles at patrol 0) and the occupant ids; ConfigError on bad input.
 
     ``keep_route``: every patrol drives ``lot``'s route (imported layouts); else the route is re-planned
@@ -216,7 +255,9 @@ def build_timeline(lot: Lot, settings: TimelineSettings, patrols: int, interval_
         if e.spot not in spots:
             raise ConfigError(f"{where}.spot: {e.spot!r} is not a spot of the lot")
         if e.patrol >= patrols:
-            raise ConfigError(f"{where}.patrol: {e.patrol} but there are only {patrols} patrols (0..{patrols - 1})")
+            raise ConfigError(
+                f"{where}.patrol: {e.patrol} but there are only {patrols} patrols (0..{patrols - 1})"
+            )
         if (e.patrol, e.spot) in events:
             raise ConfigError(f"{where}: a second event for spot {e.spot} before patrol {e.patrol}")
         events[(e.patrol, e.spot)] = e
@@ -244,12 +285,18 @@ def build_timeline(lot: Lot, settings: TimelineSettings, patrols: int, interval_
                 if ev.vehicle is not None and ev.vehicle not in known:
                     raise ConfigError(f"{where}.vehicle: {ev.vehicle!r} does not exist in the timeline")
                 if ev.action == "arrive" and old is not None:
-                    raise ConfigError(f"{where}: spot {sid} is occupied by {old.id} before patrol {k}; cannot arrive")
+                    raise ConfigError(
+                        f"{where}: spot {sid} is occupied by {old.id} before patrol {k}; cannot arrive"
+                    )
                 if ev.action in ("leave", "replace"):
                     if old is None:
-                        raise ConfigError(f"{where}: spot {sid} is empty before patrol {k}; nothing to {ev.action}")
+                        raise ConfigError(
+                            f"{where}: spot {sid} is empty before patrol {k}; nothing to {ev.action}"
+                        )
                     if ev.vehicle is not None and ev.vehicle != old.id:
-                        raise ConfigError(f"{where}.vehicle: {ev.vehicle!r} is not in spot {sid} before patrol {k} ({old.id} is)")
+                        raise ConfigError(
+                            f"{where}.vehicle: {ev.vehicle!r} is not in spot {sid} before patrol {k} ({old.id} is)"
+                        )
                 action, cls, same = ev.action, ev.size_class, ev.same_model
             elif settings.random:
                 u = rng.random()
@@ -281,7 +328,9 @@ def build_timeline(lot: Lot, settings: TimelineSettings, patrols: int, interval_
         if keep_route:
             route, start = lot.route, lot.start
         else:
-            route, start = lot_route(lot.params, list(lot.spots), list(vehicles), list(lot.statics), lot.bounds)
+            route, start = lot_route(
+                lot.params, list(lot.spots), list(vehicles), list(lot.statics), lot.bounds
+            )
         lot_k = dataclasses.replace(lot, vehicles=vehicles, route=route, start=start)
         plans.append(PatrolPlan(k, times[k], *render_sun(times[k], lat_deg, settings), lot_k))
         occupants.append({sid: (current[sid].id if sid in current else None) for sid in spots})

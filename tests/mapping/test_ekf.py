@@ -173,12 +173,12 @@ def test_predict_only_through_an_outage(log):
     assert np.all(np.diff(trace[s0:s1]) > 0)  # strictly growing while predicting only
     assert errs[g1 - 1] < 3.0 * np.sqrt(trace[g1 - 1])  # coasting error consistent with its covariance
     assert errs[g1 - 1] < 10.0  # and bounded over 30 s (with a 2 s blackout of every sensor inside)
-    assert max(errs[g1 + 250:]) < 1.0  # re-converged after the outage
+    assert max(errs[g1 + 250 :]) < 1.0  # re-converged after the outage
     assert ekf.gnss_rejected <= 2
 
 
 def test_twist_mode_with_and_without_imu(log):
-    est_imu, ekf = run_ekf(log, mode="twist")
+    est_imu, _ekf = run_ekf(log, mode="twist")
     est_odo, _ = run_ekf(log, mode="twist_no_imu")
     raw = raw_odometry(log, log.odom_w)
     e_imu, e_odo, e_raw = (pos_rmse(p, log.truth) for p in (est_imu, est_odo, raw))

@@ -18,7 +18,9 @@ def _sample_collection():
     feats = [
         gj.marking_feature("A-sep00", [1.0, 2.0], [1.0, 7.5], 0.12, "white", PROJ),
         gj.spot_feature("A01", SQUARE_CW, "perpendicular", True, PROJ, entrance=[[0, 0], [3, 0]]),
-        gj.spot_feature("A02", SQUARE_CW + [3, 0], "angled", False, PROJ, confidence=0.8, history=["empty", "occupied"]),
+        gj.spot_feature(
+            "A02", SQUARE_CW + [3, 0], "angled", False, PROJ, confidence=0.8, history=["empty", "occupied"]
+        ),
         gj.vehicle_feature("V001", SQUARE_CW * 0.5, PROJ, vehicle_id="V001"),
         gj.path_feature("path", [[0, 0], [10, 0], [10, 5]], PROJ),
     ]
@@ -45,7 +47,9 @@ def test_collection_is_valid_rfc7946_with_origin():
             assert np.array_equal(ring[0], ring[-1]) and len(ring) == 5
             assert gj.signed_area(ring[:-1]) > 0  # right-hand rule in lon/lat
         pts = np.array(g["coordinates"][0] if g["type"] == "Polygon" else g["coordinates"])
-        assert np.all(np.abs(pts[:, 0] - -80.5449) < 0.01) and np.all(np.abs(pts[:, 1] - 43.4723) < 0.01)  # lon, lat
+        assert np.all(np.abs(pts[:, 0] - -80.5449) < 0.01) and np.all(
+            np.abs(pts[:, 1] - 43.4723) < 0.01
+        )  # lon, lat
     spot = fc["features"][1]["properties"]
     assert spot["kind"] == "spot" and spot["type"] == "perpendicular" and spot["occupied"] is True
     assert len(spot["entrance"]) == 2

@@ -4,10 +4,10 @@ import math
 
 import numpy as np
 
+from mapping.laser_inspection import InspectionConfig, LrfInspector, fuse, laser_only
 from perception.geometry import Pose2
 from robot.config import LrfConfig
 from robot.hal import LaserScan
-from mapping.laser_inspection import InspectionConfig, LrfInspector, fuse, laser_only
 
 MOUNT = LrfConfig().mount.to_mount()
 BOX = (2.0, 3.8, 2.0, 6.5, 1.45)  # x0, x1, y0, y1, height [m, map]: a vehicle left of the path
@@ -37,8 +37,17 @@ def scan_at(x: float, rng) -> LaserScan:
     t = np.minimum(tg, tb)
     ok = np.isfinite(t) & (t < 30)
     r[ok] = t[ok] + rng.normal(0, 0.01, ok.sum())
-    return LaserScan(0.0, "lrf", float(ang[0]), math.radians(0.25), r.astype(np.float32), 0.1, 30.0, MOUNT,
-                     np.full(n, 0.3, np.float32))
+    return LaserScan(
+        0.0,
+        "lrf",
+        float(ang[0]),
+        math.radians(0.25),
+        r.astype(np.float32),
+        0.1,
+        30.0,
+        MOUNT,
+        np.full(n, 0.3, np.float32),
+    )
 
 
 def stall(x0: float) -> np.ndarray:
@@ -83,7 +92,10 @@ def test_points_follow_the_pose():
         a.add(s, Pose2(float(x), 0.0, 0.0))
         b.add(s, shift.compose(Pose2(float(x), 0.0, 0.0)))
     pa, pb = a.object_points(), b.object_points()
-    assert abs(pb[:, 0].mean() - pa[:, 0].mean() - 0.5) < 0.02 and abs(pb[:, 1].mean() - pa[:, 1].mean() + 0.2) < 0.02
+    assert (
+        abs(pb[:, 0].mean() - pa[:, 0].mean() - 0.5) < 0.02
+        and abs(pb[:, 1].mean() - pa[:, 1].mean() + 0.2) < 0.02
+    )
 
 
 def test_fuse_prefers_the_laser_where_it_saw():
@@ -103,13 +115,24 @@ def _lot_scan(x: float, rng) -> LaserScan:
     t[t > 30] = np.nan
     p = o + d * np.nan_to_num(t)[:, None]
     seps = np.arange(0.0, 10.81, 2.7)
-    on_sep = (np.abs(p[:, 0][:, None] - seps[None, :]) <= 0.06).any(axis=1) & (p[:, 1] >= 3.0) & (p[:, 1] <= 8.5)
+    on_sep = (
+        (np.abs(p[:, 0][:, None] - seps[None, :]) <= 0.06).any(axis=1) & (p[:, 1] >= 3.0) & (p[:, 1] <= 8.5)
+    )
     on_end = (np.abs(p[:, 1] - 8.5) <= 0.06) & (p[:, 0] >= -0.06) & (p[:, 0] <= 10.86)
     inten = np.where(on_sep | on_end, 2.5, 1.0) * 0.2 * (1.3 / np.nan_to_num(t, nan=1.0)) ** 1.5
     inten = inten * (1 + rng.normal(0, 0.06, n))
     r = t + rng.normal(0, 0.01, n)
-    return LaserScan(0.0, "lrf", float(ang[0]), math.radians(0.25), r.astype(np.float32), 0.1, 30.0, MOUNT,
-                     inten.astype(np.float32))
+    return LaserScan(
+        0.0,
+        "lrf",
+        float(ang[0]),
+        math.radians(0.25),
+        r.astype(np.float32),
+        0.1,
+        30.0,
+        MOUNT,
+        inten.astype(np.float32),
+    )
 
 
 def test_laser_only_markings_and_spots():

@@ -2,7 +2,8 @@ import json
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from mapping.line_map import LineMap, LineMapConfig
 from perception.geometry import Pose2
@@ -11,8 +12,13 @@ from perception.types import LineSegment
 FAST = settings(max_examples=25, deadline=None, derandomize=True)
 
 # well separated true lines: (p0, p1)
-TRUE_LINES = [((0.0, 0.0), (6.0, 0.0)), ((0.0, 2.7), (6.0, 2.7)), ((0.0, -1.0), (0.0, -6.5)),
-              ((3.0, -2.0), (7.0, -6.0)), ((10.0, 0.0), (10.0, 5.5))]
+TRUE_LINES = [
+    ((0.0, 0.0), (6.0, 0.0)),
+    ((0.0, 2.7), (6.0, 2.7)),
+    ((0.0, -1.0), (0.0, -6.5)),
+    ((3.0, -2.0), (7.0, -6.0)),
+    ((10.0, 0.0), (10.0, 5.5)),
+]
 
 
 def _fragments(rng: np.random.Generator, per_line: int = 6) -> list[LineSegment]:
@@ -29,8 +35,15 @@ def _fragments(rng: np.random.Generator, per_line: int = 6) -> list[LineSegment]
             q1 = a + t1 * d + n * rng.normal(0, 0.01)
             if rng.random() < 0.5:
                 q0, q1 = q1, q0
-            out.append(LineSegment(tuple(q0), tuple(q1), width=0.1 + rng.normal(0, 0.005),
-                                   support=int(rng.integers(1, 4)), frame="map"))
+            out.append(
+                LineSegment(
+                    tuple(q0),
+                    tuple(q1),
+                    width=0.1 + rng.normal(0, 0.005),
+                    support=int(rng.integers(1, 4)),
+                    frame="map",
+                )
+            )
     return out
 
 
@@ -107,8 +120,13 @@ def test_support_weighted_merge_and_pose_transform():
     m = LineMap()
     pose = Pose2(5.0, -2.0, np.pi / 2)
     # in base_link, two observations of the line y=0 at offsets 0.0 (support 3) and 0.08 (support 1)
-    ids = m.update([LineSegment((0.0, 0.0), (4.0, 0.0), width=0.10, support=3),
-                    LineSegment((1.0, 0.08), (6.0, 0.08), width=0.14, support=1)], pose)
+    ids = m.update(
+        [
+            LineSegment((0.0, 0.0), (4.0, 0.0), width=0.10, support=3),
+            LineSegment((1.0, 0.08), (6.0, 0.08), width=0.14, support=1),
+        ],
+        pose,
+    )
     assert ids == [ids[0], ids[0]]
     (s,) = m.segments()
     assert s.support == 4 and s.frame == "map"
@@ -123,11 +141,16 @@ def test_support_weighted_merge_and_pose_transform():
 def test_gates_keep_distinct_lines_apart():
     m = LineMap(LineMapConfig(angle_gate_deg=6.0, offset_gate=0.15, gap_gate=0.5))
     base = LineSegment((0, 0), (5, 0), frame="map")
-    ids = m.update([base,
-                    LineSegment((0, 0.35), (5, 0.35), frame="map"),  # double line 0.35 m away: separate
-                    LineSegment((2.5, -2), (2.5, 2), frame="map"),  # perpendicular: separate
-                    LineSegment((5.9, 0), (8, 0), frame="map"),  # collinear, gap 0.9 > gate: separate
-                    LineSegment((0, 0), (5, 0.9), frame="map")], Pose2())  # 10 deg: separate
+    ids = m.update(
+        [
+            base,
+            LineSegment((0, 0.35), (5, 0.35), frame="map"),  # double line 0.35 m away: separate
+            LineSegment((2.5, -2), (2.5, 2), frame="map"),  # perpendicular: separate
+            LineSegment((5.9, 0), (8, 0), frame="map"),  # collinear, gap 0.9 > gate: separate
+            LineSegment((0, 0), (5, 0.9), frame="map"),
+        ],
+        Pose2(),
+    )  # 10 deg: separate
     assert len(set(ids)) == 5 and len(m) == 5
     # a bridging observation joins the gap; the ids of both pieces now name one segment
     (j,) = m.update([LineSegment((4.8, 0.01), (6.2, 0.01), frame="map")], Pose2())
@@ -138,8 +161,14 @@ def test_gates_keep_distinct_lines_apart():
 
 def test_returned_ids_point_at_surviving_segments():
     m = LineMap()
-    ids = m.update([LineSegment((0, 0), (2, 0), frame="map"), LineSegment((4, 0), (6, 0), frame="map"),
-                    LineSegment((1.5, 0), (4.5, 0), frame="map")], Pose2())
+    ids = m.update(
+        [
+            LineSegment((0, 0), (2, 0), frame="map"),
+            LineSegment((4, 0), (6, 0), frame="map"),
+            LineSegment((1.5, 0), (4.5, 0), frame="map"),
+        ],
+        Pose2(),
+    )
     assert ids == [0, 0, 0] and [i for i, _ in m.items()] == [0]
 
 
@@ -156,8 +185,14 @@ def test_bad_frame_and_degenerate_input():
 # ------------------------------------------------------------------ bridging gaps hidden by vehicles
 def _car(cx: float, cy: float, length: float = 1.85, width: float = 4.6) -> np.ndarray:
     """Axis-aligned footprint corners (a car parked perpendicular to a back line along x)."""
-    return np.array([[cx - length / 2, cy - width / 2], [cx + length / 2, cy - width / 2],
-                     [cx + length / 2, cy + width / 2], [cx - length / 2, cy + width / 2]])
+    return np.array(
+        [
+            [cx - length / 2, cy - width / 2],
+            [cx + length / 2, cy - width / 2],
+            [cx + length / 2, cy + width / 2],
+            [cx - length / 2, cy + width / 2],
+        ]
+    )
 
 
 def _seg(x0, x1, y=0.0, y1=None, support=10):
@@ -185,12 +220,18 @@ def test_bridge_gates_offset_angle_gap_and_chains():
     cars = [_car(7.0, 2.6), _car(16.0, 2.6)]
     a = _seg(0.0, 5.0)
     assert len(bridge_hidden_gaps([a, _seg(9.0, 14.0, y=0.35)], cars)) == 2  # the other line of a double pair
-    assert len(bridge_hidden_gaps([a, _seg(9.0, 14.0, y=0.0, y1=0.45)], cars)) == 2  # 5° apart: its far end 0.45 m off
+    assert (
+        len(bridge_hidden_gaps([a, _seg(9.0, 14.0, y=0.0, y1=0.45)], cars)) == 2
+    )  # 5° apart: its far end 0.45 m off
     assert len(bridge_hidden_gaps([a, _seg(9.0, 14.0, y=0.6, y1=0.6)], cars)) == 2  # parallel, 0.6 m aside
-    assert len(bridge_hidden_gaps([a, _seg(9.0, 10.2, y=0.0, y1=0.05)], cars)) == 1  # a short piece 2.4° off: joins
+    assert (
+        len(bridge_hidden_gaps([a, _seg(9.0, 10.2, y=0.0, y1=0.05)], cars)) == 1
+    )  # a short piece 2.4° off: joins
     assert len(bridge_hidden_gaps([a, _seg(9.0, 14.0)], cars, BridgeConfig(max_gap=3.5))) == 2  # gap too long
     chain = bridge_hidden_gaps([_seg(9.0, 14.0), _seg(18.0, 22.0), a], cars)  # one line seen in three pieces
-    assert len(chain) == 1 and sorted([chain[0].p0[0], chain[0].p1[0]]) == pytest.approx([0.0, 22.0], abs=0.02)
+    assert len(chain) == 1 and sorted([chain[0].p0[0], chain[0].p1[0]]) == pytest.approx(
+        [0.0, 22.0], abs=0.02
+    )
 
 
 def test_drop_under_vehicles_keeps_lines_beside_and_across_a_car():

@@ -9,8 +9,10 @@ W, L = 2.7, 5.5
 
 
 def _row_spots(n, y0=0.0, facing=1):
-    return [np.array([[k * W, y0], [(k + 1) * W, y0], [(k + 1) * W, y0 + facing * L], [k * W, y0 + facing * L]])
-            for k in range(n)]
+    return [
+        np.array([[k * W, y0], [(k + 1) * W, y0], [(k + 1) * W, y0 + facing * L], [k * W, y0 + facing * L]])
+        for k in range(n)
+    ]
 
 
 def _scene(rng):
@@ -34,8 +36,15 @@ def _observe(cars, rng, poses, sigma=0.15):
                 continue
             cb = pose.inverse_transform_points(c + rng.normal(0, sigma, 2))[0]
             y = yaw - pose.yaw + rng.normal(0, 0.05) + (np.pi if rng.random() < 0.3 else 0.0)
-            fps.append(Footprint(tuple(cb), length + rng.normal(0, 0.2), width + rng.normal(0, 0.1),
-                                 float(wrap_angle(y)), confidence=float(rng.uniform(0.6, 0.95))))
+            fps.append(
+                Footprint(
+                    tuple(cb),
+                    length + rng.normal(0, 0.2),
+                    width + rng.normal(0, 0.1),
+                    float(wrap_angle(y)),
+                    confidence=float(rng.uniform(0.6, 0.95)),
+                )
+            )
         if rng.random() < 0.2:  # a one-off false detection
             fps.append(Footprint(tuple(rng.uniform(-20, 20, 2)), 4.0, 1.8, 0.0, confidence=0.5))
         frames.append((pose, fps))
@@ -46,13 +55,15 @@ def _observe(cars, rng, poses, sigma=0.15):
 def test_tracker_recovers_vehicles_and_occupancy_from_noisy_footprints(seed):
     rng = np.random.default_rng(seed)
     spots, occupied, cars = _scene(rng)
-    poses = [Pose2(x, 8.0 * side, 0.0 if side > 0 else np.pi) for side in (1, -1) for x in np.arange(-5, 27, 1.0)]
+    poses = [
+        Pose2(x, 8.0 * side, 0.0 if side > 0 else np.pi) for side in (1, -1) for x in np.arange(-5, 27, 1.0)
+    ]
     tr = VehicleTracker(OccupancyConfig(eps=0.8, min_samples=3))
     for pose, fps in _observe(cars, rng, poses):
         tr.add(fps, pose)
     vehicles = tr.vehicles()
     assert len(vehicles) == len(cars)
-    for c, length, width, yaw in cars:
+    for c, length, _width, yaw in cars:
         v = min(vehicles, key=lambda v: np.hypot(*(np.asarray(v.center) - c)))
         assert np.hypot(*(np.asarray(v.center) - c)) < 0.15
         assert abs(wrap_angle(2 * (v.yaw - yaw))) / 2 < np.radians(5)
@@ -67,19 +78,24 @@ def test_overlap_threshold_and_confidence():
     spot = np.array([[0, 0], [W, 0], [W, L], [0, L]], float)
     # a car sitting over the line: 0.6 m of its 1.8 m width inside the spot, over 4 m of length
     v = Vehicle((W + 0.3, L / 2), 4.0, 1.8, np.pi / 2, 10, 0.9)
-    (f, k), = overlap_fractions([spot], [v])
+    ((f, k),) = overlap_fractions([spot], [v])
     assert f == pytest.approx(0.6 * 4.0 / (W * L)) and k == 0
     assert occupancy([spot], [v], 0.25) == [(False, pytest.approx(0.5 + 0.5 * min(1, (0.25 - f) / 0.2)))]
     assert occupancy([spot], [v], 0.1)[0][0] is True
     inside = Vehicle((W / 2, L / 2), 4.5, 1.8, np.pi / 2, 10, 1.0)
-    (occ, conf), = occupancy([spot], [inside], 0.25)
+    ((occ, conf),) = occupancy([spot], [inside], 0.25)
     assert occ and conf == pytest.approx(1.0)
     assert occupancy([spot], [], 0.25) == [(False, 1.0)]
 
 
 def test_fuse_handles_heading_ambiguity_and_swapped_sides():
-    rows = np.array([[0, 0, 4.5, 1.8, 0.5, 1.0], [0.1, 0, 4.4, 1.8, 0.5 + np.pi, 1.0],
-                     [0, 0.1, 1.8, 4.6, 0.5 + np.pi / 2, 1.0]])
+    rows = np.array(
+        [
+            [0, 0, 4.5, 1.8, 0.5, 1.0],
+            [0.1, 0, 4.4, 1.8, 0.5 + np.pi, 1.0],
+            [0, 0.1, 1.8, 4.6, 0.5 + np.pi / 2, 1.0],
+        ]
+    )
     v = fuse(rows)
     assert v.length == pytest.approx(4.5) and v.width == pytest.approx(1.8)
     assert abs(wrap_angle(2 * (v.yaw - 0.5))) < 1e-6
@@ -90,8 +106,13 @@ def test_dbscan_keeps_adjacent_cars_apart_and_drops_noise():
     tr = VehicleTracker(OccupancyConfig(eps=0.8, min_samples=3))
     rng = np.random.default_rng(5)
     for _ in range(10):
-        tr.add([Footprint((x + rng.normal(0, 0.2), rng.normal(0, 0.2)), 4.5, 1.8, np.pi / 2, frame="map")
-                for x in (0.0, W, 2 * W)], Pose2())
+        tr.add(
+            [
+                Footprint((x + rng.normal(0, 0.2), rng.normal(0, 0.2)), 4.5, 1.8, np.pi / 2, frame="map")
+                for x in (0.0, W, 2 * W)
+            ],
+            Pose2(),
+        )
     tr.add([Footprint((30.0, 30.0), 4.5, 1.8, 0.0, frame="map")], Pose2())  # seen once: noise
     assert len(tr) == 31
     assert len(tr.vehicles()) == 3
@@ -107,10 +128,20 @@ def test_fragments_inside_a_better_seen_car_are_dropped():
     def track(overlap):
         tr = VehicleTracker(OccupancyConfig(eps=0.5, min_samples=3, fragment_overlap=overlap))
         for _ in range(12):  # the whole car at (0, 0), along y; its neighbour a stall width away
-            tr.add([Footprint((x + rng.normal(0, 0.05), rng.normal(0, 0.05)), 4.6, 1.8, np.pi / 2, frame="map")
-                    for x in (0.0, W)], Pose2())
+            tr.add(
+                [
+                    Footprint(
+                        (x + rng.normal(0, 0.05), rng.normal(0, 0.05)), 4.6, 1.8, np.pi / 2, frame="map"
+                    )
+                    for x in (0.0, W)
+                ],
+                Pose2(),
+            )
         for _ in range(5):  # the front half alone
-            tr.add([Footprint((rng.normal(0, 0.05), 1.3 + rng.normal(0, 0.05)), 1.9, 1.7, 0.0, frame="map")], Pose2())
+            tr.add(
+                [Footprint((rng.normal(0, 0.05), 1.3 + rng.normal(0, 0.05)), 1.9, 1.7, 0.0, frame="map")],
+                Pose2(),
+            )
         return tr.vehicles()
 
     kept = track(0.5)

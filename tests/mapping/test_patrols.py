@@ -5,8 +5,16 @@ import math
 import numpy as np
 
 from mapping.patrols import (
-    CompareConfig, SpotObservation, align_maps, compare_vehicles, long_term, match_spots, segment_array,
-    spot_histories, state_accuracy, transform_xy,
+    CompareConfig,
+    SpotObservation,
+    align_maps,
+    compare_vehicles,
+    long_term,
+    match_spots,
+    segment_array,
+    spot_histories,
+    state_accuracy,
+    transform_xy,
 )
 from perception.geometry import Pose2
 from perception.types import LineSegment
@@ -78,7 +86,7 @@ def lrf_points(box, phase, rng, noise=0.01, sensor=(-2.0, 1.3), dx=0.025, dth=ma
     """A vertical LRF driven along x at y = sensor[0], height sensor[1], scanning every ``dx`` [m] from
     x offset ``phase``; each beam ray-cast to the box's aisle face (x0..x1, y = y0, z 0..height); range
     noise. (The sensor sits below the roofs, so the face is what it sees, as in the simulation.)"""
-    x0, x1, y0, y1, h = box
+    x0, x1, y0, _y1, h = box
     ys, zs = sensor
     xs = np.arange(x0 - 1 + phase, x1 + 1, dx)
     xs = xs[(xs >= x0) & (xs <= x1)]
@@ -141,12 +149,14 @@ def test_arrive_leave_swap_reproduced_state_by_state():
         ["suv", "suv", "sedan", "sedan2"],
         ["suv", None, "sedan", "sedan2"],
     ]
-    truth = {"S0": ["occupied", "continuing", "occupied", "continuing"],
-             "S1": ["empty", "occupied", "continuing", "empty"],
-             "S2": ["occupied", "empty", "occupied", "continuing"],
-             "S3": ["occupied", "occupied", "continuing", "continuing"]}
+    truth = {
+        "S0": ["occupied", "continuing", "occupied", "continuing"],
+        "S1": ["empty", "occupied", "continuing", "empty"],
+        "S2": ["occupied", "empty", "occupied", "continuing"],
+        "S3": ["occupied", "occupied", "continuing", "continuing"],
+    }
     observations = []
-    for k, row in enumerate(plan):
+    for _k, row in enumerate(plan):
         frame = Pose2(*rng.normal(0, [0.3, 0.3, 0.03]))  # this patrol's map frame vs the reference
         # the alignment would have recovered ``frame`` up to ~1 cm: apply an imperfect inverse
         est = frame.compose(Pose2(*rng.normal(0, [0.005, 0.005, 0.0005])))
@@ -170,9 +180,11 @@ def test_arrive_leave_swap_reproduced_state_by_state():
 
 
 def test_long_term_by_patrols_and_duration():
-    states = [["occupied", "continuing", "continuing", "continuing"],
-              ["occupied", "continuing", "occupied", "continuing"],
-              ["empty", "empty", "empty", "empty"]]
+    states = [
+        ["occupied", "continuing", "continuing", "continuing"],
+        ["occupied", "continuing", "occupied", "continuing"],
+        ["empty", "empty", "empty", "empty"],
+    ]
     times = [0.0, 3600.0, 7200.0, 10800.0]
     v = long_term(states, times, max_patrols=3)
     assert [(x.spot, x.since_patrol, x.flagged_patrol, x.patrols) for x in v] == [(0, 0, 2, 4)]
@@ -184,9 +196,17 @@ def test_long_term_by_patrols_and_duration():
 def test_footprints_decide_when_points_are_too_few():
     box = lambda x, y, l, w: np.array([[x, y], [x + w, y], [x + w, y + l], [x, y + l]])
     few = np.zeros((3, 3))
-    obs = [[SpotObservation(True, few, box(0.4, 0.3, 4.7, 1.8)), SpotObservation(True, few, box(3.1, 0.3, 4.7, 1.8))],
-           [SpotObservation(True, few, box(0.45, 0.32, 4.72, 1.8)), SpotObservation(True, few, box(3.1, 0.2, 5.6, 2.0))],
-           [SpotObservation(True, few, None), SpotObservation(True, few, box(3.1, 0.2, 5.6, 2.0))]]
+    obs = [
+        [
+            SpotObservation(True, few, box(0.4, 0.3, 4.7, 1.8)),
+            SpotObservation(True, few, box(3.1, 0.3, 4.7, 1.8)),
+        ],
+        [
+            SpotObservation(True, few, box(0.45, 0.32, 4.72, 1.8)),
+            SpotObservation(True, few, box(3.1, 0.2, 5.6, 2.0)),
+        ],
+        [SpotObservation(True, few, None), SpotObservation(True, few, box(3.1, 0.2, 5.6, 2.0))],
+    ]
     states, comps = spot_histories(obs)
     assert states == [["occupied", "continuing", "continuing"], ["occupied", "occupied", "continuing"]]
     assert "footprints" in comps[0][1].reason and comps[0][2].verdict == "unknown"

@@ -5,6 +5,7 @@ The registration benchmark quoted in ``mapping/slam.py`` is ``python tests/mappi
 
 from __future__ import annotations
 
+import itertools
 import time
 from dataclasses import dataclass
 
@@ -42,8 +43,15 @@ def box(cx, cy, yaw, length, width) -> list[tuple[float, float, float, float]]:
 
 def parking_lot(rng: np.random.Generator) -> World:
     """40 × 30 m lot: boundary walls (with gaps), two rows of perpendicular cars (boxes), light poles."""
-    segs = [(-20, -15, 5, -15), (9, -15, 20, -15), (20, -15, 20, 15), (20, 15, -6, 15), (-10, 15, -20, 15),
-            (-20, 15, -20, -15), (-20, 4, -17, 4)]
+    segs = [
+        (-20, -15, 5, -15),
+        (9, -15, 20, -15),
+        (20, -15, 20, 15),
+        (20, 15, -6, 15),
+        (-10, 15, -20, 15),
+        (-20, 15, -20, -15),
+        (-20, 4, -17, 4),
+    ]
     for row_y, facing in ((3.0, np.pi / 2), (-3.0, -np.pi / 2)):
         for x in np.arange(-12.0, 12.1, 2.6):
             if rng.random() < 0.7:
@@ -113,11 +121,14 @@ def scan(world: World, pose: Pose2, rng: np.random.Generator) -> np.ndarray:
 def drifting_odometry(truth: np.ndarray, rng: np.random.Generator) -> list[Pose2]:
     """Odometry from true increments with 2 % scale error, 0.004 rad/m heading drift and noise."""
     odo = [Pose2(*truth[0])]
-    for a, b in zip(truth[:-1], truth[1:]):
+    for a, b in itertools.pairwise(truth):
         d = Pose2(*a).inverse().compose(Pose2(*b))
         dist = np.hypot(d.x, d.y)
-        noisy = Pose2(d.x * 1.02 + rng.normal(0, 0.005), d.y + rng.normal(0, 0.005),
-                      d.yaw + 0.004 * dist + rng.normal(0, 0.002))
+        noisy = Pose2(
+            d.x * 1.02 + rng.normal(0, 0.005),
+            d.y + rng.normal(0, 0.005),
+            d.yaw + 0.004 * dist + rng.normal(0, 0.002),
+        )
         odo.append(odo[-1].compose(noisy))
     return odo
 
@@ -148,9 +159,11 @@ def test_slam_ate_on_a_loop_with_drifting_odometry(run):
     ate_odom = ate([odom[i] for i in idx], truth[idx])
     ate_online = ate([s.pose for s in steps], truth)
     yaw_err = np.degrees(np.abs(wrap_angle(np.array([p.yaw for _, p in kf]) - truth[idx, 2]))).max()
-    print(f"\nSLAM keyframe ATE {ate_slam:.3f} m (online {ate_online:.3f} m), odometry {ate_odom:.3f} m, "
-          f"{len(kf)} keyframes, {len(slam.loop_closures)} loop closures, max yaw err {yaw_err:.2f} deg, "
-          f"{slam.degenerate_count} degenerate, {slam.rejected_count} rejected")
+    print(
+        f"\nSLAM keyframe ATE {ate_slam:.3f} m (online {ate_online:.3f} m), odometry {ate_odom:.3f} m, "
+        f"{len(kf)} keyframes, {len(slam.loop_closures)} loop closures, max yaw err {yaw_err:.2f} deg, "
+        f"{slam.degenerate_count} degenerate, {slam.rejected_count} rejected"
+    )
     assert ate_slam <= 0.10
     assert ate_slam * 5.0 <= ate_odom
     assert ate_online <= 0.15
@@ -280,8 +293,9 @@ def bench_registration(n_scans: int = 150) -> None:
         errs, yerrs, times, t_target = [], [], [], []
         for i in range(8, n_scans):
             # local map: the 8 previous scans at their true poses; seed: odometry increment from scan i-1
-            local = voxel_downsample(np.concatenate([Pose2(*truth[j]).transform_points(scans[j])
-                                                     for j in range(i - 8, i)]), 0.1)
+            local = voxel_downsample(
+                np.concatenate([Pose2(*truth[j]).transform_points(scans[j]) for j in range(i - 8, i)]), 0.1
+            )
             seed = Pose2(*truth[i - 1]).compose(odom[i - 1].inverse().compose(odom[i]))
             reg = make_registrar(cfg)
             t0 = time.perf_counter()

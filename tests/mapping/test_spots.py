@@ -29,7 +29,9 @@ def perpendicular_row(origin, heading, n, width=2.7, depth=5.5, end_line=True, d
         lines.append((o + depth * v, o + n * width * u + depth * v))
     for k in range(n):
         a = o + k * width * u
-        spots.append(("perpendicular", np.array([a, a + width * u, a + width * u + depth * v, a + depth * v])))
+        spots.append(
+            ("perpendicular", np.array([a, a + width * u, a + width * u + depth * v, a + depth * v]))
+        )
     return lines, spots
 
 
@@ -43,7 +45,9 @@ def double_row(origin, heading, n, width=2.6, depth=5.4, middle_line=True):
     for k in range(n):
         a = o + k * width * u
         for b in (a, a + depth * v):
-            spots.append(("perpendicular", np.array([b, b + width * u, b + width * u + depth * v, b + depth * v])))
+            spots.append(
+                ("perpendicular", np.array([b, b + width * u, b + width * u + depth * v, b + depth * v]))
+            )
     return lines, spots
 
 
@@ -65,18 +69,37 @@ def angled_row(origin, heading, n, theta_deg, width=2.7, length=5.5, end_line=Tr
 def parallel_row(origin, heading, n, length=6.7, depth=2.5):
     """An edge line along the curb and ticks of ``depth`` perpendicular to it every ``length``."""
     o, u, v = _frame(origin, heading)
-    lines = [(o, o + n * length * u)] + [(o + k * length * u, o + k * length * u + depth * v) for k in range(n + 1)]
-    spots = [("parallel", np.array([o + k * length * u, o + (k + 1) * length * u,
-                                    o + (k + 1) * length * u + depth * v, o + k * length * u + depth * v]))
-             for k in range(n)]
+    lines = [(o, o + n * length * u)] + [
+        (o + k * length * u, o + k * length * u + depth * v) for k in range(n + 1)
+    ]
+    spots = [
+        (
+            "parallel",
+            np.array(
+                [
+                    o + k * length * u,
+                    o + (k + 1) * length * u,
+                    o + (k + 1) * length * u + depth * v,
+                    o + k * length * u + depth * v,
+                ]
+            ),
+        )
+        for k in range(n)
+    ]
     return lines, spots
 
 
 def cluster(centre, heading, width=2.6, depth=5.4):
     c, u, v = _frame(centre, heading)
     lines = [(c - depth * v, c + depth * v), (c - width * u, c + width * u)]
-    spots = [("cluster2x2", np.array([c, c + su * width * u, c + su * width * u + sv * depth * v, c + sv * depth * v]))
-             for su in (-1, 1) for sv in (-1, 1)]
+    spots = [
+        (
+            "cluster2x2",
+            np.array([c, c + su * width * u, c + su * width * u + sv * depth * v, c + sv * depth * v]),
+        )
+        for su in (-1, 1)
+        for sv in (-1, 1)
+    ]
     return lines, spots
 
 
@@ -118,7 +141,7 @@ def _check(layout, seed=0, noise=0.02, min_iou=0.8):
 def test_perpendicular_row_with_end_line(heading):
     found = _check(perpendicular_row((3, -4), heading, 8), seed=1)
     # the entrance is the aisle side (the open end, at the row origin line)
-    o, u, v = _frame((3, -4), heading)
+    o, _u, v = _frame((3, -4), heading)
     for s in found:
         assert abs(float((s.entrance.mean(axis=0) - o) @ v)) < 0.2
 
@@ -148,7 +171,7 @@ def test_angled_rows(theta, end_line):
 
 def test_parallel_row():
     found = _check(parallel_row((0, 0), 2.5, 5), seed=6)
-    o, u, v = _frame((0, 0), 2.5)
+    o, _u, v = _frame((0, 0), 2.5)
     for s in found:  # the entrance is the long side away from the edge line
         assert float((s.entrance.mean(axis=0) - o) @ v) == pytest.approx(2.5, abs=0.1)
 
@@ -250,10 +273,15 @@ def test_cluster_2x2():
 
 
 def test_mixed_map_and_clutter():
-    parts = [perpendicular_row((0, 0), 0.0, 6), angled_row((0, 20), 0.0, 5, 60.0),
-             angled_row((30, 20), 0.0, 4, 45.0, end_line=False), parallel_row((0, -15), 0.0, 4),
-             cluster((35, -2), 0.2), double_row((30, -30), np.pi / 2, 3),
-             perpendicular_row((-30, 0), 0.1, 4, width=3.0, double=0.4)]
+    parts = [
+        perpendicular_row((0, 0), 0.0, 6),
+        angled_row((0, 20), 0.0, 5, 60.0),
+        angled_row((30, 20), 0.0, 4, 45.0, end_line=False),
+        parallel_row((0, -15), 0.0, 4),
+        cluster((35, -2), 0.2),
+        double_row((30, -30), np.pi / 2, 3),
+        perpendicular_row((-30, 0), 0.1, 4, width=3.0, double=0.4),
+    ]
     lines = [l for p in parts for l in p[0]]
     truth = [t for p in parts for t in p[1]]
     # clutter that must not become spots: an isolated long edge line, a lone arrow-like pair of short
@@ -264,7 +292,7 @@ def test_mixed_map_and_clutter():
 
 def test_detects_nothing_from_nothing_and_follows_the_map():
     assert detect_spots([]) == []
-    lines, truth = perpendicular_row((0, 0), 0.0, 4)
+    lines, _truth = perpendicular_row((0, 0), 0.0, 4)
     rng = np.random.default_rng(9)
     half = _segments(lines[:3], rng)  # only three separators mapped so far: two spots
     assert len(detect_spots(half)) == 2
@@ -283,16 +311,29 @@ def parallel_double_row_without_end_ticks(origin, heading, n, length=6.7, depth=
     middle line runs one pitch past the last tick at each end); ``stubs``: a kerb-like 0.8 m stub
     collinear with each missing tick at the rows' outer edge (0.3 m of it along the missing tick)."""
     o, u, v = _frame(origin, heading)
-    lines = [(o, o + n * length * u)] + [(o + k * length * u - depth * v, o + k * length * u + depth * v)
-                                         for k in range(1, n)]
+    lines = [(o, o + n * length * u)] + [
+        (o + k * length * u - depth * v, o + k * length * u + depth * v) for k in range(1, n)
+    ]
     if stubs:
         for k in (0, n):
             for sv in (-1, 1):
                 a = o + k * length * u + sv * depth * v
                 lines.append((a - sv * 0.3 * v, a + sv * 0.5 * v))
-    spots = [("parallel", np.array([o + k * length * u, o + (k + 1) * length * u,
-                                    o + (k + 1) * length * u + sv * depth * v, o + k * length * u + sv * depth * v]))
-             for k in range(n) for sv in (-1, 1)]
+    spots = [
+        (
+            "parallel",
+            np.array(
+                [
+                    o + k * length * u,
+                    o + (k + 1) * length * u,
+                    o + (k + 1) * length * u + sv * depth * v,
+                    o + k * length * u + sv * depth * v,
+                ]
+            ),
+        )
+        for k in range(n)
+        for sv in (-1, 1)
+    ]
     return lines, spots
 
 
@@ -332,7 +373,12 @@ def angled_double_row(origin, heading, n, theta_deg, width=2.7, length=6.5, end_
                 lines.append((a, b))
         for k in range(n):
             a0, a1 = entr + k * pitch * u, entr + (k + 1) * pitch * u
-            spots.append(("angled", np.array([a0, a1, back + ((k + 1) * pitch + lean) * u, back + (k * pitch + lean) * u])))
+            spots.append(
+                (
+                    "angled",
+                    np.array([a0, a1, back + ((k + 1) * pitch + lean) * u, back + (k * pitch + lean) * u]),
+                )
+            )
     return lines, spots
 
 
@@ -353,10 +399,24 @@ def test_separator_beside_one_running_on_through_a_back_to_back_row():
     lines = [(o + k * w * u, o + k * w * u + 2 * depth * v) for k in range(3)]
     lines += [(o + k * w * u, o + k * w * u + depth * v) for k in (3, 4)]
     lines.append((o + depth * v, o + 4 * w * u + depth * v))  # the shared back line
-    spots = [("perpendicular", np.array([o + k * w * u, o + (k + 1) * w * u, o + (k + 1) * w * u + depth * v,
-                                         o + k * w * u + depth * v])) for k in range(4)]
-    spots += [("perpendicular", np.array([b, b + w * u, b + w * u + depth * v, b + depth * v]))
-              for b in (o + depth * v, o + w * u + depth * v)]
+    spots = [
+        (
+            "perpendicular",
+            np.array(
+                [
+                    o + k * w * u,
+                    o + (k + 1) * w * u,
+                    o + (k + 1) * w * u + depth * v,
+                    o + k * w * u + depth * v,
+                ]
+            ),
+        )
+        for k in range(4)
+    ]
+    spots += [
+        ("perpendicular", np.array([b, b + w * u, b + w * u + depth * v, b + depth * v]))
+        for b in (o + depth * v, o + w * u + depth * v)
+    ]
     _check((lines, spots), seed=41)
 
 
@@ -369,7 +429,11 @@ def test_stray_fragments_beside_lines_do_not_hide_spots():
     for a, b in lines[:12]:  # a short parallel fragment 0.4-1.2 m beside many lines
         a, b = np.asarray(a), np.asarray(b)
         u = (b - a) / np.linalg.norm(b - a)
-        c = a + u * rng.uniform(0.3, 0.7) * np.linalg.norm(b - a) + np.array([-u[1], u[0]]) * rng.choice([-1, 1]) * rng.uniform(0.4, 1.2)
+        c = (
+            a
+            + u * rng.uniform(0.3, 0.7) * np.linalg.norm(b - a)
+            + np.array([-u[1], u[0]]) * rng.choice([-1, 1]) * rng.uniform(0.4, 1.2)
+        )
         h = rng.uniform(0.5, 0.9)
         strays.append((c - h * u, c + h * u))
     _check((lines + strays, truth), seed=12)
@@ -382,7 +446,9 @@ def test_generated_lots_through_the_line_map():
     from mapping.line_map import LineMap
     from perception.geometry import Pose2
 
-    lot = lot_mod.generate_lot(lot_mod.LotParams(layout="mixed", rows=7, double_lines=True), np.random.default_rng(0))
+    lot = lot_mod.generate_lot(
+        lot_mod.LotParams(layout="mixed", rows=7, double_lines=True), np.random.default_rng(0)
+    )
     rng = np.random.default_rng(1)
     obs = []
     for m in lot.markings:
@@ -391,8 +457,15 @@ def test_generated_lots_through_the_line_map():
             t = 0.0
             while True:
                 t1 = min(m.length, t + rng.uniform(1.0, 3.0))
-                obs.append(LineSegment(tuple(m.p0 + u * t + rng.normal(0, 0.03, 2)),
-                                       tuple(m.p0 + u * t1 + rng.normal(0, 0.03, 2)), m.width, 2, "map"))
+                obs.append(
+                    LineSegment(
+                        tuple(m.p0 + u * t + rng.normal(0, 0.03, 2)),
+                        tuple(m.p0 + u * t1 + rng.normal(0, 0.03, 2)),
+                        m.width,
+                        2,
+                        "map",
+                    )
+                )
                 if t1 >= m.length:
                     break
                 t = t1 - rng.uniform(0.0, 0.3)
@@ -410,8 +483,12 @@ def test_generated_lots_through_the_line_map():
 
 def test_worn_lines_in_pieces():
     """Every line broken into 2-3 pieces with gaps of 0.3-1.0 m (worn paint the line map cannot bridge)."""
-    parts = [perpendicular_row((0, 0), 0.4, 6), angled_row((0, 25), 0.4, 4, 45.0), parallel_row((-20, -20), 0.4, 3),
-             double_row((40, 0), 0.4, 3)]
+    parts = [
+        perpendicular_row((0, 0), 0.4, 6),
+        angled_row((0, 25), 0.4, 4, 45.0),
+        parallel_row((-20, -20), 0.4, 3),
+        double_row((40, 0), 0.4, 3),
+    ]
     lines = [l for p in parts for l in p[0]]
     truth = [t for p in parts for t in p[1]]
     rng = np.random.default_rng(13)

@@ -4,7 +4,14 @@ import cv2
 import numpy as np
 import pytest
 
-from perception.anonymize import Anonymizer, PlateDetector, available_cascades, blur_boxes, box_iou, evaluate_boxes
+from perception.anonymize import (
+    Anonymizer,
+    PlateDetector,
+    available_cascades,
+    blur_boxes,
+    box_iou,
+    evaluate_boxes,
+)
 from perception.types import SegClass
 
 
@@ -24,7 +31,9 @@ def _scene(rng, n_cars=3, h=240, w=320):
         ch = int(cw * rng.uniform(0.55, 0.8))
         x = 10 + s * 76
         y = int(rng.integers(60, h - ch - 10))
-        colour = tuple(int(c) for c in rng.choice([(150, 30, 30), (30, 60, 140), (40, 40, 40), (60, 110, 60)]))
+        colour = tuple(
+            int(c) for c in rng.choice([(150, 30, 30), (30, 60, 140), (40, 40, 40), (60, 110, 60)])
+        )
         cv2.rectangle(img, (x, y), (x + cw, y + ch), colour, -1)
         seg[y : y + ch + 1, x : x + cw + 1] = SegClass.VEHICLE
         pw = int(cw * rng.uniform(0.3, 0.45))

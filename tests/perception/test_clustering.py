@@ -67,7 +67,7 @@ def scene(rng, **noise):
     return lines, frags, fragment_components(frags, cv2.connectedComponents(bev, connectivity=8)[1], SPEC)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def cached_scene(seed, drop=0.02, edge_noise=0.005):
     return scene(np.random.default_rng(seed), drop=drop, edge_noise=edge_noise)
 

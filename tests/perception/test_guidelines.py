@@ -21,10 +21,12 @@ MOUNT = Mount(x=0.3, y=0.0, z=1.30, roll=np.radians(90.0), yaw=np.radians(90.0))
 SPOT_W, DEPTH, ENTRANCE, LINE_W = 2.7, 5.5, 3.0, 0.12
 DIVIDERS_X = [1.0 + k * SPOT_W for k in range(6)]  # left-side dividers, lines along y
 # vehicles (box: x0, x1, y0, y1, height) in spots 1 and 3 (0-based), none elsewhere
-CARS = [(DIVIDERS_X[1] + 0.45, DIVIDERS_X[2] - 0.45, ENTRANCE + 0.4, ENTRANCE + 4.9, 1.5),
-        (DIVIDERS_X[3] + 0.50, DIVIDERS_X[4] - 0.40, ENTRANCE + 0.2, ENTRANCE + 4.6, 1.4),
-        (DIVIDERS_X[4] + 0.60, DIVIDERS_X[5] - 0.60, ENTRANCE + 4.5, ENTRANCE + 4.7, 0.15),  # a wheel stop
-        (DIVIDERS_X[0] - 1.0, DIVIDERS_X[-1] + 1.0, ENTRANCE + DEPTH + 0.3, ENTRANCE + DEPTH + 0.6, 0.15)]  # back curb
+CARS = [
+    (DIVIDERS_X[1] + 0.45, DIVIDERS_X[2] - 0.45, ENTRANCE + 0.4, ENTRANCE + 4.9, 1.5),
+    (DIVIDERS_X[3] + 0.50, DIVIDERS_X[4] - 0.40, ENTRANCE + 0.2, ENTRANCE + 4.6, 1.4),
+    (DIVIDERS_X[4] + 0.60, DIVIDERS_X[5] - 0.60, ENTRANCE + 4.5, ENTRANCE + 4.7, 0.15),  # a wheel stop
+    (DIVIDERS_X[0] - 1.0, DIVIDERS_X[-1] + 1.0, ENTRANCE + DEPTH + 0.3, ENTRANCE + DEPTH + 0.6, 0.15),
+]  # back curb
 
 
 def _paint(x, y):
@@ -133,7 +135,9 @@ def test_result_does_not_depend_on_scan_order():
     order = np.random.default_rng(3).permutation(len(splits))
     _, b, _ = extract_spots([splits[k] for k in order], [poses[k] for k in order])
     assert len(a) == len(b) == 4
-    np.testing.assert_allclose([(*g.centroid, g.side) for g in a], [(*g.centroid, g.side) for g in b], atol=1e-9)
+    np.testing.assert_allclose(
+        [(*g.centroid, g.side) for g in a], [(*g.centroid, g.side) for g in b], atol=1e-9
+    )
 
 
 def test_no_paint_and_empty_input_give_nothing():
@@ -160,7 +164,7 @@ def test_intensity_curve_follows_a_nonlinear_falloff():
     i = np.where(paint, 3.0, 1.0) * base * (1 + rng.normal(0, 0.08, len(r)))
     curve = IntensityCurve()
     for k in range(0, len(r), 1000):  # in scan-sized batches
-        curve.add(r[k:k + 1000], i[k:k + 1000])
+        curve.add(r[k : k + 1000], i[k : k + 1000])
     c, med, _ = curve.fit()
     truth = 0.25 * (1.3 / c) ** 1.5
     assert np.all(np.abs(med - truth) <= 0.04 * truth + 0.002)
@@ -172,7 +176,7 @@ def test_intensity_curve_follows_a_nonlinear_falloff():
     # in a real sensor's raw units (a Hokuyo reports counts) the same returns classify the same way
     raw = IntensityCurve()
     for k in range(0, len(r), 1000):
-        raw.add(r[k:k + 1000], 5000.0 * i[k:k + 1000])
+        raw.add(r[k : k + 1000], 5000.0 * i[k : k + 1000])
     assert np.mean((raw.residual(r, 5000.0 * i) > 4.0) == (res > 4.0)) > 0.999
     assert len(IntensityCurve().fit()[0]) == 0 and np.isnan(IntensityCurve().residual([2.0], [0.1])).all()
 
@@ -203,8 +207,11 @@ def test_paint_lines_from_scattered_returns():
     assert len(found) == 3
     for a, b in lines:
         a, b = np.array(a), np.array(b)
-        err = min(max(np.linalg.norm(np.array(s.p0) - a), np.linalg.norm(np.array(s.p1) - b)) for s in found
-                  for s in (s, type(s)(s.p1, s.p0, s.width, s.support, s.frame)))
+        err = min(
+            max(np.linalg.norm(np.array(s.p0) - a), np.linalg.norm(np.array(s.p1) - b))
+            for s in found
+            for s in (s, type(s)(s.p1, s.p0, s.width, s.support, s.frame))
+        )
         assert err < 0.12
     assert all(s.frame == "map" for s in found)
     assert paint_lines(np.zeros((0, 2))) == []

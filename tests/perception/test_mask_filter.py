@@ -71,7 +71,7 @@ def test_joined_stall_lines_stay_as_one_component():
     rect(bev, (4.0, 0.0), 5.0, 0.1)
     for x in (2.5, 4.0, 5.5):
         rect(bev, (x, 1.4), 2.8, 0.1, np.pi / 2)
-    out, labels, stats = MaskFilter(SPEC).apply_with_stats(bev)
+    out, _labels, stats = MaskFilter(SPEC).apply_with_stats(bev)
     assert len([s for s in stats if s.kept]) == 1
     assert at(out, (4.0, 2.5)) and at(out, (6.0, 0.0))
 

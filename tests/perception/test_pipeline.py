@@ -85,11 +85,22 @@ def test_lines_are_recovered_in_base_link(run):
 
 
 def test_result_contents_and_timing(run):
-    _, _, rgb, pipe, res = run
+    _, _, rgb, _pipe, res = run
     assert res.mask.shape == rgb.shape[:2] and (res.mask == SegClass.MARKING).any()
     assert res.bev.shape == PerceptionConfig().bev.shape
     assert res.fragments.ndim == 3 and res.fragments.shape[1:] == (2, 2)
-    stages = {"segment", "vehicles", "ground", "ipm", "filter", "hough", "cluster", "refine", "guidelines", "total"}
+    stages = {
+        "segment",
+        "vehicles",
+        "ground",
+        "ipm",
+        "filter",
+        "hough",
+        "cluster",
+        "refine",
+        "guidelines",
+        "total",
+    }
     assert stages <= set(res.timing)
     assert all(v >= 0.0 for v in res.timing.values())
     assert res.footprints == () and res.guidelines == ()

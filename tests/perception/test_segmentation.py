@@ -40,7 +40,7 @@ def test_interface_and_output_classes(lot_image):
 
 
 def test_finds_paint_overall_in_shadow_and_not_asphalt(lot_image):
-    lines, rgb, paint = lot_image
+    _lines, rgb, paint = lot_image
     pred = ClassicalSegmenter().segment(rgb) == SegClass.MARKING
     gt = paint >= 0
     assert _iou(pred, gt) >= 0.75
@@ -74,7 +74,7 @@ def test_white_and_yellow_masks_separate_the_colours(lot_image):
 def test_large_bright_region_is_not_paint():
     """A light region larger than the background window in the image (a 1.2 m square 2.5 m ahead, ~120 px
     tall) is background, not paint. (Smaller ones are left to the BEV mask filter.)"""
-    rgb, paint = render(INTR, MOUNT, [], np.random.default_rng(3), shadow=None, blobs=((2.5, 0.0, 1.2),))
+    rgb, _paint = render(INTR, MOUNT, [], np.random.default_rng(3), shadow=None, blobs=((2.5, 0.0, 1.2),))
     inner = np.s_[230:315, 240:400]  # inside the square's image (rows 211-334, columns 174-465)
     pred = ClassicalSegmenter().segment(rgb) == SegClass.MARKING
     assert pred[inner].mean() < 0.05

@@ -93,7 +93,9 @@ def test_rgbd_footprint_within_20cm_and_5deg(car, tol):
     f, err = _match(fps, car)
     assert err < tol
     assert np.degrees(_heading_err(f, car[4])) < 5.0
-    assert f.length == pytest.approx(car[2], abs=0.3) or f.length == pytest.approx(VehicleParams().prior_length)
+    assert f.length == pytest.approx(car[2], abs=0.3) or f.length == pytest.approx(
+        VehicleParams().prior_length
+    )
     assert f.width == pytest.approx(car[3], abs=0.3)
     assert 0.0 < f.confidence <= 1.0
 
@@ -152,7 +154,7 @@ def test_mono_mask_at_lower_resolution_uses_scaled_intrinsics():
     big = INTR.scaled(640, 480)
     _, mask = _render([car], intr=big)
     small = mask[::2, ::2]
-    f, err = _match(detect_vehicles_mono(small, big, MOUNT, VehicleParams(contact_height=0.0)), car)
+    _f, err = _match(detect_vehicles_mono(small, big, MOUNT, VehicleParams(contact_height=0.0)), car)
     assert err < 0.3
 
 
@@ -160,7 +162,7 @@ def test_mono_contact_height_matches_vehicle_clearance():
     # the twin's vehicles float 0.12 m above the ground: their lowest pixels are the body's bottom edge
     car = (6.0, 2.2, 4.5, 1.8, np.radians(30.0), 1.5)
     _, mask = _render([car], clearance=0.12)
-    f, err = _match(detect_vehicles_mono(mask, INTR, MOUNT, VehicleParams(contact_height=0.12)), car)
+    _f, err = _match(detect_vehicles_mono(mask, INTR, MOUNT, VehicleParams(contact_height=0.12)), car)
     assert err < 0.25
     _, wrong = _match(detect_vehicles_mono(mask, INTR, MOUNT, VehicleParams(contact_height=0.0)), car)
     assert wrong > err + 0.3
@@ -217,8 +219,9 @@ def test_fit_footprint_completes_an_end_on_car_from_its_near_face_through_range_
     # cut by the image's edge, the short side may be a cut one: not completed (a side never seen still is)
     cut = fit_footprint(xy, (0.0, 0.0), complete=False)
     assert 1.5 < cut.length < 2.6 and abs(cut.center[0] - 4.65) < 1.3
-    face_only = fit_footprint(np.column_stack((np.linspace(3.0, 7.5, 100), np.full(100, 2.1))), (0.0, 0.0),
-                              complete=False)
+    face_only = fit_footprint(
+        np.column_stack((np.linspace(3.0, 7.5, 100), np.full(100, 2.1))), (0.0, 0.0), complete=False
+    )
     assert face_only.width == pytest.approx(VehicleParams().prior_width)
     # what shows of a car parked nose to nose behind it, 1 m further, smeared into the same cluster: a
     # 6.9 m deep "vehicle" is two, and the box is cut to the near one

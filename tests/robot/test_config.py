@@ -55,8 +55,12 @@ def test_missing_and_malformed_files(tmp_path):
 def test_cli_rejects_a_bad_scenario_before_running(tmp_path, body, field):
     sc = tmp_path / "sc.toml"
     sc.write_text(body)
-    r = subprocess.run([sys.executable, "-m", "sim.cli", "world", str(sc), "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True, timeout=120)
+    r = subprocess.run(
+        [sys.executable, "-m", "sim.cli", "world", str(sc), "--out", str(tmp_path / "o")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert r.returncode == 2, r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and field in lines[0]

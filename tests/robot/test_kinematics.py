@@ -12,8 +12,8 @@ from robot.kinematics import (
     jacobians,
     min_turning_radius,
     min_turning_radius_midpoint,
-    step,
     steer_from_curvature,
+    step,
     yaw_rate,
 )
 
@@ -70,7 +70,14 @@ def test_jacobians_match_finite_differences():
     def f(s, u):
         x, y, psi, v = s
         a, d = u
-        return np.array([x + v * math.cos(psi) * dt, y + v * math.sin(psi) * dt, psi + v * math.tan(d) / P.wheelbase * dt, v + a * dt])
+        return np.array(
+            [
+                x + v * math.cos(psi) * dt,
+                y + v * math.sin(psi) * dt,
+                psi + v * math.tan(d) / P.wheelbase * dt,
+                v + a * dt,
+            ]
+        )
 
     F, G = jacobians(BicycleState(*s0), u0[0], u0[1], dt, P)
     eps = 1e-6

@@ -29,7 +29,9 @@ def test_braking_current_sets_decel_below_lock_and_traction_above():
     assert below.decel < at.decel
     assert at.decel == pytest.approx(at.decel_traction, rel=1e-9)  # the two limits meet at the lock current
     assert above.decel == pytest.approx(at.decel, rel=1e-9)
-    assert longitudinal_limits(CFG, drive_current=500.0).accel == longitudinal_limits(CFG).accel  # capped at 40 A
+    assert (
+        longitudinal_limits(CFG, drive_current=500.0).accel == longitudinal_limits(CFG).accel
+    )  # capped at 40 A
 
 
 def test_friction_scales_traction_and_the_lock_current():

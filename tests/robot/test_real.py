@@ -70,7 +70,7 @@ def _until(robot, pred, timeout=3.0):
         if pred(frames[-1]):
             return frames
         time.sleep(0.004)
-    raise AssertionError("condition not met; last faults: %s" % (frames[-1].faults if frames else None,))
+    raise AssertionError(f"condition not met; last faults: {frames[-1].faults if frames else None}")
 
 
 @contextlib.contextmanager
@@ -101,14 +101,18 @@ def test_commands_arrive_byte_correct():
         sets = lambda: [c for c in dev["vesc"].commands[n0:] if c[0] != vesc.CommPacketId.COMM_GET_VALUES]
         assert dev["vesc"].wait_for(lambda: len(sets()) >= 6)
         assert sets()[:6] == [
-            bytes([6]) + struct.pack(">i", 5000), bytes([6]) + struct.pack(">i", 40000),
-            bytes([5]) + struct.pack(">i", 20000), bytes([7]) + struct.pack(">i", 12000),
-            bytes([8]) + struct.pack(">i", 7000), bytes([6]) + struct.pack(">i", 0),
+            bytes([6]) + struct.pack(">i", 5000),
+            bytes([6]) + struct.pack(">i", 40000),
+            bytes([5]) + struct.pack(">i", 20000),
+            bytes([7]) + struct.pack(">i", 12000),
+            bytes([8]) + struct.pack(">i", 7000),
+            bytes([6]) + struct.pack(">i", 0),
         ]
         pwm = lambda: [f[2] for f in dev["steering"].frames[m0:] if f[0] == mcu.MsgType.SET_PWM]
         assert dev["steering"].wait_for(lambda: len(pwm()) >= 6)
-        assert pwm()[:6] == [struct.pack(">hB", 9830, 0), struct.pack(">hB", -32767, 0)] + \
-            [struct.pack(">hB", 0, 0)] * 3 + [struct.pack(">hB", 0, 1)]  # e-stop: zero PWM, flag set
+        assert pwm()[:6] == [struct.pack(">hB", 9830, 0), struct.pack(">hB", -32767, 0)] + [
+            struct.pack(">hB", 0, 0)
+        ] * 3 + [struct.pack(">hB", 0, 1)]  # e-stop: zero PWM, flag set
         robot.close()
 
 
@@ -116,8 +120,14 @@ def test_telemetry_becomes_sensor_frames():
     cfg = _robot_cfg()
     imu_line = format_imu_line(123, (0.01, -0.02, 0.3), (0.1, 0.2, 9.81))
     gga = f"${GGA}*{nmea_checksum(GGA)}\r\n".encode()
-    emulators = dict(vesc=VescEmulator(), steering=McuEmulator(raw_counts=2048 + 100), lidar=UtmEmulator(),
-                     lrf=UtmEmulator(), imu=LineEmitter(imu_line, 0.01), gnss=LineEmitter(gga, 0.1))
+    emulators = dict(
+        vesc=VescEmulator(),
+        steering=McuEmulator(raw_counts=2048 + 100),
+        lidar=UtmEmulator(),
+        lrf=UtmEmulator(),
+        imu=LineEmitter(imu_line, 0.01),
+        gnss=LineEmitter(gga, 0.1),
+    )
     with _devices(**emulators) as (dev, ports):
         cap = FakeCapture()
         robot = RealRobot(RealConfig(), cfg, streams=ports, captures={"left": cap})
@@ -183,7 +193,7 @@ def test_a_silent_vesc_is_reported_and_the_safety_layer_brakes():
         loops = SafetyLayer(cfg), LowLevelController(cfg)
         _safety_loop(robot, loops, lambda s, f, c: f.drive is not None and c.drive_mode == DriveMode.CURRENT)
         dev["vesc"].answering = False
-        safety, frames, cmds = _safety_loop(robot, loops, lambda s, f, c: s.state.sensor_timeout)
+        _safety, frames, cmds = _safety_loop(robot, loops, lambda s, f, c: s.state.sensor_timeout)
         assert any("vesc: silent" in x for f in frames for x in f.faults)
         assert cmds[-1].drive_mode == DriveMode.BRAKE and cmds[-1].drive_value > 0
         n = len(dev["vesc"].commands)
@@ -201,7 +211,7 @@ def test_corrupt_mcu_frames_are_reported_and_the_safety_layer_brakes():
         loops = SafetyLayer(cfg), LowLevelController(cfg)
         _safety_loop(robot, loops, lambda s, f, c: f.steering is not None)
         dev["steering"].corrupt = True
-        safety, frames, cmds = _safety_loop(robot, loops, lambda s, f, c: s.state.sensor_timeout)
+        _safety, frames, cmds = _safety_loop(robot, loops, lambda s, f, c: s.state.sensor_timeout)
         assert any("steering:" in x and "corrupt" in x and "CRC" in x for f in frames for x in f.faults)
         assert all(f.steering is None for f in frames[-5:])
         assert cmds[-1].drive_mode == DriveMode.BRAKE and cmds[-1].steering_pwm == 0.0
@@ -284,7 +294,7 @@ def test_run_config_errors_name_file_and_field(tmp_path):
     (tmp_path / "route.csv").write_text("x,y\n0,0\n5,0\n5,5\n")
     cfg = load_run_config(p)
     np.testing.assert_allclose(load_route(cfg, tmp_path), [[0, 0], [5, 0], [5, 5]])
-    p.write_text('[route]\nwaypoints = [[0, 0]]\n')
+    p.write_text("[route]\nwaypoints = [[0, 0]]\n")
     with pytest.raises(ConfigError, match="route"):
         load_run_config(p)
     assert RobotRunConfig().start.pose() == Pose2(0.0, 0.0, 0.0)
@@ -302,7 +312,7 @@ def test_checkerboard_calibration_recovers_the_camera_mount():
     intr, ss = cam.intrinsics(), 3
     cols, rows, sq, origin, yaw = 9, 6, 0.1, (0.15, 1.7), math.radians(5.0)
     hi = intr.scaled(intr.width * ss, intr.height * ss)
-    v, u = np.mgrid[0:hi.height, 0:hi.width]
+    v, u = np.mgrid[0 : hi.height, 0 : hi.width]
     g = pixel_to_ground(np.column_stack((u.ravel(), v.ravel())).astype(float), hi, truth)
     c, s = math.cos(yaw), math.sin(yaw)
     rel = (g - np.asarray(origin)) @ np.array([[c, -s], [s, c]])  # ground -> board axes: R(yaw).T per point
@@ -316,8 +326,9 @@ def test_checkerboard_calibration_recovers_the_camera_mount():
     mount, err = solve_board(corners, cols, rows, obj, intr, nominal=rough)
     assert err < 0.5
     assert np.allclose([mount.x, mount.y, mount.z], [truth.x, truth.y, truth.z], atol=0.02)
-    assert np.allclose([mount.roll, mount.pitch, mount.yaw], [truth.roll, truth.pitch, truth.yaw],
-                       atol=math.radians(0.5))
+    assert np.allclose(
+        [mount.roll, mount.pitch, mount.yaw], [truth.roll, truth.pitch, truth.yaw], atol=math.radians(0.5)
+    )
 
 
 def test_a_device_that_never_answers_trips_the_interlock():
@@ -342,8 +353,9 @@ def test_corrupt_scans_and_bad_imu_checksums_are_reported():
     cfg = _robot_cfg()
     bad_imu = bytearray(format_imu_line(1, (0.0, 0.0, 0.1), (0.0, 0.0, 9.8)))
     bad_imu[-4:-2] = b"00" if bad_imu[-4:-2] != b"00" else b"11"  # wrong XOR checksum
-    with _devices(vesc=VescEmulator(), lidar=UtmEmulator(corrupt=True), imu=LineEmitter(bytes(bad_imu), 0.01)) \
-            as (dev, ports):
+    with _devices(
+        vesc=VescEmulator(), lidar=UtmEmulator(corrupt=True), imu=LineEmitter(bytes(bad_imu), 0.01)
+    ) as (_dev, ports):
         robot = RealRobot(RealConfig(lidar=ScipPort(scan_timeout=0.15)), cfg, streams=ports)
         frames = _until(robot, lambda f: "lidar" in robot.faulted and "imu" in robot.faulted)
         faults = [x for f in frames for x in f.faults]

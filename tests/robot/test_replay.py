@@ -22,16 +22,37 @@ def _frames(n=20):
         t = 0.05 * (i + 1)
         cams = ()
         if i % 2 == 0:
-            cams = (CameraImage(t, "front", rng.integers(0, 255, (24, 32, 3), dtype=np.uint8), intr, mount,
-                                depth=rng.uniform(0.5, 8, (24, 32)).astype(np.float32)),)
-        scan = LaserScan(t, "lidar", -np.pi, np.radians(0.5), rng.uniform(1, 20, 720).astype(np.float32), 0.1, 30.0,
-                         Mount(0.6, 0, 1.08))
-        out.append(SensorFrame(
-            stamp=t, cameras=cams, lidar=scan,
-            imu=ImuReading(t, (0.0, 0.01, 0.1 * i), (0.2, 0.0, 9.81)),
-            gnss=GnssFix(t, 43.0 + 1e-6 * i, -79.0, 100.0, 0.5, 1) if i % 5 == 0 else None,
-            drive=DriveEncoder(t, 1000 * i, 300.0 + i), steering=SteeringEncoder(t, 0.01 * i),
-        ))
+            cams = (
+                CameraImage(
+                    t,
+                    "front",
+                    rng.integers(0, 255, (24, 32, 3), dtype=np.uint8),
+                    intr,
+                    mount,
+                    depth=rng.uniform(0.5, 8, (24, 32)).astype(np.float32),
+                ),
+            )
+        scan = LaserScan(
+            t,
+            "lidar",
+            -np.pi,
+            np.radians(0.5),
+            rng.uniform(1, 20, 720).astype(np.float32),
+            0.1,
+            30.0,
+            Mount(0.6, 0, 1.08),
+        )
+        out.append(
+            SensorFrame(
+                stamp=t,
+                cameras=cams,
+                lidar=scan,
+                imu=ImuReading(t, (0.0, 0.01, 0.1 * i), (0.2, 0.0, 9.81)),
+                gnss=GnssFix(t, 43.0 + 1e-6 * i, -79.0, 100.0, 0.5, 1) if i % 5 == 0 else None,
+                drive=DriveEncoder(t, 1000 * i, 300.0 + i),
+                steering=SteeringEncoder(t, 0.01 * i),
+            )
+        )
     return out
 
 
@@ -54,7 +75,9 @@ def test_written_log_replays_frame_for_frame(tmp_path, fmt, name):
     for a, b in zip(frames, got):
         assert b.imu.gyro == pytest.approx(a.imu.gyro) and b.imu.stamp == pytest.approx(a.imu.stamp, abs=1e-9)
         np.testing.assert_allclose(b.lidar.ranges, a.lidar.ranges, rtol=1e-6)
-        assert b.drive.position_counts == a.drive.position_counts and b.drive.rpm == pytest.approx(a.drive.rpm)
+        assert b.drive.position_counts == a.drive.position_counts and b.drive.rpm == pytest.approx(
+            a.drive.rpm
+        )
         assert b.steering.angle == pytest.approx(a.steering.angle)
         assert (a.gnss is None) == (b.gnss is None)
         if a.gnss is not None:
@@ -65,7 +88,9 @@ def test_written_log_replays_frame_for_frame(tmp_path, fmt, name):
             np.testing.assert_array_equal(ca.image, cb.image)
             np.testing.assert_allclose(cb.depth, ca.depth)
             assert cb.intrinsics.fx == pytest.approx(ca.intrinsics.fx)
-            assert cb.extrinsics.pitch == pytest.approx(ca.extrinsics.pitch) and cb.extrinsics.z == pytest.approx(1.0)
+            assert cb.extrinsics.pitch == pytest.approx(
+                ca.extrinsics.pitch
+            ) and cb.extrinsics.z == pytest.approx(1.0)
 
 
 def test_missing_topic_is_named_and_optional_topics_degrade(tmp_path):
@@ -76,7 +101,9 @@ def test_missing_topic_is_named_and_optional_topics_degrade(tmp_path):
     with pytest.raises(ConfigError, match="/nope"):
         ReplayRobot(ReplayConfig(topics=ReplayTopics(imu="/imu/data", gnss="/nope")), path)
     with pytest.warns(UserWarning, match="/nope"):
-        r = ReplayRobot(ReplayConfig(topics=ReplayTopics(imu="/imu/data", gnss="/nope"), optional=("/nope",)), path)
+        r = ReplayRobot(
+            ReplayConfig(topics=ReplayTopics(imu="/imu/data", gnss="/nope"), optional=("/nope",)), path
+        )
     r.sleep_until(1.0)
     assert r.read().imu is not None
     r.close()
@@ -93,7 +120,9 @@ def test_missing_and_corrupt_logs_fail_clearly(tmp_path):
 
 @pytest.mark.skipif(not HUSKY.exists(), reason=f"real data not found at {REAL}")
 def test_real_husky_bag_replays(tmp_path):
-    cfg = ReplayConfig(topics=ReplayTopics(imu="/imu/data", gnss="/fix", odom="/husky_velocity_controller/odom"))
+    cfg = ReplayConfig(
+        topics=ReplayTopics(imu="/imu/data", gnss="/fix", odom="/husky_velocity_controller/odom")
+    )
     r = ReplayRobot(cfg, HUSKY)
     t0 = r.clock()
     n = {"imu": 0, "gnss": 0, "odom": 0}
@@ -112,7 +141,7 @@ def test_real_husky_bag_replays(tmp_path):
 @pytest.mark.skipif(not HUSKY.exists(), reason=f"real data not found at {REAL}")
 def test_truncated_real_bag_degrades_or_fails_clearly(tmp_path):
     cut = tmp_path / "cut.bag"
-    cut.write_bytes(HUSKY.read_bytes()[: 400_000])
+    cut.write_bytes(HUSKY.read_bytes()[:400_000])
     try:
         r = ReplayRobot(ReplayConfig(topics=ReplayTopics(imu="/imu/data")), cut)
     except ConfigError as err:

@@ -107,7 +107,11 @@ def test_estop_category_1_brakes_then_opens_the_relays():
     sp = safety.update(frame(0.01, 1.5, estop=True), 0.01)
     cmd = safety.filter(ActuatorCommand(0.01, DriveMode.CURRENT, 20.0, 0.3))
     # the same tick: no more drive, braking at the speed loop's limit, steering still held, relays closed
-    assert sp.speed == 0.0 and cmd.drive_mode is DriveMode.BRAKE and cmd.drive_value == -CFG.control.speed.out_min
+    assert (
+        sp.speed == 0.0
+        and cmd.drive_mode is DriveMode.BRAKE
+        and cmd.drive_value == -CFG.control.speed.out_min
+    )
     assert cmd.steering_pwm == 0.3 and not cmd.estop and not sp.state.relays_open
     assert sp.state.summary().startswith("estop(braking)")
     t, v = 0.01, 1.5
@@ -183,7 +187,9 @@ def test_obstacle_stops_before_contact_and_clearing_resumes():
     assert 0.0 < gap < 2.0  # stopped before contact, not absurdly early
     assert tr[-1, 2] == pytest.approx(1.5) and tr[-1, 1] > box[2]  # resumed and drove on
     causes = [c for _, _, c in safety.log.entries]
-    assert any(c.startswith("obstacle stop") for c in causes) and any(c.startswith("obstacle cleared") for c in causes)
+    assert any(c.startswith("obstacle stop") for c in causes) and any(
+        c.startswith("obstacle cleared") for c in causes
+    )
 
 
 def test_obstacle_outside_corridor_is_ignored():

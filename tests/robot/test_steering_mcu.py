@@ -29,7 +29,9 @@ class McuEmulator(PtyDevice):
             if msg_type == mcu.MsgType.SET_PWM:
                 pwm, flags = struct.unpack(">hB", payload)
                 estop = bool(flags & 1)
-                self.faults = (self.faults | mcu.McuFault.ESTOP) if estop else (self.faults & ~mcu.McuFault.ESTOP)
+                self.faults = (
+                    (self.faults | mcu.McuFault.ESTOP) if estop else (self.faults & ~mcu.McuFault.ESTOP)
+                )
                 self.pwm = 0.0 if estop else pwm / 32767.0
                 self.faults &= ~mcu.McuFault.HOST_TIMEOUT
                 self.last_cmd = time.monotonic()
@@ -98,7 +100,9 @@ def test_mcu_times_out_without_commands_and_host_sees_it():
         drv = mcu.SteeringMcuDriver(port, time.monotonic)
         drv.set_pwm(0.8)
         assert _poll_until(drv, lambda: drv.status is not None and drv.status.pwm > 0.7)
-        assert _poll_until(drv, lambda: mcu.McuFault.HOST_TIMEOUT in drv.status.faults and drv.status.pwm == 0.0)
+        assert _poll_until(
+            drv, lambda: mcu.McuFault.HOST_TIMEOUT in drv.status.faults and drv.status.pwm == 0.0
+        )
         port.close()
 
 

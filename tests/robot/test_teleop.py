@@ -6,7 +6,16 @@ from robot.teleop import Teleop, TeleopConfig, decode_keys
 
 
 def test_decode_arrows_letters_and_junk():
-    assert decode_keys(b"\x1b[A\x1b[Bw\x1b[C\x1b[Dx q\x03") == ["up", "down", "up", "right", "left", "stop", "quit", "quit"]
+    assert decode_keys(b"\x1b[A\x1b[Bw\x1b[C\x1b[Dx q\x03") == [
+        "up",
+        "down",
+        "up",
+        "right",
+        "left",
+        "stop",
+        "quit",
+        "quit",
+    ]
     assert decode_keys(b"W\xff") == ["up"]
     assert decode_keys(b"") == []
 

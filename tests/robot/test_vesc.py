@@ -24,9 +24,22 @@ class VescEmulator(PtyDevice):
             self.last_command_time = time.monotonic()
             if payload[0] == vesc.CommPacketId.COMM_GET_VALUES and self.answering:
                 vals = vesc.VescValues(
-                    temp_fet=31.5, temp_motor=40.2, avg_motor_current=3.25, avg_input_current=1.5, avg_id=0.0,
-                    avg_iq=3.2, duty_now=0.125, rpm=self.rpm, v_in=46.8, amp_hours=0.01, amp_hours_charged=0.0,
-                    watt_hours=0.5, watt_hours_charged=0.0, tachometer=1234, tachometer_abs=1300, fault_code=0,
+                    temp_fet=31.5,
+                    temp_motor=40.2,
+                    avg_motor_current=3.25,
+                    avg_input_current=1.5,
+                    avg_id=0.0,
+                    avg_iq=3.2,
+                    duty_now=0.125,
+                    rpm=self.rpm,
+                    v_in=46.8,
+                    amp_hours=0.01,
+                    amp_hours_charged=0.0,
+                    watt_hours=0.5,
+                    watt_hours_charged=0.0,
+                    tachometer=1234,
+                    tachometer_abs=1300,
+                    fault_code=0,
                 )
                 frame = bytearray(vesc.encode_packet(vesc.encode_values(vals)))
                 if self.corrupt:

@@ -18,7 +18,9 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def _robot(cfg=None, seed=0, **kw):
-    return SimRobot(SCENE_XML_PATH, cfg or RobotConfig(), np.random.default_rng(seed), origin=(45.5, -73.6), **kw)
+    return SimRobot(
+        SCENE_XML_PATH, cfg or RobotConfig(), np.random.default_rng(seed), origin=(45.5, -73.6), **kw
+    )
 
 
 def _drive(robot, ll, speed_sp, steer_sp, seconds, record=None):
@@ -52,7 +54,9 @@ def test_full_lock_circle_radius_at_wheelbase_midpoint():
     _drive(r, ll, 0.5, cfg.geometry.max_steer, 3.0)  # reach speed and lock
     rec = []
     _drive(r, ll, 0.5, cfg.geometry.max_steer, 2 * math.pi * 1.29 / 0.5 + 0.5, rec)
-    mid = np.array([[s.pose.x + 0.425 * math.cos(s.pose.yaw), s.pose.y + 0.425 * math.sin(s.pose.yaw)] for s in rec])
+    mid = np.array(
+        [[s.pose.x + 0.425 * math.cos(s.pose.yaw), s.pose.y + 0.425 * math.sin(s.pose.yaw)] for s in rec]
+    )
     yaw_turned = np.unwrap([s.pose.yaw for s in rec])
     assert yaw_turned[-1] - yaw_turned[0] > 2 * math.pi  # a full circle, counter-clockwise
     *_, radius = _fit_circle(mid)
@@ -102,7 +106,11 @@ def _trajectory_hash(seed=3, seconds=3.0):
         if f.gnss is not None:
             h.update(np.asarray([f.gnss.lat, f.gnss.lon]).tobytes())
         h.update(str(f.drive.position_counts if f.drive else None).encode())
-        r.send(ActuatorCommand(stamp=t, drive_value=float(rng.uniform(-10, 30)), steering_pwm=float(rng.uniform(-1, 1))))
+        r.send(
+            ActuatorCommand(
+                stamp=t, drive_value=float(rng.uniform(-10, 30)), steering_pwm=float(rng.uniform(-1, 1))
+            )
+        )
     return h.hexdigest()
 
 
@@ -133,7 +141,11 @@ def test_read_returns_only_new_readings_at_their_rates():
     assert f.steering is not None and f.steering.stamp == pytest.approx(0.004) and f.drive is None
     r.sleep_until(0.2)
     f = r.read()
-    assert f.gnss.stamp == pytest.approx(0.2) and f.drive.stamp == pytest.approx(0.2) and f.imu.stamp == pytest.approx(0.2)
+    assert (
+        f.gnss.stamp == pytest.approx(0.2)
+        and f.drive.stamp == pytest.approx(0.2)
+        and f.imu.stamp == pytest.approx(0.2)
+    )
     assert f.stamp == pytest.approx(0.2) and r.clock() == pytest.approx(0.2)
     assert not hasattr(f, "pose") and not hasattr(f, "truth")
 
@@ -199,8 +211,20 @@ def test_substeps_accepts_whole_multiples_only():
 def test_gnss_noise_bias_and_multipath_and_imu_bias():
     from mapping.geo import LocalProjection
 
-    cfg = validate(RobotConfig, {"sensors": {"gnss": {"rate_hz": 10.0, "noise_std": 0.5, "bias_std": 0.0,
-                                                       "multipath_prob": 0.2, "multipath_jump": 10.0}}})
+    cfg = validate(
+        RobotConfig,
+        {
+            "sensors": {
+                "gnss": {
+                    "rate_hz": 10.0,
+                    "noise_std": 0.5,
+                    "bias_std": 0.0,
+                    "multipath_prob": 0.2,
+                    "multipath_jump": 10.0,
+                }
+            }
+        },
+    )
     r = _robot(cfg, seed=2)
     proj = LocalProjection(45.5, -73.6)
     errs, gyro_z = [], []

@@ -23,7 +23,7 @@ def _rollout(seed, n=15):
     obs, _ = env.reset(seed=seed)
     out = [obs]
     for k in range(n):
-        obs, reward, term, trunc, info = env.step(np.array([1.0, 0.3 * math.sin(k / 3)], dtype=np.float32))
+        obs, _reward, _term, _trunc, info = env.step(np.array([1.0, 0.3 * math.sin(k / 3)], dtype=np.float32))
         out.append(obs)
     env.close()
     return out, info["truth"]

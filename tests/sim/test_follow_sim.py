@@ -3,7 +3,6 @@ LowLevelController + SafetyLayer), driven on the TRUE pose."""
 
 from __future__ import annotations
 
-
 import mujoco
 import numpy as np
 import pytest
@@ -23,12 +22,14 @@ PATROL_PERIOD = 0.02  # [s] follower / patrol rate (50 Hz); the low-level loops 
 
 def cfg_with(lidar: bool = False) -> RobotConfig:
     s = BASE.sensors
-    sensors = s.model_copy(update={
-        "cameras": (),
-        "lidar": s.lidar.model_copy(update={"enabled": lidar, "dropout_prob": 0.0}),
-        "lrf": s.lrf.model_copy(update={"enabled": False}),
-        "gnss": s.gnss.model_copy(update={"enabled": False}),
-    })
+    sensors = s.model_copy(
+        update={
+            "cameras": (),
+            "lidar": s.lidar.model_copy(update={"enabled": lidar, "dropout_prob": 0.0}),
+            "lrf": s.lrf.model_copy(update={"enabled": False}),
+            "gnss": s.gnss.model_copy(update={"enabled": False}),
+        }
+    )
     return BASE.model_copy(update={"sensors": sensors})
 
 
@@ -38,8 +39,12 @@ class Contacts:
     def __init__(self, model: mujoco.MjModel):
         names = [model.geom(i).name for i in range(model.ngeom)]
         self.robot = np.array([n.startswith("spr/") for n in names])
-        self.obstacle = np.array([(n.startswith("vehicle/") or n.startswith("static/")) and not n.startswith("static/ground")
-                                  for n in names])
+        self.obstacle = np.array(
+            [
+                (n.startswith("vehicle/") or n.startswith("static/")) and not n.startswith("static/ground")
+                for n in names
+            ]
+        )
         self.names = names
         self.hits: list[tuple[float, str, str]] = []
 
@@ -101,18 +106,28 @@ def lot_run():
         speeds.append(truth.speed)
         return sp.speed, sp.steer
 
-    run(robot, ll, safety, 120.0, follow, drv, on_tick=lambda t, c: contacts.check(robot.data, t),
-        stop_when=lambda t, tr: drv.done and abs(tr.speed) < 0.05)
+    run(
+        robot,
+        ll,
+        safety,
+        120.0,
+        follow,
+        drv,
+        on_tick=lambda t, c: contacts.check(robot.data, t),
+        stop_when=lambda t, tr: drv.done and abs(tr.speed) < 0.05,
+    )
     robot.close()
     return lot, drv, np.array(cross), np.array(speeds), contacts, safety
 
 
 def test_lot_route_at_1p5_true_pose(lot_run):
-    lot, drv, cross, speeds, contacts, safety = lot_run
+    _lot, drv, cross, speeds, contacts, safety = lot_run
     assert drv.done
     assert drv.path.length > 40.0
     rmse = float(np.sqrt(np.mean(cross**2)))
-    print(f"lot route {drv.path.length:.1f} m: cross-track RMSE {rmse:.4f} m, max {np.abs(cross).max():.3f} m")
+    print(
+        f"lot route {drv.path.length:.1f} m: cross-track RMSE {rmse:.4f} m, max {np.abs(cross).max():.3f} m"
+    )
     assert rmse <= 0.10
     assert speeds.max() == pytest.approx(1.5, abs=0.1)  # cruised at 1.5 m/s on the straights
     assert contacts.hits == []
@@ -122,8 +137,12 @@ def test_lot_route_at_1p5_true_pose(lot_run):
 def straight_robot(cfg, obstacle_x: float | None = None):
     spec = flat_scene_spec(cfg)
     if obstacle_x is not None:  # a parked-car-sized box on the route (tall enough for the 1.08 m LiDAR)
-        spec.worldbody.add_geom(name="vehicle/obstacle/body", type=mujoco.mjtGeom.mjGEOM_BOX,
-                                size=[0.5, 0.8, 0.8], pos=[obstacle_x + 0.5, 0.0, 0.8])
+        spec.worldbody.add_geom(
+            name="vehicle/obstacle/body",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            size=[0.5, 0.8, 0.8],
+            pos=[obstacle_x + 0.5, 0.0, 0.8],
+        )
     model = spec.compile()
     sensors = []
     if cfg.sensors.lidar.enabled:
@@ -153,8 +172,10 @@ def test_watchdog_brakes_within_timeout_and_robot_stops():
     assert stopped.size, "robot did not stop"
     i_stop, i_trip = stopped[0], np.argmax(brake)
     dist = x[i_stop] - x[i_trip]
-    print(f"watchdog: brake {t_trip - t_last:.3f} s after the last set-point; from {v[i_trip]:.2f} m/s stopped in "
-          f"{t[i_stop] - t_trip:.2f} s over {dist:.2f} m")
+    print(
+        f"watchdog: brake {t_trip - t_last:.3f} s after the last set-point; from {v[i_trip]:.2f} m/s stopped in "
+        f"{t[i_stop] - t_trip:.2f} s over {dist:.2f} m"
+    )
     assert 0.0 < dist < 1.5
     assert any("watchdog" in c for _, _, c in safety.log.entries)
 
@@ -187,8 +208,10 @@ def test_estop_cuts_drive_in_the_same_tick():
     assert all(r[6] for r in after)  # latched
     assert abs(after[-1][3]) < abs([r for r in log if r[0] <= now][-1][3])  # coasting down
     x_stop = [r for r in log if r[0] <= now][-1][1]
-    print(f"e-stop, category 0: {after[-1][1] - x_stop:.2f} m in the first {after[-1][0] - now:.1f} s, "
-          f"still at {after[-1][3]:.2f} m/s")
+    print(
+        f"e-stop, category 0: {after[-1][1] - x_stop:.2f} m in the first {after[-1][0] - now:.1f} s, "
+        f"still at {after[-1][3]:.2f} m/s"
+    )
     robot.close()
 
 
@@ -203,7 +226,9 @@ def test_estop_category_1_stops_the_robot_then_opens_the_relays():
     assert abs(opened[3]) < 0.1 and opened[0] - now < 1.0
     assert all(r[6] for r in after if r[0] >= opened[0])  # ...and stay open (latched)
     dist = opened[1] - before[1]
-    print(f"e-stop, category 1: from {before[3]:.2f} m/s stopped over {dist:.2f} m in {opened[0] - now:.2f} s")
+    print(
+        f"e-stop, category 1: from {before[3]:.2f} m/s stopped over {dist:.2f} m in {opened[0] - now:.2f} s"
+    )
     assert 0.0 < dist < 0.6
     assert any("relays open" in c for _, _, c in safety.log.entries)
 
@@ -213,8 +238,12 @@ def test_obstacle_stops_before_contact_and_resumes_when_removed():
     box_x = 12.0
     robot, model = straight_robot(cfg, obstacle_x=box_x)
     route = np.array([[0.0, 0.0], [30.0, 0.0]])
-    drv = PatrolDriver(route, PatrolConfig(loop=False, follower=FollowerConfig(v_max=1.5)),
-                       cfg.geometry.wheelbase, cfg.geometry.max_steer)
+    drv = PatrolDriver(
+        route,
+        PatrolConfig(loop=False, follower=FollowerConfig(v_max=1.5)),
+        cfg.geometry.wheelbase,
+        cfg.geometry.max_steer,
+    )
     ll, safety, contacts = LowLevelController(cfg), SafetyLayer(cfg), Contacts(model)
     gid = model.geom("vehicle/obstacle/body").id
     t_remove = 16.0
@@ -229,8 +258,16 @@ def test_obstacle_stops_before_contact_and_resumes_when_removed():
         sp = drv.update(truth.pose, truth.speed)
         return sp.speed, sp.steer
 
-    log = run(robot, ll, safety, 40.0, follow, drv, on_tick=tick,
-              stop_when=lambda t, tr: drv.done and abs(tr.speed) < 0.05)
+    log = run(
+        robot,
+        ll,
+        safety,
+        40.0,
+        follow,
+        drv,
+        on_tick=tick,
+        stop_when=lambda t, tr: drv.done and abs(tr.speed) < 0.05,
+    )
     robot.close()
     t = np.array([r[0] for r in log])
     x = np.array([r[1] for r in log])
@@ -243,4 +280,6 @@ def test_obstacle_stops_before_contact_and_resumes_when_removed():
     assert contacts.hits == []
     assert drv.done and x[-1] > 29.0  # resumed after the box was removed and finished the route
     causes = [c for _, _, c in safety.log.entries]
-    assert any(c.startswith("obstacle stop") for c in causes) and any(c.startswith("obstacle cleared") for c in causes)
+    assert any(c.startswith("obstacle stop") for c in causes) and any(
+        c.startswith("obstacle cleared") for c in causes
+    )

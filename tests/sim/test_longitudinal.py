@@ -10,8 +10,8 @@ from robot.config import RobotConfig
 from robot.hal import ActuatorCommand, DriveMode
 from robot.longitudinal import longitudinal_limits
 from sim.backend import SimRobot
-from sim.world.robot_model import PHYSICS_DT, flat_scene_spec
 from sim.tune.trials import _test_config, evaluate, plan_for
+from sim.world.robot_model import PHYSICS_DT, flat_scene_spec
 
 CFG = _test_config(RobotConfig())
 LIM = longitudinal_limits(CFG)
@@ -55,15 +55,21 @@ def test_full_current_acceleration(model):
 def test_braking_below_the_lock_current(model, amps):
     rows = _open_loop(model, [(DriveMode.RPM, CRUISE_RPM, 2.5), (DriveMode.CURRENT, -amps, 0.3)])
     braking = rows[rows[:, 0] > 2.5]
-    assert -_slope(braking, 0.6, 1.6) == pytest.approx(longitudinal_limits(CFG, brake_current=amps).decel, rel=0.05)
+    assert -_slope(braking, 0.6, 1.6) == pytest.approx(
+        longitudinal_limits(CFG, brake_current=amps).decel, rel=0.05
+    )
     assert np.max(braking[:, 1] - braking[:, 2]) < 0.05  # the wheels roll
 
 
 def test_braking_above_the_lock_current_locks_the_wheels(model):
-    rows = _open_loop(model, [(DriveMode.RPM, CRUISE_RPM, 2.5), (DriveMode.CURRENT, -1.25 * LIM.lock_current, 0.3)])
+    rows = _open_loop(
+        model, [(DriveMode.RPM, CRUISE_RPM, 2.5), (DriveMode.CURRENT, -1.25 * LIM.lock_current, 0.3)]
+    )
     braking = rows[rows[:, 0] > 2.5]
     assert np.max(braking[:, 1] - braking[:, 2]) > 0.5  # the wheels stop while the robot slides on
-    assert 0.8 * LIM.decel_traction < -_slope(braking, 0.6, 1.6) < 1.05 * LIM.decel_traction  # and stops no sooner
+    assert (
+        0.8 * LIM.decel_traction < -_slope(braking, 0.6, 1.6) < 1.05 * LIM.decel_traction
+    )  # and stops no sooner
 
 
 def test_speed_loop_tracks_raw_steps_without_locking_and_near_the_floor():
@@ -74,7 +80,9 @@ def test_speed_loop_tracks_raw_steps_without_locking_and_near_the_floor():
     # with the braking limit raised to the motor's 40 A the rear wheels lock on the down-steps
     loose = CFG.control.speed.model_copy(update={"out_min": -CFG.drive.max_current_a})
     sc40, trace40 = evaluate(CFG, "speed", loose, plan)
-    assert _fastest_drop(trace40) > 1.5 * LIM.decel_traction  # the measured "speed" drops faster than the robot can
+    assert (
+        _fastest_drop(trace40) > 1.5 * LIM.decel_traction
+    )  # the measured "speed" drops faster than the robot can
     assert _fastest_drop(trace) < 1.2 * LIM.decel_traction
     assert sc.rmse_floor > sc40.rmse_floor  # 27 A brakes less hard than the tyres could
 

@@ -13,7 +13,12 @@ ENV = {**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"), "COLUMNS":
 
 def _spr(args, cwd, timeout=300):
     return subprocess.run(
-        [sys.executable, "-m", "sim.cli", *args], capture_output=True, text=True, timeout=timeout, cwd=cwd, env=ENV
+        [sys.executable, "-m", "sim.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=cwd,
+        env=ENV,
     )
 
 
@@ -22,7 +27,18 @@ JSON_COMMANDS = {
     "bench sim": ["bench", "sim", "--json", "--steps", "2000", "--sim-seconds", "0.5"],
     "bench perception": ["bench", "perception", "--json", "--frames", "1", "--repeats", "1"],
     "bench run": ["bench", "run", "--json", "--seconds", "1", "--skip-map-scaling"],
-    "bench sweep": ["bench", "sweep", "--json", "--runs", "2", "--seconds", "0.2", "--rounds", "1", "--no-ray"],
+    "bench sweep": [
+        "bench",
+        "sweep",
+        "--json",
+        "--runs",
+        "2",
+        "--seconds",
+        "0.2",
+        "--rounds",
+        "1",
+        "--no-ray",
+    ],
     "eval perception": ["eval", "perception", "--json", "--frames", "1", "--frames-per-lot", "1"],
     "eval ipm-pitch": ["eval", "ipm-pitch", "--json", "--frames", "1", "--out", "ipm.png"],
 }
@@ -39,7 +55,12 @@ def test_json_output_is_the_whole_stdout(name, tmp_path):
 
 def _python(code, cwd):
     return subprocess.run(
-        [sys.executable, "-c", textwrap.dedent(code)], capture_output=True, text=True, timeout=120, cwd=cwd, env=ENV
+        [sys.executable, "-c", textwrap.dedent(code)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=cwd,
+        env=ENV,
     )
 
 
@@ -80,4 +101,3 @@ def test_mujoco_runtime_warnings_go_to_stderr_not_to_a_log_file(tmp_path):
     assert r.returncode == 0, r.stderr
     assert r.stdout == "" and "QVEL" in r.stderr
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()
-

@@ -9,8 +9,8 @@ import typer
 from typer.testing import CliRunner
 
 from robot.config import ConfigError, RobotConfig
-from sim.backend import SimRobot
 from robot.teleop import drive_session
+from sim.backend import SimRobot
 from sim.commands import teleop as teleop_cmd
 from sim.world.robot_model import flat_scene_spec
 
@@ -41,19 +41,31 @@ def test_session_with_scripted_keys(category):
             if t >= mark and mark not in seen:
                 seen[mark] = (robot.ground_truth(), line)
 
-    res = drive_session(robot, cfg, keys, show, t_max=20.0, realtime=False, clock=robot.clock,
-                                   safety_params=SafetyParams(estop_category=category))
+    res = drive_session(
+        robot,
+        cfg,
+        keys,
+        show,
+        t_max=20.0,
+        realtime=False,
+        clock=robot.clock,
+        safety_params=SafetyParams(estop_category=category),
+    )
     robot.close()
     assert res["teleop"].quit and robot.clock() < 7.0
     truth, line = seen[3.9]
-    assert truth.speed == pytest.approx(1.0, abs=0.05) and truth.steer == pytest.approx(math.radians(10), abs=0.01)
+    assert truth.speed == pytest.approx(1.0, abs=0.05) and truth.steer == pytest.approx(
+        math.radians(10), abs=0.01
+    )
     assert "safety ok" in line and "speed set +1.00" in line
     truth, line = seen[4.9]
     assert "estop" in line and truth.speed < seen[3.9][0].speed - 0.05
     if category == 0:  # relays open at once: coasting down
         assert truth.speed > 0.3
     else:  # braked to a stop within the second, then the relays opened
-        assert abs(truth.speed) < 0.05 and res["faults"] and any("relays open" in c for _, _, c in res["faults"])
+        assert (
+            abs(truth.speed) < 0.05 and res["faults"] and any("relays open" in c for _, _, c in res["faults"])
+        )
     truth, line = seen[6.4]
     assert "safety ok" in line and "speed set +0.25" in line  # reset, then driving again
     assert any("estop" in c for _, _, c in res["faults"]) and any("reset" in c for _, _, c in res["faults"])

@@ -3,11 +3,25 @@ rows, vehicles parked as the generator parks them, and the route (planned when t
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Any
+
 import numpy as np
+
 from perception.geometry import Pose2
 from robot.config import ConfigError
+from sim.world.layout.checks import INSIDE_TOL, fit_rectangle
+from sim.world.layout.read import (
+    DEFAULT_DIAMETER,
+    DEFAULT_HEIGHT,
+    STRUCTURE_KINDS,
+    Item,
+    Layout,
+    read_layout,
+    snap,
+    snap_yaw,
+)
 from sim.world.lot import (
     CURB_WIDTH,
     VEHICLE_SIZES,
@@ -21,9 +35,6 @@ from sim.world.lot import (
     park_vehicle,
     vehicle_looks,
 )
-from sim.world.layout.checks import INSIDE_TOL, fit_rectangle
-from sim.world.layout.read import DEFAULT_DIAMETER, DEFAULT_HEIGHT, Item, Layout, STRUCTURE_KINDS, read_layout, snap, snap_yaw
-
 
 ROW_GAP = 10.0
 """[m] collinear spots facing the same way with a larger gap between entrances are separate rows"""
@@ -33,7 +44,7 @@ ROW_GAP = 10.0
 def _structure_id(it: Item) -> str:
     """The MJCF id: the feature id without a leading ``<kind>-`` (the export adds it back)."""
     pre = f"{it.kind}-"
-    return it.id[len(pre):] if it.id.startswith(pre) and len(it.id) > len(pre) else it.id
+    return it.id[len(pre) :] if it.id.startswith(pre) and len(it.id) > len(pre) else it.id
 
 
 def _statics(lay: Layout) -> list[Static]:
@@ -51,7 +62,18 @@ def _statics(lay: Layout) -> list[Static]:
                 c = (a + b) / 2
                 yaw = math.atan2(b[1] - a[1], b[0] - a[0])
                 size = (float(np.linalg.norm(b - a)), w)
-                out.append(Static(sid if n == 1 else f"{sid}/{k}", "curb", "box", c, yaw, size, h, box_corners(c, yaw, *size)))
+                out.append(
+                    Static(
+                        sid if n == 1 else f"{sid}/{k}",
+                        "curb",
+                        "box",
+                        c,
+                        yaw,
+                        size,
+                        h,
+                        box_corners(c, yaw, *size),
+                    )
+                )
         elif it.kind in ("pole", "tree"):
             d = float(it.props.get("diameter_m") or DEFAULT_DIAMETER[it.kind])
             c = it.xy[0]
@@ -60,7 +82,9 @@ def _statics(lay: Layout) -> list[Static]:
             out.append(Static(sid, it.kind, "cylinder", c, 0.0, (d, d), h, fp))
         else:
             c, yaw, length, width = fit_rectangle(it)
-            out.append(Static(sid, it.kind, "box", c, yaw, (length, width), h, box_corners(c, yaw, length, width)))
+            out.append(
+                Static(sid, it.kind, "box", c, yaw, (length, width), h, box_corners(c, yaw, length, width))
+            )
     names = [f"{s.kind}/{s.id}" for s in out]
     dup = next((n for n in names if names.count(n) > 1), None)
     if dup is not None:
@@ -103,7 +127,6 @@ def _edge_blocked(it: Item, i: int, k: int, closed, paint, area) -> bool:
 
 def _spots(lay: Layout) -> list[Spot]:
     from shapely.geometry import LineString, Polygon
-
     from shapely.strtree import STRtree
 
     items = lay.of("spot")
@@ -133,7 +156,9 @@ def _spots(lay: Layout) -> list[Spot]:
             free = [i for i in cand if not _edge_blocked(it, i, k, closed_idx, paint_idx, area)]
             if len(free) != 1:
                 why = "both sides are open" if len(free) == 2 else "no side is open"
-                raise ConfigError(f"{lay.source}: {it.name}: cannot tell the entrance ({why}); give an entrance property")
+                raise ConfigError(
+                    f"{lay.source}: {it.name}: cannot tell the entrance ({why}); give an entrance property"
+                )
             i = free[0]
             entrance = np.array([xy[i], xy[(i + 1) % 4]])
         raw.append((it, i, entrance))
@@ -176,7 +201,11 @@ def _with_rows(raw) -> list[Spot]:
         for row in rows:
             _, e0, ax0, d0 = info[row[0]]
             n0 = np.array([-d0[1], d0[0]])
-            if ax @ ax0 > math.cos(math.radians(5)) and abs(d @ d0) > math.cos(math.radians(5)) and abs((e.mean(0) - e0.mean(0)) @ n0) < 0.3:
+            if (
+                ax @ ax0 > math.cos(math.radians(5))
+                and abs(d @ d0) > math.cos(math.radians(5))
+                and abs((e.mean(0) - e0.mean(0)) @ n0) < 0.3
+            ):
                 row.append(k)
                 break
         else:
@@ -195,7 +224,9 @@ def _with_rows(raw) -> list[Spot]:
             cur.append(k)
         split.append(cur)
     row_of = {k: r for r, row in enumerate(split) for k in row}
-    return [Spot(it.id, str(it.props["type"]), it.xy, e, row_of[k], ax) for k, (it, e, ax, _) in enumerate(info)]
+    return [
+        Spot(it.id, str(it.props["type"]), it.xy, e, row_of[k], ax) for k, (it, e, ax, _) in enumerate(info)
+    ]
 
 
 def spot_params(p: LotParams, spot: Spot) -> LotParams:
@@ -205,7 +236,9 @@ def spot_params(p: LotParams, spot: Spot) -> LotParams:
     i = 0 if i is None else i
     e = xy[(i + 1) % 4] - xy[i]
     le = float(np.linalg.norm(e))
-    side = float(np.linalg.norm(xy[(i + 2) % 4] - xy[(i + 1) % 4]) + np.linalg.norm(xy[(i - 1) % 4] - xy[i])) / 2
+    side = (
+        float(np.linalg.norm(xy[(i + 2) % 4] - xy[(i + 1) % 4]) + np.linalg.norm(xy[(i - 1) % 4] - xy[i])) / 2
+    )
     sin_t = min(abs(float(e[0] * spot.axis[1] - e[1] * spot.axis[0])) / le, 1.0)
     if spot.type == "parallel":
         return p.model_copy(update={"parallel_length": le, "parallel_width": side * sin_t})
@@ -216,10 +249,14 @@ def spot_params(p: LotParams, spot: Spot) -> LotParams:
 
 
 def _nearest_class(length: float, width: float) -> str:
-    return min(VEHICLE_SIZES, key=lambda c: (VEHICLE_SIZES[c][0] - length) ** 2 + (VEHICLE_SIZES[c][1] - width) ** 2)
+    return min(
+        VEHICLE_SIZES, key=lambda c: (VEHICLE_SIZES[c][0] - length) ** 2 + (VEHICLE_SIZES[c][1] - width) ** 2
+    )
 
 
-def _vehicles(lay: Layout, p: LotParams, spots: list[Spot], statics: list[Static], rng: np.random.Generator) -> list[Vehicle]:
+def _vehicles(
+    lay: Layout, p: LotParams, spots: list[Spot], statics: list[Static], rng: np.random.Generator
+) -> list[Vehicle]:
     from shapely.geometry import Point, Polygon
 
     occ_rng, place_rng, look_rng = rng.spawn(3)
@@ -234,13 +271,17 @@ def _vehicles(lay: Layout, p: LotParams, spots: list[Spot], statics: list[Static
         if sid is None:
             free.append((it, fit))
         elif str(sid) in given:
-            raise ConfigError(f"{lay.source}: {it.name}: spot {sid!r} already holds vehicle {given[str(sid)][0].id!r}")
+            raise ConfigError(
+                f"{lay.source}: {it.name}: spot {sid!r} already holds vehicle {given[str(sid)][0].id!r}"
+            )
         else:
             given[str(sid)] = (it, fit)
     if p.occupied is not None:
         unknown = [s for s in p.occupied if s not in spot_poly]
         if unknown:
-            raise ConfigError(f"{lay.source}: lot.occupied names spots {unknown[:3]} that the layout does not have")
+            raise ConfigError(
+                f"{lay.source}: lot.occupied names spots {unknown[:3]} that the layout does not have"
+            )
     spot_item = {it.id: it for it in lay.of("spot")}
     avoid = [Polygon(s.footprint) for s in statics]
     avoid += [Polygon(box_corners(f[0], f[1], f[2], f[3])) for _, f in list(given.values()) + free]
@@ -251,24 +292,34 @@ def _vehicles(lay: Layout, p: LotParams, spots: list[Spot], statics: list[Static
         flag = spot_item[s.id].props.get("occupied")
         if s.id in given:
             if flag is False:
-                raise ConfigError(f"{lay.source}: {spot_item[s.id].name}: occupied is false but vehicle {given[s.id][0].id!r} is in it")
+                raise ConfigError(
+                    f"{lay.source}: {spot_item[s.id].name}: occupied is false but vehicle {given[s.id][0].id!r} is in it"
+                )
             it, (c, yaw, vl, vw) = given[s.id]
             cls = it.props.get("size_class") or _nearest_class(vl, vw)
-            placed.append((s.id, it, cls, c, yaw, vl, vw, float(it.props.get("height_m") or VEHICLE_SIZES[cls][2])))
+            placed.append(
+                (s.id, it, cls, c, yaw, vl, vw, float(it.props.get("height_m") or VEHICLE_SIZES[cls][2]))
+            )
             continue
-        occupied = flag if flag is not None else (s.id in p.occupied if p.occupied is not None else u < p.occupancy)
+        occupied = (
+            flag if flag is not None else (s.id in p.occupied if p.occupied is not None else u < p.occupancy)
+        )
         if not occupied:
             continue
         try:
             cls, c, yaw, poly = park_vehicle(spot_params(p, s), s, avoid, place_rng)
         except ConfigError as err:
-            raise ConfigError(f"{lay.source}: {spot_item[s.id].name}: {str(err).removeprefix('lot: ')}") from None
+            raise ConfigError(
+                f"{lay.source}: {spot_item[s.id].name}: {str(err).removeprefix('lot: ')}"
+            ) from None
         avoid.append(poly)
         vl, vw, vh, _ = VEHICLE_SIZES[cls]
         placed.append((s.id, None, cls, snap(c), snap_yaw(yaw), float(snap(vl)), float(snap(vw)), vh))
     for it, (c, yaw, vl, vw) in free:
         cls = it.props.get("size_class") or _nearest_class(vl, vw)
-        placed.append((None, it, cls, c, yaw, vl, vw, float(it.props.get("height_m") or VEHICLE_SIZES[cls][2])))
+        placed.append(
+            (None, it, cls, c, yaw, vl, vw, float(it.props.get("height_m") or VEHICLE_SIZES[cls][2]))
+        )
     used = {str(it.props.get("vehicle_id", it.id)) for _, it, *_ in placed if it is not None}
     out: list[Vehicle] = []
     n = 0
@@ -283,7 +334,9 @@ def _vehicles(lay: Layout, p: LotParams, spots: list[Spot], statics: list[Static
             while f"V{n:03d}" in used:
                 n += 1
             vid = f"V{n:03d}"
-        out.append(Vehicle(vid, sid, np.asarray(c, float), float(yaw), vl, vw, vh, cls, plate, colour, plates))
+        out.append(
+            Vehicle(vid, sid, np.asarray(c, float), float(yaw), vl, vw, vh, cls, plate, colour, plates)
+        )
     return out
 
 
@@ -305,7 +358,7 @@ def _bounds(lay: Layout, p: LotParams) -> tuple[float, float, float, float]:
 def _densify(xy: np.ndarray, spacing: float) -> np.ndarray:
     """Insert points on segments longer than ``spacing`` [m]; existing vertices stay (a fixed point)."""
     out = [xy[0]]
-    for a, b in zip(xy[:-1], xy[1:]):
+    for a, b in itertools.pairwise(xy):
         n = int(math.ceil(np.linalg.norm(b - a) / spacing - 0.01))
         for k in range(1, n):
             out.append(a + (b - a) * (k / n))
@@ -323,7 +376,9 @@ def _canonical_route(xy: np.ndarray, spacing: float) -> tuple[np.ndarray, Pose2]
     return wp, Pose2(float(wp[0, 0]), float(wp[0, 1]), math.atan2(d[1], d[0]))
 
 
-def _route(lay: Layout, p: LotParams, spots: list[Spot], vehicles: list[Vehicle], statics: list[Static], bounds):
+def _route(
+    lay: Layout, p: LotParams, spots: list[Spot], vehicles: list[Vehicle], statics: list[Static], bounds
+):
     from shapely.geometry import LineString, Polygon
 
     from sim.world.route import Pass, propose_route, row_passes
@@ -340,14 +395,22 @@ def _route(lay: Layout, p: LotParams, spots: list[Spot], vehicles: list[Vehicle]
                 raise ConfigError(f"{lay.source}: {it.name}: route crosses {s.kind} {s.id!r}")
         for v in vehicles:
             if line.intersects(Polygon(v.footprint())):
-                raise ConfigError(f"{lay.source}: {it.name}: route crosses vehicle {v.id!r} (in spot {v.spot_id})")
+                raise ConfigError(
+                    f"{lay.source}: {it.name}: route crosses vehicle {v.id!r} (in spot {v.spot_id})"
+                )
         return _canonical_route(xy, p.route_spacing)
     if not spots:
-        raise ConfigError(f"{lay.source}: no spots to plan a patrol route along; add a route LineString to the layout")
+        raise ConfigError(
+            f"{lay.source}: no spots to plan a patrol route along; add a route LineString to the layout"
+        )
     passes = row_passes(spots, p.route_offset, lead=1.0)
     kwargs = dict(
-        obstacles=[v.footprint() for v in vehicles] + [s.footprint for s in statics], keep_out=[s.polygon for s in spots],
-        bounds=bounds, radius=p.route_turn_radius, clearance=p.route_clearance, spacing=p.route_spacing,
+        obstacles=[v.footprint() for v in vehicles] + [s.footprint for s in statics],
+        keep_out=[s.polygon for s in spots],
+        bounds=bounds,
+        radius=p.route_turn_radius,
+        clearance=p.route_clearance,
+        spacing=p.route_spacing,
     )
     candidates = [passes] if len(passes) % 2 == 0 else []
     # an odd pass count (or a failed even one) drives back along a lane beside an outer pass

@@ -4,13 +4,14 @@ the rectangle fit that makes vehicles, islands, buildings and fences canonical."
 from __future__ import annotations
 
 import math
+
 import numpy as np
+
 from robot.config import ConfigError
+from sim.world.layout.read import LAYOUT_KINDS, Item, Layout, snap, snap_yaw
 from sim.world.lot import (
     box_corners,
 )
-from sim.world.layout.read import Item, LAYOUT_KINDS, Layout, snap, snap_yaw
-
 
 RECT_TOL = 0.02
 """[m] how far a rectangle's corners may be from the fitted rectangle"""
@@ -62,7 +63,9 @@ def check_geometry(lay: Layout) -> None:
             for b in tree.query(pa):
                 b = int(b)
                 if b > a and pa.intersection(polys[b]).area > OVERLAP_TOL:
-                    raise ConfigError(f"{its[b].name}: {kind} overlaps {its[a].kind} {its[a].id!r} ({pa.intersection(polys[b]).area:.2f} m²)")
+                    raise ConfigError(
+                        f"{its[b].name}: {kind} overlaps {its[a].kind} {its[a].id!r} ({pa.intersection(polys[b]).area:.2f} m²)"
+                    )
     lots = lay.of("lot")
     if len(lots) > 1:
         raise ConfigError(f"{lots[1].name}: a layout has at most one lot polygon")

@@ -25,7 +25,9 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
 import numpy as np
+
 from mapping import geojson
 from mapping.geo import LocalProjection
 from robot.config import ConfigError
@@ -35,15 +37,24 @@ from sim.world.lot import (
     VEHICLE_SIZES,
 )
 
-
 STRUCTURE_KINDS: dict[str, str] = {
-    "curb": "LineString", "island": "Polygon", "pole": "Point", "building": "Polygon", "fence": "Polygon", "tree": "Point",
+    "curb": "LineString",
+    "island": "Polygon",
+    "pole": "Point",
+    "building": "Polygon",
+    "fence": "Polygon",
+    "tree": "Point",
 }
 
 
 LAYOUT_KINDS: dict[str, str] = {
-    "marking": "LineString", "spot": "Polygon", "vehicle": "Polygon", "path": "LineString",
-    **STRUCTURE_KINDS, "lot": "Polygon", "route": "LineString",
+    "marking": "LineString",
+    "spot": "Polygon",
+    "vehicle": "Polygon",
+    "path": "LineString",
+    **STRUCTURE_KINDS,
+    "lot": "Polygon",
+    "route": "LineString",
 }
 """kind → GeoJSON geometry type; ``path`` (a robot trajectory in map files) is accepted and ignored"""
 
@@ -71,7 +82,12 @@ MAX_RANGE = 5000.0
 """[m] features farther than this from the origin are rejected (projected coordinates, wrong origin)"""
 
 
-CRS84 = ("urn:ogc:def:crs:OGC:1.3:CRS84", "urn:ogc:def:crs:OGC::CRS84", "EPSG:4326", "urn:ogc:def:crs:EPSG::4326")
+CRS84 = (
+    "urn:ogc:def:crs:OGC:1.3:CRS84",
+    "urn:ogc:def:crs:OGC::CRS84",
+    "EPSG:4326",
+    "urn:ogc:def:crs:EPSG::4326",
+)
 
 
 # --------------------------------------------------------------------------------------------- parsed layout
@@ -147,10 +163,14 @@ def _origin(fc: dict[str, Any], label: str) -> tuple[float, float]:
     if crs is not None:
         name = (crs.get("properties") or {}).get("name") if isinstance(crs, dict) else crs
         if name not in CRS84:
-            raise ConfigError(f"{label}: crs {name!r} is not WGS84 lon/lat (RFC 7946 coordinates are CRS84 degrees)")
+            raise ConfigError(
+                f"{label}: crs {name!r} is not WGS84 lon/lat (RFC 7946 coordinates are CRS84 degrees)"
+            )
     o = fc.get("origin")
     if not isinstance(o, dict) or not {"lat", "lon"} <= set(o):
-        raise ConfigError(f"{label}: missing origin {{lat, lon}} (the WGS84 position of the map frame's origin)")
+        raise ConfigError(
+            f"{label}: missing origin {{lat, lon}} (the WGS84 position of the map frame's origin)"
+        )
     try:
         lat, lon = float(o["lat"]), float(o["lon"])
     except (TypeError, ValueError):
@@ -166,7 +186,9 @@ def layout_origin(source) -> tuple[float, float]:
     return _origin(fc, label)
 
 
-def _num(p: dict, key: str, name: str, lo: float, hi: float, default=None, required: bool = False) -> float | None:
+def _num(
+    p: dict, key: str, name: str, lo: float, hi: float, default=None, required: bool = False
+) -> float | None:
     v = p.get(key)
     if v is None:
         if required:
@@ -188,9 +210,15 @@ def _check_props(kind: str, p: dict, name: str) -> None:
     elif kind == "vehicle":
         _num(p, "height_m", name, 0.3, 5.0)
         if "size_class" in p and p["size_class"] not in VEHICLE_SIZES:
-            raise ConfigError(f"{name}: size_class must be one of {tuple(VEHICLE_SIZES)}, got {p['size_class']!r}")
+            raise ConfigError(
+                f"{name}: size_class must be one of {tuple(VEHICLE_SIZES)}, got {p['size_class']!r}"
+            )
         rgb = p.get("rgb")
-        if rgb is not None and not (isinstance(rgb, list) and len(rgb) == 3 and all(isinstance(c, (int, float)) and 0 <= c <= 1 for c in rgb)):
+        if rgb is not None and not (
+            isinstance(rgb, list)
+            and len(rgb) == 3
+            and all(isinstance(c, (int, float)) and 0 <= c <= 1 for c in rgb)
+        ):
             raise ConfigError(f"{name}: rgb must be three numbers in [0, 1], got {rgb!r}")
         if "plate" in p and not isinstance(p["plate"], str):
             raise ConfigError(f"{name}: plate must be a string")
@@ -261,19 +289,28 @@ def _read_feature(f, i: int, proj: LocalProjection, lat: float, lon: float) -> I
             raise ConfigError(f"{name}: coordinates are not WGS84 lon/lat degrees")
         coords = [c]
     else:
-        base = {"spot": "spot", "marking": "marking"}.get(kind, "vehicle" if g["type"] == "Polygon" else "path")
+        base = {"spot": "spot", "marking": "marking"}.get(
+            kind, "vehicle" if g["type"] == "Polygon" else "path"
+        )
         props = {**p, "kind": base, "id": fid if fid is not None else f"#{i}"}
         if base == "spot":
             props["occupied"] = bool(p.get("occupied") or False)
-        errs = geojson.problems({"type": "FeatureCollection", "origin": {"lat": lat, "lon": lon},
-                                 "features": [{"type": "Feature", "geometry": g, "properties": props}]})
+        errs = geojson.problems(
+            {
+                "type": "FeatureCollection",
+                "origin": {"lat": lat, "lon": lon},
+                "features": [{"type": "Feature", "geometry": g, "properties": props}],
+            }
+        )
         # RFC 7946 §3.1.6: parsers should not reject rings against the right-hand rule; they are reoriented
         errs = [e for e in errs if "counter-clockwise" not in e and "interior ring is not clockwise" not in e]
         if not errs and g["type"] == "Polygon" and not _simple_ring(g["coordinates"][0]):
             errs = [f"{name}: self-intersecting polygon"]
         if errs:
             msg = errs[0].split(": ", 1)[1] if ": " in errs[0] else errs[0]
-            msg = msg.replace("coordinates are not lon/lat degrees", "coordinates are not WGS84 lon/lat degrees")
+            msg = msg.replace(
+                "coordinates are not lon/lat degrees", "coordinates are not WGS84 lon/lat degrees"
+            )
             raise ConfigError(f"{name}: {msg}")
         coords = g["coordinates"][0] if g["type"] == "Polygon" else g["coordinates"]
         if g["type"] == "Polygon" and len(g["coordinates"]) > 1:
@@ -283,7 +320,9 @@ def _read_feature(f, i: int, proj: LocalProjection, lat: float, lon: float) -> I
     xy = proj.to_local(ll)
     far = float(np.max(np.hypot(xy[:, 0], xy[:, 1])))
     if not np.isfinite(far) or far > MAX_RANGE:
-        raise ConfigError(f"{name}: {far / 1000:.1f} km from the origin (projected coordinates or a wrong origin?)")
+        raise ConfigError(
+            f"{name}: {far / 1000:.1f} km from the origin (projected coordinates or a wrong origin?)"
+        )
     if g["type"] == "Polygon":
         xy = geojson.ccw_ring(xy)
     if kind == "spot" and p.get("entrance") is not None:
@@ -293,8 +332,15 @@ def _read_feature(f, i: int, proj: LocalProjection, lat: float, lon: float) -> I
         if not all(abs(q[0]) <= 180 and abs(q[1]) <= 90 for q in e):
             raise ConfigError(f"{name}: entrance coordinates are not WGS84 lon/lat degrees")
     auto = {"marking": "M", "spot": "S", "vehicle": "", "lot": "lot", "route": "route"}.get(kind, "")
-    return Item(kind, fid if fid is not None else (f"{auto}{i:03d}" if kind in ("marking", "spot") else (auto or str(i))),
-                snap(xy), xy, dict(p), name, i)
+    return Item(
+        kind,
+        fid if fid is not None else (f"{auto}{i:03d}" if kind in ("marking", "spot") else (auto or str(i))),
+        snap(xy),
+        xy,
+        dict(p),
+        name,
+        i,
+    )
 
 
 def _simple_ring(ring) -> bool:

@@ -12,11 +12,26 @@ runner = CliRunner()
 
 def test_drive_writes_trajectory_csv_and_png(tmp_path):
     out = tmp_path / "run"
-    res = runner.invoke(app, ["drive", "--speed", "1.0", "--steer-deg", "20", "--seconds", "3", "--out", str(out)])
+    res = runner.invoke(
+        app, ["drive", "--speed", "1.0", "--steer-deg", "20", "--seconds", "3", "--out", str(out)]
+    )
     assert res.exit_code == 0, res.output
     rows = list(csv.DictReader((out / "trajectory.csv").read_text().splitlines()))
-    assert list(rows[0]) == ["t", "x", "y", "yaw", "speed", "steer", "wheel_angle_fl", "wheel_angle_fr",
-                             "encoder_counts", "encoder_rpm", "steering_encoder", "drive_current_a", "steering_pwm"]
+    assert list(rows[0]) == [
+        "t",
+        "x",
+        "y",
+        "yaw",
+        "speed",
+        "steer",
+        "wheel_angle_fl",
+        "wheel_angle_fr",
+        "encoder_counts",
+        "encoder_rpm",
+        "steering_encoder",
+        "drive_current_a",
+        "steering_pwm",
+    ]
     assert len(rows) == 151 and float(rows[-1]["t"]) == pytest.approx(3.0)
     last = rows[-1]
     assert float(last["speed"]) == pytest.approx(1.0, abs=0.05)

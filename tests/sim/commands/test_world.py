@@ -40,7 +40,13 @@ def test_world_command_writes_everything(tmp_path):
     res = _run("tiny", "--out", str(out))
     assert res.exit_code == 0, res.output
     assert sorted(p.name for p in out.iterdir()) == [
-        "asphalt.png", "camera_left.png", "camera_right.png", "groundtruth.geojson", "route.json", "top.png", "world.xml"
+        "asphalt.png",
+        "camera_left.png",
+        "camera_right.png",
+        "groundtruth.geojson",
+        "route.json",
+        "top.png",
+        "world.xml",
     ]
     import cv2
 
@@ -59,7 +65,9 @@ def test_world_command_writes_everything(tmp_path):
 
 def test_same_seed_same_bytes_other_seed_differs(tmp_path):
     for name, seed in (("a", "3"), ("b", "3"), ("c", "4")):
-        assert _run("tiny", "--seed", seed, "--layout", "angled", "--out", str(tmp_path / name)).exit_code == 0
+        assert (
+            _run("tiny", "--seed", seed, "--layout", "angled", "--out", str(tmp_path / name)).exit_code == 0
+        )
     for f in ("world.xml", "groundtruth.geojson"):
         a, b, c = ((tmp_path / n / f).read_bytes() for n in "abc")
         assert a == b and a != c

@@ -7,6 +7,7 @@ The independent part (``independent_score`` and helpers) imports nothing from si
 files are written with the shared schema builders (mapping.geojson), as the run writes them.
 """
 
+import itertools
 import json
 import math
 from pathlib import Path
@@ -26,7 +27,7 @@ def _local(lonlat, lat0, lon0):
     ll = np.asarray(lonlat, float).reshape(-1, 2)
     phi0 = math.radians(lat0)
     w = 1.0 - _E2 * math.sin(phi0) ** 2
-    n_rad, m_rad = _A / math.sqrt(w), _A * (1.0 - _E2) / w ** 1.5
+    n_rad, m_rad = _A / math.sqrt(w), _A * (1.0 - _E2) / w**1.5
     x = np.radians(ll[:, 0] - lon0) * math.cos(phi0) * n_rad
     y = np.radians(ll[:, 1] - lat0) * m_rad
     return np.column_stack((x, y))
@@ -40,7 +41,7 @@ def _read(path, origin=None):
         p, g = f["properties"], f["geometry"]
         if p["kind"] == "marking":
             xy = _local(g["coordinates"], lat0, lon0)
-            marks += [LineString([a, b]) for a, b in zip(xy[:-1], xy[1:]) if np.hypot(*(b - a)) > 1e-9]
+            marks += [LineString([a, b]) for a, b in itertools.pairwise(xy) if np.hypot(*(b - a)) > 1e-9]
         elif p["kind"] == "spot":
             spots.append((Polygon(_local(g["coordinates"][0], lat0, lon0)), p["type"], p.get("occupied")))
     return (fc["origin"]["lat"], fc["origin"]["lon"]), marks, spots
@@ -55,8 +56,11 @@ def _direction(ls):
 def _intervals_length(iv):
     if not iv:
         return 0.0
-    return unary_union([LineString([(a, 0), (b, 0)]) for a, b in iv if b - a > 1e-12]).length if any(
-        b - a > 1e-12 for a, b in iv) else 0.0
+    return (
+        unary_union([LineString([(a, 0), (b, 0)]) for a, b in iv if b - a > 1e-12]).length
+        if any(b - a > 1e-12 for a, b in iv)
+        else 0.0
+    )
 
 
 def _markings(gt, mp):
@@ -73,8 +77,11 @@ def _markings(gt, mp):
             piece = m.intersection(strip)
             if piece.is_empty or piece.length <= 1e-9:
                 continue
-            ts = [g.project(Point(c)) for c in piece.coords] if piece.geom_type == "LineString" else \
-                [g.project(Point(c)) for part in piece.geoms for c in part.coords]
+            ts = (
+                [g.project(Point(c)) for c in piece.coords]
+                if piece.geom_type == "LineString"
+                else [g.project(Point(c)) for part in piece.geoms for c in part.coords]
+            )
             iv.append((min(ts), max(ts)))
             matched[k] = True
         if _intervals_length(iv) >= 0.8 * g.length - 1e-9:
@@ -85,9 +92,12 @@ def _markings(gt, mp):
     gt_ends = np.array([c for g in gt for c in (g.coords[0], g.coords[-1])])
     ends = np.array([c for m, ok in zip(mp, matched) if ok for c in (m.coords[0], m.coords[-1])])
     err = np.array([np.min(np.hypot(*(gt_ends - e).T)) for e in ends])
-    return {"recall": recovered_len / gt_len if gt_len else None, "precision": near_len / mp_len if mp_len else None,
-            "endpoint_error_median_m": float(np.median(err)) if len(err) else None,
-            "endpoint_error_p95_m": float(np.percentile(err, 95)) if len(err) else None}
+    return {
+        "recall": recovered_len / gt_len if gt_len else None,
+        "precision": near_len / mp_len if mp_len else None,
+        "endpoint_error_median_m": float(np.median(err)) if len(err) else None,
+        "endpoint_error_p95_m": float(np.percentile(err, 95)) if len(err) else None,
+    }
 
 
 def _greedy(gt, det):
@@ -110,8 +120,14 @@ def _greedy(gt, det):
 
 def _prf(tp, n_det, n_gt):
     fp, fn = n_det - tp, n_gt - tp
-    return {"tp": tp, "fp": fp, "fn": fn, "precision": tp / (tp + fp) if tp + fp else None,
-            "recall": tp / (tp + fn) if tp + fn else None, "f1": 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else None}
+    return {
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+        "precision": tp / (tp + fp) if tp + fp else None,
+        "recall": tp / (tp + fn) if tp + fn else None,
+        "f1": 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else None,
+    }
 
 
 def _conf(pairs):
@@ -120,8 +136,16 @@ def _conf(pairs):
     fp = sum((not g) and d for g, d in pairs)
     fn = sum(g and (not d) for g, d in pairs)
     n = tp + tn + fp + fn
-    return {"tp": tp, "tn": tn, "fp": fp, "fn": fn, "n": n, "precision": tp / (tp + fp) if tp + fp else None,
-            "recall": tp / (tp + fn) if tp + fn else None, "accuracy": (tp + tn) / n if n else None}
+    return {
+        "tp": tp,
+        "tn": tn,
+        "fp": fp,
+        "fn": fn,
+        "n": n,
+        "precision": tp / (tp + fp) if tp + fp else None,
+        "recall": tp / (tp + fn) if tp + fn else None,
+        "accuracy": (tp + tn) / n if n else None,
+    }
 
 
 TYPES = ("perpendicular", "angled", "parallel", "cluster2x2")
@@ -137,8 +161,10 @@ def independent_score(map_path, gt_path):
         di = [s for s in mp_spots if s[1] == t]
         spots["per_type"][t] = _prf(len(_greedy(gi, di)), len(di), len(gi))
     pairs = [(gt_spots[i], mp_spots[j]) for i, j in m]
-    occ = {"overall": _conf([(bool(g[2]), bool(d[2])) for g, d in pairs]),
-           "per_type": {t: _conf([(bool(g[2]), bool(d[2])) for g, d in pairs if g[1] == t]) for t in TYPES}}
+    occ = {
+        "overall": _conf([(bool(g[2]), bool(d[2])) for g, d in pairs]),
+        "per_type": {t: _conf([(bool(g[2]), bool(d[2])) for g, d in pairs if g[1] == t]) for t in TYPES},
+    }
     return {"markings": _markings(gt_marks, mp_marks), "spots": spots, "occupancy": occ}
 
 
@@ -154,7 +180,10 @@ def _write(tmp_path, name, marks, spots, origin):
         return proj.to_local(base.to_lonlat(np.asarray(xy, float)))
 
     feats = [marking_feature(f"m{k}", *tr([a, b]), 0.12, "white", proj) for k, (a, b) in enumerate(marks)]
-    feats += [spot_feature(f"s{k}", tr(poly), t, occ, proj, confidence=0.9) for k, (poly, t, occ) in enumerate(spots)]
+    feats += [
+        spot_feature(f"s{k}", tr(poly), t, occ, proj, confidence=0.9)
+        for k, (poly, t, occ) in enumerate(spots)
+    ]
     path = tmp_path / name
     path.write_text(dumps(feature_collection(feats, proj)))
     return path
@@ -174,7 +203,9 @@ def _lot():
     pitch, dx = 2.7 / math.sin(math.radians(60)), 6.0 * math.cos(math.radians(60))
     for k in range(3):
         x = 25.0 + k * pitch
-        spots.append((np.array([[x, 0], [x + pitch, 0], [x + pitch + dx, 5.2], [x + dx, 5.2]]), "angled", k == 1))
+        spots.append(
+            (np.array([[x, 0], [x + pitch, 0], [x + pitch + dx, 5.2], [x + dx, 5.2]]), "angled", k == 1)
+        )
     for k in range(2):
         spots.append((_box(6.7 * k, -12.0, 6.7, 2.5), "parallel", k == 0))
     return marks, spots
@@ -193,8 +224,15 @@ def test_independent_scorer_agrees_on_a_known_case(tmp_path):
     mp_marks += gt_marks[4:] + [((0.0, 30.0), (5.0, 30.0))]
     # spots: 0 shifted 0.5 m (IoU 2.2/3.2 = 0.6875), 1 missing, 2 typed angled (overall TP, per-type FN+FP),
     # 3 occupancy wrong, the rest exact; one false spot
-    mp_spots = [(gt_spots[0][0] + [0.5, 0.0], "perpendicular", True), (gt_spots[2][0], "angled", True),
-                (gt_spots[3][0], "perpendicular", True)] + gt_spots[4:] + [(_box(50, 50), "perpendicular", False)]
+    mp_spots = (
+        [
+            (gt_spots[0][0] + [0.5, 0.0], "perpendicular", True),
+            (gt_spots[2][0], "angled", True),
+            (gt_spots[3][0], "perpendicular", True),
+        ]
+        + gt_spots[4:]
+        + [(_box(50, 50), "perpendicular", False)]
+    )
     gt_path = _write(tmp_path, "gt.geojson", gt_marks, gt_spots, ORIGIN)
     map_path = _write(tmp_path, "map.geojson", mp_marks, mp_spots, (ORIGIN[0] + 1e-4, ORIGIN[1] - 1e-4))
     ours, theirs = score_files(map_path, gt_path), independent_score(map_path, gt_path)
@@ -255,7 +293,9 @@ def test_independent_scorer_agrees_on_perturbed_maps(tmp_path, seed):
         shift = rng.normal(0, 0.6, 2)
         t2 = t if rng.random() < 0.85 else str(rng.choice(TYPES))
         mp_spots.append((poly + shift, t2, bool(occ) if rng.random() < 0.8 else not occ))
-    mp_spots += [(_box(*rng.uniform(-20, 60, 2)), "perpendicular", bool(rng.random() < 0.5)) for _ in range(2)]
+    mp_spots += [
+        (_box(*rng.uniform(-20, 60, 2)), "perpendicular", bool(rng.random() < 0.5)) for _ in range(2)
+    ]
     gt_path = _write(tmp_path, "gt.geojson", gt_marks, gt_spots, ORIGIN)
     map_path = _write(tmp_path, "map.geojson", mp_marks, mp_spots, ORIGIN)
     _agree(score_files(map_path, gt_path), independent_score(map_path, gt_path))

@@ -3,8 +3,15 @@
 import numpy as np
 import pytest
 
-from sim.eval.metrics import (ScoredSpot, control_metrics, localisation_metrics, marking_metrics, match_spots,
-                         occupancy_metrics, spot_metrics)
+from sim.eval.metrics import (
+    ScoredSpot,
+    control_metrics,
+    localisation_metrics,
+    marking_metrics,
+    match_spots,
+    occupancy_metrics,
+    spot_metrics,
+)
 
 GT = [np.array([[0.0, 0.0], [10.0, 0.0]])]
 
@@ -77,14 +84,26 @@ def test_spot_matching_is_greedy_highest_iou_first():
 
 
 def test_spot_prf_overall_and_per_type():
-    gt = [ScoredSpot(_box(0, 1), "perpendicular"), ScoredSpot(_box(2, 3), "perpendicular"),
-          ScoredSpot(_box(4, 5), "angled"), ScoredSpot(_box(6, 7), "parallel")]
-    det = [ScoredSpot(_box(0.05, 1.05), "perpendicular"), ScoredSpot(_box(4.1, 5.1), "perpendicular"),
-           ScoredSpot(_box(6, 7), "parallel"), ScoredSpot(_box(20, 21), "cluster2x2")]
+    gt = [
+        ScoredSpot(_box(0, 1), "perpendicular"),
+        ScoredSpot(_box(2, 3), "perpendicular"),
+        ScoredSpot(_box(4, 5), "angled"),
+        ScoredSpot(_box(6, 7), "parallel"),
+    ]
+    det = [
+        ScoredSpot(_box(0.05, 1.05), "perpendicular"),
+        ScoredSpot(_box(4.1, 5.1), "perpendicular"),
+        ScoredSpot(_box(6, 7), "parallel"),
+        ScoredSpot(_box(20, 21), "cluster2x2"),
+    ]
     r = spot_metrics(gt, det)
     o = r["overall"]
     assert (o["tp"], o["fp"], o["fn"]) == (3, 1, 1)
-    assert o["precision"] == pytest.approx(0.75) and o["recall"] == pytest.approx(0.75) and o["f1"] == pytest.approx(0.75)
+    assert (
+        o["precision"] == pytest.approx(0.75)
+        and o["recall"] == pytest.approx(0.75)
+        and o["f1"] == pytest.approx(0.75)
+    )
     p = r["per_type"]
     assert (p["perpendicular"]["tp"], p["perpendicular"]["fp"], p["perpendicular"]["fn"]) == (1, 1, 1)
     assert (p["angled"]["tp"], p["angled"]["fp"], p["angled"]["fn"]) == (0, 0, 1)
@@ -107,7 +126,11 @@ def test_occupancy_confusion_on_matched_spots():
     per = occupancy_metrics(gt, det)["per_type"]
     assert (per["perpendicular"]["tp"], per["perpendicular"]["tn"], per["perpendicular"]["fn"]) == (1, 1, 1)
     assert (per["angled"]["fp"], per["angled"]["tp"]) == (1, 1)
-    assert per["parallel"]["accuracy"] == 1.0 and per["cluster2x2"]["n"] == 0 and per["cluster2x2"]["accuracy"] is None
+    assert (
+        per["parallel"]["accuracy"] == 1.0
+        and per["cluster2x2"]["n"] == 0
+        and per["cluster2x2"]["accuracy"] is None
+    )
 
 
 def test_localisation_ate_heading_and_drift():
@@ -124,14 +147,18 @@ def test_localisation_ate_heading_and_drift():
     true2 = np.column_stack((t, np.sin(t), np.zeros_like(t)))
     r2 = localisation_metrics(true2, est2, t_true=t, t_est=te)
     assert r2["final_drift_m"] == pytest.approx(1.0)
-    assert r2["ate_rmse_m"] == pytest.approx(0.1 * np.sqrt(np.mean(t ** 2)), rel=1e-2)
+    assert r2["ate_rmse_m"] == pytest.approx(0.1 * np.sqrt(np.mean(t**2)), rel=1e-2)
     with pytest.raises(ValueError):
         localisation_metrics(true, est[:50])
 
 
 def test_control_speed_and_cross_track():
-    r = control_metrics([1.0, 1.0, 2.0, 2.0], [1.1, 0.9, 2.1, 1.9],
-                        positions=[(0, 0.2), (5, -0.2), (12, 0.0)], path=[(0, 0), (10, 0)])
+    r = control_metrics(
+        [1.0, 1.0, 2.0, 2.0],
+        [1.1, 0.9, 2.1, 1.9],
+        positions=[(0, 0.2), (5, -0.2), (12, 0.0)],
+        path=[(0, 0), (10, 0)],
+    )
     assert r["speed_rmse_mps"] == pytest.approx(0.1)
     # the last point is 2 m past the path's end: distance 2
     assert r["cross_track_rmse_m"] == pytest.approx(np.sqrt((0.04 + 0.04 + 4.0) / 3))

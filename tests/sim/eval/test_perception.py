@@ -83,8 +83,11 @@ def test_endpoint_errors_and_footprint_matching():
     errs, inner = endpoint_errors(gt, lines, np.array([[0.0, 0.0], [3.9, 0.0]]), lambda xy: xy[:, 0] < 2.0)
     assert errs == pytest.approx([math.hypot(0.03, 0.02), 0.06]) and inner == pytest.approx(errs[:1])
     g = [Footprint((5.0, 0.0), 4.5, 1.8, 0.0), Footprint((5.0, 3.0), 4.5, 1.8, 0.0)]
-    d = [Footprint((5.1, 3.0), 4.4, 1.9, math.pi + 0.05), Footprint((5.0, 0.2), 4.5, 1.8, 0.1),
-         Footprint((20, 0), 4, 2, 0)]
+    d = [
+        Footprint((5.1, 3.0), 4.4, 1.9, math.pi + 0.05),
+        Footprint((5.0, 0.2), 4.5, 1.8, 0.1),
+        Footprint((20, 0), 4, 2, 0),
+    ]
     pairs = match_footprints(g, d, 2.0)
     assert {(id(a), id(b)) for a, b in pairs} == {(id(g[0]), id(d[1])), (id(g[1]), id(d[0]))}
     sc = _VehicleScore()
@@ -146,16 +149,21 @@ def test_mujoco_camera_ground_points_land_where_ipm_says_within_1cm_up_to_8m():
     import mujoco
 
     from robot.config import CameraConfig, MountConfig, RobotConfig
-    from sim.world.appearance import AppearanceParams, resolve_appearance
     from sim.eval.frames import eval_cameras
-    from sim.world.lot import generate_lot
     from sim.sensors.camera import CameraSensor
+    from sim.world.appearance import AppearanceParams, resolve_appearance
+    from sim.world.lot import generate_lot
     from sim.world.mjcf import world_spec
 
     cams = eval_cameras() + (
         CameraConfig(name="front", mount=MountConfig(x=0.95, y=0.0, z=1.0, pitch_deg=30.0)),
-        CameraConfig(name="tilted", width=320, height=240, hfov_deg=70.0,
-                     mount=MountConfig(x=0.3, y=0.1, z=0.8, roll_deg=4.0, pitch_deg=20.0, yaw_deg=30.0)),
+        CameraConfig(
+            name="tilted",
+            width=320,
+            height=240,
+            hfov_deg=70.0,
+            mount=MountConfig(x=0.3, y=0.1, z=0.8, roll_deg=4.0, pitch_deg=20.0, yaw_deg=30.0),
+        ),
     )
     base = RobotConfig()
     cfg = base.model_copy(update={"sensors": base.sensors.model_copy(update={"cameras": cams})})

@@ -78,7 +78,9 @@ def test_generate_writes_pairs_and_is_deterministic(tmp_path):
 
 
 def test_patrol_cameras_render_the_side_pair_at_each_pose(tmp_path):
-    spec = DatasetSpec(frames=2, appearance="hard", size=(160, 120), seed=5, frames_per_lot=2, cameras="patrol")
+    spec = DatasetSpec(
+        frames=2, appearance="hard", size=(160, 120), seed=5, frames_per_lot=2, cameras="patrol"
+    )
     meta = generate(spec, tmp_path / "p")
     assert [f["camera"] for f in meta["frames"]] == ["left", "right"]
     assert meta["frames"][0]["pose"] == meta["frames"][1]["pose"]

@@ -58,7 +58,7 @@ def test_train_exports_a_model_with_the_fixed_io(tmp_path):
     card = tmp_path / "MODEL_CARD.md"
     write_model_card(card, summary, {"fake": ev})
     text = card.read_text()
-    assert '`[1, 3, 48, 64]`' in text and "| fake |" in text
+    assert "`[1, 3, 48, 64]`" in text and "| fake |" in text
 
 
 def test_v2_starts_as_the_v1_model_on_the_pooled_image(tmp_path):
@@ -120,5 +120,9 @@ def test_fast_family_trains_exports_and_continues_from_its_own_file(tmp_path, ar
         TrainConfig(arch="resnet")
     export_onnx(build_model(), tmp_path / "v2.onnx", (64, 48))
     with pytest.raises(ValueError, match=f"not a {arch} model"):
-        train(data, tmp_path / "x.onnx", TrainConfig(crop=size, max_steps=1, arch=arch, init=str(tmp_path / "v2.onnx")),
-              log=lambda *_: None)
+        train(
+            data,
+            tmp_path / "x.onnx",
+            TrainConfig(crop=size, max_steps=1, arch=arch, init=str(tmp_path / "v2.onnx")),
+            log=lambda *_: None,
+        )

@@ -17,10 +17,9 @@ def test_failed_block_leaves_previous_output_untouched(tmp_path):
     out = tmp_path / "run"
     with output_dir(out) as tmp:
         (tmp / "a.txt").write_text("old")
-    with pytest.raises(KeyboardInterrupt):
-        with output_dir(out) as tmp:
-            (tmp / "a.txt").write_text("new")
-            raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt), output_dir(out) as tmp:
+        (tmp / "a.txt").write_text("new")
+        raise KeyboardInterrupt
     assert (out / "a.txt").read_text() == "old"
     assert [p.name for p in tmp_path.iterdir()] == ["run"]
 

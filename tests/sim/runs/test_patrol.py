@@ -24,9 +24,16 @@ def short_run(tmp_path_factory):
 
 
 def test_short_run_writes_every_output(short_run):
-    out, res = short_run
+    out, _res = short_run
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["config.resolved.toml", "groundtruth.geojson", "map.geojson", "map.png", "metrics.json", "report.md"]
+    assert names == [
+        "config.resolved.toml",
+        "groundtruth.geojson",
+        "map.geojson",
+        "map.png",
+        "metrics.json",
+        "report.md",
+    ]
     assert (out.parent / "run.rrd").read_bytes()[:4] == b"RRF2"
     for name in ("map.geojson", "groundtruth.geojson"):
         fc = json.loads((out / name).read_text())
@@ -44,7 +51,7 @@ def test_short_run_writes_every_output(short_run):
 
 
 def test_short_run_metrics_are_plausible_and_independently_reproduced(short_run):
-    out, res = short_run
+    out, _res = short_run
     m = json.loads((out / "metrics.json").read_text())
     assert m["run"]["sim_time_s"] == pytest.approx(25.0, abs=0.01)
     loc = m["localisation"]["stack"]
@@ -82,7 +89,9 @@ def test_same_seed_same_patrol_and_map():
 
 
 def _spr(*args, cwd):
-    return subprocess.run([sys.executable, "-m", "sim.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300)
+    return subprocess.run(
+        [sys.executable, "-m", "sim.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300
+    )
 
 
 def test_bad_input_fails_with_one_line_and_writes_nothing(tmp_path):
@@ -157,8 +166,13 @@ def test_same_seed_same_outputs_and_no_warning(tmp_path):
     outs = []
     for k in range(2):
         out = tmp_path / f"out{k}"
-        r = subprocess.run([sys.executable, "-m", "sim.cli", "run", str(sc), "--seed", "7", "--out", str(out), "--quiet"],
-                           capture_output=True, text=True, timeout=300, cwd=tmp_path)
+        r = subprocess.run(
+            [sys.executable, "-m", "sim.cli", "run", str(sc), "--seed", "7", "--out", str(out), "--quiet"],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=tmp_path,
+        )
         assert r.returncode == 0, r.stderr
         assert "warning" not in (r.stdout + r.stderr).lower(), r.stdout + r.stderr
         outs.append(out)

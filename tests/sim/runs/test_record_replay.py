@@ -85,16 +85,30 @@ def _map(path: Path, proj: LocalProjection):
     feats = json.loads(path.read_text())["features"]
     kind = lambda f: f["properties"]["kind"]  # noqa: E731
     marks = [proj.to_local(f["geometry"]["coordinates"]) for f in feats if kind(f) == "marking"]
-    spots = [(f["properties"]["type"], f["properties"]["occupied"], proj.to_local(f["geometry"]["coordinates"][0]))
-             for f in feats if kind(f) == "spot"]
+    spots = [
+        (f["properties"]["type"], f["properties"]["occupied"], proj.to_local(f["geometry"]["coordinates"][0]))
+        for f in feats
+        if kind(f) == "spot"
+    ]
     return marks, spots
 
 
 def test_recorded_sim_run_replays_to_the_same_map(recorded):
     d = recorded
     assert (d / "log" / "metadata.yaml").is_file() and (d / "log.robot.toml").is_file()
-    res = _invoke("robot", "run", "--config", d / "log.robot.toml", "--backend", "replay", "--log", d / "log",
-                  "--out", d / "replay", "--quiet")
+    res = _invoke(
+        "robot",
+        "run",
+        "--config",
+        d / "log.robot.toml",
+        "--backend",
+        "replay",
+        "--log",
+        d / "log",
+        "--out",
+        d / "replay",
+        "--quiet",
+    )
     assert res.exit_code == 0, res.output
     run = json.loads((d / "replay" / "run.json").read_text())
     assert run["stopped_by"] == "log end" and run["perception_frames"] > 0
@@ -115,12 +129,27 @@ def test_recorded_sim_run_replays_to_the_same_map(recorded):
 def test_a_log_without_the_cameras_degrades_and_says_so(recorded, tmp_path):
     d = recorded
     cfg_text = (d / "log.robot.toml").read_text()
-    cfg_text += '\n[replay]\noptional = ["/camera/left/image_raw", "/nocam"]\n' \
-                '[replay.topics]\nlidar = "/scan"\nimu = "/imu/data"\njoints = "/joint_states"\n' \
-                'cameras = { left = "/nocam" }\n'
+    cfg_text += (
+        '\n[replay]\noptional = ["/camera/left/image_raw", "/nocam"]\n'
+        '[replay.topics]\nlidar = "/scan"\nimu = "/imu/data"\njoints = "/joint_states"\n'
+        'cameras = { left = "/nocam" }\n'
+    )
     (tmp_path / "robot.toml").write_text(cfg_text)
-    res = _invoke("robot", "run", "--config", tmp_path / "robot.toml", "--backend", "replay",
-                  "--log", d / "log", "--out", tmp_path / "out", "--quiet", "--duration", "1.0")
+    res = _invoke(
+        "robot",
+        "run",
+        "--config",
+        tmp_path / "robot.toml",
+        "--backend",
+        "replay",
+        "--log",
+        d / "log",
+        "--out",
+        tmp_path / "out",
+        "--quiet",
+        "--duration",
+        "1.0",
+    )
     assert res.exit_code == 0, res.output
     run = json.loads((tmp_path / "out" / "run.json").read_text())
     assert run["stopped_by"] == "duration" and run["perception_frames"] == 0 and run["segments"] == 0
@@ -146,8 +175,21 @@ def test_truncated_recording_fails_clearly_or_degrades(recorded, tmp_path):
     shutil.copytree(d / "log", cut)
     (mcap,) = cut.glob("*.mcap")
     mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 3])
-    res = _invoke("robot", "run", "--config", d / "log.robot.toml", "--backend", "replay", "--log", cut,
-                  "--out", tmp_path / "out", "--quiet", "--duration", "2.0")
+    res = _invoke(
+        "robot",
+        "run",
+        "--config",
+        d / "log.robot.toml",
+        "--backend",
+        "replay",
+        "--log",
+        cut,
+        "--out",
+        tmp_path / "out",
+        "--quiet",
+        "--duration",
+        "2.0",
+    )
     if res.exit_code == 0:  # degraded: the frames before the cut were replayed, the cut is reported
         run = json.loads((tmp_path / "out" / "run.json").read_text())
         assert run["ticks"] > 0 and any("log ends early" in f[2] for f in run["faults"]), run["faults"]
@@ -186,13 +228,25 @@ def test_robot_run_on_the_real_backend_against_emulated_devices(tmp_path):
     with VescEmulator() as v, McuEmulator() as m, UtmEmulator() as lidar:
         v.rpm = 0.0
         (tmp_path / "robot.toml").write_text(
-            '[robot.sensors]\ncameras = []\n'
+            "[robot.sensors]\ncameras = []\n"
             '[stack.perception]\ncameras = []\nsegmenter = "classical"\n'
             f'[real.vesc]\nport = "{v.port}"\n[real.steering]\nport = "{m.port}"\n'
             f'[real.lidar]\nport = "{lidar.port}"\n'
-            '[route]\nwaypoints = [[0.0, 0.0], [20.0, 0.0]]\n')
-        res = _invoke("robot", "run", "--config", tmp_path / "robot.toml", "--duration", "1.0",
-                      "--record", tmp_path / "rec", "--out", tmp_path / "out", "--quiet")
+            "[route]\nwaypoints = [[0.0, 0.0], [20.0, 0.0]]\n"
+        )
+        res = _invoke(
+            "robot",
+            "run",
+            "--config",
+            tmp_path / "robot.toml",
+            "--duration",
+            "1.0",
+            "--record",
+            tmp_path / "rec",
+            "--out",
+            tmp_path / "out",
+            "--quiet",
+        )
         assert res.exit_code == 0, res.output
     run = json.loads((tmp_path / "out" / "run.json").read_text())
     assert run["backend"] == "real" and run["stopped_by"] == "duration" and run["ticks"] > 20
@@ -217,8 +271,21 @@ HUSKY = Path(__file__).resolve().parents[4] / "shared" / "realdata" / "robot_loc
 def test_the_stack_runs_on_a_real_robot_log(tmp_path):
     """robot/examples/husky_replay.toml: odometry + IMU + GNSS of a Husky; the estimate follows GNSS."""
     example = Path(__file__).resolve().parents[3] / "robot" / "examples" / "husky_replay.toml"
-    res = _invoke("robot", "run", "--config", example, "--backend", "replay", "--log", HUSKY,
-                  "--out", tmp_path / "out", "--duration", "30", "--quiet")
+    res = _invoke(
+        "robot",
+        "run",
+        "--config",
+        example,
+        "--backend",
+        "replay",
+        "--log",
+        HUSKY,
+        "--out",
+        tmp_path / "out",
+        "--duration",
+        "30",
+        "--quiet",
+    )
     assert res.exit_code == 0, res.output
     run = json.loads((tmp_path / "out" / "run.json").read_text())
     assert run["stopped_by"] == "duration" and run["faults"] == []
@@ -254,7 +321,12 @@ def test_robot_run_does_not_need_mujoco(recorded, tmp_path):
         "assert r['ticks'] > 100, r\n"
         "print('mujoco' in sys.modules)\n"
     )
-    res = subprocess.run([sys.executable, "-W", "ignore", "-c", code], capture_output=True, text=True,
-                         cwd=Path(__file__).resolve().parents[3], timeout=300)
+    res = subprocess.run(
+        [sys.executable, "-W", "ignore", "-c", code],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[3],
+        timeout=300,
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.strip().splitlines()[-1] == "False"

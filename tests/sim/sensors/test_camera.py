@@ -64,7 +64,7 @@ def _scene(cfg: RobotConfig, wall_x: float = 9.0, rig: bool = True) -> str:
     return f"""<mujoco><visual><global offwidth="640" offheight="480"/></visual><worldbody>
 <light directional="true" pos="0 0 10" dir="0.3 0.2 -1"/>
 <geom name="static/ground/0" type="plane" size="50 50 0.1" rgba="0.3 0.3 0.3 1"/>
-{''.join(geoms)}
+{"".join(geoms)}
 <body name="wall"><geom name="static/building/0" type="box" pos="{wall_x} 0 3" size="0.1 20 3" rgba="0.6 0.5 0.4 1"/></body>
 <body name="vehicle/0" pos="4 -4 0"><geom name="vehicle/0/body" type="box" pos="0 0 0.7" size="2 0.9 0.5" rgba="0.8 0.1 0.1 1"/></body>
 {sensor_rig_xml(cfg) if rig else ""}
@@ -138,9 +138,9 @@ def _check_markings_2px(model, data, cam: CameraSensor) -> int:
         k5 = np.ones((5, 5), np.uint8)  # 2 px in every direction
         grown = cv2.dilate(poly, k5).astype(bool)
         shrunk = cv2.erode(poly, k5).astype(bool)
-        assert not (
-            mine & ~grown
-        ).any(), f"{cam.name}: marking/{i} pixels more than 2 px outside the projection"
+        assert not (mine & ~grown).any(), (
+            f"{cam.name}: marking/{i} pixels more than 2 px outside the projection"
+        )
         assert not (shrunk & ~mine).any(), f"{cam.name}: projection interior not labelled marking/{i}"
         assert (lab.classes[mine] == LabelClass.MARKING).all()
         checked += 1

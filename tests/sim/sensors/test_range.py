@@ -174,8 +174,8 @@ def test_lrf_intensity_falls_with_range_and_incidence_and_is_overridable():
 
 
 def test_lrf_robot_body_not_seen():
-    model, data, c, lrf = _lrf({"range_noise_std": 0.0})
-    dist, gid, _, _, _ = lrf.caster.cast(model, data)
+    model, data, _c, lrf = _lrf({"range_noise_std": 0.0})
+    _dist, gid, _, _, _ = lrf.caster.cast(model, data)
     names = {model.geom(int(g)).name for g in gid if g >= 0}
     assert not any(n.startswith("spr/") for n in names)
     assert "marking/0" in names and "static/ground/0" in names
@@ -225,7 +225,7 @@ def test_robot_model_never_sees_itself():
     }
     assert len(robot) > 3
     for s in make_sensors(model, cfg, np.random.default_rng(0)):
-        dist, gid, _, _, _ = s.caster.cast(model, data)
+        _dist, gid, _, _, _ = s.caster.cast(model, data)
         assert not robot & set(gid[gid >= 0].tolist()), s.name
         assert (gid >= 0).sum() > 100
 

@@ -31,13 +31,22 @@ def toy_job(scenario, options: dict, run_dir) -> dict:
     if v == options.get("hang_at"):
         time.sleep(600.0)
     rng = np.random.default_rng(scenario.seed)
-    return {"toy": {"score": 2.0 * v + float(rng.normal()), "laps": scenario.patrol.laps}, "run": {"seed": scenario.seed}}
+    return {
+        "toy": {"score": 2.0 * v + float(rng.normal()), "laps": scenario.patrol.laps},
+        "run": {"seed": scenario.seed},
+    }
 
 
 def toy_sweep(speeds=(0.5, 1.0, 1.5), seeds=(0, 1), **extra):
-    data = {"name": "toy", "job": TOY, "metrics": ["toy.score", "toy.laps", "run.seed"],
-            "base": {"path": "tiny"}, "seeds": list(seeds), "time_limit_s": 60.0,
-            "axes": [{"path": "patrol.speed", "values": list(speeds)}]}
+    data = {
+        "name": "toy",
+        "job": TOY,
+        "metrics": ["toy.score", "toy.laps", "run.seed"],
+        "base": {"path": "tiny"},
+        "seeds": list(seeds),
+        "time_limit_s": 60.0,
+        "axes": [{"path": "patrol.speed", "values": list(speeds)}],
+    }
     data.update(extra)
     return sweep_from_dict(data, "toy.toml")
 
@@ -48,46 +57,77 @@ def per_run(rows, names):
 
 # --------------------------------------------------------------------------------------------- spec
 def test_expansion_offsets_ranges_and_random_axes():
-    sw = sweep_from_dict({
-        "job": "drive", "base": {"path": "tiny"}, "seeds": 2, "seed": 5,
-        "axes": [
-            {"path": "robot.sensors.cameras.0.mount.pitch_deg", "values": [-1.0, 1.0], "offset": True},
-            {"path": "lot.route_offset", "range": {"start": 1.5, "stop": 2.5, "step": 0.5}},
-            {"path": "lot.occupancy", "random": {"distribution": "uniform", "low": 0.2, "high": 0.8, "samples": 2}},
-        ]})
+    sw = sweep_from_dict(
+        {
+            "job": "drive",
+            "base": {"path": "tiny"},
+            "seeds": 2,
+            "seed": 5,
+            "axes": [
+                {"path": "robot.sensors.cameras.0.mount.pitch_deg", "values": [-1.0, 1.0], "offset": True},
+                {"path": "lot.route_offset", "range": {"start": 1.5, "stop": 2.5, "step": 0.5}},
+                {
+                    "path": "lot.occupancy",
+                    "random": {"distribution": "uniform", "low": 0.2, "high": 0.8, "samples": 2},
+                },
+            ],
+        }
+    )
     assert len(sw.runs) == 2 * 3 * 2 * 2
     assert sw.axis_values["lot.route_offset"] == [1.5, 2.0, 2.5]
     occ = sw.axis_values["lot.occupancy"]
     assert all(0.2 <= v <= 0.8 for v in occ) and occ[0] != occ[1]
     # the same sweep file expands to the same runs (random axes and derived seeds come from `seed`)
-    again = sweep_from_dict({
-        "job": "drive", "base": {"path": "tiny"}, "seeds": 2, "seed": 5,
-        "axes": [
-            {"path": "robot.sensors.cameras.0.mount.pitch_deg", "values": [-1.0, 1.0], "offset": True},
-            {"path": "lot.route_offset", "range": {"start": 1.5, "stop": 2.5, "step": 0.5}},
-            {"path": "lot.occupancy", "random": {"distribution": "uniform", "low": 0.2, "high": 0.8, "samples": 2}},
-        ]})
+    again = sweep_from_dict(
+        {
+            "job": "drive",
+            "base": {"path": "tiny"},
+            "seeds": 2,
+            "seed": 5,
+            "axes": [
+                {"path": "robot.sensors.cameras.0.mount.pitch_deg", "values": [-1.0, 1.0], "offset": True},
+                {"path": "lot.route_offset", "range": {"start": 1.5, "stop": 2.5, "step": 0.5}},
+                {
+                    "path": "lot.occupancy",
+                    "random": {"distribution": "uniform", "low": 0.2, "high": 0.8, "samples": 2},
+                },
+            ],
+        }
+    )
     assert [r.key for r in again.runs] == [r.key for r in sw.runs]
     assert len({r.key for r in sw.runs}) == len(sw.runs)
     # offset: added to the base scenario's camera pitch in the resolved scenario
     from sim.scenario import load_scenario, resolve_path
 
     p0 = load_scenario(resolve_path("tiny")).robot.sensors.cameras[0].mount.pitch_deg
-    pitches = {r.params["robot.sensors.cameras.0.mount.pitch_deg"]:
-               r.scenario_data["robot"]["sensors"]["cameras"][0]["mount"]["pitch_deg"] for r in sw.runs}
+    pitches = {
+        r.params["robot.sensors.cameras.0.mount.pitch_deg"]: r.scenario_data["robot"]["sensors"]["cameras"][
+            0
+        ]["mount"]["pitch_deg"]
+        for r in sw.runs
+    }
     assert pitches == {-1.0: p0 - 1.0, 1.0: p0 + 1.0}
     # the tiny scenario's own values are kept where no axis touches them
     assert all(r.scenario_data["lot"]["spots_per_row"] == 4 for r in sw.runs)
 
 
-@pytest.mark.parametrize("axis, needle", [
-    ({"path": "robot.sensors.camera.mount.pitch_deg", "values": [1.0]}, "robot.sensors.camera.mount.pitch_deg"),
-    ({"path": "lot.nonsense", "values": [1.0]}, "lot.nonsense"),
-    ({"path": "robot.sensors.cameras.3.mount.pitch_deg", "values": [1.0]}, "robot.sensors.cameras.3.mount.pitch_deg"),
-    ({"path": "lot.rows", "values": []}, "lot.rows"),
-    ({"path": "lot.rows", "values": [2, 99]}, "lot.rows"),
-    ({"path": "lot.rows", "range": {"start": 1, "stop": 3}}, "axes.0.range"),
-])
+@pytest.mark.parametrize(
+    "axis, needle",
+    [
+        (
+            {"path": "robot.sensors.camera.mount.pitch_deg", "values": [1.0]},
+            "robot.sensors.camera.mount.pitch_deg",
+        ),
+        ({"path": "lot.nonsense", "values": [1.0]}, "lot.nonsense"),
+        (
+            {"path": "robot.sensors.cameras.3.mount.pitch_deg", "values": [1.0]},
+            "robot.sensors.cameras.3.mount.pitch_deg",
+        ),
+        ({"path": "lot.rows", "values": []}, "lot.rows"),
+        ({"path": "lot.rows", "values": [2, 99]}, "lot.rows"),
+        ({"path": "lot.rows", "range": {"start": 1, "stop": 3}}, "axes.0.range"),
+    ],
+)
 def test_bad_axes_rejected_with_one_line_naming_it(tmp_path, axis, needle):
     axes = "\n".join(f"{k} = {_toml(v)}" for k, v in axis.items())
     f = tmp_path / "bad.toml"
@@ -120,8 +160,12 @@ def test_shipped_sweeps_load():
 
 # --------------------------------------------------------------------------------------------- running
 def test_failures_are_recorded_and_the_rest_finish(tmp_path):
-    sw = toy_sweep(speeds=(0.5, 1.0, 1.5, 2.0), seeds=(0,), time_limit_s=4.0,
-                   job_options={"raise_at": 1.0, "hang_at": 1.5})
+    sw = toy_sweep(
+        speeds=(0.5, 1.0, 1.5, 2.0),
+        seeds=(0,),
+        time_limit_s=4.0,
+        job_options={"raise_at": 1.0, "hang_at": 1.5},
+    )
     out = run_sweep(sw, tmp_path, workers=2)
     rows = {r["patrol.speed"]: r for r in read_rows(tmp_path / "results.csv")}
     assert len(rows) == 4 and sorted(out.failed) == sorted([rows[1.0]["key"], rows[1.5]["key"]])
@@ -157,9 +201,18 @@ def test_interrupted_sweep_resumes_with_only_the_missing_runs(tmp_path):
 
 
 def test_local_and_ray_give_identical_per_run_metrics(tmp_path):
-    sw = sweep_from_dict({"name": "drive6", "job": "drive", "job_options": {"seconds": 0.5, "steer_deg": 10.0},
-                          "base": {"path": "tiny"}, "seeds": [0, 1], "time_limit_s": 600.0,
-                          "axes": [{"path": "patrol.speed", "values": [0.5, 1.0, 1.5]}]}, "drive6.toml")
+    sw = sweep_from_dict(
+        {
+            "name": "drive6",
+            "job": "drive",
+            "job_options": {"seconds": 0.5, "steer_deg": 10.0},
+            "base": {"path": "tiny"},
+            "seeds": [0, 1],
+            "time_limit_s": 600.0,
+            "axes": [{"path": "patrol.speed", "values": [0.5, 1.0, 1.5]}],
+        },
+        "drive6.toml",
+    )
     assert len(sw.runs) == 6
     names = sw.metric_names
     local = run_sweep(sw, tmp_path / "local", workers=2)
@@ -182,8 +235,10 @@ def test_cli_sweep_then_report(tmp_path):
     from sim.cli import app
 
     f = tmp_path / "toy.toml"
-    f.write_text(f'name = "cli"\njob = "{TOY}"\njob_options = {{ raise_at = 1.0 }}\nmetrics = ["toy.score"]\n'
-                 '[base]\npath = "tiny"\n[[axes]]\npath = "patrol.speed"\nvalues = [0.5, 1.0]\n')
+    f.write_text(
+        f'name = "cli"\njob = "{TOY}"\njob_options = {{ raise_at = 1.0 }}\nmetrics = ["toy.score"]\n'
+        '[base]\npath = "tiny"\n[[axes]]\npath = "patrol.speed"\nvalues = [0.5, 1.0]\n'
+    )
     out = tmp_path / "out"
     res = CliRunner().invoke(app, ["sweep", str(f), "--out", str(out), "--workers", "1"])
     assert res.exit_code == 1, res.output  # one run failed: recorded, and the exit status says so

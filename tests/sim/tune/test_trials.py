@@ -83,8 +83,20 @@ def test_cli(tmp_path):
 
     (tmp_path / "poor.toml").write_text(POOR)
     out = tmp_path / "out"
-    r = CliRunner().invoke(app, ["tune", "steering", "--trials", "1", "--short", "--from",
-                                 str(tmp_path / "poor.toml"), "--out", str(out)])
+    r = CliRunner().invoke(
+        app,
+        [
+            "tune",
+            "steering",
+            "--trials",
+            "1",
+            "--short",
+            "--from",
+            str(tmp_path / "poor.toml"),
+            "--out",
+            str(out),
+        ],
+    )
     assert r.exit_code == 0, r.output
     assert (out / "gains.toml").is_file() and (out / "step_response.png").is_file()
     assert "[control.steering]" in (out / "gains.toml").read_text()

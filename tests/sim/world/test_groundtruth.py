@@ -11,7 +11,13 @@ from shapely.geometry import Point, Polygon
 from mapping import geojson
 from mapping.geo import LocalProjection
 from robot.config import ConfigError
-from sim.world.groundtruth import groundtruth_collection, groundtruth_text, read_route, route_text, write_groundtruth
+from sim.world.groundtruth import (
+    groundtruth_collection,
+    groundtruth_text,
+    read_route,
+    route_text,
+    write_groundtruth,
+)
 from sim.world.lot import LotParams, generate_lot
 
 PROJ = LocalProjection(43.4723, -80.5449)
@@ -93,10 +99,14 @@ def test_same_seed_identical_text_and_route_file(tmp_path):
     assert route["frame"] == "map" and route["closed"] is True
     wp = np.array(route["waypoints"])
     assert wp.shape == lot.route.shape and np.abs(wp - lot.route).max() < 1e-5
-    assert route["start"]["x"] == pytest.approx(lot.start.x) and (tmp_path / "route.json").read_text() == route_text(lot)
+    assert route["start"]["x"] == pytest.approx(lot.start.x) and (
+        tmp_path / "route.json"
+    ).read_text() == route_text(lot)
     assert Point(wp[0]).distance(Point(route["start"]["x"], route["start"]["y"])) < 1e-5
     wp2, start = read_route(tmp_path / "route.json")
     assert np.array_equal(wp2, wp) and start.yaw == pytest.approx(lot.start.yaw, abs=1e-8)
-    (tmp_path / "bad.json").write_text('{"frame": "odom", "start": {"x": 0, "y": 0, "yaw": 0}, "waypoints": [[0, 0]]}')
+    (tmp_path / "bad.json").write_text(
+        '{"frame": "odom", "start": {"x": 0, "y": 0, "yaw": 0}, "waypoints": [[0, 0]]}'
+    )
     with pytest.raises(ConfigError, match="bad.json"):
         read_route(tmp_path / "bad.json")

@@ -40,8 +40,12 @@ def _feat(kind, fid, gtype, xy, **props):
         coords = _ll([xy])[0]
     else:
         coords = _ll(xy)
-    return {"type": "Feature", "id": fid, "geometry": {"type": gtype, "coordinates": coords},
-            "properties": {"kind": kind, "id": fid, **props}}
+    return {
+        "type": "Feature",
+        "id": fid,
+        "geometry": {"type": gtype, "coordinates": coords},
+        "properties": {"kind": kind, "id": fid, **props},
+    }
 
 
 def hand_layout() -> dict:
@@ -52,11 +56,27 @@ def hand_layout() -> dict:
     for row, ye, sgn in (("A", Y_A, -1.0), ("B", Y_B, 1.0)):
         for k in range(6):
             xa = X0 + k * PITCH
-            f.append(_feat("marking", f"{row}-sep{k:02d}", "LineString", [[xa, ye], [xa + DX, ye + sgn * DEPTH]],
-                           width_m=0.12, color="white"))
+            f.append(
+                _feat(
+                    "marking",
+                    f"{row}-sep{k:02d}",
+                    "LineString",
+                    [[xa, ye], [xa + DX, ye + sgn * DEPTH]],
+                    width_m=0.12,
+                    color="white",
+                )
+            )
         yb = ye + sgn * DEPTH
-        f.append(_feat("marking", f"{row}-back", "LineString", [[X0 + DX, yb], [X0 + 5 * PITCH + DX, yb]],
-                       width_m=0.12, color="yellow" if row == "B" else "white"))
+        f.append(
+            _feat(
+                "marking",
+                f"{row}-back",
+                "LineString",
+                [[X0 + DX, yb], [X0 + 5 * PITCH + DX, yb]],
+                width_m=0.12,
+                color="yellow" if row == "B" else "white",
+            )
+        )
         for k in range(5):
             xa = X0 + k * PITCH
             e = [[xa, ye], [xa + PITCH, ye]]
@@ -68,7 +88,9 @@ def hand_layout() -> dict:
             f.append(_feat("spot", sid, "Polygon", poly if sgn > 0 else poly[::-1], **props))
     for k in range(4):
         x = X0 + k * 6.7
-        f.append(_feat("marking", f"C-sep{k:02d}", "LineString", [[x, Y_C], [x, TOP]], width_m=0.1, color="white"))
+        f.append(
+            _feat("marking", f"C-sep{k:02d}", "LineString", [[x, Y_C], [x, TOP]], width_m=0.1, color="white")
+        )
     for k in range(3):
         xa, xb = X0 + k * 6.7, X0 + (k + 1) * 6.7
         props = {"type": "parallel"}
@@ -82,14 +104,30 @@ def hand_layout() -> dict:
     f.append(_feat("vehicle", "survey-1", "Polygon", box_corners(centre, TH, 4.7, 1.82), height_m=1.5))
     # structure
     f.append(_feat("curb", "south", "LineString", [[-0.1, -0.1], [LENGTH + 0.1, -0.1]]))
-    f.append(_feat("curb", "north", "LineString", [[-0.1, TOP + 0.1], [LENGTH + 0.1, TOP + 0.1]], width_m=0.2, height_m=0.15))
+    f.append(
+        _feat(
+            "curb",
+            "north",
+            "LineString",
+            [[-0.1, TOP + 0.1], [LENGTH + 0.1, TOP + 0.1]],
+            width_m=0.2,
+            height_m=0.15,
+        )
+    )
     f.append(_feat("curb", "west", "LineString", [[-0.1, 0.0], [-0.1, TOP]]))
     f.append(_feat("curb", "east", "LineString", [[LENGTH + 0.1, 0.0], [LENGTH + 0.1, TOP]]))
     isl = [[6.6, Y_B], [7.8, Y_B], [7.8, Y_B + DEPTH], [6.6, Y_B + DEPTH]]
     f.append(_feat("island", "west-B", "Polygon", isl))
     f.append(_feat("pole", "lamp-1", "Point", [7.2, Y_B + DEPTH / 2], height_m=6.0))
-    f.append(_feat("building", "office", "Polygon", [[5.0, TOP + 4.0], [25.0, TOP + 4.0], [25.0, TOP + 12.0], [5.0, TOP + 12.0]],
-                   height_m=7.0))
+    f.append(
+        _feat(
+            "building",
+            "office",
+            "Polygon",
+            [[5.0, TOP + 4.0], [25.0, TOP + 4.0], [25.0, TOP + 12.0], [5.0, TOP + 12.0]],
+            height_m=7.0,
+        )
+    )
     f.append(_feat("lot", "paved", "Polygon", [[0, 0], [LENGTH, 0], [LENGTH, TOP], [0, TOP]]))
     return {"type": "FeatureCollection", "origin": {"lat": ORIGIN[0], "lon": ORIGIN[1]}, "features": f}
 
@@ -106,8 +144,10 @@ def _scenario(tmp_path, fc, seed=0, extra=""):
 
     _write(tmp_path, fc)
     toml = tmp_path / "lot.toml"
-    toml.write_text(f'name = "imported"\nseed = {seed}\nlayout_file = "layout.geojson"\n{extra}'
-                    "[appearance]\nasphalt_texture = false\n")
+    toml.write_text(
+        f'name = "imported"\nseed = {seed}\nlayout_file = "layout.geojson"\n{extra}'
+        "[appearance]\nasphalt_texture = false\n"
+    )
     return load_scenario(toml)
 
 
@@ -136,11 +176,11 @@ def _same_ring(a, b, tol):
 
 
 def test_hand_layout_imports_compiles_steps_and_ground_truth_matches(tmp_path):
-    from sim.world.groundtruth import groundtruth_collection, layout_collection
     from mapping import geojson
+    from sim.world.groundtruth import groundtruth_collection, layout_collection
 
     layout = hand_layout()
-    sc = _scenario(tmp_path, layout, extra='[origin]\nlat = 10.0\nlon = 10.0\n')
+    sc = _scenario(tmp_path, layout, extra="[origin]\nlat = 10.0\nlon = 10.0\n")
     assert (sc.origin.lat, sc.origin.lon) == ORIGIN  # the layout's origin is the map origin
     lot, _, spec = _build(sc)
     model = spec.compile()
@@ -149,8 +189,14 @@ def test_hand_layout_imports_compiles_steps_and_ground_truth_matches(tmp_path):
         mujoco.mj_step(model, data)
     assert np.all(np.isfinite(data.qpos)) and data.time == pytest.approx(0.5)
     geoms = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, i) for i in range(model.ngeom)}
-    for name in ("static/island/west-B", "static/pole/lamp-1", "static/curb/north", "static/building/office",
-                 "marking/A-sep00", "marking/B-back"):  # markings may be split by wear gaps: marking/<id>/<k>
+    for name in (
+        "static/island/west-B",
+        "static/pole/lamp-1",
+        "static/curb/north",
+        "static/building/office",
+        "marking/A-sep00",
+        "marking/B-back",
+    ):  # markings may be split by wear gaps: marking/<id>/<k>
         assert name in geoms or any(g and g.startswith(name + "/") for g in geoms), name
     assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "vehicle/survey-1") >= 0
     assert mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, "spr/chassis") >= 0
@@ -206,7 +252,9 @@ def test_route_from_the_file_is_used_and_checked():
     lot = lot_from_geojson(fc, LotParams(occupancy=0.0), np.random.default_rng(0))
     assert np.allclose(lot.route[0], loop[0], atol=1e-3) and lot.start.yaw == pytest.approx(0.0, abs=1e-4)
     assert len(lot.route) > 100  # densified to route_spacing
-    fc["features"][-1] = _feat("route", "patrol", "LineString", [[3.0, 8.0], [33.0, 8.0], [33.0, 15.0], [3.0, 15.0]])
+    fc["features"][-1] = _feat(
+        "route", "patrol", "LineString", [[3.0, 8.0], [33.0, 8.0], [33.0, 15.0], [3.0, 15.0]]
+    )
     with pytest.raises(ConfigError, match=r"'patrol'.*crosses (island|pole)"):
         lot_from_geojson(fc, LotParams(occupancy=0.0), np.random.default_rng(0))
 
@@ -299,12 +347,21 @@ MALFORMED = {
     "outside": (lambda fc: _mutate(fc, "C-sep00", _far_north), r"'C-sep00'.*outside the lot"),
     "not-wgs84": (lambda fc: _mutate(fc, "A-sep01", _projected), r"'A-sep01'.*not WGS84"),
     "no-origin": (lambda fc: {k: v for k, v in fc.items() if k != "origin"}, r"missing origin"),
-    "unknown-kind": (lambda fc: _mutate(fc, "lamp-1", lambda f: f["properties"].update(kind="lamp")), r"'lamp-1'.*unknown kind 'lamp'"),
+    "unknown-kind": (
+        lambda fc: _mutate(fc, "lamp-1", lambda f: f["properties"].update(kind="lamp")),
+        r"'lamp-1'.*unknown kind 'lamp'",
+    ),
     "unknown-kind-no-id": (_no_id, r"feature #3: unknown kind"),
-    "crs": (lambda fc: {**fc, "crs": {"type": "name", "properties": {"name": "EPSG:32617"}}}, r"crs 'EPSG:32617'"),
+    "crs": (
+        lambda fc: {**fc, "crs": {"type": "name", "properties": {"name": "EPSG:32617"}}},
+        r"crs 'EPSG:32617'",
+    ),
     "not-rectangle": (lambda fc: _mutate(fc, "west-B", _crooked), r"'west-B'.*rectangle"),
     "far": (lambda fc: _mutate(fc, "north", _remote), r"'north'.*km from the origin"),
-    "marking-props": (lambda fc: _mutate(fc, "A-back", lambda f: f["properties"].pop("width_m")), r"'A-back'.*width_m"),
+    "marking-props": (
+        lambda fc: _mutate(fc, "A-back", lambda f: f["properties"].pop("width_m")),
+        r"'A-back'.*width_m",
+    ),
 }
 
 
@@ -328,8 +385,14 @@ def test_cli_with_a_bad_layout_exits_nonzero_with_one_line_and_writes_nothing(tm
     bad = _write(tmp_path, MALFORMED["self-intersecting"][0](hand_layout()), "bad.geojson")
     out = tmp_path / "out"
     root = Path(__file__).resolve().parents[3]
-    res = subprocess.run([sys.executable, "-m", "sim.cli", "world", "--from-geojson", str(bad), "--out", str(out)],
-                         cwd=root, capture_output=True, text=True, env={**os.environ, "MUJOCO_GL": "egl"}, timeout=120)
+    res = subprocess.run(
+        [sys.executable, "-m", "sim.cli", "world", "--from-geojson", str(bad), "--out", str(out)],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "MUJOCO_GL": "egl"},
+        timeout=120,
+    )
     assert res.returncode != 0
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("spr: error:") and "'A03'" in lines[0], res.stderr
@@ -364,7 +427,11 @@ def test_generated_lot_layout_round_trips_with_fences_and_trees():
     for _ in range(2):
         lot_rng, app_rng = np.random.default_rng(9).spawn(2)
         lot = lot_from_geojson(src, params, lot_rng)
-        texts.append(world_spec(lot, resolve_appearance(AppearanceParams(asphalt_texture=False), lot, app_rng)).to_xml())
+        texts.append(
+            world_spec(
+                lot, resolve_appearance(AppearanceParams(asphalt_texture=False), lot, app_rng)
+            ).to_xml()
+        )
         src = json.loads(json.dumps(layout_collection(lot, PROJ)))
     assert texts[0] == texts[1]
     kinds = {s.kind for s in lot.statics}

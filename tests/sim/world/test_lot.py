@@ -116,7 +116,12 @@ def test_markings_options():
     assert any(m.id.endswith("-back") for m in lot.markings)
     no_end = _lot(layout="perpendicular", rows=2, spots_per_row=4, end_lines=False, back_lines=False)
     ids = {m.id for m in no_end.markings}
-    assert len(ids) == 2 * 3 and "A-sep00" not in ids and "A-sep04" not in ids and not any(i.endswith("back") for i in ids)
+    assert (
+        len(ids) == 2 * 3
+        and "A-sep00" not in ids
+        and "A-sep04" not in ids
+        and not any(i.endswith("back") for i in ids)
+    )
     dbl = _lot(layout="perpendicular", rows=1, spots_per_row=4, double_lines=True, double_line_gap=0.4)
     by = {m.id: m for m in dbl.markings}
     assert abs(by["A-sep02b"].p0[0] - by["A-sep02"].p0[0]) == pytest.approx(0.4)
@@ -150,7 +155,15 @@ def test_some_vehicles_cross_a_line_and_sizes_vary():
     crossing = [v for v in lot.vehicles if any(Polygon(v.footprint()).intersects(b) for b in lines)]
     assert 0 < len(crossing) < len(lot.vehicles)
     assert len({v.size_class for v in lot.vehicles}) >= 3
-    calm = _lot(3, rows=4, spots_per_row=8, occupancy=1.0, over_line_prob=0.0, position_noise=0.0, heading_noise_deg=0.0)
+    calm = _lot(
+        3,
+        rows=4,
+        spots_per_row=8,
+        occupancy=1.0,
+        over_line_prob=0.0,
+        position_noise=0.0,
+        heading_noise_deg=0.0,
+    )
     assert not any(any(Polygon(v.footprint()).intersects(b) for b in lines) for v in calm.vehicles)
 
 
@@ -199,7 +212,9 @@ def test_impossible_lots_are_one_line_config_errors(data, needle):
 
 def test_generate_lot_rejects_unvalidated_params():
     with pytest.raises(ConfigError, match="zero spots"):
-        generate_lot(LotParams.model_construct(**{**LotParams().model_dump(), "rows": 0}), np.random.default_rng(0))
+        generate_lot(
+            LotParams.model_construct(**{**LotParams().model_dump(), "rows": 0}), np.random.default_rng(0)
+        )
 
 
 # --------------------------------------------------------------------------------------------- route

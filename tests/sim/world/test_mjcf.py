@@ -80,7 +80,7 @@ def _yaw_from_quat(q):
 @pytest.mark.parametrize("layout", LAYOUTS)
 def test_groundtruth_agrees_with_compiled_model_within_1mm(layout):
     app = AppearanceParams(preset="hard", texture_px_per_m=4.0)  # heavy wear: many split markings
-    lot, appearance, spec = _build(layout, 5, app=app, double_lines=layout == "perpendicular")
+    lot, _appearance, spec = _build(layout, 5, app=app, double_lines=layout == "perpendicular")
     model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -141,8 +141,17 @@ def test_groundtruth_agrees_with_compiled_model_within_1mm(layout):
         c = data.xpos[bid][:2]
         yaw = _yaw_from_quat(data.xquat[bid])
         cs, sn = math.cos(yaw), math.sin(yaw)
-        corners = np.array([c + [cs * x - sn * y, sn * x + cs * y] for x, y in
-                            [(-half[0], -half[1]), (half[0], -half[1]), (half[0], half[1]), (-half[0], half[1])]])
+        corners = np.array(
+            [
+                c + [cs * x - sn * y, sn * x + cs * y]
+                for x, y in [
+                    (-half[0], -half[1]),
+                    (half[0], -half[1]),
+                    (half[0], half[1]),
+                    (-half[0], half[1]),
+                ]
+            ]
+        )
         gt = gt_veh[vid].geometry
         dist = np.linalg.norm(corners[:, None, :] - gt[None, :, :], axis=2).min(axis=1)
         assert dist.max() < 1e-3, (vid, dist)
@@ -161,7 +170,13 @@ def test_structure_geoms_are_named_by_kind():
 
 
 def test_appearance_switches_reach_the_model():
-    base = AppearanceParams(texture_px_per_m=4.0, randomize_sun=False, sun_azimuth_deg=90.0, sun_elevation_deg=(30.0, 40.0), shadows=True)
+    base = AppearanceParams(
+        texture_px_per_m=4.0,
+        randomize_sun=False,
+        sun_azimuth_deg=90.0,
+        sun_elevation_deg=(30.0, 40.0),
+        shadows=True,
+    )
     _, _, spec = _build(app=base, robot=False)
     m = spec.compile()
     lid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_LIGHT, "static/sun")
@@ -169,8 +184,16 @@ def test_appearance_switches_reach_the_model():
     assert m.light_type[lid] == mujoco.mjtLightType.mjLIGHT_DIRECTIONAL and m.light_castshadow[lid]
     assert math.degrees(math.asin(-d[2] / np.linalg.norm(d))) == pytest.approx(30.0, abs=1e-3)
     assert d[1] < 0 and abs(d[0]) < 1e-6  # the sun in the north shines southwards
-    off = base.model_copy(update={"shadows": False, "asphalt_texture": False, "line_wear": False, "shadowsize": 1024, "sky": False})
-    lot, app, spec = _build(app=off, robot=False)
+    off = base.model_copy(
+        update={
+            "shadows": False,
+            "asphalt_texture": False,
+            "line_wear": False,
+            "shadowsize": 1024,
+            "sky": False,
+        }
+    )
+    lot, _app, spec = _build(app=off, robot=False)
     m = spec.compile()
     assert not m.light_castshadow[lid] and m.vis.quality.shadowsize == 1024
     assert not spec.assets and m.ntex == 0
@@ -182,7 +205,9 @@ def test_appearance_switches_reach_the_model():
     assert tweaked.shadowsize == 2048 and not tweaked.shadows
     rng = np.random.default_rng(0)
     lot = generate_lot(LotParams(rows=2, spots_per_row=4), rng)
-    ha = resolve_appearance(AppearanceParams(preset="hard", texture_px_per_m=4.0), lot, np.random.default_rng(1))
+    ha = resolve_appearance(
+        AppearanceParams(preset="hard", texture_px_per_m=4.0), lot, np.random.default_rng(1)
+    )
     da = resolve_appearance(AppearanceParams(texture_px_per_m=4.0), lot, np.random.default_rng(1))
     assert -ha.sun_dir[2] < math.sin(math.radians(20)) < -da.sun_dir[2]
     assert sum(len(g) for g in ha.marking_gaps.values()) > sum(len(g) for g in da.marking_gaps.values())

@@ -52,12 +52,20 @@ def test_spr_names_and_sensor_frames():
     cfg = RobotConfig()
     model = robot_spec(cfg).compile()
     names = [model.body(i).name for i in range(1, model.nbody)]
-    names += [model.joint(i).name for i in range(model.njnt)] + [model.geom(i).name for i in range(model.ngeom)]
-    names += [model.site(i).name for i in range(model.nsite)] + [model.actuator(i).name for i in range(model.nu)]
+    names += [model.joint(i).name for i in range(model.njnt)] + [
+        model.geom(i).name for i in range(model.ngeom)
+    ]
+    names += [model.site(i).name for i in range(model.nsite)] + [
+        model.actuator(i).name for i in range(model.nu)
+    ]
     assert names and all(n.startswith("spr/") for n in names)
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
-    for name, mc in [("imu", cfg.sensors.imu.mount), ("lidar", cfg.sensors.lidar.mount), ("lrf", cfg.sensors.lrf.mount)]:
+    for name, mc in [
+        ("imu", cfg.sensors.imu.mount),
+        ("lidar", cfg.sensors.lidar.mount),
+        ("lrf", cfg.sensors.lrf.mount),
+    ]:
         m = mc.to_mount()
         sid = model.site(f"spr/{name}").id
         np.testing.assert_allclose(data.site_xpos[sid], m.translation, atol=1e-9)
@@ -90,7 +98,7 @@ def test_camera_renders_the_pinhole_image_of_the_mount():
 
 def test_ackermann_fit_is_within_a_tenth_of_a_degree():
     g = RobotConfig().geometry
-    cl, cr, worst = ackermann_polycoef(g.wheelbase, g.track, g.max_steer)
+    cl, _cr, worst = ackermann_polycoef(g.wheelbase, g.track, g.max_steer)
     assert math.degrees(worst) < 0.08  # over ±1.02·max_steer
     d = np.linspace(-g.max_steer, g.max_steer, 11)
     left, right = ackermann_angles(d, g.wheelbase, g.track)
@@ -114,14 +122,26 @@ def test_generator_refuses_impossible_mass():
 
 def test_rendered_marker_lands_on_its_pinhole_pixel():
     """Render a red ball with MuJoCo and find it where CameraIntrinsics.from_fov projects it."""
-    cam_cfg = CameraConfig(name="t", width=160, height=120, hfov_deg=80.0, mount=MountConfig(x=0.9, z=1.0, pitch_deg=20.0, yaw_deg=10.0))
+    cam_cfg = CameraConfig(
+        name="t",
+        width=160,
+        height=120,
+        hfov_deg=80.0,
+        mount=MountConfig(x=0.9, z=1.0, pitch_deg=20.0, yaw_deg=10.0),
+    )
     cfg = RobotConfig(sensors=SensorsConfig(cameras=(cam_cfg,)))
     spec = flat_scene_spec(cfg)
     mount, K = cam_cfg.mount.to_mount(), cam_cfg.intrinsics()
     p_body = np.array([3.0, 0.5, 0.3])  # in the camera body frame (above the ground)
     p_world = mount.translation + mount.rotation @ p_body
-    spec.worldbody.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.12, 0, 0], pos=p_world, rgba=[1, 0, 0, 1],
-                            contype=0, conaffinity=0)
+    spec.worldbody.add_geom(
+        type=mujoco.mjtGeom.mjGEOM_SPHERE,
+        size=[0.12, 0, 0],
+        pos=p_world,
+        rgba=[1, 0, 0, 1],
+        contype=0,
+        conaffinity=0,
+    )
     model = spec.compile()
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
@@ -159,12 +179,16 @@ def _inertia_at_the_rear_axle(common: bool) -> float:
     n, tau = 100, 5.0
     for _ in range(n):
         if common:
-            data.ctrl[model.actuator("spr/drive").id] = tau / (cfg.drive.torque_constant * cfg.drive.gear_ratio)
+            data.ctrl[model.actuator("spr/drive").id] = tau / (
+                cfg.drive.torque_constant * cfg.drive.gear_ratio
+            )
         else:
             data.qfrc_applied[left], data.qfrc_applied[right] = tau, -tau
         mujoco.mj_step(model, data)
     t = n * model.opt.timestep
-    rate = 0.5 * (data.qvel[left] + data.qvel[right]) if common else 0.5 * (data.qvel[left] - data.qvel[right])
+    rate = (
+        0.5 * (data.qvel[left] + data.qvel[right]) if common else 0.5 * (data.qvel[left] - data.qvel[right])
+    )
     return tau / (rate / t)
 
 

@@ -1,6 +1,5 @@
 """sim.world.timeline: per-patrol lots, ground-truth states, sun from the time of day, validation."""
 
-
 import numpy as np
 import pytest
 
@@ -64,7 +63,10 @@ def test_random_timeline_is_deterministic_and_changes(lot):
 
 def test_gt_states():
     occ = [{"a": "V1", "b": None}, {"a": "V1", "b": "V2"}, {"a": "V3", "b": None}]
-    assert gt_states(occ) == {"a": ["occupied", "continuing", "occupied"], "b": ["empty", "occupied", "empty"]}
+    assert gt_states(occ) == {
+        "a": ["occupied", "continuing", "occupied"],
+        "b": ["empty", "occupied", "empty"],
+    }
 
 
 def test_sun_follows_time_of_day():
@@ -73,23 +75,36 @@ def test_sun_follows_time_of_day():
     az_m, el_m = sun_position(8 * 3600, 43.47, 172)
     assert 60 < az_m < 110 and 20 < el_m < 45  # morning: east, lower
     assert sun_position(0, 43.47, 172)[1] < 0  # midnight: below the horizon
-    tl = build_timeline(generate_lot(PARAMS, np.random.default_rng(0)), TimelineSettings(times=("08:00", "12:00", "18:00"), random=False),
-                        3, 0.0, 43.47, np.random.default_rng(0))
+    tl = build_timeline(
+        generate_lot(PARAMS, np.random.default_rng(0)),
+        TimelineSettings(times=("08:00", "12:00", "18:00"), random=False),
+        3,
+        0.0,
+        43.47,
+        np.random.default_rng(0),
+    )
     els = [p.sun_elevation_deg for p in tl.patrols]
     assert els[1] > els[0] and els[1] > els[2]
 
 
-@pytest.mark.parametrize("settings, patrols, message", [
-    (dict(events=({"patrol": 1, "spot": "Z99", "action": "leave"},)), 3, "Z99"),
-    (dict(events=({"patrol": 1, "spot": "A01", "action": "leave", "vehicle": "V042"},)), 3, "V042"),
-    (dict(events=({"patrol": 1, "spot": "A01", "action": "leave", "vehicle": "V002"},)), 3, "not in spot A01"),
-    (dict(events=({"patrol": 1, "spot": "A04", "action": "leave"},)), 3, "empty"),
-    (dict(events=({"patrol": 1, "spot": "A01", "action": "arrive"},)), 3, "occupied"),
-    (dict(events=({"patrol": 5, "spot": "A01", "action": "leave"},)), 3, "only 3 patrols"),
-    (dict(times=("09:00", "08:00", "10:00")), 3, "not after"),
-    (dict(times=("09:00", "10:00")), 3, "2 times"),
-    (dict(times=("9h",)), 1, "HH:MM"),
-])
+@pytest.mark.parametrize(
+    "settings, patrols, message",
+    [
+        (dict(events=({"patrol": 1, "spot": "Z99", "action": "leave"},)), 3, "Z99"),
+        (dict(events=({"patrol": 1, "spot": "A01", "action": "leave", "vehicle": "V042"},)), 3, "V042"),
+        (
+            dict(events=({"patrol": 1, "spot": "A01", "action": "leave", "vehicle": "V002"},)),
+            3,
+            "not in spot A01",
+        ),
+        (dict(events=({"patrol": 1, "spot": "A04", "action": "leave"},)), 3, "empty"),
+        (dict(events=({"patrol": 1, "spot": "A01", "action": "arrive"},)), 3, "occupied"),
+        (dict(events=({"patrol": 5, "spot": "A01", "action": "leave"},)), 3, "only 3 patrols"),
+        (dict(times=("09:00", "08:00", "10:00")), 3, "not after"),
+        (dict(times=("09:00", "10:00")), 3, "2 times"),
+        (dict(times=("9h",)), 1, "HH:MM"),
+    ],
+)
 def test_validation_errors(lot, settings, patrols, message):
     s = TimelineSettings(random=False, **settings)
     with pytest.raises(ConfigError) as err:
