@@ -3,18 +3,22 @@
 The model I/O is fixed so that a model trained elsewhere (e.g. on real images) can be dropped in:
 
 * input ``"image"``: float32 ``[1, 3, H, W]``, RGB, values in 0..1 (no mean/std: any normalisation
-  belongs inside the model), at the model's own fixed resolution (the shipped v4 model runs at the
-  camera's 640×480: its U-Net works at a quarter of the resolution and below inside the graph, with a
-  4×4 stride-4 first conv and a sub-pixel head, see ``assets/models/MODEL_CARD.md``; v1 was 320×240);
+  belongs inside the model), at the model's own fixed resolution, or any H, W (multiples of the model's
+  stride) for a fully convolutional model exported with symbolic H, W (the shipped model: its U-Net works
+  at a quarter of the resolution and below inside the graph, see ``assets/models/MODEL_CARD.md``);
 * output ``"logits"``: float32 ``[1, 4, H, W]``, one channel per :class:`perception.types.SegClass`
   (GROUND, MARKING, VEHICLE, OTHER), same H, W as the input.
 
-``OnnxSegmenter.segment`` resizes the camera image to the model resolution (area filter) unless it is
-already that size, runs the model, resizes the logits back bilinearly if they are not at the image's
-size, and takes the arg-max, so it returns a mask at the camera resolution
-like every :class:`perception.segmentation.Segmenter`. A graph whose inputs/outputs do not match, or a
-file that is not a readable ONNX model, fails at load with a ``ValueError`` naming the file and the
-expected I/O.
+A model with fixed H, W: ``OnnxSegmenter.segment`` resizes the image to that size (area filter) unless it
+is already that size. A model with symbolic H, W: the image is scaled, its aspect kept, to fit the
+model's *nominal* frame (its training frames' size, 640×480 for the shipped model: a camera frame of
+that size is fed unchanged; a 320×160 bird's-eye image runs at 640×320), then padded (edge pixels
+repeated) to a multiple of the model's stride. The model file says both in its metadata
+(:data:`META_NOMINAL`, :data:`META_MULTIPLE`; :data:`NOMINAL_SIZE` and 32 when it does not). The logits
+are resized back bilinearly if they are not at the image's size, and the arg-max taken, so
+``segment`` returns a mask at the image's resolution like every
+:class:`perception.segmentation.Segmenter`. A graph whose inputs/outputs do not match, or a file that is
+not a readable ONNX model, fails at load with a ``ValueError`` naming the file and the expected I/O.
 """
 
 from __future__ import annotations
@@ -30,7 +34,9 @@ from perception.types import SegClass
 INPUT_NAME = "image"
 OUTPUT_NAME = "logits"
 NUM_CLASSES = len(SegClass)
-DEFAULT_SIZE = (320, 240)  # (W, H) [px] fed to a model whose H, W are symbolic (unless input_size says)
+NOMINAL_SIZE = (640, 480)  # (W, H) [px] a symbolic-size model's frame when its metadata does not say
+META_NOMINAL = "spr.nominal_size"  # model metadata: "WxH" of the frames the model was trained on
+META_MULTIPLE = "spr.multiple"  # model metadata: H, W must be multiples of this (the net's stride)
 EXPECTED_IO = (
     f'input "{INPUT_NAME}" float32 [1,3,H,W] (RGB in 0..1) -> output "{OUTPUT_NAME}" float32 '
     f"[1,{NUM_CLASSES},H,W] (classes {', '.join(c.name for c in SegClass)})"
@@ -57,9 +63,11 @@ class OnnxSegmenter:
     """:class:`perception.segmentation.Segmenter` backed by an ONNX model with the fixed I/O above.
 
     path: the ``.onnx`` file. threads: onnxruntime intra-op threads (1 leaves the other core free).
-    input_size: (W, H) [px] to feed a model whose H, W are symbolic; a model with fixed H, W uses those
-    (``input_size``, if given, must then agree). upsample: ``"logits"`` (bilinear logits, then arg-max:
-    smoother line edges) or ``"labels"`` (arg-max at model resolution, nearest-neighbour up: cheaper).
+    input_size: (W, H) [px] to feed a model whose H, W are symbolic at that fixed size instead of the
+    aspect-keeping fit above; a model with fixed H, W uses those (``input_size``, if given, must then
+    agree). upsample: ``"logits"`` (bilinear logits, then arg-max: smoother line edges) or ``"labels"``
+    (arg-max at model resolution, nearest-neighbour up: cheaper). ``size``: the fixed or nominal (W, H);
+    ``dynamic``: True when the image size decides the model's input size.
     """
 
     def __init__(
@@ -88,6 +96,8 @@ class OnnxSegmenter:
             raise ValueError(
                 f"{self.path}: not a readable ONNX model ({first}); expected {EXPECTED_IO}"
             ) from None
+        self.dynamic = False
+        self.multiple = 32
         self.size = self._validate(input_size)
 
     def _bad(self, what: str) -> ValueError:
@@ -116,22 +126,50 @@ class OnnxSegmenter:
             if input_size is not None and tuple(input_size) != (w, h):
                 raise self._bad(f"model is fixed at W×H {w}×{h}, asked for {input_size[0]}×{input_size[1]}")
             return (w, h)
-        return tuple(int(v) for v in (input_size or DEFAULT_SIZE))
+        if input_size is not None:
+            return tuple(int(v) for v in input_size)
+        meta = self._sess.get_modelmeta().custom_metadata_map
+        try:
+            nominal = tuple(int(v) for v in meta.get(META_NOMINAL, "").lower().split("x"))
+            if len(nominal) != 2 or min(nominal) < 1:
+                raise ValueError
+        except ValueError:
+            nominal = NOMINAL_SIZE
+        try:
+            self.multiple = max(1, int(meta.get(META_MULTIPLE, "32")))
+        except ValueError:
+            raise self._bad(f"metadata {META_MULTIPLE} = {meta[META_MULTIPLE]!r} is not an integer") from None
+        self.dynamic = True
+        return nominal
+
+    def input_shape(self, width: int, height: int) -> tuple[int, int]:
+        """(W, H) [px] the image is scaled to before padding (the model's fixed size, or the fit into the
+        nominal frame for a symbolic-size model)."""
+        if not self.dynamic:
+            return self.size
+        nw, nh = self.size
+        scale = min(nw / width, nh / height)
+        return max(1, int(round(width * scale))), max(1, int(round(height * scale)))
 
     def logits(self, rgb: np.ndarray) -> np.ndarray:
-        """(4, h, w) float32 logits at the model resolution for an (H,W,3) uint8 RGB image."""
+        """(4, h, w) float32 logits at the model resolution (:meth:`input_shape`) for an (H,W,3) uint8 RGB
+        image."""
         rgb = np.asarray(rgb)
         if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
             raise ValueError(f"expected an (H,W,3) uint8 RGB image, got shape {rgb.shape} dtype {rgb.dtype}")
-        w, h = self.size
-        small = rgb if rgb.shape[:2] == (h, w) else cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA)
-        x = np.ascontiguousarray(small.transpose(2, 0, 1)[None], dtype=np.float32) * np.float32(1.0 / 255.0)
+        w, h = self.input_shape(rgb.shape[1], rgb.shape[0])
+        if rgb.shape[:2] != (h, w):
+            shrink = w < rgb.shape[1]
+            rgb = cv2.resize(rgb, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        ph, pw = (-h) % self.multiple, (-w) % self.multiple
+        if self.dynamic and (ph or pw):
+            rgb = cv2.copyMakeBorder(rgb, 0, ph, 0, pw, cv2.BORDER_REPLICATE)
+        x = np.ascontiguousarray(rgb.transpose(2, 0, 1)[None], dtype=np.float32) * np.float32(1.0 / 255.0)
         out = self._sess.run([OUTPUT_NAME], {INPUT_NAME: x})[0]
-        if out.shape != (1, NUM_CLASSES, h, w):
-            raise ValueError(
-                f"{self.path}: model returned {out.shape}, expected (1, {NUM_CLASSES}, {h}, {w})"
-            )
-        return out[0]
+        want = (1, NUM_CLASSES, *rgb.shape[:2])
+        if out.shape != want:
+            raise ValueError(f"{self.path}: model returned {out.shape}, expected {want}")
+        return out[0, :, :h, :w]
 
     def segment(self, rgb: np.ndarray) -> np.ndarray:
         """(H,W) uint8 ``SegClass`` mask at the resolution of the (H,W,3) uint8 RGB input."""

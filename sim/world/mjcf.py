@@ -5,12 +5,14 @@ pieces of a line split by wear gaps (k = 0… from p0 to p1; all pieces on the G
 starting at p0 and the last ending at p1); vehicle bodies ``vehicle/<id>`` (body frame = footprint centre
 on the ground, x along the vehicle) with geoms ``vehicle/<id>/body`` (the full footprint box),
 ``vehicle/<id>/cabin`` and plates ``vehicle/<id>/plate/front`` / ``vehicle/<id>/plate/back``; structure
-``static/<kind>/<id>`` (trees add ``static/tree/<id>/crown``); the sun ``static/sun``. The robot is
+``static/<kind>/<id>`` (trees add ``static/tree/<id>/crown``; an indoor world's ceiling is
+``static/ceiling/0``); the sun ``static/sun`` and the lamps ``static/lamp/<k>``; decorations (paint that is
+not a lot marking: numbers, arrows, corner bars, hatching, crosswalks) ``marking/deco/<k>``. The robot is
 attached by ``sim.world.robot_model.attach_robot`` under ``spr/...``.
 
 Markings are visual only (contype = conaffinity = 0) and alone in geom group ``MARKING_GROUP``, thin
-boxes whose top is ``MARKING_TOP`` above the ground. A ground texture, when the appearance has one, is the PNG asset ``asphalt.png`` (written beside
-``world.xml`` by :func:`write_world`).
+boxes whose top is ``MARKING_TOP`` above the ground. A ground texture, when the appearance has one, is
+the PNG asset ``asphalt.png`` (written beside ``world.xml`` by :func:`write_world`).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import mujoco
 import numpy as np
 
 from robot.config import RobotConfig
-from sim.world.appearance import Appearance
+from sim.world.appearance import PAINT_RGB, Appearance
 from sim.world.lot import Lot
 
 TEXTURE_FILE = "asphalt.png"
@@ -37,7 +39,7 @@ VEHICLE_CLEARANCE = 0.12
 PLATE_SIZE = (0.52, 0.12, 0.006)
 """[m] licence plate width, height, thickness"""
 
-LINE_RGB = {"white": (0.93, 0.93, 0.90), "yellow": (0.93, 0.76, 0.12)}
+LINE_RGB = PAINT_RGB
 STATIC_RGBA = {
     "curb": (0.62, 0.62, 0.60, 1.0),
     "island": (0.45, 0.55, 0.38, 1.0),
@@ -60,7 +62,8 @@ def _r(x: float) -> float:
 def world_spec(
     lot: Lot, appearance: Appearance, robot: RobotConfig | None = None, physics_dt: float | None = None
 ) -> mujoco.MjSpec:
-    """The world as an MjSpec; ``robot`` attached at ``lot.start`` when given. ``spec.assets`` holds the texture.
+    """The world as an MjSpec; ``robot`` attached at ``lot.start`` when given; ``spec.assets`` holds the
+    texture.
 
     ``physics_dt`` [s] defaults to ``sim.world.robot_model.PHYSICS_DT``.
     """
@@ -83,7 +86,7 @@ def world_spec(
     # Boxes as 2 triangles a face instead of 4×4 quads: the lights are directional, so a flat face shades
     # flat either way (the images differ in a few edge pixels) and an RGB-D frame renders ~25 % faster.
     spec.visual.quality.numquads = 1
-    spec.visual.headlight.ambient = [appearance.ambient] * 3
+    spec.visual.headlight.ambient = [_r(appearance.ambient * c) for c in appearance.ambient_rgb]
     spec.visual.headlight.diffuse = [0.1] * 3
     spec.visual.headlight.specular = [0.0] * 3
     spec.visual.global_.offwidth = 1280
@@ -96,7 +99,7 @@ def world_spec(
         type=mujoco.mjtLightType.mjLIGHT_DIRECTIONAL,
         pos=[_r(spec.stat.center[0] - 50 * d[0]), _r(spec.stat.center[1] - 50 * d[1]), _r(-50 * d[2])],
         dir=[_r(c) for c in d],
-        diffuse=[_r(appearance.sun_diffuse)] * 3,
+        diffuse=[_r(appearance.sun_diffuse * c) for c in appearance.sun_rgb],
         specular=[0.1] * 3,
         castshadow=appearance.shadows,
     )
@@ -105,13 +108,31 @@ def world_spec(
             name="static/sky",
             type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
             builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
-            rgb1=[0.62, 0.74, 0.88],
-            rgb2=[0.95, 0.96, 0.98],
+            rgb1=list(appearance.sky_rgb[0]),
+            rgb2=list(appearance.sky_rgb[1]),
             width=256,
             height=256,
         )
     # ground
-    ground = spec.add_material(name="static/asphalt", specular=0.05, shininess=0.1, reflectance=0.0)
+    for k, lamp in enumerate(appearance.lamps):
+        spec.worldbody.add_light(
+            name=f"static/lamp/{k}",
+            type=mujoco.mjtLightType.mjLIGHT_SPOT,
+            pos=[_r(c) for c in lamp.pos],
+            dir=[_r(c) for c in lamp.dir],
+            diffuse=[_r(c) for c in lamp.rgb],
+            specular=[0.2] * 3,
+            cutoff=_r(lamp.cutoff_deg),
+            exponent=2.0,
+            attenuation=[1.0, 0.05, 0.0],
+            castshadow=False,
+        )
+    ground = spec.add_material(
+        name="static/asphalt",
+        specular=_r(appearance.specular),
+        shininess=0.1 if appearance.reflectance == 0 else 0.6,
+        reflectance=_r(appearance.reflectance),
+    )
     if appearance.texture is not None:
         spec.add_texture(name="static/asphalt", type=mujoco.mjtTexture.mjTEXTURE_2D, file=TEXTURE_FILE)
         ground.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "static/asphalt"
@@ -129,7 +150,16 @@ def world_spec(
         friction=[1.0, 0.005, 0.0001],
     )
     _add_markings(spec, lot, appearance)
+    _add_decorations(spec, appearance)
     _add_statics(spec, lot)
+    if appearance.ceiling is not None:
+        spec.worldbody.add_geom(
+            name="static/ceiling/0",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            pos=[_r((gx0 + gx1) / 2), _r((gy0 + gy1) / 2), _r(appearance.ceiling + 0.1)],
+            size=[_r((gx1 - gx0) / 2), _r((gy1 - gy0) / 2), 0.1],
+            rgba=[0.55, 0.55, 0.53, 1.0],
+        )
     _add_vehicles(spec, lot)
     if robot is not None:
         from sim.world.robot_model import attach_robot
@@ -165,7 +195,8 @@ def _add_markings(spec: mujoco.MjSpec, lot: Lot, appearance: Appearance) -> None
     for name, a, b, width, colour in marking_pieces(lot, appearance):
         mid = name.split("/")[1]
         f = appearance.marking_fade.get(mid, 0.0)
-        rgb = (1 - f) * np.array(LINE_RGB[colour]) + f * asphalt
+        paint = appearance.paint_rgb.get(colour, LINE_RGB[colour])
+        rgb = (1 - f) * np.array(paint) + f * asphalt
         c = (a + b) / 2
         yaw = math.atan2(b[1] - a[1], b[0] - a[0])
         spec.worldbody.add_geom(
@@ -175,6 +206,23 @@ def _add_markings(spec: mujoco.MjSpec, lot: Lot, appearance: Appearance) -> None
             quat=_quat_z(yaw),
             size=[_r(np.linalg.norm(b - a) / 2), _r(width / 2), MARKING_HALF_THICKNESS],
             rgba=[_r(v) for v in rgb] + [1.0],
+            contype=0,
+            conaffinity=0,
+            group=MARKING_GROUP,
+        )
+
+
+def _add_decorations(spec: mujoco.MjSpec, appearance: Appearance) -> None:
+    for k, d in enumerate(appearance.decorations):
+        a, b = np.asarray(d.p0), np.asarray(d.p1)
+        c = (a + b) / 2
+        spec.worldbody.add_geom(
+            name=f"marking/deco/{k}",
+            type=mujoco.mjtGeom.mjGEOM_BOX,
+            pos=[_r(c[0]), _r(c[1]), _r(MARKING_TOP - MARKING_HALF_THICKNESS)],
+            quat=_quat_z(math.atan2(b[1] - a[1], b[0] - a[0])),
+            size=[_r(np.linalg.norm(b - a) / 2), _r(d.width / 2), MARKING_HALF_THICKNESS],
+            rgba=[_r(v) for v in d.rgb] + [1.0],
             contype=0,
             conaffinity=0,
             group=MARKING_GROUP,
