@@ -8,6 +8,14 @@ their centre-line intersection) -> (laser guidelines). Each stage's wall time [s
 
 The optional slots take any object with a ``detect`` method (``VehicleDetector``, ``GuidelineExtractor``
 below); without them the pipeline returns no footprints / guidelines.
+
+``Pipeline.step_top_down`` takes an image that is already a metric bird's-eye view (an around-view
+monitor's, or any rectified top-down image) with its :class:`TopDownView` (metres per pixel, where
+``base_link`` is in it and which way is forward) instead of a camera's image: segment -> resample the
+marking mask into the pipeline's BEV by the view's affine map (IPM skipped: the image is on the ground
+already) -> filter (range measured from ``base_link``'s origin) -> detect -> cluster -> refine, the same
+stages and settings as a camera frame, so such images feed the same line map. It finds no vehicle
+footprints (those need a camera model or depth).
 """
 
 from __future__ import annotations
@@ -48,6 +56,46 @@ class GuidelineExtractor(Protocol):
     caller passes to ``Pipeline.step(..., scan=...)``."""
 
     def detect(self, scan: Any) -> Sequence[Any]: ...
+
+
+@dataclass(frozen=True)
+class TopDownView:
+    """Where a bird's-eye image lies on the ground: ``m_per_px`` [m/px]; ``origin_px`` (u, v) [px] the
+    pixel of ``base_link``'s origin (column, row; (0, 0) the centre of the top-left pixel); ``yaw`` [rad]
+    the direction of the image's up in ``base_link`` (0: up is forward and left is left; π/2: up is
+    ``base_link``'s left)."""
+
+    m_per_px: float
+    origin_px: tuple[float, float]
+    yaw: float = 0.0
+
+    def __post_init__(self):
+        if not self.m_per_px > 0.0:
+            raise ValueError(f"TopDownView needs m_per_px > 0, got {self.m_per_px}")
+
+    def _rot(self) -> np.ndarray:
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        return np.array([[c, -s], [s, c]])
+
+    def to_base(self, uv: np.ndarray) -> np.ndarray:
+        """(N,2) image (u, v) [px] -> (N,2) ``base_link`` (x, y) [m]."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        up_left = (
+            np.column_stack((self.origin_px[1] - uv[:, 1], self.origin_px[0] - uv[:, 0])) * self.m_per_px
+        )
+        return up_left @ self._rot().T
+
+    def from_base(self, xy: np.ndarray) -> np.ndarray:
+        """(N,2) ``base_link`` (x, y) [m] -> (N,2) image (u, v) [px]; inverse of :meth:`to_base`."""
+        up_left = np.asarray(xy, dtype=np.float64).reshape(-1, 2) @ self._rot() / self.m_per_px
+        return np.column_stack((self.origin_px[0] - up_left[:, 1], self.origin_px[1] - up_left[:, 0]))
+
+    def affine_to_bev(self, spec: BevSpec) -> np.ndarray:
+        """2×3 affine map image (u, v) -> ``spec``'s BEV (col, row) (OpenCV order, for ``warpAffine``)."""
+        a = np.eye(3)
+        a[:2, :2] = -self._rot() @ np.array([[0.0, 1.0], [1.0, 0.0]]) * self.m_per_px  # d(x, y)/d(u, v)
+        a[:2, 2] = self.to_base(np.zeros((1, 2)))[0]
+        return (spec.bev_from_ground() @ a)[:2]
 
 
 @dataclass(frozen=True)
@@ -188,6 +236,44 @@ class Pipeline:
             return lines
         refined = refine_lines(lines, filtered, self.config.bev)
         return snap_junctions(refined, self._clustering) if self._snap else refined
+
+    def _top_down_geometry(self, view: TopDownView, shape: tuple[int, int]) -> tuple[np.ndarray, MaskFilter]:
+        key = (view, shape)
+        if key != getattr(self, "_td_key", None):
+            cfg = self.config
+            self._td_affine = view.affine_to_bev(cfg.bev)
+            self._td_filter = MaskFilter(cfg.bev, replace(cfg.mask_filter, origin_xy=(0.0, 0.0)))
+            self._td_key = key
+        return self._td_affine, self._td_filter
+
+    def step_top_down(self, image: np.ndarray, view: TopDownView) -> PerceptionResult:
+        """Process one (H,W,3) uint8 RGB bird's-eye image lying on the ground as ``view`` says (module
+        doc); ``timing`` has the same stages as :meth:`step`, ``ipm`` being the affine resampling."""
+        spec, clock = self.config.bev, _StageClock()
+        mask = clock.run("segment", self.segmenter.segment, image)  # 1. per-pixel classes
+        if mask.shape != image.shape[:2]:  # a segmenter answering at another size: the view scales with it
+            s = image.shape[1] / mask.shape[1]
+            view = TopDownView(view.m_per_px * s, (view.origin_px[0] / s, view.origin_px[1] / s), view.yaw)
+        affine, mask_filter = self._top_down_geometry(view, mask.shape)
+        marking = cv2.compare(mask, int(SegClass.MARKING), cv2.CMP_EQ)
+        rows, cols = spec.shape
+        bev = clock.run(  # 3. on the ground already: an affine resampling into the BEV
+            "ipm",
+            cv2.warpAffine,
+            marking,
+            affine,
+            (cols, rows),
+            None,
+            cv2.INTER_NEAREST,
+            cv2.BORDER_CONSTANT,
+            0,
+        )
+        filtered, blobs = clock.run("filter", mask_filter.apply_labelled, bev)  # 4. mask filter
+        fragments = clock.run("hough", detect_fragments, filtered, spec, self.config.hough)  # 5. PPHT
+        lines = clock.run("cluster", self._cluster, fragments, blobs)  # 6. pose-based line clustering
+        lines = clock.run("refine", self._refine, lines, filtered)  # 6b. re-fit on the full-resolution BEV
+        clock.timing["total"] = sum(clock.timing.values())
+        return PerceptionResult(tuple(lines), (), (), mask, filtered, fragments, clock.timing)
 
     def step(
         self,

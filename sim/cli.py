@@ -43,6 +43,7 @@ COMMAND_MODULES = [
     "sim.commands.teleop",
     "sim.commands.bench_sim",
     "sim.commands.eval_perception",
+    "sim.commands.eval_images",
     "sim.commands.bench_perception",
     "sim.commands.bench_run",
     "sim.commands.dataset",

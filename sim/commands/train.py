@@ -33,14 +33,21 @@ def register(cli) -> None:
         refine: int = typer.Option(
             16, "--refine", min=0, help="v2 sub-pixel branch channels (0: the v1 net)"
         ),
+        real: list[Path] = typer.Option(
+            [], "--real", help="folder of labelled images (images/, labels/; see `spr eval images`) to mix in"
+        ),
+        real_share: float = typer.Option(0.25, "--real-share", min=0.0, max=1.0, help="share of each batch"),
+        scale: str = typer.Option("1,1", "--scale", help="crop scale range LO,HI (e.g. 0.6,1.6)"),
     ) -> None:
         """Train the small U-Net segmenter, export it to ONNX, optionally score it and write a model card."""
         from sim.cli import fail
 
         try:
-            from sim import train_seg
+            from sim.learn import export as train_export
+            from sim.learn import nets as train_nets
+            from sim.learn import train as train_seg
 
-            train_seg._torch()
+            train_nets._torch()
         except ImportError as err:
             fail(str(err))
         for d in [*data, *eval_dirs]:
@@ -56,19 +63,34 @@ def register(cli) -> None:
             fail(f"--crop {crop!r}: expected WxH, e.g. 256x192")
         if init is not None and not init.is_file():
             fail(f"--init {init}: no such file")
+        for d in real:
+            if not ((d / "images").is_dir() and (d / "labels").is_dir()):
+                fail(f"--real {d}: expected a folder with images/ and labels/")
+        try:
+            scale_range = tuple(float(v) for v in scale.split(","))
+            if len(scale_range) != 2:
+                raise ValueError
+        except ValueError:
+            fail(f"--scale {scale!r}: expected LO,HI, e.g. 0.6,1.6")
         if arch not in train_seg.ARCHS:
             fail(f"--arch {arch!r}: expected one of {', '.join(train_seg.ARCHS)}")
-        cfg = train_seg.TrainConfig(
-            max_steps=steps,
-            budget_s=minutes * 60.0,
-            threads=threads,
-            seed=seed,
-            crop=(cw, ch),
-            lr=lr,
-            refine=refine,
-            init=str(init) if init else None,
-            arch=arch,
-        )
+        try:
+            cfg = train_seg.TrainConfig(
+                max_steps=steps,
+                budget_s=minutes * 60.0,
+                threads=threads,
+                seed=seed,
+                crop=(cw, ch),
+                lr=lr,
+                refine=refine,
+                init=str(init) if init else None,
+                arch=arch,
+                scale_range=scale_range,
+                real=tuple(str(d) for d in real),
+                real_share=real_share,
+            )
+        except ValueError as err:
+            fail(str(err))
         with Progress(
             TextColumn("training"),
             BarColumn(),
@@ -87,9 +109,9 @@ def register(cli) -> None:
         typer.echo(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB, {summary['params']:,} parameters)")
         evals = {}
         for d in eval_dirs:
-            ev = train_seg.evaluate_onnx(out, d)
+            ev = train_export.evaluate_onnx(out, d)
             evals[d.name] = ev
-            typer.echo(f"{d}: IoU " + train_seg._fmt_iou(ev["iou"]) + f"; {ev['ms']:.1f} ms/frame")
+            typer.echo(f"{d}: IoU " + train_export._fmt_iou(ev["iou"]) + f"; {ev['ms']:.1f} ms/frame")
         if card is not None:
-            train_seg.write_model_card(card, summary, evals)
+            train_export.write_model_card(card, summary, evals)
             typer.echo(f"wrote {card}")

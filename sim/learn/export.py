@@ -13,10 +13,14 @@ from sim.learn.dataset import load_dataset
 from sim.learn.nets import CHANNELS, FAST_CHANNELS, QUARTER_CHANNELS, QUARTER_HIDDEN, _torch
 
 
-def export_onnx(model, out: Path, size: tuple[int, int]) -> None:
-    """Export with the fixed I/O of :mod:`perception.cnn` at (W, H) ``size`` and check the file."""
+def export_onnx(model, out: Path, size: tuple[int, int], dynamic: bool = False, multiple: int = 32) -> None:
+    """Export with the I/O of :mod:`perception.cnn` at (W, H) ``size`` and check the file. ``dynamic``:
+    H and W symbolic (any multiple of ``multiple``), ``size`` and ``multiple`` written into the file's
+    metadata as the nominal frame and the stride; the check then also runs at another size."""
     torch = _torch()
-    from perception.cnn import OnnxSegmenter
+    import onnx
+
+    from perception.cnn import META_MULTIPLE, META_NOMINAL, OnnxSegmenter
 
     w, h = size
     model = model.eval()
@@ -25,6 +29,7 @@ def export_onnx(model, out: Path, size: tuple[int, int]) -> None:
     tmp = out.with_suffix(".tmp.onnx")
     import warnings
 
+    axes = {"image": {2: "H", 3: "W"}, "logits": {2: "H", 3: "W"}} if dynamic else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", DeprecationWarning)  # the TorchScript exporter is what we want here
         torch.onnx.export(
@@ -36,15 +41,24 @@ def export_onnx(model, out: Path, size: tuple[int, int]) -> None:
             opset_version=17,
             do_constant_folding=True,
             dynamo=False,
+            dynamic_axes=axes,
         )
+    if dynamic:
+        m = onnx.load(str(tmp))
+        for key, value in ((META_NOMINAL, f"{w}x{h}"), (META_MULTIPLE, str(multiple))):
+            prop = m.metadata_props.add()
+            prop.key, prop.value = key, value
+        onnx.save(m, str(tmp))
     seg = OnnxSegmenter(tmp)
-    with torch.no_grad():
-        ref = model(dummy).numpy()[0]
-    got = seg._sess.run(["logits"], {"image": dummy.numpy()})[0][0]
-    if not np.allclose(ref, got, atol=1e-3, rtol=1e-3):
-        raise RuntimeError(
-            f"{out}: exported ONNX disagrees with torch (max |diff| {np.abs(ref - got).max():.3g})"
-        )
+    checks = [dummy] + ([torch.rand(1, 3, h + multiple, w + 2 * multiple)] if dynamic else [])
+    for x in checks:
+        with torch.no_grad():
+            ref = model(x).numpy()[0]
+        got = seg._sess.run(["logits"], {"image": x.numpy()})[0][0]
+        if not np.allclose(ref, got, atol=1e-3, rtol=1e-3):
+            raise RuntimeError(
+                f"{out}: exported ONNX disagrees with torch (max |diff| {np.abs(ref - got).max():.3g})"
+            )
     tmp.replace(out)
 
 

@@ -14,14 +14,23 @@ v4 (``arch="quarter"``, :func:`build_quarter_model`, the shipped model) is v3 on
 Any model can continue training from a file it exported (:func:`load_onnx_weights`).
 
 Training: random crops of the dataset frames (a fully convolutional net trains on crops and runs on
-whole frames), horizontal flips, brightness/contrast/colour jitter; loss = class-weighted cross-entropy
-+ soft Dice on MARKING (thin lines are a small fraction of the pixels); AdamW with a warm-up + cosine
-schedule (warm-up, cosine decay on the larger of step and wall-clock progress), for a fixed wall-clock
-budget or a number of steps.
+whole frames; frames of any size, smaller ones padded with ignored pixels), each crop taken at a random
+scale (``scale_range``: the crop covers crop / scale of the frame, resized to the crop), bird's-eye frames
+(the ``top`` and ``avm`` views of ``sim.learn.dataset``) turned by a random quarter turn, horizontal
+flips, brightness/contrast/colour jitter; loss = class-weighted cross-entropy + soft Dice on MARKING
+(thin lines are a small fraction of the pixels), both blind to ignored (255) pixels; AdamW with a
+warm-up + cosine schedule (warm-up, cosine decay on the larger of step and wall-clock progress), for a
+fixed wall-clock budget or a number of steps.
+
+Labelled real images (``real``: folders in the conventions of :mod:`sim.eval.images`, e.g. an
+around-view camera's frames labelled in the avm_dataset colours) can be mixed in: ``real_share`` of each
+batch is drawn from them (the rest from the twin's frames); every ``1/val_fraction``-th of them is held
+out for validation, as for dataset folders.
 
 Export: ``torch.onnx.export(..., dynamo=False)`` (the dynamo exporter needs onnxscript, DESIGN.md §15)
-with the fixed I/O of :mod:`perception.cnn`: input ``image`` float32 [1,3,H,W] RGB in 0..1 at the model
-resolution, output ``logits`` float32 [1,4,H,W]. The exported file is checked by loading it with
+with the I/O of :mod:`perception.cnn`: input ``image`` float32 [1,3,H,W] RGB in 0..1, output ``logits``
+float32 [1,4,H,W], H and W symbolic (multiples of the net's stride), the training frames' most common
+size as the nominal frame in the file's metadata. The exported file is checked by loading it with
 :class:`perception.cnn.OnnxSegmenter` and comparing its output with torch's.
 
 torch is imported lazily: without it every entry point fails with the install hint."""
@@ -37,6 +46,7 @@ import numpy as np
 
 from perception.types import SegClass
 from sim.eval.metrics import class_iou, confusion_matrix
+from sim.learn.dataset import IGNORE
 from sim.learn.export import _fmt_iou, export_onnx
 from sim.learn.nets import (
     _FAST_MULTIPLE,
@@ -62,7 +72,9 @@ class TrainConfig:
     (:func:`build_quarter_model`, v4); ``refine``: see
     :func:`build_model`; ``init``: an ``.onnx`` whose weights start the model: one this code exported
     for the same architecture (:func:`load_onnx_weights`, to continue training), or a v1 file to start
-    a v2 model (:func:`load_v1_weights`)."""
+    a v2 model (:func:`load_v1_weights`); ``scale_range``: (lo, hi) crop scale, drawn log-uniformly
+    ((1, 1): crops at the frames' own scale); ``real``: folders of labelled images (``images/`` and
+    ``labels/`` inside each) mixed in, ``real_share`` of each batch."""
 
     crop: tuple[int, int] = (128, 96)
     batch: int = 8
@@ -79,16 +91,30 @@ class TrainConfig:
     refine: int = REFINE
     init: str | None = None
     arch: str = "unet"
+    scale_range: tuple[float, float] = (1.0, 1.0)
+    real: tuple[str, ...] = ()
+    real_share: float = 0.25
 
     def __post_init__(self):
         if self.arch not in ARCHS:
             raise ValueError(f"arch: {self.arch!r} is not one of {', '.join(ARCHS)}")
+        lo, hi = self.scale_range
+        if not 0.1 <= lo <= hi <= 10.0:
+            raise ValueError(f"scale_range: expected 0.1 <= lo <= hi <= 10, got {self.scale_range}")
+        if not 0.0 <= self.real_share <= 1.0:
+            raise ValueError(f"real_share: expected 0..1, got {self.real_share}")
+
+
+BIRDS_EYE_VIEWS = ("top", "avm")
+"""dataset views with no up in the image: trained at any quarter turn"""
 
 
 class _FramePool:
     """Frames of dataset folders held in memory; :meth:`refresh` picks up frames a still-running
-    ``spr dataset`` has added to ``meta.json`` since (so training can start before rendering ends).
-    Every ``1/val_fraction``-th frame of each folder is held out for validation."""
+    ``spr dataset`` has added to ``meta.json`` since (so training can start before rendering ends);
+    :meth:`add_labelled` adds labelled images of :mod:`sim.eval.images` as a second pool (``real``).
+    Every ``1/val_fraction``-th frame of each folder is held out for validation. Frames may differ in
+    size; each must be at least ``multiple`` pixels each way."""
 
     def __init__(self, folders: list[Path], val_fraction: float, multiple: int = 16):
         import cv2
@@ -100,10 +126,27 @@ class _FramePool:
         self.seen: list[set[str]] = [set() for _ in folders]
         self._img: list[np.ndarray] = []
         self._lab: list[np.ndarray] = []
+        self._turn: list[bool] = []
         self.train_idx: list[int] = []
         self.val_idx: list[int] = []
+        self.real_idx: list[int] = []
+        self.real_val_idx: list[int] = []
         self.appearances: set[str] = set()
-        self.size: tuple[int, int] | None = None
+        self.sizes: dict[tuple[int, int], int] = {}
+
+    @property
+    def size(self) -> tuple[int, int] | None:
+        """The most common (W, H) of the twin's frames (the model's nominal frame)."""
+        return max(self.sizes, key=self.sizes.get) if self.sizes else None
+
+    def _add(self, rgb: np.ndarray, lab: np.ndarray, turn: bool, where: str) -> int:
+        h, w = lab.shape
+        if min(w, h) < self.multiple:
+            raise ValueError(f"{where}: frame size {w}x{h} is below {self.multiple} px")
+        self._img.append(rgb)
+        self._lab.append(lab)
+        self._turn.append(turn)
+        return len(self._img) - 1
 
     def refresh(self) -> bool:
         """Load new frames; True if any were added."""
@@ -119,26 +162,64 @@ class _FramePool:
                 lab = self._cv2.imread(str(folder / f["label"]), self._cv2.IMREAD_UNCHANGED)
                 if bgr is None or lab is None:
                     raise ValueError(f"{folder}: cannot read {f['image']} or {f['label']}")
-                size = (bgr.shape[1], bgr.shape[0])
-                if self.size is None:
-                    if size[0] % self.multiple or size[1] % self.multiple:
-                        raise ValueError(
-                            f"{folder}: frame size {size[0]}x{size[1]} must be a multiple of {self.multiple}"
-                        )
-                    self.size = size
-                elif size != self.size:
-                    raise ValueError(f"{folder}: frame size {size} differs from {self.size}")
+                i = self._add(bgr[:, :, ::-1].copy(), lab, f.get("view") in BIRDS_EYE_VIEWS, str(folder))
                 self.seen[fi].add(f["image"])
+                size = (bgr.shape[1], bgr.shape[0])
+                self.sizes[size] = self.sizes.get(size, 0) + 1
                 (self.val_idx if self.every and k % self.every == self.every - 1 else self.train_idx).append(
-                    len(self._img)
+                    i
                 )
-                self._img.append(bgr[:, :, ::-1].copy())
-                self._lab.append(lab)
                 self.appearances.add(f.get("appearance", "?"))
                 added = True
         if not self.train_idx and self.val_idx:  # tiny sets: train on everything
             self.train_idx = list(self.val_idx)
         return added
+
+    def add_labelled(self, items) -> None:
+        """Add :class:`sim.eval.images.LabelledImage` items (labelled) to the real pool."""
+        for k, it in enumerate(items):
+            i = self._add(it.rgb, it.label, True, it.name)
+            (self.real_val_idx if self.every and k % self.every == self.every - 1 else self.real_idx).append(
+                i
+            )
+        if not self.real_idx and self.real_val_idx:
+            self.real_idx = list(self.real_val_idx)
+
+    def batch(
+        self, idx, rng: np.random.Generator, crop: tuple[int, int], scale_range
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Crops (N, ch, cw, 3) uint8 and labels (N, ch, cw) of frames ``idx`` (see module doc)."""
+        cv2 = self._cv2
+        m = self.multiple
+        cw, ch = max(m, crop[0] // m * m), max(m, crop[1] // m * m)
+        lo, hi = scale_range
+        xs, ys = [], []
+        for i in idx:
+            img, lab = self._img[i], self._lab[i]
+            if self._turn[i] and rng.random() < 0.75:
+                k = int(rng.integers(1, 4))
+                img, lab = np.rot90(img, k), np.rot90(lab, k)
+            s = 1.0 if lo == hi else float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
+            h, w = lab.shape
+            sw, sh = min(w, int(round(cw / s))), min(h, int(round(ch / s)))
+            x0, y0 = int(rng.integers(0, w - sw + 1)), int(rng.integers(0, h - sh + 1))
+            a, b = img[y0 : y0 + sh, x0 : x0 + sw], lab[y0 : y0 + sh, x0 : x0 + sw]
+            tw, th = min(cw, int(round(sw * s))), min(ch, int(round(sh * s)))
+            if (tw, th) != (sw, sh):
+                a = cv2.resize(
+                    np.ascontiguousarray(a),
+                    (tw, th),
+                    interpolation=cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR,
+                )
+                b = cv2.resize(np.ascontiguousarray(b), (tw, th), interpolation=cv2.INTER_NEAREST)
+            if (tw, th) != (cw, ch):  # a frame smaller than the crop: pad, the padding ignored
+                a = cv2.copyMakeBorder(np.ascontiguousarray(a), 0, ch - th, 0, cw - tw, cv2.BORDER_REFLECT)
+                b = cv2.copyMakeBorder(
+                    np.ascontiguousarray(b), 0, ch - th, 0, cw - tw, cv2.BORDER_CONSTANT, value=255
+                )
+            xs.append(a)
+            ys.append(b)
+        return np.stack(xs), np.stack(ys)
 
     def images(self, idx) -> np.ndarray:
         return np.stack([self._img[i] for i in idx])
@@ -146,19 +227,25 @@ class _FramePool:
     def labels(self, idx) -> np.ndarray:
         return np.stack([self._lab[i] for i in idx])
 
+    def frame(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        return self._img[i], self._lab[i]
 
-def _augment(img, lab, rng: np.random.Generator, crop: tuple[int, int], multiple: int = 16):
-    """Random crop (W, H a multiple of ``multiple``), flip and photometric jitter of a batch."""
+
+def _augment(img, lab, rng: np.random.Generator, crop: tuple[int, int] | None = None, multiple: int = 16):
+    """Flip and photometric jitter of a batch of crops (N,H,W,3) uint8 (cropped to ``crop`` first when
+    given and larger)."""
     n, h, w, _ = img.shape
-    cw, ch = min(crop[0], w) // multiple * multiple, min(crop[1], h) // multiple * multiple
-    xs, ys = [], []
-    for k in range(n):
-        x0 = int(rng.integers(0, w - cw + 1))
-        y0 = int(rng.integers(0, h - ch + 1))
-        xs.append(img[k, y0 : y0 + ch, x0 : x0 + cw])
-        ys.append(lab[k, y0 : y0 + ch, x0 : x0 + cw])
-    x = np.stack(xs).astype(np.float32) / 255.0
-    y = np.stack(ys).astype(np.int64)
+    if crop is not None and (crop[0] < w or crop[1] < h):
+        cw, ch = min(crop[0], w) // multiple * multiple, min(crop[1], h) // multiple * multiple
+        xs, ys = [], []
+        for k in range(n):
+            x0 = int(rng.integers(0, w - cw + 1))
+            y0 = int(rng.integers(0, h - ch + 1))
+            xs.append(img[k, y0 : y0 + ch, x0 : x0 + cw])
+            ys.append(lab[k, y0 : y0 + ch, x0 : x0 + cw])
+        img, lab = np.stack(xs), np.stack(ys)
+    x = img.astype(np.float32) / 255.0
+    y = lab.astype(np.int64)
     flip = rng.random(n) < 0.5
     x[flip] = x[flip, :, ::-1]
     y[flip] = y[flip, :, ::-1]
@@ -197,8 +284,15 @@ def train(
     pool.refresh()
     if not pool.train_idx:
         raise ValueError(f"{', '.join(map(str, folders))}: no training frames")
+    if cfg.real:
+        from sim.eval.images import load_folder
+
+        for d in cfg.real:
+            pool.add_labelled(load_folder(Path(d) / "images", Path(d) / "labels", require_labels=True))
+        log(f"mixing in {len(pool.real_idx)} labelled images ({cfg.real_share:.0%} of each batch)")
     log(
-        f"training on {len(pool.train_idx)} frames ({pool.size[0]}x{pool.size[1]}), validating on {len(pool.val_idx)}"
+        f"training on {len(pool.train_idx)} frames (mostly {pool.size[0]}x{pool.size[1]}), "
+        f"validating on {len(pool.val_idx)}"
     )
 
     model = {"fast": build_fast_model, "quarter": build_quarter_model}.get(
@@ -228,13 +322,19 @@ def train(
         )
         for g in opt.param_groups:
             g["lr"] = lr
-        b = rng.choice(pool.train_idx, size=cfg.batch, replace=len(pool.train_idx) < cfg.batch)
-        x, y = _augment(pool.images(b), pool.labels(b), rng, cfg.crop, multiple)
+        n_real = int(rng.binomial(cfg.batch, cfg.real_share)) if pool.real_idx else 0
+        b = list(rng.choice(pool.train_idx, size=cfg.batch - n_real, replace=len(pool.train_idx) < cfg.batch))
+        if n_real:
+            b += list(rng.choice(pool.real_idx, size=n_real))
+        x, y = _augment(*pool.batch(b, rng, cfg.crop, cfg.scale_range), rng)
         xt, yt = torch.from_numpy(x), torch.from_numpy(y)
         logits = model(xt)
-        loss = F.cross_entropy(logits, yt, weight=weights)
+        valid = yt != IGNORE
+        if not bool(valid.any()):
+            continue
+        loss = F.cross_entropy(logits, yt, weight=weights, ignore_index=IGNORE)
         if cfg.dice_weight > 0:
-            pm = torch.softmax(logits, 1)[:, SegClass.MARKING]
+            pm = torch.softmax(logits, 1)[:, SegClass.MARKING] * valid
             gm = (yt == SegClass.MARKING).float()
             dice = 1.0 - (2 * (pm * gm).sum() + 1.0) / (pm.sum() + gm.sum() + 1.0)
             loss = loss + cfg.dice_weight * dice
@@ -251,17 +351,29 @@ def train(
     train_s = time.monotonic() - t0
     model.eval()
     pool.refresh()
-    cm = np.zeros((len(SegClass),) * 2, dtype=np.int64)
-    with torch.no_grad():
-        for k in pool.val_idx:
-            x = torch.from_numpy(pool.images([k]).astype(np.float32).transpose(0, 3, 1, 2) / 255.0)
-            pred = model(x).argmax(1).numpy()[0]
-            cm += confusion_matrix(pred, pool.labels([k])[0])
-    val_iou = class_iou(cm)
+
+    def validate(idx) -> dict:
+        cm = np.zeros((len(SegClass),) * 2, dtype=np.int64)
+        with torch.no_grad():
+            for k in idx:
+                img, lab = pool.frame(k)
+                h, w = (d // multiple * multiple for d in lab.shape)
+                x = torch.from_numpy(img[None, :h, :w].astype(np.float32).transpose(0, 3, 1, 2) / 255.0)
+                pred = model(x).argmax(1).numpy()[0]
+                keep = lab[:h, :w] != IGNORE
+                cm += confusion_matrix(pred[keep], lab[:h, :w][keep])
+        return class_iou(cm)
+
+    val_iou = validate(pool.val_idx)
     log(f"{step} steps in {train_s:.0f} s; validation IoU (model resolution): " + _fmt_iou(val_iou))
+    real_iou = validate(pool.real_val_idx) if pool.real_val_idx else None
+    if real_iou is not None:
+        log("validation IoU on the held-out labelled images: " + _fmt_iou(real_iou))
     size = pool.size
-    export_onnx(model, Path(out), size)
+    export_onnx(model, Path(out), size, dynamic=fast, multiple=multiple)
     return {
+        "val_iou_real": real_iou,
+        "real_frames": len(pool.real_idx),
         "steps": step,
         "train_seconds": round(train_s, 1),
         "params": int(n_params),

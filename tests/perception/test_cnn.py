@@ -128,3 +128,41 @@ def test_argmax_matches_numpy_including_ties():
     assert np.array_equal(_argmax0(lg), np.argmax(lg, axis=0).astype(np.uint8))
     lg = rng.normal(size=(4, 30, 40)).astype(np.float32)
     assert np.array_equal(_argmax0(lg), np.argmax(lg, axis=0))
+
+
+def _dynamic_model(path, nominal="64x48", multiple=8):
+    """The 1x1 model above with symbolic H, W and the metadata of a fully convolutional export."""
+    m = onnx.load(str(_model(path)))
+    for v in (*m.graph.input, *m.graph.output):
+        dims = v.type.tensor_type.shape.dim
+        dims[2].dim_param, dims[3].dim_param = "H", "W"
+    for key, value in (("spr.nominal_size", nominal), ("spr.multiple", str(multiple))):
+        p = m.metadata_props.add()
+        p.key, p.value = key, value
+    onnx.save(m, str(path))
+    return path
+
+
+def test_symbolic_size_model_keeps_the_aspect_and_pads_to_its_stride(tmp_path):
+    seg = OnnxSegmenter(_dynamic_model(tmp_path / "d.onnx"))
+    assert seg.dynamic and seg.size == (64, 48) and seg.multiple == 8
+    assert seg.input_shape(64, 48) == (64, 48)  # a nominal frame: fed unchanged
+    assert seg.input_shape(32, 16) == (64, 32)  # scaled up 2x into the nominal frame, aspect kept
+    assert seg.input_shape(200, 100) == (64, 32)
+    assert seg.input_shape(30, 30) == (48, 48)
+    img = np.full((15, 25, 3), 60, np.uint8)  # 25x15 -> 64x38 -> padded to 64x40 inside
+    img[:, 10:13] = 240
+    assert seg.logits(img).shape == (4, 38, 64)
+    m = seg.segment(img)
+    assert m.shape == (15, 25)
+    assert (m[:, 11] == SegClass.MARKING).all() and (m[:, :8] == SegClass.GROUND).all()
+    fixed = OnnxSegmenter(tmp_path / "d.onnx", input_size=(32, 24))  # an explicit size wins
+    assert not fixed.dynamic and fixed.logits(img).shape == (4, 24, 32)
+
+
+def test_symbolic_size_model_without_metadata_uses_the_camera_frame(tmp_path):
+    m = onnx.load(str(_dynamic_model(tmp_path / "d.onnx")))
+    del m.metadata_props[:]
+    onnx.save(m, str(tmp_path / "plain.onnx"))
+    seg = OnnxSegmenter(tmp_path / "plain.onnx")
+    assert seg.size == (640, 480) and seg.multiple == 32

@@ -220,3 +220,46 @@ def test_ground_seen_under_a_raised_surface_is_dropped():
     assert not out[341:345, 100:300].any()
     assert out[343:347, 400:600].all()
     assert out[292:296, 100:300].all()
+
+
+# ------------------------------------------------------------------------------------------ bird's-eye input
+def test_top_down_view_maps_pixels_to_base_link_and_back():
+    from perception.camera import BevSpec
+    from perception.pipeline import TopDownView
+
+    view = TopDownView(0.02, (160.0, 120.0), np.radians(90.0))  # image up = base_link's left
+    uv = np.array([[160.0, 120.0], [160.0, 20.0], [60.0, 120.0], [13.0, 250.5]])
+    xy = view.to_base(uv)
+    assert np.allclose(xy[0], [0.0, 0.0])
+    assert np.allclose(xy[1], [0.0, 2.0])  # 100 px up = 2 m left
+    assert np.allclose(xy[2], [-2.0, 0.0])  # 100 px to the image's left = 2 m back
+    assert np.allclose(view.from_base(xy), uv)
+    spec = BevSpec(x_min=-3.0, x_max=3.0, y_min=-3.0, y_max=3.0, m_per_px=0.01)
+    a = view.affine_to_bev(spec)
+    cr = uv @ a[:, :2].T + a[:, 2]
+    assert np.allclose(spec.bev_to_base(cr[:, ::-1]), xy)
+    with pytest.raises(ValueError):
+        TopDownView(0.0, (0.0, 0.0))
+
+
+def test_top_down_image_feeds_the_same_line_stages():
+    """A rectified 12 × 8 m bird's-eye image (2 cm/px) of two stall lines beside base_link: the pipeline
+    recovers them in base_link without any camera model."""
+    from perception.camera import BevSpec
+    from perception.pipeline import TopDownView
+
+    view = TopDownView(0.02, (200.0, 300.0))  # base_link at column 200, row 300; up = forward
+    img = np.full((600, 400, 3), 80, np.uint8)
+    img += np.random.default_rng(0).integers(0, 12, img.shape, dtype=np.uint8)
+    gt = [((1.0, 2.0), (5.0, 2.0)), ((1.0, -2.5), (5.5, -2.5))]  # (x, y) [m] in base_link
+    for a, b in gt:
+        (u0, v0), (u1, v1) = view.from_base(np.array([a, b]))
+        cv2.line(img, (int(round(u0)), int(round(v0))), (int(round(u1)), int(round(v1))), (235, 235, 230), 6)
+    cfg = PerceptionConfig(bev=BevSpec(x_min=-5.0, x_max=6.0, y_min=-4.0, y_max=4.0, m_per_px=0.02))
+    res = Pipeline(cfg, ClassicalSegmenter()).step_top_down(img, view)
+    assert res.mask.shape == img.shape[:2] and res.footprints == ()
+    assert {"segment", "ipm", "filter", "hough", "cluster", "total"} <= set(res.timing)
+    for a, b in gt:
+        cover, _ = recovered(np.array(a), np.array(b), res.lines)
+        assert cover > 0.8, (a, b, res.lines)
+    assert len(res.lines) <= 4
