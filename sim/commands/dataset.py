@@ -25,7 +25,9 @@ def register(cli) -> None:
         frames: int = typer.Option(..., "--frames", min=1, help="number of image/label pairs"),
         out: Path = typer.Option(..., "--out", help="output folder (images/, labels/, meta.json)"),
         appearance: str = typer.Option(
-            "mixed", "--appearance", help="default | hard | mixed (alternate per lot)"
+            "mixed",
+            "--appearance",
+            help="default | hard | mixed (alternate per lot) | random (domain randomisation, see docs/perception.md)",
         ),
         size: str = typer.Option(
             "camera",
@@ -39,7 +41,8 @@ def register(cli) -> None:
         cameras: str = typer.Option(
             "front",
             "--cameras",
-            help="front (robot config camera) | patrol (scenario left/right pair, poses along the route) | all",
+            help="front (robot config camera) | patrol (scenario left/right pair, poses along the route) | all"
+            " | random (side, free perspective, top-down and AVM views)",
         ),
     ) -> None:
         """Render segmentation training pairs (plates blurred before writing)."""

@@ -379,7 +379,8 @@ def resolve_appearance(params: AppearanceParams, lot: Lot, rng: np.random.Genera
     if lighting == "dusk":
         el = math.radians(float(rng.uniform(2.0, 10.0)))
     to_sun = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
-    shadows = params.shadows and light.pop("shadows", True)
+    casts = light.pop("shadows", True)
+    shadows = params.shadows and casts
     if shadows and params.shadow_prob < 1.0:
         shadows = bool(rng.random() < params.shadow_prob)
     reflectance, specular = 0.0, 0.05

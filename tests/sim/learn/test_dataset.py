@@ -110,3 +110,44 @@ def test_poses_head_along_the_route_unless_turned():
     turned = off_route(_poses(lot, 40, rng, turn_prob=1.0, random_prob=0.0))
     assert np.mean(along < 0.8) > 0.85
     assert np.mean(np.abs(turned - np.pi / 2) < 0.8) > 0.85
+
+
+def test_random_views_render_side_perspective_top_and_avm_frames(tmp_path):
+    from sim.learn.dataset import IGNORE
+
+    spec = DatasetSpec(frames=10, appearance="random", size=None, seed=2, frames_per_lot=10, cameras="random")
+    meta = generate(spec, tmp_path / "r")
+    import cv2
+
+    views = [f["view"] for f in meta["frames"]]
+    assert len(views) == 10 and set(views) <= {"patrol", "perspective", "top", "avm"} and len(set(views)) >= 3
+    for f in meta["frames"]:
+        lab = cv2.imread(str(tmp_path / "r" / f["label"]), cv2.IMREAD_UNCHANGED)
+        img = cv2.imread(str(tmp_path / "r" / f["image"]))
+        assert img.shape[:2] == lab.shape and lab.shape[0] % 32 == 0 and lab.shape[1] % 32 == 0
+        assert set(np.unique(lab)) <= {*range(len(SegClass)), IGNORE}
+        if f["view"] == "avm":  # the car box in the middle is black and ignored
+            h, w = lab.shape
+            assert lab[h // 2, w // 2] == IGNORE and img[h // 2, w // 2].max() < 40  # (noise, JPEG)
+            assert (lab == SegClass.GROUND).mean() > 0.2
+    assert abs(sum(meta["class_share"].values()) - 1.0) < 1e-6
+
+
+def test_avm_compositor_takes_each_sector_from_its_camera():
+    from perception.geometry import CameraIntrinsics
+    from sim.learn.dataset import IGNORE, AvmCompositor, avm_rig
+
+    rig = avm_rig(np.random.default_rng(7))
+    intr = CameraIntrinsics.from_fov(160, 120, 150.0)
+    comp = AvmCompositor(rig, intr)
+    imgs = [np.full((120, 160, 3), 40 * (k + 1), np.uint8) for k in range(4)]
+    labs = [np.full((120, 160), k, np.uint8) for k in range(4)]
+    rgb, lab = comp.compose(imgs, labs, [1.0] * 4)
+    if rig.turn:
+        rgb, lab = np.rot90(rgb, -1), np.rot90(lab, -1)
+    rows, cols = rig.bev.shape
+    assert lab.shape == (rows, cols)
+    assert lab[rows // 2, cols // 2] == IGNORE and rgb[rows // 2, cols // 2].max() == 0  # the car
+    assert lab[2, cols // 2] == 0 and rgb[2, cols // 2, 0] == 40  # ahead: the front camera
+    assert lab[rows - 3, cols // 2] == 1  # behind: the rear camera
+    assert lab[rows // 2, 2] == 2 and lab[rows // 2, cols - 3] == 3  # left, right

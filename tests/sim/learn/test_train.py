@@ -126,3 +126,55 @@ def test_fast_family_trains_exports_and_continues_from_its_own_file(tmp_path, ar
             TrainConfig(crop=size, max_steps=1, arch=arch, init=str(tmp_path / "v2.onnx")),
             log=lambda *_: None,
         )
+
+
+def test_frames_of_any_size_ignored_pixels_and_labelled_images_mixed_in(tmp_path):
+    pytest.importorskip("torch")
+    from perception.cnn import OnnxSegmenter
+    from sim.learn.dataset import IGNORE
+    from sim.learn.train import TrainConfig, _FramePool, train
+
+    a = _fake_dataset(tmp_path / "a", n=6, w=64, h=64)
+    b = _fake_dataset(tmp_path / "b", n=4, w=96, h=32, seed=1)
+    for k in range(4):  # half of each frame of b is ignored
+        p = b / "labels" / f"{k:05d}.png"
+        lab = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        lab[:, 48:] = IGNORE
+        cv2.imwrite(str(p), lab)
+    real = tmp_path / "real"
+    (real / "images").mkdir(parents=True)
+    (real / "labels").mkdir()
+    for k in range(5):  # a labelled "real" image in the avm colours: white line on blue free space
+        img = np.full((40, 40, 3), 60, np.uint8)
+        img[:, 10 + 4 * k : 14 + 4 * k] = 225
+        lab = np.zeros((40, 40, 3), np.uint8)
+        lab[:] = (255, 0, 0)  # BGR: blue
+        lab[:, 10 + 4 * k : 14 + 4 * k] = 255
+        cv2.imwrite(str(real / "images" / f"r{k}.png"), img)
+        cv2.imwrite(str(real / "labels" / f"r{k}.png"), lab)
+    pool = _FramePool([a, b], 0.25, 32)
+    pool.refresh()
+    assert pool.size == (64, 64) and pool.sizes == {(64, 64): 6, (96, 32): 4}
+    rng = np.random.default_rng(0)
+    x, y = pool.batch(pool.train_idx, rng, (64, 64), (0.6, 1.6))
+    assert x.shape == (len(pool.train_idx), 64, 64, 3) and y.shape == x.shape[:3]
+    assert (y == IGNORE).any()  # the 32-px-high frames are padded with ignored pixels
+    cfg = TrainConfig(
+        crop=(64, 64),
+        batch=4,
+        max_steps=40,
+        lr=1e-2,
+        budget_s=600.0,
+        val_fraction=0.25,
+        arch="quarter",
+        scale_range=(0.8, 1.25),
+        real=(str(real),),
+        real_share=0.5,
+    )
+    summary = train([a, b], tmp_path / "m.onnx", cfg, log=lambda *_: None)
+    assert summary["real_frames"] == 4 and summary["val_iou_real"] is not None
+    seg = OnnxSegmenter(tmp_path / "m.onnx")
+    assert seg.dynamic and seg.size == (64, 64) and seg.multiple == 32
+    assert seg.segment(np.full((50, 70, 3), 90, np.uint8)).shape == (50, 70)
+    with pytest.raises(ValueError, match="scale_range"):
+        TrainConfig(scale_range=(2.0, 1.0))

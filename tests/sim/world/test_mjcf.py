@@ -218,3 +218,30 @@ def test_lean_geometry_for_a_4x16_lot():
     _, _, spec = _build("perpendicular", 0, rows=4, spots_per_row=16, occupancy=0.65, robot=False)
     model = spec.compile()
     assert model.ngeom <= 420
+
+
+@pytest.mark.parametrize("lighting", ["sun", "night", "indoor"])
+def test_randomised_worlds_compile_with_their_lamps_ceiling_and_decorations(lighting):
+    from sim.sensors.labels import LabelClass, LabelMapper
+
+    app = AppearanceParams(
+        preset="random", lighting=(lighting,), lighting_weights=None, texture_px_per_m=6.0, stall_numbers=1.0
+    )
+    lot, appearance, spec = _build("perpendicular", 3, app=app)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model = spec.compile()
+    lights = _names(model, mujoco.mjtObj.mjOBJ_LIGHT, model.nlight)
+    assert lights.count("static/sun") == 1
+    assert sorted(n for n in lights if n.startswith("static/lamp/")) == sorted(
+        f"static/lamp/{k}" for k in range(len(appearance.lamps))
+    )
+    geoms = _names(model, mujoco.mjtObj.mjOBJ_GEOM, model.ngeom)
+    assert ("static/ceiling/0" in geoms) == (lighting == "indoor")
+    deco = [g for g, n in enumerate(geoms) if n.startswith("marking/deco/")]
+    assert len(deco) == len(appearance.decorations) > 0
+    mapper = LabelMapper(model)
+    for g in deco:
+        assert model.geom_group[g] == MARKING_GROUP and model.geom_contype[g] == 0
+        assert mapper.geom_class[g] == LabelClass.MARKING
+    assert not any(m.id.startswith("deco") for m in lot.markings)  # paint, but not ground-truth lines
