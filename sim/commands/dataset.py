@@ -27,7 +27,7 @@ def register(cli) -> None:
         appearance: str = typer.Option(
             "mixed",
             "--appearance",
-            help="default | hard | mixed (alternate per lot) | random (domain randomisation, see docs/perception.md)",
+            help="default | hard | mixed (alternate per lot) | random (domain randomisation)",
         ),
         size: str = typer.Option(
             "camera",
@@ -41,8 +41,8 @@ def register(cli) -> None:
         cameras: str = typer.Option(
             "front",
             "--cameras",
-            help="front (robot config camera) | patrol (scenario left/right pair, poses along the route) | all"
-            " | random (side, free perspective, top-down and AVM views)",
+            help="front (robot config camera) | patrol (scenario left/right pair, poses along the route)"
+            " | all | random (side, free perspective, top-down and AVM views)",
         ),
     ) -> None:
         """Render segmentation training pairs (plates blurred before writing)."""
