@@ -1,6 +1,6 @@
 """``spr eval images``: any segmenter on a user's own (labelled) images: per-class IoU, precision and
 recall, also within a boundary tolerance, the classes' shares, overlays as PNG. A table by default, one
-JSON object on stdout with ``--json`` (DESIGN.md §13)."""
+JSON object on stdout with ``--json``."""
 
 from __future__ import annotations
 

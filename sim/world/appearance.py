@@ -1,4 +1,4 @@
-"""Appearance randomisation (DESIGN.md §5): how the world looks, and how a camera images it.
+"""Appearance randomisation: how the world looks, and how a camera images it.
 
 :class:`AppearanceParams` is the user-facing config; every randomisation has its own field, so a sweep can
 vary any of them. The presets fill in any field the file does not set: ``"hard"`` (low sun, long
