@@ -27,18 +27,12 @@ from typing import Any
 import numpy as np
 
 from mapping.geo import LocalProjection
+from perception.geometry import ccw, signed_area
 
 DECIMALS = 10
 KINDS = ("marking", "spot", "vehicle", "path")
 SPOT_TYPES = ("perpendicular", "angled", "parallel", "cluster2x2")
 SPOT_STATES = ("empty", "occupied", "continuing")
-
-
-def signed_area(xy) -> float:
-    """Shoelace area [units²] of an (N,2) ring (open or closed); > 0 counter-clockwise."""
-    a = np.asarray(xy, float)
-    x, y = a[:, 0], a[:, 1]
-    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
 
 
 def ccw_ring(xy) -> np.ndarray:
@@ -48,7 +42,7 @@ def ccw_ring(xy) -> np.ndarray:
         a = a[:-1]
     if len(a) < 3:
         raise ValueError(f"a polygon ring needs 3 distinct points, got {len(a)}")
-    return a if signed_area(a) > 0 else a[::-1].copy()
+    return ccw(a)
 
 
 def _ll(proj: LocalProjection, xy) -> list[list[float]]:

@@ -19,7 +19,7 @@ from shapely import STRtree
 from shapely.geometry import Polygon
 from sklearn.cluster import DBSCAN
 
-from perception.geometry import Pose2, wrap_angle
+from perception.geometry import Pose2, box_corners, wrap_angle
 from perception.types import Footprint
 
 
@@ -59,8 +59,8 @@ class Vehicle:
     confidence: float
 
     def corners(self) -> np.ndarray:
-        """(4,2) corners, counter-clockwise."""
-        return Footprint(self.center, self.length, self.width, self.yaw, frame="map").corners()
+        """(4,2) corners [m], counter-clockwise (:func:`perception.geometry.box_corners`)."""
+        return box_corners(self.center, self.yaw, self.length, self.width)
 
 
 def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:

@@ -55,6 +55,7 @@ import numpy as np
 from shapely import STRtree
 from shapely.geometry import Point, Polygon
 
+from perception.geometry import ccw
 from perception.types import LineSegment
 
 SPOT_TYPES = ("perpendicular", "angled", "parallel", "cluster2x2")
@@ -500,12 +501,6 @@ def _quad(c0: dict, c1: dict) -> np.ndarray:
     return np.array([c0["pa"], c1["pa"], c1["pb"], c0["pb"]])
 
 
-def _ccw(poly: np.ndarray) -> np.ndarray:
-    x, y = poly[:, 0], poly[:, 1]
-    area2 = float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-    return poly if area2 > 0 else poly[::-1].copy()
-
-
 def _outside_markings(lines: _Lines, edge: np.ndarray, inward: np.ndarray) -> int:
     """Line endpoints within 1.5 m of a point 1 m beyond ``edge`` (away from ``inward``)."""
     c = edge.mean(axis=0) - 1.0 * inward / max(np.linalg.norm(inward), 1e-9)
@@ -592,7 +587,7 @@ def _spots_from_pair(
             conf *= float(np.exp(-(((phi - 90.0) / 20.0) ** 2)))
         bounding = tuple(k for k in (i, j, c0.get("line", -1), c1.get("line", -1)) if k >= 0)
         if not double:
-            out.append(Spot(_ccw(poly), kind, ent, round(conf, 4), bounding))
+            out.append(Spot(ccw(poly), kind, ent, round(conf, 4), bounding))
         elif c0["closed"] or c1["closed"]:  # split across, halfway between the two lines
             m0, m1 = 0.5 * (c0["pa"] + c0["pb"]), 0.5 * (c1["pa"] + c1["pb"])
             em = 0.5 * (ent[0] + ent[1])
@@ -600,7 +595,7 @@ def _spots_from_pair(
                 (np.array([c0["pa"], c1["pa"], m1, m0]), np.array([ent[0], em])),
                 (np.array([m0, m1, c1["pb"], c0["pb"]]), np.array([em, ent[1]])),
             ):
-                out.append(Spot(_ccw(half), kind, e, round(0.7 * conf, 4), bounding))
+                out.append(Spot(ccw(half), kind, e, round(0.7 * conf, 4), bounding))
     return out
 
 
@@ -633,7 +628,7 @@ def _clusters(lines: _Lines, separators: set[int], cfg: SpotConfig) -> list[Spot
                     ent = np.array([x + vp, x + vp + vq])
                     sym = abs(arms_p[0] - arms_p[1]) + abs(arms_q[0] - arms_q[1])
                     conf = 0.9 * float(np.exp(-((sym / 1.5) ** 2)))
-                    out.append(Spot(_ccw(poly), "cluster2x2", ent, round(conf, 4), (p, q)))
+                    out.append(Spot(ccw(poly), "cluster2x2", ent, round(conf, 4), (p, q)))
     return out
 
 

@@ -1,4 +1,4 @@
-"""Shared geometry: angle wrapping, SE(2) poses, 3D mounts, camera intrinsics.
+"""Shared geometry: angle wrapping, SE(2) poses, planar rings and boxes, 3D mounts, camera intrinsics.
 
 Frames follow REP-103/105: x forward, y left, z up; ``base_link`` is the rear-axle centre on the ground.
 A *mount* is the pose of a sensor body frame in ``base_link``; the sensor body frame uses the same axes
@@ -8,6 +8,7 @@ Every module that needs these lives on this one definition (``mapping`` and ``ro
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,6 +59,29 @@ class Pose2:
 
     def as_array(self) -> np.ndarray:
         return np.array([self.x, self.y, self.yaw])
+
+
+def signed_area(xy) -> float:
+    """Shoelace area of an (N,2) ring (open or closed), in the squared unit of ``xy`` ([m²] for a ring in
+    metres); > 0 when the ring runs counter-clockwise."""
+    a = np.asarray(xy, dtype=float)
+    x, y = a[:, 0], a[:, 1]
+    return 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+
+
+def ccw(ring) -> np.ndarray:
+    """The (N,2) ring counter-clockwise: itself if its signed area is positive, else a reversed copy."""
+    a = np.asarray(ring, dtype=float)
+    return a if signed_area(a) > 0 else a[::-1].copy()
+
+
+def box_corners(center, yaw: float, length: float, width: float) -> np.ndarray:
+    """(4,2) corners [m] of a ``length`` × ``width`` [m] box centred at ``center`` (2,) [m], its length
+    along ``yaw`` [rad]; counter-clockwise from the rear-right corner (rear-right, front-right, front-left,
+    rear-left), so the first edge runs along the right side from rear to front."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    local = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]) * [length, width]
+    return np.asarray(center, float) + local @ np.array([[c, s], [-s, c]])
 
 
 def rot_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:

@@ -7,6 +7,8 @@ from enum import IntEnum
 
 import numpy as np
 
+from perception.geometry import box_corners
+
 
 class SegClass(IntEnum):
     """Per-pixel classes of every segmenter (classical and CNN share them)."""
@@ -51,8 +53,5 @@ class Footprint:
     frame: str = "base_link"
 
     def corners(self) -> np.ndarray:
-        """(4,2) corners, counter-clockwise."""
-        c, s = np.cos(self.yaw), np.sin(self.yaw)
-        hl, hw = self.length / 2.0, self.width / 2.0
-        local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
-        return np.asarray(self.center) + local @ np.array([[c, s], [-s, c]])
+        """(4,2) corners [m], counter-clockwise (:func:`perception.geometry.box_corners`)."""
+        return box_corners(self.center, self.yaw, self.length, self.width)

@@ -44,7 +44,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from perception.geometry import Pose2
+from perception.geometry import Pose2, box_corners, ccw
 from robot.config import ConfigError, Strict
 
 SpotType = Literal["perpendicular", "angled", "parallel", "cluster2x2"]
@@ -247,19 +247,6 @@ class Lot:
         return float(a[:, 0].min()), float(a[:, 1].min()), float(a[:, 0].max()), float(a[:, 1].max())
 
 
-def box_corners(center, yaw: float, length: float, width: float) -> np.ndarray:
-    """(4,2) CCW corners of a length × width box at ``center`` rotated by ``yaw`` [rad]."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    local = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]) * [length, width]
-    return np.asarray(center, float) + local @ np.array([[c, s], [-s, c]])
-
-
-def _ccw(poly: np.ndarray) -> np.ndarray:
-    x, y = poly[:, 0], poly[:, 1]
-    area = 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-    return poly if area > 0 else poly[::-1].copy()
-
-
 # --------------------------------------------------------------------------------------------- plan
 @dataclass(frozen=True)
 class _Row:
@@ -415,7 +402,7 @@ def _row_spots(p: LotParams, r: _Row) -> list[Spot]:
             e = np.array([[xa, ye], [xb, ye]])
             b = e + [0.0, yb - ye]
             axis = np.array([0.0, r.dir])
-        poly = _ccw(np.array([e[0], e[1], b[1], b[0]]))
+        poly = ccw(np.array([e[0], e[1], b[1], b[0]]))
         out.append(Spot(sid, r.type, poly, e, r.index, axis))
     return out
 

@@ -32,13 +32,13 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
+from perception.geometry import box_corners
 from robot.config import ConfigError, Strict
 from sim.world.lot import (
     VEHICLE_SIZES,
     Lot,
     Vehicle,
     VehicleClass,
-    box_corners,
     lot_route,
     park_vehicle,
     vehicle_looks,

@@ -9,6 +9,7 @@ import pytest
 
 from mapping import geojson as gj
 from mapping.geo import LocalProjection
+from perception.geometry import signed_area
 
 PROJ = LocalProjection(43.4723, -80.5449)
 SQUARE_CW = np.array([[0.0, 0.0], [0.0, 2.0], [3.0, 2.0], [3.0, 0.0]])
@@ -29,7 +30,7 @@ def _sample_collection():
 
 def test_ccw_ring_orients_and_opens():
     r = gj.ccw_ring(np.vstack([SQUARE_CW, SQUARE_CW[:1]]))
-    assert len(r) == 4 and gj.signed_area(r) == pytest.approx(6.0)
+    assert len(r) == 4 and signed_area(r) == pytest.approx(6.0)
     assert np.array_equal(gj.ccw_ring(r), r)
     with pytest.raises(ValueError):
         gj.ccw_ring([[0, 0], [1, 1]])
@@ -45,7 +46,7 @@ def test_collection_is_valid_rfc7946_with_origin():
         if g["type"] == "Polygon":
             ring = np.array(g["coordinates"][0])
             assert np.array_equal(ring[0], ring[-1]) and len(ring) == 5
-            assert gj.signed_area(ring[:-1]) > 0  # right-hand rule in lon/lat
+            assert signed_area(ring[:-1]) > 0  # right-hand rule in lon/lat
         pts = np.array(g["coordinates"][0] if g["type"] == "Polygon" else g["coordinates"])
         assert np.all(np.abs(pts[:, 0] - -80.5449) < 0.01) and np.all(
             np.abs(pts[:, 1] - 43.4723) < 0.01
@@ -68,7 +69,7 @@ def test_read_back_in_local_metres_within_1mm(tmp_path):
         by = {f.id: f for f in feats}
         assert np.abs(by["A-sep00"].geometry - [[1.0, 2.0], [1.0, 7.5]]).max() < 1e-3
         ring = by["A01"].geometry
-        assert gj.signed_area(ring) > 0
+        assert signed_area(ring) > 0
         assert np.abs(np.sort(ring, axis=0) - np.sort(SQUARE_CW, axis=0)).max() < 1e-3
         assert by["A02"].properties["history"] == ["empty", "occupied"]
         assert by["path"].kind == "path" and by["path"].geometry.shape == (3, 2)

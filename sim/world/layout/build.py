@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from perception.geometry import Pose2
+from perception.geometry import Pose2, box_corners
 from robot.config import ConfigError
 from sim.world.layout.checks import INSIDE_TOL, fit_rectangle
 from sim.world.layout.read import (
@@ -31,7 +31,6 @@ from sim.world.lot import (
     Spot,
     Static,
     Vehicle,
-    box_corners,
     park_vehicle,
     vehicle_looks,
 )

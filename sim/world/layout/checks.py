@@ -7,11 +7,9 @@ import math
 
 import numpy as np
 
+from perception.geometry import box_corners
 from robot.config import ConfigError
 from sim.world.layout.read import LAYOUT_KINDS, Item, Layout, snap, snap_yaw
-from sim.world.lot import (
-    box_corners,
-)
 
 RECT_TOL = 0.02
 """[m] how far a rectangle's corners may be from the fitted rectangle"""

@@ -10,6 +10,7 @@ from shapely.geometry import Point, Polygon
 
 from mapping import geojson
 from mapping.geo import LocalProjection
+from perception.geometry import signed_area
 from robot.config import ConfigError
 from sim.world.groundtruth import (
     groundtruth_collection,
@@ -48,7 +49,7 @@ def test_valid_rfc7946_and_schema(layout):
         if g["type"] == "Polygon":
             ring = np.array(g["coordinates"][0])
             assert np.array_equal(ring[0], ring[-1])
-            assert geojson.signed_area(ring[:-1]) > 0
+            assert signed_area(ring[:-1]) > 0
         pts = np.array(g["coordinates"][0] if g["type"] == "Polygon" else g["coordinates"])
         # lon first: the origin is at lon −80.5, lat 43.5
         assert np.all(np.abs(pts[:, 0] + 80.5449) < 0.01) and np.all(np.abs(pts[:, 1] - 43.4723) < 0.01)

@@ -11,8 +11,9 @@ import numpy as np
 import pytest
 
 from mapping.geo import LocalProjection
+from perception.geometry import box_corners
 from robot.config import ConfigError
-from sim.world.lot import LotParams, box_corners
+from sim.world.lot import LotParams
 
 ORIGIN = (43.4723, -80.5449)
 PROJ = LocalProjection(*ORIGIN)
