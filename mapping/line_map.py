@@ -25,6 +25,7 @@ import numpy as np
 import shapely
 from rtree import index
 
+from mapping.graph import components
 from perception.geometry import Pose2
 from perception.types import LineSegment
 
@@ -357,14 +358,7 @@ def bridge_hidden_gaps(
     tree = shapely.STRtree(lines)
     ii, jj = tree.query(lines, predicate="dwithin", distance=c.max_gap)
     cos_gate = np.cos(np.radians(c.angle_deg))
-    parent = list(range(len(segs)))
-
-    def root(k: int) -> int:
-        while parent[k] != k:
-            parent[k] = parent[parent[k]]
-            k = parent[k]
-        return k
-
+    edges: list[tuple[int, int]] = []
     for i, j in zip(ii.tolist(), jj.tolist()):
         if i >= j or not (ok[i] and ok[j]) or abs(float(d[i] @ d[j])) < cos_gate:
             continue
@@ -383,13 +377,14 @@ def bridge_hidden_gaps(
         t = np.linspace(lo, hi, max(2, int(np.ceil(gap / c.step)) + 1))
         pts = shapely.points(p0[r] + t[:, None] * u)
         if shapely.dwithin(pts, hidden, c.near).mean() >= c.hidden_frac:
-            parent[root(o)] = root(r)
+            edges.append((o, r))
+    label = components(len(segs), edges)
     groups: dict[int, list[int]] = {}
     for k in range(len(segs)):
-        groups.setdefault(root(k), []).append(k)
+        groups.setdefault(int(label[k]), []).append(k)
     out = []
     for k in range(len(segs)):
-        g = groups[root(k)]
+        g = groups[int(label[k])]
         if g[0] != k:
             continue
         out.append(segs[k] if len(g) == 1 else _joined([segs[m] for m in g]))

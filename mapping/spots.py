@@ -55,6 +55,7 @@ import numpy as np
 from shapely import STRtree
 from shapely.geometry import Point, Polygon
 
+from mapping.graph import components
 from perception.geometry import ccw
 from perception.types import LineSegment
 
@@ -164,14 +165,7 @@ def _join_collinear(p0: np.ndarray, p1: np.ndarray, cfg: SpotConfig) -> tuple[np
     d = v / ln[:, None]
     mid = 0.5 * (p0 + p1)
     cos_tol = np.cos(np.radians(cfg.join_angle_deg))
-    parent = np.arange(n)
-
-    def root(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
+    edges: list[tuple[int, int]] = []
     for i in range(n):  # i is the reference line for every piece not longer than it
         nrm = np.array([-d[i, 1], d[i, 0]])
         ta, tb = (p0 - mid[i]) @ d[i], (p1 - mid[i]) @ d[i]
@@ -184,11 +178,10 @@ def _join_collinear(p0: np.ndarray, p1: np.ndarray, cfg: SpotConfig) -> tuple[np
             & (np.abs((p1 - mid[i]) @ nrm) <= cfg.join_offset)
             & (gap <= cfg.join_gap)
         )
-        for j in np.nonzero(ok)[0]:
-            parent[root(int(j))] = root(i)
+        edges += [(i, int(j)) for j in np.nonzero(ok)[0]]
     groups: dict[int, list[int]] = {}
-    for i in range(n):
-        groups.setdefault(root(i), []).append(i)
+    for i, label in enumerate(components(n, edges)):
+        groups.setdefault(int(label), []).append(i)
     q0, q1 = [], []
     for idx in groups.values():
         if len(idx) == 1:
@@ -754,24 +747,16 @@ def _retype_clusters(lines: _Lines, found, pairs: list[tuple[int, int, float]], 
         for k in (i, j)
     }
     edges = [(i, j) for i, j, _, spots in found if all(s.type == "perpendicular" for s in spots)]
-    parent: dict[int, int] = {}
-
-    def root(x: int) -> int:
-        while parent.setdefault(x, x) != x:
-            x = parent[x]
-        return x
-
-    for i, j in edges:
-        parent[root(i)] = root(j)
+    label = components(len(ln), edges)
     comp_edges: dict[int, int] = {}
     comp_gap: dict[int, bool] = {}
     for i, j in edges:
-        r = root(i)
+        r = int(label[i])
         comp_edges[r] = comp_edges.get(r, 0) + 1
         comp_gap[r] = comp_gap.get(r, False) or i in gap_adjacent or j in gap_adjacent
     out = []
     for i, j, sp, spots in found:
-        r = root(i) if (i, j) in set(edges) else None
+        r = int(label[i]) if (i, j) in set(edges) else None
         if r is not None and comp_edges[r] <= 2 and comp_gap[r]:
             spots = [replace(s, type="cluster2x2") for s in spots]
         out.append((i, j, sp, spots))
