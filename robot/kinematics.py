@@ -8,6 +8,9 @@ With no slip the rear axle moves along its heading and turns at
 
 State vector layout (for the EKF): ``[x, y, yaw, v]`` = x [m], y [m] in ``map``, yaw [rad] (ENU, CCW
 from x), v [m/s] forward speed of the rear axle (negative when reversing).
+
+The driven rear wheels roll without slip, so the drive motor's speed and ``v`` convert into each other
+through the gear ratio and the tyre radius (:func:`speed_from_rpm`, :func:`rpm_from_speed`).
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ __all__ = [
     "jacobians",
     "min_turning_radius",
     "min_turning_radius_midpoint",
+    "rpm_from_speed",
+    "speed_from_rpm",
     "steer_from_curvature",
     "step",
     "yaw_rate",
@@ -103,6 +108,18 @@ def min_turning_radius(wheelbase: float, max_steer: float) -> float:
 def min_turning_radius_midpoint(wheelbase: float, max_steer: float) -> float:
     """Minimum turning radius [m] of the wheelbase midpoint: sqrt(R_rear² + (L/2)²) (thesis: 1.29 m)."""
     return math.hypot(min_turning_radius(wheelbase, max_steer), wheelbase / 2.0)
+
+
+def speed_from_rpm(rpm: float, gear_ratio: float, tire_radius: float) -> float:
+    """Forward speed [m/s] from the drive motor speed ``rpm`` [rev/min] through ``gear_ratio`` [motor revs
+    per wheel rev] to tyres of ``tire_radius`` [m], without slip (inverse of :func:`rpm_from_speed`)."""
+    return rpm * 2.0 * math.pi / 60.0 / gear_ratio * tire_radius
+
+
+def rpm_from_speed(speed: float, gear_ratio: float, tire_radius: float) -> float:
+    """Drive motor speed [rev/min] for a forward ``speed`` [m/s] through ``gear_ratio`` [motor revs per
+    wheel rev] to tyres of ``tire_radius`` [m], without slip (inverse of :func:`speed_from_rpm`)."""
+    return speed / (2.0 * math.pi * tire_radius) * 60.0 * gear_ratio
 
 
 def step(

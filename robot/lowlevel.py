@@ -17,6 +17,7 @@ import math
 
 from robot.config import RobotConfig
 from robot.hal import ActuatorCommand, DriveMode, SensorFrame
+from robot.kinematics import speed_from_rpm
 from robot.pid import PID
 
 _EPS = 1e-9
@@ -55,8 +56,6 @@ class LowLevelController:
         self._steer = _Loop(PID(cfg.control.steering), cfg.control.steering.rate_hz)
         self._v: float | None = None
         self._delta: float | None = None
-        g = cfg.geometry
-        self._rpm_to_speed = 2.0 * math.pi / 60.0 / cfg.drive.gear_ratio * g.tire_radius
 
     @property
     def speed(self) -> float | None:
@@ -92,7 +91,7 @@ class LowLevelController:
         return the efforts: drive current [A] and steering PWM. speed_sp [m/s], steer_sp [rad]."""
         if frame.drive is not None:
             d = frame.drive
-            self._v = d.rpm * 2.0 * math.pi / 60.0 / d.gear_ratio * self.cfg.geometry.tire_radius
+            self._v = speed_from_rpm(d.rpm, d.gear_ratio, self.cfg.geometry.tire_radius)
         if frame.steering is not None:
             self._delta = frame.steering.angle
         vmax = self.cfg.control.max_speed

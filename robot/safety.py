@@ -44,7 +44,8 @@ import numpy as np
 from pydantic import Field
 
 from robot.config import RobotConfig, Strict
-from robot.hal import ActuatorCommand, DriveEncoder, DriveMode, FaultLog, LaserScan, SensorFrame
+from robot.hal import ActuatorCommand, DriveMode, FaultLog, LaserScan, SensorFrame
+from robot.kinematics import speed_from_rpm
 
 __all__ = [
     "SafeSetpoints",
@@ -52,7 +53,6 @@ __all__ = [
     "SafetyParams",
     "SafetyState",
     "scan_points_base",
-    "speed_from_drive",
 ]
 
 
@@ -124,11 +124,6 @@ class SafeSetpoints:
     speed: float
     steer: float
     state: SafetyState
-
-
-def speed_from_drive(enc: DriveEncoder, tire_radius: float) -> float:
-    """Forward speed [m/s] from the drive motor rpm, gear ratio and tyre radius (no slip)."""
-    return enc.rpm / 60.0 / enc.gear_ratio * 2.0 * math.pi * tire_radius
 
 
 def scan_points_base(scan: LaserScan) -> np.ndarray:
@@ -237,7 +232,8 @@ class SafetyLayer:
                     f"sensor timeout: no {name} encoder for {now - self._last_seen[name]:.3f} s",
                 )
         if frame.drive is not None:
-            self._speed = speed_from_drive(frame.drive, self.cfg.geometry.tire_radius)
+            d = frame.drive
+            self._speed = speed_from_rpm(d.rpm, d.gear_ratio, self.cfg.geometry.tire_radius)
         if self._estop and not self._relays_open and self._estop_since is not None:  # category 1: braking
             braked = now - self._estop_since
             if abs(self._speed) < self.p.estop_stop_speed or braked >= self.p.estop_brake_time - 1e-9:

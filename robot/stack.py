@@ -41,10 +41,11 @@ from perception.pipeline import PerceptionConfig, Pipeline
 from perception.types import Footprint, LineSegment
 from robot.config import ConfigError, RobotConfig, Strict
 from robot.hal import ActuatorCommand, FaultLog, SensorFrame
+from robot.kinematics import speed_from_rpm
 from robot.lowlevel import LowLevelController
 from robot.patrol import PatrolConfig, PatrolDriver
 from robot.recorder import NullRecorder
-from robot.safety import SafetyLayer, SafetyParams, speed_from_drive
+from robot.safety import SafetyLayer, SafetyParams
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "assets" / "models" / "seg.onnx"
 
@@ -347,7 +348,7 @@ class Stack:
         self._last_t = now
         g = self.robot_cfg.geometry
         if frame.drive is not None:
-            self._wheel_speed = speed_from_drive(frame.drive, g.tire_radius)
+            self._wheel_speed = speed_from_rpm(frame.drive.rpm, frame.drive.gear_ratio, g.tire_radius)
         if frame.steering is not None:
             self._steer = frame.steering.angle
         yaw_rate = None if frame.imu is None else yaw_rate_in_base(frame.imu.gyro, frame.imu.mount)

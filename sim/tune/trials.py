@@ -38,6 +38,7 @@ import numpy as np
 
 from robot.config import PidGains, RobotConfig
 from robot.hal import DriveMode
+from robot.kinematics import rpm_from_speed
 from robot.longitudinal import longitudinal_limits
 from robot.step_response import StepMetrics, effort, slew_limited_response, step_metrics, tracking_rmse
 
@@ -198,8 +199,7 @@ def run_trial(cfg: RobotConfig, plan: TestPlan, seed: int = 0) -> Trace:
     robot = SimRobot(model, cfg, np.random.default_rng(seed), physics_dt=PHYSICS_DT)
     ll = LowLevelController(cfg)
     dur = plan.duration
-    g = cfg.geometry
-    cruise_rpm = plan.cruise / (2.0 * math.pi * g.tire_radius) * 60.0 * cfg.drive.gear_ratio
+    cruise_rpm = rpm_from_speed(plan.cruise, cfg.drive.gear_ratio, cfg.geometry.tire_radius)
     rec_t, rec_y, rec_u = [], [], []
     t0 = robot.clock()
     try:

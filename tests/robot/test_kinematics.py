@@ -12,6 +12,8 @@ from robot.kinematics import (
     jacobians,
     min_turning_radius,
     min_turning_radius_midpoint,
+    rpm_from_speed,
+    speed_from_rpm,
     steer_from_curvature,
     step,
     yaw_rate,
@@ -29,6 +31,15 @@ def test_curvature_round_trip():
     for d in np.linspace(-0.6, 0.6, 13):
         assert steer_from_curvature(curvature_from_steer(d, 0.85), 0.85) == pytest.approx(d)
     assert yaw_rate(2.0, 0.3, 0.85) == pytest.approx(2.0 * math.tan(0.3) / 0.85)
+
+
+def test_motor_rpm_and_speed_golden_and_round_trip():
+    # 660 motor rpm through 22:1 is half a wheel turn a second: half the circumference of a 0.23 m tyre
+    assert speed_from_rpm(660.0, 22.0, 0.23) == pytest.approx(0.23 * math.pi, rel=1e-12)
+    assert rpm_from_speed(0.23 * math.pi, 22.0, 0.23) == pytest.approx(660.0, rel=1e-12)
+    assert speed_from_rpm(-660.0, 22.0, 0.23) == pytest.approx(-0.23 * math.pi, rel=1e-12)
+    for v in np.linspace(-3.0, 6.0, 10):
+        assert speed_from_rpm(rpm_from_speed(v, 14.5, 0.3), 14.5, 0.3) == pytest.approx(v, abs=1e-12)
 
 
 def test_straight_and_full_circle():
