@@ -16,16 +16,11 @@ import numpy as np
 from perception.geometry import rot_rpy
 from robot.config import RobotConfig
 from sim.sensors.camera import mount_to_mujoco_camera, mujoco_fovy_deg
+from sim.world.robot_model import mujoco_quat
 
 
 def _f(v) -> str:
     return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
-
-
-def _quat(rot: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(rot).reshape(-1))
-    return q
 
 
 def sensor_rig_xml(
@@ -42,7 +37,7 @@ def sensor_rig_xml(
     ``extra_xml`` is inserted inside the chassis body.
     """
     g = cfg.geometry
-    parts = [f'<body name="spr/chassis" pos="{_f([x, y, 0.0])}" quat="{_f(_quat(rot_rpy(0, 0, yaw)))}">']
+    parts = [f'<body name="spr/chassis" pos="{_f([x, y, 0.0])}" quat="{_f(mujoco_quat(rot_rpy(0, 0, yaw)))}">']
     hx = 0.5 * g.body_length
     parts.append(
         f'<geom name="spr/body" type="box" pos="{_f([hx - g.rear_overhang, 0, 0.5])}" size="{_f([hx, 0.5 * g.body_width, 0.25])}" '
@@ -61,7 +56,7 @@ def sensor_rig_xml(
     for name, mc in (("lidar", cfg.sensors.lidar.mount), ("lrf", cfg.sensors.lrf.mount)):
         m = mc.to_mount()
         parts.append(
-            f'<site name="spr/{name}" pos="{_f(m.translation)}" quat="{_f(_quat(m.rotation))}" size="0.03"/>'
+            f'<site name="spr/{name}" pos="{_f(m.translation)}" quat="{_f(mujoco_quat(m.rotation))}" size="0.03"/>'
         )
     parts.append(extra_xml)
     parts.append("</body>")

@@ -19,12 +19,10 @@ import cv2
 import mujoco
 import numpy as np
 
-from perception.geometry import R_BODY_FROM_OPTICAL, CameraIntrinsics, Mount
+from perception.geometry import CameraIntrinsics, Mount
 from robot.config import CameraConfig
 from robot.hal import CameraImage
-
-# MuJoCo camera frame (x right, y up, looking along -z) expressed in the optical frame (x right, y down, z fwd).
-R_OPTICAL_FROM_MJCAM = np.diag([1.0, -1.0, -1.0])
+from sim.world.robot_model import camera_rotation, mujoco_quat
 
 NEAR_CLIP = 0.05  # [m] largest near-plane distance a camera accepts (see CameraSensor)
 _MAX_MARGIN_SCALE = 2.0
@@ -32,15 +30,9 @@ _LUT_STEP = 0.001  # [m] depth step of the depth-noise look-up tables  # a disto
 
 
 def mount_to_mujoco_camera(mount: Mount) -> tuple[np.ndarray, np.ndarray]:
-    """MuJoCo camera ``pos`` [m] and ``quat`` (w, x, y, z) in ``base_link`` for a camera body ``mount``.
-
-    Orientation = ``mount.rotation @ R_BODY_FROM_OPTICAL @ diag(1, -1, -1)`` so that the MuJoCo camera
-    (looking along its -z, +y up) sees what the optical frame (z forward, y down) sees.
-    """
-    rot = mount.rotation @ R_BODY_FROM_OPTICAL @ R_OPTICAL_FROM_MJCAM
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(rot).reshape(-1))
-    return mount.translation.copy(), quat
+    """MuJoCo camera ``pos`` [m] and ``quat`` (w, x, y, z) in ``base_link`` for a camera body ``mount``,
+    as the robot model places it (:func:`sim.world.robot_model.camera_rotation`)."""
+    return mount.translation.copy(), mujoco_quat(camera_rotation(mount))
 
 
 def mujoco_fovy_deg(intr: CameraIntrinsics) -> float:

@@ -131,7 +131,8 @@ def ackermann_polycoef(
     return out[0], out[1], worst
 
 
-def _quat(rot: np.ndarray) -> np.ndarray:
+def mujoco_quat(rot: np.ndarray) -> np.ndarray:
+    """MuJoCo quaternion (w, x, y, z) of a 3×3 rotation matrix, the sign chosen so that w ≥ 0."""
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(rot, dtype=float).reshape(9))
     if q[0] < 0:
@@ -150,11 +151,12 @@ def _v(xs) -> str:
 
 def _pose_attrs(m: Mount, rot: np.ndarray | None = None) -> str:
     r = m.rotation if rot is None else rot
-    return f'pos="{_v(m.translation)}" quat="{_v(_quat(r))}"'
+    return f'pos="{_v(m.translation)}" quat="{_v(mujoco_quat(r))}"'
 
 
 def camera_rotation(mount: Mount) -> np.ndarray:
-    """Orientation of the MuJoCo camera frame in base_link for a camera body ``mount``."""
+    """Orientation (3×3) of the MuJoCo camera frame in base_link for a camera body ``mount``: the MuJoCo
+    camera (looking along its −z, +y up) sees what the optical frame (z forward, y down) sees."""
     return mount.rotation @ R_BODY_FROM_OPTICAL @ _CAM_FROM_OPTICAL
 
 
