@@ -61,6 +61,15 @@ class Pose2:
         return np.array([self.x, self.y, self.yaw])
 
 
+def drop_repeated_points(xy, tol: float = 1e-9) -> np.ndarray:
+    """The (N,2) polyline ``xy`` [m] without the points that lie within ``tol`` [m] of the point before
+    them in ``xy`` (the first point is always kept)."""
+    a = np.asarray(xy, dtype=float).reshape(-1, 2)
+    keep = np.ones(len(a), dtype=bool)
+    keep[1:] = np.linalg.norm(np.diff(a, axis=0), axis=1) > tol
+    return a[keep]
+
+
 def signed_area(xy) -> float:
     """Shoelace area of an (N,2) ring (open or closed), in the squared unit of ``xy`` ([m²] for a ring in
     metres); > 0 when the ring runs counter-clockwise."""

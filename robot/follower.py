@@ -14,7 +14,7 @@ from typing import Literal, Protocol
 import numpy as np
 from pydantic import Field
 
-from perception.geometry import Pose2, wrap_angle
+from perception.geometry import Pose2, drop_repeated_points, wrap_angle
 from robot.config import Strict
 
 __all__ = [
@@ -53,10 +53,7 @@ class Path:
     """
 
     def __init__(self, points: np.ndarray):
-        pts = np.asarray(points, dtype=float).reshape(-1, 2)
-        keep = np.ones(len(pts), dtype=bool)
-        keep[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9
-        pts = pts[keep]
+        pts = drop_repeated_points(points)
         if len(pts) < 2:
             raise ValueError("a path needs at least two distinct points")
         self.points = pts
@@ -139,10 +136,7 @@ def cross_track_error(path: Path, points: np.ndarray) -> np.ndarray:
 def fillet_corners(waypoints: np.ndarray, radius: float, ds: float = 0.1) -> Path:
     """A drivable path through waypoints (N,2) [m]: each interior corner is replaced by a circular arc of
     ``radius`` [m] tangent to both legs (shrunk where the legs are too short), sampled every ds [m]."""
-    w = np.asarray(waypoints, dtype=float).reshape(-1, 2)
-    keep = np.ones(len(w), dtype=bool)
-    keep[1:] = np.linalg.norm(np.diff(w, axis=0), axis=1) > 1e-9
-    w = w[keep]
+    w = drop_repeated_points(waypoints)
     if len(w) < 2:
         raise ValueError("need at least two distinct waypoints")
     out = [w[0]]

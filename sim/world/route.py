@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from perception.geometry import Pose2
+from perception.geometry import Pose2, drop_repeated_points
 from robot.config import ConfigError
 
 KEEP_OUT_CLEARANCE = 0.5
@@ -248,9 +248,7 @@ def propose_route(
     for i, p in enumerate(ps):
         pieces.append(_straight(p.p0, p.p1, FINE_STEP))
         pieces.append(curves[i])
-    dense = np.vstack(pieces)
-    keep = np.concatenate(([True], np.linalg.norm(np.diff(dense, axis=0), axis=1) > 1e-9))
-    dense = dense[keep]
+    dense = drop_repeated_points(np.vstack(pieces))
     route = _resample(dense, spacing)
     start = Pose2(float(ps[0].p0[0]), float(ps[0].p0[1]), float(ps[0].yaw))
     return route, start

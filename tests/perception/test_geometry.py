@@ -1,4 +1,4 @@
-"""Planar rings and boxes: shoelace area, counter-clockwise orientation, box corners."""
+"""Planar polylines, rings and boxes: repeated points, shoelace area, orientation, box corners."""
 
 from __future__ import annotations
 
@@ -7,10 +7,18 @@ import math
 import numpy as np
 import pytest
 
-from perception.geometry import box_corners, ccw, signed_area
+from perception.geometry import box_corners, ccw, drop_repeated_points, signed_area
 from perception.types import Footprint
 
 RECT_CW = np.array([[0.0, 0.0], [0.0, 2.0], [3.0, 2.0], [3.0, 0.0]])
+
+
+def test_drop_repeated_points_keeps_the_first_of_each_run():
+    xy = [[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [1.0, 1e-12], [1.0, 1.0], [0.0, 0.0]]
+    out = drop_repeated_points(xy)
+    assert out.tolist() == [[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 0.0]]  # a later return is kept
+    assert drop_repeated_points(np.zeros((3, 2))).tolist() == [[0.0, 0.0]]
+    assert drop_repeated_points([[0.0, 0.0], [0.05, 0.0]], tol=0.1).shape == (1, 2)
 
 
 def test_signed_area_golden_open_and_closed():

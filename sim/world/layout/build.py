@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from perception.geometry import Pose2, box_corners
+from perception.geometry import Pose2, box_corners, drop_repeated_points
 from robot.config import ConfigError
 from sim.world.layout.checks import INSIDE_TOL, fit_rectangle
 from sim.world.layout.read import (
@@ -366,9 +366,7 @@ def _densify(xy: np.ndarray, spacing: float) -> np.ndarray:
 
 
 def _canonical_route(xy: np.ndarray, spacing: float) -> tuple[np.ndarray, Pose2]:
-    wp = snap(_densify(snap(xy), spacing))
-    keep = np.concatenate(([True], np.linalg.norm(np.diff(wp, axis=0), axis=1) > 1e-9))
-    wp = wp[keep]
+    wp = drop_repeated_points(snap(_densify(snap(xy), spacing)))
     if len(wp) < 2:
         raise ConfigError("route: needs at least 2 distinct waypoints")
     d = wp[1] - wp[0]
