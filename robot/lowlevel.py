@@ -9,14 +9,16 @@
 Each loop runs only when its period has elapsed and holds its output in between; until a loop has a
 measurement its output is zero. The same code runs in sim and on the robot, so gains tuned in the twin
 are the gains the robot runs. Set-points are clamped to ±``control.max_speed`` and ±``geometry.max_steer``.
+:func:`run_loops_until` drives a HAL robot on fixed set-points, each loop at its own rate.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 from robot.config import RobotConfig
-from robot.hal import ActuatorCommand, DriveMode, SensorFrame
+from robot.hal import ActuatorCommand, DriveMode, Robot, SensorFrame
 from robot.kinematics import speed_from_rpm
 from robot.pid import PID
 
@@ -106,3 +108,27 @@ class LowLevelController:
             drive_value=self._speed.output,
             steering_pwm=self._steer.output,
         )
+
+
+def run_loops_until(
+    robot: Robot,
+    ll: LowLevelController,
+    t_end: float,
+    speed_sp: float,
+    steer_sp: float,
+    on_frame: Callable[[SensorFrame], None] | None = None,
+) -> ActuatorCommand | None:
+    """Run ``ll``'s loops on ``robot`` until ``t_end`` [s] of its clock on fixed set-points (speed [m/s],
+    steer [rad]): sleep to the next due update, read a frame (given to ``on_frame`` first), send the loops'
+    command. Returns the last command sent, None if no loop was due before ``t_end``."""
+    cmd = None
+    while True:
+        t_next = max(ll.next_update_time(), robot.clock())
+        if t_next > t_end + 1e-9:
+            return cmd
+        robot.sleep_until(t_next)
+        frame = robot.read()
+        if on_frame is not None:
+            on_frame(frame)
+        cmd = ll.update(frame, speed_sp, steer_sp, robot.clock())
+        robot.send(cmd)

@@ -36,7 +36,7 @@ from gymnasium import spaces
 
 from mapping.geo import LocalProjection
 from robot.config import ConfigError, RobotConfig
-from robot.lowlevel import LowLevelController
+from robot.lowlevel import LowLevelController, run_loops_until
 from sim.backend import SimRobot, load_model
 from sim.world.robot_model import SCENE_XML_PATH
 
@@ -131,14 +131,7 @@ class PatrolEnv(gym.Env):
         r, ll = self.robot, self.controller
         before = r.ground_truth()
         t_end = r.clock() + self.action_period
-        while True:
-            t_next = max(ll.next_update_time(), r.clock())
-            if t_next > t_end + 1e-9:
-                break
-            r.sleep_until(t_next)
-            frame = r.read()
-            self._absorb(frame, a)
-            r.send(ll.update(frame, float(a[0]), float(a[1]), r.clock()))
+        run_loops_until(r, ll, t_end, float(a[0]), float(a[1]), on_frame=lambda f: self._absorb(f, a))
         r.sleep_until(t_end)
         self._absorb(r.read(), a)
         after = r.ground_truth()

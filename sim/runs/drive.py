@@ -35,7 +35,7 @@ def run_drive(
     """Drive for ``seconds`` [s] at set-points speed [m/s], steer [rad]; return the rows (tuples, COLUMNS)."""
     import numpy as np
 
-    from robot.lowlevel import LowLevelController
+    from robot.lowlevel import LowLevelController, run_loops_until
     from sim.backend import SimRobot
     from sim.world.robot_model import SCENE_XML_PATH
 
@@ -43,23 +43,19 @@ def run_drive(
     ll = LowLevelController(cfg)
     rows = []
     last = {"counts": 0, "rpm": 0.0, "steer": 0.0}
+
+    def note(frame) -> None:
+        if frame.drive is not None:
+            last["counts"], last["rpm"] = frame.drive.position_counts, frame.drive.rpm
+        if frame.steering is not None:
+            last["steer"] = frame.steering.angle
+
     cmd = None
     n_rows = int(round(seconds / RECORD_PERIOD))
     try:
         for k in range(n_rows + 1):
             t_rec = k * RECORD_PERIOD
-            while True:
-                t_next = max(ll.next_update_time(), robot.clock())
-                if t_next > t_rec + 1e-9:
-                    break
-                robot.sleep_until(t_next)
-                frame = robot.read()
-                if frame.drive is not None:
-                    last["counts"], last["rpm"] = frame.drive.position_counts, frame.drive.rpm
-                if frame.steering is not None:
-                    last["steer"] = frame.steering.angle
-                cmd = ll.update(frame, speed, steer, robot.clock())
-                robot.send(cmd)
+            cmd = run_loops_until(robot, ll, t_rec, speed, steer, on_frame=note) or cmd
             robot.sleep_until(t_rec)
             s = robot.ground_truth()
             rows.append(

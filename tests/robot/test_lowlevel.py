@@ -5,7 +5,7 @@ import pytest
 
 from robot.config import RobotConfig
 from robot.hal import DriveEncoder, DriveMode, SensorFrame, SteeringEncoder
-from robot.lowlevel import LowLevelController
+from robot.lowlevel import LowLevelController, run_loops_until
 
 
 def step_metrics(t, y, target):
@@ -90,3 +90,36 @@ def test_no_output_without_measurements_and_setpoints_clamped():
     ll2 = LowLevelController(cfg)
     big = ll2.update(_frame(0.0, rpm=0.0, angle=cfg.geometry.max_steer), 0.0, 10.0, 0.0)
     assert big.steering_pwm == pytest.approx(0.0, abs=1e-12)  # 10 rad clamped to max_steer = measured
+
+
+class _FakeRobot:
+    """A HAL robot whose clock moves only when told to sleep; it records what it is sent."""
+
+    def __init__(self):
+        self.t = 0.0
+        self.sent = []
+
+    def clock(self):
+        return self.t
+
+    def sleep_until(self, t):
+        self.t = max(self.t, t)
+
+    def read(self):
+        return _frame(self.t, rpm=0.0, angle=0.0)
+
+    def send(self, cmd):
+        self.sent.append((self.t, cmd))
+
+
+def test_run_loops_until_runs_each_due_update_up_to_the_end_time():
+    cfg = RobotConfig()  # speed loop 100 Hz, steering 250 Hz: due at 0, 4, 8, 10, 12, 16, 20 ms
+    ll = LowLevelController(cfg)
+    robot = _FakeRobot()
+    seen = []
+    last = run_loops_until(robot, ll, 0.02, 0.5, 0.1, on_frame=lambda f: seen.append(f.stamp))
+    stamps = [t for t, _ in robot.sent]
+    assert stamps == pytest.approx([0.0, 0.004, 0.008, 0.01, 0.012, 0.016, 0.02])
+    assert seen == stamps and last is robot.sent[-1][1]
+    assert run_loops_until(robot, ll, 0.021, 0.5, 0.1) is None  # nothing due before 0.021 s
+    assert len(robot.sent) == 7
