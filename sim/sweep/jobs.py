@@ -189,3 +189,17 @@ def execute(task: dict) -> dict:
     rec["run_s"] = time.perf_counter() - t0
     rec["cpu_s"] = time.process_time() - c0
     return rec
+
+
+def lost_record(key: str, reason: str, wall_s: float) -> dict:
+    """The record of a run its pool lost (the worker died or ran out of time): ``status`` error with
+    ``reason``, no metrics, ``run_s`` NaN and ``wall_s`` [s] the slot spent on it."""
+    return {
+        "key": key,
+        "status": "error",
+        "error": reason,
+        "metrics": {},
+        "missing": [],
+        "run_s": math.nan,
+        "wall_s": wall_s,
+    }

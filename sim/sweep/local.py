@@ -159,16 +159,10 @@ class LocalPool:
         self._pool[i] = _Worker(self._ctx, self._job)
 
     def _fail(self, i: int, reason: str) -> dict:
+        from sim.sweep.jobs import lost_record
+
         w = self._pool[i]
-        rec = {
-            "key": w.task["key"],
-            "status": "error",
-            "error": reason,
-            "metrics": {},
-            "missing": [],
-            "run_s": float("nan"),
-            "wall_s": time.perf_counter() - w.t0,
-        }
+        rec = lost_record(w.task["key"], reason, time.perf_counter() - w.t0)
         w.task = None
         self._replace(i)
         return rec

@@ -12,7 +12,6 @@ recorded the same way.
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import sys
 import time
@@ -130,16 +129,10 @@ class RayPool:
         self._slots[i] = _Slot(self._cls, self._job)
 
     def _fail(self, i: int, reason: str) -> dict:
+        from sim.sweep.jobs import lost_record
+
         s = self._slots[i]
-        rec = {
-            "key": s.task["key"],
-            "status": "error",
-            "error": reason,
-            "metrics": {},
-            "missing": [],
-            "run_s": math.nan,
-            "wall_s": time.perf_counter() - s.t0,
-        }
+        rec = lost_record(s.task["key"], reason, time.perf_counter() - s.t0)
         self._replace(i)
         return rec
 
