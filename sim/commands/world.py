@@ -33,20 +33,12 @@ def register(cli) -> None:
         from mapping.geo import LocalProjection
         from robot.config import ConfigError
         from sim.runs.outputs import atomic_write_bytes, check_output_dir
-        from sim.scenario import load_scenario, resolve_path
+        from sim.scenario import load_scenario, resolve_path, scenario_overrides
         from sim.world.build import build_world, render_start_views
         from sim.world.groundtruth import groundtruth_text, layout_text, route_text
         from sim.world.topview import top_png
 
-        overrides: dict = {}
-        if seed is not None:
-            overrides["seed"] = seed
-        if layout is not None:
-            overrides["lot.layout"] = layout
-            if layout != "mixed":
-                overrides["lot.row_types"] = None
-        if appearance is not None:
-            overrides["appearance.preset"] = appearance
+        overrides = scenario_overrides(seed, layout, appearance)
         if from_geojson is not None:
             if layout is not None:
                 raise ConfigError("--layout and --from-geojson exclude each other")
