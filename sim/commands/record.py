@@ -1,17 +1,5 @@
-"""``spr record``: a sim patrol written to a ROS log, for the replay backend (DESIGN.md §7).
-
-The patrol runs exactly as in ``spr run`` (:func:`sim.runs.patrol.simulate`); every :class:`SensorFrame` the stack
-received is written with :class:`robot.logwriter.LogWriter`. Beside the log go
-
-* ``<log>.robot.toml`` — a ``robot.toml`` (:mod:`robot.runner`) with the scenario's robot and stack
-  config, origin, route and start pose, so that
-  ``spr robot run --config <log>.robot.toml --backend replay --log <log>`` replays the run through the
-  same stack;
-* ``<log>.map.geojson`` — the map the sim run produced, to compare the replayed map with.
-
-(``<log>`` without a ``.bag`` suffix.) Commands the stack sends on replay go nowhere: the log sets the
-motion, so with deterministic perception and mapping the replayed map equals the recorded one.
-"""
+"""``spr record``: a sim patrol written to a ROS log, for the replay backend; the log and the files beside
+it are described in :mod:`sim.runs.record`."""
 
 from __future__ import annotations
 
