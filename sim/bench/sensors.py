@@ -37,7 +37,9 @@ def sensor_rig_xml(
     ``extra_xml`` is inserted inside the chassis body.
     """
     g = cfg.geometry
-    parts = [f'<body name="spr/chassis" pos="{_f([x, y, 0.0])}" quat="{_f(mujoco_quat(rot_rpy(0, 0, yaw)))}">']
+    parts = [
+        f'<body name="spr/chassis" pos="{_f([x, y, 0.0])}" quat="{_f(mujoco_quat(rot_rpy(0, 0, yaw)))}">'
+    ]
     hx = 0.5 * g.body_length
     parts.append(
         f'<geom name="spr/body" type="box" pos="{_f([hx - g.rear_overhang, 0, 0.5])}" size="{_f([hx, 0.5 * g.body_width, 0.25])}" '

@@ -195,7 +195,8 @@ class CameraSensor:
         )
         if np.abs(pos - model.cam_pos[self.cam_id]).max() > 1e-6 or same_q > 1e-6:
             warnings.warn(
-                f"camera {self.camera_name}: model pose differs from the configured mount {self.mount}", stacklevel=2
+                f"camera {self.camera_name}: model pose differs from the configured mount {self.mount}",
+                stacklevel=2,
             )
 
     # ------------------------------------------------------------------ rendering
