@@ -1,20 +1,21 @@
-"""Multi-patrol inspection (Wanayuth et al.; DESIGN.md §10 last item): align, match, compare, history.
+"""Multi-patrol inspection (Wanayuth et al.), the building blocks: align, match, compare, history.
 
-Pure functions on maps and point clouds of several patrols of one lot:
+Pure functions on maps and point clouds of several patrols of one lot (:mod:`mapping.history` runs
+them in order):
 
 1. :func:`align_maps` — the line-marking map of patrol t(i+1) onto that of t(i): points sampled every
    ``step`` along the mapped segments, point-to-line ICP (each source point to the nearest target
    point's segment line, linearised least squares, trimmed correspondences, shrinking gate), started
    from a few headings about the map centroid; the result is a :class:`Pose2` (target ← source) and
    the RMS point-to-line residual [m] over the inliers.
-2. :func:`match_spots` — spot polygons of two patrols, one-to-one by IoU after alignment.
+2. :func:`match_spots` — spot polygons one-to-one by IoU (after alignment, or against ground truth).
 3. :func:`compare_vehicles` — the paper's test: mean nearest-point distance between the vehicle points
-   seen in the two patrols (from the lesser view into the fuller one, 3D when heights are given); same vehicle below ``threshold``
-   (0.1 m); plus a size check on the points' extent along/across the stall and their height, so that a
-   vehicle of another size is "different" whatever the distance, and a position check on the points'
-   bounds across the stall (a same-model re-park sideways barely changes the nearest-point distance of
-   the one face a side-looking laser sees). Too few points on either side gives
-   ``unknown`` — the data cannot tell.
+   seen in the two patrols (from the lesser view into the fuller one, 3D when heights are given); same
+   vehicle below ``threshold`` (0.1 m); plus a size check on the points' extent along/across the stall
+   and their height, so that a vehicle of another size is "different" whatever the distance, and a
+   position check on the points' bounds across the stall (a same-model re-park sideways barely changes
+   the nearest-point distance of the one face a side-looking laser sees). Too few points on either
+   side gives ``unknown`` — the data cannot tell.
 4. :func:`spot_histories` — per spot and patrol ``empty`` / ``occupied`` / ``continuing`` from the
    per-patrol occupancy and the comparisons; :func:`long_term` flags vehicles continuing too long.
 """
@@ -203,29 +204,36 @@ def transform_xy(pose: Pose2, pts: np.ndarray) -> np.ndarray:
 def match_spots(
     reference: Sequence[np.ndarray],
     polygons: Sequence[np.ndarray],
-    pose: Pose2 | None = None,
     min_iou: float = 0.5,
+    pose: Pose2 | None = None,
 ) -> list[tuple[int, int, float]]:
-    """One-to-one (i_reference, j_polygon, IoU) pairs, highest IoU first; ``polygons`` moved by ``pose``."""
+    """One-to-one greedy matching of spot polygons (K,2) [m], highest IoU first, pairs with IoU >=
+    ``min_iou``: sorted (i_reference, j_polygon, IoU); ``polygons`` moved by ``pose`` first (a patrol's
+    spots into the reference patrol's frame). Detected against ground-truth spots in scoring, and
+    one patrol's spots against the reference spots in the multi-patrol inspection."""
+    from shapely import STRtree
     from shapely.geometry import Polygon
 
-    ref = [Polygon(p) for p in reference]
-    mov = [Polygon(transform_xy(pose, p) if pose is not None else p) for p in polygons]
+    ref = [Polygon(np.asarray(p, float)) for p in reference]
+    mov = [Polygon(transform_xy(pose, p) if pose is not None else np.asarray(p, float)) for p in polygons]
+    if not ref or not mov:
+        return []
+    tree = STRtree(mov)
     cands = []
     for i, a in enumerate(ref):
-        for j, b in enumerate(mov):
-            if not a.intersects(b):
-                continue
-            iou = a.intersection(b).area / max(a.union(b).area, 1e-9)
+        for j in map(int, tree.query(a)):
+            inter = a.intersection(mov[j]).area
+            union = a.area + mov[j].area - inter
+            iou = inter / union if union > 0 else 0.0
             if iou >= min_iou:
-                cands.append((iou, i, j))
+                cands.append((-iou, i, j))
     used_i, used_j, out = set(), set(), []
-    for iou, i, j in sorted(cands, reverse=True):
+    for neg, i, j in sorted(cands):
         if i in used_i or j in used_j:
             continue
         used_i.add(i)
         used_j.add(j)
-        out.append((i, j, float(iou)))
+        out.append((i, j, -neg))
     return sorted(out)
 
 

@@ -29,8 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from shapely import STRtree
-from shapely.geometry import Polygon
+
+from mapping.patrols import match_spots
 
 MARKING_OFFSET = 0.15  # [m]
 MARKING_ANGLE_DEG = 5.0  # [deg]
@@ -189,34 +189,6 @@ class ScoredSpot:
     polygon: np.ndarray
     type: str
     occupied: bool | None = None
-
-
-def match_spots(
-    gt_polys: Sequence, det_polys: Sequence, min_iou: float = SPOT_MIN_IOU
-) -> list[tuple[int, int, float]]:
-    """One-to-one greedy matching, highest IoU first, pairs with IoU >= ``min_iou``: (gt, det, IoU)."""
-    g = [Polygon(np.asarray(p, float)) for p in gt_polys]
-    d = [Polygon(np.asarray(p, float)) for p in det_polys]
-    if not g or not d:
-        return []
-    tree = STRtree(d)
-    cands = []
-    for i, gi in enumerate(g):
-        for j in tree.query(gi):
-            j = int(j)
-            inter = gi.intersection(d[j]).area
-            union = gi.area + d[j].area - inter
-            iou = inter / union if union > 0 else 0.0
-            if iou >= min_iou:
-                cands.append((-iou, i, j))
-    used_g, used_d, out = set(), set(), []
-    for neg, i, j in sorted(cands):
-        if i in used_g or j in used_d:
-            continue
-        used_g.add(i)
-        used_d.add(j)
-        out.append((i, j, -neg))
-    return sorted(out)
 
 
 def _prf(tp: int, fp: int, fn: int) -> dict:

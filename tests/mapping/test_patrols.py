@@ -75,8 +75,8 @@ def test_match_spots_after_alignment():
     ref = [sq(2.7 * i, 0) for i in range(4)]
     pose = Pose2(1.0, 0.2, 0.0)
     new = [transform_xy(pose.inverse(), p) for p in ref[::-1]]
-    assert match_spots(ref, new, None) == [] or len(match_spots(ref, new, None)) < 4
-    pairs = match_spots(ref, new, pose)
+    assert match_spots(ref, new) == []  # unaligned (1 m off), no pair reaches IoU 0.5
+    pairs = match_spots(ref, new, pose=pose)
     assert [(i, j) for i, j, _ in pairs] == [(0, 3), (1, 2), (2, 1), (3, 0)]
     assert all(iou > 0.99 for *_, iou in pairs)
 
