@@ -74,6 +74,11 @@ class LaserScan:
     mount: Mount
     intensities: np.ndarray | None = None
 
+    def __post_init__(self) -> None:
+        # float32, as sensor_msgs/LaserScan carries them: a scan written to a log replays bit for bit
+        for name in ("angle_min", "angle_increment", "range_min", "range_max"):
+            object.__setattr__(self, name, float(np.float32(getattr(self, name))))
+
     @property
     def angles(self) -> np.ndarray:
         return self.angle_min + self.angle_increment * np.arange(len(self.ranges))

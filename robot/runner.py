@@ -202,10 +202,11 @@ def run_stack(
     duration: float = 0.0,
     frame_hook: Callable[[SensorFrame], None] | None = None,
     progress: Callable[[float], None] | None = None,
+    after_step: Callable[[SensorFrame, Any], None] | None = None,
 ) -> LoopResult:
     """read → step → send → sleep until the next tick, until the patrol is done, the log ends
-    (``robot.finished``) or ``duration`` [s] (0 = no limit) has passed. A KeyboardInterrupt stops the
-    loop after sending a stop command."""
+    (``robot.finished``) or ``duration`` [s] (0 = no limit) has passed; ``after_step(frame, stack)``
+    runs after each tick. A KeyboardInterrupt stops the loop after sending a stop command."""
     from robot.hal import ActuatorCommand
 
     t0 = t = robot.clock()
@@ -220,12 +221,15 @@ def run_stack(
             frame = robot.read()
             if frame_hook is not None:
                 frame_hook(frame)
-            robot.send(stack.step(frame))
+            cmd = stack.step(frame)
+            if after_step is not None:
+                after_step(frame, stack)
+            robot.send(cmd)
             ticks += 1
             if getattr(robot, "finished", False):
                 why = "log end"
                 break
-            t += dt
+            t = t0 + ticks * dt  # not a running sum, which drifts off the tick grid
             robot.sleep_until(t)
             if progress is not None and t >= next_progress:
                 progress(t - t0)

@@ -104,7 +104,8 @@ def simulate(
     truth: list[tuple[float, float, float, float, float]] = []
     wall0 = time.perf_counter()
     physics = 0.0
-    t = robot.clock()
+    t0 = t = robot.clock()
+    ticks = 0
     next_truth = t
     next_progress = t
     try:
@@ -116,7 +117,8 @@ def simulate(
             if after_step is not None:
                 after_step(frame, stack)
             robot.send(cmd)
-            t += CONTROL_DT
+            ticks += 1
+            t = t0 + ticks * CONTROL_DT  # not a running sum: that drifts off the physics-step grid
             p0 = time.perf_counter()
             robot.sleep_until(t)
             physics += time.perf_counter() - p0
