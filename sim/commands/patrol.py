@@ -1,4 +1,6 @@
-"""``spr patrol``: every patrol of a scenario's timeline, then the multi-patrol inspection (issue 7)."""
+"""``spr patrol``: every patrol of a scenario's timeline, then the multi-patrol inspection, scored against
+the timeline (:func:`sim.runs.patrols.run_patrols`); ``--record`` also writes each patrol as a log that
+``spr robot patrol`` replays into the same history."""
 
 from __future__ import annotations
 
@@ -26,10 +28,15 @@ def register(cli) -> None:
             "--reinspect",
             help="redo the inspection of this spr patrol output (no simulation; SCENARIO ignored)",
         ),
+        record: Path | None = typer.Option(
+            None,
+            "--record",
+            help="also write each patrol's sensor frames to DIR/patrol_<k> (MCAP) + patrol_<k>.robot.toml",
+        ),
     ) -> None:
-        """Run all patrols (each its own map, the lot's vehicles and sun at that time), align the maps, compare
-        vehicles; write occupancy.csv, map.geojson (spot history), violations.csv, metrics.json, occupancy.png,
-        report.md and patrol_<k>/ maps."""
+        """Run all patrols (each its own map, the lot's vehicles and sun at that time), align the maps,
+        compare vehicles; write occupancy.csv, map.geojson (spot history), violations.csv, metrics.json,
+        occupancy.png, report.md and patrol_<k>/ maps."""
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -44,6 +51,8 @@ def register(cli) -> None:
         check_output_dir(out)
         console = Console(stderr=True)
         if reinspect is not None:
+            if record is not None:
+                raise ConfigError("--record: a reinspection runs no patrol, so there is nothing to record")
             ins, metrics, files = redo(reinspect, out, occupancy_source)
             _summary(console, out, occupancy_source, ins, metrics, files)
             return
@@ -68,9 +77,15 @@ def register(cli) -> None:
         ) as bar:
             task = bar.add_task("patrols", total=1.0, t=0.0, k=0)
             res = run_patrols(
-                sc, out, occupancy_source, progress=lambda f, k, t: bar.update(task, completed=f, k=k, t=t)
+                sc,
+                out,
+                occupancy_source,
+                progress=lambda f, k, t: bar.update(task, completed=f, k=k, t=t),
+                record=record,
             )
         _summary(console, out, occupancy_source, res.inspection, res.metrics, res.files)
+        if record is not None:
+            console.print(f"logs of the patrols in {record}/ (replay: see patrol_0.robot.toml)")
 
 
 def _summary(console, out, source, ins, metrics, files) -> None:

@@ -32,6 +32,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
+from mapping.history import HistoryConfig
 from robot.config import ConfigError, Strict
 from sim.world.lot import (
     VEHICLE_SIZES,
@@ -89,13 +90,20 @@ class TimelineSettings(Strict):
     )
     events: tuple[VehicleEvent, ...] = ()
     long_term_patrols: int = Field(
-        3, ge=1, description="flag a vehicle seen continuing in this many patrols in a row"
+        HistoryConfig.long_term_patrols,
+        ge=1,
+        description="flag a vehicle seen continuing in this many patrols in a row",
     )
     long_term_s: float | None = Field(
-        None, gt=0.0, description="[s] or parked longer than this (None: patrol count only)"
+        HistoryConfig.long_term_s,
+        gt=0.0,
+        description="[s] or parked longer than this (None: patrol count only)",
     )
     same_vehicle_m: float = Field(
-        0.1, gt=0.0, le=1.0, description="[m] mean nearest-point distance: same vehicle below"
+        HistoryConfig.same_vehicle_m,
+        gt=0.0,
+        le=1.0,
+        description="[m] mean nearest-point distance: same vehicle below",
     )
 
 

@@ -1,87 +1,8 @@
-"""sim.runs.patrols.inspect on synthetic patrol data: maps in shifted frames, arrivals, departures, swaps."""
+"""spr patrol's outputs: the history files with ground truth, and the inspection redone from them."""
 
 import numpy as np
 
-from mapping.laser_inspection import LrfInspector
-from mapping.patrols import segment_array, transform_xy
-from mapping.spots import Spot
-from perception.geometry import Pose2
-from perception.types import Footprint, LineSegment
-from sim.runs.patrols import PatrolData, inspect, state_table
-from sim.world.timeline import TimelineSettings
-from tests.mapping.test_patrols import lot_segments, lrf_points
-
-
-def stall(i: int) -> np.ndarray:
-    x = 2.7 * i
-    return np.array([[x, 0.0], [x + 2.7, 0.0], [x + 2.7, 5.5], [x, 5.5]])
-
-
-def synthetic_patrols(rng):
-    """Three patrols of four stalls in shifted map frames: PatrolData, the true states per stall."""
-
-    # vehicle boxes in the lot frame (x0, x1, y0, y1, h), per stall index; sedan2 = same model 0.25 m deeper
-    def sedan(i, dy=0.0):
-        return (2.7 * i + 0.44, 2.7 * i + 2.26, 0.3 + dy, 5.0 + dy, 1.45)
-
-    def suv(i):
-        return (2.7 * i + 0.39, 2.7 * i + 2.31, 0.12, 4.87, 1.75)
-
-    plan = [
-        {0: sedan(0), 2: suv(2), 3: sedan(3)},
-        {0: sedan(0), 1: suv(1), 3: sedan(3, 0.25)},
-        {0: suv(0), 1: suv(1), 2: sedan(2), 3: sedan(3, 0.25)},
-    ]
-    truth = [
-        ["occupied", "continuing", "occupied"],
-        ["empty", "occupied", "continuing"],
-        ["occupied", "empty", "occupied"],
-        ["occupied", "occupied", "continuing"],
-    ]
-    segs = lot_segments()
-    data = []
-    for k, boxes in enumerate(plan):
-        frame = Pose2(0.0, 0.0, 0.0) if k == 0 else Pose2(*rng.normal(0, [0.25, 0.25, 0.02]))
-        to_map = frame.inverse()  # lot frame → this patrol's map frame
-        msegs = [
-            LineSegment(*map(tuple, to_map.transform_points(np.array(ab)))) for ab in segment_array(segs)
-        ]
-        spots = [
-            Spot(transform_xy(to_map, stall(i)), "perpendicular", transform_xy(to_map, stall(i)[:2]), 0.9)
-            for i in range(4)
-        ]
-        pts, vehicles = [], []
-        for _i, b in boxes.items():
-            pts.append(transform_xy(to_map, lrf_points(b, rng.uniform(0, 0.025), rng, dx=0.05)))
-            c = to_map.transform_points(np.array([[(b[0] + b[1]) / 2, (b[2] + b[3]) / 2]]))[0]
-            vehicles.append(Footprint(tuple(c), b[3] - b[2], b[1] - b[0], np.pi / 2 + to_map.yaw))
-        data.append(
-            PatrolData(tuple(msegs), tuple(spots[::-1]), tuple(vehicles), np.vstack(pts), LrfInspector())
-        )
-    return data, truth
-
-
-def test_inspect_reproduces_states_across_shifted_maps():
-    data, truth = synthetic_patrols(np.random.default_rng(0))
-    ins = inspect(data, [0.0, 3600.0, 7200.0], "camera", 0.2, TimelineSettings(long_term_patrols=3))
-    assert len(ins.ref_polygons) == 4  # every later spot matched a reference spot
-    order = [
-        int(np.argmin([np.linalg.norm(p.mean(axis=0) - stall(i).mean(axis=0)) for p in ins.ref_polygons]))
-        for i in range(4)
-    ]
-    assert [ins.states[order[i]] for i in range(4)] == truth
-    assert all(a.ok and a.residual < 0.02 for a in ins.alignments[1:])
-    assert ins.violations == []  # nobody stays three patrols
-    table = state_table(ins, None or _Timeline3(), {})
-    assert table.count("↓") == 3 and table.count("■") == 2
-
-
-class _Timeline3:
-    class _P:
-        def __init__(self, t):
-            self.time_s = t
-
-    patrols = [_P(0.0), _P(3600.0), _P(7200.0)]
+from tests.mapping.test_history import synthetic_patrols
 
 
 def test_outputs_and_reinspection_round_trip(tmp_path):
@@ -139,6 +60,7 @@ def test_outputs_and_reinspection_round_trip(tmp_path):
     assert sorted(map(tuple, hist)) == sorted(map(tuple, truth))
     report = (tmp_path / "a" / "report.md").read_text()
     assert "↓" in report and "■" in report and "●" in report
+    assert metrics["inspection"]["spots"] == 4
     ins2, metrics2, _ = reinspect(tmp_path / "a", tmp_path / "b", "camera")
     assert ins2.states == ins.states
     assert metrics2["history"]["states"] == metrics["history"]["states"]
