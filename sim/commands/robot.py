@@ -1,10 +1,16 @@
-"""``spr robot run``: the stack of ``spr run`` on the real robot or on a recorded log (DESIGN.md §7, §13).
+"""``spr robot run`` and ``spr robot patrol``: the stack of ``spr run`` on the real robot or on logs.
 
-The same :class:`robot.stack.Stack`, built from ``robot.toml`` (:mod:`robot.runner`), runs on the
-``real`` backend (:class:`robot.real.RealRobot`, the drivers) or the ``replay`` backend
-(:class:`robot.replay.ReplayRobot`); nothing else changes. Only robot-side modules are imported (no
-MuJoCo). ``--record`` writes every frame the stack received to a log; at the end ``map.geojson`` and
-``run.json`` (ticks, why it stopped, faults) are written into ``--out``.
+``spr robot run``: the same :class:`robot.stack.Stack`, built from ``robot.toml`` (:mod:`robot.runner`),
+runs on the ``real`` backend (:class:`robot.real.RealRobot`, the drivers) or the ``replay`` backend
+(:class:`robot.replay.ReplayRobot`); nothing else changes. ``--record`` writes every frame the stack
+received to a log; at the end ``map.geojson`` and ``run.json`` (ticks, why it stopped, faults) are
+written into ``--out``.
+
+``spr robot patrol``: the logs of repeated patrols of one lot, each replayed through that stack, then
+the multi-patrol inspection: ``occupancy.csv``, ``violations.csv``, ``map.geojson`` with each spot's
+``history``, ``occupancy.png``, ``report.md`` and ``summary.json`` (:func:`sim.runs.robot.run_patrol_logs`).
+
+Only robot-side modules are imported (no MuJoCo).
 """
 
 from __future__ import annotations
@@ -70,4 +76,53 @@ def register(cli) -> None:
         typer.echo(
             f"spr robot run: {r['ticks']} ticks, {r['time_s']:.1f} s, stopped: {r['stopped_by']}; "
             f"{r['spots']} spots, {r['segments']} markings, {len(r['faults'])} faults -> {out}"
+        )
+
+    @cli.robot.command("patrol")
+    def patrol(
+        config: Path = typer.Option(..., "--config", help="robot.toml: robot, stack, route, origin, start"),
+        logs: list[Path] = typer.Option(
+            ..., "--log", help="one patrol's log (rosbag1 .bag, rosbag2 folder / MCAP); repeat, in order"
+        ),
+        out: Path = typer.Option(Path("out/robot-patrol"), "--out", help="output folder"),
+        times: list[str] | None = typer.Option(
+            None, "--time", help="HH:MM of each patrol, one per --log (default: each log's first time stamp)"
+        ),
+        long_term_patrols: int | None = typer.Option(
+            None, "--long-term-patrols", help="long-term parking: seen this many patrols in a row (default 3)"
+        ),
+        long_term_h: float | None = typer.Option(
+            None, "--long-term-h", help="[h] or parked longer than this (default: the patrol count only)"
+        ),
+        same_vehicle_m: float | None = typer.Option(
+            None,
+            "--same-vehicle-m",
+            help="[m] mean nearest-point distance below which two views are the same vehicle (default 0.1)",
+        ),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
+    ) -> None:
+        """Replay the logs of repeated patrols of one lot and write the per-spot history (empty / occupied /
+        continuing), long-term parking and a report, as spr patrol does in the twin."""
+        from sim.runs.robot import run_patrol_logs
+
+        def progress(k, t):
+            typer.echo(f"\r patrol {k + 1}/{len(logs)}  t = {t:7.1f} s", nl=False, err=True)
+
+        res = run_patrol_logs(
+            config,
+            logs,
+            out,
+            times or None,
+            long_term_patrols,
+            long_term_h,
+            same_vehicle_m,
+            progress=None if quiet else progress,
+        )
+        if not quiet:
+            typer.echo("", err=True)
+        per = res.summary["inspection"]["per_patrol"]
+        occupied = "/".join(str(p["occupied"] + p["continuing"]) for p in per)
+        typer.echo(
+            f"spr robot patrol: {len(logs)} patrols, {len(res.inspection.ref_polygons)} spots, "
+            f"occupied per patrol {occupied}, {len(res.inspection.violations)} long-term -> {out}"
         )

@@ -316,8 +316,8 @@ def test_robot_run_does_not_need_mujoco(recorded, tmp_path):
         "import sys\n"
         "from pathlib import Path\n"
         "from sim.runs.robot import run_robot\n"
-        f"r = run_robot(Path({str(d / 'log.robot.toml')!r}), 'replay', Path({str(d / 'log')!r}), None, 'mcap',\n"
-        f"              Path({str(tmp_path / 'out')!r}), 0.5)\n"
+        f"r = run_robot(Path({str(d / 'log.robot.toml')!r}), 'replay', Path({str(d / 'log')!r}),\n"
+        f"              None, 'mcap', Path({str(tmp_path / 'out')!r}), 0.5)\n"
         "assert r['ticks'] > 100, r\n"
         "print('mujoco' in sys.modules)\n"
     )
@@ -330,3 +330,205 @@ def test_robot_run_does_not_need_mujoco(recorded, tmp_path):
     )
     assert res.returncode == 0, res.stderr[-2000:]
     assert res.stdout.strip().splitlines()[-1] == "False"
+
+
+# ------------------------------------------------------------------------------------------ repeated patrols
+PATROLS = """
+name = "patrols-row"
+seed = 1
+duration_s = 24.0  # row A seen from the south aisle; past 23 s, where a summed tick clock once slipped
+
+[lot]
+layout = "perpendicular"
+rows = 1
+spots_per_row = 4
+occupied = ["A01", "A02", "A04"]
+buildings = 1
+end_aisle_width = 7.5
+
+[patrol]
+patrols = 4
+interval_s = 3600.0
+
+[timeline]
+start_time = "08:00"
+random = false
+long_term_patrols = 3
+
+[[timeline.events]]
+patrol = 1
+spot = "A01"
+action = "leave"
+
+[[timeline.events]]
+patrol = 1
+spot = "A03"
+action = "arrive"
+size_class = "suv"
+
+[[timeline.events]]
+patrol = 2
+spot = "A02"
+action = "replace"
+same_model = true
+
+[[timeline.events]]
+patrol = 2
+spot = "A04"
+action = "replace"
+size_class = "pickup"
+
+[[timeline.events]]
+patrol = 3
+spot = "A01"
+action = "arrive"
+"""
+TIMES = ("08:00", "09:00", "10:00", "11:00")
+
+
+def _robot_patrol(config, logs, out, *extra):
+    args = ["robot", "patrol", "--config", config, "--out", out, "--quiet", *extra]
+    for log in logs:
+        args += ["--log", log]
+    return _invoke(*args)
+
+
+@pytest.fixture(scope="module")
+def patrols(tmp_path_factory):
+    """Four twin patrols of a timeline (laser inspection mode: no rendering), each recorded to a log by
+    ``spr patrol --record``; then ``spr robot patrol`` on the four logs."""
+    from sim.runs.patrols import run_patrols
+    from sim.scenario import load_scenario
+
+    d = tmp_path_factory.mktemp("patrols")
+    (d / "row.toml").write_text(PATROLS)
+    twin = run_patrols(load_scenario(d / "row.toml"), d / "twin", "lrf", record=d / "logs")
+    logs = [d / "logs" / f"patrol_{k}" for k in range(4)]
+    times = [a for t in TIMES for a in ("--time", t)]
+    res = _robot_patrol(d / "logs" / "patrol_0.robot.toml", logs, d / "robot", *times)
+    assert res.exit_code == 0, res.output
+    return d, twin, logs
+
+
+def _csv(path: Path) -> list[list[str]]:
+    import csv
+
+    return list(csv.reader(path.read_text().splitlines()))
+
+
+def test_four_replayed_patrols_give_the_twins_history(patrols):
+    d, twin, logs = patrols
+    truth = twin.timeline.states()
+    # the twin's own history is worth comparing: every state, a same-model re-park, a long stay
+    assert {s for row in twin.inspection.states for s in row} == {"empty", "occupied", "continuing"}
+    assert truth["A02"] == ["occupied", "continuing", "occupied", "continuing"]
+    assert len(twin.inspection.violations) >= 1
+    # each replayed patrol mapped what its twin run mapped (the log feeds the stack tick for tick)
+    from robot.runner import load_run_config
+
+    cfg = load_run_config(d / "logs" / "patrol_0.robot.toml")
+    proj = LocalProjection(cfg.origin.lat, cfg.origin.lon)
+    for k, log in enumerate(logs):
+        marks_sim, spots_sim = _map(Path(f"{log}.map.geojson"), proj)
+        marks_rep, spots_rep = _map(d / "robot" / f"patrol_{k}" / "map.geojson", proj)
+        assert len(marks_rep) == len(marks_sim) >= 4 and len(spots_rep) == len(spots_sim) >= 1
+        for a, b in zip(marks_sim, marks_rep):
+            assert np.abs(a - b).max() < 1e-6
+        for (ta, oa, pa), (tb, ob, pb) in zip(spots_sim, spots_rep):
+            assert ta == tb and oa == ob and np.abs(pa - pb).max() < 1e-6
+    # the history: the same state per spot and patrol, the same long-term parking
+    twin_rows = _csv(d / "twin" / "occupancy.csv")
+    robot_rows = _csv(d / "robot" / "occupancy.csv")
+    assert twin_rows[0][:3] == ["spot", "gt_spot", "type"] and robot_rows[0][:2] == ["spot", "type"]
+    assert [r[:1] + r[2:] for r in twin_rows] == robot_rows  # all but the ground-truth column
+    assert [r[:1] + r[2:] for r in _csv(d / "twin" / "violations.csv")] == _csv(
+        d / "robot" / "violations.csv"
+    )
+    summary = json.loads((d / "robot" / "summary.json").read_text())
+    twin_metrics = json.loads((d / "twin" / "metrics.json").read_text())
+    assert summary["inspection"] == twin_metrics["inspection"]
+    assert (
+        summary["occupancy_source"] == "lrf"
+        and [p["stopped_by"] for p in summary["patrols"]] == ["log end"] * 4
+    )
+    hist = {
+        f["id"]: f["properties"]["history"]
+        for f in json.loads((d / "robot" / "map.geojson").read_text())["features"]
+        if f["properties"]["kind"] == "spot"
+    }
+    assert hist == {f"s{s}": row for s, row in enumerate(twin.inspection.states)}
+    report = (d / "robot" / "report.md").read_text()
+    assert "↓" in report and "## Long-term parking" in report and "ground-truth" not in report
+
+
+def test_robot_patrol_refuses_bad_input_before_replaying(patrols, tmp_path):
+    d, _, logs = patrols
+    config = d / "logs" / "patrol_0.robot.toml"
+    out = tmp_path / "out"
+
+    def refused(*args, logs=logs, match):
+        res = _robot_patrol(config, logs, out, *args)
+        assert isinstance(res.exception, ConfigError), res.output
+        assert match in str(res.exception) and "\n" not in str(res.exception), str(res.exception)
+        assert not out.exists()  # nothing written
+
+    refused(logs=logs[:1], match="at least 2 logs")
+    refused(logs=[logs[0], tmp_path / "nolog"], match="nolog: no such file")
+    # the twin's logs all start at t = 0: without --time they are not in patrol order
+    refused(match="is not after patrol 0")
+    refused("--time", "08:00", "--time", "09:00", match="2 times for 4 logs")
+    refused(*[a for t in ("08:00", "10:00", "09:00", "11:00") for a in ("--time", t)], match="patrol 2")
+    refused("--time", "8h", *[a for t in TIMES[1:] for a in ("--time", t)], match="--time: '8h'")
+    refused(
+        "--long-term-patrols", "0", *[a for t in TIMES for a in ("--time", t)], match="--long-term-patrols"
+    )
+    # a log recorded with another stack than --config's
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "patrol_1").symlink_to(logs[1], target_is_directory=True)
+    text = Path(f"{logs[1]}.robot.toml").read_text()
+    assert "occupancy_overlap = 0.2\n" in text
+    (other / "patrol_1.robot.toml").write_text(
+        text.replace("occupancy_overlap = 0.2\n", "occupancy_overlap = 0.3\n")
+    )
+    refused(logs=[logs[0], other / "patrol_1"], match="stack.mapping.occupancy_overlap")
+
+
+def test_robot_patrol_errors_are_one_line_with_exit_status_2(patrols, tmp_path):
+    import subprocess
+    import sys
+
+    d, _, logs = patrols
+    res = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sim.cli",
+            "robot",
+            "patrol",
+            "--config",
+            str(d / "logs" / "patrol_0.robot.toml"),
+        ]
+        + ["--log", str(logs[0]), "--out", str(tmp_path / "out")],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parents[3],
+        timeout=300,
+    )
+    assert res.returncode == 2
+    assert res.stderr.strip() == "spr: error: --log: repeated patrols need at least 2 logs, got 1"
+    assert not (tmp_path / "out").exists()
+
+
+def test_patrol_times_from_the_logs_or_given():
+    from sim.runs.robot import _schedule
+
+    logs = [Path("a"), Path("b")]
+    unix = _schedule([1_766_390_400.0, 1_766_394_000.5], None, logs)  # 2025-12-22 08:00 and 09:00 UTC
+    assert unix.labels == ("2025-12-22 08:00:00", "2025-12-22 09:00:00") and not unix.time_of_day
+    boot = _schedule([120.0, 3720.0], None, logs)  # a robot's clock since boot
+    assert boot.labels == ("120 s", "3720 s") and boot.times_s == (120.0, 3720.0)
+    given = _schedule([0.0, 0.0], ["08:00", "09:30"], logs)
+    assert given.times_s == (28800.0, 34200.0) and given.labels == ("08:00", "09:30") and given.time_of_day
+    with pytest.raises(ConfigError, match="give the logs in patrol order, or their times with --time"):
+        _schedule([3720.0, 120.0], None, logs)
