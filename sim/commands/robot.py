@@ -89,15 +89,15 @@ def register(cli) -> None:
             None, "--time", help="HH:MM of each patrol, one per --log (default: each log's first time stamp)"
         ),
         long_term_patrols: int | None = typer.Option(
-            None, "--long-term-patrols", help="long-term parking: seen this many patrols in a row (default 3)"
+            None, "--long-term-patrols", help="long-term parking: a vehicle seen this many patrols in a row"
         ),
         long_term_h: float | None = typer.Option(
-            None, "--long-term-h", help="[h] or parked longer than this (default: the patrol count only)"
+            None, "--long-term-h", help="long-term parking also: parked longer than this many hours"
         ),
         same_vehicle_m: float | None = typer.Option(
             None,
             "--same-vehicle-m",
-            help="[m] mean nearest-point distance below which two views are the same vehicle (default 0.1)",
+            help="metres of mean nearest-point distance below which two views are the same vehicle",
         ),
         quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
     ) -> None:
