@@ -1,1 +1,2 @@
-"""mapping: state estimation, line-marking map, spots, occupancy, geo-referencing (DESIGN.md §10). Pure library."""
+"""mapping: state estimation, line-marking map, spots, occupancy, multi-patrol inspection, geo-referencing.
+A pure library (docs/architecture.md, Rules)."""

@@ -1,4 +1,4 @@
-"""Dead-reckoning EKF on the rear-axle bicycle model, with gated GNSS fixes (DESIGN.md §10).
+"""Dead-reckoning EKF on the rear-axle bicycle model, with gated GNSS fixes.
 
 State vector (5,):  ``[x [m], y [m], yaw [rad], v [m/s], b [rad/s]]`` in the local ENU ``map``/``odom`` frame
 (x east, y north, yaw counter-clockwise from east); ``(x, y, yaw)`` is the pose of ``base_link`` (the

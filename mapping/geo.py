@@ -1,4 +1,4 @@
-"""Geo-referencing: local ENU metres <-> WGS84 lon/lat (DESIGN.md §3, §11).
+"""Geo-referencing: local ENU metres <-> WGS84 lon/lat (docs/architecture.md, Frames).
 
 Local metres relate to lon/lat by the azimuthal equidistant projection centred at the scenario's
 origin (``+proj=aeqd +lat_0=<lat> +lon_0=<lon> +datum=WGS84 +units=m``), x east, y north.

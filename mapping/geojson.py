@@ -1,4 +1,5 @@
-"""The shared GeoJSON schema of ``map.geojson`` and ``groundtruth.geojson`` (DESIGN.md §11), pure helpers.
+"""The shared GeoJSON schema of ``map.geojson`` and ``groundtruth.geojson``, pure helpers
+(docs/architecture.md, Outputs).
 
 A ``FeatureCollection`` in WGS84 lon/lat (RFC 7946) with the foreign member ``"origin": {"lat", "lon"}``;
 local metres (x east, y north) relate to lon/lat through :class:`mapping.geo.LocalProjection` centred

@@ -1,4 +1,4 @@
-"""Laser inspection (Wanayuth et al.): the vertical LRF's returns accumulated in ``map`` (issue 7).
+"""Laser inspection (Wanayuth et al.): the vertical LRF's returns accumulated in ``map``.
 
 Each LRF scan is split by height (:func:`perception.guidelines.split_scan`: ground below
 ``height_threshold``, objects above) and moved into ``map`` with the estimated pose. Object points are

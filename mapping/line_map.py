@@ -1,4 +1,4 @@
-"""Incremental line-marking map (DESIGN.md §10, thesis Chapter 5).
+"""Incremental line-marking map, after the SPR thesis (docs/architecture.md, Sources).
 
 Each segment perception reports in ``base_link`` is moved into ``map`` with the robot pose. An R-tree
 over the map segments' bounding boxes finds the few map segments near it; those that pass the angle,

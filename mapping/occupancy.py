@@ -1,4 +1,4 @@
-"""Vehicles from footprints accumulated over frames, and spot occupancy (DESIGN.md §10).
+"""Vehicles from footprints accumulated over frames, and spot occupancy.
 
 Footprints perception reports in ``base_link`` are moved into ``map`` with the robot pose and kept.
 ``VehicleTracker.vehicles()`` clusters their centres with DBSCAN (as the Remote Sens. 2021 paper

@@ -1,4 +1,5 @@
-"""Parking-spot detection from the mapped line geometry only (DESIGN.md §10, Remote Sens. 2021 types).
+"""Parking-spot detection from the mapped line geometry only (the parking types of
+Nebiker et al., Remote Sens. 2021).
 
 The detector is re-run from scratch on the whole line map each call, so it follows the map as it
 grows. The method, one step per function:

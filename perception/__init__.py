@@ -1,1 +1,2 @@
-"""perception: pure image/scan → metric-geometry stages (DESIGN.md §9). Imports neither sim, robot, MuJoCo nor rerun."""
+"""perception: pure image/scan → metric-geometry stages. Imports neither sim, robot, MuJoCo nor rerun
+(docs/architecture.md, Rules)."""

@@ -1,4 +1,4 @@
-"""Anonymisation of images before anything is written to disk (DESIGN.md §9.8): licence plates and faces.
+"""Anonymisation of images before anything is written to disk: licence plates and faces.
 
 * :class:`PlateDetector` — a classical detector for plates: bright, low-saturation, filled rectangles
   of a plate's aspect ratio with dark characters inside (white top-hat contrast, contour, rectangle

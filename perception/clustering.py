@@ -1,4 +1,4 @@
-"""Pose-based line clustering (DESIGN.md §9.6): group the PPHT fragments of one painted line by pose
+"""Pose-based line clustering: group the PPHT fragments of one painted line by pose
 similarity and fit one ``LineSegment`` per group, in ``base_link``.
 
 Pose-similarity metrics between two fragments a, b (each a pair of endpoints [m]):

@@ -1,4 +1,4 @@
-"""Laser guideline extraction from a vertical-plane LRF (Wanayuth, Ohya, Tsubouchi; DESIGN.md §9.7).
+"""Laser guideline extraction from a vertical-plane LRF (Wanayuth, Ohya, Tsubouchi).
 
 The LRF scans a plane perpendicular to the ground and to the driving direction (``base_link`` y–z
 plane). The method, one function per step:

@@ -1,4 +1,4 @@
-"""Line detection on the filtered BEV (DESIGN.md §9.5): OpenCV's progressive probabilistic Hough transform
+"""Line detection on the filtered BEV: OpenCV's progressive probabilistic Hough transform
 (PPHT, ``cv2.HoughLinesP``) with its parameters in metres, returning fragments in ``base_link``.
 
 A painted line several pixels wide gives several PPHT fragments (along its edges and centre, split at gaps);

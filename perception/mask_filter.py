@@ -1,4 +1,4 @@
-"""Mask filter on the metric BEV (DESIGN.md §9.4): keep thin, line-like paint; drop blobs, thick regions and
+"""Mask filter on the metric BEV: keep thin, line-like paint; drop blobs, thick regions and
 the unreliable far field.
 
 Steps, on a binary BEV mask with ``BevSpec`` geometry:

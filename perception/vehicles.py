@@ -1,4 +1,4 @@
-"""Vehicle detection → footprints (oriented boxes on the ground, DESIGN.md §9.2).
+"""Vehicle detection → footprints (oriented boxes on the ground).
 
 Two routes to the same :class:`perception.types.Footprint` in ``base_link``:
 

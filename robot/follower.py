@@ -1,5 +1,5 @@
 """Path following: a :class:`Path` with arc length and projection, a curvature-limited speed profile,
-pure pursuit and Stanley steering (DESIGN.md §8).
+pure pursuit and Stanley steering.
 
 All poses are of ``base_link`` (rear-axle centre) in ``map``; steering angles are bicycle angles [rad],
 left positive; cross-track error is signed, positive when the robot is LEFT of the path.

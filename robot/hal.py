@@ -1,4 +1,5 @@
-"""The hardware abstraction layer: typed messages and the one ``Robot`` interface (DESIGN.md §7).
+"""The hardware abstraction layer: typed messages and the one ``Robot`` interface (docs/architecture.md,
+One control tick).
 
 Three backends implement :class:`Robot`: ``sim`` (MuJoCo, in ``sim/backend.py``), ``replay`` (logs) and
 ``real`` (drivers). The stack never asks which one it has.

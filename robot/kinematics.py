@@ -1,4 +1,4 @@
-"""Kinematic bicycle model on the rear axle (DESIGN.md §4, §8).
+"""Kinematic bicycle model on the rear axle.
 
 The reference point is ``base_link``: the rear-axle centre on the ground, x forward, y left. The front
 (virtual, bicycle) wheel sits ``wheelbase`` ahead and is steered by ``steer`` [rad], left positive.

@@ -1,4 +1,4 @@
-"""Longitudinal limits of the rear-driven robot (DESIGN.md §4): how hard it can speed up and brake.
+"""Longitudinal limits of the rear-driven robot: how hard it can speed up and brake.
 
 The drive is on the rear axle only, so both limits come from the rear tyres and the drive motor:
 

@@ -1,4 +1,5 @@
-"""The low-level loops on top of the HAL (DESIGN.md §7, §8): set-points in, efforts out.
+"""The low-level loops on top of the HAL: set-points in, efforts out (docs/architecture.md,
+One control tick).
 
 * Speed loop (what the VESC would run): forward speed [m/s] measured from the drive encoder,
   v = rpm/60 · 2π / gear_ratio · tire_radius, PID → motor phase current [A] (``DriveMode.CURRENT``),

@@ -1,4 +1,4 @@
-"""Patrol driving: follow a route of waypoints for N repeated laps, report progress (DESIGN.md §8).
+"""Patrol driving: follow a route of waypoints for N repeated laps, report progress.
 
 The route (N,2) [m] in ``map`` (the lot's proposed route or a scenario's) is turned into one drivable
 path: corners filleted, the route closed back to its start when ``loop`` is set, and unrolled ``laps``

@@ -1,4 +1,4 @@
-"""A discrete PID loop as the motor controllers run it (DESIGN.md §8).
+"""A discrete PID loop as the motor controllers run it.
 
 Output = kp·e + I + kd·D + feedforward·setpoint, where e = setpoint − measurement [loop units],
 I is the integral term kept in *output* units (so changing ki does not make the output jump), and D is the

@@ -1,4 +1,4 @@
-"""The real backend: the SPR's devices behind :class:`robot.hal.Robot` (DESIGN.md §7).
+"""The real backend: the SPR's devices behind :class:`robot.hal.Robot`.
 
 :class:`RealRobot` composes the drivers of ``robot/drivers`` — each on a byte stream it opens from the
 port in :class:`RealConfig` (pyserial; ``tcp://host:port`` for Ethernet scanners) or is given already

@@ -1,4 +1,5 @@
-"""Visualisation sinks at the edge (DESIGN.md §2): a rerun recorder and a null object with the same methods.
+"""Visualisation sinks at the edge (docs/architecture.md, Rules): a rerun recorder and a null object with
+the same methods.
 
 The stack and the runners call these methods unconditionally; with :class:`NullRecorder` they cost
 nothing, so there is no ``if visualize:`` anywhere else. rerun is imported only by

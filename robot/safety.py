@@ -1,4 +1,4 @@
-"""The safety layer, the same on every backend (DESIGN.md §4 "safety", §8).
+"""The safety layer, the same on every backend.
 
 It sits between the stack and the low-level loops, and again between the loops and ``Robot.send``:
 

@@ -1,4 +1,5 @@
-"""Step-response and tracking figures of a recorded closed-loop response (DESIGN.md §8, §12).
+"""Step-response and tracking figures of a recorded closed-loop response (docs/architecture.md,
+Metrics).
 
 Definitions (the same as python-control's ``step_info`` for a step from 0, on the samples, without
 interpolation, so the two agree exactly on a response starting at 0):

@@ -1,4 +1,4 @@
-"""Keyboard teleoperation as a pure state machine: key names in, speed/steer set-points out (DESIGN.md §8).
+"""Keyboard teleoperation as a pure state machine: key names in, speed/steer set-points out.
 
 The terminal front end (``spr teleop``) reads raw bytes, :func:`decode_keys` turns them into key names,
 :meth:`Teleop.handle` updates the set-points. Set-points are sticky (they hold until changed); the

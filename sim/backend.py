@@ -1,4 +1,4 @@
-"""The sim backend of the HAL: :class:`SimRobot` implements :class:`robot.hal.Robot` on MuJoCo (DESIGN.md §7).
+"""The sim backend of the HAL: :class:`SimRobot` implements :class:`robot.hal.Robot` on MuJoCo.
 
 Time is the physics step count × ``physics_dt``. Every sensor (the proprioceptive ones of
 ``sim/sensors/proprio.py`` and the plug-ins of ``sim/sensors``) has a period that must be a whole multiple of the

@@ -1,4 +1,4 @@
-"""The ``spr`` console script (DESIGN.md §13): one subcommand per user job.
+"""The ``spr`` console script: one subcommand per user job.
 
 Each job lives in its own module under ``sim/commands/`` with a ``register(cli)`` function that adds its
 commands to the groups below; heavy imports happen inside the command bodies, so ``spr --help`` is quick
@@ -13,7 +13,7 @@ import sys
 
 import typer
 
-# MuJoCo renders headless on the CPU unless the user chose otherwise (DESIGN.md §15).
+# MuJoCo renders headless on the CPU unless the user chose otherwise (no GPU needed).
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 app = typer.Typer(

@@ -17,7 +17,7 @@ The VESC stops the motor when it receives no command for its *app timeout* (``ap
 telemetry came back within ``telemetry_timeout``.
 
 pyvesc (PyPI, 2017) was not used: it depends on the unmaintained PyCRC and its GET_VALUES layout
-predates firmware 3.x; this module is the small codec the DESIGN notes recommend.
+predates firmware 3.x; this module is the small codec instead, on the maintained crcmod-plus.
 """
 
 from __future__ import annotations

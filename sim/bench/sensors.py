@@ -1,6 +1,7 @@
-"""Sensor timing (DESIGN.md §15 targets) and a stand-in scene to time them on.
+"""Sensor timing and a stand-in scene to time them on.
 
-:func:`bench_sensors` times every sensor path on a given model; the lead wires it into ``spr bench sim``.
+:func:`bench_sensors` times every sensor path on a given model (``spr bench sim --sensors``
+runs it on the default scenario's world).
 :func:`sensor_rig_xml` writes a minimal robot stand-in (body ``spr/chassis``, cameras ``spr/camera_<name>``,
 sites ``spr/lidar`` / ``spr/lrf``) that follows the robot-model naming and camera conventions, and
 :func:`bench_scene_xml` a parking lot of a few hundred geoms around it, for when no generated world is at hand.

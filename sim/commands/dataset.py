@@ -30,7 +30,7 @@ def register(cli) -> None:
         size: str = typer.Option(
             "camera",
             "--size",
-            help="stored WxH, or 'camera' for full size (the v2 CNN trains on camera-size crops)",
+            help="stored WxH, or 'camera' for full size (the CNN trains on camera-size crops)",
         ),
         seed: int = typer.Option(0, "--seed"),
         frames_per_lot: int = typer.Option(

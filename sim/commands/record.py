@@ -1,4 +1,4 @@
-"""``spr record``: a sim patrol written to a ROS log, for the replay backend (DESIGN.md §7).
+"""``spr record``: a sim patrol written to a ROS log, for the replay backend.
 
 The patrol runs exactly as in ``spr run`` (:func:`sim.runs.patrol.simulate`); every :class:`SensorFrame` the stack
 received is written with :class:`robot.logwriter.LogWriter`. Beside the log go

@@ -1,4 +1,4 @@
-"""Simulated monocular RGB(-D) camera (DESIGN.md §6): pinhole render, radial distortion, gain, noise, depth.
+"""Simulated monocular RGB(-D) camera: pinhole render, radial distortion, gain, noise, depth.
 
 One :class:`mujoco.Renderer` per camera is created once and reused for every frame (RGB, depth and the
 ground-truth label image share it). The rendered image is exactly the pinhole image of

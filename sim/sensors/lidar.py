@@ -1,4 +1,4 @@
-"""Simulated 2D horizontal LiDAR (DESIGN.md §6) and the planar ray caster it shares with the LRF.
+"""Simulated 2D horizontal LiDAR and the planar ray caster it shares with the LRF.
 
 Beams leave the site ``spr/lidar`` (site frame = sensor body frame) in its x–y plane, beam angle measured
 from site x about site z, cast with one ``mujoco.mj_multiRay`` per scan. The robot's own geoms are

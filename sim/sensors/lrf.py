@@ -1,4 +1,4 @@
-"""Simulated vertical-plane laser range finder, Hokuyo UTM-30LX-like (DESIGN.md §6): range AND intensity.
+"""Simulated vertical-plane laser range finder, Hokuyo UTM-30LX-like: range AND intensity.
 
 Beams leave the site ``spr/lrf`` in its x–y plane (the default mount turns that plane into the
 ``base_link`` y–z plane). Intensity [0–1] = reflectivity of the hit surface × cos(incidence)^q ×

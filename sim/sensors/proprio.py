@@ -1,4 +1,4 @@
-"""Proprioceptive sensors of the SPR, simulated with the real parts' characteristics (DESIGN.md §6).
+"""Proprioceptive sensors of the SPR, simulated with the real parts' characteristics.
 
 Each sensor follows the :class:`sim.sensors.base.SimSensor` shape (``name``, ``field``, ``period``,
 ``sample(model, data, stamp)``, ``close()``) so the backend schedules them like the plug-ins; each owns

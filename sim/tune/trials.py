@@ -1,4 +1,4 @@
-"""PID tuning in the twin (DESIGN.md §1, §8): closed-loop tests in the full MuJoCo model, one cost per
+"""PID tuning in the twin: closed-loop tests in the full MuJoCo model, one cost per
 gain set, grid or Optuna search, and the best gains written as a TOML snippet for the robot config.
 
 Each trial builds the flat scene from the robot config with the candidate gains, and runs the *same*

@@ -1,4 +1,5 @@
-"""Ground truth of a lot in the shared GeoJSON schema (DESIGN.md §11), and the route beside it.
+"""Ground truth of a lot in the shared GeoJSON schema (docs/architecture.md, Outputs),
+and the route beside it.
 
 ``groundtruth.geojson``: markings (design centre lines; wear gaps are appearance, not ground truth),
 spots (type, occupied, entrance), vehicles (footprint, ``vehicle_id``). The patrol route is not part of

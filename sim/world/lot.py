@@ -1,4 +1,4 @@
-"""Procedural parking lots (DESIGN.md §5): ``generate_lot(params, rng) -> Lot``, pure and deterministic.
+"""Procedural parking lots: ``generate_lot(params, rng) -> Lot``, pure and deterministic.
 
 Layout (map frame: x east, y north, origin at the south-west corner of the paved area)::
 

@@ -1,4 +1,4 @@
-"""The SPR as an MJCF model, generated from one :class:`robot.config.RobotConfig` (DESIGN.md §4).
+"""The SPR as an MJCF model, generated from one :class:`robot.config.RobotConfig`.
 
 Structure (all names ``spr/...``)::
 
@@ -74,7 +74,8 @@ WHEEL_MASS = 3.0
 KNUCKLE_MASS = 1.0
 """[kg] one steering knuckle."""
 STEER_ARMATURE = 0.02
-"""[kg m²] reflected rotor inertia of the steering motor at the steering axis (must be ≥ ~0.01, §15)."""
+"""[kg m²] reflected rotor inertia of the steering motor at the steering axis (below about
+0.01 the steering coupling goes unstable)."""
 KNUCKLE_ARMATURE = 0.002
 """[kg m²] knuckle hinge armature (linkage inertia)."""
 LINK_BODY_MASS = 0.05

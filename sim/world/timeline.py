@@ -1,4 +1,4 @@
-"""Timelines: one lot patrolled several times a day while vehicles come and go (Wanayuth et al.; issue 7).
+"""Timelines: one lot patrolled several times a day while vehicles come and go (Wanayuth et al.).
 
 A scenario's ``[timeline]`` table says when the patrols happen (times of day; the sun follows them) and
 how vehicles change between patrols: drawn at random with per-hour rates, or listed explicitly per spot

@@ -189,8 +189,8 @@ def test_long_term_by_patrols_and_duration():
     v = long_term(states, times, max_patrols=3)
     assert [(x.spot, x.since_patrol, x.flagged_patrol, x.patrols) for x in v] == [(0, 0, 2, 4)]
     assert v[0].duration_s == 10800.0
-    v2 = long_term(states, times, max_patrols=10, max_duration_s=3000.0)
-    assert [(x.spot, x.since_patrol, x.flagged_patrol) for x in v2] == [(0, 0, 1), (1, 0, 1), (1, 2, 3)]
+    by_time = long_term(states, times, max_patrols=10, max_duration_s=3000.0)
+    assert [(x.spot, x.since_patrol, x.flagged_patrol) for x in by_time] == [(0, 0, 1), (1, 0, 1), (1, 2, 3)]
 
 
 def test_footprints_decide_when_points_are_too_few():

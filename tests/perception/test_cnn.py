@@ -109,7 +109,7 @@ SHIPPED = __import__("pathlib").Path(__file__).resolve().parents[2] / "assets" /
 @pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped model")
 def test_shipped_model_has_the_documented_io_and_segments_a_frame():
     seg = OnnxSegmenter(SHIPPED, threads=1)
-    assert seg.size == (640, 480)  # v2, v3, v4: camera resolution, no resizing
+    assert seg.size == (640, 480)  # camera resolution, no resizing
     assert SHIPPED.stat().st_size < 4 * 1024 * 1024
     rng = np.random.default_rng(0)
     img = rng.integers(40, 70, (480, 640, 3)).astype(np.uint8)  # dark asphalt-like noise

@@ -1,5 +1,5 @@
 """Config files are validated at the boundary: unknown keys, wrong types and out-of-range values are
-rejected before anything runs, with the field's dotted path in a one-line error (issue 2)."""
+rejected before anything runs, with the field's dotted path in a one-line error."""
 
 import subprocess
 import sys

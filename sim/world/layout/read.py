@@ -1,4 +1,4 @@
-"""A lot from a surveyed layout in the shared GeoJSON schema (DESIGN.md §11; the format is docs/layout.md).
+"""A lot from a surveyed layout in the shared GeoJSON schema (the format is docs/layout.md).
 
 ``lot_from_geojson(source, params, rng) -> Lot`` reads ``marking`` LineStrings, ``spot`` Polygons (optional
 ``occupied``, ``entrance``), optional ``vehicle`` footprints, the structure kinds ``curb`` (LineString),

@@ -1,4 +1,4 @@
-"""An independent scorer: recomputes the §12 marking, spot and occupancy metrics from two GeoJSON files
+"""An independent scorer: recomputes the marking, spot and occupancy metrics from two GeoJSON files
 with json + shapely + numpy only (its own lon/lat reading, shapely buffers instead of the analytic
 intervals of sim.eval.metrics) and checks it agrees with ``sim.eval.metrics.score_files`` — on synthetic files with
 answers worked out by hand and on randomly perturbed ones.

@@ -1,4 +1,4 @@
-"""§12 metrics on hand-made cases whose answers are worked out by hand."""
+"""The metrics of docs/architecture.md on hand-made cases whose answers are worked out by hand."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""spr eval perception / ipm-pitch on a tiny held-out lot, and the camera-model check of issue 5: ground
+"""spr eval perception / ipm-pitch on a tiny held-out lot, and the camera-model check: ground
 points seen by MuJoCo's own (depth) camera land where IPM says within 1 cm up to 8 m."""
 
 from __future__ import annotations

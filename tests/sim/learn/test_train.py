@@ -97,7 +97,7 @@ def test_fast_family_trains_exports_and_continues_from_its_own_file(tmp_path, ar
     from sim.learn.nets import build_fast_model, build_model, build_quarter_model, load_onnx_weights
     from sim.learn.train import TrainConfig, train
 
-    data = _fake_dataset(tmp_path / "d", w=size[0], h=size[1])  # v4: H, W multiples of 32
+    data = _fake_dataset(tmp_path / "d", w=size[0], h=size[1])  # quarter: H, W multiples of 32
     out = tmp_path / f"{arch}.onnx"
     cfg = TrainConfig(crop=size, batch=4, max_steps=80, lr=1e-2, budget_s=600.0, val_fraction=0.2, arch=arch)
     summary = train(data, out, cfg, log=lambda *_: None)

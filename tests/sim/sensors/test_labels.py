@@ -105,9 +105,9 @@ def test_label_image_pixels(scene):
     assert (
         mast.sum() > 20 and (lab.classes[mast] == LabelClass.OTHER).all() and (lab.instances[mast] == 0).all()
     )
-    v3 = [_gid(model, "vehicle/3/body"), int(model.body("vehicle/3/wheels").geomadr[0])]
+    geoms3 = [_gid(model, "vehicle/3/body"), int(model.body("vehicle/3/wheels").geomadr[0])]
     assert np.array_equal(
-        lab.mask("vehicle/3"), np.isin(seg[..., 0], v3) & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)
+        lab.mask("vehicle/3"), np.isin(seg[..., 0], geoms3) & (seg[..., 1] == mujoco.mjtObj.mjOBJ_GEOM)
     )
     assert lab.mask("vehicle/3").any() and lab.mask("vehicle/4").any() and not lab.mask("vehicle/99").any()
     assert set(np.unique(lab.classes)) == set(LabelClass)
