@@ -1,12 +1,12 @@
 """Vehicles from footprints accumulated over frames, and spot occupancy.
 
 Footprints perception reports in ``base_link`` are moved into ``map`` with the robot pose and kept.
-``VehicleTracker.vehicles()`` clusters their centres with DBSCAN (as the Remote Sens. 2021 paper
-clusters its vehicle detections; centres pooled into small grid cells first) and fuses each cluster into one oriented box: confidence-weighted
-mean centre, axial (π-periodic) mean heading, weighted median length and width, and the number of
-detections; a box lying mostly inside a larger, better-supported one is a fragment of that car and is
-dropped. ``occupancy`` marks a spot occupied when one vehicle covers more than a threshold fraction
-of the spot's area.
+``VehicleTracker.vehicles()`` clusters their centres with DBSCAN (as the Remote Sens. 2021 paper clusters its
+vehicle detections; centres pooled into small grid cells first) and fuses each cluster into one oriented box:
+confidence-weighted mean centre, axial (π-periodic) mean heading, weighted median length and width, and the
+number of detections; a box lying mostly inside a larger, better-supported one is a fragment of that car and
+is dropped. ``occupancy`` marks a spot occupied when one vehicle covers more than a threshold fraction of the
+spot's area.
 """
 
 from __future__ import annotations

@@ -146,8 +146,8 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _interval(l: _Lines, i: int, o: np.ndarray, d: np.ndarray) -> tuple[float, float]:
-    t = np.array([(l.p0[i] - o) @ d, (l.p1[i] - o) @ d])
+def _interval(lines: _Lines, i: int, o: np.ndarray, d: np.ndarray) -> tuple[float, float]:
+    t = np.array([(lines.p0[i] - o) @ d, (lines.p1[i] - o) @ d])
     return float(t.min()), float(t.max())
 
 

@@ -188,8 +188,8 @@ class Anonymizer:
         self._cascades = []
         if paths and not hasattr(cv2, "CascadeClassifier"):
             raise ValueError(
-                f"{paths[0]}: this OpenCV build ({cv2.__version__}) has no CascadeClassifier (OpenCV 5 moved it "
-                "out of the main modules); run without cascades"
+                f"{paths[0]}: this OpenCV build ({cv2.__version__}) has no CascadeClassifier "
+                "(OpenCV 5 moved it out of the main modules); run without cascades"
             )
         for p in paths:
             c = cv2.CascadeClassifier(str(p))

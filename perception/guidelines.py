@@ -371,12 +371,12 @@ class IntensityCurve:
     generalisation of step 2's straight line: a real or simulated LRF's intensity falls with range
     and incidence faster than linearly, so one line marks far asphalt as paint or misses far paint).
 
-    Per ``bin_m`` range bin, a histogram of ground-return intensities on ``levels`` levels over
-    [0, ``i_max``] (intensities are in the sensor's own units: 0–1 in the sim, raw counts from a Hokuyo;
-    ``i_max`` None takes 4× the 99th percentile of the first returns added; brighter returns count in
-    the top level, which only paint reaches); :meth:`fit` gives per bin the median and the spread σ of the returns *below*
-    it (paint is the bright minority), clipped at 3σ and refitted, as in :func:`fit_intensity_line`;
-    :meth:`residual` is (intensity − median(range)) / σ(range), interpolated between bins.
+    Per ``bin_m`` range bin, a histogram of ground-return intensities on ``levels`` levels over [0, ``i_max``]
+    (intensities are in the sensor's own units: 0–1 in the sim, raw counts from a Hokuyo; ``i_max`` None takes
+    4× the 99th percentile of the first returns added; brighter returns count in the top level, which only
+    paint reaches); :meth:`fit` gives per bin the median and the spread σ of the returns *below* it (paint is
+    the bright minority), clipped at 3σ and refitted, as in :func:`fit_intensity_line`; :meth:`residual` is
+    (intensity − median(range)) / σ(range), interpolated between bins.
     """
 
     def __init__(

@@ -106,8 +106,8 @@ def fit_footprint(
     not seen at all is completed.
 
     ``yaw`` is along the box's long side, wrapped to (-π/2, π/2]. Confidence is ``base_conf`` ×
-    point-count factor × (0.6 if completed or cut). None if there are too few points or the box is too small or
-    too big for a vehicle.
+    point-count factor × (0.6 if completed or cut). None if there are too few points or the box is too
+    small or too big for a vehicle.
     """
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     xy = xy[np.all(np.isfinite(xy), axis=1)]

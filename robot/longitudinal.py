@@ -11,8 +11,8 @@ The drive is on the rear axle only, so both limits come from the rear tyres and 
 
 With the shipped robot (90 kg, CoM mid-wheelbase 0.35 m up, μ = 1, 40 A, Kt 0.11 N m/A, 22:1, r 0.23 m):
 accel ≈ 4.1 m/s² (current-limited), decel ≈ 3.6 m/s² (traction-limited), lock current ≈ 32 A. The MuJoCo
-model agrees within 2–5 % (tests/sim/test_longitudinal.py). These limits bound what any speed controller can track:
-see :func:`robot.step_response.slew_limited_response`.
+model agrees within 2–5 % (tests/sim/test_longitudinal.py). These limits bound what any speed controller
+can track: see :func:`robot.step_response.slew_limited_response`.
 """
 
 from __future__ import annotations

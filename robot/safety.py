@@ -75,7 +75,8 @@ class SafetyParams(Strict):
     obstacle_stop: bool = True
     estop_category: Literal[0, 1] = Field(
         0,
-        description="IEC 60204-1 stop category of the e-stop: 0 opens the relays at once, 1 brakes to a stop first",
+        description="IEC 60204-1 stop category of the e-stop: 0 opens the relays at once, "
+        "1 brakes to a stop first",
     )
     estop_stop_speed: float = Field(
         0.05, gt=0.0, description="[m/s] category 1: relays open below this speed"
@@ -309,9 +310,8 @@ class SafetyLayer:
         """The last gate before ``Robot.send``: e-stop opens the relays (category 1: brakes until stopped);
         any other stop brakes."""
         st = self.state
-        if st.estop or self._estop:  # an estop() call between update and filter counts too
-            if self._relays_open:
-                return ActuatorCommand.stop(cmd.stamp, estop=True)
+        if (st.estop or self._estop) and self._relays_open:  # an estop() between update and filter too
+            return ActuatorCommand.stop(cmd.stamp, estop=True)
         if not st.drive_allowed or self._estop:  # any other stop, and a category-1 e-stop until stopped
             steer_pwm = 0.0 if st.sensor_timeout else cmd.steering_pwm
             return ActuatorCommand(cmd.stamp, DriveMode.BRAKE, self.brake_current, steer_pwm, False)

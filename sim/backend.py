@@ -1,10 +1,10 @@
 """The sim backend of the HAL: :class:`SimRobot` implements :class:`robot.hal.Robot` on MuJoCo.
 
 Time is the physics step count × ``physics_dt``. Every sensor (the proprioceptive ones of
-``sim/sensors/proprio.py`` and the plug-ins of ``sim/sensors``) has a period that must be a whole multiple of the
-physics step (:func:`sim.timing.substeps`); it is sampled at t = 0, period, 2·period, ... and its latest
-reading waits in a buffer until :meth:`SimRobot.read`. :meth:`sleep_until` steps physics with ``mj_step``
-in chunks that end at the next sensor due time (and at most ``MAX_DRIVE_CHUNK`` steps, the rate at which the
+``sim/sensors/proprio.py`` and the plug-ins of ``sim/sensors``) has a period that must be a whole multiple of
+the physics step (:func:`sim.timing.substeps`); it is sampled at t = 0, period, 2·period, ... and its latest
+reading waits in a buffer until :meth:`SimRobot.read`. :meth:`sleep_until` steps physics with ``mj_step`` in
+chunks that end at the next sensor due time (and at most ``MAX_DRIVE_CHUNK`` steps, the rate at which the
 simulated VESC recomputes its current).
 
 The motor controller (VESC) is modelled here, between ``ActuatorCommand`` and the MuJoCo actuator

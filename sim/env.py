@@ -5,7 +5,8 @@ Action (float32, shape (2,)): [speed set-point [m/s], steering set-point [rad]],
 while :class:`robot.lowlevel.LowLevelController` runs the speed and steering loops on the
 :class:`sim.backend.SimRobot` at their own rates.
 
-Observation (Dict, float32 except ``encoder_counts`` float64; latest reading of each sensor, as the stack would see it):
+Observation (Dict, float32 except ``encoder_counts`` float64; latest reading of each sensor, as the stack
+would see it):
 
 * ``motor_rpm`` (1,) drive-motor speed from the encoder [rev/min]; ``encoder_counts`` (1,) cumulative counts
 * ``steering`` (1,) steering-encoder angle [rad]
@@ -14,7 +15,8 @@ Observation (Dict, float32 except ``encoder_counts`` float64; latest reading of 
   (large before the first fix)
 * ``setpoint`` (2,) the action in force
 * with ``observe_cameras=True`` (off by default): ``camera_<name>`` (H, W, 3) uint8 for each enabled camera,
-  from plug-in sensors built by ``sensors_factory(model, cfg, rng)`` (e.g. ``sim.sensors.factory.make_sensors``)
+  from plug-in sensors built by ``sensors_factory(model, cfg, rng)``
+  (e.g. ``sim.sensors.factory.make_sensors``)
 
 Reward: distance [m] the robot travelled forward (along its heading) during the step, from ground truth.
 Terminated when the chassis tilts beyond 45° (it rolled over); truncated after ``episode_seconds``.
@@ -27,7 +29,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import mujoco
@@ -51,7 +53,7 @@ def _box(n: int) -> spaces.Box:
 class PatrolEnv(gym.Env):
     """The SPR driven by (speed, steering) set-points; see the module docstring for the spaces."""
 
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
     def __init__(
         self,

@@ -107,7 +107,8 @@ class NmeaGnssDriver:
 
 
 def format_imu_line(t_us: int, gyro, accel) -> bytes:
-    body = "PIMU,%d,%.6f,%.6f,%.6f,%.5f,%.5f,%.5f" % (t_us, *gyro, *accel)
+    (gx, gy, gz), (ax, ay, az) = gyro, accel
+    body = f"PIMU,{int(t_us)},{gx:.6f},{gy:.6f},{gz:.6f},{ax:.5f},{ay:.5f},{az:.5f}"
     return f"${body}*{nmea_checksum(body)}\r\n".encode("ascii")
 
 

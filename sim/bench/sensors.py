@@ -10,6 +10,7 @@ sites ``spr/lidar`` / ``spr/lrf``) that follows the robot-model naming and camer
 from __future__ import annotations
 
 import time
+from functools import partial
 
 import mujoco
 import numpy as np
@@ -187,7 +188,7 @@ def bench_sensors(model: mujoco.MjModel, data: mujoco.MjData, cfg: RobotConfig, 
                 orig = flags[shadow]
                 for on in (True, False):
                     flags[shadow] = on
-                    put(f"{key}/rgb_{'shadows' if on else 'noshadows'}", lambda: s.render_rgb(data))
+                    put(f"{key}/rgb_{'shadows' if on else 'noshadows'}", partial(s.render_rgb, data))
                 flags[shadow] = orig
                 fast = CameraSensor(model, s.cfg, np.random.default_rng(0), msaa_samples=0)
                 try:
@@ -195,20 +196,20 @@ def bench_sensors(model: mujoco.MjModel, data: mujoco.MjData, cfg: RobotConfig, 
                         fast.renderer.scene.flags[shadow] = on
                         put(
                             f"{key}/rgb_{'shadows' if on else 'noshadows'}_msaa0",
-                            lambda: fast.render_rgb(data),
+                            partial(fast.render_rgb, data),
                         )
                 finally:
                     fast.close()
                 rgb = s.render_rgb(data)
-                put(f"{key}/photometric_noise", lambda: s._apply_photometric(rgb))
-                put(f"{key}/label", lambda: s.label_image(model, data))
-                put(f"{key}/depth_render", lambda: s.render_depth(data))
+                put(f"{key}/photometric_noise", partial(s._apply_photometric, rgb))
+                put(f"{key}/label", partial(s.label_image, model, data))
+                put(f"{key}/depth_render", partial(s.render_depth, data))
                 depth = s.render_depth(data)
-                put(f"{key}/depth_noise", lambda: s.depth_noise(depth))
-                put(f"{key}/sample", lambda: s.sample(model, data, 0.0))
+                put(f"{key}/depth_noise", partial(s.depth_noise, depth))
+                put(f"{key}/sample", partial(s.sample, model, data, 0.0))
             else:
                 out[f"{s.name}/beams"] = int(s.caster.n)
-                put(f"{s.name}/scan", lambda: s.sample(model, data, 0.0), max(repeats, 50))
+                put(f"{s.name}/scan", partial(s.sample, model, data, 0.0), max(repeats, 50))
     finally:
         for s in sensors:
             s.close()

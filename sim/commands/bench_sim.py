@@ -1,8 +1,8 @@
 """``spr bench sim``: physics throughput of the SPR on flat ground, the HAL + low-level loops' real-time
-factor, the OpenGL renderer MuJoCo gets, and (with ``--sensors``) the sensor costs in the default
-scenario's lot ('hard' appearance, which casts shadows): per camera RGB render with/without shadows, label image, depth, LiDAR and LRF scans
-(``sim.bench.sensors.bench_sensors``), and the real-time factor with every default sensor at its rate
-(a table, or one JSON object with ``--json``)."""
+factor, the OpenGL renderer MuJoCo gets, and (with ``--sensors``) the sensor costs in the default scenario's
+lot ('hard' appearance, which casts shadows): per camera RGB render with/without shadows, label image, depth,
+LiDAR and LRF scans (``sim.bench.sensors.bench_sensors``), and the real-time factor with every default sensor
+at its rate (a table, or one JSON object with ``--json``)."""
 
 from __future__ import annotations
 

@@ -39,7 +39,8 @@ def register(cli) -> None:
         cameras: str = typer.Option(
             "front",
             "--cameras",
-            help="front (robot config camera) | patrol (scenario left/right pair, poses along the route) | all",
+            help="front (robot config camera) | patrol (scenario left/right pair, poses along the route) "
+            "| all",
         ),
     ) -> None:
         """Render segmentation training pairs (plates blurred before writing)."""

@@ -20,7 +20,8 @@ def register(cli) -> None:
         seed: int = typer.Option(0, "--seed", help="sensor-noise seed"),
         physics_dt: float = typer.Option(0.002, "--physics-dt", help="physics step [s]"),
     ) -> None:
-        """Drive open loop (constant set-points, closed low-level loops) on flat ground; write the trajectory."""
+        """Drive open loop (constant set-points, closed low-level loops) on flat ground; write the
+        trajectory."""
         from rich.progress import Progress
 
         from robot.config import ConfigError, RobotConfig, dump_toml, load_toml
@@ -58,6 +59,7 @@ def register(cli) -> None:
             atomic_write_text(tmp / "config.resolved.toml", dump_toml(cfg))
         last = rows[-1]
         typer.echo(
-            f"drove {seconds:g} s: end x={last[1]:.3f} m y={last[2]:.3f} m yaw={math.degrees(last[3]):.1f} deg "
+            f"drove {seconds:g} s: end x={last[1]:.3f} m y={last[2]:.3f} m "
+            f"yaw={math.degrees(last[3]):.1f} deg "
             f"speed={last[4]:.3f} m/s -> {out}/trajectory.csv, trajectory.png"
         )

@@ -1,7 +1,7 @@
 """``spr record``: a sim patrol written to a ROS log, for the replay backend.
 
-The patrol runs exactly as in ``spr run`` (:func:`sim.runs.patrol.simulate`); every :class:`SensorFrame` the stack
-received is written with :class:`robot.logwriter.LogWriter`. Beside the log go
+The patrol runs exactly as in ``spr run`` (:func:`sim.runs.patrol.simulate`); every
+:class:`SensorFrame` the stack received is written with :class:`robot.logwriter.LogWriter`. Beside the log go
 
 * ``<log>.robot.toml`` — a ``robot.toml`` (:mod:`robot.runner`) with the scenario's robot and stack
   config, origin, route and start pose, so that

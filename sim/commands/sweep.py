@@ -78,7 +78,8 @@ def _run(
         )
         raise typer.Exit(130)
     typer.echo(
-        f"{outcome.total} runs: {outcome.skipped} already done, {outcome.ok} ok, {len(outcome.failed)} failed "
+        f"{outcome.total} runs: {outcome.skipped} already done, {outcome.ok} ok, "
+        f"{len(outcome.failed)} failed "
         f"this time ({outcome.wall_s:.1f} s); results in {out / 'results.csv'}"
     )
     if outcome.failed:
@@ -92,9 +93,7 @@ def register(cli) -> None:
         report_dir: Path | None = typer.Argument(
             None, metavar="[DIR]", help="with `report`: a results folder"
         ),
-        out: Path | None = typer.Option(
-            None, "--out", help="results folder (re-run the command to resume)"
-        ),
+        out: Path | None = typer.Option(None, "--out", help="results folder (re-run the command to resume)"),
         workers: int | None = typer.Option(
             None, "--workers", min=1, max=4096, help="parallel runs (default: CPUs)"
         ),

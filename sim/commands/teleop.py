@@ -22,7 +22,8 @@ def register(cli) -> None:
             0, min=0, max=1, help="e-stop stop category: 0 opens the relays at once, 1 brakes to a stop first"
         ),
     ) -> None:
-        """Drive the simulated SPR from the keyboard: w/s speed, a/d steer, space stop, e e-stop, r reset, q quit."""
+        """Drive the simulated SPR from the keyboard: w/s speed, a/d steer, space stop, e e-stop, r reset,
+        q quit."""
         from robot.config import ConfigError
         from robot.teleop import drive_session
 

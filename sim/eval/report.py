@@ -96,7 +96,8 @@ def spot_table(metrics: dict) -> str:
         if not m or (name != "overall" and m.get("tp", 0) + m.get("fn", 0) + m.get("fp", 0) == 0):
             continue
         rows.append(
-            f"| {name} | {m['tp']} | {m['fn']} | {m['fp']} | {fmt(m['precision'])} | {fmt(m['recall'])} | {fmt(m['f1'])} |"
+            f"| {name} | {m['tp']} | {m['fn']} | {m['fp']} | "
+            f"{fmt(m['precision'])} | {fmt(m['recall'])} | {fmt(m['f1'])} |"
         )
     return "\n".join(rows)
 
@@ -124,7 +125,8 @@ def _dead_reckoning_line(metrics: dict) -> list[str]:
     if not dr:
         return []
     return [
-        f"Dead reckoning alone (the EKF on odometry and IMU): ATE RMSE {fmt(dr.get('ate_rmse_m'))} m, final drift "
+        f"Dead reckoning alone (the EKF on odometry and IMU): ATE RMSE {fmt(dr.get('ate_rmse_m'))} m, "
+        "final drift "
         f"{fmt(dr.get('final_drift_m'))} m; SLAM is {fmt(loc.get('ate_improvement'), 1)}× better."
     ]
 
@@ -139,11 +141,13 @@ def report_markdown(scenario, metrics: dict, result) -> str:
     lines = [
         f"# spr run: {scenario.name} (seed {scenario.seed})",
         "",
-        f"Lot: layout `{scenario.lot.layout}`, {len(result.lot.spots)} spots, {len(result.lot.vehicles)} vehicles; "
+        f"Lot: layout `{scenario.lot.layout}`, {len(result.lot.spots)} spots, "
+        f"{len(result.lot.vehicles)} vehicles; "
         f"appearance `{scenario.appearance.preset}`; segmenter `{scenario.stack.perception.segmenter}`; "
         f"SLAM {'on' if scenario.stack.localisation.slam else 'off'}.",
         f"Simulated {fmt(run.get('sim_time_s'), 1)} s in {fmt(run.get('wall_time_s'), 1)} s wall "
-        f"(real-time factor {fmt(run.get('real_time_factor'), 2)}); patrol completed: {run.get('patrol_completed')}.",
+        f"(real-time factor {fmt(run.get('real_time_factor'), 2)}); "
+        f"patrol completed: {run.get('patrol_completed')}.",
         "",
         "![map](map.png)",
         "",
@@ -162,8 +166,9 @@ def report_markdown(scenario, metrics: dict, result) -> str:
         "",
         "## Localisation and control",
         "",
-        f"ATE RMSE {fmt(loc.get('ate_rmse_m'))} m, heading RMSE {fmt(loc.get('heading_rmse_rad'), 4)} rad, final drift "
-        f"{fmt(loc.get('final_drift_m'))} m; cross-track RMSE (true path vs route) {fmt(ctl.get('cross_track_rmse_m'))} m.",
+        f"ATE RMSE {fmt(loc.get('ate_rmse_m'))} m, heading RMSE {fmt(loc.get('heading_rmse_rad'), 4)} rad, "
+        f"final drift {fmt(loc.get('final_drift_m'))} m; "
+        f"cross-track RMSE (true path vs route) {fmt(ctl.get('cross_track_rmse_m'))} m.",
         *_dead_reckoning_line(metrics),
         "",
         "## Where the time went",

@@ -23,12 +23,13 @@ from perception.geometry import R_BODY_FROM_OPTICAL, CameraIntrinsics, Mount
 from robot.config import CameraConfig
 from robot.hal import CameraImage
 
-# MuJoCo camera frame (x right, y up, looking along -z) expressed in the optical frame (x right, y down, z fwd).
+# MuJoCo camera frame (x right, y up, looking along -z) expressed in the optical frame (x right, y down,
+# z forward).
 R_OPTICAL_FROM_MJCAM = np.diag([1.0, -1.0, -1.0])
 
 NEAR_CLIP = 0.05  # [m] largest near-plane distance a camera accepts (see CameraSensor)
-_MAX_MARGIN_SCALE = 2.0
-_LUT_STEP = 0.001  # [m] depth step of the depth-noise look-up tables  # a distorted camera never renders a pinhole image wider than this factor
+_MAX_MARGIN_SCALE = 2.0  # a distorted camera never renders a pinhole image wider than this factor
+_LUT_STEP = 0.001  # [m] depth step of the depth-noise look-up tables
 
 
 def mount_to_mujoco_camera(mount: Mount) -> tuple[np.ndarray, np.ndarray]:
@@ -203,7 +204,8 @@ class CameraSensor:
         )
         if np.abs(pos - model.cam_pos[self.cam_id]).max() > 1e-6 or same_q > 1e-6:
             warnings.warn(
-                f"camera {self.camera_name}: model pose differs from the configured mount {self.mount}", stacklevel=2
+                f"camera {self.camera_name}: model pose differs from the configured mount {self.mount}",
+                stacklevel=2,
             )
 
     # ------------------------------------------------------------------ rendering

@@ -1,8 +1,8 @@
 """Ground-truth label images (class and instance per pixel) from MuJoCo segmentation renders.
 
-Classes follow the world's body and geom names (``sim.world.mjcf``): ``static/ground/*`` -> GROUND, ``marking/*`` ->
-MARKING, ``vehicle/*`` (the body or any geom beneath it) -> VEHICLE, other ``static/*`` -> STATIC,
-everything else (the robot ``spr/*``, sky, unnamed things) -> OTHER. A geom without a matching name
+Classes follow the world's body and geom names (``sim.world.mjcf``): ``static/ground/*`` -> GROUND,
+``marking/*`` -> MARKING, ``vehicle/*`` (the body or any geom beneath it) -> VEHICLE, other ``static/*`` ->
+STATIC, everything else (the robot ``spr/*``, sky, unnamed things) -> OTHER. A geom without a matching name
 takes the class of its nearest named ancestor body.
 
 Instances: one id per labelled object, 1-based, stable for a compiled model: ``marking/<id>``,

@@ -43,7 +43,8 @@ def droppable_groups(model: mujoco.MjModel, skip_geom: np.ndarray) -> np.ndarray
     A group is dropped only if no other geom is in it (MuJoCo clamps a geom's group to 0..mjNGROUP-1, and
     never drops planes and height fields by group), so the mask removes those geoms and nothing else; any
     in a shared group (say group 0) stay visible to MuJoCo. None when no group can be dropped.
-    sim.world.robot_model puts the robot in groups 2–3, sim.world.mjcf the markings in group 1 and the rest in 0.
+    sim.world.robot_model puts the robot in groups 2–3, sim.world.mjcf the markings in group 1 and the
+    rest in 0.
     """
     group = np.clip(model.geom_group, 0, mujoco.mjNGROUP - 1)
     mask = np.ones(mujoco.mjNGROUP, dtype=np.uint8)

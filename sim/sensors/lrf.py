@@ -70,7 +70,8 @@ def geom_reflectivity(model: mujoco.MjModel, im: IntensityModel) -> np.ndarray:
 
 
 class LrfSensor:
-    """Vertical LRF from a :class:`LrfConfig`, reading site ``spr/lrf``; readings: LaserScan with intensities."""
+    """Vertical LRF from a :class:`LrfConfig`, reading site ``spr/lrf``; readings: LaserScan with
+    intensities."""
 
     field = "lrf"
 

@@ -2,8 +2,9 @@
 
 Built-in jobs (``job = ...`` in the sweep file):
 
-* ``run`` — the closed-loop patrol of ``spr run`` (:func:`sim.runs.patrol.run`), its metrics (docs/architecture.md,
-  Metrics); its outputs go to ``<out>/runs/<key>/`` (``job_options.keep_outputs = false``: a temporary folder, deleted).
+* ``run`` — the closed-loop patrol of ``spr run`` (:func:`sim.runs.patrol.run`), its metrics
+  (docs/architecture.md, Metrics); its outputs go to ``<out>/runs/<key>/``
+  (``job_options.keep_outputs = false``: a temporary folder, deleted).
 * ``drive`` — open-loop drive on flat ground through the low-level loops (``spr drive``) at the scenario's
   ``patrol.speed``; options ``seconds`` (2.0), ``steer_deg`` (0.0), ``physics_dt`` (0.002). Cheap: for
   checking a sweep set-up and for the backend tests and benchmark.
@@ -156,8 +157,8 @@ def pick(metrics: dict, dotted: str) -> Any:
 
 def execute(task: dict) -> dict:
     """Run one task in this process and return its record (never raises for a job error):
-    ``{"key", "status": "ok"|"error", "error", "metrics": {name: value}, "missing": [names], "run_s", "cpu_s"}``
-    (wall and CPU time of this process inside the run [s])."""
+    ``{"key", "status": "ok"|"error", "error", "metrics": {name: value}, "missing": [names], "run_s",
+    "cpu_s"}`` (wall and CPU time of this process inside the run [s])."""
     from robot.config import validate
     from sim.scenario import Scenario
 

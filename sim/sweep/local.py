@@ -5,7 +5,8 @@ renderer of its own, ``MUJOCO_GL=egl``, single-threaded numeric libraries) in a 
 ignores SIGINT, so Ctrl-C reaches only the parent, which then stops the workers. A worker warms up
 (imports) once and reports ready before it gets a run. A run that raises comes back as an error
 record; a run past its time limit, or a worker that dies (segfault, OOM kill), costs that worker, which
-is killed and replaced, and the run is recorded with the reason. Nothing a run does reaches the parent except its result record.
+is killed and replaced, and the run is recorded with the reason. Nothing a run does reaches the parent
+except its result record.
 """
 
 from __future__ import annotations
@@ -65,10 +66,8 @@ def warm_up(job: str = "") -> None:
     import sim.sweep.jobs  # noqa: F401
 
     for name in WARM_MODULES.get(job, (job.partition(":")[0],) if ":" in job else ()):
-        try:
+        with contextlib.suppress(ImportError):  # the job itself will report it
             importlib.import_module(name)
-        except ImportError:  # the job itself will report it
-            pass
 
 
 def _worker_main(conn, job: str) -> None:

@@ -169,7 +169,7 @@ class RayPool:
                     if self._deaths > self.MAX_WARMUP_DEATHS:
                         raise RuntimeError(
                             f"Ray sweep actors keep dying before any run: {str(err).splitlines()[0]}"
-                        )
+                        ) from err
                     self._replace(i)
             elif s.ref is not None and s.ref in ready:
                 try:

@@ -4,7 +4,8 @@ Each row is written with a single ``write`` on an ``O_APPEND`` descriptor and fs
 whole or (after a crash mid-write) a torn last line without its newline, which :func:`repair` cuts off
 before the next append. Columns: ``key, index, status, error, seed, repeat``, one column per sweep
 parameter, one per metric, then ``run_s`` and ``cpu_s`` (wall and CPU time inside the job), ``wall_s``
-(dispatch to result) [s], ``backend``. Values: numbers as ``repr``, strings as-is, anything else as JSON; missing = empty.
+(dispatch to result) [s], ``backend``. Values: numbers as ``repr``, strings as-is, anything else as JSON;
+missing = empty.
 """
 
 from __future__ import annotations

@@ -285,7 +285,8 @@ def best_response(cfg: RobotConfig, plan: TestPlan, gains: PidGains) -> Trace | 
 
 
 def tracking_floor(cfg: RobotConfig, plan: TestPlan, gains: PidGains, t: np.ndarray) -> float:
-    """The profile RMSE no gains can beat (see the module doc), over the span of the sample times ``t`` [s]."""
+    """The profile RMSE no gains can beat (see the module doc), over the span of the sample times
+    ``t`` [s]."""
     best = best_response(cfg, plan, gains)
     if best is None:
         return math.nan

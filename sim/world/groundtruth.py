@@ -70,7 +70,8 @@ def read_route(path: str | Path) -> tuple[np.ndarray, Pose2]:
 
 
 def write_groundtruth(folder: str | Path, lot: Lot, proj: LocalProjection) -> Path:
-    """Write ``groundtruth.geojson`` and ``route.json`` into ``folder`` atomically; returns the GeoJSON path."""
+    """Write ``groundtruth.geojson`` and ``route.json`` into ``folder`` atomically; returns the GeoJSON
+    path."""
     from sim.runs.outputs import atomic_write_text
 
     folder = Path(folder)
@@ -85,8 +86,8 @@ def _relabel(feature: dict[str, Any], kind: str, **props) -> dict[str, Any]:
 
 
 def structure_feature(s, proj: LocalProjection) -> dict[str, Any]:
-    """A ``sim.world.lot.Static`` as a layout feature with id ``<kind>-<id>``: boxes of kind curb as their centre
-    line along the long side (``width_m``), other boxes as footprint Polygons, cylinders as Points
+    """A ``sim.world.lot.Static`` as a layout feature with id ``<kind>-<id>``: boxes of kind curb as their
+    centre line along the long side (``width_m``), other boxes as footprint Polygons, cylinders as Points
     (``diameter_m``); all with ``height_m``."""
     import math
 
@@ -108,7 +109,8 @@ def structure_feature(s, proj: LocalProjection) -> dict[str, Any]:
 
 
 def layout_collection(lot: Lot, proj: LocalProjection) -> dict[str, Any]:
-    """The ground truth plus structure, the paved area and the route: an importable layout (docs/layout.md)."""
+    """The ground truth plus structure, the paved area and the route: an importable layout
+    (docs/layout.md)."""
     fc = groundtruth_collection(lot, proj)
     by_id = {v.id: v for v in lot.vehicles}
     for f in fc["features"]:

@@ -28,7 +28,8 @@ line along the back of each band. Double lines straddle the nominal separator ``
 Vehicles: sizes compact … pickup, centred laterally with noise, ``back_gap`` from the back line, a
 heading noise, some shifted over a line (at most ``MAX_PROTRUSION`` out of the entrance); placements
 that would come within 5 cm of another vehicle or a curb/island/pole are redrawn with less noise, then
-tried at fixed lateral shifts, then with the narrowest allowed class. Vehicles carry a licence plate text (geoms in ``sim.world.mjcf``).
+tried at fixed lateral shifts, then with the narrowest allowed class. Vehicles carry a licence plate text
+(geoms in ``sim.world.mjcf``).
 
 IDs: rows are lettered A, B, …; spot ``B07`` is the 7th stall of row B from the west; markings
 ``B-sep07`` (separator between B06 and B07; ``B-sep07b`` the second line of a double pair),
@@ -705,7 +706,8 @@ def _vehicles(
 
 # --------------------------------------------------------------------------------------------- entry
 def generate_lot(params: LotParams, rng: np.random.Generator) -> Lot:
-    """Build the lot described by ``params``; all randomness from ``rng``. Raises ConfigError if impossible."""
+    """Build the lot described by ``params``; all randomness from ``rng``. Raises ConfigError if
+    impossible."""
     try:
         plan = _plan(params)
     except ValueError as err:  # params built without validation (model_construct)

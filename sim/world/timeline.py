@@ -295,7 +295,8 @@ def build_timeline(
                         )
                     if ev.vehicle is not None and ev.vehicle != old.id:
                         raise ConfigError(
-                            f"{where}.vehicle: {ev.vehicle!r} is not in spot {sid} before patrol {k} ({old.id} is)"
+                            f"{where}.vehicle: {ev.vehicle!r} is not in spot {sid} "
+                            f"before patrol {k} ({old.id} is)"
                         )
                 action, cls, same = ev.action, ev.size_class, ev.same_model
             elif settings.random:

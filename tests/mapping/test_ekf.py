@@ -230,7 +230,8 @@ def test_yaw_rate_in_base_for_the_husky_imu_mount():
 # --------------------------------------------------------------------------- real log (Husky, rosbag1)
 BAG = Path(__file__).resolve().parents[3] / "shared" / "realdata" / "robot_localization_test1_husky.bag"
 HUSKY_EKF = EkfConfig(gnss_std_scale=2.0, position_walk=0.1, yaw_walk=0.02)  # skid-steer slip; see report
-HUSKY_IMU = Mount(0.0, -0.3, 0.52, roll=np.pi / 2, pitch=0.0, yaw=-np.pi / 2)  # base_link → imu_link, from the log's authors
+# base_link → imu_link, as the log's authors give it
+HUSKY_IMU = Mount(0.0, -0.3, 0.52, roll=np.pi / 2, pitch=0.0, yaw=-np.pi / 2)
 
 
 def read_husky_bag(path: Path):

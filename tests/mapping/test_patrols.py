@@ -71,7 +71,9 @@ def test_alignment_reports_failure_on_unrelated_maps():
 
 
 def test_match_spots_after_alignment():
-    sq = lambda x, y: np.array([[x, y], [x + 2.7, y], [x + 2.7, y + 5.5], [x, y + 5.5]])
+    def sq(x, y):
+        return np.array([[x, y], [x + 2.7, y], [x + 2.7, y + 5.5], [x, y + 5.5]])
+
     ref = [sq(2.7 * i, 0) for i in range(4)]
     pose = Pose2(1.0, 0.2, 0.0)
     new = [transform_xy(pose.inverse(), p) for p in ref[::-1]]
@@ -194,7 +196,9 @@ def test_long_term_by_patrols_and_duration():
 
 
 def test_footprints_decide_when_points_are_too_few():
-    box = lambda x, y, l, w: np.array([[x, y], [x + w, y], [x + w, y + l], [x, y + l]])
+    def box(x, y, length, w):
+        return np.array([[x, y], [x + w, y], [x + w, y + length], [x, y + length]])
+
     few = np.zeros((3, 3))
     obs = [
         [

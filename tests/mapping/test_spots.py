@@ -1,4 +1,5 @@
-"""Spot detection on synthetic line maps of every layout type (built here, independent of sim/world/lot.py)."""
+"""Spot detection on synthetic line maps of every layout type (built here, independent of
+sim/world/lot.py)."""
 
 import numpy as np
 import pytest
@@ -282,7 +283,7 @@ def test_mixed_map_and_clutter():
         double_row((30, -30), np.pi / 2, 3),
         perpendicular_row((-30, 0), 0.1, 4, width=3.0, double=0.4),
     ]
-    lines = [l for p in parts for l in p[0]]
+    lines = [line for p in parts for line in p[0]]
     truth = [t for p in parts for t in p[1]]
     # clutter that must not become spots: an isolated long edge line, a lone arrow-like pair of short
     # lines, a lone separator
@@ -422,7 +423,7 @@ def test_separator_beside_one_running_on_through_a_back_to_back_row():
 
 def test_stray_fragments_beside_lines_do_not_hide_spots():
     parts = [perpendicular_row((0, 0), 0.2, 6), parallel_row((0, -20), 0.2, 4)]
-    lines = [l for p in parts for l in p[0]]
+    lines = [line for p in parts for line in p[0]]
     truth = [t for p in parts for t in p[1]]
     rng = np.random.default_rng(11)
     strays = []
@@ -489,7 +490,7 @@ def test_worn_lines_in_pieces():
         parallel_row((-20, -20), 0.4, 3),
         double_row((40, 0), 0.4, 3),
     ]
-    lines = [l for p in parts for l in p[0]]
+    lines = [line for p in parts for line in p[0]]
     truth = [t for p in parts for t in p[1]]
     rng = np.random.default_rng(13)
     pieces = []

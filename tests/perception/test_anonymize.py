@@ -125,5 +125,5 @@ def test_cascades_load_when_present():
 def test_unreadable_cascade_is_an_error(tmp_path):
     p = tmp_path / "bad.xml"
     p.write_text("<opencv_storage></opencv_storage>")
-    with pytest.raises(ValueError, match="[Cc]ascade"):
+    with pytest.raises(ValueError, match=r"[Cc]ascade"):
         Anonymizer(cascades=(p,))

@@ -30,8 +30,9 @@ def visible_part(p0, p1, intr, mount, max_range=8.0):
 
 
 def recovered(gt0, gt1, lines, tol=0.15, ang=np.radians(5.0)):
-    """The marking rule of docs/architecture.md, Metrics: segments within tol of the GT centre line and within ang of its direction cover >= 80 %
-    of it. Returns (covered fraction, the such segment overlapping it most)."""
+    """The marking rule of docs/architecture.md, Metrics: segments within tol of the GT centre line and within
+    ang of its direction cover >= 80 % of it. Returns (covered fraction, the such segment overlapping it
+    most)."""
     d = gt1 - gt0
     length = np.hypot(*d)
     u, n = d / length, np.array([-d[1], d[0]]) / length

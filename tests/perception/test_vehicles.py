@@ -21,7 +21,8 @@ MOUNT = Mount(x=0.95, y=0.0, z=1.0, pitch=np.radians(20.0))
 
 def _render(cars, intr=INTR, mount=MOUNT, pole=None, clearance=0.0):
     """Optical-axis depth [m] and a SegClass mask of boxes (cx, cy, length, width, yaw, height) from
-    ``clearance`` [m] above the ground plane up, plus an optional pole (x, y, radius, height) labelled OTHER."""
+    ``clearance`` [m] above the ground plane up, plus an optional pole (x, y, radius, height) labelled
+    OTHER."""
     vs, us = np.mgrid[0 : intr.height, 0 : intr.width]
     uv = np.column_stack((us.ravel(), vs.ravel())).astype(float)
     rays = pixel_rays(uv, intr)  # optical (xn, yn, 1): the ray parameter is the optical depth

@@ -36,5 +36,5 @@ def test_file_source_gives_rgb_frames_with_rescaled_intrinsics(tmp_path):
 
 
 def test_unopenable_source_names_itself(tmp_path):
-    with pytest.raises(HardwareFault, match="nope.avi"):
+    with pytest.raises(HardwareFault, match=r"nope\.avi"):
         open_capture(str(tmp_path / "nope.avi"))

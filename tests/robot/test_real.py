@@ -89,7 +89,10 @@ def test_commands_arrive_byte_correct():
     with _devices(vesc=VescEmulator(), steering=McuEmulator()) as (dev, ports):
         robot = RealRobot(RealConfig(), _robot_cfg(), streams=ports)
         assert dev["vesc"].wait_for(lambda: dev["vesc"].commands[:1] == [vesc.cmd_set_current(0.0)])
-        first_pwm = lambda: [f[2] for f in dev["steering"].frames[:1]]
+
+        def first_pwm():
+            return [f[2] for f in dev["steering"].frames[:1]]
+
         assert dev["steering"].wait_for(lambda: first_pwm() == [struct.pack(">hB", 0, 0)])
         n0, m0 = len(dev["vesc"].commands), len(dev["steering"].frames)
         robot.send(ActuatorCommand(1.0, DriveMode.CURRENT, 5.0, 0.3))
@@ -98,7 +101,10 @@ def test_commands_arrive_byte_correct():
         robot.send(ActuatorCommand(1.0, DriveMode.BRAKE, 12.0, 0.0))
         robot.send(ActuatorCommand(1.0, DriveMode.RPM, 1000.0, 0.0))  # mechanical rpm -> ERPM (7 pole pairs)
         robot.send(ActuatorCommand(1.0, DriveMode.CURRENT, 8.0, 0.5, estop=True))
-        sets = lambda: [c for c in dev["vesc"].commands[n0:] if c[0] != vesc.CommPacketId.COMM_GET_VALUES]
+
+        def sets():
+            return [c for c in dev["vesc"].commands[n0:] if c[0] != vesc.CommPacketId.COMM_GET_VALUES]
+
         assert dev["vesc"].wait_for(lambda: len(sets()) >= 6)
         assert sets()[:6] == [
             bytes([6]) + struct.pack(">i", 5000),
@@ -108,7 +114,10 @@ def test_commands_arrive_byte_correct():
             bytes([8]) + struct.pack(">i", 7000),
             bytes([6]) + struct.pack(">i", 0),
         ]
-        pwm = lambda: [f[2] for f in dev["steering"].frames[m0:] if f[0] == mcu.MsgType.SET_PWM]
+
+        def pwm():
+            return [f[2] for f in dev["steering"].frames[m0:] if f[0] == mcu.MsgType.SET_PWM]
+
         assert dev["steering"].wait_for(lambda: len(pwm()) >= 6)
         assert pwm()[:6] == [struct.pack(">hB", 9830, 0), struct.pack(">hB", -32767, 0)] + [
             struct.pack(">hB", 0, 0)
@@ -260,7 +269,7 @@ def test_lidar_silence_trips_the_interlock():
 def test_configuration_errors_are_one_line_and_name_the_thing():
     with pytest.raises(ConfigError, match="unknown device roles"):
         RealRobot(RealConfig(), _robot_cfg(), streams={"wheel": None})
-    with pytest.raises(ConfigError, match="real.interlock"):
+    with pytest.raises(ConfigError, match=r"real\.interlock"):
         RealRobot(RealConfig(interlock=("radar",)), _robot_cfg(), streams={})
     with pytest.raises(ConfigError, match="'front'"):
         RealRobot(RealConfig(), _robot_cfg(), captures={"front": FakeCapture()})
@@ -286,10 +295,10 @@ def test_run_config_errors_name_file_and_field(tmp_path):
     with pytest.raises(ConfigError, match=r"robot.toml: real.vesc.pole_pair: unknown key"):
         load_run_config(p)
     p.write_text('[route]\nfile = "route.csv"\n')
-    with pytest.raises(ConfigError, match="route.csv: no such file"):
+    with pytest.raises(ConfigError, match=r"route\.csv: no such file"):
         load_run_config(p)
     (tmp_path / "route.csv").write_text("x,y\n0,0\n5,0\n5,abc\n")
-    with pytest.raises(ConfigError, match="route.csv: not a route"):
+    with pytest.raises(ConfigError, match=r"route\.csv: not a route"):
         load_run_config(p)
     (tmp_path / "route.csv").write_text("x,y\n0,0\n5,0\n5,5\n")
     cfg = load_run_config(p)

@@ -114,7 +114,7 @@ def test_missing_and_corrupt_logs_fail_clearly(tmp_path):
         ReplayRobot(ReplayConfig(topics=ReplayTopics(imu="/imu")), tmp_path / "none.bag")
     bad = tmp_path / "bad.bag"
     bad.write_bytes(b"#ROSBAG V2.0\n" + b"\x00" * 100)
-    with pytest.raises(ConfigError, match="bad.bag"):
+    with pytest.raises(ConfigError, match=r"bad\.bag"):
         ReplayRobot(ReplayConfig(topics=ReplayTopics(imu="/imu")), bad)
 
 

@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-control = pytest.importorskip("control")
-
 from robot.step_response import effort, step_metrics, tracking_rmse
+
+control = pytest.importorskip("control")
 
 
 def _second_order(zeta: float, wn: float, dt: float = 0.002, t_end: float = 4.0):

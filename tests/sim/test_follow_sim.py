@@ -173,7 +173,8 @@ def test_watchdog_brakes_within_timeout_and_robot_stops():
     i_stop, i_trip = stopped[0], np.argmax(brake)
     dist = x[i_stop] - x[i_trip]
     print(
-        f"watchdog: brake {t_trip - t_last:.3f} s after the last set-point; from {v[i_trip]:.2f} m/s stopped in "
+        f"watchdog: brake {t_trip - t_last:.3f} s after the last set-point; "
+        f"from {v[i_trip]:.2f} m/s stopped in "
         f"{t[i_stop] - t_trip:.2f} s over {dist:.2f} m"
     )
     assert 0.0 < dist < 1.5

@@ -90,7 +90,9 @@ def test_mujoco_runtime_warnings_go_to_stderr_not_to_a_log_file(tmp_path):
         """
         import mujoco, numpy as np
         import sim.backend  # installs the hook, as every simulation does
-        m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><freejoint/><geom size="0.1"/></body></worldbody></mujoco>')
+        m = mujoco.MjModel.from_xml_string(
+            '<mujoco><worldbody><body><freejoint/><geom size="0.1"/></body></worldbody></mujoco>'
+        )
         d = mujoco.MjData(m)
         d.qvel[:] = 1e20
         mujoco.mj_step(m, d)

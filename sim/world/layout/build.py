@@ -197,7 +197,7 @@ def _with_rows(raw) -> list[Spot]:
             d = -d
         info.append((it, e, ax, d))
     rows: list[list[int]] = []
-    for k, (it, e, ax, d) in enumerate(info):
+    for k, (_, e, ax, d) in enumerate(info):
         for row in rows:
             _, e0, ax0, d0 = info[row[0]]
             n0 = np.array([-d0[1], d0[0]])
@@ -230,7 +230,8 @@ def _with_rows(raw) -> list[Spot]:
 
 
 def spot_params(p: LotParams, spot: Spot) -> LotParams:
-    """``p`` with the stall dimensions of ``spot`` (what :func:`sim.world.lot.park_vehicle` reads) [m, deg]."""
+    """``p`` with the stall dimensions of ``spot`` (what :func:`sim.world.lot.park_vehicle` reads)
+    [m, deg]."""
     xy = spot.polygon
     i = _edge_of(xy, spot.entrance)
     i = 0 if i is None else i
@@ -293,7 +294,8 @@ def _vehicles(
         if s.id in given:
             if flag is False:
                 raise ConfigError(
-                    f"{lay.source}: {spot_item[s.id].name}: occupied is false but vehicle {given[s.id][0].id!r} is in it"
+                    f"{lay.source}: {spot_item[s.id].name}: occupied is false "
+                    f"but vehicle {given[s.id][0].id!r} is in it"
                 )
             it, (c, yaw, vl, vw) = given[s.id]
             cls = it.props.get("size_class") or _nearest_class(vl, vw)

@@ -25,7 +25,7 @@ INSIDE_TOL = 0.05
 """[m] how far paint / spots / vehicles may reach outside the ``lot`` polygon"""
 
 
-# --------------------------------------------------------------------------------------------- geometry checks
+# ---------------------------------------------------------------------------------------- geometry checks
 def _shape(it: Item):
     from shapely.geometry import LineString, Point, Polygon
 
@@ -64,7 +64,8 @@ def check_geometry(lay: Layout) -> None:
                 b = int(b)
                 if b > a and pa.intersection(polys[b]).area > OVERLAP_TOL:
                     raise ConfigError(
-                        f"{its[b].name}: {kind} overlaps {its[a].kind} {its[a].id!r} ({pa.intersection(polys[b]).area:.2f} m²)"
+                        f"{its[b].name}: {kind} overlaps {its[a].kind} {its[a].id!r} "
+                        f"({pa.intersection(polys[b]).area:.2f} m²)"
                     )
     lots = lay.of("lot")
     if len(lots) > 1:

@@ -5,8 +5,8 @@
 ``island`` / ``building`` / ``fence`` (rectangular Polygons), ``pole`` / ``tree`` (Points), an optional
 ``lot`` Polygon (the paved area) and an optional ``route`` LineString. ``params`` (the scenario's
 ``LotParams``) supplies what the file leaves open: occupancy of spots without ``occupied``, vehicle classes
-and placement noise (vehicles are parked by :func:`sim.world.lot.park_vehicle`, as the generator does), and the
-route settings (the route is planned by :mod:`sim.world.route` when the file has none).
+and placement noise (vehicles are parked by :func:`sim.world.lot.park_vehicle`, as the generator does),
+and the route settings (the route is planned by :mod:`sim.world.route` when the file has none).
 
 Everything is checked before a Lot is built; a problem raises :class:`robot.config.ConfigError` with one
 line naming the source, the feature (its ``id``, or ``#<index>`` in the file) and the problem.

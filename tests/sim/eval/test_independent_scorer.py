@@ -1,7 +1,7 @@
 """An independent scorer: recomputes the marking, spot and occupancy metrics from two GeoJSON files
 with json + shapely + numpy only (its own lon/lat reading, shapely buffers instead of the analytic
-intervals of sim.eval.metrics) and checks it agrees with ``sim.eval.metrics.score_files`` — on synthetic files with
-answers worked out by hand and on randomly perturbed ones.
+intervals of sim.eval.metrics) and checks it agrees with ``sim.eval.metrics.score_files`` — on synthetic
+files with answers worked out by hand and on randomly perturbed ones.
 
 The independent part (``independent_score`` and helpers) imports nothing from sim/ or mapping/. The
 files are written with the shared schema builders (mapping.geojson), as the run writes them.
@@ -110,7 +110,7 @@ def _greedy(gt, det):
                 cands.append((iou, i, j))
     cands.sort(key=lambda c: (-c[0], c[1], c[2]))
     ug, ud, out = set(), set(), []
-    for iou, i, j in cands:
+    for _iou, i, j in cands:
         if i not in ug and j not in ud:
             ug.add(i)
             ud.add(j)

@@ -1,5 +1,6 @@
-"""`spr run` end to end on a tiny lot, kept short (a few tens of sim seconds): every output (docs/architecture.md,
-Outputs), valid GeoJSON, plausible metrics that an independent scorer reproduces from the two files; bad input."""
+"""`spr run` end to end on a tiny lot, kept short (a few tens of sim seconds): every output
+(docs/architecture.md, Outputs), valid GeoJSON, plausible metrics that an independent scorer
+reproduces from the two files; bad input."""
 
 import json
 import subprocess

@@ -81,7 +81,7 @@ class _Timeline3:
         def __init__(self, t):
             self.time_s = t
 
-    patrols = [_P(0.0), _P(3600.0), _P(7200.0)]
+    patrols = (_P(0.0), _P(3600.0), _P(7200.0))
 
 
 def test_outputs_and_reinspection_round_trip(tmp_path):

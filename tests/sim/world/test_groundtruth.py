@@ -108,5 +108,5 @@ def test_same_seed_identical_text_and_route_file(tmp_path):
     (tmp_path / "bad.json").write_text(
         '{"frame": "odom", "start": {"x": 0, "y": 0, "yaw": 0}, "waypoints": [[0, 0]]}'
     )
-    with pytest.raises(ConfigError, match="bad.json"):
+    with pytest.raises(ConfigError, match=r"bad\.json"):
         read_route(tmp_path / "bad.json")

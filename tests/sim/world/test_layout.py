@@ -50,7 +50,8 @@ def _feat(kind, fid, gtype, xy, **props):
 
 def hand_layout() -> dict:
     """Two rows of 60° angled stalls facing each other across an aisle, a row of parallel stalls along the
-    north curb, a lamp-post island at the west end of row B; curbs round a 37.5 m lot; one surveyed vehicle."""
+    north curb, a lamp-post island at the west end of row B; curbs round a 37.5 m lot; one surveyed
+    vehicle."""
     f = []
     occ = {"A01": True, "A02": False, "C02": True, "C03": False}
     for row, ye, sgn in (("A", Y_A, -1.0), ("B", Y_B, 1.0)):

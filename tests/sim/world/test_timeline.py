@@ -34,8 +34,11 @@ def test_explicit_arrive_leave_replace(lot):
     assert st["B01"] == ["occupied", "continuing", "occupied"]
     assert st["B04"] == ["empty"] * 3
     lots = [p.lot for p in tl.patrols]
-    assert all(l.markings is lot.markings and l.spots is lot.spots and l.statics is lot.statics for l in lots)
-    by_spot = lambda l: {v.spot_id: v for v in l.vehicles}
+    assert all(p.markings is lot.markings and p.spots is lot.spots and p.statics is lot.statics for p in lots)
+
+    def by_spot(patrol_lot):
+        return {v.spot_id: v for v in patrol_lot.vehicles}
+
     old, new = by_spot(lots[1])["A02"], by_spot(lots[2])["A02"]
     assert new.id != old.id and new.size_class == old.size_class and new.length == old.length
     shift = float(np.linalg.norm(new.center - old.center))
