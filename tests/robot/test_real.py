@@ -19,7 +19,7 @@ from robot.lowlevel import LowLevelController
 from robot.real import RealConfig, RealRobot, ScipPort, open_stream
 from robot.runner import RobotRunConfig, load_route, load_run_config
 from robot.safety import SafetyLayer
-from tests.robot.emulators import PtyDevice
+from tests.robot.emulators import WAIT_S, PtyDevice
 from tests.robot.test_scip import UtmEmulator
 from tests.robot.test_steering_mcu import McuEmulator
 from tests.robot.test_vesc import VescEmulator
@@ -29,17 +29,29 @@ GGA = "GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,"
 
 
 class LineEmitter(PtyDevice):
-    """Streams fixed lines at a rate (an IMU board or a GNSS receiver)."""
+    """Sends a fixed line every ``period`` of its time (an IMU board or a GNSS receiver); live."""
 
     def __init__(self, line: bytes, period: float):
         super().__init__()
-        self.line, self.period, self.last = line, period, 0.0
+        self.line, self.period, self.t, self._due = line, period, 0.0, 0.0
+        self.live(period)
 
-    def tick(self):
-        now = time.monotonic()
-        if self.answering and now - self.last >= self.period:
-            self.last = now
-            self.write(self.line)
+    def advance(self, dt):
+        self.t += dt
+        while self._due <= self.t + 1e-9:
+            if self.answering:
+                self.write(self.line)
+            self._due += self.period
+
+
+def _mcu(**kw) -> McuEmulator:
+    """The steering MCU, streaming STATUS at its rate in real time (the robot reads live devices)."""
+    return McuEmulator(**kw).live(McuEmulator.PERIOD)
+
+
+def _utm(**kw) -> UtmEmulator:
+    """A scanner, streaming at 40 Hz in real time."""
+    return UtmEmulator(**kw).live(UtmEmulator.PERIOD)
 
 
 class FakeCapture:
@@ -61,7 +73,7 @@ def _robot_cfg():
     return RobotConfig(sensors=SensorsConfig(cameras=PATROL_CAMERAS))
 
 
-def _until(robot, pred, timeout=3.0):
+def _until(robot, pred, timeout=WAIT_S):
     """Read frames until ``pred(frame)``; returns the frames read."""
     frames = []
     end = time.monotonic() + timeout
@@ -86,7 +98,7 @@ def _devices(**kw):
 
 
 def test_commands_arrive_byte_correct():
-    with _devices(vesc=VescEmulator(), steering=McuEmulator()) as (dev, ports):
+    with _devices(vesc=VescEmulator(), steering=_mcu()) as (dev, ports):
         robot = RealRobot(RealConfig(), _robot_cfg(), streams=ports)
         assert dev["vesc"].wait_for(lambda: dev["vesc"].commands[:1] == [vesc.cmd_set_current(0.0)])
 
@@ -131,9 +143,9 @@ def test_telemetry_becomes_sensor_frames():
     gga = f"${GGA}*{nmea_checksum(GGA)}\r\n".encode()
     emulators = dict(
         vesc=VescEmulator(),
-        steering=McuEmulator(raw_counts=2048 + 100),
-        lidar=UtmEmulator(),
-        lrf=UtmEmulator(),
+        steering=_mcu(raw_counts=2048 + 100),
+        lidar=_utm(),
+        lrf=_utm(),
         imu=LineEmitter(imu_line, 0.01),
         gnss=LineEmitter(gga, 0.1),
     )
@@ -175,7 +187,7 @@ def test_telemetry_becomes_sensor_frames():
         assert cap.released and dev["lidar"].wait_for(lambda: b"QT" in dev["lidar"].lines)
 
 
-def _safety_loop(robot, loops, until, speed=1.0, timeout=3.0):
+def _safety_loop(robot, loops, until, speed=1.0, timeout=WAIT_S):
     """The stack's control tail: set-point → safety → low-level loops → safety filter → send."""
     safety, low = loops
     end = time.monotonic() + timeout
@@ -197,7 +209,7 @@ def _safety_loop(robot, loops, until, speed=1.0, timeout=3.0):
 
 def test_a_silent_vesc_is_reported_and_the_safety_layer_brakes():
     cfg = _robot_cfg()
-    with _devices(vesc=VescEmulator(), steering=McuEmulator()) as (dev, ports):
+    with _devices(vesc=VescEmulator(), steering=_mcu()) as (dev, ports):
         robot = RealRobot(RealConfig(interlock=()), cfg, streams=ports)  # safety layer alone
         loops = SafetyLayer(cfg), LowLevelController(cfg)
         _safety_loop(robot, loops, lambda s, f, c: f.drive is not None and c.drive_mode == DriveMode.CURRENT)
@@ -215,7 +227,7 @@ def test_a_silent_vesc_is_reported_and_the_safety_layer_brakes():
 
 def test_corrupt_mcu_frames_are_reported_and_the_safety_layer_brakes():
     cfg = _robot_cfg()
-    with _devices(vesc=VescEmulator(), steering=McuEmulator()) as (dev, ports):
+    with _devices(vesc=VescEmulator(), steering=_mcu()) as (dev, ports):
         robot = RealRobot(RealConfig(interlock=()), cfg, streams=ports)
         loops = SafetyLayer(cfg), LowLevelController(cfg)
         _safety_loop(robot, loops, lambda s, f, c: f.steering is not None)
@@ -229,7 +241,7 @@ def test_corrupt_mcu_frames_are_reported_and_the_safety_layer_brakes():
 
 def test_mcu_encoder_fault_withholds_the_angle_and_estop_reaches_both_devices():
     cfg = _robot_cfg()
-    with _devices(vesc=VescEmulator(), steering=McuEmulator()) as (dev, ports):
+    with _devices(vesc=VescEmulator(), steering=_mcu()) as (dev, ports):
         robot = RealRobot(RealConfig(), cfg, streams=ports)
         _until(robot, lambda f: f.steering is not None)
         dev["steering"].faults |= mcu.McuFault.ENCODER
@@ -250,8 +262,10 @@ def test_mcu_encoder_fault_withholds_the_angle_and_estop_reaches_both_devices():
 
 def test_lidar_silence_trips_the_interlock():
     cfg = _robot_cfg()
-    with _devices(vesc=VescEmulator(), lidar=UtmEmulator()) as (dev, ports):
-        robot = RealRobot(RealConfig(lidar=ScipPort(scan_timeout=0.15)), cfg, streams=ports)
+    with _devices(vesc=VescEmulator(), lidar=_utm()) as (dev, ports):
+        # the LiDAR's timeout is what trips; the VESC's is long, so that only the LiDAR can
+        patient_vesc = RealConfig().vesc.model_copy(update={"telemetry_timeout": 5.0})
+        robot = RealRobot(RealConfig(lidar=ScipPort(scan_timeout=0.5), vesc=patient_vesc), cfg, streams=ports)
         _until(robot, lambda f: f.lidar is not None)
         n = len(dev["vesc"].commands)
         robot.send(ActuatorCommand(robot.clock(), DriveMode.CURRENT, 10.0, 0.0))
@@ -343,7 +357,7 @@ def test_checkerboard_calibration_recovers_the_camera_mount():
 def test_a_device_that_never_answers_trips_the_interlock():
     """The safety layer's encoder watchdog arms on a first reading; a never-answering MCU is caught here."""
     cfg = _robot_cfg()
-    mcu_dev = McuEmulator()
+    mcu_dev = _mcu()
     mcu_dev.answering = False
     with _devices(vesc=VescEmulator(), steering=mcu_dev) as (dev, ports):
         real = RealConfig(steering=RealConfig().steering.model_copy(update={"status_timeout": 0.1}))
@@ -362,9 +376,10 @@ def test_corrupt_scans_and_bad_imu_checksums_are_reported():
     cfg = _robot_cfg()
     bad_imu = bytearray(format_imu_line(1, (0.0, 0.0, 0.1), (0.0, 0.0, 9.8)))
     bad_imu[-4:-2] = b"00" if bad_imu[-4:-2] != b"00" else b"11"  # wrong XOR checksum
-    with _devices(
-        vesc=VescEmulator(), lidar=UtmEmulator(corrupt=True), imu=LineEmitter(bytes(bad_imu), 0.01)
-    ) as (_dev, ports):
+    with _devices(vesc=VescEmulator(), lidar=_utm(corrupt=True), imu=LineEmitter(bytes(bad_imu), 0.01)) as (
+        _dev,
+        ports,
+    ):
         robot = RealRobot(RealConfig(lidar=ScipPort(scan_timeout=0.15)), cfg, streams=ports)
         frames = _until(robot, lambda f: "lidar" in robot.faulted and "imu" in robot.faulted)
         faults = [x for f in frames for x in f.faults]

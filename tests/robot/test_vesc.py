@@ -1,10 +1,9 @@
 import struct
-import time
 
 import pytest
 
 from robot.drivers import vesc
-from tests.robot.emulators import PtyDevice
+from tests.robot.emulators import ManualClock, PtyDevice, poll_until
 
 
 class VescEmulator(PtyDevice):
@@ -16,12 +15,10 @@ class VescEmulator(PtyDevice):
         self.commands: list[bytes] = []
         self.corrupt = corrupt
         self.rpm = 7000.0
-        self.last_command_time = time.monotonic()
 
     def on_bytes(self, data):
         for payload in self.parser.feed(data):
             self.commands.append(payload)
-            self.last_command_time = time.monotonic()
             if payload[0] == vesc.CommPacketId.COMM_GET_VALUES and self.answering:
                 vals = vesc.VescValues(
                     temp_fet=31.5,
@@ -71,10 +68,15 @@ def test_bad_crc_is_rejected_and_counted():
     assert p.feed(vesc.encode_packet(vesc.cmd_alive())) == [vesc.cmd_alive()]
 
 
+def _sent(dev, cmd_id) -> list[bytes]:
+    return [c for c in dev.commands if c[0] == cmd_id]
+
+
 def test_set_points_arrive_byte_correct_and_telemetry_parses():
     with VescEmulator() as dev:
         port = dev.open_client()
-        drv = vesc.VescDriver(port, time.monotonic, pole_pairs=7, telemetry_rate_hz=100.0)
+        clock = ManualClock()
+        drv = vesc.VescDriver(port, clock, pole_pairs=7, telemetry_rate_hz=100.0, telemetry_timeout=0.2)
         drv.set_current(-4.2)
         drv.set_duty(0.25)
         drv.set_brake(3.0)
@@ -86,41 +88,50 @@ def test_set_points_arrive_byte_correct_and_telemetry_parses():
             bytes([7]) + struct.pack(">i", 3000),
             bytes([8]) + struct.pack(">i", 7000),
         ]
-        got = None
-        end = time.monotonic() + 2.0
-        while got is None and time.monotonic() < end:
-            got = drv.poll()
-            time.sleep(0.005)
-        assert got is not None
-        assert got.v_in == pytest.approx(46.8) and got.tachometer == 1234 and got.fault == "NONE"
+        got = []
+        assert poll_until(lambda: got.append(drv.poll()), lambda: any(got))  # one request, its answer
+        values = next(v for v in got if v is not None)
+        assert values.v_in == pytest.approx(46.8) and values.tachometer == 1234 and values.fault == "NONE"
         assert drv.motor_rpm == pytest.approx(1000.0)
-        assert not drv.silent()
+        assert len(_sent(dev, vesc.CommPacketId.COMM_GET_VALUES)) == 1  # the clock did not move
+        clock.advance(0.2)
+        assert not drv.silent()  # telemetry at t = 0, the timeout is 0.2 s
+        clock.advance(0.01)
+        assert drv.silent()
         port.close()
 
 
 def test_keepalive_resends_the_last_set_point_within_the_vesc_timeout():
     with VescEmulator() as dev:
         port = dev.open_client()
-        drv = vesc.VescDriver(port, time.monotonic, keepalive=0.05, telemetry_rate_hz=1.0)
+        clock = ManualClock()
+        drv = vesc.VescDriver(port, clock, keepalive=0.25, telemetry_rate_hz=0.5)
         drv.set_current(2.0)
-        t_end = time.monotonic() + 0.4
-        while time.monotonic() < t_end:
+        drv.poll()  # t = 0: nothing to resend yet (only the first telemetry request)
+        for _ in range(4):  # 1 s in steps of half the keep-alive: a resend every other step
+            clock.advance(0.125)
             drv.poll()
-            time.sleep(0.01)
-        sets = [c for c in dev.commands if c[0] == vesc.CommPacketId.COMM_SET_CURRENT]
-        assert len(sets) >= 5  # one every 50 ms, well inside the firmware's 1 s app timeout
-        assert all(c == vesc.cmd_set_current(2.0) for c in sets)
+        sets = vesc.CommPacketId.COMM_SET_CURRENT
+        assert dev.wait_for(lambda: len(_sent(dev, sets)) >= 1 + 2)
+        clock.advance(0.125)
+        drv.poll()  # 0.625 s: 0.125 s since the last resend
+        clock.advance(0.125)
+        drv.poll()  # 0.75 s: due again
+        assert dev.wait_for(lambda: len(_sent(dev, sets)) >= 1 + 3)
+        assert _sent(dev, sets) == [vesc.cmd_set_current(2.0)] * 4  # every 0.25 s, inside the 1 s app timeout
+        assert len(_sent(dev, vesc.CommPacketId.COMM_GET_VALUES)) == 1  # 0.5 Hz: only the one at t = 0
         port.close()
 
 
 def test_corrupt_telemetry_and_a_silent_device_are_detected():
     with VescEmulator(corrupt=True) as dev:
         port = dev.open_client()
-        drv = vesc.VescDriver(port, time.monotonic, telemetry_rate_hz=100.0, telemetry_timeout=0.2)
-        t_end = time.monotonic() + 0.4
-        while time.monotonic() < t_end:
-            assert drv.poll() is None
-            time.sleep(0.01)
-        assert drv.parser.errors > 0 and drv.values is None
+        clock = ManualClock()
+        drv = vesc.VescDriver(port, clock, telemetry_rate_hz=100.0, telemetry_timeout=0.2)
+        assert poll_until(drv.poll, lambda: drv.parser.errors > 0)  # the answer to the request at t = 0
+        assert drv.values is None and "CRC" in drv.parser.last_error
+        assert not drv.silent()  # still within the start-up grace
+        clock.advance(0.25)
+        assert drv.poll() is None and drv.values is None
         assert drv.silent()
         port.close()
