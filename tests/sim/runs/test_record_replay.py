@@ -225,7 +225,8 @@ def test_robot_run_on_the_real_backend_against_emulated_devices(tmp_path):
     from tests.robot.test_steering_mcu import McuEmulator
     from tests.robot.test_vesc import VescEmulator
 
-    with VescEmulator() as v, McuEmulator() as m, UtmEmulator() as lidar:
+    live_mcu, live_lidar = McuEmulator().live(McuEmulator.PERIOD), UtmEmulator().live(UtmEmulator.PERIOD)
+    with VescEmulator() as v, live_mcu as m, live_lidar as lidar:
         v.rpm = 0.0
         (tmp_path / "robot.toml").write_text(
             "[robot.sensors]\ncameras = []\n"
