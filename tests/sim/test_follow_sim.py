@@ -120,6 +120,7 @@ def lot_run():
     return lot, drv, np.array(cross), np.array(speeds), contacts, safety
 
 
+@pytest.mark.slow
 def test_lot_route_at_1p5_true_pose(lot_run):
     _lot, drv, cross, speeds, contacts, safety = lot_run
     assert drv.done
@@ -234,6 +235,7 @@ def test_estop_category_1_stops_the_robot_then_opens_the_relays():
     assert any("relays open" in c for _, _, c in safety.log.entries)
 
 
+@pytest.mark.slow
 def test_obstacle_stops_before_contact_and_resumes_when_removed():
     cfg = cfg_with(lidar=True)
     box_x = 12.0

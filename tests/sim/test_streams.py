@@ -44,7 +44,12 @@ JSON_COMMANDS = {
 }
 
 
-@pytest.mark.parametrize("name", list(JSON_COMMANDS))
+SLOW_COMMANDS = {"bench run", "bench sweep", "eval perception", "eval ipm-pitch"}  # over 10 s each
+
+
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_COMMANDS else n for n in JSON_COMMANDS]
+)
 def test_json_output_is_the_whole_stdout(name, tmp_path):
     r = _spr(JSON_COMMANDS[name], tmp_path)
     assert r.returncode == 0, r.stderr

@@ -63,6 +63,7 @@ def test_world_command_writes_everything(tmp_path):
     assert json.loads((out / "route.json").read_text())["closed"] is True
 
 
+@pytest.mark.slow
 def test_same_seed_same_bytes_other_seed_differs(tmp_path):
     for name, seed in (("a", "3"), ("b", "3"), ("c", "4")):
         assert (

@@ -39,6 +39,7 @@ def _fake_dataset(folder, n=6, w=64, h=48, seed=0):
     return folder
 
 
+@pytest.mark.slow
 def test_train_exports_a_model_with_the_fixed_io(tmp_path):
     pytest.importorskip("torch")
     from perception.cnn import OnnxSegmenter

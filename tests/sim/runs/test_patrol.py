@@ -24,6 +24,7 @@ def short_run(tmp_path_factory):
     return out, run(sc, out, rerun=out.parent / "run.rrd")
 
 
+@pytest.mark.slow
 def test_short_run_writes_every_output(short_run):
     out, _res = short_run
     names = sorted(p.name for p in out.iterdir())
@@ -51,6 +52,7 @@ def test_short_run_writes_every_output(short_run):
     assert again.duration_s == 25.0 and again.stack.perception.segmenter == "classical"
 
 
+@pytest.mark.slow
 def test_short_run_metrics_are_plausible_and_independently_reproduced(short_run):
     out, _res = short_run
     m = json.loads((out / "metrics.json").read_text())
@@ -81,6 +83,7 @@ def test_interrupted_run_leaves_no_outputs(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_same_seed_same_patrol_and_map():
     sc = load_scenario(resolve_path("tiny"), {**SHORT, "duration_s": 4.0})
     a, b = simulate(sc), simulate(sc)
@@ -109,6 +112,7 @@ def test_bad_input_fails_with_one_line_and_writes_nothing(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "bad.toml"]
 
 
+@pytest.mark.slow
 def test_laser_inspection_mode_maps_and_finds_spots_from_the_lrf_alone():
     """occupancy = "lrf": the markings and spots of the snapshot come from the LRF's guideline map
     (paint returns), not the camera line map; after the whole patrol of the tiny lot (62 s) every stall
@@ -159,6 +163,7 @@ end_aisle_width = 7.5
 TIMING = ("wall_time_s", "real_time_factor", "timing_s")
 
 
+@pytest.mark.slow
 def test_same_seed_same_outputs_and_no_warning(tmp_path):
     """``spr run`` twice with the same seed, each in a fresh process: identical map.geojson and metrics.json
     (timing fields apart), and neither run prints a warning of any kind."""

@@ -159,6 +159,7 @@ def test_shipped_sweeps_load():
 
 
 # --------------------------------------------------------------------------------------------- running
+@pytest.mark.slow
 def test_failures_are_recorded_and_the_rest_finish(tmp_path):
     sw = toy_sweep(
         speeds=(0.5, 1.0, 1.5, 2.0),
@@ -176,6 +177,7 @@ def test_failures_are_recorded_and_the_rest_finish(tmp_path):
         assert math.isclose(rows[v]["toy.score"], 2.0 * v + np.random.default_rng(0).normal())
 
 
+@pytest.mark.slow
 def test_interrupted_sweep_resumes_with_only_the_missing_runs(tmp_path):
     sw = toy_sweep()
 
