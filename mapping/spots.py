@@ -1,4 +1,5 @@
-"""Parking-spot detection from the mapped line geometry only (DESIGN.md §10, Remote Sens. 2021 types).
+"""Parking-spot detection from the mapped line geometry only (the parking types of
+Nebiker et al., Remote Sens. 2021).
 
 The detector is re-run from scratch on the whole line map each call, so it follows the map as it
 grows. The method, one step per function:
@@ -147,8 +148,8 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _interval(l: _Lines, i: int, o: np.ndarray, d: np.ndarray) -> tuple[float, float]:
-    t = np.array([(l.p0[i] - o) @ d, (l.p1[i] - o) @ d])
+def _interval(lines: _Lines, i: int, o: np.ndarray, d: np.ndarray) -> tuple[float, float]:
+    t = np.array([(lines.p0[i] - o) @ d, (lines.p1[i] - o) @ d])
     return float(t.min()), float(t.max())
 
 

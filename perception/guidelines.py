@@ -1,4 +1,4 @@
-"""Laser guideline extraction from a vertical-plane LRF (Wanayuth, Ohya, Tsubouchi; DESIGN.md §9.7).
+"""Laser guideline extraction from a vertical-plane LRF (Wanayuth, Ohya, Tsubouchi).
 
 The LRF scans a plane perpendicular to the ground and to the driving direction (``base_link`` y–z
 plane). The method, one function per step:
@@ -371,12 +371,12 @@ class IntensityCurve:
     generalisation of step 2's straight line: a real or simulated LRF's intensity falls with range
     and incidence faster than linearly, so one line marks far asphalt as paint or misses far paint).
 
-    Per ``bin_m`` range bin, a histogram of ground-return intensities on ``levels`` levels over
-    [0, ``i_max``] (intensities are in the sensor's own units: 0–1 in the sim, raw counts from a Hokuyo;
-    ``i_max`` None takes 4× the 99th percentile of the first returns added; brighter returns count in
-    the top level, which only paint reaches); :meth:`fit` gives per bin the median and the spread σ of the returns *below*
-    it (paint is the bright minority), clipped at 3σ and refitted, as in :func:`fit_intensity_line`;
-    :meth:`residual` is (intensity − median(range)) / σ(range), interpolated between bins.
+    Per ``bin_m`` range bin, a histogram of ground-return intensities on ``levels`` levels over [0, ``i_max``]
+    (intensities are in the sensor's own units: 0–1 in the sim, raw counts from a Hokuyo; ``i_max`` None takes
+    4× the 99th percentile of the first returns added; brighter returns count in the top level, which only
+    paint reaches); :meth:`fit` gives per bin the median and the spread σ of the returns *below* it (paint is
+    the bright minority), clipped at 3σ and refitted, as in :func:`fit_intensity_line`; :meth:`residual` is
+    (intensity − median(range)) / σ(range), interpolated between bins.
     """
 
     def __init__(

@@ -30,7 +30,7 @@ def register(cli) -> None:
         size: str = typer.Option(
             "camera",
             "--size",
-            help="stored WxH, or 'camera' for full size (the v2 CNN trains on camera-size crops)",
+            help="stored WxH, or 'camera' for full size (the CNN trains on camera-size crops)",
         ),
         seed: int = typer.Option(0, "--seed"),
         frames_per_lot: int = typer.Option(
@@ -39,7 +39,8 @@ def register(cli) -> None:
         cameras: str = typer.Option(
             "front",
             "--cameras",
-            help="front (robot config camera) | patrol (scenario left/right pair, poses along the route) | all",
+            help="front (robot config camera) | patrol (scenario left/right pair, poses along the route) "
+            "| all",
         ),
     ) -> None:
         """Render segmentation training pairs (plates blurred before writing)."""

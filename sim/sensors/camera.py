@@ -1,4 +1,4 @@
-"""Simulated monocular RGB(-D) camera (DESIGN.md §6): pinhole render, radial distortion, gain, noise, depth.
+"""Simulated monocular RGB(-D) camera: pinhole render, radial distortion, gain, noise, depth.
 
 One :class:`mujoco.Renderer` per camera is created once and reused for every frame (RGB, depth and the
 ground-truth label image share it). The rendered image is exactly the pinhole image of
@@ -25,8 +25,8 @@ from robot.hal import CameraImage
 from sim.world.robot_model import camera_rotation, mujoco_quat
 
 NEAR_CLIP = 0.05  # [m] largest near-plane distance a camera accepts (see CameraSensor)
-_MAX_MARGIN_SCALE = 2.0
-_LUT_STEP = 0.001  # [m] depth step of the depth-noise look-up tables  # a distorted camera never renders a pinhole image wider than this factor
+_MAX_MARGIN_SCALE = 2.0  # a distorted camera never renders a pinhole image wider than this factor
+_LUT_STEP = 0.001  # [m] depth step of the depth-noise look-up tables
 
 
 def mount_to_mujoco_camera(mount: Mount) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,4 @@
-"""PID tuning in the twin (DESIGN.md §1, §8): closed-loop tests in the full MuJoCo model, one cost per
+"""PID tuning in the twin: closed-loop tests in the full MuJoCo model, one cost per
 gain set, grid or Optuna search, and the best gains written as a TOML snippet for the robot config.
 
 Each trial builds the flat scene from the robot config with the candidate gains, and runs the *same*
@@ -285,7 +285,8 @@ def best_response(cfg: RobotConfig, plan: TestPlan, gains: PidGains) -> Trace | 
 
 
 def tracking_floor(cfg: RobotConfig, plan: TestPlan, gains: PidGains, t: np.ndarray) -> float:
-    """The profile RMSE no gains can beat (see the module doc), over the span of the sample times ``t`` [s]."""
+    """The profile RMSE no gains can beat (see the module doc), over the span of the sample times
+    ``t`` [s]."""
     best = best_response(cfg, plan, gains)
     if best is None:
         return math.nan

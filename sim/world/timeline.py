@@ -1,4 +1,4 @@
-"""Timelines: one lot patrolled several times a day while vehicles come and go (Wanayuth et al.; issue 7).
+"""Timelines: one lot patrolled several times a day while vehicles come and go (Wanayuth et al.).
 
 A scenario's ``[timeline]`` table says when the patrols happen (times of day; the sun follows them) and
 how vehicles change between patrols: drawn at random with per-hour rates, or listed explicitly per spot
@@ -303,7 +303,8 @@ def build_timeline(
                         )
                     if ev.vehicle is not None and ev.vehicle != old.id:
                         raise ConfigError(
-                            f"{where}.vehicle: {ev.vehicle!r} is not in spot {sid} before patrol {k} ({old.id} is)"
+                            f"{where}.vehicle: {ev.vehicle!r} is not in spot {sid} "
+                            f"before patrol {k} ({old.id} is)"
                         )
                 action, cls, same = ev.action, ev.size_class, ev.same_model
             elif settings.random:
