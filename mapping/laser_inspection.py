@@ -31,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from perception.geometry import Pose2
-from perception.guidelines import GuidelineParams, IntensityCurve, PaintMapParams, paint_lines, split_scan
+from perception.guidelines import GuidelineConfig, IntensityCurve, PaintMapConfig, paint_lines, split_scan
 
 
 @dataclass(frozen=True)
@@ -48,7 +48,7 @@ class InspectionConfig:
     overhang: float = 0.9  # [m] and extended this far out of its entrance (the face the laser sees)
     min_width: float = 0.8  # [m] the object points must spread this wide along the entrance: a vehicle's
     # face, not the side of a neighbour parked over the line
-    paint: PaintMapParams = PaintMapParams()  # the guideline map (laser-only markings and spots)
+    paint: PaintMapConfig = PaintMapConfig()  # the guideline map (laser-only markings and spots)
     refit_every: int = 100  # scans between refits of the asphalt intensity curve while driving
 
 
@@ -57,7 +57,7 @@ class LrfInspector:
 
     def __init__(self, cfg: InspectionConfig = InspectionConfig()) -> None:
         self.cfg = cfg
-        self._params = GuidelineParams(height_threshold=cfg.height_threshold)
+        self._params = GuidelineConfig(height_threshold=cfg.height_threshold)
         self._voxels: dict[tuple[int, int, int], tuple[float, float, float]] = {}
         self._ground: set[tuple[int, int]] = set()
         self.scans = 0

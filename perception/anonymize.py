@@ -47,7 +47,7 @@ def available_cascades() -> dict[str, Path]:
 
 
 @dataclass(frozen=True)
-class PlateParams:
+class PlateConfig:
     """Bright-rectangle plate detector.
 
     min_contrast / min_ratio: plate brightness above the local background (grey opening of V):
@@ -82,9 +82,9 @@ class PlateParams:
 
 
 class PlateDetector:
-    """Licence-plate boxes in an RGB image (see :class:`PlateParams`)."""
+    """Licence-plate boxes in an RGB image (see :class:`PlateConfig`)."""
 
-    def __init__(self, params: PlateParams = PlateParams()):
+    def __init__(self, params: PlateConfig = PlateConfig()):
         self.params = params
 
     def detect(self, rgb: np.ndarray, seg: np.ndarray | None = None) -> list[Box]:

@@ -35,7 +35,7 @@ GROUND, GUIDELINE, OBJECT = 0, 1, 2  # point labels in an accumulated cloud
 
 
 @dataclass(frozen=True)
-class GuidelineParams:
+class GuidelineConfig:
     """Parameters of the method (lengths [m]).
 
     height_threshold: points below it (``base_link`` z) are ground, above it objects (H_threshold).
@@ -153,7 +153,7 @@ def split_scan(
     angles: np.ndarray,
     mount: Mount,
     intensities: np.ndarray | None = None,
-    params: GuidelineParams = GuidelineParams(),
+    params: GuidelineConfig = GuidelineConfig(),
     range_min: float = 0.0,
     range_max: float = np.inf,
 ) -> ScanSplit:
@@ -217,7 +217,7 @@ def fit_intensity_line(
 
 
 def guideline_mask(
-    ranges: np.ndarray, intensities: np.ndarray, params: GuidelineParams = GuidelineParams()
+    ranges: np.ndarray, intensities: np.ndarray, params: GuidelineConfig = GuidelineConfig()
 ) -> np.ndarray:
     """Step 2: which ground returns are paint (intensity above the separating line)."""
     r = np.asarray(ranges, dtype=float)
@@ -235,7 +235,7 @@ def guideline_mask(
 
 
 def accumulate(
-    splits: list[ScanSplit], poses: list[Pose2], params: GuidelineParams = GuidelineParams()
+    splits: list[ScanSplit], poses: list[Pose2], params: GuidelineConfig = GuidelineConfig()
 ) -> LrfCloud:
     """Step 3: stack scans into the path frame (``poses[k]`` = ``base_link`` of scan k in that frame)
     and label ground returns as guideline/asphalt with one intensity line fitted to all of them."""
@@ -262,14 +262,14 @@ def accumulate(
     return LrfCloud(points, labels, lateral, ranges, intensities)
 
 
-def _band_start(cloud: LrfCloud, side: int, params: GuidelineParams) -> float | None:
+def _band_start(cloud: LrfCloud, side: int, params: GuidelineConfig) -> float | None:
     sel = (cloud.labels == GUIDELINE) & (np.sign(cloud.lateral) == side)
     if sel.sum() < params.min_points:
         return None
     return float(np.quantile(np.abs(cloud.lateral[sel]), params.band_start_quantile))
 
 
-def _groups(xy: np.ndarray, params: GuidelineParams) -> list[np.ndarray]:
+def _groups(xy: np.ndarray, params: GuidelineConfig) -> list[np.ndarray]:
     """Connected components of the points rasterised on a grid (gaps up to ``params.gap`` bridged)."""
     lo = xy.min(axis=0) - 2 * params.gap
     idx = np.floor((xy - lo) / params.cell).astype(int)
@@ -283,7 +283,7 @@ def _groups(xy: np.ndarray, params: GuidelineParams) -> list[np.ndarray]:
     return [np.flatnonzero(point_lab == v) for v in np.unique(point_lab)]
 
 
-def detect_guidelines(cloud: LrfCloud, params: GuidelineParams = GuidelineParams()) -> list[Guideline]:
+def detect_guidelines(cloud: LrfCloud, params: GuidelineConfig = GuidelineConfig()) -> list[Guideline]:
     """Step 4: guideline points within ``band`` of each side's nearest guideline → one Guideline per
     group, endpoints along the group's principal axis; sorted by side then path x."""
     out: list[Guideline] = []
@@ -320,7 +320,7 @@ def detect_guidelines(cloud: LrfCloud, params: GuidelineParams = GuidelineParams
 
 
 def pair_guidelines(
-    guidelines: list[Guideline], cloud: LrfCloud, params: GuidelineParams = GuidelineParams()
+    guidelines: list[Guideline], cloud: LrfCloud, params: GuidelineConfig = GuidelineConfig()
 ) -> list[SpotBounds]:
     """Step 5: neighbouring guidelines of one side (by mean path x) whose spacing lies in
     ``spot_width`` bound a spot."""
@@ -335,7 +335,7 @@ def pair_guidelines(
 
 
 def spot_vehicle_points(
-    cloud: LrfCloud, spots: list[SpotBounds], params: GuidelineParams = GuidelineParams()
+    cloud: LrfCloud, spots: list[SpotBounds], params: GuidelineConfig = GuidelineConfig()
 ) -> list[SpotScan]:
     """Step 6: object points between each pair of guidelines (on the spot's side, from
     ``aisle_overhang`` before the band start to ``spot_depth`` beyond it, at least
@@ -353,7 +353,7 @@ def spot_vehicle_points(
 
 
 def extract_spots(
-    splits: list[ScanSplit], poses: list[Pose2], params: GuidelineParams = GuidelineParams()
+    splits: list[ScanSplit], poses: list[Pose2], params: GuidelineConfig = GuidelineConfig()
 ) -> tuple[LrfCloud, list[Guideline], list[SpotScan]]:
     """Steps 3–6 in order: accumulate, detect guidelines, pair them, collect each spot's vehicle points."""
     cloud = accumulate(splits, poses, params)
@@ -446,7 +446,7 @@ class IntensityCurve:
 
 
 @dataclass(frozen=True)
-class PaintMapParams:
+class PaintMapConfig:
     """The guideline map. ``paint_sigma``: a ground return is paint when its intensity lies this many
     σ above the asphalt curve; ``candidate_sigma``: looser bound for keeping a return while the curve
     is still being learnt; ``warmup``: returns the curve sees before it is trusted for that; ``max_z``:
@@ -468,7 +468,7 @@ class PaintMapParams:
     min_support: int = 2
 
 
-def paint_lines(points_xy: np.ndarray, params: PaintMapParams = PaintMapParams(), frame: str = "map") -> list:
+def paint_lines(points_xy: np.ndarray, params: PaintMapConfig = PaintMapConfig(), frame: str = "map") -> list:
     """Line segments (``perception.types.LineSegment`` in ``frame``) through paint returns (N,2) [m]:
     rasterised on a ``params.cell`` grid, dilated by one cell, then the camera pipeline's PPHT,
     pose-based clustering and junction snapping (``perception.lines``, ``perception.clustering``).

@@ -51,7 +51,7 @@ class GuidelineExtractor(Protocol):
 
 
 @dataclass(frozen=True)
-class PerceptionConfig:
+class PipelineConfig:
     """All parameters of the camera line pipeline. ``warp_method``: auto | remap | perspective (BevWarper).
     ``refine``: re-fit the clustered lines on the full-resolution BEV (``lines.refine_lines``).
     The mask filter's range crop is measured from the camera's ground point (the mount's x, y)."""
@@ -107,7 +107,7 @@ class Pipeline:
 
     def __init__(
         self,
-        config: PerceptionConfig,
+        config: PipelineConfig,
         segmenter: Segmenter,
         vehicle_detector: VehicleDetector | None = None,
         guideline_extractor: GuidelineExtractor | None = None,

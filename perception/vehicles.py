@@ -29,7 +29,7 @@ from perception.types import Footprint, SegClass
 
 
 @dataclass(frozen=True)
-class VehicleParams:
+class VehicleConfig:
     """Detection parameters (lengths [m]).
 
     min_height / max_height: RGB-D points this high above the ground plane are vehicle candidates.
@@ -83,7 +83,7 @@ class VehicleParams:
 def fit_footprint(
     xy: np.ndarray,
     sensor_xy: tuple[float, float],
-    params: VehicleParams = VehicleParams(),
+    params: VehicleConfig = VehicleConfig(),
     base_conf: float = 1.0,
     complete: bool = True,
 ) -> Footprint | None:
@@ -212,7 +212,7 @@ def contact_pixels(mask: np.ndarray, label_img: np.ndarray, label: int, max_slop
 
 
 def detect_vehicles_mono(
-    mask: np.ndarray, intr: CameraIntrinsics, mount: Mount, params: VehicleParams = VehicleParams()
+    mask: np.ndarray, intr: CameraIntrinsics, mount: Mount, params: VehicleConfig = VehicleConfig()
 ) -> list[Footprint]:
     """Footprints [m] in ``base_link`` from an H×W SegClass mask of the camera ``intr``/``mount``.
 
@@ -246,9 +246,9 @@ def detect_vehicles_mono(
     return out
 
 
-def _mono_params(p: VehicleParams) -> VehicleParams:
+def _mono_params(p: VehicleConfig) -> VehicleConfig:
     # a contact outline has one point per image column: fewer points than a cloud
-    return VehicleParams(
+    return VehicleConfig(
         **{**p.__dict__, "min_points": min(p.min_points, 10), "full_points": min(p.full_points, 60)}
     )
 
@@ -256,7 +256,7 @@ def _mono_params(p: VehicleParams) -> VehicleParams:
 # --------------------------------------------------------------------------------------------- RGB-D
 
 
-def ground_height(points: np.ndarray, params: VehicleParams = VehicleParams()) -> np.ndarray:
+def ground_height(points: np.ndarray, params: VehicleConfig = VehicleConfig()) -> np.ndarray:
     """Height [m] of each (N,3) ``base_link`` point above the ground plane.
 
     With ``params.fit_ground`` the plane z = a·x + b·y + c is fitted by least squares to the points
@@ -281,7 +281,7 @@ def ground_height(points: np.ndarray, params: VehicleParams = VehicleParams()) -
     return z - (coef[0] * points[:, 0] + coef[1] * points[:, 1] + coef[2])
 
 
-def cluster_points(xy: np.ndarray, params: VehicleParams = VehicleParams()) -> list[np.ndarray]:
+def cluster_points(xy: np.ndarray, params: VehicleConfig = VehicleConfig()) -> list[np.ndarray]:
     """Index arrays of (N,2) points [m] grouped by connected components of a bird's-eye occupancy grid
     (cell ``params.cell``, gaps up to ``params.gap`` bridged)."""
     if len(xy) == 0:
@@ -310,7 +310,7 @@ def detect_vehicles_rgbd(
     depth: np.ndarray,
     intr: CameraIntrinsics,
     mount: Mount,
-    params: VehicleParams = VehicleParams(),
+    params: VehicleConfig = VehicleConfig(),
     vehicle_mask: np.ndarray | None = None,
 ) -> list[Footprint]:
     """Footprints [m] in ``base_link`` from an H×W optical-axis depth image [m] (NaN/≤0 = invalid).

@@ -108,7 +108,7 @@ class SteeringConfig(Strict):
     damping: float = Field(0.5, ge=0.0, le=100.0, description="[N m s/rad] linkage viscous damping")
 
 
-class PidGains(Strict):
+class PidConfig(Strict):
     """A PID loop's gains and limits. rate_hz is the loop rate; output in the loop's effort unit."""
 
     kp: float = Field(ge=0.0)
@@ -122,7 +122,7 @@ class PidGains(Strict):
     feedforward: float = Field(0.0, description="output per unit set-point, added to the PID output")
 
     @model_validator(mode="after")
-    def _check(self) -> PidGains:
+    def _check(self) -> PidConfig:
         if self.out_min >= self.out_max:
             raise ValueError(f"out_min {self.out_min} must be below out_max {self.out_max}")
         return self
@@ -135,8 +135,8 @@ class ControlConfig(Strict):
     # about 0.45 s and 0.35 s with < 2 % overshoot (tests/robot/test_lowlevel.py). The speed loop brakes
     # with at most 27 A: more locks the rear wheels on dry asphalt (about 32 A, 30 A in the twin; see
     # robot.longitudinal), and a locked wheel neither stops the robot sooner nor measures its speed.
-    speed: PidGains = PidGains(kp=120.0, ki=120.0, kd=0.0, rate_hz=100.0, out_min=-27.0, out_max=40.0)
-    steering: PidGains = PidGains(kp=10.0, ki=4.0, kd=0.3, rate_hz=250.0, out_min=-1.0, out_max=1.0)
+    speed: PidConfig = PidConfig(kp=120.0, ki=120.0, kd=0.0, rate_hz=100.0, out_min=-27.0, out_max=40.0)
+    steering: PidConfig = PidConfig(kp=10.0, ki=4.0, kd=0.3, rate_hz=250.0, out_min=-1.0, out_max=1.0)
     max_speed: float = Field(2.0, gt=0.0, le=10.0, description="[m/s] safety speed limit")
     watchdog_timeout: float = Field(
         0.5, gt=0.0, le=10.0, description="[s] no fresh command -> brake, latched"

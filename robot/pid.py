@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import math
 
-from robot.config import PidGains
+from robot.config import PidConfig
 
 
 class PID:
-    """A PID loop with gains from :class:`robot.config.PidGains`; call :meth:`update` once per period."""
+    """A PID loop with gains from :class:`robot.config.PidConfig`; call :meth:`update` once per period."""
 
-    def __init__(self, gains: PidGains) -> None:
+    def __init__(self, gains: PidConfig) -> None:
         self.gains = gains
         self.reset()
 
@@ -43,7 +43,7 @@ class PID:
         """The integral term [output units]."""
         return self._i
 
-    def set_gains(self, gains: PidGains) -> None:
+    def set_gains(self, gains: PidConfig) -> None:
         """Switch gains bumplessly: the integral term absorbs the change of the P, D and feed-forward terms
         so that the output computed from the last error equals the last output."""
         old = self.gains

@@ -48,15 +48,15 @@ from robot.hal import ActuatorCommand, DriveEncoder, DriveMode, FaultLog, LaserS
 
 __all__ = [
     "SafeSetpoints",
+    "SafetyConfig",
     "SafetyLayer",
-    "SafetyParams",
     "SafetyState",
     "scan_points_base",
     "speed_from_drive",
 ]
 
 
-class SafetyParams(Strict):
+class SafetyConfig(Strict):
     brake_decel: float = Field(
         1.5, gt=0.0, description="[m/s²] deceleration assumed for the stopping distance"
     )
@@ -161,7 +161,7 @@ def _polyline_distance(points: np.ndarray, line: np.ndarray) -> tuple[np.ndarray
 class SafetyLayer:
     """Watchdog, e-stop, speed limit and obstacle stop around the low-level loops (see module doc)."""
 
-    def __init__(self, cfg: RobotConfig, params: SafetyParams = SafetyParams(), log: FaultLog | None = None):
+    def __init__(self, cfg: RobotConfig, params: SafetyConfig = SafetyConfig(), log: FaultLog | None = None):
         self.cfg, self.p = cfg, params
         self.log = log if log is not None else FaultLog()
         g = cfg.geometry

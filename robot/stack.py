@@ -37,19 +37,19 @@ from mapping.spots import Spot, SpotConfig, detect_spots
 from perception.camera import BevSpec
 from perception.geometry import Pose2
 from perception.mask_filter import MaskFilterConfig
-from perception.pipeline import PerceptionConfig, Pipeline
+from perception.pipeline import Pipeline, PipelineConfig
 from perception.types import Footprint, LineSegment
 from robot.config import ConfigError, RobotConfig, Strict
 from robot.hal import ActuatorCommand, FaultLog, SensorFrame
 from robot.lowlevel import LowLevelController
 from robot.patrol import PatrolConfig, PatrolDriver
 from robot.recorder import NullRecorder
-from robot.safety import SafetyLayer, SafetyParams, speed_from_drive
+from robot.safety import SafetyConfig, SafetyLayer, speed_from_drive
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "assets" / "models" / "seg.onnx"
 
 
-class PerceptionSettings(Strict):
+class PerceptionConfig(Strict):
     segmenter: Literal["classical", "cnn"] = "cnn"
     bev_near: float = Field(0.5, ge=0.0, description="[m] BEV region starts this far ahead of each camera")
     bev_far: float = Field(8.0, gt=1.0, le=30.0, description="[m] far-field crop: BEV and mask filter range")
@@ -70,7 +70,7 @@ class PerceptionSettings(Strict):
     )
 
 
-class LocalisationSettings(Strict):
+class LocalisationConfig(Strict):
     slam: bool = Field(
         True, description="2D LiDAR SLAM gives the pose (the EKF seeds it and covers degenerate scans)"
     )
@@ -86,7 +86,7 @@ OCCUPANCY_SOURCES = {
 }
 
 
-class MappingSettings(Strict):
+class MappingConfig(Strict):
     spot_period: float = Field(2.0, gt=0.0, description="[s] re-detect spots from the map this often")
     live_spots: bool = Field(
         False,
@@ -120,17 +120,17 @@ class MappingSettings(Strict):
 
 
 class StackConfig(Strict):
-    perception: PerceptionSettings = PerceptionSettings()
-    localisation: LocalisationSettings = LocalisationSettings()
-    mapping: MappingSettings = MappingSettings()
+    perception: PerceptionConfig = PerceptionConfig()
+    localisation: LocalisationConfig = LocalisationConfig()
+    mapping: MappingConfig = MappingConfig()
     patrol: PatrolConfig = PatrolConfig()
     follow_rate_hz: float = Field(
         50.0, gt=0.0, le=1000.0, description="path follower rate (loops run every tick)"
     )
-    safety: SafetyParams = SafetyParams()
+    safety: SafetyConfig = SafetyConfig()
 
 
-def perception_config_for(mount, p: PerceptionSettings) -> PerceptionConfig:
+def pipeline_config_for(mount, p: PerceptionConfig) -> PipelineConfig:
     """Pipeline config of one camera: the BEV box from ``bev_near`` to ``bev_far`` ahead of the camera's
     ground point and ``bev_half_width`` across, as the axis-aligned ``base_link`` box around it."""
     c, s = math.cos(mount.yaw), math.sin(mount.yaw)
@@ -146,14 +146,14 @@ def perception_config_for(mount, p: PerceptionSettings) -> PerceptionConfig:
     lo, hi = xy.min(axis=0), xy.max(axis=0)
     spec = BevSpec(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), 0.02)
     lateral = float(np.abs(xy[:, 1]).max())
-    return PerceptionConfig(
+    return PipelineConfig(
         bev=spec,
         mask_filter=MaskFilterConfig(max_range=p.bev_far, max_lateral=lateral),
         **({} if p.ground_check else {"ground_rel": None}),
     )
 
 
-def make_segmenter(p: PerceptionSettings):
+def make_segmenter(p: PerceptionConfig):
     if p.segmenter == "classical":
         from perception.segmentation import ClassicalSegmenter
 
@@ -229,7 +229,7 @@ class Stack:
             )
         self.pipelines = {
             n: Pipeline(
-                perception_config_for(mounts[n], cfg.perception),
+                pipeline_config_for(mounts[n], cfg.perception),
                 segmenter,
                 vehicle_detector=self._vehicle_detector(),
             )
@@ -508,9 +508,9 @@ class _RgbdVehicles:
     ``every``-th frame of a camera, depth subsampled by 4 and cut at 9 m (D455 noise grows with range)."""
 
     def __init__(self, every: int = 2) -> None:
-        from perception.vehicles import VehicleParams
+        from perception.vehicles import VehicleConfig
 
-        self.params = VehicleParams(stride=4, max_range=9.0)
+        self.params = VehicleConfig(stride=4, max_range=9.0)
         self.every = every
         self._n = 0
 

@@ -154,15 +154,15 @@ def drive_session(
     """The teleop loop on any :class:`robot.hal.Robot`: keys → :class:`robot.teleop.Teleop` set-points →
     :class:`robot.safety.SafetyLayer` → :class:`robot.lowlevel.LowLevelController` → ``robot.send``.
     ``read_keys`` returns the raw bytes typed since the last call (b"" if none). With ``realtime`` the sim
-    is paced to wall time. ``safety_params``: a :class:`robot.safety.SafetyParams` (default: the defaults).
+    is paced to wall time. ``safety_params``: a :class:`robot.safety.SafetyConfig` (default: the defaults).
     Returns the final teleop state, safety state and fault log."""
     from robot.hal import ActuatorCommand
     from robot.lowlevel import LowLevelController
-    from robot.safety import SafetyLayer, SafetyParams
+    from robot.safety import SafetyConfig, SafetyLayer
     from robot.teleop import Teleop, TeleopConfig, decode_keys
 
     tele = Teleop(TeleopConfig(max_speed=cfg.control.max_speed, max_steer=cfg.geometry.max_steer))
-    safety = SafetyLayer(cfg, safety_params or SafetyParams())
+    safety = SafetyLayer(cfg, safety_params or SafetyConfig())
     ll = LowLevelController(cfg)
     t0_sim, t0_wall = robot.clock(), clock()
     now = next_key = robot.clock()

@@ -16,9 +16,9 @@ from pydantic import Field, field_validator, model_validator
 
 from robot.config import PATROL_CAMERAS, RobotConfig, SensorsConfig, Strict, load_toml, set_dotted, validate
 from robot.stack import StackConfig
-from sim.world.appearance import AppearanceParams
-from sim.world.lot import LotParams
-from sim.world.timeline import TimelineSettings
+from sim.world.appearance import AppearanceConfig
+from sim.world.lot import LotConfig
+from sim.world.timeline import TimelineConfig
 
 SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
@@ -30,7 +30,7 @@ class Origin(Strict):
     lon: float = Field(-80.5449, ge=-180.0, le=180.0)
 
 
-class PatrolSettings(Strict):
+class PatrolScheduleConfig(Strict):
     """How the robot patrols the lot."""
 
     patrols: int = Field(1, ge=1, le=100, description="number of patrols (multi-patrol history)")
@@ -39,7 +39,7 @@ class PatrolSettings(Strict):
     interval_s: float = Field(3600.0, ge=0.0, description="[s] lot time between patrols (vehicles move)")
 
 
-DEFAULT_LOT = LotParams(
+DEFAULT_LOT = LotConfig(
     layout="mixed",
     rows=7,
     spots_per_row=12,
@@ -53,17 +53,17 @@ class Scenario(Strict):
     name: str = "default"
     seed: int = Field(0, ge=0)
     origin: Origin = Origin()
-    lot: LotParams = DEFAULT_LOT
-    appearance: AppearanceParams = AppearanceParams()
+    lot: LotConfig = DEFAULT_LOT
+    appearance: AppearanceConfig = AppearanceConfig()
     robot: RobotConfig = Field(
         RobotConfig(sensors=SensorsConfig(cameras=PATROL_CAMERAS)),
         description="the robot; its cameras default to the patrol pair (left/right) unless the file lists them",
     )
     duration_s: float = Field(600.0, gt=0.0, le=86400.0, description="[s] sim time limit of a run")
-    patrol: PatrolSettings = PatrolSettings()
+    patrol: PatrolScheduleConfig = PatrolScheduleConfig()
     stack: StackConfig = StackConfig()
-    timeline: TimelineSettings = Field(
-        TimelineSettings(), description="multi-patrol runs (spr patrol): times, vehicle changes"
+    timeline: TimelineConfig = Field(
+        TimelineConfig(), description="multi-patrol runs (spr patrol): times, vehicle changes"
     )
     layout_file: str | None = Field(
         None,

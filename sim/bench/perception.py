@@ -46,7 +46,7 @@ def bench_pipeline(segmenter, frames, repeats: int) -> dict:
     import numpy as np
 
     from perception.pipeline import Pipeline
-    from robot.stack import PerceptionSettings, perception_config_for
+    from robot.stack import PerceptionConfig, pipeline_config_for
 
     pipes = {}
     times: dict[str, list[float]] = {}
@@ -55,7 +55,7 @@ def bench_pipeline(segmenter, frames, repeats: int) -> dict:
         for img, intr, mount in frames:
             key = mount
             if key not in pipes:
-                pipes[key] = Pipeline(perception_config_for(mount, PerceptionSettings()), segmenter, _Mono())
+                pipes[key] = Pipeline(pipeline_config_for(mount, PerceptionConfig()), segmenter, _Mono())
             c0 = time.process_time()
             res = pipes[key].step(img, intr, mount)
             cpu = time.process_time() - c0

@@ -49,12 +49,12 @@ def register(cli) -> None:
             }
         )
         if lot:
-            from sim.world.appearance import AppearanceParams, resolve_appearance
-            from sim.world.lot import LotParams, generate_lot
+            from sim.world.appearance import AppearanceConfig, resolve_appearance
+            from sim.world.lot import LotConfig, generate_lot
             from sim.world.mjcf import world_spec
 
-            the_lot = generate_lot(LotParams(), np.random.default_rng(seed))
-            app = resolve_appearance(AppearanceParams(), the_lot, np.random.default_rng(seed))
+            the_lot = generate_lot(LotConfig(), np.random.default_rng(seed))
+            app = resolve_appearance(AppearanceConfig(), the_lot, np.random.default_rng(seed))
             model = world_spec(the_lot, app, cfg).compile()
         else:
             from sim.world.robot_model import flat_scene_spec
@@ -83,7 +83,7 @@ def register(cli) -> None:
         sys.stdout.write(HELP + "\r\n")
         try:
             tty.setcbreak(fd, termios.TCSANOW)  # keep keys typed during start-up
-            from robot.safety import SafetyParams
+            from robot.safety import SafetyConfig
 
             result = drive_session(
                 robot,
@@ -91,7 +91,7 @@ def register(cli) -> None:
                 read_keys,
                 show,
                 t_max=duration or math.inf,
-                safety_params=SafetyParams(estop_category=estop_category),
+                safety_params=SafetyConfig(estop_category=estop_category),
             )
         finally:
             termios.tcsetattr(fd, termios.TCSADRAIN, saved)

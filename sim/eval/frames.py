@@ -35,7 +35,7 @@ class EvalSpec:
     """frames: camera images to score (each pose renders every camera); appearance: default | hard;
     seed; frames_per_lot: camera images per generated lot; model: ONNX path ("" = shipped model);
     threads: onnxruntime threads; visible_range [m]; visible_fraction: share of a marking's paint pixels
-    that must be labelled; match_radius [m] for footprints; lot_params: optional function rng -> LotParams
+    that must be labelled; match_radius [m] for footprints; lot_params: optional function rng -> LotConfig
     (default ``sim.learn.dataset.random_lot_params``); oracle: also score the pipeline fed the ground-truth label
     mask (row "oracle": what IPM, filter, Hough and clustering achieve with perfect segmentation)."""
 
@@ -120,7 +120,7 @@ def render_frames(spec: EvalSpec, cameras=None) -> Iterator[Frame]:
     from robot.config import RobotConfig
     from sim.learn.dataset import random_lot_params
     from sim.sensors.camera import CameraSensor
-    from sim.world.appearance import AppearanceParams, resolve_appearance
+    from sim.world.appearance import AppearanceConfig, resolve_appearance
     from sim.world.lot import generate_lot
     from sim.world.mjcf import world_spec
 
@@ -137,7 +137,7 @@ def render_frames(spec: EvalSpec, cameras=None) -> Iterator[Frame]:
         rng = np.random.default_rng(lot_seed)
         params = (spec.lot_params or random_lot_params)(rng)
         lot = generate_lot(params, rng)
-        app = resolve_appearance(AppearanceParams(preset=spec.appearance), lot, rng)
+        app = resolve_appearance(AppearanceConfig(preset=spec.appearance), lot, rng)
         model = world_spec(lot, app, cfg).compile()
         data = mujoco.MjData(model)
         qa = int(model.jnt_qposadr[model.joint("spr/root").id])

@@ -67,7 +67,7 @@ def ipm_pitch(spec: PitchSpec, progress: Callable[[int, int], None] | None = Non
     ``frames``: use these :class:`Frame` objects instead of rendering ``spec.frames`` new ones.
     """
     from perception.pipeline import Pipeline
-    from robot.stack import PerceptionSettings, perception_config_for
+    from robot.stack import PerceptionConfig, pipeline_config_for
 
     edges = np.asarray(spec.distances, dtype=float)
     mids = list(edges)
@@ -92,7 +92,7 @@ def ipm_pitch(spec: PitchSpec, progress: Callable[[int, int], None] | None = Non
         if spec.segmenter not in segs:
             raise ValueError(f"segmenter {spec.segmenter!r}: {status.get(spec.segmenter, 'unknown')}")
         seg = segs[spec.segmenter]
-    settings = PerceptionSettings()
+    settings = PerceptionConfig()
     errs = {o: [[] for _ in edges] for o in spec.offsets_deg}
     model_errs = {o: [[] for _ in edges] for o in spec.offsets_deg}
     found = {o: np.zeros(len(edges), np.int64) for o in spec.offsets_deg}
@@ -101,7 +101,7 @@ def ipm_pitch(spec: PitchSpec, progress: Callable[[int, int], None] | None = Non
     ev = EvalSpec(frames=spec.frames, appearance="default", seed=spec.seed)
     done = 0
     for fr in render_frames(ev, cams) if frames is None else frames:
-        cfg = perception_config_for(fr.mount, settings)
+        cfg = pipeline_config_for(fr.mount, settings)
         gt_ends = visible_endpoints(fr, cfg.bev)
         mask = fr.gt if seg is None else seg.segment(fr.image)
         cam_xy = np.array([fr.mount.x, fr.mount.y])

@@ -3,7 +3,7 @@
 :func:`evaluate` renders frames from randomised generated lots (``sim.learn.dataset``'s lot sampling) and
 robot poses along the patrol route (:func:`patrol_poses`; *held out*: lot seeds are drawn from
 [2^31, 2^32), disjoint from the dataset generator's [0, 2^31)), runs the real
-:class:`perception.pipeline.Pipeline` per camera (BEV region from ``robot.stack.perception_config_for``)
+:class:`perception.pipeline.Pipeline` per camera (BEV region from ``robot.stack.pipeline_config_for``)
 with each segmenter (classical; CNN when the ONNX model exists) and scores:
 
 * **segmentation**: IoU per ``SegClass``, pooled over all pixels of all frames (intersection / union);
@@ -243,21 +243,21 @@ def evaluate(spec: EvalSpec, progress: Callable[[int, int], None] | None = None,
     :class:`Frame` objects instead of rendering ``render_frames(spec)``."""
     from perception.pipeline import Pipeline
     from perception.vehicles import detect_vehicles_mono
-    from robot.stack import PerceptionSettings, perception_config_for
+    from robot.stack import PerceptionConfig, pipeline_config_for
 
     segs, status = make_segmenters(spec.model, spec.threads)
     oracle = _FixedMask(None)
     if spec.oracle:
         segs["oracle"], status["oracle"] = oracle, "ok"
     scores = {n: _SegScore() for n in segs}
-    settings = PerceptionSettings(bev_far=spec.visible_range)
+    settings = PerceptionConfig(bev_far=spec.visible_range)
     pipelines: dict[tuple[str, str], Pipeline] = {}
     n_vis_lines = n_vis_veh = 0
     resolution = None
     t0 = time.perf_counter()
     done = 0
     for fr in render_frames(spec) if frames is None else frames:
-        cfg = perception_config_for(fr.mount, settings)
+        cfg = pipeline_config_for(fr.mount, settings)
         resolution = f"{fr.intrinsics.width}x{fr.intrinsics.height}"
         vis, everything = visible_markings(fr, cfg.bev, spec.visible_range, spec.visible_fraction)
         gt_veh = visible_vehicles(fr, spec.visible_range)

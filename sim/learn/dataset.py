@@ -58,9 +58,9 @@ class DatasetSpec:
 
 
 def random_lot_params(rng: np.random.Generator):
-    """A varied, feasible ``sim.world.lot.LotParams``: layout, rows, stall size, line width/colour, double
+    """A varied, feasible ``sim.world.lot.LotConfig``: layout, rows, stall size, line width/colour, double
     lines, occupancy, structure."""
-    from sim.world.lot import LotParams
+    from sim.world.lot import LotConfig
 
     for _ in range(50):
         layout = str(rng.choice(LAYOUTS))
@@ -82,10 +82,10 @@ def random_lot_params(rng: np.random.Generator):
             trees=bool(rng.random() < 0.4),
         )
         try:
-            return LotParams(**kw)
+            return LotConfig(**kw)
         except ValueError:
             continue
-    return LotParams()
+    return LotConfig()
 
 
 def clearance_check(lot, margin: float = 0.8):
@@ -183,7 +183,7 @@ def generate(
     from robot.config import RobotConfig
     from sim.sensors.camera import CameraSensor
     from sim.sensors.labels import LabelMapper
-    from sim.world.appearance import AppearanceParams, resolve_appearance
+    from sim.world.appearance import AppearanceConfig, resolve_appearance
     from sim.world.lot import generate_lot
     from sim.world.mjcf import world_spec
 
@@ -217,7 +217,7 @@ def generate(
         app_name = spec.appearance if spec.appearance != "mixed" else ("default", "hard")[lot_k % 2]
         lot_k += 1
         lot = generate_lot(random_lot_params(rng), rng)
-        appearance = resolve_appearance(AppearanceParams(preset=app_name), lot, rng)
+        appearance = resolve_appearance(AppearanceConfig(preset=app_name), lot, rng)
         model = world_spec(lot, appearance, cfg).compile()
         data = mujoco.MjData(model)
         root_j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "spr/root")

@@ -282,7 +282,7 @@ def _needs_full(model: type[BaseModel] | None) -> bool:
 def set_path(raw: dict, full: dict, dotted: str, value: Any) -> dict:
     """Copy of the raw scenario data with ``dotted = value``. Tables missing from the raw data are created
     empty (so defaults and presets still apply, as with ``spr run --set``), except lists and tables whose
-    model has required fields (``PidGains``), which are filled from the full dump of the base first (so
+    model has required fields (``PidConfig``), which are filled from the full dump of the base first (so
     ``robot.sensors.cameras.0.mount.pitch_deg`` works on a file that never mentions cameras)."""
     out = copy.deepcopy(raw)
     node, fnode = out, full

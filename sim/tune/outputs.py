@@ -7,13 +7,13 @@ import csv
 import math
 from pathlib import Path
 
-from robot.config import PidGains, RobotConfig
+from robot.config import PidConfig, RobotConfig
 from sim.tune.search import TUNED, Trial, TuneResult
 from sim.tune.trials import Loop, Score, TestPlan, Trace, best_response, evaluate, plan_for
 
 
 # --------------------------------------------------------------------------------------------- outputs
-def gains_toml(loop: Loop, gains: PidGains) -> str:
+def gains_toml(loop: Loop, gains: PidConfig) -> str:
     """The ``[control.<loop>]`` snippet for a robot config (load with ``robot.config.load_toml``)."""
     import tomli_w
 

@@ -10,7 +10,7 @@ from typing import Literal
 
 import numpy as np
 
-from robot.config import PidGains, RobotConfig
+from robot.config import PidConfig, RobotConfig
 from sim.tune.trials import Loop, Score, evaluate, plan_for
 
 # --------------------------------------------------------------------------------------------- search
@@ -27,7 +27,7 @@ point, so a search from poor gains can reach good ones."""
 @dataclass
 class Trial:
     number: int
-    gains: PidGains
+    gains: PidConfig
     score: Score
 
 
@@ -39,7 +39,7 @@ class TuneResult:
     trials: list[Trial] = field(default_factory=list)
 
 
-def _bounds(loop: Loop, base: PidGains) -> dict[str, tuple[float, float]]:
+def _bounds(loop: Loop, base: PidConfig) -> dict[str, tuple[float, float]]:
     from robot.config import ControlConfig
 
     default = getattr(ControlConfig(), loop)
@@ -50,7 +50,7 @@ def _bounds(loop: Loop, base: PidGains) -> dict[str, tuple[float, float]]:
     return out
 
 
-def grid_candidates(loop: Loop, base: PidGains, trials: int) -> list[dict[str, float]]:
+def grid_candidates(loop: Loop, base: PidConfig, trials: int) -> list[dict[str, float]]:
     """A log-spaced grid with about ``trials`` points over the search bounds."""
     bounds = _bounds(loop, base)
     n = max(2, int(math.floor(trials ** (1.0 / len(bounds)) + 1e-9)))
@@ -73,7 +73,7 @@ def tune(
 ) -> TuneResult:
     """Search the gains of ``loop`` starting from ``cfg.control.<loop>``; trial 0 is the start gains."""
     plan = plan_for(loop, short, raw_steps)
-    base: PidGains = getattr(cfg.control, loop)
+    base: PidConfig = getattr(cfg.control, loop)
     tick = progress or (lambda trial: None)
 
     def run(number: int, values: dict[str, float]) -> Trial:

@@ -36,7 +36,7 @@ from typing import Literal
 
 import numpy as np
 
-from robot.config import PidGains, RobotConfig
+from robot.config import PidConfig, RobotConfig
 from robot.hal import DriveMode
 from robot.longitudinal import longitudinal_limits
 from robot.step_response import StepMetrics, effort, slew_limited_response, step_metrics, tracking_rmse
@@ -167,7 +167,7 @@ class Score:
         }
 
 
-def with_gains(cfg: RobotConfig, loop: Loop, gains: PidGains) -> RobotConfig:
+def with_gains(cfg: RobotConfig, loop: Loop, gains: PidConfig) -> RobotConfig:
     control = cfg.control.model_copy(update={loop: gains})
     return cfg.model_copy(update={"control": control})
 
@@ -267,7 +267,7 @@ def score(trace: Trace, plan: TestPlan, u_max: float) -> Score:
     return Score(float(cost), sm, rmse, eff)
 
 
-def best_response(cfg: RobotConfig, plan: TestPlan, gains: PidGains) -> Trace | None:
+def best_response(cfg: RobotConfig, plan: TestPlan, gains: PidConfig) -> Trace | None:
     """The best response the plant allows (see the module doc) on a 1 ms grid; None without rate limits."""
     if plan.loop == "speed":
         lim = longitudinal_limits(
@@ -284,7 +284,7 @@ def best_response(cfg: RobotConfig, plan: TestPlan, gains: PidGains) -> Trace | 
     return Trace(tt, ref, best, np.zeros_like(tt))
 
 
-def tracking_floor(cfg: RobotConfig, plan: TestPlan, gains: PidGains, t: np.ndarray) -> float:
+def tracking_floor(cfg: RobotConfig, plan: TestPlan, gains: PidConfig, t: np.ndarray) -> float:
     """The profile RMSE no gains can beat (see the module doc), over the span of the sample times ``t`` [s]."""
     best = best_response(cfg, plan, gains)
     if best is None:
@@ -297,7 +297,7 @@ def tracking_floor(cfg: RobotConfig, plan: TestPlan, gains: PidGains, t: np.ndar
 
 
 def evaluate(
-    cfg: RobotConfig, loop: Loop, gains: PidGains, plan: TestPlan, seed: int = 0
+    cfg: RobotConfig, loop: Loop, gains: PidConfig, plan: TestPlan, seed: int = 0
 ) -> tuple[Score, Trace]:
     trace = run_trial(with_gains(cfg, loop, gains), plan, seed)
     u_max = max(abs(gains.out_min), abs(gains.out_max))

@@ -1,6 +1,6 @@
 """Appearance randomisation (DESIGN.md §5): sun, shadows, asphalt texture and tint, line wear, stains.
 
-:class:`AppearanceParams` is the user-facing config; every randomisation has its own switch. The preset
+:class:`AppearanceConfig` is the user-facing config; every randomisation has its own switch. The preset
 ``"hard"`` (low sun, long shadows, worn paint, many stains) fills in any field the file does not set:
 ``[appearance] preset = "hard"`` then ``shadows = false`` gives the hard preset without shadows.
 :func:`resolve_appearance` draws the concrete :class:`Appearance` of one world from an rng.
@@ -39,7 +39,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-class AppearanceParams(Strict):
+class AppearanceConfig(Strict):
     """How the world looks. Ranges (lo, hi) are sampled uniformly when their switch is on."""
 
     preset: Literal["default", "hard"] = "default"
@@ -77,9 +77,9 @@ class AppearanceParams(Strict):
         return data
 
 
-def preset(name: str) -> AppearanceParams:
+def preset(name: str) -> AppearanceConfig:
     """The named preset with no further changes."""
-    return AppearanceParams(preset=name)
+    return AppearanceConfig(preset=name)
 
 
 @dataclass(frozen=True, eq=False)
@@ -108,7 +108,7 @@ def ground_bounds(lot: Lot, margin: float = 15.0) -> tuple[float, float, float, 
     return (x0 - margin, y0 - margin, x1 + margin, y1 + margin)
 
 
-def resolve_appearance(params: AppearanceParams, lot: Lot, rng: np.random.Generator) -> Appearance:
+def resolve_appearance(params: AppearanceConfig, lot: Lot, rng: np.random.Generator) -> Appearance:
     """Draw the appearance of ``lot`` from ``params`` with ``rng``."""
     lo, hi = params.sun_elevation_deg
     if params.randomize_sun:
@@ -153,7 +153,7 @@ def resolve_appearance(params: AppearanceParams, lot: Lot, rng: np.random.Genera
     )
 
 
-def _gaps(length: float, p: AppearanceParams, rng: np.random.Generator) -> tuple[tuple[float, float], ...]:
+def _gaps(length: float, p: AppearanceConfig, rng: np.random.Generator) -> tuple[tuple[float, float], ...]:
     """Interior gaps of a line of ``length`` [m]: short cracks (2–6 cm) and worn gaps (10–40 cm)."""
     margin = 0.25
     if length < 2 * margin + 0.5:
@@ -182,7 +182,7 @@ def _noise(shape: tuple[int, int], cells: int, rng: np.random.Generator) -> np.n
     return cv2.resize(grid, (w, h), interpolation=cv2.INTER_CUBIC)
 
 
-def _texture(lot: Lot, p: AppearanceParams, rgb: np.ndarray, gb, rng: np.random.Generator) -> np.ndarray:
+def _texture(lot: Lot, p: AppearanceConfig, rgb: np.ndarray, gb, rng: np.random.Generator) -> np.ndarray:
     """Ground texture: grass/concrete outside, asphalt grain inside the paved area, stains, cracks."""
     import cv2
 

@@ -92,7 +92,7 @@ EDGE_MARGIN = 0.3
 
 
 # --------------------------------------------------------------------------------------------- params
-class LotParams(Strict):
+class LotConfig(Strict):
     """Lot generator parameters [m, deg]. Defaults: a small two-row perpendicular lot."""
 
     layout: Layout = "perpendicular"
@@ -146,7 +146,7 @@ class LotParams(Strict):
     route_spacing: float = Field(0.5, gt=0.05, le=5.0, description="[m] waypoint spacing")
 
     @model_validator(mode="after")
-    def _feasible(self) -> LotParams:
+    def _feasible(self) -> LotConfig:
         plan = _plan(self)  # raises ValueError with the reason
         if self.occupied is not None:
             ids = {sid for r in plan.rows for sid in r.spot_ids}
@@ -230,7 +230,7 @@ class Static:
 class Lot:
     """A generated lot. ``bounds`` = paved area (xmin, ymin, xmax, ymax) [m]; ``route`` (N,2) closed loop."""
 
-    params: LotParams
+    params: LotConfig
     markings: tuple[Marking, ...]
     spots: tuple[Spot, ...]
     vehicles: tuple[Vehicle, ...]
@@ -287,14 +287,14 @@ class _Plan:
     aisles: tuple[tuple[float, float], ...]  # (y0, y1) of each aisle
 
 
-def _row_types(p: LotParams) -> list[str]:
+def _row_types(p: LotConfig) -> list[str]:
     if p.layout != "mixed":
         return [p.layout] * p.rows
     cycle = p.row_types or MIXED_CYCLE
     return [cycle[i % len(cycle)] for i in range(p.rows)]
 
 
-def _depth(p: LotParams, t: str) -> float:
+def _depth(p: LotConfig, t: str) -> float:
     if t == "angled":
         return p.angled_length * math.sin(math.radians(p.angle_deg))
     if t == "parallel":
@@ -302,7 +302,7 @@ def _depth(p: LotParams, t: str) -> float:
     return p.stall_length
 
 
-def _pitch(p: LotParams, t: str) -> float:
+def _pitch(p: LotConfig, t: str) -> float:
     """Mean x length per stall along the row [m]."""
     if t == "angled":
         return p.stall_width / math.sin(math.radians(p.angle_deg))
@@ -313,7 +313,7 @@ def _pitch(p: LotParams, t: str) -> float:
     return p.stall_width
 
 
-def _count(p: LotParams, t: str) -> int:
+def _count(p: LotConfig, t: str) -> int:
     if p.layout != "mixed":
         return p.spots_per_row
     n = int(math.floor(p.spots_per_row * p.stall_width / _pitch(p, t) + 1e-9))
@@ -322,7 +322,7 @@ def _count(p: LotParams, t: str) -> int:
     return max(n, 1) if p.spots_per_row > 0 else 0
 
 
-def _extent(p: LotParams, t: str, n: int) -> float:
+def _extent(p: LotConfig, t: str, n: int) -> float:
     w = p.stall_width
     if t == "angled":
         return n * _pitch(p, t) + p.angled_length * math.cos(math.radians(p.angle_deg))
@@ -333,7 +333,7 @@ def _extent(p: LotParams, t: str, n: int) -> float:
     return n * w
 
 
-def _plan(p: LotParams) -> _Plan:
+def _plan(p: LotConfig) -> _Plan:
     """Row placement; raises ValueError if the lot is impossible."""
     if p.rows == 0 or p.spots_per_row == 0:
         raise ValueError(f"lot has zero spots (rows={p.rows}, spots_per_row={p.spots_per_row})")
@@ -390,7 +390,7 @@ def _letter(row: int) -> str:
 
 
 # --------------------------------------------------------------------------------------------- spots
-def _row_spots(p: LotParams, r: _Row) -> list[Spot]:
+def _row_spots(p: LotConfig, r: _Row) -> list[Spot]:
     """Spot polygons of one row; columns west to east."""
     out = []
     w = p.stall_width
@@ -421,7 +421,7 @@ def _row_spots(p: LotParams, r: _Row) -> list[Spot]:
 
 
 # --------------------------------------------------------------------------------------------- markings
-def _row_markings(p: LotParams, r: _Row) -> list[Marking]:
+def _row_markings(p: LotConfig, r: _Row) -> list[Marking]:
     """Separator lines of one row (the band back line is added per band)."""
     lw, col = p.line_width, p.line_color
     ye, yb = r.y_entrance, r.y_back
@@ -465,7 +465,7 @@ def _row_markings(p: LotParams, r: _Row) -> list[Marking]:
     return out
 
 
-def _back_lines(p: LotParams, plan: _Plan) -> list[Marking]:
+def _back_lines(p: LotConfig, plan: _Plan) -> list[Marking]:
     if not p.back_lines:
         return []
     out = []
@@ -491,7 +491,7 @@ def _cyl(kind: str, idx: int, x: float, y: float, r: float, h: float) -> Static:
     return Static(f"{idx}", kind, "cylinder", np.array([x, y]), 0.0, (2 * r, 2 * r), h, fp)
 
 
-def _statics(p: LotParams, plan: _Plan, rng: np.random.Generator) -> list[Static]:
+def _statics(p: LotConfig, plan: _Plan, rng: np.random.Generator) -> list[Static]:
     out: list[Static] = []
     Lx, Ly = plan.length, plan.width
     cw = CURB_WIDTH
@@ -561,7 +561,7 @@ MAX_PROTRUSION = 0.6
 """[m] how far a vehicle may stick out of its stall's entrance into the aisle"""
 
 
-def _fits(p: LotParams, t: str, cls: str) -> bool:
+def _fits(p: LotConfig, t: str, cls: str) -> bool:
     length, width, _, _ = VEHICLE_SIZES[cls]
     if t == "parallel":
         return length <= p.parallel_length - 0.5 and width <= p.parallel_width - 0.3
@@ -575,7 +575,7 @@ def _fits(p: LotParams, t: str, cls: str) -> bool:
 
 
 def _place(
-    p: LotParams,
+    p: LotConfig,
     spot: Spot,
     cls: str,
     scale: float,
@@ -630,7 +630,7 @@ def _place(
     return c, yaw + (math.pi if flip else 0.0)
 
 
-def park_vehicle(p: LotParams, spot: Spot, avoid: list, rng: np.random.Generator):
+def park_vehicle(p: LotConfig, spot: Spot, avoid: list, rng: np.random.Generator):
     """Draw and park one vehicle in ``spot``: (class, centre (2,) [m], yaw [rad], footprint shapely Polygon).
 
     The class is drawn from ``p.vehicle_classes`` among those that fit the stall (stall size from ``p``);
@@ -667,7 +667,7 @@ def vehicle_looks(rng: np.random.Generator) -> tuple[tuple[float, float, float],
 
 
 def _vehicles(
-    p: LotParams, spots: list[Spot], statics: list[Static], rng: np.random.Generator
+    p: LotConfig, spots: list[Spot], statics: list[Static], rng: np.random.Generator
 ) -> list[Vehicle]:
     from shapely.geometry import Polygon
 
@@ -704,7 +704,7 @@ def _vehicles(
 
 
 # --------------------------------------------------------------------------------------------- entry
-def generate_lot(params: LotParams, rng: np.random.Generator) -> Lot:
+def generate_lot(params: LotConfig, rng: np.random.Generator) -> Lot:
     """Build the lot described by ``params``; all randomness from ``rng``. Raises ConfigError if impossible."""
     try:
         plan = _plan(params)
@@ -724,7 +724,7 @@ def generate_lot(params: LotParams, rng: np.random.Generator) -> Lot:
 
 
 def lot_route(
-    params: LotParams, spots, vehicles, statics, bounds: tuple[float, float, float, float]
+    params: LotConfig, spots, vehicles, statics, bounds: tuple[float, float, float, float]
 ) -> tuple[np.ndarray, Pose2]:
     """(route (N,2) [m], start pose) of a lot's patrol past ``spots``, clear of ``vehicles`` and ``statics``
     (used by :func:`generate_lot`, and by ``sim.world.timeline`` for a lot whose vehicles changed)."""

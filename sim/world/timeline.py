@@ -64,7 +64,7 @@ class VehicleEvent(Strict):
     same_model: bool = False
 
 
-class TimelineSettings(Strict):
+class TimelineConfig(Strict):
     """When the patrols happen and how vehicles change between them; what counts as long-term parking."""
 
     start_time: str = Field("08:00", description="local time of day (HH:MM) of the first patrol")
@@ -116,7 +116,7 @@ class Timeline:
 
     patrols: tuple[PatrolPlan, ...]
     occupants: tuple[dict[str, str | None], ...]
-    settings: TimelineSettings
+    settings: TimelineConfig
 
     @property
     def spot_ids(self) -> tuple[str, ...]:
@@ -173,13 +173,13 @@ def sun_position(time_s: float, lat_deg: float, day_of_year: int = 172) -> tuple
     return az % 360.0, el
 
 
-def render_sun(time_s: float, lat_deg: float, settings: TimelineSettings) -> tuple[float, float]:
+def render_sun(time_s: float, lat_deg: float, settings: TimelineConfig) -> tuple[float, float]:
     """(azimuth from east CCW, elevation) [deg] as ``sim.world.appearance`` takes them; low sun clamped."""
     az_north_cw, el = sun_position(time_s, lat_deg, settings.day_of_year)
     return (90.0 - az_north_cw) % 360.0, max(el, settings.min_sun_elevation_deg)
 
 
-def patrol_times(settings: TimelineSettings, patrols: int, interval_s: float) -> list[float]:
+def patrol_times(settings: TimelineConfig, patrols: int, interval_s: float) -> list[float]:
     """[s since midnight of the first day] per patrol; strictly increasing or ConfigError."""
     if settings.times is not None:
         if len(settings.times) != patrols:
@@ -233,7 +233,7 @@ def _repark(old: Vehicle, spot, shift: tuple[float, float], avoid: list, rng: np
 
 def build_timeline(
     lot: Lot,
-    settings: TimelineSettings,
+    settings: TimelineConfig,
     patrols: int,
     interval_s: float,
     lat_deg: float,

@@ -447,7 +447,7 @@ def test_generated_lots_through_the_line_map():
     from perception.geometry import Pose2
 
     lot = lot_mod.generate_lot(
-        lot_mod.LotParams(layout="mixed", rows=7, double_lines=True), np.random.default_rng(0)
+        lot_mod.LotConfig(layout="mixed", rows=7, double_lines=True), np.random.default_rng(0)
     )
     rng = np.random.default_rng(1)
     obs = []

@@ -8,7 +8,7 @@ from perception.guidelines import (
     GROUND,
     GUIDELINE,
     OBJECT,
-    GuidelineParams,
+    GuidelineConfig,
     accumulate,
     detect_guidelines,
     extract_spots,
@@ -100,8 +100,8 @@ def test_intensity_line_ignores_bright_minority():
 def test_fixed_intensity_line_is_used_as_given():
     r = np.array([1.0, 2.0, 3.0])
     i = np.array([0.5, 0.5, 0.5])
-    assert guideline_mask(r, i, GuidelineParams(intensity_line=(0.0, 0.6))).tolist() == [False] * 3
-    assert guideline_mask(r, i, GuidelineParams(intensity_line=(-0.1, 0.6))).tolist() == [False, True, True]
+    assert guideline_mask(r, i, GuidelineConfig(intensity_line=(0.0, 0.6))).tolist() == [False] * 3
+    assert guideline_mask(r, i, GuidelineConfig(intensity_line=(-0.1, 0.6))).tolist() == [False, True, True]
 
 
 def test_drive_past_lot_finds_dividers_spots_and_vehicles():
@@ -125,7 +125,7 @@ def test_drive_past_lot_finds_dividers_spots_and_vehicles():
             p = s.vehicle_points
             assert len(p) > 100
             assert p[:, 0].min() >= car[0] - 0.05 and p[:, 0].max() <= car[1] + 0.05
-            assert p[:, 2].min() >= GuidelineParams().height_threshold
+            assert p[:, 2].min() >= GuidelineConfig().height_threshold
 
 
 def test_result_does_not_depend_on_scan_order():

@@ -6,7 +6,7 @@ import pytest
 
 from perception.camera import project_points
 from perception.geometry import CameraIntrinsics, Mount
-from perception.pipeline import PerceptionConfig, PerceptionResult, Pipeline
+from perception.pipeline import PerceptionResult, Pipeline, PipelineConfig
 from perception.segmentation import ClassicalSegmenter
 from perception.types import Footprint, SegClass
 from tests.perception.synthetic_scene import default_lot, render
@@ -57,7 +57,7 @@ def run(request):
     mount = request.param
     lot = default_lot()
     rgb, _ = render(INTR, mount, lot, np.random.default_rng(11))
-    pipe = Pipeline(PerceptionConfig(), ClassicalSegmenter())
+    pipe = Pipeline(PipelineConfig(), ClassicalSegmenter())
     return mount, lot, rgb, pipe, pipe.step(rgb, INTR, mount)
 
 
@@ -87,7 +87,7 @@ def test_lines_are_recovered_in_base_link(run):
 def test_result_contents_and_timing(run):
     _, _, rgb, _pipe, res = run
     assert res.mask.shape == rgb.shape[:2] and (res.mask == SegClass.MARKING).any()
-    assert res.bev.shape == PerceptionConfig().bev.shape
+    assert res.bev.shape == PipelineConfig().bev.shape
     assert res.fragments.ndim == 3 and res.fragments.shape[1:] == (2, 2)
     stages = {
         "segment",
@@ -122,7 +122,7 @@ class HalfResolution:
 
 def test_mask_at_another_resolution_maps_to_the_same_metres(run):
     mount, _, rgb, _, res = run
-    half = Pipeline(PerceptionConfig(), HalfResolution()).step(rgb, INTR, mount)
+    half = Pipeline(PipelineConfig(), HalfResolution()).step(rgb, INTR, mount)
     assert half.mask.shape == (240, 320) and len(half.lines) >= len(res.lines) - 1
     for s in res.lines:
         if s.length < 1.5:
@@ -150,7 +150,7 @@ class FakeGuidelines:
 def test_optional_detector_slots_and_bad_input():
     rgb = np.full((480, 640, 3), 90, np.uint8)
     veh, gl = FakeVehicles(), FakeGuidelines()
-    pipe = Pipeline(PerceptionConfig(), ClassicalSegmenter(), vehicle_detector=veh, guideline_extractor=gl)
+    pipe = Pipeline(PipelineConfig(), ClassicalSegmenter(), vehicle_detector=veh, guideline_extractor=gl)
     depth = np.ones((480, 640))
     res = pipe.step(rgb, INTR, LEVEL, depth=depth, scan="scan-1")
     assert res.footprints == (Footprint((5.0, 1.0), 4.5, 1.8, 0.1),)
@@ -177,7 +177,7 @@ def test_depth_drops_marking_pixels_above_the_ground(run):
     assert lifted.lines == () and not lifted.bev.any()
     invalid = pipe.step(rgb, INTR, mount, np.zeros_like(depth))  # no depth readings: nothing is dropped
     assert len(invalid.lines) == len(res.lines)
-    off = Pipeline(PerceptionConfig(ground_rel=None), ClassicalSegmenter()).step(rgb, INTR, mount, raised)
+    off = Pipeline(PipelineConfig(ground_rel=None), ClassicalSegmenter()).step(rgb, INTR, mount, raised)
     assert len(off.lines) == len(res.lines)
 
 
@@ -186,7 +186,7 @@ def test_invalid_depth_next_to_raised_pixels_counts_as_raised():
     them is valid and raised; paint-coloured pixels there go, invalid pixels amid ground stay."""
     from perception.camera import ground_depth_map
 
-    pipe = Pipeline(PerceptionConfig(), ClassicalSegmenter())
+    pipe = Pipeline(PipelineConfig(), ClassicalSegmenter())
     depth = ground_depth_map(INTR, LEVEL).copy()
     depth[~np.isfinite(depth)] = 0.0
     mask = np.zeros((480, 640), np.uint8)
@@ -205,7 +205,7 @@ def test_ground_seen_under_a_raised_surface_is_dropped():
     and paint beyond the car (above it in the image), is."""
     from perception.camera import ground_depth_map
 
-    pipe = Pipeline(PerceptionConfig(), ClassicalSegmenter())
+    pipe = Pipeline(PipelineConfig(), ClassicalSegmenter())
     ground = ground_depth_map(INTR, LEVEL).copy()
     ground[~np.isfinite(ground)] = 0.0
     depth = ground.copy()

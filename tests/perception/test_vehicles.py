@@ -7,7 +7,7 @@ from perception.camera import camera_extrinsics, depth_to_points, pixel_rays
 from perception.geometry import CameraIntrinsics, Mount, wrap_angle
 from perception.types import Footprint, SegClass
 from perception.vehicles import (
-    VehicleParams,
+    VehicleConfig,
     cluster_points,
     detect_vehicles_mono,
     detect_vehicles_rgbd,
@@ -94,7 +94,7 @@ def test_rgbd_footprint_within_20cm_and_5deg(car, tol):
     assert err < tol
     assert np.degrees(_heading_err(f, car[4])) < 5.0
     assert f.length == pytest.approx(car[2], abs=0.3) or f.length == pytest.approx(
-        VehicleParams().prior_length
+        VehicleConfig().prior_length
     )
     assert f.width == pytest.approx(car[3], abs=0.3)
     assert 0.0 < f.confidence <= 1.0
@@ -133,7 +133,7 @@ def test_rgbd_ground_only_gives_no_detections_even_with_pitch_error():
     pts = pts[np.hypot(pts[:, 0], pts[:, 1]) < 12.0]
     # the fitted plane absorbs the 1° error; z = 0 would put far ground 0.2 m high
     assert np.abs(ground_height(pts)).max() < 0.02
-    assert np.abs(ground_height(pts, VehicleParams(fit_ground=False))).max() > 0.15
+    assert np.abs(ground_height(pts, VehicleConfig(fit_ground=False))).max() > 0.15
 
 
 @pytest.mark.parametrize(
@@ -142,7 +142,7 @@ def test_rgbd_ground_only_gives_no_detections_even_with_pitch_error():
 )
 def test_mono_footprint_from_ground_contact(car):
     _, mask = _render([car])
-    fps = detect_vehicles_mono(mask, INTR, MOUNT, VehicleParams(contact_height=0.0))
+    fps = detect_vehicles_mono(mask, INTR, MOUNT, VehicleConfig(contact_height=0.0))
     assert len(fps) == 1
     f, err = _match(fps, car)
     assert err < 0.25
@@ -154,7 +154,7 @@ def test_mono_mask_at_lower_resolution_uses_scaled_intrinsics():
     big = INTR.scaled(640, 480)
     _, mask = _render([car], intr=big)
     small = mask[::2, ::2]
-    _f, err = _match(detect_vehicles_mono(small, big, MOUNT, VehicleParams(contact_height=0.0)), car)
+    _f, err = _match(detect_vehicles_mono(small, big, MOUNT, VehicleConfig(contact_height=0.0)), car)
     assert err < 0.3
 
 
@@ -162,9 +162,9 @@ def test_mono_contact_height_matches_vehicle_clearance():
     # the twin's vehicles float 0.12 m above the ground: their lowest pixels are the body's bottom edge
     car = (6.0, 2.2, 4.5, 1.8, np.radians(30.0), 1.5)
     _, mask = _render([car], clearance=0.12)
-    _f, err = _match(detect_vehicles_mono(mask, INTR, MOUNT, VehicleParams(contact_height=0.12)), car)
+    _f, err = _match(detect_vehicles_mono(mask, INTR, MOUNT, VehicleConfig(contact_height=0.12)), car)
     assert err < 0.25
-    _, wrong = _match(detect_vehicles_mono(mask, INTR, MOUNT, VehicleParams(contact_height=0.0)), car)
+    _, wrong = _match(detect_vehicles_mono(mask, INTR, MOUNT, VehicleConfig(contact_height=0.0)), car)
     assert wrong > err + 0.3
 
 
@@ -175,7 +175,7 @@ def test_mono_occluded_columns_are_not_contacts():
     _, mask = _render([car], pole=(3.0, 0.0, 0.2, 0.6))
     _, free = _render([car])
     assert (mask != free).any()
-    f, err = _match(detect_vehicles_mono(mask, INTR, MOUNT, VehicleParams(contact_height=0.0)), car)
+    f, err = _match(detect_vehicles_mono(mask, INTR, MOUNT, VehicleConfig(contact_height=0.0)), car)
     assert err < 0.25
     assert np.degrees(_heading_err(f, car[4])) < 5.0
 
@@ -185,7 +185,7 @@ def test_fit_footprint_completes_a_single_face_away_from_sensor():
     xy = np.column_stack((np.linspace(3.0, 7.5, 100), np.full(100, 2.1)))
     f = fit_footprint(xy, (0.0, 0.0))
     assert f.length == pytest.approx(4.5, abs=0.01)
-    assert f.width == pytest.approx(VehicleParams().prior_width)
+    assert f.width == pytest.approx(VehicleConfig().prior_width)
     assert f.center[1] > 2.1  # extended away from the sensor
     assert f.confidence < 0.7
     assert fit_footprint(xy[:5], (0.0, 0.0)) is None
@@ -196,7 +196,7 @@ def test_cluster_points_is_input_order_independent():
     a = rng.normal((0, 0), 0.3, (200, 2))
     b = rng.normal((5, 5), 0.3, (200, 2))
     xy = np.vstack((a, b))
-    params = VehicleParams(gap=0.4)
+    params = VehicleConfig(gap=0.4)
     groups = cluster_points(xy, params)
     assert sorted(len(g) for g in groups) == [200, 200]
     perm = rng.permutation(len(xy))
@@ -213,7 +213,7 @@ def test_fit_footprint_completes_an_end_on_car_from_its_near_face_through_range_
     xy = np.vstack((face, top))
     xy[:, 0] += rng.normal(0.0, 0.2, len(xy))
     f = fit_footprint(xy, (0.0, 0.0))
-    assert f.length == pytest.approx(VehicleParams().prior_length) and f.confidence < 0.7
+    assert f.length == pytest.approx(VehicleConfig().prior_length) and f.confidence < 0.7
     assert abs(f.center[0] - (4.65 + 2.3)) < 0.1 and abs(f.center[1]) < 0.05  # the near face stays put
     assert abs(f.yaw) < np.radians(3.0)
     # cut by the image's edge, the short side may be a cut one: not completed (a side never seen still is)
@@ -222,11 +222,11 @@ def test_fit_footprint_completes_an_end_on_car_from_its_near_face_through_range_
     face_only = fit_footprint(
         np.column_stack((np.linspace(3.0, 7.5, 100), np.full(100, 2.1))), (0.0, 0.0), complete=False
     )
-    assert face_only.width == pytest.approx(VehicleParams().prior_width)
+    assert face_only.width == pytest.approx(VehicleConfig().prior_width)
     # what shows of a car parked nose to nose behind it, 1 m further, smeared into the same cluster: a
     # 6.9 m deep "vehicle" is two, and the box is cut to the near one
     behind = np.column_stack((rng.uniform(7.55, 11.5, 300), rng.uniform(-0.9, 0.9, 300)))
     behind[:, 0] += rng.normal(0.0, 0.2, len(behind))
     g = fit_footprint(np.vstack((xy, behind)), (0.0, 0.0))
-    assert g.length == pytest.approx(VehicleParams().prior_length)
+    assert g.length == pytest.approx(VehicleConfig().prior_length)
     assert abs(g.center[0] - (4.65 + 2.3)) < 0.1

@@ -68,10 +68,10 @@ def test_cli_rejects_a_bad_scenario_before_running(tmp_path, body, field):
 
 
 def test_a_bad_segmenter_model_file_is_a_config_error(tmp_path):
-    from robot.stack import PerceptionSettings, make_segmenter
+    from robot.stack import PerceptionConfig, make_segmenter
 
     bad = tmp_path / "seg.onnx"
     bad.write_bytes(b"not an onnx file")
     for path in (bad, tmp_path / "missing.onnx"):
         with pytest.raises(ConfigError, match=r"stack\.perception\.model: .*seg\.onnx|missing\.onnx"):
-            make_segmenter(PerceptionSettings(model=str(path)))
+            make_segmenter(PerceptionConfig(model=str(path)))

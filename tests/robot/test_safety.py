@@ -6,7 +6,7 @@ import pytest
 from perception.geometry import Mount
 from robot.config import RobotConfig
 from robot.hal import ActuatorCommand, DriveEncoder, DriveMode, LaserScan, SensorFrame, SteeringEncoder
-from robot.safety import SafetyLayer, SafetyParams, scan_points_base
+from robot.safety import SafetyConfig, SafetyLayer, scan_points_base
 
 CFG = RobotConfig()
 LIDAR = Mount(0.6, 0.0, 1.08)
@@ -99,7 +99,7 @@ def test_estop_cuts_drive_in_the_same_tick_and_needs_reset():
 
 
 def test_estop_category_1_brakes_then_opens_the_relays():
-    safety = SafetyLayer(CFG, SafetyParams(estop_category=1, estop_brake_time=2.0))
+    safety = SafetyLayer(CFG, SafetyConfig(estop_category=1, estop_brake_time=2.0))
     safety.setpoint(1.5, 0.1, 0.0)
     safety.update(frame(0.0, 1.5), 0.0)
     assert safety.filter(DRIVE) == DRIVE
@@ -130,7 +130,7 @@ def test_estop_category_1_brakes_then_opens_the_relays():
     assert safety.update(frame(3.0, 1.5), 3.0).state.relays_open and safety.filter(DRIVE).estop
     assert any("brake time over" in c for _, _, c in safety.log.entries)
     with pytest.raises(ValueError):
-        SafetyParams(estop_category=2)
+        SafetyConfig(estop_category=2)
 
 
 def test_speed_and_steer_limits():
@@ -205,7 +205,7 @@ def test_obstacle_outside_corridor_is_ignored():
     s3.setpoint(1.0, 0.0, 0.0)
     assert s3.update(frame(0.0, 1.0, [(1.9, -0.5, 2.3, 0.5)]), 0.0).state.obstacle
     # the same box with an explicit path ahead bending away
-    s4 = SafetyLayer(CFG, SafetyParams())
+    s4 = SafetyLayer(CFG, SafetyConfig())
     s4.setpoint(1.0, 0.0, 0.0)
     bend = np.array([[0, 0], [1.0, 0], [1.5, 1.5], [1.5, 5.0]])
     assert not s4.update(frame(0.0, 1.0, [(1.9, -0.5, 2.3, 0.5)]), 0.0, path_ahead=bend).state.obstacle

@@ -12,7 +12,7 @@ from robot.follower import FollowerConfig
 from robot.hal import DriveMode
 from robot.lowlevel import LowLevelController
 from robot.patrol import PatrolConfig, PatrolDriver
-from robot.safety import SafetyLayer, SafetyParams
+from robot.safety import SafetyConfig, SafetyLayer
 from sim.backend import SimRobot
 from sim.world.robot_model import flat_scene_spec
 
@@ -84,14 +84,14 @@ def run(robot, ll, safety, t_end, setpoint_fn, patrol=None, on_tick=None, stop_w
 
 @pytest.fixture(scope="module")
 def lot_run():
-    from sim.world.appearance import AppearanceParams, resolve_appearance
-    from sim.world.lot import LotParams, generate_lot
+    from sim.world.appearance import AppearanceConfig, resolve_appearance
+    from sim.world.lot import LotConfig, generate_lot
     from sim.world.mjcf import world_spec
 
     cfg = cfg_with()
     rng = np.random.default_rng(1)
-    lot = generate_lot(LotParams(rows=1, spots_per_row=4), rng)
-    app = resolve_appearance(AppearanceParams(), lot, np.random.default_rng(1))
+    lot = generate_lot(LotConfig(rows=1, spots_per_row=4), rng)
+    app = resolve_appearance(AppearanceConfig(), lot, np.random.default_rng(1))
     model = world_spec(lot, app, cfg).compile()
     robot = SimRobot(model, cfg, np.random.default_rng(0))
     pc = PatrolConfig(laps=1, follower=FollowerConfig(v_max=1.5))
@@ -180,7 +180,7 @@ def test_watchdog_brakes_within_timeout_and_robot_stops():
     assert any("watchdog" in c for _, _, c in safety.log.entries)
 
 
-def estop_run(params: SafetyParams, t_stop: float, t_end: float):
+def estop_run(params: SafetyConfig, t_stop: float, t_end: float):
     """Cruise at 1.5 m/s on flat ground; press the software e-stop at ``t_stop``. Returns the robot (open),
     the run's log and (time, command sent in that same tick)."""
     cfg = cfg_with()
@@ -200,7 +200,7 @@ def estop_run(params: SafetyParams, t_stop: float, t_end: float):
 
 
 def test_estop_cuts_drive_in_the_same_tick():
-    robot, _, log, (now, cmd) = estop_run(SafetyParams(), 3.0, 6.0)
+    robot, _, log, (now, cmd) = estop_run(SafetyConfig(), 3.0, 6.0)
     assert cmd.estop and cmd.drive_value == 0.0 and cmd.steering_pwm == 0.0
     robot.sleep_until(now + robot.physics_dt)
     assert robot.telemetry.current_a == 0.0  # relays open from the next physics step on
@@ -216,7 +216,7 @@ def test_estop_cuts_drive_in_the_same_tick():
 
 
 def test_estop_category_1_stops_the_robot_then_opens_the_relays():
-    robot, safety, log, (now, cmd) = estop_run(SafetyParams(estop_category=1), 3.0, 5.0)
+    robot, safety, log, (now, cmd) = estop_run(SafetyConfig(estop_category=1), 3.0, 5.0)
     robot.close()
     assert cmd.drive_mode is DriveMode.BRAKE and not cmd.estop  # drive stopped in the same tick: braking
     before = [r for r in log if r[0] <= now][-1]

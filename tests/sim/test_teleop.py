@@ -17,7 +17,7 @@ from sim.world.robot_model import flat_scene_spec
 
 @pytest.mark.parametrize("category", [0, 1])
 def test_session_with_scripted_keys(category):
-    from robot.safety import SafetyParams
+    from robot.safety import SafetyConfig
 
     cfg = RobotConfig()
     cfg = cfg.model_copy(update={"sensors": cfg.sensors.model_copy(update={"cameras": ()})})
@@ -49,7 +49,7 @@ def test_session_with_scripted_keys(category):
         t_max=20.0,
         realtime=False,
         clock=robot.clock,
-        safety_params=SafetyParams(estop_category=category),
+        safety_params=SafetyConfig(estop_category=category),
     )
     robot.close()
     assert res["teleop"].quit and robot.clock() < 7.0

@@ -26,7 +26,7 @@ from sim.world.lot import (
     CURB_WIDTH,
     VEHICLE_SIZES,
     Lot,
-    LotParams,
+    LotConfig,
     Marking,
     Spot,
     Static,
@@ -229,7 +229,7 @@ def _with_rows(raw) -> list[Spot]:
     ]
 
 
-def spot_params(p: LotParams, spot: Spot) -> LotParams:
+def spot_params(p: LotConfig, spot: Spot) -> LotConfig:
     """``p`` with the stall dimensions of ``spot`` (what :func:`sim.world.lot.park_vehicle` reads) [m, deg]."""
     xy = spot.polygon
     i = _edge_of(xy, spot.entrance)
@@ -255,7 +255,7 @@ def _nearest_class(length: float, width: float) -> str:
 
 
 def _vehicles(
-    lay: Layout, p: LotParams, spots: list[Spot], statics: list[Static], rng: np.random.Generator
+    lay: Layout, p: LotConfig, spots: list[Spot], statics: list[Static], rng: np.random.Generator
 ) -> list[Vehicle]:
     from shapely.geometry import Point, Polygon
 
@@ -340,7 +340,7 @@ def _vehicles(
     return out
 
 
-def _bounds(lay: Layout, p: LotParams) -> tuple[float, float, float, float]:
+def _bounds(lay: Layout, p: LotConfig) -> tuple[float, float, float, float]:
     lots = lay.of("lot")
     if lots:
         xy = lots[0].xy
@@ -377,7 +377,7 @@ def _canonical_route(xy: np.ndarray, spacing: float) -> tuple[np.ndarray, Pose2]
 
 
 def _route(
-    lay: Layout, p: LotParams, spots: list[Spot], vehicles: list[Vehicle], statics: list[Static], bounds
+    lay: Layout, p: LotConfig, spots: list[Spot], vehicles: list[Vehicle], statics: list[Static], bounds
 ):
     from shapely.geometry import LineString, Polygon
 
@@ -432,7 +432,7 @@ def _route(
 
 
 # --------------------------------------------------------------------------------------------- entry
-def lot_from_layout(lay: Layout, params: LotParams, rng: np.random.Generator) -> Lot:
+def lot_from_layout(lay: Layout, params: LotConfig, rng: np.random.Generator) -> Lot:
     """The Lot of a checked layout; randomness (occupancy, parking, looks) from ``rng``."""
     statics = _statics(lay)
     markings = _markings(lay)
@@ -443,6 +443,6 @@ def lot_from_layout(lay: Layout, params: LotParams, rng: np.random.Generator) ->
     return Lot(params, tuple(markings), tuple(spots), tuple(vehicles), tuple(statics), bounds, route, start)
 
 
-def lot_from_geojson(source, params: LotParams, rng: np.random.Generator) -> Lot:
+def lot_from_geojson(source, params: LotConfig, rng: np.random.Generator) -> Lot:
     """Read, check and build the lot of a layout (path, JSON text or dict) in the map frame of its origin."""
     return lot_from_layout(read_layout(source), params, rng)

@@ -4,7 +4,7 @@
 ``occupied``, ``entrance``), optional ``vehicle`` footprints, the structure kinds ``curb`` (LineString),
 ``island`` / ``building`` / ``fence`` (rectangular Polygons), ``pole`` / ``tree`` (Points), an optional
 ``lot`` Polygon (the paved area) and an optional ``route`` LineString. ``params`` (the scenario's
-``LotParams``) supplies what the file leaves open: occupancy of spots without ``occupied``, vehicle classes
+``LotConfig``) supplies what the file leaves open: occupancy of spots without ``occupied``, vehicle classes
 and placement noise (vehicles are parked by :func:`sim.world.lot.park_vehicle`, as the generator does), and the
 route settings (the route is planned by :mod:`sim.world.route` when the file has none).
 

@@ -12,11 +12,11 @@ import pytest
 from perception.camera import depth_to_points, pixel_to_ground, project_points
 from perception.geometry import CameraIntrinsics, Mount
 from perception.types import Footprint, LineSegment, SegClass
-from sim.world.lot import LotParams
+from sim.world.lot import LotConfig
 
 
 def tiny_lot(rng):
-    return LotParams(rows=2, spots_per_row=4, buildings=0, trees=False, fences=False, occupancy=0.3)
+    return LotConfig(rows=2, spots_per_row=4, buildings=0, trees=False, fences=False, occupancy=0.3)
 
 
 @pytest.fixture(scope="module")
@@ -151,7 +151,7 @@ def test_mujoco_camera_ground_points_land_where_ipm_says_within_1cm_up_to_8m():
     from robot.config import CameraConfig, MountConfig, RobotConfig
     from sim.eval.frames import eval_cameras
     from sim.sensors.camera import CameraSensor
-    from sim.world.appearance import AppearanceParams, resolve_appearance
+    from sim.world.appearance import AppearanceConfig, resolve_appearance
     from sim.world.lot import generate_lot
     from sim.world.mjcf import world_spec
 
@@ -168,8 +168,8 @@ def test_mujoco_camera_ground_points_land_where_ipm_says_within_1cm_up_to_8m():
     base = RobotConfig()
     cfg = base.model_copy(update={"sensors": base.sensors.model_copy(update={"cameras": cams})})
     rng = np.random.default_rng(0)
-    lot = generate_lot(LotParams(rows=1, spots_per_row=3, occupancy=0.0, buildings=0, lamp_posts=False), rng)
-    app = resolve_appearance(AppearanceParams(preset="default"), lot, rng)
+    lot = generate_lot(LotConfig(rows=1, spots_per_row=3, occupancy=0.0, buildings=0, lamp_posts=False), rng)
+    app = resolve_appearance(AppearanceConfig(preset="default"), lot, rng)
     model = world_spec(lot, app, cfg).compile()
     data = mujoco.MjData(model)
     qa = int(model.jnt_qposadr[model.joint("spr/root").id])

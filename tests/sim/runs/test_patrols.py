@@ -8,7 +8,7 @@ from mapping.spots import Spot
 from perception.geometry import Pose2
 from perception.types import Footprint, LineSegment
 from sim.runs.patrols import PatrolData, inspect, state_table
-from sim.world.timeline import TimelineSettings
+from sim.world.timeline import TimelineConfig
 from tests.mapping.test_patrols import lot_segments, lrf_points
 
 
@@ -63,7 +63,7 @@ def synthetic_patrols(rng):
 
 def test_inspect_reproduces_states_across_shifted_maps():
     data, truth = synthetic_patrols(np.random.default_rng(0))
-    ins = inspect(data, [0.0, 3600.0, 7200.0], "camera", 0.2, TimelineSettings(long_term_patrols=3))
+    ins = inspect(data, [0.0, 3600.0, 7200.0], "camera", 0.2, TimelineConfig(long_term_patrols=3))
     assert len(ins.ref_polygons) == 4  # every later spot matched a reference spot
     order = [
         int(np.argmin([np.linalg.norm(p.mean(axis=0) - stall(i).mean(axis=0)) for p in ins.ref_polygons]))

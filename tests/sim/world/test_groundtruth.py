@@ -18,14 +18,14 @@ from sim.world.groundtruth import (
     route_text,
     write_groundtruth,
 )
-from sim.world.lot import LotParams, generate_lot
+from sim.world.lot import LotConfig, generate_lot
 
 PROJ = LocalProjection(43.4723, -80.5449)
 LAYOUTS = ["perpendicular", "angled", "parallel", "cluster2x2", "mixed"]
 
 
 def _lot(layout, seed=0, **kw):
-    return generate_lot(LotParams(layout=layout, rows=3, spots_per_row=4, **kw), np.random.default_rng(seed))
+    return generate_lot(LotConfig(layout=layout, rows=3, spots_per_row=4, **kw), np.random.default_rng(seed))
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)

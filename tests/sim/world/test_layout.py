@@ -12,7 +12,7 @@ import pytest
 
 from mapping.geo import LocalProjection
 from robot.config import ConfigError
-from sim.world.lot import LotParams, box_corners
+from sim.world.lot import LotConfig, box_corners
 
 ORIGIN = (43.4723, -80.5449)
 PROJ = LocalProjection(*ORIGIN)
@@ -229,7 +229,7 @@ def test_route_passes_every_entrance_and_keeps_off_structure(tmp_path):
 
     from sim.world.layout import lot_from_geojson
 
-    params = LotParams()
+    params = LotConfig()
     lot = lot_from_geojson(hand_layout(), params, np.random.default_rng(4))
     route = LineString(lot.route)
     assert np.allclose(lot.route[0], lot.route[-1])
@@ -249,23 +249,23 @@ def test_route_from_the_file_is_used_and_checked():
     loop = [[3.0, 8.0], [33.0, 8.0], [33.0, 21.0], [3.0, 21.0], [3.0, 8.0]]
     fc = hand_layout()
     fc["features"].append(_feat("route", "patrol", "LineString", loop))
-    lot = lot_from_geojson(fc, LotParams(occupancy=0.0), np.random.default_rng(0))
+    lot = lot_from_geojson(fc, LotConfig(occupancy=0.0), np.random.default_rng(0))
     assert np.allclose(lot.route[0], loop[0], atol=1e-3) and lot.start.yaw == pytest.approx(0.0, abs=1e-4)
     assert len(lot.route) > 100  # densified to route_spacing
     fc["features"][-1] = _feat(
         "route", "patrol", "LineString", [[3.0, 8.0], [33.0, 8.0], [33.0, 15.0], [3.0, 15.0]]
     )
     with pytest.raises(ConfigError, match=r"'patrol'.*crosses (island|pole)"):
-        lot_from_geojson(fc, LotParams(occupancy=0.0), np.random.default_rng(0))
+        lot_from_geojson(fc, LotConfig(occupancy=0.0), np.random.default_rng(0))
 
 
 def test_occupancy_settings_fill_spots_without_occupied():
     from sim.world.layout import lot_from_geojson
 
     explicit = {"A01", "B03", "C02"}
-    empty = lot_from_geojson(hand_layout(), LotParams(occupancy=0.0), np.random.default_rng(1))
+    empty = lot_from_geojson(hand_layout(), LotConfig(occupancy=0.0), np.random.default_rng(1))
     assert {v.spot_id for v in empty.vehicles} == explicit
-    full = lot_from_geojson(hand_layout(), LotParams(occupancy=1.0), np.random.default_rng(1))
+    full = lot_from_geojson(hand_layout(), LotConfig(occupancy=1.0), np.random.default_rng(1))
     assert {v.spot_id for v in full.vehicles} == {s.id for s in full.spots} - {"A02", "C03"}
     for v in full.vehicles:  # parked inside the stall as the generator does (MAX_PROTRUSION aside)
         from shapely.geometry import Polygon
@@ -275,15 +275,15 @@ def test_occupancy_settings_fill_spots_without_occupied():
 
 
 def test_round_trip_gives_byte_identical_mjcf():
-    from sim.world.appearance import AppearanceParams, resolve_appearance
+    from sim.world.appearance import AppearanceConfig, resolve_appearance
     from sim.world.groundtruth import layout_collection
     from sim.world.layout import lot_from_geojson
     from sim.world.mjcf import world_spec
 
     def xml(src, seed):
         lot_rng, app_rng = np.random.default_rng(seed).spawn(2)
-        lot = lot_from_geojson(src, LotParams(), lot_rng)
-        app = resolve_appearance(AppearanceParams(asphalt_texture=False), lot, app_rng)
+        lot = lot_from_geojson(src, LotConfig(), lot_rng)
+        app = resolve_appearance(AppearanceConfig(asphalt_texture=False), lot, app_rng)
         return lot, world_spec(lot, app, None).to_xml()
 
     texts = []
@@ -414,13 +414,13 @@ def test_clockwise_rings_are_accepted_and_reoriented():
 
 
 def test_generated_lot_layout_round_trips_with_fences_and_trees():
-    from sim.world.appearance import AppearanceParams, resolve_appearance
+    from sim.world.appearance import AppearanceConfig, resolve_appearance
     from sim.world.groundtruth import layout_collection
     from sim.world.layout import lot_from_geojson
     from sim.world.lot import generate_lot
     from sim.world.mjcf import world_spec
 
-    params = LotParams(layout="angled", rows=2, spots_per_row=4, trees=True, buildings=1)
+    params = LotConfig(layout="angled", rows=2, spots_per_row=4, trees=True, buildings=1)
     gen = generate_lot(params, np.random.default_rng(2))
     texts = []
     src = layout_collection(gen, PROJ)
@@ -429,7 +429,7 @@ def test_generated_lot_layout_round_trips_with_fences_and_trees():
         lot = lot_from_geojson(src, params, lot_rng)
         texts.append(
             world_spec(
-                lot, resolve_appearance(AppearanceParams(asphalt_texture=False), lot, app_rng)
+                lot, resolve_appearance(AppearanceConfig(asphalt_texture=False), lot, app_rng)
             ).to_xml()
         )
         src = json.loads(json.dumps(layout_collection(lot, PROJ)))

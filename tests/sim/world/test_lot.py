@@ -9,7 +9,7 @@ import pytest
 from shapely.geometry import LineString, Point, Polygon
 
 from robot.config import ConfigError, validate
-from sim.world.lot import LotParams, generate_lot
+from sim.world.lot import LotConfig, generate_lot
 from sim.world.route import dubins_words, sample_dubins
 
 LAYOUTS = ["perpendicular", "angled", "parallel", "cluster2x2", "mixed"]
@@ -18,7 +18,7 @@ LAYOUTS = ["perpendicular", "angled", "parallel", "cluster2x2", "mixed"]
 def _lot(seed=0, **kw):
     base = dict(rows=3, spots_per_row=5)
     base.update(kw)
-    return generate_lot(LotParams(**base), np.random.default_rng(seed))
+    return generate_lot(LotConfig(**base), np.random.default_rng(seed))
 
 
 def _fingerprint(lot):
@@ -205,7 +205,7 @@ def test_mixed_lot_has_all_types():
 )
 def test_impossible_lots_are_one_line_config_errors(data, needle):
     with pytest.raises(ConfigError) as err:
-        validate(LotParams, data, "lot.toml")
+        validate(LotConfig, data, "lot.toml")
     msg = str(err.value)
     assert "\n" not in msg and needle in msg and msg.startswith("lot.toml")
 
@@ -213,7 +213,7 @@ def test_impossible_lots_are_one_line_config_errors(data, needle):
 def test_generate_lot_rejects_unvalidated_params():
     with pytest.raises(ConfigError, match="zero spots"):
         generate_lot(
-            LotParams.model_construct(**{**LotParams().model_dump(), "rows": 0}), np.random.default_rng(0)
+            LotConfig.model_construct(**{**LotConfig().model_dump(), "rows": 0}), np.random.default_rng(0)
         )
 
 

@@ -12,9 +12,9 @@ import pytest
 from mapping import geojson
 from mapping.geo import LocalProjection
 from robot.config import RobotConfig
-from sim.world.appearance import AppearanceParams, preset, resolve_appearance
+from sim.world.appearance import AppearanceConfig, preset, resolve_appearance
 from sim.world.groundtruth import groundtruth_collection
-from sim.world.lot import LotParams, generate_lot
+from sim.world.lot import LotConfig, generate_lot
 from sim.world.mjcf import MARKING_GROUP, MARKING_TOP, world_spec
 
 LAYOUTS = ["perpendicular", "angled", "parallel", "cluster2x2", "mixed"]
@@ -25,8 +25,8 @@ def _build(layout="perpendicular", seed=0, app=None, robot=True, **lot_kw):
     kw = dict(layout=layout, rows=2, spots_per_row=4, occupancy=0.75)
     kw.update(lot_kw)
     lot_rng, app_rng = np.random.default_rng(seed).spawn(2)
-    lot = generate_lot(LotParams(**kw), lot_rng)
-    appearance = resolve_appearance(app or AppearanceParams(texture_px_per_m=4.0), lot, app_rng)
+    lot = generate_lot(LotConfig(**kw), lot_rng)
+    appearance = resolve_appearance(app or AppearanceConfig(texture_px_per_m=4.0), lot, app_rng)
     spec = world_spec(lot, appearance, RobotConfig() if robot else None)
     return lot, appearance, spec
 
@@ -79,7 +79,7 @@ def _yaw_from_quat(q):
 
 @pytest.mark.parametrize("layout", LAYOUTS)
 def test_groundtruth_agrees_with_compiled_model_within_1mm(layout):
-    app = AppearanceParams(preset="hard", texture_px_per_m=4.0)  # heavy wear: many split markings
+    app = AppearanceConfig(preset="hard", texture_px_per_m=4.0)  # heavy wear: many split markings
     lot, _appearance, spec = _build(layout, 5, app=app, double_lines=layout == "perpendicular")
     model = spec.compile()
     data = mujoco.MjData(model)
@@ -170,7 +170,7 @@ def test_structure_geoms_are_named_by_kind():
 
 
 def test_appearance_switches_reach_the_model():
-    base = AppearanceParams(
+    base = AppearanceConfig(
         texture_px_per_m=4.0,
         randomize_sun=False,
         sun_azimuth_deg=90.0,
@@ -201,14 +201,14 @@ def test_appearance_switches_reach_the_model():
     assert sum(g.startswith("marking/") for g in geoms) == len(lot.markings)
     hard = preset("hard")
     assert hard.sun_elevation_deg[1] <= 20.0 and hard.shadowsize == 2048 and hard.shadows
-    tweaked = AppearanceParams.model_validate({"preset": "hard", "shadows": False})
+    tweaked = AppearanceConfig.model_validate({"preset": "hard", "shadows": False})
     assert tweaked.shadowsize == 2048 and not tweaked.shadows
     rng = np.random.default_rng(0)
-    lot = generate_lot(LotParams(rows=2, spots_per_row=4), rng)
+    lot = generate_lot(LotConfig(rows=2, spots_per_row=4), rng)
     ha = resolve_appearance(
-        AppearanceParams(preset="hard", texture_px_per_m=4.0), lot, np.random.default_rng(1)
+        AppearanceConfig(preset="hard", texture_px_per_m=4.0), lot, np.random.default_rng(1)
     )
-    da = resolve_appearance(AppearanceParams(texture_px_per_m=4.0), lot, np.random.default_rng(1))
+    da = resolve_appearance(AppearanceConfig(texture_px_per_m=4.0), lot, np.random.default_rng(1))
     assert -ha.sun_dir[2] < math.sin(math.radians(20)) < -da.sun_dir[2]
     assert sum(len(g) for g in ha.marking_gaps.values()) > sum(len(g) for g in da.marking_gaps.values())
     assert ha.texture.mean() < da.texture.mean() + 5  # more stains, not brighter

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 
 from robot.config import ConfigError
-from sim.world.lot import LotParams, generate_lot
-from sim.world.timeline import TimelineSettings, VehicleEvent, build_timeline, gt_states, sun_position
+from sim.world.lot import LotConfig, generate_lot
+from sim.world.timeline import TimelineConfig, VehicleEvent, build_timeline, gt_states, sun_position
 
-PARAMS = LotParams(rows=2, spots_per_row=4, occupied=("A01", "A02", "B01"), buildings=0, lamp_posts=False)
+PARAMS = LotConfig(rows=2, spots_per_row=4, occupied=("A01", "A02", "B01"), buildings=0, lamp_posts=False)
 
 
 @pytest.fixture(scope="module")
@@ -16,7 +16,7 @@ def lot():
 
 
 def explicit(*events, **kw):
-    return TimelineSettings(random=False, events=tuple(VehicleEvent(**e) for e in events), **kw)
+    return TimelineConfig(random=False, events=tuple(VehicleEvent(**e) for e in events), **kw)
 
 
 def test_explicit_arrive_leave_replace(lot):
@@ -47,7 +47,7 @@ def test_explicit_arrive_leave_replace(lot):
 
 
 def test_random_timeline_is_deterministic_and_changes(lot):
-    s = TimelineSettings(leave_per_h=0.3, arrive_per_h=0.5, replace_per_h=0.2)
+    s = TimelineConfig(leave_per_h=0.3, arrive_per_h=0.5, replace_per_h=0.2)
     a = build_timeline(lot, s, 4, 3600.0, 43.0, np.random.default_rng(7))
     b = build_timeline(lot, s, 4, 3600.0, 43.0, np.random.default_rng(7))
     assert a.occupants == b.occupants
@@ -77,7 +77,7 @@ def test_sun_follows_time_of_day():
     assert sun_position(0, 43.47, 172)[1] < 0  # midnight: below the horizon
     tl = build_timeline(
         generate_lot(PARAMS, np.random.default_rng(0)),
-        TimelineSettings(times=("08:00", "12:00", "18:00"), random=False),
+        TimelineConfig(times=("08:00", "12:00", "18:00"), random=False),
         3,
         0.0,
         43.47,
@@ -106,7 +106,7 @@ def test_sun_follows_time_of_day():
     ],
 )
 def test_validation_errors(lot, settings, patrols, message):
-    s = TimelineSettings(random=False, **settings)
+    s = TimelineConfig(random=False, **settings)
     with pytest.raises(ConfigError) as err:
         build_timeline(lot, s, patrols, 3600.0, 43.0, np.random.default_rng(0))
     text = str(err.value)
