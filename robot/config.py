@@ -10,9 +10,17 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
-from typing import Any, Literal, TypeVar
+from typing import Annotated, Any, Literal, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    ValidationError,
+    WrapSerializer,
+    model_validator,
+)
 
 from perception.geometry import CameraIntrinsics, Mount
 
@@ -137,6 +145,12 @@ class ControlConfig(Strict):
     # robot.longitudinal), and a locked wheel neither stops the robot sooner nor measures its speed.
     speed: PidConfig = PidConfig(kp=120.0, ki=120.0, kd=0.0, rate_hz=100.0, out_min=-27.0, out_max=40.0)
     steering: PidConfig = PidConfig(kp=10.0, ki=4.0, kd=0.3, rate_hz=250.0, out_min=-1.0, out_max=1.0)
+    dt: float = Field(
+        0.004,
+        gt=0.0,
+        le=0.1,
+        description="[s] host control tick: the stack runs once a tick, the 250 Hz steering loop too",
+    )
     max_speed: float = Field(2.0, gt=0.0, le=10.0, description="[m/s] safety speed limit")
     watchdog_timeout: float = Field(
         0.5, gt=0.0, le=10.0, description="[s] no fresh command -> brake, latched"
@@ -166,8 +180,8 @@ class CameraConfig(Strict):
         return CameraIntrinsics.from_fov(self.width, self.height, self.hfov_deg, self.distortion)
 
 
-# The patrol's cameras: one each side, looking across the stalls the route passes (DESIGN.md §6 allows
-# "one or more monocular cameras"; a forward camera sees the stalls beside an aisle only at long range).
+# The robot's cameras: one each side, looking across the stalls the route passes (a forward camera, the
+# ``CameraConfig()`` default, sees the stalls beside an aisle only at long range).
 PATROL_CAMERAS = (
     CameraConfig(
         name="left",
@@ -248,7 +262,9 @@ class EncoderConfig(Strict):
 
 
 class SensorsConfig(Strict):
-    cameras: tuple[CameraConfig, ...] = (CameraConfig(),)
+    cameras: tuple[CameraConfig, ...] = Field(
+        PATROL_CAMERAS, description="the side pair (left/right) unless the file lists the cameras"
+    )
     lidar: LidarConfig = LidarConfig()
     lrf: LrfConfig = LrfConfig()
     imu: ImuConfig = ImuConfig()
@@ -261,6 +277,14 @@ class SensorsConfig(Strict):
         if len(set(names)) != len(names):
             raise ValueError(f"camera names must be unique, got {names}")
         return self
+
+
+class OriginConfig(Strict):
+    """WGS84 position of the ``map`` frame's origin [deg] (x east, y north of it); a generated lot's
+    paved area starts there (its south-west corner)."""
+
+    lat: float = Field(43.4723, ge=-90.0, le=90.0)
+    lon: float = Field(-80.5449, ge=-180.0, le=180.0)
 
 
 class RobotConfig(Strict):
@@ -282,12 +306,11 @@ def _format_error(source: str, err: ValidationError) -> str:
     e = err.errors()[0]
     loc = ".".join(str(p) for p in e["loc"]) or "<root>"
     msg = e["msg"]
-    if e["type"] == "extra_forbidden":
+    unknown = e["type"] in ("extra_forbidden", "unexpected_keyword_argument")  # models, dataclasses
+    if unknown:
         msg = "unknown key"
     value = e.get("input")
-    shown = (
-        "" if e["type"] in ("extra_forbidden", "missing") or isinstance(value, dict) else f" (got {value!r})"
-    )
+    shown = "" if unknown or e["type"] == "missing" or isinstance(value, dict) else f" (got {value!r})"
     more = f" [+{len(err.errors()) - 1} more]" if len(err.errors()) > 1 else ""
     return f"{source}: {loc}: {msg}{shown}{more}"
 
@@ -298,6 +321,51 @@ def validate(model: type[M], data: dict[str, Any], source: str = "<config>") -> 
         return model.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_format_error(source, err)) from None
+
+
+def _dotted_get(data: Any, dotted: str) -> tuple[bool, Any]:
+    node = data
+    for p in dotted.split("."):
+        if isinstance(node, dict):
+            if p not in node:
+                return False, None
+            node = node[p]
+        elif hasattr(node, p):
+            node = getattr(node, p)
+        else:
+            return False, None
+    return True, node
+
+
+def set_elsewhere(model: type, fields: dict[str, str]) -> Any:
+    """``model`` (a pydantic model or a dataclass of a library) as the type of a config field, less the
+    ``fields`` that the code holding it sets itself: ``{dotted field inside model: where it comes from}``.
+    A file that gives one of them is a one-line error naming both; dumps leave them out, so that a
+    resolved config shows only what it can set."""
+    default = model()
+
+    def refuse(data: Any) -> Any:
+        for dotted, source in fields.items():
+            if isinstance(data, dict):
+                given, _ = _dotted_get(data, dotted)
+            else:  # an instance built in code: whatever differs from the default would be lost
+                given = _dotted_get(data, dotted) != _dotted_get(default, dotted)
+            if given:
+                raise ValueError(f"{dotted} is not set here: it comes from {source}")
+        return data
+
+    def drop(value: Any, handler) -> Any:
+        out = handler(value)
+        for dotted in fields:
+            *parents, last = dotted.split(".")
+            node = out
+            for p in parents:
+                node = node.get(p) if isinstance(node, dict) else None
+            if isinstance(node, dict):
+                node.pop(last, None)
+        return out
+
+    return Annotated[model, BeforeValidator(refuse), WrapSerializer(drop)]
 
 
 def set_dotted(data: dict[str, Any], dotted: str, value: Any) -> dict[str, Any]:

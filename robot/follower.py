@@ -225,7 +225,7 @@ class FollowerConfig(Strict):
     curvature_feedforward: bool = Field(
         False, description="Stanley: add atan(L κ) of the path (kinematic steady state needs none)"
     )
-    v_max: float = Field(1.5, gt=0.0, le=10.0, description="[m/s] cruise speed")
+    v_max: float = Field(1.0, gt=0.0, le=10.0, description="[m/s] cruise speed on the route")
     a_lat_max: float = Field(0.8, gt=0.0, description="[m/s²] lateral acceleration limit in turns")
     accel: float = Field(0.6, gt=0.0, description="[m/s²] acceleration limit of the profile")
     decel: float = Field(0.8, gt=0.0, description="[m/s²] deceleration limit of the profile")

@@ -11,7 +11,7 @@ Route: ``route.waypoints = [[x, y], ...]`` in local metres (x east, y north of t
 WGS84 lon/lat (a path relative to the TOML file).
 
 :func:`run_stack` is the control loop of every backend: read → stack.step → send → sleep one tick.
-On a log (:class:`TickReplay`) the ticks are whole multiples of ``control_dt`` and every message
+On a log (:class:`TickReplay`) the ticks are whole multiples of ``robot.control.dt`` and every message
 stamped up to a tick (within 1 µs) belongs to that tick, so a log written from a sim run is fed to the
 stack tick for tick as the sim fed it.
 """
@@ -30,20 +30,13 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from perception.geometry import Pose2
-from robot.config import ConfigError, RobotConfig, Strict, load_toml
+from robot.config import ConfigError, OriginConfig, RobotConfig, Strict, load_toml
 from robot.hal import SensorFrame
 from robot.real import RealConfig
 from robot.replay import ReplayConfig
 from robot.stack import StackConfig
 
 TICK_SLACK = 1e-6  # [s] log stamps are nanoseconds; a message at a tick belongs to it despite rounding
-
-
-class OriginConfig(Strict):
-    """WGS84 position of the map frame's origin [deg]."""
-
-    lat: float = Field(43.4723, ge=-90.0, le=90.0)
-    lon: float = Field(-80.5449, ge=-180.0, le=180.0)
 
 
 class RouteConfig(Strict):
@@ -80,7 +73,6 @@ class RobotRunConfig(Strict):
     origin: OriginConfig = OriginConfig()
     route: RouteConfig = RouteConfig(waypoints=((0.0, 0.0), (10.0, 0.0)))
     start: StartPose = StartPose()
-    control_dt: float = Field(0.004, gt=0.0, le=0.1, description="[s] host control tick")
     duration_s: float = Field(0.0, ge=0.0, description="[s] stop after this long; 0 = patrol end / log end")
 
 

@@ -1,10 +1,11 @@
-"""The stack: HAL → perception → mapping → control, one object, the same on every backend (DESIGN.md §2).
+"""The stack: HAL → perception → mapping → control, one object, the same on every backend.
 
 ``Stack.step(frame)`` is called once per control tick with what the HAL delivered and returns the
 :class:`ActuatorCommand` to send. It reads like the system description:
 
 1. state estimation: the EKF predicts on wheel speed, steering angle and IMU yaw rate (or an odometry
-   twist) and fuses gated GNSS fixes; 2D LiDAR SLAM refines the pose when scans arrive;
+   twist) and fuses gated GNSS fixes; 2D LiDAR SLAM refines the pose when scans arrive; the vertical
+   LRF's returns go into the inspection grid at that pose;
 2. perception, at its own rate, on the configured cameras: segmentation → depth check → IPM → filter →
    PPHT → clustering, and vehicle footprints (monocular or RGB-D);
 3. mapping: segments into the incremental line map at the estimated pose, footprints into the
@@ -14,6 +15,10 @@
    set-points (watchdog, e-stop, speed limit, LiDAR obstacle stop); the low-level loops turn them into
    efforts.
 
+:class:`StackConfig` (``[stack]`` of a scenario or of ``robot.toml``) holds the libraries' own configs
+(``perception.pipeline``, ``mapping.spots``, ``localisation.ekf``, ...); the few fields of theirs that
+follow from the robot or from each camera's mount are set here and cannot be given.
+
 Ground truth never enters here. Visualisation goes to the ``recorder`` sink (a ``NullRecorder`` by
 default).
 """
@@ -22,24 +27,37 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from mapping import geojson
 from mapping.ekf import DeadReckoningEKF, EkfConfig, yaw_rate_in_base
 from mapping.geo import LocalProjection
-from mapping.line_map import LineMap, LineMapConfig, bridge_hidden_gaps, drop_under_vehicles
+from mapping.laser_inspection import InspectionConfig, LrfInspector, fuse, laser_only
+from mapping.line_map import (
+    BridgeConfig,
+    LineMap,
+    LineMapConfig,
+    UnderVehicleConfig,
+    bridge_hidden_gaps,
+    drop_under_vehicles,
+)
+from mapping.occupancy import OccupancyConfig, VehicleTracker, occupancy
+from mapping.slam import LidarSlam, SlamConfig, scan_points_of
 from mapping.spots import Spot, SpotConfig, detect_spots
 from perception.camera import BevSpec
 from perception.geometry import Pose2
-from perception.mask_filter import MaskFilterConfig
 from perception.pipeline import Pipeline, PipelineConfig
+from perception.segmentation import ClassicalSegmenter, ClassicalSegmenterConfig
 from perception.types import Footprint, LineSegment
-from robot.config import ConfigError, RobotConfig, Strict
+from perception.vehicles import VehicleConfig, detect_vehicles_mono, detect_vehicles_rgbd
+from robot.config import ConfigError, RobotConfig, Strict, set_elsewhere
 from robot.hal import ActuatorCommand, FaultLog, SensorFrame
 from robot.lowlevel import LowLevelController
 from robot.patrol import PatrolConfig, PatrolDriver
@@ -48,36 +66,81 @@ from robot.safety import SafetyConfig, SafetyLayer, speed_from_drive
 
 DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "assets" / "models" / "seg.onnx"
 
+# The pipeline's fields that follow from each camera's mount and the BEV box below (pipeline_config_for)
+_PER_CAMERA = {
+    "bev": "stack.perception.bev_near, bev_far, bev_half_width and bev_resolution (per camera)",
+    "mask_filter.max_range": "stack.perception.bev_far",
+    "mask_filter.max_lateral": "the camera's mount and the BEV box (stack.perception.bev_*)",
+    "mask_filter.origin_xy": "the camera's mount",
+    "clustering.pixel_size": "stack.perception.bev_resolution",
+}
+
 
 class PerceptionConfig(Strict):
+    """``[stack.perception]``: which cameras, which segmenter, the BEV box, and the libraries' configs."""
+
     segmenter: Literal["classical", "cnn"] = "cnn"
     bev_near: float = Field(0.5, ge=0.0, description="[m] BEV region starts this far ahead of each camera")
     bev_far: float = Field(8.0, gt=1.0, le=30.0, description="[m] far-field crop: BEV and mask filter range")
     bev_half_width: float = Field(5.0, gt=0.5, le=20.0, description="[m] BEV half width across each camera")
+    bev_resolution: float = Field(0.02, gt=0.0, le=0.2, description="[m/px] BEV cell size")
     model: str = Field("", description="ONNX segmenter path; empty = the shipped assets/models/seg.onnx")
     threads: int = Field(1, ge=1, le=64, description="onnxruntime intra-op threads")
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="camera frames processed per second (at most)")
     cameras: tuple[str, ...] = Field(
         ("left", "right"), description="cameras whose images feed lines and vehicles"
     )
-    vehicles: Literal["camera", "rgbd", "none"] = Field(
+    vehicle_source: Literal["camera", "rgbd", "none"] = Field(
         "rgbd",
         description="vehicle footprints from the depth images (rgbd) or the segmentation mask (camera)",
     )
+    rgbd_every: int = Field(
+        2, ge=1, description="the RGB-D vehicle detector runs on every n-th frame of a camera"
+    )
     ground_check: bool = Field(
         True,
-        description="drop marking pixels that a camera's depth image puts above the ground (cars, kerbs)",
+        description="drop marking pixels that a camera's depth image puts above the ground (cars, kerbs); "
+        "pipeline.ground_rel and ground_abs are its thresholds",
     )
+    classical: ClassicalSegmenterConfig = Field(
+        ClassicalSegmenterConfig(), description="thresholds of the classical segmenter"
+    )
+    pipeline: set_elsewhere(PipelineConfig, _PER_CAMERA) = Field(
+        PipelineConfig(),
+        description="the camera line pipeline: mask filter, PPHT, clustering, refit, depth check",
+    )
+    vehicles: VehicleConfig = Field(
+        VehicleConfig(stride=4, max_range=9.0),
+        description="vehicle footprint detection (both sources); RGB-D depth subsampled by 4 and cut at 9 m "
+        "(the depth noise grows with range)",
+    )
+
+    @model_validator(mode="after")
+    def _ground_rel(self) -> PerceptionConfig:
+        if self.ground_check and self.pipeline.ground_rel is None:
+            raise ValueError(
+                "pipeline.ground_rel is None but ground_check is on: set ground_check = false to switch "
+                "the depth check off"
+            )
+        return self
 
 
 class LocalisationConfig(Strict):
+    """``[stack.localisation]``: dead reckoning + GNSS (the EKF) and 2D LiDAR SLAM."""
+
     slam: bool = Field(
         True, description="2D LiDAR SLAM gives the pose (the EKF seeds it and covers degenerate scans)"
     )
     gnss: bool = Field(True, description="fuse GNSS fixes in the EKF (used when SLAM is off)")
+    ekf: set_elsewhere(
+        EkfConfig,
+        {"wheelbase": "robot.geometry.wheelbase", "gnss_lever_arm": "robot.sensors.gnss.mount"},
+    ) = Field(EkfConfig(), description="noise model and GNSS gating of the EKF")
+    lidar_slam: SlamConfig = Field(SlamConfig(), description="scan registration, keyframes, loop closure")
 
 
-# ``--occupancy-source`` of `spr run` / `spr patrol` → (stack.perception.vehicles, stack.mapping.occupancy)
+# ``--occupancy-source`` of `spr run` / `spr patrol` → (stack.perception.vehicle_source,
+# stack.mapping.occupancy_source)
 OCCUPANCY_SOURCES = {
     "camera": ("camera", "footprints"),
     "rgbd": ("rgbd", "footprints"),
@@ -87,35 +150,41 @@ OCCUPANCY_SOURCES = {
 
 
 class MappingConfig(Strict):
+    """``[stack.mapping]``: the line map, vehicles and occupancy, the LRF inspection, spots."""
+
     spot_period: float = Field(2.0, gt=0.0, description="[s] re-detect spots from the map this often")
     live_spots: bool = Field(
         False,
         description="re-detect spots every spot_period even when no recorder shows them "
         "(they are always detected when a snapshot is taken)",
     )
-    min_support: int = Field(2, ge=1, description="map segments seen fewer times are not used for spots")
-    occupancy_overlap: float = Field(
-        0.2, gt=0.0, lt=1.0, description="vehicle/spot overlap fraction for occupied"
-    )
     vehicle_aware_lines: bool = Field(
         True,
         description="read the marking map out with the mapped vehicles: drop 'lines' lying under a car "
-        "(mapping.line_map.drop_under_vehicles), join pieces of a line that cars hide in between (bridge_hidden_gaps)",
+        "(under_vehicles), join pieces of a line that cars hide in between (hidden_gaps)",
     )
-    occupancy: Literal["footprints", "lrf", "fused"] = Field(
+    occupancy_source: Literal["footprints", "lrf", "fused"] = Field(
         "fused",
         description="spot occupancy from vehicle footprints, the vertical LRF's object points, or both; "
-        "lrf is the laser inspection mode: markings and spots too come from the LRF alone (its paint returns)",
+        "lrf is the laser inspection mode: markings and spots too come from the LRF alone",
     )
-    vehicle_eps: float = Field(0.5, gt=0.0, description="[m] DBSCAN neighbourhood of footprint centres")
-    vehicle_min_detections: int = Field(3, ge=1, description="footprints that make a vehicle")
-    vehicle_min_confidence: float = Field(0.5, ge=0.0, le=1.0, description="weaker footprints are ignored")
-    vehicle_fragment_overlap: float = Field(
-        0.5,
-        gt=0.0,
-        le=1.0,
-        description="a vehicle box this much inside a larger, better-seen one is a fragment "
-        "of that car and is dropped (mapping.occupancy.drop_fragments; 1 keeps every box)",
+    line_map: LineMapConfig = Field(
+        LineMapConfig(min_support=2),
+        description="association gates; map segments seen fewer than min_support times are left out",
+    )
+    occupancy: OccupancyConfig = Field(
+        OccupancyConfig(eps=0.5, min_confidence=0.5),
+        description="vehicle tracks (DBSCAN of footprint centres) and the overlap that occupies a spot",
+    )
+    inspection: InspectionConfig = Field(
+        InspectionConfig(), description="the vertical LRF's inspection grid and guideline map"
+    )
+    spots: SpotConfig = Field(SpotConfig(), description="plausible geometry of stalls and lines")
+    hidden_gaps: BridgeConfig = Field(
+        BridgeConfig(), description="joining pieces of a line across a gap that mapped vehicles hide"
+    )
+    under_vehicles: UnderVehicleConfig = Field(
+        UnderVehicleConfig(), description="dropping 'lines' that lie along a mapped car inside its footprint"
     )
 
 
@@ -131,8 +200,9 @@ class StackConfig(Strict):
 
 
 def pipeline_config_for(mount, p: PerceptionConfig) -> PipelineConfig:
-    """Pipeline config of one camera: the BEV box from ``bev_near`` to ``bev_far`` ahead of the camera's
-    ground point and ``bev_half_width`` across, as the axis-aligned ``base_link`` box around it."""
+    """Pipeline config of one camera: ``p.pipeline`` with the BEV box from ``bev_near`` to ``bev_far``
+    ahead of the camera's ground point and ``bev_half_width`` across, as the axis-aligned ``base_link``
+    box around it, and the mask filter's crop to match."""
     c, s = math.cos(mount.yaw), math.sin(mount.yaw)
     local = np.array(
         [
@@ -144,20 +214,19 @@ def pipeline_config_for(mount, p: PerceptionConfig) -> PipelineConfig:
     )
     xy = np.array([mount.x, mount.y]) + local @ np.array([[c, s], [-s, c]])
     lo, hi = xy.min(axis=0), xy.max(axis=0)
-    spec = BevSpec(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), 0.02)
+    spec = BevSpec(float(lo[0]), float(hi[0]), float(lo[1]), float(hi[1]), p.bev_resolution)
     lateral = float(np.abs(xy[:, 1]).max())
-    return PipelineConfig(
+    return replace(
+        p.pipeline,
         bev=spec,
-        mask_filter=MaskFilterConfig(max_range=p.bev_far, max_lateral=lateral),
-        **({} if p.ground_check else {"ground_rel": None}),
+        mask_filter=replace(p.pipeline.mask_filter, max_range=p.bev_far, max_lateral=lateral),
+        ground_rel=p.pipeline.ground_rel if p.ground_check else None,
     )
 
 
 def make_segmenter(p: PerceptionConfig):
     if p.segmenter == "classical":
-        from perception.segmentation import ClassicalSegmenter
-
-        return ClassicalSegmenter()
+        return ClassicalSegmenter(p.classical)
     from perception.cnn import OnnxSegmenter
 
     try:
@@ -174,6 +243,30 @@ class StackTiming:
 
     def add(self, name: str, dt: float) -> None:
         self.seconds[name] = self.seconds.get(name, 0.0) + dt
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        """Time the block under ``name``."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.add(name, time.perf_counter() - t0)
+
+
+class RateGate:
+    """Lets a periodic job run at most every ``period`` [s] of stack time: ``due(now)`` is True (and
+    counts as a run) when ``period`` has passed since the last run; the first call is always due."""
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self.last = -math.inf
+
+    def due(self, now: float) -> bool:
+        if now - self.last < self.period - 1e-9:
+            return False
+        self.last = now
+        return True
 
 
 @dataclass(frozen=True)
@@ -210,54 +303,49 @@ class Stack:
         self.timing = StackTiming()
         self.projection = LocalProjection(*origin)
         # 1. state estimation
+        loc = cfg.localisation
         gm = robot_cfg.sensors.gnss.mount
-        self.ekf = DeadReckoningEKF(EkfConfig(wheelbase=g.wheelbase, gnss_lever_arm=(gm.x, gm.y)), start_pose)
+        ekf = loc.ekf.model_copy(update={"wheelbase": g.wheelbase, "gnss_lever_arm": (gm.x, gm.y)})
+        self.ekf = DeadReckoningEKF(ekf, start_pose)
         self.slam = None
-        if cfg.localisation.slam and robot_cfg.sensors.lidar.enabled:
-            from mapping.slam import LidarSlam, SlamConfig
-
-            self.slam = LidarSlam(SlamConfig(), initial_pose=start_pose)
+        if loc.slam and robot_cfg.sensors.lidar.enabled:
+            self.slam = LidarSlam(loc.lidar_slam, initial_pose=start_pose)
         self._slam_pose: Pose2 | None = None
         self._slam_odom = start_pose
         # 2. perception: one segmenter, one pipeline per camera (its BEV region follows the mount)
-        segmenter = make_segmenter(cfg.perception)
+        p = cfg.perception
+        segmenter = make_segmenter(p)
         mounts = {c.name: c.mount.to_mount() for c in robot_cfg.sensors.cameras if c.enabled}
-        missing = [n for n in cfg.perception.cameras if n not in mounts]
+        missing = [n for n in p.cameras if n not in mounts]
         if missing:
             raise ConfigError(
                 f"stack.perception.cameras: {missing} not among the robot's enabled cameras {sorted(mounts)}"
             )
         self.pipelines = {
             n: Pipeline(
-                pipeline_config_for(mounts[n], cfg.perception),
-                segmenter,
-                vehicle_detector=self._vehicle_detector(),
+                pipeline_config_for(mounts[n], p), segmenter, vehicle_detector=self._vehicle_detector()
             )
-            for n in cfg.perception.cameras
+            for n in p.cameras
         }
-        self._perception_period = 1.0 / cfg.perception.rate_hz
-        self._last_perception = -math.inf
+        self._perception_gate = RateGate(1.0 / p.rate_hz)
         # 3. mapping
-        self.line_map = LineMap(LineMapConfig())
-        self.spot_config = SpotConfig()
-        self.tracks = self._vehicle_tracks()
+        m = cfg.mapping
+        self.line_map = LineMap(m.line_map)
+        self.tracks = VehicleTracker(m.occupancy)
         self.spots: list[Spot] = []
         self.inspector = None
-        if cfg.mapping.occupancy in ("lrf", "fused"):
+        if m.occupancy_source in ("lrf", "fused"):
             if not robot_cfg.sensors.lrf.enabled:
                 raise ConfigError(
-                    f"stack.mapping.occupancy = {cfg.mapping.occupancy!r} needs robot.sensors.lrf.enabled"
+                    f"stack.mapping.occupancy_source = {m.occupancy_source!r} needs robot.sensors.lrf.enabled"
                 )
-            from mapping.laser_inspection import LrfInspector
-
-            self.inspector = LrfInspector()
-        self._last_spots = -math.inf
+            self.inspector = LrfInspector(m.inspection)
+        self._spot_gate = RateGate(m.spot_period)
         # 4. control
         self.patrol = PatrolDriver(route, cfg.patrol, g.wheelbase, g.max_steer)
         self.safety = SafetyLayer(robot_cfg, cfg.safety, self.faults)
         self.lowlevel = LowLevelController(robot_cfg)
-        self._follow_period = 1.0 / cfg.follow_rate_hz
-        self._last_follow = -math.inf
+        self._follow_gate = RateGate(1.0 / cfg.follow_rate_hz)
         self._last_t: float | None = None
         self._wheel_speed: float | None = None
         self._steer: float | None = None
@@ -267,24 +355,12 @@ class Stack:
 
     # ----------------------------------------------------------------------------- components
     def _vehicle_detector(self):
-        src = self.cfg.perception.vehicles
-        if src == "none":
+        p = self.cfg.perception
+        if p.vehicle_source == "none":
             return None
-        return _RgbdVehicles() if src == "rgbd" else _MonoVehicles()
-
-    def _vehicle_tracks(self):
-        from mapping.occupancy import OccupancyConfig, VehicleTracker
-
-        m = self.cfg.mapping
-        return VehicleTracker(
-            OccupancyConfig(
-                eps=m.vehicle_eps,
-                min_samples=m.vehicle_min_detections,
-                overlap_threshold=m.occupancy_overlap,
-                min_confidence=m.vehicle_min_confidence,
-                fragment_overlap=m.vehicle_fragment_overlap,
-            )
-        )
+        if p.vehicle_source == "rgbd":
+            return _RgbdVehicles(p.vehicles, p.rgbd_every)
+        return _MonoVehicles(p.vehicles)
 
     @property
     def pose(self) -> Pose2:
@@ -299,45 +375,23 @@ class Stack:
     def step(self, frame: SensorFrame) -> ActuatorCommand:
         now = frame.stamp
         self.rec.set_time(now)
-        t0 = time.perf_counter()
-        self._estimate(frame, now)  # 1. state estimation
-        t1 = time.perf_counter()
-        self.timing.add("estimation", t1 - t0)
+        with self.timing.stage("estimation"):
+            self._estimate(frame, now)  # 1. EKF: predict on odometry and yaw rate, fuse gated GNSS
         if frame.lidar is not None and self.slam is not None:
-            from mapping.slam import scan_points_of
-
-            self._slam_odom = self.ekf.pose()
-            self._slam_pose = self.slam.update(
-                scan_points_of(frame.lidar), self._slam_odom, now
-            ).pose  # 1b. SLAM
-            t2 = time.perf_counter()
-            self.timing.add("slam", t2 - t1)
-            t1 = t2
+            with self.timing.stage("slam"):
+                self._register(frame.lidar, now)  # 1b. SLAM on the LiDAR scan
         pose = self.pose
         if frame.lrf is not None and self.inspector is not None:
-            t2 = time.perf_counter()
-            self.inspector.add(frame.lrf, pose)  # 1c. laser inspection points into map
-            self.timing.add("lrf", time.perf_counter() - t2)
-        if (
-            frame.cameras
-            and not self.laser_only
-            and now - self._last_perception >= self._perception_period - 1e-9
-        ):
-            self._perceive(frame, pose)  # 2.+3. perception and mapping
-            self._last_perception = now
-        t2 = time.perf_counter()
-        live = getattr(self.rec, "active", True) or self.cfg.mapping.live_spots
-        if live and now - self._last_spots >= self.cfg.mapping.spot_period:
-            self.update_spots()  # 3b. spots from the map (for whoever watches; snapshot() detects anyway)
-            self._last_spots = now
-        t3 = time.perf_counter()
-        self.timing.add("spots", t3 - t2)
-        cmd = self._control(frame, pose, now)  # 4. control
-        self.timing.add("control", time.perf_counter() - t3)
-        self._path.append((now, pose.x, pose.y, pose.yaw))
-        odom = self.ekf.pose()
-        self._ekf_path.append((now, odom.x, odom.y, odom.yaw))
-        self.rec.log_pose("estimated", pose)
+            with self.timing.stage("lrf"):
+                self.inspector.add(frame.lrf, pose)  # 1c. LRF returns into the inspection grid
+        if frame.cameras and not self.laser_only and self._perception_gate.due(now):
+            self._perceive(frame, pose)  # 2.+3. perception and mapping (timed per stage inside)
+        with self.timing.stage("spots"):
+            if self._spots_watched and self._spot_gate.due(now):
+                self.update_spots()  # 3b. spots from the map (snapshot() detects them anyway)
+        with self.timing.stage("control"):
+            cmd = self._control(frame, pose, now)  # 4. patrol driver → safety layer → low-level loops
+        self._log_pose(now, pose)
         return cmd
 
     def _estimate(self, frame: SensorFrame, now: float) -> None:
@@ -366,31 +420,46 @@ class Stack:
             xy = self.projection.to_local([[frame.gnss.lon, frame.gnss.lat]])[0]
             self.ekf.update_gnss(xy, frame.gnss.std_m)
 
+    def _register(self, scan, now: float) -> None:
+        """SLAM's pose at this scan, seeded with the odometry pose it is carried forward with."""
+        self._slam_odom = self.ekf.pose()
+        self._slam_pose = self.slam.update(scan_points_of(scan), self._slam_odom, now).pose
+
     def _perceive(self, frame: SensorFrame, pose: Pose2) -> None:
         for name in self.cfg.perception.cameras:
             cam = frame.camera(name)
             if cam is None:
                 continue
-            t0 = time.perf_counter()
             pipeline = self.pipelines[name]
-            res = pipeline.step(cam.image, cam.intrinsics, cam.extrinsics, cam.depth)
-            t1 = time.perf_counter()
+            with self.timing.stage("perception"):
+                res = pipeline.step(cam.image, cam.intrinsics, cam.extrinsics, cam.depth)
             for k, v in res.timing.items():
                 if k != "total":
                     self.timing.add(f"perception.{k}", v)
-            self.line_map.update(res.lines, pose)
-            self.tracks.add(res.footprints, pose)
-            self.timing.add("mapping", time.perf_counter() - t1)
+            with self.timing.stage("mapping"):
+                self.line_map.update(res.lines, pose)
+                self.tracks.add(res.footprints, pose)
             self.perception_frames += 1
             self.rec.log_camera(name, cam.image, res.mask)
             self.rec.log_bev(res.bev, _segments_px(res.lines, pipeline.config.bev))
-            self.timing.add("perception", t1 - t0)
+
+    @property
+    def _spots_watched(self) -> bool:
+        """Spots are re-detected during the patrol only for a recorder that shows them (or always, with
+        ``mapping.live_spots``)."""
+        return getattr(self.rec, "active", True) or self.cfg.mapping.live_spots
+
+    def _log_pose(self, now: float, pose: Pose2) -> None:
+        self._path.append((now, pose.x, pose.y, pose.yaw))
+        odom = self.ekf.pose()
+        self._ekf_path.append((now, odom.x, odom.y, odom.yaw))
+        self.rec.log_pose("estimated", pose)
 
     @property
     def laser_only(self) -> bool:
         """The laser inspection mode: markings, spots and occupancy from the vertical LRF alone (camera
         frames, if any arrive, are not processed)."""
-        return self.cfg.mapping.occupancy == "lrf" and self.inspector is not None
+        return self.cfg.mapping.occupancy_source == "lrf" and self.inspector is not None
 
     def map_segments(self) -> list[LineSegment]:
         """The marking map in ``map``: the camera line map (read out with the mapped vehicles unless
@@ -398,16 +467,17 @@ class Stack:
         LRF's guideline map in laser-only mode."""
         if self.laser_only:
             return self.inspector.marking_segments()
-        segs = self.line_map.segments(min_support=self.cfg.mapping.min_support)
-        if not self.cfg.mapping.vehicle_aware_lines:
+        m = self.cfg.mapping
+        segs = self.line_map.segments()
+        if not m.vehicle_aware_lines:
             return segs
         cars = [v.corners() for v in self.tracks.vehicles()]
-        return bridge_hidden_gaps(drop_under_vehicles(segs, cars), cars)
+        return bridge_hidden_gaps(drop_under_vehicles(segs, cars, m.under_vehicles), cars, m.hidden_gaps)
 
     def update_spots(self) -> list[LineSegment]:
         """Re-detect the spots from the marking map; returns the map segments they were detected on."""
         segs = self.map_segments()
-        self.spots = detect_spots(segs, self.spot_config)
+        self.spots = detect_spots(segs, self.cfg.mapping.spots)
         if getattr(self.rec, "active", True):
             self.rec.log_map(
                 [np.array([s.p0, s.p1]) for s in segs],
@@ -418,24 +488,19 @@ class Stack:
 
     def occupancy(self) -> tuple[list[bool], list[float]]:
         """Per detected spot (occupied, confidence) from the configured source."""
-        from mapping.occupancy import occupancy
-
-        source = self.cfg.mapping.occupancy
-        res = occupancy(self.spots, self.tracks.vehicles(), self.cfg.mapping.occupancy_overlap)
+        m = self.cfg.mapping
+        res = occupancy(self.spots, self.tracks.vehicles(), m.occupancy.overlap_threshold)
         if self.inspector is not None and self.spots:
-            from mapping.laser_inspection import fuse, laser_only
-
             laser = self.inspector.occupancy(
                 [s.polygon for s in self.spots], [s.entrance for s in self.spots]
             )
-            res = laser_only(laser) if source == "lrf" else fuse(res, laser)
+            res = laser_only(laser) if m.occupancy_source == "lrf" else fuse(res, laser)
         return [r[0] for r in res], [r[1] for r in res]
 
     def _control(self, frame: SensorFrame, pose: Pose2, now: float) -> ActuatorCommand:
-        if now - self._last_follow >= self._follow_period - 1e-9:  # path follower at its own rate
+        if self._follow_gate.due(now):  # path follower at its own rate
             sp = self.patrol.update(pose, self._wheel_speed or 0.0)
             self.safety.setpoint(sp.speed, sp.steer, now)
-            self._last_follow = now
         ahead = self.patrol.path_ahead(pose) if frame.lidar is not None else None
         safe = self.safety.update(frame, now, ahead)
         cmd = self.lowlevel.update(frame, safe.speed, safe.steer, now)
@@ -497,27 +562,24 @@ def _segments_px(lines, spec) -> list[np.ndarray]:
 class _MonoVehicles:
     """Footprints from the segmentation mask's vehicle pixels (ground contact + IPM)."""
 
-    def detect(self, mask, intrinsics, mount, depth=None):
-        from perception.vehicles import detect_vehicles_mono
+    def __init__(self, config: VehicleConfig) -> None:
+        self.config = config
 
-        return detect_vehicles_mono(mask, intrinsics, mount)
+    def detect(self, mask, intrinsics, mount, depth=None):
+        return detect_vehicles_mono(mask, intrinsics, mount, self.config)
 
 
 class _RgbdVehicles:
-    """Footprints from the aligned depth image (ground removal, clustering, L-shape box fit); every
-    ``every``-th frame of a camera, depth subsampled by 4 and cut at 9 m (D455 noise grows with range)."""
+    """Footprints from the aligned depth image (ground removal, clustering, L-shape box fit), on every
+    ``every``-th frame of a camera."""
 
-    def __init__(self, every: int = 2) -> None:
-        from perception.vehicles import VehicleConfig
-
-        self.params = VehicleConfig(stride=4, max_range=9.0)
+    def __init__(self, config: VehicleConfig, every: int) -> None:
+        self.config = config
         self.every = every
         self._n = 0
 
     def detect(self, mask, intrinsics, mount, depth=None):
-        from perception.vehicles import detect_vehicles_rgbd
-
         self._n += 1
         if depth is None or self._n % self.every:
             return []
-        return detect_vehicles_rgbd(depth, intrinsics, mount, self.params)
+        return detect_vehicles_rgbd(depth, intrinsics, mount, self.config)

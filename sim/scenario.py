@@ -1,4 +1,4 @@
-"""Scenarios: one TOML file describes a run's world, robot and patrol (DESIGN.md §2, STYLE.md).
+"""Scenarios: one TOML file describes a run's world, robot and patrol.
 
 ``load_scenario(None)`` is the embedded default (a mixed lot of 64 spots, identical to
 ``scenarios/default.toml``); ``load_scenario(path, {"lot.layout": "angled", "seed": 3})`` reads a file
@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
-from robot.config import PATROL_CAMERAS, RobotConfig, SensorsConfig, Strict, load_toml, set_dotted, validate
+from robot.config import OriginConfig, RobotConfig, Strict, load_toml, set_dotted, validate
 from robot.stack import StackConfig
 from sim.world.appearance import AppearanceConfig
 from sim.world.lot import LotConfig
@@ -23,19 +23,11 @@ from sim.world.timeline import TimelineConfig
 SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
 
-class Origin(Strict):
-    """WGS84 position of the map frame's origin (the paved area's south-west corner) [deg]."""
-
-    lat: float = Field(43.4723, ge=-90.0, le=90.0)
-    lon: float = Field(-80.5449, ge=-180.0, le=180.0)
-
-
 class PatrolScheduleConfig(Strict):
-    """How the robot patrols the lot."""
+    """How often the robot patrols the lot (``spr patrol``). How it drives each patrol (laps, cruise
+    speed, follower) is the stack's: ``[stack.patrol]``."""
 
     patrols: int = Field(1, ge=1, le=100, description="number of patrols (multi-patrol history)")
-    laps: int = Field(1, ge=1, le=100, description="route laps per patrol")
-    speed: float = Field(1.0, gt=0.0, le=5.0, description="[m/s] cruise speed on the route")
     interval_s: float = Field(3600.0, ge=0.0, description="[s] lot time between patrols (vehicles move)")
 
 
@@ -52,13 +44,12 @@ class Scenario(Strict):
 
     name: str = "default"
     seed: int = Field(0, ge=0)
-    origin: Origin = Origin()
+    origin: OriginConfig = Field(
+        OriginConfig(), description="the map origin: a generated lot's paved area starts there"
+    )
     lot: LotConfig = DEFAULT_LOT
     appearance: AppearanceConfig = AppearanceConfig()
-    robot: RobotConfig = Field(
-        RobotConfig(sensors=SensorsConfig(cameras=PATROL_CAMERAS)),
-        description="the robot; its cameras default to the patrol pair (left/right) unless the file lists them",
-    )
+    robot: RobotConfig = RobotConfig()
     duration_s: float = Field(600.0, gt=0.0, le=86400.0, description="[s] sim time limit of a run")
     patrol: PatrolScheduleConfig = PatrolScheduleConfig()
     stack: StackConfig = StackConfig()
@@ -67,13 +58,15 @@ class Scenario(Strict):
     )
     layout_file: str | None = Field(
         None,
-        description="GeoJSON layout (docs/layout.md) built instead of the generator's lot; its origin is the map origin",
+        description="GeoJSON layout (docs/layout.md) built instead of the generator's lot; its origin is "
+        "the map origin",
     )
 
     @model_validator(mode="before")
     @classmethod
     def _origin_of_layout(cls, data: Any) -> Any:
-        """With a layout file, ``origin`` is the file's (the layout's local metres are relative to it)."""
+        """With a layout file, ``origin`` is the file's (the layout's local metres are relative to it);
+        an ``origin`` given beside it must be the same."""
         if not isinstance(data, dict) or not data.get("layout_file"):
             return data
         from sim.world.layout import layout_origin
@@ -82,6 +75,15 @@ class Scenario(Strict):
             lat, lon = layout_origin(str(data["layout_file"]))
         except ValueError:
             return data  # reported by the layout_file check
+        given = data.get("origin")
+        if isinstance(given, OriginConfig):
+            given = given.model_dump()
+        if isinstance(given, dict) and any(
+            k in given and abs(float(given[k]) - v) > 1e-9 for k, v in (("lat", lat), ("lon", lon))
+        ):
+            raise ValueError(
+                f"origin {given} conflicts with layout_file's origin (lat {lat}, lon {lon}): give one of them"
+            )
         return {**data, "origin": {"lat": lat, "lon": lon}}
 
     @field_validator("layout_file")
@@ -92,18 +94,6 @@ class Scenario(Strict):
 
             layout_origin(v)  # a ConfigError (ValueError) names the file and the problem
         return v
-
-    @model_validator(mode="before")
-    @classmethod
-    def _patrol_cameras_by_default(cls, data: Any) -> Any:
-        """A scenario's robot looks sideways at the stalls it passes unless the file names its cameras."""
-        if isinstance(data, dict) and isinstance(data.get("robot"), dict):
-            robot = dict(data["robot"])
-            sensors = robot.get("sensors", {})
-            if isinstance(sensors, dict) and "cameras" not in sensors:
-                robot["sensors"] = {**sensors, "cameras": [c.model_dump() for c in PATROL_CAMERAS]}
-                data = {**data, "robot": robot}
-        return data
 
     def rngs(self) -> tuple[np.random.Generator, np.random.Generator]:
         """Independent generators for (lot, appearance), both from ``seed``."""
@@ -122,13 +112,13 @@ def with_occupancy_source(sc: Scenario, source: str) -> Scenario:
     if source not in OCCUPANCY_SOURCES:
         raise ConfigError(f"--occupancy-source: {source!r} is not one of {'|'.join(OCCUPANCY_SOURCES)}")
     vehicles, occupancy = OCCUPANCY_SOURCES[source]
-    perception = sc.stack.perception.model_copy(update={"vehicles": vehicles})
+    perception = sc.stack.perception.model_copy(update={"vehicle_source": vehicles})
     robot = sc.robot
     if source == "lrf":
         perception = perception.model_copy(update={"cameras": ()})
         cams = tuple(c.model_copy(update={"enabled": False}) for c in robot.sensors.cameras)
         robot = robot.model_copy(update={"sensors": robot.sensors.model_copy(update={"cameras": cams})})
-    mapping = sc.stack.mapping.model_copy(update={"occupancy": occupancy})
+    mapping = sc.stack.mapping.model_copy(update={"occupancy_source": occupancy})
     stack = sc.stack.model_copy(update={"perception": perception, "mapping": mapping})
     return sc.model_copy(update={"stack": stack, "robot": robot})
 

@@ -9,7 +9,8 @@
       <site name="spr/lidar" pos="0.6 0 1.08" quat="1 0 0 0" size="0.02" type="box" group="3" rgba="0.9 0.3 0.1 1"/>
       <site name="spr/lrf" pos="0.3 0 1.3" quat="0.707106781 0 0.707106781 0" size="0.02" type="box" group="3" rgba="0.9 0.3 0.1 1"/>
       <site name="spr/gnss" pos="0.4 0 1.05" quat="1 0 0 0" size="0.02" type="box" group="3" rgba="0.9 0.3 0.1 1"/>
-      <camera name="spr/camera_front" mode="fixed" pos="0.95 0 1" quat="0.612372436 0.353553391 -0.353553391 -0.612372436" fovy="73.7397953" resolution="640 480"/>
+      <camera name="spr/camera_left" mode="fixed" pos="0.5 0.26 1" quat="0.857167301 0.515038075 -1.57684932e-17 -2.62431798e-17" fovy="73.7397953" resolution="640 480"/>
+      <camera name="spr/camera_right" mode="fixed" pos="0.5 -0.26 1" quat="2.62431798e-17 1.57684932e-17 -0.515038075 -0.857167301" fovy="73.7397953" resolution="640 480"/>
       <body name="spr/wheel_rl" pos="0 0.2925 0.23">
         <joint name="spr/wheel_rl" type="hinge" axis="0 1 0" frictionloss="0.76150125" damping="0.01"/>
         <geom name="spr/wheel_rl" type="ellipsoid" size="0.23 0.045 0.23" mass="3" contype="1" conaffinity="0" condim="3" priority="1" friction="1 0.005 0.0001" solref="0.01 1" group="3" rgba="0.1 0.1 0.1 1"/>

@@ -1,10 +1,11 @@
 """``spr bench sweep``: how the sweep backends scale on this machine.
 
-One benchmark sweep (``runs`` runs of a cheap job on the tiny scenario's robot, each a distinct
-``patrol.speed``) is run with the local backend at 1 and at 2 workers and with Ray at 2 workers, each
-into a fresh folder. Throughput is measured from the first dispatch to the last result after every
-worker has warmed up (``warm_all``), so pool start-up (tens of seconds of imports on a loaded machine,
-paid once per worker) is reported separately and not mixed into the steady-state figures.
+One benchmark sweep (``runs`` runs of a cheap job on the tiny scenario's robot, each a distinct cruise
+speed ``stack.patrol.follower.v_max``) is run with the local backend at 1 and at 2 workers and with Ray
+at 2 workers, each into a fresh folder. Throughput is measured from the first dispatch to the last
+result after every worker has warmed up (``warm_all``), so pool start-up (tens of seconds of imports on
+a loaded machine, paid once per worker) is reported separately and not mixed into the steady-state
+figures.
 
 Figures: speedup(2) = T(1 worker) / T(2 workers), scaling efficiency = speedup(2) / 2; Ray throughput
 relative to local (runs/s at 2 workers); per-run overhead outside the run = (dispatch-to-result time −
@@ -44,7 +45,7 @@ def bench_sweep_file(runs: int, job: str, seconds: float) -> dict:
         "job_options": options,
         "base": {"path": "tiny"},
         "time_limit_s": 3600.0,
-        "axes": [{"path": "patrol.speed", "values": speeds}],
+        "axes": [{"path": "stack.patrol.follower.v_max", "values": speeds}],
     }
 
 

@@ -1,4 +1,5 @@
-"""``spr run``: patrol a lot closed loop and write map, metrics and report (DESIGN.md §11–§13)."""
+"""``spr run``: patrol a lot closed loop and write map, metrics and report; ``--print-config`` shows the
+resolved scenario instead."""
 
 from __future__ import annotations
 
@@ -6,9 +7,12 @@ from pathlib import Path
 
 import typer
 
+from sim.streams import machine_readable
+
 
 def register(cli) -> None:
     @cli.app.command("run")
+    @machine_readable("print_config")
     def run(
         scenario: str | None = typer.Argument(
             None, help="scenario TOML (or a name in scenarios/); default: built in"
@@ -29,27 +33,35 @@ def register(cli) -> None:
         ),
         rerun: Path | None = typer.Option(None, "--rerun", help="also write a rerun recording (.rrd)"),
         quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+        print_config: bool = typer.Option(
+            False,
+            "--print-config",
+            help="print the resolved scenario as TOML (as config.resolved.toml) and exit without running",
+        ),
     ) -> None:
         """Patrol the scenario's lot on the estimated pose; write map.geojson, groundtruth.geojson, map.png,
         metrics.json, config.resolved.toml, report.md (and the .rrd with --rerun)."""
         from rich.console import Console
         from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+        from robot.config import ConfigError, dump_toml
         from sim.runs.outputs import check_output_dir
         from sim.runs.patrol import run as run_patrol
         from sim.scenario import load_scenario, resolve_path, scenario_overrides, with_occupancy_source
+        from sim.streams import emit
 
-        check_output_dir(out)
-        if rerun is not None and rerun.exists() and rerun.is_dir():
-            raise typer.BadParameter(f"{rerun} is a folder", param_hint="--rerun")
         path = resolve_path(scenario) if scenario else None
         if path is not None and not path.is_file():
-            from robot.config import ConfigError
-
             raise ConfigError(f"{path}: no such scenario file")
         sc = load_scenario(path, scenario_overrides(seed, layout, appearance, segmenter))
         if occupancy_source is not None:
             sc = with_occupancy_source(sc, occupancy_source)
+        if print_config:
+            emit(dump_toml(sc))
+            return
+        check_output_dir(out)
+        if rerun is not None and rerun.exists() and rerun.is_dir():
+            raise typer.BadParameter(f"{rerun} is a folder", param_hint="--rerun")
         console = Console(stderr=True)
         with Progress(
             TextColumn("[bold]patrol"),

@@ -192,9 +192,9 @@ def generate(
         raise FileExistsError(f"{out}: already holds a dataset (meta.json); choose another --out")
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
-    from robot.config import PATROL_CAMERAS
+    from robot.config import PATROL_CAMERAS, CameraConfig, SensorsConfig
 
-    cfg = robot_cfg or RobotConfig()
+    cfg = robot_cfg or RobotConfig(sensors=SensorsConfig(cameras=(CameraConfig(),)))  # the forward camera
     if spec.cameras != "front":
         extra = tuple(c for c in PATROL_CAMERAS if c.name not in {k.name for k in cfg.sensors.cameras})
         cams = (*cfg.sensors.cameras, *extra) if spec.cameras == "all" else PATROL_CAMERAS

@@ -64,7 +64,7 @@ class TrainConfig:
     for the same architecture (:func:`load_onnx_weights`, to continue training), or a v1 file to start
     a v2 model (:func:`load_v1_weights`)."""
 
-    crop: tuple[int, int] = (128, 96)
+    crop: tuple[int, int] = (256, 192)
     batch: int = 8
     lr: float = 4e-3
     weight_decay: float = 1e-4

@@ -20,13 +20,12 @@ from mapping import geojson
 from mapping.geo import LocalProjection
 from robot.config import dump_toml
 from robot.recorder import NullRecorder
-from robot.stack import Stack, StackConfig, StackSnapshot, map_collection
+from robot.stack import Stack, StackSnapshot, map_collection
 from sim.runs.outputs import atomic_write_bytes, atomic_write_text, check_output_dir, output_dir
 from sim.scenario import Scenario
 from sim.timing import substeps
 
 PHYSICS_DT = 0.001  # [s] the LRF (40 Hz), steering loop (250 Hz) and VESC telemetry (100 Hz) share 1 ms
-CONTROL_DT = 0.004  # [s] host tick: the fastest loop (steering, 250 Hz) runs every tick
 TRUTH_DT = 0.05  # [s] ground-truth trajectory sampling for scoring
 
 
@@ -45,16 +44,6 @@ class RunResult:
     @property
     def real_time_factor(self) -> float:
         return self.sim_time / self.wall_time if self.wall_time > 0 else math.inf
-
-
-def stack_config_for(scenario: Scenario) -> StackConfig:
-    """The scenario's stack config with its patrol settings (speed, laps) applied."""
-    stack = scenario.stack
-    p = stack.patrol
-    follower = p.follower.model_copy(update={"v_max": scenario.patrol.speed})
-    return stack.model_copy(
-        update={"patrol": p.model_copy(update={"laps": scenario.patrol.laps, "follower": follower})}
-    )
 
 
 def simulate(
@@ -96,11 +85,10 @@ def simulate(
         physics_dt=PHYSICS_DT,
         sensors=sensors,
     )
-    substeps(CONTROL_DT, robot.physics_dt, "control period")
+    dt = cfg.control.dt
+    substeps(dt, robot.physics_dt, "robot.control.dt")
     robot.set_pose(lot.start)
-    stack = Stack(
-        cfg, stack_config_for(scenario), lot.route, (scenario.origin.lat, scenario.origin.lon), lot.start, rec
-    )
+    stack = Stack(cfg, scenario.stack, lot.route, (scenario.origin.lat, scenario.origin.lon), lot.start, rec)
     truth: list[tuple[float, float, float, float, float]] = []
     wall0 = time.perf_counter()
     physics = 0.0
@@ -116,7 +104,7 @@ def simulate(
             if after_step is not None:
                 after_step(frame, stack)
             robot.send(cmd)
-            t += CONTROL_DT
+            t += dt
             p0 = time.perf_counter()
             robot.sleep_until(t)
             physics += time.perf_counter() - p0

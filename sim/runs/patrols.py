@@ -568,7 +568,11 @@ def write_outputs(
 
     proj = LocalProjection(sc.origin.lat, sc.origin.lon)
     ins = inspect(
-        data, [p.time_s for p in timeline.patrols], source, sc.stack.mapping.occupancy_overlap, sc.timeline
+        data,
+        [p.time_s for p in timeline.patrols],
+        source,
+        sc.stack.mapping.occupancy.overlap_threshold,
+        sc.timeline,
     )
     match = gt_match(ins, timeline)
     metrics: dict = {

@@ -27,17 +27,15 @@ def sidecar(log: Path, what: str) -> Path:
 def run_config_text(sc, lot) -> str:
     """The ``robot.toml`` that replays a recording of scenario ``sc`` on ``lot``."""
     from robot.config import dump_toml
-    from robot.runner import OriginConfig, RobotRunConfig, RouteConfig, StartPose
-    from sim.runs.patrol import CONTROL_DT, stack_config_for
+    from robot.runner import RobotRunConfig, RouteConfig, StartPose
 
     cfg = RobotRunConfig(
         name=sc.name,
         robot=sc.robot,
-        stack=stack_config_for(sc),
-        origin=OriginConfig(lat=sc.origin.lat, lon=sc.origin.lon),
+        stack=sc.stack,
+        origin=sc.origin,
         route=RouteConfig(waypoints=tuple((float(x), float(y)) for x, y in lot.route)),
         start=StartPose(x=lot.start.x, y=lot.start.y, yaw_deg=math.degrees(lot.start.yaw)),
-        control_dt=CONTROL_DT,
     )
     head = (
         f"# written by spr record from scenario {sc.name!r} (seed {sc.seed}); replay with\n"

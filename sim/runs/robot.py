@@ -50,7 +50,7 @@ def run_robot(
         from robot.replay import ReplayRobot
 
         rc = replay_config(cfg).model_copy(update={"realtime": realtime})
-        robot = TickReplay(ReplayRobot(rc, log), cfg.control_dt)
+        robot = TickReplay(ReplayRobot(rc, log), cfg.robot.control.dt)
     else:
         from robot.real import RealRobot
 
@@ -64,7 +64,7 @@ def run_robot(
         res = run_stack(
             robot,
             stack,
-            cfg.control_dt,
+            cfg.robot.control.dt,
             cfg.duration_s if duration is None else duration,
             frame_hook=None if writer is None else writer.write_frame,
             progress=progress,

@@ -5,8 +5,8 @@ Built-in jobs (``job = ...`` in the sweep file):
 * ``run`` — the closed-loop patrol of ``spr run`` (:func:`sim.runs.patrol.run`), §12 metrics; its outputs go to
   ``<out>/runs/<key>/`` (``job_options.keep_outputs = false``: a temporary folder, deleted).
 * ``drive`` — open-loop drive on flat ground through the low-level loops (``spr drive``) at the scenario's
-  ``patrol.speed``; options ``seconds`` (2.0), ``steer_deg`` (0.0), ``physics_dt`` (0.002). Cheap: for
-  checking a sweep set-up and for the backend tests and benchmark.
+  cruise speed ``stack.patrol.follower.v_max``; options ``seconds`` (2.0), ``steer_deg`` (0.0),
+  ``physics_dt`` (0.002). Cheap: for checking a sweep set-up and for the backend tests and benchmark.
 * ``tune`` — one closed-loop PID test (``spr tune``'s cost) of the scenario's robot gains; options ``loop``
   (``speed``/``steering``), ``short`` (false).
 
@@ -73,7 +73,7 @@ def job_drive(scenario, options: dict, run_dir: Path) -> dict:
     steer = math.radians(float(options.get("steer_deg", 0.0)))
     rows = run_drive(
         scenario.robot,
-        scenario.patrol.speed,
+        scenario.stack.patrol.follower.v_max,
         steer,
         seconds,
         seed=scenario.seed,
