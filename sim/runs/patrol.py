@@ -63,6 +63,9 @@ def simulate(
     from sim.sensors.factory import make_sensors
     from sim.world.build import build_world
 
+    cfg = scenario.robot
+    dt = cfg.control.dt
+    substeps(dt, PHYSICS_DT, "robot.control.dt")
     rec = recorder or NullRecorder()
     if lot is None:
         lot, _appearance, spec = build_world(scenario)
@@ -73,7 +76,6 @@ def simulate(
         _, app_rng = scenario.rngs()  # the same ground texture and stains for every patrol of a lot
         spec = world_spec(lot, resolve_appearance(scenario.appearance, lot, app_rng), scenario.robot)
     model = spec.compile()
-    cfg = scenario.robot
     noise_seed = [scenario.seed, 7] + ([] if seed_offset is None else [seed_offset])
     backend_rng, sensor_rng = np.random.default_rng(noise_seed).spawn(2)
     sensors = make_sensors(model, cfg, sensor_rng)
@@ -85,8 +87,6 @@ def simulate(
         physics_dt=PHYSICS_DT,
         sensors=sensors,
     )
-    dt = cfg.control.dt
-    substeps(dt, robot.physics_dt, "robot.control.dt")
     robot.set_pose(lot.start)
     stack = Stack(cfg, scenario.stack, lot.route, (scenario.origin.lat, scenario.origin.lon), lot.start, rec)
     truth: list[tuple[float, float, float, float, float]] = []

@@ -126,3 +126,27 @@ def test_fast_family_trains_exports_and_continues_from_its_own_file(tmp_path, ar
             TrainConfig(crop=size, max_steps=1, arch=arch, init=str(tmp_path / "v2.onnx")),
             log=lambda *_: None,
         )
+
+
+def test_the_cli_takes_the_training_configs_defaults(tmp_path, monkeypatch):
+    """``spr train seg`` passes on only the options given: the rest are TrainConfig's."""
+    pytest.importorskip("torch")
+    from typer.testing import CliRunner
+
+    from sim.cli import app
+    from sim.learn import train
+
+    seen = []
+
+    def fake_train(data, out, cfg, progress=None, log=None):
+        seen.append(cfg)
+        raise SystemExit(3)
+
+    monkeypatch.setattr(train, "train", fake_train)
+    (tmp_path / "meta.json").write_text("{}")
+    args = ["train", "seg", "--data", str(tmp_path), "--out", str(tmp_path / "m.onnx")]
+    assert CliRunner().invoke(app, args).exit_code == 3
+    assert seen[-1] == train.TrainConfig() and seen[-1].crop == (256, 192)
+    more = ["--crop", "64x48", "--arch", "fast", "--minutes", "2", "--steps", "7"]
+    assert CliRunner().invoke(app, [*args, *more]).exit_code == 3
+    assert seen[-1] == train.TrainConfig(crop=(64, 48), arch="fast", budget_s=120.0, max_steps=7)

@@ -88,6 +88,50 @@ def test_same_seed_same_patrol_and_map():
     assert [(s.p0, s.p1) for s in a.snapshot.segments] == [(s.p0, s.p1) for s in b.snapshot.segments]
 
 
+def test_the_scenarios_stack_settings_drive_the_patrol():
+    """``[stack.patrol]`` and ``robot.control.dt`` are what the patrol runs with (nothing overrides them),
+    and the scenario has no second spelling of them."""
+    from robot.config import ConfigError
+
+    over = {"stack.patrol.laps": 3, "stack.patrol.follower.v_max": 0.8, "robot.control.dt": 0.008}
+    res = simulate(load_scenario(resolve_path("tiny"), {**SHORT, "duration_s": 0.4, **over}))
+    patrol = res.stack.patrol
+    assert patrol.cfg.laps == 3 and patrol.progress().laps == 3
+    assert patrol.speeds.max() == pytest.approx(0.8)
+    np.testing.assert_allclose(np.diff(res.snapshot.path[:, 0]), 0.008, atol=1e-9)
+    for key in ("patrol.laps", "patrol.speed"):
+        with pytest.raises(ConfigError, match=rf"{key}: unknown key"):
+            load_scenario(resolve_path("tiny"), {key: 2})
+    with pytest.raises(ConfigError, match=r"robot.control.dt: period 0.0025 s is not a whole multiple"):
+        simulate(load_scenario(resolve_path("tiny"), {**SHORT, "robot.control.dt": 0.0025}))
+
+
+def test_print_config_prints_the_resolved_scenario_and_runs_nothing(tmp_path):
+    import tomllib
+
+    from robot.config import dump_toml, validate
+    from sim.scenario import Scenario, with_occupancy_source
+
+    out = tmp_path / "o"
+    r = _spr(
+        "run",
+        "tiny",
+        "--seed",
+        "5",
+        "--occupancy-source",
+        "lrf",
+        "--print-config",
+        "--out",
+        str(out),
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    sc = with_occupancy_source(load_scenario(resolve_path("tiny"), {"seed": 5}), "lrf")
+    assert r.stdout == dump_toml(sc)
+    assert validate(Scenario, tomllib.loads(r.stdout)) == sc
+    assert list(tmp_path.iterdir()) == []
+
+
 def _spr(*args, cwd):
     return subprocess.run(
         [sys.executable, "-m", "sim.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300
@@ -135,10 +179,12 @@ def test_occupancy_source_option():
 
     base = load_scenario(resolve_path("tiny"))
     sc = with_occupancy_source(base, "camera")
-    assert sc.stack.perception.vehicles == "camera" and sc.stack.mapping.occupancy == "footprints"
+    assert (
+        sc.stack.perception.vehicle_source == "camera" and sc.stack.mapping.occupancy_source == "footprints"
+    )
     assert sc.stack.perception.cameras == base.stack.perception.cameras
     lrf = with_occupancy_source(base, "lrf")
-    assert lrf.stack.mapping.occupancy == "lrf" and lrf.stack.perception.vehicles == "none"
+    assert lrf.stack.mapping.occupancy_source == "lrf" and lrf.stack.perception.vehicle_source == "none"
     assert lrf.stack.perception.cameras == () and not any(c.enabled for c in lrf.robot.sensors.cameras)
     with pytest.raises(ConfigError, match="occupancy-source"):
         with_occupancy_source(base, "sonar")

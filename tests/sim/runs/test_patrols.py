@@ -151,7 +151,7 @@ def test_laser_inspection_patrols_switch_the_cameras_off():
     sc = load_scenario(resolve_path("patrols_tiny"))
     p = plan(sc).patrols[1]
     lrf, fused = patrol_scenario(sc, p, "lrf"), patrol_scenario(sc, p, "fused")
-    assert lrf.stack.mapping.occupancy == "lrf" and lrf.stack.perception.cameras == ()
+    assert lrf.stack.mapping.occupancy_source == "lrf" and lrf.stack.perception.cameras == ()
     assert not any(c.enabled for c in lrf.robot.sensors.cameras) and lrf.robot.sensors.lrf.enabled
     assert fused.stack.perception.cameras == sc.stack.perception.cameras
     assert all(c.enabled for c in fused.robot.sensors.cameras)

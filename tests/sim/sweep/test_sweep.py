@@ -25,14 +25,14 @@ TOY = "tests.sim.sweep.test_sweep:toy_job"
 
 def toy_job(scenario, options: dict, run_dir) -> dict:
     """Metrics from the scenario alone: speed-dependent, plus seeded noise; raises / hangs on request."""
-    v = scenario.patrol.speed
+    v = scenario.stack.patrol.follower.v_max
     if v == options.get("raise_at"):
         raise RuntimeError(f"forced failure at speed {v}")
     if v == options.get("hang_at"):
         time.sleep(600.0)
     rng = np.random.default_rng(scenario.seed)
     return {
-        "toy": {"score": 2.0 * v + float(rng.normal()), "laps": scenario.patrol.laps},
+        "toy": {"score": 2.0 * v + float(rng.normal()), "laps": scenario.stack.patrol.laps},
         "run": {"seed": scenario.seed},
     }
 
@@ -45,7 +45,7 @@ def toy_sweep(speeds=(0.5, 1.0, 1.5), seeds=(0, 1), **extra):
         "base": {"path": "tiny"},
         "seeds": list(seeds),
         "time_limit_s": 60.0,
-        "axes": [{"path": "patrol.speed", "values": list(speeds)}],
+        "axes": [{"path": "stack.patrol.follower.v_max", "label": "speed", "values": list(speeds)}],
     }
     data.update(extra)
     return sweep_from_dict(data, "toy.toml")
@@ -126,6 +126,8 @@ def test_expansion_offsets_ranges_and_random_axes():
         ({"path": "lot.rows", "values": []}, "lot.rows"),
         ({"path": "lot.rows", "values": [2, 99]}, "lot.rows"),
         ({"path": "lot.rows", "range": {"start": 1, "stop": 3}}, "axes.0.range"),
+        ({"path": "stack.localisation.ekf.wheelbase", "values": [1.0]}, "no field 'wheelbase'"),
+        ({"path": "stack.mapping.spots.stall_widht", "values": [1.0]}, "no field 'stall_widht'"),
     ],
 )
 def test_bad_axes_rejected_with_one_line_naming_it(tmp_path, axis, needle):
@@ -136,6 +138,30 @@ def test_bad_axes_rejected_with_one_line_naming_it(tmp_path, axis, needle):
         load_sweep(f)
     msg = str(err.value)
     assert "\n" not in msg and needle in msg and str(f) in msg
+
+
+def test_axes_reach_the_libraries_configs_in_the_stack():
+    from robot.config import validate
+    from sim.scenario import Scenario
+
+    sw = sweep_from_dict(
+        {
+            "job": TOY,
+            "base": {"path": "tiny"},
+            "axes": [
+                {"path": "stack.mapping.spots.stall_width.1", "values": [3.0, 3.4]},
+                {"path": "stack.localisation.ekf.gyro_std", "values": [0.01]},
+                {"path": "stack.perception.pipeline.hough.rho", "values": [0.03]},
+                {"path": "stack.mapping.inspection.paint.min_support", "values": [3]},
+            ],
+        },
+        "lib.toml",
+    )
+    scs = [validate(Scenario, r.scenario_data) for r in sw.runs]
+    assert sorted(sc.stack.mapping.spots.stall_width for sc in scs) == [(2.2, 3.0), (2.2, 3.4)]
+    for sc in scs:
+        assert sc.stack.localisation.ekf.gyro_std == 0.01 and sc.stack.perception.pipeline.hough.rho == 0.03
+        assert sc.stack.mapping.inspection.paint.min_support == 3 and sc.lot.spots_per_row == 4
 
 
 def _toml(v):
@@ -167,7 +193,7 @@ def test_failures_are_recorded_and_the_rest_finish(tmp_path):
         job_options={"raise_at": 1.0, "hang_at": 1.5},
     )
     out = run_sweep(sw, tmp_path, workers=2)
-    rows = {r["patrol.speed"]: r for r in read_rows(tmp_path / "results.csv")}
+    rows = {r["speed"]: r for r in read_rows(tmp_path / "results.csv")}
     assert len(rows) == 4 and sorted(out.failed) == sorted([rows[1.0]["key"], rows[1.5]["key"]])
     assert rows[1.0]["status"] == "error" and "forced failure at speed 1.0" in rows[1.0]["error"]
     assert rows[1.5]["status"] == "error" and "time limit" in rows[1.5]["error"]
@@ -196,8 +222,8 @@ def test_interrupted_sweep_resumes_with_only_the_missing_runs(tmp_path):
     assert third.executed == [] and third.skipped == 6
     # the report groups the 6 runs by speed, 2 seeds each
     text = write_report(tmp_path).read_text()
-    assert "| patrol.speed | runs | toy.score | toy.laps | run.seed |" in text
-    assert "| 1 | 2 |" in text and (tmp_path / "plots" / "toy_score__vs__patrol_speed.png").is_file()
+    assert "| speed | runs | toy.score | toy.laps | run.seed |" in text
+    assert "| 1 | 2 |" in text and (tmp_path / "plots" / "toy_score__vs__speed.png").is_file()
 
 
 def test_local_and_ray_give_identical_per_run_metrics(tmp_path):
@@ -209,7 +235,7 @@ def test_local_and_ray_give_identical_per_run_metrics(tmp_path):
             "base": {"path": "tiny"},
             "seeds": [0, 1],
             "time_limit_s": 600.0,
-            "axes": [{"path": "patrol.speed", "values": [0.5, 1.0, 1.5]}],
+            "axes": [{"path": "stack.patrol.follower.v_max", "values": [0.5, 1.0, 1.5]}],
         },
         "drive6.toml",
     )
@@ -237,7 +263,7 @@ def test_cli_sweep_then_report(tmp_path):
     f = tmp_path / "toy.toml"
     f.write_text(
         f'name = "cli"\njob = "{TOY}"\njob_options = {{ raise_at = 1.0 }}\nmetrics = ["toy.score"]\n'
-        '[base]\npath = "tiny"\n[[axes]]\npath = "patrol.speed"\nvalues = [0.5, 1.0]\n'
+        '[base]\npath = "tiny"\n[[axes]]\npath = "stack.patrol.follower.v_max"\nvalues = [0.5, 1.0]\n'
     )
     out = tmp_path / "out"
     res = CliRunner().invoke(app, ["sweep", str(f), "--out", str(out), "--workers", "1"])
