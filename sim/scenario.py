@@ -65,8 +65,7 @@ class Scenario(Strict):
     @model_validator(mode="before")
     @classmethod
     def _origin_of_layout(cls, data: Any) -> Any:
-        """With a layout file, ``origin`` is the file's (the layout's local metres are relative to it);
-        an ``origin`` given beside it must be the same."""
+        """With a layout file, ``origin`` is the file's (the layout's local metres are relative to it)."""
         if not isinstance(data, dict) or not data.get("layout_file"):
             return data
         from sim.world.layout import layout_origin
@@ -75,15 +74,6 @@ class Scenario(Strict):
             lat, lon = layout_origin(str(data["layout_file"]))
         except ValueError:
             return data  # reported by the layout_file check
-        given = data.get("origin")
-        if isinstance(given, OriginConfig):
-            given = given.model_dump()
-        if isinstance(given, dict) and any(
-            k in given and abs(float(given[k]) - v) > 1e-9 for k, v in (("lat", lat), ("lon", lon))
-        ):
-            raise ValueError(
-                f"origin {given} conflicts with layout_file's origin (lat {lat}, lon {lon}): give one of them"
-            )
         return {**data, "origin": {"lat": lat, "lon": lon}}
 
     @field_validator("layout_file")

@@ -224,16 +224,6 @@ def test_hand_layout_imports_compiles_steps_and_ground_truth_matches(tmp_path):
     assert len({s.row for s in lot.spots}) == 3
 
 
-def test_an_origin_beside_a_layout_file_must_be_the_layouts(tmp_path):
-    from robot.config import ConfigError
-
-    same = _scenario(tmp_path, hand_layout(), extra=f"[origin]\nlat = {ORIGIN[0]}\nlon = {ORIGIN[1]}\n")
-    assert (same.origin.lat, same.origin.lon) == ORIGIN
-    with pytest.raises(ConfigError, match=r"lot.toml: .*origin .*conflicts with layout_file.s origin") as err:
-        _scenario(tmp_path, hand_layout(), extra="[origin]\nlat = 10.0\n")
-    assert "\n" not in str(err.value)
-
-
 def test_route_passes_every_entrance_and_keeps_off_structure(tmp_path):
     from shapely.geometry import LineString, Point, Polygon
 
