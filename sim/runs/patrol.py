@@ -20,13 +20,12 @@ from mapping import geojson
 from mapping.geo import LocalProjection
 from robot.config import dump_toml
 from robot.recorder import NullRecorder
-from robot.stack import Stack, StackConfig, StackSnapshot, map_collection
+from robot.stack import Stack, StackSnapshot, map_collection
 from sim.runs.outputs import atomic_write_bytes, atomic_write_text, check_output_dir, output_dir
 from sim.scenario import Scenario
 from sim.timing import substeps
 
 PHYSICS_DT = 0.001  # [s] the LRF (40 Hz), steering loop (250 Hz) and VESC telemetry (100 Hz) share 1 ms
-CONTROL_DT = 0.004  # [s] host tick: the fastest loop (steering, 250 Hz) runs every tick
 TRUTH_DT = 0.05  # [s] ground-truth trajectory sampling for scoring
 
 
@@ -47,16 +46,6 @@ class RunResult:
         return self.sim_time / self.wall_time if self.wall_time > 0 else math.inf
 
 
-def stack_config_for(scenario: Scenario) -> StackConfig:
-    """The scenario's stack config with its patrol settings (speed, laps) applied."""
-    stack = scenario.stack
-    p = stack.patrol
-    follower = p.follower.model_copy(update={"v_max": scenario.patrol.speed})
-    return stack.model_copy(
-        update={"patrol": p.model_copy(update={"laps": scenario.patrol.laps, "follower": follower})}
-    )
-
-
 def simulate(
     scenario: Scenario,
     recorder=None,
@@ -74,6 +63,9 @@ def simulate(
     from sim.sensors.factory import make_sensors
     from sim.world.build import build_world
 
+    cfg = scenario.robot
+    dt = cfg.control.dt
+    substeps(dt, PHYSICS_DT, "robot.control.dt")
     rec = recorder or NullRecorder()
     if lot is None:
         lot, _appearance, spec = build_world(scenario)
@@ -84,7 +76,6 @@ def simulate(
         _, app_rng = scenario.rngs()  # the same ground texture and stains for every patrol of a lot
         spec = world_spec(lot, resolve_appearance(scenario.appearance, lot, app_rng), scenario.robot)
     model = spec.compile()
-    cfg = scenario.robot
     noise_seed = [scenario.seed, 7] + ([] if seed_offset is None else [seed_offset])
     backend_rng, sensor_rng = np.random.default_rng(noise_seed).spawn(2)
     sensors = make_sensors(model, cfg, sensor_rng)
@@ -96,11 +87,8 @@ def simulate(
         physics_dt=PHYSICS_DT,
         sensors=sensors,
     )
-    substeps(CONTROL_DT, robot.physics_dt, "control period")
     robot.set_pose(lot.start)
-    stack = Stack(
-        cfg, stack_config_for(scenario), lot.route, (scenario.origin.lat, scenario.origin.lon), lot.start, rec
-    )
+    stack = Stack(cfg, scenario.stack, lot.route, (scenario.origin.lat, scenario.origin.lon), lot.start, rec)
     truth: list[tuple[float, float, float, float, float]] = []
     wall0 = time.perf_counter()
     physics = 0.0
@@ -118,7 +106,7 @@ def simulate(
                 after_step(frame, stack)
             robot.send(cmd)
             ticks += 1
-            t = t0 + ticks * CONTROL_DT  # not a running sum: that drifts off the physics-step grid
+            t = t0 + ticks * dt  # not a running sum: that drifts off the physics-step grid
             p0 = time.perf_counter()
             robot.sleep_until(t)
             physics += time.perf_counter() - p0

@@ -113,7 +113,7 @@ def history_config(sc: Scenario, source: str) -> HistoryConfig:
     t = sc.timeline
     return HistoryConfig(
         occupancy=OCCUPANCY_SOURCES[source][1],
-        overlap=sc.stack.mapping.occupancy_overlap,
+        overlap=sc.stack.mapping.occupancy.overlap_threshold,
         same_vehicle_m=t.same_vehicle_m,
         long_term_patrols=t.long_term_patrols,
         long_term_s=t.long_term_s,

@@ -54,7 +54,7 @@ def _replay(cfg, log: Path, realtime: bool = False):
     from robot.runner import TickReplay, replay_config
 
     rc = replay_config(cfg).model_copy(update={"realtime": realtime})
-    return TickReplay(ReplayRobot(rc, log), cfg.control_dt)
+    return TickReplay(ReplayRobot(rc, log), cfg.robot.control.dt)
 
 
 def _run_summary(backend: str, res, stack, snap, robot) -> dict:
@@ -112,7 +112,7 @@ def run_robot(
         res = run_stack(
             robot,
             stack,
-            cfg.control_dt,
+            cfg.robot.control.dt,
             cfg.duration_s if duration is None else duration,
             frame_hook=None if writer is None else writer.write_frame,
             progress=progress,
@@ -131,7 +131,7 @@ def run_robot(
 
 
 # ------------------------------------------------------------------------------------------ patrols
-COMPARED = ("robot", "stack", "origin", "control_dt")  # what the logs' own configs must agree on
+COMPARED = ("robot", "stack", "origin")  # what the logs' own configs must agree on
 UNIX_TIME_FROM = 1e9  # [s] log stamps from here on (September 2001) are taken as Unix time
 
 
@@ -269,8 +269,8 @@ def run_patrol_logs(
         "same_vehicle_m": same_vehicle_m,
     }
     hcfg = HistoryConfig(
-        occupancy=cfg.stack.mapping.occupancy,
-        overlap=cfg.stack.mapping.occupancy_overlap,
+        occupancy=cfg.stack.mapping.occupancy_source,
+        overlap=cfg.stack.mapping.occupancy.overlap_threshold,
         **{k: v for k, v in given.items() if v is not None},
     )
     proj = LocalProjection(cfg.origin.lat, cfg.origin.lon)
@@ -283,7 +283,7 @@ def run_patrol_logs(
             res = run_stack(
                 robot,
                 stack,
-                cfg.control_dt,
+                cfg.robot.control.dt,
                 cfg.duration_s,
                 progress=None if progress is None else (lambda t, k=k: progress(k, t)),
                 after_step=lrf.after_step,

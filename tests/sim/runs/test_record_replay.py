@@ -488,11 +488,14 @@ def test_robot_patrol_refuses_bad_input_before_replaying(patrols, tmp_path):
     other.mkdir()
     (other / "patrol_1").symlink_to(logs[1], target_is_directory=True)
     text = Path(f"{logs[1]}.robot.toml").read_text()
-    assert "occupancy_overlap = 0.2\n" in text
-    (other / "patrol_1.robot.toml").write_text(
-        text.replace("occupancy_overlap = 0.2\n", "occupancy_overlap = 0.3\n")
-    )
-    refused(logs=[logs[0], other / "patrol_1"], match="stack.mapping.occupancy_overlap")
+    import tomllib
+
+    import tomli_w
+
+    data = tomllib.loads(text)
+    data["stack"]["mapping"].setdefault("occupancy", {})["overlap_threshold"] = 0.3
+    (other / "patrol_1.robot.toml").write_text(tomli_w.dumps(data))
+    refused(logs=[logs[0], other / "patrol_1"], match="stack.mapping.occupancy")
 
 
 def test_robot_patrol_errors_are_one_line_with_exit_status_2(patrols, tmp_path):
