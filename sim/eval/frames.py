@@ -36,8 +36,9 @@ class EvalSpec:
     seed; frames_per_lot: camera images per generated lot; model: ONNX path ("" = shipped model);
     threads: onnxruntime threads; visible_range [m]; visible_fraction: share of a marking's paint pixels
     that must be labelled; match_radius [m] for footprints; lot_params: optional function rng -> LotConfig
-    (default ``sim.learn.dataset.random_lot_params``); oracle: also score the pipeline fed the ground-truth label
-    mask (row "oracle": what IPM, filter, Hough and clustering achieve with perfect segmentation)."""
+    (default ``sim.learn.dataset.random_lot_params``); oracle: also score the pipeline fed the
+    ground-truth label mask (row "oracle": what IPM, filter, Hough and clustering achieve with perfect
+    segmentation)."""
 
     frames: int = 40
     appearance: str = "default"

@@ -98,18 +98,21 @@ def write_model_card(path: Path, summary: dict, evals: dict[str, dict]) -> None:
         "## Model",
         "",
         (
-            f"- v3 (`fast`): U-Net at 1/2…1/16 of the input, channels {list(FAST_CHANNELS)}, 2×2 stride-2 first conv,"
+            f"- `fast`: U-Net at 1/2…1/16 of the input, channels {list(FAST_CHANNELS)},"
+            " 2×2 stride-2 first conv,"
             f" additive skips, sub-pixel 2×2 transposed-conv head (`sim.learn.train.build_fast_model`);"
             f" {summary['params']:,} parameters, file {size_kb:.0f} KiB"
             if summary["config"].get("arch") == "fast"
-            else f"- v4 (`quarter`): U-Net at 1/4…1/32 of the input, channels {list(QUARTER_CHANNELS)}, 4×4 stride-4 first"
-            f" conv, additive skips, {QUARTER_HIDDEN}-channel 1×1 layer and sub-pixel 4×4 transposed-conv head"
-            f" (`sim.learn.train.build_quarter_model`); {summary['params']:,} parameters, file {size_kb:.0f} KiB"
+            else f"- `quarter`: U-Net at 1/4…1/32 of the input, channels {list(QUARTER_CHANNELS)},"
+            f" 4×4 stride-4 first conv, additive skips, {QUARTER_HIDDEN}-channel 1×1 layer and sub-pixel"
+            " 4×4 transposed-conv head (`sim.learn.train.build_quarter_model`);"
+            f" {summary['params']:,} parameters, file {size_kb:.0f} KiB"
             if summary["config"].get("arch") == "quarter"
-            else f"- small U-Net, channels {list(CHANNELS)}, {summary['params']:,} parameters, file {size_kb:.0f} KiB"
+            else f"- small U-Net, channels {list(CHANNELS)}, {summary['params']:,} parameters,"
+            f" file {size_kb:.0f} KiB"
             + (
-                f"; v2: runs at half the input resolution (6×6 stride-2 first conv, sub-pixel 2×2 transposed-conv"
-                f" head, {summary['config']['refine']}-channel correction branch)"
+                "; runs at half the input resolution (6×6 stride-2 first conv, sub-pixel 2×2"
+                f" transposed-conv head, {summary['config']['refine']}-channel correction branch)"
                 if summary["config"].get("refine", 0) > 0
                 else ""
             )
@@ -117,7 +120,8 @@ def write_model_card(path: Path, summary: dict, evals: dict[str, dict]) -> None:
         "",
         "## Data",
         "",
-        f"- {summary['frames']} training + {summary['val_frames']} validation frames rendered by `spr dataset`"
+        f"- {summary['frames']} training + {summary['val_frames']} validation frames"
+        " rendered by `spr dataset`"
         f" at {w}×{h}, appearances: {', '.join(summary['appearances'])}",
         f"- folders: {', '.join(summary['data'])}",
         "",
@@ -126,7 +130,8 @@ def write_model_card(path: Path, summary: dict, evals: dict[str, dict]) -> None:
         f"- {summary['steps']} steps, batch {summary['config']['batch']}, crops {summary['config']['crop']},"
         f" {summary['train_seconds'] / 60:.1f} min wall on {summary['config']['threads']} CPU threads"
         + (f", started from {summary['config']['init']}" if summary["config"].get("init") else ""),
-        f"- loss: weighted cross-entropy {summary['config']['class_weights']} + {summary['config']['dice_weight']}"
+        f"- loss: weighted cross-entropy {summary['config']['class_weights']}"
+        f" + {summary['config']['dice_weight']}"
         " × Dice(MARKING); AdamW, warm-up + cosine, peak lr "
         f"{summary['config']['lr']}",
         f"- validation IoU at model resolution: {_fmt_iou(summary['val_iou_model_res'])}",
@@ -139,7 +144,8 @@ def write_model_card(path: Path, summary: dict, evals: dict[str, dict]) -> None:
     for name, ev in evals.items():
         i = ev["iou"]
         lines.append(
-            f"| {name} | {ev['frames']} | {ev['size'][0]}×{ev['size'][1]} | {_fmt(i['ground'])} | {_fmt(i['marking'])} |"
+            f"| {name} | {ev['frames']} | {ev['size'][0]}×{ev['size'][1]} | {_fmt(i['ground'])}"
+            f" | {_fmt(i['marking'])} |"
             f" {_fmt(i['vehicle'])} | {_fmt(i['other'])} | {ev['ms']:.1f} |"
         )
     lines.append("")

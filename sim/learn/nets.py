@@ -127,9 +127,10 @@ def build_model(channels: tuple[int, ...] = CHANNELS, refine: int = REFINE):
 
 
 def build_fast_model(channels: tuple[int, ...] = FAST_CHANNELS, stride: int = 2, hidden: int = 0):
-    """The v3 net (``arch="fast"``; ``stride`` 2, ``hidden`` 0): the v2 layout (everything at half the input resolution or below,
-    sub-pixel 2×2 head) slimmed for onnxruntime's CPU kernels, which block channels by 16 on AVX-512
-    (so an 8-channel layer costs what a 16-channel one does), at about half v2's multiply-adds:
+    """The ``fast`` net (``arch="fast"``; ``stride`` 2, ``hidden`` 0): everything at half the input
+    resolution or below, sub-pixel 2×2 head, slimmed for onnxruntime's CPU kernels, which block
+    channels by 16 on AVX-512 (so an 8-channel layer costs what a 16-channel one does), at about half
+    the multiply-adds of the refine layout:
 
     - no normalisation layer (the first conv works on 0..1 RGB; two full-resolution passes saved);
     - a 2×2 stride-2 first conv (space-to-depth: every pixel reaches the net once) and one 3×3 block at

@@ -198,7 +198,8 @@ def train(
     if not pool.train_idx:
         raise ValueError(f"{', '.join(map(str, folders))}: no training frames")
     log(
-        f"training on {len(pool.train_idx)} frames ({pool.size[0]}x{pool.size[1]}), validating on {len(pool.val_idx)}"
+        f"training on {len(pool.train_idx)} frames ({pool.size[0]}x{pool.size[1]}),"
+        f" validating on {len(pool.val_idx)}"
     )
 
     model = {"fast": build_fast_model, "quarter": build_quarter_model}.get(

@@ -327,7 +327,8 @@ def _base_raw(spec: BaseSpec, sweep_dir: Path, source: str) -> dict:
             p = resolve_path(spec.path)
         if not p.is_file():
             raise ConfigError(
-                f"{source}: base.path: no such scenario {spec.path!r} (looked in {sweep_dir} and {SCENARIOS_DIR})"
+                f"{source}: base.path: no such scenario {spec.path!r}"
+                f" (looked in {sweep_dir} and {SCENARIOS_DIR})"
             )
         data = read_toml(p)
     return _merge(data, spec.scenario)

@@ -9,8 +9,8 @@ on the ground, x along the vehicle) with geoms ``vehicle/<id>/body`` (the full f
 attached by ``sim.world.robot_model.attach_robot`` under ``spr/...``.
 
 Markings are visual only (contype = conaffinity = 0) and alone in geom group ``MARKING_GROUP``, thin
-boxes whose top is ``MARKING_TOP`` above the ground. A ground texture, when the appearance has one, is the PNG asset ``asphalt.png`` (written beside
-``world.xml`` by :func:`write_world`).
+boxes whose top is ``MARKING_TOP`` above the ground. A ground texture, when the appearance has one,
+is the PNG asset ``asphalt.png`` (written beside ``world.xml`` by :func:`write_world`).
 """
 
 from __future__ import annotations
@@ -60,7 +60,9 @@ def _r(x: float) -> float:
 def world_spec(
     lot: Lot, appearance: Appearance, robot: RobotConfig | None = None, physics_dt: float | None = None
 ) -> mujoco.MjSpec:
-    """The world as an MjSpec; ``robot`` attached at ``lot.start`` when given. ``spec.assets`` holds the texture.
+    """The world as an MjSpec; ``robot`` attached at ``lot.start`` when given.
+
+    ``spec.assets`` holds the texture.
 
     ``physics_dt`` [s] defaults to ``sim.world.robot_model.PHYSICS_DT``.
     """
