@@ -9,8 +9,8 @@
 2. perception, at its own rate, on the configured cameras: segmentation → depth check → IPM → filter →
    PPHT → clustering, and vehicle footprints (monocular or RGB-D);
 3. mapping: segments into the incremental line map at the estimated pose, footprints into the
-   vehicle tracks; spots re-detected from the map every ``spot_period`` seconds while a recorder shows
-   them (``mapping.live_spots`` for always), and in every ``snapshot()``;
+   vehicle tracks; spots re-detected from the map when a recorder wants the map layers (at its own
+   rate), every ``spot_period`` seconds with ``mapping.live_spots``, and in every ``snapshot()``;
 4. control: the patrol driver follows the route on the *estimated* pose; the safety layer filters the
    set-points (watchdog, e-stop, speed limit, LiDAR obstacle stop); the low-level loops turn them into
    efforts.
@@ -153,11 +153,13 @@ OCCUPANCY_SOURCES = {
 class MappingConfig(Strict):
     """``[stack.mapping]``: the line map, vehicles and occupancy, the LRF inspection, spots."""
 
-    spot_period: float = Field(2.0, gt=0.0, description="[s] re-detect spots from the map this often")
+    spot_period: float = Field(
+        2.0, gt=0.0, description="[s] with live_spots, re-detect spots from the map this often"
+    )
     live_spots: bool = Field(
         False,
-        description="re-detect spots every spot_period even when no recorder shows them "
-        "(they are always detected when a snapshot is taken)",
+        description="re-detect spots every spot_period during the patrol (a recorder gets them at its own "
+        "rate; they are always detected when a snapshot is taken)",
     )
     vehicle_aware_lines: bool = Field(
         True,
@@ -387,9 +389,10 @@ class Stack:
                 self.inspector.add(frame.lrf, pose)  # 1c. LRF returns into the inspection grid
         if frame.cameras and not self.laser_only and self._perception_gate.due(now):
             self._perceive(frame, pose)  # 2.+3. perception and mapping (timed per stage inside)
-        with self.timing.stage("spots"):
-            if self._spots_watched and self._spot_gate.due(now):
-                self.update_spots()  # 3b. spots from the map (snapshot() detects them anyway)
+        if self._spots_due(now):
+            with self.timing.stage("spots"):
+                segs = self.update_spots()  # 3b. spots from the map (snapshot() detects them anyway)
+            self._show_map(segs)
         with self.timing.stage("control"):
             cmd = self._control(frame, pose, now)  # 4. patrol driver → safety layer → low-level loops
         self._log_pose(now, pose)
@@ -441,20 +444,22 @@ class Stack:
                 self.line_map.update(res.lines, pose)
                 self.tracks.add(res.footprints, pose)
             self.perception_frames += 1
-            self.rec.log_camera(name, cam.image, res.mask)
-            self.rec.log_bev(res.bev, _segments_px(res.lines, pipeline.config.bev))
+            with self.timing.stage("recording"):
+                self.rec.log_camera(name, cam.image, res.mask)
+                self.rec.log_bev(name, res.bev, _segments_px(res.lines, pipeline.config.bev))
 
-    @property
-    def _spots_watched(self) -> bool:
-        """Spots are re-detected during the patrol only for a recorder that shows them (or always, with
-        ``mapping.live_spots``)."""
-        return getattr(self.rec, "active", True) or self.cfg.mapping.live_spots
+    def _spots_due(self, now: float) -> bool:
+        """Spots are re-detected during the patrol when the recorder wants the map layers (at its own
+        rate), and every ``mapping.spot_period`` with ``mapping.live_spots``."""
+        recorder_wants = self.rec.map_due(now)
+        return (self.cfg.mapping.live_spots and self._spot_gate.due(now)) or recorder_wants
 
     def _log_pose(self, now: float, pose: Pose2) -> None:
         self._path.append((now, pose.x, pose.y, pose.yaw))
         odom = self.ekf.pose()
         self._ekf_path.append((now, odom.x, odom.y, odom.yaw))
-        self.rec.log_pose("estimated", pose)
+        with self.timing.stage("recording"):
+            self.rec.log_pose("estimated", pose)
 
     @property
     def laser_only(self) -> bool:
@@ -479,13 +484,18 @@ class Stack:
         """Re-detect the spots from the marking map; returns the map segments they were detected on."""
         segs = self.map_segments()
         self.spots = detect_spots(segs, self.cfg.mapping.spots)
-        if getattr(self.rec, "active", True):
+        return segs
+
+    def _show_map(self, segs: list[LineSegment]) -> None:
+        """The map layers to an active recorder (their occupancy is computed for it)."""
+        if not self.rec.active:
+            return
+        with self.timing.stage("recording"):
             self.rec.log_map(
                 [np.array([s.p0, s.p1]) for s in segs],
                 [(s.polygon, o) for s, o in zip(self.spots, self.occupancy()[0])],
                 [v.corners() for v in self.tracks.vehicles()],
             )
-        return segs
 
     def occupancy(self) -> tuple[list[bool], list[float]]:
         """Per detected spot (occupied, confidence) from the configured source."""
@@ -514,6 +524,7 @@ class Stack:
 
     def snapshot(self) -> StackSnapshot:
         segs = self.update_spots()
+        self._show_map(segs)
         occ, conf = self.occupancy()
         return StackSnapshot(
             segments=tuple(segs),
@@ -551,7 +562,9 @@ def map_collection(snap: StackSnapshot, proj: LocalProjection) -> dict:
         feats.append(geojson.vehicle_feature(f"v{i}", v.corners(), proj, detections=int(v.detections)))
     if len(snap.path) >= 2:
         step = max(1, len(snap.path) // 2000)
-        feats.append(geojson.path_feature("path", snap.path[::step, 1:3], proj))
+        sampled = snap.path[::step]
+        times = [round(float(t), 3) for t in sampled[:, 0]]  # [s] one per position
+        feats.append(geojson.path_feature("path", sampled[:, 1:3], proj, times_s=times))
     return geojson.feature_collection(feats, proj)
 
 
