@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from mapping.patrols import match_spots
+from sim.eval.trajectory import resample
 
 MARKING_OFFSET = 0.15  # [m]
 MARKING_ANGLE_DEG = 5.0  # [deg]
@@ -260,12 +261,8 @@ def localisation_metrics(true_xyyaw, est_xyyaw, t_true=None, t_est=None) -> dict
     es = np.asarray(est_xyyaw, float).reshape(-1, 3)
     if t_true is not None and t_est is not None:
         tt, te = np.asarray(t_true, float), np.asarray(t_est, float)
-        inside = (tt >= te[0]) & (tt <= te[-1])
-        tr, tt = tr[inside], tt[inside]
-        yaw = np.unwrap(es[:, 2])
-        es = np.column_stack(
-            [np.interp(tt, te, es[:, 0]), np.interp(tt, te, es[:, 1]), np.interp(tt, te, yaw)]
-        )
+        tr = tr[(tt >= te[0]) & (tt <= te[-1])] if len(te) else tr[:0]
+        _, es = resample(te, es, tt)
     if len(tr) != len(es):
         raise ValueError(f"trajectories have {len(tr)} and {len(es)} samples; pass times to align them")
     if not len(tr):
