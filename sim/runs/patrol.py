@@ -1,4 +1,4 @@
-"""``spr run``: one closed-loop patrol of a generated lot, scored against ground truth (DESIGN.md §11, §12).
+"""``spr run``: one closed-loop patrol of a generated lot, scored against ground truth.
 
 The world and the robot run in MuJoCo behind the sim HAL backend; the :class:`robot.stack.Stack` sees
 only :class:`SensorFrame` s and drives on its *estimated* pose. Ground truth (the true trajectory, the
@@ -113,7 +113,9 @@ def simulate(
             if t >= next_truth - 1e-9:
                 gt = robot.ground_truth()
                 truth.append((gt.stamp, gt.pose.x, gt.pose.y, gt.pose.yaw, gt.speed))
-                rec.log_pose("true", gt.pose)
+                with stack.timing.stage("recording"):
+                    rec.set_time(gt.stamp)  # the true pose of now, one tick after the stack's last
+                    rec.log_pose("true", gt.pose)
                 next_truth += TRUTH_DT
             if progress is not None and t >= next_progress:
                 progress(stack.patrol.progress().fraction, t)
@@ -123,6 +125,8 @@ def simulate(
     wall = time.perf_counter() - wall0
     snap = stack.snapshot()
     timing = {"physics+sensors": physics, **stack.timing.seconds}
+    if not rec.active:
+        timing.pop("recording", None)  # the null recorder's calls: nothing was recorded
     truth_arr = np.asarray(truth, float).reshape(-1, 5)
     return RunResult(lot, stack, snap, truth_arr, t, wall, timing)
 
@@ -158,7 +162,7 @@ def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:
 
 
 def run(sc: Scenario, out: str | Path, rerun: str | Path | None = None, progress=None) -> RunResult:
-    """Run and write every output of DESIGN.md §11 into ``out`` (atomically)."""
+    """Run and write every output (docs/architecture.md, Outputs) into ``out`` (atomically)."""
     from sim.eval.report import map_png, report_markdown
     from sim.world.groundtruth import groundtruth_text
 
@@ -168,7 +172,7 @@ def run(sc: Scenario, out: str | Path, rerun: str | Path | None = None, progress
     if rerun is not None:
         from robot.recorder import RerunRecorder
 
-        recorder = RerunRecorder(rerun)
+        recorder = RerunRecorder(rerun, cameras=sc.stack.perception.cameras)
     try:
         result = simulate(sc, recorder, progress)
     finally:
@@ -181,11 +185,31 @@ def run(sc: Scenario, out: str | Path, rerun: str | Path | None = None, progress
         metrics = score(tmp / "map.geojson", tmp / "groundtruth.geojson", result)
         result.metrics = metrics
         atomic_write_text(tmp / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
+        for name, text in trajectory_files(result).items():
+            atomic_write_text(tmp / name, text)
         atomic_write_text(tmp / "config.resolved.toml", dump_toml(sc))
-        atomic_write_bytes(tmp / "map.png", map_png(lot, result.snapshot, result.truth))
+        title = f"spr run: {sc.name} (seed {sc.seed})"
+        atomic_write_bytes(tmp / "map.png", map_png(lot, result.snapshot, result.truth, title=title))
         atomic_write_text(tmp / "report.md", report_markdown(sc, metrics, result))
         result.files = sorted(p.name for p in tmp.iterdir())
     return result
+
+
+def trajectory_files(result: RunResult) -> dict[str, str]:
+    """TUM files of the run (:mod:`sim.eval.trajectory`): ``trajectory_true.tum`` (the ground truth, every
+    ``TRUTH_DT``), ``trajectory_est.tum`` (the stack's pose at those times, which the ATE compares) and,
+    with SLAM, ``trajectory_ekf.tum`` (the EKF's own dead reckoning, the ``dead_reckoning`` ATE's)."""
+    from sim.eval.trajectory import resample, tum_text
+
+    tr, snap = result.truth, result.snapshot
+    files = {"trajectory_true.tum": tum_text(tr[:, 0], tr[:, 1:4], "ground truth: base_link in map")}
+    ests = {"est": (snap.path, "the stack's estimate of base_link in map")}
+    if snap.slam:
+        ests["ekf"] = (snap.ekf_path, "the EKF alone (dead reckoning on odometry and IMU), base_link in map")
+    for key, (path, what) in ests.items():
+        t, xyyaw = resample(path[:, 0], path[:, 1:4], tr[:, 0])
+        files[f"trajectory_{key}.tum"] = tum_text(t, xyyaw, f"{what}, at the ground truth's times")
+    return files
 
 
 def _json_default(o):
