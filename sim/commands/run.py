@@ -32,7 +32,7 @@ def register(cli) -> None:
             help="camera|rgbd|lrf|fused (lrf: markings, spots, occupancy from the LRF alone)",
         ),
         rerun: Path | None = typer.Option(None, "--rerun", help="also write a rerun recording (.rrd)"),
-        quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
         print_config: bool = typer.Option(
             False,
             "--print-config",
@@ -42,9 +42,9 @@ def register(cli) -> None:
         """Patrol the scenario's lot on the estimated pose; write map.geojson, groundtruth.geojson, map.png,
         metrics.json, config.resolved.toml, report.md (and the .rrd with --rerun)."""
         from rich.console import Console
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         from robot.config import ConfigError, dump_toml
+        from sim.progress import Progress
         from sim.runs.outputs import check_output_dir
         from sim.runs.patrol import run as run_patrol
         from sim.scenario import load_scenario, resolve_path, scenario_overrides, with_occupancy_source
@@ -63,29 +63,20 @@ def register(cli) -> None:
         if rerun is not None and rerun.exists() and rerun.is_dir():
             raise typer.BadParameter(f"{rerun} is a folder", param_hint="--rerun")
         console = Console(stderr=True)
-        with Progress(
-            TextColumn("[bold]patrol"),
-            BarColumn(),
-            TextColumn("{task.percentage:>3.0f}%"),
-            TextColumn("sim {task.fields[t]:.0f} s"),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-            console=console,
-            disable=quiet,
-            transient=True,
-        ) as bar:
-            task = bar.add_task("patrol", total=1.0, t=0.0)
-            result = run_patrol(sc, out, rerun, progress=lambda f, t: bar.update(task, completed=f, t=t))
+        with Progress("spr run: patrol", quiet=quiet) as bar:
+            result = run_patrol(sc, out, rerun, progress=lambda f, t: bar.update(f, sim_time=t))
         summary(result, out, console)
 
 
 def summary(result, out, console) -> None:
     from rich.table import Table
+    from rich.text import Text
 
     from sim.eval.report import fmt as f
+    from sim.eval.report import mm
 
     m = result.metrics
-    t = Table(title=f"spr run → {out}", show_header=True)
+    t = Table(title=Text(f"spr run → {out}"), show_header=True)  # Text: "[m]" is a unit, not markup
     t.add_column("metric")
     t.add_column("value", justify="right")
 
@@ -97,17 +88,17 @@ def summary(result, out, console) -> None:
         ("occupancy accuracy", f(oc["accuracy"])),
         ("markings recall / precision", f"{f(mk['recall'])} / {f(mk['precision'])}"),
         ("endpoint error median [m]", f(mk["endpoint_error_median_m"])),
-        ("ATE RMSE [m]", f(loc.get("ate_rmse_m"))),
+        ("ATE RMSE [mm]", mm(loc.get("ate_rmse_m"))),
         (
-            "dead-reckoning ATE RMSE [m]",
-            f(m.get("localisation", {}).get("dead_reckoning", {}).get("ate_rmse_m")),
+            "dead-reckoning ATE RMSE [mm]",
+            mm(m.get("localisation", {}).get("dead_reckoning", {}).get("ate_rmse_m")),
         ),
-        ("cross-track RMSE [m]", f(m.get("control", {}).get("cross_track_rmse_m"))),
+        ("cross-track RMSE [mm]", mm(m.get("control", {}).get("cross_track_rmse_m"))),
         ("sim / wall time [s]", f"{result.sim_time:.1f} / {result.wall_time:.1f}"),
         ("real-time factor", f(result.real_time_factor, 2)),
         ("patrol completed", str(m["run"]["patrol_completed"])),
     ]
     for k, v in rows:
-        t.add_row(k, v)
+        t.add_row(Text(k), Text(v))
     console.print(t)
-    console.print(f"wrote {', '.join(result.files)}")
+    console.print(Text(f"wrote {', '.join(result.files)}"))

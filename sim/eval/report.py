@@ -3,74 +3,112 @@
 from __future__ import annotations
 
 import io
+from pathlib import Path
 
 import numpy as np
 
 from sim.eval.metrics import SPOT_TYPES
 
+# map.png's colours: the ground truth in greys, under the map's layers
+_GT_MARKING, _GT_SPOT, _GT_VEHICLE, _GT_STRUCTURE = "#8c8c8c", "#8c8c8c", "#6e6e6e", "#4d4338"
+_MAPPED_MARKING, _MAPPED_VEHICLE = "white", "#5bc0de"
+_SPOT_EMPTY, _SPOT_OCCUPIED = "#5cb85c", "#d9534f"
+_TRUE_PATH, _EST_PATH = "#7CFC00", "#ff9900"
+MARGIN_M = 2.0  # [m] around everything drawn
 
-def map_png(lot, snap, truth: np.ndarray, dpi: int = 110, max_px: int = 2600) -> bytes:
-    """Top-down picture: GT in grey, mapped markings white on dark, detected spots green (empty) or red
-    (occupied), fused vehicles blue, true path green, estimated path orange."""
+
+def map_extent(lot, snap, truth: np.ndarray) -> tuple[float, float, float, float]:
+    """(xmin, ymin, xmax, ymax) [m] of everything map.png draws: the lot with its structure, what the
+    stack mapped (markings, spots, vehicles) and both paths."""
+    pts = [np.asarray(lot.extent(), float).reshape(2, 2)]
+    pts += [np.array([s.p0, s.p1], float) for s in snap.segments]
+    pts += [np.asarray(sp.polygon, float) for sp in snap.spots]
+    pts += [np.asarray(v.corners(), float) for v in snap.vehicles]
+    if len(truth):
+        pts.append(np.asarray(truth, float)[:, 1:3])
+    if len(snap.path):
+        pts.append(np.asarray(snap.path, float)[:, 1:3])
+    a = np.vstack([p.reshape(-1, 2) for p in pts])
+    a = a[np.all(np.isfinite(a), axis=1)]
+    return float(a[:, 0].min()), float(a[:, 1].min()), float(a[:, 0].max()), float(a[:, 1].max())
+
+
+def map_png(lot, snap, truth: np.ndarray, title: str = "", dpi: int = 110, max_px: int = 2600) -> bytes:
+    """Top-down picture of the whole map: the ground truth in greys (markings, spot outlines, vehicles
+    filled, structure), over it the mapped markings (white), detected spots (green: empty, red:
+    occupied), mapped vehicles (blue outlines), the true path (a wide green band) and the estimated path
+    (a thin orange line on it), with a legend under the map."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
     from matplotlib.patches import Polygon as MplPolygon
 
-    x0, y0, x1, y1 = lot.extent()
-    w, h = x1 - x0 + 4, y1 - y0 + 4
-    scale = min(max_px / dpi / w, max_px / dpi / h, 0.35)
-    fig, ax = plt.subplots(figsize=(max(4.0, w * scale), max(3.0, h * scale) + 0.6), dpi=dpi)
+    x0, y0, x1, y1 = map_extent(lot, snap, truth)
+    x0, y0, x1, y1 = x0 - MARGIN_M, y0 - MARGIN_M, x1 + MARGIN_M, y1 + MARGIN_M
+    w, h = x1 - x0, y1 - y0
+    scale = min(max_px / dpi / w, (max_px / dpi - 2.0) / h, 0.35)  # [in/m]; 2 in for title and legend
+    fig_w = max(6.0, w * scale)
+    fig, ax = plt.subplots(figsize=(fig_w, max(3.0, h * scale) + 2.0), dpi=dpi)
     ax.set_facecolor("#2b2b2b")
+    for st in lot.statics:
+        ax.add_patch(MplPolygon(st.footprint, closed=True, fc=_GT_STRUCTURE, ec="#7a6a58", lw=0.8, zorder=1))
     for s in lot.spots:
-        ax.add_patch(MplPolygon(s.polygon, closed=True, fill=False, ec="#777777", lw=0.6, ls="--"))
+        ax.add_patch(MplPolygon(s.polygon, closed=True, fill=False, ec=_GT_SPOT, lw=0.7, ls="--", zorder=1))
     for m in lot.markings:
         ax.plot(
-            [m.p0[0], m.p1[0]], [m.p0[1], m.p1[1]], color="#8a8a8a", lw=2.5, solid_capstyle="butt", zorder=1
+            [m.p0[0], m.p1[0]], [m.p0[1], m.p1[1]], color=_GT_MARKING, lw=3.0, solid_capstyle="butt", zorder=1
         )
     for v in lot.vehicles:
-        ax.add_patch(
-            MplPolygon(v.footprint(), closed=True, fill=True, fc="#555555", ec="none", alpha=0.6, zorder=1)
-        )
+        ax.add_patch(MplPolygon(v.footprint(), closed=True, fc=_GT_VEHICLE, ec="#b0b0b0", lw=0.8, zorder=1))
     for sp, occ in zip(snap.spots, snap.occupied):
-        ax.add_patch(
-            MplPolygon(
-                sp.polygon,
-                closed=True,
-                fill=True,
-                fc=("#d9534f" if occ else "#5cb85c"),
-                alpha=0.45,
-                ec=("#d9534f" if occ else "#5cb85c"),
-                lw=1.0,
-                zorder=2,
-            )
-        )
+        c = _SPOT_OCCUPIED if occ else _SPOT_EMPTY
+        ax.add_patch(MplPolygon(sp.polygon, closed=True, fc=c, alpha=0.4, ec=c, lw=1.2, zorder=2))
     for s in snap.segments:
-        ax.plot([s.p0[0], s.p1[0]], [s.p0[1], s.p1[1]], color="white", lw=1.2, zorder=3)
+        ax.plot([s.p0[0], s.p1[0]], [s.p0[1], s.p1[1]], color=_MAPPED_MARKING, lw=1.3, zorder=3)
     for v in snap.vehicles:
-        ax.add_patch(MplPolygon(v.corners(), closed=True, fill=False, ec="#5bc0de", lw=1.0, zorder=3))
+        ax.add_patch(MplPolygon(v.corners(), closed=True, fill=False, ec=_MAPPED_VEHICLE, lw=1.4, zorder=3))
     if len(truth):
-        ax.plot(truth[:, 1], truth[:, 2], color="#7CFC00", lw=0.9, label="true path", zorder=4)
-    if len(snap.path):
         ax.plot(
-            snap.path[:, 1],
-            snap.path[:, 2],
-            color="#ff9900",
-            lw=0.9,
-            ls="--",
-            label="estimated path",
-            zorder=4,
+            truth[:, 1], truth[:, 2], color=_TRUE_PATH, lw=4.0, alpha=0.55, solid_capstyle="round", zorder=4
         )
-    ax.set_xlim(x0 - 2, x1 + 2)
-    ax.set_ylim(y0 - 2, y1 + 2)
+    if len(snap.path):
+        ax.plot(snap.path[:, 1], snap.path[:, 2], color=_EST_PATH, lw=1.0, zorder=5)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
-    ax.set_xlabel("x east [m]")
-    ax.set_ylabel("y north [m]")
-    ax.set_title("map (white: mapped lines; green/red: empty/occupied spots; grey: ground truth)", fontsize=8)
-    ax.legend(loc="upper right", fontsize=7)
+    ax.set_xlabel("x east [m]", fontsize=11)
+    ax.set_ylabel("y north [m]", fontsize=11)
+    ax.tick_params(labelsize=10)
+    ax.set_title(title or "the map over the ground truth", fontsize=14)
+    legend = [
+        Line2D([], [], color=_MAPPED_MARKING, lw=1.3, label="mapped marking"),
+        Patch(fc=_SPOT_EMPTY, alpha=0.6, ec=_SPOT_EMPTY, label="detected spot, empty"),
+        Patch(fc=_SPOT_OCCUPIED, alpha=0.6, ec=_SPOT_OCCUPIED, label="detected spot, occupied"),
+        Patch(fill=False, ec=_MAPPED_VEHICLE, lw=1.4, label="mapped vehicle"),
+        Line2D([], [], color=_GT_MARKING, lw=3.0, label="true marking"),
+        Patch(fill=False, ec=_GT_SPOT, ls="--", label="true spot"),
+        Patch(fc=_GT_VEHICLE, ec="#b0b0b0", label="true vehicle"),
+        Patch(fc=_GT_STRUCTURE, ec="#7a6a58", label="structure"),
+        Line2D([], [], color=_TRUE_PATH, lw=4.0, alpha=0.55, label="true path"),
+        Line2D([], [], color=_EST_PATH, lw=1.0, label="estimated path"),
+    ]
+    ncol = max(2, min(5, int(fig_w / 2.4)))
+    rows = -(-len(legend) // ncol)
+    fig.legend(
+        handles=legend,
+        loc="lower center",
+        ncol=ncol,
+        fontsize=10,
+        facecolor="#2b2b2b",
+        edgecolor="#2b2b2b",
+        labelcolor="white",
+        framealpha=1.0,
+    )
+    fig.tight_layout(rect=(0, (0.28 * rows + 0.2) / fig.get_figheight(), 1, 1))
     buf = io.BytesIO()
-    fig.tight_layout()
     fig.savefig(buf, format="png")
     plt.close(fig)
     return buf.getvalue()
@@ -125,10 +163,37 @@ def _dead_reckoning_line(metrics: dict) -> list[str]:
     if not dr:
         return []
     return [
-        f"Dead reckoning alone (the EKF on odometry and IMU): ATE RMSE {fmt(dr.get('ate_rmse_m'))} m, "
+        f"Dead reckoning alone (the EKF on odometry and IMU): ATE RMSE {mm(dr.get('ate_rmse_m'))} mm, "
         "final drift "
-        f"{fmt(dr.get('final_drift_m'))} m; SLAM is {fmt(loc.get('ate_improvement'), 1)}× better."
+        f"{mm(dr.get('final_drift_m'))} mm; SLAM is {fmt(loc.get('ate_improvement'), 1)}× better."
     ]
+
+
+def mm(x) -> str:
+    """A length [m] as millimetres with one decimal (a dash for None)."""
+    return fmt(None if x is None else 1000.0 * x, 1)
+
+
+def time_table(run: dict) -> list[str]:
+    """``## Where the time went``: each component's wall time [s] and share of the run's wall time, the
+    rest of the loop as ``other``, so that the rows add up to the total; the perception stages below."""
+    timing = run.get("timing_s", {})
+    wall = run.get("wall_time_s") or 0.0
+    top = {k: v for k, v in timing.items() if "." not in k}
+    other = max(0.0, wall - sum(top.values()))
+    total = max(wall, sum(top.values())) or 1.0
+    lines = ["| component | wall [s] | share |", "| --- | ---: | ---: |"]
+    for k, v in sorted(top.items(), key=lambda kv: -kv[1]):
+        lines.append(f"| {k} | {v:.2f} | {100 * v / total:.0f} % |")
+    lines.append(f"| other (the loop, ground truth, hand-over) | {other:.2f} | {100 * other / total:.0f} % |")
+    lines.append(f"| **total** | **{total:.2f}** | 100 % |")
+    sub = sorted(
+        ((k.split(".", 1)[1], v) for k, v in timing.items() if k.startswith("perception.")),
+        key=lambda kv: -kv[1],
+    )
+    if sub:
+        lines += ["", "Of perception: " + ", ".join(f"{k} {v:.2f} s" for k, v in sub) + "."]
+    return lines
 
 
 def report_markdown(scenario, metrics: dict, result) -> str:
@@ -136,12 +201,14 @@ def report_markdown(scenario, metrics: dict, result) -> str:
     loc = metrics.get("localisation", {}).get("stack", {})
     ctl = metrics.get("control", {})
     run = metrics.get("run", {})
-    timing = run.get("timing_s", {})
-    total = sum(v for k, v in timing.items() if "." not in k) or 1.0
+    if scenario.layout_file:
+        layout = f"imported from `{Path(scenario.layout_file).name}`"
+    else:
+        layout = f"`{scenario.lot.layout}`"
     lines = [
         f"# spr run: {scenario.name} (seed {scenario.seed})",
         "",
-        f"Lot: layout `{scenario.lot.layout}`, {len(result.lot.spots)} spots, "
+        f"Lot: layout {layout}, {len(result.lot.spots)} spots, "
         f"{len(result.lot.vehicles)} vehicles; "
         f"appearance `{scenario.appearance.preset}`; segmenter `{scenario.stack.perception.segmenter}`; "
         f"SLAM {'on' if scenario.stack.localisation.slam else 'off'}.",
@@ -166,20 +233,24 @@ def report_markdown(scenario, metrics: dict, result) -> str:
         "",
         "## Localisation and control",
         "",
-        f"ATE RMSE {fmt(loc.get('ate_rmse_m'))} m, heading RMSE {fmt(loc.get('heading_rmse_rad'), 4)} rad, "
-        f"final drift {fmt(loc.get('final_drift_m'))} m; "
-        f"cross-track RMSE (true path vs route) {fmt(ctl.get('cross_track_rmse_m'))} m.",
+        f"ATE RMSE {mm(loc.get('ate_rmse_m'))} mm, heading RMSE {fmt(loc.get('heading_rmse_rad'), 4)} rad, "
+        f"final drift {mm(loc.get('final_drift_m'))} mm; "
+        f"cross-track RMSE (true path vs route) {mm(ctl.get('cross_track_rmse_m'))} mm.",
         *_dead_reckoning_line(metrics),
+        "",
+        "The trajectories are beside this report in the TUM format: `trajectory_true.tum` (ground truth) and "
+        "`trajectory_est.tum` (the stack's estimate at the same times"
+        + (
+            "; `trajectory_ekf.tum`: dead reckoning"
+            if metrics.get("localisation", {}).get("dead_reckoning")
+            else ""
+        )
+        + "); `evo_ape tum trajectory_true.tum trajectory_est.tum` gives the ATE above.",
         "",
         "## Where the time went",
         "",
-        "| component | wall [s] | share |",
-        "| --- | --- | --- |",
+        *time_table(run),
     ]
-    for k, v in sorted(timing.items(), key=lambda kv: -kv[1]):
-        if "." in k:
-            continue
-        lines.append(f"| {k} | {v:.2f} | {100 * v / total:.0f} % |")
     faults = run.get("faults", [])
     lines += ["", "## Faults", ""]
     lines += [f"- {t:.2f} s, {src}: {cause}" for t, src, cause in faults] or ["none"]
