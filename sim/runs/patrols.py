@@ -162,7 +162,7 @@ def run_patrols(
             records.append(simulate_patrol(psc, p, p.index, cb))
             continue
         log = Path(record) / f"patrol_{p.index}"
-        with recording(log) as hook:
+        with recording(psc, log, time_of_day_s=p.time_s) as hook:
             records.append(simulate_patrol(psc, p, p.index, cb, frame_hook=hook))
         write_sidecars(psc, records[-1].result, log, _replay_note(sc, timeline, p.index))
     data = [patrol_data(r.result.snapshot, r.inspector) for r in records]

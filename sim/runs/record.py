@@ -13,11 +13,16 @@ IMU, GNSS, wheel and steering encoders — is written with :class:`robot.logwrit
 
 (``<log>`` without a ``.bag`` suffix.) Commands the stack sends on replay go nowhere: the log sets the
 motion, so with deterministic perception and mapping the replayed map equals the recorded one.
-``spr patrol --record`` writes one such log per patrol of a timeline the same way."""
+``spr patrol --record`` writes one such log per patrol of a timeline the same way.
+
+The log is stamped with the wall-clock time the run stands for (:func:`log_epoch`): the scenario's date
+(``timeline.year``, ``timeline.day_of_year``) at the patrol's time of day (the first of the timeline for
+``spr record``, each patrol's own for ``spr patrol --record``)."""
 
 from __future__ import annotations
 
 import contextlib
+import datetime
 import math
 from collections.abc import Iterator
 from pathlib import Path
@@ -51,41 +56,55 @@ def run_config_text(sc, lot, note: str = "") -> str:
     return head + dump_toml(cfg)
 
 
+def log_epoch(sc, time_of_day_s: float) -> float:
+    """Unix time [s] (whole seconds) of sim time 0 of a patrol of scenario ``sc`` that starts at
+    ``time_of_day_s`` [s after midnight of the scenario's day]. The scenario's clock is local mean solar
+    time at its origin, the clock the sun follows (:func:`sim.world.timeline.sun_position`): UTC is that
+    minus the origin's longitude at 4 min per degree."""
+    t = sc.timeline
+    day = datetime.datetime(t.year, 1, 1, tzinfo=datetime.UTC) + datetime.timedelta(days=t.day_of_year - 1)
+    return float(round(day.timestamp() + time_of_day_s - 240.0 * sc.origin.lon))
+
+
+def first_patrol_time(sc) -> float:
+    """[s after midnight] the scenario's first patrol starts (``timeline.times[0]`` or ``start_time``)."""
+    from sim.world.timeline import parse_clock
+
+    t = sc.timeline
+    return parse_clock(t.times[0], "timeline.times[0]") if t.times else parse_clock(t.start_time)
+
+
 class _FrameLog:
     """A frame hook that writes every frame to a :class:`robot.logwriter.LogWriter`."""
 
-    def __init__(self, log: Path, fmt: str) -> None:
+    def __init__(self, log: Path, fmt: str, **writer) -> None:
         from robot.logwriter import LogWriter
 
-        self.writer = LogWriter(log, fmt)
+        self.writer = LogWriter(log, fmt, **writer)
         self.frames = 0
 
     def __call__(self, frame) -> None:
         self.writer.write_frame(frame)
         self.frames += 1
 
-    def discard(self) -> None:
-        """No half-written log: drop the temporary file."""
-        import shutil
-
-        self.writer._writer.close()
-        if self.writer._tmp.is_dir():
-            shutil.rmtree(self.writer._tmp, ignore_errors=True)
-        else:
-            self.writer._tmp.unlink(missing_ok=True)
-
 
 @contextlib.contextmanager
-def recording(log: Path, fmt: str = "mcap") -> Iterator[_FrameLog]:
-    """Yield a frame hook writing to ``log``; the log is in place when the block ends, and nothing is
-    left of it when the block fails."""
-    log = Path(log)
-    log.parent.mkdir(parents=True, exist_ok=True)
-    hook = _FrameLog(log, fmt)
+def recording(
+    sc, log: Path, fmt: str = "mcap", time_of_day_s: float | None = None, compress: str = "none"
+) -> Iterator[_FrameLog]:
+    """Yield a frame hook writing a run of scenario ``sc`` to ``log`` (its sensor frames on /tf_static,
+    stamped from ``time_of_day_s``, default the first patrol's: :func:`log_epoch`); the log is in place
+    when the block ends, and nothing is left of it when the block fails."""
+    from robot.logwriter import sensor_frames
+
+    tod = first_patrol_time(sc) if time_of_day_s is None else time_of_day_s
+    hook = _FrameLog(
+        Path(log), fmt, mounts=sensor_frames(sc.robot), clock_offset=log_epoch(sc, tod), compress=compress
+    )
     try:
         yield hook
     except BaseException:
-        hook.discard()
+        hook.writer.discard()
         raise
     hook.writer.close()
 
@@ -103,12 +122,12 @@ def write_sidecars(sc, result, log: Path, note: str = "") -> None:
     atomic_write_text(sidecar(log, "map.geojson"), geojson.dumps(map_collection(result.snapshot, proj)))
 
 
-def record(sc, log: Path, fmt: str = "mcap", progress=None) -> dict:
+def record(sc, log: Path, fmt: str = "mcap", progress=None, compress: str = "none") -> dict:
     """Simulate ``sc``, write the log and its two sidecars; returns a small summary."""
     from sim.runs.patrol import simulate
 
     log = Path(log)
-    with recording(log, fmt) as hook:
+    with recording(sc, log, fmt, compress=compress) as hook:
         result = simulate(sc, progress=progress, frame_hook=hook)
     write_sidecars(sc, result, log)
     return {

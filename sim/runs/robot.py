@@ -87,8 +87,11 @@ def run_robot(
     duration: float | None,
     realtime: bool = False,
     progress=None,
+    compress: str = "none",
 ) -> dict:
-    """Build the backend and the stack from ``config``, run, write ``out``/map.geojson and run.json."""
+    """Build the backend and the stack from ``config``, run, write ``out``/map.geojson and run.json.
+    ``progress(t, length)``: ``t`` [s] run so far of ``length`` [s] (the log's or ``duration``; None
+    when unknown); ``compress``: the ``record`` log's (:mod:`robot.logwriter`)."""
     from mapping import geojson
     from mapping.geo import LocalProjection
     from robot.runner import load_run_config, run_stack
@@ -103,19 +106,24 @@ def run_robot(
         from robot.real import RealRobot
 
         robot = RealRobot(cfg.real, cfg.robot)
+    limit = cfg.duration_s if duration is None else duration
+    length = limit or None
+    if backend == "replay":
+        in_log = robot.inner.end_time - robot.clock()
+        length = min(length or in_log, in_log)
     writer = None
     if record is not None:
-        from robot.logwriter import LogWriter
+        from robot.logwriter import LogWriter, sensor_frames
 
-        writer = LogWriter(record, record_format)
+        writer = LogWriter(record, record_format, mounts=sensor_frames(cfg.robot), compress=compress)
     try:
         res = run_stack(
             robot,
             stack,
             cfg.robot.control.dt,
-            cfg.duration_s if duration is None else duration,
+            limit,
             frame_hook=None if writer is None else writer.write_frame,
-            progress=progress,
+            progress=None if progress is None else (lambda t: progress(t, length)),
         )
     finally:
         robot.close()

@@ -73,6 +73,9 @@ class TimelineConfig(Strict):
         None, description="explicit HH:MM of every patrol (else start + k·interval)"
     )
     day_of_year: int = Field(172, ge=1, le=366)
+    year: int = Field(
+        2026, ge=1970, le=2200, description="the year of day_of_year: the date recorded logs are stamped with"
+    )
     min_sun_elevation_deg: float = Field(
         8.0, ge=1.0, le=60.0, description="[deg] lower sun is rendered at this elevation"
     )
