@@ -14,20 +14,29 @@ would see it):
 * ``gnss_xy`` (2,) last GNSS fix in local ENU metres around ``origin``; ``gnss_age`` (1,) [s] since that fix
   (large before the first fix)
 * ``setpoint`` (2,) the action in force
-* with ``observe_cameras=True`` (off by default): ``camera_<name>`` (H, W, 3) uint8 for each enabled camera,
-  from plug-in sensors built by ``sensors_factory(model, cfg, rng)``
-  (e.g. ``sim.sensors.factory.make_sensors``)
+* with ``observe_cameras=True`` (off by default): ``camera_<name>`` (H, W, 3) uint8 for each enabled camera
+  of ``cfg``, rendered as :mod:`sim.sensors.camera` renders them (the LiDAR and LRF are not simulated, so
+  any ``physics_dt`` that divides the camera periods works); ``sensors_factory(model, cfg, rng)`` replaces
+  the cameras with other plug-in sensors (:class:`sim.sensors.base.SimSensor`)
 
 Reward: distance [m] the robot travelled forward (along its heading) during the step, from ground truth.
-Terminated when the chassis tilts beyond 45° (it rolled over); truncated after ``episode_seconds``.
-``info`` carries the ground truth (``truth``: :class:`sim.backend.TruthState`) for scoring only.
+Terminated when the chassis tilts beyond 45° (it rolled over); truncated after ``episode_seconds`` of the
+episode. ``info`` carries the ground truth (``truth``: :class:`sim.backend.TruthState`) for scoring only.
 ``reset(seed=)`` seeds everything: the backend's sensor-noise Generator derives from the env's ``np_random``;
-``options={"pose": Pose2}`` sets the start pose.
+``options={"pose": Pose2}`` sets the start pose. The robot is placed a hair above the ground, so ``reset``
+lets it settle on its wheels for ``SETTLE_S`` (set-points zero) before the first observation: the IMU then
+reads gravity, as a robot standing still does; the episode's clock starts there.
+
+Rendering (``render_mode``): ``"rgb_array"`` returns a (``render_height``, ``render_width``, 3) uint8 view
+from a camera that follows the robot from behind and above (headless, as everything here);
+``"human"`` shows the same scene in MuJoCo's viewer window, where a display exists (``DISPLAY`` or
+``WAYLAND_DISPLAY``), updated every step.
 """
 
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable
 from typing import Any, ClassVar
 
@@ -44,16 +53,42 @@ from sim.world.robot_model import SCENE_XML_PATH
 
 _BIG = 1.0e7
 _NO_FIX_AGE = 1.0e6
+SETTLE_S = 0.1  # [s] the robot comes to rest on its wheels (IMU within 0.01 m/s² of g) before an episode
+RENDER_MODES = ("rgb_array", "human")
 
 
 def _box(n: int) -> spaces.Box:
     return spaces.Box(-_BIG, _BIG, shape=(n,), dtype=np.float32)
 
 
+def camera_sensors(model: mujoco.MjModel, cfg: RobotConfig, rng: np.random.Generator) -> list:
+    """The enabled cameras of ``cfg`` alone (:func:`sim.sensors.factory.make_sensors` without the LiDAR
+    and the LRF, with the same noise streams for the cameras)."""
+    from sim.sensors.factory import make_sensors
+
+    s = cfg.sensors
+    cams_only = s.model_copy(
+        update={
+            "lidar": s.lidar.model_copy(update={"enabled": False}),
+            "lrf": s.lrf.model_copy(update={"enabled": False}),
+        }
+    )
+    return make_sensors(model, cfg.model_copy(update={"sensors": cams_only}), rng)
+
+
+def has_display() -> bool:
+    """Whether a window can be opened (an X11 or Wayland display)."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
 class PatrolEnv(gym.Env):
     """The SPR driven by (speed, steering) set-points; see the module docstring for the spaces."""
 
-    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
+    # "human" only where a window can open (Gymnasium's checker tries every mode listed)
+    metadata: ClassVar[dict[str, Any]] = {
+        "render_modes": ["rgb_array", "human"] if has_display() else ["rgb_array"],
+        "render_fps": 10,
+    }
 
     def __init__(
         self,
@@ -65,7 +100,19 @@ class PatrolEnv(gym.Env):
         physics_dt: float = 0.002,
         observe_cameras: bool = False,
         sensors_factory: Callable[[mujoco.MjModel, RobotConfig, np.random.Generator], list] | None = None,
+        render_mode: str | None = None,
+        render_width: int = 640,
+        render_height: int = 480,
     ) -> None:
+        if render_mode is not None and render_mode not in RENDER_MODES:
+            raise ConfigError(
+                f"PatrolEnv: render_mode {render_mode!r} is not one of {', '.join(RENDER_MODES)}"
+            )
+        if render_mode == "human" and not has_display():
+            raise ConfigError(
+                "PatrolEnv: render_mode 'human' needs a display (DISPLAY or WAYLAND_DISPLAY); "
+                "use 'rgb_array' headless"
+            )
         self.cfg = cfg or RobotConfig()
         self.model = load_model(SCENE_XML_PATH if scene is None else scene)
         self.action_period = float(action_period)
@@ -73,11 +120,12 @@ class PatrolEnv(gym.Env):
         self.origin = origin
         self.physics_dt = physics_dt
         self.observe_cameras = observe_cameras
+        if sensors_factory is None and observe_cameras:
+            sensors_factory = camera_sensors
         self.sensors_factory = sensors_factory
-        if observe_cameras and sensors_factory is None:
-            raise ConfigError(
-                "PatrolEnv: observe_cameras=True needs a sensors_factory that builds the cameras"
-            )
+        self.render_mode = render_mode
+        self.render_size = (int(render_height), int(render_width))
+        self.metadata = {**self.metadata, "render_fps": max(1, round(1.0 / self.action_period))}
         c = self.cfg
         hi = np.array([c.control.max_speed, c.geometry.max_steer], dtype=np.float32)
         self.action_space = spaces.Box(-hi, hi, dtype=np.float32)
@@ -102,7 +150,10 @@ class PatrolEnv(gym.Env):
         self.controller = LowLevelController(c)
         self._obs: dict[str, np.ndarray] = {}
         self._gnss_stamp: float | None = None
+        self._t0 = 0.0
         self._projection = LocalProjection(float(origin[0]), float(origin[1]))
+        self._renderer: mujoco.Renderer | None = None
+        self._viewer = None
 
     # ------------------------------------------------------------------------------------------ gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -119,10 +170,18 @@ class PatrolEnv(gym.Env):
         self._gnss_stamp = None
         self._obs = {k: np.zeros(s.shape, dtype=s.dtype) for k, s in self.observation_space.spaces.items()}
         self._obs["gnss_age"][0] = _NO_FIX_AGE
-        frame = self.robot.read()
-        self._absorb(frame, np.zeros(2, dtype=np.float32))
-        self.robot.send(self.controller.update(frame, 0.0, 0.0, self.robot.clock()))
-        return self._observation(), {"truth": self.robot.ground_truth()}
+        zero = np.zeros(2, dtype=np.float32)
+        r = self.robot
+        run_loops_until(r, self.controller, SETTLE_S, 0.0, 0.0, on_frame=lambda f: self._absorb(f, zero))
+        r.sleep_until(SETTLE_S)
+        self._absorb(r.read(), zero)
+        self._t0 = r.clock()
+        if self._viewer is not None:  # the viewer shows one MjData: the new episode's
+            self._viewer.close()
+            self._viewer = None
+        if self.render_mode == "human":
+            self.render()
+        return self._observation(), {"truth": r.ground_truth()}
 
     def step(self, action):
         if self.robot is None:
@@ -141,15 +200,61 @@ class PatrolEnv(gym.Env):
             after.pose.y - before.pose.y
         ) * math.sin(before.pose.yaw)
         terminated = bool(self._tilt() > math.radians(45.0))
-        truncated = bool(r.clock() >= self.episode_seconds - 1e-9)
+        truncated = bool(r.clock() - self._t0 >= self.episode_seconds - 1e-9)
+        if self.render_mode == "human":
+            self.render()
         return self._observation(), float(reward), terminated, truncated, {"truth": after}
 
+    def render(self):
+        """``rgb_array``: the chase view as an (H, W, 3) uint8 array; ``human``: the viewer window is
+        brought up to date (returns None); no render mode: None."""
+        if self.render_mode is None or self.robot is None:
+            return None
+        if self.render_mode == "human":
+            return self._render_human()
+        if self._renderer is None:
+            h, w = self.render_size
+            vis = self.model.vis.global_
+            vis.offheight, vis.offwidth = max(vis.offheight, h), max(vis.offwidth, w)
+            self._renderer = mujoco.Renderer(self.model, height=h, width=w)
+        self._renderer.update_scene(self.robot.data, camera=self._chase_camera())
+        return self._renderer.render().copy()
+
     def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        if self._viewer is not None:
+            self._viewer.close()
+            self._viewer = None
         if self.robot is not None:
             self.robot.close()
             self.robot = None
 
     # ------------------------------------------------------------------------------------------ internals
+    def _chase_camera(self) -> mujoco.MjvCamera:
+        """Behind and above the chassis, looking along its heading."""
+        cam = mujoco.MjvCamera()
+        cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+        cam.trackbodyid = self.model.body("spr/chassis").id
+        cam.distance = 6.0
+        cam.elevation = -25.0
+        cam.azimuth = math.degrees(self.robot.ground_truth().pose.yaw) + 180.0
+        return cam
+
+    def _render_human(self) -> None:
+        if self._viewer is None:
+            import mujoco.viewer
+
+            self._viewer = mujoco.viewer.launch_passive(self.model, self.robot.data)
+            chase = self._chase_camera()
+            with self._viewer.lock():
+                v = self._viewer.cam
+                v.type, v.trackbodyid = chase.type, chase.trackbodyid
+                v.distance, v.elevation, v.azimuth = chase.distance, chase.elevation, chase.azimuth
+        self._viewer.sync()
+        return None
+
     def _tilt(self) -> float:
         return self.robot.tilt()
 
