@@ -42,6 +42,7 @@ def register(cli) -> None:
             help="front (robot config camera) | patrol (scenario left/right pair, poses along the route) "
             "| all",
         ),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
     ) -> None:
         """Render segmentation training pairs (plates blurred before writing)."""
         from sim.cli import fail
@@ -61,24 +62,10 @@ def register(cli) -> None:
             frames_per_lot=frames_per_lot,
             cameras=cameras,
         )
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
+        from sim.progress import Progress
 
-        with Progress(
-            TextColumn("rendering"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-        ) as bar:
-            task = bar.add_task("frames", total=frames)
-            meta = generate(spec, out, progress=lambda k, n: bar.update(task, completed=k))
+        with Progress("spr dataset: rendering", frames, unit="frames", quiet=quiet) as bar:
+            meta = generate(spec, out, progress=lambda k, n: bar.update(k, total=n))
         share = ", ".join(f"{k.lower()} {v:.3f}" for k, v in meta["class_share"].items())
         pd = meta["plate_detector"]
         typer.echo(

@@ -19,12 +19,12 @@ def register(cli) -> None:
         config: Path = typer.Option(None, "--config", help="robot config TOML (robot.config.RobotConfig)"),
         seed: int = typer.Option(0, "--seed", help="sensor-noise seed"),
         physics_dt: float = typer.Option(0.002, "--physics-dt", help="physics step [s]"),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
     ) -> None:
         """Drive open loop (constant set-points, closed low-level loops) on flat ground; write the
         trajectory."""
-        from rich.progress import Progress
-
         from robot.config import ConfigError, RobotConfig, dump_toml, load_toml
+        from sim.progress import Progress
         from sim.runs.drive import run_drive, write_csv, write_png
         from sim.runs.outputs import atomic_write_text, check_output_dir, output_dir
 
@@ -38,8 +38,7 @@ def register(cli) -> None:
                 f"--steer-deg {steer_deg}: beyond geometry.max_steer_deg {cfg.geometry.max_steer_deg}"
             )
         check_output_dir(out)
-        with Progress(transient=True) as prog:
-            task = prog.add_task("driving", total=seconds)
+        with Progress("spr drive:", quiet=quiet) as prog:
             rows = run_drive(
                 cfg,
                 speed,
@@ -47,7 +46,7 @@ def register(cli) -> None:
                 seconds,
                 seed,
                 physics_dt,
-                progress=lambda t: prog.update(task, completed=t),
+                progress=lambda t: prog.update(t / seconds, sim_time=t),
             )
         with output_dir(out) as tmp:
             write_csv(tmp / "trajectory.csv", rows)

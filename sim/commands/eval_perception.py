@@ -11,26 +11,11 @@ import typer
 from sim.streams import emit_json, machine_readable
 
 
-def _progress(label: str):
-    """A rich progress bar on stderr (so ``--json`` stdout stays one object)."""
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+def _progress(label: str, frames: int, quiet: bool):
+    """Progress on stderr (so ``--json`` stdout stays one object)."""
+    from sim.progress import Progress
 
-    return Progress(
-        TextColumn(label),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        console=Console(stderr=True),
-    )
+    return Progress(label, frames, unit="frames", quiet=quiet)
 
 
 def print_perception(r: dict) -> None:
@@ -178,6 +163,7 @@ def register(cli) -> None:
         model: str = typer.Option("", "--model", help="ONNX segmenter; empty = assets/models/seg.onnx"),
         threads: int = typer.Option(1, "--threads", min=1, help="onnxruntime threads"),
         as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
     ) -> None:
         """Score segmentation, line detection and vehicle footprints against ground truth."""
         from sim.cli import fail
@@ -196,10 +182,9 @@ def register(cli) -> None:
             model=model,
             threads=threads,
         )
-        with _progress("evaluating") as bar:
-            task = bar.add_task("frames", total=frames)
+        with _progress("spr eval perception:", frames, quiet) as bar:
             try:
-                r = evaluate(spec, progress=lambda k, n: bar.update(task, completed=k))
+                r = evaluate(spec, progress=lambda k, n: bar.update(k, total=n))
             except ValueError as err:  # e.g. an unreadable ONNX model
                 fail(str(err))
         if as_json:
@@ -216,6 +201,7 @@ def register(cli) -> None:
         segmenter: str = typer.Option("classical", "--segmenter", help="classical | cnn | gt (label mask)"),
         out: Path = typer.Option(Path("ipm_pitch.png"), "--out", help="plot PNG"),
         as_json: bool = typer.Option(False, "--json", help="print one JSON object"),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
     ) -> None:
         """Marking position error vs camera pitch offset and distance (analytic and rendered), with a plot."""
         from sim.cli import fail
@@ -228,10 +214,9 @@ def register(cli) -> None:
         spec = PitchSpec(
             offsets_deg=tuple(round(o, 3) for o in offsets), frames=frames, seed=seed, segmenter=segmenter
         )
-        with _progress("rendering") as bar:
-            task = bar.add_task("frames", total=frames)
+        with _progress("spr eval ipm-pitch:", frames, quiet) as bar:
             try:
-                r = ipm_pitch(spec, progress=lambda k, n: bar.update(task, completed=k))
+                r = ipm_pitch(spec, progress=lambda k, n: bar.update(k, total=n))
             except ValueError as err:
                 fail(str(err))
         out.parent.mkdir(parents=True, exist_ok=True)

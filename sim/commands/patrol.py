@@ -22,7 +22,7 @@ def register(cli) -> None:
         patrols: int | None = typer.Option(None, "--patrols", help="override patrol.patrols"),
         seed: int | None = typer.Option(None, "--seed", help="override the scenario seed"),
         segmenter: str | None = typer.Option(None, "--segmenter", help="cnn|classical"),
-        quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
         reinspect: Path | None = typer.Option(
             None,
             "--reinspect",
@@ -38,9 +38,9 @@ def register(cli) -> None:
         compare vehicles; write occupancy.csv, map.geojson (spot history), violations.csv, metrics.json,
         occupancy.png, report.md and patrol_<k>/ maps."""
         from rich.console import Console
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
         from robot.config import ConfigError
+        from sim.progress import Progress
         from sim.runs.outputs import check_output_dir
         from sim.runs.patrols import SOURCES, plan, run_patrols
         from sim.runs.patrols import reinspect as redo
@@ -63,26 +63,18 @@ def register(cli) -> None:
         if patrols is not None:
             overrides["patrol.patrols"] = patrols
         sc = load_scenario(path, overrides)
-        plan(sc)  # validate the timeline before the progress bar appears
-        with Progress(
-            TextColumn("[bold]patrol {task.fields[k]}"),
-            BarColumn(),
-            TextColumn("{task.percentage:>3.0f}%"),
-            TextColumn("sim {task.fields[t]:.0f} s"),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-            console=console,
-            disable=quiet,
-            transient=True,
-        ) as bar:
-            task = bar.add_task("patrols", total=1.0, t=0.0, k=0)
-            res = run_patrols(
-                sc,
-                out,
-                occupancy_source,
-                progress=lambda f, k, t: bar.update(task, completed=f, k=k, t=t),
-                record=record,
-            )
+        n = len(plan(sc).patrols)  # validate the timeline before the progress appears
+        with Progress("spr patrol:", quiet=quiet) as bar:
+            sim_before = {0: 0.0}  # sim time of the patrols before patrol k [s]
+            last = [0, 0.0]
+
+            def tick(f: float, k: int, t: float) -> None:
+                if k != last[0]:
+                    sim_before[k] = sim_before[last[0]] + last[1]
+                last[:] = [k, t]
+                bar.update(f, sim_time=sim_before[k] + t, note=f"patrol {k + 1}/{n}")
+
+            res = run_patrols(sc, out, occupancy_source, progress=tick, record=record)
         _summary(console, out, occupancy_source, res.inspection, res.metrics, res.files)
         if record is not None:
             console.print(f"logs of the patrols in {record}/ (replay: see patrol_0.robot.toml)")

@@ -24,17 +24,26 @@ def register(cli) -> None:
         duration: float | None = typer.Option(
             None, "--duration", help="[s] override the scenario's sim time limit"
         ),
+        compress: str = typer.Option(
+            "none", "--compress", help="zstd (mcap, sqlite3), lz4 or bz2 (rosbag1), or none"
+        ),
         quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
     ) -> None:
         """Run a sim patrol and write every sensor frame the stack got to a ROS log (+ robot.toml, map)."""
         from robot.config import ConfigError
+        from robot.logwriter import FORMATS, check_options
         from sim.cli import fail
+        from sim.progress import Progress
         from sim.runs.record import record, sidecar
         from sim.scenario import load_scenario, resolve_path
 
         fmt = fmt or ("rosbag1" if out.suffix == ".bag" else "mcap")
-        if fmt not in ("mcap", "sqlite3", "rosbag1"):
-            fail(f"--format: {fmt!r} is not one of mcap, sqlite3, rosbag1")
+        if fmt not in FORMATS:
+            fail(f"--format: {fmt!r} is not one of {', '.join(FORMATS)}")
+        try:
+            check_options(fmt, compress)
+        except ConfigError as err:
+            fail(f"--compress: {err}")
         if out.exists() and not out.is_dir() and fmt != "rosbag1":
             fail(f"--out {out}: exists and is not a folder (a rosbag2 log is a folder)")
         path = resolve_path(scenario) if scenario else None
@@ -47,12 +56,8 @@ def register(cli) -> None:
             overrides["duration_s"] = duration
         sc = load_scenario(path, overrides)
 
-        def prog(f, t):
-            typer.echo(f"\r patrol {100 * f:5.1f} %  sim {t:6.1f} s", nl=False, err=True)
-
-        s = record(sc, out, fmt, progress=None if quiet else prog)
-        if not quiet:
-            typer.echo("", err=True)
+        with Progress("spr record: patrol", quiet=quiet) as bar:
+            s = record(sc, out, fmt, progress=lambda f, t: bar.update(f, sim_time=t), compress=compress)
         typer.echo(
             f"spr record: {s['frames']} frames, {s['sim_time']:.1f} s sim in {s['wall_time']:.1f} s "
             f"-> {out} "

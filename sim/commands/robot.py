@@ -34,6 +34,9 @@ def register(cli) -> None:
             None, "--record", help="write the frames the stack got to this log"
         ),
         record_format: str = typer.Option("mcap", "--record-format", help="mcap|sqlite3|rosbag1"),
+        compress: str = typer.Option(
+            "none", "--compress", help="--record's compression: zstd (mcap, sqlite3), lz4 or bz2 (rosbag1)"
+        ),
         out: Path = typer.Option(Path("out/robot"), "--out", help="output folder: map.geojson, run.json"),
         duration: float | None = typer.Option(
             None, "--duration", help="[s] stop after this long (0: no limit)"
@@ -59,19 +62,36 @@ def register(cli) -> None:
             fail(f"--backend: {backend!r} is not one of real, replay")
         if backend == "replay" and log is None:
             fail("--backend replay needs --log FILE")
-        if record_format not in ("mcap", "sqlite3", "rosbag1"):
-            fail(f"--record-format: {record_format!r} is not one of mcap, sqlite3, rosbag1")
+        from robot.config import ConfigError
+        from robot.logwriter import FORMATS, check_options
+
+        if record_format not in FORMATS:
+            fail(f"--record-format: {record_format!r} is not one of {', '.join(FORMATS)}")
+        try:
+            check_options(record_format, compress)
+        except ConfigError as err:
+            fail(f"--compress: {err}")
         from robot.hal import HardwareFault
+        from sim.progress import Progress
         from sim.runs.outputs import check_output_dir
 
         check_output_dir(out)
         try:
-            progress = None if quiet else (lambda t: typer.echo(f"\r t = {t:7.1f} s", nl=False, err=True))
-            result = run_robot(config, backend, log, record, record_format, out, duration, realtime, progress)
+            with Progress(f"spr robot run ({backend}):", None, time_label="t", quiet=quiet) as bar:
+                result = run_robot(
+                    config,
+                    backend,
+                    log,
+                    record,
+                    record_format,
+                    out,
+                    duration,
+                    realtime,
+                    lambda t, length: bar.update(t, sim_time=t, total=length),
+                    compress=compress,
+                )
         except HardwareFault as err:
             fail(str(err))
-        if not quiet:
-            typer.echo("", err=True)
         r = result
         typer.echo(
             f"spr robot run: {r['ticks']} ticks, {r['time_s']:.1f} s, stopped: {r['stopped_by']}; "
@@ -103,23 +123,20 @@ def register(cli) -> None:
     ) -> None:
         """Replay the logs of repeated patrols of one lot and write the per-spot history (empty / occupied /
         continuing), long-term parking and a report, as spr patrol does in the twin."""
+        from sim.progress import Progress
         from sim.runs.robot import run_patrol_logs
 
-        def progress(k, t):
-            typer.echo(f"\r patrol {k + 1}/{len(logs)}  t = {t:7.1f} s", nl=False, err=True)
-
-        res = run_patrol_logs(
-            config,
-            logs,
-            out,
-            times or None,
-            long_term_patrols,
-            long_term_h,
-            same_vehicle_m,
-            progress=None if quiet else progress,
-        )
-        if not quiet:
-            typer.echo("", err=True)
+        with Progress("spr robot patrol:", len(logs), unit="logs", quiet=quiet) as bar:
+            res = run_patrol_logs(
+                config,
+                logs,
+                out,
+                times or None,
+                long_term_patrols,
+                long_term_h,
+                same_vehicle_m,
+                progress=lambda k, t: bar.update(k, note=f"log {k + 1}: t {t:.1f} s"),
+            )
         per = res.summary["inspection"]["per_patrol"]
         occupied = "/".join(str(p["occupied"] + p["continuing"]) for p in per)
         typer.echo(

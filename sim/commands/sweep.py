@@ -11,19 +11,16 @@ from sim.streams import emit_json, machine_readable
 
 
 def _run(
-    file: Path, out: Path, workers: int | None, backend: str, address: str | None, retry_failed: bool
+    file: Path,
+    out: Path,
+    workers: int | None,
+    backend: str,
+    address: str | None,
+    retry_failed: bool,
+    quiet: bool = False,
 ) -> None:
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
     from sim.cli import fail
+    from sim.progress import Progress
     from sim.sweep.runner import run_sweep
     from sim.sweep.spec import load_sweep
 
@@ -37,29 +34,17 @@ def _run(
     ):  # jobs given as package.module:function import from here, as with python -m
         sys.path.insert(0, os.getcwd())
     sweep = load_sweep(file)
-    console = Console(stderr=True)
     failed = [0]
-    with Progress(
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[note]}"),
-        TimeElapsedColumn(),
-        TextColumn("ETA"),
-        TimeRemainingColumn(),
-        console=console,
-        transient=False,
-    ) as bar:
-        task = bar.add_task(f"sweep {sweep.file.name}", total=len(sweep.runs), note="")
+    with Progress(f"spr sweep {sweep.file.name}:", len(sweep.runs), unit="runs", quiet=quiet) as bar:
 
         def tick(done: int, total: int, row: dict | None) -> None:
             if row is None:
-                bar.reset(task, total=total, completed=done)  # ETA from this call's runs only
+                bar.restart(done, total)  # ETA from this call's runs only
                 return
             if row["status"] != "ok":
                 failed[0] += 1
-                console.print(f"run {row['index']} ({row['key']}) failed: {row['error']}")
-            bar.update(task, completed=done, note=f"{failed[0]} failed" if failed[0] else "")
+                bar.print(f"run {row['index']} ({row['key']}) failed: {row['error']}")
+            bar.update(done, note=f"{failed[0]} failed" if failed[0] else "")
 
         outcome = run_sweep(
             sweep,
@@ -104,6 +89,7 @@ def register(cli) -> None:
             None, "--address", help="Ray cluster address (default: start a local Ray)"
         ),
         retry_failed: bool = typer.Option(False, "--retry-failed", help="re-run runs recorded as failed"),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress output (failed runs are still named)"),
     ) -> None:
         """Run every run of a sweep FILE not yet in DIR/results.csv (one row per run; Ctrl-C keeps them).
         `spr sweep report DIR` writes grouped tables and metric-vs-parameter plots into DIR/report.md."""
@@ -120,7 +106,7 @@ def register(cli) -> None:
             fail(f"spr sweep: unexpected argument {str(report_dir)!r}")
         if out is None:
             fail("spr sweep: --out DIR is required")
-        _run(Path(file), out, workers, backend, address, retry_failed)
+        _run(Path(file), out, workers, backend, address, retry_failed, quiet)
 
     @cli.bench.command("sweep")
     @machine_readable("json_out")

@@ -58,6 +58,7 @@ def register(cli) -> None:
             min=0,
             help="v2 sub-pixel branch channels (0: the v1 net)",
         ),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
     ) -> None:
         """Train the small U-Net segmenter, export it to ONNX, optionally score it and write a model card."""
         from sim.cli import fail
@@ -74,7 +75,7 @@ def register(cli) -> None:
                 fail(f"{d}: not an `spr dataset` folder (no meta.json)")
         if out.suffix != ".onnx":
             fail(f"--out {out}: expected a .onnx file name")
-        from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+        from sim.progress import Progress
 
         given: dict = {
             "max_steps": steps,
@@ -97,20 +98,12 @@ def register(cli) -> None:
         if arch is not None and arch not in ARCHS:
             fail(f"--arch {arch!r}: expected one of {', '.join(ARCHS)}")
         cfg = train.TrainConfig(**{k: v for k, v in given.items() if v is not None})
-        with Progress(
-            TextColumn("training"),
-            BarColumn(),
-            TextColumn("{task.completed}/{task.total} steps"),
-            TextColumn("loss {task.fields[loss]:.3f}"),
-            TimeElapsedColumn(),
-            transient=False,
-        ) as bar:
-            task = bar.add_task("train", total=cfg.max_steps, loss=float("nan"))
+        with Progress("spr train seg:", cfg.max_steps, unit="steps", quiet=quiet) as bar:
 
             def progress(step, total, loss):
-                bar.update(task, completed=step, loss=loss)
+                bar.update(step, total=total, note=f"loss {loss:.3f}")
 
-            summary = train.train(data, out, cfg, progress=progress, log=bar.console.print)
+            summary = train.train(data, out, cfg, progress=progress, log=bar.print)
         summary["onnx"] = str(out)
         typer.echo(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB, {summary['params']:,} parameters)")
         evals = {}

@@ -22,6 +22,7 @@ def register(cli) -> None:
         steps: str = typer.Option(
             "ramped", help="speed profile: ramped (2 m/s² set-point ramps) or raw steps"
         ),
+        quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
     ) -> None:
         """Closed-loop step and profile tests in the full MuJoCo model; best gains as a TOML snippet."""
         from robot.config import ConfigError
@@ -38,10 +39,10 @@ def register(cli) -> None:
             )
         raw = steps == "raw"
         from rich.console import Console
-        from rich.progress import Progress
         from rich.table import Table
 
         from robot.config import RobotConfig, load_toml
+        from sim.progress import Progress
         from sim.runs.outputs import check_output_dir, output_dir
         from sim.tune.outputs import write_outputs
         from sim.tune.search import tune
@@ -49,13 +50,12 @@ def register(cli) -> None:
         check_output_dir(out)
         cfg = load_toml(RobotConfig, from_) if from_ is not None else RobotConfig()
         total = trials + 1
-        with Progress(transient=True) as bar:
-            task = bar.add_task(f"tuning {loop}", total=total)
+        with Progress(f"spr tune {loop}:", total, unit="trials", quiet=quiet) as bar:
             best = [float("inf")]
 
             def tick(trial) -> None:
                 best[0] = min(best[0], trial.score.cost)
-                bar.update(task, advance=1, description=f"tuning {loop} (best cost {best[0]:.3g})")
+                bar.update(bar.done + 1, note=f"best cost {best[0]:.3g}")
 
             result = tune(cfg, loop, method, trials, seed=seed, short=short, progress=tick, raw_steps=raw)
         with output_dir(out) as tmp:
