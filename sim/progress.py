@@ -2,7 +2,7 @@
 
 * On a terminal: a bar redrawn in place (rich), with the status line below beside it.
 * Anywhere else (a pipe, a log file, a CI job): the status as one line every ``period`` seconds of wall
-  time, and a last one when the job ends, e.g.
+  time, and a last one when a job that reported progress ends, e.g.
   ``spr run: patrol 42 %, sim 183.2 s, RTF 1.52, elapsed 2:01, ETA 2:47``.
 * ``quiet``: nothing at all.
 
@@ -68,6 +68,7 @@ class Progress:
         self._bar = None
         self._task = None
         self._closed = False
+        self._updated = False  # a job that never reported (e.g. refused its input) gets no last line
 
     # ------------------------------------------------------------------------------------------ life
     def __enter__(self) -> Progress:
@@ -99,7 +100,7 @@ class Progress:
         if self._bar is not None:
             self._bar.stop()
             self._bar = None
-        elif not self.quiet and not self.terminal:
+        elif not self.quiet and not self.terminal and self._updated:
             self._line(end="done" if ok else "stopped")
 
     # ------------------------------------------------------------------------------------------ updates
@@ -120,6 +121,7 @@ class Progress:
             self.sim_time = float(sim_time)
         if note is not None:
             self.note = note
+        self._updated = True
         if self.quiet:
             return
         if self._bar is not None:

@@ -71,6 +71,13 @@ def test_quiet_writes_nothing_and_a_terminal_gets_a_bar_not_lines():
     assert "\n".join(line for line in text.splitlines() if line.startswith("spr run: patrol 50 %")) == ""
 
 
+def test_a_job_that_never_reported_leaves_no_line():
+    out = io.StringIO()
+    with pytest.raises(ValueError), Progress("spr robot patrol:", 2, unit="logs", stream=out, terminal=False):
+        raise ValueError("refused before it started")
+    assert out.getvalue() == ""
+
+
 @pytest.mark.parametrize("s, text", [(0, "0:00"), (59.6, "1:00"), (61, "1:01"), (3725, "1:02:05")])
 def test_clock_text(s, text):
     assert clock_text(s) == text

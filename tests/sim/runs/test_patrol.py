@@ -35,6 +35,9 @@ def test_short_run_writes_every_output(short_run):
         "map.png",
         "metrics.json",
         "report.md",
+        "trajectory_ekf.tum",
+        "trajectory_est.tum",
+        "trajectory_true.tum",
     ]
     assert (out.parent / "run.rrd").read_bytes()[:4] == b"RRF2"
     for name in ("map.geojson", "groundtruth.geojson"):
@@ -69,6 +72,43 @@ def test_short_run_metrics_are_plausible_and_independently_reproduced(short_run)
     assert theirs["markings"]["precision"] == pytest.approx(m["markings"]["precision"], abs=1e-6)
     for k in ("tp", "fp", "fn"):
         assert theirs["spots"]["overall"][k] == m["spots"]["overall"][k]
+
+
+@pytest.mark.slow
+def test_the_trajectory_files_give_the_ate_of_metrics_json(short_run):
+    """Associated by time stamp as evo associates them (nearest within 10 ms, no alignment), the shipped
+    TUM files give metrics.json's ATE; the map's path carries its times."""
+    from sim.eval.trajectory import read_tum
+
+    out, res = short_run
+    m = json.loads((out / "metrics.json").read_text())["localisation"]
+    t_true, true = read_tum(out / "trajectory_true.tum")
+    np.testing.assert_allclose(t_true, res.truth[:, 0], atol=1e-6)
+    for name, key in (("est", "stack"), ("ekf", "dead_reckoning")):
+        t_est, est = read_tum(out / f"trajectory_{name}.tum")
+        j = np.abs(t_est[None, :] - t_true[:, None]).argmin(axis=1)
+        near = np.abs(t_est[j] - t_true) <= 0.01
+        e = np.linalg.norm(est[j[near], :2] - true[near, :2], axis=1)
+        assert near.sum() == m[key]["n"]
+        assert float(np.sqrt(np.mean(e**2))) == pytest.approx(m[key]["ate_rmse_m"], abs=1e-6)
+    (path,) = [f for f in json.loads((out / "map.geojson").read_text())["features"] if f["id"] == "path"]
+    times = path["properties"]["times_s"]
+    assert len(times) == len(path["geometry"]["coordinates"]) and np.all(np.diff(times) > 0)
+    assert times[0] == pytest.approx(res.snapshot.path[0, 0]) and times[-1] <= res.sim_time
+
+
+@pytest.mark.slow
+def test_the_recording_stamps_the_true_pose_at_the_truths_time(short_run):
+    from tests.robot.test_recorder import _rows
+
+    out, res = short_run
+    rows = _rows(out.parent / "run.rrd")
+    t_rec = np.array([t for t, r in rows["/map/true/pose"] if t is not None])
+    xy = np.array([r["Arrows2D:origins"][0] for t, r in rows["/map/true/pose"] if t is not None])
+    assert len(t_rec) >= 0.09 * res.sim_time * 10  # about every 0.1 s
+    k = np.abs(res.truth[None, :, 0] - t_rec[:, None]).argmin(axis=1)
+    assert np.abs(res.truth[k, 0] - t_rec).max() < 1e-6  # logged at the instant it is the truth of
+    np.testing.assert_allclose(xy, res.truth[k, 1:3], atol=1e-4)
 
 
 def test_interrupted_run_leaves_no_outputs(tmp_path):

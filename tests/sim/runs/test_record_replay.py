@@ -112,6 +112,7 @@ def test_recorded_sim_run_replays_to_the_same_map(recorded):
     assert res.exit_code == 0, res.output
     run = json.loads((d / "replay" / "run.json").read_text())
     assert run["stopped_by"] == "log end" and run["perception_frames"] > 0
+    assert run["faults"] == []  # every topic the recorded config maps is in the log
     from robot.runner import load_run_config
 
     cfg = load_run_config(d / "log.robot.toml")
@@ -411,6 +412,15 @@ def patrols(tmp_path_factory):
     return d, twin, logs
 
 
+def _approx(x):
+    """``x`` with every float compared to 1e-6 relative (nested dicts and lists)."""
+    if isinstance(x, dict):
+        return {k: _approx(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_approx(v) for v in x]
+    return pytest.approx(x, rel=1e-6, abs=1e-9) if isinstance(x, float) else x
+
+
 def _csv(path: Path) -> list[list[str]]:
     import csv
 
@@ -447,7 +457,8 @@ def test_four_replayed_patrols_give_the_twins_history(patrols):
     )
     summary = json.loads((d / "robot" / "summary.json").read_text())
     twin_metrics = json.loads((d / "twin" / "metrics.json").read_text())
-    assert summary["inspection"] == twin_metrics["inspection"]
+    # the same numbers, to the float precision of the logs' wall-clock stamps (1.8e9 s: 0.24 µs)
+    assert summary["inspection"] == _approx(twin_metrics["inspection"])
     assert (
         summary["occupancy_source"] == "lrf"
         and [p["stopped_by"] for p in summary["patrols"]] == ["log end"] * 4
@@ -475,8 +486,7 @@ def test_robot_patrol_refuses_bad_input_before_replaying(patrols, tmp_path):
 
     refused(logs=logs[:1], match="at least 2 logs")
     refused(logs=[logs[0], tmp_path / "nolog"], match="nolog: no such file")
-    # the twin's logs all start at t = 0: without --time they are not in patrol order
-    refused(match="is not after patrol 0")
+    refused(logs=[logs[1], logs[0]], match="is not after patrol 0")  # the logs' own times tell the order
     refused("--time", "08:00", "--time", "09:00", match="2 times for 4 logs")
     refused(*[a for t in ("08:00", "10:00", "09:00", "11:00") for a in ("--time", t)], match="patrol 2")
     refused("--time", "8h", *[a for t in TIMES[1:] for a in ("--time", t)], match="--time: '8h'")
@@ -522,6 +532,28 @@ def test_robot_patrol_errors_are_one_line_with_exit_status_2(patrols, tmp_path):
     assert res.returncode == 2
     assert res.stderr.strip() == "spr: error: --log: repeated patrols need at least 2 logs, got 1"
     assert not (tmp_path / "out").exists()
+
+
+def test_recorded_logs_are_stamped_at_the_patrols_wall_clock_time(patrols):
+    """Each patrol's log starts at its time of day of the scenario's date (2026, day 172: 21 June), in UTC
+    from the local solar time at the origin (lon −80.5449°: 5 h 22 min 11 s behind)."""
+    import datetime
+
+    from rosbags.highlevel import AnyReader
+
+    _, _, logs = patrols
+    starts = []
+    for log in logs:
+        with AnyReader([log]) as r:
+            starts.append(r.start_time * 1e-9)
+            (tf,) = [c for c in r.connections if c.topic == "/tf_static"]
+            (_, _, raw), *_ = list(r.messages(connections=[tf]))
+            frames = {t.child_frame_id for t in r.deserialize(raw, tf.msgtype).transforms}
+        assert frames == {"lidar", "lrf", "imu", "gnss"}  # laser mode: the cameras are off
+    utc = [datetime.datetime.fromtimestamp(t, datetime.UTC) for t in starts]
+    assert [u.strftime("%Y-%m-%d %H:%M:%S") for u in utc] == [
+        f"2026-06-21 {h}:22:11" for h in (13, 14, 15, 16)
+    ]
 
 
 def test_patrol_times_from_the_logs_or_given():
