@@ -28,7 +28,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
@@ -444,9 +444,13 @@ class Stack:
                 self.line_map.update(res.lines, pose)
                 self.tracks.add(res.footprints, pose)
             self.perception_frames += 1
-            with self.timing.stage("recording"):
+            with self.recording():
                 self.rec.log_camera(name, cam.image, res.mask)
                 self.rec.log_bev(name, res.bev, _segments_px(res.lines, pipeline.config.bev))
+
+    def recording(self):
+        """Times the recorder's calls under ``recording`` (a null recorder's add no row)."""
+        return self.timing.stage("recording") if self.rec.active else nullcontext()
 
     def _spots_due(self, now: float) -> bool:
         """Spots are re-detected during the patrol when the recorder wants the map layers (at its own
@@ -458,7 +462,7 @@ class Stack:
         self._path.append((now, pose.x, pose.y, pose.yaw))
         odom = self.ekf.pose()
         self._ekf_path.append((now, odom.x, odom.y, odom.yaw))
-        with self.timing.stage("recording"):
+        with self.recording():
             self.rec.log_pose("estimated", pose)
 
     @property
@@ -490,7 +494,7 @@ class Stack:
         """The map layers to an active recorder (their occupancy is computed for it)."""
         if not self.rec.active:
             return
-        with self.timing.stage("recording"):
+        with self.recording():
             self.rec.log_map(
                 [np.array([s.p0, s.p1]) for s in segs],
                 [(s.polygon, o) for s, o in zip(self.spots, self.occupancy()[0])],

@@ -113,7 +113,7 @@ def simulate(
             if t >= next_truth - 1e-9:
                 gt = robot.ground_truth()
                 truth.append((gt.stamp, gt.pose.x, gt.pose.y, gt.pose.yaw, gt.speed))
-                with stack.timing.stage("recording"):
+                with stack.recording():
                     rec.set_time(gt.stamp)  # the true pose of now, one tick after the stack's last
                     rec.log_pose("true", gt.pose)
                 next_truth += TRUTH_DT
@@ -125,8 +125,6 @@ def simulate(
     wall = time.perf_counter() - wall0
     snap = stack.snapshot()
     timing = {"physics+sensors": physics, **stack.timing.seconds}
-    if not rec.active:
-        timing.pop("recording", None)  # the null recorder's calls: nothing was recorded
     truth_arr = np.asarray(truth, float).reshape(-1, 5)
     return RunResult(lot, stack, snap, truth_arr, t, wall, timing)
 
