@@ -1,4 +1,5 @@
-"""Parking-spot detection from the mapped line geometry only (DESIGN.md §10, Remote Sens. 2021 types).
+"""Parking-spot detection from the mapped line geometry only (the parking types of
+Nebiker et al., Remote Sens. 2021).
 
 The detector is re-run from scratch on the whole line map each call, so it follows the map as it
 grows. The method, one step per function:
@@ -55,6 +56,8 @@ import numpy as np
 from shapely import STRtree
 from shapely.geometry import Point, Polygon
 
+from mapping.graph import components
+from perception.geometry import ccw
 from perception.types import LineSegment
 
 SPOT_TYPES = ("perpendicular", "angled", "parallel", "cluster2x2")
@@ -145,8 +148,8 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _interval(l: _Lines, i: int, o: np.ndarray, d: np.ndarray) -> tuple[float, float]:
-    t = np.array([(l.p0[i] - o) @ d, (l.p1[i] - o) @ d])
+def _interval(lines: _Lines, i: int, o: np.ndarray, d: np.ndarray) -> tuple[float, float]:
+    t = np.array([(lines.p0[i] - o) @ d, (lines.p1[i] - o) @ d])
     return float(t.min()), float(t.max())
 
 
@@ -163,14 +166,7 @@ def _join_collinear(p0: np.ndarray, p1: np.ndarray, cfg: SpotConfig) -> tuple[np
     d = v / ln[:, None]
     mid = 0.5 * (p0 + p1)
     cos_tol = np.cos(np.radians(cfg.join_angle_deg))
-    parent = np.arange(n)
-
-    def root(x: int) -> int:
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
+    edges: list[tuple[int, int]] = []
     for i in range(n):  # i is the reference line for every piece not longer than it
         nrm = np.array([-d[i, 1], d[i, 0]])
         ta, tb = (p0 - mid[i]) @ d[i], (p1 - mid[i]) @ d[i]
@@ -183,11 +179,10 @@ def _join_collinear(p0: np.ndarray, p1: np.ndarray, cfg: SpotConfig) -> tuple[np
             & (np.abs((p1 - mid[i]) @ nrm) <= cfg.join_offset)
             & (gap <= cfg.join_gap)
         )
-        for j in np.nonzero(ok)[0]:
-            parent[root(int(j))] = root(i)
+        edges += [(i, int(j)) for j in np.nonzero(ok)[0]]
     groups: dict[int, list[int]] = {}
-    for i in range(n):
-        groups.setdefault(root(i), []).append(i)
+    for i, label in enumerate(components(n, edges)):
+        groups.setdefault(int(label), []).append(i)
     q0, q1 = [], []
     for idx in groups.values():
         if len(idx) == 1:
@@ -500,12 +495,6 @@ def _quad(c0: dict, c1: dict) -> np.ndarray:
     return np.array([c0["pa"], c1["pa"], c1["pb"], c0["pb"]])
 
 
-def _ccw(poly: np.ndarray) -> np.ndarray:
-    x, y = poly[:, 0], poly[:, 1]
-    area2 = float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-    return poly if area2 > 0 else poly[::-1].copy()
-
-
 def _outside_markings(lines: _Lines, edge: np.ndarray, inward: np.ndarray) -> int:
     """Line endpoints within 1.5 m of a point 1 m beyond ``edge`` (away from ``inward``)."""
     c = edge.mean(axis=0) - 1.0 * inward / max(np.linalg.norm(inward), 1e-9)
@@ -592,7 +581,7 @@ def _spots_from_pair(
             conf *= float(np.exp(-(((phi - 90.0) / 20.0) ** 2)))
         bounding = tuple(k for k in (i, j, c0.get("line", -1), c1.get("line", -1)) if k >= 0)
         if not double:
-            out.append(Spot(_ccw(poly), kind, ent, round(conf, 4), bounding))
+            out.append(Spot(ccw(poly), kind, ent, round(conf, 4), bounding))
         elif c0["closed"] or c1["closed"]:  # split across, halfway between the two lines
             m0, m1 = 0.5 * (c0["pa"] + c0["pb"]), 0.5 * (c1["pa"] + c1["pb"])
             em = 0.5 * (ent[0] + ent[1])
@@ -600,7 +589,7 @@ def _spots_from_pair(
                 (np.array([c0["pa"], c1["pa"], m1, m0]), np.array([ent[0], em])),
                 (np.array([m0, m1, c1["pb"], c0["pb"]]), np.array([em, ent[1]])),
             ):
-                out.append(Spot(_ccw(half), kind, e, round(0.7 * conf, 4), bounding))
+                out.append(Spot(ccw(half), kind, e, round(0.7 * conf, 4), bounding))
     return out
 
 
@@ -633,7 +622,7 @@ def _clusters(lines: _Lines, separators: set[int], cfg: SpotConfig) -> list[Spot
                     ent = np.array([x + vp, x + vp + vq])
                     sym = abs(arms_p[0] - arms_p[1]) + abs(arms_q[0] - arms_q[1])
                     conf = 0.9 * float(np.exp(-((sym / 1.5) ** 2)))
-                    out.append(Spot(_ccw(poly), "cluster2x2", ent, round(conf, 4), (p, q)))
+                    out.append(Spot(ccw(poly), "cluster2x2", ent, round(conf, 4), (p, q)))
     return out
 
 
@@ -759,24 +748,16 @@ def _retype_clusters(lines: _Lines, found, pairs: list[tuple[int, int, float]], 
         for k in (i, j)
     }
     edges = [(i, j) for i, j, _, spots in found if all(s.type == "perpendicular" for s in spots)]
-    parent: dict[int, int] = {}
-
-    def root(x: int) -> int:
-        while parent.setdefault(x, x) != x:
-            x = parent[x]
-        return x
-
-    for i, j in edges:
-        parent[root(i)] = root(j)
+    label = components(len(ln), edges)
     comp_edges: dict[int, int] = {}
     comp_gap: dict[int, bool] = {}
     for i, j in edges:
-        r = root(i)
+        r = int(label[i])
         comp_edges[r] = comp_edges.get(r, 0) + 1
         comp_gap[r] = comp_gap.get(r, False) or i in gap_adjacent or j in gap_adjacent
     out = []
     for i, j, sp, spots in found:
-        r = root(i) if (i, j) in set(edges) else None
+        r = int(label[i]) if (i, j) in set(edges) else None
         if r is not None and comp_edges[r] <= 2 and comp_gap[r]:
             spots = [replace(s, type="cluster2x2") for s in spots]
         out.append((i, j, sp, spots))

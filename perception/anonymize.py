@@ -1,4 +1,4 @@
-"""Anonymisation of images before anything is written to disk (DESIGN.md §9.8): licence plates and faces.
+"""Anonymisation of images before anything is written to disk: licence plates and faces.
 
 * :class:`PlateDetector` — a classical detector for plates: bright, low-saturation, filled rectangles
   of a plate's aspect ratio with dark characters inside (white top-hat contrast, contour, rectangle
@@ -47,7 +47,7 @@ def available_cascades() -> dict[str, Path]:
 
 
 @dataclass(frozen=True)
-class PlateParams:
+class PlateConfig:
     """Bright-rectangle plate detector.
 
     min_contrast / min_ratio: plate brightness above the local background (grey opening of V):
@@ -82,9 +82,9 @@ class PlateParams:
 
 
 class PlateDetector:
-    """Licence-plate boxes in an RGB image (see :class:`PlateParams`)."""
+    """Licence-plate boxes in an RGB image (see :class:`PlateConfig`)."""
 
-    def __init__(self, params: PlateParams = PlateParams()):
+    def __init__(self, params: PlateConfig = PlateConfig()):
         self.params = params
 
     def detect(self, rgb: np.ndarray, seg: np.ndarray | None = None) -> list[Box]:
@@ -188,8 +188,8 @@ class Anonymizer:
         self._cascades = []
         if paths and not hasattr(cv2, "CascadeClassifier"):
             raise ValueError(
-                f"{paths[0]}: this OpenCV build ({cv2.__version__}) has no CascadeClassifier (OpenCV 5 moved it "
-                "out of the main modules); run without cascades"
+                f"{paths[0]}: this OpenCV build ({cv2.__version__}) has no CascadeClassifier "
+                "(OpenCV 5 moved it out of the main modules); run without cascades"
             )
         for p in paths:
             c = cv2.CascadeClassifier(str(p))

@@ -1,4 +1,4 @@
-"""CNN segmenter run by onnxruntime on the CPU (DESIGN.md §9.1, §15).
+"""CNN segmenter run by onnxruntime on the CPU (docs/perception.md).
 
 The model I/O is fixed so that a model trained elsewhere (e.g. on real images) can be dropped in:
 

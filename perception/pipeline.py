@@ -1,4 +1,4 @@
-"""The perception orchestrator (DESIGN.md §9): one camera frame in, metric line markings (and, when the
+"""The perception orchestrator: one camera frame in, metric line markings (and, when the
 optional detectors are plugged in, vehicle footprints and laser guidelines) out, with per-stage timing.
 
 ``Pipeline.step`` reads like the method section: segment -> (vehicles) -> (depth check: with a depth image,
@@ -99,7 +99,7 @@ class TopDownView:
 
 
 @dataclass(frozen=True)
-class PerceptionConfig:
+class PipelineConfig:
     """All parameters of the camera line pipeline. ``warp_method``: auto | remap | perspective (BevWarper).
     ``refine``: re-fit the clustered lines on the full-resolution BEV (``lines.refine_lines``).
     The mask filter's range crop is measured from the camera's ground point (the mount's x, y)."""
@@ -113,7 +113,7 @@ class PerceptionConfig:
     # With a depth image, marking pixels whose depth is shorter than the ground's along the same ray by
     # more than ground_rel × ground depth + ground_abs [m] lie on something above the ground (a vehicle's
     # bodywork, the top of a 0.15 m kerb: 14 % short seen from 1.1 m): IPM would move them metres away,
-    # so they are dropped. 0.08 is 2.4 σ of the D455's depth noise at 8 m (§6). None: off.
+    # so they are dropped. 0.08 is 2.4 σ of the D455's depth noise at 8 m. None: off.
     ground_rel: float | None = 0.08
     ground_abs: float = 0.05
 
@@ -155,7 +155,7 @@ class Pipeline:
 
     def __init__(
         self,
-        config: PerceptionConfig,
+        config: PipelineConfig,
         segmenter: Segmenter,
         vehicle_detector: VehicleDetector | None = None,
         guideline_extractor: GuidelineExtractor | None = None,

@@ -1,5 +1,5 @@
 """Path following: a :class:`Path` with arc length and projection, a curvature-limited speed profile,
-pure pursuit and Stanley steering (DESIGN.md §8).
+pure pursuit and Stanley steering.
 
 All poses are of ``base_link`` (rear-axle centre) in ``map``; steering angles are bicycle angles [rad],
 left positive; cross-track error is signed, positive when the robot is LEFT of the path.
@@ -14,7 +14,7 @@ from typing import Literal, Protocol
 import numpy as np
 from pydantic import Field
 
-from perception.geometry import Pose2, wrap_angle
+from perception.geometry import Pose2, drop_repeated_points, wrap_angle
 from robot.config import Strict
 
 __all__ = [
@@ -53,10 +53,7 @@ class Path:
     """
 
     def __init__(self, points: np.ndarray):
-        pts = np.asarray(points, dtype=float).reshape(-1, 2)
-        keep = np.ones(len(pts), dtype=bool)
-        keep[1:] = np.linalg.norm(np.diff(pts, axis=0), axis=1) > 1e-9
-        pts = pts[keep]
+        pts = drop_repeated_points(points)
         if len(pts) < 2:
             raise ValueError("a path needs at least two distinct points")
         self.points = pts
@@ -139,10 +136,7 @@ def cross_track_error(path: Path, points: np.ndarray) -> np.ndarray:
 def fillet_corners(waypoints: np.ndarray, radius: float, ds: float = 0.1) -> Path:
     """A drivable path through waypoints (N,2) [m]: each interior corner is replaced by a circular arc of
     ``radius`` [m] tangent to both legs (shrunk where the legs are too short), sampled every ds [m]."""
-    w = np.asarray(waypoints, dtype=float).reshape(-1, 2)
-    keep = np.ones(len(w), dtype=bool)
-    keep[1:] = np.linalg.norm(np.diff(w, axis=0), axis=1) > 1e-9
-    w = w[keep]
+    w = drop_repeated_points(waypoints)
     if len(w) < 2:
         raise ValueError("need at least two distinct waypoints")
     out = [w[0]]
@@ -225,7 +219,7 @@ class FollowerConfig(Strict):
     curvature_feedforward: bool = Field(
         False, description="Stanley: add atan(L κ) of the path (kinematic steady state needs none)"
     )
-    v_max: float = Field(1.5, gt=0.0, le=10.0, description="[m/s] cruise speed")
+    v_max: float = Field(1.0, gt=0.0, le=10.0, description="[m/s] cruise speed on the route")
     a_lat_max: float = Field(0.8, gt=0.0, description="[m/s²] lateral acceleration limit in turns")
     accel: float = Field(0.6, gt=0.0, description="[m/s²] acceleration limit of the profile")
     decel: float = Field(0.8, gt=0.0, description="[m/s²] deceleration limit of the profile")

@@ -1,6 +1,7 @@
-"""Sensor timing (DESIGN.md §15 targets) and a stand-in scene to time them on.
+"""Sensor timing and a stand-in scene to time them on.
 
-:func:`bench_sensors` times every sensor path on a given model; the lead wires it into ``spr bench sim``.
+:func:`bench_sensors` times every sensor path on a given model (``spr bench sim --sensors``
+runs it on the default scenario's world).
 :func:`sensor_rig_xml` writes a minimal robot stand-in (body ``spr/chassis``, cameras ``spr/camera_<name>``,
 sites ``spr/lidar`` / ``spr/lrf``) that follows the robot-model naming and camera conventions, and
 :func:`bench_scene_xml` a parking lot of a few hundred geoms around it, for when no generated world is at hand.
@@ -9,6 +10,7 @@ sites ``spr/lidar`` / ``spr/lrf``) that follows the robot-model naming and camer
 from __future__ import annotations
 
 import time
+from functools import partial
 
 import mujoco
 import numpy as np
@@ -16,16 +18,11 @@ import numpy as np
 from perception.geometry import rot_rpy
 from robot.config import RobotConfig
 from sim.sensors.camera import mount_to_mujoco_camera, mujoco_fovy_deg
+from sim.world.robot_model import mujoco_quat
 
 
 def _f(v) -> str:
     return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
-
-
-def _quat(rot: np.ndarray) -> np.ndarray:
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(rot).reshape(-1))
-    return q
 
 
 def sensor_rig_xml(
@@ -42,7 +39,9 @@ def sensor_rig_xml(
     ``extra_xml`` is inserted inside the chassis body.
     """
     g = cfg.geometry
-    parts = [f'<body name="spr/chassis" pos="{_f([x, y, 0.0])}" quat="{_f(_quat(rot_rpy(0, 0, yaw)))}">']
+    parts = [
+        f'<body name="spr/chassis" pos="{_f([x, y, 0.0])}" quat="{_f(mujoco_quat(rot_rpy(0, 0, yaw)))}">'
+    ]
     hx = 0.5 * g.body_length
     parts.append(
         f'<geom name="spr/body" type="box" pos="{_f([hx - g.rear_overhang, 0, 0.5])}" size="{_f([hx, 0.5 * g.body_width, 0.25])}" '
@@ -61,7 +60,7 @@ def sensor_rig_xml(
     for name, mc in (("lidar", cfg.sensors.lidar.mount), ("lrf", cfg.sensors.lrf.mount)):
         m = mc.to_mount()
         parts.append(
-            f'<site name="spr/{name}" pos="{_f(m.translation)}" quat="{_f(_quat(m.rotation))}" size="0.03"/>'
+            f'<site name="spr/{name}" pos="{_f(m.translation)}" quat="{_f(mujoco_quat(m.rotation))}" size="0.03"/>'
         )
     parts.append(extra_xml)
     parts.append("</body>")
@@ -186,7 +185,7 @@ def bench_sensors(model: mujoco.MjModel, data: mujoco.MjData, cfg: RobotConfig, 
                 orig = flags[shadow]
                 for on in (True, False):
                     flags[shadow] = on
-                    put(f"{key}/rgb_{'shadows' if on else 'noshadows'}", lambda: s.render_rgb(data))
+                    put(f"{key}/rgb_{'shadows' if on else 'noshadows'}", partial(s.render_rgb, data))
                 flags[shadow] = orig
                 fast = CameraSensor(model, s.cfg, np.random.default_rng(0), msaa_samples=0)
                 try:
@@ -194,20 +193,20 @@ def bench_sensors(model: mujoco.MjModel, data: mujoco.MjData, cfg: RobotConfig, 
                         fast.renderer.scene.flags[shadow] = on
                         put(
                             f"{key}/rgb_{'shadows' if on else 'noshadows'}_msaa0",
-                            lambda: fast.render_rgb(data),
+                            partial(fast.render_rgb, data),
                         )
                 finally:
                     fast.close()
                 rgb = s.render_rgb(data)
-                put(f"{key}/photometric_noise", lambda: s._apply_photometric(rgb))
-                put(f"{key}/label", lambda: s.label_image(model, data))
-                put(f"{key}/depth_render", lambda: s.render_depth(data))
+                put(f"{key}/photometric_noise", partial(s._apply_photometric, rgb))
+                put(f"{key}/label", partial(s.label_image, model, data))
+                put(f"{key}/depth_render", partial(s.render_depth, data))
                 depth = s.render_depth(data)
-                put(f"{key}/depth_noise", lambda: s.depth_noise(depth))
-                put(f"{key}/sample", lambda: s.sample(model, data, 0.0))
+                put(f"{key}/depth_noise", partial(s.depth_noise, depth))
+                put(f"{key}/sample", partial(s.sample, model, data, 0.0))
             else:
                 out[f"{s.name}/beams"] = int(s.caster.n)
-                put(f"{s.name}/scan", lambda: s.sample(model, data, 0.0), max(repeats, 50))
+                put(f"{s.name}/scan", partial(s.sample, model, data, 0.0), max(repeats, 50))
     finally:
         for s in sensors:
             s.close()

@@ -86,10 +86,10 @@ class DatasetSpec:
 
 
 def random_lot_params(rng: np.random.Generator, wide: bool = False):
-    """A varied, feasible ``sim.world.lot.LotParams``: layout, rows, stall size, line width/colour, double
+    """A varied, feasible ``sim.world.lot.LotConfig``: layout, rows, stall size, line width/colour, double
     lines, occupancy, structure. ``wide``: paint 0.08–0.22 m wide, yellow a third of the time, more
     double lines (the ranges of ``random`` datasets; False gives what the held-out sets were drawn from)."""
-    from sim.world.lot import LotParams
+    from sim.world.lot import LotConfig
 
     for _ in range(50):
         layout = str(rng.choice(LAYOUTS))
@@ -111,10 +111,10 @@ def random_lot_params(rng: np.random.Generator, wide: bool = False):
             trees=bool(rng.random() < 0.4),
         )
         try:
-            return LotParams(**kw)
+            return LotConfig(**kw)
         except ValueError:
             continue
-    return LotParams()
+    return LotConfig()
 
 
 def clearance_check(lot, margin: float = 0.8):
@@ -437,13 +437,13 @@ def generate(
     the meta dict also written as ``meta.json``."""
     import os
 
-    os.environ.setdefault("MUJOCO_GL", "egl")  # headless CPU rendering (DESIGN.md §15)
+    os.environ.setdefault("MUJOCO_GL", "egl")  # headless CPU rendering
     import mujoco
 
     from perception.anonymize import Anonymizer
     from robot.config import RobotConfig
     from sim.sensors.labels import LabelMapper
-    from sim.world.appearance import AppearanceParams, apply_imaging, draw_imaging, resolve_appearance
+    from sim.world.appearance import AppearanceConfig, apply_imaging, draw_imaging, resolve_appearance
     from sim.world.lot import generate_lot
     from sim.world.mjcf import world_spec
 
@@ -452,9 +452,9 @@ def generate(
         raise FileExistsError(f"{out}: already holds a dataset (meta.json); choose another --out")
     (out / "images").mkdir(parents=True, exist_ok=True)
     (out / "labels").mkdir(parents=True, exist_ok=True)
-    from robot.config import PATROL_CAMERAS
+    from robot.config import PATROL_CAMERAS, CameraConfig, SensorsConfig
 
-    cfg = robot_cfg or RobotConfig()
+    cfg = robot_cfg or RobotConfig(sensors=SensorsConfig(cameras=(CameraConfig(),)))  # the forward camera
     if spec.cameras != "front":
         extra = tuple(c for c in PATROL_CAMERAS if c.name not in {k.name for k in cfg.sensors.cameras})
         cams = (*cfg.sensors.cameras, *extra) if spec.cameras == "all" else PATROL_CAMERAS
@@ -476,7 +476,7 @@ def generate(
         app_name = spec.appearance if spec.appearance != "mixed" else ("default", "hard")[lot_k % 2]
         lot_k += 1
         lot = generate_lot(random_lot_params(rng, wide=spec.appearance == "random"), rng)
-        appearance = resolve_appearance(AppearanceParams(preset=app_name), lot, rng)
+        appearance = resolve_appearance(AppearanceConfig(preset=app_name), lot, rng)
         world = world_spec(lot, appearance, cfg)
         if spec.cameras == "random":
             world.worldbody.add_camera(name=VIEW_CAMERA, pos=[0.0, 0.0, 10.0])

@@ -1,4 +1,4 @@
-"""Train the CNN segmenter on twin-rendered data and export it to ONNX (DESIGN.md §9.1, extra ``train``).
+"""Train the CNN segmenter on twin-rendered data and export it to ONNX (extra ``train``).
 
 Model: a small U-Net (:func:`build_model`, ~64 k parameters): four encoder stages of two 3×3
 conv + batch-norm + ReLU blocks at 1, 1/2, 1/4, 1/8 resolution (8, 16, 32, 48 channels; the 1/8 stage
@@ -27,7 +27,7 @@ around-view camera's frames labelled in the avm_dataset colours) can be mixed in
 batch is drawn from them (the rest from the twin's frames); every ``1/val_fraction``-th of them is held
 out for validation, as for dataset folders.
 
-Export: ``torch.onnx.export(..., dynamo=False)`` (the dynamo exporter needs onnxscript, DESIGN.md §15)
+Export: ``torch.onnx.export(..., dynamo=False)`` (the dynamo exporter needs onnxscript)
 with the I/O of :mod:`perception.cnn`: input ``image`` float32 [1,3,H,W] RGB in 0..1, output ``logits``
 float32 [1,4,H,W], H and W symbolic (multiples of the net's stride), the training frames' most common
 size as the nominal frame in the file's metadata. The exported file is checked by loading it with
@@ -76,7 +76,7 @@ class TrainConfig:
     ((1, 1): crops at the frames' own scale); ``real``: folders of labelled images (``images/`` and
     ``labels/`` inside each) mixed in, ``real_share`` of each batch."""
 
-    crop: tuple[int, int] = (128, 96)
+    crop: tuple[int, int] = (256, 192)
     batch: int = 8
     lr: float = 4e-3
     weight_decay: float = 1e-4
@@ -291,8 +291,8 @@ def train(
             pool.add_labelled(load_folder(Path(d) / "images", Path(d) / "labels", require_labels=True))
         log(f"mixing in {len(pool.real_idx)} labelled images ({cfg.real_share:.0%} of each batch)")
     log(
-        f"training on {len(pool.train_idx)} frames (mostly {pool.size[0]}x{pool.size[1]}), "
-        f"validating on {len(pool.val_idx)}"
+        f"training on {len(pool.train_idx)} frames (mostly {pool.size[0]}x{pool.size[1]}),"
+        f" validating on {len(pool.val_idx)}"
     )
 
     model = {"fast": build_fast_model, "quarter": build_quarter_model}.get(

@@ -1,4 +1,4 @@
-"""``spr run``: one closed-loop patrol of a generated lot, scored against ground truth (DESIGN.md §11, §12).
+"""``spr run``: one closed-loop patrol of a generated lot, scored against ground truth.
 
 The world and the robot run in MuJoCo behind the sim HAL backend; the :class:`robot.stack.Stack` sees
 only :class:`SensorFrame` s and drives on its *estimated* pose. Ground truth (the true trajectory, the
@@ -20,13 +20,12 @@ from mapping import geojson
 from mapping.geo import LocalProjection
 from robot.config import dump_toml
 from robot.recorder import NullRecorder
-from robot.stack import Stack, StackConfig, StackSnapshot, map_collection
+from robot.stack import Stack, StackSnapshot, map_collection
 from sim.runs.outputs import atomic_write_bytes, atomic_write_text, check_output_dir, output_dir
 from sim.scenario import Scenario
 from sim.timing import substeps
 
 PHYSICS_DT = 0.001  # [s] the LRF (40 Hz), steering loop (250 Hz) and VESC telemetry (100 Hz) share 1 ms
-CONTROL_DT = 0.004  # [s] host tick: the fastest loop (steering, 250 Hz) runs every tick
 TRUTH_DT = 0.05  # [s] ground-truth trajectory sampling for scoring
 
 
@@ -47,16 +46,6 @@ class RunResult:
         return self.sim_time / self.wall_time if self.wall_time > 0 else math.inf
 
 
-def stack_config_for(scenario: Scenario) -> StackConfig:
-    """The scenario's stack config with its patrol settings (speed, laps) applied."""
-    stack = scenario.stack
-    p = stack.patrol
-    follower = p.follower.model_copy(update={"v_max": scenario.patrol.speed})
-    return stack.model_copy(
-        update={"patrol": p.model_copy(update={"laps": scenario.patrol.laps, "follower": follower})}
-    )
-
-
 def simulate(
     scenario: Scenario,
     recorder=None,
@@ -74,6 +63,9 @@ def simulate(
     from sim.sensors.factory import make_sensors
     from sim.world.build import build_world
 
+    cfg = scenario.robot
+    dt = cfg.control.dt
+    substeps(dt, PHYSICS_DT, "robot.control.dt")
     rec = recorder or NullRecorder()
     if lot is None:
         lot, _appearance, spec = build_world(scenario)
@@ -84,7 +76,6 @@ def simulate(
         _, app_rng = scenario.rngs()  # the same ground texture and stains for every patrol of a lot
         spec = world_spec(lot, resolve_appearance(scenario.appearance, lot, app_rng), scenario.robot)
     model = spec.compile()
-    cfg = scenario.robot
     noise_seed = [scenario.seed, 7] + ([] if seed_offset is None else [seed_offset])
     backend_rng, sensor_rng = np.random.default_rng(noise_seed).spawn(2)
     sensors = make_sensors(model, cfg, sensor_rng)
@@ -96,15 +87,13 @@ def simulate(
         physics_dt=PHYSICS_DT,
         sensors=sensors,
     )
-    substeps(CONTROL_DT, robot.physics_dt, "control period")
     robot.set_pose(lot.start)
-    stack = Stack(
-        cfg, stack_config_for(scenario), lot.route, (scenario.origin.lat, scenario.origin.lon), lot.start, rec
-    )
+    stack = Stack(cfg, scenario.stack, lot.route, (scenario.origin.lat, scenario.origin.lon), lot.start, rec)
     truth: list[tuple[float, float, float, float, float]] = []
     wall0 = time.perf_counter()
     physics = 0.0
-    t = robot.clock()
+    t0 = t = robot.clock()
+    ticks = 0
     next_truth = t
     next_progress = t
     try:
@@ -116,14 +105,17 @@ def simulate(
             if after_step is not None:
                 after_step(frame, stack)
             robot.send(cmd)
-            t += CONTROL_DT
+            ticks += 1
+            t = t0 + ticks * dt  # not a running sum: that drifts off the physics-step grid
             p0 = time.perf_counter()
             robot.sleep_until(t)
             physics += time.perf_counter() - p0
             if t >= next_truth - 1e-9:
                 gt = robot.ground_truth()
                 truth.append((gt.stamp, gt.pose.x, gt.pose.y, gt.pose.yaw, gt.speed))
-                rec.log_pose("true", gt.pose)
+                with stack.recording():
+                    rec.set_time(gt.stamp)  # the true pose of now, one tick after the stack's last
+                    rec.log_pose("true", gt.pose)
                 next_truth += TRUTH_DT
             if progress is not None and t >= next_progress:
                 progress(stack.patrol.progress().fraction, t)
@@ -168,7 +160,7 @@ def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:
 
 
 def run(sc: Scenario, out: str | Path, rerun: str | Path | None = None, progress=None) -> RunResult:
-    """Run and write every output of DESIGN.md §11 into ``out`` (atomically)."""
+    """Run and write every output (docs/architecture.md, Outputs) into ``out`` (atomically)."""
     from sim.eval.report import map_png, report_markdown
     from sim.world.groundtruth import groundtruth_text
 
@@ -178,7 +170,7 @@ def run(sc: Scenario, out: str | Path, rerun: str | Path | None = None, progress
     if rerun is not None:
         from robot.recorder import RerunRecorder
 
-        recorder = RerunRecorder(rerun)
+        recorder = RerunRecorder(rerun, cameras=sc.stack.perception.cameras)
     try:
         result = simulate(sc, recorder, progress)
     finally:
@@ -191,11 +183,31 @@ def run(sc: Scenario, out: str | Path, rerun: str | Path | None = None, progress
         metrics = score(tmp / "map.geojson", tmp / "groundtruth.geojson", result)
         result.metrics = metrics
         atomic_write_text(tmp / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
+        for name, text in trajectory_files(result).items():
+            atomic_write_text(tmp / name, text)
         atomic_write_text(tmp / "config.resolved.toml", dump_toml(sc))
-        atomic_write_bytes(tmp / "map.png", map_png(lot, result.snapshot, result.truth))
+        title = f"spr run: {sc.name} (seed {sc.seed})"
+        atomic_write_bytes(tmp / "map.png", map_png(lot, result.snapshot, result.truth, title=title))
         atomic_write_text(tmp / "report.md", report_markdown(sc, metrics, result))
         result.files = sorted(p.name for p in tmp.iterdir())
     return result
+
+
+def trajectory_files(result: RunResult) -> dict[str, str]:
+    """TUM files of the run (:mod:`sim.eval.trajectory`): ``trajectory_true.tum`` (the ground truth, every
+    ``TRUTH_DT``), ``trajectory_est.tum`` (the stack's pose at those times, which the ATE compares) and,
+    with SLAM, ``trajectory_ekf.tum`` (the EKF's own dead reckoning, the ``dead_reckoning`` ATE's)."""
+    from sim.eval.trajectory import resample, tum_text
+
+    tr, snap = result.truth, result.snapshot
+    files = {"trajectory_true.tum": tum_text(tr[:, 0], tr[:, 1:4], "ground truth: base_link in map")}
+    ests = {"est": (snap.path, "the stack's estimate of base_link in map")}
+    if snap.slam:
+        ests["ekf"] = (snap.ekf_path, "the EKF alone (dead reckoning on odometry and IMU), base_link in map")
+    for key, (path, what) in ests.items():
+        t, xyyaw = resample(path[:, 0], path[:, 1:4], tr[:, 0])
+        files[f"trajectory_{key}.tum"] = tum_text(t, xyyaw, f"{what}, at the ground truth's times")
+    return files
 
 
 def _json_default(o):

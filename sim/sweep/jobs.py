@@ -2,11 +2,12 @@
 
 Built-in jobs (``job = ...`` in the sweep file):
 
-* ``run`` — the closed-loop patrol of ``spr run`` (:func:`sim.runs.patrol.run`), §12 metrics; its outputs go to
-  ``<out>/runs/<key>/`` (``job_options.keep_outputs = false``: a temporary folder, deleted).
+* ``run`` — the closed-loop patrol of ``spr run`` (:func:`sim.runs.patrol.run`), its metrics
+  (docs/architecture.md, Metrics); its outputs go to ``<out>/runs/<key>/``
+  (``job_options.keep_outputs = false``: a temporary folder, deleted).
 * ``drive`` — open-loop drive on flat ground through the low-level loops (``spr drive``) at the scenario's
-  ``patrol.speed``; options ``seconds`` (2.0), ``steer_deg`` (0.0), ``physics_dt`` (0.002). Cheap: for
-  checking a sweep set-up and for the backend tests and benchmark.
+  cruise speed ``stack.patrol.follower.v_max``; options ``seconds`` (2.0), ``steer_deg`` (0.0),
+  ``physics_dt`` (0.002). Cheap: for checking a sweep set-up and for the backend tests and benchmark.
 * ``tune`` — one closed-loop PID test (``spr tune``'s cost) of the scenario's robot gains; options ``loop``
   (``speed``/``steering``), ``short`` (false).
 
@@ -73,7 +74,7 @@ def job_drive(scenario, options: dict, run_dir: Path) -> dict:
     steer = math.radians(float(options.get("steer_deg", 0.0)))
     rows = run_drive(
         scenario.robot,
-        scenario.patrol.speed,
+        scenario.stack.patrol.follower.v_max,
         steer,
         seconds,
         seed=scenario.seed,
@@ -156,8 +157,8 @@ def pick(metrics: dict, dotted: str) -> Any:
 
 def execute(task: dict) -> dict:
     """Run one task in this process and return its record (never raises for a job error):
-    ``{"key", "status": "ok"|"error", "error", "metrics": {name: value}, "missing": [names], "run_s", "cpu_s"}``
-    (wall and CPU time of this process inside the run [s])."""
+    ``{"key", "status": "ok"|"error", "error", "metrics": {name: value}, "missing": [names], "run_s",
+    "cpu_s"}`` (wall and CPU time of this process inside the run [s])."""
     from robot.config import validate
     from sim.scenario import Scenario
 
@@ -189,3 +190,17 @@ def execute(task: dict) -> dict:
     rec["run_s"] = time.perf_counter() - t0
     rec["cpu_s"] = time.process_time() - c0
     return rec
+
+
+def lost_record(key: str, reason: str, wall_s: float) -> dict:
+    """The record of a run its pool lost (the worker died or ran out of time): ``status`` error with
+    ``reason``, no metrics, ``run_s`` NaN and ``wall_s`` [s] the slot spent on it."""
+    return {
+        "key": key,
+        "status": "error",
+        "error": reason,
+        "metrics": {},
+        "missing": [],
+        "run_s": math.nan,
+        "wall_s": wall_s,
+    }

@@ -282,7 +282,7 @@ def _needs_full(model: type[BaseModel] | None) -> bool:
 def set_path(raw: dict, full: dict, dotted: str, value: Any) -> dict:
     """Copy of the raw scenario data with ``dotted = value``. Tables missing from the raw data are created
     empty (so defaults and presets still apply, as with ``spr run --set``), except lists and tables whose
-    model has required fields (``PidGains``), which are filled from the full dump of the base first (so
+    model has required fields (``PidConfig``), which are filled from the full dump of the base first (so
     ``robot.sensors.cameras.0.mount.pitch_deg`` works on a file that never mentions cameras)."""
     out = copy.deepcopy(raw)
     node, fnode = out, full
@@ -327,7 +327,8 @@ def _base_raw(spec: BaseSpec, sweep_dir: Path, source: str) -> dict:
             p = resolve_path(spec.path)
         if not p.is_file():
             raise ConfigError(
-                f"{source}: base.path: no such scenario {spec.path!r} (looked in {sweep_dir} and {SCENARIOS_DIR})"
+                f"{source}: base.path: no such scenario {spec.path!r}"
+                f" (looked in {sweep_dir} and {SCENARIOS_DIR})"
             )
         data = read_toml(p)
     return _merge(data, spec.scenario)

@@ -1,6 +1,6 @@
 """Appearance randomisation: how the world looks, and how a camera images it.
 
-:class:`AppearanceParams` is the user-facing config; every randomisation has its own field, so a sweep can
+:class:`AppearanceConfig` is the user-facing config; every randomisation has its own field, so a sweep can
 vary any of them. The presets fill in any field the file does not set: ``"hard"`` (low sun, long
 shadows, worn paint, many stains), and ``"random"`` (domain randomisation for training data: every
 ground material, lighting, decoration and imaging effect below drawn per world or per frame);
@@ -23,9 +23,9 @@ What can be drawn, per world:
   ends (``stub_prob``), stall numbers (``stall_numbers``), aisle arrows (``arrows``), hatched stalls
   (``hatching``) and crosswalks (``crosswalks``); ``paint_jitter`` varies the paint's colour.
 
-Per frame (``imaging``, :class:`ImagingParams`, applied by :func:`apply_imaging` to a rendered image):
+Per frame (``imaging``, :class:`ImagingConfig`, applied by :func:`apply_imaging` to a rendered image):
 exposure, white balance, sensor noise, motion blur, vignetting, JPEG compression; lens distortion is
-drawn for the camera model (``ImagingParams.distortion_k1``) and rendered by the camera itself.
+drawn for the camera model (``ImagingConfig.distortion_k1``) and rendered by the camera itself.
 
 Line wear never changes the ground truth: a marking with gaps becomes several geoms
 ``marking/<id>/<k>`` (k = 0, 1, … from p0 to p1) lying exactly on the GT centre line, the first starting at
@@ -55,7 +55,7 @@ MAX_LAMPS = 6
 """lamps of a world besides the sun (the renderer lights at most 8 sources, its head light included)"""
 
 
-class ImagingParams(Strict):
+class ImagingConfig(Strict):
     """How a camera images the world, drawn per frame by :func:`draw_imaging` (ranges lo, hi; (0, 0) or
     (1, 1) = off). Applied to rendered images by :func:`apply_imaging`."""
 
@@ -74,7 +74,7 @@ class ImagingParams(Strict):
     )
 
     @model_validator(mode="after")
-    def _ranges(self) -> ImagingParams:
+    def _ranges(self) -> ImagingConfig:
         for name in (
             "auto_exposure",
             "exposure",
@@ -163,7 +163,7 @@ def _weights(name: str, options: tuple, weights: tuple | None) -> None:
         raise ValueError(f"{name}_weights: one weight >= 0 per {name} option ({len(options)}), got {weights}")
 
 
-class AppearanceParams(Strict):
+class AppearanceConfig(Strict):
     """How the world looks. Ranges (lo, hi) are sampled uniformly when their switch is on; a tuple of
     options (``ground``, ``lighting``) is drawn from once per world (with ``*_weights``, else uniformly)."""
 
@@ -228,7 +228,7 @@ class AppearanceParams(Strict):
     patch_density: float = Field(0.0, ge=0.0, le=10.0, description="[1/100 m²] repair patches")
     tyre_mark_density: float = Field(0.0, ge=0.0, le=10.0, description="[1/100 m²] tyre marks")
     leaf_density: float = Field(0.0, ge=0.0, le=20.0, description="[1/100 m²] clusters of leaves")
-    imaging: ImagingParams = ImagingParams()
+    imaging: ImagingConfig = ImagingConfig()
 
     @model_validator(mode="before")
     @classmethod
@@ -238,7 +238,7 @@ class AppearanceParams(Strict):
         return data
 
     @model_validator(mode="after")
-    def _check(self) -> AppearanceParams:
+    def _check(self) -> AppearanceConfig:
         _weights("ground", self.ground, self.ground_weights)
         _weights("lighting", self.lighting, self.lighting_weights)
         for name in (
@@ -259,9 +259,9 @@ class AppearanceParams(Strict):
         return self
 
 
-def preset(name: str) -> AppearanceParams:
+def preset(name: str) -> AppearanceConfig:
     """The named preset with no further changes."""
-    return AppearanceParams(preset=name)
+    return AppearanceConfig(preset=name)
 
 
 @dataclass(frozen=True)
@@ -321,7 +321,7 @@ class Appearance:
     paint_rgb: dict[str, tuple[float, float, float]] = field(default_factory=dict)
     """paint colour per colour name when the world varies it (else ``sim.world.mjcf.LINE_RGB``)"""
     decorations: tuple[Paint, ...] = ()
-    imaging: ImagingParams = field(default_factory=ImagingParams)
+    imaging: ImagingConfig = field(default_factory=ImagingConfig)
 
 
 def ground_bounds(lot: Lot, margin: float = 15.0) -> tuple[float, float, float, float]:
@@ -342,7 +342,7 @@ PAINT_RGB: dict[str, tuple[float, float, float]] = {"white": (0.93, 0.93, 0.90),
 """the lot's paint colours before fading"""
 
 
-def resolve_appearance(params: AppearanceParams, lot: Lot, rng: np.random.Generator) -> Appearance:
+def resolve_appearance(params: AppearanceConfig, lot: Lot, rng: np.random.Generator) -> Appearance:
     """Draw the appearance of ``lot`` from ``params`` with ``rng``."""
     ground = _pick(params.ground, params.ground_weights, rng)
     lighting = _pick(params.lighting, params.lighting_weights, rng)
@@ -429,7 +429,7 @@ def _range(lo_hi: tuple[float, float], rng: np.random.Generator) -> float:
 
 
 def _lighting(
-    p: AppearanceParams, lot: Lot, lighting: str, el: float, inten: float, rng: np.random.Generator
+    p: AppearanceConfig, lot: Lot, lighting: str, el: float, inten: float, rng: np.random.Generator
 ) -> dict[str, Any]:
     """The light of one world besides the sun's direction: Appearance fields (``shadows`` False where the
     light casts none). ``sun`` with no ambient jitter draws nothing."""
@@ -493,7 +493,7 @@ def _lamp_grid(
     rows: int,
     cols: int,
     rgb,
-    p: AppearanceParams,
+    p: AppearanceConfig,
     rng: np.random.Generator,
     scale: float,
 ) -> tuple[Lamp, ...]:
@@ -521,7 +521,7 @@ def lamp_positions(appearance: Appearance, centre: tuple[float, float]) -> np.nd
     return pos + shift
 
 
-def _gaps(length: float, p: AppearanceParams, rng: np.random.Generator) -> tuple[tuple[float, float], ...]:
+def _gaps(length: float, p: AppearanceConfig, rng: np.random.Generator) -> tuple[tuple[float, float], ...]:
     """Interior gaps of a line of ``length`` [m]: short cracks (2–6 cm) and worn gaps (10–40 cm)."""
     margin = 0.25
     if length < 2 * margin + 0.5:
@@ -556,7 +556,7 @@ _DIGITS = ("abcdef", "bc", "abged", "abgcd", "fgbc", "afgcd", "afgedc", "abc", "
 
 
 def _decorations(
-    p: AppearanceParams, lot: Lot, paint: dict[str, tuple[float, float, float]], rng: np.random.Generator
+    p: AppearanceConfig, lot: Lot, paint: dict[str, tuple[float, float, float]], rng: np.random.Generator
 ) -> tuple[Paint, ...]:
     """Paint that is not a lot marking: corner bars, stall numbers, arrows, hatching, crosswalks."""
     out: list[Paint] = []
@@ -715,7 +715,7 @@ def _paved(
     ground: str,
     rgb: np.ndarray,
     tone: float,
-    p: AppearanceParams,
+    p: AppearanceConfig,
     xs,
     ys,
     px: float,
@@ -768,7 +768,7 @@ def _paved(
 
 def _texture(
     lot: Lot,
-    p: AppearanceParams,
+    p: AppearanceConfig,
     rgb: np.ndarray,
     gb,
     rng: np.random.Generator,
@@ -892,7 +892,7 @@ def _texture(
 # ------------------------------------------------------------------------------------------ imaging
 @dataclass(frozen=True)
 class Imaging:
-    """One frame's drawn imaging effects (see :class:`ImagingParams`)."""
+    """One frame's drawn imaging effects (see :class:`ImagingConfig`)."""
 
     target: float = 0.0
     exposure: float = 1.0
@@ -909,7 +909,7 @@ class Imaging:
         return self == Imaging()
 
 
-def draw_imaging(p: ImagingParams, rng: np.random.Generator) -> Imaging:
+def draw_imaging(p: ImagingConfig, rng: np.random.Generator) -> Imaging:
     """The imaging effects of one frame (no draw for a switched-off effect)."""
     exp = p.exposure
     exposure = 1.0 if exp == (1.0, 1.0) else float(np.exp(rng.uniform(np.log(exp[0]), np.log(exp[1]))))

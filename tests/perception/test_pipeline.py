@@ -6,7 +6,7 @@ import pytest
 
 from perception.camera import project_points
 from perception.geometry import CameraIntrinsics, Mount
-from perception.pipeline import PerceptionConfig, PerceptionResult, Pipeline
+from perception.pipeline import PerceptionResult, Pipeline, PipelineConfig
 from perception.segmentation import ClassicalSegmenter
 from perception.types import Footprint, SegClass
 from tests.perception.synthetic_scene import default_lot, render
@@ -30,8 +30,9 @@ def visible_part(p0, p1, intr, mount, max_range=8.0):
 
 
 def recovered(gt0, gt1, lines, tol=0.15, ang=np.radians(5.0)):
-    """DESIGN §12: segments within tol of the GT centre line and within ang of its direction cover >= 80 %
-    of it. Returns (covered fraction, the such segment overlapping it most)."""
+    """The marking rule of docs/architecture.md, Metrics: segments within tol of the GT centre line and within
+    ang of its direction cover >= 80 % of it. Returns (covered fraction, the such segment overlapping it
+    most)."""
     d = gt1 - gt0
     length = np.hypot(*d)
     u, n = d / length, np.array([-d[1], d[0]]) / length
@@ -57,7 +58,7 @@ def run(request):
     mount = request.param
     lot = default_lot()
     rgb, _ = render(INTR, mount, lot, np.random.default_rng(11))
-    pipe = Pipeline(PerceptionConfig(), ClassicalSegmenter())
+    pipe = Pipeline(PipelineConfig(), ClassicalSegmenter())
     return mount, lot, rgb, pipe, pipe.step(rgb, INTR, mount)
 
 
@@ -77,7 +78,7 @@ def test_lines_are_recovered_in_base_link(run):
             if whole and np.hypot(end[0] - mount.x, end[1] - mount.y) < 7.0:
                 errs.append(min(np.hypot(*(np.asarray(seg.p0) - end)), np.hypot(*(np.asarray(seg.p1) - end))))
     assert n_visible >= 6
-    assert len(errs) >= 4 and np.median(errs) <= 0.03, errs  # the issue's target is 0.05
+    assert len(errs) >= 4 and np.median(errs) <= 0.03, errs  # the target is 0.05
     # nothing but the painted lines (fragments of one line are merged): at most one spurious segment
     assert len(res.lines) <= n_visible + 1
     for s in res.lines:
@@ -87,7 +88,7 @@ def test_lines_are_recovered_in_base_link(run):
 def test_result_contents_and_timing(run):
     _, _, rgb, _pipe, res = run
     assert res.mask.shape == rgb.shape[:2] and (res.mask == SegClass.MARKING).any()
-    assert res.bev.shape == PerceptionConfig().bev.shape
+    assert res.bev.shape == PipelineConfig().bev.shape
     assert res.fragments.ndim == 3 and res.fragments.shape[1:] == (2, 2)
     stages = {
         "segment",
@@ -122,7 +123,7 @@ class HalfResolution:
 
 def test_mask_at_another_resolution_maps_to_the_same_metres(run):
     mount, _, rgb, _, res = run
-    half = Pipeline(PerceptionConfig(), HalfResolution()).step(rgb, INTR, mount)
+    half = Pipeline(PipelineConfig(), HalfResolution()).step(rgb, INTR, mount)
     assert half.mask.shape == (240, 320) and len(half.lines) >= len(res.lines) - 1
     for s in res.lines:
         if s.length < 1.5:
@@ -150,7 +151,7 @@ class FakeGuidelines:
 def test_optional_detector_slots_and_bad_input():
     rgb = np.full((480, 640, 3), 90, np.uint8)
     veh, gl = FakeVehicles(), FakeGuidelines()
-    pipe = Pipeline(PerceptionConfig(), ClassicalSegmenter(), vehicle_detector=veh, guideline_extractor=gl)
+    pipe = Pipeline(PipelineConfig(), ClassicalSegmenter(), vehicle_detector=veh, guideline_extractor=gl)
     depth = np.ones((480, 640))
     res = pipe.step(rgb, INTR, LEVEL, depth=depth, scan="scan-1")
     assert res.footprints == (Footprint((5.0, 1.0), 4.5, 1.8, 0.1),)
@@ -177,7 +178,7 @@ def test_depth_drops_marking_pixels_above_the_ground(run):
     assert lifted.lines == () and not lifted.bev.any()
     invalid = pipe.step(rgb, INTR, mount, np.zeros_like(depth))  # no depth readings: nothing is dropped
     assert len(invalid.lines) == len(res.lines)
-    off = Pipeline(PerceptionConfig(ground_rel=None), ClassicalSegmenter()).step(rgb, INTR, mount, raised)
+    off = Pipeline(PipelineConfig(ground_rel=None), ClassicalSegmenter()).step(rgb, INTR, mount, raised)
     assert len(off.lines) == len(res.lines)
 
 
@@ -186,7 +187,7 @@ def test_invalid_depth_next_to_raised_pixels_counts_as_raised():
     them is valid and raised; paint-coloured pixels there go, invalid pixels amid ground stay."""
     from perception.camera import ground_depth_map
 
-    pipe = Pipeline(PerceptionConfig(), ClassicalSegmenter())
+    pipe = Pipeline(PipelineConfig(), ClassicalSegmenter())
     depth = ground_depth_map(INTR, LEVEL).copy()
     depth[~np.isfinite(depth)] = 0.0
     mask = np.zeros((480, 640), np.uint8)
@@ -205,7 +206,7 @@ def test_ground_seen_under_a_raised_surface_is_dropped():
     and paint beyond the car (above it in the image), is."""
     from perception.camera import ground_depth_map
 
-    pipe = Pipeline(PerceptionConfig(), ClassicalSegmenter())
+    pipe = Pipeline(PipelineConfig(), ClassicalSegmenter())
     ground = ground_depth_map(INTR, LEVEL).copy()
     ground[~np.isfinite(ground)] = 0.0
     depth = ground.copy()
@@ -255,7 +256,7 @@ def test_top_down_image_feeds_the_same_line_stages():
     for a, b in gt:
         (u0, v0), (u1, v1) = view.from_base(np.array([a, b]))
         cv2.line(img, (int(round(u0)), int(round(v0))), (int(round(u1)), int(round(v1))), (235, 235, 230), 6)
-    cfg = PerceptionConfig(bev=BevSpec(x_min=-5.0, x_max=6.0, y_min=-4.0, y_max=4.0, m_per_px=0.02))
+    cfg = PipelineConfig(bev=BevSpec(x_min=-5.0, x_max=6.0, y_min=-4.0, y_max=4.0, m_per_px=0.02))
     res = Pipeline(cfg, ClassicalSegmenter()).step_top_down(img, view)
     assert res.mask.shape == img.shape[:2] and res.footprints == ()
     assert {"segment", "ipm", "filter", "hough", "cluster", "total"} <= set(res.timing)

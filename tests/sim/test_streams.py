@@ -44,7 +44,12 @@ JSON_COMMANDS = {
 }
 
 
-@pytest.mark.parametrize("name", list(JSON_COMMANDS))
+SLOW_COMMANDS = {"bench run", "bench sweep", "eval perception", "eval ipm-pitch"}  # over 10 s each
+
+
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_COMMANDS else n for n in JSON_COMMANDS]
+)
 def test_json_output_is_the_whole_stdout(name, tmp_path):
     r = _spr(JSON_COMMANDS[name], tmp_path)
     assert r.returncode == 0, r.stderr
@@ -90,7 +95,9 @@ def test_mujoco_runtime_warnings_go_to_stderr_not_to_a_log_file(tmp_path):
         """
         import mujoco, numpy as np
         import sim.backend  # installs the hook, as every simulation does
-        m = mujoco.MjModel.from_xml_string('<mujoco><worldbody><body><freejoint/><geom size="0.1"/></body></worldbody></mujoco>')
+        m = mujoco.MjModel.from_xml_string(
+            '<mujoco><worldbody><body><freejoint/><geom size="0.1"/></body></worldbody></mujoco>'
+        )
         d = mujoco.MjData(m)
         d.qvel[:] = 1e20
         mujoco.mj_step(m, d)

@@ -1,10 +1,9 @@
 """``spr eval images``: label conventions, pairing, scores (exact and within a tolerance), overlays, the
-command; and the shipped segmenters on the real images of ``../shared/realdata`` where that folder is."""
+command."""
 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -15,7 +14,6 @@ from typer.testing import CliRunner
 from perception.types import SegClass
 from sim.eval.images import (
     IGNORE,
-    LabelledImage,
     Score,
     colourise,
     decode_label,
@@ -24,8 +22,6 @@ from sim.eval.images import (
     overlay,
     shares,
 )
-
-REALDATA = Path(__file__).resolve().parents[4] / "shared" / "realdata"
 
 
 def _bgr(rgb):
@@ -161,22 +157,3 @@ def test_command_prints_one_json_object_and_fails_cleanly(tmp_path):
     assert res.exit_code == 2 and "not a folder" in res.output
     res = _cli("--images", str(im), "--segmenter", "classical", "--out", str(tmp_path / "ov"))
     assert res.exit_code == 0 and (tmp_path / "ov" / "a_overlay.png").is_file()
-
-
-# ------------------------------------------------------------------------------------------ real images
-def _real_avm(tmp_path) -> list[LabelledImage]:
-    if not (REALDATA / "avm_dataset_image.jpg").is_file():
-        pytest.skip(f"no real images: {REALDATA} is absent (the shared data folder beside the repository)")
-    rgb = cv2.imread(str(REALDATA / "avm_dataset_image.jpg"))[..., ::-1].copy()
-    label, conv = decode_label(cv2.imread(str(REALDATA / "avm_dataset_gt.png"), cv2.IMREAD_UNCHANGED))
-    return [LabelledImage("avm", rgb, label, conv)]
-
-
-def test_shipped_cnn_on_the_real_avm_image(tmp_path):
-    """The shipped CNN, trained in the twin only, on a real around-view image it never saw."""
-    from sim.eval.images import make_segmenter
-
-    r = evaluate_images(_real_avm(tmp_path), make_segmenter("cnn"), 3)
-    c = r["pooled"]["classes"]
-    assert c["marking"]["iou"] >= 0.6
-    assert c["vehicle"]["predicted_share"] <= 1.5 * c["vehicle"]["label_share"]

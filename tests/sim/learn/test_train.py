@@ -39,6 +39,7 @@ def _fake_dataset(folder, n=6, w=64, h=48, seed=0):
     return folder
 
 
+@pytest.mark.slow
 def test_train_exports_a_model_with_the_fixed_io(tmp_path):
     pytest.importorskip("torch")
     from perception.cnn import OnnxSegmenter
@@ -97,7 +98,7 @@ def test_fast_family_trains_exports_and_continues_from_its_own_file(tmp_path, ar
     from sim.learn.nets import build_fast_model, build_model, build_quarter_model, load_onnx_weights
     from sim.learn.train import TrainConfig, train
 
-    data = _fake_dataset(tmp_path / "d", w=size[0], h=size[1])  # v4: H, W multiples of 32
+    data = _fake_dataset(tmp_path / "d", w=size[0], h=size[1])  # quarter: H, W multiples of 32
     out = tmp_path / f"{arch}.onnx"
     cfg = TrainConfig(crop=size, batch=4, max_steps=80, lr=1e-2, budget_s=600.0, val_fraction=0.2, arch=arch)
     summary = train(data, out, cfg, log=lambda *_: None)
@@ -178,3 +179,34 @@ def test_frames_of_any_size_ignored_pixels_and_labelled_images_mixed_in(tmp_path
     assert seg.segment(np.full((50, 70, 3), 90, np.uint8)).shape == (50, 70)
     with pytest.raises(ValueError, match="scale_range"):
         TrainConfig(scale_range=(2.0, 1.0))
+
+
+def test_the_cli_takes_the_training_configs_defaults(tmp_path, monkeypatch):
+    """``spr train seg`` passes on only the options given: the rest are TrainConfig's."""
+    pytest.importorskip("torch")
+    from typer.testing import CliRunner
+
+    from sim.cli import app
+    from sim.learn import train
+
+    seen = []
+
+    def fake_train(data, out, cfg, progress=None, log=None):
+        seen.append(cfg)
+        raise SystemExit(3)
+
+    monkeypatch.setattr(train, "train", fake_train)
+    (tmp_path / "meta.json").write_text("{}")
+    args = ["train", "seg", "--data", str(tmp_path), "--out", str(tmp_path / "m.onnx")]
+    assert CliRunner().invoke(app, args).exit_code == 3
+    assert seen[-1] == train.TrainConfig() and seen[-1].crop == (256, 192)
+    more = ["--crop", "64x48", "--arch", "fast", "--minutes", "2", "--steps", "7"]
+    assert CliRunner().invoke(app, [*args, *more]).exit_code == 3
+    assert seen[-1] == train.TrainConfig(crop=(64, 48), arch="fast", budget_s=120.0, max_steps=7)
+    mix = ["--real", str(tmp_path), "--real-share", "0.5", "--scale", "0.6,1.6"]
+    (tmp_path / "images").mkdir()
+    (tmp_path / "labels").mkdir()
+    assert CliRunner().invoke(app, [*args, *mix]).exit_code == 3
+    assert seen[-1] == train.TrainConfig(real=(str(tmp_path),), real_share=0.5, scale_range=(0.6, 1.6))
+    bad = CliRunner().invoke(app, [*args, "--scale", "2,1"])
+    assert bad.exit_code == 2 and "scale_range" in bad.output and len(seen) == 3

@@ -1,5 +1,6 @@
-"""`spr run` end to end on a tiny lot, kept short (a few tens of sim seconds): every output of DESIGN.md §11,
-valid GeoJSON, plausible metrics that an independent scorer reproduces from the two files; bad input."""
+"""`spr run` end to end on a tiny lot, kept short (a few tens of sim seconds): every output
+(docs/architecture.md, Outputs), valid GeoJSON, plausible metrics that an independent scorer
+reproduces from the two files; bad input."""
 
 import json
 import subprocess
@@ -23,6 +24,7 @@ def short_run(tmp_path_factory):
     return out, run(sc, out, rerun=out.parent / "run.rrd")
 
 
+@pytest.mark.slow
 def test_short_run_writes_every_output(short_run):
     out, _res = short_run
     names = sorted(p.name for p in out.iterdir())
@@ -33,6 +35,9 @@ def test_short_run_writes_every_output(short_run):
         "map.png",
         "metrics.json",
         "report.md",
+        "trajectory_ekf.tum",
+        "trajectory_est.tum",
+        "trajectory_true.tum",
     ]
     assert (out.parent / "run.rrd").read_bytes()[:4] == b"RRF2"
     for name in ("map.geojson", "groundtruth.geojson"):
@@ -50,6 +55,7 @@ def test_short_run_writes_every_output(short_run):
     assert again.duration_s == 25.0 and again.stack.perception.segmenter == "classical"
 
 
+@pytest.mark.slow
 def test_short_run_metrics_are_plausible_and_independently_reproduced(short_run):
     out, _res = short_run
     m = json.loads((out / "metrics.json").read_text())
@@ -68,6 +74,43 @@ def test_short_run_metrics_are_plausible_and_independently_reproduced(short_run)
         assert theirs["spots"]["overall"][k] == m["spots"]["overall"][k]
 
 
+@pytest.mark.slow
+def test_the_trajectory_files_give_the_ate_of_metrics_json(short_run):
+    """Associated by time stamp as evo associates them (nearest within 10 ms, no alignment), the shipped
+    TUM files give metrics.json's ATE; the map's path carries its times."""
+    from sim.eval.trajectory import read_tum
+
+    out, res = short_run
+    m = json.loads((out / "metrics.json").read_text())["localisation"]
+    t_true, true = read_tum(out / "trajectory_true.tum")
+    np.testing.assert_allclose(t_true, res.truth[:, 0], atol=1e-6)
+    for name, key in (("est", "stack"), ("ekf", "dead_reckoning")):
+        t_est, est = read_tum(out / f"trajectory_{name}.tum")
+        j = np.abs(t_est[None, :] - t_true[:, None]).argmin(axis=1)
+        near = np.abs(t_est[j] - t_true) <= 0.01
+        e = np.linalg.norm(est[j[near], :2] - true[near, :2], axis=1)
+        assert near.sum() == m[key]["n"]
+        assert float(np.sqrt(np.mean(e**2))) == pytest.approx(m[key]["ate_rmse_m"], abs=1e-6)
+    (path,) = [f for f in json.loads((out / "map.geojson").read_text())["features"] if f["id"] == "path"]
+    times = path["properties"]["times_s"]
+    assert len(times) == len(path["geometry"]["coordinates"]) and np.all(np.diff(times) > 0)
+    assert times[0] == pytest.approx(res.snapshot.path[0, 0]) and times[-1] <= res.sim_time
+
+
+@pytest.mark.slow
+def test_the_recording_stamps_the_true_pose_at_the_truths_time(short_run):
+    from tests.robot.test_recorder import _rows
+
+    out, res = short_run
+    rows = _rows(out.parent / "run.rrd")
+    t_rec = np.array([t for t, r in rows["/map/true/pose"] if t is not None])
+    xy = np.array([r["Arrows2D:origins"][0] for t, r in rows["/map/true/pose"] if t is not None])
+    assert len(t_rec) >= 0.09 * res.sim_time * 10  # about every 0.1 s
+    k = np.abs(res.truth[None, :, 0] - t_rec[:, None]).argmin(axis=1)
+    assert np.abs(res.truth[k, 0] - t_rec).max() < 1e-6  # logged at the instant it is the truth of
+    np.testing.assert_allclose(xy, res.truth[k, 1:3], atol=1e-4)
+
+
 def test_interrupted_run_leaves_no_outputs(tmp_path):
     sc = load_scenario(resolve_path("tiny"), {**SHORT, "duration_s": 5.0})
 
@@ -80,12 +123,57 @@ def test_interrupted_run_leaves_no_outputs(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_same_seed_same_patrol_and_map():
     sc = load_scenario(resolve_path("tiny"), {**SHORT, "duration_s": 4.0})
     a, b = simulate(sc), simulate(sc)
     np.testing.assert_array_equal(a.truth, b.truth)
     np.testing.assert_array_equal(a.snapshot.path, b.snapshot.path)
     assert [(s.p0, s.p1) for s in a.snapshot.segments] == [(s.p0, s.p1) for s in b.snapshot.segments]
+
+
+def test_the_scenarios_stack_settings_drive_the_patrol():
+    """``[stack.patrol]`` and ``robot.control.dt`` are what the patrol runs with (nothing overrides them),
+    and the scenario has no second spelling of them."""
+    from robot.config import ConfigError
+
+    over = {"stack.patrol.laps": 3, "stack.patrol.follower.v_max": 0.8, "robot.control.dt": 0.008}
+    res = simulate(load_scenario(resolve_path("tiny"), {**SHORT, "duration_s": 0.4, **over}))
+    patrol = res.stack.patrol
+    assert patrol.cfg.laps == 3 and patrol.progress().laps == 3
+    assert patrol.speeds.max() == pytest.approx(0.8)
+    np.testing.assert_allclose(np.diff(res.snapshot.path[:, 0]), 0.008, atol=1e-9)
+    for key in ("patrol.laps", "patrol.speed"):
+        with pytest.raises(ConfigError, match=rf"{key}: unknown key"):
+            load_scenario(resolve_path("tiny"), {key: 2})
+    with pytest.raises(ConfigError, match=r"robot.control.dt: period 0.0025 s is not a whole multiple"):
+        simulate(load_scenario(resolve_path("tiny"), {**SHORT, "robot.control.dt": 0.0025}))
+
+
+def test_print_config_prints_the_resolved_scenario_and_runs_nothing(tmp_path):
+    import tomllib
+
+    from robot.config import dump_toml, validate
+    from sim.scenario import Scenario, with_occupancy_source
+
+    out = tmp_path / "o"
+    r = _spr(
+        "run",
+        "tiny",
+        "--seed",
+        "5",
+        "--occupancy-source",
+        "lrf",
+        "--print-config",
+        "--out",
+        str(out),
+        cwd=tmp_path,
+    )
+    assert r.returncode == 0, r.stderr
+    sc = with_occupancy_source(load_scenario(resolve_path("tiny"), {"seed": 5}), "lrf")
+    assert r.stdout == dump_toml(sc)
+    assert validate(Scenario, tomllib.loads(r.stdout)) == sc
+    assert list(tmp_path.iterdir()) == []
 
 
 def _spr(*args, cwd):
@@ -108,6 +196,7 @@ def test_bad_input_fails_with_one_line_and_writes_nothing(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "bad.toml"]
 
 
+@pytest.mark.slow
 def test_laser_inspection_mode_maps_and_finds_spots_from_the_lrf_alone():
     """occupancy = "lrf": the markings and spots of the snapshot come from the LRF's guideline map
     (paint returns), not the camera line map; after the whole patrol of the tiny lot (62 s) every stall
@@ -135,10 +224,12 @@ def test_occupancy_source_option():
 
     base = load_scenario(resolve_path("tiny"))
     sc = with_occupancy_source(base, "camera")
-    assert sc.stack.perception.vehicles == "camera" and sc.stack.mapping.occupancy == "footprints"
+    assert (
+        sc.stack.perception.vehicle_source == "camera" and sc.stack.mapping.occupancy_source == "footprints"
+    )
     assert sc.stack.perception.cameras == base.stack.perception.cameras
     lrf = with_occupancy_source(base, "lrf")
-    assert lrf.stack.mapping.occupancy == "lrf" and lrf.stack.perception.vehicles == "none"
+    assert lrf.stack.mapping.occupancy_source == "lrf" and lrf.stack.perception.vehicle_source == "none"
     assert lrf.stack.perception.cameras == () and not any(c.enabled for c in lrf.robot.sensors.cameras)
     with pytest.raises(ConfigError, match="occupancy-source"):
         with_occupancy_source(base, "sonar")
@@ -158,6 +249,7 @@ end_aisle_width = 7.5
 TIMING = ("wall_time_s", "real_time_factor", "timing_s")
 
 
+@pytest.mark.slow
 def test_same_seed_same_outputs_and_no_warning(tmp_path):
     """``spr run`` twice with the same seed, each in a fresh process: identical map.geojson and metrics.json
     (timing fields apart), and neither run prints a warning of any kind."""

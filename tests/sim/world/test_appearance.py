@@ -11,14 +11,14 @@ from sim.world.appearance import (
     GROUNDS,
     LIGHTINGS,
     MAX_LAMPS,
-    AppearanceParams,
-    ImagingParams,
+    AppearanceConfig,
+    ImagingConfig,
     apply_imaging,
     draw_imaging,
     lamp_positions,
     resolve_appearance,
 )
-from sim.world.lot import LotParams, generate_lot
+from sim.world.lot import LotConfig, generate_lot
 
 FAST = dict(texture_px_per_m=8.0)  # the random preset's 40 px/m is slow for a test
 
@@ -26,14 +26,14 @@ FAST = dict(texture_px_per_m=8.0)  # the random preset's 40 px/m is slow for a t
 def _lot(seed=0, **kw):
     p = dict(layout="perpendicular", rows=2, spots_per_row=5, occupancy=0.4, double_lines=True)
     p.update(kw)
-    return generate_lot(LotParams(**p), np.random.default_rng(seed))
+    return generate_lot(LotConfig(**p), np.random.default_rng(seed))
 
 
 def test_random_preset_draws_every_ground_and_lighting_with_their_parts():
     lot = _lot()
     seen_g, seen_l = set(), set()
     for seed in range(40):
-        p = AppearanceParams(preset="random", **FAST)
+        p = AppearanceConfig(preset="random", **FAST)
         a = resolve_appearance(p, lot, np.random.default_rng(seed))
         seen_g.add(a.ground)
         seen_l.add(a.lighting)
@@ -54,11 +54,11 @@ def test_random_preset_draws_every_ground_and_lighting_with_their_parts():
 def test_one_option_is_a_fixed_choice_and_a_field_at_a_time_can_be_swept():
     lot = _lot()
     for g in GROUNDS:
-        a = resolve_appearance(AppearanceParams(ground=(g,), **FAST), lot, np.random.default_rng(1))
+        a = resolve_appearance(AppearanceConfig(ground=(g,), **FAST), lot, np.random.default_rng(1))
         assert a.ground == g and a.lighting == "sun" and not a.decorations
-    a = resolve_appearance(AppearanceParams(lighting=("night",), **FAST), lot, np.random.default_rng(1))
+    a = resolve_appearance(AppearanceConfig(lighting=("night",), **FAST), lot, np.random.default_rng(1))
     assert a.lighting == "night" and len(a.lamps) == MAX_LAMPS
-    p = AppearanceParams(
+    p = AppearanceConfig(
         stall_numbers=1.0, arrows=1.0, crosswalks=1.0, corner_marks=1.0, hatching=1.0, **FAST
     )
     a = resolve_appearance(p, lot, np.random.default_rng(2))
@@ -69,7 +69,7 @@ def test_textures_differ_by_ground_and_repeat_for_a_seed():
     lot = _lot()
     tex = {}
     for g in GROUNDS:
-        p = AppearanceParams(ground=(g,), stains=False, cracks=False, **FAST)
+        p = AppearanceConfig(ground=(g,), stains=False, cracks=False, **FAST)
         a = resolve_appearance(p, lot, np.random.default_rng(3))
         b = resolve_appearance(p, lot, np.random.default_rng(3))
         assert np.array_equal(a.texture, b.texture)
@@ -83,7 +83,7 @@ def test_textures_differ_by_ground_and_repeat_for_a_seed():
 
 def test_stubs_leave_both_ends_of_each_separator_only():
     lot = _lot()
-    p = AppearanceParams(stub_prob=1.0, line_wear=False, **FAST)
+    p = AppearanceConfig(stub_prob=1.0, line_wear=False, **FAST)
     a = resolve_appearance(p, lot, np.random.default_rng(4))
     seps = [m for m in lot.markings if "-sep" in m.id]
     assert seps
@@ -94,7 +94,7 @@ def test_stubs_leave_both_ends_of_each_separator_only():
 
 def test_lamps_move_as_one_pattern():
     lot = _lot()
-    a = resolve_appearance(AppearanceParams(lighting=("night",), **FAST), lot, np.random.default_rng(5))
+    a = resolve_appearance(AppearanceConfig(lighting=("night",), **FAST), lot, np.random.default_rng(5))
     pos = lamp_positions(a, (100.0, -20.0))
     assert pos[:, :2].mean(axis=0) == pytest.approx([100.0, -20.0])
     base = np.array([lp.pos for lp in a.lamps])
@@ -103,28 +103,28 @@ def test_lamps_move_as_one_pattern():
 
 def test_bad_values_are_rejected():
     with pytest.raises(ValidationError, match="ground_weights"):
-        AppearanceParams(ground=("asphalt", "pavers"), ground_weights=(1.0,))
+        AppearanceConfig(ground=("asphalt", "pavers"), ground_weights=(1.0,))
     with pytest.raises(ValidationError):
-        AppearanceParams(ground=("lava",))
+        AppearanceConfig(ground=("lava",))
     with pytest.raises(ValidationError, match="ground_tone"):
-        AppearanceParams(ground_tone=(1.5, 0.5))
+        AppearanceConfig(ground_tone=(1.5, 0.5))
     with pytest.raises(ValidationError, match="jpeg_quality"):
-        ImagingParams(jpeg_quality=(0, 50))
+        ImagingConfig(jpeg_quality=(0, 50))
     with pytest.raises(ValidationError, match="exposure"):
-        ImagingParams(exposure=(2.0, 1.0))
+        ImagingConfig(exposure=(2.0, 1.0))
 
 
 def test_imaging_keeps_geometry_and_does_what_it_says():
     rng = np.random.default_rng(6)
     img = np.full((48, 64, 3), 60, np.uint8)
     img[:, 30:34] = 220
-    off = draw_imaging(ImagingParams(), rng)
+    off = draw_imaging(ImagingConfig(), rng)
     assert off.identity and apply_imaging(img, off, rng) is img
-    ae = draw_imaging(ImagingParams(auto_exposure=(120.0, 120.0)), rng)
+    ae = draw_imaging(ImagingConfig(auto_exposure=(120.0, 120.0)), rng)
     out = apply_imaging(img, ae, rng)
     assert out.shape == img.shape and abs(out.mean() - 120) < 8
     assert out[:, 31].mean() > out[:, 10].mean() + 50  # still a bright stripe, same place
-    p = AppearanceParams(preset="random").imaging
+    p = AppearanceConfig(preset="random").imaging
     for _ in range(5):
         im = draw_imaging(p, rng)
         out = apply_imaging(img, im, rng)

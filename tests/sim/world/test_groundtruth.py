@@ -10,6 +10,7 @@ from shapely.geometry import Point, Polygon
 
 from mapping import geojson
 from mapping.geo import LocalProjection
+from perception.geometry import signed_area
 from robot.config import ConfigError
 from sim.world.groundtruth import (
     groundtruth_collection,
@@ -18,14 +19,14 @@ from sim.world.groundtruth import (
     route_text,
     write_groundtruth,
 )
-from sim.world.lot import LotParams, generate_lot
+from sim.world.lot import LotConfig, generate_lot
 
 PROJ = LocalProjection(43.4723, -80.5449)
 LAYOUTS = ["perpendicular", "angled", "parallel", "cluster2x2", "mixed"]
 
 
 def _lot(layout, seed=0, **kw):
-    return generate_lot(LotParams(layout=layout, rows=3, spots_per_row=4, **kw), np.random.default_rng(seed))
+    return generate_lot(LotConfig(layout=layout, rows=3, spots_per_row=4, **kw), np.random.default_rng(seed))
 
 
 @pytest.mark.parametrize("layout", LAYOUTS)
@@ -48,7 +49,7 @@ def test_valid_rfc7946_and_schema(layout):
         if g["type"] == "Polygon":
             ring = np.array(g["coordinates"][0])
             assert np.array_equal(ring[0], ring[-1])
-            assert geojson.signed_area(ring[:-1]) > 0
+            assert signed_area(ring[:-1]) > 0
         pts = np.array(g["coordinates"][0] if g["type"] == "Polygon" else g["coordinates"])
         # lon first: the origin is at lon −80.5, lat 43.5
         assert np.all(np.abs(pts[:, 0] + 80.5449) < 0.01) and np.all(np.abs(pts[:, 1] - 43.4723) < 0.01)
@@ -108,5 +109,5 @@ def test_same_seed_identical_text_and_route_file(tmp_path):
     (tmp_path / "bad.json").write_text(
         '{"frame": "odom", "start": {"x": 0, "y": 0, "yaw": 0}, "waypoints": [[0, 0]]}'
     )
-    with pytest.raises(ConfigError, match="bad.json"):
+    with pytest.raises(ConfigError, match=r"bad\.json"):
         read_route(tmp_path / "bad.json")
