@@ -3,16 +3,17 @@
 The model I/O is fixed so that a model trained elsewhere (e.g. on real images) can be dropped in:
 
 * input ``"image"``: float32 ``[1, 3, H, W]``, RGB, values in 0..1 (no mean/std: any normalisation
-  belongs inside the model), at the model's own fixed resolution, or any H, W (multiples of the model's
-  stride) for a fully convolutional model exported with symbolic H, W (the shipped model: its U-Net works
-  at a quarter of the resolution and below inside the graph, see ``assets/models/MODEL_CARD.md``);
+  belongs inside the model), at the model's own fixed resolution (the shipped model: the camera's
+  640×480, its U-Net working at a quarter of the resolution and below inside the graph, see
+  ``assets/models/MODEL_CARD.md``), or any H, W (multiples of the model's stride) for a fully
+  convolutional model exported with symbolic H, W (what ``spr train seg`` writes);
 * output ``"logits"``: float32 ``[1, 4, H, W]``, one channel per :class:`perception.types.SegClass`
   (GROUND, MARKING, VEHICLE, OTHER), same H, W as the input.
 
 A model with fixed H, W: ``OnnxSegmenter.segment`` resizes the image to that size (area filter) unless it
 is already that size. A model with symbolic H, W: the image is scaled, its aspect kept, to fit the
-model's *nominal* frame (its training frames' size, 640×480 for the shipped model: a camera frame of
-that size is fed unchanged; a 320×160 bird's-eye image runs at 640×320), then padded (edge pixels
+model's *nominal* frame (its training frames' size, e.g. 640×480: a camera frame of that size is fed
+unchanged; a 320×160 bird's-eye image runs at 640×320), then padded (edge pixels
 repeated) to a multiple of the model's stride. The model file says both in its metadata
 (:data:`META_NOMINAL`, :data:`META_MULTIPLE`; :data:`NOMINAL_SIZE` and 32 when it does not). The logits
 are resized back bilinearly if they are not at the image's size, and the arg-max taken, so
