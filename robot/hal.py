@@ -116,17 +116,31 @@ class SteeringEncoder:
 
 @dataclass(frozen=True)
 class ImuReading:
-    """IMU in its mount: angular velocity [rad/s] and specific force [m/s²], both (3,) in the IMU frame."""
+    """IMU in its mount: angular velocity [rad/s] and specific force [m/s²], both (3,) in the IMU frame.
+
+    orientation: the IMU frame's attitude as a quaternion (x, y, z, w) in the IMU's own world frame
+    (REP-145: ENU; whether its yaw is north-referenced depends on the device), or None when the IMU gives
+    none. The covariances are row-major 3×3 (orientation [rad²] about the IMU's axes, gyro [(rad/s)²],
+    accel [(m/s²)²]) as ``sensor_msgs/Imu`` carries them; None = unknown.
+    """
 
     stamp: float
     gyro: tuple[float, float, float]
     accel: tuple[float, float, float]
     mount: Mount = Mount()
+    orientation: tuple[float, float, float, float] | None = None
+    orientation_cov: tuple[float, ...] | None = None
+    gyro_cov: tuple[float, ...] | None = None
+    accel_cov: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
 class GnssFix:
-    """A GNSS fix: WGS84 lat/lon [deg], alt [m]; 1σ horizontal std [m]; fix quality (0 = no fix)."""
+    """A GNSS fix: WGS84 lat/lon [deg], alt [m]; 1σ horizontal std [m]; fix quality (0 = no fix).
+
+    covariance: the receiver's 2×2 horizontal covariance (east, north) [m²], row-major, where it reports
+    one (``sensor_msgs/NavSatFix`` position_covariance); None = only ``std_m`` is known.
+    """
 
     stamp: float
     lat: float
@@ -134,15 +148,26 @@ class GnssFix:
     alt: float = 0.0
     std_m: float = 1.0
     quality: int = 1
+    covariance: tuple[float, float, float, float] | None = None
 
 
 @dataclass(frozen=True)
 class OdometryTwist:
-    """Generic odometry from robots without a steering encoder: forward speed [m/s], yaw rate [rad/s]."""
+    """Generic odometry from robots without a steering encoder: forward speed [m/s], yaw rate [rad/s]
+    in ``base_link``.
+
+    lateral: sideways speed [m/s] (left +). pose: the odometry's own integrated pose (x [m], y [m],
+    yaw [rad]) in its own frame, where it reports one. The variances [(m/s)², (rad/s)²] are the
+    odometry's own claims (``nav_msgs/Odometry`` twist covariance), None = unknown.
+    """
 
     stamp: float
     v: float
     yaw_rate: float
+    lateral: float = 0.0
+    pose: tuple[float, float, float] | None = None
+    v_var: float | None = None
+    yaw_rate_var: float | None = None
 
 
 @dataclass(frozen=True, eq=False)

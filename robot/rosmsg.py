@@ -223,33 +223,72 @@ def scan_to_msg(typestore, scan: LaserScan):
 
 
 # ------------------------------------------------------------------------------------------ imu, gnss, odom
+def _covariance(values) -> tuple[float, ...] | None:
+    """A ROS covariance array, or None where it says "unknown" (all zeros, or -1 in its first element:
+    REP-145's "not provided")."""
+    c = tuple(float(x) for x in values)
+    if not c or c[0] == -1.0 or not any(c):
+        return None
+    return c
+
+
+def _yaw_of(q) -> float:
+    return math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y**2 + q.z**2))
+
+
 def imu_from_msg(msg, mount: Mount) -> ImuReading:
-    w, a = msg.angular_velocity, msg.linear_acceleration
-    return ImuReading(stamp=stamp_of(msg), gyro=(w.x, w.y, w.z), accel=(a.x, a.y, a.z), mount=mount)
+    """sensor_msgs/Imu -> ImuReading; the orientation is kept unless REP-145 marks it as not provided
+    (orientation_covariance[0] = -1) or it is not a unit quaternion."""
+    w, a, q = msg.angular_velocity, msg.linear_acceleration, msg.orientation
+    quat = (float(q.x), float(q.y), float(q.z), float(q.w))
+    ocov = tuple(float(x) for x in msg.orientation_covariance)
+    has_orientation = (not ocov or ocov[0] != -1.0) and abs(math.fsum(x * x for x in quat) - 1.0) < 1e-3
+    return ImuReading(
+        stamp=stamp_of(msg),
+        gyro=(w.x, w.y, w.z),
+        accel=(a.x, a.y, a.z),
+        mount=mount,
+        orientation=quat if has_orientation else None,
+        orientation_cov=_covariance(ocov) if has_orientation else None,
+        gyro_cov=_covariance(msg.angular_velocity_covariance),
+        accel_cov=_covariance(msg.linear_acceleration_covariance),
+    )
 
 
 def imu_to_msg(typestore, imu: ImuReading, frame: str = "imu"):
     T = _types(typestore)
     V, Q = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
-    cov = np.zeros(9)
-    unknown = cov.copy()
-    unknown[0] = -1.0  # orientation not provided (REP-145)
+
+    def cov(c):
+        return np.zeros(9) if c is None else np.asarray(c, dtype=float)
+
+    if imu.orientation is None:
+        quat, ocov = (0.0, 0.0, 0.0, 1.0), np.zeros(9)
+        ocov[0] = -1.0  # orientation not provided (REP-145)
+    else:
+        quat, ocov = imu.orientation, cov(imu.orientation_cov)
     return T["sensor_msgs/msg/Imu"](
         header=_header(T, imu.stamp, frame),
-        orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0),
-        orientation_covariance=unknown,
+        orientation=Q(x=quat[0], y=quat[1], z=quat[2], w=quat[3]),
+        orientation_covariance=ocov,
         angular_velocity=V(x=imu.gyro[0], y=imu.gyro[1], z=imu.gyro[2]),
-        angular_velocity_covariance=cov,
+        angular_velocity_covariance=cov(imu.gyro_cov),
         linear_acceleration=V(x=imu.accel[0], y=imu.accel[1], z=imu.accel[2]),
-        linear_acceleration_covariance=cov,
+        linear_acceleration_covariance=cov(imu.accel_cov),
     )
 
 
+UNKNOWN_GNSS_STD = 2.5  # [m] 1σ of a fix whose message gives no covariance (a plain GPS, HDOP ~1)
+
+
 def gnss_from_msg(msg) -> GnssFix | None:
+    """sensor_msgs/NavSatFix -> GnssFix (None for STATUS_NO_FIX); the horizontal covariance is kept when
+    the message has one (position_covariance_type > 0)."""
     if int(msg.status.status) < 0:
         return None  # STATUS_NO_FIX
-    cov = np.asarray(msg.position_covariance, dtype=float)
-    std = math.sqrt(max(0.5 * (cov[0] + cov[4]), 1e-6)) if int(msg.position_covariance_type) > 0 else 2.5
+    c = np.asarray(msg.position_covariance, dtype=float)
+    known = int(msg.position_covariance_type) > 0 and c[0] > 0.0 and c[4] > 0.0
+    std = math.sqrt(max(0.5 * (c[0] + c[4]), 1e-6)) if known else UNKNOWN_GNSS_STD
     return GnssFix(
         stamp=stamp_of(msg),
         lat=float(msg.latitude),
@@ -257,26 +296,45 @@ def gnss_from_msg(msg) -> GnssFix | None:
         alt=float(msg.altitude),
         std_m=std,
         quality=int(msg.status.status) + 1,
+        covariance=(float(c[0]), float(c[1]), float(c[3]), float(c[4])) if known else None,
     )
 
 
 def gnss_to_msg(typestore, fix: GnssFix, frame: str = "gnss"):
     T = _types(typestore)
-    cov = np.diag([fix.std_m**2, fix.std_m**2, (2 * fix.std_m) ** 2]).reshape(-1)
+    cov = np.diag([fix.std_m**2, fix.std_m**2, (2 * fix.std_m) ** 2])
+    if fix.covariance is not None:
+        cov[:2, :2] = np.reshape(fix.covariance, (2, 2))
     return T["sensor_msgs/msg/NavSatFix"](
         header=_header(T, fix.stamp, frame),
         status=T["sensor_msgs/msg/NavSatStatus"](status=fix.quality - 1, service=1),
         latitude=fix.lat,
         longitude=fix.lon,
         altitude=fix.alt,
-        position_covariance=cov,
+        position_covariance=cov.reshape(-1),
         position_covariance_type=2,
     )
 
 
-def odom_from_msg(msg) -> OdometryTwist:
+def odom_from_msg(msg, twist_frame: str = "child") -> OdometryTwist:
+    """nav_msgs/Odometry -> OdometryTwist. The twist is in the child frame (``base_link``) as REP-105 and
+    the message definition say, or, with ``twist_frame = "parent"``, in the odometry's own world frame
+    (as some drivers publish it): it is then turned into the child frame by the message's own yaw."""
+    tw, p = msg.twist.twist, msg.pose.pose
+    yaw = _yaw_of(p.orientation)
+    vx, vy = float(tw.linear.x), float(tw.linear.y)
+    if twist_frame == "parent":
+        c, s = math.cos(yaw), math.sin(yaw)
+        vx, vy = c * vx + s * vy, -s * vx + c * vy
+    cov = np.asarray(msg.twist.covariance, dtype=float)
     return OdometryTwist(
-        stamp=stamp_of(msg), v=float(msg.twist.twist.linear.x), yaw_rate=float(msg.twist.twist.angular.z)
+        stamp=stamp_of(msg),
+        v=vx,
+        yaw_rate=float(tw.angular.z),
+        lateral=vy,
+        pose=(float(p.position.x), float(p.position.y), yaw),
+        v_var=float(cov[0]) if cov[0] > 0.0 else None,
+        yaw_rate_var=float(cov[35]) if cov[35] > 0.0 else None,
     )
 
 
