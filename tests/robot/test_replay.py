@@ -1,15 +1,15 @@
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from perception.geometry import CameraIntrinsics, Mount
-from robot.config import ConfigError
+from robot import rosmsg
+from robot.config import ConfigError, MountConfig
 from robot.hal import CameraImage, DriveEncoder, GnssFix, ImuReading, LaserScan, SensorFrame, SteeringEncoder
 from robot.logwriter import LogWriter, recorded_log_config
 from robot.replay import ReplayConfig, ReplayRobot, ReplayTopics
+from tests.realdata import real_data_folder
 
-REAL = Path(__file__).resolve().parents[3] / "shared" / "realdata"
+REAL = real_data_folder()
 HUSKY = REAL / "robot_localization_test1_husky.bag"
 
 
@@ -119,23 +119,32 @@ def test_missing_and_corrupt_logs_fail_clearly(tmp_path):
 
 
 @pytest.mark.skipif(not HUSKY.exists(), reason=f"real data not found at {REAL}")
-def test_real_husky_bag_replays(tmp_path):
+def test_real_husky_bag_replays_every_message_in_order():
+    """Ticks of 50 ms on a log with 30 Hz IMU, 10 Hz odometry and 2.5 Hz GNSS: a tick may hold at most
+    one reading of each, yet every message of the log reaches the stack, in order, to the log's end."""
     cfg = ReplayConfig(
         topics=ReplayTopics(imu="/imu/data", gnss="/fix", odom="/husky_velocity_controller/odom")
     )
     r = ReplayRobot(cfg, HUSKY)
-    t0 = r.clock()
-    n = {"imu": 0, "gnss": 0, "odom": 0}
-    t = t0
-    while t < t0 + 20.0:
+    t = r.clock()
+    stamps = {"imu": [], "gnss": [], "odom": []}
+    while not r.finished:
         t += 0.05
         r.sleep_until(t)
         f = r.read()
-        for k in n:
-            n[k] += getattr(f, k) is not None
+        for k, v in stamps.items():
+            if getattr(f, k) is not None:
+                v.append(getattr(f, k).stamp)
     r.close()
-    # ~30 Hz IMU, ~10 Hz odometry, ~2.5 Hz GNSS: at most one of each per 50 ms read
-    assert n["imu"] > 350 and n["odom"] > 150 and n["gnss"] > 30
+    assert [len(stamps[k]) for k in ("imu", "odom", "gnss")] == [11865, 3952, 989]  # the log's counts
+    assert all(np.all(np.diff(v) > 0) for v in stamps.values())  # in order, none twice
+    assert t >= r.end_time
+    imu = ReplayRobot(ReplayConfig(topics=ReplayTopics(imu="/imu/data")), HUSKY)
+    imu.sleep_until(imu.clock() + 1.0)
+    reading = imu.read().imu
+    imu.close()
+    assert reading.orientation is not None and reading.orientation_cov[0] == pytest.approx(0.001225)
+    assert reading.gyro_cov[0] == pytest.approx(0.0004)
 
 
 @pytest.mark.skipif(not HUSKY.exists(), reason=f"real data not found at {REAL}")
@@ -150,3 +159,97 @@ def test_truncated_real_bag_degrades_or_fails_clearly(tmp_path):
     r.sleep_until(r.clock() + 1e6)
     r.close()
     assert r.finished
+
+
+def _odometry_msg(ts, stamp: float, yaw: float, vx: float, vy: float, wz: float):
+    from robot.rosmsg import _header, _types
+
+    T = _types(ts)
+    V, Q = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
+    cov = np.zeros(36)
+    cov[0], cov[35] = 0.001, 0.03
+    return T["nav_msgs/msg/Odometry"](
+        header=_header(T, stamp, "odom"),
+        child_frame_id="base_link",
+        pose=T["geometry_msgs/msg/PoseWithCovariance"](
+            pose=T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=1.0, y=2.0, z=0.0),
+                orientation=Q(x=0.0, y=0.0, z=np.sin(yaw / 2), w=np.cos(yaw / 2)),
+            ),
+            covariance=np.zeros(36),
+        ),
+        twist=T["geometry_msgs/msg/TwistWithCovariance"](
+            twist=T["geometry_msgs/msg/Twist"](linear=V(x=vx, y=vy, z=0.0), angular=V(x=0.0, y=0.0, z=wz)),
+            covariance=cov,
+        ),
+    )
+
+
+def test_odometry_twist_in_the_child_or_the_parent_frame():
+    from robot.rosmsg import odom_from_msg, typestore_for
+
+    ts = typestore_for(ros1=False)
+    facing_north = _odometry_msg(ts, 3.0, np.pi / 2, 0.0, 2.0, 0.1)  # a world-frame velocity north
+    o = odom_from_msg(facing_north, "parent")
+    assert o.v == pytest.approx(2.0) and o.lateral == pytest.approx(0.0, abs=1e-12)
+    assert o.pose == pytest.approx((1.0, 2.0, np.pi / 2)) and o.yaw_rate == pytest.approx(0.1)
+    assert o.v_var == pytest.approx(0.001) and o.yaw_rate_var == pytest.approx(0.03)
+    c = odom_from_msg(facing_north, "child")  # read as REP-105 says: that would be sideways
+    assert c.v == pytest.approx(0.0) and c.lateral == pytest.approx(2.0)
+
+
+def test_imu_orientation_and_gnss_covariance_round_trip():
+    from robot.rosmsg import gnss_from_msg, gnss_to_msg, imu_from_msg, imu_to_msg, typestore_for
+
+    ts = typestore_for(ros1=True)
+    q = (0.0, 0.0, np.sin(0.3), np.cos(0.3))
+    cov = tuple(float(x) for x in np.diag([0.01, 0.02, 0.03]).reshape(-1))
+    imu = ImuReading(1.5, (0.1, 0.2, 0.3), (0.0, 0.0, 9.8), orientation=q, orientation_cov=cov, gyro_cov=cov)
+    back = imu_from_msg(imu_to_msg(ts, imu), Mount())
+    assert back.orientation == pytest.approx(q) and back.orientation_cov == pytest.approx(cov)
+    assert back.gyro_cov == pytest.approx(cov) and back.accel_cov is None  # all zeros: unknown
+    bare = imu_from_msg(imu_to_msg(ts, ImuReading(1.5, (0, 0, 0), (0, 0, 9.8))), Mount())
+    assert bare.orientation is None and bare.orientation_cov is None  # REP-145: -1, not provided
+    fix = GnssFix(2.0, 43.0, -79.0, 10.0, 1.0, 1, covariance=(4.0, 0.5, 0.5, 1.0))
+    got = gnss_from_msg(gnss_to_msg(ts, fix))
+    assert got.covariance == pytest.approx(fix.covariance) and got.std_m == pytest.approx(np.sqrt(2.5))
+
+
+def test_mounts_from_the_config_else_the_logs_tf_and_stamps_off_the_log_clock(tmp_path):
+    """The IMU's frame in the log's /tf_static gives its mount unless the config gives one; a header
+    stamp an hour off the log time is replaced by the log time, with a warning."""
+    w = LogWriter(tmp_path / "tf", "mcap")
+    w.write_mounts(0.05, {"imu": Mount(0.1, -0.3, 0.5, 0.0, 0.0, np.pi / 2)})
+    w.write_frame(SensorFrame(stamp=0.1, imu=ImuReading(0.1, (0.0, 0.0, 0.2), (0.0, 0.0, 9.8))))
+    late = ImuReading(3600.2, (0.0, 0.0, 0.2), (0.0, 0.0, 9.8))  # its header an hour off its log time
+    w._write("/imu/data", "sensor_msgs/msg/Imu", rosmsg.imu_to_msg(w.typestore, late), 0.2)
+    path = w.close()
+    topics = ReplayTopics(imu="/imu/data", tf="/tf_static")
+    r = ReplayRobot(ReplayConfig(topics=topics), path)
+    r.sleep_until(0.1)
+    assert r.read().imu.mount.yaw == pytest.approx(np.pi / 2) and r.mount_sources["imu"] == "tf imu"
+    with pytest.warns(UserWarning, match="off the log time"):
+        r.sleep_until(0.2)
+    assert r.read().imu.stamp == pytest.approx(0.2)
+    r.close()
+    r = ReplayRobot(ReplayConfig(topics=topics, imu_mount=MountConfig(yaw_deg=-90.0)), path)
+    r.sleep_until(0.1)
+    assert r.read().imu.mount.yaw == pytest.approx(-np.pi / 2) and r.mount_sources["imu"] == "config"
+    r.close()
+
+
+def test_readings_that_share_a_tick_wait_for_the_next_read(tmp_path):
+    """Three IMU readings and one fix within one 50 ms tick: the reads hand them out one IMU reading at a
+    time, in log order (the fix with the IMU reading before it); nothing is lost."""
+    w = LogWriter(tmp_path / "burst", "mcap")
+    for k, t in enumerate((0.010, 0.020, 0.030)):
+        gnss = GnssFix(0.015, 43.0, -79.0) if k == 1 else None
+        w.write_frame(SensorFrame(stamp=t, imu=ImuReading(t, (0.0, 0.0, k), (0.0, 0.0, 9.8)), gnss=gnss))
+    path = w.close()
+    r = ReplayRobot(ReplayConfig(topics=ReplayTopics(imu="/imu/data", gnss="/fix")), path)
+    r.sleep_until(0.05)
+    frames = [r.read() for _ in range(4)]
+    assert [f.imu.gyro[2] if f.imu else None for f in frames] == [0.0, 1.0, 2.0, None]
+    assert [f.gnss is not None for f in frames] == [True, False, False, False]
+    assert r.finished
+    r.close()
