@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
@@ -37,7 +38,7 @@ import numpy as np
 from pydantic import Field, model_validator
 
 from mapping import geojson
-from mapping.ekf import DeadReckoningEKF, EkfConfig, yaw_rate_in_base
+from mapping.ekf import DeadReckoningEKF, EkfConfig, SensorFusion, yaw_in_base, yaw_rate_in_base
 from mapping.geo import LocalProjection
 from mapping.laser_inspection import InspectionConfig, LrfInspector, fuse, laser_only
 from mapping.line_map import (
@@ -61,7 +62,7 @@ from robot.config import ConfigError, RobotConfig, Strict, set_elsewhere
 from robot.hal import ActuatorCommand, FaultLog, SensorFrame
 from robot.kinematics import speed_from_rpm
 from robot.lowlevel import LowLevelController
-from robot.patrol import PatrolConfig, PatrolDriver
+from robot.patrol import PatrolConfig, PatrolDriver, PatrolSetpoints
 from robot.recorder import NullRecorder
 from robot.safety import SafetyConfig, SafetyLayer
 
@@ -292,7 +293,7 @@ class Stack:
         self,
         robot_cfg: RobotConfig,
         cfg: StackConfig,
-        route: np.ndarray,
+        route: np.ndarray | None,
         origin: tuple[float, float],
         start_pose: Pose2,
         recorder=None,
@@ -308,6 +309,8 @@ class Stack:
         gm = robot_cfg.sensors.gnss.mount
         ekf = loc.ekf.model_copy(update={"wheelbase": g.wheelbase, "gnss_lever_arm": (gm.x, gm.y)})
         self.ekf = DeadReckoningEKF(ekf, start_pose)
+        self.fusion = SensorFusion(self.ekf)
+        self.fused: Counter[str] = Counter()  # readings given to the EKF, and those it was not given (why)
         self.slam = None
         if loc.slam and robot_cfg.sensors.lidar.enabled:
             self.slam = LidarSlam(loc.lidar_slam, initial_pose=start_pose)
@@ -343,11 +346,11 @@ class Stack:
             self.inspector = LrfInspector(m.inspection)
         self._spot_gate = RateGate(m.spot_period)
         # 4. control
-        self.patrol = PatrolDriver(route, cfg.patrol, g.wheelbase, g.max_steer)
+        # no route (a log replayed for its map and trajectory): the stack holds the robot still
+        self.patrol = None if route is None else PatrolDriver(route, cfg.patrol, g.wheelbase, g.max_steer)
         self.safety = SafetyLayer(robot_cfg, cfg.safety, self.faults)
         self.lowlevel = LowLevelController(robot_cfg)
         self._follow_gate = RateGate(1.0 / cfg.follow_rate_hz)
-        self._last_t: float | None = None
         self._wheel_speed: float | None = None
         self._steer: float | None = None
         self._path: list[tuple[float, float, float, float]] = []
@@ -396,30 +399,44 @@ class Stack:
         return cmd
 
     def _estimate(self, frame: SensorFrame, now: float) -> None:
-        if frame.drive is None and frame.imu is None and frame.odom is None and frame.gnss is None:
-            return  # nothing new: predict at the next reading over the whole interval
-        dt = 0.0 if self._last_t is None else now - self._last_t
-        self._last_t = now
+        """Every reading of the frame into the EKF at its own stamp, in stamp order (``SensorFusion``)."""
         g = self.robot_cfg.geometry
-        if frame.drive is not None:
-            self._wheel_speed = speed_from_rpm(frame.drive.rpm, frame.drive.gear_ratio, g.tire_radius)
-        if frame.steering is not None:
-            self._steer = frame.steering.angle
-        yaw_rate = None if frame.imu is None else yaw_rate_in_base(frame.imu.gyro, frame.imu.mount)
-        if frame.odom is not None and frame.steering is None:
-            self.ekf.step_twist(dt, frame.odom.v, frame.odom.yaw_rate, yaw_rate)
-        else:
-            self.ekf.step(dt, self._wheel_speed if frame.drive is not None else None, self._steer, yaw_rate)
-        # With SLAM the EKF is pure dead reckoning: it seeds scan registration with relative motion, and
-        # GNSS jumps (0.5 m noise) would only be motion SLAM has to undo. Without SLAM, GNSS is fused.
-        if (
-            frame.gnss is not None
-            and self.cfg.localisation.gnss
-            and self.slam is None
-            and frame.gnss.quality > 0
-        ):
-            xy = self.projection.to_local([[frame.gnss.lon, frame.gnss.lat]])[0]
-            self.ekf.update_gnss(xy, frame.gnss.std_m)
+        loc, fuse, counts = self.cfg.localisation, self.fusion, self.fused
+        readings = [
+            r for r in (frame.steering, frame.drive, frame.odom, frame.imu, frame.gnss) if r is not None
+        ]
+        for r in sorted(readings, key=lambda r: r.stamp):
+            if r is frame.steering:
+                self._steer = r.angle
+                fuse.steering(r.stamp, r.angle)
+                counts["steering"] += 1
+            elif r is frame.drive:
+                self._wheel_speed = speed_from_rpm(r.rpm, r.gear_ratio, g.tire_radius)
+                fuse.wheels(r.stamp, self._wheel_speed)
+                counts["wheel speed"] += 1
+            elif r is frame.odom:
+                if self._steer is not None:
+                    counts["odometry unused (steering encoder)"] += 1
+                    continue
+                self._wheel_speed = r.v
+                fuse.odometry(r.stamp, r.v, r.yaw_rate)
+                counts["odometry"] += 1
+            elif r is frame.imu:
+                yaw = var = None
+                if loc.ekf.imu_yaw and r.orientation is not None:
+                    yaw, var = yaw_in_base(r.orientation, r.mount, r.orientation_cov)
+                fuse.imu(r.stamp, yaw_rate_in_base(r.gyro, r.mount), yaw, var)
+                counts["imu"] += 1
+            elif r.quality <= 0:
+                counts["gnss unused (no fix)"] += 1
+            elif not loc.gnss or self.slam is not None:
+                # With SLAM the EKF is pure dead reckoning: it seeds scan registration with relative
+                # motion, and GNSS jumps (0.5 m noise) would only be motion SLAM has to undo.
+                counts["gnss unused (" + ("SLAM on" if loc.gnss else "localisation.gnss off") + ")"] += 1
+            else:
+                xy = self.projection.to_local([[r.lon, r.lat]])[0]
+                fuse.gnss(r.stamp, xy, r.std_m, r.covariance)
+                counts["gnss"] += 1
 
     def _register(self, scan, now: float) -> None:
         """SLAM's pose at this scan, seeded with the odometry pose it is carried forward with."""
@@ -500,9 +517,13 @@ class Stack:
 
     def _control(self, frame: SensorFrame, pose: Pose2, now: float) -> ActuatorCommand:
         if self._follow_gate.due(now):  # path follower at its own rate
-            sp = self.patrol.update(pose, self._wheel_speed or 0.0)
+            sp = (
+                PatrolSetpoints(0.0, 0.0)
+                if self.patrol is None
+                else self.patrol.update(pose, self._wheel_speed or 0.0)
+            )
             self.safety.setpoint(sp.speed, sp.steer, now)
-        ahead = self.patrol.path_ahead(pose) if frame.lidar is not None else None
+        ahead = self.patrol.path_ahead(pose) if frame.lidar is not None and self.patrol is not None else None
         safe = self.safety.update(frame, now, ahead)
         cmd = self.lowlevel.update(frame, safe.speed, safe.steer, now)
         return self.safety.filter(cmd)
@@ -510,7 +531,7 @@ class Stack:
     # ----------------------------------------------------------------------------- results
     @property
     def done(self) -> bool:
-        return self.patrol.done
+        return self.patrol is not None and self.patrol.done
 
     def snapshot(self) -> StackSnapshot:
         segs = self.update_spots()
