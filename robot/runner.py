@@ -71,20 +71,24 @@ class RobotRunConfig(Strict):
     replay: ReplayConfig | None = Field(None, description="topic map of the log; none = a log of spr record")
     replay_mounts_from_robot: bool = Field(True, description="sensor mounts on replay come from [robot]")
     origin: OriginConfig = OriginConfig()
-    route: RouteConfig = RouteConfig(waypoints=((0.0, 0.0), (10.0, 0.0)))
+    route: RouteConfig | None = Field(
+        None, description="the patrol route; the real robot needs one, a log is replayed with or without"
+    )
     start: StartPose = StartPose()
     duration_s: float = Field(0.0, ge=0.0, description="[s] stop after this long; 0 = patrol end / log end")
 
 
 def load_run_config(path: str | Path, overrides: dict[str, Any] | None = None) -> RobotRunConfig:
     cfg = load_toml(RobotRunConfig, path, overrides)
-    if cfg.route.file:  # check the route now so that a bad file fails before any hardware is opened
+    if cfg.route is not None and cfg.route.file:  # a bad route file fails before any device is opened
         load_route(cfg, Path(path).parent)
     return cfg
 
 
-def load_route(cfg: RobotRunConfig, base: Path = Path(".")) -> np.ndarray:
-    """(N, 2) route [m] in the map frame."""
+def load_route(cfg: RobotRunConfig, base: Path = Path(".")) -> np.ndarray | None:
+    """(N, 2) route [m] in the map frame, or None when the file gives none."""
+    if cfg.route is None:
+        return None
     if cfg.route.waypoints:
         return np.asarray(cfg.route.waypoints, dtype=float)
     path = Path(cfg.route.file)
@@ -195,10 +199,12 @@ def run_stack(
     frame_hook: Callable[[SensorFrame], None] | None = None,
     progress: Callable[[float], None] | None = None,
     after_step: Callable[[SensorFrame, Any], None] | None = None,
+    until_patrol_done: bool = True,
 ) -> LoopResult:
-    """read → step → send → sleep until the next tick, until the patrol is done, the log ends
-    (``robot.finished``) or ``duration`` [s] (0 = no limit) has passed; ``after_step(frame, stack)``
-    runs after each tick. A KeyboardInterrupt stops the loop after sending a stop command."""
+    """read → step → send → sleep until the next tick, until the patrol is done (unless
+    ``until_patrol_done`` is off: a log is replayed to its end), the log ends (``robot.finished``) or
+    ``duration`` [s] (0 = no limit) has passed; ``after_step(frame, stack)`` runs after each tick. A
+    KeyboardInterrupt stops the loop after sending a stop command."""
     from robot.hal import ActuatorCommand
 
     t0 = t = robot.clock()
@@ -206,7 +212,7 @@ def run_stack(
     why = "patrol done"
     next_progress = t
     try:
-        while not stack.done:
+        while not (until_patrol_done and stack.done):
             if duration and t - t0 >= duration - 1e-9:
                 why = "duration"
                 break

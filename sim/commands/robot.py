@@ -3,8 +3,10 @@
 ``spr robot run``: the same :class:`robot.stack.Stack`, built from ``robot.toml`` (:mod:`robot.runner`),
 runs on the ``real`` backend (:class:`robot.real.RealRobot`, the drivers) or the ``replay`` backend
 (:class:`robot.replay.ReplayRobot`); nothing else changes. ``--record`` writes every frame the stack
-received to a log; at the end ``map.geojson`` and ``run.json`` (ticks, why it stopped, faults) are
-written into ``--out``.
+received to a log; at the end ``map.geojson``, ``run.json`` (ticks, why it stopped, faults, the final
+pose and what the estimator fused and rejected), ``localisation.md`` and the trajectories
+``trajectory.tum`` and ``trajectory_ekf.tum`` (TUM format, for evo) are written into ``--out``. A log is
+replayed to its end; a route is optional there (the real robot needs one).
 
 ``spr robot patrol``: the logs of repeated patrols of one lot, each replayed through that stack, then
 the multi-patrol inspection: ``occupancy.csv``, ``violations.csv``, ``map.geojson`` with each spot's
@@ -34,7 +36,9 @@ def register(cli) -> None:
             None, "--record", help="write the frames the stack got to this log"
         ),
         record_format: str = typer.Option("mcap", "--record-format", help="mcap|sqlite3|rosbag1"),
-        out: Path = typer.Option(Path("out/robot"), "--out", help="output folder: map.geojson, run.json"),
+        out: Path = typer.Option(
+            Path("out/robot"), "--out", help="output folder: map, run.json, localisation.md, trajectories"
+        ),
         duration: float | None = typer.Option(
             None, "--duration", help="[s] stop after this long (0: no limit)"
         ),
@@ -77,6 +81,17 @@ def register(cli) -> None:
             f"spr robot run: {r['ticks']} ticks, {r['time_s']:.1f} s, stopped: {r['stopped_by']}; "
             f"{r['spots']} spots, {r['segments']} markings, {len(r['faults'])} faults -> {out}"
         )
+        loc, p = r["localisation"], r["localisation"]["final_pose"]
+        if p is not None:
+            ekf = loc["ekf"]
+            gnss = (
+                f"GNSS {ekf.get('gnss fused', 0)} fused, {ekf.get('gnss rejected', 0)} rejected, "
+                f"{ekf.get('gnss re-acquired', 0)} re-acquired"
+            )
+            typer.echo(
+                f"  final pose x {p['x']:.2f} m, y {p['y']:.2f} m, yaw {p['yaw_deg']:.1f}° "
+                f"(lat {p['lat']:.7f}, lon {p['lon']:.7f}); {gnss} (localisation.md)"
+            )
 
     @cli.robot.command("patrol")
     def patrol(

@@ -71,3 +71,20 @@ def output_dir(out: str | Path) -> Iterator[Path]:
     os.replace(tmp, out)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
+
+
+def tum_text(path) -> str:
+    """A planar trajectory (N, 4): t [s], x, y [m], yaw [rad] in the TUM format that evo and the TUM
+    RGB-D tools read: ``timestamp tx ty tz qx qy qz qw`` per line (z = 0, the yaw as a quaternion about z);
+    repeated time stamps keep their last pose."""
+    import numpy as np
+
+    p = np.asarray(path, dtype=float).reshape(-1, 4)
+    if len(p):
+        last = np.r_[np.diff(p[:, 0]) > 0.0, True]
+        p = p[last]
+    lines = [
+        f"{t:.6f} {x:.4f} {y:.4f} 0.0000 0.000000 0.000000 {np.sin(a / 2):.6f} {np.cos(a / 2):.6f}"
+        for t, x, y, a in p
+    ]
+    return "".join(line + "\n" for line in lines)

@@ -3,7 +3,9 @@ MuJoCo-free parts of the twin are imported.
 
 * :func:`run_robot` (``spr robot run``) builds the backend (:class:`robot.real.RealRobot` or
   :class:`robot.replay.ReplayRobot`) and the :class:`robot.stack.Stack` from ``robot.toml``
-  (:mod:`robot.runner`), runs it and writes ``map.geojson`` and ``run.json``;
+  (:mod:`robot.runner`), runs it (a log to its end) and writes ``map.geojson``, ``run.json`` (with the
+  final pose and what the estimator fused and rejected), ``localisation.md`` and the trajectories
+  ``trajectory.tum`` (the stack's pose) and ``trajectory_ekf.tum`` (the EKF's) in the TUM format;
 * :func:`run_patrol_logs` (``spr robot patrol``) replays the logs of repeated patrols of one lot, each
   through its own stack as ``run_robot`` does with the LRF inspector beside it
   (:class:`sim.runs.history.LrfBeside`), and runs the multi-patrol inspection
@@ -16,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import json
+import math
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
@@ -36,7 +39,8 @@ def check_config(config: Path) -> str:
     r = cfg.real
     devices = [k for k in ("vesc", "steering", "lidar", "lrf", "gnss", "imu") if getattr(r, k).port]
     devices += [f"camera {c.name}" for c in r.cameras]
-    return f"route of {len(route)} points; devices: {', '.join(devices) or 'none'}"
+    where = "no route (a log replays without one)" if route is None else f"route of {len(route)} points"
+    return f"{where}; devices: {', '.join(devices) or 'none'}"
 
 
 def _stack(cfg, config: Path):
@@ -55,6 +59,72 @@ def _replay(cfg, log: Path, realtime: bool = False):
 
     rc = replay_config(cfg).model_copy(update={"realtime": realtime})
     return TickReplay(ReplayRobot(rc, log), cfg.robot.control.dt)
+
+
+def _pose_dict(row, proj) -> dict | None:
+    """A path row (t, x, y, yaw) as the final pose of run.json: local metres, degrees and WGS84."""
+    if row is None:
+        return None
+    t, x, y, yaw = (float(v) for v in row)
+    lon, lat = proj.to_lonlat([[x, y]])[0]
+    return {"t": t, "x": x, "y": y, "yaw_deg": math.degrees(yaw), "lat": float(lat), "lon": float(lon)}
+
+
+def localisation_summary(stack, snap, robot, proj) -> dict:
+    """What the estimator was given and did: readings fused or left out (and why), each measurement's
+    verdicts (fused, rejected by its gate, re-acquired), the gyro bias, the final poses, and on a log
+    what the replay read of each topic."""
+    ekf = stack.ekf
+    out = {
+        "readings": dict(sorted(stack.fused.items())),
+        "ekf": dict(sorted(ekf.counts.items())),
+        "gyro_bias_rad_s": ekf.gyro_bias,
+        "gnss_alarm": ekf.alarm,
+        "final_pose": _pose_dict(snap.path[-1] if len(snap.path) else None, proj),
+        "final_pose_ekf": _pose_dict(snap.ekf_path[-1] if len(snap.ekf_path) else None, proj),
+        "slam": snap.slam,
+    }
+    replay = getattr(robot, "inner", robot)
+    if hasattr(replay, "summary"):
+        out["replay"] = replay.summary()
+    return out
+
+
+def localisation_md(loc: dict, run: dict) -> str:
+    """``localisation.md``: the localisation summary as a few readable tables."""
+
+    def table(head, rows):
+        lines = ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head)]
+        return lines + ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+
+    out = [f"# Localisation: {run['backend']} run, {run['time_s']:.1f} s, stopped by {run['stopped_by']}", ""]
+    for key, title in (("final_pose", "the stack's pose"), ("final_pose_ekf", "the EKF's pose")):
+        p = loc.get(key)
+        if p is not None:
+            out.append(
+                f"Final pose ({title}): x {p['x']:.2f} m, y {p['y']:.2f} m, yaw {p['yaw_deg']:.1f}°; "
+                f"lat {p['lat']:.7f}, lon {p['lon']:.7f} (t = {p['t']:.2f} s)."
+            )
+    out += ["", "## Readings given to the estimator", ""]
+    out += table(["reading", "count"], sorted(loc["readings"].items()))
+    out += ["", "## What the EKF did with them", ""]
+    out += table(["verdict", "count"], sorted(loc["ekf"].items()))
+    out += ["", f"Gyro bias at the end: {loc['gyro_bias_rad_s']:.5f} rad/s; GNSS alarm: {loc['gnss_alarm']}."]
+    rep = loc.get("replay")
+    if rep:
+        counts = sorted({k for c in rep["topics"].values() for k in c})
+        out += ["", f"## The log: `{rep['log']}`, {rep['duration_s']:.1f} s", ""]
+        out += table(
+            ["topic", *counts], [[tp, *(c.get(k, 0) for k in counts)] for tp, c in rep["topics"].items()]
+        )
+        if rep["mounts"]:
+            out += [
+                "",
+                "Mounts: " + ", ".join(f"{k} from {v}" for k, v in sorted(rep["mounts"].items())) + ".",
+            ]
+        for w in rep["warnings"]:
+            out.append(f"- {w}")
+    return "\n".join(out) + "\n"
 
 
 def _run_summary(backend: str, res, stack, snap, robot) -> dict:
@@ -93,15 +163,17 @@ def run_robot(
     from mapping.geo import LocalProjection
     from robot.runner import load_run_config, run_stack
     from robot.stack import map_collection
-    from sim.runs.outputs import atomic_write_text, output_dir
+    from sim.runs.outputs import atomic_write_text, output_dir, tum_text
 
     cfg = load_run_config(config)
-    stack, _ = _stack(cfg, config)
+    stack, route = _stack(cfg, config)
     if backend == "replay":
         robot = _replay(cfg, log, realtime)
     else:
         from robot.real import RealRobot
 
+        if route is None:
+            raise ConfigError(f"{config}: route: the real robot needs a route ([route] waypoints or file)")
         robot = RealRobot(cfg.real, cfg.robot)
     writer = None
     if record is not None:
@@ -116,6 +188,7 @@ def run_robot(
             cfg.duration_s if duration is None else duration,
             frame_hook=None if writer is None else writer.write_frame,
             progress=progress,
+            until_patrol_done=backend != "replay",
         )
     finally:
         robot.close()
@@ -124,9 +197,13 @@ def run_robot(
     snap = stack.snapshot()
     summary = _run_summary(backend, res, stack, snap, robot)
     proj = LocalProjection(cfg.origin.lat, cfg.origin.lon)
+    summary["localisation"] = localisation_summary(stack, snap, robot, proj)
     with output_dir(out) as tmp:
         atomic_write_text(tmp / "map.geojson", geojson.dumps(map_collection(snap, proj)))
         atomic_write_text(tmp / "run.json", json.dumps(summary, indent=2, default=str) + "\n")
+        atomic_write_text(tmp / "localisation.md", localisation_md(summary["localisation"], summary))
+        atomic_write_text(tmp / "trajectory.tum", tum_text(snap.path))
+        atomic_write_text(tmp / "trajectory_ekf.tum", tum_text(snap.ekf_path))
     return summary
 
 
@@ -287,6 +364,7 @@ def run_patrol_logs(
                 cfg.duration_s,
                 progress=None if progress is None else (lambda t, k=k: progress(k, t)),
                 after_step=lrf.after_step,
+                until_patrol_done=False,
             )
         finally:
             robot.close()

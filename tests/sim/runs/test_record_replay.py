@@ -14,6 +14,7 @@ from mapping.geo import LocalProjection
 from robot.config import ConfigError
 from robot.logwriter import recorded_log_config
 from robot.replay import ReplayConfig, ReplayRobot, ReplayTopics
+from tests.realdata import HUSKY_BAG, real_data_folder
 
 SCENARIO = """
 name = "tiny-rr"
@@ -265,46 +266,46 @@ def test_robot_run_on_the_real_backend_against_emulated_devices(tmp_path):
     assert f.drive is not None and f.steering is not None and f.lidar is not None
 
 
-HUSKY = Path(__file__).resolve().parents[4] / "shared" / "realdata" / "robot_localization_test1_husky.bag"
+HUSKY = real_data_folder() / HUSKY_BAG
 
 
 @pytest.mark.skipif(not HUSKY.exists(), reason=f"real data not found at {HUSKY}")
 def test_the_stack_runs_on_a_real_robot_log(tmp_path):
-    """robot/examples/husky_replay.toml: odometry + IMU + GNSS of a Husky; the estimate follows GNSS."""
+    """robot/examples/husky_replay.toml: odometry + IMU + GNSS of a Husky, replayed to the log's end with
+    no route; the trajectories, the final pose and what the estimator fused are written; the estimate
+    ends on the last fix."""
     example = Path(__file__).resolve().parents[3] / "robot" / "examples" / "husky_replay.toml"
     res = _invoke(
-        "robot",
-        "run",
-        "--config",
-        example,
-        "--backend",
-        "replay",
-        "--log",
-        HUSKY,
-        "--out",
-        tmp_path / "out",
-        "--duration",
-        "30",
-        "--quiet",
+        "robot", "run", "--config", example, "--backend", "replay", "--log", HUSKY, "--out", tmp_path / "out"
     )
     assert res.exit_code == 0, res.output
-    run = json.loads((tmp_path / "out" / "run.json").read_text())
-    assert run["stopped_by"] == "duration" and run["faults"] == []
+    out = tmp_path / "out"
+    run = json.loads((out / "run.json").read_text())
+    assert run["stopped_by"] == "log end" and run["faults"] == [] and run["time_s"] > 390.0
+    loc = run["localisation"]
+    assert loc["readings"] == {"gnss": 989, "imu": 11865, "odometry": 3952}  # every message of the log
+    assert loc["ekf"]["gnss fused"] > 900 and loc["ekf"]["bias standstill"] > 0 and not loc["gnss_alarm"]
+    assert loc["replay"]["topics"]["/fix"] == {"read": 989, "delivered": 989}
+    for name in ("trajectory.tum", "trajectory_ekf.tum"):
+        rows = np.loadtxt(out / name)
+        assert rows.shape[1] == 8 and np.all(np.diff(rows[:, 0]) > 0)  # TUM: t x y z qx qy qz qw
+        np.testing.assert_allclose(np.hypot(rows[:, 6], rows[:, 7]), 1.0, atol=1e-5)
+    assert "## What the EKF did with them" in (out / "localisation.md").read_text()
     from robot.runner import load_run_config
 
     cfg = load_run_config(example)
     proj = LocalProjection(cfg.origin.lat, cfg.origin.lon)
-    feats = json.loads((tmp_path / "out" / "map.geojson").read_text())["features"]
-    (path_feature,) = [f for f in feats if f["properties"]["kind"] == "path"]
-    path = proj.to_local(path_feature["geometry"]["coordinates"])
+    end = loc["final_pose"]
     r = ReplayRobot(ReplayConfig(topics=ReplayTopics(gnss="/fix")), HUSKY)
-    t0, fix = r.clock(), None
-    r.sleep_until(t0 + 30.0)
-    fix = r.read().gnss
+    r.sleep_until(r.end_time)
+    last = None
+    while not r.finished:
+        last = r.read().gnss or last
     r.close()
-    end_gnss = proj.to_local([[fix.lon, fix.lat]])[0]
-    assert np.linalg.norm(path[-1] - path[0]) > 20.0  # it moved with the log
-    assert np.linalg.norm(path[-1] - end_gnss) < 5.0, (path[-1], end_gnss)
+    end_gnss = proj.to_local([[last.lon, last.lat]])[0]
+    assert np.hypot(end["x"] - end_gnss[0], end["y"] - end_gnss[1]) < 3.0
+    assert np.hypot(*proj.to_local([[end["lon"], end["lat"]]])[0] - (end["x"], end["y"])) < 1e-3
+    assert "spr robot run:" in res.output and "final pose" in res.output
 
 
 def test_robot_run_does_not_need_mujoco(recorded, tmp_path):
