@@ -233,7 +233,8 @@ class ImuConfig(Strict):
     enabled: bool = True
     rate_hz: float = Field(100.0, gt=0.0, le=2000.0)
     gyro_noise_std: float = Field(0.002, ge=0.0, description="[rad/s] 1σ white noise")
-    gyro_bias_std: float = Field(0.001, ge=0.0, description="[rad/s] 1σ of the constant bias drawn at start")
+    gyro_bias_std: float = Field(0.001, ge=0.0, description="[rad/s] 1σ of the bias drawn at start")
+    gyro_bias_walk: float = Field(0.0, ge=0.0, description="[rad/s/sqrt(s)] random walk of that bias")
     accel_noise_std: float = Field(0.05, ge=0.0, description="[m/s²] 1σ")
     accel_bias_std: float = Field(0.02, ge=0.0, description="[m/s²] 1σ")
     mount: MountConfig = MountConfig(x=0.4, y=0.0, z=0.4)
@@ -253,12 +254,19 @@ class GnssConfig(Strict):
     multipath_prob: float = Field(0.0, ge=0.0, le=1.0, description="per-fix probability of a multipath jump")
     multipath_jump: float = Field(10.0, ge=0.0, description="[m] size of a multipath jump")
     outages: tuple[GnssOutage, ...] = ()
+    outage_rate_per_h: float = Field(0.0, ge=0.0, description="random outages (besides outages) per hour")
+    outage_mean_s: float = Field(10.0, gt=0.0, description="[s] mean duration of a random outage")
     mount: MountConfig = MountConfig(x=0.4, y=0.0, z=1.05)
 
 
 class EncoderConfig(Strict):
     rate_hz: float = Field(100.0, gt=0.0, le=10000.0, description="drive encoder (VESC telemetry) rate")
     steering_rate_hz: float = Field(250.0, gt=0.0, le=10000.0, description="steering encoder rate")
+    speed_scale: float = Field(
+        1.0, gt=0.5, lt=2.0, description="drive odometry per true wheel travel (tyre radius, slip on average)"
+    )
+    slip_std: float = Field(0.0, ge=0.0, le=0.5, description="1σ of the odometry's wandering scale error")
+    slip_tau: float = Field(10.0, gt=0.0, description="[s] correlation time of that wander")
 
 
 class SensorsConfig(Strict):

@@ -8,13 +8,20 @@ e.g. during a GNSS outage).
 * :class:`DriveEncoderSim` — AS5047P on the BLDC shaft: motor angle = gear_ratio × the differential carrier's
   angle (joint ``spr/diff``, the mean of the two rear wheel angles); cumulative signed counts
   (``floor``, 14-bit = 16384 per rev), rpm from the count difference over the encoder period as the VESC
-  reports it; the phase current the backend applied.
+  reports it; the phase current the backend applied. As odometry it errs as real wheels do beyond the
+  model's own slip: by a scale (``encoders.speed_scale``: the tyre's rolling radius is not the nominal
+  one) and a scale error that wanders (a first-order Gauss–Markov process, ``slip_std``, ``slip_tau``).
 * :class:`SteeringEncoderSim` — absolute encoder on the virtual steering axis, quantised to ``encoder_bits``
   over one turn.
-* :class:`ImuSim` — MuJoCo gyro/accelerometer at site ``spr/imu`` + a constant bias drawn at start + white
-  noise.
+* :class:`ImuSim` — MuJoCo gyro/accelerometer at site ``spr/imu`` + a bias drawn at start that random-walks
+  (``gyro_bias_walk``) + white noise.
 * :class:`GnssSim` — position of site ``spr/gnss`` → lat/lon through ``mapping.geo.LocalProjection``; white
-  noise + a first-order Gauss–Markov bias (σ_b, τ) + optional multipath jumps; no fix during outages.
+  noise + a first-order Gauss–Markov bias (σ_b, τ) + optional multipath jumps; no fix during outages, the
+  scheduled ones and random ones (Poisson starts at ``outage_rate_per_h``, exponential durations of mean
+  ``outage_mean_s``).
+
+The noise parameters of a real robot's sensors are fitted from its logs by ``spr calibrate sensors``
+(:mod:`sim.sensors.calibrate`), which writes them as these config sections.
 """
 
 from __future__ import annotations
@@ -58,15 +65,39 @@ class DriveEncoderSim:
         self._rng = rng
         self._telemetry = telemetry
         self._prev: int | None = None
+        e = cfg.sensors.encoders
+        self._scale, self._slip_std = float(e.speed_scale), float(e.slip_std)
+        self._phi = math.exp(-self.period / e.slip_tau)
+        self._slip = 0.0  # the wandering scale error now
+        self._angle: float | None = None  # the carrier angle as the odometry has it [rad]
+        self._true: float | None = None  # the carrier's angle at the last sample [rad]
+
+    def _odometry_angle(self, data: mujoco.MjData) -> float:
+        """The carrier angle [rad] the encoder reads: the true one, or with the odometry's scale errors
+        accumulated over the increments since the first reading."""
+        true = float(data.qpos[self._adr])
+        if self._scale == 1.0 and self._slip_std == 0.0:
+            return true
+        if self._angle is None:
+            self._angle = self._true = true
+            return true
+        self._angle += (true - self._true) * (self._scale + self._slip)
+        self._true = true
+        return self._angle
 
     def counts(self, data: mujoco.MjData) -> int:
         """Cumulative motor-shaft counts now."""
-        return int(math.floor(self.gear * float(data.qpos[self._adr]) / (2.0 * math.pi) * self.cpr))
+        return int(math.floor(self.gear * self._odometry_angle(data) / (2.0 * math.pi) * self.cpr))
 
     def reset(self, data: mujoco.MjData) -> None:
+        self._angle = self._true = None
         self._prev = self.counts(data)
 
     def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> DriveEncoder:
+        if self._slip_std > 0.0:
+            self._slip = self._phi * self._slip + math.sqrt(1.0 - self._phi**2) * self._slip_std * float(
+                self._rng.normal()
+            )
         c = self.counts(data)
         prev = c if self._prev is None else self._prev
         self._prev = c
@@ -124,6 +155,10 @@ class ImuSim:
 
     def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> ImuReading:
         c = self.cfg
+        if c.gyro_bias_walk > 0.0:
+            self.gyro_bias = self.gyro_bias + self._rng.normal(0.0, 1.0, 3) * c.gyro_bias_walk * math.sqrt(
+                self.period
+            )
         g = (
             data.sensordata[self._gyro : self._gyro + 3]
             + self.gyro_bias
@@ -159,9 +194,22 @@ class GnssSim:
         self._rng = rng
         self.bias = rng.normal(0.0, 1.0, 2) * c.bias_std
         self._phi = math.exp(-self.period / c.bias_tau)
+        self._random_outage_end = -math.inf  # [s] the random outage in progress ends then
 
     def in_outage(self, stamp: float) -> bool:
         return any(o.start <= stamp < o.start + o.duration for o in self.cfg.outages)
+
+    def _random_outage(self, stamp: float) -> bool:
+        """A random outage starts with probability ``rate × period`` at each sample outside one."""
+        c = self.cfg
+        if c.outage_rate_per_h <= 0.0:
+            return False
+        if stamp < self._random_outage_end:
+            return True
+        if self._rng.random() < c.outage_rate_per_h / 3600.0 * self.period:
+            self._random_outage_end = stamp + float(self._rng.exponential(c.outage_mean_s))
+            return True
+        return False
 
     def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> GnssFix | None:
         c = self.cfg
@@ -174,7 +222,7 @@ class GnssSim:
         if c.multipath_prob > 0.0 and self._rng.random() < c.multipath_prob:
             ang = self._rng.uniform(-math.pi, math.pi)
             jump = c.multipath_jump * np.array([math.cos(ang), math.sin(ang)])
-        if self.in_outage(stamp):
+        if self._random_outage(stamp) or self.in_outage(stamp):
             return None
         p = data.site_xpos[self._site]
         xy = p[:2] + self.bias + noise + jump
