@@ -29,10 +29,12 @@ bench_app = typer.Typer(
 eval_app = typer.Typer(help="Evaluate a stage against ground truth.", no_args_is_help=True)
 train_app = typer.Typer(help="Train models in the twin (extra 'train').", no_args_is_help=True)
 robot_app = typer.Typer(help="Run the stack on the real robot or on a recorded log.", no_args_is_help=True)
+calibrate_app = typer.Typer(help="Fit the twin's models to a robot's logs.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 app.add_typer(eval_app, name="eval")
 app.add_typer(train_app, name="train")
 app.add_typer(robot_app, name="robot")
+app.add_typer(calibrate_app, name="calibrate")
 
 # Command modules, in the order their jobs appear in `spr --help`.
 COMMAND_MODULES = [
@@ -43,6 +45,7 @@ COMMAND_MODULES = [
     "sim.commands.teleop",
     "sim.commands.bench_sim",
     "sim.commands.eval_perception",
+    "sim.commands.eval_localisation",
     "sim.commands.bench_perception",
     "sim.commands.bench_run",
     "sim.commands.dataset",
@@ -50,6 +53,7 @@ COMMAND_MODULES = [
     "sim.commands.sweep",
     "sim.commands.record",
     "sim.commands.robot",
+    "sim.commands.calibrate",
     "sim.commands.patrol",
 ]
 
@@ -62,6 +66,7 @@ class Groups:
     eval = eval_app
     train = train_app
     robot = robot_app
+    calibrate = calibrate_app
 
 
 for _name in COMMAND_MODULES:
