@@ -319,12 +319,18 @@ class ReplayRobot:
             )
         return SensorFrame(stamp=self._now, cameras=tuple(images), **b)
 
+    def silent_topics(self) -> list[str]:
+        """Mapped topics of which no message reached the stack (so far)."""
+        return [tp for tp, c in self.counts.items() if not c["delivered"]]
+
     def summary(self) -> dict:
-        """Per topic: messages read, handed to the stack, and why any were not; mounts and warnings."""
+        """Per topic: messages read, handed to the stack, and why any were not; the mapped topics that
+        gave nothing; mounts and warnings."""
         return {
             "log": str(self.path),
             "duration_s": self.end_time - self._t0,
             "topics": {tp: dict(c) for tp, c in self.counts.items()},
+            "silent": self.silent_topics(),
             "mounts": dict(self.mount_sources),
             "warnings": list(self.warnings),
         }

@@ -2,8 +2,10 @@
 
 Used by the replay backend (log → :class:`robot.hal.SensorFrame`) and by ``spr record``
 (sim → log). Supported: ``sensor_msgs/Image`` (rgb8, bgr8, mono8; 32FC1 [m] and 16UC1 [mm] depth),
-``CompressedImage`` (jpeg/png via OpenCV), ``CameraInfo`` (plumb_bob), ``LaserScan``, ``Imu``,
-``NavSatFix``, ``nav_msgs/Odometry`` (its twist), ``tf2_msgs/TFMessage`` (static sensor mounts) and
+``CompressedImage`` (jpeg/png via OpenCV), ``CameraInfo`` (plumb_bob), ``LaserScan``, ``Imu`` (with its
+orientation and covariances), ``NavSatFix`` (with its covariance), ``nav_msgs/Odometry`` (its twist, in
+the child or the parent frame, its pose and twist variances), ``tf2_msgs/TFMessage`` (static sensor
+mounts) and
 ``sensor_msgs/JointState`` for the drive motor and steering encoders (joint names ``drive_motor``:
 position [rad of the motor shaft], velocity [rad/s]; ``steering``: position [rad]), which have no
 dedicated ROS message.

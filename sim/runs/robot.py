@@ -133,6 +133,9 @@ def _run_summary(backend: str, res, stack, snap, robot) -> dict:
     faults = [list(f) for f in snap.faults] + [list(f) for f in device_faults]
     if backend == "replay":
         faults += [[0.0, "replay", w] for w in robot.inner.warnings]
+        faults += [
+            [0.0, "replay", f"{tp}: no message of it reached the stack"] for tp in robot.inner.silent_topics()
+        ]
     return {
         "backend": backend,
         "ticks": res.ticks,
