@@ -1,4 +1,4 @@
-"""Robot configuration (DESIGN.md §4, §6, §8) and the one TOML loader every config file goes through.
+"""Robot configuration and the one TOML loader every config file goes through.
 
 Defaults live here, once. A file is validated at the boundary: an unknown key, a wrong type or an
 out-of-range value raises :class:`ConfigError` whose message names the file and the field's dotted path.
@@ -137,7 +137,7 @@ class PidConfig(Strict):
 
 
 class ControlConfig(Strict):
-    """Host-side loops on top of the HAL (DESIGN.md §7, §8)."""
+    """Host-side loops on top of the HAL."""
 
     # Defaults tuned in the twin (flat ground, 90 kg): 0 -> 1.5 m/s and 0 -> 20 deg steps settle (2 %) in
     # about 0.45 s and 0.35 s with < 2 % overshoot (tests/robot/test_lowlevel.py). The speed loop brakes

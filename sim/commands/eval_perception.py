@@ -1,6 +1,6 @@
 """``spr eval perception`` (segmentation IoU, line recall / endpoint error, vehicle footprint errors,
 per-stage latency on held-out rendered frames) and ``spr eval ipm-pitch`` (IPM pitch sensitivity, with a
-plot). Tables by default, one JSON object on stdout with ``--json`` (DESIGN.md §13)."""
+plot). Tables by default, one JSON object on stdout with ``--json``."""
 
 from __future__ import annotations
 
@@ -45,7 +45,7 @@ def print_perception(r: dict) -> None:
     for k, v in ok.items():
         t.add_row(k, *[fmt(v["iou"][c]) for c in classes])
     con.print(t)
-    t = Table(title="line detection vs fully visible GT markings (DESIGN §12)")
+    t = Table(title="line detection vs fully visible GT markings")
     for c in (
         "segmenter",
         "visible",

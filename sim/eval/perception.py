@@ -1,4 +1,4 @@
-"""Perception scored against the twin's ground truth (issue 5 item 10, DESIGN.md §9, §12).
+"""Perception scored against the twin's ground truth (the metrics of docs/architecture.md).
 
 :func:`evaluate` renders frames from randomised generated lots (``sim.learn.dataset``'s lot sampling) and
 robot poses along the patrol route (:func:`patrol_poses`; *held out*: lot seeds are drawn from
@@ -7,7 +7,7 @@ robot poses along the patrol route (:func:`patrol_poses`; *held out*: lot seeds 
 with each segmenter (classical; CNN when the ONNX model exists) and scores:
 
 * **segmentation**: IoU per ``SegClass``, pooled over all pixels of all frames (intersection / union);
-* **lines** (§12 rules via :func:`sim.eval.metrics.marking_metrics`): recall and endpoint error against the
+* **lines** (the rules of :func:`sim.eval.metrics.marking_metrics`): recall and endpoint error against the
   GT markings *fully visible* in the frame: both centre-line endpoints inside the camera's BEV box and
   within ``visible_range`` of the camera's ground point, all four paint corners inside the image, and
   at least ``visible_fraction`` of the marking's projected paint pixels (wear gaps removed) carrying
@@ -54,7 +54,7 @@ def endpoint_errors(
     all_ends: np.ndarray | None = None,
     interior: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[list[float], list[float]]:
-    """Per §12: for each detected line matched to a GT marking of ``gt`` (``marking_metrics``' gate), the
+    """For each detected line matched to a GT marking of ``gt`` (``marking_metrics``' gate), the
     distance [m] of each of its endpoints to the nearest GT endpoint (of ``all_ends`` (N,2) if given, else
     of ``gt``). Returns (all matched endpoints, those where ``interior`` (K,2) -> (K,) bool is true: not
     cut by the edge of the view, so expected on a painted end)."""

@@ -130,7 +130,7 @@ def simulate(
 
 
 def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:
-    """§12 metrics: markings/spots/occupancy from the two files, plus localisation and control."""
+    """The metrics: markings/spots/occupancy from the two files, plus localisation and control."""
     from sim.eval.metrics import control_metrics, localisation_metrics, score_files
 
     metrics = score_files(map_path, gt_path)
@@ -139,7 +139,7 @@ def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:
         loc = {"stack": localisation_metrics(tr[:, 1:4], path[:, 1:4], t_true=tr[:, 0], t_est=path[:, 0])}
         ekf = result.snapshot.ekf_path
         if result.snapshot.slam and len(ekf):
-            # with SLAM the EKF fuses odometry and IMU only: the dead-reckoning baseline of DESIGN.md §12
+            # with SLAM the EKF fuses odometry and IMU only: the dead-reckoning baseline
             dr = localisation_metrics(tr[:, 1:4], ekf[:, 1:4], t_true=tr[:, 0], t_est=ekf[:, 0])
             loc["dead_reckoning"] = dr
             a, b = loc["stack"]["ate_rmse_m"], dr["ate_rmse_m"]
