@@ -25,7 +25,7 @@ def register(cli) -> None:
         as_json: bool = typer.Option(False, "--json", help="one JSON object on stdout"),
     ) -> None:
         """Fit gyro noise and bias walk (still segments), odometry scale and slip, GNSS noise, multipath and
-        outages from a log, as the twin's [robot.sensors.*] sections."""
+        outages from a log, as the twin's robot.sensors sections."""
         import json
 
         from sim.runs.outputs import atomic_write_text, check_output_dir, output_dir
