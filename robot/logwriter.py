@@ -5,7 +5,8 @@ plays in ROS 2 (``ros2 bag play``) with its TF tree.
 Topics written (the default :class:`robot.replay.ReplayTopics` for such logs is :func:`default_topics`):
 ``/camera/<name>/image_raw`` + ``/camera/<name>/camera_info`` (+ ``/camera/<name>/depth`` when
 present), ``/scan`` (LiDAR), ``/lrf/scan``, ``/imu/data``, ``/fix``, ``/joint_states`` (drive motor and
-steering encoders), and ``/tf_static``: one message at the start of the log with every sensor frame
+steering encoders: one message at their time, or one each when they were read at different times, so
+each keeps its own stamp), and ``/tf_static``: one message at the start of the log with every sensor frame
 under ``base_link`` (the cameras by name, ``lidar``, ``lrf``, ``imu``, ``gnss``; the frame ids the
 messages carry), offered with the QoS a ROS 2 static-TF listener asks for (reliable, transient local,
 keep last 1; a latched connection in rosbag1).
@@ -221,14 +222,22 @@ class LogWriter:
         if frame.gnss is not None:
             fix = _shifted(frame.gnss, off)
             self._write("/fix", "sensor_msgs/msg/NavSatFix", rosmsg.gnss_to_msg(ts, fix), fix.stamp)
-        if frame.drive is not None or frame.steering is not None:
-            t = (frame.drive or frame.steering).stamp + off
-            self._write(
-                "/joint_states",
-                "sensor_msgs/msg/JointState",
-                rosmsg.joints_to_msg(ts, t, frame.drive, frame.steering),
-                t,
-            )
+        drive, steer = frame.drive, frame.steering
+        if drive is not None and steer is not None and drive.stamp != steer.stamp:
+            self._write_joints(drive, None)  # read at different times: each keeps its own stamp
+            self._write_joints(None, steer)
+        elif drive is not None or steer is not None:
+            self._write_joints(drive, steer)
+
+    def _write_joints(self, drive, steer) -> None:
+        """One ``/joint_states`` message at the stamp of the encoder readings it holds."""
+        t = (drive or steer).stamp + self.clock_offset
+        self._write(
+            "/joint_states",
+            "sensor_msgs/msg/JointState",
+            rosmsg.joints_to_msg(self.typestore, t, drive, steer),
+            t,
+        )
 
     def close(self) -> Path:
         """Finish the log and move it to ``path`` (replacing what was there)."""
