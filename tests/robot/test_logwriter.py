@@ -107,8 +107,10 @@ def test_stamps_carry_the_clock_offset_and_replay_on_it(tmp_path):
     robot = ReplayRobot(recorded_log_config(("left",)), path)
     assert robot.clock() == pytest.approx(offset)
     robot.sleep_until(offset + 0.35)
-    assert robot.read().imu.gyro[2] == pytest.approx(0.03)
+    imus = [robot.read().imu for _ in range(4)]  # one IMU reading per read, in log order
     robot.close()
+    assert [r.gyro[2] for r in imus] == pytest.approx([0.0, 0.01, 0.02, 0.03])
+    assert [r.stamp - offset for r in imus] == pytest.approx([0.0, 0.1, 0.2, 0.3], abs=1e-6)
 
 
 @pytest.mark.parametrize(
@@ -157,3 +159,31 @@ def test_a_recorded_log_maps_only_topics_the_writer_writes(tmp_path):
     missing = {str(w.message).split(" topic ")[1].split(" ")[0] for w in caught}
     robot.close()
     assert "/odom" not in missing and missing == {"/scan", "/lrf/scan", "/fix"}  # not in this small log
+
+
+def test_encoders_read_at_different_times_keep_their_own_stamps(tmp_path):
+    """A frame's drive encoder read at 10 ms and steering encoder at 12 ms: two /joint_states messages,
+    each at its reading's time, and the replay hands both to the same frame with those stamps."""
+    offset = 1_782_048_131.0
+    w = LogWriter(tmp_path / "joints", mounts=sensor_frames(RobotConfig()), clock_offset=offset)
+    w.write_frame(
+        SensorFrame(stamp=0.008, drive=DriveEncoder(0.008, 0, 0.0), steering=SteeringEncoder(0.008, 0.0))
+    )
+    w.write_frame(
+        SensorFrame(stamp=0.012, drive=DriveEncoder(0.010, 109, 40.0), steering=SteeringEncoder(0.012, 0.05))
+    )
+    path = w.close()
+    _, msgs = _read(path)
+    joints = [(t, list(m.name)) for topic, t, m in msgs if topic == "/joint_states"]
+    assert [names for _, names in joints] == [["drive_motor", "steering"], ["drive_motor"], ["steering"]]
+    assert [t - joints[0][0] for t, _ in joints] == pytest.approx([0, 2_000_000, 4_000_000], abs=1000)
+    robot = ReplayRobot(recorded_log_config(()), path)
+    robot.sleep_until(offset + 0.008 + 1e-6)
+    first = robot.read()
+    assert first.drive.stamp == first.steering.stamp == pytest.approx(offset + 0.008, abs=1e-6)
+    robot.sleep_until(offset + 0.012 + 1e-6)
+    frame = robot.read()
+    robot.close()
+    assert frame.drive.position_counts == 109 and frame.steering.angle == pytest.approx(0.05)
+    assert frame.drive.stamp - offset == pytest.approx(0.010, abs=1e-6)
+    assert frame.steering.stamp - offset == pytest.approx(0.012, abs=1e-6)
