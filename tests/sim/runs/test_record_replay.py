@@ -572,3 +572,44 @@ def test_patrol_times_from_the_logs_or_given():
     assert given.times_s == (28800.0, 34200.0) and given.labels == ("08:00", "09:30") and given.time_of_day
     with pytest.raises(ConfigError, match="give the logs in patrol order, or their times with --time"):
         _schedule([3720.0, 120.0], None, logs)
+
+
+def test_a_recorded_twin_run_replays_to_the_same_frames_tick_for_tick(tmp_path):
+    """Every tick of a short twin run (laser mode) against the replay of its log: the same readings, each
+    with its own stamp (the drive encoder is read every 10 ms, the steering encoder every tick: 4 ms)."""
+    from robot.runner import TickReplay
+    from sim.runs.patrol import simulate
+    from sim.runs.record import log_epoch, recording
+    from sim.scenario import load_scenario, with_occupancy_source
+
+    (tmp_path / "row.toml").write_text(PATROLS)
+    sc = with_occupancy_source(load_scenario(tmp_path / "row.toml"), "lrf").model_copy(
+        update={"duration_s": 1.0}
+    )
+    twin = []
+    with recording(sc, tmp_path / "log", time_of_day_s=8 * 3600.0) as hook:
+        simulate(sc, frame_hook=lambda f: (twin.append(f), hook(f)))
+    offset = log_epoch(sc, 8 * 3600.0)
+    dt = sc.robot.control.dt
+    robot = TickReplay(ReplayRobot(recorded_log_config(()), tmp_path / "log"), dt)
+    t0, replayed = robot.clock(), []
+    while True:
+        replayed.append(robot.read())
+        if robot.finished:
+            break
+        robot.sleep_until(t0 + len(replayed) * dt)
+    robot.close()
+    assert t0 == offset and len(replayed) == len(twin) == round(1.0 / dt)
+    fields = ("imu", "gnss", "lidar", "lrf", "drive", "steering")
+    assert sum(a.drive is not None and a.drive.stamp != a.steering.stamp for a in twin) >= 10
+    for a, b in zip(twin, replayed, strict=True):
+        assert [f for f in fields if getattr(a, f) is not None] == [f for f in fields if getattr(b, f)]
+        for f in fields:
+            ra, rb = getattr(a, f), getattr(b, f)
+            if ra is not None:
+                assert rb.stamp - offset == pytest.approx(ra.stamp, abs=1e-6), (a.stamp, f)
+        assert b.steering.angle == a.steering.angle
+        if a.drive is not None:
+            assert b.drive.position_counts == a.drive.position_counts
+        if a.imu is not None:
+            assert b.imu.gyro == pytest.approx(a.imu.gyro, abs=1e-12)
