@@ -14,6 +14,7 @@ from mapping.geo import LocalProjection
 from robot.config import ConfigError
 from robot.logwriter import recorded_log_config
 from robot.replay import ReplayConfig, ReplayRobot, ReplayTopics
+from tests.realdata import HUSKY_BAG, real_data_folder
 
 SCENARIO = """
 name = "tiny-rr"
@@ -261,51 +262,54 @@ def test_robot_run_on_the_real_backend_against_emulated_devices(tmp_path):
     assert b"QT" in lidar.lines  # laser off on close
     r = ReplayRobot(recorded_log_config(()), tmp_path / "rec")
     r.sleep_until(r.clock() + 10.0)
-    f = r.read()
+    seen = set()
+    for _ in range(200):  # a read delivers at most one message per field, in log order
+        f = r.read()
+        seen |= {k for k in ("drive", "steering", "lidar") if getattr(f, k) is not None}
     r.close()
-    assert f.drive is not None and f.steering is not None and f.lidar is not None
+    assert seen == {"drive", "steering", "lidar"}
 
 
-HUSKY = Path(__file__).resolve().parents[4] / "shared" / "realdata" / "robot_localization_test1_husky.bag"
+HUSKY = real_data_folder() / HUSKY_BAG
 
 
 @pytest.mark.skipif(not HUSKY.exists(), reason=f"real data not found at {HUSKY}")
 def test_the_stack_runs_on_a_real_robot_log(tmp_path):
-    """robot/examples/husky_replay.toml: odometry + IMU + GNSS of a Husky; the estimate follows GNSS."""
+    """robot/examples/husky_replay.toml: odometry + IMU + GNSS of a Husky, replayed to the log's end with
+    no route; the trajectories, the final pose and what the estimator fused are written; the estimate
+    ends on the last fix."""
     example = Path(__file__).resolve().parents[3] / "robot" / "examples" / "husky_replay.toml"
     res = _invoke(
-        "robot",
-        "run",
-        "--config",
-        example,
-        "--backend",
-        "replay",
-        "--log",
-        HUSKY,
-        "--out",
-        tmp_path / "out",
-        "--duration",
-        "30",
-        "--quiet",
+        "robot", "run", "--config", example, "--backend", "replay", "--log", HUSKY, "--out", tmp_path / "out"
     )
     assert res.exit_code == 0, res.output
-    run = json.loads((tmp_path / "out" / "run.json").read_text())
-    assert run["stopped_by"] == "duration" and run["faults"] == []
+    out = tmp_path / "out"
+    run = json.loads((out / "run.json").read_text())
+    assert run["stopped_by"] == "log end" and run["faults"] == [] and run["time_s"] > 390.0
+    loc = run["localisation"]
+    assert loc["readings"] == {"gnss": 989, "imu": 11865, "odometry": 3952}  # every message of the log
+    assert loc["ekf"]["gnss fused"] > 900 and loc["ekf"]["bias standstill"] > 0 and not loc["gnss_alarm"]
+    assert loc["replay"]["topics"]["/fix"] == {"read": 989, "delivered": 989}
+    for name in ("trajectory.tum", "trajectory_ekf.tum"):
+        rows = np.loadtxt(out / name)
+        assert rows.shape[1] == 8 and np.all(np.diff(rows[:, 0]) > 0)  # TUM: t x y z qx qy qz qw
+        np.testing.assert_allclose(np.hypot(rows[:, 6], rows[:, 7]), 1.0, atol=1e-5)
+    assert "## What the EKF did with them" in (out / "localisation.md").read_text()
     from robot.runner import load_run_config
 
     cfg = load_run_config(example)
     proj = LocalProjection(cfg.origin.lat, cfg.origin.lon)
-    feats = json.loads((tmp_path / "out" / "map.geojson").read_text())["features"]
-    (path_feature,) = [f for f in feats if f["properties"]["kind"] == "path"]
-    path = proj.to_local(path_feature["geometry"]["coordinates"])
+    end = loc["final_pose"]
     r = ReplayRobot(ReplayConfig(topics=ReplayTopics(gnss="/fix")), HUSKY)
-    t0, fix = r.clock(), None
-    r.sleep_until(t0 + 30.0)
-    fix = r.read().gnss
+    r.sleep_until(r.end_time)
+    last = None
+    while not r.finished:
+        last = r.read().gnss or last
     r.close()
-    end_gnss = proj.to_local([[fix.lon, fix.lat]])[0]
-    assert np.linalg.norm(path[-1] - path[0]) > 20.0  # it moved with the log
-    assert np.linalg.norm(path[-1] - end_gnss) < 5.0, (path[-1], end_gnss)
+    end_gnss = proj.to_local([[last.lon, last.lat]])[0]
+    assert np.hypot(end["x"] - end_gnss[0], end["y"] - end_gnss[1]) < 3.0
+    assert np.hypot(*proj.to_local([[end["lon"], end["lat"]]])[0] - (end["x"], end["y"])) < 1e-3
+    assert "spr robot run:" in res.output and "final pose" in res.output
 
 
 def test_robot_run_does_not_need_mujoco(recorded, tmp_path):
@@ -568,3 +572,44 @@ def test_patrol_times_from_the_logs_or_given():
     assert given.times_s == (28800.0, 34200.0) and given.labels == ("08:00", "09:30") and given.time_of_day
     with pytest.raises(ConfigError, match="give the logs in patrol order, or their times with --time"):
         _schedule([3720.0, 120.0], None, logs)
+
+
+def test_a_recorded_twin_run_replays_to_the_same_frames_tick_for_tick(tmp_path):
+    """Every tick of a short twin run (laser mode) against the replay of its log: the same readings, each
+    with its own stamp (the drive encoder is read every 10 ms, the steering encoder every tick: 4 ms)."""
+    from robot.runner import TickReplay
+    from sim.runs.patrol import simulate
+    from sim.runs.record import log_epoch, recording
+    from sim.scenario import load_scenario, with_occupancy_source
+
+    (tmp_path / "row.toml").write_text(PATROLS)
+    sc = with_occupancy_source(load_scenario(tmp_path / "row.toml"), "lrf").model_copy(
+        update={"duration_s": 1.0}
+    )
+    twin = []
+    with recording(sc, tmp_path / "log", time_of_day_s=8 * 3600.0) as hook:
+        simulate(sc, frame_hook=lambda f: (twin.append(f), hook(f)))
+    offset = log_epoch(sc, 8 * 3600.0)
+    dt = sc.robot.control.dt
+    robot = TickReplay(ReplayRobot(recorded_log_config(()), tmp_path / "log"), dt)
+    t0, replayed = robot.clock(), []
+    while True:
+        replayed.append(robot.read())
+        if robot.finished:
+            break
+        robot.sleep_until(t0 + len(replayed) * dt)
+    robot.close()
+    assert t0 == offset and len(replayed) == len(twin) == round(1.0 / dt)
+    fields = ("imu", "gnss", "lidar", "lrf", "drive", "steering")
+    assert sum(a.drive is not None and a.drive.stamp != a.steering.stamp for a in twin) >= 10
+    for a, b in zip(twin, replayed, strict=True):
+        assert [f for f in fields if getattr(a, f) is not None] == [f for f in fields if getattr(b, f)]
+        for f in fields:
+            ra, rb = getattr(a, f), getattr(b, f)
+            if ra is not None:
+                assert rb.stamp - offset == pytest.approx(ra.stamp, abs=1e-6), (a.stamp, f)
+        assert b.steering.angle == a.steering.angle
+        if a.drive is not None:
+            assert b.drive.position_counts == a.drive.position_counts
+        if a.imu is not None:
+            assert b.imu.gyro == pytest.approx(a.imu.gyro, abs=1e-12)
