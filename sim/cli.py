@@ -45,6 +45,7 @@ COMMAND_MODULES = [
     "sim.commands.teleop",
     "sim.commands.bench_sim",
     "sim.commands.eval_perception",
+    "sim.commands.eval_images",
     "sim.commands.eval_localisation",
     "sim.commands.bench_perception",
     "sim.commands.bench_run",

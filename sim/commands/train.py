@@ -58,6 +58,15 @@ def register(cli) -> None:
             min=0,
             help="v2 sub-pixel branch channels (0: the v1 net)",
         ),
+        real: list[Path] = typer.Option(
+            [], "--real", help="folder of labelled images (images/, labels/; see `spr eval images`) to mix in"
+        ),
+        real_share: float | None = typer.Option(
+            None, "--real-share", show_default=FROM_CONFIG, min=0.0, max=1.0, help="share of each batch"
+        ),
+        scale: str | None = typer.Option(
+            None, "--scale", show_default=FROM_CONFIG, help="crop scale range LO,HI (e.g. 0.6,1.6)"
+        ),
         quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
     ) -> None:
         """Train the small U-Net segmenter, export it to ONNX, optionally score it and write a model card."""
@@ -95,9 +104,26 @@ def register(cli) -> None:
             given["crop"] = (cw, ch)
         if init is not None and not init.is_file():
             fail(f"--init {init}: no such file")
+        for d in real:
+            if not ((d / "images").is_dir() and (d / "labels").is_dir()):
+                fail(f"--real {d}: expected a folder with images/ and labels/")
+        if real:
+            given["real"] = tuple(str(d) for d in real)
+        given["real_share"] = real_share
+        if scale is not None:
+            try:
+                scale_range = tuple(float(v) for v in scale.split(","))
+                if len(scale_range) != 2:
+                    raise ValueError
+            except ValueError:
+                fail(f"--scale {scale!r}: expected LO,HI, e.g. 0.6,1.6")
+            given["scale_range"] = scale_range
         if arch is not None and arch not in ARCHS:
             fail(f"--arch {arch!r}: expected one of {', '.join(ARCHS)}")
-        cfg = train.TrainConfig(**{k: v for k, v in given.items() if v is not None})
+        try:
+            cfg = train.TrainConfig(**{k: v for k, v in given.items() if v is not None})
+        except ValueError as err:
+            fail(str(err))
         with Progress("spr train seg:", cfg.max_steps, unit="steps", quiet=quiet) as bar:
 
             def progress(step, total, loss):
