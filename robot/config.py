@@ -1,14 +1,22 @@
-"""Robot configuration (DESIGN.md §4, §6, §8) and the one TOML loader every config file goes through.
+"""Robot configuration and the one TOML loader every config file goes through.
 
-Defaults live here, once. A file is validated at the boundary: an unknown key, a wrong type or an
-out-of-range value raises :class:`ConfigError` whose message names the file and the field's dotted path.
+Defaults live here, once. A file is validated at the boundary (:func:`validate`): an unknown key, a wrong
+type or an out-of-range value raises :class:`ConfigError` whose message names the file, the field's dotted
+path and the value. Types are strict there, as the file's values have types of their own
+(:func:`type_problem`): a string is not a number (``seed = "3"``), a boolean not a number
+(``duration_s = true``), a float not an integer (``rows = 2.0``); only an integer is taken for a float.
+Every float of a config model is finite (no ``nan``, ``inf``) unless its field says otherwise
+(``Field(allow_inf_nan=True)``).
 Angles in user-facing config carry ``_deg``; everything else is SI.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
+import types
+import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal, TypeVar
 
@@ -30,9 +38,10 @@ class ConfigError(ValueError):
 
 
 class Strict(BaseModel):
-    """Base for all config models: unknown keys are errors, models are immutable."""
+    """Base for all config models: unknown keys are errors, models are immutable, floats are finite (the
+    library dataclasses a model holds too); :func:`validate` adds strict types."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False)
 
 
 # --------------------------------------------------------------------------------------------- mounts
@@ -126,7 +135,9 @@ class PidConfig(Strict):
     out_min: float
     out_max: float
     d_filter_hz: float = Field(20.0, gt=0.0, description="[Hz] first-order low-pass on the derivative")
-    rate_limit: float = Field(math.inf, gt=0.0, description="max output change per second")
+    rate_limit: float = Field(
+        math.inf, gt=0.0, allow_inf_nan=True, description="max output change per second (inf: none)"
+    )
     feedforward: float = Field(0.0, description="output per unit set-point, added to the PID output")
 
     @model_validator(mode="after")
@@ -310,13 +321,122 @@ def _format_error(source: str, err: ValidationError) -> str:
     if unknown:
         msg = "unknown key"
     value = e.get("input")
-    shown = "" if unknown or e["type"] == "missing" or isinstance(value, dict) else f" (got {value!r})"
+    shown = "" if unknown or e["type"] == "missing" or isinstance(value, dict) else f" (got {_short(value)})"
     more = f" [+{len(err.errors()) - 1} more]" if len(err.errors()) > 1 else ""
-    return f"{source}: {loc}: {msg}{shown}{more}"
+    return f"{source}: {loc}: {msg}{shown}{more}".replace("\n", " ")
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` cut to ``limit`` characters (a long list is named, not printed)."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _kind(tp: Any) -> str:
+    """What a TOML value of type ``tp`` is called in messages (pydantic's words)."""
+    tp = _unannotated(tp)
+    origin = typing.get_origin(tp)
+    if tp is type(None):
+        return "null"
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(dict.fromkeys(_kind(a) for a in typing.get_args(tp)))
+    if origin in (tuple, list, set, frozenset) or tp in (tuple, list):
+        return "array"
+    if origin is dict or tp is dict or _fields_of(tp) is not None:
+        return "table"
+    return {bool: "boolean", int: "integer", float: "number", str: "string", Path: "string"}.get(tp, "value")
+
+
+def _unannotated(tp: Any) -> Any:
+    while typing.get_origin(tp) is Annotated:
+        tp = typing.get_args(tp)[0]
+    return tp
+
+
+def _fields_of(tp: Any) -> dict[str, Any] | None:
+    """Field name → annotation of a pydantic model or a dataclass type; None for any other type."""
+    if isinstance(tp, type) and issubclass(tp, BaseModel):
+        return {name: f.annotation for name, f in tp.model_fields.items()}
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        hints = typing.get_type_hints(tp, include_extras=True)
+        return {f.name: hints.get(f.name, Any) for f in dataclasses.fields(tp)}
+    return None
+
+
+def type_problem(tp: Any, value: Any, path: str = "") -> tuple[str, str, Any] | None:
+    """The first place where plain data ``value`` (a TOML file's tables) does not have the type that the
+    annotation ``tp`` asks for, as (dotted path, message, the value); None when every value has its type.
+
+    Strict, as a file's values are typed: a string is never a number, a boolean never a number, a float
+    never an integer; an integer is a float, a list a tuple. Tables are followed into pydantic models
+    and dataclasses, field by field (unknown keys, ranges and the rest are left to the model)."""
+    tp = _unannotated(tp)
+    if tp is Any:
+        return None
+    if tp is type(None):
+        return None if value is None else (path, "Input should be null", value)
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin in (typing.Union, types.UnionType):
+        if any(type_problem(a, value, path) is None for a in args):
+            return None
+        return path, f"Input should be a valid {_kind(tp)}", value
+    if origin is Literal:
+        if any(type(a) is type(value) and a == value for a in args):
+            return None
+        return path, "Input should be " + " or ".join(repr(a) for a in args), value
+    fields = _fields_of(tp)
+    if fields is not None:
+        if isinstance(value, tp):
+            return None
+        if not isinstance(value, dict):
+            return path, "Input should be a valid table", value
+        for k, v in value.items():
+            if k in fields:
+                bad = type_problem(fields[k], v, f"{path}.{k}" if path else str(k))
+                if bad is not None:
+                    return bad
+        return None
+    if origin in (tuple, list, set, frozenset) or tp in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            return path, "Input should be a valid array", value
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            items = args
+        else:
+            items = (args[0] if args else Any,) * len(value)
+        for i, (a, v) in enumerate(zip(items, value)):
+            bad = type_problem(a, v, f"{path}.{i}")
+            if bad is not None:
+                return bad
+        return None
+    if origin is dict or tp is dict:
+        if not isinstance(value, dict):
+            return path, "Input should be a valid table", value
+        vt = args[1] if len(args) == 2 else Any
+        for k, v in value.items():
+            bad = type_problem(vt, v, f"{path}.{k}" if path else str(k))
+            if bad is not None:
+                return bad
+        return None
+    checks = {
+        bool: lambda v: isinstance(v, bool),
+        int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+        float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+        str: lambda v: isinstance(v, str),
+        Path: lambda v: isinstance(v, (str, Path)),
+    }
+    if tp in checks and not checks[tp](value):
+        return path, f"Input should be a valid {_kind(tp)}", value
+    return None
 
 
 def validate(model: type[M], data: dict[str, Any], source: str = "<config>") -> M:
-    """Build ``model`` from plain data; raise a one-line :class:`ConfigError` naming the field path."""
+    """Build ``model`` from plain data (a TOML file's tables, dotted overrides); raise a one-line
+    :class:`ConfigError` naming the field path and the value. Types are checked strictly first
+    (:func:`type_problem`), then the model validates ranges and its own rules."""
+    bad = type_problem(model, data)
+    if bad is not None:
+        path, msg, value = bad
+        raise ConfigError(f"{source}: {path or '<root>'}: {msg} (got {_short(value)})")
     try:
         return model.model_validate(data)
     except ValidationError as err:
