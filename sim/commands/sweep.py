@@ -11,7 +11,13 @@ from sim.streams import emit_json, machine_readable
 
 
 def _run(
-    file: Path, out: Path, workers: int | None, backend: str, address: str | None, retry_failed: bool
+    file: Path,
+    out: Path,
+    workers: int | None,
+    backend: str,
+    address: str | None,
+    retry_failed: bool,
+    max_runs: int,
 ) -> None:
     from rich.console import Console
     from rich.progress import (
@@ -36,7 +42,7 @@ def _run(
         os.getcwd() not in sys.path
     ):  # jobs given as package.module:function import from here, as with python -m
         sys.path.insert(0, os.getcwd())
-    sweep = load_sweep(file)
+    sweep = load_sweep(file, max_runs)
     console = Console(stderr=True)
     failed = [0]
     with Progress(
@@ -50,7 +56,7 @@ def _run(
         console=console,
         transient=False,
     ) as bar:
-        task = bar.add_task(f"sweep {sweep.file.name}", total=len(sweep.runs), note="")
+        task = bar.add_task(f"sweep {sweep.file.name}", total=sweep.count, note="")
 
         def tick(done: int, total: int, row: dict | None) -> None:
             if row is None:
@@ -104,6 +110,9 @@ def register(cli) -> None:
             None, "--address", help="Ray cluster address (default: start a local Ray)"
         ),
         retry_failed: bool = typer.Option(False, "--retry-failed", help="re-run runs recorded as failed"),
+        max_runs: int = typer.Option(
+            10_000, "--max-runs", min=1, help="refuse a sweep of more runs than this (before any run)"
+        ),
     ) -> None:
         """Run every run of a sweep FILE not yet in DIR/results.csv (one row per run; Ctrl-C keeps them).
         `spr sweep report DIR` writes grouped tables and metric-vs-parameter plots into DIR/report.md."""
@@ -120,7 +129,7 @@ def register(cli) -> None:
             fail(f"spr sweep: unexpected argument {str(report_dir)!r}")
         if out is None:
             fail("spr sweep: --out DIR is required")
-        _run(Path(file), out, workers, backend, address, retry_failed)
+        _run(Path(file), out, workers, backend, address, retry_failed, max_runs)
 
     @cli.bench.command("sweep")
     @machine_readable("json_out")

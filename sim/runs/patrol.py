@@ -157,6 +157,36 @@ def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:
     return metrics
 
 
+def metric_names() -> tuple[frozenset[str], tuple[str, ...]]:
+    """The dotted names of every number :func:`score` returns (the leaves of the metrics of an empty run
+    scored by the same code), and the prefixes whose tables have run-dependent keys (``run.timing_s``)."""
+    import tempfile
+    from types import SimpleNamespace
+
+    empty = geojson.dumps(geojson.feature_collection([], LocalProjection(0.0, 0.0)))
+    two = np.zeros((2, 5))
+    snap = SimpleNamespace(path=two[:, :4], ekf_path=two[:, :4], slam=True, faults=())
+    route = SimpleNamespace(points=np.array([[0.0, 0.0], [1.0, 0.0]]))
+    stack = SimpleNamespace(done=False, patrol=SimpleNamespace(path=route))
+    fake = SimpleNamespace(truth=two, snapshot=snap, stack=stack, sim_time=0.0, wall_time=1.0, timing={})
+    fake.real_time_factor = 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in ("map.geojson", "gt.geojson"):
+            (Path(tmp) / name).write_text(empty)
+        metrics = score(Path(tmp) / "map.geojson", Path(tmp) / "gt.geojson", fake)
+    open_tables = ("run.timing_s",)
+
+    def leaves(node, prefix: str):
+        for k, v in node.items():
+            name = f"{prefix}{k}"
+            if isinstance(v, dict) and name not in open_tables:
+                yield from leaves(v, name + ".")
+            else:
+                yield name
+
+    return frozenset(leaves(metrics, "")), open_tables
+
+
 def run(sc: Scenario, out: str | Path, rerun: str | Path | None = None, progress=None) -> RunResult:
     """Run and write every output of DESIGN.md §11 into ``out`` (atomically)."""
     from sim.eval.report import map_png, report_markdown

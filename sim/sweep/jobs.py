@@ -13,6 +13,11 @@ Built-in jobs (``job = ...`` in the sweep file):
 
 Any other job is ``package.module:function`` with the signature of :data:`JobFn`, imported in the worker.
 A job runs inside a worker process; :func:`execute` turns whatever happens into one result record.
+
+A built-in job's options are a model (:data:`OPTIONS`) and its metric names are known (:func:`metric_names`),
+so a sweep file with an unknown option or metric is refused when it is loaded. A function job may say
+which metrics it returns with a ``metric_names`` attribute (a set of dotted paths); without one, its
+metric names are taken as given.
 """
 
 from __future__ import annotations
@@ -23,9 +28,11 @@ import time
 import traceback
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
-from robot.config import ConfigError
+from pydantic import Field
+
+from robot.config import ConfigError, Strict, validate
 
 JobFn = Callable[[Any, dict, Path], dict]
 """``fn(scenario: sim.scenario.Scenario, options: dict, run_dir: Path) -> metrics (nested dict)``."""
@@ -52,10 +59,31 @@ DEFAULT_METRICS = {
 }
 
 
+class RunOptions(Strict):
+    keep_outputs: bool = Field(True, description="keep each run's outputs in runs/<key>/")
+
+
+class DriveOptions(Strict):
+    seconds: float = Field(2.0, gt=0.0, le=3600.0, description="[s] sim time driven")
+    steer_deg: float = Field(0.0, ge=-90.0, le=90.0, description="[deg] steering set-point")
+    physics_dt: float = Field(0.002, gt=0.0, le=0.01, description="[s] physics step")
+
+
+class TuneOptions(Strict):
+    loop: Literal["speed", "steering"] = "speed"
+    short: bool = Field(False, description="the short test plan")
+
+
+OPTIONS: dict[str, type[Strict]] = {"run": RunOptions, "drive": DriveOptions, "tune": TuneOptions}
+"""the options (``job_options``) each built-in job takes"""
+
+DRIVE_METRICS = ("x_m", "y_m", "yaw_rad", "distance_m", "mean_speed_mps", "final_speed_mps")
+
+
 def job_run(scenario, options: dict, run_dir: Path) -> dict:
     from sim.runs.patrol import run
 
-    if not options.get("keep_outputs", True):
+    if not RunOptions.model_validate(options).keep_outputs:
         import shutil
         import tempfile
 
@@ -70,40 +98,30 @@ def job_run(scenario, options: dict, run_dir: Path) -> dict:
 def job_drive(scenario, options: dict, run_dir: Path) -> dict:
     from sim.runs.drive import run_drive
 
-    seconds = float(options.get("seconds", 2.0))
-    steer = math.radians(float(options.get("steer_deg", 0.0)))
+    o = DriveOptions.model_validate(options)
+    seconds = o.seconds
     rows = run_drive(
         scenario.robot,
         scenario.stack.patrol.follower.v_max,
-        steer,
+        math.radians(o.steer_deg),
         seconds,
         seed=scenario.seed,
-        physics_dt=float(options.get("physics_dt", 0.002)),
+        physics_dt=o.physics_dt,
     )
     xs = [r[1] for r in rows]
     ys = [r[2] for r in rows]
     dist = sum(math.hypot(x1 - x0, y1 - y0) for x0, y0, x1, y1 in zip(xs, ys, xs[1:], ys[1:]))
-    return {
-        "drive": {
-            "x_m": xs[-1],
-            "y_m": ys[-1],
-            "yaw_rad": rows[-1][3],
-            "distance_m": dist,
-            "mean_speed_mps": dist / seconds if seconds > 0 else math.nan,
-            "final_speed_mps": rows[-1][4],
-        }
-    }
+    values = (xs[-1], ys[-1], rows[-1][3], dist, dist / seconds, rows[-1][4])
+    return {"drive": dict(zip(DRIVE_METRICS, values))}
 
 
 def job_tune(scenario, options: dict, run_dir: Path) -> dict:
     from sim.tune.trials import evaluate, plan_for
 
-    loop = options.get("loop", "speed")
+    o = TuneOptions.model_validate(options)
     cfg = scenario.robot
-    gains = getattr(cfg.control, loop)
-    score, _trace = evaluate(
-        cfg, loop, gains, plan_for(loop, bool(options.get("short", False))), seed=scenario.seed
-    )
+    gains = getattr(cfg.control, o.loop)
+    score, _trace = evaluate(cfg, o.loop, gains, plan_for(o.loop, o.short), seed=scenario.seed)
     return {"tune": {**score.row(), "failed": bool(score.failed)}}
 
 
@@ -136,6 +154,43 @@ def check_job(name: str, source: str) -> None:
         resolve_job(name)
     except (ImportError, AttributeError, TypeError) as err:
         raise ConfigError(f"{source}: job: cannot load {name!r}: {err}") from None
+
+
+def check_options(name: str, options: dict, source: str) -> None:
+    """Reject options a built-in job does not take, or of the wrong type (one line)."""
+    if name in OPTIONS:
+        validate(OPTIONS[name], options, f"{source}: job_options")
+
+
+def metric_names(name: str) -> tuple[frozenset[str], tuple[str, ...]] | None:
+    """What a job returns: (dotted metric names, prefixes under which any name is taken — tables whose
+    keys depend on the run, such as ``run.timing_s``); None when the job does not say."""
+    if name == "run":
+        from sim.runs.patrol import metric_names as run_metrics
+
+        return run_metrics()
+    if name == "drive":
+        return frozenset(f"drive.{k}" for k in DRIVE_METRICS), ()
+    if name == "tune":
+        from sim.tune.trials import Score
+
+        keys = Score(math.nan, None, math.nan, math.nan).row()
+        return frozenset({*(f"tune.{k}" for k in keys), "tune.failed"}), ()
+    declared = getattr(resolve_job(name), "metric_names", None)
+    return None if declared is None else (frozenset(declared), ())
+
+
+def check_metrics(name: str, metrics: list[str], source: str) -> None:
+    """Reject a metric name the job does not return (one line naming it), before any run."""
+    known = metric_names(name)
+    if known is None:
+        return
+    names, open_prefixes = known
+    for i, m in enumerate(metrics):
+        if m not in names and not any(m.startswith(p + ".") for p in open_prefixes):
+            near = sorted(n for n in names if n.split(".")[-1] == m.split(".")[-1])[:3]
+            hint = f"; did you mean {', '.join(near)}?" if near else ""
+            raise ConfigError(f"{source}: metrics.{i}: job {name!r} has no metric {m!r}{hint}")
 
 
 def pick(metrics: dict, dotted: str) -> Any:

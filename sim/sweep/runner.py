@@ -13,11 +13,12 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from robot.config import ConfigError
+from sim.runs.outputs import atomic_write_text
 from sim.sweep.results import ResultsTable, columns, latest_by_key
 from sim.sweep.spec import RunSpec, Sweep
 
@@ -92,14 +93,16 @@ def row_of(run: RunSpec, rec: dict, backend: str) -> dict:
     }
 
 
-def pending_runs(sweep: Sweep, rows: list[dict], retry_failed: bool = False) -> list[RunSpec]:
+def _recorded(prev: dict | None, retry_failed: bool) -> bool:
+    """A run with this latest row needs no new run."""
+    return prev is not None and not (retry_failed and prev["status"] != "ok")
+
+
+def pending_runs(sweep: Sweep, rows: list[dict], retry_failed: bool = False) -> Iterator[RunSpec]:
+    """The runs of ``sweep`` not recorded in ``rows`` (or recorded failed, with ``retry_failed``), made
+    one by one as they are asked for."""
     done = latest_by_key(rows)
-    keep = []
-    for r in sweep.runs:
-        prev = done.get(r.key)
-        if prev is None or (retry_failed and prev["status"] != "ok"):
-            keep.append(r)
-    return keep
+    return (r for r in sweep.iter_runs() if not _recorded(done.get(r.key), retry_failed))
 
 
 def run_sweep(
@@ -120,28 +123,51 @@ def run_sweep(
     if out.exists() and not out.is_dir():
         raise ConfigError(f"--out {out}: exists and is not a folder")
     table = ResultsTable(out, columns(sweep.param_names, sweep.metric_names))
-    (out / "sweep.json").write_text(json.dumps(sweep.describe(), indent=2, default=str) + "\n")
-    todo = pending_runs(sweep, table.rows(), retry_failed)
-    outcome = SweepOutcome(total=len(sweep.runs), skipped=len(sweep.runs) - len(todo))
-    done = outcome.skipped
+    atomic_write_text(out / "sweep.json", json.dumps(sweep.describe(), indent=2, default=str) + "\n")
+    recorded = latest_by_key(table.rows())
+    # runs are made one by one as workers free up; `done` counts the recorded ones met on the way
+    outcome = SweepOutcome(total=sweep.count, skipped=0)
+    done = sum(_recorded(row, retry_failed) for row in recorded.values())
     if progress is not None:
-        progress(done, outcome.total, None)
+        progress(min(done, outcome.total), outcome.total, None)
     t0 = time.perf_counter()
-    if not todo:
+    runs = sweep.iter_runs()
+    by_key: dict[str, RunSpec] = {}
+
+    def next_pending() -> RunSpec | None:
+        for r in runs:
+            if _recorded(recorded.get(r.key), retry_failed):
+                outcome.skipped += 1
+                continue
+            return r
+        return None
+
+    queue: list[RunSpec] = []
+    first = next_pending()
+    if first is None:
+        outcome.wall_s = time.perf_counter() - t0
         return outcome
-    by_key = {r.key: r for r in todo}
-    queue = list(todo)
+    queue.append(first)
     pool = make_backend(backend, workers, address, sweep.file.job)
     t_first = t_last = None
+    exhausted = False
     try:
         while warm_all and pool.idle < pool.workers:
             pool.wait(POLL_S)
-        while queue or pool.busy:
-            while queue and pool.idle > 0:
-                pool.submit(task_of(sweep, queue.pop(0), out))
+        while queue or pool.busy or not exhausted:
+            while pool.idle > 0 and (queue or not exhausted):
+                if not queue:
+                    nxt = next_pending()
+                    if nxt is None:
+                        exhausted = True
+                        break
+                    queue.append(nxt)
+                run = queue.pop(0)
+                by_key[run.key] = run
+                pool.submit(task_of(sweep, run, out))
                 t_first = t_first or time.perf_counter()
             for rec in pool.wait(POLL_S):
-                run = by_key[rec["key"]]
+                run = by_key.pop(rec["key"])
                 row = row_of(run, rec, pool.name)
                 table.append(row)
                 outcome.executed.append(run.key)
@@ -153,7 +179,7 @@ def run_sweep(
                 done += 1
                 t_last = time.perf_counter()
                 if progress is not None:
-                    progress(done, outcome.total, row)
+                    progress(min(done, outcome.total), outcome.total, row)
     except KeyboardInterrupt:
         outcome.interrupted = True
         pool.close(kill=True)

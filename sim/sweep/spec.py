@@ -32,6 +32,11 @@ The runs are the cartesian product of all axes, times seeds, times repeats. Each
 applied to the base scenario's *raw* data (as ``spr run --set`` does, so presets still apply) and the
 result is validated; a run's key is a hash of its resolved scenario, job, options and repeat, so resuming
 skips exactly the runs already recorded and a run gives the same result wherever it executes.
+
+Loading counts the runs before it builds any (``max_runs``, 10 000 unless the caller allows more:
+``spr sweep --max-runs``), checks the job's options and metric names, and validates every axis value on
+the base scenario; the runs themselves are expanded one by one as they are needed (:meth:`Sweep.iter_runs`).
+A ``range`` whose start, stop and step are all integers gives integers.
 """
 
 from __future__ import annotations
@@ -42,7 +47,9 @@ import itertools
 import json
 import math
 import typing
-from dataclasses import dataclass
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any, Literal
 
@@ -52,13 +59,17 @@ from pydantic import BaseModel, Field, model_validator
 from robot.config import ConfigError, Strict, dump_toml, read_toml, validate
 from sim.scenario import SCENARIOS_DIR, Scenario, resolve_path
 
+DEFAULT_MAX_RUNS = 10_000
+"""runs a sweep may have unless the caller allows more (``spr sweep --max-runs``)"""
+
 
 class RangeSpec(Strict):
-    """``start`` to ``stop`` (inclusive when hit) in ``step`` increments, or ``num`` evenly spaced values."""
+    """``start`` to ``stop`` (inclusive when hit) in ``step`` increments, or ``num`` evenly spaced values;
+    integers when start, stop and step all are."""
 
-    start: float
-    stop: float
-    step: float | None = Field(None, description="increment (sign must reach stop)")
+    start: int | float
+    stop: int | float
+    step: int | float | None = Field(None, description="increment (sign must reach stop)")
     num: int | None = Field(None, ge=1, le=100000, description="number of evenly spaced values")
 
     @model_validator(mode="after")
@@ -69,11 +80,23 @@ class RangeSpec(Strict):
             raise ValueError(f"step {self.step} does not go from {self.start} to {self.stop}")
         return self
 
-    def values(self) -> list[float]:
+    @property
+    def integers(self) -> bool:
+        return all(isinstance(v, int) for v in (self.start, self.stop, self.step))
+
+    def count(self) -> int:
+        """How many values, without making them (a huge count stays a number)."""
+        if self.num is not None:
+            return self.num
+        n = math.floor((self.stop - self.start) / self.step + 1e-9) + 1
+        return int(n) if math.isfinite(n) else 10**30
+
+    def values(self) -> list[float] | list[int]:
         if self.num is not None:
             return [float(v) for v in np.linspace(self.start, self.stop, self.num)]
-        n = int(math.floor((self.stop - self.start) / self.step + 1e-9)) + 1
-        return [float(round(self.start + i * self.step, 12)) for i in range(n)]
+        if self.integers:
+            return list(range(self.start, self.stop + (1 if self.step > 0 else -1), self.step))
+        return [float(round(self.start + i * self.step, 12)) for i in range(self.count())]
 
 
 class RandomSpec(Strict):
@@ -148,6 +171,14 @@ class Axis(Strict):
     def name(self) -> str:
         return self.label or self.path
 
+    def count(self) -> int:
+        """How many values the axis has, without making them."""
+        if self.values is not None:
+            return len(self.values)
+        if self.range is not None:
+            return self.range.count()
+        return self.random.samples
+
 
 class BaseSpec(Strict):
     path: str | None = Field(None, description="scenario file (relative to the sweep file) or scenario name")
@@ -200,13 +231,17 @@ class RunSpec:
 
 @dataclass(frozen=True)
 class Sweep:
-    """A loaded sweep: the file's settings, where it came from and its expanded runs."""
+    """A loaded sweep: the file's settings, where it came from, its axis values and how to make its runs
+    (:meth:`iter_runs`, one at a time; :attr:`runs` makes them all)."""
 
     file: SweepFile
     source: str
     base_data: dict
     axis_values: dict[str, list[Any]]
-    runs: tuple[RunSpec, ...]
+    seeds: tuple[int, ...]
+    count: int  # runs: product of the axes' lengths × seeds × repeats
+    base_full: dict = field(repr=False, default_factory=dict)  # the base scenario, fully dumped
+    base_values: dict[str, Any] = field(repr=False, default_factory=dict)  # axis name -> base value
 
     @property
     def metric_names(self) -> list[str]:
@@ -217,6 +252,40 @@ class Sweep:
     @property
     def param_names(self) -> list[str]:
         return [a.name for a in self.file.axes]
+
+    def iter_runs(self) -> Iterator[RunSpec]:
+        """The runs in order, each validated as a scenario when it is made; a combination of axis values
+        that is not a valid scenario, or that resolves to the same scenario as an earlier run, is a
+        one-line :class:`ConfigError`."""
+        f = self.file
+        names = self.param_names
+        options = dict(f.job_options)
+        seen: dict[str, int] = {}
+        index = 0
+        for point in itertools.product(*(self.axis_values[n] for n in names)):
+            data = self.base_data
+            for a, v in zip(f.axes, point):
+                data = set_path(data, self.base_full, a.path, self.base_values[a.name] + v if a.offset else v)
+            label = ", ".join(f"{n}={v!r}" for n, v in zip(names, point)) or "base"
+            for seed in self.seeds:
+                d = {**data, "seed": seed}
+                sc = validate(Scenario, d, f"{self.source}: run ({label}, seed={seed})")
+                toml = dump_toml(sc)
+                for r in range(f.repeats):
+                    key = scenario_key(toml, f.job, options, r)
+                    if key in seen:
+                        raise ConfigError(
+                            f"{self.source}: run ({label}, seed={seed}) resolves to the same scenario as run "
+                            f"{seen[key]} (duplicate axis values?)"
+                        )
+                    seen[key] = index
+                    yield RunSpec(key, index, dict(zip(names, point)), seed, r, toml, d)
+                    index += 1
+
+    @cached_property
+    def runs(self) -> tuple[RunSpec, ...]:
+        """Every run (made once, on first use)."""
+        return tuple(self.iter_runs())
 
     def describe(self) -> dict:
         """What the report needs: names, axes (with values), metrics, job."""
@@ -231,9 +300,9 @@ class Sweep:
                 for a in self.file.axes
             ],
             "metrics": self.metric_names,
-            "seeds": sorted({r.seed for r in self.runs}),
+            "seeds": sorted(set(self.seeds)),
             "repeats": self.file.repeats,
-            "runs": len(self.runs),
+            "runs": self.count,
             "time_limit_s": self.file.time_limit_s,
         }
 
@@ -327,7 +396,8 @@ def _base_raw(spec: BaseSpec, sweep_dir: Path, source: str) -> dict:
             p = resolve_path(spec.path)
         if not p.is_file():
             raise ConfigError(
-                f"{source}: base.path: no such scenario {spec.path!r} (looked in {sweep_dir} and {SCENARIOS_DIR})"
+                f"{source}: base.path: no such scenario {spec.path!r} "
+                f"(looked in {sweep_dir} and {SCENARIOS_DIR})"
             )
         data = read_toml(p)
     return _merge(data, spec.scenario)
@@ -354,11 +424,38 @@ def axis_values(sweep: SweepFile) -> dict[str, list[Any]]:
     return out
 
 
-def build(sweep: SweepFile, source: str, sweep_dir: Path) -> Sweep:
-    """Expand a validated sweep file into its runs (every run validated as a scenario)."""
-    from sim.sweep.jobs import check_job
+def _seeds(sweep: SweepFile, base: Scenario) -> list[int]:
+    if sweep.seeds is None:
+        return [base.seed]
+    if isinstance(sweep.seeds, int):
+        return derive_seeds(sweep.seed, sweep.seeds)
+    return list(sweep.seeds)
+
+
+def run_count(sweep: SweepFile) -> tuple[int, str]:
+    """How many runs ``sweep`` has, and where the number comes from (``"3 × 4 values × 2 seeds"``),
+    computed without making a run or an axis value."""
+    n_seeds = 1 if sweep.seeds is None else sweep.seeds if isinstance(sweep.seeds, int) else len(sweep.seeds)
+    parts = [f"{a.count():,} ({a.name})" for a in sweep.axes]
+    parts.append(f"{n_seeds} seed{'s' if n_seeds != 1 else ''}")
+    if sweep.repeats > 1:
+        parts.append(f"{sweep.repeats} repeats")
+    return math.prod(a.count() for a in sweep.axes) * n_seeds * sweep.repeats, " × ".join(parts)
+
+
+def build(sweep: SweepFile, source: str, sweep_dir: Path, max_runs: int = DEFAULT_MAX_RUNS) -> Sweep:
+    """Check a validated sweep file (job, options, metrics, run count, every axis value on the base
+    scenario) and return the :class:`Sweep` whose runs are made as they are needed."""
+    from sim.sweep.jobs import check_job, check_metrics, check_options
 
     check_job(sweep.job, source)
+    check_options(sweep.job, sweep.job_options, source)
+    check_metrics(sweep.job, sweep.metrics, source)
+    count, how = run_count(sweep)
+    if count > max_runs:
+        raise ConfigError(
+            f"{source}: axes: {count:,} runs ({how}) is more than {max_runs:,}; --max-runs to allow more"
+        )
     raw = _base_raw(sweep.base, sweep_dir, source)
     base = validate(Scenario, raw, f"{source}: base")
     full = base.model_dump(mode="json")
@@ -370,48 +467,34 @@ def build(sweep: SweepFile, source: str, sweep_dir: Path) -> Sweep:
                 f"{source}: axis {a.path!r}: offset needs a numeric field (base value {bases[a.name]!r})"
             )
     values = axis_values(sweep)
+    seeds = _seeds(sweep, base)
     for a in sweep.axes:
         if not values[a.name]:
             raise ConfigError(f"{source}: axis {a.path!r} is empty")
         if a.offset and any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in values[a.name]):
             raise ConfigError(f"{source}: axis {a.path!r}: offset values must be numbers")
-    if sweep.seeds is None:
-        seeds = [base.seed]
-    elif isinstance(sweep.seeds, int):
-        seeds = derive_seeds(sweep.seed, sweep.seeds)
-    else:
-        seeds = list(sweep.seeds)
-    runs: list[RunSpec] = []
-    names = [a.name for a in sweep.axes]
-    options = dict(sweep.job_options)
-    seen: dict[str, int] = {}
-    for point in itertools.product(*(values[n] for n in names)):
-        data = raw
-        for a, v in zip(sweep.axes, point):
-            data = set_path(data, full, a.path, bases[a.name] + v if a.offset else v)
-        for seed in seeds:
-            d = {**data, "seed": seed}
-            label = ", ".join(f"{n}={v!r}" for n, v in zip(names, point)) or "base"
-            sc = validate(Scenario, d, f"{source}: run ({label}, seed={seed})")
+        # each value on the base scenario: a bad value or a repeated one is found before any run
+        resolved: dict[str, Any] = {}
+        for v in values[a.name]:
+            d = set_path(raw, full, a.path, bases[a.name] + v if a.offset else v)
+            sc = validate(Scenario, {**d, "seed": seeds[0]}, f"{source}: axis {a.name!r} = {v!r}")
             toml = dump_toml(sc)
-            for r in range(sweep.repeats):
-                key = scenario_key(toml, sweep.job, options, r)
-                if key in seen:
-                    raise ConfigError(
-                        f"{source}: run ({label}, seed={seed}) resolves to the same scenario as run "
-                        f"{seen[key]} (duplicate axis values?)"
-                    )
-                seen[key] = len(runs)
-                runs.append(RunSpec(key, len(runs), dict(zip(names, point)), seed, r, toml, d))
-    return Sweep(sweep, source, raw, values, tuple(runs))
+            if toml in resolved:
+                raise ConfigError(
+                    f"{source}: axis {a.name!r}: {v!r} gives the same scenario as {resolved[toml]!r}"
+                )
+            resolved[toml] = v
+    return Sweep(sweep, source, raw, values, tuple(seeds), count, full, bases)
 
 
-def load_sweep(path: str | Path) -> Sweep:
-    """Read, validate and expand a sweep file."""
+def load_sweep(path: str | Path, max_runs: int = DEFAULT_MAX_RUNS) -> Sweep:
+    """Read, validate and check a sweep file (its runs are made as they are needed)."""
     path = Path(path)
-    return build(validate(SweepFile, read_toml(path), str(path)), str(path), path.parent)
+    return build(validate(SweepFile, read_toml(path), str(path)), str(path), path.parent, max_runs)
 
 
-def sweep_from_dict(data: dict, source: str = "<sweep>", sweep_dir: str | Path = ".") -> Sweep:
+def sweep_from_dict(
+    data: dict, source: str = "<sweep>", sweep_dir: str | Path = ".", max_runs: int = DEFAULT_MAX_RUNS
+) -> Sweep:
     """A sweep from plain data (tests, scripts)."""
-    return build(validate(SweepFile, data, source), source, Path(sweep_dir))
+    return build(validate(SweepFile, data, source), source, Path(sweep_dir), max_runs)
