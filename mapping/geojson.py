@@ -20,6 +20,7 @@ right-hand rule of RFC 7946 §3.1.6). Coordinates are rounded to ``DECIMALS`` de
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -165,7 +166,7 @@ def read_collection(source: str | Path | dict[str, Any]) -> tuple[LocalProjectio
     for f in fc["features"]:
         g = f["geometry"]
         coords = g["coordinates"][0] if g["type"] == "Polygon" else g["coordinates"]
-        xy = proj.to_local(np.asarray(coords, float))
+        xy = proj.to_local(np.asarray([c[:2] for c in coords], float))
         if g["type"] == "Polygon":
             xy = ccw_ring(xy)
         p = f["properties"]
@@ -173,48 +174,120 @@ def read_collection(source: str | Path | dict[str, Any]) -> tuple[LocalProjectio
     return proj, out
 
 
-def problems(fc: dict[str, Any]) -> list[str]:
-    """Schema and RFC 7946 violations of a collection, one line each (empty list = valid)."""
+def is_number(v: Any) -> bool:
+    """A JSON number that is a real value: an int or a finite float, not a boolean, not a string."""
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def position_problem(c: Any) -> str | None:
+    """What is wrong with one RFC 7946 position (``[lon, lat]`` or ``[lon, lat, alt]``), or None."""
+    if not isinstance(c, list) or len(c) not in (2, 3):
+        return f"a position must be [lon, lat] or [lon, lat, alt], got {_short(c)}"
+    if not all(is_number(v) for v in c):
+        return f"a position must be finite numbers, got {_short(c)}"
+    if not (abs(c[0]) <= 180 and abs(c[1]) <= 90):
+        return "coordinates are not lon/lat degrees"
+    return None
+
+
+def coordinates_problem(geometry: Any) -> str | None:
+    """What is wrong with a Point, LineString or Polygon geometry object's structure (its ``type`` and
+    the nesting, count and values of its ``coordinates``), or None; every position is checked."""
+    if not isinstance(geometry, dict):
+        return "has no geometry object"
+    kind, coords = geometry.get("type"), geometry.get("coordinates")
+    if "coordinates" not in geometry:
+        return f"a {kind} geometry has no coordinates"
+    if kind == "Point":
+        return position_problem(coords)
+    if kind == "LineString":
+        rings, least = [coords], 2
+    elif kind == "Polygon":
+        if not isinstance(coords, list) or not coords:
+            return f"Polygon coordinates must be a list of rings, got {_short(coords)}"
+        rings, least = coords, 4
+    else:
+        return f"unsupported geometry type {_short(kind)}"
+    for ring in rings:
+        if not isinstance(ring, list) or len(ring) < least:
+            what = "a LineString" if kind == "LineString" else "a polygon ring"
+            return f"{what} needs at least {least} positions, got {_short(ring)}"
+        for c in ring:
+            bad = position_problem(c)
+            if bad is not None:
+                return bad
+    return None
+
+
+def _short(v: Any, limit: int = 60) -> str:
+    text = repr(v)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def problems(fc: Any) -> list[str]:
+    """Schema and RFC 7946 violations of a collection, one line each (empty list = valid). Every member
+    is checked for its JSON type before it is used, so any JSON value gives a list, never an exception."""
     errs: list[str] = []
-    if fc.get("type") != "FeatureCollection":
+    if not isinstance(fc, dict) or fc.get("type") != "FeatureCollection":
         return ["not a FeatureCollection"]
     o = fc.get("origin")
     if not isinstance(o, dict) or not {"lat", "lon"} <= set(o):
         errs.append("missing origin {lat, lon}")
+    elif not (is_number(o["lat"]) and is_number(o["lon"])):
+        errs.append(f"origin {_short(o)} is not a pair of numbers")
     elif not (-90 <= o["lat"] <= 90 and -180 <= o["lon"] <= 180):
         errs.append(f"origin {o} is not WGS84")
+    features = fc.get("features", [])
+    if not isinstance(features, list):
+        return [*errs, "features must be a list"]
     want = {"marking": "LineString", "spot": "Polygon", "vehicle": "Polygon", "path": "LineString"}
-    for i, f in enumerate(fc.get("features", [])):
-        p = f.get("properties") or {}
+    for i, f in enumerate(features):
+        if not isinstance(f, dict):
+            errs.append(f"feature #{i}: not a GeoJSON Feature")
+            continue
+        p = f.get("properties")
+        if p is None:
+            p = {}
+        if not isinstance(p, dict):
+            errs.append(f"feature #{i}: properties must be an object, got {_short(p)}")
+            continue
         name = f"feature {p.get('id', f.get('id', i))!r}"
         kind = p.get("kind")
-        if kind not in want:
-            errs.append(f"{name}: unknown kind {kind!r}")
+        if not isinstance(kind, str) or kind not in want:
+            errs.append(f"{name}: unknown kind {_short(kind)}")
             continue
-        g = f.get("geometry") or {}
-        if g.get("type") != want[kind]:
-            errs.append(f"{name}: {kind} must be a {want[kind]}, got {g.get('type')}")
+        g = f.get("geometry")
+        gtype = g.get("type") if isinstance(g, dict) else None
+        if gtype != want[kind]:
+            errs.append(f"{name}: {kind} must be a {want[kind]}, got {_short(gtype)}")
+            continue
+        bad = coordinates_problem(g)
+        if bad is not None:
+            errs.append(f"{name}: {bad}")
             continue
         rings = g["coordinates"] if g["type"] == "Polygon" else [g["coordinates"]]
-        for ring in rings:
-            a = np.asarray(ring, float)
-            if a.ndim != 2 or a.shape[1] < 2 or len(a) < 2:
-                errs.append(f"{name}: bad coordinates")
-                break
-            if not (np.all(np.abs(a[:, 0]) <= 180) and np.all(np.abs(a[:, 1]) <= 90)):
-                errs.append(f"{name}: coordinates are not lon/lat degrees")
-        if g["type"] == "Polygon" and not any(e.startswith(name) for e in errs):
-            ext = np.asarray(rings[0], float)
-            if len(ext) < 4 or not np.array_equal(ext[0], ext[-1]):
+        if g["type"] == "Polygon":
+            ext = np.asarray([c[:2] for c in rings[0]], float)
+            if not np.array_equal(ext[0], ext[-1]):
                 errs.append(f"{name}: polygon ring is not closed")
             elif signed_area(ext[:-1]) <= 0:
                 errs.append(f"{name}: exterior ring is not counter-clockwise (right-hand rule)")
             for hole in rings[1:]:
-                h = np.asarray(hole, float)
+                h = np.asarray([c[:2] for c in hole], float)
                 if signed_area(h[:-1]) >= 0:
                     errs.append(f"{name}: interior ring is not clockwise")
-        if kind == "marking" and not ("width_m" in p and "color" in p):
-            errs.append(f"{name}: marking needs width_m and color")
-        if kind == "spot" and (p.get("type") not in SPOT_TYPES or not isinstance(p.get("occupied"), bool)):
-            errs.append(f"{name}: spot needs type in {SPOT_TYPES} and boolean occupied")
+        if kind == "marking" and not (is_number(p.get("width_m")) and isinstance(p.get("color"), str)):
+            errs.append(
+                f"{name}: marking needs width_m (a finite number) and color (a string), got "
+                f"width_m={_short(p.get('width_m'))}, color={_short(p.get('color'))}"
+            )
+        if kind == "spot" and (
+            not isinstance(p.get("type"), str)
+            or p.get("type") not in SPOT_TYPES
+            or not isinstance(p.get("occupied"), bool)
+        ):
+            errs.append(
+                f"{name}: spot needs type in {SPOT_TYPES} and boolean occupied, got "
+                f"type={_short(p.get('type'))}, occupied={_short(p.get('occupied'))}"
+            )
     return errs

@@ -151,6 +151,8 @@ def _load(source) -> tuple[dict[str, Any], str]:
         data = json.loads(text)
     except json.JSONDecodeError as err:
         raise ConfigError(f"{label}: not JSON ({err})") from None
+    except RecursionError:
+        raise ConfigError(f"{label}: not a layout (JSON nested too deep)") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{label}: not a GeoJSON FeatureCollection")
     return data, label
@@ -161,8 +163,9 @@ def _origin(fc: dict[str, Any], label: str) -> tuple[float, float]:
         raise ConfigError(f"{label}: not a GeoJSON FeatureCollection (type is {fc.get('type')!r})")
     crs = fc.get("crs")
     if crs is not None:
-        name = (crs.get("properties") or {}).get("name") if isinstance(crs, dict) else crs
-        if name not in CRS84:
+        props = crs.get("properties") if isinstance(crs, dict) else None
+        name = props.get("name") if isinstance(props, dict) else crs
+        if not isinstance(name, str) or name not in CRS84:
             raise ConfigError(
                 f"{label}: crs {name!r} is not WGS84 lon/lat (RFC 7946 coordinates are CRS84 degrees)"
             )
@@ -171,10 +174,9 @@ def _origin(fc: dict[str, Any], label: str) -> tuple[float, float]:
         raise ConfigError(
             f"{label}: missing origin {{lat, lon}} (the WGS84 position of the map frame's origin)"
         )
-    try:
-        lat, lon = float(o["lat"]), float(o["lon"])
-    except (TypeError, ValueError):
-        raise ConfigError(f"{label}: origin {o} is not a pair of numbers") from None
+    if not (geojson.is_number(o["lat"]) and geojson.is_number(o["lon"])):
+        raise ConfigError(f"{label}: origin {o} is not a pair of numbers")
+    lat, lon = float(o["lat"]), float(o["lon"])
     if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
         raise ConfigError(f"{label}: origin {o} is not a WGS84 lat/lon")
     return lat, lon
@@ -194,7 +196,7 @@ def _num(
         if required:
             raise ConfigError(f"{name}: needs {key}")
         return default
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not (lo < v <= hi):
+    if not geojson.is_number(v) or not (lo < v <= hi):
         raise ConfigError(f"{name}: {key} must be a number in ({lo}, {hi}], got {v!r}")
     return float(v)
 
@@ -202,32 +204,33 @@ def _num(
 def _check_props(kind: str, p: dict, name: str) -> None:
     if kind == "marking":
         _num(p, "width_m", name, 0.0, 1.0, required=True)
-        if p.get("color") not in LINE_COLOURS:
+        if not isinstance(p.get("color"), str) or p["color"] not in LINE_COLOURS:
             raise ConfigError(f"{name}: marking color must be one of {LINE_COLOURS}, got {p.get('color')!r}")
     elif kind == "spot":
         if "occupied" in p and p["occupied"] is not None and not isinstance(p["occupied"], bool):
             raise ConfigError(f"{name}: occupied must be true, false or absent, got {p['occupied']!r}")
     elif kind == "vehicle":
         _num(p, "height_m", name, 0.3, 5.0)
-        if "size_class" in p and p["size_class"] not in VEHICLE_SIZES:
+        if "size_class" in p and not (isinstance(p["size_class"], str) and p["size_class"] in VEHICLE_SIZES):
             raise ConfigError(
                 f"{name}: size_class must be one of {tuple(VEHICLE_SIZES)}, got {p['size_class']!r}"
             )
         rgb = p.get("rgb")
         if rgb is not None and not (
-            isinstance(rgb, list)
-            and len(rgb) == 3
-            and all(isinstance(c, (int, float)) and 0 <= c <= 1 for c in rgb)
+            isinstance(rgb, list) and len(rgb) == 3 and all(geojson.is_number(c) and 0 <= c <= 1 for c in rgb)
         ):
             raise ConfigError(f"{name}: rgb must be three numbers in [0, 1], got {rgb!r}")
         if "plate" in p and not isinstance(p["plate"], str):
-            raise ConfigError(f"{name}: plate must be a string")
+            raise ConfigError(f"{name}: plate must be a string, got {p['plate']!r}")
     elif kind in STRUCTURE_KINDS:
         _num(p, "height_m", name, 0.0, 500.0, required=kind == "building")
         if kind == "curb":
             _num(p, "width_m", name, 0.0, 5.0)
         if kind in ("pole", "tree"):
             _num(p, "diameter_m", name, 0.0, 10.0)
+    for key in ("spot_id", "vehicle_id"):
+        if p.get(key) is not None and (isinstance(p[key], bool) or not isinstance(p[key], (str, int))):
+            raise ConfigError(f"{name}: {key} must be a string or an integer, got {p[key]!r}")
 
 
 def read_layout(source) -> Layout:
@@ -267,27 +270,27 @@ def _read_feature(f, i: int, proj: LocalProjection, lat: float, lon: float) -> I
         raise ConfigError(f"feature #{i}: not a GeoJSON Feature")
     p = f.get("properties")
     if not isinstance(p, dict):
-        raise ConfigError(f"feature #{i}: has no properties")
+        raise ConfigError(f"feature #{i}: has no properties object (got {p!r})")
     raw_id = p.get("id", f.get("id"))
+    if raw_id is not None and (isinstance(raw_id, bool) or not isinstance(raw_id, (str, int))):
+        raise ConfigError(f"feature #{i}: id must be a string or an integer, got {raw_id!r}")
     fid = None if raw_id is None else str(raw_id)
     name = f"feature {fid!r}" if fid is not None else f"feature #{i}"
     kind = p.get("kind")
-    if kind not in LAYOUT_KINDS:
+    if not isinstance(kind, str) or kind not in LAYOUT_KINDS:
         raise ConfigError(f"{name}: unknown kind {kind!r} (known: {', '.join(LAYOUT_KINDS)})")
     g = f.get("geometry")
     if not isinstance(g, dict) or g.get("type") != LAYOUT_KINDS[kind]:
         got = g.get("type") if isinstance(g, dict) else None
-        raise ConfigError(f"{name}: a {kind} must be a {LAYOUT_KINDS[kind]}, got {got}")
+        raise ConfigError(f"{name}: a {kind} must be a {LAYOUT_KINDS[kind]}, got {got!r}")
+    bad = geojson.coordinates_problem(g)
+    if bad is not None:
+        raise ConfigError(f"{name}: {bad.replace('lon/lat degrees', 'WGS84 lon/lat degrees')}")
     if kind == "path":
         return None
     # ring / coordinate checks of the shared schema, on a copy relabelled as a base kind of the same geometry
     if g["type"] == "Point":
-        c = g.get("coordinates")
-        if not (isinstance(c, list) and len(c) >= 2 and all(isinstance(v, (int, float)) for v in c[:2])):
-            raise ConfigError(f"{name}: bad Point coordinates {c!r}")
-        if not (abs(c[0]) <= 180 and abs(c[1]) <= 90):
-            raise ConfigError(f"{name}: coordinates are not WGS84 lon/lat degrees")
-        coords = [c]
+        coords = [g["coordinates"]]
     else:
         base = {"spot": "spot", "marking": "marking"}.get(
             kind, "vehicle" if g["type"] == "Polygon" else "path"
@@ -327,10 +330,12 @@ def _read_feature(f, i: int, proj: LocalProjection, lat: float, lon: float) -> I
         xy = geojson.ccw_ring(xy)
     if kind == "spot" and p.get("entrance") is not None:
         e = p["entrance"]
-        if not (isinstance(e, list) and len(e) == 2 and all(isinstance(q, list) and len(q) >= 2 for q in e)):
-            raise ConfigError(f"{name}: entrance must be two [lon, lat] positions")
-        if not all(abs(q[0]) <= 180 and abs(q[1]) <= 90 for q in e):
-            raise ConfigError(f"{name}: entrance coordinates are not WGS84 lon/lat degrees")
+        if not (isinstance(e, list) and len(e) == 2):
+            raise ConfigError(f"{name}: entrance must be two [lon, lat] positions, got {e!r}")
+        for q in e:
+            bad = geojson.position_problem(q)
+            if bad is not None:
+                raise ConfigError(f"{name}: entrance: {bad.replace('lon/lat', 'WGS84 lon/lat')}")
     auto = {"marking": "M", "spot": "S", "vehicle": "", "lot": "lot", "route": "route"}.get(kind, "")
     return Item(
         kind,
