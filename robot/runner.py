@@ -31,6 +31,7 @@ from pydantic import Field, model_validator
 
 from perception.geometry import Pose2
 from robot.config import ConfigError, OriginConfig, RobotConfig, Strict, load_toml
+from robot.faults import FaultConfig
 from robot.hal import SensorFrame
 from robot.real import RealConfig
 from robot.replay import ReplayConfig
@@ -74,6 +75,9 @@ class RobotRunConfig(Strict):
     route: RouteConfig = RouteConfig(waypoints=((0.0, 0.0), (10.0, 0.0)))
     start: StartPose = StartPose()
     duration_s: float = Field(0.0, ge=0.0, description="[s] stop after this long; 0 = patrol end / log end")
+    faults: tuple[FaultConfig, ...] = Field(
+        (), description="faults injected on the replay backend ([[faults]], as in a scenario)"
+    )
 
 
 def load_run_config(path: str | Path, overrides: dict[str, Any] | None = None) -> RobotRunConfig:

@@ -32,6 +32,20 @@ What it enforces, each cause logged with time in a :class:`robot.hal.FaultLog` w
   than the stopping distance v²/(2·brake_decel) + v·reaction_time + stop_margin → speed zero and braking;
   resumes when the zone has been clear for ``clear_time`` [s]. While stopped the zone is sized for the
   *requested* speed, so the robot does not creep back into the obstacle.
+
+With the sensors it relies on given as :class:`robot.health.Requirement` s (the stack does), the layer
+also screens every frame first (:meth:`SafetyLayer.screen`: unusable readings dropped, lost sensors
+tracked by :class:`robot.health.SensorMonitor`) and reacts to what is lost, by each requirement's
+``on_loss``:
+
+- **stop**: a sensor a protection needs (the obstacle-stop LiDAR, lost after ``lidar_timeout`` [s])
+  → speed zero and braking while it is lost; the robot drives on once it is back;
+- **latch**: an encoder of the low-level loops (after ``sensor_timeout``) → the sensor watchdog's latched
+  stop; the same when the steering does not respond (PWM at ``steer_check_pwm`` or more for
+  ``steer_check_time`` [s] with the measured angle still: a stuck encoder);
+- **degrade**: a sensor that localisation or mapping needs, or a failing stage (:meth:`degrade`) →
+  **degraded mode**: set-points limited to ``degraded_speed``, with the reasons logged, until every cause
+  is back (and ``degraded_hold`` [s] more, so that a flickering sensor does not toggle it).
 """
 
 from __future__ import annotations
@@ -45,6 +59,7 @@ from pydantic import Field
 
 from robot.config import RobotConfig, Strict
 from robot.hal import ActuatorCommand, DriveMode, FaultLog, LaserScan, SensorFrame
+from robot.health import HealthConfig, Requirement, SensorMonitor
 from robot.kinematics import speed_from_rpm
 
 __all__ = [
@@ -84,6 +99,31 @@ class SafetyConfig(Strict):
     estop_brake_time: float = Field(
         3.0, gt=0.0, description="[s] category 1: relays open after this long regardless"
     )
+    lidar_timeout: float = Field(
+        0.3, gt=0.0, le=5.0, description="[s] no usable LiDAR scan -> the obstacle stop is blind: stop"
+    )
+    missed_periods: int = Field(
+        10, ge=2, le=1000, description="a sensor is lost after this many of its periods without a reading"
+    )
+    frozen_readings: int = Field(
+        3, ge=1, le=1000, description="a reading repeated bit for bit this often while moving is stuck"
+    )
+    degraded_speed: float = Field(0.5, gt=0.0, description="[m/s] speed limit of the degraded mode")
+    degraded_hold: float = Field(
+        2.0, ge=0.0, description="[s] degraded mode lasts this long after its last cause is back"
+    )
+    steer_check_pwm: float = Field(
+        0.9, gt=0.0, le=1.0, description="steering PWM (magnitude) at which the angle must move"
+    )
+    steer_check_time: float = Field(
+        0.3, gt=0.0, description="[s] steering PWM at steer_check_pwm this long with the angle still -> stuck"
+    )
+    steer_check_angle_deg: float = Field(
+        0.5, gt=0.0, description="[deg] the angle has moved when it changed by more than this"
+    )
+
+    def health(self) -> HealthConfig:
+        return HealthConfig(missed_periods=self.missed_periods, frozen_readings=self.frozen_readings)
 
 
 @dataclass(frozen=True)
@@ -100,6 +140,8 @@ class SafetyState:
     stopping_distance: float = 0.0
     speed: float = 0.0
     relays_open: bool = False  # the e-stop has cut the drive (at once in category 0, once stopped in 1)
+    sensor_lost: bool = False  # a sensor a protection needs is lost: stopped until it is back
+    degraded: tuple[str, ...] = ()  # why the degraded mode limits the speed (empty: not degraded)
 
     @property
     def latched(self) -> bool:
@@ -107,12 +149,21 @@ class SafetyState:
 
     @property
     def drive_allowed(self) -> bool:
-        return not (self.latched or self.obstacle or self.overspeed)
+        return not (self.latched or self.obstacle or self.overspeed or self.sensor_lost)
 
     def summary(self) -> str:
         active = [
             n
-            for n in ("estop", "watchdog", "sensor_timeout", "obstacle", "overspeed", "speed_limited")
+            for n in (
+                "estop",
+                "watchdog",
+                "sensor_timeout",
+                "sensor_lost",
+                "obstacle",
+                "overspeed",
+                "speed_limited",
+                "degraded",
+            )
             if getattr(self, n)
         ]
         if self.estop and not self.relays_open:
@@ -157,9 +208,27 @@ def _polyline_distance(points: np.ndarray, line: np.ndarray) -> tuple[np.ndarray
 class SafetyLayer:
     """Watchdog, e-stop, speed limit and obstacle stop around the low-level loops (see module doc)."""
 
-    def __init__(self, cfg: RobotConfig, params: SafetyConfig = SafetyConfig(), log: FaultLog | None = None):
+    def __init__(
+        self,
+        cfg: RobotConfig,
+        params: SafetyConfig = SafetyConfig(),
+        log: FaultLog | None = None,
+        requirements: tuple[Requirement, ...] = (),
+        degraded: dict[str, str] | None = None,
+    ):
+        """``requirements``: the sensors to screen and watch (none: only the encoders' timeout, armed by a
+        first reading); ``degraded``: causes of a degraded mode from the start ({cause: why})."""
         self.cfg, self.p = cfg, params
         self.log = log if log is not None else FaultLog()
+        self.monitor = SensorMonitor(requirements, params.health(), self.log) if requirements else None
+        self._causes: dict[str, str] = dict(degraded or {})  # explicit causes of the degraded mode
+        self._degraded: tuple[str, ...] = ()
+        self._degraded_until = -math.inf
+        self._lost_stop: tuple[str, ...] = ()
+        self._pwm = 0.0
+        self._pwm_since: float | None = None
+        self._pwm_angle: float | None = None
+        self._angle: float | None = None
         g = cfg.geometry
         self.front = g.body_length - g.rear_overhang  # [m] bumper ahead of the rear axle
         self.half_width = 0.5 * (g.track + g.tire_width) + params.corridor_margin
@@ -195,6 +264,24 @@ class SafetyLayer:
                 self._relays_open = True
         self._estop = True
 
+    def screen(self, frame: SensorFrame, now: float) -> SensorFrame:
+        """``frame`` without its unusable readings (see :mod:`robot.health`); the frame as it is when
+        the layer watches no sensor."""
+        if self.monitor is None:
+            return frame
+        return self.monitor.screen(frame, now, self._speed)
+
+    def degrade(self, cause: str, now: float, why: str) -> None:
+        """Enter (or stay in) the degraded mode because of ``cause`` (e.g. ``perception``), until
+        :meth:`recover`."""
+        if cause not in self._causes:
+            self.log.add(now, cause, f"failing: {why}")
+        self._causes[cause] = why
+
+    def recover(self, cause: str, now: float) -> None:
+        if self._causes.pop(cause, None) is not None:
+            self.log.add(now, cause, "working again")
+
     def reset(self, now: float) -> bool:
         """Clear the latches (e-stop, watchdog, sensor timeout); refused while the e-stop is held."""
         if self._estop_held:
@@ -217,24 +304,10 @@ class SafetyLayer:
         self._estop_held = bool(frame.estop_pressed)
         if frame.estop_pressed:
             self.estop(now, "e-stop input pressed")
-        # sensor watchdog on the loops' encoders
-        for name, msg in (("drive", frame.drive), ("steering", frame.steering)):
-            if msg is not None:
-                self._last_seen[name] = float(now)
-            elif (
-                name in self._last_seen
-                and now - self._last_seen[name] >= self.p.sensor_timeout
-                and not self._sensor
-            ):
-                self._sensor = True
-                self.log.add(
-                    now,
-                    "safety",
-                    f"sensor timeout: no {name} encoder for {now - self._last_seen[name]:.3f} s",
-                )
         if frame.drive is not None:
             d = frame.drive
             self._speed = speed_from_rpm(d.rpm, d.gear_ratio, self.cfg.geometry.tire_radius)
+        self._watch_sensors(frame, now)
         if self._estop and not self._relays_open and self._estop_since is not None:  # category 1: braking
             braked = now - self._estop_since
             if abs(self._speed) < self.p.estop_stop_speed or braked >= self.p.estop_brake_time - 1e-9:
@@ -250,6 +323,9 @@ class SafetyLayer:
             self._watchdog = True
             self.log.add(now, "safety", f"watchdog: no set-point for {now - self._sp_time:.3f} s")
         speed, steer = self._sp if self._sp is not None else (0.0, 0.0)
+        degraded = self._degraded_mode(now)
+        if degraded:
+            speed = float(np.clip(speed, -self.p.degraded_speed, self.p.degraded_speed))
         limited = abs(speed) > c.max_speed
         if limited and not self._limited:
             self.log.add(
@@ -297,14 +373,85 @@ class SafetyLayer:
             d_stop,
             self._speed,
             self._estop and self._relays_open,
+            bool(self._lost_stop),
+            degraded,
         )
         if not self.state.drive_allowed:
             speed = 0.0
         return SafeSetpoints(speed, steer, self.state)
 
+    # ------------------------------------------------------------------ sensors
+    def _watch_sensors(self, frame: SensorFrame, now: float) -> None:
+        """The encoders' timeout (latched), a lost sensor a protection needs (a stop while it is lost),
+        the steering's response."""
+        if self.monitor is None:  # the loops' encoders, watched from their first reading
+            for name, msg in (("drive", frame.drive), ("steering", frame.steering)):
+                if msg is not None:
+                    self._last_seen[name] = float(now)
+                elif name in self._last_seen and now - self._last_seen[name] >= self.p.sensor_timeout:
+                    self._latch_sensor(now, f"no {name} encoder for {now - self._last_seen[name]:.3f} s")
+            return
+        for r in self.monitor.lost("latch"):
+            self._latch_sensor(now, f"{r.sensor} lost ({r.purpose})")
+        stop = tuple(r.sensor for r in self.monitor.lost("stop"))
+        if stop and not self._lost_stop:
+            needs = ", ".join(f"{r.sensor} ({r.purpose})" for r in self.monitor.lost("stop"))
+            self.log.add(now, "safety", f"stop: {needs} lost; braking until it is back")
+        elif self._lost_stop and not stop:
+            self.log.add(now, "safety", f"resuming: {', '.join(self._lost_stop)} back")
+        self._lost_stop = stop
+        if frame.steering is not None:
+            self._angle = frame.steering.angle
+        self._check_steering(now)
+
+    def _latch_sensor(self, now: float, why: str) -> None:
+        if not self._sensor:
+            self._sensor = True
+            self.log.add(now, "safety", f"sensor timeout: {why}; braking, latched")
+
+    def _check_steering(self, now: float) -> None:
+        """A steering loop driving its motor hard while its encoder shows no motion has lost its feedback."""
+        if self._angle is None or abs(self._pwm) < self.p.steer_check_pwm:
+            self._pwm_since = self._pwm_angle = None
+            return
+        if self._pwm_since is None or abs(self._angle - self._pwm_angle) > math.radians(
+            self.p.steer_check_angle_deg
+        ):
+            self._pwm_since, self._pwm_angle = now, self._angle
+        elif now - self._pwm_since >= self.p.steer_check_time - 1e-9:
+            self._latch_sensor(
+                now,
+                f"steering not responding: PWM {self._pwm:+.2f} for {now - self._pwm_since:.2f} s, "
+                "angle still",
+            )
+
+    def _degraded_mode(self, now: float) -> tuple[str, ...]:
+        """The causes of the degraded mode now (held ``degraded_hold`` after the last one ends); logged
+        when it starts, changes and ends."""
+        causes = dict(self._causes)
+        if self.monitor is not None:
+            causes.update({r.sensor: f"{r.sensor} lost ({r.purpose})" for r in self.monitor.lost("degrade")})
+        reasons = tuple(causes[k] for k in sorted(causes))
+        if reasons:
+            self._degraded_until = now + self.p.degraded_hold
+        elif self._degraded and now < self._degraded_until:
+            return self._degraded
+        if reasons != self._degraded:
+            if reasons:
+                self.log.add(
+                    now,
+                    "safety",
+                    f"degraded: {'; '.join(reasons)}; speed limited to {self.p.degraded_speed:.2f} m/s",
+                )
+            else:
+                self.log.add(now, "safety", "degraded mode over: speed limit lifted")
+        self._degraded = reasons
+        return reasons
+
     def filter(self, cmd: ActuatorCommand) -> ActuatorCommand:
         """The last gate before ``Robot.send``: e-stop opens the relays (category 1: brakes until stopped);
         any other stop brakes."""
+        self._pwm = float(cmd.steering_pwm) if math.isfinite(cmd.steering_pwm) else 0.0
         st = self.state
         if (st.estop or self._estop) and self._relays_open:  # an estop() between update and filter too
             return ActuatorCommand.stop(cmd.stamp, estop=True)

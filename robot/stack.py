@@ -15,6 +15,12 @@
    set-points (watchdog, e-stop, speed limit, LiDAR obstacle stop); the low-level loops turn them into
    efforts.
 
+Before all of it the safety layer screens the frame: unusable readings (non-finite, blind, frozen) are
+dropped and the sensors the stack relies on are watched (:func:`requirements`); a lost sensor brings a
+stop or the degraded mode. A stage that raises (perception, mapping, SLAM, the LRF inspection) does not
+stop the stack: the frame is skipped, the failure logged, and the robot runs degraded until the stage
+works again.
+
 :class:`StackConfig` (``[stack]`` of a scenario or of ``robot.toml``) holds the libraries' own configs
 (``perception.pipeline``, ``mapping.spots``, ``localisation.ekf``, ...); the few fields of theirs that
 follow from the robot or from each camera's mount are set here and cannot be given.
@@ -59,6 +65,7 @@ from perception.types import Footprint, LineSegment
 from perception.vehicles import VehicleConfig, detect_vehicles_mono, detect_vehicles_rgbd
 from robot.config import ConfigError, RobotConfig, Strict, set_elsewhere
 from robot.hal import ActuatorCommand, FaultLog, SensorFrame
+from robot.health import Requirement
 from robot.kinematics import speed_from_rpm
 from robot.lowlevel import LowLevelController
 from robot.patrol import PatrolConfig, PatrolDriver
@@ -225,6 +232,43 @@ def pipeline_config_for(mount, p: PerceptionConfig) -> PipelineConfig:
     )
 
 
+def requirements(
+    robot_cfg: RobotConfig, cfg: StackConfig, slam: bool, lrf_used: bool, cameras: tuple[str, ...]
+) -> tuple[tuple[Requirement, ...], dict[str, str]]:
+    """The sensors the stack relies on, what each is for and what its loss brings, and the causes of a
+    degraded mode from the start (a protection without its sensor)."""
+    s, safety = robot_cfg.sensors, cfg.safety
+    reqs = [
+        Requirement("drive", "the speed loop", "latch", safety.sensor_timeout),
+        Requirement("steering", "the steering loop", "latch", safety.sensor_timeout),
+    ]
+    degraded = {}
+    if s.lidar.enabled and safety.obstacle_stop:
+        reqs.append(Requirement("lidar", "the obstacle stop", "stop", safety.lidar_timeout, from_start=True))
+    elif s.lidar.enabled:
+        reqs.append(Requirement("lidar", "SLAM" if slam else "nothing", "degrade" if slam else "log"))
+    elif safety.obstacle_stop:
+        degraded["obstacle stop"] = "the obstacle stop has no LiDAR (robot.sensors.lidar.enabled = false)"
+    gnss_used = not slam and cfg.localisation.gnss
+    if s.imu.enabled:
+        reqs.append(Requirement("imu", "the EKF's yaw rate", "degrade"))
+    if s.gnss.enabled:
+        reqs.append(
+            Requirement(
+                "gnss", "the EKF's fixes" if gnss_used else "nothing", "degrade" if gnss_used else "log"
+            )
+        )
+    if s.lrf.enabled:
+        reqs.append(
+            Requirement(
+                "lrf", "the LRF inspection" if lrf_used else "nothing", "degrade" if lrf_used else "log"
+            )
+        )
+    reqs += [Requirement(f"camera:{n}", "markings and vehicles", "degrade") for n in cameras]
+    reqs.append(Requirement("odom", "the EKF's odometry", "degrade"))
+    return tuple(reqs), degraded
+
+
 def make_segmenter(p: PerceptionConfig):
     if p.segmenter == "classical":
         return ClassicalSegmenter(p.classical)
@@ -344,7 +388,11 @@ class Stack:
         self._spot_gate = RateGate(m.spot_period)
         # 4. control
         self.patrol = PatrolDriver(route, cfg.patrol, g.wheelbase, g.max_steer)
-        self.safety = SafetyLayer(robot_cfg, cfg.safety, self.faults)
+        cams = () if self.laser_only else tuple(p.cameras)
+        needs, degraded = requirements(
+            robot_cfg, cfg, self.slam is not None, self.inspector is not None, cams
+        )
+        self.safety = SafetyLayer(robot_cfg, cfg.safety, self.faults, needs, degraded)
         self.lowlevel = LowLevelController(robot_cfg)
         self._follow_gate = RateGate(1.0 / cfg.follow_rate_hz)
         self._last_t: float | None = None
@@ -376,15 +424,16 @@ class Stack:
     def step(self, frame: SensorFrame) -> ActuatorCommand:
         now = frame.stamp
         self.rec.set_time(now)
+        frame = self.safety.screen(frame, now)  # 0. unusable readings out, lost sensors noted
         with self.timing.stage("estimation"):
             self._estimate(frame, now)  # 1. EKF: predict on odometry and yaw rate, fuse gated GNSS
         if frame.lidar is not None and self.slam is not None:
             with self.timing.stage("slam"):
-                self._register(frame.lidar, now)  # 1b. SLAM on the LiDAR scan
+                self._guarded("slam", now, self._register, frame.lidar, now)  # 1b. SLAM on the LiDAR scan
         pose = self.pose
         if frame.lrf is not None and self.inspector is not None:
             with self.timing.stage("lrf"):
-                self.inspector.add(frame.lrf, pose)  # 1c. LRF returns into the inspection grid
+                self._guarded("lrf inspection", now, self.inspector.add, frame.lrf, pose)  # 1c. LRF grid
         if frame.cameras and not self.laser_only and self._perception_gate.due(now):
             self._perceive(frame, pose)  # 2.+3. perception and mapping (timed per stage inside)
         with self.timing.stage("spots"):
@@ -426,23 +475,42 @@ class Stack:
         self._slam_odom = self.ekf.pose()
         self._slam_pose = self.slam.update(scan_points_of(scan), self._slam_odom, now).pose
 
+    def _guarded(self, stage: str, now: float, fn, *args):
+        """``fn(*args)``; an exception is logged and degrades the robot until ``stage`` works again
+        (returns None then)."""
+        try:
+            out = fn(*args)
+        except Exception as err:  # a failing stage must not stop the robot: it runs degraded
+            self.safety.degrade(stage, now, f"{type(err).__name__}: {err}")
+            return None
+        self.safety.recover(stage, now)
+        return out
+
     def _perceive(self, frame: SensorFrame, pose: Pose2) -> None:
+        now = frame.stamp
         for name in self.cfg.perception.cameras:
             cam = frame.camera(name)
             if cam is None:
                 continue
             pipeline = self.pipelines[name]
             with self.timing.stage("perception"):
-                res = pipeline.step(cam.image, cam.intrinsics, cam.extrinsics, cam.depth)
+                res = self._guarded(
+                    "perception", now, pipeline.step, cam.image, cam.intrinsics, cam.extrinsics, cam.depth
+                )
+            if res is None:
+                continue
             for k, v in res.timing.items():
                 if k != "total":
                     self.timing.add(f"perception.{k}", v)
             with self.timing.stage("mapping"):
-                self.line_map.update(res.lines, pose)
-                self.tracks.add(res.footprints, pose)
+                self._guarded("mapping", now, self._map, res, pose)
             self.perception_frames += 1
             self.rec.log_camera(name, cam.image, res.mask)
             self.rec.log_bev(res.bev, _segments_px(res.lines, pipeline.config.bev))
+
+    def _map(self, res, pose: Pose2) -> None:
+        self.line_map.update(res.lines, pose)
+        self.tracks.add(res.footprints, pose)
 
     @property
     def _spots_watched(self) -> bool:

@@ -15,6 +15,7 @@ import numpy as np
 from pydantic import Field, field_validator, model_validator
 
 from robot.config import OriginConfig, RobotConfig, Strict, load_toml, set_dotted, validate
+from robot.faults import FaultConfig
 from robot.stack import StackConfig
 from sim.world.appearance import AppearanceConfig
 from sim.world.lot import LotConfig
@@ -60,6 +61,9 @@ class Scenario(Strict):
         None,
         description="GeoJSON layout (docs/layout.md) built instead of the generator's lot; its origin is "
         "the map origin",
+    )
+    faults: tuple[FaultConfig, ...] = Field(
+        (), description="faults injected into the run ([[faults]]: what, sensor, start_s, duration_s)"
     )
 
     @model_validator(mode="before")

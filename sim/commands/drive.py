@@ -19,6 +19,9 @@ def register(cli) -> None:
         config: Path = typer.Option(None, "--config", help="robot config TOML (robot.config.RobotConfig)"),
         seed: int = typer.Option(0, "--seed", help="sensor-noise seed"),
         physics_dt: float = typer.Option(0.002, "--physics-dt", help="physics step [s]"),
+        force: bool = typer.Option(
+            False, "--force", help="replace --out even if it holds something else than an earlier output"
+        ),
     ) -> None:
         """Drive open loop (constant set-points, closed low-level loops) on flat ground; write the
         trajectory."""
@@ -37,7 +40,7 @@ def register(cli) -> None:
             raise ConfigError(
                 f"--steer-deg {steer_deg}: beyond geometry.max_steer_deg {cfg.geometry.max_steer_deg}"
             )
-        check_output_dir(out)
+        check_output_dir(out, "drive", force)
         with Progress(transient=True) as prog:
             task = prog.add_task("driving", total=seconds)
             rows = run_drive(
@@ -49,7 +52,7 @@ def register(cli) -> None:
                 physics_dt,
                 progress=lambda t: prog.update(task, completed=t),
             )
-        with output_dir(out) as tmp:
+        with output_dir(out, "drive", force) as tmp:
             write_csv(tmp / "trajectory.csv", rows)
             write_png(
                 tmp / "trajectory.png",

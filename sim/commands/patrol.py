@@ -33,6 +33,9 @@ def register(cli) -> None:
             "--record",
             help="also write each patrol's sensor frames to DIR/patrol_<k> (MCAP) + patrol_<k>.robot.toml",
         ),
+        force: bool = typer.Option(
+            False, "--force", help="replace --out even if it holds something else than an earlier output"
+        ),
     ) -> None:
         """Run all patrols (each its own map, the lot's vehicles and sun at that time), align the maps,
         compare vehicles; write occupancy.csv, map.geojson (spot history), violations.csv, metrics.json,
@@ -48,12 +51,12 @@ def register(cli) -> None:
 
         if occupancy_source not in SOURCES:
             raise ConfigError(f"--occupancy-source: {occupancy_source!r} is not one of {'|'.join(SOURCES)}")
-        check_output_dir(out)
+        check_output_dir(out, "patrol", force)
         console = Console(stderr=True)
         if reinspect is not None:
             if record is not None:
                 raise ConfigError("--record: a reinspection runs no patrol, so there is nothing to record")
-            ins, metrics, files = redo(reinspect, out, occupancy_source)
+            ins, metrics, files = redo(reinspect, out, occupancy_source, force)
             _summary(console, out, occupancy_source, ins, metrics, files)
             return
         path = resolve_path(scenario)
@@ -82,6 +85,7 @@ def register(cli) -> None:
                 occupancy_source,
                 progress=lambda f, k, t: bar.update(task, completed=f, k=k, t=t),
                 record=record,
+                force=force,
             )
         _summary(console, out, occupancy_source, res.inspection, res.metrics, res.files)
         if record is not None:

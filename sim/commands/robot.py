@@ -45,6 +45,9 @@ def register(cli) -> None:
         check: bool = typer.Option(
             False, "--check", help="validate the config, route and stack; open no device"
         ),
+        force: bool = typer.Option(
+            False, "--force", help="replace --out even if it holds something else than an earlier output"
+        ),
     ) -> None:
         """Run the patrol stack on the robot (--backend real) or a log (--backend replay --log FILE)."""
         from sim.cli import fail
@@ -64,10 +67,12 @@ def register(cli) -> None:
         from robot.hal import HardwareFault
         from sim.runs.outputs import check_output_dir
 
-        check_output_dir(out)
+        check_output_dir(out, "robot run", force)
         try:
             progress = None if quiet else (lambda t: typer.echo(f"\r t = {t:7.1f} s", nl=False, err=True))
-            result = run_robot(config, backend, log, record, record_format, out, duration, realtime, progress)
+            result = run_robot(
+                config, backend, log, record, record_format, out, duration, realtime, progress, force
+            )
         except HardwareFault as err:
             fail(str(err))
         if not quiet:
@@ -100,6 +105,9 @@ def register(cli) -> None:
             help="metres of mean nearest-point distance below which two views are the same vehicle",
         ),
         quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
+        force: bool = typer.Option(
+            False, "--force", help="replace --out even if it holds something else than an earlier output"
+        ),
     ) -> None:
         """Replay the logs of repeated patrols of one lot and write the per-spot history (empty / occupied /
         continuing), long-term parking and a report, as spr patrol does in the twin."""
@@ -117,6 +125,7 @@ def register(cli) -> None:
             long_term_h,
             same_vehicle_m,
             progress=None if quiet else progress,
+            force=force,
         )
         if not quiet:
             typer.echo("", err=True)

@@ -33,6 +33,15 @@ def register(cli) -> None:
         ),
         rerun: Path | None = typer.Option(None, "--rerun", help="also write a rerun recording (.rrd)"),
         quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+        force: bool = typer.Option(
+            False, "--force", help="replace --out even if it holds something else than an earlier output"
+        ),
+        snapshot_every: float = typer.Option(
+            60.0,
+            "--snapshot-every",
+            min=0.0,
+            help="seconds of sim time between the map and metrics so far in OUT.partial (0: none)",
+        ),
         print_config: bool = typer.Option(
             False,
             "--print-config",
@@ -59,7 +68,7 @@ def register(cli) -> None:
         if print_config:
             emit(dump_toml(sc))
             return
-        check_output_dir(out)
+        check_output_dir(out, "run", force)
         if rerun is not None and rerun.exists() and rerun.is_dir():
             raise typer.BadParameter(f"{rerun} is a folder", param_hint="--rerun")
         console = Console(stderr=True)
@@ -75,7 +84,14 @@ def register(cli) -> None:
             transient=True,
         ) as bar:
             task = bar.add_task("patrol", total=1.0, t=0.0)
-            result = run_patrol(sc, out, rerun, progress=lambda f, t: bar.update(task, completed=f, t=t))
+            result = run_patrol(
+                sc,
+                out,
+                rerun,
+                progress=lambda f, t: bar.update(task, completed=f, t=t),
+                force=force,
+                snapshot_every=snapshot_every,
+            )
         summary(result, out, console)
 
 

@@ -22,6 +22,9 @@ def register(cli) -> None:
         steps: str = typer.Option(
             "ramped", help="speed profile: ramped (2 m/s² set-point ramps) or raw steps"
         ),
+        force: bool = typer.Option(
+            False, "--force", help="replace --out even if it holds something else than an earlier output"
+        ),
     ) -> None:
         """Closed-loop step and profile tests in the full MuJoCo model; best gains as a TOML snippet."""
         from robot.config import ConfigError
@@ -46,7 +49,7 @@ def register(cli) -> None:
         from sim.tune.outputs import write_outputs
         from sim.tune.search import tune
 
-        check_output_dir(out)
+        check_output_dir(out, "tune", force)
         cfg = load_toml(RobotConfig, from_) if from_ is not None else RobotConfig()
         total = trials + 1
         with Progress(transient=True) as bar:
@@ -58,7 +61,7 @@ def register(cli) -> None:
                 bar.update(task, advance=1, description=f"tuning {loop} (best cost {best[0]:.3g})")
 
             result = tune(cfg, loop, method, trials, seed=seed, short=short, progress=tick, raw_steps=raw)
-        with output_dir(out) as tmp:
+        with output_dir(out, "tune", force) as tmp:
             write_outputs(tmp, cfg, result, short=short, seed=seed, raw_steps=raw)
         table = Table(title=f"spr tune {loop} ({method}, {len(result.trials)} trials)")
         table.add_column("")

@@ -21,12 +21,15 @@ from mapping.geo import LocalProjection
 from robot.config import dump_toml
 from robot.recorder import NullRecorder
 from robot.stack import Stack, StackSnapshot, map_collection
-from sim.runs.outputs import atomic_write_bytes, atomic_write_text, check_output_dir, output_dir
+from sim.runs.outputs import atomic_write_bytes, check_output_dir, output_dir
 from sim.scenario import Scenario
 from sim.timing import substeps
 
 PHYSICS_DT = 0.001  # [s] the LRF (40 Hz), steering loop (250 Hz) and VESC telemetry (100 Hz) share 1 ms
 TRUTH_DT = 0.05  # [s] ground-truth trajectory sampling for scoring
+STILL_SPEED = 0.05  # [m/s] the robot stands still below this true speed
+STILL_S = 1.0  # [s] a run whose safety layer latched a stop ends once the robot stood still this long
+SNAPSHOT_EVERY = 60.0  # [s] sim time between the partial outputs of spr run (<out>.partial)
 
 
 @dataclass
@@ -40,6 +43,8 @@ class RunResult:
     timing: dict[str, float] = field(default_factory=dict)
     metrics: dict = field(default_factory=dict)
     files: list[str] = field(default_factory=list)
+    stopped_by: str = "duration"  # patrol done | duration | safety stop | running (a partial result)
+    injector: object = None  # robot.faults.FaultInjector of the scenario's faults (None without)
 
     @property
     def real_time_factor(self) -> float:
@@ -54,11 +59,18 @@ def simulate(
     lot=None,
     seed_offset=None,
     after_step=None,
+    snapshots=None,
 ) -> RunResult:
     """Run the patrol; ``progress(fraction, sim_t)`` is called now and then; ``frame_hook(frame)``, if
     given, sees every SensorFrame the stack gets (``spr record`` writes them to a log);
     ``after_step(frame, stack)`` runs after each stack tick. ``lot``: patrol this lot (e.g. one patrol of
-    a timeline) instead of the scenario's; ``seed_offset`` gives its sensors their own noise."""
+    a timeline) instead of the scenario's; ``seed_offset`` gives its sensors their own noise.
+    ``snapshots = (period, fn)``: ``fn(result)`` gets the result so far every ``period`` [s] of sim time.
+
+    The scenario's ``faults`` are injected (:mod:`robot.faults`). The run ends when the patrol is done,
+    at ``duration_s``, or once the robot has stood still for ``STILL_S`` after its safety layer latched a
+    stop (nothing but a reset would move it again)."""
+    from robot.faults import with_faults
     from sim.backend import SimRobot
     from sim.sensors.factory import make_sensors
     from sim.world.build import build_world
@@ -89,42 +101,62 @@ def simulate(
     )
     robot.set_pose(lot.start)
     stack = Stack(cfg, scenario.stack, lot.route, (scenario.origin.lat, scenario.origin.lon), lot.start, rec)
+    fault_rng = np.random.default_rng(noise_seed + [11])
+    hal, injector = with_faults(robot, stack, scenario.faults, fault_rng)
     truth: list[tuple[float, float, float, float, float]] = []
     wall0 = time.perf_counter()
     physics = 0.0
     t0 = t = robot.clock()
     ticks = 0
-    next_truth = t
-    next_progress = t
+    next_truth = next_progress = t
+    next_snapshot = t + (snapshots[0] if snapshots else math.inf)
+    still_since = None
+    stopped_by = "duration"
+
+    def result(why: str) -> RunResult:
+        timing = {"physics+sensors": physics, **stack.timing.seconds}
+        truth_arr = np.asarray(truth, float).reshape(-1, 5)
+        wall = time.perf_counter() - wall0
+        return RunResult(
+            lot, stack, stack.snapshot(), truth_arr, t, wall, timing, stopped_by=why, injector=injector
+        )
+
     try:
-        while not stack.done and t < scenario.duration_s:
-            frame = robot.read()
+        while t < scenario.duration_s:
+            if stack.done:
+                stopped_by = "patrol done"
+                break
+            frame = hal.read()
             if frame_hook is not None:
                 frame_hook(frame)
             cmd = stack.step(frame)
             if after_step is not None:
                 after_step(frame, stack)
-            robot.send(cmd)
+            hal.send(cmd)
             ticks += 1
             t = t0 + ticks * dt  # not a running sum: that drifts off the physics-step grid
             p0 = time.perf_counter()
-            robot.sleep_until(t)
+            hal.sleep_until(t)
             physics += time.perf_counter() - p0
             if t >= next_truth - 1e-9:
                 gt = robot.ground_truth()
                 truth.append((gt.stamp, gt.pose.x, gt.pose.y, gt.pose.yaw, gt.speed))
                 rec.log_pose("true", gt.pose)
                 next_truth += TRUTH_DT
+                latched = stack.safety.state.latched and abs(gt.speed) < STILL_SPEED
+                still_since = (still_since if still_since is not None else gt.stamp) if latched else None
+                if still_since is not None and gt.stamp - still_since >= STILL_S - 1e-9:
+                    stopped_by = "safety stop"
+                    break
             if progress is not None and t >= next_progress:
                 progress(stack.patrol.progress().fraction, t)
                 next_progress += 1.0
+            if t >= next_snapshot - 1e-9:
+                snapshots[1](result("running"))
+                next_snapshot += snapshots[0]
     finally:
         robot.close()
-    wall = time.perf_counter() - wall0
-    snap = stack.snapshot()
-    timing = {"physics+sensors": physics, **stack.timing.seconds}
-    truth_arr = np.asarray(truth, float).reshape(-1, 5)
-    return RunResult(lot, stack, snap, truth_arr, t, wall, timing)
+    return result(stopped_by)
 
 
 def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:
@@ -151,10 +183,37 @@ def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:
         "wall_time_s": result.wall_time,
         "real_time_factor": result.real_time_factor,
         "patrol_completed": bool(stack.done),
-        "faults": [list(f) for f in result.snapshot.faults],
+        "complete": result.stopped_by != "running",
+        "stopped_by": result.stopped_by,
+        "faults": fault_log(result),
         "timing_s": result.timing,
     }
+    metrics["faults"] = fault_metrics(result)
     return metrics
+
+
+def fault_log(result: RunResult) -> list[list]:
+    """Every injected fault (source ``inject``) and everything the stack logged about faults and its
+    reactions, in time order: ``[t [s], source, what]``."""
+    injected = [] if result.injector is None else result.injector.events.entries
+    entries = sorted([*injected, *result.snapshot.faults], key=lambda e: e[0])
+    return [[round(t, 6), src, what] for t, src, what in entries]
+
+
+def fault_metrics(result: RunResult) -> dict:
+    """The outcome of the injected faults (:func:`robot.faults.outcome`) and, after a stop, ``stop_s``:
+    how long [s] after the first fault the robot truly stood still (None without a stop)."""
+    from robot.faults import outcome
+
+    out = outcome(result.injector, fault_log(result), result.sim_time)
+    out["stop_s"] = None
+    tr = result.truth
+    if out["reaction"] in ("stop", "latched stop") and len(tr):
+        after = tr[:, 0] >= out["onset_s"] + out["reaction_s"] - 1e-9
+        still = np.flatnonzero(after & (np.abs(tr[:, 4]) < STILL_SPEED))
+        if len(still):
+            out["stop_s"] = float(tr[still[0], 0] - out["onset_s"])
+    return out
 
 
 def metric_names() -> tuple[frozenset[str], tuple[str, ...]]:
@@ -169,7 +228,7 @@ def metric_names() -> tuple[frozenset[str], tuple[str, ...]]:
     route = SimpleNamespace(points=np.array([[0.0, 0.0], [1.0, 0.0]]))
     stack = SimpleNamespace(done=False, patrol=SimpleNamespace(path=route))
     fake = SimpleNamespace(truth=two, snapshot=snap, stack=stack, sim_time=0.0, wall_time=1.0, timing={})
-    fake.real_time_factor = 0.0
+    fake.real_time_factor, fake.stopped_by, fake.injector = 0.0, "duration", None
     with tempfile.TemporaryDirectory() as tmp:
         for name in ("map.geojson", "gt.geojson"):
             (Path(tmp) / name).write_text(empty)
@@ -187,35 +246,71 @@ def metric_names() -> tuple[frozenset[str], tuple[str, ...]]:
     return frozenset(leaves(metrics, "")), open_tables
 
 
-def run(sc: Scenario, out: str | Path, rerun: str | Path | None = None, progress=None) -> RunResult:
-    """Run and write every output of DESIGN.md §11 into ``out`` (atomically)."""
+def run(
+    sc: Scenario,
+    out: str | Path,
+    rerun: str | Path | None = None,
+    progress=None,
+    force: bool = False,
+    snapshot_every: float = SNAPSHOT_EVERY,
+) -> RunResult:
+    """Run and write every output (map, ground truth, metrics, resolved scenario, picture, report) into
+    ``out``, atomically, once the run is over; ``out`` must be new, empty or an earlier ``spr run``
+    output (``force``: anything). Every ``snapshot_every`` [s] of sim time (0: never) the map and
+    metrics so far go to ``<out>.partial`` (marked incomplete: ``run.complete`` false), which a finished
+    run removes and a killed one leaves."""
     from sim.eval.report import map_png, report_markdown
+    from sim.runs.outputs import write_snapshot
     from sim.world.groundtruth import groundtruth_text
 
-    out = check_output_dir(out)
+    out = check_output_dir(out, "run", force)
     proj = LocalProjection(sc.origin.lat, sc.origin.lon)
     recorder = None
     if rerun is not None:
         from robot.recorder import RerunRecorder
 
         recorder = RerunRecorder(rerun)
+
+    def snapshot(partial: RunResult) -> None:
+        files = _scored_files(partial, proj, groundtruth_text(partial.lot, proj))
+        write_snapshot(out, "run", {k: v for k, v in files.items() if k != "metrics"})
+
     try:
-        result = simulate(sc, recorder, progress)
+        result = simulate(
+            sc, recorder, progress, snapshots=(snapshot_every, snapshot) if snapshot_every > 0 else None
+        )
     finally:
         if recorder is not None:
             recorder.close()
     lot = result.lot
-    with output_dir(out) as tmp:
-        atomic_write_text(tmp / "groundtruth.geojson", groundtruth_text(lot, proj))
-        atomic_write_text(tmp / "map.geojson", geojson.dumps(map_collection(result.snapshot, proj)))
-        metrics = score(tmp / "map.geojson", tmp / "groundtruth.geojson", result)
-        result.metrics = metrics
-        atomic_write_text(tmp / "metrics.json", json.dumps(metrics, indent=2, default=_json_default) + "\n")
-        atomic_write_text(tmp / "config.resolved.toml", dump_toml(sc))
-        atomic_write_bytes(tmp / "map.png", map_png(lot, result.snapshot, result.truth))
-        atomic_write_text(tmp / "report.md", report_markdown(sc, metrics, result))
-        result.files = sorted(p.name for p in tmp.iterdir())
+    with output_dir(out, "run", force) as tmp:
+        files = _scored_files(result, proj, groundtruth_text(lot, proj))
+        result.metrics = files.pop("metrics")
+        files["config.resolved.toml"] = dump_toml(sc).encode()
+        files["map.png"] = map_png(lot, result.snapshot, result.truth)
+        files["report.md"] = report_markdown(sc, result.metrics, result).encode()
+        for name, data in files.items():
+            atomic_write_bytes(tmp / name, data)
+        result.files = sorted(files)
     return result
+
+
+def _scored_files(result: RunResult, proj: LocalProjection, groundtruth: str) -> dict:
+    """``groundtruth.geojson``, ``map.geojson`` and ``metrics.json`` of ``result`` (bytes), and the
+    metrics themselves (``"metrics"``)."""
+    import tempfile
+
+    files = {
+        "groundtruth.geojson": groundtruth.encode(),
+        "map.geojson": geojson.dumps(map_collection(result.snapshot, proj)).encode(),
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, data in files.items():
+            (Path(tmp) / name).write_bytes(data)
+        metrics = score(Path(tmp) / "map.geojson", Path(tmp) / "groundtruth.geojson", result)
+    files["metrics.json"] = (json.dumps(metrics, indent=2, default=_json_default) + "\n").encode()
+    files["metrics"] = metrics
+    return files
 
 
 def _json_default(o):

@@ -136,7 +136,12 @@ class PatrolRun:
 
 
 def run_patrols(
-    sc: Scenario, out: str | Path, source: str = "fused", progress=None, record: str | Path | None = None
+    sc: Scenario,
+    out: str | Path,
+    source: str = "fused",
+    progress=None,
+    record: str | Path | None = None,
+    force: bool = False,
 ) -> PatrolRun:
     """Plan, run every patrol, inspect, write the outputs (atomically replacing ``out``). ``record``: a
     folder that receives each patrol's frames as the log ``patrol_<k>`` (MCAP) with its sidecars
@@ -146,7 +151,7 @@ def run_patrols(
     from sim.runs.patrol import score
     from sim.runs.record import recording, write_sidecars
 
-    out = check_output_dir(out)
+    out = check_output_dir(out, "patrol", force)
     timeline = plan(sc)  # every ConfigError before anything runs
     if source not in SOURCES:
         raise ConfigError(f"--occupancy-source: {source!r} is not one of {'|'.join(SOURCES)}")
@@ -185,7 +190,7 @@ def run_patrols(
 
     paths = records[0].result.snapshot.path[:, :3]
     ins, metrics, files = write_outputs(
-        sc, timeline, data, maps, out, source, paths, lambda k, sub: per_patrol(records[k], sub)
+        sc, timeline, data, maps, out, source, paths, lambda k, sub: per_patrol(records[k], sub), force
     )
     return PatrolRun(timeline, ins, metrics, files, records)
 
@@ -210,6 +215,7 @@ def write_outputs(
     source: str,
     path: np.ndarray,
     patrol_metrics,
+    force: bool = False,
 ) -> tuple[Inspection, dict, list[str]]:
     """Inspect ``data`` and write every output into ``out``; ``patrol_metrics(k, folder)`` scores patrol k."""
     from robot.config import dump_toml
@@ -229,7 +235,7 @@ def write_outputs(
         "patrols": [],
         "alignment": [a.as_dict() if a else None for a in ins.alignments],
     }
-    with output_dir(out) as tmp:
+    with output_dir(out, "patrol", force) as tmp:
         for k, (p, d) in enumerate(zip(timeline.patrols, data)):
             sub = tmp / f"patrol_{k}"
             write_patrol(sub, maps[k], d)
@@ -335,7 +341,9 @@ def read_patrol(folder: Path, proj: LocalProjection, lrf_only: bool = False) -> 
     return PatrolData(tuple(segs), tuple(spots), tuple(vehicles), ins.object_points(), ins), text
 
 
-def reinspect(folder: str | Path, out: str | Path, source: str) -> tuple[Inspection, dict, list[str]]:
+def reinspect(
+    folder: str | Path, out: str | Path, source: str, force: bool = False
+) -> tuple[Inspection, dict, list[str]]:
     """Redo the inspection of an ``spr patrol`` output with another occupancy source (no simulation).
     The vehicle footprints are those the runs made (``lrf``/``fused``/``rgbd`` share a fused run's)."""
     from robot.config import load_toml
@@ -350,7 +358,7 @@ def reinspect(folder: str | Path, out: str | Path, source: str) -> tuple[Inspect
         raise ConfigError(f"{folder}: not an spr patrol output ({err})") from None
     sc = load_toml(Scenario, folder / "config.resolved.toml")
     timeline = plan(sc)
-    out = check_output_dir(out)
+    out = check_output_dir(out, "patrol", force)
     proj = LocalProjection(sc.origin.lat, sc.origin.lon)
     read = [
         read_patrol(folder / f"patrol_{k}", proj, lrf_only=source == "lrf")
@@ -371,4 +379,5 @@ def reinspect(folder: str | Path, out: str | Path, source: str) -> tuple[Inspect
         source,
         path,
         lambda k, sub: old["patrols"][k],
+        force,
     )

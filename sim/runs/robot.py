@@ -57,10 +57,27 @@ def _replay(cfg, log: Path, realtime: bool = False):
     return TickReplay(ReplayRobot(rc, log), cfg.robot.control.dt)
 
 
-def _run_summary(backend: str, res, stack, snap, robot) -> dict:
-    """``run.json``: ticks, why it stopped, faults with time and source, time per component."""
+def _with_faults(cfg, robot, stack):
+    """The replay ``robot`` and ``stack`` with the config's ``[[faults]]`` injected (seeded from the
+    config's name, so a replay repeats); (robot, injector)."""
+    import zlib
+
+    import numpy as np
+
+    from robot.faults import with_faults
+
+    return with_faults(robot, stack, cfg.faults, np.random.default_rng(zlib.crc32(cfg.name.encode())))
+
+
+def _run_summary(backend: str, res, stack, snap, robot, injector=None) -> dict:
+    """``run.json``: ticks, why it stopped, faults with time and source (the injected ones too), what
+    the robot made of them, time per component."""
+    from robot.faults import outcome
+
     device_faults = getattr(getattr(robot, "faults", None), "entries", [])  # RealRobot's FaultLog
-    faults = [list(f) for f in snap.faults] + [list(f) for f in device_faults]
+    injected = [] if injector is None else injector.events.entries
+    faults = sorted([*snap.faults, *device_faults, *injected], key=lambda e: e[0])
+    faults = [list(f) for f in faults]
     if backend == "replay":
         faults += [[0.0, "replay", w] for w in robot.inner.warnings]
     return {
@@ -73,6 +90,7 @@ def _run_summary(backend: str, res, stack, snap, robot) -> dict:
         "segments": len(snap.segments),
         "perception_frames": stack.perception_frames,
         "faults": faults,
+        "fault_outcome": outcome(injector, faults, robot.clock()),
         "timing_s": stack.timing.seconds,
     }
 
@@ -87,18 +105,23 @@ def run_robot(
     duration: float | None,
     realtime: bool = False,
     progress=None,
+    force: bool = False,
 ) -> dict:
     """Build the backend and the stack from ``config``, run, write ``out``/map.geojson and run.json."""
     from mapping import geojson
     from mapping.geo import LocalProjection
     from robot.runner import load_run_config, run_stack
     from robot.stack import map_collection
-    from sim.runs.outputs import atomic_write_text, output_dir
+    from sim.runs.outputs import atomic_write_text, check_output_dir, output_dir
 
+    check_output_dir(out, "robot run", force)
     cfg = load_run_config(config)
+    if cfg.faults and backend != "replay":
+        raise ConfigError(f"{config}: faults: faults are injected on the replay backend only, not {backend}")
     stack, _ = _stack(cfg, config)
+    injector = None
     if backend == "replay":
-        robot = _replay(cfg, log, realtime)
+        robot, injector = _with_faults(cfg, _replay(cfg, log, realtime), stack)
     else:
         from robot.real import RealRobot
 
@@ -122,9 +145,9 @@ def run_robot(
         if writer is not None:
             writer.close()
     snap = stack.snapshot()
-    summary = _run_summary(backend, res, stack, snap, robot)
+    summary = _run_summary(backend, res, stack, snap, robot, injector)
     proj = LocalProjection(cfg.origin.lat, cfg.origin.lon)
-    with output_dir(out) as tmp:
+    with output_dir(out, "robot run", force) as tmp:
         atomic_write_text(tmp / "map.geojson", geojson.dumps(map_collection(snap, proj)))
         atomic_write_text(tmp / "run.json", json.dumps(summary, indent=2, default=str) + "\n")
     return summary
@@ -227,6 +250,7 @@ def run_patrol_logs(
     long_term_h: float | None = None,
     same_vehicle_m: float | None = None,
     progress=None,
+    force: bool = False,
 ) -> LogPatrols:
     """Replay ``logs`` (one patrol each, in order) through the stack of ``config``, inspect, and write
     into ``out`` (atomically): the history files, ``summary.json``, ``config.resolved.toml`` and per
@@ -251,7 +275,7 @@ def run_patrol_logs(
     from sim.runs.outputs import atomic_write_text, check_output_dir, output_dir
     from sim.runs.patrol import _json_default
 
-    out = check_output_dir(out)
+    out = check_output_dir(out, "robot patrol", force)
     for name, v, ok, rule in (
         ("--long-term-patrols", long_term_patrols, lambda x: x >= 1, ">= 1"),
         ("--long-term-h", long_term_h, lambda x: x > 0, "> 0"),
@@ -277,7 +301,7 @@ def run_patrol_logs(
     data, maps, runs, path = [], [], [], None
     for k, log in enumerate(logs):
         stack, _ = _stack(cfg, config)
-        robot = _replay(cfg, log)
+        robot, injector = _with_faults(cfg, _replay(cfg, log), stack)
         lrf = LrfBeside()
         try:
             res = run_stack(
@@ -292,7 +316,7 @@ def run_patrol_logs(
             robot.close()
         snap = stack.snapshot()
         inspector = lrf.inspector(stack)
-        run = _run_summary("replay", res, stack, snap, robot)
+        run = _run_summary("replay", res, stack, snap, robot, injector)
         run.update(log=str(log), time=schedule.labels[k], lrf_scans=inspector.scans)
         runs.append(run)
         data.append(patrol_data(snap, inspector))
@@ -321,7 +345,7 @@ def run_patrol_logs(
         for k, r in enumerate(runs)
     ]
     report = report_md("spr robot patrol", intro, (head, rows), ins, schedule, numbers)
-    with output_dir(out) as tmp:
+    with output_dir(out, "robot patrol", force) as tmp:
         for k, (d, run) in enumerate(zip(data, runs)):
             sub = tmp / f"patrol_{k}"
             write_patrol(sub, maps[k], d)

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from robot.config import ConfigError
-from sim.runs.outputs import atomic_write_text
+from sim.runs.outputs import atomic_write_text, check_output_dir, write_marker
 from sim.sweep.results import ResultsTable, columns, latest_by_key
 from sim.sweep.spec import RunSpec, Sweep
 
@@ -119,10 +119,9 @@ def run_sweep(
 
     ``progress(done, total, row)`` is called once at the start (row None) and after every run.
     ``warm_all``: dispatch nothing until every worker has warmed up (benchmarks)."""
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise ConfigError(f"--out {out}: exists and is not a folder")
+    out = check_output_dir(out, "sweep")
     table = ResultsTable(out, columns(sweep.param_names, sweep.metric_names))
+    write_marker(out, "sweep", complete=False)
     atomic_write_text(out / "sweep.json", json.dumps(sweep.describe(), indent=2, default=str) + "\n")
     recorded = latest_by_key(table.rows())
     # runs are made one by one as workers free up; `done` counts the recorded ones met on the way
@@ -146,6 +145,7 @@ def run_sweep(
     first = next_pending()
     if first is None:
         outcome.wall_s = time.perf_counter() - t0
+        write_marker(out, "sweep", complete=True)
         return outcome
     queue.append(first)
     pool = make_backend(backend, workers, address, sweep.file.job)
@@ -190,4 +190,6 @@ def run_sweep(
         outcome.wall_s = time.perf_counter() - t0
         if t_first is not None and t_last is not None:
             outcome.busy_wall_s = t_last - t_first
+    if not outcome.interrupted and not outcome.failed:
+        write_marker(out, "sweep", complete=True)
     return outcome
