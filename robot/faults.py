@@ -320,8 +320,9 @@ REACTIONS = ("stop:", "sensor timeout:", "watchdog:", "degraded:", "obstacle sto
 def outcome(injector: FaultInjector | None, log: Sequence[tuple[float, str, str]], end: float) -> dict:
     """What the robot made of the injected faults: ``injected`` (count), ``onset_s`` (when the first
     started, on the run's clock) and the first reaction of the safety layer after it: ``reaction``
-    (``stop``, ``latched stop``, ``degraded``, or ``none``), ``reaction_s`` (its delay [s]), ``reason``
-    (its log line); and ``degraded_s`` [s], the time spent in the degraded mode up to ``end`` [s]."""
+    (``stop``, ``latched stop``, ``degraded``; ``reported`` when the stack logged the fault but the
+    safety layer did nothing; ``none``), ``reaction_s`` (its delay [s]), ``reason`` (its log line); and
+    ``degraded_s`` [s], the time spent in the degraded mode up to ``end`` [s]."""
     onset = None if injector is None else injector.onset()
     out: dict[str, Any] = {
         "injected": 0 if injector is None else len(injector.faults),
@@ -344,6 +345,11 @@ def outcome(injector: FaultInjector | None, log: Sequence[tuple[float, str, str]
             )
             out.update(reaction=kind, reaction_s=t - onset, reason=cause)
             break
+    if out["reaction"] == "none":
+        seen = [(t, src, c) for t, src, c in log if src not in ("inject", "safety") and t >= onset - 1e-9]
+        if seen:
+            t, src, cause = seen[0]
+            out.update(reaction="reported", reaction_s=t - onset, reason=f"{src}: {cause}")
     return out
 
 

@@ -12,9 +12,11 @@ from the frame (as if it had not arrived) when it is
 A sensor is **lost** when no usable reading has come for its timeout: the requirement's own timeout if it
 has one, else ``missed_periods`` times the interval its readings came at so far (at least
 ``min_timeout``). Sensors required from the start are lost after that long without a first reading;
-the others are watched from their first reading on. It is **back** with its next usable reading. Each
-change is logged with its time and reason in the :class:`robot.hal.FaultLog`; what to do about it is
-the safety layer's (:class:`robot.safety.SafetyLayer`, by each requirement's ``on_loss``).
+the others are watched from their first reading on. It is **back** with its next usable reading. A
+sensor that is not lost but misses more than ``max_gap_share`` of its readings over ``window`` [s]
+(against its usual period, the 10th percentile of its recent intervals) has **gaps**. Each change is
+logged with its time and reason in the :class:`robot.hal.FaultLog`; what to do about it is the safety
+layer's (:class:`robot.safety.SafetyLayer`, by each requirement's ``on_loss``; gaps are only logged).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import zlib
+from collections import deque
 from dataclasses import dataclass
 from typing import Literal
 
@@ -58,12 +61,31 @@ class HealthConfig:
     moving_speed: float = 0.1  # [m/s] above this the robot moves (frozen readings count)
     min_returns: int = 1  # a scan needs this many returns in range
     first_timeout: float = 1.0  # [s] silence after a first reading, before an interval is known
+    window: float = 2.0  # [s] readings are counted over this long for gaps
+    max_gap_share: float = 0.2  # more readings than this share missing in a window: gaps
 
 
 class _Track:
-    __slots__ = ("first", "interval", "last", "lost", "lost_at", "same", "signature", "why")
+    __slots__ = (
+        "count",
+        "first",
+        "gappy",
+        "gaps",
+        "interval",
+        "last",
+        "lost",
+        "lost_at",
+        "same",
+        "signature",
+        "why",
+        "window_start",
+    )
 
     def __init__(self) -> None:
+        self.gaps: deque[float] = deque(maxlen=50)  # recent intervals of a healthy sensor [s]
+        self.window_start: float | None = None
+        self.count = 0  # usable readings since window_start
+        self.gappy = False
         self.first: float | None = None
         self.last: float | None = None  # last usable reading [s]
         self.interval: float | None = None  # running mean of the interval between usable readings [s]
@@ -198,6 +220,8 @@ class SensorMonitor:
             gap = now - track.last
             if not track.lost:  # intervals of a healthy sensor only: a blackout is not its period
                 track.interval = gap if track.interval is None else 0.9 * track.interval + 0.1 * gap
+                track.gaps.append(gap)
+        track.count += 1
         if track.lost:
             since = track.last if track.last is not None else self._start
             self.log.add(now, key, f"back after {now - since:.2f} s")
@@ -216,7 +240,30 @@ class SensorMonitor:
             return c.first_timeout
         return max(c.missed_periods * t.interval, c.min_timeout)
 
+    def _check_gaps(self, key: str, track: _Track, now: float) -> None:
+        """Log when a sensor starts and stops missing more than ``max_gap_share`` of its readings."""
+        c = self.config
+        if track.first is None or track.lost:
+            track.window_start, track.count = None, 0
+            return
+        if track.window_start is None:
+            track.window_start, track.count = now, 0
+            return
+        span = now - track.window_start
+        if span < c.window or len(track.gaps) < 10:
+            return
+        period = float(np.percentile(track.gaps, 10))
+        share = 1.0 - track.count / (span / period) if period > 0 else 0.0
+        if share > c.max_gap_share and not track.gappy:
+            track.gappy = True
+            self.log.add(now, key, f"gaps: {share:.0%} of its readings missing over the last {span:.1f} s")
+        elif track.gappy and share < c.max_gap_share / 2:
+            track.gappy = False
+            self.log.add(now, key, "readings regular again")
+        track.window_start, track.count = now, 0
+
     def _check_timeout(self, key: str, track: _Track, now: float) -> None:
+        self._check_gaps(key, track, now)
         if track.lost:
             return
         r = self.requirements[key]

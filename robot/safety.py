@@ -46,6 +46,9 @@ tracked by :class:`robot.health.SensorMonitor`) and reacts to what is lost, by e
 - **degrade**: a sensor that localisation or mapping needs, or a failing stage (:meth:`degrade`) →
   **degraded mode**: set-points limited to ``degraded_speed``, with the reasons logged, until every cause
   is back (and ``degraded_hold`` [s] more, so that a flickering sensor does not toggle it).
+
+A tick that comes ``late_tick`` [s] or more after the one before (the host stalled) is logged; a stall
+long enough to starve the command watchdog stops the robot through it.
 """
 
 from __future__ import annotations
@@ -120,6 +123,9 @@ class SafetyConfig(Strict):
     )
     steer_check_angle_deg: float = Field(
         0.5, gt=0.0, description="[deg] the angle has moved when it changed by more than this"
+    )
+    late_tick: float = Field(
+        0.1, gt=0.0, description="[s] a tick this long after the one before is late (logged)"
     )
 
     def health(self) -> HealthConfig:
@@ -229,6 +235,7 @@ class SafetyLayer:
         self._pwm_since: float | None = None
         self._pwm_angle: float | None = None
         self._angle: float | None = None
+        self._last_tick: float | None = None
         g = cfg.geometry
         self.front = g.body_length - g.rear_overhang  # [m] bumper ahead of the rear axle
         self.half_width = 0.5 * (g.track + g.tire_width) + params.corridor_margin
@@ -301,6 +308,9 @@ class SafetyLayer:
         """Filter the last set-point for this tick. path_ahead: (M,2) [m] path ahead in ``base_link``
         starting near the rear axle (None: the arc of the current steering set-point)."""
         c = self.cfg.control
+        if self._last_tick is not None and now - self._last_tick >= self.p.late_tick - 1e-9:
+            self.log.add(now, "host", f"late tick: {now - self._last_tick:.3f} s after the one before")
+        self._last_tick = now
         self._estop_held = bool(frame.estop_pressed)
         if frame.estop_pressed:
             self.estop(now, "e-stop input pressed")

@@ -33,10 +33,12 @@ bench_app = typer.Typer(
 eval_app = typer.Typer(help="Evaluate a stage against ground truth.", no_args_is_help=True)
 train_app = typer.Typer(help="Train models in the twin (extra 'train').", no_args_is_help=True)
 robot_app = typer.Typer(help="Run the stack on the real robot or on a recorded log.", no_args_is_help=True)
+faults_app = typer.Typer(help="Inject faults and see what the robot makes of them.", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 app.add_typer(eval_app, name="eval")
 app.add_typer(train_app, name="train")
 app.add_typer(robot_app, name="robot")
+app.add_typer(faults_app, name="faults")
 
 # Command modules, in the order their jobs appear in `spr --help`.
 COMMAND_MODULES = [
@@ -55,6 +57,7 @@ COMMAND_MODULES = [
     "sim.commands.record",
     "sim.commands.robot",
     "sim.commands.patrol",
+    "sim.commands.faults",
 ]
 
 
@@ -66,6 +69,7 @@ class Groups:
     eval = eval_app
     train = train_app
     robot = robot_app
+    faults = faults_app
 
 
 for _name in COMMAND_MODULES:

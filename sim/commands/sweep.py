@@ -10,7 +10,7 @@ import typer
 from sim.streams import emit_json, machine_readable
 
 
-def _run(
+def run_with_progress(
     file: Path,
     out: Path,
     workers: int | None,
@@ -18,7 +18,9 @@ def _run(
     address: str | None,
     retry_failed: bool,
     max_runs: int,
-) -> None:
+):
+    """Load and run the sweep ``file`` into ``out`` with a progress bar on stderr; an interrupt is one
+    line and exit status 130 (the rows written are kept). Returns the :class:`SweepOutcome`."""
     from rich.console import Console
     from rich.progress import (
         BarColumn,
@@ -83,6 +85,19 @@ def _run(
             err=True,
         )
         raise typer.Exit(130)
+    return outcome
+
+
+def _run(
+    file: Path,
+    out: Path,
+    workers: int | None,
+    backend: str,
+    address: str | None,
+    retry_failed: bool,
+    max_runs: int,
+) -> None:
+    outcome = run_with_progress(file, out, workers, backend, address, retry_failed, max_runs)
     typer.echo(
         f"{outcome.total} runs: {outcome.skipped} already done, {outcome.ok} ok, "
         f"{len(outcome.failed)} failed "

@@ -181,6 +181,25 @@ def report_markdown(scenario, metrics: dict, result) -> str:
             continue
         lines.append(f"| {k} | {v:.2f} | {100 * v / total:.0f} % |")
     faults = run.get("faults", [])
-    lines += ["", "## Faults", ""]
+    lines += ["", "## Faults", "", *_fault_outcome(metrics.get("faults", {}), run)]
     lines += [f"- {t:.2f} s, {src}: {cause}" for t, src, cause in faults] or ["none"]
     return "\n".join(lines) + "\n"
+
+
+def _fault_outcome(f: dict, run: dict) -> list[str]:
+    """One paragraph on the injected faults (none: nothing), then the log (injections as ``inject``)."""
+    if not f.get("injected"):
+        return []
+    text = f"{f['injected']} fault(s) injected, the first at {fmt(f.get('onset_s'), 2)} s. "
+    if f.get("reaction", "none") == "none":
+        text += "Nothing reacted to it."
+    else:
+        text += f"First reaction: {f['reaction']} after {fmt(f.get('reaction_s'), 3)} s ({f.get('reason')})."
+    if f.get("stop_s") is not None:
+        text += f" Standing still {fmt(f['stop_s'], 2)} s after the fault."
+    if f.get("degraded_s"):
+        text += f" Degraded mode for {fmt(f['degraded_s'], 1)} s."
+    text += (
+        f" The run ended by {run.get('stopped_by', '?')}; patrol completed: {run.get('patrol_completed')}."
+    )
+    return [text, ""]
