@@ -330,7 +330,7 @@ def outcome(injector: FaultInjector | None, log: Sequence[tuple[float, str, str]
         "reaction": "none",
         "reaction_s": None,
         "reason": "",
-        "degraded_s": _degraded_time(log, end),
+        "degraded_s": round(_degraded_time(log, end), 6),
     }
     if onset is None:
         return out
@@ -343,13 +343,13 @@ def outcome(injector: FaultInjector | None, log: Sequence[tuple[float, str, str]
                 if cause.startswith(("sensor timeout:", "watchdog:", "estop:"))
                 else "stop"
             )
-            out.update(reaction=kind, reaction_s=t - onset, reason=cause)
+            out.update(reaction=kind, reaction_s=round(t - onset, 6), reason=cause)
             break
     if out["reaction"] == "none":
         seen = [(t, src, c) for t, src, c in log if src not in ("inject", "safety") and t >= onset - 1e-9]
         if seen:
             t, src, cause = seen[0]
-            out.update(reaction="reported", reaction_s=t - onset, reason=f"{src}: {cause}")
+            out.update(reaction="reported", reaction_s=round(t - onset, 6), reason=f"{src}: {cause}")
     return out
 
 

@@ -212,7 +212,7 @@ def fault_metrics(result: RunResult) -> dict:
         after = tr[:, 0] >= out["onset_s"] + out["reaction_s"] - 1e-9
         still = np.flatnonzero(after & (np.abs(tr[:, 4]) < STILL_SPEED))
         if len(still):
-            out["stop_s"] = float(tr[still[0], 0] - out["onset_s"])
+            out["stop_s"] = round(float(tr[still[0], 0] - out["onset_s"]), 6)
     return out
 
 

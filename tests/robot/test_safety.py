@@ -1,3 +1,4 @@
+import dataclasses
 import math
 
 import numpy as np
@@ -6,6 +7,7 @@ import pytest
 from perception.geometry import Mount
 from robot.config import RobotConfig
 from robot.hal import ActuatorCommand, DriveEncoder, DriveMode, LaserScan, SensorFrame, SteeringEncoder
+from robot.health import Requirement
 from robot.safety import SafetyConfig, SafetyLayer, scan_points_base
 
 CFG = RobotConfig()
@@ -209,3 +211,132 @@ def test_obstacle_outside_corridor_is_ignored():
     s4.setpoint(1.0, 0.0, 0.0)
     bend = np.array([[0, 0], [1.0, 0], [1.5, 1.5], [1.5, 5.0]])
     assert not s4.update(frame(0.0, 1.0, [(1.9, -0.5, 2.3, 0.5)]), 0.0, path_ahead=bend).state.obstacle
+
+
+# --------------------------------------------------------------------------------------------- faults
+WALL = [(20.0, -10.0, 20.5, 10.0)]  # far ahead: a LiDAR that sees something, nothing in the way
+NEEDS = (
+    Requirement("drive", "the speed loop", "latch", 0.5),
+    Requirement("steering", "the steering loop", "latch", 0.5),
+    Requirement("lidar", "the obstacle stop", "stop", 0.3, from_start=True),
+    Requirement("imu", "the EKF's yaw rate", "degrade"),
+)
+
+
+def tick(safety, t, v=1.0, lidar=True, steering=True, drive=True, pwm=0.3):
+    """One tick with live readings (scan ranges with noise, drive counts advancing, as real sensors give:
+    readings that repeat bit for bit while moving are frozen)."""
+    f = frame(t, v, WALL if lidar else None, steering=steering)
+    noise = np.random.default_rng(round(t * 1000)).normal(0.0, 0.01, 720).astype(np.float32)
+    f = dataclasses.replace(
+        f,
+        drive=DriveEncoder(t, round(t * 1000), rpm_for(v) if drive else math.nan),
+        lidar=None if f.lidar is None else dataclasses.replace(f.lidar, ranges=f.lidar.ranges + noise),
+    )
+    safety.setpoint(1.0, 0.0, t)
+    sp = safety.update(safety.screen(f, t), t)
+    return sp, safety.filter(ActuatorCommand(t, DriveMode.CURRENT, 20.0, pwm))
+
+
+def test_a_lost_obstacle_sensor_stops_the_robot_until_it_is_back():
+    safety = SafetyLayer(CFG, SafetyConfig(), requirements=NEEDS)
+    t, trip, back = 0.0, None, None
+    while t < 3.0:
+        blind = 1.0 <= t < 2.0  # the LiDAR silent for 1 s
+        sp, cmd = tick(safety, t, lidar=not blind and round(t * 100) % 10 == 0)
+        if blind and trip is None and cmd.drive_mode is DriveMode.BRAKE:
+            trip = t
+            assert sp.speed == 0.0 and sp.state.sensor_lost and not sp.state.latched
+        if t >= 2.0 and back is None and cmd.drive_mode is DriveMode.CURRENT:
+            back = t
+        t = round(t + 0.01, 6)
+    last_scan = 0.9
+    assert trip is not None and trip - last_scan == pytest.approx(0.3, abs=0.011)  # lidar_timeout
+    assert back == pytest.approx(2.0)  # the next scan lets it drive on
+    causes = [c for _, src, c in safety.log.entries if src == "safety"]
+    assert (
+        causes[0].startswith("stop: lidar (the obstacle stop) lost") and causes[1] == "resuming: lidar back"
+    )
+
+
+def test_an_encoder_with_unusable_readings_latches_a_stop():
+    safety = SafetyLayer(CFG, SafetyConfig(), requirements=NEEDS)
+    t, trip = 0.0, None
+    while t < 2.0:
+        sp, cmd = tick(safety, t, drive=t < 0.5)  # NaN rpm from 0.5 s: dropped, so the encoder is silent
+        if trip is None and sp.state.sensor_timeout:
+            trip = t
+        t = round(t + 0.01, 6)
+    assert trip == pytest.approx(0.49 + 0.5, abs=0.011) and sp.state.latched
+    assert cmd.drive_mode is DriveMode.BRAKE and cmd.steering_pwm == 0.0
+    assert any(src == "drive" and c.startswith("lost:") for _, src, c in safety.log.entries)
+
+
+def test_a_steering_that_does_not_respond_latches_a_stop():
+    safety = SafetyLayer(CFG, SafetyConfig(steer_check_time=0.3), requirements=NEEDS)
+    t, trip = 0.0, None
+    while t < 1.0:
+        sp, _ = tick(safety, t, pwm=1.0 if t >= 0.2 else 0.3)  # full PWM, the angle reading never moves
+        if trip is None and sp.state.sensor_timeout:
+            trip = t
+        t = round(t + 0.01, 6)
+    assert trip == pytest.approx(0.2 + 0.01 + 0.3, abs=0.011)
+    assert any("steering not responding" in c for _, _, c in safety.log.entries)
+
+
+def test_the_degraded_mode_limits_the_speed_with_its_reasons_and_holds():
+    p = SafetyConfig(degraded_speed=0.5, degraded_hold=1.0)
+    safety = SafetyLayer(CFG, p, requirements=NEEDS, degraded={"obstacle stop": "no LiDAR fitted"})
+    sp, _ = tick(safety, 0.0)
+    assert sp.speed == 0.5 and sp.state.degraded == ("no LiDAR fitted",)
+    safety.degrade("perception", 0.1, "RuntimeError: boom")
+    sp, _ = tick(safety, 0.1)
+    assert sp.state.degraded == ("no LiDAR fitted", "RuntimeError: boom")
+    safety2 = SafetyLayer(CFG, p, requirements=NEEDS)
+    speeds = []
+    for k in range(400):
+        t = k * 0.01
+        if k == 100:
+            safety2.degrade("perception", t, "RuntimeError: boom")
+        if k == 150:
+            safety2.recover("perception", t)
+        speeds.append(tick(safety2, t)[0].speed)
+    # held degraded_hold (1 s) after the last tick with a cause (1.49 s)
+    assert speeds[99] == 1.0 and speeds[100] == 0.5 and speeds[248] == 0.5 and speeds[249] == 1.0
+    causes = [(round(t, 2), src, c) for t, src, c in safety2.log.entries]
+    assert causes == [
+        (1.0, "perception", "failing: RuntimeError: boom"),
+        (1.0, "safety", "degraded: RuntimeError: boom; speed limited to 0.50 m/s"),
+        (1.5, "perception", "working again"),
+        (2.49, "safety", "degraded mode over: speed limit lifted"),
+    ]
+
+
+def test_a_late_tick_is_logged():
+    safety = SafetyLayer(CFG)
+    for t in (0.0, 0.01, 0.02, 0.5, 0.51):
+        safety.update(frame(t), t)
+    assert [(round(t, 2), c) for t, _, c in safety.log.entries] == [
+        (0.5, "late tick: 0.480 s after the one before")
+    ]
+
+
+def test_the_stack_relies_on_the_sensors_it_uses():
+    from robot.stack import StackConfig, requirements
+
+    reqs, degraded = requirements(CFG, StackConfig(), slam=True, lrf_used=True, cameras=("left", "right"))
+    by = {r.sensor: r for r in reqs}
+    assert by["lidar"].on_loss == "stop" and by["lidar"].from_start
+    assert by["drive"].on_loss == by["steering"].on_loss == "latch"
+    assert by["gnss"].on_loss == "log"  # SLAM gives the pose: GNSS is not fused
+    assert by["camera:left"].on_loss == "degrade" and not degraded
+    no_lidar = CFG.model_copy(
+        update={
+            "sensors": CFG.sensors.model_copy(
+                update={"lidar": CFG.sensors.lidar.model_copy(update={"enabled": False})}
+            )
+        }
+    )
+    reqs, degraded = requirements(no_lidar, StackConfig(), slam=False, lrf_used=False, cameras=())
+    assert "lidar" not in {r.sensor for r in reqs} and "obstacle stop" in degraded
+    assert {r.sensor: r for r in reqs}["gnss"].on_loss == "degrade"

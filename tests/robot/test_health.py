@@ -1,0 +1,108 @@
+"""Sensor health: unusable readings (non-finite, blind, frozen) are dropped from the frame, lost sensors are
+noticed after their timeout and back with their next usable reading, gaps in a sensor's readings are
+logged; every change with its time."""
+
+import math
+
+import numpy as np
+
+from perception.geometry import Mount
+from robot.hal import DriveEncoder, GnssFix, ImuReading, LaserScan, SensorFrame
+from robot.health import HealthConfig, Requirement, SensorMonitor
+
+
+def scan(t, ranges):
+    r = np.asarray(ranges, dtype=np.float32)
+    return LaserScan(t, "lidar", -math.pi, 2 * math.pi / len(r), r, 0.1, 30.0, Mount())
+
+
+def imu(t, g=0.01):
+    return ImuReading(t, (0.0, 0.0, g + 1e-4 * t), (0.1, 0.0, 9.8))
+
+
+def monitor(*reqs, **cfg):
+    return SensorMonitor(reqs, HealthConfig(**cfg))
+
+
+def test_non_finite_and_blind_readings_are_dropped_and_named():
+    m = monitor(Requirement("imu", "yaw rate", "degrade"), Requirement("lidar", "obstacle stop", "stop", 0.3))
+    bad = SensorFrame(
+        0.0,
+        imu=ImuReading(0.0, (math.nan, 0.0, 0.0), (0.0, 0.0, 9.8)),
+        lidar=scan(0.0, [math.nan] * 8),
+        gnss=GnssFix(0.0, math.inf, 0.0),
+    )
+    out = m.screen(bad, 0.0)
+    assert out.imu is None and out.lidar is None and out.gnss is None
+    assert m.dropped == {"imu": 1, "lidar": 1, "gnss": 1}
+    good = SensorFrame(0.01, imu=imu(0.01), lidar=scan(0.01, [5.0] * 8))
+    out = m.screen(good, 0.01)
+    assert out.imu is good.imu and out.lidar is good.lidar
+
+
+def test_a_sensor_is_lost_after_its_timeout_and_back_with_the_next_reading():
+    m = monitor(Requirement("imu", "yaw rate", "degrade"), missed_periods=10, min_timeout=0.05)
+    t = 0.0
+    for _ in range(20):  # 100 Hz
+        m.screen(SensorFrame(t, imu=imu(t)), t)
+        t = round(t + 0.01, 6)
+    assert not m.lost()
+    last = t - 0.01
+    while not m.lost():
+        m.screen(SensorFrame(t), t)
+        t = round(t + 0.01, 6)
+    lost_at = t - 0.01
+    assert math.isclose(lost_at - last, 0.1, abs_tol=0.011)  # 10 periods of 10 ms
+    assert [r.sensor for r in m.lost("degrade")] == ["imu"] and m.lost("stop") == []
+    m.screen(SensorFrame(t, imu=imu(t)), t)
+    assert not m.lost()
+    text = [cause for _, _, cause in m.log.entries]
+    assert text[0].startswith("lost: no usable reading for 0.10 s") and "yaw rate" in text[0]
+    assert text[1].startswith("back after")
+
+
+def test_a_sensor_required_from_the_start_is_lost_without_a_first_reading():
+    m = monitor(
+        Requirement("lidar", "obstacle stop", "stop", 0.3, from_start=True), Requirement("imu", "x", "log")
+    )
+    for k in range(40):
+        m.screen(SensorFrame(k * 0.01), k * 0.01)
+    assert [r.sensor for r in m.lost()] == ["lidar"]  # the imu was never seen: not watched yet
+    assert "no reading yet" in m.log.entries[0][2] and math.isclose(m.log.entries[0][0], 0.3, abs_tol=1e-9)
+
+
+def test_frozen_readings_count_only_while_moving():
+    m = monitor(Requirement("imu", "yaw rate", "degrade"), frozen_readings=3)
+    same = imu(0.0)
+    kept = [m.screen(SensorFrame(k * 0.01, imu=same), k * 0.01, speed=0.0).imu for k in range(10)]
+    assert all(r is not None for r in kept)  # standing still, an unchanged reading is plausible
+    moving = [m.screen(SensorFrame(k * 0.01, imu=same), k * 0.01, speed=1.0).imu for k in range(10, 20)]
+    assert all(r is None for r in moving)  # moving, and still the same reading as ten times before
+    assert m.dropped["imu"] == 10
+    fresh = monitor(Requirement("imu", "yaw rate", "degrade"), frozen_readings=3)
+    kept = [fresh.screen(SensorFrame(k * 0.01, imu=same), k * 0.01, speed=1.0).imu for k in range(6)]
+    assert [r is not None for r in kept] == [True, True, True, False, False, False]
+
+
+def test_drive_counts_that_stand_still_while_the_motor_turns_are_frozen():
+    m = monitor(Requirement("drive", "speed loop", "latch", 0.5), frozen_readings=3)
+    stuck = DriveEncoder(0.0, 1234, 2000.0)
+    kept = [m.screen(SensorFrame(k * 0.01, drive=stuck), k * 0.01).drive for k in range(6)]
+    assert [r is not None for r in kept] == [True, True, True, False, False, False]
+    still = DriveEncoder(0.0, 1234, 0.0)  # counts still and no speed: a robot at rest
+    m2 = monitor(Requirement("drive", "speed loop", "latch", 0.5))
+    assert all(m2.screen(SensorFrame(k * 0.01, drive=still), k * 0.01).drive for k in range(10))
+
+
+def test_readings_with_gaps_are_logged():
+    rng = np.random.default_rng(3)
+    m = monitor(Requirement("imu", "yaw rate", "degrade"), window=1.0, max_gap_share=0.2, missed_periods=50)
+    t = 0.0
+    for k in range(600):
+        lose = 200 <= k < 400 and rng.random() < 0.5  # half the readings lost for 2 s
+        m.screen(SensorFrame(t, imu=None if lose else imu(t)), t)
+        t = round(t + 0.01, 6)
+    causes = [(round(tt, 2), c) for tt, _, c in m.log.entries]
+    assert len(causes) == 2 and not m.lost()
+    assert causes[0][1].startswith("gaps:") and 2.0 <= causes[0][0] <= 3.1
+    assert causes[1][1] == "readings regular again" and 4.0 <= causes[1][0] <= 5.1
