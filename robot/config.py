@@ -148,7 +148,7 @@ class PidConfig(Strict):
 
 
 class ControlConfig(Strict):
-    """Host-side loops on top of the HAL (DESIGN.md §7, §8)."""
+    """Host-side loops on top of the HAL."""
 
     # Defaults tuned in the twin (flat ground, 90 kg): 0 -> 1.5 m/s and 0 -> 20 deg steps settle (2 %) in
     # about 0.45 s and 0.35 s with < 2 % overshoot (tests/robot/test_lowlevel.py). The speed loop brakes
@@ -323,6 +323,8 @@ def _format_error(source: str, err: ValidationError) -> str:
     value = e.get("input")
     shown = "" if unknown or e["type"] == "missing" or isinstance(value, dict) else f" (got {_short(value)})"
     more = f" [+{len(err.errors()) - 1} more]" if len(err.errors()) > 1 else ""
+    if not e["loc"] and e["type"] == "value_error":  # a check of the whole file: its message names fields
+        return f"{source}: {msg.removeprefix('Value error, ')}{more}".replace("\n", " ")
     return f"{source}: {loc}: {msg}{shown}{more}".replace("\n", " ")
 
 
@@ -379,6 +381,9 @@ def type_problem(tp: Any, value: Any, path: str = "") -> tuple[str, str, Any] | 
     if origin in (typing.Union, types.UnionType):
         if any(type_problem(a, value, path) is None for a in args):
             return None
+        given = [a for a in args if a is not type(None)]
+        if value is not None and len(given) == 1:  # an optional value: what is wrong inside it
+            return type_problem(given[0], value, path)
         return path, f"Input should be a valid {_kind(tp)}", value
     if origin is Literal:
         if any(type(a) is type(value) and a == value for a in args):

@@ -35,7 +35,7 @@ from robot.faults import FaultConfig
 from robot.hal import SensorFrame
 from robot.real import RealConfig
 from robot.replay import ReplayConfig
-from robot.stack import StackConfig
+from robot.stack import StackConfig, camera_mounts
 
 TICK_SLACK = 1e-6  # [s] log stamps are nanoseconds; a message at a tick belongs to it despite rounding
 
@@ -79,11 +79,19 @@ class RobotRunConfig(Strict):
         (), description="faults injected on the replay backend ([[faults]], as in a scenario)"
     )
 
+    @model_validator(mode="after")
+    def _cameras_of_the_robot(self) -> RobotRunConfig:
+        camera_mounts(self.robot, self.stack)
+        return self
+
 
 def load_run_config(path: str | Path, overrides: dict[str, Any] | None = None) -> RobotRunConfig:
     cfg = load_toml(RobotRunConfig, path, overrides)
     if cfg.route.file:  # check the route now so that a bad file fails before any hardware is opened
-        load_route(cfg, Path(path).parent)
+        try:
+            load_route(cfg, Path(path).parent)
+        except ConfigError as err:
+            raise ConfigError(f"{path}: {err}") from None
     return cfg
 
 

@@ -331,6 +331,18 @@ class StackSnapshot:
     slam: bool = False
 
 
+def camera_mounts(robot_cfg: RobotConfig, cfg: StackConfig) -> dict:
+    """The mounts of the robot's enabled cameras by name; ConfigError when the stack's
+    ``perception.cameras`` names one the robot does not have enabled."""
+    mounts = {c.name: c.mount.to_mount() for c in robot_cfg.sensors.cameras if c.enabled}
+    missing = [n for n in cfg.perception.cameras if n not in mounts]
+    if missing:
+        raise ConfigError(
+            f"stack.perception.cameras: {missing} not among the robot's enabled cameras {sorted(mounts)}"
+        )
+    return mounts
+
+
 class Stack:
     def __init__(
         self,
@@ -360,12 +372,7 @@ class Stack:
         # 2. perception: one segmenter, one pipeline per camera (its BEV region follows the mount)
         p = cfg.perception
         segmenter = make_segmenter(p)
-        mounts = {c.name: c.mount.to_mount() for c in robot_cfg.sensors.cameras if c.enabled}
-        missing = [n for n in p.cameras if n not in mounts]
-        if missing:
-            raise ConfigError(
-                f"stack.perception.cameras: {missing} not among the robot's enabled cameras {sorted(mounts)}"
-            )
+        mounts = camera_mounts(robot_cfg, cfg)
         self.pipelines = {
             n: Pipeline(
                 pipeline_config_for(mounts[n], p), segmenter, vehicle_detector=self._vehicle_detector()

@@ -16,7 +16,8 @@ from pydantic import Field, field_validator, model_validator
 
 from robot.config import OriginConfig, RobotConfig, Strict, load_toml, set_dotted, validate
 from robot.faults import FaultConfig
-from robot.stack import StackConfig
+from robot.stack import StackConfig, camera_mounts
+from sim.timing import check_patrol_periods
 from sim.world.appearance import AppearanceConfig
 from sim.world.lot import LotConfig
 from sim.world.timeline import TimelineConfig
@@ -84,10 +85,18 @@ class Scenario(Strict):
     @classmethod
     def _layout_readable(cls, v: str | None) -> str | None:
         if v:
-            from sim.world.layout import layout_origin
+            from sim.world.layout import read_layout
 
-            layout_origin(v)  # a ConfigError (ValueError) names the file and the problem
+            read_layout(v)  # every feature checked now; a ConfigError (ValueError) names the file and feature
         return v
+
+    @model_validator(mode="after")
+    def _runnable(self) -> Scenario:
+        """What only the whole scenario can tell: the control tick and the sensors' periods fall on
+        the patrol's physics steps; the stack's cameras are cameras of the robot."""
+        check_patrol_periods(self.robot)
+        camera_mounts(self.robot, self.stack)
+        return self
 
     def rngs(self) -> tuple[np.random.Generator, np.random.Generator]:
         """Independent generators for (lot, appearance), both from ``seed``."""

@@ -95,8 +95,8 @@ def all_sensors_real_time_factor(sim_seconds: float) -> tuple[float, float]:
     import numpy as np
 
     from sim.backend import SimRobot
-    from sim.runs.patrol import PHYSICS_DT as physics_dt
     from sim.sensors.factory import make_sensors
+    from sim.timing import PATROL_PHYSICS_DT as physics_dt
 
     model, cfg = default_world()
     rng = np.random.default_rng(0)

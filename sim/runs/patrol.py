@@ -1,4 +1,4 @@
-"""``spr run``: one closed-loop patrol of a generated lot, scored against ground truth (DESIGN.md §11, §12).
+"""``spr run``: one closed-loop patrol of a generated lot, scored against ground truth.
 
 The world and the robot run in MuJoCo behind the sim HAL backend; the :class:`robot.stack.Stack` sees
 only :class:`SensorFrame` s and drives on its *estimated* pose. Ground truth (the true trajectory, the
@@ -23,9 +23,8 @@ from robot.recorder import NullRecorder
 from robot.stack import Stack, StackSnapshot, map_collection
 from sim.runs.outputs import atomic_write_bytes, check_output_dir, output_dir
 from sim.scenario import Scenario
-from sim.timing import substeps
+from sim.timing import PATROL_PHYSICS_DT
 
-PHYSICS_DT = 0.001  # [s] the LRF (40 Hz), steering loop (250 Hz) and VESC telemetry (100 Hz) share 1 ms
 TRUTH_DT = 0.05  # [s] ground-truth trajectory sampling for scoring
 STILL_SPEED = 0.05  # [m/s] the robot stands still below this true speed
 STILL_S = 1.0  # [s] a run whose safety layer latched a stop ends once the robot stood still this long
@@ -77,7 +76,6 @@ def simulate(
 
     cfg = scenario.robot
     dt = cfg.control.dt
-    substeps(dt, PHYSICS_DT, "robot.control.dt")
     rec = recorder or NullRecorder()
     if lot is None:
         lot, _appearance, spec = build_world(scenario)
@@ -96,7 +94,7 @@ def simulate(
         cfg,
         backend_rng,
         origin=(scenario.origin.lat, scenario.origin.lon),
-        physics_dt=PHYSICS_DT,
+        physics_dt=PATROL_PHYSICS_DT,
         sensors=sensors,
     )
     robot.set_pose(lot.start)
@@ -160,7 +158,7 @@ def simulate(
 
 
 def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:
-    """§12 metrics: markings/spots/occupancy from the two files, plus localisation and control."""
+    """The metrics: markings/spots/occupancy from the two files, plus localisation and control."""
     from sim.eval.metrics import control_metrics, localisation_metrics, score_files
 
     metrics = score_files(map_path, gt_path)
@@ -169,7 +167,7 @@ def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:
         loc = {"stack": localisation_metrics(tr[:, 1:4], path[:, 1:4], t_true=tr[:, 0], t_est=path[:, 0])}
         ekf = result.snapshot.ekf_path
         if result.snapshot.slam and len(ekf):
-            # with SLAM the EKF fuses odometry and IMU only: the dead-reckoning baseline of DESIGN.md §12
+            # with SLAM the EKF fuses odometry and IMU only: the dead-reckoning baseline
             dr = localisation_metrics(tr[:, 1:4], ekf[:, 1:4], t_true=tr[:, 0], t_est=ekf[:, 0])
             loc["dead_reckoning"] = dr
             a, b = loc["stack"]["ate_rmse_m"], dr["ate_rmse_m"]
