@@ -230,5 +230,7 @@ def test_stage_timing_sums_per_name_and_times_a_failing_block():
 def test_the_tick_has_no_import_and_one_call_per_stage():
     src = inspect.getsource(Stack.step)
     assert "import" not in src
-    for call in ("_estimate(", "_register(", "inspector.add(", "_perceive(", "update_spots(", "_control("):
+    # SLAM and the LRF grid are called through the guard that turns their failure into a fault
+    calls = ("_estimate(", "self._register", "self.inspector.add", "_perceive(", "update_spots(", "_control(")
+    for call in calls:
         assert src.count(call) == 1, call
