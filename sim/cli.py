@@ -147,6 +147,7 @@ def run_cli(args: list[str] | None = None) -> int:
     from typer._click.exceptions import NoArgsIsHelpError, UsageError
 
     from robot.config import ConfigError
+    from sim.runs.outputs import RunFailed
 
     args = list(sys.argv[1:] if args is None else args)
     command = typer.main.get_command(app)
@@ -166,6 +167,9 @@ def run_cli(args: list[str] | None = None) -> int:
     except ConfigError as err:
         typer.echo(f"spr: error: {err}", err=True)
         return 2
+    except RunFailed as err:
+        typer.echo(f"spr: error: {err}", err=True)
+        return 1
     except (KeyboardInterrupt, typer.Abort) as e:
         typer.echo("spr: terminated" if isinstance(e, Terminated) else "spr: interrupted", err=True)
         return 143 if isinstance(e, Terminated) else 130

@@ -4,7 +4,8 @@
 rename it. :func:`output_dir` builds a whole output folder in a temporary sibling folder and moves it
 into place only when the block finishes: an exception, Ctrl-C or a kill leaves either the complete
 previous folder or nothing. :func:`write_snapshot` does the same for the partial outputs a long run
-writes beside its folder while it runs (``<out>.partial``, marked incomplete).
+writes beside its folder while it runs (``<out>.partial``, marked incomplete); :func:`write_failure` puts
+there what a run that failed part-way had, with ``run.json`` saying when and what failed.
 
 Every output folder carries a marker, ``.spr.json`` (``{"command": "run", "complete": true}``), so that a
 command replaces only what it wrote itself: :func:`check_output_dir`, called before any work, refuses a
@@ -202,3 +203,31 @@ def write_snapshot(out: str | Path, command: str, files: dict[str, bytes]) -> Pa
         raise
     _swap(tmp, dest)
     return dest
+
+
+class RunFailed(Exception):
+    """A run that failed part-way (a defect, not bad input): what it had, with the failure, is in
+    ``<out>.partial``; the message says when, what and where."""
+
+
+def write_failure(
+    out: str | Path, command: str, t: float, err: BaseException, files: dict[str, bytes]
+) -> RunFailed:
+    """A run of ``command`` writing ``out`` failed at time ``t`` [s] with ``err``: ``files`` (what it
+    had so far) and ``run.json`` (``complete`` false, the time, the error, its traceback) go to
+    ``<out>.partial`` as one snapshot; ``out`` itself is left as it was. Returns the :class:`RunFailed`
+    to raise."""
+    import traceback
+
+    error = f"{type(err).__name__}: {err}"
+    record = {
+        "complete": False,
+        "stopped_by": "error",
+        "failed_at_s": round(float(t), 6),
+        "error": error,
+        "traceback": traceback.format_exception(err),
+    }
+    if "run.json" in files:  # the run's own summary so far, with the failure added
+        record = {**json.loads(files["run.json"]), **record}
+    dest = write_snapshot(out, command, {**files, "run.json": (json.dumps(record, indent=2) + "\n").encode()})
+    return RunFailed(f"the run failed at t = {t:.2f} s ({error}); what it had is in {dest}")

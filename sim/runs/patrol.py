@@ -152,9 +152,24 @@ def simulate(
             if t >= next_snapshot - 1e-9:
                 snapshots[1](result("running"))
                 next_snapshot += snapshots[0]
+    except Exception as err:
+        try:
+            partial = result("error")
+        except Exception:  # the stack itself is broken: nothing of it to keep
+            partial = None
+        raise Crashed(t, partial) from err
     finally:
         robot.close()
     return result(stopped_by)
+
+
+class Crashed(Exception):
+    """:func:`simulate` failed at sim time ``t`` [s] (the error is the ``__cause__``); ``partial`` is
+    the result up to then (None when even that could not be had)."""
+
+    def __init__(self, t: float, partial: RunResult | None) -> None:
+        super().__init__(t, partial)
+        self.t, self.partial = t, partial
 
 
 def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:
@@ -277,6 +292,8 @@ def run(
         result = simulate(
             sc, recorder, progress, snapshots=(snapshot_every, snapshot) if snapshot_every > 0 else None
         )
+    except Crashed as crash:
+        raise _failure(out, crash, proj, sc) from crash.__cause__
     finally:
         if recorder is not None:
             recorder.close()
@@ -291,6 +308,27 @@ def run(
             atomic_write_bytes(tmp / name, data)
         result.files = sorted(files)
     return result
+
+
+def _failure(out: Path, crash: Crashed, proj: LocalProjection, sc: Scenario):
+    """The :class:`sim.runs.outputs.RunFailed` of a crashed run, once ``<out>.partial`` holds what the
+    run had (map, ground truth, metrics so far when they can still be made) and ``run.json``: the
+    failure, the faults logged until then."""
+    from sim.runs.outputs import write_failure
+    from sim.world.groundtruth import groundtruth_text
+
+    files: dict[str, bytes] = {"config.resolved.toml": dump_toml(sc).encode()}
+    summary: dict = {"sim_time_s": crash.t}
+    if crash.partial is not None:
+        summary["faults"] = [list(f) for f in crash.partial.snapshot.faults]
+        try:
+            scored = _scored_files(crash.partial, proj, groundtruth_text(crash.partial.lot, proj))
+            scored.pop("metrics")
+            files.update(scored)
+        except Exception:  # the failure is what is reported; a map of what it had is a bonus
+            pass
+    files["run.json"] = json.dumps(summary).encode()
+    return write_failure(out, "run", crash.t, crash.__cause__, files)
 
 
 def _scored_files(result: RunResult, proj: LocalProjection, groundtruth: str) -> dict:

@@ -95,6 +95,28 @@ def _run_summary(backend: str, res, stack, snap, robot, injector=None) -> dict:
     }
 
 
+def _failure(out: Path, err: Exception, backend: str, stack, robot, injector, proj):
+    """The :class:`sim.runs.outputs.RunFailed` of a run that failed part-way, once ``<out>.partial``
+    holds the map so far and ``run.json``: the failure and the faults logged until then."""
+    from mapping import geojson
+    from robot.stack import map_collection
+    from sim.runs.outputs import write_failure
+
+    t = robot.clock()
+    files: dict[str, bytes] = {}
+    try:
+        snap = stack.snapshot()
+        files["map.geojson"] = geojson.dumps(map_collection(snap, proj)).encode()
+        injected = [] if injector is None else injector.events.entries
+        faults = [list(f) for f in sorted([*snap.faults, *injected], key=lambda e: e[0])]
+        files["run.json"] = json.dumps(
+            {"backend": backend, "time_s": t, "faults": faults}, default=str
+        ).encode()
+    except Exception:  # the stack itself is broken: the failure alone is recorded
+        pass
+    return write_failure(out, "robot run", t, err, files)
+
+
 def run_robot(
     config: Path,
     backend: str,
@@ -110,6 +132,7 @@ def run_robot(
     """Build the backend and the stack from ``config``, run, write ``out``/map.geojson and run.json."""
     from mapping import geojson
     from mapping.geo import LocalProjection
+    from robot.hal import HardwareFault
     from robot.runner import load_run_config, run_stack
     from robot.stack import map_collection
     from sim.runs.outputs import atomic_write_text, check_output_dir, output_dir
@@ -140,6 +163,13 @@ def run_robot(
             frame_hook=None if writer is None else writer.write_frame,
             progress=progress,
         )
+    except Exception as err:
+        failed = _failure(
+            out, err, backend, stack, robot, injector, LocalProjection(cfg.origin.lat, cfg.origin.lon)
+        )
+        if isinstance(err, HardwareFault):  # the command reports it in its own words
+            raise
+        raise failed from err
     finally:
         robot.close()
         if writer is not None:

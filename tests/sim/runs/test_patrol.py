@@ -235,3 +235,51 @@ def test_same_seed_same_outputs_and_no_warning(tmp_path):
         for key in TIMING:
             m["run"].pop(key)
     assert ma == mb
+
+
+def test_a_run_that_fails_part_way_keeps_what_it_had_and_the_failure(tmp_path, monkeypatch):
+    """A defect in the middle of a patrol: the earlier output stays, ``OUT.partial`` holds the map so
+    far and run.json with when and what failed (the traceback too), nothing half-written is left."""
+    from robot.stack import Stack
+    from sim.runs.outputs import RunFailed, output_dir, partial_dir, read_marker
+
+    out = tmp_path / "out"
+    with output_dir(out, "run") as tmp:
+        (tmp / "metrics.json").write_text("earlier")
+    step, calls = Stack.step, []
+
+    def failing(self, frame):
+        calls.append(frame.stamp)
+        if len(calls) == 100:
+            raise ZeroDivisionError("a defect")
+        return step(self, frame)
+
+    monkeypatch.setattr(Stack, "step", failing)
+    with pytest.raises(RunFailed, match=r"failed at t = 0\.40 s \(ZeroDivisionError: a defect\)"):
+        run(load_scenario(resolve_path("tiny"), SHORT), out, snapshot_every=0.0)
+    assert (out / "metrics.json").read_text() == "earlier"
+    part = partial_dir(out)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out", "out.partial"]
+    assert read_marker(part) == {"command": "run", "complete": False}
+    record = json.loads((part / "run.json").read_text())
+    assert record["complete"] is False and record["stopped_by"] == "error"
+    assert record["failed_at_s"] == pytest.approx(99 * 0.004)
+    assert record["error"] == "ZeroDivisionError: a defect" and "failing" in "".join(record["traceback"])
+    assert isinstance(record["faults"], list)
+    fc = json.loads((part / "map.geojson").read_text())
+    assert fc["type"] == "FeatureCollection"
+    assert {"groundtruth.geojson", "metrics.json", "config.resolved.toml"} <= {p.name for p in part.iterdir()}
+
+
+def test_spr_run_reports_a_failed_run_in_one_line(tmp_path, monkeypatch, capsys):
+    import sim.runs.patrol
+    from sim.cli import run_cli
+    from sim.runs.outputs import RunFailed
+
+    def failed(*args, **kwargs):
+        raise RunFailed("the run failed at t = 3.00 s (ValueError: x); what it had is in OUT.partial")
+
+    monkeypatch.setattr(sim.runs.patrol, "run", failed)
+    assert run_cli(["run", "tiny", "--out", str(tmp_path / "out"), "--quiet"]) == 1
+    err = capsys.readouterr().err
+    assert err == "spr: error: the run failed at t = 3.00 s (ValueError: x); what it had is in OUT.partial\n"

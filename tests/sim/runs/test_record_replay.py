@@ -156,6 +156,34 @@ def test_a_log_without_the_cameras_degrades_and_says_so(recorded, tmp_path):
     assert any("/nocam" in f[2] and "running without it" in f[2] for f in run["faults"])
 
 
+def test_a_replay_that_fails_part_way_keeps_the_map_so_far_and_the_failure(recorded, tmp_path, monkeypatch):
+    from robot.stack import Stack
+    from sim.runs.outputs import RunFailed, partial_dir, read_marker
+    from sim.runs.robot import run_robot
+
+    step, calls = Stack.step, []
+
+    def failing(self, frame):
+        calls.append(frame.stamp)
+        if len(calls) == 50:
+            raise ZeroDivisionError("a defect")
+        return step(self, frame)
+
+    monkeypatch.setattr(Stack, "step", failing)
+    out = tmp_path / "out"
+    d = recorded
+    with pytest.raises(RunFailed, match=r"failed at t = .* \(ZeroDivisionError: a defect\)"):
+        run_robot(d / "log.robot.toml", "replay", d / "log", None, "mcap", out, None)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.partial"]
+    part = partial_dir(out)
+    assert read_marker(part) == {"command": "robot run", "complete": False}
+    record = json.loads((part / "run.json").read_text())
+    assert record["backend"] == "replay" and record["stopped_by"] == "error"
+    assert record["failed_at_s"] == pytest.approx(calls[-1], abs=0.01)
+    assert record["error"] == "ZeroDivisionError: a defect" and isinstance(record["faults"], list)
+    assert json.loads((part / "map.geojson").read_text())["type"] == "FeatureCollection"
+
+
 def test_unknown_message_type_is_named(tmp_path):
     from robot.logwriter import LogWriter
 
