@@ -365,13 +365,34 @@ def _fields_of(tp: Any) -> dict[str, Any] | None:
     return None
 
 
-def type_problem(tp: Any, value: Any, path: str = "") -> tuple[str, str, Any] | None:
+def _nonfinite_in(value: Any) -> bool:
+    if isinstance(value, float):
+        return not math.isfinite(value)
+    return isinstance(value, (tuple, list)) and any(_nonfinite_in(v) for v in value)
+
+
+def _takes_nonfinite(tp: type, name: str) -> bool:
+    """Whether field ``name`` of the model or dataclass ``tp`` takes ``nan``/``inf``: when the field says
+    so (``Field(allow_inf_nan=True)``) or its default is not finite (``inf``: none, no limit)."""
+    if issubclass(tp, BaseModel):
+        info = tp.model_fields[name]
+        for m in info.metadata:
+            if getattr(m, "allow_inf_nan", None) is not None:
+                return bool(m.allow_inf_nan)
+        return _nonfinite_in(info.default)
+    field = next(f for f in dataclasses.fields(tp) if f.name == name)
+    return _nonfinite_in(field.default)
+
+
+def type_problem(tp: Any, value: Any, path: str = "", finite: bool = True) -> tuple[str, str, Any] | None:
     """The first place where plain data ``value`` (a TOML file's tables) does not have the type that the
     annotation ``tp`` asks for, as (dotted path, message, the value); None when every value has its type.
 
     Strict, as a file's values are typed: a string is never a number, a boolean never a number, a float
     never an integer; an integer is a float, a list a tuple. Tables are followed into pydantic models
-    and dataclasses, field by field (unknown keys, ranges and the rest are left to the model)."""
+    and dataclasses, field by field (unknown keys, ranges and the rest are left to the model). A float is
+    finite unless its field takes ``nan``/``inf`` (:func:`_takes_nonfinite`), in the library configs a
+    model holds too."""
     tp = _unannotated(tp)
     if tp is Any:
         return None
@@ -379,11 +400,11 @@ def type_problem(tp: Any, value: Any, path: str = "") -> tuple[str, str, Any] | 
         return None if value is None else (path, "Input should be null", value)
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin in (typing.Union, types.UnionType):
-        if any(type_problem(a, value, path) is None for a in args):
+        if any(type_problem(a, value, path, finite) is None for a in args):
             return None
         given = [a for a in args if a is not type(None)]
         if value is not None and len(given) == 1:  # an optional value: what is wrong inside it
-            return type_problem(given[0], value, path)
+            return type_problem(given[0], value, path, finite)
         return path, f"Input should be a valid {_kind(tp)}", value
     if origin is Literal:
         if any(type(a) is type(value) and a == value for a in args):
@@ -397,7 +418,8 @@ def type_problem(tp: Any, value: Any, path: str = "") -> tuple[str, str, Any] | 
             return path, "Input should be a valid table", value
         for k, v in value.items():
             if k in fields:
-                bad = type_problem(fields[k], v, f"{path}.{k}" if path else str(k))
+                fin = not _takes_nonfinite(tp, k)
+                bad = type_problem(fields[k], v, f"{path}.{k}" if path else str(k), fin)
                 if bad is not None:
                     return bad
         return None
@@ -409,7 +431,7 @@ def type_problem(tp: Any, value: Any, path: str = "") -> tuple[str, str, Any] | 
         else:
             items = (args[0] if args else Any,) * len(value)
         for i, (a, v) in enumerate(zip(items, value)):
-            bad = type_problem(a, v, f"{path}.{i}")
+            bad = type_problem(a, v, f"{path}.{i}", finite)
             if bad is not None:
                 return bad
         return None
@@ -418,7 +440,7 @@ def type_problem(tp: Any, value: Any, path: str = "") -> tuple[str, str, Any] | 
             return path, "Input should be a valid table", value
         vt = args[1] if len(args) == 2 else Any
         for k, v in value.items():
-            bad = type_problem(vt, v, f"{path}.{k}" if path else str(k))
+            bad = type_problem(vt, v, f"{path}.{k}" if path else str(k), finite)
             if bad is not None:
                 return bad
         return None
@@ -431,6 +453,8 @@ def type_problem(tp: Any, value: Any, path: str = "") -> tuple[str, str, Any] | 
     }
     if tp in checks and not checks[tp](value):
         return path, f"Input should be a valid {_kind(tp)}", value
+    if tp is float and finite and isinstance(value, float) and not math.isfinite(value):
+        return path, "Input should be a finite number", value
     return None
 
 

@@ -186,3 +186,55 @@ def test_the_console_script_refuses_the_same_way(name, tmp_path):
         cwd=tmp_path,
     )
     check_refusal(path, p.returncode, p.stdout, p.stderr, work)
+
+
+# ------------------------------------------------------------------------------------- unseen inputs
+# no value of the resolved default takes one of these (the fields that take inf default to it, and a dump
+# leaves infinite floats out)
+NEVER = (float("nan"), float("inf"), -float("inf"), {"a": 1})
+OTHERS = ("x", True, -1, 0, 2.5, 1e300, [], [1, "a"], "")  # some field may take one; any other refuses it
+
+
+def leaves(data: dict, path: str = "") -> list[str]:
+    """The dotted paths of the values (not tables) in ``data``."""
+    out = []
+    for k, v in data.items():
+        p = f"{path}.{k}" if path else k
+        out += leaves(v, p) if isinstance(v, dict) else [p]
+    return out
+
+
+@pytest.mark.parametrize("model", ["scenario", "robot.toml"])
+def test_values_no_corpus_file_tries_are_accepted_or_one_line_errors_naming_the_field(model):
+    """Random fields of the resolved default, each set to a random wrong value: the file is refused in
+    one line naming the field (or accepted, where the value is one the field takes); never a traceback,
+    never NaN, infinity or a table accepted for a value."""
+    import tomllib
+
+    import numpy as np
+
+    from robot.config import ConfigError, dump_toml, set_dotted, validate
+    from robot.runner import RobotRunConfig
+    from sim.scenario import Scenario, load_scenario
+
+    cls = Scenario if model == "scenario" else RobotRunConfig
+    default = load_scenario(None) if model == "scenario" else validate(RobotRunConfig, {})
+    base = tomllib.loads(dump_toml(default))
+    paths = leaves(base)
+    rng = np.random.default_rng(22)
+    refused = 0
+    for _ in range(300):
+        path = paths[rng.integers(len(paths))]
+        values = NEVER + OTHERS
+        value = values[rng.integers(len(values))]
+        try:
+            validate(cls, set_dotted(base, path, value), "f.toml")
+        except ConfigError as err:
+            refused += 1
+            text = str(err)
+            assert "\n" not in text and text.startswith("f.toml: "), text
+            assert path.split(".")[0] in text, (path, value, text)
+        else:
+            assert not isinstance(value, dict), (path, value)
+            assert not (isinstance(value, float) and not np.isfinite(value)), (path, value)
+    assert refused > 150  # most random values are wrong somewhere
