@@ -142,6 +142,13 @@ class FaultInjector:
                 self.events.add(now, "inject", f"{f.label()} over")
             self._state[i] = on
 
+    def stalled(self, i: int, now: float) -> None:
+        """Log that the late tick ``faults[i]`` keeps the host away from ``now`` [s] on (it is never
+        active at a tick: the host is away for all of it)."""
+        f = self.faults[i]
+        self.events.add(now, "inject", f"{f.label()} for {f.duration_s:g} s")
+        self._state[i] = True
+
     def onset(self) -> float | None:
         """[s] when the first fault started (None before any did)."""
         starts = [t for t, _, cause in self.events.entries if not cause.endswith(" over")]
@@ -200,6 +207,7 @@ class FaultyRobot:
                 start = inj.window(f)[0]
                 if start <= t + 1e-9:
                     self._stalled.add(i)
+                    inj.stalled(i, t)
                     self._resume = max(self._resume, t + f.duration_s)
         if t <= self._resume + 1e-9:
             self.robot.sleep_until(self._resume)

@@ -142,6 +142,9 @@ def test_a_late_tick_keeps_the_host_away_and_the_clock_never_goes_back():
     # the tick due at 1.0 s comes 0.35 s late: 0.45 s after the one before
     assert max(b - a for a, b in itertools.pairwise(stamps)) == pytest.approx(0.45, abs=1e-9)
     assert stamps.count(pytest.approx(1.35)) == 4  # the ticks due meanwhile run when the host is back
+    # logged when the host goes away, so that what the robot made of it is measured from then
+    assert [tuple(e) for e in robot.injector.events.entries] == [(1.0, "inject", "cpu stall for 0.35 s")]
+    assert robot.injector.onset() == pytest.approx(1.0)
 
 
 def test_host_faults_hit_the_pipeline_the_line_map_and_the_set_points():
