@@ -18,7 +18,7 @@ import numpy as np
 
 from mapping import geojson
 from mapping.geo import LocalProjection
-from robot.config import dump_toml
+from robot.config import ConfigError, dump_toml
 from robot.recorder import NullRecorder
 from robot.stack import Stack, StackSnapshot, map_collection
 from sim.runs.outputs import atomic_write_bytes, check_output_dir, output_dir
@@ -59,12 +59,15 @@ def simulate(
     seed_offset=None,
     after_step=None,
     snapshots=None,
+    on_error=None,
 ) -> RunResult:
     """Run the patrol; ``progress(fraction, sim_t)`` is called now and then; ``frame_hook(frame)``, if
     given, sees every SensorFrame the stack gets (``spr record`` writes them to a log);
     ``after_step(frame, stack)`` runs after each stack tick. ``lot``: patrol this lot (e.g. one patrol of
     a timeline) instead of the scenario's; ``seed_offset`` gives its sensors their own noise.
     ``snapshots = (period, fn)``: ``fn(result)`` gets the result so far every ``period`` [s] of sim time.
+    ``on_error(t, partial, err)`` is called when the patrol fails part-way, at sim time ``t``, before
+    ``err`` is raised again: ``partial`` is the result up to then (None when even that cannot be had).
 
     The scenario's ``faults`` are injected (:mod:`robot.faults`). The run ends when the patrol is done,
     at ``duration_s``, or once the robot has stood still for ``STILL_S`` after its safety layer latched a
@@ -153,23 +156,16 @@ def simulate(
                 snapshots[1](result("running"))
                 next_snapshot += snapshots[0]
     except Exception as err:
-        try:
-            partial = result("error")
-        except Exception:  # the stack itself is broken: nothing of it to keep
-            partial = None
-        raise Crashed(t, partial) from err
+        if on_error is not None:
+            try:
+                partial = result("error")
+            except Exception:  # the stack itself is broken: nothing of it to keep
+                partial = None
+            on_error(t, partial, err)
+        raise
     finally:
         robot.close()
     return result(stopped_by)
-
-
-class Crashed(Exception):
-    """:func:`simulate` failed at sim time ``t`` [s] (the error is the ``__cause__``); ``partial`` is
-    the result up to then (None when even that could not be had)."""
-
-    def __init__(self, t: float, partial: RunResult | None) -> None:
-        super().__init__(t, partial)
-        self.t, self.partial = t, partial
 
 
 def score(map_path: Path, gt_path: Path, result: RunResult) -> dict:
@@ -288,12 +284,23 @@ def run(
         files = _scored_files(partial, proj, groundtruth_text(partial.lot, proj))
         write_snapshot(out, "run", {k: v for k, v in files.items() if k != "metrics"})
 
+    failed = []
+
+    def on_error(t: float, partial: RunResult | None, err: Exception) -> None:
+        failed.append(_failure(out, t, partial, err, proj, sc))
+
     try:
         result = simulate(
-            sc, recorder, progress, snapshots=(snapshot_every, snapshot) if snapshot_every > 0 else None
+            sc,
+            recorder,
+            progress,
+            snapshots=(snapshot_every, snapshot) if snapshot_every > 0 else None,
+            on_error=on_error,
         )
-    except Crashed as crash:
-        raise _failure(out, crash, proj, sc) from crash.__cause__
+    except Exception as err:
+        if failed and not isinstance(err, ConfigError):  # bad input stays a one-line ConfigError
+            raise failed[0] from err
+        raise
     finally:
         if recorder is not None:
             recorder.close()
@@ -310,25 +317,25 @@ def run(
     return result
 
 
-def _failure(out: Path, crash: Crashed, proj: LocalProjection, sc: Scenario):
-    """The :class:`sim.runs.outputs.RunFailed` of a crashed run, once ``<out>.partial`` holds what the
-    run had (map, ground truth, metrics so far when they can still be made) and ``run.json``: the
-    failure, the faults logged until then."""
+def _failure(out: Path, t: float, partial: RunResult | None, err: Exception, proj: LocalProjection, sc):
+    """The :class:`sim.runs.outputs.RunFailed` of a run that failed at sim time ``t`` [s] with ``err``,
+    once ``<out>.partial`` holds what the run had (``partial``: map, ground truth, metrics so far when
+    they can still be made) and ``run.json``: the failure, the faults logged until then."""
     from sim.runs.outputs import write_failure
     from sim.world.groundtruth import groundtruth_text
 
     files: dict[str, bytes] = {"config.resolved.toml": dump_toml(sc).encode()}
-    summary: dict = {"sim_time_s": crash.t}
-    if crash.partial is not None:
-        summary["faults"] = [list(f) for f in crash.partial.snapshot.faults]
+    summary: dict = {"sim_time_s": t}
+    if partial is not None:
+        summary["faults"] = fault_log(partial)
         try:
-            scored = _scored_files(crash.partial, proj, groundtruth_text(crash.partial.lot, proj))
+            scored = _scored_files(partial, proj, groundtruth_text(partial.lot, proj))
             scored.pop("metrics")
             files.update(scored)
         except Exception:  # the failure is what is reported; a map of what it had is a bonus
             pass
     files["run.json"] = json.dumps(summary).encode()
-    return write_failure(out, "run", crash.t, crash.__cause__, files)
+    return write_failure(out, "run", t, err, files)
 
 
 def _scored_files(result: RunResult, proj: LocalProjection, groundtruth: str) -> dict:

@@ -167,7 +167,7 @@ def run_robot(
         failed = _failure(
             out, err, backend, stack, robot, injector, LocalProjection(cfg.origin.lat, cfg.origin.lon)
         )
-        if isinstance(err, HardwareFault):  # the command reports it in its own words
+        if isinstance(err, (HardwareFault, ConfigError)):  # reported in their own words (bad input: exit 2)
             raise
         raise failed from err
     finally:
