@@ -29,6 +29,7 @@ def test_short_run_writes_every_output(short_run):
     out, _res = short_run
     names = sorted(p.name for p in out.iterdir())
     assert names == [
+        ".spr.json",  # the marker: an spr run output, complete
         "config.resolved.toml",
         "groundtruth.geojson",
         "map.geojson",
