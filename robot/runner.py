@@ -31,10 +31,11 @@ from pydantic import Field, model_validator
 
 from perception.geometry import Pose2
 from robot.config import ConfigError, OriginConfig, RobotConfig, Strict, load_toml
+from robot.faults import FaultConfig
 from robot.hal import SensorFrame
 from robot.real import RealConfig
 from robot.replay import ReplayConfig
-from robot.stack import StackConfig
+from robot.stack import StackConfig, camera_mounts
 
 TICK_SLACK = 1e-6  # [s] log stamps are nanoseconds; a message at a tick belongs to it despite rounding
 
@@ -76,12 +77,23 @@ class RobotRunConfig(Strict):
     )
     start: StartPose = StartPose()
     duration_s: float = Field(0.0, ge=0.0, description="[s] stop after this long; 0 = patrol end / log end")
+    faults: tuple[FaultConfig, ...] = Field(
+        (), description="faults injected on the replay backend ([[faults]], as in a scenario)"
+    )
+
+    @model_validator(mode="after")
+    def _cameras_of_the_robot(self) -> RobotRunConfig:
+        camera_mounts(self.robot, self.stack)
+        return self
 
 
 def load_run_config(path: str | Path, overrides: dict[str, Any] | None = None) -> RobotRunConfig:
     cfg = load_toml(RobotRunConfig, path, overrides)
     if cfg.route is not None and cfg.route.file:  # a bad route file fails before any device is opened
-        load_route(cfg, Path(path).parent)
+        try:
+            load_route(cfg, Path(path).parent)
+        except ConfigError as err:
+            raise ConfigError(f"{path}: {err}") from None
     return cfg
 
 

@@ -52,6 +52,9 @@ def register(cli) -> None:
         check: bool = typer.Option(
             False, "--check", help="validate the config, route and stack; open no device"
         ),
+        force: bool = typer.Option(
+            False, "--force", help="replace --out even if it holds something else than an earlier output"
+        ),
     ) -> None:
         """Run the patrol stack on the robot (--backend real) or a log (--backend replay --log FILE)."""
         from sim.cli import fail
@@ -79,7 +82,7 @@ def register(cli) -> None:
         from sim.progress import Progress
         from sim.runs.outputs import check_output_dir
 
-        check_output_dir(out)
+        check_output_dir(out, "robot run", force)
         try:
             with Progress(f"spr robot run ({backend}):", None, time_label="t", quiet=quiet) as bar:
                 result = run_robot(
@@ -93,6 +96,7 @@ def register(cli) -> None:
                     realtime,
                     lambda t, length: bar.update(t, sim_time=t, total=length),
                     compress=compress,
+                    force=force,
                 )
         except HardwareFault as err:
             fail(str(err))
@@ -135,6 +139,9 @@ def register(cli) -> None:
             help="metres of mean nearest-point distance below which two views are the same vehicle",
         ),
         quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
+        force: bool = typer.Option(
+            False, "--force", help="replace --out even if it holds something else than an earlier output"
+        ),
     ) -> None:
         """Replay the logs of repeated patrols of one lot and write the per-spot history (empty / occupied /
         continuing), long-term parking and a report, as spr patrol does in the twin."""
@@ -151,6 +158,7 @@ def register(cli) -> None:
                 long_term_h,
                 same_vehicle_m,
                 progress=lambda k, t: bar.update(k, note=f"log {k + 1}: t {t:.1f} s"),
+                force=force,
             )
         per = res.summary["inspection"]["per_patrol"]
         occupied = "/".join(str(p["occupied"] + p["continuing"]) for p in per)

@@ -10,15 +10,19 @@ import typer
 from sim.streams import emit_json, machine_readable
 
 
-def _run(
+def run_with_progress(
     file: Path,
     out: Path,
     workers: int | None,
     backend: str,
     address: str | None,
     retry_failed: bool,
+    max_runs: int,
     quiet: bool = False,
-) -> None:
+):
+    """Load and run the sweep ``file`` into ``out`` with progress on stderr (:mod:`sim.progress`); an
+    interrupt is one line and exit status 130 (the rows written are kept). Returns the
+    :class:`SweepOutcome`."""
     from sim.cli import fail
     from sim.progress import Progress
     from sim.sweep.runner import run_sweep
@@ -33,9 +37,9 @@ def _run(
         os.getcwd() not in sys.path
     ):  # jobs given as package.module:function import from here, as with python -m
         sys.path.insert(0, os.getcwd())
-    sweep = load_sweep(file)
+    sweep = load_sweep(file, max_runs)
     failed = [0]
-    with Progress(f"spr sweep {sweep.file.name}:", len(sweep.runs), unit="runs", quiet=quiet) as bar:
+    with Progress(f"spr sweep {sweep.file.name}:", sweep.count, unit="runs", quiet=quiet) as bar:
 
         def tick(done: int, total: int, row: dict | None) -> None:
             if row is None:
@@ -62,6 +66,20 @@ def _run(
             err=True,
         )
         raise typer.Exit(130)
+    return outcome
+
+
+def _run(
+    file: Path,
+    out: Path,
+    workers: int | None,
+    backend: str,
+    address: str | None,
+    retry_failed: bool,
+    max_runs: int,
+    quiet: bool = False,
+) -> None:
+    outcome = run_with_progress(file, out, workers, backend, address, retry_failed, max_runs, quiet)
     typer.echo(
         f"{outcome.total} runs: {outcome.skipped} already done, {outcome.ok} ok, "
         f"{len(outcome.failed)} failed "
@@ -90,6 +108,9 @@ def register(cli) -> None:
         ),
         retry_failed: bool = typer.Option(False, "--retry-failed", help="re-run runs recorded as failed"),
         quiet: bool = typer.Option(False, "--quiet", help="no progress output (failed runs are still named)"),
+        max_runs: int = typer.Option(
+            10_000, "--max-runs", min=1, help="refuse a sweep of more runs than this (before any run)"
+        ),
     ) -> None:
         """Run every run of a sweep FILE not yet in DIR/results.csv (one row per run; Ctrl-C keeps them).
         `spr sweep report DIR` writes grouped tables and metric-vs-parameter plots into DIR/report.md."""
@@ -106,7 +127,7 @@ def register(cli) -> None:
             fail(f"spr sweep: unexpected argument {str(report_dir)!r}")
         if out is None:
             fail("spr sweep: --out DIR is required")
-        _run(Path(file), out, workers, backend, address, retry_failed, quiet)
+        _run(Path(file), out, workers, backend, address, retry_failed, max_runs, quiet)
 
     @cli.bench.command("sweep")
     @machine_readable("json_out")

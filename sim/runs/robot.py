@@ -127,10 +127,27 @@ def localisation_md(loc: dict, run: dict) -> str:
     return "\n".join(out) + "\n"
 
 
-def _run_summary(backend: str, res, stack, snap, robot) -> dict:
-    """``run.json``: ticks, why it stopped, faults with time and source, time per component."""
+def _with_faults(cfg, robot, stack):
+    """The replay ``robot`` and ``stack`` with the config's ``[[faults]]`` injected (seeded from the
+    config's name, so a replay repeats); (robot, injector)."""
+    import zlib
+
+    import numpy as np
+
+    from robot.faults import with_faults
+
+    return with_faults(robot, stack, cfg.faults, np.random.default_rng(zlib.crc32(cfg.name.encode())))
+
+
+def _run_summary(backend: str, res, stack, snap, robot, injector=None) -> dict:
+    """``run.json``: ticks, why it stopped, faults with time and source (the injected ones too), what
+    the robot made of them, time per component."""
+    from robot.faults import outcome
+
     device_faults = getattr(getattr(robot, "faults", None), "entries", [])  # RealRobot's FaultLog
-    faults = [list(f) for f in snap.faults] + [list(f) for f in device_faults]
+    injected = [] if injector is None else injector.events.entries
+    faults = sorted([*snap.faults, *device_faults, *injected], key=lambda e: e[0])
+    faults = [list(f) for f in faults]
     if backend == "replay":
         faults += [[0.0, "replay", w] for w in robot.inner.warnings]
         faults += [
@@ -146,6 +163,7 @@ def _run_summary(backend: str, res, stack, snap, robot) -> dict:
         "segments": len(snap.segments),
         "perception_frames": stack.perception_frames,
         "faults": faults,
+        "fault_outcome": outcome(injector, faults, robot.clock()),
         "timing_s": stack.timing.seconds,
     }
 
@@ -161,6 +179,28 @@ def _last_per_stamp(path) -> tuple:
     return p[:, 0], p[:, 1:4]
 
 
+def _failure(out: Path, err: Exception, backend: str, stack, robot, injector, proj):
+    """The :class:`sim.runs.outputs.RunFailed` of a run that failed part-way, once ``<out>.partial``
+    holds the map so far and ``run.json``: the failure and the faults logged until then."""
+    from mapping import geojson
+    from robot.stack import map_collection
+    from sim.runs.outputs import write_failure
+
+    t = robot.clock()
+    files: dict[str, bytes] = {}
+    try:
+        snap = stack.snapshot()
+        files["map.geojson"] = geojson.dumps(map_collection(snap, proj)).encode()
+        injected = [] if injector is None else injector.events.entries
+        faults = [list(f) for f in sorted([*snap.faults, *injected], key=lambda e: e[0])]
+        files["run.json"] = json.dumps(
+            {"backend": backend, "time_s": t, "faults": faults}, default=str
+        ).encode()
+    except Exception:  # the stack itself is broken: the failure alone is recorded
+        pass
+    return write_failure(out, "robot run", t, err, files)
+
+
 def run_robot(
     config: Path,
     backend: str,
@@ -172,21 +212,27 @@ def run_robot(
     realtime: bool = False,
     progress=None,
     compress: str = "none",
+    force: bool = False,
 ) -> dict:
     """Build the backend and the stack from ``config``, run, write ``out``/map.geojson and run.json.
     ``progress(t, length)``: ``t`` [s] run so far of ``length`` [s] (the log's or ``duration``; None
     when unknown); ``compress``: the ``record`` log's (:mod:`robot.logwriter`)."""
     from mapping import geojson
     from mapping.geo import LocalProjection
+    from robot.hal import HardwareFault
     from robot.runner import load_run_config, run_stack
     from robot.stack import map_collection
     from sim.eval.trajectory import tum_text
-    from sim.runs.outputs import atomic_write_text, output_dir
+    from sim.runs.outputs import atomic_write_text, check_output_dir, output_dir
 
+    check_output_dir(out, "robot run", force)
     cfg = load_run_config(config)
+    if cfg.faults and backend != "replay":
+        raise ConfigError(f"{config}: faults: faults are injected on the replay backend only, not {backend}")
     stack, route = _stack(cfg, config)
+    injector = None
     if backend == "replay":
-        robot = _replay(cfg, log, realtime)
+        robot, injector = _with_faults(cfg, _replay(cfg, log, realtime), stack)
     else:
         from robot.real import RealRobot
 
@@ -213,15 +259,22 @@ def run_robot(
             progress=None if progress is None else (lambda t: progress(t, length)),
             until_patrol_done=backend != "replay",
         )
+    except Exception as err:
+        failed = _failure(
+            out, err, backend, stack, robot, injector, LocalProjection(cfg.origin.lat, cfg.origin.lon)
+        )
+        if isinstance(err, (HardwareFault, ConfigError)):  # reported in their own words (bad input: exit 2)
+            raise
+        raise failed from err
     finally:
         robot.close()
         if writer is not None:
             writer.close()
     snap = stack.snapshot()
-    summary = _run_summary(backend, res, stack, snap, robot)
+    summary = _run_summary(backend, res, stack, snap, robot, injector)
     proj = LocalProjection(cfg.origin.lat, cfg.origin.lon)
     summary["localisation"] = localisation_summary(stack, snap, robot, proj)
-    with output_dir(out) as tmp:
+    with output_dir(out, "robot run", force) as tmp:
         atomic_write_text(tmp / "map.geojson", geojson.dumps(map_collection(snap, proj)))
         atomic_write_text(tmp / "run.json", json.dumps(summary, indent=2, default=str) + "\n")
         atomic_write_text(tmp / "localisation.md", localisation_md(summary["localisation"], summary))
@@ -331,6 +384,7 @@ def run_patrol_logs(
     long_term_h: float | None = None,
     same_vehicle_m: float | None = None,
     progress=None,
+    force: bool = False,
 ) -> LogPatrols:
     """Replay ``logs`` (one patrol each, in order) through the stack of ``config``, inspect, and write
     into ``out`` (atomically): the history files, ``summary.json``, ``config.resolved.toml`` and per
@@ -355,7 +409,7 @@ def run_patrol_logs(
     from sim.runs.outputs import atomic_write_text, check_output_dir, output_dir
     from sim.runs.patrol import _json_default
 
-    out = check_output_dir(out)
+    out = check_output_dir(out, "robot patrol", force)
     for name, v, ok, rule in (
         ("--long-term-patrols", long_term_patrols, lambda x: x >= 1, ">= 1"),
         ("--long-term-h", long_term_h, lambda x: x > 0, "> 0"),
@@ -381,7 +435,7 @@ def run_patrol_logs(
     data, maps, runs, path = [], [], [], None
     for k, log in enumerate(logs):
         stack, _ = _stack(cfg, config)
-        robot = _replay(cfg, log)
+        robot, injector = _with_faults(cfg, _replay(cfg, log), stack)
         lrf = LrfBeside()
         try:
             res = run_stack(
@@ -397,7 +451,7 @@ def run_patrol_logs(
             robot.close()
         snap = stack.snapshot()
         inspector = lrf.inspector(stack)
-        run = _run_summary("replay", res, stack, snap, robot)
+        run = _run_summary("replay", res, stack, snap, robot, injector)
         run.update(log=str(log), time=schedule.labels[k], lrf_scans=inspector.scans)
         runs.append(run)
         data.append(patrol_data(snap, inspector))
@@ -426,7 +480,7 @@ def run_patrol_logs(
         for k, r in enumerate(runs)
     ]
     report = report_md("spr robot patrol", intro, (head, rows), ins, schedule, numbers)
-    with output_dir(out) as tmp:
+    with output_dir(out, "robot patrol", force) as tmp:
         for k, (d, run) in enumerate(zip(data, runs)):
             sub = tmp / f"patrol_{k}"
             write_patrol(sub, maps[k], d)
