@@ -1,4 +1,4 @@
-"""Line-marking segmentation behind one interface (DESIGN.md §9.1): RGB image in, per-pixel ``SegClass`` out.
+"""Line-marking segmentation behind one interface: RGB image in, per-pixel ``SegClass`` out.
 
 ``ClassicalSegmenter`` is the baseline without learning. Painted lines are thin, bright (white) or bright and
 saturated (yellow) structures on darker asphalt. Its steps:
