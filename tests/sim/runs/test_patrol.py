@@ -199,7 +199,7 @@ def test_bad_input_fails_with_one_line_and_writes_nothing(tmp_path):
 
 @pytest.mark.slow
 def test_laser_inspection_mode_maps_and_finds_spots_from_the_lrf_alone():
-    """occupancy = "lrf": the markings and spots of the snapshot come from the LRF's guideline map
+    """occupancy_source = "lrf": the markings and spots of the snapshot come from the LRF's guideline map
     (paint returns), not the camera line map; after the whole patrol of the tiny lot (62 s) every stall
     is found and its occupancy is right. (Part way through, a stall seen in part can come out too deep
     and take the next row's car: the test runs the patrol to its end.)"""
