@@ -78,6 +78,7 @@ class _Track:
         "last",
         "lost",
         "lost_at",
+        "period",
         "same",
         "signature",
         "why",
@@ -88,6 +89,7 @@ class _Track:
         self.gaps: deque[float] = deque(maxlen=50)  # recent intervals of a healthy sensor [s]
         self.window_start: float | None = None
         self.count = 0  # usable readings since window_start
+        self.period: float | None = None  # [s] the usual period, estimated once per gap window
         self.gappy = False
         self.first: float | None = None
         self.last: float | None = None  # last usable reading [s]
@@ -247,19 +249,21 @@ class SensorMonitor:
         """Log when a sensor starts and stops missing more than ``max_gap_share`` of its readings."""
         c = self.config
         if track.first is None or track.lost:
-            track.window_start, track.count = None, 0
+            track.window_start, track.count, track.period = None, 0, None
             return
         if track.window_start is None:
             track.window_start, track.count = now, 0
             return
-        if len(track.gaps) < 10:
-            return
-        # the usual period: the mean of the recent intervals up to 1.5 times their 10th percentile (a
-        # missing reading doubles an interval; a 10 ms sensor seen on a 4 ms tick gives 8 and 12 ms)
-        g = np.asarray(track.gaps)
-        period = float(g[g <= 1.5 * np.percentile(g, 10)].mean())
         span = now - track.window_start
-        if period <= 0.0 or span < max(c.window, GAP_WINDOW_PERIODS * period):
+        if span < c.window or len(track.gaps) < 10:
+            return
+        if track.period is None:
+            # the usual period: the mean of the recent intervals up to 1.5 times their 10th percentile
+            # (a missing reading doubles an interval; a 10 ms sensor seen on a 4 ms tick gives 8, 12 ms)
+            g = np.asarray(track.gaps)
+            track.period = float(g[g <= 1.5 * np.percentile(g, 10)].mean())
+        period = track.period
+        if period <= 0.0 or span < GAP_WINDOW_PERIODS * period:
             return
         expected = span / period  # the window's edges fall between readings: half a reading's slack
         share = max(0.0, expected - track.count - 0.5) / expected
@@ -269,7 +273,7 @@ class SensorMonitor:
         elif track.gappy and share < c.max_gap_share / 2:
             track.gappy = False
             self.log.add(now, key, "readings regular again")
-        track.window_start, track.count = now, 0
+        track.window_start, track.count, track.period = now, 0, None
 
     def _check_timeout(self, key: str, track: _Track, now: float) -> None:
         self._check_gaps(key, track, now)
