@@ -8,6 +8,20 @@ from pathlib import Path
 import typer
 
 
+def check_log_options(fmt: str, compress: str, format_option: str) -> None:
+    """A log's format (given as ``format_option``) and its compression, or a one-line usage error."""
+    from robot.config import ConfigError
+    from robot.logwriter import FORMATS, check_options
+    from sim.cli import fail
+
+    if fmt not in FORMATS:
+        fail(f"{format_option}: {fmt!r} is not one of {', '.join(FORMATS)}")
+    try:
+        check_options(fmt, compress)
+    except ConfigError as err:
+        fail(f"--compress: {err}")
+
+
 def register(cli) -> None:
     @cli.app.command("record")
     def record_cmd(
@@ -31,19 +45,13 @@ def register(cli) -> None:
     ) -> None:
         """Run a sim patrol and write every sensor frame the stack got to a ROS log (+ robot.toml, map)."""
         from robot.config import ConfigError
-        from robot.logwriter import FORMATS, check_options
         from sim.cli import fail
         from sim.progress import Progress
         from sim.runs.record import record, sidecar
         from sim.scenario import load_scenario, resolve_path
 
         fmt = fmt or ("rosbag1" if out.suffix == ".bag" else "mcap")
-        if fmt not in FORMATS:
-            fail(f"--format: {fmt!r} is not one of {', '.join(FORMATS)}")
-        try:
-            check_options(fmt, compress)
-        except ConfigError as err:
-            fail(f"--compress: {err}")
+        check_log_options(fmt, compress, "--format")
         if out.exists() and not out.is_dir() and fmt != "rosbag1":
             fail(f"--out {out}: exists and is not a folder (a rosbag2 log is a folder)")
         path = resolve_path(scenario) if scenario else None

@@ -69,15 +69,9 @@ def register(cli) -> None:
             fail(f"--backend: {backend!r} is not one of real, replay")
         if backend == "replay" and log is None:
             fail("--backend replay needs --log FILE")
-        from robot.config import ConfigError
-        from robot.logwriter import FORMATS, check_options
+        from sim.commands.record import check_log_options
 
-        if record_format not in FORMATS:
-            fail(f"--record-format: {record_format!r} is not one of {', '.join(FORMATS)}")
-        try:
-            check_options(record_format, compress)
-        except ConfigError as err:
-            fail(f"--compress: {err}")
+        check_log_options(record_format, compress, "--record-format")
         from robot.hal import HardwareFault
         from sim.progress import Progress
         from sim.runs.outputs import check_output_dir

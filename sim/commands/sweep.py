@@ -69,26 +69,6 @@ def run_with_progress(
     return outcome
 
 
-def _run(
-    file: Path,
-    out: Path,
-    workers: int | None,
-    backend: str,
-    address: str | None,
-    retry_failed: bool,
-    max_runs: int,
-    quiet: bool = False,
-) -> None:
-    outcome = run_with_progress(file, out, workers, backend, address, retry_failed, max_runs, quiet)
-    typer.echo(
-        f"{outcome.total} runs: {outcome.skipped} already done, {outcome.ok} ok, "
-        f"{len(outcome.failed)} failed "
-        f"this time ({outcome.wall_s:.1f} s); results in {out / 'results.csv'}"
-    )
-    if outcome.failed:
-        raise typer.Exit(1)
-
-
 def register(cli) -> None:
     @cli.app.command("sweep")
     def sweep_cmd(
@@ -127,7 +107,14 @@ def register(cli) -> None:
             fail(f"spr sweep: unexpected argument {str(report_dir)!r}")
         if out is None:
             fail("spr sweep: --out DIR is required")
-        _run(Path(file), out, workers, backend, address, retry_failed, max_runs, quiet)
+        outcome = run_with_progress(Path(file), out, workers, backend, address, retry_failed, max_runs, quiet)
+        typer.echo(
+            f"{outcome.total} runs: {outcome.skipped} already done, {outcome.ok} ok, "
+            f"{len(outcome.failed)} failed this time ({outcome.wall_s:.1f} s); "
+            f"results in {out / 'results.csv'}"
+        )
+        if outcome.failed:
+            raise typer.Exit(1)
 
     @cli.bench.command("sweep")
     @machine_readable("json_out")
