@@ -303,6 +303,7 @@ class RealRobot:
         self._errors: dict[str, int] = {}
         self._active: set[str] = set()
         self._faulted: set[str] = set()
+        self._undelivered: set[str] = set()  # devices whose last command write failed
         self.last_sent: ActuatorCommand | None = None
         self._max_current = cfg.max_current_a or robot_cfg.drive.max_current_a
         self._brake_current = robot_cfg.control.brake_current(
@@ -386,18 +387,35 @@ class RealRobot:
         if self.vesc is not None:
             v = float(cmd.drive_value) if math.isfinite(cmd.drive_value) else 0.0
             if cmd.estop:
-                self.vesc.set_current(0.0)
+                self._deliver("vesc", self.vesc.set_current, 0.0)
             elif cmd.drive_mode == DriveMode.CURRENT:
-                self.vesc.set_current(max(-self._max_current, min(self._max_current, v)))
+                self._deliver(
+                    "vesc", self.vesc.set_current, max(-self._max_current, min(self._max_current, v))
+                )
             elif cmd.drive_mode == DriveMode.DUTY:
-                self.vesc.set_duty(v)
+                self._deliver("vesc", self.vesc.set_duty, v)
             elif cmd.drive_mode == DriveMode.BRAKE:
-                self.vesc.set_brake(min(abs(v), self._max_current))
+                self._deliver("vesc", self.vesc.set_brake, min(abs(v), self._max_current))
             elif cmd.drive_mode == DriveMode.RPM:
-                self.vesc.set_rpm(v)
+                self._deliver("vesc", self.vesc.set_rpm, v)
         if self.mcu is not None:
             pwm = float(cmd.steering_pwm) if math.isfinite(cmd.steering_pwm) else 0.0
-            self.mcu.set_pwm(0.0 if cmd.estop else pwm, estop=cmd.estop)
+            self._deliver("steering", self.mcu.set_pwm, 0.0 if cmd.estop else pwm, estop=cmd.estop)
+
+    def _deliver(self, role: str, write: Callable, *args, **kwargs) -> None:
+        """One command to a device; a write the port does not take (its write timeout, a device gone) is
+        a fault of the run, not its end: it is logged when it starts and when writes go through again,
+        the device's own command timeout stops it meanwhile, and the next tick tries again."""
+        try:
+            write(*args, **kwargs)
+        except OSError as err:  # pyserial's SerialException and SerialTimeoutException are OSErrors
+            if role not in self._undelivered:
+                self._undelivered.add(role)
+                self.faults.add(self._clock(), role, f"{role}: command not delivered ({err})")
+            return
+        if role in self._undelivered:
+            self._undelivered.discard(role)
+            self.faults.add(self._clock(), role, "taking commands again")
 
     def close(self) -> None:
         try:

@@ -389,3 +389,38 @@ def test_corrupt_scans_and_bad_imu_checksums_are_reported():
         robot.send(ActuatorCommand(robot.clock(), DriveMode.CURRENT, 10.0, 0.0))
         assert robot.last_sent.drive_mode == DriveMode.BRAKE  # the LiDAR is in the interlock
         robot.close()
+
+
+class _StallingPort:
+    """A port whose writes time out while ``stalled`` (a device that stops taking bytes)."""
+
+    def __init__(self, port):
+        self.port, self.stalled = port, False
+
+    def write(self, data):
+        if self.stalled:
+            import serial
+
+            raise serial.SerialTimeoutException("Write timeout")
+        return self.port.write(data)
+
+    def __getattr__(self, name):
+        return getattr(self.port, name)
+
+
+def test_a_command_write_that_times_out_is_a_fault_not_the_end_of_the_run():
+    with _devices(vesc=VescEmulator(), steering=_mcu()) as (dev, ports):
+        stalling = _StallingPort(ports["steering"])
+        robot = RealRobot(RealConfig(), _robot_cfg(), streams={**ports, "steering": stalling})
+        stalling.stalled = True
+        for _ in range(3):  # reported once, however many writes fail
+            robot.send(ActuatorCommand(1.0, DriveMode.CURRENT, 5.0, 0.3))
+        why = [w for _, src, w in robot.faults.entries if src == "steering"]
+        assert why == ["steering: command not delivered (Write timeout)"]
+        assert dev["vesc"].wait_for(lambda: vesc.cmd_set_current(5.0) in dev["vesc"].commands)  # drive: yes
+        stalling.stalled = False
+        m = len(dev["steering"].frames)
+        robot.send(ActuatorCommand(1.0, DriveMode.CURRENT, 5.0, 0.3))
+        assert dev["steering"].wait_for(lambda: len(dev["steering"].frames) > m)
+        assert [w for _, src, w in robot.faults.entries if src == "steering"][-1] == "taking commands again"
+        robot.close()
