@@ -15,6 +15,10 @@ Spots: one-to-one greedy matching of detected to GT polygons, highest IoU first,
   matching ignores type; per type it matches GT and detections of that type only. P, R, F1 with TP/FN/FP.
 Occupancy: on the spots matched overall, occupied = positive: TP/TN/FP/FN, precision, recall,
   accuracy, overall and per GT type.
+Vehicles: one-to-one greedy matching of mapped to GT footprints, highest IoU first, IoU ≥ 0.3
+  (``VEHICLE_MIN_IOU``); P, R, F1 with TP/FN/FP (a kerb, wall or pole mapped as a vehicle is a false
+  positive like any box on no car); on the matches, centre error [m] and heading error [rad] (of the
+  footprints' long axes, modulo π), median and p95.
 Localisation: ATE RMSE of (x, y) (no alignment: both trajectories are in ``map``), heading RMSE, final
   drift. Control: speed tracking RMSE, path cross-track RMSE.
 
@@ -36,6 +40,7 @@ MARKING_OFFSET = 0.15  # [m]
 MARKING_ANGLE_DEG = 5.0  # [deg]
 MARKING_COVER = 0.8
 SPOT_MIN_IOU = 0.5
+VEHICLE_MIN_IOU = 0.3
 SPOT_TYPES = ("perpendicular", "angled", "parallel", "cluster2x2")
 
 
@@ -280,6 +285,42 @@ def occupancy_metrics(
     return out
 
 
+# ------------------------------------------------------------------------------------------ vehicles
+def _long_axis(poly: np.ndarray) -> float:
+    """Direction [rad] in [0, π) of a footprint's longer side (the first two edges of its ring)."""
+    p = np.asarray(poly, float).reshape(-1, 2)
+    e0, e1 = p[1] - p[0], p[2] - p[1]
+    e = e0 if np.hypot(*e0) >= np.hypot(*e1) else e1
+    return float(np.arctan2(e[1], e[0]) % np.pi)
+
+
+def _median_p95(x: Sequence[float]) -> tuple[float | None, float | None]:
+    if not len(x):
+        return None, None
+    return float(np.median(x)), float(np.percentile(x, 95))
+
+
+def vehicle_metrics(gt: Sequence, mapped: Sequence, min_iou: float = VEHICLE_MIN_IOU) -> dict:
+    """Vehicle map scores. ``gt``, ``mapped``: footprint polygons ((4,2) arrays [m], rectangles)."""
+    matches = match_spots(gt, mapped, min_iou)
+    centre, heading = [], []
+    for i, j, _ in matches:
+        g, m = np.asarray(gt[i], float), np.asarray(mapped[j], float)
+        centre.append(float(np.linalg.norm(g.mean(axis=0) - m.mean(axis=0))))
+        d = abs(_long_axis(g) - _long_axis(m))
+        heading.append(float(min(d, np.pi - d)))
+    c_med, c_p95 = _median_p95(centre)
+    h_med, h_p95 = _median_p95(heading)
+    return {
+        **_prf(len(matches), len(mapped) - len(matches), len(gt) - len(matches)),
+        "mean_iou": float(np.mean([m[2] for m in matches])) if matches else None,
+        "centre_error_median_m": c_med,
+        "centre_error_p95_m": c_p95,
+        "heading_error_median_rad": h_med,
+        "heading_error_p95_rad": h_p95,
+    }
+
+
 # ------------------------------------------------------------------------------ localisation, control
 def localisation_metrics(true_xyyaw, est_xyyaw, t_true=None, t_est=None) -> dict:
     """ATE RMSE (x, y) [m], heading RMSE [rad], final drift [m] of an estimated trajectory (N,3) against
@@ -350,12 +391,15 @@ def score_geometry(
     gt_markings: Sequence,
     map_spots: Sequence[ScoredSpot],
     gt_spots: Sequence[ScoredSpot],
+    map_vehicles: Sequence = (),
+    gt_vehicles: Sequence = (),
 ) -> dict:
-    """Markings, spots and occupancy scores from local-metre geometry."""
+    """Markings, spots, occupancy and vehicle scores from local-metre geometry."""
     return {
         "markings": marking_metrics(gt_markings, map_markings),
         "spots": spot_metrics(gt_spots, map_spots),
         "occupancy": occupancy_metrics(gt_spots, map_spots),
+        "vehicles": vehicle_metrics(gt_vehicles, map_vehicles),
     }
 
 
@@ -384,7 +428,7 @@ def _scored_spots(feats) -> list[ScoredSpot]:
 
 
 def score_files(map_geojson: str | Path, groundtruth_geojson: str | Path) -> dict:
-    """§12 markings, spots and occupancy scores of ``map.geojson`` against ``groundtruth.geojson``,
+    """§12 markings, spots, occupancy and vehicle scores of ``map.geojson`` against ``groundtruth.geojson``,
     from the two files alone (the map is brought into the ground truth's local frame through WGS84
     when the origins differ)."""
     gt_proj, gt = _features_local(groundtruth_geojson)
@@ -394,6 +438,8 @@ def score_files(map_geojson: str | Path, groundtruth_geojson: str | Path) -> dic
         [f.geometry for f in gt if f.kind == "marking"],
         _scored_spots(mp),
         _scored_spots(gt),
+        [f.geometry for f in mp if f.kind == "vehicle"],
+        [f.geometry for f in gt if f.kind == "vehicle"],
     )
     out["counts"] = {
         "map": {k: sum(f.kind == k for f in mp) for k in ("marking", "spot", "vehicle", "path")},

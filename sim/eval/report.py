@@ -118,6 +118,34 @@ def occupancy_table(metrics: dict) -> str:
     return "\n".join(rows)
 
 
+def vehicle_table(metrics: dict) -> str:
+    """The vehicle map: TP/FN/FP, precision, recall, F1, and the matched boxes' centre and heading errors."""
+    v = metrics.get("vehicles")
+    if not v:
+        return "no vehicle scores"
+    deg = [
+        None if v.get(k) is None else float(np.degrees(v[k]))
+        for k in ("heading_error_median_rad", "heading_error_p95_rad")
+    ]
+    head = (
+        "| TP | FN | FP | precision | recall | F1 | centre error median / p95 [m] "
+        "| heading error median / p95 [deg] |"
+    )
+    row = (
+        f"| {v['tp']} | {v['fn']} | {v['fp']} | {fmt(v['precision'])} | {fmt(v['recall'])} | "
+        f"{fmt(v['f1'])} | {fmt(v.get('centre_error_median_m'), 2)} / "
+        f"{fmt(v.get('centre_error_p95_m'), 2)} | {fmt(deg[0], 1)} / {fmt(deg[1], 1)} |"
+    )
+    return "\n".join([head, "|" + " --- |" * 8, row])
+
+
+def _lot_line(scenario, lot) -> str:
+    p = getattr(lot, "params", scenario.lot)
+    layout = p.layout if p.layout != "mixed" or not p.row_types else "mixed (" + ", ".join(p.row_types) + ")"
+    drawn = " drawn at random:" if scenario.lot.layout == "random" and not scenario.layout_file else ""
+    return f"Lot:{drawn} layout `{layout}`, {len(lot.spots)} spots, {len(lot.vehicles)} vehicles"
+
+
 def _dead_reckoning_line(metrics: dict) -> list[str]:
     loc = metrics.get("localisation", {})
     dr = loc.get("dead_reckoning")
@@ -139,7 +167,7 @@ def report_markdown(scenario, metrics: dict, result) -> str:
     lines = [
         f"# spr run: {scenario.name} (seed {scenario.seed})",
         "",
-        f"Lot: layout `{scenario.lot.layout}`, {len(result.lot.spots)} spots, {len(result.lot.vehicles)} vehicles; "
+        f"{_lot_line(scenario, result.lot)}; "
         f"appearance `{scenario.appearance.preset}`; segmenter `{scenario.stack.perception.segmenter}`; "
         f"SLAM {'on' if scenario.stack.localisation.slam else 'off'}.",
         f"Simulated {fmt(run.get('sim_time_s'), 1)} s in {fmt(run.get('wall_time_s'), 1)} s wall "
@@ -159,6 +187,10 @@ def report_markdown(scenario, metrics: dict, result) -> str:
         "",
         f"Recall {fmt(mk.get('recall'))}, precision {fmt(mk.get('precision'))}, endpoint error median "
         f"{fmt(mk.get('endpoint_error_median_m'))} m, p95 {fmt(mk.get('endpoint_error_p95_m'))} m.",
+        "",
+        "## Vehicle map (footprint IoU ≥ 0.3, one-to-one; structure mapped as a vehicle is a false positive)",
+        "",
+        vehicle_table(metrics),
         "",
         "## Localisation and control",
         "",

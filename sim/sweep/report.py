@@ -2,6 +2,10 @@
 
 Tables: every parameter combination (over seeds and repeats) with mean ± standard deviation and the
 number of successful runs per metric, then the marginal table of each parameter when there are several.
+Count metrics (``<name>.tp``, ``.fp``, ``.fn``, and ``.tn`` when recorded) are also pooled: summed over the
+runs of each combination, with the precision, recall, F1 (and accuracy) of the sums — per parking type when
+the metrics name them (``spots.per_type.<type>.tp``, …), since a mean of per-run ratios weighs a lot with
+one spot of a type like one with twenty.
 Plots (matplotlib PNG, ``DIR/plots/``): each metric against each parameter, mean with ±1σ bars, one line
 per value of another parameter when it has few values. Failed runs are listed with their errors; each
 run's latest row counts (a retried run replaces its failure).
@@ -83,6 +87,45 @@ def _table(stats: list[dict], by: list[str], metrics: list[str]) -> list[str]:
     return lines
 
 
+def _ratio(num: float, den: float) -> float:
+    return num / den if den > 0 else math.nan
+
+
+def pooled_counts(rows: list[dict], metrics: list[str]) -> list[dict]:
+    """Per ``<name>`` with ``.tp``, ``.fp`` and ``.fn`` among ``metrics`` (``.tn`` optional): the sums over
+    ``rows`` and their precision, recall, F1 and (with tn) accuracy; NaN where a denominator is 0."""
+    out = []
+    for m in metrics:
+        if not m.endswith(".tp"):
+            continue
+        name = m[: -len(".tp")]
+        if not all(f"{name}.{k}" in metrics for k in ("fp", "fn")):
+            continue
+        keys = ("tp", "fp", "fn", "tn") if f"{name}.tn" in metrics else ("tp", "fp", "fn")
+        sums = {k: sum(_num(r.get(f"{name}.{k}")) or 0.0 for r in rows) for k in keys}
+        tp, fp, fn, tn = sums["tp"], sums["fp"], sums["fn"], sums.get("tn")
+        entry = {"name": name, "runs": len(rows), **{k: int(v) for k, v in sums.items()}}
+        entry["precision"], entry["recall"] = _ratio(tp, tp + fp), _ratio(tp, tp + fn)
+        entry["f1"] = _ratio(2 * tp, 2 * tp + fp + fn)
+        if tn is not None:
+            entry["accuracy"] = _ratio(tp + tn, tp + tn + fp + fn)
+        out.append(entry)
+    return out
+
+
+def _pooled_table(entries: list[dict]) -> list[str]:
+    head = ["counts", "runs", "TP", "FP", "FN", "TN", "precision", "recall", "F1", "accuracy"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for e in entries:
+        cells = [e["name"], str(e["runs"]), str(e["tp"]), str(e["fp"]), str(e["fn"]), str(e.get("tn", "–"))]
+        cells += [
+            "–" if k not in e or math.isnan(e[k]) else f"{e[k]:.3f}"
+            for k in ("precision", "recall", "f1", "accuracy")
+        ]
+        lines.append("| " + " | ".join(cells) + " |")
+    return lines
+
+
 def _slug(s: str) -> str:
     return re.sub(r"[^A-Za-z0-9]+", "_", s).strip("_")[:60]
 
@@ -155,6 +198,14 @@ def write_report(out: str | Path) -> Path:
     by = params or []
     if ok:
         md += ["## All parameter combinations", ""] + _table(group_stats(ok, by, metrics), by, metrics) + [""]
+        groups: dict[str, list[dict]] = {}
+        for r in ok:
+            groups.setdefault(", ".join(f"{b}={_fmt(r.get(b))}" for b in by), []).append(r)
+        for label, rs in sorted(groups.items()):
+            entries = pooled_counts(rs, metrics)
+            if entries:
+                title = "## Pooled counts" + (f" ({label})" if label else "")
+                md += [title, ""] + _pooled_table(entries) + [""]
         if len(by) > 1:
             for p in by:
                 md += [f"## By {p}", ""] + _table(group_stats(ok, [p], metrics), [p], metrics) + [""]

@@ -1,7 +1,8 @@
 """Appearance randomisation (DESIGN.md §5): sun, shadows, asphalt texture and tint, line wear, stains.
 
-:class:`AppearanceParams` is the user-facing config; every randomisation has its own switch. The preset
-``"hard"`` (low sun, long shadows, worn paint, many stains) fills in any field the file does not set:
+:class:`AppearanceParams` is the user-facing config; every randomisation has its own switch. A preset
+(``"hard"``: low sun, long shadows, worn paint, many stains; ``"varied"``: wide ranges of sun and wear,
+no shadows) fills in any field the file does not set:
 ``[appearance] preset = "hard"`` then ``shadows = false`` gives the hard preset without shadows.
 :func:`resolve_appearance` draws the concrete :class:`Appearance` of one world from an rng.
 
@@ -36,13 +37,24 @@ PRESETS: dict[str, dict[str, Any]] = {
         "stain_density": 2.5,
         "tint_jitter": 0.06,
     },
+    # wide ranges for benchmarks on many lots: any sun from low to high, paint from fresh to worn,
+    # stains; no shadows (they triple a CPU frame)
+    "varied": {
+        "sun_elevation_deg": (10.0, 75.0),
+        "sun_intensity": (0.5, 1.0),
+        "wear_gap_rate": 0.25,
+        "wear_fade": (0.0, 0.45),
+        "wear_max_gap_share": 0.15,
+        "stain_density": 1.5,
+        "tint_jitter": 0.08,
+    },
 }
 
 
 class AppearanceParams(Strict):
     """How the world looks. Ranges (lo, hi) are sampled uniformly when their switch is on."""
 
-    preset: Literal["default", "hard"] = "default"
+    preset: Literal["default", "hard", "varied"] = "default"
     randomize_sun: bool = True
     sun_azimuth_deg: float = Field(135.0, description="[deg] from east, counter-clockwise, when not random")
     sun_elevation_deg: tuple[float, float] = Field(

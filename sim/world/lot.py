@@ -48,7 +48,8 @@ from perception.geometry import Pose2
 from robot.config import ConfigError, Strict
 
 SpotType = Literal["perpendicular", "angled", "parallel", "cluster2x2"]
-Layout = Literal["perpendicular", "angled", "parallel", "cluster2x2", "mixed"]
+Layout = Literal["perpendicular", "angled", "parallel", "cluster2x2", "mixed", "random"]
+LineColour = Literal["white", "yellow"]
 VehicleClass = Literal["compact", "sedan", "suv", "van", "pickup"]
 
 MIXED_CYCLE: tuple[str, ...] = (
@@ -103,6 +104,9 @@ class LotParams(Strict):
     spots_per_row: int = Field(
         8, ge=0, le=200, description="per row; mixed: perpendicular stalls' worth of length"
     )
+    row_spots: tuple[int, ...] | None = Field(
+        None, description="stalls per row, south to north (repeated as needed; 2×2 cluster rows: even)"
+    )
     stall_width: float = Field(2.7, gt=0.0, le=50.0)
     stall_length: float = Field(5.5, gt=0.0, le=50.0)
     angle_deg: float = Field(60.0, ge=30.0, le=80.0, description="[deg] angled stalls, separator to aisle")
@@ -111,7 +115,11 @@ class LotParams(Strict):
     parallel_length: float = Field(6.7, gt=0.0, le=50.0)
     cluster_gap: float = Field(1.2, ge=0.0, le=20.0, description="[m] between 2-stall clusters")
     line_width: float = Field(0.12, ge=0.03, le=0.4)
-    line_color: Literal["white", "yellow"] = "white"
+    line_color: LineColour = "white"
+    row_colors: tuple[LineColour, ...] | None = Field(
+        None,
+        description="paint colour per row, south to north (repeated; a band's back line: its first row's)",
+    )
     double_lines: bool = False
     double_line_gap: float = Field(0.35, gt=0.0, le=1.0, description="[m] centre to centre of a double pair")
     end_lines: bool = True
@@ -147,6 +155,10 @@ class LotParams(Strict):
 
     @model_validator(mode="after")
     def _feasible(self) -> LotParams:
+        if self.layout == "random":
+            if self.row_types is not None or self.occupied is not None:
+                raise ValueError("layout 'random' draws its own rows: leave row_types and occupied unset")
+            return self  # the drawn parameters are checked when they are drawn
         plan = _plan(self)  # raises ValueError with the reason
         if self.occupied is not None:
             ids = {sid for r in plan.rows for sid in r.spot_ids}
@@ -313,13 +325,20 @@ def _pitch(p: LotParams, t: str) -> float:
     return p.stall_width
 
 
-def _count(p: LotParams, t: str) -> int:
+def _count(p: LotParams, t: str, row: int) -> int:
+    if p.row_spots:
+        n = p.row_spots[row % len(p.row_spots)]
+        return max(n - n % 2, 2) if t == "cluster2x2" else n
     if p.layout != "mixed":
         return p.spots_per_row
     n = int(math.floor(p.spots_per_row * p.stall_width / _pitch(p, t) + 1e-9))
     if t == "cluster2x2":
         n -= n % 2
     return max(n, 1) if p.spots_per_row > 0 else 0
+
+
+def _colour(p: LotParams, row: int) -> str:
+    return p.row_colors[row % len(p.row_colors)] if p.row_colors else p.line_color
 
 
 def _extent(p: LotParams, t: str, n: int) -> float:
@@ -335,7 +354,9 @@ def _extent(p: LotParams, t: str, n: int) -> float:
 
 def _plan(p: LotParams) -> _Plan:
     """Row placement; raises ValueError if the lot is impossible."""
-    if p.rows == 0 or p.spots_per_row == 0:
+    if p.layout == "random":
+        raise ValueError("layout 'random': draw the lot's parameters first (sample_lot_params)")
+    if p.rows == 0 or p.spots_per_row == 0 or (p.row_spots is not None and 0 in p.row_spots):
         raise ValueError(f"lot has zero spots (rows={p.rows}, spots_per_row={p.spots_per_row})")
     if p.row_types is not None and p.layout != "mixed":
         raise ValueError(f"row_types is only for layout 'mixed' (layout is '{p.layout}')")
@@ -351,12 +372,12 @@ def _plan(p: LotParams) -> _Plan:
         pair = i + 1 < p.rows
         t0 = types[i]
         d0 = _depth(p, t0)
-        n0 = _count(p, t0)
+        n0 = _count(p, t0, i)
         rows.append(_Row(i, t0, n0, y, y + d0, x0, _extent(p, t0, n0), _ids(i, n0)))
         if pair:
             t1 = types[i + 1]
             d1 = _depth(p, t1)
-            n1 = _count(p, t1)
+            n1 = _count(p, t1, i + 1)
             rows.append(_Row(i + 1, t1, n1, y + d0 + d1, y + d0, x0, _extent(p, t1, n1), _ids(i + 1, n1)))
             bands.append((i, i + 1))
             y += d0 + d1
@@ -423,7 +444,7 @@ def _row_spots(p: LotParams, r: _Row) -> list[Spot]:
 # --------------------------------------------------------------------------------------------- markings
 def _row_markings(p: LotParams, r: _Row) -> list[Marking]:
     """Separator lines of one row (the band back line is added per band)."""
-    lw, col = p.line_width, p.line_color
+    lw, col = p.line_width, _colour(p, r.index)
     ye, yb = r.y_entrance, r.y_back
     lines: list[tuple[int, np.ndarray, np.ndarray]] = []  # (separator index, p0, p1)
     w = p.stall_width
@@ -474,7 +495,9 @@ def _back_lines(p: LotParams, plan: _Plan) -> list[Marking]:
         y = rows[0].y_back
         x1 = max(r.x0 + r.extent for r in rows)
         name = "".join(_letter(i) for i in band) + "-back"
-        out.append(Marking(name, np.array([rows[0].x0, y]), np.array([x1, y]), p.line_width, p.line_color))
+        out.append(
+            Marking(name, np.array([rows[0].x0, y]), np.array([x1, y]), p.line_width, _colour(p, band[0]))
+        )
     return out
 
 
@@ -704,8 +727,145 @@ def _vehicles(
 
 
 # --------------------------------------------------------------------------------------------- entry
+# --------------------------------------------------------------------------------------------- random lots
+RANDOM_TYPE_WEIGHTS: dict[str, float] = {
+    "perpendicular": 0.25,
+    "angled": 0.25,
+    "parallel": 0.3,
+    "cluster2x2": 0.2,
+}
+"""How often a band of a ``random`` lot is of each type"""
+
+RANDOM_ATTEMPTS = 20
+"""draws of a ``random`` lot before giving up (a draw whose vehicles or route do not fit is drawn again)"""
+
+
+def _min_angled_length(angle_deg: float, cls: str, back_gap: float) -> float:
+    """[m] the shortest angled stall (along its separators) that takes vehicle class ``cls`` (see _fits)."""
+    length, width, _, _ = VEHICLE_SIZES[cls]
+    return length + width / math.tan(math.radians(angle_deg)) + back_gap - MAX_PROTRUSION
+
+
+def sample_lot_params(base: LotParams, rng: np.random.Generator) -> LotParams:
+    """One lot's parameters drawn from wide ranges: the ``random`` layout.
+
+    Per band (two rows back to back, or a last single row against the north curb) a type (weights
+    :data:`RANDOM_TYPE_WEIGHTS`; the second row of a band the same type, or another, half the time; 2×2
+    cluster rows always come as a band of two) and a length of 2–7 perpendicular stalls, in whole stalls
+    of each row's type (a cluster band of one pair is an isolated 2×2 cluster; two perpendicular rows back
+    to back are at least three stalls long, or they would be one); 1–4 rows. Per lot: the
+    angle (30–80°) and the stall sizes (perpendicular 2.4–3.0 × 4.8–6.2 m; angled 2.4–3.0 m wide and
+    long enough for a sedan; parallel 6.0–7.6 × 2.2–2.8 m; cluster gaps 0.8–2.0 m), paint (0.08–0.18 m
+    wide; white, yellow, or a colour per row; double separators a quarter of the time; end separators
+    missing a fifth of the time, rows then at least two stalls long and with their back line; back lines
+    otherwise missing a fifth of the time), aisles (6.0–7.5 m; cross aisles 7.5–9.5 m),
+    structure (curbs, islands 0.8–2.0 m wide, lamp posts, 0–3 buildings, fences, trees, each on or off),
+    occupancy 0.15–0.95 and the placement noise (lateral 0.03–0.25 m, heading 0.5–5°, 0–30 % of the
+    vehicles over a line, back gaps). The route settings, vehicle classes and plates are ``base``'s.
+    Appearance (wear, light) is the scenario's ``appearance``.
+    """
+    u = rng.uniform
+    sizes = dict(
+        stall_width=float(u(2.4, 3.0)),
+        stall_length=float(u(4.8, 6.2)),
+        angle_deg=float(u(30.0, 80.0)),
+        parallel_width=float(u(2.2, 2.8)),
+        parallel_length=float(u(6.0, 7.6)),
+        cluster_gap=float(u(0.8, 2.0)),  # wider than any double line: a narrower gap reads as one
+    )
+    gap_lo = float(u(0.05, 0.2))
+    back_gap = (gap_lo, gap_lo + float(u(0.1, 0.3)))
+    need = _min_angled_length(sizes["angle_deg"], "sedan", back_gap[1])
+    sizes["angled_length"] = float(np.clip(u(need, need + 1.2), 5.0, 8.2))
+    probe = LotParams.model_construct(**{**LotParams().model_dump(), **sizes})
+    # a row without end separators needs its back line (and a stall beside each end's separator) for its
+    # end stalls to leave a trace in the paint
+    end_lines = bool(rng.random() < 0.8)
+    back_lines = bool(not end_lines or rng.random() < 0.8)
+    types = list(RANDOM_TYPE_WEIGHTS)
+    w = np.array(list(RANDOM_TYPE_WEIGHTS.values()))
+    n_rows = int(rng.choice([1, 2, 3, 4], p=[0.1, 0.35, 0.3, 0.25]))
+    row_types: list[str] = []
+    row_spots: list[int] = []
+    while len(row_types) < n_rows:
+        pair = len(row_types) + 1 < n_rows
+        t0 = str(rng.choice(types, p=w / w.sum()))
+        if t0 == "cluster2x2" and not pair:
+            t0 = "perpendicular"
+        band = [t0, t0] if pair else [t0]
+        if pair and t0 != "cluster2x2" and rng.random() < 0.5:
+            band[1] = str(rng.choice([t for t in types if t != "cluster2x2"]))
+        length = float(u(2.0, 7.0)) * sizes["stall_width"]  # the band's length [m] in perpendicular stalls
+        for t in band:
+            # two perpendicular rows back to back two stalls long are a 2×2 cluster
+            least = 3 if band == ["perpendicular", "perpendicular"] else 1 if end_lines else 2
+            n = max(least, int(round(length / _pitch(probe, t))))
+            row_types.append(t)
+            row_spots.append(max(n - n % 2, 2) if t == "cluster2x2" else n)
+    line_width = float(u(0.08, 0.18))
+    colour = str(rng.choice(["white", "yellow"], p=[0.6, 0.4]))
+    row_colors = None
+    if rng.random() < 0.25:
+        row_colors = tuple(str(c) for c in rng.choice(["white", "yellow"], size=n_rows))
+    single = len(set(row_types)) == 1
+    data = dict(
+        layout=row_types[0] if single else "mixed",
+        row_types=None if single else tuple(row_types),
+        rows=n_rows,
+        spots_per_row=row_spots[0],
+        row_spots=tuple(row_spots),
+        **sizes,
+        line_width=line_width,
+        line_color=colour,
+        row_colors=row_colors,
+        double_lines=bool(rng.random() < 0.25),
+        double_line_gap=float(u(max(0.25, 2.5 * line_width), 0.5)),
+        end_lines=end_lines,
+        back_lines=back_lines,
+        aisle_width=float(u(6.0, 7.5)),
+        end_aisle_width=float(u(7.5, 9.5)),
+        occupancy=float(u(0.15, 0.95)),
+        position_noise=float(u(0.03, 0.25)),
+        heading_noise_deg=float(u(0.5, 5.0)),
+        over_line_prob=float(u(0.0, 0.3)),
+        back_gap=back_gap,
+        curbs=bool(rng.random() < 0.8),
+        islands=bool(rng.random() < 0.6),
+        island_width=float(u(0.8, 2.0)),
+        lamp_posts=bool(rng.random() < 0.7),
+        buildings=int(rng.integers(0, 4)),
+        fences=bool(rng.random() < 0.7),
+        trees=bool(rng.random() < 0.3),
+    )
+    keep = (
+        "vehicle_classes",
+        "plates",
+        "route_offset",
+        "route_turn_radius",
+        "route_clearance",
+        "route_spacing",
+    )
+    return LotParams(**data, **{k: getattr(base, k) for k in keep})
+
+
+def _random_lot(params: LotParams, rng: np.random.Generator) -> Lot:
+    last: ConfigError | None = None
+    for _ in range(RANDOM_ATTEMPTS):
+        drawn = sample_lot_params(params, rng)
+        try:
+            return generate_lot(drawn, rng)
+        except ConfigError as err:  # a vehicle or the route does not fit this draw: draw again
+            last = err
+    raise ConfigError(f"lot: no random lot in {RANDOM_ATTEMPTS} draws (last: {last})")
+
+
 def generate_lot(params: LotParams, rng: np.random.Generator) -> Lot:
-    """Build the lot described by ``params``; all randomness from ``rng``. Raises ConfigError if impossible."""
+    """Build the lot described by ``params``; all randomness from ``rng``. Raises ConfigError if impossible.
+
+    Layout ``random``: the parameters are drawn from ``rng`` first (:func:`sample_lot_params`); the lot's
+    ``params`` are the drawn ones."""
+    if params.layout == "random":
+        return _random_lot(params, rng)
     try:
         plan = _plan(params)
     except ValueError as err:  # params built without validation (model_construct)

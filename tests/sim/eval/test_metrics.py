@@ -11,6 +11,7 @@ from sim.eval.metrics import (
     match_spots,
     occupancy_metrics,
     spot_metrics,
+    vehicle_metrics,
 )
 
 GT = [np.array([[0.0, 0.0], [10.0, 0.0]])]
@@ -175,3 +176,40 @@ def test_cross_track_in_chunks_equals_all_at_once():
     whole = _point_polyline_distance(pts, path, block=10**12)
     assert np.array_equal(_point_polyline_distance(pts, path, block=1000), whole)
     assert np.array_equal(_point_polyline_distance(pts, path, block=1), whole)
+
+
+def _car(cx, cy, yaw, length=4.6, width=1.8):
+    c, s = np.cos(yaw), np.sin(yaw)
+    local = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]) * [length, width]
+    return np.array([cx, cy]) + local @ np.array([[c, s], [-s, c]])
+
+
+def test_vehicle_map_matching_errors_and_false_positives():
+    gt = [_car(0.0, 0.0, 0.0), _car(10.0, 0.0, np.pi / 2), _car(20.0, 0.0, 0.0)]
+    mapped = [
+        _car(0.5, 0.0, np.pi),  # car 0 seen from behind: 0.5 m off along its axis, heading the other way
+        _car(10.0, 0.2, np.pi / 2 + np.radians(4.0)),  # car 1: 0.2 m, 4°
+        _car(10.0, 3.0, np.pi / 2),  # a duplicate of car 1, 3 m along it: IoU (4.6 - 3) / (4.6 + 3) < 0.3
+        _car(40.0, 0.0, 0.0, 6.0, 0.3),  # a kerb taken for a vehicle
+    ]
+    r = vehicle_metrics(gt, mapped)
+    assert (r["tp"], r["fp"], r["fn"]) == (2, 2, 1)
+    assert r["precision"] == pytest.approx(0.5) and r["recall"] == pytest.approx(2 / 3)
+    assert r["f1"] == pytest.approx(2 * 2 / (2 * 2 + 2 + 1))
+    # centre errors 0.5 and 0.2 m; heading errors 0 (modulo pi) and 4 degrees
+    assert r["centre_error_median_m"] == pytest.approx(0.35)
+    assert r["centre_error_p95_m"] == pytest.approx(0.2 + 0.95 * 0.3)
+    assert r["heading_error_median_rad"] == pytest.approx(np.radians(2.0))
+    assert r["heading_error_p95_rad"] == pytest.approx(0.95 * np.radians(4.0))
+    # IoU of car 0 with its box shifted 0.5 m along its length: (4.1 * 1.8) / (5.1 * 1.8)
+    assert r["mean_iou"] > 0.3
+
+
+def test_vehicle_map_iou_threshold_is_0_3():
+    gt = [_car(0.0, 0.0, 0.0)]
+    # shifted along the length by d: IoU = (4.6 - d) / (4.6 + d); 0.3 at d = 4.6 * 0.7 / 1.3
+    d = 4.6 * 0.7 / 1.3
+    assert vehicle_metrics(gt, [_car(d - 0.01, 0.0, 0.0)])["tp"] == 1
+    assert vehicle_metrics(gt, [_car(d + 0.01, 0.0, 0.0)])["tp"] == 0
+    empty = vehicle_metrics([], [])
+    assert (empty["tp"], empty["fp"], empty["fn"], empty["precision"]) == (0, 0, 0, None)

@@ -250,3 +250,24 @@ def test_cli_sweep_then_report(tmp_path):
     assert "## Failed runs" in text and "forced failure" in text
     res = CliRunner().invoke(app, ["sweep", str(tmp_path / "missing.toml"), "--out", str(out)])
     assert isinstance(res.exception, ConfigError) and "missing.toml" in str(res.exception)
+
+
+def test_report_pools_counts_per_name():
+    from sim.sweep.report import pooled_counts
+
+    names = ["spots.per_type.angled.tp", "spots.per_type.angled.fp", "spots.per_type.angled.fn"]
+    names += ["occupancy.overall." + k for k in ("tp", "tn", "fp", "fn")] + ["markings.recall", "x.tp"]
+    rows = [
+        dict(zip(names, [1, 0, 1, 3, 4, 0, 1, 0.9, 5])),  # a lot with two angled stalls, one missed
+        dict(zip(names, [19, 1, 0, 10, 5, 1, 0, 1.0, 5])),
+        dict(zip(names, [None, None, None, 0, 0, 0, 0, 1.0, 5])),  # a run that recorded no angled counts
+    ]
+    got = {e["name"]: e for e in pooled_counts(rows, names)}
+    assert set(got) == {"spots.per_type.angled", "occupancy.overall"}  # x.tp has no fp/fn beside it
+    a = got["spots.per_type.angled"]
+    assert (a["tp"], a["fp"], a["fn"], a["runs"]) == (20, 1, 1, 3)
+    assert a["precision"] == pytest.approx(20 / 21) and a["recall"] == pytest.approx(20 / 21)
+    assert "accuracy" not in a
+    o = got["occupancy.overall"]
+    assert (o["tp"], o["tn"], o["fp"], o["fn"]) == (13, 9, 1, 1)
+    assert o["accuracy"] == pytest.approx(22 / 24)

@@ -266,3 +266,66 @@ def test_dubins_words_end_at_the_goal():
 def test_too_narrow_cross_aisles_fail_with_a_route_error():
     with pytest.raises(ConfigError, match="route"):
         _lot(layout="perpendicular", rows=2, end_aisle_width=3.0, islands=False, route_turn_radius=6.0)
+
+
+# --------------------------------------------------------------------------------------------- random lots
+def _random(seed):
+    return generate_lot(LotParams(layout="random"), np.random.default_rng(seed))
+
+
+def test_random_layout_same_seed_same_lot():
+    a, b, c = _random(5), _random(5), _random(6)
+    assert _fingerprint(a) == _fingerprint(b)
+    assert a.params == b.params and a.params != c.params
+    assert a.params.layout != "random"  # the lot carries the drawn parameters
+
+
+def test_random_layout_draws_from_wide_ranges():
+    from sim.world.lot import sample_lot_params
+
+    lots = [_random(s) for s in range(60)]
+    types = {s.type for lot in lots for s in lot.spots}
+    assert types == {"perpendicular", "angled", "parallel", "cluster2x2"}
+    ps = [lot.params for lot in lots]
+    angles = [p.angle_deg for p in ps]
+    assert 30.0 <= min(angles) < 36.0 and 74.0 < max(angles) <= 80.0
+    assert {p.line_color for p in ps} == {"white", "yellow"}
+    assert any(p.double_lines for p in ps) and not all(p.double_lines for p in ps)
+    assert any(not p.end_lines for p in ps) and any(not p.back_lines for p in ps)
+    assert any(p.islands for p in ps) and any(not p.curbs for p in ps)
+    assert any(p.row_colors and len(set(p.row_colors)) == 2 for p in ps)
+    assert min(p.occupancy for p in ps) < 0.3 and max(p.occupancy for p in ps) > 0.8
+    for lot in lots:
+        p = lot.params
+        assert p.end_lines or p.back_lines  # no end separators: the back line is there
+        types = p.row_types or (p.layout,) * p.rows
+        for k, t in enumerate(types):
+            if t == "cluster2x2":  # cluster rows come in bands of two
+                assert types[k ^ 1] == "cluster2x2"
+        # every drawn lot is one the generator takes as given
+        again = generate_lot(p, np.random.default_rng(0))
+        assert len(again.spots) == len(lot.spots)
+    # the base's route settings are kept
+    base = LotParams(layout="random", route_offset=2.5)
+    assert sample_lot_params(base, np.random.default_rng(1)).route_offset == 2.5
+
+
+def test_random_layout_rejects_what_it_draws_itself():
+    with pytest.raises(ValueError, match="random"):
+        LotParams(layout="random", row_types=("perpendicular",))
+
+
+def test_row_spots_and_row_colours():
+    lot = _lot(
+        layout="mixed",
+        rows=3,
+        row_types=("perpendicular", "angled", "parallel"),
+        row_spots=(4, 3, 2),
+        row_colors=("yellow", "white"),
+        occupancy=0.0,
+    )
+    per_row = [sum(s.row == r for s in lot.spots) for r in range(3)]
+    assert per_row == [4, 3, 2]
+    colours = {m.id[0]: m.color for m in lot.markings if "-sep" in m.id}
+    assert colours == {"A": "yellow", "B": "white", "C": "yellow"}
+    assert next(m.color for m in lot.markings if m.id == "AB-back") == "yellow"
