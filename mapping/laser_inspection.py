@@ -10,8 +10,12 @@ that "the LRF looked here and saw asphalt" is known). From them:
   that spot's vehicle as the laser saw it (the points between the guidelines that bound the spot, in
   the paper's words; here the bounds are the mapped spot's separators);
 * :meth:`LrfInspector.occupancy` — laser-only occupancy: a spot is occupied when at least
-  ``min_points`` object points lie inside it, unknown when the laser saw neither objects nor ground
-  there (confidence 0).
+  ``min_points`` vehicle points lie inside it, unknown when the laser saw neither objects nor ground
+  there (confidence 0). A vehicle point is an object point at a vehicle's height (at least
+  ``vehicle_min_height``: kerbs, islands and wheel stops, 0.10–0.20 m, are lower than any car's body),
+  and the points must have a vehicle's shape as the laser sees it from the aisle: spread across the
+  stall (``min_width``), not a sliver along one side (a neighbour's flank), with their near face in the
+  front part of the stall (``max_setback``), not along its back (a wall, fence or kerb behind it).
 
 * :meth:`LrfInspector.marking_segments` — the guideline map (laser-only markings): ground returns at
   paint height feed an asphalt intensity-vs-range curve learnt online
@@ -48,6 +52,10 @@ class InspectionConfig:
     overhang: float = 0.9  # [m] and extended this far out of its entrance (the face the laser sees)
     min_width: float = 0.8  # [m] the object points must spread this wide along the entrance: a vehicle's
     # face, not the side of a neighbour parked over the line
+    vehicle_min_height: float = 0.3  # [m] object points below are kerbs, islands, wheel stops (0.1–0.2 m)
+    max_setback: float = 0.6  # the vehicle's near face lies within this share of the stall's depth from
+    # its entrance (a compact car deep in a long stall: ~0.35); points only along the back are structure
+    seen_share: float = 0.5  # share of a spot's ground cells seen for full confidence that it is empty
     paint: PaintMapParams = PaintMapParams()  # the guideline map (laser-only markings and spots)
     refit_every: int = 100  # scans between refits of the asphalt intensity curve while driving
 
@@ -209,25 +217,45 @@ class LrfInspector:
         cand = pts[near]
         return cand[contains_xy(shape, cand[:, 0], cand[:, 1])]
 
+    def vehicle_points(self) -> np.ndarray:
+        """(N,3) [m] the object points at a vehicle's height (``vehicle_min_height`` and up)."""
+        pts = self.object_points()
+        return pts[pts[:, 2] >= self.cfg.vehicle_min_height]
+
+    def _vehicle_shaped(self, inside: np.ndarray, polygon: np.ndarray, ent: np.ndarray) -> bool:
+        """Do a spot's vehicle points look like a vehicle seen from its entrance: spread across the stall
+        (not a neighbour's flank along one side) and with their near face in its front part (not only
+        along its back: a wall, fence or kerb behind it)?"""
+        u = ent[1] - ent[0]
+        u = u / max(float(np.linalg.norm(u)), 1e-9)
+        t = inside[:, :2] @ u
+        if np.percentile(t, 95) - np.percentile(t, 5) < self.cfg.min_width:
+            return False
+        n = np.array([-u[1], u[0]])
+        poly = np.asarray(polygon, float)
+        if (poly.mean(axis=0) - ent.mean(axis=0)) @ n < 0:
+            n = -n  # into the stall
+        depth = float(((poly - ent[0]) @ n).max())
+        near = float(np.percentile((inside[:, :2] - ent[0]) @ n, 10))
+        return near <= self.cfg.max_setback * depth
+
     def occupancy(self, polygons, entrances=None) -> list[tuple[bool | None, float]]:
         """Per polygon (occupied, confidence); (None, 0.0) when the laser saw nothing there. Ground
-        coverage counts inside the polygon itself (shrunk)."""
+        coverage counts inside the polygon itself (shrunk): the more of it the laser saw, the surer an
+        empty spot is."""
         from shapely import contains_xy
         from shapely.geometry import Polygon
 
-        pts = self.object_points()
+        pts = self.vehicle_points()
         ground = self.ground_cells()
+        cell = self.cfg.ground_cell**2
         out = []
         for i, poly in enumerate(polygons):
             ent = None if entrances is None else np.asarray(entrances[i], float)
             inside = self.points_in(poly, pts, ent)
             n = len(inside)
-            if n >= self.cfg.min_points and ent is not None:
-                u = ent[1] - ent[0]
-                u = u / max(float(np.linalg.norm(u)), 1e-9)
-                t = inside[:, :2] @ u
-                if np.percentile(t, 95) - np.percentile(t, 5) < self.cfg.min_width:
-                    n = 0  # a sliver along one side: a neighbour's flank, not this spot's vehicle
+            if n >= self.cfg.min_points and ent is not None and not self._vehicle_shaped(inside, poly, ent):
+                n = 0
             shape = Polygon(poly).buffer(-self.cfg.shrink)
             ng = (
                 int(contains_xy(shape, ground[:, 0], ground[:, 1]).sum())
@@ -237,25 +265,39 @@ class LrfInspector:
             if n >= self.cfg.min_points:
                 out.append((True, float(min(1.0, 0.5 + 0.5 * n / (4 * self.cfg.min_points)))))
             elif ng >= self.cfg.min_ground:
-                out.append((False, float(min(1.0, 0.5 + 0.5 * (1 - n / self.cfg.min_points)))))
+                seen = min(1.0, ng * cell / max(shape.area, 1e-9) / self.cfg.seen_share)
+                out.append((False, float(0.5 + 0.5 * seen * (1 - n / self.cfg.min_points))))
             else:
                 out.append((None, 0.0))
         return out
 
 
+FUSE_CLIP = 0.95
+"""no single source is surer than this that a spot is occupied (or empty) when the two are fused"""
+
+
+def _logit(occupied: bool, conf: float) -> float:
+    p = float(np.clip(conf if occupied else 1.0 - conf, 1.0 - FUSE_CLIP, FUSE_CLIP))
+    return float(np.log(p / (1.0 - p)))
+
+
 def fuse(
     camera: list[tuple[bool, float]], laser: list[tuple[bool | None, float]]
 ) -> list[tuple[bool, float]]:
-    """Fused occupancy: the laser where it saw the spot (it measures the vehicle directly), else the
-    camera; agreeing sources raise the confidence."""
+    """Fused occupancy, each source weighed by its evidence: the log-odds of "occupied" add up, each
+    source's (occupied, confidence) read as the probability conf (occupied) or 1 − conf (empty), clipped
+    to [1 − FUSE_CLIP, FUSE_CLIP]. Agreeing sources raise the confidence; where they disagree the surer
+    one decides (a vehicle box barely over the spot loses to many laser points of a car's face, a
+    laser that saw a few points loses to a car mapped over the whole spot); an even split goes to the
+    laser, which measures the vehicle directly. A spot the laser did not see keeps the camera's answer."""
     out = []
     for (c_occ, c_conf), (l_occ, l_conf) in zip(camera, laser):
         if l_occ is None:
             out.append((bool(c_occ), float(c_conf)))
-        elif l_occ == c_occ:
-            out.append((bool(l_occ), float(1.0 - (1.0 - c_conf) * (1.0 - l_conf))))
-        else:
-            out.append((bool(l_occ), float(l_conf)))
+            continue
+        z = _logit(c_occ, c_conf) + _logit(l_occ, l_conf)
+        occ = z > 1e-9 or (abs(z) <= 1e-9 and bool(l_occ))
+        out.append((bool(occ), float(1.0 / (1.0 + np.exp(-abs(z))))))
     return out
 
 

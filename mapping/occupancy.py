@@ -5,7 +5,7 @@ Footprints perception reports in ``base_link`` are moved into ``map`` with the r
 clusters its vehicle detections; centres pooled into small grid cells first) and fuses each cluster into one oriented box: confidence-weighted
 mean centre, axial (π-periodic) mean heading, weighted median length and width, and the number of
 detections; a box lying mostly inside a larger, better-supported one is a fragment of that car and is
-dropped. ``occupancy`` marks a spot occupied when one vehicle covers more than a threshold fraction
+dropped, as is a box narrower than a car or overlapping a better-supported one (one car, one box). ``occupancy`` marks a spot occupied when one vehicle covers more than a threshold fraction
 of the spot's area.
 """
 
@@ -30,13 +30,18 @@ class OccupancyConfig:
     footprints below it are ignored. The 0.2 default of overlap_threshold sits between the shares
     measured with the true footprints of generated lots (sim.world.lot, 30 % of vehicles over a line):
     occupied spots >= 0.34, empty ones <= 0.08. fragment_overlap: see :func:`drop_fragments` (1 keeps
-    every box)."""
+    every box). min_width [m]: a fused box narrower than this is no car (a wall or kerb seen edge-on;
+    the narrowest car is about 1.5 m wide). max_overlap: parked cars do not overlap, so a box with more
+    than this share of its area under a better-supported one is another view of that car
+    (:func:`suppress_overlaps`; 1 keeps every box)."""
 
     eps: float = 0.8
     min_samples: int = 3
     overlap_threshold: float = 0.2
     min_confidence: float = 0.0
     fragment_overlap: float = 0.5
+    min_width: float = 1.2
+    max_overlap: float = 0.15
 
     def __post_init__(self) -> None:
         if self.eps <= 0 or self.min_samples < 1 or not (0.0 < self.overlap_threshold < 1.0):
@@ -139,7 +144,9 @@ class VehicleTracker:
         )
         labels = cell_labels[inv]
         out = [fuse(rows[labels == k]) for k in sorted(set(cell_labels.tolist()) - {-1})]
-        self._cache = sorted(drop_fragments(out, self.config.fragment_overlap), key=lambda v: v.center)
+        out = [v for v in out if v.width >= self.config.min_width]
+        out = drop_fragments(out, self.config.fragment_overlap)
+        self._cache = sorted(suppress_overlaps(out, self.config.max_overlap), key=lambda v: v.center)
         return list(self._cache)
 
 
@@ -167,6 +174,100 @@ def drop_fragments(vehicles: Sequence[Vehicle], overlap: float = 0.5) -> list[Ve
                 break
         if not inside:
             keep.append(v)
+    return keep
+
+
+def suppress_overlaps(vehicles: Sequence[Vehicle], max_overlap: float = 0.15) -> list[Vehicle]:
+    """One car, one box: boxes taken best-supported first (most detections, then confidence), each
+    dropped when more than ``max_overlap`` of its area lies under the boxes kept before it. Parked cars
+    do not overlap; two boxes that do are two fits of one car (from partial views completed along
+    different axes), and the one fused from more views is kept."""
+    if max_overlap >= 1.0 or len(vehicles) < 2:
+        return list(vehicles)
+    order = sorted(range(len(vehicles)), key=lambda i: (-vehicles[i].detections, -vehicles[i].confidence))
+    polys = [Polygon(v.corners()) for v in vehicles]
+    kept: list[int] = []
+    for i in order:
+        p = polys[i]
+        if p.area <= 0:
+            continue
+        covered = sum(p.intersection(polys[j]).area for j in kept if p.intersects(polys[j]))
+        if covered <= max_overlap * p.area:
+            kept.append(i)
+    return [vehicles[i] for i in sorted(kept)]
+
+
+@dataclass(frozen=True)
+class StructureConfig:
+    """Structure in the horizontal LiDAR's map (:func:`structure_points`). cell / gap [m]: the points are
+    grouped as connected components of a ``cell`` grid with gaps up to ``gap`` bridged; a group is
+    structure when it runs on longer than any car (``min_length``) and is a wall's line (thinner than
+    ``wall_width`` across) or spreads beyond a car's width the other way too (``min_spread``: a
+    building's corner). ``share``: a vehicle box is structure when more than this share of the LiDAR
+    points in it (grown by ``margin``) are structure; ``min_points``: fewer say nothing."""
+
+    cell: float = 0.1
+    gap: float = 0.3
+    min_length: float = 7.5
+    wall_width: float = 0.5
+    min_spread: float = 4.0
+    share: float = 0.5
+    margin: float = 0.3
+    min_points: int = 10
+
+
+def structure_points(points: np.ndarray, config: StructureConfig = StructureConfig()) -> np.ndarray:
+    """(N,) bool: which of the LiDAR map's points (N,2) [m] are static structure (walls, fences, the faces
+    of buildings), not cars: groups longer than any car that are a wall's thin line or a building's
+    corner. A row of cars parked side by side is as long, but its faces stand at different depths and
+    its gaps split it."""
+    from perception.vehicles import VehicleParams, cluster_points
+
+    xy = np.asarray(points, float).reshape(-1, 2)
+    out = np.zeros(len(xy), dtype=bool)
+    if len(xy) == 0:
+        return out
+    c = config
+    for g in cluster_points(xy, VehicleParams(cell=c.cell, gap=c.gap)):
+        if len(g) < 3:
+            continue
+        q = xy[g] - xy[g].mean(axis=0)
+        _, _, vt = np.linalg.svd(q, full_matrices=False)
+        t = q @ vt.T
+        length, spread = np.ptp(t[:, 0]), np.ptp(t[:, 1])
+        thin = np.percentile(np.abs(t[:, 1]), 95) * 2 <= c.wall_width
+        if length >= c.min_length and (thin or spread >= c.min_spread):
+            out[g] = True
+    return out
+
+
+def drop_structure(
+    vehicles: Sequence[Vehicle], points: np.ndarray, config: StructureConfig = StructureConfig()
+) -> list[Vehicle]:
+    """The vehicles less those that are static structure in the LiDAR map (``points`` (N,2) [m], the
+    SLAM map's scans): a wall, a fence or a building's face that the cameras' depth took for a car's
+    side (:func:`structure_points`)."""
+    xy = np.asarray(points, float).reshape(-1, 2)
+    if len(xy) == 0 or not vehicles:
+        return list(vehicles)
+    from scipy.spatial import cKDTree
+
+    wall = structure_points(xy, config)
+    if not wall.any():
+        return list(vehicles)
+    tree = cKDTree(xy)
+    keep = []
+    for v in vehicles:
+        p = Polygon(v.corners()).buffer(config.margin)
+        r = 0.5 * float(np.hypot(v.length, v.width)) + config.margin
+        idx = np.array(tree.query_ball_point(v.center, r), dtype=int)
+        if len(idx):
+            from shapely import contains_xy
+
+            idx = idx[contains_xy(p, xy[idx, 0], xy[idx, 1])]
+        if len(idx) >= config.min_points and wall[idx].mean() > config.share:
+            continue
+        keep.append(v)
     return keep
 
 

@@ -83,8 +83,10 @@ class SpotConfig:
     # worn or hidden where the lines meet); the crossing line itself must reach within cross_tol
     short_frac: float = 0.5  # a separator seen over at least this fraction of its partner's depth is
     # extended to it at an open end, where the other end is closed
-    perpendicular_tol_deg: float = 15.0
-    angled_range_deg: tuple[float, float] = (35.0, 75.0)
+    perpendicular_tol_deg: float = 15.0  # a crossing line this close to square is square to the lines
+    angled_range_deg: tuple[float, float] = (25.0, 85.0)  # separators to entrance side of an angled stall
+    row_square_tol_deg: float = 4.0  # a row whose stalls' mean angle is this close to 90° is perpendicular
+    lean_width: float = 1.5  # [m] an angled stall at θ is deeper along its lines by this / tan θ
     cluster_width_arm: tuple[float, float] = (2.0, 3.4)
     cluster_depth_arm: tuple[float, float] = (3.5, 8.5)
     cluster_gap: tuple[float, float] = (0.3, 2.1)  # between the outer lines of neighbouring clusters
@@ -109,6 +111,7 @@ class Spot:
     entrance: np.ndarray
     confidence: float
     lines: tuple[int, ...] = field(default=())  # indices of the prepared lines that bound it
+    angle: float = 90.0  # [deg] between its separators and its entrance side, as measured
 
     def shape(self) -> Polygon:
         return Polygon(self.polygon)
@@ -496,6 +499,17 @@ def _extend_short(c0: dict, c1: dict, la: float, lb: float, dmin: float, dmax: f
     return (*_lengthen_open_end(c0, c1, side, long_ - short, end_is_c0=c1["closed"]), True)
 
 
+def _angle(c0: dict, c1: dict) -> float:
+    """[deg] between the lines of a section (c0 → c1) and its ends: at a closed end the crossing line
+    gives it; an open end's corners are the lines' own ends (good to a few centimetres only), averaged
+    when both ends are open (or closed)."""
+    along = 0.5 * ((c1["pa"] - c0["pa"]) + (c1["pb"] - c0["pb"]))
+    ends = [c for c in (c0, c1) if c["closed"]] if c0["closed"] != c1["closed"] else [c0, c1]
+    across = np.mean([c["pb"] - c["pa"] for c in ends], axis=0)
+    cos = abs(float(along @ across)) / max(float(np.linalg.norm(along) * np.linalg.norm(across)), 1e-12)
+    return float(np.degrees(np.arccos(min(1.0, cos))))
+
+
 def _quad(c0: dict, c1: dict) -> np.ndarray:
     return np.array([c0["pa"], c1["pa"], c1["pb"], c0["pb"]])
 
@@ -529,6 +543,11 @@ def _spots_from_pair(
     wide = wide or double
     dmin, dmax = cfg.stall_depth if wide else cfg.parallel_depth
     seq = _sections(lines, i, j, cfg)
+    if wide:  # an angled stall is deeper along its lines: a car's width reaches into the lean
+        closed = [c for c in seq if c["closed"]]
+        phi = _angle(seq[0], seq[-1]) if not closed else _angle(*closed[:1], *closed[-1:])
+        lean = cfg.lean_width / np.tan(np.radians(max(phi, cfg.angled_range_deg[0])))
+        dmin, dmax = dmin + lean, dmax + lean
     # split over-long sections without a middle line in half (back-to-back rows, middle line missing)
     full = []
     for c0, c1 in itertools.pairwise(seq):
@@ -564,14 +583,11 @@ def _spots_from_pair(
             continue
         poly = _quad(c0, c1)
         along = 0.5 * ((c1["pa"] - c0["pa"]) + (c1["pb"] - c0["pb"]))
-        across = 0.5 * ((c0["pb"] - c0["pa"]) + (c1["pb"] - c1["pa"]))
-        phi = np.degrees(
-            np.arccos(min(1.0, abs(along @ across) / (np.linalg.norm(along) * np.linalg.norm(across))))
-        )
-        if abs(phi - 90.0) <= cfg.perpendicular_tol_deg:
-            kind = "perpendicular" if wide else "parallel"
-        elif wide and cfg.angled_range_deg[0] <= phi <= cfg.angled_range_deg[1]:
-            kind = "angled"
+        phi = _angle(c0, c1)
+        if not wide and abs(phi - 90.0) <= cfg.perpendicular_tol_deg:
+            kind = "parallel"
+        elif wide and cfg.angled_range_deg[0] <= phi:
+            kind = "perpendicular" if abs(phi - 90.0) <= cfg.row_square_tol_deg else "angled"  # per row later
         else:
             continue
         if kind == "parallel" and not (c0["closed"] or c1["closed"]):
@@ -588,11 +604,11 @@ def _spots_from_pair(
         if c0.get("line") == -2 or c1.get("line") == -2:
             conf *= 0.8
         conf *= float(np.exp(-(((la - lb) / 0.8) ** 2))) * (0.9 if clipped else 1.0)
-        if kind == "perpendicular" or kind == "parallel":
+        if kind == "parallel":
             conf *= float(np.exp(-(((phi - 90.0) / 20.0) ** 2)))
         bounding = tuple(k for k in (i, j, c0.get("line", -1), c1.get("line", -1)) if k >= 0)
         if not double:
-            out.append(Spot(_ccw(poly), kind, ent, round(conf, 4), bounding))
+            out.append(Spot(_ccw(poly), kind, ent, round(conf, 4), bounding, float(phi)))
         elif c0["closed"] or c1["closed"]:  # split across, halfway between the two lines
             m0, m1 = 0.5 * (c0["pa"] + c0["pb"]), 0.5 * (c1["pa"] + c1["pb"])
             em = 0.5 * (ent[0] + ent[1])
@@ -600,7 +616,7 @@ def _spots_from_pair(
                 (np.array([c0["pa"], c1["pa"], m1, m0]), np.array([ent[0], em])),
                 (np.array([m0, m1, c1["pb"], c0["pb"]]), np.array([em, ent[1]])),
             ):
-                out.append(Spot(_ccw(half), kind, e, round(0.7 * conf, 4), bounding))
+                out.append(Spot(_ccw(half), kind, e, round(0.7 * conf, 4), bounding, float(phi)))
     return out
 
 
@@ -708,7 +724,7 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
         ok &= (t >= -cfg.cross_tol) & (t <= ln[a] + cfg.cross_tol)
         ok[a] = False
         cosang = np.abs(d @ d[a])
-        square = cosang <= np.sin(np.radians(cfg.perpendicular_tol_deg))
+        square = cosang <= np.sin(np.radians(cfg.row_square_tol_deg))
         ok &= square | ((cosang >= lo) & (cosang <= hi))
         for c in np.nonzero(ok)[0]:
             dc, sin_th = d[c], float(np.sqrt(max(1.0 - cosang[c] ** 2, 1e-12)))
@@ -746,6 +762,35 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
         np.vstack((lines.p1, new1)),
         np.concatenate((lines.virtual, np.ones(len(new0), dtype=bool))),
     )
+
+
+def _type_rows(found, cfg: SpotConfig):
+    """Perpendicular or angled per row, not per stall: the stalls of pairs that share a separator form a
+    row, and the median of their measured angles (each from one pair's ends, good to a few degrees where
+    no crossing line closes it) decides for all of them, so an 80° row is angled and a square one with
+    ragged line ends perpendicular."""
+    parent: dict[int, int] = {}
+
+    def root(x: int) -> int:
+        while parent.setdefault(x, x) != x:
+            x = parent[x]
+        return x
+
+    wide = [(i, j) for i, j, _, spots in found if spots and spots[0].type in ("perpendicular", "angled")]
+    for i, j in wide:
+        parent[root(i)] = root(j)
+    angles: dict[int, list[float]] = {}
+    for i, j, _, spots in found:
+        if (i, j) in wide:
+            angles.setdefault(root(i), []).extend(s.angle for s in spots)
+    out = []
+    for i, j, sp, spots in found:
+        if (i, j) in wide:
+            phi = float(np.median(angles[root(i)]))
+            kind = "perpendicular" if abs(phi - 90.0) <= cfg.row_square_tol_deg else "angled"
+            spots = [replace(s, type=kind) for s in spots]
+        out.append((i, j, sp, spots))
+    return out
 
 
 def _retype_clusters(lines: _Lines, found, pairs: list[tuple[int, int, float]], cfg: SpotConfig):
@@ -795,6 +840,7 @@ def detect_spots(map_segments: Sequence[LineSegment], config: SpotConfig | None 
         lines = extended
         neigh = _neighbours(lines, cfg)
         found = _pair_spots(lines, neigh, cfg)
+    found = _type_rows(found, cfg)  # perpendicular or angled, row by row
     found = _retype_clusters(lines, found, _pairs(neigh), cfg)  # outlined 2x2 clusters
     spots = [s for *_, ss in found for s in ss]
     separators = {k for i, j, *_ in found for k in (i, j)}

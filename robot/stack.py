@@ -392,6 +392,19 @@ class Stack:
         frames, if any arrive, are not processed)."""
         return self.cfg.mapping.occupancy == "lrf" and self.inspector is not None
 
+    def vehicles(self) -> list:
+        """The vehicle map: the fused footprint tracks less what the LiDAR (SLAM) map shows to be static
+        structure (walls, fences, buildings' faces: ``mapping.occupancy.drop_structure``)."""
+        from mapping.occupancy import drop_structure
+
+        cars = self.tracks.vehicles()
+        if self.slam is None or not cars:
+            return cars
+        key = len(self.slam.keyframes)
+        if getattr(self, "_structure_key", None) != key:
+            self._structure_key, self._structure_pts = key, self.slam.map_points()
+        return drop_structure(cars, self._structure_pts)
+
     def map_segments(self) -> list[LineSegment]:
         """The marking map in ``map``: the camera line map (read out with the mapped vehicles unless
         ``mapping.vehicle_aware_lines`` is off: no lines under a car, pieces a car hides joined), or the
@@ -401,7 +414,7 @@ class Stack:
         segs = self.line_map.segments(min_support=self.cfg.mapping.min_support)
         if not self.cfg.mapping.vehicle_aware_lines:
             return segs
-        cars = [v.corners() for v in self.tracks.vehicles()]
+        cars = [v.corners() for v in self.vehicles()]
         return bridge_hidden_gaps(drop_under_vehicles(segs, cars), cars)
 
     def update_spots(self) -> list[LineSegment]:
@@ -412,7 +425,7 @@ class Stack:
             self.rec.log_map(
                 [np.array([s.p0, s.p1]) for s in segs],
                 [(s.polygon, o) for s, o in zip(self.spots, self.occupancy()[0])],
-                [v.corners() for v in self.tracks.vehicles()],
+                [v.corners() for v in self.vehicles()],
             )
         return segs
 
@@ -421,7 +434,7 @@ class Stack:
         from mapping.occupancy import occupancy
 
         source = self.cfg.mapping.occupancy
-        res = occupancy(self.spots, self.tracks.vehicles(), self.cfg.mapping.occupancy_overlap)
+        res = occupancy(self.spots, self.vehicles(), self.cfg.mapping.occupancy_overlap)
         if self.inspector is not None and self.spots:
             from mapping.laser_inspection import fuse, laser_only
 
@@ -454,7 +467,7 @@ class Stack:
             spots=tuple(self.spots),
             occupied=tuple(occ),
             occupancy_confidence=tuple(conf),
-            vehicles=tuple(self.tracks.vehicles()),
+            vehicles=tuple(self.vehicles()),
             path=np.asarray(self._path, dtype=float).reshape(-1, 4),
             faults=tuple(self.faults.entries),
             ekf_path=np.asarray(self._ekf_path, dtype=float).reshape(-1, 4),

@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 
 from mapping.laser_inspection import InspectionConfig, LrfInspector, fuse, laser_only
 from perception.geometry import Pose2
@@ -98,12 +99,34 @@ def test_points_follow_the_pose():
     )
 
 
-def test_fuse_prefers_the_laser_where_it_saw():
-    cam = [(True, 0.9), (False, 0.8), (True, 0.7)]
-    laser = [(True, 0.8), (True, 0.9), (None, 0.0)]
+def test_fuse_weighs_the_sources_by_their_evidence():
+    cam = [(True, 0.9), (False, 0.8), (True, 0.7), (True, 0.95), (False, 0.9)]
+    laser = [(True, 0.8), (True, 0.9), (None, 0.0), (False, 0.6), (True, 0.9)]
     out = fuse(cam, laser)
-    assert [o for o, _ in out] == [True, True, True]
-    assert out[0][1] > 0.9 and out[1][1] == 0.9 and out[2][1] == 0.7
+    # agreement; a surer laser; the laser saw nothing; a surer camera; an even split goes to the laser
+    assert [o for o, _ in out] == [True, True, True, True, True]
+    assert out[0][1] > 0.9 and out[2][1] == 0.7
+    # log-odds: logit(0.2) + logit(0.9) = log(9 / 4); logit(0.95) + logit(0.4) = log(19 * 2 / 3)
+    assert out[1][1] == pytest.approx(9 / 13) and out[3][1] == pytest.approx(38 / 41)
+    assert out[4][1] == pytest.approx(0.5)
+
+
+def test_a_kerb_or_a_wall_behind_a_stall_does_not_occupy_it():
+    """Object points of a 0.15 m kerb across the stall's entrance, and of a 1.8 m wall along its back
+    (0.5 m inside the mapped polygon), are no vehicle: the kerb is too low, the wall stands at the back."""
+    ins = LrfInspector(InspectionConfig())
+    x = np.arange(0.0, 2.7, 0.02)
+    kerb = np.column_stack((x, np.full_like(x, 1.6), np.full_like(x, 0.16)))
+    wall = np.array([[a, 6.5, z] for a in x for z in np.arange(0.2, 1.8, 0.1)])
+    ground = np.array([[a, b] for a in np.arange(0.3, 2.4, 0.25) for b in np.arange(1.8, 6.7, 0.25)])
+    spot, ent = stall(0.0), stall(0.0)[:2]
+    for pts in (kerb, wall):
+        ins = LrfInspector.from_points(pts, ground)
+        assert len(ins.points_in(spot, entrance=ent)) >= InspectionConfig().min_points
+        assert ins.occupancy([spot], [ent])[0][0] is False
+    # a car's face at the same place as the kerb, but car-high, is a vehicle
+    face = np.array([[a, 1.6, z] for a in x for z in np.arange(0.2, 1.4, 0.1)])
+    assert LrfInspector.from_points(face, ground).occupancy([spot], [ent])[0][0] is True
 
 
 def _lot_scan(x: float, rng) -> LaserScan:

@@ -122,11 +122,13 @@ def test_dbscan_keeps_adjacent_cars_apart_and_drops_noise():
 
 def test_fragments_inside_a_better_seen_car_are_dropped():
     """A car seen whole from many views and, from a few, only its front half (a separate DBSCAN cluster
-    1.3 m ahead): one vehicle. Two cars side by side stay two; overlap 1 keeps the fragment."""
+    1.3 m ahead): one vehicle. Two cars side by side stay two; overlap 1 (and no overlap suppression)
+    keeps the fragment."""
     rng = np.random.default_rng(7)
 
     def track(overlap):
-        tr = VehicleTracker(OccupancyConfig(eps=0.5, min_samples=3, fragment_overlap=overlap))
+        cfg = OccupancyConfig(eps=0.5, min_samples=3, fragment_overlap=overlap, max_overlap=overlap)
+        tr = VehicleTracker(cfg)
         for _ in range(12):  # the whole car at (0, 0), along y; its neighbour a stall width away
             tr.add(
                 [
@@ -150,3 +152,56 @@ def test_fragments_inside_a_better_seen_car_are_dropped():
     with_fragment = track(1.0)
     small = min(with_fragment, key=lambda v: v.length * v.width)
     assert small.detections == 5 and small.length < 2.5
+
+
+def _box(cx, cy, yaw, length=4.6, width=1.8, detections=10, confidence=0.9):
+    from mapping.occupancy import Vehicle
+
+    return Vehicle((cx, cy), length, width, yaw, detections, confidence)
+
+
+def test_one_car_one_box_and_no_car_narrower_than_a_car():
+    from mapping.occupancy import OccupancyConfig, VehicleTracker, suppress_overlaps
+
+    car = _box(0.0, 0.0, 0.0, detections=40)
+    crosswise = _box(0.5, 0.0, np.pi / 2, 4.6, 1.9, detections=8)  # the same car completed along its width
+    neighbour = _box(0.0, 2.6, 0.0, detections=5)  # the next stall: touches nothing
+    kept = suppress_overlaps([crosswise, car, neighbour])
+    assert kept == [car, neighbour]
+    assert suppress_overlaps([crosswise, car], max_overlap=1.0) == [crosswise, car]
+    # a wall seen edge-on, fused from many views, is narrower than any car
+    tr = VehicleTracker(OccupancyConfig(eps=0.5, min_samples=3))
+    wall = [Footprint((x, 5.0), 6.0, 0.3, 0.0, 0.9, "map") for x in np.linspace(10.0, 10.2, 8)]
+    real = [Footprint((x, -5.0), 4.5, 1.8, 0.0, 0.9, "map") for x in np.linspace(0.0, 0.2, 8)]
+    tr.add(wall + real, Pose2())
+    assert [round(v.center[1]) for v in tr.vehicles()] == [-5]
+
+
+def test_structure_in_the_lidar_map_is_not_a_vehicle():
+    from mapping.occupancy import drop_structure, structure_points
+
+    rng = np.random.default_rng(0)
+    # a fence along y = -3 (12 m, points every 5 cm), a building corner, and three cars' faces in a row
+    fence = np.column_stack((np.arange(0.0, 12.0, 0.05), np.full(240, -3.0)))
+    corner = np.vstack(
+        (
+            np.column_stack((np.arange(20.0, 30.0, 0.05), np.full(200, 0.0))),
+            np.column_stack((np.full(120, 20.0), np.arange(0.0, 6.0, 0.05))),
+        )
+    )
+    faces = np.vstack(
+        [
+            np.column_stack((np.arange(x, x + 1.8, 0.05), np.full(36, 5.0 + dy)))
+            for x, dy in ((0.0, 0.0), (2.6, 0.4), (5.2, -0.3))
+        ]
+    )
+    pts = np.vstack((fence, corner, faces)) + rng.normal(
+        0.0, 0.01, (len(fence) + len(corner) + len(faces), 2)
+    )
+    wall = structure_points(pts)
+    assert wall[: len(fence)].all() and wall[len(fence) : len(fence) + len(corner)].all()
+    assert not wall[len(fence) + len(corner) :].any()
+    cars = [_box(0.9, 5.0 + 2.3, np.pi / 2), _box(6.1, 5.0 - 0.3 + 2.3, np.pi / 2)]
+    phantoms = [_box(4.0, -3.5, 0.0), _box(22.0, 0.5, 0.0)]  # a fence and a building face taken for cars
+    assert drop_structure(cars + phantoms, pts) == cars
+    assert drop_structure(cars + phantoms, np.zeros((0, 2))) == cars + phantoms
