@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -102,66 +103,182 @@ def _markings(lay: Layout) -> list[Marking]:
     return out
 
 
-def _edge_blocked(it: Item, i: int, k: int, closed, paint, area) -> bool:
-    """Is the side beyond edge i → i+1 of spot ``it`` (index ``k``) closed: another spot or structure
-    there, a curb within 0.8 m, paint along the edge, or outside the lot? ``closed`` / ``paint`` are
-    (STRtree, geometries) pairs: spots + structure footprints (curbs buffered by 0.8 m), marking buffers."""
+ENTRANCE_REACH = 3.0
+"""[m] how far beyond a spot's side the importer looks for the aisle it opens onto"""
+
+
+ENTRANCE_MIN_FREE = 1.2
+"""[m] free paved depth beyond a side that makes it open (a car drives in over it)"""
+
+
+AISLE_REACH = 15.0
+"""[m] how far the free depths of two open sides are compared when nothing else tells them apart"""
+
+
+@dataclass(frozen=True)
+class _Side:
+    """One candidate entrance of a spot: edge index, outward unit normal, free depth [m] beyond it and
+    what ends that depth (a feature's label, or "nothing")."""
+
+    edge: int
+    normal: np.ndarray
+    free: float
+    stop: str
+
+
+class _Surroundings:
+    """What may close a spot's side: other spots, structure footprints (curbs with their width), paint
+    along the side, and the outside of the ``lot`` polygon."""
+
+    def __init__(self, lay: Layout, statics: list[Static]) -> None:
+        from shapely.geometry import LineString, Polygon
+        from shapely.strtree import STRtree
+
+        spots = lay.of("spot")
+        self.geoms = [Polygon(it.xy) for it in spots] + [Polygon(s.footprint) for s in statics]
+        self.names = [f"spot {it.id!r}" for it in spots] + [f"{s.kind} {s.id!r}" for s in statics]
+        self.tree = STRtree(self.geoms)
+        marks = lay.of("marking")
+        self.paint = [LineString(it.xy) for it in marks]
+        self.paint_names = [f"marking {it.id!r}" for it in marks]
+        self.paint_tree = STRtree(self.paint) if self.paint else None
+        lots = lay.of("lot")
+        self.area = Polygon(lots[0].xy).buffer(INSIDE_TOL) if lots else None
+
+    def side(self, it: Item, k: int, i: int, reach: float) -> _Side:
+        """The free depth beyond edge i of spot ``it`` (spot index ``k``): the distance from the edge's
+        middle 60 % to the nearest thing a strip ``reach`` deep beyond it meets (0 for a painted line
+        along the edge)."""
+        from shapely.geometry import LineString, Polygon
+
+        a, b = it.xy[i], it.xy[(i + 1) % 4]
+        d = (b - a) / np.linalg.norm(b - a)
+        nrm = np.array([-d[1], d[0]])
+        if nrm @ ((a + b) / 2 - it.xy.mean(axis=0)) < 0:
+            nrm = -nrm
+        if self.paint_tree is not None:
+            band = LineString([a, b]).buffer(0.3)
+            for j in self.paint_tree.query(band):
+                if self.paint[int(j)].intersection(band).length > 0.5 * float(np.linalg.norm(b - a)):
+                    return _Side(i, nrm, 0.0, f"{self.paint_names[int(j)]} along it")  # an edge/back line
+        a2, b2 = a + 0.2 * (b - a), b - 0.2 * (b - a)
+        edge = LineString([a2, b2])
+        strip = Polygon([a2 + 0.01 * nrm, b2 + 0.01 * nrm, b2 + reach * nrm, a2 + reach * nrm])
+        free, stop = reach, "nothing"
+        for j in self.tree.query(strip):
+            j = int(j)
+            if j == k or not self.geoms[j].intersects(strip):
+                continue
+            dist = float(self.geoms[j].distance(edge))
+            if dist < free:
+                free, stop = dist, self.names[j]
+        if self.area is not None and not self.area.covers(strip):
+            dist = float(strip.difference(self.area).distance(edge))
+            if dist < free:
+                free, stop = dist, "the edge of the lot"
+        return _Side(i, nrm, free, stop)
+
+
+def _adjacent(items: list[Item]) -> dict[int, list[int]]:
+    """Per spot, the spots sharing most of one of its edges (neighbours in a row, or back to back)."""
+    from shapely.geometry import Polygon
+    from shapely.strtree import STRtree
+
+    polys = [Polygon(it.xy) for it in items]
+    tree = STRtree(polys)
+    out: dict[int, list[int]] = {k: [] for k in range(len(items))}
+    for k, p in enumerate(polys):
+        shortest = float(np.min(np.linalg.norm(np.roll(items[k].xy, -1, axis=0) - items[k].xy, axis=1)))
+        for j in tree.query(p.buffer(0.05)):
+            j = int(j)
+            if j > k and p.buffer(0.05).intersection(polys[j].exterior).length > 0.5 * shortest:
+                out[k].append(j)
+                out[j].append(k)
+    return out
+
+
+def _choose_entrances(lay: Layout, items: list[Item], sides: list[list[_Side]], route) -> list[int]:
+    """Per spot the index of its entrance edge, among its open candidate sides (free depth at least
+    ``ENTRANCE_MIN_FREE``): the only open one; else (both open) the one nearer the layout's route; else
+    the one facing the way its neighbours face; else the one with the longer free run into the aisle
+    (up to ``AISLE_REACH``). ConfigError naming what closes each side when no side is open, or when
+    nothing tells two open sides apart."""
     from shapely.geometry import LineString, Point
 
-    a, b = it.xy[i], it.xy[(i + 1) % 4]
-    mid = (a + b) / 2
-    d = (b - a) / np.linalg.norm(b - a)
-    nrm = np.array([-d[1], d[0]])
-    if nrm @ (mid - it.xy.mean(axis=0)) < 0:
-        nrm = -nrm
-    probe = Point(mid + 1.0 * nrm)
-    tree, geoms = closed
-    if any(int(j) != k and geoms[int(j)].contains(probe) for j in tree.query(probe)):
-        return True
-    if area is not None and not area.contains(probe):
-        return True
-    edge = LineString([a, b])
-    tree, geoms = paint
-    return any(geoms[int(j)].intersection(edge).length > 0.5 * edge.length for j in tree.query(edge))
+    chosen: dict[int, _Side] = {}
+    both: list[int] = []
+    for k, (it, cand) in enumerate(zip(items, sides)):
+        open_ = [c for c in cand if c.free >= ENTRANCE_MIN_FREE]
+        if not open_:
+            why = "; ".join(f"{c.free:.2f} m to {c.stop}" for c in cand)
+            raise ConfigError(
+                f"{lay.source}: {it.name}: no side opens onto an aisle ({why}); give an entrance property"
+            )
+        if len(open_) == 1:
+            chosen[k] = open_[0]
+        else:
+            both.append(k)
+    if route is not None and both:
+        line = LineString(route)
+        for k in list(both):
+            it = items[k]
+            dist = [line.distance(Point(*(it.xy[c.edge] + it.xy[(c.edge + 1) % 4]) / 2)) for c in sides[k]]
+            if abs(dist[0] - dist[1]) > 0.5:
+                chosen[k] = sides[k][int(np.argmin(dist))]
+                both.remove(k)
+    neighbours = _adjacent(items)
+    changed = True
+    while changed and both:  # a row faces one way: the neighbours' side
+        changed = False
+        for k in list(both):
+            votes = [chosen[j].normal for j in neighbours[k] if j in chosen]
+            score = [sum(float(c.normal @ v) for v in votes) for c in sides[k]]
+            if votes and abs(score[0] - score[1]) > 1e-6:
+                chosen[k] = sides[k][int(np.argmax(score))]
+                both.remove(k)
+                changed = True
+    if both:
+        surround = _Surroundings(lay, _statics(lay))
+    for k in both:
+        far = [surround.side(items[k], k, c.edge, AISLE_REACH) for c in sides[k]]
+        if abs(far[0].free - far[1].free) < 1.0:
+            raise ConfigError(
+                f"{lay.source}: {items[k].name}: both sides open onto aisles ({far[0].free:.1f} and "
+                f"{far[1].free:.1f} m free); give an entrance property or a route"
+            )
+        chosen[k] = sides[k][int(np.argmax([f.free for f in far]))]
+    return [chosen[k].edge for k in range(len(items))]
 
 
 def _spots(lay: Layout) -> list[Spot]:
-    from shapely.geometry import LineString, Polygon
-    from shapely.strtree import STRtree
-
     items = lay.of("spot")
-    closed = [Polygon(it.xy) for it in items]  # spot k is closed[k]
-    closed += [Polygon(s.footprint) for s in _statics(lay) if s.kind != "curb"]
-    closed += [LineString(it.xy).buffer(0.8) for it in lay.of("curb")]
-    paint = [LineString(it.xy).buffer(0.1) for it in lay.of("marking")]
-    closed_idx, paint_idx = (STRtree(closed), closed), (STRtree(paint), paint)
-    lots = lay.of("lot")
-    area = Polygon(lots[0].xy).buffer(INSIDE_TOL) if lots else None
-    raw = []
+    surround = _Surroundings(lay, _statics(lay))
+    routes = lay.of("route")
+    given: dict[int, np.ndarray] = {}
+    sides: list[list[_Side]] = []
     for k, it in enumerate(items):
         xy = it.xy
         edges = np.linalg.norm(np.roll(xy, -1, axis=0) - xy, axis=1)
+        pair_a = edges[0] + edges[2]
+        pair_b = edges[1] + edges[3]
+        short = (0, 2) if pair_a <= pair_b else (1, 3)
+        long = (1, 3) if short == (0, 2) else (0, 2)
+        cand = long if it.props.get("type") == "parallel" else short
+        cand_sides = [surround.side(it, k, i, ENTRANCE_REACH) for i in cand]
         if it.props.get("entrance") is not None:
             e = snap(lay.proj.to_local(np.array([q[:2] for q in it.props["entrance"]], float)))
             i = _edge_of(xy, e)
             if i is None:
                 raise ConfigError(f"{lay.source}: {it.name}: entrance is not one of the spot's edges")
-            entrance = e
-        else:
-            pair_a = edges[0] + edges[2]
-            pair_b = edges[1] + edges[3]
-            short = (0, 2) if pair_a <= pair_b else (1, 3)
-            long = (1, 3) if short == (0, 2) else (0, 2)
-            cand = long if it.props.get("type") == "parallel" else short
-            free = [i for i in cand if not _edge_blocked(it, i, k, closed_idx, paint_idx, area)]
-            if len(free) != 1:
-                why = "both sides are open" if len(free) == 2 else "no side is open"
-                raise ConfigError(
-                    f"{lay.source}: {it.name}: cannot tell the entrance ({why}); give an entrance property"
-                )
-            i = free[0]
-            entrance = np.array([xy[i], xy[(i + 1) % 4]])
-        raw.append((it, i, entrance))
+            given[k] = e
+            nrm = next((c.normal for c in cand_sides if c.edge == i), surround.side(it, k, i, 0.1).normal)
+            cand_sides = [_Side(i, nrm, ENTRANCE_REACH, "given")]  # it decides, and votes for its row
+        sides.append(cand_sides)
+    edges = _choose_entrances(lay, items, sides, routes[0].xy if routes else None)
+    raw = []
+    for k, it in enumerate(items):
+        i = edges[k]
+        raw.append((it, i, given[k] if k in given else np.array([it.xy[i], it.xy[(i + 1) % 4]])))
     return _with_rows(raw)
 
 
