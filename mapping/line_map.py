@@ -9,7 +9,10 @@ in which observations arrive, up to the gates):
 - direction: the doubled-angle vector sum ``Σ w (cos 2θ, sin 2θ)`` (sign-free, so p0/p1 order is moot),
 - position: the weighted centroid ``Σ w m / Σ w`` of the observations' midpoints (on the line),
 - width: ``Σ w width / Σ w``,
-- extent: the union of the projections of the extreme observed endpoints onto the merged line.
+- extent: at each end, the median of the observed endpoints that lie within ``END_BAND`` of the
+  outermost one (of the ``END_KEEP`` outermost kept), projected onto the merged line. The views that
+  saw the end scatter about it, and their outermost one alone would overshoot it by twice their spread;
+  views that cut the line short (the image's edge, a car in front) end well inside it and drop out.
 
 A merged segment is re-indexed (delete + insert). Each update touches only the R-tree neighbourhood
 of the new segment, so its cost does not grow with the map (``bench_line_map`` measures it).
@@ -57,28 +60,46 @@ class LineMapConfig:
             )
 
 
+END_KEEP = 12
+"""observed endpoints kept at each end of a map segment (the outermost ones)"""
+
+END_BAND = 0.12
+"""[m] the observed endpoints this close to the outermost one make a segment's end (their median)"""
+
+
 @dataclass
 class _Track:
-    """Sufficient statistics of one map segment (support-weighted sums) and its extreme endpoints."""
+    """Sufficient statistics of one map segment (support-weighted sums) and its outermost observed
+    endpoints at each end (raw points, not projected; at most ``END_KEEP`` each)."""
 
     w: float  # Σ support
     sm: np.ndarray  # Σ w * midpoint (2,)
     s2: np.ndarray  # Σ w * (cos 2θ, sin 2θ) (2,)
     sw: float  # Σ w * width
-    ends: np.ndarray  # (2,2) extreme observed endpoints (raw points, not projected)
+    lo: np.ndarray  # (k,2) observed endpoints at the low end of the line's direction
+    hi: np.ndarray  # (k,2) at the high end
 
     @staticmethod
     def from_points(p0: np.ndarray, p1: np.ndarray, width: float, support: float) -> _Track:
         d = p1 - p0
         th = np.arctan2(d[1], d[0])
         w = float(max(support, 1))
-        return _Track(
+        t = _Track(
             w,
             w * 0.5 * (p0 + p1),
             w * np.array([np.cos(2 * th), np.sin(2 * th)]),
             w * width,
-            np.array([p0, p1], dtype=float),
+            np.array([p0], dtype=float),
+            np.array([p1], dtype=float),
         )
+        if (p1 - p0) @ t.direction() < 0:  # lo is the low end along the direction
+            t.lo, t.hi = t.hi, t.lo
+        return t
+
+    @property
+    def ends(self) -> np.ndarray:
+        """(2,2) the outermost observed endpoints (raw points)."""
+        return np.array([self.lo[0], self.hi[0]])
 
     # geometry derived from the sums ------------------------------------------------------------
     def centre(self) -> np.ndarray:
@@ -89,10 +110,12 @@ class _Track:
         return np.array([np.cos(th), np.sin(th)])
 
     def endpoints(self) -> np.ndarray:
-        """(2,2) endpoints on the merged line: the extremes' projections."""
+        """(2,2) endpoints on the merged line: at each end the median of the observed endpoints near the
+        outermost one, projected (see the module doc)."""
         c, d = self.centre(), self.direction()
-        t = (self.ends - c) @ d
-        return np.array([c + t.min() * d, c + t.max() * d])
+        lo = -_end_cluster(-((self.lo - c) @ d))
+        hi = _end_cluster((self.hi - c) @ d)
+        return np.array([c + lo * d, c + hi * d])
 
     def bbox(self) -> tuple[float, float, float, float]:
         e = self.endpoints()
@@ -100,11 +123,18 @@ class _Track:
         return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
     def merged(self, other: _Track) -> _Track:
-        t = _Track(self.w + other.w, self.sm + other.sm, self.s2 + other.s2, self.sw + other.sw, self.ends)
+        t = _Track(
+            self.w + other.w, self.sm + other.sm, self.s2 + other.s2, self.sw + other.sw, self.lo, self.hi
+        )
         c, d = t.centre(), t.direction()
-        pts = np.vstack((self.ends, other.ends))
-        proj = (pts - c) @ d
-        t.ends = pts[[int(np.argmin(proj)), int(np.argmax(proj))]].copy()
+        lo, hi = [], []
+        for tr in (self, other):  # each track's ends, by the merged direction (a reversed one swaps)
+            a, b = (tr.lo, tr.hi) if ((tr.lo - c) @ d).min() <= ((tr.hi - c) @ d).min() else (tr.hi, tr.lo)
+            lo.append(a)
+            hi.append(b)
+        lo_pts, hi_pts = np.vstack(lo), np.vstack(hi)
+        t.lo = lo_pts[np.argsort((lo_pts - c) @ d, kind="stable")][:END_KEEP]
+        t.hi = hi_pts[np.argsort(-((hi_pts - c) @ d), kind="stable")][:END_KEEP]
         return t
 
     def segment(self) -> LineSegment:
@@ -116,6 +146,12 @@ class _Track:
             support=int(round(self.w)),
             frame="map",
         )
+
+
+def _end_cluster(t: np.ndarray) -> float:
+    """The end [m] along a line from endpoint positions ``t`` at its high end: the median of those
+    within ``END_BAND`` of the outermost."""
+    return float(np.median(t[t >= t.max() - END_BAND]))
 
 
 def _gates_pass(a: _Track, b: _Track, cos_gate: float, offset_gate: float, gap_gate: float) -> bool:
@@ -278,7 +314,8 @@ class LineMap:
                     "sm": t.sm.tolist(),
                     "s2": t.s2.tolist(),
                     "sw": t.sw,
-                    "ends": t.ends.tolist(),
+                    "lo": t.lo.tolist(),
+                    "hi": t.hi.tolist(),
                 }
                 for i, t in sorted(self._tracks.items())
             ],
@@ -295,7 +332,8 @@ class LineMap:
                 np.asarray(s["sm"], float),
                 np.asarray(s["s2"], float),
                 float(s["sw"]),
-                np.asarray(s["ends"], float),
+                np.asarray(s.get("lo", s.get("ends", [[0.0, 0.0]])[:1]), float).reshape(-1, 2),
+                np.asarray(s.get("hi", s.get("ends", [[0.0, 0.0]] * 2)[1:]), float).reshape(-1, 2),
             )
             m._tracks[int(s["id"])] = t
             m._bbox[int(s["id"])] = m._padded_bbox(t)
@@ -450,6 +488,68 @@ def drop_under_vehicles(
         )
         if s.length == 0 or inside < c.min_inside * s.length:
             out.append(s)
+    return out
+
+
+@dataclass(frozen=True)
+class JunctionConfig:
+    """Map line ends at the line they run into (:func:`snap_ends`). reach [m]: how far an end may lie
+    past (or short of) the other line's centre line, beyond its half-width, and still be its junction;
+    angle_deg [deg]: the smallest crossing angle of a junction."""
+
+    reach: float = 0.15
+    angle_deg: float = 30.0
+
+
+def snap_ends(
+    segments: Sequence[LineSegment], config: JunctionConfig = JunctionConfig()
+) -> list[LineSegment]:
+    """``segments`` with each end that lies at another line (within its half-width plus ``reach`` of its
+    centre line, and within its extent) moved along its own line onto that line's centre line.
+
+    Painted stall lines meet the back, end or edge line at its centre line (as layouts, and the ground
+    truth, draw them). Seen from the aisle, a separator's far end runs into the back line's paint and on
+    by up to a pixel's footprint (0.1–0.2 m at 7 m); each frame's lines are snapped where both were seen
+    (``perception.clustering.snap_junctions``), the map's where the back line was seen from another
+    view. Ends that stop short of the line by up to ``reach`` (paint worn at the corner) are moved on to
+    it. All tests use the unsnapped input, so the result does not depend on the order of ``segments``."""
+    segs = list(segments)
+    if len(segs) < 2:
+        return segs
+    p0 = np.array([sg.p0 for sg in segs], dtype=float)
+    p1 = np.array([sg.p1 for sg in segs], dtype=float)
+    length = np.maximum(np.linalg.norm(p1 - p0, axis=1), 1e-9)
+    u = (p1 - p0) / length[:, None]
+    nrm = np.column_stack((-u[:, 1], u[:, 0]))
+    half = np.array([sg.width for sg in segs]) / 2
+    r = config.reach
+    sin_min = np.sin(np.radians(config.angle_deg))
+    out = []
+    for i, sg in enumerate(segs):
+        new = [p0[i].copy(), p1[i].copy()]
+        for k, e in enumerate((p0[i], p1[i])):
+            d = e - p0
+            t, s_ = (d * u).sum(axis=1), (d * nrm).sum(axis=1)
+            cross = np.abs(u[i, 0] * u[:, 1] - u[i, 1] * u[:, 0])
+            near = (np.abs(s_) <= half + r) & (t >= -r) & (t <= length + r) & (cross >= sin_min)
+            near[i] = False
+            if not near.any():
+                continue
+            x = -s_[near] / (nrm[near] @ u[i])  # along line i to the other's centre line
+            ok = np.abs(x) <= (half[near] + r) / cross[near]
+            if ok.any():
+                new[k] = e + x[int(np.argmin(np.where(ok, np.abs(x), np.inf)))] * u[i]
+        if np.linalg.norm(new[1] - new[0]) < 0.5 * length[i]:
+            new = [p0[i], p1[i]]  # a short piece lying across another line is no junction of it
+        out.append(
+            LineSegment(
+                (float(new[0][0]), float(new[0][1])),
+                (float(new[1][0]), float(new[1][1])),
+                sg.width,
+                sg.support,
+                sg.frame,
+            )
+        )
     return out
 
 

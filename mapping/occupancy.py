@@ -2,11 +2,13 @@
 
 Footprints perception reports in ``base_link`` are moved into ``map`` with the robot pose and kept.
 ``VehicleTracker.vehicles()`` clusters their centres with DBSCAN (as the Remote Sens. 2021 paper
-clusters its vehicle detections; centres pooled into small grid cells first) and fuses each cluster into one oriented box: confidence-weighted
-mean centre, axial (π-periodic) mean heading, weighted median length and width, and the number of
-detections; a box lying mostly inside a larger, better-supported one is a fragment of that car and is
-dropped, as is a box narrower than a car or overlapping a better-supported one (one car, one box). ``occupancy`` marks a spot occupied when one vehicle covers more than a threshold fraction
-of the spot's area.
+clusters its vehicle detections; centres pooled into small grid cells first) and fuses each cluster
+into one oriented box: confidence-weighted mean centre, axial (π-periodic) mean heading, weighted
+median length and width, and the number of detections. Then one car is one box: a box narrower than a
+car is dropped, as is one lying mostly inside a larger, better-supported one (a fragment of that car)
+or overlapping a better-supported one at all (another fit of it). :func:`drop_structure` takes out
+what the LiDAR map shows to be walls, fences or buildings. ``occupancy`` marks a spot occupied when
+one vehicle covers more than a threshold fraction of the spot's area.
 """
 
 from __future__ import annotations

@@ -142,3 +142,47 @@ def fragment_components(fragments: np.ndarray, labels: np.ndarray, spec: BevSpec
     out = np.zeros(len(f), dtype=np.int64)
     out[ok] = labels[rc[ok, 0], rc[ok, 1]]
     return out
+
+
+def pixel_footprint(
+    points: np.ndarray, directions: np.ndarray, intr, mount, step: float = 0.01
+) -> np.ndarray:
+    """[m] the ground length one image pixel of the camera ``intr``/``mount`` covers at each ground point
+    (N,2) [m, ``base_link``] along each unit direction (N,2): the inverse of the image's rate of change
+    along it. NaN where the point is behind the camera."""
+    from perception.camera import project_points
+
+    p = np.asarray(points, float).reshape(-1, 2)
+    u = np.asarray(directions, float).reshape(-1, 2)
+    a = project_points(np.column_stack((p, np.zeros(len(p)))), intr, mount)
+    b = project_points(np.column_stack((p + step * u, np.zeros(len(p)))), intr, mount)
+    rate = np.linalg.norm(b - a, axis=1) / step  # [px/m]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(rate > 0, 1.0 / rate, np.nan)
+
+
+def pull_ends(segments: list[LineSegment], intr, mount, share: float = 0.5) -> list[LineSegment]:
+    """Each line's ends moved back along the line by ``share`` of the ground length of one image pixel
+    there (:func:`pixel_footprint`).
+
+    The BEV paints every mask pixel's whole ground footprint, so a line's last paint pixel in the image
+    reaches on average half a pixel's footprint past the paint's end; far from the camera, along its
+    line of sight, that footprint is long (0.16 m at 7 m for a 640 px, 90° camera 1 m high), and a
+    stall line's far end would be mapped that much too long. Lines shorter than what would be taken
+    off keep their length."""
+    if not segments:
+        return []
+    p0 = np.array([s.p0 for s in segments], float)
+    p1 = np.array([s.p1 for s in segments], float)
+    length = np.linalg.norm(p1 - p0, axis=1)
+    u = (p1 - p0) / np.maximum(length, 1e-12)[:, None]
+    f0 = np.nan_to_num(pixel_footprint(p0, -u, intr, mount))
+    f1 = np.nan_to_num(pixel_footprint(p1, u, intr, mount))
+    cut0, cut1 = share * f0, share * f1
+    ok = cut0 + cut1 < 0.5 * length
+    q0 = np.where(ok[:, None], p0 + cut0[:, None] * u, p0)
+    q1 = np.where(ok[:, None], p1 - cut1[:, None] * u, p1)
+    return [
+        LineSegment((float(a[0]), float(a[1])), (float(b[0]), float(b[1])), s.width, s.support, s.frame)
+        for s, a, b in zip(segments, q0, q1)
+    ]

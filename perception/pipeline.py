@@ -3,8 +3,9 @@ optional detectors are plugged in, vehicle footprints and laser guidelines) out,
 
 ``Pipeline.step`` reads like the method section: segment -> (vehicles) -> (depth check: with a depth image,
 marking pixels on raised surfaces are dropped) -> IPM -> filter -> detect (PPHT)
--> cluster -> refine (re-fit each clustered line on the full-resolution BEV, then join lines that meet at
-their centre-line intersection) -> (laser guidelines). Each stage's wall time [s] is in ``timing``.
+-> cluster -> refine (re-fit each clustered line on the full-resolution BEV, take the half image pixel the
+BEV adds past each end off it, then join lines that meet at their centre-line intersection) -> (laser
+guidelines). Each stage's wall time [s] is in ``timing``.
 
 The optional slots take any object with a ``detect`` method (``VehicleDetector``, ``GuidelineExtractor``
 below); without them the pipeline returns no footprints / guidelines.
@@ -23,7 +24,7 @@ import numpy as np
 from perception.camera import BevSpec, BevWarper, ground_depth_map
 from perception.clustering import ClusterConfig, cluster_fragments, snap_junctions
 from perception.geometry import CameraIntrinsics, Mount
-from perception.lines import HoughConfig, detect_fragments, fragment_components, refine_lines
+from perception.lines import HoughConfig, detect_fragments, fragment_components, pull_ends, refine_lines
 from perception.mask_filter import MaskFilter, MaskFilterConfig
 from perception.segmentation import Segmenter
 from perception.types import Footprint, LineSegment, SegClass
@@ -187,6 +188,7 @@ class Pipeline:
         if not self.config.refine:
             return lines
         refined = refine_lines(lines, filtered, self.config.bev)
+        refined = pull_ends(refined, *self._geometry_key)  # a mask pixel's footprint past each end
         return snap_junctions(refined, self._clustering) if self._snap else refined
 
     def step(

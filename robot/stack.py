@@ -32,7 +32,7 @@ from pydantic import Field
 from mapping import geojson
 from mapping.ekf import DeadReckoningEKF, EkfConfig, yaw_rate_in_base
 from mapping.geo import LocalProjection
-from mapping.line_map import LineMap, LineMapConfig, bridge_hidden_gaps, drop_under_vehicles
+from mapping.line_map import LineMap, LineMapConfig, bridge_hidden_gaps, drop_under_vehicles, snap_ends
 from mapping.spots import Spot, SpotConfig, detect_spots
 from perception.camera import BevSpec
 from perception.geometry import Pose2
@@ -407,15 +407,15 @@ class Stack:
 
     def map_segments(self) -> list[LineSegment]:
         """The marking map in ``map``: the camera line map (read out with the mapped vehicles unless
-        ``mapping.vehicle_aware_lines`` is off: no lines under a car, pieces a car hides joined), or the
-        LRF's guideline map in laser-only mode."""
+        ``mapping.vehicle_aware_lines`` is off: no lines under a car, pieces a car hides joined, ends at
+        the line they run into), or the LRF's guideline map in laser-only mode."""
         if self.laser_only:
             return self.inspector.marking_segments()
         segs = self.line_map.segments(min_support=self.cfg.mapping.min_support)
         if not self.cfg.mapping.vehicle_aware_lines:
             return segs
         cars = [v.corners() for v in self.vehicles()]
-        return bridge_hidden_gaps(drop_under_vehicles(segs, cars), cars)
+        return snap_ends(bridge_hidden_gaps(drop_under_vehicles(segs, cars), cars))
 
     def update_spots(self) -> list[LineSegment]:
         """Re-detect the spots from the marking map; returns the map segments they were detected on."""

@@ -247,3 +247,39 @@ def test_drop_under_vehicles_keeps_lines_beside_and_across_a_car():
     merged = _car(8.0, 2.6, length=4.0)  # 4 m wide: two cars fused into one box, covers nothing
     assert drop_under_vehicles(segs, [merged]) == segs
     assert drop_under_vehicles(segs, []) == segs
+
+
+def test_line_ends_snap_to_the_line_they_run_into():
+    from mapping.line_map import snap_ends
+
+    back = LineSegment((0.0, 5.5), (13.0, 5.5), width=0.12, frame="map")
+    over = LineSegment((2.7, 0.0), (2.7, 5.66), width=0.12, frame="map")  # 0.16 m past the centre line
+    short = LineSegment((5.4, 0.0), (5.4, 5.42), width=0.12, frame="map")  # worn: stops 0.08 m short
+    tip = (8.0 + 5.66 / np.tan(np.radians(55)), 5.66)
+    angled = LineSegment((8.0, 0.0), tip, width=0.12, frame="map")
+    free = LineSegment((10.0, 0.0), (10.0, 4.0), width=0.12, frame="map")  # ends 1.5 m before it: free
+    out = snap_ends([back, over, short, angled, free])
+    assert out[0] == back
+    assert out[1].p1 == pytest.approx((2.7, 5.5)) and out[1].p0 == pytest.approx((2.7, 0.0))
+    assert out[2].p1 == pytest.approx((5.4, 5.5))
+    assert out[3].p1 == pytest.approx((8.0 + 5.5 / np.tan(np.radians(55)), 5.5))
+    assert out[4] == free
+    rev = snap_ends([back, over, short, angled, free][::-1])[::-1]
+    assert [s.p0 + s.p1 for s in rev] == [s.p0 + s.p1 for s in out]  # the order does not matter
+
+
+def test_map_ends_are_the_views_that_saw_them_not_the_outermost_one():
+    """Twelve views of one line's end scatter 4 cm about it; views that cut the line short end well
+    inside. The mapped end is the end, not the outermost view (about two sigma beyond it)."""
+    rng = np.random.default_rng(2)
+    m = LineMap()
+    ends = []
+    for _ in range(12):
+        ends.append(5.0 + rng.normal(0.0, 0.04))
+        m.update([LineSegment((0.0, 0.0), (ends[-1], 0.0), frame="map")], Pose2())
+        m.update([LineSegment((0.0, 0.0), (rng.uniform(1.0, 4.0), 0.0), frame="map")], Pose2())
+    (seg,) = m.segments()
+    mapped = max(seg.p0[0], seg.p1[0])
+    assert abs(mapped - 5.0) < 0.5 * abs(max(ends) - 5.0)
+    back = LineMap.from_dict(m.to_dict()).segments()
+    assert back[0].p0 == pytest.approx(seg.p0) and back[0].p1 == pytest.approx(seg.p1)
