@@ -20,7 +20,9 @@ grows. The method, one step per function:
    them. Every section of plausible depth is a spot: a quadrilateral with corners on the two lines
    (a rectangle for perpendicular stalls, a parallelogram whose short sides run along the aisle for
    angled ones). A section of twice the plausible depth with no middle line
-   is split in half (back-to-back rows whose middle line is missing). A crossing line seen in two
+   is split in half (back-to-back rows whose middle line is missing; parallel ticks too). Parallel
+   stalls need an edge line closing their ticks, or ticks that are half of such a split pair or whose
+   ends line up (a row of bare ticks). A crossing line seen in two
    collinear pieces, one on each line of the pair (the edge line behind parked cars; collinear as
    judged on the longer piece's line), closes it too;
    a line that runs on past a plausible depth at an open end is clipped to its partner's depth, and
@@ -38,7 +40,8 @@ grows. The method, one step per function:
    painted); steps 2–4 are re-run with it (its spots get 0.85× confidence). Not where that overhang
    bounds an angled stall across the line.
 6. ``_retype_clusters``: runs of at most two perpendicular stalls whose outer line has a same-length
-   neighbour a cluster gap (0.3–2.1 m) away are outlined 2×2 clusters; ``_clusters`` finds the
+   neighbour a cluster gap (0.3–2.1 m) away are outlined 2×2 clusters, as is a block of four stalls
+   on its own (two wide, two deep, separators through both rows); ``_clusters`` finds the
    unoutlined kind, four spots around a cross of two lines that bound no pair: a long line (two
    stall depths) crossed at its middle by a short one (two stall widths).
 7. overlapping detections are suppressed, higher confidence first.
@@ -85,6 +88,8 @@ class SpotConfig:
     # extended to it at an open end, where the other end is closed
     perpendicular_tol_deg: float = 15.0  # a crossing line this close to square is square to the lines
     angled_range_deg: tuple[float, float] = (25.0, 85.0)  # separators to entrance side of an angled stall
+    tick_align: float = 0.3  # [m] two parallel-stall ticks with no edge line bound a stall if their
+    # ends line up this well
     row_square_tol_deg: float = 4.0  # a row whose stalls' mean angle is this close to 90° is perpendicular
     lean_width: float = 1.5  # [m] an angled stall at θ is deeper along its lines by this / tan θ
     cluster_width_arm: tuple[float, float] = (2.0, 3.4)
@@ -531,7 +536,9 @@ def _spots_from_pair(
     lines: _Lines, i: int, j: int, spacing: float, cfg: SpotConfig, allow_double: bool = False
 ) -> list[Spot]:
     wide = cfg.stall_width[0] <= spacing <= cfg.stall_width[1]
-    tick = cfg.parallel_length[0] <= spacing <= cfg.parallel_length[1]
+    # ticks of parallel stalls: a stall depth long, or two for two rows back to back
+    short = max(lines.length[i], lines.length[j]) <= 2 * cfg.parallel_depth[1] + cfg.cross_tol
+    tick = cfg.parallel_length[0] <= spacing <= cfg.parallel_length[1] and short
     # two stalls whose shared separator is hidden (a car parked over it, or in front of it from every
     # view the robot had): only in a row (``allow_double``: one of the lines has a neighbour a stall
     # width away) and where an end, middle or back line closes both lines
@@ -553,10 +560,10 @@ def _spots_from_pair(
     for c0, c1 in itertools.pairwise(seq):
         la, lb = c1["ta"] - c0["ta"], c1["tb"] - c0["tb"]
         if (
-            wide
-            and 2 * dmin <= min(la, lb)
+            2 * dmin <= min(la, lb)
             and max(la, lb) <= 2 * dmax
             and not (c0["closed"] and c1["closed"])
+            and (wide or not (c0["closed"] or c1["closed"]))  # bare ticks of two rows
         ):
             m = dict(
                 ta=0.5 * (c0["ta"] + c1["ta"]),
@@ -590,8 +597,15 @@ def _spots_from_pair(
             kind = "perpendicular" if abs(phi - 90.0) <= cfg.row_square_tol_deg else "angled"  # per row later
         else:
             continue
+        bare = 1.0
         if kind == "parallel" and not (c0["closed"] or c1["closed"]):
-            continue  # parallel stalls are bounded by ticks on an edge line
+            # parallel stalls are bounded by ticks on an edge line; without one, by a row of ticks: two
+            # rows back to back (the half of a split pair), or two ticks whose ends line up
+            half = c0.get("line") == -2 or c1.get("line") == -2
+            aligned = max(abs(c0["ta"] - c0["tb"]), abs(c1["ta"] - c1["tb"])) <= cfg.tick_align
+            if not (half or aligned):
+                continue
+            bare = 0.75
         # entrance: the open end; if both (or neither) are open, the end with no markings beyond it
         e0, e1 = np.array([c0["pa"], c0["pb"]]), np.array([c1["pa"], c1["pb"]])
         if c0["closed"] != c1["closed"]:
@@ -603,7 +617,7 @@ def _spots_from_pair(
         conf = 0.95 if (c0["closed"] or c1["closed"]) else 0.8
         if c0.get("line") == -2 or c1.get("line") == -2:
             conf *= 0.8
-        conf *= float(np.exp(-(((la - lb) / 0.8) ** 2))) * (0.9 if clipped else 1.0)
+        conf *= float(np.exp(-(((la - lb) / 0.8) ** 2))) * (0.9 if clipped else 1.0) * bare
         if kind == "parallel":
             conf *= float(np.exp(-(((phi - 90.0) / 20.0) ** 2)))
         bounding = tuple(k for k in (i, j, c0.get("line", -1), c1.get("line", -1)) if k >= 0)
@@ -795,7 +809,9 @@ def _type_rows(found, cfg: SpotConfig):
 
 def _retype_clusters(lines: _Lines, found, pairs: list[tuple[int, int, float]], cfg: SpotConfig):
     """Perpendicular stalls in runs of at most two whose outer line has a neighbour a cluster gap
-    away are 2×2 clusters (clusters drawn with full outlines)."""
+    away are 2×2 clusters (clusters drawn with full outlines), and so is a block of four on its own:
+    two stalls wide and two deep, their separators running through both (an isolated 2×2 cluster; two
+    back-to-back rows of perpendicular stalls are longer)."""
     ln = lines.length
     gap_adjacent = {
         k
@@ -815,14 +831,19 @@ def _retype_clusters(lines: _Lines, found, pairs: list[tuple[int, int, float]], 
         parent[root(i)] = root(j)
     comp_edges: dict[int, int] = {}
     comp_gap: dict[int, bool] = {}
-    for i, j in edges:
+    comp_spots: dict[int, int] = {}
+    for i, j, _, spots in found:
+        if (i, j) not in edges:
+            continue
         r = root(i)
         comp_edges[r] = comp_edges.get(r, 0) + 1
         comp_gap[r] = comp_gap.get(r, False) or i in gap_adjacent or j in gap_adjacent
+        comp_spots[r] = comp_spots.get(r, 0) + len(spots)
+    block = {r for r, n in comp_edges.items() if n == 2 and comp_spots[r] == 4}
     out = []
     for i, j, sp, spots in found:
         r = root(i) if (i, j) in set(edges) else None
-        if r is not None and comp_edges[r] <= 2 and comp_gap[r]:
+        if r is not None and comp_edges[r] <= 2 and (comp_gap[r] or r in block):
             spots = [replace(s, type="cluster2x2") for s in spots]
         out.append((i, j, sp, spots))
     return out

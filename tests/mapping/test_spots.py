@@ -509,3 +509,51 @@ def test_worn_lines_in_pieces():
             pieces.append((a + t / length * (b - a), a + t1 / length * (b - a)))
             t = t1 + (gaps[k] if k < n_gaps else 0.0)
     _check((pieces, truth), seed=14)
+
+
+def _observed(lot, rng):
+    """The lot's markings as the line map holds them after noisy, fragmented observations."""
+    from mapping.line_map import LineMap
+    from perception.geometry import Pose2
+
+    obs = []
+    for m in lot.markings:
+        u = (m.p1 - m.p0) / m.length
+        for _ in range(3):
+            t = 0.0
+            while True:
+                t1 = min(m.length, t + rng.uniform(1.0, 3.0))
+                a, b = m.p0 + u * t + rng.normal(0, 0.02, 2), m.p0 + u * t1 + rng.normal(0, 0.02, 2)
+                obs.append(LineSegment(tuple(a), tuple(b), m.width, 2, "map"))
+                if t1 >= m.length:
+                    break
+                t = t1 - rng.uniform(0.0, 0.3)
+    lm = LineMap()
+    for k in rng.permutation(len(obs)):
+        lm.update([obs[k]], Pose2())
+    return lm.segments()
+
+
+GEOMETRIES = {
+    "isolated 2x2 cluster": dict(layout="cluster2x2", rows=2, spots_per_row=2),
+    "angled 80 deg": dict(layout="angled", rows=2, spots_per_row=4, angle_deg=80.0, angled_length=5.6),
+    "angled 31 deg, no back lines": dict(
+        layout="angled", rows=1, spots_per_row=3, angle_deg=31.0, angled_length=7.9, back_lines=False
+    ),
+    "parallel ticks, no edge line": dict(layout="parallel", rows=2, spots_per_row=2, back_lines=False),
+}
+
+
+@pytest.mark.parametrize("name", sorted(GEOMETRIES))
+def test_types_from_their_own_geometry(name):
+    """Spots typed by what the paint shows alone: an isolated block of four is a 2×2 cluster, angled rows
+    from 30° to 80° are angled, bare parallel ticks (no edge line) bound parallel stalls."""
+    lot_mod = pytest.importorskip("sim.world.lot")
+    lot = lot_mod.generate_lot(lot_mod.LotParams(**GEOMETRIES[name], occupancy=0.0), np.random.default_rng(3))
+    found = detect_spots(_observed(lot, np.random.default_rng(4)))
+    assert len(found) == len(lot.spots)
+    for s in lot.spots:
+        g = Polygon(s.polygon)
+        best = max(found, key=lambda f: g.intersection(f.shape()).area / g.union(f.shape()).area)
+        assert g.intersection(best.shape()).area / g.union(best.shape()).area >= 0.8, s.id
+        assert best.type == s.type, (s.id, best.type)
