@@ -8,7 +8,7 @@ in which observations arrive, up to the gates):
 
 - direction: the doubled-angle vector sum ``Σ w (cos 2θ, sin 2θ)`` (sign-free, so p0/p1 order is moot),
 - position: the weighted centroid ``Σ w m / Σ w`` of the observations' midpoints (on the line),
-- width: ``Σ w width / Σ w``,
+- width: ``Σ w width / Σ w``; colour: the mean yellowness of the observations that measured one,
 - extent: at each end, the median of the observed endpoints that lie within ``END_BAND`` of the
   outermost one (of the ``END_KEEP`` outermost kept), projected onto the merged line. The views that
   saw the end scatter about it, and their outermost one alone would overshoot it by twice their spread;
@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import shapely
@@ -78,12 +78,17 @@ class _Track:
     sw: float  # Σ w * width
     lo: np.ndarray  # (k,2) observed endpoints at the low end of the line's direction
     hi: np.ndarray  # (k,2) at the high end
+    sy: float = 0.0  # Σ w * yellow over the observations that measured a colour
+    wy: float = 0.0  # Σ w over them
 
     @staticmethod
-    def from_points(p0: np.ndarray, p1: np.ndarray, width: float, support: float) -> _Track:
+    def from_points(
+        p0: np.ndarray, p1: np.ndarray, width: float, support: float, yellow: float = -1.0
+    ) -> _Track:
         d = p1 - p0
         th = np.arctan2(d[1], d[0])
         w = float(max(support, 1))
+        coloured = yellow >= 0.0
         t = _Track(
             w,
             w * 0.5 * (p0 + p1),
@@ -91,6 +96,8 @@ class _Track:
             w * width,
             np.array([p0], dtype=float),
             np.array([p1], dtype=float),
+            w * float(yellow) if coloured else 0.0,
+            w if coloured else 0.0,
         )
         if (p1 - p0) @ t.direction() < 0:  # lo is the low end along the direction
             t.lo, t.hi = t.hi, t.lo
@@ -124,7 +131,14 @@ class _Track:
 
     def merged(self, other: _Track) -> _Track:
         t = _Track(
-            self.w + other.w, self.sm + other.sm, self.s2 + other.s2, self.sw + other.sw, self.lo, self.hi
+            self.w + other.w,
+            self.sm + other.sm,
+            self.s2 + other.s2,
+            self.sw + other.sw,
+            self.lo,
+            self.hi,
+            self.sy + other.sy,
+            self.wy + other.wy,
         )
         c, d = t.centre(), t.direction()
         lo, hi = [], []
@@ -145,6 +159,7 @@ class _Track:
             width=float(self.sw / self.w),
             support=int(round(self.w)),
             frame="map",
+            yellow=float(self.sy / self.wy) if self.wy > 0 else -1.0,
         )
 
 
@@ -253,7 +268,7 @@ class LineMap:
             if not np.all(np.isfinite(pts)) or np.hypot(*(pts[1] - pts[0])) <= 1e-6:
                 out.append(-1)
                 continue
-            track = _Track.from_points(pts[0], pts[1], seg.width, seg.support)
+            track = _Track.from_points(pts[0], pts[1], seg.width, seg.support, seg.yellow)
             keep = -1
             while True:  # merge until the grown segment associates with nothing more
                 x0, y0, x1, y1 = track.bbox()
@@ -316,6 +331,8 @@ class LineMap:
                     "sw": t.sw,
                     "lo": t.lo.tolist(),
                     "hi": t.hi.tolist(),
+                    "sy": t.sy,
+                    "wy": t.wy,
                 }
                 for i, t in sorted(self._tracks.items())
             ],
@@ -334,6 +351,8 @@ class LineMap:
                 float(s["sw"]),
                 np.asarray(s.get("lo", s.get("ends", [[0.0, 0.0]])[:1]), float).reshape(-1, 2),
                 np.asarray(s.get("hi", s.get("ends", [[0.0, 0.0]] * 2)[1:]), float).reshape(-1, 2),
+                float(s.get("sy", 0.0)),
+                float(s.get("wy", 0.0)),
             )
             m._tracks[int(s["id"])] = t
             m._bbox[int(s["id"])] = m._padded_bbox(t)
@@ -542,13 +561,7 @@ def snap_ends(
         if np.linalg.norm(new[1] - new[0]) < 0.5 * length[i]:
             new = [p0[i], p1[i]]  # a short piece lying across another line is no junction of it
         out.append(
-            LineSegment(
-                (float(new[0][0]), float(new[0][1])),
-                (float(new[1][0]), float(new[1][1])),
-                sg.width,
-                sg.support,
-                sg.frame,
-            )
+            replace(sg, p0=(float(new[0][0]), float(new[0][1])), p1=(float(new[1][0]), float(new[1][1])))
         )
     return out
 
@@ -557,7 +570,7 @@ def _joined(pieces: Sequence[LineSegment]) -> LineSegment:
     """One segment from ``pieces`` merged as the map merges observations (:meth:`_Track.merged`: support-
     weighted line, spanning all their endpoints, summed support)."""
     tracks = [
-        _Track.from_points(np.asarray(s.p0, float), np.asarray(s.p1, float), s.width, s.support)
+        _Track.from_points(np.asarray(s.p0, float), np.asarray(s.p1, float), s.width, s.support, s.yellow)
         for s in pieces
     ]
     merged = tracks[0]

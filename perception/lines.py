@@ -7,7 +7,7 @@ A painted line several pixels wide gives several PPHT fragments (along its edges
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -183,6 +183,58 @@ def pull_ends(segments: list[LineSegment], intr, mount, share: float = 0.5) -> l
     q0 = np.where(ok[:, None], p0 + cut0[:, None] * u, p0)
     q1 = np.where(ok[:, None], p1 - cut1[:, None] * u, p1)
     return [
-        LineSegment((float(a[0]), float(a[1])), (float(b[0]), float(b[1])), s.width, s.support, s.frame)
+        replace(s, p0=(float(a[0]), float(a[1])), p1=(float(b[0]), float(b[1])))
         for s, a, b in zip(segments, q0, q1)
     ]
+
+
+YELLOW_CHROMA = (0.12, 0.40)
+"""(white, yellow) paint chroma ((R + G) / 2 − B over the brightest channel): painted white reads about
+0.03, yellow about 0.8 (0.6 worn halfway to the asphalt); the score goes from 0 to 1 between these"""
+
+
+def paint_colour(
+    segments: list[LineSegment],
+    image: np.ndarray,
+    mask: np.ndarray,
+    intr,
+    mount,
+    mask_intr=None,
+    step: float = 0.05,
+) -> list[LineSegment]:
+    """``segments`` (``base_link``) with ``yellow`` measured in the RGB ``image``: the median chroma of the
+    image pixels along each line (every ``step`` m) that the ``mask`` (``SegClass``; its camera
+    ``mask_intr``, default ``intr``) labels as paint, mapped through ``YELLOW_CHROMA`` to 0 (white) … 1
+    (yellow). Blue is yellow's complement, and sun, shade and worn paint scale all channels alike,
+    so the ratio holds under any light. A line with no paint pixel keeps -1 (unknown)."""
+    from perception.camera import project_points
+    from perception.types import SegClass
+
+    if not segments:
+        return []
+    mask_intr = mask_intr or intr
+    h, w = image.shape[:2]
+    mh, mw = mask.shape[:2]
+    lo, hi = YELLOW_CHROMA
+    out = []
+    for sg in segments:
+        a, b = np.asarray(sg.p0, float), np.asarray(sg.p1, float)
+        n = max(2, int(np.ceil(np.linalg.norm(b - a) / step)) + 1)
+        pts = a + (b - a) * np.linspace(0.0, 1.0, n)[:, None]
+        ground = np.column_stack((pts, np.zeros(n)))
+        uv = project_points(ground, intr, mount)
+        muv = uv if mask_intr is intr else project_points(ground, mask_intr, mount)
+        ok = np.all(np.isfinite(uv), axis=1) & np.all(np.isfinite(muv), axis=1)
+        u, v = np.floor(uv[ok]).astype(int), np.floor(muv[ok]).astype(int)
+        inside = (u[:, 0] >= 0) & (u[:, 0] < w) & (u[:, 1] >= 0) & (u[:, 1] < h)
+        inside &= (v[:, 0] >= 0) & (v[:, 0] < mw) & (v[:, 1] >= 0) & (v[:, 1] < mh)
+        u, v = u[inside], v[inside]
+        paint = mask[v[:, 1], v[:, 0]] == SegClass.MARKING
+        if not paint.any():
+            out.append(sg)
+            continue
+        rgb = image[u[paint, 1], u[paint, 0]].astype(float)
+        chroma = ((rgb[:, 0] + rgb[:, 1]) / 2 - rgb[:, 2]) / np.maximum(rgb.max(axis=1), 1.0)
+        score = float(np.clip((np.median(chroma) - lo) / (hi - lo), 0.0, 1.0))
+        out.append(replace(sg, yellow=score))
+    return out

@@ -4,8 +4,8 @@ optional detectors are plugged in, vehicle footprints and laser guidelines) out,
 ``Pipeline.step`` reads like the method section: segment -> (vehicles) -> (depth check: with a depth image,
 marking pixels on raised surfaces are dropped) -> IPM -> filter -> detect (PPHT)
 -> cluster -> refine (re-fit each clustered line on the full-resolution BEV, take the half image pixel the
-BEV adds past each end off it, then join lines that meet at their centre-line intersection) -> (laser
-guidelines). Each stage's wall time [s] is in ``timing``.
+BEV adds past each end off it, then join lines that meet at their centre-line intersection) -> colour
+(white or yellow, from the image's paint pixels along each line) -> (laser guidelines). Each stage's wall time [s] is in ``timing``.
 
 The optional slots take any object with a ``detect`` method (``VehicleDetector``, ``GuidelineExtractor``
 below); without them the pipeline returns no footprints / guidelines.
@@ -24,7 +24,14 @@ import numpy as np
 from perception.camera import BevSpec, BevWarper, ground_depth_map
 from perception.clustering import ClusterConfig, cluster_fragments, snap_junctions
 from perception.geometry import CameraIntrinsics, Mount
-from perception.lines import HoughConfig, detect_fragments, fragment_components, pull_ends, refine_lines
+from perception.lines import (
+    HoughConfig,
+    detect_fragments,
+    fragment_components,
+    paint_colour,
+    pull_ends,
+    refine_lines,
+)
 from perception.mask_filter import MaskFilter, MaskFilterConfig
 from perception.segmentation import Segmenter
 from perception.types import Footprint, LineSegment, SegClass
@@ -223,6 +230,7 @@ class Pipeline:
         fragments = clock.run("hough", detect_fragments, filtered, spec, self.config.hough)  # 5. PPHT
         lines = clock.run("cluster", self._cluster, fragments, blobs)  # 6. pose-based line clustering
         lines = clock.run("refine", self._refine, lines, filtered)  # 6b. re-fit on the full-resolution BEV
+        lines = clock.run("colour", paint_colour, lines, image, mask, intrinsics, mount, mask_intr)  # 6c.
         guidelines = clock.run("guidelines", self._guidelines, scan)  # 7. laser guidelines
         clock.timing["total"] = sum(clock.timing.values())
         return PerceptionResult(tuple(lines), footprints, guidelines, mask, filtered, fragments, clock.timing)

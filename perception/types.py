@@ -20,13 +20,20 @@ class SegClass(IntEnum):
 @dataclass(frozen=True)
 class LineSegment:
     """One painted line: centre-line endpoints p0, p1 (x, y) [m] in ``frame``; paint width [m];
-    support = how many detections (Hough fragments or map observations) back it."""
+    support = how many detections (Hough fragments or map observations) back it; yellow = how yellow
+    its paint looked, 0 (white) … 1 (yellow), -1 when no image saw it."""
 
     p0: tuple[float, float]
     p1: tuple[float, float]
     width: float = 0.1
     support: int = 1
     frame: str = "base_link"
+    yellow: float = -1.0
+
+    @property
+    def color(self) -> str:
+        """The paint's colour name: ``yellow`` when it looked yellow more than white, else ``white``."""
+        return "yellow" if self.yellow >= 0.5 else "white"
 
     @property
     def length(self) -> float:

@@ -480,7 +480,7 @@ def map_collection(snap: StackSnapshot, proj: LocalProjection) -> dict:
     feats = []
     for i, s in enumerate(snap.segments):
         feats.append(
-            geojson.marking_feature(f"m{i}", s.p0, s.p1, s.width, "white", proj, support=int(s.support))
+            geojson.marking_feature(f"m{i}", s.p0, s.p1, s.width, s.color, proj, support=int(s.support))
         )
     for i, (sp, occ, conf) in enumerate(zip(snap.spots, snap.occupied, snap.occupancy_confidence)):
         feats.append(

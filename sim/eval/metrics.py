@@ -10,7 +10,9 @@ Markings (thresholds ``MARKING_OFFSET`` = 0.15 m, ``MARKING_ANGLE_DEG`` = 5°, `
   projections onto the GT centre line). Recall = recovered GT length / GT length. Precision = mapped
   length lying within 0.15 m of some GT marking / mapped length. Endpoint error = distance from each
   endpoint of a *matched* mapped segment (one that contributes coverage to some GT marking) to the
-  nearest GT endpoint; median and p95.
+  nearest GT endpoint; median and p95. Colour accuracy (``score_files``) = the share of the mapped
+  paint on a GT marking (length-weighted, each piece on the marking it overlaps most) mapped in that
+  marking's colour.
 Spots: one-to-one greedy matching of detected to GT polygons, highest IoU first, IoU ≥ 0.5. Overall the
   matching ignores type; per type it matches GT and detections of that type only. P, R, F1 with TP/FN/FP.
 Occupancy: on the spots matched overall, occupied = positive: TP/TN/FP/FN, precision, recall,
@@ -184,6 +186,33 @@ def marking_metrics(
         "endpoint_error_p95_m": p95,
         "n_endpoints": int(len(ends)),
     }
+
+
+def marking_colour_accuracy(
+    gt: Sequence, gt_colours: Sequence[str], mapped: Sequence, mapped_colours: Sequence[str]
+) -> float | None:
+    """Length-weighted share of the mapped paint lying on a GT marking (within ``MARKING_OFFSET`` and
+    ``MARKING_ANGLE_DEG`` of it: the marking it overlaps most) that has that marking's colour."""
+    cos_gate = np.cos(np.radians(MARKING_ANGLE_DEG))
+    G = [np.asarray(g, float).reshape(-1, 2)[[0, -1]] for g in gt]
+    if not G:
+        return None
+    a, b = np.array([g[0] for g in G]), np.array([g[1] for g in G])
+    gu = (b - a) / np.maximum(np.linalg.norm(b - a, axis=1), 1e-12)[:, None]
+    right = total = 0.0
+    for m, colour in zip(mapped, mapped_colours):
+        p, q = np.asarray(m, float).reshape(-1, 2)[[0, -1]]
+        length = float(np.linalg.norm(q - p))
+        if length <= 1e-9:
+            continue
+        lo, hi = _strip_interval(p, q, a, b, MARKING_OFFSET)
+        on = np.where((np.abs(gu @ ((q - p) / length)) >= cos_gate) & (hi > lo), (hi - lo) * length, 0.0)
+        if on.max() <= 0.0:
+            continue
+        k = int(np.argmax(on))
+        total += on[k]
+        right += on[k] * (str(colour) == str(gt_colours[k]))
+    return _ratio(right, total)
 
 
 # ------------------------------------------------------------------------------------------- spots
@@ -440,6 +469,14 @@ def score_files(map_geojson: str | Path, groundtruth_geojson: str | Path) -> dic
         _scored_spots(gt),
         [f.geometry for f in mp if f.kind == "vehicle"],
         [f.geometry for f in gt if f.kind == "vehicle"],
+    )
+    marks = [f for f in mp if f.kind == "marking"]
+    gt_marks = [f for f in gt if f.kind == "marking"]
+    out["markings"]["colour_accuracy"] = marking_colour_accuracy(
+        [f.geometry for f in gt_marks],
+        [f.properties.get("color") for f in gt_marks],
+        [f.geometry for f in marks],
+        [f.properties.get("color") for f in marks],
     )
     out["counts"] = {
         "map": {k: sum(f.kind == k for f in mp) for k in ("marking", "spot", "vehicle", "path")},

@@ -186,7 +186,8 @@ def report_markdown(scenario, metrics: dict, result) -> str:
         "## Markings",
         "",
         f"Recall {fmt(mk.get('recall'))}, precision {fmt(mk.get('precision'))}, endpoint error median "
-        f"{fmt(mk.get('endpoint_error_median_m'))} m, p95 {fmt(mk.get('endpoint_error_p95_m'))} m.",
+        f"{fmt(mk.get('endpoint_error_median_m'))} m, p95 {fmt(mk.get('endpoint_error_p95_m'))} m; "
+        f"colour right on {fmt(mk.get('colour_accuracy'))} of the mapped paint.",
         "",
         "## Vehicle map (footprint IoU ≥ 0.3, one-to-one; structure mapped as a vehicle is a false positive)",
         "",

@@ -9,7 +9,7 @@ from perception.geometry import CameraIntrinsics, Mount
 from perception.pipeline import PerceptionConfig, PerceptionResult, Pipeline
 from perception.segmentation import ClassicalSegmenter
 from perception.types import Footprint, SegClass
-from tests.perception.synthetic_scene import default_lot, render
+from tests.perception.synthetic_scene import YELLOW, default_lot, render
 
 INTR = CameraIntrinsics.from_fov(640, 480, 90.0)
 LEVEL = Mount(0.95, 0.0, 1.0, 0.0, np.radians(30.0), 0.0)
@@ -82,6 +82,21 @@ def test_lines_are_recovered_in_base_link(run):
     assert len(res.lines) <= n_visible + 1
     for s in res.lines:
         assert s.frame == "base_link" and 0.05 <= s.width <= 0.3
+
+
+def test_paint_colour_from_the_image(run):
+    """White and yellow lines (one of each in the cast shadow) come out with their colour."""
+    mount, lot, _, _, res = run
+    checked = 0
+    for ln in lot:
+        vis = visible_part(ln.p0, ln.p1, INTR, mount)
+        if vis is None or np.hypot(*(vis[1] - vis[0])) < 0.8:
+            continue
+        _, seg = recovered(vis[0], vis[1], res.lines)
+        want = "yellow" if ln.colour == YELLOW else "white"
+        assert seg.color == want and (seg.yellow > 0.8 if want == "yellow" else seg.yellow < 0.2), (ln, seg)
+        checked += 1
+    assert checked >= 6
 
 
 def test_result_contents_and_timing(run):

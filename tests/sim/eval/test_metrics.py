@@ -7,6 +7,7 @@ from sim.eval.metrics import (
     ScoredSpot,
     control_metrics,
     localisation_metrics,
+    marking_colour_accuracy,
     marking_metrics,
     match_spots,
     occupancy_metrics,
@@ -213,3 +214,12 @@ def test_vehicle_map_iou_threshold_is_0_3():
     assert vehicle_metrics(gt, [_car(d + 0.01, 0.0, 0.0)])["tp"] == 0
     empty = vehicle_metrics([], [])
     assert (empty["tp"], empty["fp"], empty["fn"], empty["precision"]) == (0, 0, 0, None)
+
+
+def test_marking_colour_accuracy_is_length_weighted_on_the_marking_overlapped():
+    gt = [_m((0, 0), (10, 0)), _m((0, 3), (4, 3))]
+    mapped = [_m((0, 0.05), (6, 0.05)), _m((6, 0), (10, 0)), _m((0, 3), (4, 3)), _m((0, 20), (5, 20))]
+    # 6 m right, 4 m wrong on the first; 4 m right on the second; the far line lies on no marking
+    acc = marking_colour_accuracy(gt, ["yellow", "white"], mapped, ["yellow", "white", "white", "yellow"])
+    assert acc == pytest.approx((6 + 4) / (6 + 4 + 4))
+    assert marking_colour_accuracy([], [], mapped, ["white"] * 4) is None
