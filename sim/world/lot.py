@@ -905,5 +905,6 @@ def lot_route(
         radius=params.route_turn_radius,
         clearance=params.route_clearance,
         spacing=params.route_spacing,
+        names=[f"vehicle {v.id!r}" for v in vehicles] + [f"{s.kind} {s.id!r}" for s in statics],
     )
     return route, start

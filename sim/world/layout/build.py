@@ -528,6 +528,7 @@ def _route(
         radius=p.route_turn_radius,
         clearance=p.route_clearance,
         spacing=p.route_spacing,
+        names=[f"vehicle {v.id!r}" for v in vehicles] + [f"{s.kind} {s.id!r}" for s in statics],
     )
     candidates = [passes] if len(passes) % 2 == 0 else []
     # an odd pass count (or a failed even one) drives back along a lane beside an outer pass
