@@ -170,7 +170,8 @@ def _end_cluster(t: np.ndarray) -> float:
 
 
 def _gates_pass(a: _Track, b: _Track, cos_gate: float, offset_gate: float, gap_gate: float) -> bool:
-    """Angle, perpendicular-offset and longitudinal overlap-or-gap gates between two segments."""
+    """Angle, perpendicular-offset and longitudinal overlap-or-gap gates between two segments (a piece
+    overlapping the other by less than half its length: both its ends within the offset gate)."""
     da, db = a.direction(), b.direction()
     if abs(float(da @ db)) < cos_gate:
         return False
@@ -192,7 +193,13 @@ def _gates_pass(a: _Track, b: _Track, cos_gate: float, offset_gate: float, gap_g
     oc = oth.centre()
     s = (tm - float((oc - c) @ d)) / float(do @ d)
     q = oc + s * do
-    return abs(float((q - c) @ n)) <= offset_gate
+    if abs(float((q - c) @ n)) > offset_gate:
+        return False
+    # a piece that continues the line rather than overlapping it must lie along it end to end: two
+    # lines meeting at a small angle (a separator and the tick beyond the back line) are a junction
+    if -gap < 0.5 * (o1 - o0):
+        return bool(np.abs((eo - c) @ n).max() <= offset_gate)
+    return True
 
 
 class LineMap:

@@ -223,7 +223,12 @@ def _prepare(segments: Sequence[LineSegment], cfg: SpotConfig) -> _Lines:
     good = np.linalg.norm(p1 - p0, axis=1) > 1e-9
     p0, p1 = _join_collinear(p0[good], p1[good], cfg)
     keep = np.linalg.norm(p1 - p0, axis=1) >= cfg.min_line_length
-    lines = _Lines(p0[keep], p1[keep])
+    return _fuse_doubles(_Lines(p0[keep], p1[keep]), cfg)
+
+
+def _fuse_doubles(lines: _Lines, cfg: SpotConfig) -> _Lines:
+    """Double (hairpin) lines, two near-parallel lines ``double_line_gap`` apart that overlap over most
+    of their length, fused into their centre line."""
     n = len(lines)
     if n < 2:
         return lines
@@ -257,10 +262,13 @@ def _prepare(segments: Sequence[LineSegment], cfg: SpotConfig) -> _Lines:
         t = np.array([(p - c) @ dm for p in (lines.p0[i], lines.p1[i], lines.p0[j], lines.p1[j])])
         q0.append(c + t.min() * dm)
         q1.append(c + t.max() * dm)
+    if not used:
+        return lines
     rest = [k for k in range(n) if k not in used]
     return _Lines(
         np.vstack([lines.p0[rest]] + ([np.array(q0)] if q0 else [])),
         np.vstack([lines.p1[rest]] + ([np.array(q1)] if q1 else [])),
+        np.concatenate([lines.virtual[rest], np.zeros(len(q0), dtype=bool)]),
     )
 
 
@@ -504,6 +512,17 @@ def _extend_short(c0: dict, c1: dict, la: float, lb: float, dmin: float, dmax: f
     return (*_lengthen_open_end(c0, c1, side, long_ - short, end_is_c0=c1["closed"]), True)
 
 
+def _pair_angle(lines: _Lines, i: int, j: int, seq: list[dict]) -> float:
+    """[deg] between the lines of pair (i, j) and its crossing lines (their mean), or its lines' ends
+    where nothing crosses them."""
+    d = lines.d[i] if lines.d[j] @ lines.d[i] >= 0 else -lines.d[i]
+    along = d + lines.d[j]
+    cuts = [c for c in seq if c["closed"]] or [seq[0], seq[-1]]
+    across = np.mean([c["pb"] - c["pa"] for c in cuts], axis=0)
+    cos = abs(float(along @ across)) / max(float(np.linalg.norm(along) * np.linalg.norm(across)), 1e-12)
+    return float(np.degrees(np.arccos(min(1.0, cos))))
+
+
 def _angle(c0: dict, c1: dict) -> float:
     """[deg] between the lines of a section (c0 → c1) and its ends: at a closed end the crossing line
     gives it; an open end's corners are the lines' own ends (good to a few centimetres only), averaged
@@ -551,8 +570,7 @@ def _spots_from_pair(
     dmin, dmax = cfg.stall_depth if wide else cfg.parallel_depth
     seq = _sections(lines, i, j, cfg)
     if wide:  # an angled stall is deeper along its lines: a car's width reaches into the lean
-        closed = [c for c in seq if c["closed"]]
-        phi = _angle(seq[0], seq[-1]) if not closed else _angle(*closed[:1], *closed[-1:])
+        phi = _pair_angle(lines, i, j, seq)
         lean = cfg.lean_width / np.tan(np.radians(max(phi, cfg.angled_range_deg[0])))
         dmin, dmax = dmin + lean, dmax + lean
     # split over-long sections without a middle line in half (back-to-back rows, middle line missing)
@@ -684,8 +702,8 @@ def _suppress(spots: list[Spot], iou_max: float) -> list[Spot]:
 
 
 def _pair_spots(lines: _Lines, neigh, cfg: SpotConfig) -> list[tuple[int, int, float, list[Spot]]]:
-    """Spots between each line and, per side, the nearest neighbour that bounds any (a stray line
-    in between that bounds none is passed over)."""
+    """Spots between each line and, per side, the nearest neighbour that bounds any (a shorter stray
+    line in between that bounds none is passed over)."""
     tried: dict[tuple[int, int], list[Spot]] = {}
     spacing: dict[tuple[int, int], float] = {}
 
@@ -696,6 +714,7 @@ def _pair_spots(lines: _Lines, neigh, cfg: SpotConfig) -> list[tuple[int, int, f
             for d, _ in neigh.get((k, side), ())
         )
 
+    ln = lines.length
     for (i, _), cands in sorted(neigh.items()):
         for dist, j in cands:
             key = (min(i, j), max(i, j))
@@ -704,7 +723,9 @@ def _pair_spots(lines: _Lines, neigh, cfg: SpotConfig) -> list[tuple[int, int, f
                     lines, key[0], key[1], dist, cfg, allow_double=in_row(key[0]) or in_row(key[1])
                 )
                 spacing[key] = dist
-            if tried[key]:
+            # a line as long as this one bounds what lies between them even where that is no stall (the
+            # gap between two 2×2 clusters): only shorter stray lines are passed over
+            if tried[key] or (ln[j] >= 0.8 * ln[i] and dist > cfg.double_line_gap[1]):
                 break
     return [(i, j, spacing[(i, j)], spots) for (i, j), spots in sorted(tried.items()) if spots]
 
@@ -853,7 +874,7 @@ def detect_spots(map_segments: Sequence[LineSegment], config: SpotConfig | None 
     """Spots from the mapped line segments (frame ``map``) alone; recomputed from scratch each call."""
     cfg = config or SpotConfig()
     lines = _prepare(map_segments, cfg)  # drop fragments, fuse double lines
-    lines = _complete_rows(lines, cfg)  # separators seen in part, between two that agree
+    lines = _fuse_doubles(_complete_rows(lines, cfg), cfg)  # separators seen in part, between two that agree
     neigh = _neighbours(lines, cfg)  # near-parallel neighbours on each side
     found = _pair_spots(lines, neigh, cfg)  # cut pairs into sections, type, entrance
     extended = _extend_rows(lines, found, cfg)  # unpainted outermost separators

@@ -45,7 +45,8 @@ class ClusterConfig:
     pixel_size: BEV resolution added to the offset spread for the width [m];
     min_length: shortest output line [m]; min_support: fewest fragments per output line [-];
     snap_junctions: end lines that run into a crossing line's paint at the centre-line intersection
-    (``snap_junctions()``), for crossings of at least junction_angle_deg [deg].
+    (``snap_junctions()``), for crossings of at least junction_angle_deg [deg]; max_width [m]: a cluster
+    whose fit is wider is two lines meeting at a small angle and is split by direction.
 
     ``max_offset_connected`` [m] applies instead of ``max_offset`` to two fragments on the same connected
     paint component (``components``): the fragments of one w-wide line run along pixel centres across
@@ -61,6 +62,7 @@ class ClusterConfig:
     min_support: int = 1
     snap_junctions: bool = True
     junction_angle_deg: float = 30.0
+    max_width: float = 0.3
 
 
 def canonical_fragments(fragments: np.ndarray, return_order: bool = False):
@@ -240,6 +242,29 @@ def snap_junctions(segments: list[LineSegment], config: ClusterConfig = ClusterC
     return out
 
 
+def _straight_parts(members: np.ndarray, seg: LineSegment, config: ClusterConfig) -> list[LineSegment]:
+    """``seg`` fitted to ``members``, or, when the fragments bend (two lines meeting at a small angle,
+    chained by fragments across their junction, fit wider than ``max_width``), the fits of the two
+    directions they split into at the widest gap in their angles (recursively)."""
+    if seg.width <= config.max_width or len(members) < 2:
+        return [seg]
+    d = members[:, 1] - members[:, 0]
+    ang = np.arctan2(d[:, 1], d[:, 0])
+    ref = 2.0 * np.arctan2(seg.p1[1] - seg.p0[1], seg.p1[0] - seg.p0[0])
+    rel = np.angle(np.exp(1j * (2.0 * ang - ref))) / 2.0  # about the fit's direction, in (-π/2, π/2]
+    order = np.argsort(rel)
+    gaps = np.diff(rel[order])
+    if not len(gaps) or gaps.max() < np.radians(config.max_angle_deg) / 2:
+        return [seg]
+    k = int(np.argmax(gaps)) + 1
+    out = []
+    for part in (members[order[:k]], members[order[k:]]):
+        if len(part) >= config.min_support:
+            fit = fit_line(part, config)
+            out += _straight_parts(part, fit, config) if fit.width < seg.width else [fit]
+    return out
+
+
 def cluster_fragments(
     fragments: np.ndarray, config: ClusterConfig = ClusterConfig(), components: np.ndarray | None = None
 ) -> list[LineSegment]:
@@ -278,7 +303,8 @@ def cluster_fragments(
         if len(members) < config.min_support:
             continue
         seg = fits[int(idx[0])] if len(idx) == 1 else fit_line(members, config)
-        if seg.length >= config.min_length:
-            out.append(seg)
+        for part in _straight_parts(members, seg, config):
+            if part.length >= config.min_length:
+                out.append(part)
     out.sort(key=lambda s: (s.p0[0], s.p0[1], s.p1[0], s.p1[1]))
     return snap_junctions(out, config) if config.snap_junctions else out

@@ -187,3 +187,31 @@ def test_result_does_not_depend_on_input_order_or_orientation(seed, data):
     cfg = ClusterConfig()
     assert cluster_fragments(shuffled, cfg, comps[order]) == cluster_fragments(frags, cfg, comps)
     assert cluster_fragments(shuffled, cfg) == cluster_fragments(frags, cfg)
+
+
+def test_two_lines_meeting_at_a_small_angle_stay_two():
+    """An 80° separator running into a square tick across the back line, chained by fragments across the
+    junction (each within the angle gate of the next): two lines, each straight."""
+    from perception.clustering import ClusterConfig, cluster_fragments
+
+    rng = np.random.default_rng(0)
+    th = np.radians(80.0)
+    sep_dir = np.array([np.cos(th), np.sin(th)])
+    junction = np.array([1.0, 5.5])
+    frags = []
+    for t in np.arange(0.0, 5.0, 0.5):  # the separator, up to the junction
+        a = junction - sep_dir * (5.5 - t)
+        frags.append([a, a + sep_dir * 0.6])
+    for t in np.arange(0.0, 2.0, 0.5):  # the tick beyond it, straight up
+        a = junction + np.array([0.0, 0.1 + t])
+        frags.append([a, a + np.array([0.0, 0.6])])
+    for k, ang in enumerate(np.radians([82.0, 84.5, 87.0])):  # across the junction
+        a = junction + np.array([0.0, -0.6 + 0.3 * k])
+        frags.append([a, a + 0.6 * np.array([np.cos(ang), np.sin(ang)])])
+    frags = np.array(frags) + rng.normal(0.0, 0.005, (len(frags), 2, 2))
+    lines = cluster_fragments(frags, ClusterConfig(snap_junctions=False))
+    long = sorted((s for s in lines if s.length > 1.0), key=lambda s: s.length)
+    assert len(long) == 2
+    angles = sorted(np.degrees(abs(np.arctan2(s.p1[1] - s.p0[1], s.p1[0] - s.p0[0]))) % 180 for s in long)
+    assert angles[0] == pytest.approx(80.0, abs=2.0) and angles[1] == pytest.approx(90.0, abs=2.0)
+    assert all(s.width <= 0.3 for s in long)
