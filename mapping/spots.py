@@ -43,7 +43,9 @@ grows. The method, one step per function:
    neighbour a cluster gap (0.3–2.1 m) away are outlined 2×2 clusters, as is a block of four stalls
    on its own (two wide, two deep, separators through both rows); ``_clusters`` finds the
    unoutlined kind, four spots around a cross of two lines that bound no pair: a long line (two
-   stall depths) crossed at its middle by a short one (two stall widths).
+   stall depths) crossed at its middle by a short one (two stall widths), and the parallel stalls of
+   rows whose end ticks are not painted: a tick crossing (or meeting) an edge line that runs on a
+   stall length each way; a cross that fits both is the kind its stalls are more typical of.
 7. overlapping detections are suppressed, higher confidence first.
 """
 
@@ -95,6 +97,8 @@ class SpotConfig:
     cluster_width_arm: tuple[float, float] = (2.0, 3.4)
     cluster_depth_arm: tuple[float, float] = (3.5, 8.5)
     cluster_gap: tuple[float, float] = (0.3, 2.1)  # between the outer lines of neighbouring clusters
+    typical_cluster: tuple[float, float] = (5.5, 2.7)  # [m] a cluster stall's depth and width
+    typical_parallel: tuple[float, float] = (6.7, 2.5)  # [m] a parallel stall's length and depth
     row_extension_tol: float = 0.4  # closing line running on one pitch past a row's last line
     nms_iou: float = 0.3
     # two pieces of one crossing line (occluded between them by parked cars) close a pair when they are
@@ -652,11 +656,35 @@ def _spots_from_pair(
     return out
 
 
+def _arms(arms: tuple[float, float], lo: float, hi: float, tee: bool) -> list[tuple[float, float]] | None:
+    """The usable arms (sign, length) of a line on either side of a crossing: each in [lo, hi], or one
+    shorter (a car hid its end) taken as long as the other (its length × 0.8 as a confidence); with
+    ``tee`` an arm of less than 0.3 m has no stalls (a T: one row). None when nothing fits."""
+    ok = [lo <= a <= hi for a in arms]
+    if all(ok):
+        return [(-1.0, arms[0]), (1.0, arms[1])]
+    if tee and any(ok) and min(arms) < 0.3:
+        k = int(np.argmax(ok))
+        return [((-1.0, 1.0)[k], arms[k])]
+    if any(ok) and min(arms) >= 0.3:
+        long_ = arms[int(np.argmax(ok))]
+        return [(-1.0, long_), (1.0, long_)]
+    return None
+
+
 def _clusters(lines: _Lines, separators: set[int], cfg: SpotConfig) -> list[Spot]:
-    """Four spots around each cross of a long line (two depths) and a short one (two widths)."""
+    """Spots around a cross of two lines that bound no pair: four 2×2-cluster stalls where a long line
+    (two stall depths: the separators of an unoutlined cluster) crosses a short one (two stall widths)
+    at its middle; and parallel stalls where a tick (one stall depth, or two for rows back to back)
+    crosses or meets an edge line that runs on one stall length each way (parallel rows whose end ticks
+    are not painted). An arm a car hid is taken as long as the other (confidence × 0.8)."""
     out = []
     n = len(lines)
     d, ln = lines.d, lines.length
+    kinds = (
+        ("cluster2x2", cfg.cluster_depth_arm, cfg.cluster_width_arm, False),
+        ("parallel", cfg.parallel_length, cfg.parallel_depth, True),
+    )
     for p in range(n):
         if p in separators:
             continue
@@ -668,20 +696,35 @@ def _clusters(lines: _Lines, separators: set[int], cfg: SpotConfig) -> list[Spot
             s = float(_cross(w, d[q])) / den
             u = float(_cross(w, d[p])) / den
             arms_p, arms_q = (s, ln[p] - s), (u, ln[q] - u)
-            if not (
-                all(cfg.cluster_depth_arm[0] <= a <= cfg.cluster_depth_arm[1] for a in arms_p)
-                and all(cfg.cluster_width_arm[0] <= a <= cfg.cluster_width_arm[1] for a in arms_q)
-            ):
-                continue
+            if min(arms_p) < -cfg.cross_tol or min(arms_q) < -cfg.cross_tol:
+                continue  # they do not cross
             x = lines.p0[p] + s * d[p]
-            for sp, ap in ((1.0, arms_p[1]), (-1.0, arms_p[0])):
-                for sq, aq in ((1.0, arms_q[1]), (-1.0, arms_q[0])):
-                    vp, vq = sp * ap * d[p], sq * aq * d[q]
-                    poly = np.array([x, x + vp, x + vp + vq, x + vq])
-                    ent = np.array([x + vp, x + vp + vq])
-                    sym = abs(arms_p[0] - arms_p[1]) + abs(arms_q[0] - arms_q[1])
-                    conf = 0.9 * float(np.exp(-((sym / 1.5) ** 2)))
-                    out.append(Spot(_ccw(poly), "cluster2x2", ent, round(conf, 4), (p, q)))
+            fits = []
+            for kind, (plo, phi), (qlo, qhi), tee in kinds:
+                ap = _arms(arms_p, plo, phi, False)
+                aq = _arms(arms_q, qlo, qhi, tee)
+                if ap is not None and aq is not None:
+                    typ = cfg.typical_cluster if kind == "cluster2x2" else cfg.typical_parallel
+                    dev = abs(ap[-1][1] / typ[0] - 1.0) + abs(aq[-1][1] / typ[1] - 1.0)
+                    fits.append((dev, kind, ap, aq, (plo, qlo)))
+            # a cross that fits both kinds (stalls of 6–7 m by 2.5 m) is the kind it is more typical of
+            for _, kind, ap, aq, (plo, qlo) in sorted(fits, key=lambda f: f[0])[:1]:
+                completed = min(arms_p) < plo or (len(aq) == 2 and min(arms_q) < qlo)
+                sym = abs(arms_p[0] - arms_p[1]) if not completed else 0.0
+                sym += abs(arms_q[0] - arms_q[1]) if len(aq) == 2 and not completed else 0.0
+                conf = 0.9 * float(np.exp(-((sym / 1.5) ** 2))) * (0.8 if completed else 1.0)
+                for sp, lp in ap:
+                    for sq, lq in aq:
+                        vp, vq = sp * lp * d[p], sq * lq * d[q]
+                        poly = np.array([x, x + vp, x + vp + vq, x + vq])
+                        # the open side: a cluster's at its separators' outer ends, a parallel stall's
+                        # across its tick from the edge line
+                        ent = (
+                            np.array([x + vp, x + vp + vq])
+                            if kind == "cluster2x2"
+                            else np.array([x + vq, x + vp + vq])
+                        )
+                        out.append(Spot(_ccw(poly), kind, ent, round(conf, 4), (p, q)))
     return out
 
 

@@ -541,6 +541,8 @@ GEOMETRIES = {
         layout="angled", rows=1, spots_per_row=3, angle_deg=31.0, angled_length=7.9, back_lines=False
     ),
     "parallel ticks, no edge line": dict(layout="parallel", rows=2, spots_per_row=2, back_lines=False),
+    "parallel rows, no end ticks": dict(layout="parallel", rows=2, spots_per_row=2, end_lines=False),
+    "isolated 2x2 cluster, no end lines": dict(layout="cluster2x2", rows=2, spots_per_row=2, end_lines=False),
 }
 
 
