@@ -30,10 +30,11 @@ grows. The method, one step per function:
    partner's depth) is extended to it (both with confidence × 0.9); a pair
    two stall widths apart in a row (one line has a neighbour a stall width away), closed by a crossing
    line, is two stalls whose shared separator was never seen (split halfway, confidence × 0.7).
-4. type: from the spacing and from the angle between the lines and the entrance side
-   (≈90°: perpendicular or parallel; 35–75°: angled, the spacing along the aisle being
-   stall_width / sin θ); entrance: the open (uncrossed) side, the outer end of a back-to-back pair split
-   in half, else the side with no markings beyond.
+4. type: from the spacing and from the angle between the lines and the entrance side (measured at a
+   crossing line where there is one), then per row (``_type_rows``): ≈90° (within 4°)
+   perpendicular, 25–85° angled (stall_width apart across the lines, deeper along them by a car's
+   width over tan θ); ticks a parallel-stall length apart are parallel; entrance: the open (uncrossed)
+   side, the outer end of a back-to-back pair split in half, else the side with no markings beyond.
 5. ``_extend_rows``: where a row's last separator has stalls on one side only and the back line
    runs on by one pitch (an angled row's: by a pitch plus the separators' lean at the end they lean
    away from), a virtual separator closes the outermost stall (rows whose end separators are not
@@ -47,6 +48,19 @@ grows. The method, one step per function:
    rows whose end ticks are not painted: a tick crossing (or meeting) an edge line that runs on a
    stall length each way; a cross that fits both is the kind its stalls are more typical of.
 7. overlapping detections are suppressed, higher confidence first.
+
+Why rules over pairs of lines, with rows as the unit of typing, rather than a fitted row model. A row
+model (a direction, a pitch, an entrance and a back line per row, stall hypotheses scored by the paint
+and cars that support them) would say the same things as the rules above where a row is long and
+fully painted, but it needs a row to fit: many stalls are the only stall of their kind around (a lone
+2×2 cluster, a two-stall parallel bay, the end of a row whose separator is not painted), and a model
+fitted to two lines has nothing to average. So each stall is still found from its own bounding lines,
+and what the row knows is added where it matters: the type (``_type_rows``: a row's stalls share one
+angle, the median of theirs, so an 80° row is angled and a square row with ragged line ends is
+perpendicular), partly seen separators completed from their neighbours (``_complete_rows``),
+unpainted end stalls inferred from the row's pitch (``_extend_rows``), and the 2×2 cluster judged by
+the run of stalls it belongs to (``_retype_clusters``). Each rule is a statement about lot geometry
+(stall sizes, a car's width in an angled stall's lean, crossing angles), not about one layout.
 """
 
 from __future__ import annotations

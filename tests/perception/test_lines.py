@@ -2,6 +2,7 @@
 
 import cv2
 import numpy as np
+import pytest
 
 from perception.camera import BevSpec
 from perception.lines import HoughConfig, detect_fragments, fragment_components, refine_lines
@@ -86,3 +87,27 @@ def test_refine_lines_recovers_centre_ends_and_width_from_the_mask():
     two = np.maximum(bev, _stripe((2.0, -1.0 + dy), (7.0, 1.5 + dy), w))
     (again,) = refine_lines([rough], two, SPEC, passes=2)
     np.testing.assert_allclose(sorted([again.p0, again.p1]), [p0, p1], atol=0.015)
+
+
+def test_line_ends_lose_half_a_pixel_footprint_along_their_line():
+    """A side camera 1 m high, pitched 28° down: a line pointing away from it loses about half of its
+    0.16 m pixel footprint at its far end (7 m) and almost nothing at its near end (2 m); a line across
+    the view loses a few millimetres at each end."""
+    from perception.camera import project_points
+    from perception.geometry import CameraIntrinsics, Mount
+    from perception.lines import pixel_footprint, pull_ends
+
+    intr = CameraIntrinsics.from_fov(640, 480, 90.0)
+    mount = Mount(0.5, 0.26, 1.0, 0.0, np.radians(28.0), np.radians(90.0))
+    away = LineSegment((0.5, 2.26), (0.5, 7.26))  # along the camera's line of sight
+    across = LineSegment((-1.5, 4.26), (2.5, 4.26))
+    foot_far = pixel_footprint(np.array([[0.5, 7.26]]), np.array([[0.0, 1.0]]), intr, mount)[0]
+    # the footprint is the inverse image rate: a step of that length moves the projection by one pixel
+    uv = project_points(np.array([[0.5, 7.26, 0.0], [0.5, 7.26 + foot_far, 0.0]]), intr, mount)
+    assert np.linalg.norm(uv[1] - uv[0]) == pytest.approx(1.0, abs=0.05)
+    assert 0.10 < foot_far < 0.25
+    (a,) = pull_ends([away], intr, mount)
+    assert a.p1[1] == pytest.approx(7.26 - foot_far / 2, abs=0.01) and 7.26 - a.p1[1] > 0.05
+    assert a.p0[1] - 2.26 < 0.01
+    (c,) = pull_ends([across], intr, mount)
+    assert 0.0 < c.p0[0] + 1.5 < 0.02 and 0.0 < 2.5 - c.p1[0] < 0.02

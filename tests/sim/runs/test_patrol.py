@@ -44,7 +44,7 @@ def test_short_run_writes_every_output(short_run):
     assert {"marking", "path"} <= kinds
     assert (out / "map.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     report = (out / "report.md").read_text()
-    assert "## Spots" in report and "map.png" in report
+    assert "## Spots" in report and "map.png" in report and "## Vehicle map" in report
     # the resolved config is a valid scenario that reproduces this one
     again = load_scenario(out / "config.resolved.toml")
     assert again.duration_s == 25.0 and again.stack.perception.segmenter == "classical"
@@ -66,6 +66,11 @@ def test_short_run_metrics_are_plausible_and_independently_reproduced(short_run)
     assert theirs["markings"]["precision"] == pytest.approx(m["markings"]["precision"], abs=1e-6)
     for k in ("tp", "fp", "fn"):
         assert theirs["spots"]["overall"][k] == m["spots"]["overall"][k]
+    # the vehicle map is scored; the tiny lot's white paint is mapped white
+    v = m["vehicles"]
+    assert v["tp"] + v["fn"] == m["counts"]["groundtruth"]["vehicle"]
+    assert v["tp"] + v["fp"] == m["counts"]["map"]["vehicle"]
+    assert m["markings"]["colour_accuracy"] >= 0.9
 
 
 def test_interrupted_run_leaves_no_outputs(tmp_path):
