@@ -5,7 +5,8 @@ optional detectors are plugged in, vehicle footprints and laser guidelines) out,
 marking pixels on raised surfaces are dropped) -> IPM -> filter -> detect (PPHT)
 -> cluster -> refine (re-fit each clustered line on the full-resolution BEV, take the half image pixel the
 BEV adds past each end off it, then join lines that meet at their centre-line intersection) -> colour
-(white or yellow, from the image's paint pixels along each line) -> (laser guidelines). Each stage's wall time [s] is in ``timing``.
+(white or yellow, from the image's paint pixels along each line) -> (laser guidelines). Each stage's
+wall time [s] is in ``timing``.
 
 The optional slots take any object with a ``detect`` method (``VehicleDetector``, ``GuidelineExtractor``
 below); without them the pipeline returns no footprints / guidelines.
