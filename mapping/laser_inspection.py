@@ -1,4 +1,4 @@
-"""Laser inspection (Wanayuth et al.): the vertical LRF's returns accumulated in ``map`` (issue 7).
+"""Laser inspection (Wanayuth et al.): the vertical LRF's returns accumulated in ``map``.
 
 Each LRF scan is split by height (:func:`perception.guidelines.split_scan`: ground below
 ``height_threshold``, objects above) and moved into ``map`` with the estimated pose. Object points are
@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from perception.geometry import Pose2
-from perception.guidelines import GuidelineParams, IntensityCurve, PaintMapParams, paint_lines, split_scan
+from perception.guidelines import GuidelineConfig, IntensityCurve, PaintMapConfig, paint_lines, split_scan
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,7 @@ class InspectionConfig:
     max_setback: float = 0.6  # the vehicle's near face lies within this share of the stall's depth from
     # its entrance (a compact car deep in a long stall: ~0.35); points only along the back are structure
     seen_share: float = 0.5  # share of a spot's ground cells seen for full confidence that it is empty
-    paint: PaintMapParams = PaintMapParams()  # the guideline map (laser-only markings and spots)
+    paint: PaintMapConfig = PaintMapConfig()  # the guideline map (laser-only markings and spots)
     refit_every: int = 100  # scans between refits of the asphalt intensity curve while driving
 
 
@@ -65,7 +65,7 @@ class LrfInspector:
 
     def __init__(self, cfg: InspectionConfig = InspectionConfig()) -> None:
         self.cfg = cfg
-        self._params = GuidelineParams(height_threshold=cfg.height_threshold)
+        self._params = GuidelineConfig(height_threshold=cfg.height_threshold)
         self._voxels: dict[tuple[int, int, int], tuple[float, float, float]] = {}
         self._ground: set[tuple[int, int]] = set()
         self.scans = 0

@@ -1,4 +1,4 @@
-"""Vehicles from footprints accumulated over frames, and spot occupancy (DESIGN.md §10).
+"""Vehicles from footprints accumulated over frames, and spot occupancy.
 
 Footprints perception reports in ``base_link`` are moved into ``map`` with the robot pose and kept.
 ``VehicleTracker.vehicles()`` clusters their centres with DBSCAN (as the Remote Sens. 2021 paper
@@ -21,7 +21,7 @@ from shapely import STRtree
 from shapely.geometry import Polygon
 from sklearn.cluster import DBSCAN
 
-from perception.geometry import Pose2, wrap_angle
+from perception.geometry import Pose2, box_corners, wrap_angle
 from perception.types import Footprint
 
 
@@ -66,8 +66,8 @@ class Vehicle:
     confidence: float
 
     def corners(self) -> np.ndarray:
-        """(4,2) corners, counter-clockwise."""
-        return Footprint(self.center, self.length, self.width, self.yaw, frame="map").corners()
+        """(4,2) corners [m], counter-clockwise (:func:`perception.geometry.box_corners`)."""
+        return box_corners(self.center, self.yaw, self.length, self.width)
 
 
 def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
@@ -223,14 +223,14 @@ def structure_points(points: np.ndarray, config: StructureConfig = StructureConf
     of buildings), not cars: groups longer than any car that are a wall's thin line or a building's
     corner. A row of cars parked side by side is as long, but its faces stand at different depths and
     its gaps split it."""
-    from perception.vehicles import VehicleParams, cluster_points
+    from perception.vehicles import VehicleConfig, cluster_points
 
     xy = np.asarray(points, float).reshape(-1, 2)
     out = np.zeros(len(xy), dtype=bool)
     if len(xy) == 0:
         return out
     c = config
-    for g in cluster_points(xy, VehicleParams(cell=c.cell, gap=c.gap)):
+    for g in cluster_points(xy, VehicleConfig(cell=c.cell, gap=c.gap)):
         if len(g) < 3:
             continue
         q = xy[g] - xy[g].mean(axis=0)

@@ -1,4 +1,5 @@
-"""The hardware abstraction layer: typed messages and the one ``Robot`` interface (DESIGN.md §7).
+"""The hardware abstraction layer: typed messages and the one ``Robot`` interface (docs/architecture.md,
+One control tick).
 
 Three backends implement :class:`Robot`: ``sim`` (MuJoCo, in ``sim/backend.py``), ``replay`` (logs) and
 ``real`` (drivers). The stack never asks which one it has.
@@ -73,6 +74,11 @@ class LaserScan:
     range_max: float
     mount: Mount
     intensities: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        # float32, as sensor_msgs/LaserScan carries them: a scan written to a log replays bit for bit
+        for name in ("angle_min", "angle_increment", "range_min", "range_max"):
+            object.__setattr__(self, name, float(np.float32(getattr(self, name))))
 
     @property
     def angles(self) -> np.ndarray:

@@ -1,4 +1,4 @@
-"""The safety layer, the same on every backend (DESIGN.md §4 "safety", §8).
+"""The safety layer, the same on every backend.
 
 It sits between the stack and the low-level loops, and again between the loops and ``Robot.send``:
 
@@ -44,19 +44,19 @@ import numpy as np
 from pydantic import Field
 
 from robot.config import RobotConfig, Strict
-from robot.hal import ActuatorCommand, DriveEncoder, DriveMode, FaultLog, LaserScan, SensorFrame
+from robot.hal import ActuatorCommand, DriveMode, FaultLog, LaserScan, SensorFrame
+from robot.kinematics import speed_from_rpm
 
 __all__ = [
     "SafeSetpoints",
+    "SafetyConfig",
     "SafetyLayer",
-    "SafetyParams",
     "SafetyState",
     "scan_points_base",
-    "speed_from_drive",
 ]
 
 
-class SafetyParams(Strict):
+class SafetyConfig(Strict):
     brake_decel: float = Field(
         1.5, gt=0.0, description="[m/s²] deceleration assumed for the stopping distance"
     )
@@ -75,7 +75,8 @@ class SafetyParams(Strict):
     obstacle_stop: bool = True
     estop_category: Literal[0, 1] = Field(
         0,
-        description="IEC 60204-1 stop category of the e-stop: 0 opens the relays at once, 1 brakes to a stop first",
+        description="IEC 60204-1 stop category of the e-stop: 0 opens the relays at once, "
+        "1 brakes to a stop first",
     )
     estop_stop_speed: float = Field(
         0.05, gt=0.0, description="[m/s] category 1: relays open below this speed"
@@ -126,11 +127,6 @@ class SafeSetpoints:
     state: SafetyState
 
 
-def speed_from_drive(enc: DriveEncoder, tire_radius: float) -> float:
-    """Forward speed [m/s] from the drive motor rpm, gear ratio and tyre radius (no slip)."""
-    return enc.rpm / 60.0 / enc.gear_ratio * 2.0 * math.pi * tire_radius
-
-
 def scan_points_base(scan: LaserScan) -> np.ndarray:
     """Valid returns of a planar scan as (N,2) x, y [m] in ``base_link`` (projected on the ground plane)."""
     r = np.asarray(scan.ranges, dtype=float)
@@ -161,7 +157,7 @@ def _polyline_distance(points: np.ndarray, line: np.ndarray) -> tuple[np.ndarray
 class SafetyLayer:
     """Watchdog, e-stop, speed limit and obstacle stop around the low-level loops (see module doc)."""
 
-    def __init__(self, cfg: RobotConfig, params: SafetyParams = SafetyParams(), log: FaultLog | None = None):
+    def __init__(self, cfg: RobotConfig, params: SafetyConfig = SafetyConfig(), log: FaultLog | None = None):
         self.cfg, self.p = cfg, params
         self.log = log if log is not None else FaultLog()
         g = cfg.geometry
@@ -237,7 +233,8 @@ class SafetyLayer:
                     f"sensor timeout: no {name} encoder for {now - self._last_seen[name]:.3f} s",
                 )
         if frame.drive is not None:
-            self._speed = speed_from_drive(frame.drive, self.cfg.geometry.tire_radius)
+            d = frame.drive
+            self._speed = speed_from_rpm(d.rpm, d.gear_ratio, self.cfg.geometry.tire_radius)
         if self._estop and not self._relays_open and self._estop_since is not None:  # category 1: braking
             braked = now - self._estop_since
             if abs(self._speed) < self.p.estop_stop_speed or braked >= self.p.estop_brake_time - 1e-9:
@@ -309,9 +306,8 @@ class SafetyLayer:
         """The last gate before ``Robot.send``: e-stop opens the relays (category 1: brakes until stopped);
         any other stop brakes."""
         st = self.state
-        if st.estop or self._estop:  # an estop() call between update and filter counts too
-            if self._relays_open:
-                return ActuatorCommand.stop(cmd.stamp, estop=True)
+        if (st.estop or self._estop) and self._relays_open:  # an estop() between update and filter too
+            return ActuatorCommand.stop(cmd.stamp, estop=True)
         if not st.drive_allowed or self._estop:  # any other stop, and a category-1 e-stop until stopped
             steer_pwm = 0.0 if st.sensor_timeout else cmd.steering_pwm
             return ActuatorCommand(cmd.stamp, DriveMode.BRAKE, self.brake_current, steer_pwm, False)

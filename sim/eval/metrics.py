@@ -35,8 +35,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from shapely import STRtree
-from shapely.geometry import Polygon
+
+from mapping.patrols import match_spots
+from sim.eval.trajectory import resample
 
 MARKING_OFFSET = 0.15  # [m]
 MARKING_ANGLE_DEG = 5.0  # [deg]
@@ -225,34 +226,6 @@ class ScoredSpot:
     occupied: bool | None = None
 
 
-def match_spots(
-    gt_polys: Sequence, det_polys: Sequence, min_iou: float = SPOT_MIN_IOU
-) -> list[tuple[int, int, float]]:
-    """One-to-one greedy matching, highest IoU first, pairs with IoU >= ``min_iou``: (gt, det, IoU)."""
-    g = [Polygon(np.asarray(p, float)) for p in gt_polys]
-    d = [Polygon(np.asarray(p, float)) for p in det_polys]
-    if not g or not d:
-        return []
-    tree = STRtree(d)
-    cands = []
-    for i, gi in enumerate(g):
-        for j in tree.query(gi):
-            j = int(j)
-            inter = gi.intersection(d[j]).area
-            union = gi.area + d[j].area - inter
-            iou = inter / union if union > 0 else 0.0
-            if iou >= min_iou:
-                cands.append((-iou, i, j))
-    used_g, used_d, out = set(), set(), []
-    for neg, i, j in sorted(cands):
-        if i in used_g or j in used_d:
-            continue
-        used_g.add(i)
-        used_d.add(j)
-        out.append((i, j, -neg))
-    return sorted(out)
-
-
 def _prf(tp: int, fp: int, fn: int) -> dict:
     return {
         "tp": tp,
@@ -358,12 +331,8 @@ def localisation_metrics(true_xyyaw, est_xyyaw, t_true=None, t_est=None) -> dict
     es = np.asarray(est_xyyaw, float).reshape(-1, 3)
     if t_true is not None and t_est is not None:
         tt, te = np.asarray(t_true, float), np.asarray(t_est, float)
-        inside = (tt >= te[0]) & (tt <= te[-1])
-        tr, tt = tr[inside], tt[inside]
-        yaw = np.unwrap(es[:, 2])
-        es = np.column_stack(
-            [np.interp(tt, te, es[:, 0]), np.interp(tt, te, es[:, 1]), np.interp(tt, te, yaw)]
-        )
+        tr = tr[(tt >= te[0]) & (tt <= te[-1])] if len(te) else tr[:0]
+        _, es = resample(te, es, tt)
     if len(tr) != len(es):
         raise ValueError(f"trajectories have {len(tr)} and {len(es)} samples; pass times to align them")
     if not len(tr):

@@ -64,7 +64,7 @@ class TrainConfig:
     for the same architecture (:func:`load_onnx_weights`, to continue training), or a v1 file to start
     a v2 model (:func:`load_v1_weights`)."""
 
-    crop: tuple[int, int] = (128, 96)
+    crop: tuple[int, int] = (256, 192)
     batch: int = 8
     lr: float = 4e-3
     weight_decay: float = 1e-4
@@ -198,7 +198,8 @@ def train(
     if not pool.train_idx:
         raise ValueError(f"{', '.join(map(str, folders))}: no training frames")
     log(
-        f"training on {len(pool.train_idx)} frames ({pool.size[0]}x{pool.size[1]}), validating on {len(pool.val_idx)}"
+        f"training on {len(pool.train_idx)} frames ({pool.size[0]}x{pool.size[1]}),"
+        f" validating on {len(pool.val_idx)}"
     )
 
     model = {"fast": build_fast_model, "quarter": build_quarter_model}.get(

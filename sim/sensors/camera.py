@@ -1,4 +1,4 @@
-"""Simulated monocular RGB(-D) camera (DESIGN.md §6): pinhole render, radial distortion, gain, noise, depth.
+"""Simulated monocular RGB(-D) camera: pinhole render, radial distortion, gain, noise, depth.
 
 One :class:`mujoco.Renderer` per camera is created once and reused for every frame (RGB, depth and the
 ground-truth label image share it). The rendered image is exactly the pinhole image of
@@ -19,28 +19,20 @@ import cv2
 import mujoco
 import numpy as np
 
-from perception.geometry import R_BODY_FROM_OPTICAL, CameraIntrinsics, Mount
+from perception.geometry import CameraIntrinsics, Mount
 from robot.config import CameraConfig
 from robot.hal import CameraImage
-
-# MuJoCo camera frame (x right, y up, looking along -z) expressed in the optical frame (x right, y down, z fwd).
-R_OPTICAL_FROM_MJCAM = np.diag([1.0, -1.0, -1.0])
+from sim.world.robot_model import camera_rotation, mujoco_quat
 
 NEAR_CLIP = 0.05  # [m] largest near-plane distance a camera accepts (see CameraSensor)
-_MAX_MARGIN_SCALE = 2.0
-_LUT_STEP = 0.001  # [m] depth step of the depth-noise look-up tables  # a distorted camera never renders a pinhole image wider than this factor
+_MAX_MARGIN_SCALE = 2.0  # a distorted camera never renders a pinhole image wider than this factor
+_LUT_STEP = 0.001  # [m] depth step of the depth-noise look-up tables
 
 
 def mount_to_mujoco_camera(mount: Mount) -> tuple[np.ndarray, np.ndarray]:
-    """MuJoCo camera ``pos`` [m] and ``quat`` (w, x, y, z) in ``base_link`` for a camera body ``mount``.
-
-    Orientation = ``mount.rotation @ R_BODY_FROM_OPTICAL @ diag(1, -1, -1)`` so that the MuJoCo camera
-    (looking along its -z, +y up) sees what the optical frame (z forward, y down) sees.
-    """
-    rot = mount.rotation @ R_BODY_FROM_OPTICAL @ R_OPTICAL_FROM_MJCAM
-    quat = np.zeros(4)
-    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(rot).reshape(-1))
-    return mount.translation.copy(), quat
+    """MuJoCo camera ``pos`` [m] and ``quat`` (w, x, y, z) in ``base_link`` for a camera body ``mount``,
+    as the robot model places it (:func:`sim.world.robot_model.camera_rotation`)."""
+    return mount.translation.copy(), mujoco_quat(camera_rotation(mount))
 
 
 def mujoco_fovy_deg(intr: CameraIntrinsics) -> float:
@@ -203,7 +195,8 @@ class CameraSensor:
         )
         if np.abs(pos - model.cam_pos[self.cam_id]).max() > 1e-6 or same_q > 1e-6:
             warnings.warn(
-                f"camera {self.camera_name}: model pose differs from the configured mount {self.mount}", stacklevel=2
+                f"camera {self.camera_name}: model pose differs from the configured mount {self.mount}",
+                stacklevel=2,
             )
 
     # ------------------------------------------------------------------ rendering

@@ -1,4 +1,4 @@
-"""PID tuning in the twin (DESIGN.md §1, §8): closed-loop tests in the full MuJoCo model, one cost per
+"""PID tuning in the twin: closed-loop tests in the full MuJoCo model, one cost per
 gain set, grid or Optuna search, and the best gains written as a TOML snippet for the robot config.
 
 Each trial builds the flat scene from the robot config with the candidate gains, and runs the *same*
@@ -36,8 +36,9 @@ from typing import Literal
 
 import numpy as np
 
-from robot.config import PidGains, RobotConfig
+from robot.config import PidConfig, RobotConfig
 from robot.hal import DriveMode
+from robot.kinematics import rpm_from_speed
 from robot.longitudinal import longitudinal_limits
 from robot.step_response import StepMetrics, effort, slew_limited_response, step_metrics, tracking_rmse
 
@@ -167,7 +168,7 @@ class Score:
         }
 
 
-def with_gains(cfg: RobotConfig, loop: Loop, gains: PidGains) -> RobotConfig:
+def with_gains(cfg: RobotConfig, loop: Loop, gains: PidConfig) -> RobotConfig:
     control = cfg.control.model_copy(update={loop: gains})
     return cfg.model_copy(update={"control": control})
 
@@ -198,8 +199,7 @@ def run_trial(cfg: RobotConfig, plan: TestPlan, seed: int = 0) -> Trace:
     robot = SimRobot(model, cfg, np.random.default_rng(seed), physics_dt=PHYSICS_DT)
     ll = LowLevelController(cfg)
     dur = plan.duration
-    g = cfg.geometry
-    cruise_rpm = plan.cruise / (2.0 * math.pi * g.tire_radius) * 60.0 * cfg.drive.gear_ratio
+    cruise_rpm = rpm_from_speed(plan.cruise, cfg.drive.gear_ratio, cfg.geometry.tire_radius)
     rec_t, rec_y, rec_u = [], [], []
     t0 = robot.clock()
     try:
@@ -267,7 +267,7 @@ def score(trace: Trace, plan: TestPlan, u_max: float) -> Score:
     return Score(float(cost), sm, rmse, eff)
 
 
-def best_response(cfg: RobotConfig, plan: TestPlan, gains: PidGains) -> Trace | None:
+def best_response(cfg: RobotConfig, plan: TestPlan, gains: PidConfig) -> Trace | None:
     """The best response the plant allows (see the module doc) on a 1 ms grid; None without rate limits."""
     if plan.loop == "speed":
         lim = longitudinal_limits(
@@ -284,8 +284,9 @@ def best_response(cfg: RobotConfig, plan: TestPlan, gains: PidGains) -> Trace | 
     return Trace(tt, ref, best, np.zeros_like(tt))
 
 
-def tracking_floor(cfg: RobotConfig, plan: TestPlan, gains: PidGains, t: np.ndarray) -> float:
-    """The profile RMSE no gains can beat (see the module doc), over the span of the sample times ``t`` [s]."""
+def tracking_floor(cfg: RobotConfig, plan: TestPlan, gains: PidConfig, t: np.ndarray) -> float:
+    """The profile RMSE no gains can beat (see the module doc), over the span of the sample times
+    ``t`` [s]."""
     best = best_response(cfg, plan, gains)
     if best is None:
         return math.nan
@@ -297,7 +298,7 @@ def tracking_floor(cfg: RobotConfig, plan: TestPlan, gains: PidGains, t: np.ndar
 
 
 def evaluate(
-    cfg: RobotConfig, loop: Loop, gains: PidGains, plan: TestPlan, seed: int = 0
+    cfg: RobotConfig, loop: Loop, gains: PidConfig, plan: TestPlan, seed: int = 0
 ) -> tuple[Score, Trace]:
     trace = run_trial(with_gains(cfg, loop, gains), plan, seed)
     u_max = max(abs(gains.out_min), abs(gains.out_max))

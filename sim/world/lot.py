@@ -1,4 +1,4 @@
-"""Procedural parking lots (DESIGN.md §5): ``generate_lot(params, rng) -> Lot``, pure and deterministic.
+"""Procedural parking lots: ``generate_lot(params, rng) -> Lot``, pure and deterministic.
 
 Layout (map frame: x east, y north, origin at the south-west corner of the paved area)::
 
@@ -28,7 +28,8 @@ line along the back of each band. Double lines straddle the nominal separator ``
 Vehicles: sizes compact … pickup, centred laterally with noise, ``back_gap`` from the back line, a
 heading noise, some shifted over a line (at most ``MAX_PROTRUSION`` out of the entrance); placements
 that would come within 5 cm of another vehicle or a curb/island/pole are redrawn with less noise, then
-tried at fixed lateral shifts, then with the narrowest allowed class. Vehicles carry a licence plate text (geoms in ``sim.world.mjcf``).
+tried at fixed lateral shifts, then with the narrowest allowed class. Vehicles carry a licence plate text
+(geoms in ``sim.world.mjcf``).
 
 IDs: rows are lettered A, B, …; spot ``B07`` is the 7th stall of row B from the west; markings
 ``B-sep07`` (separator between B06 and B07; ``B-sep07b`` the second line of a double pair),
@@ -44,7 +45,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field, model_validator
 
-from perception.geometry import Pose2
+from perception.geometry import Pose2, box_corners, ccw
 from robot.config import ConfigError, Strict
 
 SpotType = Literal["perpendicular", "angled", "parallel", "cluster2x2"]
@@ -93,7 +94,7 @@ EDGE_MARGIN = 0.3
 
 
 # --------------------------------------------------------------------------------------------- params
-class LotParams(Strict):
+class LotConfig(Strict):
     """Lot generator parameters [m, deg]. Defaults: a small two-row perpendicular lot."""
 
     layout: Layout = "perpendicular"
@@ -154,7 +155,7 @@ class LotParams(Strict):
     route_spacing: float = Field(0.5, gt=0.05, le=5.0, description="[m] waypoint spacing")
 
     @model_validator(mode="after")
-    def _feasible(self) -> LotParams:
+    def _feasible(self) -> LotConfig:
         if self.layout == "random":
             if self.row_types is not None or self.occupied is not None:
                 raise ValueError("layout 'random' draws its own rows: leave row_types and occupied unset")
@@ -242,7 +243,7 @@ class Static:
 class Lot:
     """A generated lot. ``bounds`` = paved area (xmin, ymin, xmax, ymax) [m]; ``route`` (N,2) closed loop."""
 
-    params: LotParams
+    params: LotConfig
     markings: tuple[Marking, ...]
     spots: tuple[Spot, ...]
     vehicles: tuple[Vehicle, ...]
@@ -257,19 +258,6 @@ class Lot:
         pts += [s.footprint for s in self.statics]
         a = np.vstack(pts)
         return float(a[:, 0].min()), float(a[:, 1].min()), float(a[:, 0].max()), float(a[:, 1].max())
-
-
-def box_corners(center, yaw: float, length: float, width: float) -> np.ndarray:
-    """(4,2) CCW corners of a length × width box at ``center`` rotated by ``yaw`` [rad]."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    local = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]) * [length, width]
-    return np.asarray(center, float) + local @ np.array([[c, s], [-s, c]])
-
-
-def _ccw(poly: np.ndarray) -> np.ndarray:
-    x, y = poly[:, 0], poly[:, 1]
-    area = 0.5 * float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
-    return poly if area > 0 else poly[::-1].copy()
 
 
 # --------------------------------------------------------------------------------------------- plan
@@ -299,14 +287,14 @@ class _Plan:
     aisles: tuple[tuple[float, float], ...]  # (y0, y1) of each aisle
 
 
-def _row_types(p: LotParams) -> list[str]:
+def _row_types(p: LotConfig) -> list[str]:
     if p.layout != "mixed":
         return [p.layout] * p.rows
     cycle = p.row_types or MIXED_CYCLE
     return [cycle[i % len(cycle)] for i in range(p.rows)]
 
 
-def _depth(p: LotParams, t: str) -> float:
+def _depth(p: LotConfig, t: str) -> float:
     if t == "angled":
         return p.angled_length * math.sin(math.radians(p.angle_deg))
     if t == "parallel":
@@ -314,7 +302,7 @@ def _depth(p: LotParams, t: str) -> float:
     return p.stall_length
 
 
-def _pitch(p: LotParams, t: str) -> float:
+def _pitch(p: LotConfig, t: str) -> float:
     """Mean x length per stall along the row [m]."""
     if t == "angled":
         return p.stall_width / math.sin(math.radians(p.angle_deg))
@@ -325,7 +313,7 @@ def _pitch(p: LotParams, t: str) -> float:
     return p.stall_width
 
 
-def _count(p: LotParams, t: str, row: int) -> int:
+def _count(p: LotConfig, t: str, row: int) -> int:
     if p.row_spots:
         n = p.row_spots[row % len(p.row_spots)]
         return max(n - n % 2, 2) if t == "cluster2x2" else n
@@ -337,11 +325,11 @@ def _count(p: LotParams, t: str, row: int) -> int:
     return max(n, 1) if p.spots_per_row > 0 else 0
 
 
-def _colour(p: LotParams, row: int) -> str:
+def _colour(p: LotConfig, row: int) -> str:
     return p.row_colors[row % len(p.row_colors)] if p.row_colors else p.line_color
 
 
-def _extent(p: LotParams, t: str, n: int) -> float:
+def _extent(p: LotConfig, t: str, n: int) -> float:
     w = p.stall_width
     if t == "angled":
         return n * _pitch(p, t) + p.angled_length * math.cos(math.radians(p.angle_deg))
@@ -352,7 +340,7 @@ def _extent(p: LotParams, t: str, n: int) -> float:
     return n * w
 
 
-def _plan(p: LotParams) -> _Plan:
+def _plan(p: LotConfig) -> _Plan:
     """Row placement; raises ValueError if the lot is impossible."""
     if p.layout == "random":
         raise ValueError("layout 'random': draw the lot's parameters first (sample_lot_params)")
@@ -411,7 +399,7 @@ def _letter(row: int) -> str:
 
 
 # --------------------------------------------------------------------------------------------- spots
-def _row_spots(p: LotParams, r: _Row) -> list[Spot]:
+def _row_spots(p: LotConfig, r: _Row) -> list[Spot]:
     """Spot polygons of one row; columns west to east."""
     out = []
     w = p.stall_width
@@ -436,13 +424,13 @@ def _row_spots(p: LotParams, r: _Row) -> list[Spot]:
             e = np.array([[xa, ye], [xb, ye]])
             b = e + [0.0, yb - ye]
             axis = np.array([0.0, r.dir])
-        poly = _ccw(np.array([e[0], e[1], b[1], b[0]]))
+        poly = ccw(np.array([e[0], e[1], b[1], b[0]]))
         out.append(Spot(sid, r.type, poly, e, r.index, axis))
     return out
 
 
 # --------------------------------------------------------------------------------------------- markings
-def _row_markings(p: LotParams, r: _Row) -> list[Marking]:
+def _row_markings(p: LotConfig, r: _Row) -> list[Marking]:
     """Separator lines of one row (the band back line is added per band)."""
     lw, col = p.line_width, _colour(p, r.index)
     ye, yb = r.y_entrance, r.y_back
@@ -486,7 +474,7 @@ def _row_markings(p: LotParams, r: _Row) -> list[Marking]:
     return out
 
 
-def _back_lines(p: LotParams, plan: _Plan) -> list[Marking]:
+def _back_lines(p: LotConfig, plan: _Plan) -> list[Marking]:
     if not p.back_lines:
         return []
     out = []
@@ -514,7 +502,7 @@ def _cyl(kind: str, idx: int, x: float, y: float, r: float, h: float) -> Static:
     return Static(f"{idx}", kind, "cylinder", np.array([x, y]), 0.0, (2 * r, 2 * r), h, fp)
 
 
-def _statics(p: LotParams, plan: _Plan, rng: np.random.Generator) -> list[Static]:
+def _statics(p: LotConfig, plan: _Plan, rng: np.random.Generator) -> list[Static]:
     out: list[Static] = []
     Lx, Ly = plan.length, plan.width
     cw = CURB_WIDTH
@@ -584,7 +572,7 @@ MAX_PROTRUSION = 0.6
 """[m] how far a vehicle may stick out of its stall's entrance into the aisle"""
 
 
-def _fits(p: LotParams, t: str, cls: str) -> bool:
+def _fits(p: LotConfig, t: str, cls: str) -> bool:
     length, width, _, _ = VEHICLE_SIZES[cls]
     if t == "parallel":
         return length <= p.parallel_length - 0.5 and width <= p.parallel_width - 0.3
@@ -598,7 +586,7 @@ def _fits(p: LotParams, t: str, cls: str) -> bool:
 
 
 def _place(
-    p: LotParams,
+    p: LotConfig,
     spot: Spot,
     cls: str,
     scale: float,
@@ -653,7 +641,7 @@ def _place(
     return c, yaw + (math.pi if flip else 0.0)
 
 
-def park_vehicle(p: LotParams, spot: Spot, avoid: list, rng: np.random.Generator):
+def park_vehicle(p: LotConfig, spot: Spot, avoid: list, rng: np.random.Generator):
     """Draw and park one vehicle in ``spot``: (class, centre (2,) [m], yaw [rad], footprint shapely Polygon).
 
     The class is drawn from ``p.vehicle_classes`` among those that fit the stall (stall size from ``p``);
@@ -690,7 +678,7 @@ def vehicle_looks(rng: np.random.Generator) -> tuple[tuple[float, float, float],
 
 
 def _vehicles(
-    p: LotParams, spots: list[Spot], statics: list[Static], rng: np.random.Generator
+    p: LotConfig, spots: list[Spot], statics: list[Static], rng: np.random.Generator
 ) -> list[Vehicle]:
     from shapely.geometry import Polygon
 
@@ -746,7 +734,7 @@ def _min_angled_length(angle_deg: float, cls: str, back_gap: float) -> float:
     return length + width / math.tan(math.radians(angle_deg)) + back_gap - MAX_PROTRUSION
 
 
-def sample_lot_params(base: LotParams, rng: np.random.Generator) -> LotParams:
+def sample_lot_params(base: LotConfig, rng: np.random.Generator) -> LotConfig:
     """One lot's parameters drawn from wide ranges: the ``random`` layout.
 
     Per band (two rows back to back, or a last single row against the north curb) a type (weights
@@ -777,7 +765,7 @@ def sample_lot_params(base: LotParams, rng: np.random.Generator) -> LotParams:
     back_gap = (gap_lo, gap_lo + float(u(0.1, 0.3)))
     need = _min_angled_length(sizes["angle_deg"], "sedan", back_gap[1])
     sizes["angled_length"] = float(np.clip(u(need, need + 1.2), 5.0, 8.2))
-    probe = LotParams.model_construct(**{**LotParams().model_dump(), **sizes})
+    probe = LotConfig.model_construct(**{**LotConfig().model_dump(), **sizes})
     # a row without end separators needs its back line (and a stall beside each end's separator) for its
     # end stalls to leave a trace in the paint
     end_lines = bool(rng.random() < 0.8)
@@ -845,10 +833,10 @@ def sample_lot_params(base: LotParams, rng: np.random.Generator) -> LotParams:
         "route_clearance",
         "route_spacing",
     )
-    return LotParams(**data, **{k: getattr(base, k) for k in keep})
+    return LotConfig(**data, **{k: getattr(base, k) for k in keep})
 
 
-def _random_lot(params: LotParams, rng: np.random.Generator) -> Lot:
+def _random_lot(params: LotConfig, rng: np.random.Generator) -> Lot:
     last: ConfigError | None = None
     for _ in range(RANDOM_ATTEMPTS):
         drawn = sample_lot_params(params, rng)
@@ -859,7 +847,7 @@ def _random_lot(params: LotParams, rng: np.random.Generator) -> Lot:
     raise ConfigError(f"lot: no random lot in {RANDOM_ATTEMPTS} draws (last: {last})")
 
 
-def generate_lot(params: LotParams, rng: np.random.Generator) -> Lot:
+def generate_lot(params: LotConfig, rng: np.random.Generator) -> Lot:
     """Build the lot described by ``params``; all randomness from ``rng``. Raises ConfigError if impossible.
 
     Layout ``random``: the parameters are drawn from ``rng`` first (:func:`sample_lot_params`); the lot's
@@ -884,7 +872,7 @@ def generate_lot(params: LotParams, rng: np.random.Generator) -> Lot:
 
 
 def lot_route(
-    params: LotParams, spots, vehicles, statics, bounds: tuple[float, float, float, float]
+    params: LotConfig, spots, vehicles, statics, bounds: tuple[float, float, float, float]
 ) -> tuple[np.ndarray, Pose2]:
     """(route (N,2) [m], start pose) of a lot's patrol past ``spots``, clear of ``vehicles`` and ``statics``
     (used by :func:`generate_lot`, and by ``sim.world.timeline`` for a lot whose vehicles changed)."""

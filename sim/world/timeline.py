@@ -1,4 +1,4 @@
-"""Timelines: one lot patrolled several times a day while vehicles come and go (Wanayuth et al.; issue 7).
+"""Timelines: one lot patrolled several times a day while vehicles come and go (Wanayuth et al.).
 
 A scenario's ``[timeline]`` table says when the patrols happen (times of day; the sun follows them) and
 how vehicles change between patrols: drawn at random with per-hour rates, or listed explicitly per spot
@@ -32,13 +32,14 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
+from mapping.history import HistoryConfig
+from perception.geometry import box_corners
 from robot.config import ConfigError, Strict
 from sim.world.lot import (
     VEHICLE_SIZES,
     Lot,
     Vehicle,
     VehicleClass,
-    box_corners,
     lot_route,
     park_vehicle,
     vehicle_looks,
@@ -64,7 +65,7 @@ class VehicleEvent(Strict):
     same_model: bool = False
 
 
-class TimelineSettings(Strict):
+class TimelineConfig(Strict):
     """When the patrols happen and how vehicles change between them; what counts as long-term parking."""
 
     start_time: str = Field("08:00", description="local time of day (HH:MM) of the first patrol")
@@ -72,6 +73,9 @@ class TimelineSettings(Strict):
         None, description="explicit HH:MM of every patrol (else start + k·interval)"
     )
     day_of_year: int = Field(172, ge=1, le=366)
+    year: int = Field(
+        2026, ge=1970, le=2200, description="the year of day_of_year: the date recorded logs are stamped with"
+    )
     min_sun_elevation_deg: float = Field(
         8.0, ge=1.0, le=60.0, description="[deg] lower sun is rendered at this elevation"
     )
@@ -89,13 +93,20 @@ class TimelineSettings(Strict):
     )
     events: tuple[VehicleEvent, ...] = ()
     long_term_patrols: int = Field(
-        3, ge=1, description="flag a vehicle seen continuing in this many patrols in a row"
+        HistoryConfig.long_term_patrols,
+        ge=1,
+        description="flag a vehicle seen continuing in this many patrols in a row",
     )
     long_term_s: float | None = Field(
-        None, gt=0.0, description="[s] or parked longer than this (None: patrol count only)"
+        HistoryConfig.long_term_s,
+        gt=0.0,
+        description="[s] or parked longer than this (None: patrol count only)",
     )
     same_vehicle_m: float = Field(
-        0.1, gt=0.0, le=1.0, description="[m] mean nearest-point distance: same vehicle below"
+        HistoryConfig.same_vehicle_m,
+        gt=0.0,
+        le=1.0,
+        description="[m] mean nearest-point distance: same vehicle below",
     )
 
 
@@ -116,7 +127,7 @@ class Timeline:
 
     patrols: tuple[PatrolPlan, ...]
     occupants: tuple[dict[str, str | None], ...]
-    settings: TimelineSettings
+    settings: TimelineConfig
 
     @property
     def spot_ids(self) -> tuple[str, ...]:
@@ -173,13 +184,13 @@ def sun_position(time_s: float, lat_deg: float, day_of_year: int = 172) -> tuple
     return az % 360.0, el
 
 
-def render_sun(time_s: float, lat_deg: float, settings: TimelineSettings) -> tuple[float, float]:
+def render_sun(time_s: float, lat_deg: float, settings: TimelineConfig) -> tuple[float, float]:
     """(azimuth from east CCW, elevation) [deg] as ``sim.world.appearance`` takes them; low sun clamped."""
     az_north_cw, el = sun_position(time_s, lat_deg, settings.day_of_year)
     return (90.0 - az_north_cw) % 360.0, max(el, settings.min_sun_elevation_deg)
 
 
-def patrol_times(settings: TimelineSettings, patrols: int, interval_s: float) -> list[float]:
+def patrol_times(settings: TimelineConfig, patrols: int, interval_s: float) -> list[float]:
     """[s since midnight of the first day] per patrol; strictly increasing or ConfigError."""
     if settings.times is not None:
         if len(settings.times) != patrols:
@@ -233,7 +244,7 @@ def _repark(old: Vehicle, spot, shift: tuple[float, float], avoid: list, rng: np
 
 def build_timeline(
     lot: Lot,
-    settings: TimelineSettings,
+    settings: TimelineConfig,
     patrols: int,
     interval_s: float,
     lat_deg: float,
@@ -295,7 +306,8 @@ def build_timeline(
                         )
                     if ev.vehicle is not None and ev.vehicle != old.id:
                         raise ConfigError(
-                            f"{where}.vehicle: {ev.vehicle!r} is not in spot {sid} before patrol {k} ({old.id} is)"
+                            f"{where}.vehicle: {ev.vehicle!r} is not in spot {sid} "
+                            f"before patrol {k} ({old.id} is)"
                         )
                 action, cls, same = ev.action, ev.size_class, ev.same_model
             elif settings.random:

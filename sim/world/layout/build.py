@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from perception.geometry import Pose2
+from perception.geometry import Pose2, box_corners, drop_repeated_points
 from robot.config import ConfigError
 from sim.world.layout.checks import INSIDE_TOL, fit_rectangle
 from sim.world.layout.read import (
@@ -27,12 +27,11 @@ from sim.world.lot import (
     CURB_WIDTH,
     VEHICLE_SIZES,
     Lot,
-    LotParams,
+    LotConfig,
     Marking,
     Spot,
     Static,
     Vehicle,
-    box_corners,
     park_vehicle,
     vehicle_looks,
 )
@@ -314,7 +313,7 @@ def _with_rows(raw) -> list[Spot]:
             d = -d
         info.append((it, e, ax, d))
     rows: list[list[int]] = []
-    for k, (it, e, ax, d) in enumerate(info):
+    for k, (_, e, ax, d) in enumerate(info):
         for row in rows:
             _, e0, ax0, d0 = info[row[0]]
             n0 = np.array([-d0[1], d0[0]])
@@ -346,8 +345,9 @@ def _with_rows(raw) -> list[Spot]:
     ]
 
 
-def spot_params(p: LotParams, spot: Spot) -> LotParams:
-    """``p`` with the stall dimensions of ``spot`` (what :func:`sim.world.lot.park_vehicle` reads) [m, deg]."""
+def spot_params(p: LotConfig, spot: Spot) -> LotConfig:
+    """``p`` with the stall dimensions of ``spot`` (what :func:`sim.world.lot.park_vehicle` reads)
+    [m, deg]."""
     xy = spot.polygon
     i = _edge_of(xy, spot.entrance)
     i = 0 if i is None else i
@@ -372,7 +372,7 @@ def _nearest_class(length: float, width: float) -> str:
 
 
 def _vehicles(
-    lay: Layout, p: LotParams, spots: list[Spot], statics: list[Static], rng: np.random.Generator
+    lay: Layout, p: LotConfig, spots: list[Spot], statics: list[Static], rng: np.random.Generator
 ) -> list[Vehicle]:
     from shapely.geometry import Point, Polygon
 
@@ -410,7 +410,8 @@ def _vehicles(
         if s.id in given:
             if flag is False:
                 raise ConfigError(
-                    f"{lay.source}: {spot_item[s.id].name}: occupied is false but vehicle {given[s.id][0].id!r} is in it"
+                    f"{lay.source}: {spot_item[s.id].name}: occupied is false "
+                    f"but vehicle {given[s.id][0].id!r} is in it"
                 )
             it, (c, yaw, vl, vw) = given[s.id]
             cls = it.props.get("size_class") or _nearest_class(vl, vw)
@@ -457,7 +458,7 @@ def _vehicles(
     return out
 
 
-def _bounds(lay: Layout, p: LotParams) -> tuple[float, float, float, float]:
+def _bounds(lay: Layout, p: LotConfig) -> tuple[float, float, float, float]:
     lots = lay.of("lot")
     if lots:
         xy = lots[0].xy
@@ -484,9 +485,7 @@ def _densify(xy: np.ndarray, spacing: float) -> np.ndarray:
 
 
 def _canonical_route(xy: np.ndarray, spacing: float) -> tuple[np.ndarray, Pose2]:
-    wp = snap(_densify(snap(xy), spacing))
-    keep = np.concatenate(([True], np.linalg.norm(np.diff(wp, axis=0), axis=1) > 1e-9))
-    wp = wp[keep]
+    wp = drop_repeated_points(snap(_densify(snap(xy), spacing)))
     if len(wp) < 2:
         raise ConfigError("route: needs at least 2 distinct waypoints")
     d = wp[1] - wp[0]
@@ -494,7 +493,7 @@ def _canonical_route(xy: np.ndarray, spacing: float) -> tuple[np.ndarray, Pose2]
 
 
 def _route(
-    lay: Layout, p: LotParams, spots: list[Spot], vehicles: list[Vehicle], statics: list[Static], bounds
+    lay: Layout, p: LotConfig, spots: list[Spot], vehicles: list[Vehicle], statics: list[Static], bounds
 ):
     from shapely.geometry import LineString, Polygon
 
@@ -550,7 +549,7 @@ def _route(
 
 
 # --------------------------------------------------------------------------------------------- entry
-def lot_from_layout(lay: Layout, params: LotParams, rng: np.random.Generator) -> Lot:
+def lot_from_layout(lay: Layout, params: LotConfig, rng: np.random.Generator) -> Lot:
     """The Lot of a checked layout; randomness (occupancy, parking, looks) from ``rng``."""
     statics = _statics(lay)
     markings = _markings(lay)
@@ -561,6 +560,6 @@ def lot_from_layout(lay: Layout, params: LotParams, rng: np.random.Generator) ->
     return Lot(params, tuple(markings), tuple(spots), tuple(vehicles), tuple(statics), bounds, route, start)
 
 
-def lot_from_geojson(source, params: LotParams, rng: np.random.Generator) -> Lot:
+def lot_from_geojson(source, params: LotConfig, rng: np.random.Generator) -> Lot:
     """Read, check and build the lot of a layout (path, JSON text or dict) in the map frame of its origin."""
     return lot_from_layout(read_layout(source), params, rng)

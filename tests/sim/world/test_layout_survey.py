@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from robot.config import ConfigError
-from sim.world.lot import LotParams
+from sim.world.lot import LotConfig
 from tests.sim.world.test_layout import ORIGIN, _feat
 
 
@@ -51,7 +51,7 @@ def _collection(features):
 def _lot(features, **params):
     from sim.world.layout import lot_from_geojson
 
-    return lot_from_geojson(_collection(features), LotParams(**params), np.random.default_rng(0))
+    return lot_from_geojson(_collection(features), LotConfig(**params), np.random.default_rng(0))
 
 
 def test_entrances_open_onto_the_aisle_when_curbs_are_drawn_at_the_stalls():
@@ -106,9 +106,9 @@ def test_the_planner_finds_its_way_past_an_island_by_a_lane_end():
 
     route = LineString(lot.route)
     island = next(s for s in lot.statics if s.kind == "island")
-    assert route.distance(Polygon(island.footprint)) >= LotParams().route_clearance - 1e-3
+    assert route.distance(Polygon(island.footprint)) >= LotConfig().route_clearance - 1e-3
     for s in lot.spots:
-        assert route.distance(Point(s.entrance.mean(axis=0))) <= LotParams().route_offset + 0.3, s.id
+        assert route.distance(Point(s.entrance.mean(axis=0))) <= LotConfig().route_offset + 0.3, s.id
 
 
 def test_a_gap_too_narrow_for_the_turn_is_named():

@@ -9,7 +9,7 @@ import pytest
 from shapely.geometry import LineString, Point, Polygon
 
 from robot.config import ConfigError, validate
-from sim.world.lot import LotParams, generate_lot
+from sim.world.lot import LotConfig, generate_lot
 from sim.world.route import dubins_words, sample_dubins
 
 LAYOUTS = ["perpendicular", "angled", "parallel", "cluster2x2", "mixed"]
@@ -18,7 +18,7 @@ LAYOUTS = ["perpendicular", "angled", "parallel", "cluster2x2", "mixed"]
 def _lot(seed=0, **kw):
     base = dict(rows=3, spots_per_row=5)
     base.update(kw)
-    return generate_lot(LotParams(**base), np.random.default_rng(seed))
+    return generate_lot(LotConfig(**base), np.random.default_rng(seed))
 
 
 def _fingerprint(lot):
@@ -205,7 +205,7 @@ def test_mixed_lot_has_all_types():
 )
 def test_impossible_lots_are_one_line_config_errors(data, needle):
     with pytest.raises(ConfigError) as err:
-        validate(LotParams, data, "lot.toml")
+        validate(LotConfig, data, "lot.toml")
     msg = str(err.value)
     assert "\n" not in msg and needle in msg and msg.startswith("lot.toml")
 
@@ -213,7 +213,7 @@ def test_impossible_lots_are_one_line_config_errors(data, needle):
 def test_generate_lot_rejects_unvalidated_params():
     with pytest.raises(ConfigError, match="zero spots"):
         generate_lot(
-            LotParams.model_construct(**{**LotParams().model_dump(), "rows": 0}), np.random.default_rng(0)
+            LotConfig.model_construct(**{**LotConfig().model_dump(), "rows": 0}), np.random.default_rng(0)
         )
 
 
@@ -270,7 +270,7 @@ def test_too_narrow_cross_aisles_fail_with_a_route_error():
 
 # --------------------------------------------------------------------------------------------- random lots
 def _random(seed):
-    return generate_lot(LotParams(layout="random"), np.random.default_rng(seed))
+    return generate_lot(LotConfig(layout="random"), np.random.default_rng(seed))
 
 
 def test_random_layout_same_seed_same_lot():
@@ -306,13 +306,13 @@ def test_random_layout_draws_from_wide_ranges():
         again = generate_lot(p, np.random.default_rng(0))
         assert len(again.spots) == len(lot.spots)
     # the base's route settings are kept
-    base = LotParams(layout="random", route_offset=2.5)
+    base = LotConfig(layout="random", route_offset=2.5)
     assert sample_lot_params(base, np.random.default_rng(1)).route_offset == 2.5
 
 
 def test_random_layout_rejects_what_it_draws_itself():
     with pytest.raises(ValueError, match="random"):
-        LotParams(layout="random", row_types=("perpendicular",))
+        LotConfig(layout="random", row_types=("perpendicular",))
 
 
 def test_row_spots_and_row_colours():
