@@ -1,4 +1,4 @@
-"""The perception orchestrator (DESIGN.md §9): one camera frame in, metric line markings (and, when the
+"""The perception orchestrator: one camera frame in, metric line markings (and, when the
 optional detectors are plugged in, vehicle footprints and laser guidelines) out, with per-stage timing.
 
 ``Pipeline.step`` reads like the method section: segment -> (vehicles) -> (depth check: with a depth image,
@@ -74,7 +74,7 @@ class PipelineConfig:
     # With a depth image, marking pixels whose depth is shorter than the ground's along the same ray by
     # more than ground_rel × ground depth + ground_abs [m] lie on something above the ground (a vehicle's
     # bodywork, the top of a 0.15 m kerb: 14 % short seen from 1.1 m): IPM would move them metres away,
-    # so they are dropped. 0.08 is 2.4 σ of the D455's depth noise at 8 m (§6). None: off.
+    # so they are dropped. 0.08 is 2.4 σ of the D455's depth noise at 8 m. None: off.
     ground_rel: float | None = 0.08
     ground_abs: float = 0.05
 

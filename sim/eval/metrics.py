@@ -1,8 +1,8 @@
-"""Scores against ground truth, exactly as DESIGN.md §12 defines them.
+"""Scores against ground truth, exactly as docs/architecture.md (Metrics) defines them.
 
 All functions take local-metre geometry (x east, y north [m]); ``score_files`` reads ``map.geojson``
-and ``groundtruth.geojson`` (the shared schema of §11) and scores one against the other, so scoring
-runs from the two files alone.
+and ``groundtruth.geojson`` (the shared schema of docs/architecture.md) and scores one against the
+other, so scoring runs from the two files alone.
 
 Markings (thresholds ``MARKING_OFFSET`` = 0.15 m, ``MARKING_ANGLE_DEG`` = 5°, ``MARKING_COVER`` = 80 %):
   a GT marking is *recovered* if the parts of mapped segments within 0.15 m of its centre line whose
@@ -125,7 +125,7 @@ def marking_metrics(
     angle_deg: float = MARKING_ANGLE_DEG,
     cover: float = MARKING_COVER,
 ) -> dict:
-    """§12 marking scores. ``gt``, ``mapped``: polylines ((K,2) arrays [m]) along the paint centre."""
+    """Marking scores. ``gt``, ``mapped``: polylines ((K,2) arrays [m]) along the paint centre."""
     G, M = _segments(gt), _segments(mapped)
     g_len = np.linalg.norm(G[:, 1] - G[:, 0], axis=1) if len(G) else np.zeros(0)
     m_len = np.linalg.norm(M[:, 1] - M[:, 0], axis=1) if len(M) else np.zeros(0)
@@ -238,7 +238,7 @@ def _prf(tp: int, fp: int, fn: int) -> dict:
 
 
 def spot_metrics(gt: Sequence[ScoredSpot], det: Sequence[ScoredSpot], min_iou: float = SPOT_MIN_IOU) -> dict:
-    """§12 spot scores: overall (type-agnostic matching) and per type (matching within the type)."""
+    """Spot scores: overall (type-agnostic matching) and per type (matching within the type)."""
     matches = match_spots([s.polygon for s in gt], [s.polygon for s in det], min_iou)
     out = {
         "overall": _prf(len(matches), len(det) - len(matches), len(gt) - len(matches)),
@@ -273,7 +273,7 @@ def _confusion(pairs: Sequence[tuple[bool, bool]]) -> dict:
 def occupancy_metrics(
     gt: Sequence[ScoredSpot], det: Sequence[ScoredSpot], min_iou: float = SPOT_MIN_IOU
 ) -> dict:
-    """§12 occupancy scores on the spots matched overall (occupied = positive), overall and per GT type.
+    """Occupancy scores on the spots matched overall (occupied = positive), overall and per GT type.
     Matched pairs where either side has no occupancy are left out."""
     matches = match_spots([s.polygon for s in gt], [s.polygon for s in det], min_iou)
     pairs = [
@@ -426,7 +426,7 @@ def _scored_spots(feats) -> list[ScoredSpot]:
 
 
 def score_files(map_geojson: str | Path, groundtruth_geojson: str | Path) -> dict:
-    """§12 markings, spots, occupancy and vehicle scores of ``map.geojson`` against ``groundtruth.geojson``,
+    """Markings, spots, occupancy and vehicle scores of ``map.geojson`` against ``groundtruth.geojson``,
     from the two files alone (the map is brought into the ground truth's local frame through WGS84
     when the origins differ)."""
     gt_proj, gt = _features_local(groundtruth_geojson)

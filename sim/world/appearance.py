@@ -1,4 +1,4 @@
-"""Appearance randomisation (DESIGN.md §5): sun, shadows, asphalt texture and tint, line wear, stains.
+"""Appearance randomisation: sun, shadows, asphalt texture and tint, line wear, stains.
 
 :class:`AppearanceConfig` is the user-facing config; every randomisation has its own switch. A preset
 (``"hard"``: low sun, long shadows, worn paint, many stains; ``"varied"``: wide ranges of sun and wear,

@@ -78,7 +78,7 @@ def test_lines_are_recovered_in_base_link(run):
             if whole and np.hypot(end[0] - mount.x, end[1] - mount.y) < 7.0:
                 errs.append(min(np.hypot(*(np.asarray(seg.p0) - end)), np.hypot(*(np.asarray(seg.p1) - end))))
     assert n_visible >= 6
-    assert len(errs) >= 4 and np.median(errs) <= 0.03, errs  # the target is 0.05
+    assert len(errs) >= 4 and np.median(errs) <= 0.03, errs
     # nothing but the painted lines (fragments of one line are merged): at most one spurious segment
     assert len(res.lines) <= n_visible + 1
     for s in res.lines:
