@@ -22,9 +22,9 @@ def register(cli) -> None:
         ),
         seed: int | None = typer.Option(None, "--seed", help="override the scenario seed"),
         layout: str | None = typer.Option(
-            None, "--layout", help="perpendicular|angled|parallel|cluster2x2|mixed"
+            None, "--layout", help="perpendicular|angled|parallel|cluster2x2|mixed|random"
         ),
-        appearance: str | None = typer.Option(None, "--appearance", help="default|hard"),
+        appearance: str | None = typer.Option(None, "--appearance", help="default|hard|varied"),
         segmenter: str | None = typer.Option(None, "--segmenter", help="cnn|classical"),
         occupancy_source: str | None = typer.Option(
             None,

@@ -16,9 +16,9 @@ def register(cli) -> None:
         out: Path = typer.Option(..., "--out", help="output folder"),
         seed: int | None = typer.Option(None, "--seed", help="override the scenario seed"),
         layout: str | None = typer.Option(
-            None, "--layout", help="perpendicular|angled|parallel|cluster2x2|mixed"
+            None, "--layout", help="perpendicular|angled|parallel|cluster2x2|mixed|random"
         ),
-        appearance: str | None = typer.Option(None, "--appearance", help="default|hard"),
+        appearance: str | None = typer.Option(None, "--appearance", help="default|hard|varied"),
         from_geojson: Path | None = typer.Option(
             None,
             "--from-geojson",
