@@ -21,7 +21,9 @@ grows. The method, one step per function:
    them. Every section of plausible depth is a spot: a quadrilateral with corners on the two lines
    (a rectangle for perpendicular stalls, a parallelogram whose short sides run along the aisle for
    angled ones). A section of twice the plausible depth with no middle line
-   is split in half (back-to-back rows whose middle line is missing). A crossing line seen in two
+   is split in half (back-to-back rows whose middle line is missing; parallel ticks too). Parallel
+   stalls need an edge line closing their ticks, or ticks that are half of such a split pair or whose
+   ends line up (a row of bare ticks). A crossing line seen in two
    collinear pieces, one on each line of the pair (the edge line behind parked cars; collinear as
    judged on the longer piece's line), closes it too;
    a line that runs on past a plausible depth at an open end is clipped to its partner's depth, and
@@ -29,20 +31,37 @@ grows. The method, one step per function:
    partner's depth) is extended to it (both with confidence × 0.9); a pair
    two stall widths apart in a row (one line has a neighbour a stall width away), closed by a crossing
    line, is two stalls whose shared separator was never seen (split halfway, confidence × 0.7).
-4. type: from the spacing and from the angle between the lines and the entrance side
-   (≈90°: perpendicular or parallel; 35–75°: angled, the spacing along the aisle being
-   stall_width / sin θ); entrance: the open (uncrossed) side, the outer end of a back-to-back pair split
-   in half, else the side with no markings beyond.
+4. type: from the spacing and from the angle between the lines and the entrance side (measured at a
+   crossing line where there is one), then per row (``_type_rows``): ≈90° (within 4°)
+   perpendicular, 25–85° angled (stall_width apart across the lines, deeper along them by a car's
+   width over tan θ); ticks a parallel-stall length apart are parallel; entrance: the open (uncrossed)
+   side, the outer end of a back-to-back pair split in half, else the side with no markings beyond.
 5. ``_extend_rows``: where a row's last separator has stalls on one side only and the back line
    runs on by one pitch (an angled row's: by a pitch plus the separators' lean at the end they lean
    away from), a virtual separator closes the outermost stall (rows whose end separators are not
    painted); steps 2–4 are re-run with it (its spots get 0.85× confidence). Not where that overhang
    bounds an angled stall across the line.
 6. ``_retype_clusters``: runs of at most two perpendicular stalls whose outer line has a same-length
-   neighbour a cluster gap (0.3–2.1 m) away are outlined 2×2 clusters; ``_clusters`` finds the
+   neighbour a cluster gap (0.3–2.1 m) away are outlined 2×2 clusters, as is a block of four stalls
+   on its own (two wide, two deep, separators through both rows); ``_clusters`` finds the
    unoutlined kind, four spots around a cross of two lines that bound no pair: a long line (two
-   stall depths) crossed at its middle by a short one (two stall widths).
+   stall depths) crossed at its middle by a short one (two stall widths), and the parallel stalls of
+   rows whose end ticks are not painted: a tick crossing (or meeting) an edge line that runs on a
+   stall length each way; a cross that fits both is the kind its stalls are more typical of.
 7. overlapping detections are suppressed, higher confidence first.
+
+Why rules over pairs of lines, with rows as the unit of typing, rather than a fitted row model. A row
+model (a direction, a pitch, an entrance and a back line per row, stall hypotheses scored by the paint
+and cars that support them) would say the same things as the rules above where a row is long and
+fully painted, but it needs a row to fit: many stalls are the only stall of their kind around (a lone
+2×2 cluster, a two-stall parallel bay, the end of a row whose separator is not painted), and a model
+fitted to two lines has nothing to average. So each stall is still found from its own bounding lines,
+and what the row knows is added where it matters: the type (``_type_rows``: a row's stalls share one
+angle, the median of theirs, so an 80° row is angled and a square row with ragged line ends is
+perpendicular), partly seen separators completed from their neighbours (``_complete_rows``),
+unpainted end stalls inferred from the row's pitch (``_extend_rows``), and the 2×2 cluster judged by
+the run of stalls it belongs to (``_retype_clusters``). Each rule is a statement about lot geometry
+(stall sizes, a car's width in an angled stall's lean, crossing angles), not about one layout.
 """
 
 from __future__ import annotations
@@ -86,11 +105,17 @@ class SpotConfig:
     # worn or hidden where the lines meet); the crossing line itself must reach within cross_tol
     short_frac: float = 0.5  # a separator seen over at least this fraction of its partner's depth is
     # extended to it at an open end, where the other end is closed
-    perpendicular_tol_deg: float = 15.0
-    angled_range_deg: tuple[float, float] = (35.0, 75.0)
+    perpendicular_tol_deg: float = 15.0  # a crossing line this close to square is square to the lines
+    angled_range_deg: tuple[float, float] = (25.0, 85.0)  # separators to entrance side of an angled stall
+    tick_align: float = 0.3  # [m] two parallel-stall ticks with no edge line bound a stall if their
+    # ends line up this well
+    row_square_tol_deg: float = 4.0  # a row whose stalls' mean angle is this close to 90° is perpendicular
+    lean_width: float = 1.5  # [m] an angled stall at θ is deeper along its lines by this / tan θ
     cluster_width_arm: tuple[float, float] = (2.0, 3.4)
     cluster_depth_arm: tuple[float, float] = (3.5, 8.5)
     cluster_gap: tuple[float, float] = (0.3, 2.1)  # between the outer lines of neighbouring clusters
+    typical_cluster: tuple[float, float] = (5.5, 2.7)  # [m] a cluster stall's depth and width
+    typical_parallel: tuple[float, float] = (6.7, 2.5)  # [m] a parallel stall's length and depth
     row_extension_tol: float = 0.4  # closing line running on one pitch past a row's last line
     nms_iou: float = 0.3
     # two pieces of one crossing line (occluded between them by parked cars) close a pair when they are
@@ -112,6 +137,7 @@ class Spot:
     entrance: np.ndarray
     confidence: float
     lines: tuple[int, ...] = field(default=())  # indices of the prepared lines that bound it
+    angle: float = 90.0  # [deg] between its separators and its entrance side, as measured
 
     def shape(self) -> Polygon:
         return Polygon(self.polygon)
@@ -210,7 +236,12 @@ def _prepare(segments: Sequence[LineSegment], cfg: SpotConfig) -> _Lines:
     good = np.linalg.norm(p1 - p0, axis=1) > 1e-9
     p0, p1 = _join_collinear(p0[good], p1[good], cfg)
     keep = np.linalg.norm(p1 - p0, axis=1) >= cfg.min_line_length
-    lines = _Lines(p0[keep], p1[keep])
+    return _fuse_doubles(_Lines(p0[keep], p1[keep]), cfg)
+
+
+def _fuse_doubles(lines: _Lines, cfg: SpotConfig) -> _Lines:
+    """Double (hairpin) lines, two near-parallel lines ``double_line_gap`` apart that overlap over most
+    of their length, fused into their centre line."""
     n = len(lines)
     if n < 2:
         return lines
@@ -244,10 +275,13 @@ def _prepare(segments: Sequence[LineSegment], cfg: SpotConfig) -> _Lines:
         t = np.array([(p - c) @ dm for p in (lines.p0[i], lines.p1[i], lines.p0[j], lines.p1[j])])
         q0.append(c + t.min() * dm)
         q1.append(c + t.max() * dm)
+    if not used:
+        return lines
     rest = [k for k in range(n) if k not in used]
     return _Lines(
         np.vstack([lines.p0[rest]] + ([np.array(q0)] if q0 else [])),
         np.vstack([lines.p1[rest]] + ([np.array(q1)] if q1 else [])),
+        np.concatenate([lines.virtual[rest], np.zeros(len(q0), dtype=bool)]),
     )
 
 
@@ -491,6 +525,28 @@ def _extend_short(c0: dict, c1: dict, la: float, lb: float, dmin: float, dmax: f
     return (*_lengthen_open_end(c0, c1, side, long_ - short, end_is_c0=c1["closed"]), True)
 
 
+def _pair_angle(lines: _Lines, i: int, j: int, seq: list[dict]) -> float:
+    """[deg] between the lines of pair (i, j) and its crossing lines (their mean), or its lines' ends
+    where nothing crosses them."""
+    d = lines.d[i] if lines.d[j] @ lines.d[i] >= 0 else -lines.d[i]
+    along = d + lines.d[j]
+    cuts = [c for c in seq if c["closed"]] or [seq[0], seq[-1]]
+    across = np.mean([c["pb"] - c["pa"] for c in cuts], axis=0)
+    cos = abs(float(along @ across)) / max(float(np.linalg.norm(along) * np.linalg.norm(across)), 1e-12)
+    return float(np.degrees(np.arccos(min(1.0, cos))))
+
+
+def _angle(c0: dict, c1: dict) -> float:
+    """[deg] between the lines of a section (c0 → c1) and its ends: at a closed end the crossing line
+    gives it; an open end's corners are the lines' own ends (good to a few centimetres only), averaged
+    when both ends are open (or closed)."""
+    along = 0.5 * ((c1["pa"] - c0["pa"]) + (c1["pb"] - c0["pb"]))
+    ends = [c for c in (c0, c1) if c["closed"]] if c0["closed"] != c1["closed"] else [c0, c1]
+    across = np.mean([c["pb"] - c["pa"] for c in ends], axis=0)
+    cos = abs(float(along @ across)) / max(float(np.linalg.norm(along) * np.linalg.norm(across)), 1e-12)
+    return float(np.degrees(np.arccos(min(1.0, cos))))
+
+
 def _quad(c0: dict, c1: dict) -> np.ndarray:
     return np.array([c0["pa"], c1["pa"], c1["pb"], c0["pb"]])
 
@@ -506,7 +562,9 @@ def _spots_from_pair(
     lines: _Lines, i: int, j: int, spacing: float, cfg: SpotConfig, allow_double: bool = False
 ) -> list[Spot]:
     wide = cfg.stall_width[0] <= spacing <= cfg.stall_width[1]
-    tick = cfg.parallel_length[0] <= spacing <= cfg.parallel_length[1]
+    # ticks of parallel stalls: a stall depth long, or two for two rows back to back
+    short = max(lines.length[i], lines.length[j]) <= 2 * cfg.parallel_depth[1] + cfg.cross_tol
+    tick = cfg.parallel_length[0] <= spacing <= cfg.parallel_length[1] and short
     # two stalls whose shared separator is hidden (a car parked over it, or in front of it from every
     # view the robot had): only in a row (``allow_double``: one of the lines has a neighbour a stall
     # width away) and where an end, middle or back line closes both lines
@@ -518,15 +576,19 @@ def _spots_from_pair(
     wide = wide or double
     dmin, dmax = cfg.stall_depth if wide else cfg.parallel_depth
     seq = _sections(lines, i, j, cfg)
+    if wide:  # an angled stall is deeper along its lines: a car's width reaches into the lean
+        phi = _pair_angle(lines, i, j, seq)
+        lean = cfg.lean_width / np.tan(np.radians(max(phi, cfg.angled_range_deg[0])))
+        dmin, dmax = dmin + lean, dmax + lean
     # split over-long sections without a middle line in half (back-to-back rows, middle line missing)
     full = []
     for c0, c1 in itertools.pairwise(seq):
         la, lb = c1["ta"] - c0["ta"], c1["tb"] - c0["tb"]
         if (
-            wide
-            and 2 * dmin <= min(la, lb)
+            2 * dmin <= min(la, lb)
             and max(la, lb) <= 2 * dmax
             and not (c0["closed"] and c1["closed"])
+            and (wide or not (c0["closed"] or c1["closed"]))  # bare ticks of two rows
         ):
             m = dict(
                 ta=0.5 * (c0["ta"] + c1["ta"]),
@@ -553,18 +615,22 @@ def _spots_from_pair(
             continue
         poly = _quad(c0, c1)
         along = 0.5 * ((c1["pa"] - c0["pa"]) + (c1["pb"] - c0["pb"]))
-        across = 0.5 * ((c0["pb"] - c0["pa"]) + (c1["pb"] - c1["pa"]))
-        phi = np.degrees(
-            np.arccos(min(1.0, abs(along @ across) / (np.linalg.norm(along) * np.linalg.norm(across))))
-        )
-        if abs(phi - 90.0) <= cfg.perpendicular_tol_deg:
-            kind = "perpendicular" if wide else "parallel"
-        elif wide and cfg.angled_range_deg[0] <= phi <= cfg.angled_range_deg[1]:
-            kind = "angled"
+        phi = _angle(c0, c1)
+        if not wide and abs(phi - 90.0) <= cfg.perpendicular_tol_deg:
+            kind = "parallel"
+        elif wide and cfg.angled_range_deg[0] <= phi:
+            kind = "perpendicular" if abs(phi - 90.0) <= cfg.row_square_tol_deg else "angled"  # per row later
         else:
             continue
+        bare = 1.0
         if kind == "parallel" and not (c0["closed"] or c1["closed"]):
-            continue  # parallel stalls are bounded by ticks on an edge line
+            # parallel stalls are bounded by ticks on an edge line; without one, by a row of ticks: two
+            # rows back to back (the half of a split pair), or two ticks whose ends line up
+            half = c0.get("line") == -2 or c1.get("line") == -2
+            aligned = max(abs(c0["ta"] - c0["tb"]), abs(c1["ta"] - c1["tb"])) <= cfg.tick_align
+            if not (half or aligned):
+                continue
+            bare = 0.75
         # entrance: the open end; if both (or neither) are open, the end with no markings beyond it
         e0, e1 = np.array([c0["pa"], c0["pb"]]), np.array([c1["pa"], c1["pb"]])
         if c0["closed"] != c1["closed"]:
@@ -576,12 +642,12 @@ def _spots_from_pair(
         conf = 0.95 if (c0["closed"] or c1["closed"]) else 0.8
         if c0.get("line") == -2 or c1.get("line") == -2:
             conf *= 0.8
-        conf *= float(np.exp(-(((la - lb) / 0.8) ** 2))) * (0.9 if clipped else 1.0)
-        if kind == "perpendicular" or kind == "parallel":
+        conf *= float(np.exp(-(((la - lb) / 0.8) ** 2))) * (0.9 if clipped else 1.0) * bare
+        if kind == "parallel":
             conf *= float(np.exp(-(((phi - 90.0) / 20.0) ** 2)))
         bounding = tuple(k for k in (i, j, c0.get("line", -1), c1.get("line", -1)) if k >= 0)
         if not double:
-            out.append(Spot(ccw(poly), kind, ent, round(conf, 4), bounding))
+            out.append(Spot(ccw(poly), kind, ent, round(conf, 4), bounding, float(phi)))
         elif c0["closed"] or c1["closed"]:  # split across, halfway between the two lines
             m0, m1 = 0.5 * (c0["pa"] + c0["pb"]), 0.5 * (c1["pa"] + c1["pb"])
             em = 0.5 * (ent[0] + ent[1])
@@ -589,15 +655,39 @@ def _spots_from_pair(
                 (np.array([c0["pa"], c1["pa"], m1, m0]), np.array([ent[0], em])),
                 (np.array([m0, m1, c1["pb"], c0["pb"]]), np.array([em, ent[1]])),
             ):
-                out.append(Spot(ccw(half), kind, e, round(0.7 * conf, 4), bounding))
+                out.append(Spot(ccw(half), kind, e, round(0.7 * conf, 4), bounding, float(phi)))
     return out
 
 
+def _arms(arms: tuple[float, float], lo: float, hi: float, tee: bool) -> list[tuple[float, float]] | None:
+    """The usable arms (sign, length) of a line on either side of a crossing: each in [lo, hi], or one
+    shorter (a car hid its end) taken as long as the other (its length × 0.8 as a confidence); with
+    ``tee`` an arm of less than 0.3 m has no stalls (a T: one row). None when nothing fits."""
+    ok = [lo <= a <= hi for a in arms]
+    if all(ok):
+        return [(-1.0, arms[0]), (1.0, arms[1])]
+    if tee and any(ok) and min(arms) < 0.3:
+        k = int(np.argmax(ok))
+        return [((-1.0, 1.0)[k], arms[k])]
+    if any(ok) and min(arms) >= 0.3:
+        long_ = arms[int(np.argmax(ok))]
+        return [(-1.0, long_), (1.0, long_)]
+    return None
+
+
 def _clusters(lines: _Lines, separators: set[int], cfg: SpotConfig) -> list[Spot]:
-    """Four spots around each cross of a long line (two depths) and a short one (two widths)."""
+    """Spots around a cross of two lines that bound no pair: four 2×2-cluster stalls where a long line
+    (two stall depths: the separators of an unoutlined cluster) crosses a short one (two stall widths)
+    at its middle; and parallel stalls where a tick (one stall depth, or two for rows back to back)
+    crosses or meets an edge line that runs on one stall length each way (parallel rows whose end ticks
+    are not painted). An arm a car hid is taken as long as the other (confidence × 0.8)."""
     out = []
     n = len(lines)
     d, ln = lines.d, lines.length
+    kinds = (
+        ("cluster2x2", cfg.cluster_depth_arm, cfg.cluster_width_arm, False),
+        ("parallel", cfg.parallel_length, cfg.parallel_depth, True),
+    )
     for p in range(n):
         if p in separators:
             continue
@@ -609,20 +699,35 @@ def _clusters(lines: _Lines, separators: set[int], cfg: SpotConfig) -> list[Spot
             s = float(_cross(w, d[q])) / den
             u = float(_cross(w, d[p])) / den
             arms_p, arms_q = (s, ln[p] - s), (u, ln[q] - u)
-            if not (
-                all(cfg.cluster_depth_arm[0] <= a <= cfg.cluster_depth_arm[1] for a in arms_p)
-                and all(cfg.cluster_width_arm[0] <= a <= cfg.cluster_width_arm[1] for a in arms_q)
-            ):
-                continue
+            if min(arms_p) < -cfg.cross_tol or min(arms_q) < -cfg.cross_tol:
+                continue  # they do not cross
             x = lines.p0[p] + s * d[p]
-            for sp, ap in ((1.0, arms_p[1]), (-1.0, arms_p[0])):
-                for sq, aq in ((1.0, arms_q[1]), (-1.0, arms_q[0])):
-                    vp, vq = sp * ap * d[p], sq * aq * d[q]
-                    poly = np.array([x, x + vp, x + vp + vq, x + vq])
-                    ent = np.array([x + vp, x + vp + vq])
-                    sym = abs(arms_p[0] - arms_p[1]) + abs(arms_q[0] - arms_q[1])
-                    conf = 0.9 * float(np.exp(-((sym / 1.5) ** 2)))
-                    out.append(Spot(ccw(poly), "cluster2x2", ent, round(conf, 4), (p, q)))
+            fits = []
+            for kind, (plo, phi), (qlo, qhi), tee in kinds:
+                ap = _arms(arms_p, plo, phi, False)
+                aq = _arms(arms_q, qlo, qhi, tee)
+                if ap is not None and aq is not None:
+                    typ = cfg.typical_cluster if kind == "cluster2x2" else cfg.typical_parallel
+                    dev = abs(ap[-1][1] / typ[0] - 1.0) + abs(aq[-1][1] / typ[1] - 1.0)
+                    fits.append((dev, kind, ap, aq, (plo, qlo)))
+            # a cross that fits both kinds (stalls of 6–7 m by 2.5 m) is the kind it is more typical of
+            for _, kind, ap, aq, (plo, qlo) in sorted(fits, key=lambda f: f[0])[:1]:
+                completed = min(arms_p) < plo or (len(aq) == 2 and min(arms_q) < qlo)
+                sym = abs(arms_p[0] - arms_p[1]) if not completed else 0.0
+                sym += abs(arms_q[0] - arms_q[1]) if len(aq) == 2 and not completed else 0.0
+                conf = 0.9 * float(np.exp(-((sym / 1.5) ** 2))) * (0.8 if completed else 1.0)
+                for sp, lp in ap:
+                    for sq, lq in aq:
+                        vp, vq = sp * lp * d[p], sq * lq * d[q]
+                        poly = np.array([x, x + vp, x + vp + vq, x + vq])
+                        # the open side: a cluster's at its separators' outer ends, a parallel stall's
+                        # across its tick from the edge line
+                        ent = (
+                            np.array([x + vp, x + vp + vq])
+                            if kind == "cluster2x2"
+                            else np.array([x + vq, x + vp + vq])
+                        )
+                        out.append(Spot(ccw(poly), kind, ent, round(conf, 4), (p, q)))
     return out
 
 
@@ -643,8 +748,8 @@ def _suppress(spots: list[Spot], iou_max: float) -> list[Spot]:
 
 
 def _pair_spots(lines: _Lines, neigh, cfg: SpotConfig) -> list[tuple[int, int, float, list[Spot]]]:
-    """Spots between each line and, per side, the nearest neighbour that bounds any (a stray line
-    in between that bounds none is passed over)."""
+    """Spots between each line and, per side, the nearest neighbour that bounds any (a shorter stray
+    line in between that bounds none is passed over)."""
     tried: dict[tuple[int, int], list[Spot]] = {}
     spacing: dict[tuple[int, int], float] = {}
 
@@ -655,6 +760,7 @@ def _pair_spots(lines: _Lines, neigh, cfg: SpotConfig) -> list[tuple[int, int, f
             for d, _ in neigh.get((k, side), ())
         )
 
+    ln = lines.length
     for (i, _), cands in sorted(neigh.items()):
         for dist, j in cands:
             key = (min(i, j), max(i, j))
@@ -663,7 +769,9 @@ def _pair_spots(lines: _Lines, neigh, cfg: SpotConfig) -> list[tuple[int, int, f
                     lines, key[0], key[1], dist, cfg, allow_double=in_row(key[0]) or in_row(key[1])
                 )
                 spacing[key] = dist
-            if tried[key]:
+            # a line as long as this one bounds what lies between them even where that is no stall (the
+            # gap between two 2×2 clusters): only shorter stray lines are passed over
+            if tried[key] or (ln[j] >= 0.8 * ln[i] and dist > cfg.double_line_gap[1]):
                 break
     return [(i, j, spacing[(i, j)], spots) for (i, j), spots in sorted(tried.items()) if spots]
 
@@ -697,7 +805,7 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
         ok &= (t >= -cfg.cross_tol) & (t <= ln[a] + cfg.cross_tol)
         ok[a] = False
         cosang = np.abs(d @ d[a])
-        square = cosang <= np.sin(np.radians(cfg.perpendicular_tol_deg))
+        square = cosang <= np.sin(np.radians(cfg.row_square_tol_deg))
         ok &= square | ((cosang >= lo) & (cosang <= hi))
         for c in np.nonzero(ok)[0]:
             dc, sin_th = d[c], float(np.sqrt(max(1.0 - cosang[c] ** 2, 1e-12)))
@@ -737,9 +845,32 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
     )
 
 
+def _type_rows(found, cfg: SpotConfig):
+    """Perpendicular or angled per row, not per stall: the stalls of pairs that share a separator form a
+    row, and the median of their measured angles (each from one pair's ends, good to a few degrees where
+    no crossing line closes it) decides for all of them, so an 80° row is angled and a square one with
+    ragged line ends perpendicular."""
+    wide = [(i, j) for i, j, _, spots in found if spots and spots[0].type in ("perpendicular", "angled")]
+    label = components(1 + max((max(i, j) for i, j, _, _ in found), default=-1), wide)
+    angles: dict[int, list[float]] = {}
+    for i, j, _, spots in found:
+        if (i, j) in wide:
+            angles.setdefault(int(label[i]), []).extend(s.angle for s in spots)
+    out = []
+    for i, j, sp, spots in found:
+        if (i, j) in wide:
+            phi = float(np.median(angles[int(label[i])]))
+            kind = "perpendicular" if abs(phi - 90.0) <= cfg.row_square_tol_deg else "angled"
+            spots = [replace(s, type=kind) for s in spots]
+        out.append((i, j, sp, spots))
+    return out
+
+
 def _retype_clusters(lines: _Lines, found, pairs: list[tuple[int, int, float]], cfg: SpotConfig):
     """Perpendicular stalls in runs of at most two whose outer line has a neighbour a cluster gap
-    away are 2×2 clusters (clusters drawn with full outlines)."""
+    away are 2×2 clusters (clusters drawn with full outlines), and so is a block of four on its own:
+    two stalls wide and two deep, their separators running through both (an isolated 2×2 cluster; two
+    back-to-back rows of perpendicular stalls are longer)."""
     ln = lines.length
     gap_adjacent = {
         k
@@ -751,14 +882,19 @@ def _retype_clusters(lines: _Lines, found, pairs: list[tuple[int, int, float]], 
     label = components(len(ln), edges)
     comp_edges: dict[int, int] = {}
     comp_gap: dict[int, bool] = {}
-    for i, j in edges:
+    comp_spots: dict[int, int] = {}
+    for i, j, _, spots in found:
+        if (i, j) not in edges:
+            continue
         r = int(label[i])
         comp_edges[r] = comp_edges.get(r, 0) + 1
         comp_gap[r] = comp_gap.get(r, False) or i in gap_adjacent or j in gap_adjacent
+        comp_spots[r] = comp_spots.get(r, 0) + len(spots)
+    block = {r for r, n in comp_edges.items() if n == 2 and comp_spots[r] == 4}
     out = []
     for i, j, sp, spots in found:
         r = int(label[i]) if (i, j) in set(edges) else None
-        if r is not None and comp_edges[r] <= 2 and comp_gap[r]:
+        if r is not None and comp_edges[r] <= 2 and (comp_gap[r] or r in block):
             spots = [replace(s, type="cluster2x2") for s in spots]
         out.append((i, j, sp, spots))
     return out
@@ -768,7 +904,7 @@ def detect_spots(map_segments: Sequence[LineSegment], config: SpotConfig | None 
     """Spots from the mapped line segments (frame ``map``) alone; recomputed from scratch each call."""
     cfg = config or SpotConfig()
     lines = _prepare(map_segments, cfg)  # drop fragments, fuse double lines
-    lines = _complete_rows(lines, cfg)  # separators seen in part, between two that agree
+    lines = _fuse_doubles(_complete_rows(lines, cfg), cfg)  # separators seen in part, between two that agree
     neigh = _neighbours(lines, cfg)  # near-parallel neighbours on each side
     found = _pair_spots(lines, neigh, cfg)  # cut pairs into sections, type, entrance
     extended = _extend_rows(lines, found, cfg)  # unpainted outermost separators
@@ -776,6 +912,7 @@ def detect_spots(map_segments: Sequence[LineSegment], config: SpotConfig | None 
         lines = extended
         neigh = _neighbours(lines, cfg)
         found = _pair_spots(lines, neigh, cfg)
+    found = _type_rows(found, cfg)  # perpendicular or angled, row by row
     found = _retype_clusters(lines, found, _pairs(neigh), cfg)  # outlined 2x2 clusters
     spots = [s for *_, ss in found for s in ss]
     separators = {k for i, j, *_ in found for k in (i, j)}

@@ -49,13 +49,15 @@ from mapping.geo import LocalProjection
 from mapping.laser_inspection import InspectionConfig, LrfInspector, fuse, laser_only
 from mapping.line_map import (
     BridgeConfig,
+    JunctionConfig,
     LineMap,
     LineMapConfig,
     UnderVehicleConfig,
     bridge_hidden_gaps,
     drop_under_vehicles,
+    snap_ends,
 )
-from mapping.occupancy import OccupancyConfig, VehicleTracker, occupancy
+from mapping.occupancy import OccupancyConfig, StructureConfig, VehicleTracker, drop_structure, occupancy
 from mapping.slam import LidarSlam, SlamConfig, scan_points_of
 from mapping.spots import Spot, SpotConfig, detect_spots
 from perception.camera import BevSpec
@@ -196,6 +198,13 @@ class MappingConfig(Strict):
     )
     under_vehicles: UnderVehicleConfig = Field(
         UnderVehicleConfig(), description="dropping 'lines' that lie along a mapped car inside its footprint"
+    )
+    junctions: JunctionConfig = Field(
+        JunctionConfig(), description="moving line ends that run into another line onto its centre line"
+    )
+    structure: StructureConfig = Field(
+        StructureConfig(),
+        description="static structure in the LiDAR map (walls, fences, buildings) that is no vehicle",
     )
 
 
@@ -390,6 +399,7 @@ class Stack:
         self.line_map = LineMap(m.line_map)
         self.tracks = VehicleTracker(m.occupancy)
         self.spots: list[Spot] = []
+        self._structure: tuple[int, np.ndarray] | None = None  # SLAM keyframes, the map's points then
         self.inspector = None
         if m.occupancy_source in ("lrf", "fused"):
             if not robot_cfg.sensors.lrf.enabled:
@@ -565,18 +575,30 @@ class Stack:
         frames, if any arrive, are not processed)."""
         return self.cfg.mapping.occupancy_source == "lrf" and self.inspector is not None
 
+    def vehicles(self) -> list:
+        """The vehicle map: the fused footprint tracks less what the LiDAR (SLAM) map shows to be static
+        structure (walls, fences, buildings' faces: ``mapping.occupancy.drop_structure``)."""
+        cars = self.tracks.vehicles()
+        if self.slam is None or not cars:
+            return cars
+        key = len(self.slam.keyframes)
+        if self._structure is None or self._structure[0] != key:
+            self._structure = (key, self.slam.map_points())
+        return drop_structure(cars, self._structure[1], self.cfg.mapping.structure)
+
     def map_segments(self) -> list[LineSegment]:
         """The marking map in ``map``: the camera line map (read out with the mapped vehicles unless
-        ``mapping.vehicle_aware_lines`` is off: no lines under a car, pieces a car hides joined), or the
-        LRF's guideline map in laser-only mode."""
+        ``mapping.vehicle_aware_lines`` is off: no lines under a car, pieces a car hides joined, ends at
+        the line they run into), or the LRF's guideline map in laser-only mode."""
         if self.laser_only:
             return self.inspector.marking_segments()
         m = self.cfg.mapping
         segs = self.line_map.segments()
         if not m.vehicle_aware_lines:
             return segs
-        cars = [v.corners() for v in self.tracks.vehicles()]
-        return bridge_hidden_gaps(drop_under_vehicles(segs, cars, m.under_vehicles), cars, m.hidden_gaps)
+        cars = [v.corners() for v in self.vehicles()]
+        segs = bridge_hidden_gaps(drop_under_vehicles(segs, cars, m.under_vehicles), cars, m.hidden_gaps)
+        return snap_ends(segs, m.junctions)
 
     def update_spots(self) -> list[LineSegment]:
         """Re-detect the spots from the marking map; returns the map segments they were detected on."""
@@ -592,13 +614,13 @@ class Stack:
             self.rec.log_map(
                 [np.array([s.p0, s.p1]) for s in segs],
                 [(s.polygon, o) for s, o in zip(self.spots, self.occupancy()[0])],
-                [v.corners() for v in self.tracks.vehicles()],
+                [v.corners() for v in self.vehicles()],
             )
 
     def occupancy(self) -> tuple[list[bool], list[float]]:
         """Per detected spot (occupied, confidence) from the configured source."""
         m = self.cfg.mapping
-        res = occupancy(self.spots, self.tracks.vehicles(), m.occupancy.overlap_threshold)
+        res = occupancy(self.spots, self.vehicles(), m.occupancy.overlap_threshold)
         if self.inspector is not None and self.spots:
             laser = self.inspector.occupancy(
                 [s.polygon for s in self.spots], [s.entrance for s in self.spots]
@@ -633,7 +655,7 @@ class Stack:
             spots=tuple(self.spots),
             occupied=tuple(occ),
             occupancy_confidence=tuple(conf),
-            vehicles=tuple(self.tracks.vehicles()),
+            vehicles=tuple(self.vehicles()),
             path=np.asarray(self._path, dtype=float).reshape(-1, 4),
             faults=tuple(self.faults.entries),
             ekf_path=np.asarray(self._ekf_path, dtype=float).reshape(-1, 4),
@@ -646,7 +668,7 @@ def map_collection(snap: StackSnapshot, proj: LocalProjection) -> dict:
     feats = []
     for i, s in enumerate(snap.segments):
         feats.append(
-            geojson.marking_feature(f"m{i}", s.p0, s.p1, s.width, "white", proj, support=int(s.support))
+            geojson.marking_feature(f"m{i}", s.p0, s.p1, s.width, s.color, proj, support=int(s.support))
         )
     for i, (sp, occ, conf) in enumerate(zip(snap.spots, snap.occupied, snap.occupancy_confidence)):
         feats.append(

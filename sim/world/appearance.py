@@ -2,7 +2,8 @@
 
 :class:`AppearanceConfig` is the user-facing config; every randomisation has its own field, so a sweep can
 vary any of them. The presets fill in any field the file does not set: ``"hard"`` (low sun, long
-shadows, worn paint, many stains), and ``"random"`` (domain randomisation for training data: every
+shadows, worn paint, many stains), ``"varied"`` (wide ranges of sun and wear, no shadows: for
+benchmarks on many lots) and ``"random"`` (domain randomisation for training data: every
 ground material, lighting, decoration and imaging effect below drawn per world or per frame);
 ``[appearance] preset = "hard"`` then ``shadows = false`` gives the hard preset without shadows.
 :func:`resolve_appearance` draws the concrete :class:`Appearance` of one world from an rng; the default
@@ -155,6 +156,17 @@ PRESETS: dict[str, dict[str, Any]] = {
         "crosswalks": 0.3,
         "imaging": RANDOM_IMAGING,
     },
+    # wide ranges for benchmarks on many lots: any sun from low to high, paint from fresh to worn,
+    # stains; no shadows (they triple a CPU frame)
+    "varied": {
+        "sun_elevation_deg": (10.0, 75.0),
+        "sun_intensity": (0.5, 1.0),
+        "wear_gap_rate": 0.25,
+        "wear_fade": (0.0, 0.45),
+        "wear_max_gap_share": 0.15,
+        "stain_density": 1.5,
+        "tint_jitter": 0.08,
+    },
 }
 
 
@@ -167,7 +179,7 @@ class AppearanceConfig(Strict):
     """How the world looks. Ranges (lo, hi) are sampled uniformly when their switch is on; a tuple of
     options (``ground``, ``lighting``) is drawn from once per world (with ``*_weights``, else uniformly)."""
 
-    preset: Literal["default", "hard", "random"] = "default"
+    preset: Literal["default", "hard", "varied", "random"] = "default"
     randomize_sun: bool = True
     sun_azimuth_deg: float = Field(135.0, description="[deg] from east, counter-clockwise, when not random")
     sun_elevation_deg: tuple[float, float] = Field(
