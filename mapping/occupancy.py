@@ -106,6 +106,7 @@ class VehicleTracker:
         self.cell = float(cell)
         self._rows: list[np.ndarray] = []
         self._cache: list[Vehicle] | None = None
+        self._boxes: list[Vehicle] | None = None
 
     def __len__(self) -> int:
         return sum(len(r) for r in self._rows)
@@ -125,12 +126,14 @@ class VehicleTracker:
             rows.append([c[0], c[1], f.length, f.width, wrap_angle(yaw), f.confidence])
         if rows:
             self._rows.append(np.asarray(rows, dtype=float))
-            self._cache = None
+            self._cache = self._boxes = None
 
-    def vehicles(self) -> list[Vehicle]:
-        """DBSCAN on the footprint centres; one fused box per cluster (noise points dropped)."""
-        if self._cache is not None:
-            return list(self._cache)
+    def boxes(self) -> list[Vehicle]:
+        """DBSCAN on the footprint centres; one fused box per cluster (noise points dropped), less the
+        fragments of larger boxes: everything the cameras saw standing on the lot, a car seen from one
+        side only (narrower than it is) included. What hides the paint from the cameras is these."""
+        if self._boxes is not None:
+            return list(self._boxes)
         if not self._rows:
             return []
         self._rows = [np.vstack(self._rows)]
@@ -146,8 +149,15 @@ class VehicleTracker:
         )
         labels = cell_labels[inv]
         out = [fuse(rows[labels == k]) for k in sorted(set(cell_labels.tolist()) - {-1})]
-        out = [v for v in out if v.width >= self.config.min_width]
-        out = drop_fragments(out, self.config.fragment_overlap)
+        self._boxes = sorted(drop_fragments(out, self.config.fragment_overlap), key=lambda v: v.center)
+        return list(self._boxes)
+
+    def vehicles(self) -> list[Vehicle]:
+        """The cars among :meth:`boxes`: one box per car (boxes narrower than a car dropped, overlapping
+        fits of one car suppressed)."""
+        if self._cache is not None:
+            return list(self._cache)
+        out = [v for v in self.boxes() if v.width >= self.config.min_width]
         self._cache = sorted(suppress_overlaps(out, self.config.max_overlap), key=lambda v: v.center)
         return list(self._cache)
 

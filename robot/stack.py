@@ -587,7 +587,7 @@ class Stack:
         return drop_structure(cars, self._structure[1], self.cfg.mapping.structure)
 
     def map_segments(self) -> list[LineSegment]:
-        """The marking map in ``map``: the camera line map (read out with the mapped vehicles unless
+        """The marking map in ``map``: the camera line map (read out with the boxes standing on the lot unless
         ``mapping.vehicle_aware_lines`` is off: no lines under a car, pieces a car hides joined, ends at
         the line they run into), or the LRF's guideline map in laser-only mode."""
         if self.laser_only:
@@ -596,7 +596,8 @@ class Stack:
         segs = self.line_map.segments()
         if not m.vehicle_aware_lines:
             return segs
-        cars = [v.corners() for v in self.vehicles()]
+        # what hides paint is whatever stands on the lot, a car seen from one side included
+        cars = [v.corners() for v in self.tracks.boxes()]
         segs = bridge_hidden_gaps(drop_under_vehicles(segs, cars, m.under_vehicles), cars, m.hidden_gaps)
         return snap_ends(segs, m.junctions)
 

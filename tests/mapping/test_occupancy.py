@@ -175,6 +175,10 @@ def test_one_car_one_box_and_no_car_narrower_than_a_car():
     real = [Footprint((x, -5.0), 4.5, 1.8, 0.0, 0.9, "map") for x in np.linspace(0.0, 0.2, 8)]
     tr.add(wall + real, Pose2())
     assert [round(v.center[1]) for v in tr.vehicles()] == [-5]
+    # ... but it hides the paint behind it all the same: the occluders keep every fused box
+    assert [round(v.center[1]) for v in tr.boxes()] == [-5, 5]
+    tr.add([Footprint((0.1, -5.0), 4.5, 1.8, 0.0, 0.9, "map")], Pose2())  # a new view empties both caches
+    assert len(tr.boxes()) == 2 and len(tr.vehicles()) == 1 and tr.vehicles()[0].detections == 9
 
 
 def test_structure_in_the_lidar_map_is_not_a_vehicle():
