@@ -32,8 +32,10 @@ class OccupancyConfig:
     footprints below it are ignored. The 0.2 default of overlap_threshold sits between the shares
     measured with the true footprints of generated lots (sim.world.lot, 30 % of vehicles over a line):
     occupied spots >= 0.34, empty ones <= 0.08. fragment_overlap: see :func:`drop_fragments` (1 keeps
-    every box). min_width [m]: a fused box narrower than this is no car (a wall or kerb seen edge-on;
-    the narrowest car is about 1.5 m wide). max_overlap: parked cars do not overlap, so a box with more
+    every box). min_width [m]: a fused box narrower than this is no car but a wall, fence or kerb seen
+    edge-on (0.1–0.5 m). The narrowest car is about 1.5 m wide, but one seen from one side only, its far
+    side hidden behind its near face, fuses to about 1.2 m, so the bound sits between the two kinds.
+    max_overlap: parked cars do not overlap, so a box with more
     than this share of its area under a better-supported one is another view of that car
     (:func:`suppress_overlaps`; 1 keeps every box)."""
 
@@ -42,7 +44,7 @@ class OccupancyConfig:
     overlap_threshold: float = 0.2
     min_confidence: float = 0.0
     fragment_overlap: float = 0.5
-    min_width: float = 1.2
+    min_width: float = 0.8
     max_overlap: float = 0.15
 
     def __post_init__(self) -> None:

@@ -240,11 +240,17 @@ class Pipeline:
         components = fragment_components(fragments, blobs, self.config.bev)
         return cluster_fragments(fragments, self._clustering, components)
 
-    def _refine(self, lines: list[LineSegment], filtered: np.ndarray) -> list[LineSegment]:
+    def _refine(
+        self, lines: list[LineSegment], filtered: np.ndarray, camera: tuple | None = None
+    ) -> list[LineSegment]:
+        """Lines re-fitted on ``filtered``; with the ``camera`` (intrinsics, mount) whose mask was warped,
+        each end loses the part of a mask pixel's footprint the warp paints past it (a bird's-eye input
+        has no perspective footprint to take off)."""
         if not self.config.refine:
             return lines
         refined = refine_lines(lines, filtered, self.config.bev)
-        refined = pull_ends(refined, *self._geometry_key)  # a mask pixel's footprint past each end
+        if camera is not None:
+            refined = pull_ends(refined, *camera)
         return snap_junctions(refined, self._clustering) if self._snap else refined
 
     def _top_down_geometry(self, view: TopDownView, shape: tuple[int, int]) -> tuple[np.ndarray, MaskFilter]:
@@ -316,7 +322,7 @@ class Pipeline:
         filtered, blobs = clock.run("filter", mask_filter.apply_labelled, bev)  # 4. mask filter
         fragments = clock.run("hough", detect_fragments, filtered, spec, self.config.hough)  # 5. PPHT
         lines = clock.run("cluster", self._cluster, fragments, blobs)  # 6. pose-based line clustering
-        lines = clock.run("refine", self._refine, lines, filtered)  # 6b. re-fit on the full-resolution BEV
+        lines = clock.run("refine", self._refine, lines, filtered, (mask_intr, mount))  # 6b. re-fit
         lines = clock.run("colour", paint_colour, lines, image, mask, intrinsics, mount, mask_intr)  # 6c.
         guidelines = clock.run("guidelines", self._guidelines, scan)  # 7. laser guidelines
         clock.timing["total"] = sum(clock.timing.values())
