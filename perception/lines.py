@@ -7,7 +7,7 @@ A painted line several pixels wide gives several PPHT fragments (along its edges
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -141,4 +141,100 @@ def fragment_components(fragments: np.ndarray, labels: np.ndarray, spec: BevSpec
     ok = (rc[:, 0] >= 0) & (rc[:, 0] < rows) & (rc[:, 1] >= 0) & (rc[:, 1] < cols)
     out = np.zeros(len(f), dtype=np.int64)
     out[ok] = labels[rc[ok, 0], rc[ok, 1]]
+    return out
+
+
+def pixel_footprint(
+    points: np.ndarray, directions: np.ndarray, intr, mount, step: float = 0.01
+) -> np.ndarray:
+    """[m] the ground length one image pixel of the camera ``intr``/``mount`` covers at each ground point
+    (N,2) [m, ``base_link``] along each unit direction (N,2): the inverse of the image's rate of change
+    along it. NaN where the point is behind the camera."""
+    from perception.camera import project_points
+
+    p = np.asarray(points, float).reshape(-1, 2)
+    u = np.asarray(directions, float).reshape(-1, 2)
+    a = project_points(np.column_stack((p, np.zeros(len(p)))), intr, mount)
+    b = project_points(np.column_stack((p + step * u, np.zeros(len(p)))), intr, mount)
+    rate = np.linalg.norm(b - a, axis=1) / step  # [px/m]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(rate > 0, 1.0 / rate, np.nan)
+
+
+def pull_ends(segments: list[LineSegment], intr, mount, share: float = 0.5) -> list[LineSegment]:
+    """Each line's ends moved back along the line by ``share`` of the ground length of one image pixel
+    there (:func:`pixel_footprint`).
+
+    The BEV paints every mask pixel's whole ground footprint, so a line's last paint pixel in the image
+    reaches on average half a pixel's footprint past the paint's end; far from the camera, along its
+    line of sight, that footprint is long (0.16 m at 7 m for a 640 px, 90° camera 1 m high), and a
+    stall line's far end would be mapped that much too long. Lines shorter than what would be taken
+    off keep their length."""
+    if not segments:
+        return []
+    p0 = np.array([s.p0 for s in segments], float)
+    p1 = np.array([s.p1 for s in segments], float)
+    length = np.linalg.norm(p1 - p0, axis=1)
+    u = (p1 - p0) / np.maximum(length, 1e-12)[:, None]
+    f0 = np.nan_to_num(pixel_footprint(p0, -u, intr, mount))
+    f1 = np.nan_to_num(pixel_footprint(p1, u, intr, mount))
+    cut0, cut1 = share * f0, share * f1
+    ok = cut0 + cut1 < 0.5 * length
+    q0 = np.where(ok[:, None], p0 + cut0[:, None] * u, p0)
+    q1 = np.where(ok[:, None], p1 - cut1[:, None] * u, p1)
+    return [
+        replace(s, p0=(float(a[0]), float(a[1])), p1=(float(b[0]), float(b[1])))
+        for s, a, b in zip(segments, q0, q1)
+    ]
+
+
+YELLOW_CHROMA = (0.12, 0.40)
+"""(white, yellow) paint chroma ((R + G) / 2 − B over the brightest channel): painted white reads about
+0.03, yellow about 0.8 (0.6 worn halfway to the asphalt); the score goes from 0 to 1 between these"""
+
+
+def paint_colour(
+    segments: list[LineSegment],
+    image: np.ndarray,
+    mask: np.ndarray,
+    intr,
+    mount,
+    mask_intr=None,
+    step: float = 0.05,
+) -> list[LineSegment]:
+    """``segments`` (``base_link``) with ``yellow`` measured in the RGB ``image``: the median chroma of the
+    image pixels along each line (every ``step`` m) that the ``mask`` (``SegClass``; its camera
+    ``mask_intr``, default ``intr``) labels as paint, mapped through ``YELLOW_CHROMA`` to 0 (white) … 1
+    (yellow). Blue is yellow's complement, and sun, shade and worn paint scale all channels alike,
+    so the ratio holds under any light. A line with no paint pixel keeps -1 (unknown)."""
+    from perception.camera import project_points
+    from perception.types import SegClass
+
+    if not segments:
+        return []
+    mask_intr = mask_intr or intr
+    h, w = image.shape[:2]
+    mh, mw = mask.shape[:2]
+    lo, hi = YELLOW_CHROMA
+    out = []
+    for sg in segments:
+        a, b = np.asarray(sg.p0, float), np.asarray(sg.p1, float)
+        n = max(2, int(np.ceil(np.linalg.norm(b - a) / step)) + 1)
+        pts = a + (b - a) * np.linspace(0.0, 1.0, n)[:, None]
+        ground = np.column_stack((pts, np.zeros(n)))
+        uv = project_points(ground, intr, mount)
+        muv = uv if mask_intr is intr else project_points(ground, mask_intr, mount)
+        ok = np.all(np.isfinite(uv), axis=1) & np.all(np.isfinite(muv), axis=1)
+        u, v = np.floor(uv[ok]).astype(int), np.floor(muv[ok]).astype(int)
+        inside = (u[:, 0] >= 0) & (u[:, 0] < w) & (u[:, 1] >= 0) & (u[:, 1] < h)
+        inside &= (v[:, 0] >= 0) & (v[:, 0] < mw) & (v[:, 1] >= 0) & (v[:, 1] < mh)
+        u, v = u[inside], v[inside]
+        paint = mask[v[:, 1], v[:, 0]] == SegClass.MARKING
+        if not paint.any():
+            out.append(sg)
+            continue
+        rgb = image[u[paint, 1], u[paint, 0]].astype(float)
+        chroma = ((rgb[:, 0] + rgb[:, 1]) / 2 - rgb[:, 2]) / np.maximum(rgb.max(axis=1), 1.0)
+        score = float(np.clip((np.median(chroma) - lo) / (hi - lo), 0.0, 1.0))
+        out.append(replace(sg, yellow=score))
     return out

@@ -3,8 +3,10 @@ optional detectors are plugged in, vehicle footprints and laser guidelines) out,
 
 ``Pipeline.step`` reads like the method section: segment -> (vehicles) -> (depth check: with a depth image,
 marking pixels on raised surfaces are dropped) -> IPM -> filter -> detect (PPHT)
--> cluster -> refine (re-fit each clustered line on the full-resolution BEV, then join lines that meet at
-their centre-line intersection) -> (laser guidelines). Each stage's wall time [s] is in ``timing``.
+-> cluster -> refine (re-fit each clustered line on the full-resolution BEV, take the half image pixel the
+BEV adds past each end off it, then join lines that meet at their centre-line intersection) -> colour
+(white or yellow, from the image's paint pixels along each line) -> (laser guidelines). Each stage's
+wall time [s] is in ``timing``.
 
 The optional slots take any object with a ``detect`` method (``VehicleDetector``, ``GuidelineExtractor``
 below); without them the pipeline returns no footprints / guidelines.
@@ -31,7 +33,14 @@ import numpy as np
 from perception.camera import BevSpec, BevWarper, ground_depth_map
 from perception.clustering import ClusterConfig, cluster_fragments, snap_junctions
 from perception.geometry import CameraIntrinsics, Mount
-from perception.lines import HoughConfig, detect_fragments, fragment_components, refine_lines
+from perception.lines import (
+    HoughConfig,
+    detect_fragments,
+    fragment_components,
+    paint_colour,
+    pull_ends,
+    refine_lines,
+)
 from perception.mask_filter import MaskFilter, MaskFilterConfig
 from perception.segmentation import Segmenter
 from perception.types import Footprint, LineSegment, SegClass
@@ -231,10 +240,17 @@ class Pipeline:
         components = fragment_components(fragments, blobs, self.config.bev)
         return cluster_fragments(fragments, self._clustering, components)
 
-    def _refine(self, lines: list[LineSegment], filtered: np.ndarray) -> list[LineSegment]:
+    def _refine(
+        self, lines: list[LineSegment], filtered: np.ndarray, camera: tuple | None = None
+    ) -> list[LineSegment]:
+        """Lines re-fitted on ``filtered``; with the ``camera`` (intrinsics, mount) whose mask was warped,
+        each end loses the part of a mask pixel's footprint the warp paints past it (a bird's-eye input
+        has no perspective footprint to take off)."""
         if not self.config.refine:
             return lines
         refined = refine_lines(lines, filtered, self.config.bev)
+        if camera is not None:
+            refined = pull_ends(refined, *camera)
         return snap_junctions(refined, self._clustering) if self._snap else refined
 
     def _top_down_geometry(self, view: TopDownView, shape: tuple[int, int]) -> tuple[np.ndarray, MaskFilter]:
@@ -306,7 +322,8 @@ class Pipeline:
         filtered, blobs = clock.run("filter", mask_filter.apply_labelled, bev)  # 4. mask filter
         fragments = clock.run("hough", detect_fragments, filtered, spec, self.config.hough)  # 5. PPHT
         lines = clock.run("cluster", self._cluster, fragments, blobs)  # 6. pose-based line clustering
-        lines = clock.run("refine", self._refine, lines, filtered)  # 6b. re-fit on the full-resolution BEV
+        lines = clock.run("refine", self._refine, lines, filtered, (mask_intr, mount))  # 6b. re-fit
+        lines = clock.run("colour", paint_colour, lines, image, mask, intrinsics, mount, mask_intr)  # 6c.
         guidelines = clock.run("guidelines", self._guidelines, scan)  # 7. laser guidelines
         clock.timing["total"] = sum(clock.timing.values())
         return PerceptionResult(tuple(lines), footprints, guidelines, mask, filtered, fragments, clock.timing)

@@ -10,11 +10,17 @@ Markings (thresholds ``MARKING_OFFSET`` = 0.15 m, ``MARKING_ANGLE_DEG`` = 5°, `
   projections onto the GT centre line). Recall = recovered GT length / GT length. Precision = mapped
   length lying within 0.15 m of some GT marking / mapped length. Endpoint error = distance from each
   endpoint of a *matched* mapped segment (one that contributes coverage to some GT marking) to the
-  nearest GT endpoint; median and p95.
+  nearest GT endpoint; median and p95. Colour accuracy (``score_files``) = the share of the mapped
+  paint on a GT marking (length-weighted, each piece on the marking it overlaps most) mapped in that
+  marking's colour.
 Spots: one-to-one greedy matching of detected to GT polygons, highest IoU first, IoU ≥ 0.5. Overall the
   matching ignores type; per type it matches GT and detections of that type only. P, R, F1 with TP/FN/FP.
 Occupancy: on the spots matched overall, occupied = positive: TP/TN/FP/FN, precision, recall,
   accuracy, overall and per GT type.
+Vehicles: one-to-one greedy matching of mapped to GT footprints, highest IoU first, IoU ≥ 0.3
+  (``VEHICLE_MIN_IOU``); P, R, F1 with TP/FN/FP (a kerb, wall or pole mapped as a vehicle is a false
+  positive like any box on no car); on the matches, centre error [m] and heading error [rad] (of the
+  footprints' long axes, modulo π), median and p95.
 Localisation: ATE RMSE of (x, y) (no alignment: both trajectories are in ``map``), heading RMSE, final
   drift. Control: speed tracking RMSE, path cross-track RMSE.
 
@@ -37,6 +43,7 @@ MARKING_OFFSET = 0.15  # [m]
 MARKING_ANGLE_DEG = 5.0  # [deg]
 MARKING_COVER = 0.8
 SPOT_MIN_IOU = 0.5
+VEHICLE_MIN_IOU = 0.3
 SPOT_TYPES = ("perpendicular", "angled", "parallel", "cluster2x2")
 
 
@@ -182,6 +189,33 @@ def marking_metrics(
     }
 
 
+def marking_colour_accuracy(
+    gt: Sequence, gt_colours: Sequence[str], mapped: Sequence, mapped_colours: Sequence[str]
+) -> float | None:
+    """Length-weighted share of the mapped paint lying on a GT marking (within ``MARKING_OFFSET`` and
+    ``MARKING_ANGLE_DEG`` of it: the marking it overlaps most) that has that marking's colour."""
+    cos_gate = np.cos(np.radians(MARKING_ANGLE_DEG))
+    G = [np.asarray(g, float).reshape(-1, 2)[[0, -1]] for g in gt]
+    if not G:
+        return None
+    a, b = np.array([g[0] for g in G]), np.array([g[1] for g in G])
+    gu = (b - a) / np.maximum(np.linalg.norm(b - a, axis=1), 1e-12)[:, None]
+    right = total = 0.0
+    for m, colour in zip(mapped, mapped_colours):
+        p, q = np.asarray(m, float).reshape(-1, 2)[[0, -1]]
+        length = float(np.linalg.norm(q - p))
+        if length <= 1e-9:
+            continue
+        lo, hi = _strip_interval(p, q, a, b, MARKING_OFFSET)
+        on = np.where((np.abs(gu @ ((q - p) / length)) >= cos_gate) & (hi > lo), (hi - lo) * length, 0.0)
+        if on.max() <= 0.0:
+            continue
+        k = int(np.argmax(on))
+        total += on[k]
+        right += on[k] * (str(colour) == str(gt_colours[k]))
+    return _ratio(right, total)
+
+
 # ------------------------------------------------------------------------------------------- spots
 @dataclass(frozen=True, eq=False)
 class ScoredSpot:
@@ -253,6 +287,42 @@ def occupancy_metrics(
     return out
 
 
+# ------------------------------------------------------------------------------------------ vehicles
+def _long_axis(poly: np.ndarray) -> float:
+    """Direction [rad] in [0, π) of a footprint's longer side (the first two edges of its ring)."""
+    p = np.asarray(poly, float).reshape(-1, 2)
+    e0, e1 = p[1] - p[0], p[2] - p[1]
+    e = e0 if np.hypot(*e0) >= np.hypot(*e1) else e1
+    return float(np.arctan2(e[1], e[0]) % np.pi)
+
+
+def _median_p95(x: Sequence[float]) -> tuple[float | None, float | None]:
+    if not len(x):
+        return None, None
+    return float(np.median(x)), float(np.percentile(x, 95))
+
+
+def vehicle_metrics(gt: Sequence, mapped: Sequence, min_iou: float = VEHICLE_MIN_IOU) -> dict:
+    """Vehicle map scores. ``gt``, ``mapped``: footprint polygons ((4,2) arrays [m], rectangles)."""
+    matches = match_spots(gt, mapped, min_iou)
+    centre, heading = [], []
+    for i, j, _ in matches:
+        g, m = np.asarray(gt[i], float), np.asarray(mapped[j], float)
+        centre.append(float(np.linalg.norm(g.mean(axis=0) - m.mean(axis=0))))
+        d = abs(_long_axis(g) - _long_axis(m))
+        heading.append(float(min(d, np.pi - d)))
+    c_med, c_p95 = _median_p95(centre)
+    h_med, h_p95 = _median_p95(heading)
+    return {
+        **_prf(len(matches), len(mapped) - len(matches), len(gt) - len(matches)),
+        "mean_iou": float(np.mean([m[2] for m in matches])) if matches else None,
+        "centre_error_median_m": c_med,
+        "centre_error_p95_m": c_p95,
+        "heading_error_median_rad": h_med,
+        "heading_error_p95_rad": h_p95,
+    }
+
+
 # ------------------------------------------------------------------------------ localisation, control
 def localisation_metrics(true_xyyaw, est_xyyaw, t_true=None, t_est=None) -> dict:
     """ATE RMSE (x, y) [m], heading RMSE [rad], final drift [m] of an estimated trajectory (N,3) against
@@ -319,12 +389,15 @@ def score_geometry(
     gt_markings: Sequence,
     map_spots: Sequence[ScoredSpot],
     gt_spots: Sequence[ScoredSpot],
+    map_vehicles: Sequence = (),
+    gt_vehicles: Sequence = (),
 ) -> dict:
-    """Markings, spots and occupancy scores from local-metre geometry."""
+    """Markings, spots, occupancy and vehicle scores from local-metre geometry."""
     return {
         "markings": marking_metrics(gt_markings, map_markings),
         "spots": spot_metrics(gt_spots, map_spots),
         "occupancy": occupancy_metrics(gt_spots, map_spots),
+        "vehicles": vehicle_metrics(gt_vehicles, map_vehicles),
     }
 
 
@@ -353,7 +426,7 @@ def _scored_spots(feats) -> list[ScoredSpot]:
 
 
 def score_files(map_geojson: str | Path, groundtruth_geojson: str | Path) -> dict:
-    """Markings, spots and occupancy scores of ``map.geojson`` against ``groundtruth.geojson``,
+    """Markings, spots, occupancy and vehicle scores of ``map.geojson`` against ``groundtruth.geojson``,
     from the two files alone (the map is brought into the ground truth's local frame through WGS84
     when the origins differ)."""
     gt_proj, gt = _features_local(groundtruth_geojson)
@@ -363,6 +436,16 @@ def score_files(map_geojson: str | Path, groundtruth_geojson: str | Path) -> dic
         [f.geometry for f in gt if f.kind == "marking"],
         _scored_spots(mp),
         _scored_spots(gt),
+        [f.geometry for f in mp if f.kind == "vehicle"],
+        [f.geometry for f in gt if f.kind == "vehicle"],
+    )
+    marks = [f for f in mp if f.kind == "marking"]
+    gt_marks = [f for f in gt if f.kind == "marking"]
+    out["markings"]["colour_accuracy"] = marking_colour_accuracy(
+        [f.geometry for f in gt_marks],
+        [f.properties.get("color") for f in gt_marks],
+        [f.geometry for f in marks],
+        [f.properties.get("color") for f in marks],
     )
     out["counts"] = {
         "map": {k: sum(f.kind == k for f in mp) for k in ("marking", "spot", "vehicle", "path")},

@@ -157,6 +157,42 @@ def occupancy_table(metrics: dict) -> str:
     return "\n".join(rows)
 
 
+def vehicle_table(metrics: dict) -> str:
+    """The vehicle map: TP/FN/FP, precision, recall, F1, and the matched boxes' centre and heading errors."""
+    v = metrics.get("vehicles")
+    if not v:
+        return "no vehicle scores"
+    deg = [
+        None if v.get(k) is None else float(np.degrees(v[k]))
+        for k in ("heading_error_median_rad", "heading_error_p95_rad")
+    ]
+    head = (
+        "| TP | FN | FP | precision | recall | F1 | centre error median / p95 [m] "
+        "| heading error median / p95 [deg] |"
+    )
+    row = (
+        f"| {v['tp']} | {v['fn']} | {v['fp']} | {fmt(v['precision'])} | {fmt(v['recall'])} | "
+        f"{fmt(v['f1'])} | {fmt(v.get('centre_error_median_m'), 2)} / "
+        f"{fmt(v.get('centre_error_p95_m'), 2)} | {fmt(deg[0], 1)} / {fmt(deg[1], 1)} |"
+    )
+    return "\n".join([head, "|" + " --- |" * 8, row])
+
+
+def _lot_line(scenario, lot) -> str:
+    """The lot's line of the report: its layout (imported from a file, or as generated: the drawn rows'
+    types for a random lot), spots and vehicles."""
+    p = getattr(lot, "params", scenario.lot)
+    if scenario.layout_file:
+        layout = f"imported from `{Path(scenario.layout_file).name}`"
+    else:
+        types = p.layout
+        if p.layout == "mixed" and p.row_types:
+            types = "mixed (" + ", ".join(p.row_types) + ")"
+        drawn = "drawn at random: " if scenario.lot.layout == "random" else ""
+        layout = f"{drawn}`{types}`"
+    return f"Lot: layout {layout}, {len(lot.spots)} spots, {len(lot.vehicles)} vehicles"
+
+
 def _dead_reckoning_line(metrics: dict) -> list[str]:
     loc = metrics.get("localisation", {})
     dr = loc.get("dead_reckoning")
@@ -201,15 +237,10 @@ def report_markdown(scenario, metrics: dict, result) -> str:
     loc = metrics.get("localisation", {}).get("stack", {})
     ctl = metrics.get("control", {})
     run = metrics.get("run", {})
-    if scenario.layout_file:
-        layout = f"imported from `{Path(scenario.layout_file).name}`"
-    else:
-        layout = f"`{scenario.lot.layout}`"
     lines = [
         f"# spr run: {scenario.name} (seed {scenario.seed})",
         "",
-        f"Lot: layout {layout}, {len(result.lot.spots)} spots, "
-        f"{len(result.lot.vehicles)} vehicles; "
+        f"{_lot_line(scenario, result.lot)}; "
         f"appearance `{scenario.appearance.preset}`; segmenter `{scenario.stack.perception.segmenter}`; "
         f"SLAM {'on' if scenario.stack.localisation.slam else 'off'}.",
         f"Simulated {fmt(run.get('sim_time_s'), 1)} s in {fmt(run.get('wall_time_s'), 1)} s wall "
@@ -229,7 +260,12 @@ def report_markdown(scenario, metrics: dict, result) -> str:
         "## Markings",
         "",
         f"Recall {fmt(mk.get('recall'))}, precision {fmt(mk.get('precision'))}, endpoint error median "
-        f"{fmt(mk.get('endpoint_error_median_m'))} m, p95 {fmt(mk.get('endpoint_error_p95_m'))} m.",
+        f"{fmt(mk.get('endpoint_error_median_m'))} m, p95 {fmt(mk.get('endpoint_error_p95_m'))} m; "
+        f"colour right on {fmt(mk.get('colour_accuracy'))} of the mapped paint.",
+        "",
+        "## Vehicle map (footprint IoU ≥ 0.3, one-to-one; structure mapped as a vehicle is a false positive)",
+        "",
+        vehicle_table(metrics),
         "",
         "## Localisation and control",
         "",
