@@ -292,3 +292,103 @@ class SensorMonitor:
         what = "no reading yet" if track.last is None else f"no usable reading for {now - since:.2f} s"
         last = f" (last dropped: {track.why})" if track.why else ""
         self.log.add(now, key, f"lost: {what}{last}; needed for {r.purpose}")
+
+
+class SteeringResponse:
+    """What a healthy steering servo does with its set-point, and how far the measured angle is from it.
+
+    The servo is the steering loop's PID (proportional gain ``kp`` [PWM/rad], PWM within ±``u_max``)
+    driving the DC motor through the rack: at PWM ``u`` the motor turns the steering at
+    ω = ω_full·u, where ω_full = T_s / (T_s/ω_nl + b) [rad/s] is the rate at full PWM against the
+    linkage's viscous damping b (T_s the stall torque, ω_nl the no-load rate; the motor's own time
+    constant, J/(T_s/ω_nl + b), is a few milliseconds and left out). So for small errors the angle
+    follows its set-point δ_sp as a first-order lag, δ' = (δ_sp − δ)/τ with τ = 1/(kp·ω_full), and for
+    errors beyond u_max/kp the PWM saturates and the angle slews at u_max·ω_full.
+
+    :meth:`update` runs that response on the set-point the loop was given, twice: at the nominal rate,
+    and at ``slowest`` times it (both τ and the slew scaled), the slowest servo still within spec (a
+    weaker motor, a low battery, a stiffer linkage). The residual is how far the measured angle lags
+    behind the band between the two responses [rad] (on the side the responses move away from): zero
+    for any servo between the two, growing as a stuck or disconnected encoder stays where it froze while
+    the set-point moves on. An angle past the set-point in the direction of the last move is the loop's
+    overshoot: it counts only beyond ``overshoot`` times the move (from where the nominal response last
+    turned to the set-point).
+    """
+
+    def __init__(
+        self, omega_full: float, kp: float, u_max: float = 1.0, slowest: float = 0.5, overshoot: float = 0.0
+    ) -> None:
+        if not (omega_full > 0.0 and kp > 0.0 and u_max > 0.0 and 0.0 < slowest <= 1.0):
+            raise ValueError(
+                f"a steering response needs omega_full, kp, u_max > 0 and 0 < slowest <= 1, got "
+                f"{omega_full}, {kp}, {u_max}, {slowest}"
+            )
+        self.tau = 1.0 / (kp * omega_full)  # [s] the small-error lag of the nominal servo
+        self.rate = u_max * omega_full  # [rad/s] its slew rate at saturated PWM
+        self.slowest = slowest
+        self.overshoot = overshoot  # the overshoot a healthy loop may show, a share of the move
+        self._dir = 0.0  # the direction the nominal response last moved in (+1, -1; 0 before it moved)
+        self._turned = 0.0  # [rad] where the nominal response last turned (the start of the move)
+        self._fast: float | None = None  # [rad] the nominal servo's angle now
+        self._slow: float | None = None  # [rad] the slowest in-spec servo's angle now
+        self._sp = 0.0
+        self._t: float | None = None
+
+    @classmethod
+    def of(cls, cfg, slowest: float = 0.5, overshoot: float = 0.0) -> SteeringResponse:
+        """The response of the servo ``cfg`` (a :class:`robot.config.RobotConfig`) defines: its steering
+        motor and the steering loop's gains."""
+        st, pid = cfg.steering, cfg.control.steering
+        w_nl = math.radians(st.max_rate_deg_s)
+        omega_full = st.motor_stall_torque / (st.motor_stall_torque / w_nl + st.damping)
+        u_max = min(max(abs(pid.out_min), abs(pid.out_max)), 1.0)
+        return cls(omega_full, pid.kp, u_max, slowest, overshoot)
+
+    def reset(self) -> None:
+        """Forget the state: the next :meth:`update` starts both responses at the measured angle."""
+        self._fast = self._slow = self._t = None
+        self._dir = 0.0
+
+    @property
+    def band(self) -> tuple[float, float] | None:
+        """[rad] the angles between the nominal and the slowest servo now (None before a first angle)."""
+        if self._fast is None or self._slow is None:
+            return None
+        return min(self._fast, self._slow), max(self._fast, self._slow)
+
+    def _step(self, angle: float, dt: float, speed: float) -> float:
+        tau, rate = self.tau / speed, self.rate * speed
+        move = (self._sp - angle) * -math.expm1(-dt / tau)
+        return angle + min(max(move, -rate * dt), rate * dt)
+
+    def update(self, now: float, measured: float | None, setpoint: float) -> float:
+        """Advance both responses to ``now`` [s] on the set-point given at the previous call, compare
+        with ``measured`` [rad] (None: no reading this tick) and take ``setpoint`` [rad] for the next
+        interval. Returns the residual [rad] (0 without a reading)."""
+        if self._fast is None or self._slow is None or self._t is None:
+            if measured is not None:
+                self._fast = self._slow = float(measured)
+                self._t = float(now)
+            self._sp = float(setpoint) if math.isfinite(setpoint) else 0.0
+            return 0.0
+        dt = max(float(now) - self._t, 0.0)
+        fast = self._step(self._fast, dt, 1.0)
+        if abs(fast - self._fast) > 1e-9:
+            way = math.copysign(1.0, fast - self._fast)
+            if way != self._dir:
+                self._dir, self._turned = way, self._fast
+        self._fast = fast
+        self._slow = self._step(self._slow, dt, self.slowest)
+        self._t = float(now)
+        sp = self._sp
+        self._sp = float(setpoint) if math.isfinite(setpoint) else 0.0
+        if measured is None:
+            return 0.0
+        lo, hi = min(self._fast, self._slow), max(self._fast, self._slow)
+        if self._dir > 0.0:  # moving up: behind is below the band, overshoot above the set-point
+            behind, past = lo - measured, measured - max(hi, sp)
+        elif self._dir < 0.0:
+            behind, past = measured - hi, min(lo, sp) - measured
+        else:  # nothing has moved yet: any side is behind
+            behind, past = max(lo - measured, measured - hi), 0.0
+        return max(behind, past - self.overshoot * abs(sp - self._turned), 0.0)
