@@ -39,7 +39,8 @@ def register(cli) -> None:
     ) -> None:
         """Run all patrols (each its own map, the lot's vehicles and sun at that time), align the maps,
         compare vehicles; write occupancy.csv, map.geojson (spot history), violations.csv, metrics.json,
-        occupancy.png, report.md and patrol_<k>/ maps."""
+        occupancy.png, report.md and patrol_<k>/ maps. A patrol that fails is left out of the history and
+        named with its error (its traceback in patrol_<k>/traceback.txt): exit status 1."""
         from rich.console import Console
 
         from robot.config import ConfigError
@@ -81,6 +82,14 @@ def register(cli) -> None:
         _summary(console, out, occupancy_source, res.inspection, res.metrics, res.files)
         if record is not None:
             console.print(f"logs of the patrols in {record}/ (replay: see patrol_0.robot.toml)")
+        for f in res.failed:
+            typer.echo(
+                f"spr patrol: patrol {f.index} ({f.time}) failed: {f.error} "
+                f"(traceback in {out / f'patrol_{f.index}' / 'traceback.txt'})",
+                err=True,
+            )
+        if res.failed:
+            raise typer.Exit(1)
 
 
 def _summary(console, out, source, ins, metrics, files) -> None:

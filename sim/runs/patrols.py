@@ -22,7 +22,9 @@ multi-patrol inspection of Wanayuth et al. (:mod:`mapping.history`), scored agai
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import traceback
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -126,6 +128,35 @@ def schedule_of(timeline: Timeline) -> Schedule:
 
 
 # ------------------------------------------------------------------------------------------ 4. outputs
+@dataclass(frozen=True)
+class PatrolFailure:
+    """A patrol that raised: which one, the error in one line, the whole traceback."""
+
+    index: int
+    time: str
+    error: str
+    traceback: str
+
+    def as_dict(self) -> dict:
+        return {
+            "patrol": self.index,
+            "time": self.time,
+            "error": self.error,
+            "traceback": f"patrol_{self.index}/traceback.txt",
+        }
+
+
+def _failure(p: PatrolPlan, err: Exception) -> PatrolFailure:
+    tb = traceback.extract_tb(err.__traceback__)
+    where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
+    return PatrolFailure(
+        p.index,
+        format_clock(p.time_s),
+        f"{type(err).__name__}: {err}{where}".replace("\n", " ")[:500],
+        "".join(traceback.format_exception(type(err), err, err.__traceback__)),
+    )
+
+
 @dataclass
 class PatrolRun:
     timeline: Timeline
@@ -133,6 +164,7 @@ class PatrolRun:
     metrics: dict
     files: list[str]
     records: list[PatrolRecord]
+    failed: list[PatrolFailure] = dataclasses.field(default_factory=list)
 
 
 def run_patrols(
@@ -145,9 +177,14 @@ def run_patrols(
 ) -> PatrolRun:
     """Plan, run every patrol, inspect, write the outputs (atomically replacing ``out``). ``record``: a
     folder that receives each patrol's frames as the log ``patrol_<k>`` (MCAP) with its sidecars
-    (:func:`sim.runs.record.write_sidecars`)."""
+    (:func:`sim.runs.record.write_sidecars`).
+
+    A patrol that raises (a defect, not bad input) is left out and the others go on: the inspection is
+    that of the patrols that finished, and the failure (which patrol, the error in one line, its
+    traceback in ``patrol_<k>/traceback.txt``) is in ``metrics.json`` (``failed_patrols``), the report
+    and the returned :class:`PatrolRun`. :class:`sim.runs.outputs.RunFailed` when every patrol failed."""
     from robot.stack import map_collection
-    from sim.runs.outputs import check_output_dir
+    from sim.runs.outputs import RunFailed, check_output_dir
     from sim.runs.patrol import score
     from sim.runs.record import recording, write_sidecars
 
@@ -159,23 +196,37 @@ def run_patrols(
         record = check_output_dir(record)
     proj = LocalProjection(sc.origin.lat, sc.origin.lon)
     n = len(timeline.patrols)
-    records = []
+    records, failed = [], []
     for p in timeline.patrols:
         psc = patrol_scenario(sc, p, source)
         cb = None if progress is None else (lambda f, t, k=p.index: progress((k + f) / n, k, t))
-        if record is None:
-            records.append(simulate_patrol(psc, p, p.index, cb))
-            continue
-        log = Path(record) / f"patrol_{p.index}"
-        with recording(psc, log, time_of_day_s=p.time_s) as hook:
-            records.append(simulate_patrol(psc, p, p.index, cb, frame_hook=hook))
-        write_sidecars(psc, records[-1].result, log, _replay_note(sc, timeline, p.index))
+        try:
+            if record is None:
+                records.append(simulate_patrol(psc, p, p.index, cb))
+                continue
+            log = Path(record) / f"patrol_{p.index}"
+            with recording(psc, log, time_of_day_s=p.time_s) as hook:
+                records.append(simulate_patrol(psc, p, p.index, cb, frame_hook=hook))
+            write_sidecars(psc, records[-1].result, log, _replay_note(sc, timeline, p.index))
+        except ConfigError:
+            raise
+        except Exception as err:  # one patrol's defect: the others go on
+            failed.append(_failure(p, err))
+    if not records:
+        raise RunFailed(f"every patrol failed (patrol 0: {failed[0].error}); nothing written to {out}")
+    ran = [r.plan.index for r in records]
+    timeline = dataclasses.replace(
+        timeline,
+        patrols=tuple(timeline.patrols[k] for k in ran),
+        occupants=tuple(timeline.occupants[k] for k in ran),
+    )
     data = [patrol_data(r.result.snapshot, r.inspector) for r in records]
     maps = [geojson.dumps(map_collection(r.result.snapshot, proj)) for r in records]
 
     def per_patrol(r: PatrolRecord, sub: Path) -> dict:
         m = score(sub / "map.geojson", sub / "groundtruth.geojson", r.result)
         return {
+            "patrol": r.plan.index,
             "time": format_clock(r.plan.time_s),
             "sim_time_s": r.result.sim_time,
             "wall_time_s": r.result.wall_time,
@@ -190,9 +241,18 @@ def run_patrols(
 
     paths = records[0].result.snapshot.path[:, :3]
     ins, metrics, files = write_outputs(
-        sc, timeline, data, maps, out, source, paths, lambda k, sub: per_patrol(records[k], sub), force
+        sc,
+        timeline,
+        data,
+        maps,
+        out,
+        source,
+        paths,
+        lambda k, sub: per_patrol(records[k], sub),
+        force,
+        failed,
     )
-    return PatrolRun(timeline, ins, metrics, files, records)
+    return PatrolRun(timeline, ins, metrics, files, records, failed)
 
 
 def _replay_note(sc: Scenario, timeline: Timeline, k: int) -> str:
@@ -216,8 +276,10 @@ def write_outputs(
     path: np.ndarray,
     patrol_metrics,
     force: bool = False,
+    failed: list[PatrolFailure] = (),
 ) -> tuple[Inspection, dict, list[str]]:
-    """Inspect ``data`` and write every output into ``out``; ``patrol_metrics(k, folder)`` scores patrol k."""
+    """Inspect ``data`` and write every output into ``out``; ``patrol_metrics(k, folder)`` scores the
+    k-th patrol of ``timeline``; ``failed``: the patrols that raised (left out of ``timeline``)."""
     from robot.config import dump_toml
     from sim.eval.history import gt_match, history_metrics
     from sim.runs.history import write_history, write_patrol
@@ -235,9 +297,13 @@ def write_outputs(
         "patrols": [],
         "alignment": [a.as_dict() if a else None for a in ins.alignments],
     }
+    if failed:
+        metrics["failed_patrols"] = [f.as_dict() for f in failed]
     with output_dir(out, "patrol", force) as tmp:
+        for f in failed:
+            atomic_write_text(tmp / f"patrol_{f.index}" / "traceback.txt", f.traceback)
         for k, (p, d) in enumerate(zip(timeline.patrols, data)):
-            sub = tmp / f"patrol_{k}"
+            sub = tmp / f"patrol_{p.index}"
             write_patrol(sub, maps[k], d)
             atomic_write_text(sub / "groundtruth.geojson", groundtruth_text(p.lot, proj))
             metrics["patrols"].append(patrol_metrics(k, sub))
@@ -246,7 +312,7 @@ def write_outputs(
         gt = GroundTruth(match, timeline.states(), metrics["history"])
         report = report_md(
             f"spr patrol — {sc.name}",
-            _intro(ins, metrics, source, cfg),
+            _intro(ins, metrics, source, cfg) + _failed_lines(failed),
             _patrol_rows(timeline, metrics),
             ins,
             schedule,
@@ -272,6 +338,16 @@ def _intro(ins: Inspection, metrics: dict, source: str, cfg: HistoryConfig) -> l
     ]
 
 
+def _failed_lines(failed: list[PatrolFailure]) -> list[str]:
+    if not failed:
+        return []
+    lines = ["", f"**{len(failed)} patrol(s) failed** and are left out of the history:", ""]
+    return lines + [
+        f"- patrol {f.index} ({f.time}): `{f.error}` ([traceback](patrol_{f.index}/traceback.txt))"
+        for f in failed
+    ]
+
+
 def _patrol_rows(timeline: Timeline, metrics: dict) -> tuple[list[str], list[list[str]]]:
     head = ["patrol", "time", "sun az/el [deg]", "sim / wall [s]"]
     rows = []
@@ -279,7 +355,7 @@ def _patrol_rows(timeline: Timeline, metrics: dict) -> tuple[list[str], list[lis
         r = metrics["patrols"][k]
         rows.append(
             [
-                str(k),
+                str(p.index),
                 format_clock(p.time_s),
                 f"{p.sun_azimuth_deg:.0f} / {p.sun_elevation_deg:.0f}",
                 f"{r['sim_time_s']:.0f} / {r['wall_time_s']:.0f}",
@@ -360,10 +436,17 @@ def reinspect(
     timeline = plan(sc)
     out = check_output_dir(out, "patrol", force)
     proj = LocalProjection(sc.origin.lat, sc.origin.lon)
-    read = [
-        read_patrol(folder / f"patrol_{k}", proj, lrf_only=source == "lrf")
-        for k in range(len(timeline.patrols))
+    ran = [m.get("patrol", k) for k, m in enumerate(old["patrols"])]  # the patrols that finished
+    failed = [
+        PatrolFailure(f["patrol"], f["time"], f["error"], (folder / f["traceback"]).read_text())
+        for f in old.get("failed_patrols", [])
     ]
+    timeline = dataclasses.replace(
+        timeline,
+        patrols=tuple(timeline.patrols[k] for k in ran),
+        occupants=tuple(timeline.occupants[k] for k in ran),
+    )
+    read = [read_patrol(folder / f"patrol_{k}", proj, lrf_only=source == "lrf") for k in ran]
     path_feats = [f for f in geojson.read_collection(folder / "map.geojson")[1] if f.kind == "path"]
     path = (
         np.column_stack((np.zeros(len(path_feats[0].geometry)), path_feats[0].geometry))
@@ -380,4 +463,5 @@ def reinspect(
         path,
         lambda k, sub: old["patrols"][k],
         force,
+        failed,
     )

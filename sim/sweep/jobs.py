@@ -213,7 +213,8 @@ def pick(metrics: dict, dotted: str) -> Any:
 def execute(task: dict) -> dict:
     """Run one task in this process and return its record (never raises for a job error):
     ``{"key", "status": "ok"|"error", "error", "metrics": {name: value}, "missing": [names], "run_s",
-    "cpu_s"}`` (wall and CPU time of this process inside the run [s])."""
+    "cpu_s"}`` (wall and CPU time of this process inside the run [s]). A failed job's whole traceback
+    goes to the task's ``traceback_file`` (when it names one; its path is the record's ``traceback``)."""
     from robot.config import validate
     from sim.scenario import Scenario
 
@@ -242,6 +243,14 @@ def execute(task: dict) -> dict:
         tb = traceback.extract_tb(err.__traceback__)
         where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
         rec["error"] = f"{type(err).__name__}: {err}{where}".replace("\n", " ")[:500]
+        if task.get("traceback_file"):
+            from sim.runs.outputs import atomic_write_text
+
+            text = "".join(traceback.format_exception(type(err), err, err.__traceback__))
+            rec["traceback"] = str(atomic_write_text(task["traceback_file"], text))
+    else:
+        if task.get("traceback_file"):  # a retried run that now succeeds: its old traceback is stale
+            Path(task["traceback_file"]).unlink(missing_ok=True)
     rec["run_s"] = time.perf_counter() - t0
     rec["cpu_s"] = time.process_time() - c0
     return rec

@@ -18,7 +18,9 @@ from typing import Any
 import numpy as np
 
 from robot.config import ConfigError
+from sim.runs.outputs import atomic_write_text
 from sim.sweep.results import FILENAME, latest_by_key, read_rows
+from sim.sweep.runner import failures
 
 MAX_LINES = 8  # a second parameter with at most this many values becomes one line per value
 
@@ -176,16 +178,18 @@ def write_report(out: str | Path) -> Path:
         md += [
             "## Failed runs",
             "",
-            "| index | key | " + " | ".join(by) + " | seed | error |",
-            "|" + "---|" * (len(by) + 4),
+            "| index | key | " + " | ".join(by) + " | seed | error | traceback |",
+            "|" + "---|" * (len(by) + 5),
         ]
+        tracebacks = {f["key"]: f["traceback"] for f in failures(out, latest)}
         for r in sorted(bad, key=lambda r: r["index"]):
+            tb = tracebacks.get(r["key"])
             md.append(
                 f"| {r['index']} | {r['key']} | "
                 + " | ".join(_fmt(r.get(p)) for p in by)
-                + f" | {r['seed']} | {str(r['error']).replace('|', '/')} |"
+                + f" | {r['seed']} | {str(r['error']).replace('|', '/')} | "
+                + (f"[{tb}]({tb})" if tb else "–")
+                + " |"
             )
         md.append("")
-    path = out / "report.md"
-    path.write_text("\n".join(md))
-    return path
+    return atomic_write_text(out / "report.md", "\n".join(md))

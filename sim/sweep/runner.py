@@ -23,6 +23,8 @@ from sim.sweep.results import ResultsTable, columns, latest_by_key
 from sim.sweep.spec import RunSpec, Sweep
 
 POLL_S = 0.25  # [s] the dispatcher's wake-up period (progress, deadlines)
+TRACEBACKS = "tracebacks"  # the folder of the failed runs' tracebacks
+FAILURES = "failures.json"  # the failed runs: index, key, error, traceback file
 
 
 @dataclass
@@ -70,7 +72,30 @@ def task_of(sweep: Sweep, run: RunSpec, out: Path) -> dict:
         "metrics": sweep.metric_names,
         "time_limit_s": sweep.file.time_limit_s,
         "run_dir": str(Path(out).resolve() / "runs" / run.key),
+        "traceback_file": str(traceback_path(out, run.key)),
     }
+
+
+def traceback_path(out: str | Path, key: str) -> Path:
+    """Where a failed run's traceback goes: ``<out>/tracebacks/<key>.txt``."""
+    return Path(out).resolve() / TRACEBACKS / f"{key}.txt"
+
+
+def failures(out: str | Path, rows: list[dict]) -> list[dict]:
+    """The runs whose latest row failed, by index: ``index``, ``key``, ``error`` (one line) and
+    ``traceback`` (its file relative to ``out``, None when the run left none: a worker that died or ran
+    out of time)."""
+    out = Path(out)
+    bad = sorted((r for r in latest_by_key(rows).values() if r["status"] != "ok"), key=lambda r: r["index"])
+    return [
+        {
+            "index": r["index"],
+            "key": r["key"],
+            "error": r["error"],
+            "traceback": f"{TRACEBACKS}/{r['key']}.txt" if traceback_path(out, r["key"]).is_file() else None,
+        }
+        for r in bad
+    ]
 
 
 def row_of(run: RunSpec, rec: dict, backend: str) -> dict:
@@ -115,7 +140,8 @@ def run_sweep(
     progress: Callable[[int, int, dict | None], None] | None = None,
     warm_all: bool = False,
 ) -> SweepOutcome:
-    """Run every missing run of ``sweep`` into ``out`` (``results.csv``, ``sweep.json``, ``runs/``).
+    """Run every missing run of ``sweep`` into ``out`` (``results.csv``, ``sweep.json``, ``runs/``; the
+    runs recorded failed in ``failures.json``, their tracebacks in ``tracebacks/``).
 
     ``progress(done, total, row)`` is called once at the start (row None) and after every run.
     ``warm_all``: dispatch nothing until every worker has warmed up (benchmarks)."""
@@ -145,6 +171,7 @@ def run_sweep(
     first = next_pending()
     if first is None:
         outcome.wall_s = time.perf_counter() - t0
+        atomic_write_text(out / FAILURES, json.dumps(failures(out, table.rows()), indent=2) + "\n")
         write_marker(out, "sweep", complete=True)
         return outcome
     queue.append(first)
@@ -190,6 +217,7 @@ def run_sweep(
         outcome.wall_s = time.perf_counter() - t0
         if t_first is not None and t_last is not None:
             outcome.busy_wall_s = t_last - t_first
+    atomic_write_text(out / FAILURES, json.dumps(failures(out, table.rows()), indent=2) + "\n")
     if not outcome.interrupted and not outcome.failed:
         write_marker(out, "sweep", complete=True)
     return outcome

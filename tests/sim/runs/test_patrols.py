@@ -78,3 +78,44 @@ def test_laser_inspection_patrols_switch_the_cameras_off():
     assert fused.stack.perception.cameras == sc.stack.perception.cameras
     assert all(c.enabled for c in fused.robot.sensors.cameras)
     assert lrf.appearance.sun_azimuth_deg == fused.appearance.sun_azimuth_deg == p.sun_azimuth_deg
+
+
+def test_a_patrol_that_fails_is_left_out_and_recorded_and_the_others_go_on(tmp_path, monkeypatch, capsys):
+    """Patrol 1 of 4 raises: patrols 0, 2 and 3 are inspected, the failure (which, the error, a traceback
+    file) is in metrics.json and the report, and spr patrol exits with status 1 naming it."""
+    import json
+    from pathlib import Path
+
+    import sim.runs.patrols as patrols
+    from sim.cli import run_cli
+
+    real = patrols.simulate_patrol
+
+    def flaky(sc, p, *args, **kwargs):
+        if p.index == 1:
+            raise ZeroDivisionError("a defect in patrol 1")
+        return real(sc, p, *args, **kwargs)
+
+    monkeypatch.setattr(patrols, "simulate_patrol", flaky)
+    text = (Path(__file__).resolve().parents[3] / "scenarios" / "patrols_tiny.toml").read_text()
+    assert "duration_s = 120.0" in text
+    scenario = tmp_path / "short.toml"
+    scenario.write_text(text.replace("duration_s = 120.0", "duration_s = 2.0"))
+    out = tmp_path / "out"
+    assert run_cli(["patrol", str(scenario), "--out", str(out), "--quiet"]) == 1
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert [m["patrol"] for m in metrics["patrols"]] == [0, 2, 3]
+    (failed,) = metrics["failed_patrols"]
+    assert failed["patrol"] == 1 and failed["error"].startswith("ZeroDivisionError: a defect in patrol 1 at ")
+    tb = (out / failed["traceback"]).read_text()
+    assert "Traceback (most recent call last)" in tb and "in flaky" in tb
+    assert "patrol 1 (09:00): `ZeroDivisionError: a defect in patrol 1" in (out / "report.md").read_text()
+    assert (out / "patrol_0" / "map.geojson").is_file() and (out / "patrol_2" / "map.geojson").is_file()
+    # every patrol failing: nothing written, one line
+    monkeypatch.setattr(patrols, "simulate_patrol", lambda *a, **k: 1 / 0)
+    assert run_cli(["patrol", str(scenario), "--out", str(tmp_path / "none"), "--quiet"]) == 1
+    assert not (tmp_path / "none").exists()
+    assert capsys.readouterr().err.endswith(
+        "spr: error: every patrol failed (patrol 0: ZeroDivisionError: division by zero at "
+        f"test_patrols.py:115); nothing written to {tmp_path / 'none'}\n"
+    )

@@ -8,6 +8,7 @@ equality test runs the built-in ``drive`` job (real MuJoCo) on the tiny scenario
 
 from __future__ import annotations
 
+import json
 import math
 import time
 
@@ -201,6 +202,25 @@ def test_failures_are_recorded_and_the_rest_finish(tmp_path):
     for v in (0.5, 2.0):
         assert rows[v]["status"] == "ok"
         assert math.isclose(rows[v]["toy.score"], 2.0 * v + np.random.default_rng(0).normal())
+    # the failures as data: which run, the one-line error, the raised run's whole traceback
+    failed = json.loads((tmp_path / "failures.json").read_text())
+    assert [f["index"] for f in failed] == [rows[1.0]["index"], rows[1.5]["index"]]
+    raised, timed_out = failed
+    assert raised["key"] == rows[1.0]["key"] and raised["error"] == rows[1.0]["error"]
+    assert raised["traceback"] == f"tracebacks/{rows[1.0]['key']}.txt" and timed_out["traceback"] is None
+    text = (tmp_path / raised["traceback"]).read_text()
+    assert "Traceback (most recent call last)" in text and "in toy_job" in text
+    assert text.rstrip().endswith("RuntimeError: forced failure at speed 1.0")
+    report = write_report(tmp_path).read_text()
+    assert f"[{raised['traceback']}]({raised['traceback']})" in report
+    # the same run retried and passing leaves no stale traceback
+    from sim.sweep.jobs import execute
+    from sim.sweep.runner import task_of
+
+    run = next(r for r in sw.runs if r.key == raised["key"])
+    task = task_of(sw, run, tmp_path)
+    task["options"] = {}
+    assert execute(task)["status"] == "ok" and not (tmp_path / raised["traceback"]).exists()
 
 
 @pytest.mark.slow
