@@ -114,6 +114,7 @@ def register(cli) -> None:
             f"results in {out / 'results.csv'}"
         )
         if outcome.failed:
+            typer.echo(f"failed runs, their errors and tracebacks: {out / 'failures.json'}")
             raise typer.Exit(1)
 
     @cli.bench.command("sweep")
