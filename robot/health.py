@@ -305,14 +305,15 @@ class SteeringResponse:
     follows its set-point δ_sp as a first-order lag, δ' = (δ_sp − δ)/τ with τ = 1/(kp·ω_full), and for
     errors beyond u_max/kp the PWM saturates and the angle slews at u_max·ω_full.
 
-    :meth:`update` runs that response on the set-point the loop was given, twice: at the nominal rate,
-    and at ``slowest`` times it (both τ and the slew scaled), the slowest servo still within spec (a
-    weaker motor, a low battery, a stiffer linkage). The residual is how far the measured angle lags
-    behind the band between the two responses [rad] (on the side the responses move away from): zero
-    for any servo between the two, growing as a stuck or disconnected encoder stays where it froze while
-    the set-point moves on. An angle past the set-point in the direction of the last move is the loop's
-    overshoot: it counts only beyond ``overshoot`` times the move (from where the nominal response last
-    turned to the set-point).
+    A servo within spec is that one or slower, down to ``slowest`` times it (τ and the slew scaled: a
+    weaker motor, a low battery, a stiffer linkage). :meth:`update` keeps the band of the angles such a
+    servo can have on the set-point the loop was given: its upper edge rises like the nominal servo and
+    falls like the slowest, its lower edge the other way round (so the band holds every servo in spec,
+    whatever its speed). The residual is how far the measured angle lies outside the band on the side
+    away from the set-point [rad]: zero for any servo in spec, growing as a stuck or disconnected
+    encoder stays where it froze while the set-point moves on. An angle beyond the band towards the
+    set-point is a servo faster than nominal; past the set-point in the direction of the last move it
+    is the loop's overshoot and counts only beyond ``overshoot`` times that move.
     """
 
     def __init__(
@@ -327,12 +328,7 @@ class SteeringResponse:
         self.rate = u_max * omega_full  # [rad/s] its slew rate at saturated PWM
         self.slowest = slowest
         self.overshoot = overshoot  # the overshoot a healthy loop may show, a share of the move
-        self._dir = 0.0  # the direction the nominal response last moved in (+1, -1; 0 before it moved)
-        self._turned = 0.0  # [rad] where the nominal response last turned (the start of the move)
-        self._fast: float | None = None  # [rad] the nominal servo's angle now
-        self._slow: float | None = None  # [rad] the slowest in-spec servo's angle now
-        self._sp = 0.0
-        self._t: float | None = None
+        self.reset()
 
     @classmethod
     def of(cls, cfg, slowest: float = 0.5, overshoot: float = 0.0) -> SteeringResponse:
@@ -345,16 +341,21 @@ class SteeringResponse:
         return cls(omega_full, pid.kp, u_max, slowest, overshoot)
 
     def reset(self) -> None:
-        """Forget the state: the next :meth:`update` starts both responses at the measured angle."""
-        self._fast = self._slow = self._t = None
-        self._dir = 0.0
+        """Forget the state: the next :meth:`update` starts the band at the measured angle."""
+        self._lo: float | None = None  # [rad] the lowest angle a servo in spec can have now
+        self._hi: float | None = None  # [rad] the highest
+        self._nominal = 0.0  # [rad] the nominal servo's angle (the direction and start of a move)
+        self._dir = 0.0  # the direction the nominal servo last moved in (+1, -1; 0 before it moved)
+        self._turned = 0.0  # [rad] where it last turned (the start of the move)
+        self._sp = 0.0
+        self._t: float | None = None
 
     @property
     def band(self) -> tuple[float, float] | None:
-        """[rad] the angles between the nominal and the slowest servo now (None before a first angle)."""
-        if self._fast is None or self._slow is None:
+        """[rad] the angles a servo in spec can have now (None before a first angle)."""
+        if self._lo is None or self._hi is None:
             return None
-        return min(self._fast, self._slow), max(self._fast, self._slow)
+        return self._lo, self._hi
 
     def _step(self, angle: float, dt: float, speed: float) -> float:
         tau, rate = self.tau / speed, self.rate * speed
@@ -362,33 +363,37 @@ class SteeringResponse:
         return angle + min(max(move, -rate * dt), rate * dt)
 
     def update(self, now: float, measured: float | None, setpoint: float) -> float:
-        """Advance both responses to ``now`` [s] on the set-point given at the previous call, compare
-        with ``measured`` [rad] (None: no reading this tick) and take ``setpoint`` [rad] for the next
+        """Advance the band to ``now`` [s] on the set-point given at the previous call, compare with
+        ``measured`` [rad] (None: no reading this tick) and take ``setpoint`` [rad] for the next
         interval. Returns the residual [rad] (0 without a reading)."""
-        if self._fast is None or self._slow is None or self._t is None:
+        if self._lo is None or self._hi is None or self._t is None:
             if measured is not None:
-                self._fast = self._slow = float(measured)
+                self._lo = self._hi = self._nominal = float(measured)
                 self._t = float(now)
             self._sp = float(setpoint) if math.isfinite(setpoint) else 0.0
             return 0.0
         dt = max(float(now) - self._t, 0.0)
-        fast = self._step(self._fast, dt, 1.0)
-        if abs(fast - self._fast) > 1e-9:
-            way = math.copysign(1.0, fast - self._fast)
-            if way != self._dir:
-                self._dir, self._turned = way, self._fast
-        self._fast = fast
-        self._slow = self._step(self._slow, dt, self.slowest)
-        self._t = float(now)
         sp = self._sp
+        nominal = self._step(self._nominal, dt, 1.0)
+        if abs(nominal - self._nominal) > 1e-9:
+            way = math.copysign(1.0, nominal - self._nominal)
+            if way != self._dir:
+                self._dir, self._turned = way, self._nominal
+        self._nominal = nominal
+        self._hi = self._step(self._hi, dt, 1.0 if sp > self._hi else self.slowest)
+        self._lo = self._step(self._lo, dt, 1.0 if sp < self._lo else self.slowest)
+        self._t = float(now)
         self._sp = float(setpoint) if math.isfinite(setpoint) else 0.0
         if measured is None:
             return 0.0
-        lo, hi = min(self._fast, self._slow), max(self._fast, self._slow)
-        if self._dir > 0.0:  # moving up: behind is below the band, overshoot above the set-point
-            behind, past = lo - measured, measured - max(hi, sp)
-        elif self._dir < 0.0:
-            behind, past = measured - hi, min(lo, sp) - measured
-        else:  # nothing has moved yet: any side is behind
-            behind, past = max(lo - measured, measured - hi), 0.0
-        return max(behind, past - self.overshoot * abs(sp - self._turned), 0.0)
+        lo, hi = self._lo, self._hi
+        allowed = self.overshoot * abs(sp - self._turned)
+        if measured > hi:
+            if sp > hi or (sp >= lo and self._dir > 0.0):  # towards or past the set-point
+                return max(measured - max(sp, hi) - allowed, 0.0)
+            return measured - hi  # behind: farther from the set-point than the slowest servo
+        if measured < lo:
+            if sp < lo or (sp <= hi and self._dir < 0.0):
+                return max(min(sp, lo) - measured - allowed, 0.0)
+            return lo - measured
+        return 0.0
