@@ -41,11 +41,8 @@ tracked by :class:`robot.health.SensorMonitor`) and reacts to what is lost, by e
 - **stop**: a sensor a protection needs (the obstacle-stop LiDAR, lost after ``lidar_timeout`` [s])
   → speed zero and braking while it is lost; the robot drives on once it is back;
 - **latch**: an encoder of the low-level loops (after ``sensor_timeout``) → the sensor watchdog's latched
-  stop; the same when the measured steering angle does not follow its set-point: more than
-  ``steer_residual_deg`` behind what a healthy servo would do with it
-  (:class:`robot.health.SteeringResponse`, from the nominal servo down to ``steer_slowest`` of its rate)
-  for ``steer_residual_time`` [s], or PWM at ``steer_check_pwm`` or more for ``steer_check_time`` [s]
-  with the angle still (a stuck encoder);
+  stop; the same when the steering does not respond (PWM at ``steer_check_pwm`` or more for
+  ``steer_check_time`` [s] with the measured angle still: a stuck encoder);
 - **degrade**: a sensor that localisation or mapping needs, or a failing stage (:meth:`degrade`) →
   **degraded mode**: set-points limited to ``degraded_speed``, with the reasons logged, until every cause
   is back (and ``degraded_hold`` [s] more, so that a flickering sensor does not toggle it).
@@ -68,7 +65,7 @@ from pydantic import Field
 
 from robot.config import RobotConfig, Strict
 from robot.hal import ActuatorCommand, DriveMode, FaultLog, LaserScan, SensorFrame
-from robot.health import HealthConfig, Requirement, SensorMonitor, SteeringResponse
+from robot.health import HealthConfig, Requirement, SensorMonitor
 from robot.kinematics import speed_from_rpm
 
 __all__ = [
@@ -129,30 +126,6 @@ class SafetyConfig(Strict):
     )
     steer_check_angle_deg: float = Field(
         0.5, gt=0.0, description="[deg] the angle has moved when it changed by more than this"
-    )
-    steer_residual_deg: float = Field(
-        0.75,
-        gt=0.0,
-        le=45.0,
-        description="[deg] the measured steering angle this far outside a healthy servo's response to its "
-        "set-point (for steer_residual_time) -> not following, latched; above the encoder's step and the "
-        "error the loop holds against the linkage's friction",
-    )
-    steer_residual_time: float = Field(
-        0.1, gt=0.0, le=10.0, description="[s] the residual above steer_residual_deg this long -> latched"
-    )
-    steer_overshoot: float = Field(
-        0.05,
-        ge=0.0,
-        le=1.0,
-        description="an angle past its set-point by this share of the move is the loop's overshoot, not "
-        "a fault (the tuned loop: under 2 % of a step)",
-    )
-    steer_slowest: float = Field(
-        0.5,
-        gt=0.0,
-        le=1.0,
-        description="the slowest healthy steering servo, as a share of the nominal one's rate",
     )
     late_tick: float = Field(
         0.1, gt=0.0, description="[s] a tick this long after the one before is late (logged)"
@@ -265,9 +238,6 @@ class SafetyLayer:
         self._pwm_since: float | None = None
         self._pwm_angle: float | None = None
         self._angle: float | None = None
-        self._response = SteeringResponse.of(cfg, params.steer_slowest, params.steer_overshoot)
-        self._residual_since: float | None = None
-        self.steer_residual = 0.0  # [rad] the measured steering angle behind a healthy servo's, last tick
         self._last_tick: float | None = None
         g = cfg.geometry
         self.front = g.body_length - g.rear_overhang  # [m] bumper ahead of the rear axle
@@ -334,8 +304,6 @@ class SafetyLayer:
         self._sp = None
         self._sp_time = -math.inf
         self._last_seen.clear()
-        self._response.reset()
-        self._residual_since = None
         return True
 
     # ------------------------------------------------------------------ per tick
@@ -391,7 +359,6 @@ class SafetyLayer:
         speed = float(np.clip(speed, -c.max_speed, c.max_speed))
         max_steer = self.cfg.geometry.max_steer
         steer = float(np.clip(steer, -max_steer, max_steer))
-        self._check_response(frame, now, steer)
         over = abs(self._speed) > c.max_speed + self.p.overspeed_margin
         if over and not self._overspeed:
             self.log.add(now, "safety", f"overspeed: measured {self._speed:.2f} m/s")
@@ -480,32 +447,6 @@ class SafetyLayer:
                 now,
                 f"steering not responding: PWM {self._pwm:+.2f} for {now - self._pwm_since:.2f} s, "
                 "angle still",
-            )
-
-    def _check_response(self, frame: SensorFrame, now: float, steer: float) -> None:
-        """The measured steering angle against a healthy servo's response to the set-point ``steer``
-        [rad] the loop gets this tick; not run while the steering motor is cut (its PWM zero)."""
-        if self._sensor or self._relays_open:
-            self._response.reset()
-            self._residual_since = None
-            return
-        measured = frame.steering.angle if frame.steering is not None else None
-        residual = self._response.update(now, measured, steer)
-        self.steer_residual = residual
-        if measured is None:
-            return
-        if residual <= math.radians(self.p.steer_residual_deg):
-            self._residual_since = None
-            return
-        if self._residual_since is None:
-            self._residual_since = now
-        if now - self._residual_since >= self.p.steer_residual_time - 1e-9:
-            lo, hi = self._response.band or (math.nan, math.nan)
-            self._latch_sensor(
-                now,
-                f"steering not following its set-point: measured {math.degrees(measured):+.2f}°, a "
-                f"healthy servo {math.degrees(lo):+.2f}° to {math.degrees(hi):+.2f}° for "
-                f"{now - self._residual_since:.2f} s",
             )
 
     def _degraded_mode(self, now: float) -> tuple[str, ...]:

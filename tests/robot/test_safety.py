@@ -56,7 +56,7 @@ def test_scan_points_in_base_link():
 
 def test_watchdog_brakes_within_timeout_and_latches():
     safety = SafetyLayer(CFG)
-    safety.setpoint(1.5, 0.0, 0.0)  # straight ahead, as the steering reads
+    safety.setpoint(1.5, 0.1, 0.0)
     dt, t, tripped = 0.01, 0.0, None
     while t < 1.0:
         sp = safety.update(frame(t, 1.5), t)
@@ -340,107 +340,6 @@ def test_the_stack_relies_on_the_sensors_it_uses():
     reqs, degraded = requirements(no_lidar, StackConfig(), slam=False, lrf_used=False, cameras=())
     assert "lidar" not in {r.sensor for r in reqs} and "obstacle stop" in degraded
     assert {r.sensor: r for r in reqs}["gnss"].on_loss == "degrade"
-
-
-# ------------------------------------------------------------------------ the steering's response
-def steering_run(command, seconds, strength=1.0, stuck_at=None, friction=0.3, seed=0):
-    """The steering loop's PID (250 Hz) on a DC-motor steering plant integrated at 1 ms, independent of
-    the response model: J θ'' = T·u − (T/ω_nl + b)·θ' − Coulomb friction, the motor's torque and no-load
-    rate scaled by ``strength``; the 12-bit encoder (frozen from ``stuck_at`` [s]) beside a safety layer.
-    Returns (the time the layer latched or None, its largest residual [rad])."""
-    from robot.pid import PID
-
-    st = CFG.steering
-    torque, w_nl = st.motor_stall_torque * strength, math.radians(st.max_rate_deg_s) * strength
-    inertia, lsb = 0.02, 2 * math.pi / 2**st.encoder_bits
-    pid = PID(CFG.control.steering)
-    safety = SafetyLayer(CFG)
-    rng = np.random.default_rng(seed)
-    theta = omega = u = 0.0
-    reading, worst = 0.0, 0.0
-    for k in range(int(seconds / 0.004)):
-        t = k * 0.004
-        if stuck_at is None or t < stuck_at:
-            reading = round((theta + rng.normal(0.0, 0.2 * lsb)) / lsb) * lsb
-        sp = command(t)
-        safety.setpoint(1.0, sp, t)
-        f = dataclasses.replace(frame(t, 1.0), steering=SteeringEncoder(t, reading))
-        out = safety.update(f, t)
-        worst = max(worst, safety.steer_residual)
-        if out.state.sensor_timeout:
-            return t, worst
-        u = pid.update(out.steer, reading, 0.004)
-        safety.filter(ActuatorCommand(t, DriveMode.CURRENT, 5.0, u))
-        for _ in range(4):
-            drive = torque * u - (torque / w_nl + st.damping) * omega
-            if abs(omega) > 1e-4 or abs(drive) > friction:
-                drive -= math.copysign(friction, omega if abs(omega) > 1e-4 else drive)
-                omega += drive / inertia * 0.001
-            else:
-                omega = 0.0
-            theta += omega * 0.001
-    return None, worst
-
-
-def patrol_like(t):
-    """[rad] straight with small corrections, then a turn in and out at full lock and a 20° step."""
-    if t < 2.0:
-        return math.radians(0.5) * math.sin(2 * math.pi * 0.7 * t)
-    if t < 4.0:
-        return math.radians(35.0) * min(1.0, (t - 2.0) / 0.4) if t < 3.0 else math.radians(35.0)
-    if t < 5.0:
-        return 0.0
-    return math.radians(20.0) if t < 6.5 else math.radians(-3.0)
-
-
-def test_a_healthy_steering_follows_its_response_and_never_latches():
-    tripped, worst = steering_run(patrol_like, 8.0)
-    assert tripped is None
-    assert worst > 0.0  # the angle does fall behind its response now and then, never for long
-
-
-def test_a_slower_servo_within_spec_does_not_latch():
-    """60 % of the motor's torque and no-load rate (a weak motor on a low battery): slower, still healthy."""
-    tripped, _ = steering_run(patrol_like, 8.0, strength=0.6)
-    assert tripped is None
-
-
-def test_a_servo_far_below_spec_latches():
-    tripped, _ = steering_run(patrol_like, 8.0, strength=0.2)
-    assert tripped is not None and 2.0 < tripped < 3.0  # found in the first turn
-
-
-def test_a_stuck_steering_encoder_latches_within_half_a_second_once_the_set_point_moves():
-    """Frozen at 1.0 s while the set-point wanders ±2° (a turn begins): a latched stop in under 0.5 s."""
-
-    def wander(t):
-        return math.radians(2.0) * math.sin(2 * math.pi * 0.5 * t)
-
-    tripped, _ = steering_run(wander, 3.0, stuck_at=1.0)
-    assert tripped is not None and 1.0 < tripped < 1.5
-    # frozen while the set-point holds still: nothing to tell it from a healthy one yet
-    tripped, _ = steering_run(lambda t: 0.0, 3.0, stuck_at=1.0)
-    assert tripped is None
-
-
-def test_the_response_model_is_the_loops_lag_and_the_motors_rate():
-    from robot.health import SteeringResponse
-
-    r = SteeringResponse.of(CFG)
-    st, kp = CFG.steering, CFG.control.steering.kp
-    w_full = st.motor_stall_torque / (st.motor_stall_torque / math.radians(st.max_rate_deg_s) + st.damping)
-    assert r.rate == pytest.approx(w_full) and r.tau == pytest.approx(1.0 / (kp * w_full))
-    # a step far beyond 1/kp slews at the rate; a small one is a first-order lag
-    r.update(0.0, 0.0, 0.5)
-    r.update(0.1, None, 0.5)
-    assert r.band[1] == pytest.approx(0.1 * w_full)
-    assert r.band[0] == pytest.approx(0.05 * w_full)
-    small = SteeringResponse.of(CFG)
-    small.update(0.0, 0.0, 0.01)
-    small.update(r.tau, None, 0.01)
-    assert small.band[1] == pytest.approx(0.01 * (1 - math.exp(-1.0)))
-    with pytest.raises(ValueError, match="slowest"):
-        SteeringResponse(1.0, 1.0, 1.0, 0.0)
 
 
 def test_a_tick_later_than_the_command_watchdog_brakes_and_latches():
