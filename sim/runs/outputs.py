@@ -205,6 +205,16 @@ def write_snapshot(out: str | Path, command: str, files: dict[str, bytes]) -> Pa
     return dest
 
 
+def error_line(err: BaseException) -> str:
+    """``err`` in one line: its type, its message and where it was raised (``file:line``), at most 500
+    characters."""
+    import traceback
+
+    tb = traceback.extract_tb(err.__traceback__)
+    where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
+    return f"{type(err).__name__}: {err}{where}".replace("\n", " ")[:500]
+
+
 class RunFailed(Exception):
     """A run that failed part-way (a defect, not bad input): what it had, with the failure, is in
     ``<out>.partial``; the message says when, what and where."""

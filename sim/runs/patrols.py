@@ -147,12 +147,12 @@ class PatrolFailure:
 
 
 def _failure(p: PatrolPlan, err: Exception) -> PatrolFailure:
-    tb = traceback.extract_tb(err.__traceback__)
-    where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
+    from sim.runs.outputs import error_line
+
     return PatrolFailure(
         p.index,
         format_clock(p.time_s),
-        f"{type(err).__name__}: {err}{where}".replace("\n", " ")[:500],
+        error_line(err),
         "".join(traceback.format_exception(type(err), err, err.__traceback__)),
     )
 
@@ -276,7 +276,7 @@ def write_outputs(
     path: np.ndarray,
     patrol_metrics,
     force: bool = False,
-    failed: list[PatrolFailure] = (),
+    failed: tuple[PatrolFailure, ...] | list[PatrolFailure] = (),
 ) -> tuple[Inspection, dict, list[str]]:
     """Inspect ``data`` and write every output into ``out``; ``patrol_metrics(k, folder)`` scores the
     k-th patrol of ``timeline``; ``failed``: the patrols that raised (left out of ``timeline``)."""

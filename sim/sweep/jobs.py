@@ -239,13 +239,11 @@ def execute(task: dict) -> dict:
             if v is None:
                 rec["missing"].append(name)
     except Exception as err:  # a job's own failure is data, not a crash of the sweep
-        rec["status"] = "error"
-        tb = traceback.extract_tb(err.__traceback__)
-        where = f" at {Path(tb[-1].filename).name}:{tb[-1].lineno}" if tb else ""
-        rec["error"] = f"{type(err).__name__}: {err}{where}".replace("\n", " ")[:500]
-        if task.get("traceback_file"):
-            from sim.runs.outputs import atomic_write_text
+        from sim.runs.outputs import atomic_write_text, error_line
 
+        rec["status"] = "error"
+        rec["error"] = error_line(err)
+        if task.get("traceback_file"):
             text = "".join(traceback.format_exception(type(err), err, err.__traceback__))
             rec["traceback"] = str(atomic_write_text(task["traceback_file"], text))
     else:
