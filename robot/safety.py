@@ -47,8 +47,11 @@ tracked by :class:`robot.health.SensorMonitor`) and reacts to what is lost, by e
   **degraded mode**: set-points limited to ``degraded_speed``, with the reasons logged, until every cause
   is back (and ``degraded_hold`` [s] more, so that a flickering sensor does not toggle it).
 
-A tick that comes ``late_tick`` [s] or more after the one before (the host stalled) is logged; a stall
-long enough to starve the command watchdog stops the robot through it.
+A tick that comes ``late_tick`` [s] or more after the one before (the host stalled) is logged; one that
+comes ``control.watchdog_timeout`` or more after it trips the command watchdog (braking, latched): for
+that long no fresh set-point reached the drive, the same silence the watchdog stops the robot for. The
+watchdog runs on the host, so the stop begins when the host is back; during the stall the drive keeps
+its last command.
 """
 
 from __future__ import annotations
@@ -309,7 +312,18 @@ class SafetyLayer:
         starting near the rear axle (None: the arc of the current steering set-point)."""
         c = self.cfg.control
         if self._last_tick is not None and now - self._last_tick >= self.p.late_tick - 1e-9:
-            self.log.add(now, "host", f"late tick: {now - self._last_tick:.3f} s after the one before")
+            late = now - self._last_tick
+            self.log.add(now, "host", f"late tick: {late:.3f} s after the one before")
+            if self._sp is not None and not self._watchdog and late >= c.watchdog_timeout - 1e-9:
+                # the host stalled longer than the command watchdog allows: no fresh set-point reached
+                # the drive for that long, whatever the stack sends now
+                self._watchdog = True
+                self.log.add(
+                    now,
+                    "safety",
+                    f"watchdog: no tick for {late:.3f} s (the host stalled), longer than the "
+                    f"{c.watchdog_timeout:.3f} s command watchdog",
+                )
         self._last_tick = now
         self._estop_held = bool(frame.estop_pressed)
         if frame.estop_pressed:

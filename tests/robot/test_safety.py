@@ -340,3 +340,18 @@ def test_the_stack_relies_on_the_sensors_it_uses():
     reqs, degraded = requirements(no_lidar, StackConfig(), slam=False, lrf_used=False, cameras=())
     assert "lidar" not in {r.sensor for r in reqs} and "obstacle stop" in degraded
     assert {r.sensor: r for r in reqs}["gnss"].on_loss == "degrade"
+
+
+def test_a_tick_later_than_the_command_watchdog_brakes_and_latches():
+    safety = SafetyLayer(CFG)
+    for t in (0.0, 0.01, 0.02, 0.3, 0.31, 0.9):  # 0.28 s late: logged only; 0.59 s: beyond the 0.5 s watchdog
+        safety.setpoint(1.0, 0.0, t)
+        sp = safety.update(frame(t, 1.0), t)
+        assert sp.state.watchdog == (t == 0.9)
+    assert sp.speed == 0.0
+    assert safety.filter(DRIVE).drive_mode is DriveMode.BRAKE
+    assert [(round(t, 2), c) for t, _, c in safety.log.entries] == [
+        (0.3, "late tick: 0.280 s after the one before"),
+        (0.9, "late tick: 0.590 s after the one before"),
+        (0.9, "watchdog: no tick for 0.590 s (the host stalled), longer than the 0.500 s command watchdog"),
+    ]
