@@ -151,19 +151,19 @@ class CameraSensor:
         # would clip the ground in front of a down-looking camera. Enforce at most NEAR_CLIP [m].
         if model.vis.map.znear * model.stat.extent > NEAR_CLIP:
             model.vis.map.znear = NEAR_CLIP / model.stat.extent
-        gl = model.vis.global_
-        if gl.offwidth < src.width or gl.offheight < src.height:
-            # The offscreen buffer must hold the image; enlarging it only affects new render contexts.
-            gl.offwidth = max(gl.offwidth, src.width)
-            gl.offheight = max(gl.offheight, src.height)
-        samples = int(model.vis.quality.offsamples)
+        # The render context reads the offscreen buffer's size and multisampling once, when it is made:
+        # this camera's buffer is exactly its image (a larger one costs ~5 % a frame on llvmpipe for the
+        # same pixels), and the model keeps its own settings for other renderers.
+        gl, quality = model.vis.global_, model.vis.quality
+        saved = (int(gl.offwidth), int(gl.offheight), int(quality.offsamples))
+        gl.offwidth, gl.offheight = src.width, src.height
         if msaa_samples is not None:
-            model.vis.quality.offsamples = int(msaa_samples)  # read once, when the render context is made
-        self._msaa = int(msaa_samples) if msaa_samples is not None else samples
+            quality.offsamples = int(msaa_samples)
+        self._msaa = int(quality.offsamples)
         try:
             self.renderer = mujoco.Renderer(model, height=src.height, width=src.width)
         finally:
-            model.vis.quality.offsamples = samples
+            gl.offwidth, gl.offheight, quality.offsamples = saved
         if shadows is not None:
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = bool(shadows)
         self._mjcam = mujoco.MjvCamera()
@@ -245,30 +245,56 @@ class CameraSensor:
         sky is beyond the depth range. With multisampling the resolved depth is one sample's, a fraction of a
         pixel off the pixel centre (a bias on slanted surfaces), so a multisampled camera renders twice.
         """
+        if not self.one_pass:
+            if update:
+                self._update_scene(data)
+            return self.render_rgb(data, update=False), self.render_depth(data, update=False)
+        self.render_pass(data, update=update)
+        rgb, depth = self.read_back(depth=True)
+        return rgb, depth
+
+    @property
+    def one_pass(self) -> bool:
+        """True when colour and depth come from one :meth:`render_pass` and one :meth:`read_back` (no
+        multisampling, and a ``mujoco.Renderer`` whose context this class can drive)."""
+        r = self.renderer
+        return self._msaa == 0 and all(
+            getattr(r, a, None) is not None for a in ("_mjr_context", "_rect", "_scene")
+        )
+
+    def render_pass(self, data: mujoco.MjData, update: bool = True) -> None:
+        """Issue the render commands of one frame (``mjr_render``; :attr:`one_pass` cameras only).
+
+        A software renderer (llvmpipe) rasterises when the pixels are read, so most of a frame's time is
+        spent in the :meth:`read_back` that follows."""
         r = self.renderer
         if update:
             self._update_scene(data)
-        ctx = getattr(r, "_mjr_context", None)
-        if self._msaa > 0 or ctx is None or not hasattr(r, "_rect") or not hasattr(r, "_scene"):
-            return self.render_rgb(data, update=False), self.render_depth(data, update=False)
         if getattr(r, "_gl_context", None) is not None:
             r._gl_context.make_current()
-        if self._depth_src is None:
+        mujoco.mjr_render(r._rect, r._scene, r._mjr_context)
+
+    def read_back(self, depth: bool | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """RGB (H×W×3 uint8) and, with ``depth`` (None: when the camera has depth), planar depth [m]
+        (H×W float32) of the last :meth:`render_pass`, in one ``mjr_readPixels``; distortion applied."""
+        r = self.renderer
+        want_depth = self.cfg.depth if depth is None else bool(depth)
+        if want_depth and self._depth_src is None:
             self._depth_src = np.empty(self._rgb_src.shape[:2], dtype=np.float32)
-        mujoco.mjr_render(r._rect, r._scene, ctx)
-        mujoco.mjr_readPixels(self._rgb_src, self._depth_src, r._rect, ctx)
-        rgb, zbuf = self._rgb_src, self._depth_src
+        zsrc = self._depth_src if want_depth else None
+        mujoco.mjr_readPixels(self._rgb_src, zsrc, r._rect, r._mjr_context)
+        rgb, zbuf = self._rgb_src, zsrc
         if getattr(r, "_gl_context", None) is not None:  # EGL/OSMesa/GLFW images are bottom-up
-            rgb, zbuf = np.flipud(rgb), np.flipud(zbuf)
-        depth = self._linear_depth(zbuf)
+            rgb = np.flipud(rgb)
+            zbuf = np.flipud(zbuf) if zbuf is not None else None
+        z = self._linear_depth(zbuf) if zbuf is not None else None
         if self._distorted:
             rgb = cv2.remap(rgb, self._map_x, self._map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-            depth = cv2.remap(
-                depth, self._map_x, self._map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT
-            )
+            if z is not None:
+                z = cv2.remap(z, self._map_x, self._map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
         else:
             rgb = rgb.copy()  # a frame must not alias the render buffer
-        return rgb, depth
+        return rgb, z
 
     def _linear_depth(self, zbuf: np.ndarray) -> np.ndarray:
         """Reverse-Z depth-buffer values (``mjDEPTH_ZEROFAR``) to planar depth [m], as
