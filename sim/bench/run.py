@@ -1,11 +1,127 @@
-"""Closed-loop real-time factor of a patrol with the share of time per component (``spr bench run``)."""
+"""Closed-loop real-time factor of a patrol with the share of time per component, against the loop's own
+bound (``spr bench run``).
+
+The bound is what one simulated second must cost whatever the stack does around it: the scenario's
+physics steps, each camera's render pass, read-back and noise models at its rate, each segmentation of a
+frame perception consumes, and each LiDAR and LRF cast. :func:`bound_parts` times every part alone on
+the scenario's world with the robot at its start pose; their sum per simulated second gives the bound
+real-time factor, and the closed loop's real-time factor divided by it the share of the bound the loop
+reaches.
+"""
 
 from __future__ import annotations
 
 import time
+from functools import partial
+
+PHYSICS_CHUNK = 100
+"""physics steps timed in one call by :func:`bound_parts`"""
 
 
-def bench_patrol(scenario_name: str | None, seconds: float, segmenter: str | None) -> dict:
+def bound_parts(scenario, repeats: int = 10) -> dict[str, dict[str, float]]:
+    """Each part of one simulated second of ``scenario`` timed alone: part name → ``per_call_ms`` and
+    ``per_call_cpu_ms`` (median wall and process-CPU time of one call [ms]), ``calls_per_s`` (calls in
+    one simulated second) and ``ms_per_sim_s`` (their product, wall).
+
+    Parts: ``physics`` (one ``mj_step``, the robot driving off its start pose), per enabled camera
+    ``camera/<name>/render`` (scene update and render pass), ``camera/<name>/read-back`` (the pixels
+    and their conversion) and ``camera/<name>/noise`` (photometric and depth noise), per camera the
+    stack segments ``segment/<name>`` (at most the perception rate), ``lidar/cast`` and ``lrf/cast``.
+    A multisampled camera renders colour and depth in two passes, timed together under ``render``.
+    """
+    import mujoco
+    import numpy as np
+
+    from robot.stack import Stack
+    from sim.backend import SimRobot
+    from sim.bench.sensors import median_ms
+    from sim.sensors.camera import CameraSensor
+    from sim.sensors.factory import make_sensors
+    from sim.timing import PATROL_PHYSICS_DT
+    from sim.world.build import build_world
+
+    cfg = scenario.robot
+    lot, _appearance, spec = build_world(scenario)
+    model = spec.compile()
+    sensors = make_sensors(model, cfg, np.random.default_rng(0))
+    robot = SimRobot(model, cfg, np.random.default_rng(1), physics_dt=PATROL_PHYSICS_DT, sensors=sensors)
+    origin = (scenario.origin.lat, scenario.origin.lon)
+    stack = Stack(cfg, scenario.stack, lot.route, origin, lot.start)
+    try:
+        robot.set_pose(lot.start)
+        data = robot.data
+        mujoco.mj_forward(model, data)
+        out: dict[str, dict[str, float]] = {}
+
+        def put(key: str, fn, calls_per_s: float, n: int = repeats, per_call: int = 1, setup=None) -> None:
+            wall, cpu = median_ms(fn, n, setup)
+            out[key] = {
+                "per_call_ms": wall / per_call,
+                "per_call_cpu_ms": cpu / per_call,
+                "calls_per_s": float(calls_per_s),
+                "ms_per_sim_s": wall / per_call * calls_per_s,
+            }
+
+        moving = mujoco.MjData(model)
+        mujoco.mj_copyData(moving, model, data)
+        moving.ctrl[model.actuator("spr/drive").id] = 0.2 * cfg.drive.max_current_a
+        put(
+            "physics",
+            partial(mujoco.mj_step, model, moving, nstep=PHYSICS_CHUNK),
+            1.0 / PATROL_PHYSICS_DT,
+            n=max(3, repeats // 2),
+            per_call=PHYSICS_CHUNK,
+        )
+        p = scenario.stack.perception
+        segmented = () if stack.laser_only else p.cameras
+        for s in sensors:
+            if isinstance(s, CameraSensor):
+                key, rate = f"camera/{s.name}", s.cfg.rate_hz
+                if s.one_pass:  # each pass read back before the next one: nothing left queued
+                    put(f"{key}/render", partial(s.render_pass, data), rate, setup=s.read_back)
+                    put(f"{key}/read-back", s.read_back, rate, setup=partial(s.render_pass, data))
+                    rgb, depth = s.read_back()
+                else:
+                    render = s.render_rgbd if s.cfg.depth else s.render_rgb
+                    put(f"{key}/render", partial(render, data), rate)
+                    img = render(data)
+                    rgb, depth = img if s.cfg.depth else (img, None)
+                put(
+                    f"{key}/noise",
+                    lambda s=s, rgb=rgb, depth=depth: (
+                        s._apply_photometric(rgb),
+                        s.depth_noise(depth) if depth is not None else None,
+                    ),
+                    rate,
+                )
+                if s.name in segmented:
+                    segmenter = stack.pipelines[s.name].segmenter
+                    put(f"segment/{s.name}", partial(segmenter.segment, rgb), min(rate, p.rate_hz))
+            else:
+                put(f"{s.name}/cast", partial(s.sample, model, data, 0.0), 1.0 / s.period, n=max(repeats, 50))
+        return out
+    finally:
+        robot.close()
+
+
+def bound_summary(parts: dict[str, dict[str, float]], rtf_wall: float) -> dict:
+    """The bound of a simulated second from :func:`bound_parts`: ``ms_per_sim_s`` (the parts' sum),
+    ``real_time_factor`` (1000 / that), and ``share_reached`` (``rtf_wall`` / the bound's factor)."""
+    total = sum(v["ms_per_sim_s"] for v in parts.values())
+    rtf = 1000.0 / total if total > 0 else None
+    return {
+        "parts": parts,
+        "ms_per_sim_s": total,
+        "real_time_factor": rtf,
+        "share_reached": rtf_wall / rtf if rtf else None,
+    }
+
+
+def bench_patrol(
+    scenario_name: str | None, seconds: float, segmenter: str | None, bound: bool = True
+) -> dict:
+    """The closed loop's time per component over ``seconds`` of patrol and, with ``bound``, the bound of
+    its parts timed alone (:func:`bound_parts`, under ``bound``)."""
     from sim.runs.patrol import simulate
     from sim.scenario import load_scenario, resolve_path, scenario_overrides
 
@@ -16,7 +132,7 @@ def bench_patrol(scenario_name: str | None, seconds: float, segmenter: str | Non
     cpu = time.process_time() - c0
     timing = {k: v for k, v in res.timing.items() if "." not in k}
     total = sum(timing.values())
-    return {
+    out = {
         "scenario": sc.name,
         "segmenter": sc.stack.perception.segmenter,
         "sim_seconds": res.sim_time,
@@ -29,3 +145,6 @@ def bench_patrol(scenario_name: str | None, seconds: float, segmenter: str | Non
         "perception_stages_s": {k: v for k, v in res.timing.items() if k.startswith("perception.")},
         "perception_frames": res.stack.perception_frames,
     }
+    if bound:
+        out["bound"] = bound_summary(bound_parts(sc), res.real_time_factor)
+    return out

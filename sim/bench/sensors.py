@@ -143,11 +143,16 @@ def bench_scene_xml(
     return "\n".join(xml)
 
 
-def _median_ms(fn, repeats: int) -> tuple[float, float]:
-    """Median wall and process-CPU time [ms] of ``fn`` (CPU time counts the renderer's threads too)."""
+def median_ms(fn, repeats: int, setup=None) -> tuple[float, float]:
+    """Median wall and process-CPU time [ms] of ``fn`` (CPU time counts the renderer's threads too);
+    ``setup``, if given, runs untimed before every call."""
+    if setup is not None:
+        setup()
     fn()  # warm-up
     wall, cpu = [], []
     for _ in range(repeats):
+        if setup is not None:
+            setup()
         t0, c0 = time.perf_counter(), time.process_time()
         fn()
         wall.append(time.perf_counter() - t0)
@@ -172,7 +177,7 @@ def bench_sensors(model: mujoco.MjModel, data: mujoco.MjData, cfg: RobotConfig, 
     out: dict = {"ngeom": int(model.ngeom), "repeats": int(repeats)}
 
     def put(key: str, fn, n: int = repeats) -> None:
-        out[f"{key}_ms"], out[f"{key}_cpu_ms"] = _median_ms(fn, n)
+        out[f"{key}_ms"], out[f"{key}_cpu_ms"] = median_ms(fn, n)
 
     sensors = make_sensors(model, cfg, rng)
     try:

@@ -1,6 +1,8 @@
 """``spr bench run``: closed-loop real-time factor of a patrol (physics, all default sensors, perception,
-SLAM, mapping, control) with the share of time per component, and the mapping update cost against map
-size (10² … 10⁵ segments, log-log slope). A table, or one JSON object with ``--json``."""
+SLAM, mapping, control) with the share of time per component, the loop's bound (each part of a simulated
+second timed alone: physics, render passes, read-backs, noise, segmentations, casts) and the share of it
+the loop reaches, and the mapping update cost against map size (10² … 10⁵ segments, log-log slope). A
+table, or one JSON object with ``--json``."""
 
 from __future__ import annotations
 
@@ -21,7 +23,8 @@ def register(cli) -> None:
             False, "--skip-map-scaling", help="leave out the 10^5-segment map test"
         ),
     ) -> None:
-        """Closed-loop real-time factor per component, and line-map update cost vs map size."""
+        """Closed-loop real-time factor per component against its bound, and line-map update cost vs map
+        size."""
         from mapping.line_map import bench_line_map
         from sim.bench.run import bench_patrol
 
@@ -47,6 +50,18 @@ def register(cli) -> None:
             f"{p['real_time_factor_cpu']:.2f}",
         )
         Console().print(t)
+        b = p["bound"]
+        t3 = Table(title="the bound: each part of one simulated second timed alone")
+        t3.add_column("part")
+        t3.add_column("ms / call", justify="right")
+        t3.add_column("calls / s", justify="right")
+        t3.add_column("ms / sim s", justify="right")
+        for k, v in sorted(b["parts"].items(), key=lambda kv: -kv[1]["ms_per_sim_s"]):
+            t3.add_row(k, f"{v['per_call_ms']:.3f}", f"{v['calls_per_s']:g}", f"{v['ms_per_sim_s']:.1f}")
+        t3.add_row("sum", "", "", f"{b['ms_per_sim_s']:.1f}")
+        t3.add_row("bound real-time factor", "", "", f"{b['real_time_factor']:.2f}")
+        t3.add_row("share of the bound the loop reaches", "", "", f"{100 * b['share_reached']:.0f} %")
+        Console().print(t3)
         if "line_map" in out:
             lm = out["line_map"]
             t2 = Table(title="line map update cost")
