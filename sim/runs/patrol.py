@@ -50,6 +50,26 @@ class RunResult:
         return self.sim_time / self.wall_time if self.wall_time > 0 else math.inf
 
 
+def _consumed(sensors: list, stack: Stack, scenario: Scenario, frame_hook, after_step) -> list:
+    """``sensors`` less the cameras whose frames nobody reads (closed): those perception does not
+    process (not among ``stack.perception.cameras``, or every camera in the laser inspection mode), unless
+    a frame hook or an after-step callback sees the frames or a fault is aimed at the camera. Each
+    sensor's noise has its own generator, so leaving a camera out changes no other sensor's readings."""
+    if frame_hook is not None or after_step is not None:
+        return sensors
+    wanted = set() if stack.laser_only else set(scenario.stack.perception.cameras)
+    for f in scenario.faults:
+        if f.sensor == "camera":
+            wanted |= {f.camera} if f.camera else {c.name for c in scenario.robot.sensors.cameras}
+    keep = []
+    for s in sensors:
+        if s.field == "cameras" and s.name not in wanted:
+            s.close()
+        else:
+            keep.append(s)
+    return keep
+
+
 def simulate(
     scenario: Scenario,
     recorder=None,
@@ -91,7 +111,8 @@ def simulate(
     model = spec.compile()
     noise_seed = [scenario.seed, 7] + ([] if seed_offset is None else [seed_offset])
     backend_rng, sensor_rng = np.random.default_rng(noise_seed).spawn(2)
-    sensors = make_sensors(model, cfg, sensor_rng)
+    stack = Stack(cfg, scenario.stack, lot.route, (scenario.origin.lat, scenario.origin.lon), lot.start, rec)
+    sensors = _consumed(make_sensors(model, cfg, sensor_rng), stack, scenario, frame_hook, after_step)
     robot = SimRobot(
         model,
         cfg,
@@ -101,7 +122,6 @@ def simulate(
         sensors=sensors,
     )
     robot.set_pose(lot.start)
-    stack = Stack(cfg, scenario.stack, lot.route, (scenario.origin.lat, scenario.origin.lon), lot.start, rec)
     fault_rng = np.random.default_rng(noise_seed + [11])
     hal, injector = with_faults(robot, stack, scenario.faults, fault_rng)
     truth: list[tuple[float, float, float, float, float]] = []

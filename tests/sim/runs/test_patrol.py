@@ -324,3 +324,40 @@ def test_spr_run_reports_a_failed_run_in_one_line(tmp_path, monkeypatch, capsys)
     assert run_cli(["run", "tiny", "--out", str(tmp_path / "out"), "--quiet"]) == 1
     err = capsys.readouterr().err
     assert err == "spr: error: the run failed at t = 3.00 s (ValueError: x); what it had is in OUT.partial\n"
+
+
+class _FakeSensor:
+    def __init__(self, field, name):
+        self.field, self.name, self.closed = field, name, False
+
+    def close(self):
+        self.closed = True
+
+
+def _fake_sensors():
+    return [_FakeSensor("cameras", "left"), _FakeSensor("cameras", "right"), _FakeSensor("lidar", "lidar")]
+
+
+def test_cameras_nobody_reads_are_not_rendered():
+    from types import SimpleNamespace
+
+    from robot.faults import FaultConfig
+    from sim.runs.patrol import _consumed
+
+    sc = load_scenario(resolve_path("tiny"), {"stack.perception.cameras": ["left"]})
+    camera_stack, laser_stack = SimpleNamespace(laser_only=False), SimpleNamespace(laser_only=True)
+    sensors = _fake_sensors()
+    kept = _consumed(sensors, camera_stack, sc, None, None)
+    assert [s.name for s in kept] == ["left", "lidar"]
+    assert [s.closed for s in sensors] == [False, True, False]
+    assert [s.name for s in _consumed(_fake_sensors(), laser_stack, sc, None, None)] == ["lidar"]
+    # whoever sees the frames, or a fault aimed at a camera, keeps the cameras
+    assert len(_consumed(_fake_sensors(), laser_stack, sc, print, None)) == 3
+    assert len(_consumed(_fake_sensors(), laser_stack, sc, None, print)) == 3
+    fault = FaultConfig(what="blackout", sensor="camera", camera="right", start_s=1.0, duration_s=1.0)
+    faulty = sc.model_copy(update={"faults": (fault,)})
+    assert [s.name for s in _consumed(_fake_sensors(), camera_stack, faulty, None, None)] == [
+        "left",
+        "right",
+        "lidar",
+    ]
