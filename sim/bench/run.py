@@ -117,11 +117,9 @@ def bound_summary(parts: dict[str, dict[str, float]], rtf_wall: float) -> dict:
     }
 
 
-def bench_patrol(
-    scenario_name: str | None, seconds: float, segmenter: str | None, bound: bool = True
-) -> dict:
-    """The closed loop's time per component over ``seconds`` of patrol and, with ``bound``, the bound of
-    its parts timed alone (:func:`bound_parts`, under ``bound``)."""
+def bench_patrol(scenario_name: str | None, seconds: float, segmenter: str | None) -> dict:
+    """The closed loop's time per component over ``seconds`` of patrol, and the bound of its parts timed
+    alone (:func:`bound_parts`, under ``bound``)."""
     from sim.runs.patrol import simulate
     from sim.scenario import load_scenario, resolve_path, scenario_overrides
 
@@ -145,6 +143,5 @@ def bench_patrol(
         "perception_stages_s": {k: v for k, v in res.timing.items() if k.startswith("perception.")},
         "perception_frames": res.stack.perception_frames,
     }
-    if bound:
-        out["bound"] = bound_summary(bound_parts(sc), res.real_time_factor)
+    out["bound"] = bound_summary(bound_parts(sc), res.real_time_factor)
     return out
