@@ -104,16 +104,28 @@ def bound_parts(scenario, repeats: int = 10) -> dict[str, dict[str, float]]:
         robot.close()
 
 
-def bound_summary(parts: dict[str, dict[str, float]], rtf_wall: float) -> dict:
-    """The bound of a simulated second from :func:`bound_parts`: ``ms_per_sim_s`` (the parts' sum),
-    ``real_time_factor`` (1000 / that), and ``share_reached`` (``rtf_wall`` / the bound's factor)."""
+def bound_summary(parts: dict[str, dict[str, float]], rtf_wall: float, rtf_cpu: float | None = None) -> dict:
+    """The bound of a simulated second from :func:`bound_parts`: ``ms_per_sim_s`` (the parts' sum, wall),
+    ``real_time_factor`` (1000 / that) and ``share_reached`` (the loop's ``rtf_wall`` over it); the same
+    from the parts' process-CPU times under ``..._cpu``, against the loop's ``rtf_cpu`` (the fairer pair
+    on a machine other work shares)."""
+
+    def bound(total: float, rtf_loop: float | None) -> tuple[float | None, float | None]:
+        rtf = 1000.0 / total if total > 0 else None
+        return rtf, (rtf_loop / rtf if rtf and rtf_loop is not None else None)
+
     total = sum(v["ms_per_sim_s"] for v in parts.values())
-    rtf = 1000.0 / total if total > 0 else None
+    total_cpu = sum(v["per_call_cpu_ms"] * v["calls_per_s"] for v in parts.values())
+    rtf, share = bound(total, rtf_wall)
+    rtf_c, share_c = bound(total_cpu, rtf_cpu)
     return {
         "parts": parts,
         "ms_per_sim_s": total,
         "real_time_factor": rtf,
-        "share_reached": rtf_wall / rtf if rtf else None,
+        "share_reached": share,
+        "ms_per_sim_s_cpu": total_cpu,
+        "real_time_factor_cpu": rtf_c,
+        "share_reached_cpu": share_c,
     }
 
 
@@ -143,5 +155,5 @@ def bench_patrol(scenario_name: str | None, seconds: float, segmenter: str | Non
         "perception_stages_s": {k: v for k, v in res.timing.items() if k.startswith("perception.")},
         "perception_frames": res.stack.perception_frames,
     }
-    out["bound"] = bound_summary(bound_parts(sc), res.real_time_factor)
+    out["bound"] = bound_summary(bound_parts(sc), res.real_time_factor, out["real_time_factor_cpu"])
     return out

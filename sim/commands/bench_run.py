@@ -51,16 +51,28 @@ def register(cli) -> None:
         )
         Console().print(t)
         b = p["bound"]
-        t3 = Table(title="the bound: each part of one simulated second timed alone")
+        t3 = Table(title="the bound: each part of one simulated second timed alone (wall / CPU)")
         t3.add_column("part")
         t3.add_column("ms / call", justify="right")
         t3.add_column("calls / s", justify="right")
         t3.add_column("ms / sim s", justify="right")
         for k, v in sorted(b["parts"].items(), key=lambda kv: -kv[1]["ms_per_sim_s"]):
-            t3.add_row(k, f"{v['per_call_ms']:.3f}", f"{v['calls_per_s']:g}", f"{v['ms_per_sim_s']:.1f}")
-        t3.add_row("sum", "", "", f"{b['ms_per_sim_s']:.1f}")
-        t3.add_row("bound real-time factor", "", "", f"{b['real_time_factor']:.2f}")
-        t3.add_row("share of the bound the loop reaches", "", "", f"{100 * b['share_reached']:.0f} %")
+            t3.add_row(
+                k,
+                f"{v['per_call_ms']:.3f} / {v['per_call_cpu_ms']:.3f}",
+                f"{v['calls_per_s']:g}",
+                f"{v['ms_per_sim_s']:.1f} / {v['per_call_cpu_ms'] * v['calls_per_s']:.1f}",
+            )
+        t3.add_row("sum", "", "", f"{b['ms_per_sim_s']:.1f} / {b['ms_per_sim_s_cpu']:.1f}")
+        t3.add_row(
+            "bound real-time factor", "", "", f"{b['real_time_factor']:.2f} / {b['real_time_factor_cpu']:.2f}"
+        )
+        t3.add_row(
+            "share of the bound the loop reaches",
+            "",
+            "",
+            f"{100 * b['share_reached']:.0f} % / {100 * b['share_reached_cpu']:.0f} %",
+        )
         Console().print(t3)
         if "line_map" in out:
             lm = out["line_map"]

@@ -32,11 +32,15 @@ def test_bound_summary_sums_the_parts_per_simulated_second():
             "ms_per_sim_s": 300.0,
         },
     }
-    b = bound_summary(parts, rtf_wall=1.5)
+    b = bound_summary(parts, rtf_wall=1.5, rtf_cpu=1.2)
     assert b["ms_per_sim_s"] == pytest.approx(500.0)
     assert b["real_time_factor"] == pytest.approx(2.0)  # 1000 ms of sim time cost 500 ms
     assert b["share_reached"] == pytest.approx(0.75)
+    assert b["ms_per_sim_s_cpu"] == pytest.approx(50.0 + 155.0 + 300.0)
+    assert b["real_time_factor_cpu"] == pytest.approx(1000.0 / 505.0)
+    assert b["share_reached_cpu"] == pytest.approx(1.2 * 505.0 / 1000.0)
     assert b["parts"] is parts
+    assert bound_summary(parts, rtf_wall=1.5)["share_reached_cpu"] is None
 
 
 def test_bound_parts_of_the_tiny_lot_follow_its_rates():
@@ -69,4 +73,5 @@ def test_bench_run_json_reports_the_bound_and_the_share_reached():
     assert b["ms_per_sim_s"] == pytest.approx(sum(v["ms_per_sim_s"] for v in b["parts"].values()))
     assert b["real_time_factor"] == pytest.approx(1000.0 / b["ms_per_sim_s"])
     assert b["share_reached"] == pytest.approx(p["real_time_factor_wall"] / b["real_time_factor"])
+    assert b["share_reached_cpu"] == pytest.approx(p["real_time_factor_cpu"] / b["real_time_factor_cpu"])
     assert math.isfinite(b["share_reached"]) and b["share_reached"] > 0
