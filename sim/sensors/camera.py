@@ -250,8 +250,7 @@ class CameraSensor:
                 self._update_scene(data)
             return self.render_rgb(data, update=False), self.render_depth(data, update=False)
         self.render_pass(data, update=update)
-        rgb, depth = self.read_back(depth=True)
-        return rgb, depth
+        return self.read_back(depth=True)
 
     @property
     def one_pass(self) -> bool:
