@@ -18,6 +18,7 @@ BEV image layout (``BevSpec``): forward is up, left is left. Pixel (row r, col c
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import cv2
 import numpy as np
@@ -125,20 +126,35 @@ def depth_to_points(
 
     ``depth`` is the optical-axis depth (z in the optical frame, what MuJoCo's depth renderer and most RGB-D
     cameras give), not the ray length. Pixels with depth <= 0, NaN or inf are skipped; every ``stride``-th
-    row and column is used. An empty or all-invalid image gives a (0,3) array.
+    row and column is used. An empty or all-invalid image gives a (0,3) array. The pixel grid and its rays
+    are computed once per (image size, stride, intrinsics).
     """
-    depth = np.asarray(depth, dtype=np.float64)
+    depth = np.asarray(depth)
     stride = max(1, int(stride))
-    vs, us = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
-    z = depth[vs, us].ravel()
+    z = np.asarray(depth[::stride, ::stride], dtype=np.float64).ravel()
+    uv_all, rays = _pixel_grid_rays(depth.shape[:2], stride, intr)
     ok = np.isfinite(z) & (z > 0.0)
-    uv = np.column_stack((us.ravel()[ok], vs.ravel()[ok])).astype(np.float64)
+    uv = uv_all[ok]
     if not ok.any():
         return (np.zeros((0, 3)), uv) if return_pixels else np.zeros((0, 3))
-    p_opt = pixel_rays(uv, intr) * z[ok, None]
+    p_opt = rays[ok] * z[ok, None]
     r_opt, t_opt = camera_extrinsics(mount)
     pts = (p_opt - t_opt) @ r_opt  # R_opt.T @ (p - t)
     return (pts, uv) if return_pixels else pts
+
+
+@lru_cache(maxsize=8)
+def _pixel_grid_rays(
+    shape: tuple[int, int], stride: int, intr: CameraIntrinsics
+) -> tuple[np.ndarray, np.ndarray]:
+    """(M,2) pixels (u, v) [px] of every ``stride``-th row and column of an image of ``shape`` (row-major)
+    and their (M,3) optical-frame rays (:func:`pixel_rays`); read-only (shared between calls)."""
+    vs, us = np.mgrid[0 : shape[0] : stride, 0 : shape[1] : stride]
+    uv = np.column_stack((us.ravel(), vs.ravel())).astype(np.float64)
+    rays = pixel_rays(uv, intr)
+    uv.flags.writeable = False
+    rays.flags.writeable = False
+    return uv, rays
 
 
 @dataclass(frozen=True)

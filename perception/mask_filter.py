@@ -68,42 +68,67 @@ class MaskFilter:
 
     def apply(self, bev: np.ndarray) -> np.ndarray:
         """Filtered copy of a BEV mask (any nonzero = paint) as uint8 0/255."""
-        return self.apply_with_stats(bev)[0]
+        return self._filter(bev)[0]
 
     def apply_labelled(self, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(filtered uint8 0/255 mask, int32 connected-component labels of the kept paint, 0 elsewhere)."""
-        out, labels, _ = self.apply_with_stats(bev)
+        out, labels, _ = self._filter(bev)
         return out, labels
 
     def apply_with_stats(self, bev: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[ComponentStats]]:
         """(filtered uint8 0/255 mask, int32 labels of the kept components (0 elsewhere), statistics of
         every component of the thin remainder)."""
+        out, kept, comp = self._filter(bev)
+        if comp is None:
+            return out, kept, []
+        area, thickness, elong, keep = comp
+        stats = [
+            ComponentStats(i, float(area[i]), float(thickness[i]), float(elong[i]), bool(keep[i]))
+            for i in range(1, len(area))
+        ]
+        return out, kept, stats
+
+    def _filter(self, bev: np.ndarray):
+        """(filtered mask, kept labels, per-label (area, thickness, elongation, kept) arrays or None).
+
+        The morphology and labelling run on the bounding box of the cropped paint grown by a margin that
+        the distance transform (5×5 mask) and the opening's disk cannot see past, its corner on even rows
+        and columns (the block-based labelling's 2×2 grid stays aligned, so the labels are those of the
+        whole image): the same result as on the whole BEV, at the cost of the paint's area."""
         cfg, m = self.config, self.spec.m_per_px
         mask = cv2.compare(bev, 0, cv2.CMP_GT)
         mask = cv2.bitwise_and(mask, mask, mask=self.keep_region)  # 1. far-field crop
-        if not mask.any():
-            return mask, np.zeros(mask.shape, np.int32), []
-        dist = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
+        x, y, w, h = cv2.boundingRect(mask)
+        if w == 0 or h == 0:
+            return mask, np.zeros(mask.shape, np.int32), None
+        pad = int(np.ceil(self._radius_px)) + 3
+        r0, c0 = max(0, y - pad) & ~1, max(0, x - pad) & ~1
+        r1, c1 = min(mask.shape[0], y + h + pad), min(mask.shape[1], x + w + pad)
+        roi = np.s_[r0:r1, c0:c1]
+        sub = mask[roi]
+        dist = cv2.distanceTransform(sub, cv2.DIST_L2, 5)
         if dist.max() > self._radius_px:  # 2. thick regions (only when there are any)
-            thick = cv2.morphologyEx(mask, cv2.MORPH_OPEN, self._disk)
-            mask = cv2.bitwise_and(mask, cv2.bitwise_not(cv2.dilate(thick, self._grow)))
-            dist = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
+            thick = cv2.morphologyEx(sub, cv2.MORPH_OPEN, self._disk)
+            sub = cv2.bitwise_and(sub, cv2.bitwise_not(cv2.dilate(thick, self._grow)))
+            dist = cv2.distanceTransform(sub, cv2.DIST_L2, 5)
         # 3. components (Grana's block-based labelling: ~2x faster here than OpenCV's default)
-        n, labels, st, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_GRANA)
-        stats, keep = [], np.zeros(max(n, 1), dtype=bool)
+        n, labels, st, _ = cv2.connectedComponentsWithStatsWithAlgorithm(sub, 8, cv2.CV_32S, cv2.CCL_GRANA)
+        # per component: area, thickness from its largest distance (over its pixels), elongation
+        area = st[:, cv2.CC_STAT_AREA] * m * m
+        pix = np.flatnonzero(labels)
+        lab = labels.ravel()[pix]
+        dmax = np.zeros(n, np.float32)
+        np.maximum.at(dmax, lab, dist.ravel()[pix])
+        big = area >= cfg.min_area
+        big[0] = False
+        # a w-pixel stripe has centre distance (w+1)/2
+        thickness = np.where(big, np.maximum(2.0 * dmax.astype(np.float64) - 1.0, 1.0) * m, np.nan)
+        elong = np.where(big, area / np.where(big, thickness, 1.0) ** 2, 0.0)
+        keep = big & (elong >= cfg.min_elongation)
+        on = pix[keep[lab]]
+        o, k = np.zeros(sub.shape, np.uint8), np.zeros(sub.shape, np.int32)
+        o.ravel()[on] = 255
+        k.ravel()[on] = labels.ravel()[on]
         out, kept = np.zeros(mask.shape, np.uint8), np.zeros(mask.shape, np.int32)
-        for i in range(1, n):
-            area = st[i, cv2.CC_STAT_AREA] * m * m
-            thickness, elong = float("nan"), 0.0
-            if area >= cfg.min_area:
-                x, y, w, h = st[i, :4]
-                win = labels[y : y + h, x : x + w] == i
-                dmax = float(dist[y : y + h, x : x + w][win].max())
-                thickness = max(2.0 * dmax - 1.0, 1.0) * m  # a w-pixel stripe has centre distance (w+1)/2
-                elong = area / thickness**2
-                keep[i] = elong >= cfg.min_elongation
-                if keep[i]:  # copy the component through its bounding box (cheaper than a full-size where)
-                    out[y : y + h, x : x + w][win] = 255
-                    kept[y : y + h, x : x + w][win] = i
-            stats.append(ComponentStats(i, float(area), thickness, float(elong), bool(keep[i])))
-        return out, kept, stats
+        out[roi], kept[roi] = o, k
+        return out, kept, (area, thickness, elong, keep)

@@ -193,10 +193,16 @@ class Pipeline:
             g = ground_depth_map(intrinsics, mount)
             self._ground_limit = g * np.float32(1.0 - rel) - np.float32(self.config.ground_abs)
             self._ground_key = key
-        if not marking.any():
+        x, y, w, h = cv2.boundingRect(marking)
+        if w == 0 or h == 0:
             return marking
-        d = np.asarray(depth, dtype=np.float32)
-        off = ((d > 0.0) & (d < self._ground_limit)).view(np.uint8)  # NaN / invalid (0) compare False
+        # Only the marking pixels can be dropped: the work runs on their bounding box, grown by what the
+        # two kernels below reach (2 px around, 8 rows above)
+        kr, kc = self._dilate_kernel.shape[0] // 2, self._dilate_kernel.shape[1] // 2
+        up = self._below_kernel.shape[0] - 1 + kr
+        roi = np.s_[max(0, y - up) : y + h + kr, max(0, x - kc) : x + w + kc]
+        d = np.asarray(np.asarray(depth)[roi], dtype=np.float32)
+        off = ((d > 0.0) & (d < self._ground_limit[roi])).view(np.uint8)  # NaN / invalid (0) compare False
         drop = off.view(bool).copy()
         # Invalid depth within 2 px of raised pixels counts as raised (the edges of a kerb top); invalid
         # depth elsewhere keeps the pixel.
@@ -214,7 +220,7 @@ class Pipeline:
             borderValue=float("inf"),
         )
         drop |= ~invalid & (above < d - np.float32(self.config.ground_abs))
-        marking[drop] = 0
+        marking[roi][drop] = 0
         return marking
 
     def _vehicles(self, mask, intrinsics, mount, depth) -> tuple[Footprint, ...]:

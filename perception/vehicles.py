@@ -158,23 +158,65 @@ def _box_angle(xy: np.ndarray, d0: float = 0.02) -> float:
     ``cv2.minAreaRect`` alone is wrong for a sensor's view of a vehicle: the visible outline is an L
     whose convex hull is a triangle, and the smallest rectangle around a triangle need not be aligned
     with its legs. Candidates: every 1° and the minAreaRect angle, refined to 0.1°; each scores
-    Σ 1 / max(distance to the nearest box edge, d0 [m]) over the points.
+    Σ 1 / max(distance to the nearest box edge, d0 [m]) over the points (:func:`_closeness`, picked by
+    :func:`_best_angle`).
     """
     xy = xy - xy.mean(axis=0)
-
-    def score(th: np.ndarray) -> np.ndarray:
-        c, s = np.cos(th), np.sin(th)
-        p1 = xy @ np.vstack((c, s))  # (N, K)
-        p2 = xy @ np.vstack((-s, c))
-        d1 = np.minimum(p1 - p1.min(axis=0), p1.max(axis=0) - p1)
-        d2 = np.minimum(p2 - p2.min(axis=0), p2.max(axis=0) - p2)
-        return (1.0 / np.maximum(np.minimum(d1, d2), d0)).sum(axis=0)
-
     ang = np.radians(cv2.minAreaRect(xy.astype(np.float32))[2]) % (np.pi / 2)
     coarse = np.concatenate((np.radians(np.arange(0.0, 90.0, 1.0)), [ang]))
-    best = coarse[int(np.argmax(score(coarse)))]
+    best = coarse[_best_angle(xy, coarse, d0)]
     fine = best + np.radians(np.arange(-1.0, 1.05, 0.1))
-    return float(fine[int(np.argmax(score(fine)))] % (np.pi / 2))
+    return float(fine[_best_angle(xy, fine, d0)] % (np.pi / 2))
+
+
+def _closeness(xy: np.ndarray, th: np.ndarray, d0: float) -> np.ndarray:
+    """(K,) closeness scores of the centred (N,2) points ``xy`` [m] for box angles ``th`` (K,) [rad],
+    float64."""
+    c, s = np.cos(th), np.sin(th)
+    p1 = xy @ np.vstack((c, s))  # (N, K)
+    p2 = xy @ np.vstack((-s, c))
+    d1 = np.minimum(p1 - p1.min(axis=0), p1.max(axis=0) - p1)
+    d2 = np.minimum(p2 - p2.min(axis=0), p2.max(axis=0) - p2)
+    return (1.0 / np.maximum(np.minimum(d1, d2), d0)).sum(axis=0)
+
+
+def _closeness32(xy: np.ndarray, th: np.ndarray, d0: float, block: int = 32) -> np.ndarray:
+    """:func:`_closeness` in float32, angles-major and ``block`` angles at a time (each block's
+    projections stay in cache): 5-8× faster on clouds of thousands of points, relative error ~1e-6."""
+    x32 = np.ascontiguousarray(xy.T, dtype=np.float32)  # (2, N)
+    out = np.empty(len(th))
+    for i in range(0, len(th), block):
+        t = th[i : i + block]
+        k = len(t)
+        c, s = np.cos(t).astype(np.float32), np.sin(t).astype(np.float32)
+        w = np.empty((2 * k, 2), np.float32)
+        w[:k, 0], w[:k, 1], w[k:, 0], w[k:, 1] = c, s, -s, c
+        p = w @ x32  # (2K, N): projections on both box axes of each angle
+        lo, hi = p.min(axis=1, keepdims=True), p.max(axis=1, keepdims=True)
+        d = p - lo
+        np.subtract(hi, p, out=p)
+        np.minimum(d, p, out=d)  # distance to the nearer of the two edges across each axis
+        e = np.minimum(d[:k], d[k:])
+        np.maximum(e, np.float32(d0), out=e)
+        np.divide(np.float32(1.0), e, out=e)
+        out[i : i + k] = e.sum(axis=1, dtype=np.float64)
+    return out
+
+
+# The float32 screen's relative error bound: a term 1 / max(d, d0) is off by at most (error of d) / d0
+# ≈ 2e-6 m / 0.02 m = 1e-4 for clouds a few metres across; measured 2e-6 on the twin's vehicles.
+_SCREEN_MARGIN = 1e-3
+
+
+def _best_angle(xy: np.ndarray, th: np.ndarray, d0: float) -> int:
+    """Index of the highest :func:`_closeness` score among the angles ``th`` (the first of equal ones, as
+    ``np.argmax``). Screened in float32; the angles within ``_SCREEN_MARGIN`` of the best screened score
+    are scored again in float64, so the pick is the float64 one."""
+    s = _closeness32(xy, th, d0)
+    cand = np.flatnonzero(s >= s.max() * (1.0 - _SCREEN_MARGIN))
+    if len(cand) == 1:
+        return int(cand[0])
+    return int(cand[int(np.argmax(_closeness(xy, th[cand], d0)))])
 
 
 # --------------------------------------------------------------------------------------------- mono
@@ -271,14 +313,31 @@ def ground_height(points: np.ndarray, params: VehicleConfig = VehicleConfig()) -
         return z.copy()
     coef = np.array([0.0, 0.0, 0.0])
     for _ in range(3):
-        a = np.column_stack((cand[:, 0], cand[:, 1], np.ones(len(cand))))
-        coef, *_ = np.linalg.lstsq(a, cand[:, 2], rcond=None)
-        res = np.abs(a @ coef - cand[:, 2])
+        coef = _plane_fit(cand)
+        res = np.abs(cand[:, 0] * coef[0] + cand[:, 1] * coef[1] + coef[2] - cand[:, 2])
         inl = res < 0.05
         if inl.sum() < 50:
             break
         cand = cand[inl]
     return z - (coef[0] * points[:, 0] + coef[1] * points[:, 1] + coef[2])
+
+
+def _plane_fit(p: np.ndarray) -> np.ndarray:
+    """(a, b, c) of the least-squares plane z = a·x + b·y + c through the (N,3) points [m], by the normal
+    equations on the centred points (well conditioned: a sensor's ground points span metres in x and y;
+    agrees with an SVD solve to ~1e-12 m over a 10 m cloud), falling back to the SVD solve when the points
+    do not span a plane."""
+    m = p.mean(axis=0)
+    q = p - m
+    xx, yy, xy = q[:, 0] @ q[:, 0], q[:, 1] @ q[:, 1], q[:, 0] @ q[:, 1]
+    xz, yz = q[:, 0] @ q[:, 2], q[:, 1] @ q[:, 2]
+    det = xx * yy - xy * xy
+    if not det > 1e-9 * max(xx * yy, 1e-300):
+        a = np.column_stack((p[:, 0], p[:, 1], np.ones(len(p))))
+        return np.linalg.lstsq(a, p[:, 2], rcond=None)[0]
+    a_ = (yy * xz - xy * yz) / det
+    b_ = (xx * yz - xy * xz) / det
+    return np.array([a_, b_, m[2] - a_ * m[0] - b_ * m[1]])
 
 
 def cluster_points(xy: np.ndarray, params: VehicleConfig = VehicleConfig()) -> list[np.ndarray]:
@@ -318,9 +377,11 @@ def detect_vehicles_rgbd(
     ``vehicle_mask`` (H×W bool or SegClass) optionally restricts the points to vehicle pixels. An
     empty, all-invalid or all-NaN depth image gives no detections.
     """
-    depth = np.asarray(depth, dtype=np.float64)
+    depth = np.asarray(depth)
     if depth.ndim != 2 or depth.size == 0:
         return []
+    if not np.issubdtype(depth.dtype, np.floating):
+        depth = depth.astype(np.float64)
     h, w = depth.shape
     if (w, h) != (intr.width, intr.height):
         intr = intr.scaled(w, h)

@@ -10,6 +10,7 @@ from perception.camera import (
     depth_to_points,
     ground_depth_map,
     ground_homography,
+    pixel_rays,
     pixel_to_ground,
     project_points,
 )
@@ -169,3 +170,27 @@ def test_ground_depth_map_is_the_depth_of_the_ground_points(intr):
     r_opt, t_opt = camera_extrinsics(MOUNT_TILTED)
     z = (np.column_stack((ground[~sky], np.zeros((~sky).sum()))) @ r_opt.T + t_opt)[:, 2]
     np.testing.assert_allclose(g.ravel()[~sky], z, rtol=1e-5)
+
+
+def test_depth_to_points_with_the_cached_rays_is_the_per_call_computation():
+    # the pixel grid and its rays are cached per (size, stride, intrinsics): the same points as
+    # undistorting the valid pixels of each image anew, with and without distortion
+    rng = np.random.default_rng(5)
+    mount = Mount(x=0.9, y=0.2, z=1.1, roll=0.01, pitch=0.4, yaw=1.2)
+    for intr in (
+        CameraIntrinsics.from_fov(64, 48, 90.0),
+        CameraIntrinsics.from_fov(64, 48, 90.0, dist=(-0.2, 0.05, 0.001, -0.001, 0.0)),
+    ):
+        for stride in (1, 3):
+            for _ in range(2):  # the second call reads the cache
+                depth = rng.uniform(0.5, 12.0, (48, 64)).astype(np.float32)
+                depth[rng.random(depth.shape) < 0.2] = rng.choice([0.0, np.nan, np.inf])
+                pts, uv = depth_to_points(depth, intr, mount, stride=stride, return_pixels=True)
+                vs, us = np.mgrid[0:48:stride, 0:64:stride]
+                z = depth[vs, us].ravel().astype(np.float64)
+                ok = np.isfinite(z) & (z > 0.0)
+                uv_ref = np.column_stack((us.ravel()[ok], vs.ravel()[ok])).astype(np.float64)
+                r_opt, t_opt = camera_extrinsics(mount)
+                ref = (pixel_rays(uv_ref, intr) * z[ok, None] - t_opt) @ r_opt
+                np.testing.assert_array_equal(uv, uv_ref)
+                np.testing.assert_array_equal(pts, ref)

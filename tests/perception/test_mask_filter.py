@@ -85,3 +85,56 @@ def test_far_field_and_lateral_crop():
     side = rect(np.zeros(SPEC.shape, np.uint8), (4.0, 3.0), 3.0, 0.1)
     assert not MaskFilter(SPEC, cfg).apply(side).any()
     assert not MaskFilter(SPEC).apply(np.zeros(SPEC.shape, np.uint8)).any()
+
+
+def _plain_filter(spec, cfg, bev):
+    """The filter written plainly on the whole BEV, one component at a time."""
+    m = spec.m_per_px
+    f = MaskFilter(spec, cfg)
+    mask = cv2.bitwise_and(cv2.compare(bev, 0, cv2.CMP_GT), f.keep_region * 255)
+    dist = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
+    if dist.max() > f._radius_px:
+        thick = cv2.morphologyEx(mask, cv2.MORPH_OPEN, f._disk)
+        mask = cv2.bitwise_and(mask, cv2.bitwise_not(cv2.dilate(thick, f._grow)))
+        dist = cv2.distanceTransform(mask, cv2.DIST_L2, 5)
+    n, labels, st, _ = cv2.connectedComponentsWithStatsWithAlgorithm(mask, 8, cv2.CV_32S, cv2.CCL_GRANA)
+    out, kept, stats = np.zeros_like(mask), np.zeros(mask.shape, np.int32), []
+    for i in range(1, n):
+        area = st[i, cv2.CC_STAT_AREA] * m * m
+        thickness, elong, keep = float("nan"), 0.0, False
+        if area >= cfg.min_area:
+            thickness = max(2.0 * float(dist[labels == i].max()) - 1.0, 1.0) * m
+            elong = area / thickness**2
+            keep = elong >= cfg.min_elongation
+        if keep:
+            out[labels == i], kept[labels == i] = 255, i
+        stats.append((i, float(area), thickness, float(elong), bool(keep)))
+    return out, kept, stats
+
+
+def test_filter_on_the_paints_bounding_box_is_the_filter_on_the_whole_bev():
+    # lines, blobs and specks anywhere, at the crop's and the image's edges, on odd and even offsets:
+    # the same mask, the same labels and the same statistics as the plain whole-image filter
+    rng = np.random.default_rng(11)
+    cfg = MaskFilterConfig()
+    for _ in range(40):
+        bev = np.zeros(SPEC.shape, np.uint8)
+        for _ in range(int(rng.integers(1, 25))):
+            p = (int(rng.integers(0, bev.shape[1])), int(rng.integers(0, bev.shape[0])))
+            if rng.random() < 0.4:
+                cv2.circle(bev, p, int(rng.integers(1, 20)), 255, -1)
+            else:
+                q = (int(rng.integers(0, bev.shape[1])), int(rng.integers(0, bev.shape[0])))
+                cv2.line(bev, p, q, int(rng.integers(1, 256)), int(rng.integers(1, 10)))
+        if rng.random() < 0.3:  # a small patch only: the crop is far from every image edge
+            bev[: bev.shape[0] // 3] = 0
+            bev[:, : bev.shape[1] // 3] = 0
+        out, kept, stats = MaskFilter(SPEC, cfg).apply_with_stats(bev)
+        ref_out, ref_kept, ref_stats = _plain_filter(SPEC, cfg, bev)
+        np.testing.assert_array_equal(out, ref_out)
+        np.testing.assert_array_equal(kept, ref_kept)
+        got = [(s.label, s.area, s.thickness, s.elongation, s.kept) for s in stats]
+        assert len(got) == len(ref_stats)
+        for a, b in zip(got, ref_stats):
+            assert a[:2] == b[:2] and a[3:] == b[3:]
+            assert a[2] == b[2] or (np.isnan(a[2]) and np.isnan(b[2]))

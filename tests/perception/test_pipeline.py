@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from perception.camera import project_points
+from perception.camera import ground_depth_map, project_points
 from perception.geometry import CameraIntrinsics, Mount
 from perception.pipeline import PerceptionResult, Pipeline, PipelineConfig
 from perception.segmentation import ClassicalSegmenter
@@ -264,3 +264,44 @@ def test_top_down_image_feeds_the_same_line_stages():
         cover, _ = recovered(np.array(a), np.array(b), res.lines)
         assert cover > 0.8, (a, b, res.lines)
     assert len(res.lines) <= 4
+
+
+def _plain_on_ground(pipe, mask, intr, mount, depth):
+    """The depth check written plainly on the whole image."""
+    cfg = pipe.config
+    marking = cv2.compare(mask, int(SegClass.MARKING), cv2.CMP_EQ)
+    limit = ground_depth_map(intr, mount) * np.float32(1.0 - cfg.ground_rel) - np.float32(cfg.ground_abs)
+    d = np.asarray(depth, dtype=np.float32)
+    off = ((d > 0.0) & (d < limit)).astype(np.uint8)
+    invalid = ~((d > 0.0) & np.isfinite(d))
+    drop = off.astype(bool) | (invalid & cv2.dilate(off, np.ones((5, 5), np.uint8)).astype(bool))
+    raised = np.where(off.astype(bool), d, np.float32(np.inf))
+    above = cv2.erode(
+        raised, np.ones((9, 1), np.uint8), anchor=(0, 8), borderType=cv2.BORDER_CONSTANT, borderValue=np.inf
+    )
+    drop |= ~invalid & (above < d - np.float32(cfg.ground_abs))
+    marking[drop] = 0
+    return marking
+
+
+def test_depth_check_on_the_markings_bounding_box_is_the_check_on_the_whole_image():
+    # marking patches anywhere (also at the image's edges), raised boxes, holes of invalid depth
+    rng = np.random.default_rng(4)
+    intr = CameraIntrinsics.from_fov(160, 120, 90.0)
+    mount = Mount(x=0.9, y=0.0, z=1.0, pitch=np.radians(30.0))
+    pipe = Pipeline(PipelineConfig(), ClassicalSegmenter())
+    ground = ground_depth_map(intr, mount)
+    for _ in range(30):
+        mask = np.full((120, 160), SegClass.GROUND, np.uint8)
+        depth = np.where(np.isfinite(ground), ground, np.nan).astype(np.float32)
+        for _ in range(int(rng.integers(1, 8))):
+            r, c = int(rng.integers(-10, 120)), int(rng.integers(-10, 160))
+            mask[max(r, 0) : r + int(rng.integers(1, 40)), max(c, 0) : c + int(rng.integers(1, 40))] = (
+                SegClass.MARKING
+            )
+            r, c = int(rng.integers(0, 120)), int(rng.integers(0, 160))
+            depth[r : r + int(rng.integers(2, 30)), c : c + int(rng.integers(2, 30))] *= rng.uniform(0.5, 1.0)
+            r, c = int(rng.integers(0, 120)), int(rng.integers(0, 160))
+            depth[r : r + 3, c : c + 3] = rng.choice([0.0, np.nan])
+        out = pipe._on_ground(mask, intr, mount, depth)
+        np.testing.assert_array_equal(out, _plain_on_ground(pipe, mask, intr, mount, depth))

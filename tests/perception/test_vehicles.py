@@ -231,3 +231,73 @@ def test_fit_footprint_completes_an_end_on_car_from_its_near_face_through_range_
     g = fit_footprint(np.vstack((xy, behind)), (0.0, 0.0))
     assert g.length == pytest.approx(VehicleConfig().prior_length)
     assert abs(g.center[0] - (4.65 + 2.3)) < 0.1
+
+
+# ------------------------------------------------------------- the fast paths against plain references
+
+
+def _plain_box_angle(xy, d0=0.02):
+    """The L-shape search written plainly: every candidate scored in float64, np.argmax."""
+    xy = xy - xy.mean(axis=0)
+
+    def score(th):
+        c, s = np.cos(th), np.sin(th)
+        p1, p2 = xy @ np.vstack((c, s)), xy @ np.vstack((-s, c))
+        d1 = np.minimum(p1 - p1.min(axis=0), p1.max(axis=0) - p1)
+        d2 = np.minimum(p2 - p2.min(axis=0), p2.max(axis=0) - p2)
+        return (1.0 / np.maximum(np.minimum(d1, d2), d0)).sum(axis=0)
+
+    import cv2
+
+    ang = np.radians(cv2.minAreaRect(xy.astype(np.float32))[2]) % (np.pi / 2)
+    coarse = np.concatenate((np.radians(np.arange(0.0, 90.0, 1.0)), [ang]))
+    best = coarse[int(np.argmax(score(coarse)))]
+    fine = best + np.radians(np.arange(-1.0, 1.05, 0.1))
+    return float(fine[int(np.argmax(score(fine)))] % (np.pi / 2))
+
+
+def _l_shapes(rng, n_clouds):
+    """Noisy two-face outlines of car-sized boxes at random poses, with interior points in some."""
+    for _ in range(n_clouds):
+        n = int(rng.integers(25, 4000))
+        ln, wd, yaw = rng.uniform(1.0, 5.0), rng.uniform(0.5, 2.0), rng.uniform(0.0, np.pi)
+        t = rng.uniform(-0.5, 0.5, (n, 2)) * [ln, wd]
+        face = rng.random(n) < 0.5
+        solid = rng.random() < 0.3
+        if not solid:
+            t[face, 0] = -ln / 2 + rng.normal(0.0, 0.03, face.sum())
+            t[~face, 1] = -wd / 2 + rng.normal(0.0, 0.03, (~face).sum())
+        c, s = np.cos(yaw), np.sin(yaw)
+        yield t @ np.array([[c, s], [-s, c]]) + rng.uniform(-8.0, 8.0, 2)
+
+
+def test_box_angle_is_the_plain_float64_search():
+    # the float32 screen with a float64 re-score of the near-best angles picks what scoring every
+    # angle in float64 picks, bit for bit (also on an exactly symmetric square: ties go to the first)
+    from perception.vehicles import _box_angle
+
+    rng = np.random.default_rng(7)
+    clouds = list(_l_shapes(rng, 120))
+    g = np.linspace(-1.0, 1.0, 21)
+    clouds.append(np.column_stack([a.ravel() for a in np.meshgrid(g, g)]))
+    for xy in clouds:
+        assert _box_angle(xy) == _plain_box_angle(xy)
+
+
+def test_ground_height_is_the_least_squares_plane():
+    rng = np.random.default_rng(3)
+    n = 5000
+    xy = np.column_stack((rng.uniform(1.0, 9.0, n), rng.uniform(-6.0, 6.0, n)))
+    z = 0.02 * xy[:, 0] - 0.01 * xy[:, 1] + 0.03 + rng.normal(0.0, 0.01, n)
+    z[:600] += rng.uniform(0.3, 2.0, 600)  # objects
+    pts = np.column_stack((xy, z))
+    cand = pts[np.abs(z) < 0.15]
+    for _ in range(3):  # the same three refits, with an SVD solve
+        a = np.column_stack((cand[:, 0], cand[:, 1], np.ones(len(cand))))
+        coef = np.linalg.lstsq(a, cand[:, 2], rcond=None)[0]
+        cand = cand[np.abs(a @ coef - cand[:, 2]) < 0.05]
+    ref = z - (coef[0] * pts[:, 0] + coef[1] * pts[:, 1] + coef[2])
+    np.testing.assert_allclose(ground_height(pts), ref, rtol=0.0, atol=1e-12)
+    # points on a line (no plane through them): the SVD solve's minimum-norm plane
+    line = np.column_stack((np.linspace(1, 5, 100), np.zeros(100), np.full(100, 0.05)))
+    np.testing.assert_allclose(ground_height(line), 0.0, atol=1e-12)
