@@ -116,11 +116,11 @@ class LrfInspector:
         obj = np.column_stack((xy[~ground], pts[~ground, 2]))
         if len(obj):
             keys = np.floor(obj / self.cfg.voxel).astype(np.int64)
-            for key, p in zip(map(tuple, keys), obj):
-                self._voxels.setdefault(key, (float(p[0]), float(p[1]), float(p[2])))
+            for key, p in zip(map(tuple, keys.tolist()), map(tuple, obj.tolist())):  # Python ints, floats
+                self._voxels.setdefault(key, p)
             self._cache = None
         g = np.floor(xy[ground] / self.cfg.ground_cell).astype(np.int64)
-        self._ground.update(map(tuple, g))
+        self._ground.update(map(tuple, g.tolist()))
         self._add_paint(xy, pts[:, 2], sp.ranges[keep], sp.intensities[keep], ground)
         self.scans += 1
 

@@ -16,6 +16,8 @@ import numpy as np
 
 def wrap_angle(a):
     """Wrap an angle [rad] (scalar or array) to (-pi, pi]."""
+    if isinstance(a, float | int):  # Python's float % is numpy's mod (fmod, then the divisor's sign)
+        return math.pi - (math.pi - float(a)) % (2.0 * math.pi)
     r = np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2.0 * np.pi)
     return float(r) if r.ndim == 0 else r
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from perception.geometry import box_corners, ccw, drop_repeated_points, signed_area
+from perception.geometry import box_corners, ccw, drop_repeated_points, signed_area, wrap_angle
 from perception.types import Footprint
 
 RECT_CW = np.array([[0.0, 0.0], [0.0, 2.0], [3.0, 2.0], [3.0, 0.0]])
@@ -56,3 +56,17 @@ def test_box_corners_are_a_counter_clockwise_rectangle(yaw):
 def test_footprint_corners_are_its_box():
     fp = Footprint((2.0, -1.0), 4.5, 1.9, 0.4, frame="map")
     assert np.array_equal(fp.corners(), box_corners((2.0, -1.0), 0.4, 4.5, 1.9))
+
+
+def test_wrap_angle_of_a_scalar_is_the_array_computation_bit_for_bit():
+    rng = np.random.default_rng(0)
+    a = np.concatenate(
+        (
+            rng.uniform(-20.0, 20.0, 20000),
+            rng.uniform(-1e6, 1e6, 2000),
+            [0.0, -0.0, np.pi, -np.pi, 2 * np.pi, -3 * np.pi, 1e300, -1e300, np.nextafter(-np.pi, 0.0)],
+        )
+    )
+    got = np.array([wrap_angle(float(v)) for v in a])
+    np.testing.assert_array_equal(got.view(np.int64), wrap_angle(a).view(np.int64))
+    assert isinstance(wrap_angle(np.float64(7.0)), float) and wrap_angle(3) == 3.0
