@@ -20,6 +20,12 @@ ROOT = Path(__file__).resolve().parents[3]
 START_S = 600.0  # [s] wall time allowed for the run to reach its first snapshot on a loaded machine
 
 
+def _sigint_default() -> None:
+    """In the child before it starts: SIGINT as a terminal delivers it (a shell starts background jobs
+    with it ignored, and an ignored signal stays ignored across exec, so `spr run` would never see it)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _temporaries(folder: Path) -> list[Path]:
     """Whatever the temp-then-rename writes leave while they work (``.*.part``, ``.*.old``)."""
     return [p for p in folder.rglob(".*") if p.name.endswith((".part", ".old"))]
@@ -43,7 +49,13 @@ def test_a_signal_mid_patrol_stops_cleanly_and_keeps_the_earlier_output(tmp_path
     cmd += ["--snapshot-every", "1.0"]
     env = {**os.environ, "PYTHONPATH": str(ROOT), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
     proc = subprocess.Popen(
-        cmd, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        cmd,
+        cwd=tmp_path,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=_sigint_default,  # a suite started in the background passes SIGINT on ignored
     )
     try:
         deadline = time.monotonic() + START_S
