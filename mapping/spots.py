@@ -57,8 +57,9 @@ fully painted, but it needs a row to fit: many stalls are the only stall of thei
 2×2 cluster, a two-stall parallel bay, the end of a row whose separator is not painted), and a model
 fitted to two lines has nothing to average. So each stall is still found from its own bounding lines,
 and what the row knows is added where it matters: the type (``_type_rows``: a row's stalls share one
-angle, the median of theirs, so an 80° row is angled and a square row with ragged line ends is
-perpendicular), partly seen separators completed from their neighbours (``_complete_rows``),
+angle, that of the straighter of the row's two edges, a line fitted through all its separators' ends
+on that side, else the median of its stalls' angles; so an 80° row is angled and a square row with
+ragged line ends is perpendicular), partly seen separators completed from their neighbours (``_complete_rows``),
 unpainted end stalls inferred from the row's pitch (``_extend_rows``), and the 2×2 cluster judged by
 the run of stalls it belongs to (``_retype_clusters``). Each rule is a statement about lot geometry
 (stall sizes, a car's width in an angled stall's lean, crossing angles), not about one layout.
@@ -110,6 +111,7 @@ class SpotConfig:
     tick_align: float = 0.3  # [m] two parallel-stall ticks with no edge line bound a stall if their
     # ends line up this well
     row_square_tol_deg: float = 4.0  # a row whose stalls' mean angle is this close to 90° is perpendicular
+    row_edge_rms: float = 0.1  # [m] a row's edge through its separators' ends is straight within this RMS
     lean_width: float = 1.5  # [m] an angled stall at θ is deeper along its lines by this / tan θ
     cluster_width_arm: tuple[float, float] = (2.0, 3.4)
     cluster_depth_arm: tuple[float, float] = (3.5, 8.5)
@@ -845,21 +847,54 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
     )
 
 
-def _type_rows(found, cfg: SpotConfig):
+def _row_edge_angle(lines: _Lines, members: Sequence[int], cfg: SpotConfig) -> float | None:
+    """[deg] between a row's separators (``members``, three or more) and the straighter of its two edges:
+    the line fitted (total least squares) through the separators' ends on each side, the side whose ends
+    lie closer to their line (RMS at most ``cfg.row_edge_rms``). One end of a pair alone is good to a few
+    centimetres, which is a few degrees across a stall; an edge through every end of the row is good to a
+    fraction of that, and a separator that runs on past the row (into the next row, through a gap in
+    its back line) leaves the other edge straight. None: fewer than three separators or no straight edge."""
+    if len(members) < 3:
+        return None
+    d = lines.d[list(members)]
+    d = d * np.where(d @ d[0] >= 0, 1.0, -1.0)[:, None]
+    a = d.sum(axis=0) / np.linalg.norm(d.sum(axis=0))
+    ends = np.stack([lines.p0[list(members)], lines.p1[list(members)]], axis=1)  # (m, 2, 2)
+    t = ends @ a
+    low = ends[np.arange(len(members)), np.argmin(t, axis=1)]
+    high = ends[np.arange(len(members)), np.argmax(t, axis=1)]
+    best = None
+    for pts in (low, high):
+        q = pts - pts.mean(axis=0)
+        _, sv, vt = np.linalg.svd(q, full_matrices=False)
+        rms = float(sv[1]) / np.sqrt(len(pts))
+        if rms <= cfg.row_edge_rms and (best is None or rms < best[0]):
+            best = (rms, vt[0])
+    if best is None:
+        return None
+    return float(np.degrees(np.arccos(min(1.0, abs(float(a @ best[1]))))))
+
+
+def _type_rows(lines: _Lines, found, cfg: SpotConfig):
     """Perpendicular or angled per row, not per stall: the stalls of pairs that share a separator form a
-    row, and the median of their measured angles (each from one pair's ends, good to a few degrees where
-    no crossing line closes it) decides for all of them, so an 80° row is angled and a square one with
-    ragged line ends perpendicular."""
+    row, and the row's angle decides for all of them, so an 80° row is angled and a square one with
+    ragged line ends perpendicular. The row's angle is that of its straighter edge
+    (:func:`_row_edge_angle`), else the median of its stalls' measured angles (each from one pair's
+    ends, good to a few degrees where no crossing line closes it)."""
     wide = [(i, j) for i, j, _, spots in found if spots and spots[0].type in ("perpendicular", "angled")]
     label = components(1 + max((max(i, j) for i, j, _, _ in found), default=-1), wide)
     angles: dict[int, list[float]] = {}
+    members: dict[int, set[int]] = {}
     for i, j, _, spots in found:
         if (i, j) in wide:
             angles.setdefault(int(label[i]), []).extend(s.angle for s in spots)
+            members.setdefault(int(label[i]), set()).update((i, j))
+    row_angle = {k: _row_edge_angle(lines, sorted(m), cfg) for k, m in members.items()}
     out = []
     for i, j, sp, spots in found:
         if (i, j) in wide:
-            phi = float(np.median(angles[int(label[i])]))
+            k = int(label[i])
+            phi = row_angle[k] if row_angle[k] is not None else float(np.median(angles[k]))
             kind = "perpendicular" if abs(phi - 90.0) <= cfg.row_square_tol_deg else "angled"
             spots = [replace(s, type=kind) for s in spots]
         out.append((i, j, sp, spots))
@@ -912,7 +947,7 @@ def detect_spots(map_segments: Sequence[LineSegment], config: SpotConfig | None 
         lines = extended
         neigh = _neighbours(lines, cfg)
         found = _pair_spots(lines, neigh, cfg)
-    found = _type_rows(found, cfg)  # perpendicular or angled, row by row
+    found = _type_rows(lines, found, cfg)  # perpendicular or angled, row by row
     found = _retype_clusters(lines, found, _pairs(neigh), cfg)  # outlined 2x2 clusters
     spots = [s for *_, ss in found for s in ss]
     separators = {k for i, j, *_ in found for k in (i, j)}

@@ -560,3 +560,22 @@ def test_types_from_their_own_geometry(name):
         best = max(found, key=lambda f: g.intersection(f.shape()).area / g.union(f.shape()).area)
         assert g.intersection(best.shape()).area / g.union(best.shape()).area >= 0.8, s.id
         assert best.type == s.type, (s.id, best.type)
+
+
+@pytest.mark.parametrize("heading", [0.0, 1.1])
+def test_a_square_row_with_ragged_far_ends_is_perpendicular(heading):
+    """No back line, and the separators' far ends run on by up to 0.9 m (their paint runs on, or the
+    map's ends overshoot), so every pair's far end leans 5°: the row's aisle edge is straight and
+    square to the separators, so the row is perpendicular however the pairs' far ends lean."""
+    lines, truth = perpendicular_row((2, 1), heading, 4, end_line=False)
+    _, _u, v = _frame((2, 1), heading)
+    over = [0.3, 0.45, 0.9, 0.45, 0.0]
+    lines = [(a, b + k * v) for (a, b), k in zip(lines, over)]
+    found = _check((lines, truth), seed=3, min_iou=0.75)
+    assert {s.type for s in found} == {"perpendicular"}
+
+
+def test_an_angled_row_keeps_its_angle_from_its_straight_edge():
+    lines, truth = angled_row((1, 1), 0.3, 4, 80.0, end_line=False)
+    found = _check((lines, truth), seed=4, min_iou=0.75)
+    assert {s.type for s in found} == {"angled"}
