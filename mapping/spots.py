@@ -59,10 +59,11 @@ fitted to two lines has nothing to average. So each stall is still found from it
 and what the row knows is added where it matters: the type (``_type_rows``: a row's stalls share one
 angle, that of the straighter of the row's two edges, a line fitted through all its separators' ends
 on that side, else the median of its stalls' angles; so an 80° row is angled and a square row with
-ragged line ends is perpendicular), partly seen separators completed from their neighbours (``_complete_rows``),
-unpainted end stalls inferred from the row's pitch (``_extend_rows``), and the 2×2 cluster judged by
-the run of stalls it belongs to (``_retype_clusters``). Each rule is a statement about lot geometry
-(stall sizes, a car's width in an angled stall's lean, crossing angles), not about one layout.
+ragged line ends is perpendicular), partly seen separators completed from their neighbours
+(``_complete_rows``), unpainted end stalls inferred from the row's pitch (``_extend_rows``), and the
+2×2 cluster judged by the run of stalls it belongs to (``_retype_clusters``). Each rule is a statement
+about lot geometry (stall sizes, a car's width in an angled stall's lean, crossing angles), not about
+one layout.
 """
 
 from __future__ import annotations
