@@ -399,7 +399,7 @@ class Stack:
         self.line_map = LineMap(m.line_map)
         self.tracks = VehicleTracker(m.occupancy)
         self.spots: list[Spot] = []
-        self._structure: tuple[int, np.ndarray] | None = None  # SLAM keyframes, the map's points then
+        self._vehicles: tuple[tuple[int, int], list] | None = None  # (keyframes, footprints): the map then
         self.inspector = None
         if m.occupancy_source in ("lrf", "fused"):
             if not robot_cfg.sensors.lrf.enabled:
@@ -581,10 +581,11 @@ class Stack:
         cars = self.tracks.vehicles()
         if self.slam is None or not cars:
             return cars
-        key = len(self.slam.keyframes)
-        if self._structure is None or self._structure[0] != key:
-            self._structure = (key, self.slam.map_points())
-        return drop_structure(cars, self._structure[1], self.cfg.mapping.structure)
+        key = (len(self.slam.keyframes), len(self.tracks))  # neither changed: the same map
+        if self._vehicles is None or self._vehicles[0] != key:
+            points = self.slam.map_points()
+            self._vehicles = (key, drop_structure(cars, points, self.cfg.mapping.structure))
+        return list(self._vehicles[1])
 
     def map_segments(self) -> list[LineSegment]:
         """The marking map in ``map``: the camera line map (read out with the boxes standing on the lot unless

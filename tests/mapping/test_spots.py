@@ -441,39 +441,13 @@ def test_stray_fragments_beside_lines_do_not_hide_spots():
 
 
 def test_generated_lots_through_the_line_map():
-    """One extra check on H2's generator: noisy, fragmented observations of every marking go through the
-    line map, then spot detection recovers every spot of a mixed lot."""
+    """The lot generator's markings, observed noisy and in fragments, go through the line map, then spot
+    detection recovers every spot of a mixed lot."""
     lot_mod = pytest.importorskip("sim.world.lot")
-    from mapping.line_map import LineMap
-    from perception.geometry import Pose2
-
     lot = lot_mod.generate_lot(
         lot_mod.LotConfig(layout="mixed", rows=7, double_lines=True), np.random.default_rng(0)
     )
-    rng = np.random.default_rng(1)
-    obs = []
-    for m in lot.markings:
-        u = (m.p1 - m.p0) / m.length
-        for _ in range(3):
-            t = 0.0
-            while True:
-                t1 = min(m.length, t + rng.uniform(1.0, 3.0))
-                obs.append(
-                    LineSegment(
-                        tuple(m.p0 + u * t + rng.normal(0, 0.03, 2)),
-                        tuple(m.p0 + u * t1 + rng.normal(0, 0.03, 2)),
-                        m.width,
-                        2,
-                        "map",
-                    )
-                )
-                if t1 >= m.length:
-                    break
-                t = t1 - rng.uniform(0.0, 0.3)
-    lm = LineMap()
-    for k in rng.permutation(len(obs)):
-        lm.update([obs[k]], Pose2())
-    found = detect_spots(lm.segments())
+    found = detect_spots(_observed(lot, np.random.default_rng(1), noise=0.03))
     truth = [(s.type, s.polygon) for s in lot.spots]
     assert len(found) == len(truth)
     for kind, poly in truth:
@@ -512,8 +486,9 @@ def test_worn_lines_in_pieces():
     _check((pieces, truth), seed=14)
 
 
-def _observed(lot, rng):
-    """The lot's markings as the line map holds them after noisy, fragmented observations."""
+def _observed(lot, rng, noise=0.02):
+    """The lot's markings as the line map holds them after noisy (``noise`` [m] per end), fragmented
+    observations: three passes over each, in pieces of 1–3 m overlapping by up to 0.3 m."""
     from mapping.line_map import LineMap
     from perception.geometry import Pose2
 
@@ -524,7 +499,7 @@ def _observed(lot, rng):
             t = 0.0
             while True:
                 t1 = min(m.length, t + rng.uniform(1.0, 3.0))
-                a, b = m.p0 + u * t + rng.normal(0, 0.02, 2), m.p0 + u * t1 + rng.normal(0, 0.02, 2)
+                a, b = m.p0 + u * t + rng.normal(0, noise, 2), m.p0 + u * t1 + rng.normal(0, noise, 2)
                 obs.append(LineSegment(tuple(a), tuple(b), m.width, 2, "map"))
                 if t1 >= m.length:
                     break
