@@ -122,6 +122,13 @@ class SteeringConfig(Strict):
         120.0, gt=1.0, le=2000.0, description="[deg/s] no-load steering rate, full PWM"
     )
     encoder_bits: int = Field(12, ge=6, le=20, description="absolute encoder resolution over one turn")
+    encoder_noise_counts: float = Field(
+        0.5,
+        ge=0.0,
+        le=100.0,
+        description="[counts] RMS output noise of the encoder with its shaft still (a 12-bit magnetic "
+        "encoder without output filter: about half a count); 0 for one whose reading never dithers",
+    )
     damping: float = Field(0.5, ge=0.0, le=100.0, description="[N m s/rad] linkage viscous damping")
 
 

@@ -7,7 +7,11 @@ from the frame (as if it had not arrived) when it is
   blind LiDAR or LRF), a GNSS message without a fix;
 * **frozen**: bit-identical to the same sensor's previous reading ``frozen_readings`` times in a row
   while the robot moves (a real sensor's noise never repeats; a stuck driver or buffer does); for the
-  drive encoder, counts that stand still while it reports the motor turning.
+  drive encoder, counts that stand still while it reports the motor turning; for the steering encoder,
+  as many repeats as its own dither makes unlikely (:func:`frozen_count`), moving or not: the dither
+  does not need motion (an encoder declared without noise is not checked: its reading repeats whenever
+  the wheel is still). A frozen sensor's loss counts from its last reading that changed: the repeats
+  were stale too.
 
 A sensor is **lost** when no usable reading has come for its timeout: the requirement's own timeout if it
 has one, else ``missed_periods`` times the interval its readings came at so far (at least
@@ -44,14 +48,38 @@ FIELDS = ("lidar", "lrf", "drive", "steering", "imu", "gnss", "odom")
 @dataclass(frozen=True)
 class Requirement:
     """A sensor the stack relies on: ``sensor`` (a :class:`SensorFrame` field, or ``camera:<name>``),
-    what it is for, what its loss brings, its timeout [s] (None: from its readings' interval) and whether
-    it must report from the first tick."""
+    what it is for, what its loss brings, its timeout [s] (None: from its readings' interval), whether
+    it must report from the first tick, and after how many identical readings in a row it is frozen
+    (None: ``HealthConfig.frozen_readings``; 0: never, as for a quantised reading that does not dither:
+    see :func:`frozen_count`)."""
 
     sensor: str
     purpose: str
     on_loss: OnLoss
     timeout: float | None = None
     from_start: bool = False
+    frozen_after: int | None = None
+
+
+FROZEN_FALSE_ALARM = 1e-12
+"""the chance that a healthy dithering reading repeats itself ``frozen_count`` times from a given reading
+on (at 250 Hz: about one in fifty thousand days)"""
+
+
+def frozen_count(noise_counts: float, false_alarm: float = FROZEN_FALSE_ALARM) -> int:
+    """Identical readings in a row after which a quantised reading with white noise of ``noise_counts``
+    [counts, RMS] before rounding is frozen (0: a reading without noise repeats whenever its value is
+    still, so repeats say nothing).
+
+    A still value rounds to its likeliest count with chance at most p = erf(0.5 / (σ √2)) (the value at a
+    count's centre), so n repeats of any count have a chance of at most pⁿ: n is the least with
+    pⁿ ≤ ``false_alarm``."""
+    if noise_counts <= 0.0:
+        return 0
+    p = math.erf(0.5 / (noise_counts * math.sqrt(2.0)))
+    if p >= 1.0 - 1e-15:
+        return 0
+    return max(1, math.ceil(math.log(false_alarm) / math.log(p)))
 
 
 @dataclass(frozen=True)
@@ -70,6 +98,7 @@ class HealthConfig:
 
 class _Track:
     __slots__ = (
+        "changed",
         "count",
         "first",
         "gappy",
@@ -81,6 +110,7 @@ class _Track:
         "period",
         "same",
         "signature",
+        "stale_since",
         "why",
         "window_start",
     )
@@ -98,6 +128,8 @@ class _Track:
         self.lost_at = 0.0
         self.why = ""  # why the last reading was dropped
         self.same = 0  # readings in a row identical to the one before
+        self.changed = 0.0  # [s] when the reading last changed
+        self.stale_since: float | None = None  # frozen: nothing new since then [s]
         self.signature: object = None
 
 
@@ -142,7 +174,13 @@ def _signature(name: str, reading) -> object:
         return (reading.position_counts, reading.rpm)
     if name == "odom":
         return (reading.v, reading.yaw_rate)
+    if name == "steering":
+        return (reading.raw_counts, reading.angle)
     return None
+
+
+QUIET_WHEN_STILL = ("steering",)
+"""quantised readings that repeat while their value is still: not frozen by default (``frozen_count``)"""
 
 
 class SensorMonitor:
@@ -205,12 +243,16 @@ class SensorMonitor:
             if track is not None and sig is not None and sig == track.signature:
                 track.same += 1
             elif track is not None:
-                track.same, track.signature = 0, sig
+                track.same, track.signature, track.changed = 0, sig, now
+            limit = self._frozen_after(key, kind)
             frozen_drive = kind == "drive" and track is not None and track.same > 0 and abs(reading.rpm) > 1.0
-            if track is not None and moving and track.same >= self.config.frozen_readings:
+            still_counts = kind in QUIET_WHEN_STILL  # its limit is set by its dither, not by motion
+            if track is not None and (moving or still_counts) and limit and track.same >= limit:
                 why = f"frozen: the same reading {track.same + 1} times in a row"
             elif frozen_drive and track.same >= self.config.frozen_readings:
                 why = f"frozen: counts stand still at {reading.rpm:.0f} rpm"
+            if why and track.stale_since is None:  # the repeats were stale too: nothing new since
+                track.stale_since = track.changed
         if why:
             self.dropped[key] = self.dropped.get(key, 0) + 1
             if track is not None:
@@ -235,6 +277,14 @@ class SensorMonitor:
             track.first = now
         track.last = now
         track.why = ""
+        track.stale_since = None
+
+    def _frozen_after(self, key: str, kind: str) -> int:
+        """Identical readings in a row after which ``key`` is frozen (0: never)."""
+        r = self.requirements.get(key)
+        if r is not None and r.frozen_after is not None:
+            return r.frozen_after
+        return 0 if kind in QUIET_WHEN_STILL else self.config.frozen_readings
 
     def timeout(self, key: str) -> float:
         """[s] silence after which ``key`` is lost."""
@@ -281,6 +331,8 @@ class SensorMonitor:
             return
         r = self.requirements[key]
         since = track.last
+        if since is not None and track.stale_since is not None:
+            since = min(since, track.stale_since)
         if since is None:
             if not r.from_start:
                 return

@@ -68,7 +68,7 @@ from perception.types import Footprint, LineSegment
 from perception.vehicles import VehicleConfig, detect_vehicles_mono, detect_vehicles_rgbd
 from robot.config import ConfigError, RobotConfig, Strict, set_elsewhere
 from robot.hal import ActuatorCommand, FaultLog, SensorFrame
-from robot.health import Requirement
+from robot.health import Requirement, frozen_count
 from robot.kinematics import speed_from_rpm
 from robot.lowlevel import LowLevelController
 from robot.patrol import PatrolConfig, PatrolDriver, PatrolSetpoints
@@ -252,7 +252,13 @@ def requirements(
     s, safety = robot_cfg.sensors, cfg.safety
     reqs = [
         Requirement("drive", "the speed loop", "latch", safety.sensor_timeout),
-        Requirement("steering", "the steering loop", "latch", safety.sensor_timeout),
+        Requirement(
+            "steering",
+            "the steering loop",
+            "latch",
+            safety.sensor_timeout,
+            frozen_after=frozen_count(robot_cfg.steering.encoder_noise_counts),
+        ),
     ]
     degraded = {}
     if s.lidar.enabled and safety.obstacle_stop:

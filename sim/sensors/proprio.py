@@ -117,7 +117,8 @@ class DriveEncoderSim:
 
 
 class SteeringEncoderSim:
-    """Absolute encoder on the steering axis (virtual bicycle angle, left positive)."""
+    """Absolute encoder on the steering axis (virtual bicycle angle, left positive): the angle plus the
+    encoder's white output noise (``steering.encoder_noise_counts``), quantised to whole counts."""
 
     field = "steering"
 
@@ -125,11 +126,15 @@ class SteeringEncoderSim:
         self.name = "steering_encoder"
         self.period = 1.0 / cfg.sensors.encoders.steering_rate_hz
         self.counts_per_turn = 2 ** int(cfg.steering.encoder_bits)
+        self.noise_counts = float(cfg.steering.encoder_noise_counts)
         self._adr = _qadr(model, "spr/steer")
         self._rng = rng
 
     def sample(self, model: mujoco.MjModel, data: mujoco.MjData, stamp: float) -> SteeringEncoder:
-        raw = int(round(float(data.qpos[self._adr]) / (2.0 * math.pi) * self.counts_per_turn))
+        counts = float(data.qpos[self._adr]) / (2.0 * math.pi) * self.counts_per_turn
+        if self.noise_counts > 0.0:
+            counts += self.noise_counts * float(self._rng.standard_normal())
+        raw = int(round(counts))
         return SteeringEncoder(stamp=stamp, angle=raw * 2.0 * math.pi / self.counts_per_turn, raw_counts=raw)
 
     def close(self) -> None:

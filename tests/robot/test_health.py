@@ -7,8 +7,8 @@ import math
 import numpy as np
 
 from perception.geometry import Mount
-from robot.hal import DriveEncoder, GnssFix, ImuReading, LaserScan, SensorFrame
-from robot.health import HealthConfig, Requirement, SensorMonitor
+from robot.hal import DriveEncoder, GnssFix, ImuReading, LaserScan, SensorFrame, SteeringEncoder
+from robot.health import FROZEN_FALSE_ALARM, HealthConfig, Requirement, SensorMonitor, frozen_count
 
 
 def scan(t, ranges):
@@ -132,3 +132,61 @@ def test_a_steady_sensor_seen_on_a_faster_tick_or_with_jitter_has_no_gaps():
         lossy.screen(SensorFrame(t, gnss=fix if fix is not None and lost_k % 3 else None), t)
     assert m.log.entries == []
     assert [c for _, _, c in lossy.log.entries if c.startswith("gaps:")]
+
+
+def _steering_counts(rng, n, noise, true_counts):
+    """n readings of a still steering encoder: its true value (in counts) plus white noise, rounded."""
+    return np.round(true_counts + noise * rng.standard_normal(n)).astype(int)
+
+
+def test_frozen_count_bounds_the_repeats_of_a_healthy_dithering_encoder():
+    assert frozen_count(0.0) == 0  # a reading that never dithers repeats whenever the wheel is still
+    counts = [frozen_count(s) for s in (0.25, 0.5, 1.0, 2.0)]
+    assert counts == sorted(counts, reverse=True) and all(c > 0 for c in counts)
+    n = frozen_count(0.5)
+    assert 40 <= n <= 100  # at 250 Hz, found within 0.4 s
+    rng = np.random.default_rng(11)
+    for offset in (0.0, 0.25, 0.5):  # wherever the true value falls between two counts
+        raw = _steering_counts(rng, 200_000, 0.5, 1000.0 + offset)
+        _, per_count = np.unique(raw, return_counts=True)
+        assert (per_count.max() / len(raw)) ** n <= 10 * FROZEN_FALSE_ALARM  # the bound holds empirically
+        runs = np.diff(np.flatnonzero(np.diff(raw) != 0))
+        assert runs.max() < n  # no healthy run of repeats that long
+
+
+def test_a_stuck_steering_encoder_is_frozen_and_lost_from_its_last_new_reading():
+    noise, period = 0.5, 0.004
+    n = frozen_count(noise)
+    req = Requirement("steering", "steering loop", "latch", 0.5, frozen_after=n)
+    m = monitor(req)
+    rng = np.random.default_rng(4)
+    raw = _steering_counts(rng, 500, noise, 10.3)  # healthy for 2 s
+    t = 0.0
+    for c in raw:
+        m.screen(SensorFrame(t, steering=SteeringEncoder(t, c * 1e-3, int(c))), t, speed=1.0)
+        t = round(t + period, 6)
+    assert not m.lost() and "steering" not in m.dropped
+    stuck_at, last = t - period, raw[-1]
+    while not m.lost():  # the driver repeats its last reading from now on
+        m.screen(SensorFrame(t, steering=SteeringEncoder(t, last * 1e-3, int(last))), t, speed=1.0)
+        t = round(t + period, 6)
+    assert math.isclose(t - period - stuck_at, 0.5, abs_tol=1.5 * period)  # not 0.5 s after the n-th repeat
+    assert m.dropped["steering"] >= 1
+    lost = [c for _, _, c in m.log.entries if c.startswith("lost")]
+    assert lost and "frozen" in lost[0]
+    for _ in range(250):  # stopped, the repeats are still stale: a dithering encoder changes at rest too
+        m.screen(SensorFrame(t, steering=SteeringEncoder(t, last * 1e-3, int(last))), t, speed=0.0)
+        t = round(t + period, 6)
+    assert m.lost() and not any(c.startswith("back") for _, _, c in m.log.entries)
+
+
+def test_a_steering_encoder_without_noise_may_repeat_itself():
+    """Without a declared noise (the default), a still wheel's repeated counts are a still wheel."""
+    for req in (
+        Requirement("steering", "steering loop", "latch", 0.5),
+        Requirement("steering", "steering loop", "latch", 0.5, frozen_after=frozen_count(0.0)),
+    ):
+        m = monitor(req, frozen_readings=3)
+        enc = SteeringEncoder(0.0, 0.0123, 8)
+        kept = [m.screen(SensorFrame(k * 0.004, steering=enc), k * 0.004, speed=1.0) for k in range(500)]
+        assert all(f.steering is not None for f in kept) and not m.lost()
