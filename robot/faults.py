@@ -265,7 +265,9 @@ class FaultyRobot:
 
 # --------------------------------------------------------------------------------------------- host
 class _FailingStage:
-    """``stage`` whose method ``method`` raises while a fault of kind ``what`` is active."""
+    """``stage`` whose method ``method`` raises while a fault of kind ``what`` is active, at the time the
+    method is looked up (the stack looks a camera's ``step`` up when it takes the frame, so a frame its
+    perception worker processes later fails as the same frame does in the loop)."""
 
     def __init__(self, stage, injector: FaultInjector, what: str, method: str) -> None:
         self._stage, self._injector, self._what, self._method = stage, injector, what, method
@@ -274,9 +276,10 @@ class _FailingStage:
         attr = getattr(self._stage, name)
         if name != self._method:
             return attr
+        now = self._injector.now
 
         def call(*args, **kwargs):
-            if self._injector.of(self._what):
+            if self._injector.of(self._what, now):
                 raise InjectedFault(f"injected {self._what.replace('_', ' ')}")
             return attr(*args, **kwargs)
 

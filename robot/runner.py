@@ -246,5 +246,11 @@ def run_stack(
                 next_progress += 1.0
     except KeyboardInterrupt:
         why = "interrupted"
-    robot.send(ActuatorCommand.stop(robot.clock()))
+    except BaseException:
+        stack.close(consume=False)  # no perception worker outlives the loop
+        raise
+    try:
+        robot.send(ActuatorCommand.stop(robot.clock()))  # the stop first: it does not wait for perception
+    finally:
+        stack.close()  # the frame a pipelined perception still has goes into the map
     return LoopResult(ticks, t - t0, why)

@@ -15,6 +15,10 @@
    set-points (watchdog, e-stop, speed limit, LiDAR obstacle stop); the low-level loops turn them into
    efforts.
 
+With ``perception.workers = 2`` (pipelined) steps 2 and 3 of a frame are split: its pipelines run in a
+worker thread while the loop goes on, and their results are mapped exactly one perception period later,
+at the pose of the frame's time (:meth:`Stack.close` maps the last one and joins the worker).
+
 Before all of it the safety layer screens the frame: unusable readings (non-finite, blind, frozen) are
 dropped and the sensors the stack relies on are watched (:func:`requirements`); a lost sensor brings a
 stop or the degraded mode. A stage that raises (perception, mapping, SLAM, the LRF inspection) does not
@@ -35,6 +39,7 @@ import math
 import time
 from collections import Counter
 from collections.abc import Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -97,6 +102,12 @@ class PerceptionConfig(Strict):
     bev_resolution: float = Field(0.02, gt=0.0, le=0.2, description="[m/px] BEV cell size")
     model: str = Field("", description="ONNX segmenter path; empty = the shipped assets/models/seg.onnx")
     threads: int = Field(1, ge=1, le=64, description="onnxruntime intra-op threads")
+    workers: Literal[1, 2] = Field(
+        1,
+        description="1: perception runs in the control loop; 2 (pipelined): each frame's perception runs "
+        "in a worker thread while the loop goes on, and its result is mapped one perception period "
+        "later with the pose of the frame's time (deterministic, the same final map; a second core)",
+    )
     rate_hz: float = Field(10.0, gt=0.0, le=100.0, description="camera frames processed per second (at most)")
     cameras: tuple[str, ...] = Field(
         ("left", "right"), description="cameras whose images feed lines and vehicles"
@@ -400,6 +411,9 @@ class Stack:
             for n in p.cameras
         }
         self._perception_gate = RateGate(1.0 / p.rate_hz)
+        self._executor: ThreadPoolExecutor | None = None  # the perception worker (workers = 2), lazily
+        self._pending: _PendingFrame | None = None  # the frame the worker has, until its result is due
+        self._now = -math.inf  # the stamp of the last tick
         # 3. mapping
         m = cfg.mapping
         self.line_map = LineMap(m.line_map)
@@ -452,7 +466,7 @@ class Stack:
 
     # ----------------------------------------------------------------------------- the tick
     def step(self, frame: SensorFrame) -> ActuatorCommand:
-        now = frame.stamp
+        now = self._now = frame.stamp
         self.rec.set_time(now)
         frame = self.safety.screen(frame, now)  # 0. unusable readings out, lost sensors noted
         with self.timing.stage("estimation"):
@@ -464,6 +478,8 @@ class Stack:
         if frame.lrf is not None and self.inspector is not None:
             with self.timing.stage("lrf"):
                 self._guarded("lrf inspection", now, self.inspector.add, frame.lrf, pose)  # 1c. LRF grid
+        if self._pending is not None and now >= self._pending.due - 1e-9:
+            self._collect(now)  # 2.+3. the worker's frame (pipelined), mapped at the pose of its time
         if frame.cameras and not self.laser_only and self._perception_gate.due(now):
             self._perceive(frame, pose)  # 2.+3. perception and mapping (timed per stage inside)
         if self._spots_due(now):
@@ -526,33 +542,100 @@ class Stack:
         try:
             out = fn(*args)
         except Exception as err:  # a failing stage must not stop the robot: it runs degraded
-            self.safety.degrade(stage, now, f"{type(err).__name__}: {err}")
+            self._settle(stage, now, err)
             return None
-        self.safety.recover(stage, now)
+        self._settle(stage, now, None)
         return out
+
+    def _settle(self, stage: str, now: float, err: Exception | None) -> None:
+        """The safety layer told how ``stage`` went: ``err`` degrades the robot (logged), None recovers."""
+        if err is None:
+            self.safety.recover(stage, now)
+        else:
+            self.safety.degrade(stage, now, f"{type(err).__name__}: {err}")
 
     def _perceive(self, frame: SensorFrame, pose: Pose2) -> None:
         now = frame.stamp
-        for name in self.cfg.perception.cameras:
-            cam = frame.camera(name)
-            if cam is None:
-                continue
-            pipeline = self.pipelines[name]
+        cams = [
+            (name, cam) for name in self.cfg.perception.cameras if (cam := frame.camera(name)) is not None
+        ]
+        if self.cfg.perception.workers > 1:
+            self._submit(now, pose, cams)
+            return
+        for name, cam in cams:
             with self.timing.stage("perception"):
                 res = self._guarded(
-                    "perception", now, pipeline.step, cam.image, cam.intrinsics, cam.extrinsics, cam.depth
+                    "perception",
+                    now,
+                    self.pipelines[name].step,
+                    cam.image,
+                    cam.intrinsics,
+                    cam.extrinsics,
+                    cam.depth,
                 )
-            if res is None:
-                continue
-            for k, v in res.timing.items():
-                if k != "total":
-                    self.timing.add(f"perception.{k}", v)
-            with self.timing.stage("mapping"):
-                self._guarded("mapping", now, self._map, res, pose)
-            self.perception_frames += 1
-            with self.recording():
-                self.rec.log_camera(name, cam.image, res.mask)
-                self.rec.log_bev(name, res.bev, _segments_px(res.lines, pipeline.config.bev))
+            if res is not None:
+                self._take(name, cam, res, pose, now)
+
+    def _take(self, name: str, cam, res, pose: Pose2, now: float) -> None:
+        """One camera's perception result into the maps at ``pose`` (the pose of the frame's time)."""
+        for k, v in res.timing.items():
+            if k != "total":
+                self.timing.add(f"perception.{k}", v)
+        with self.timing.stage("mapping"):
+            self._guarded("mapping", now, self._map, res, pose)
+        self.perception_frames += 1
+        with self.recording():
+            self.rec.log_camera(name, cam.image, res.mask)
+            self.rec.log_bev(name, res.bev, _segments_px(res.lines, self.pipelines[name].config.bev))
+
+    # ----------------------------------------------------------------------------- pipelined perception
+    def _submit(self, now: float, pose: Pose2, cams: list) -> None:
+        """The frame's cameras to the perception worker; their results are due one perception period
+        later (:meth:`_collect`), whatever the worker's speed, so the run does not depend on thread
+        timing. Each camera's ``step`` is looked up here, on the loop's thread, at the frame's time."""
+        if self._pending is not None:  # not due yet (a frame earlier than the rate): it comes first
+            self._collect(now)
+        if not cams:
+            return
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="spr-perception")
+        steps = [(self.pipelines[name].step, cam) for name, cam in cams]
+        future = self._executor.submit(_run_pipelines, steps)
+        due = now + 1.0 / self.cfg.perception.rate_hz
+        self._pending = _PendingFrame(now, due, pose, tuple(cams), future)
+
+    def _collect(self, now: float) -> None:
+        """The pending frame's results (waiting for the worker if it is not done) into the maps at the
+        pose of the frame's time; a camera whose pipeline raised degrades the robot as in the loop."""
+        job, self._pending = self._pending, None
+        with self.timing.stage("perception wait"):  # the loop's time on perception: waiting, if at all
+            outcomes = job.future.result()
+        if self.rec.active:
+            self.rec.set_time(job.stamp)  # the camera layers at the frame's time
+        for (name, cam), (res, err, seconds) in zip(job.cameras, outcomes):
+            self.timing.add("perception.worker", seconds)  # the worker's, beside the loop's stages
+            self._settle("perception", now, err)
+            if res is not None:
+                self._take(name, cam, res, job.pose, now)
+        if self.rec.active:
+            self.rec.set_time(now)
+
+    def close(self, consume: bool = True) -> None:
+        """End the pipelined perception: the pending frame mapped (``consume``, at the last tick's time)
+        or dropped, and the worker thread joined. A serial stack has nothing to end; a stack stepped
+        again after it starts a new worker."""
+        try:
+            if self._pending is not None:
+                if consume:
+                    self._collect(self._now)
+                else:
+                    self._pending.future.cancel()
+                    self._pending = None
+        finally:
+            self._pending = None
+            if self._executor is not None:
+                self._executor.shutdown(wait=True, cancel_futures=True)
+                self._executor = None
 
     def recording(self):
         """Times the recorder's calls under ``recording`` (a null recorder's add no row)."""
@@ -698,6 +781,32 @@ def map_collection(snap: StackSnapshot, proj: LocalProjection) -> dict:
         times = [round(float(t), 3) for t in sampled[:, 0]]  # [s] one per position
         feats.append(geojson.path_feature("path", sampled[:, 1:3], proj, times_s=times))
     return geojson.feature_collection(feats, proj)
+
+
+@dataclass(frozen=True)
+class _PendingFrame:
+    """A frame the perception worker has: its stamp, when its results are due, the pose of its time,
+    its (name, CameraImage) pairs and the worker's future of :func:`_run_pipelines`."""
+
+    stamp: float
+    due: float
+    pose: Pose2
+    cameras: tuple
+    future: Future
+
+
+def _run_pipelines(steps: list) -> list[tuple]:
+    """The perception worker's job: each ``(pipeline step, CameraImage)`` in turn; per camera
+    ``(result, None, seconds)``, or ``(None, exception, seconds)`` when its pipeline raised."""
+    out = []
+    for step, cam in steps:
+        t0 = time.perf_counter()
+        try:
+            res, err = step(cam.image, cam.intrinsics, cam.extrinsics, cam.depth), None
+        except Exception as e:  # reported on the loop's thread, as the loop reports its own stages'
+            res, err = None, e
+        out.append((res, err, time.perf_counter() - t0))
+    return out
 
 
 def _segments_px(lines, spec) -> list[np.ndarray]:

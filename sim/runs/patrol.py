@@ -177,6 +177,7 @@ def simulate(
             if t >= next_snapshot - 1e-9:
                 snapshots[1](result("running"))
                 next_snapshot += snapshots[0]
+        stack.close()  # the frame a pipelined perception still has goes into the map
     except Exception as err:
         if on_error is not None:
             try:
@@ -186,6 +187,7 @@ def simulate(
             on_error(t, partial, err)
         raise
     finally:
+        stack.close(consume=False)  # no perception worker outlives the run
         robot.close()
     return result(stopped_by)
 
