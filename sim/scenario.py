@@ -159,8 +159,9 @@ def resolve_path(name: str) -> Path:
     return SCENARIOS_DIR / f"{name}.toml"
 
 
-def scenario_overrides(seed=None, layout=None, appearance=None, segmenter=None) -> dict:
-    """Command-line options as dotted scenario overrides (shared by the jobs that run a scenario)."""
+def scenario_overrides(seed=None, layout=None, appearance=None, segmenter=None, pipelined=False) -> dict:
+    """Command-line options as dotted scenario overrides (shared by the jobs that run a scenario);
+    ``pipelined``: perception in a worker thread (``stack.perception.workers = 2``)."""
     o: dict = {}
     if seed is not None:
         o["seed"] = seed
@@ -172,4 +173,6 @@ def scenario_overrides(seed=None, layout=None, appearance=None, segmenter=None) 
         o["appearance.preset"] = appearance
     if segmenter is not None:
         o["stack.perception.segmenter"] = segmenter
+    if pipelined:
+        o["stack.perception.workers"] = 2
     return o

@@ -129,13 +129,15 @@ def bound_summary(parts: dict[str, dict[str, float]], rtf_wall: float, rtf_cpu: 
     }
 
 
-def bench_patrol(scenario_name: str | None, seconds: float, segmenter: str | None) -> dict:
+def bench_patrol(
+    scenario_name: str | None, seconds: float, segmenter: str | None, pipelined: bool = False
+) -> dict:
     """The closed loop's time per component over ``seconds`` of patrol, and the bound of its parts timed
     alone (:func:`bound_parts`, under ``bound``)."""
     from sim.runs.patrol import simulate
     from sim.scenario import load_scenario, resolve_path, scenario_overrides
 
-    overrides = {**scenario_overrides(segmenter=segmenter), "duration_s": seconds}
+    overrides = {**scenario_overrides(segmenter=segmenter, pipelined=pipelined), "duration_s": seconds}
     sc = load_scenario(resolve_path(scenario_name) if scenario_name else None, overrides)
     c0 = time.process_time()
     res = simulate(sc)
@@ -145,6 +147,7 @@ def bench_patrol(scenario_name: str | None, seconds: float, segmenter: str | Non
     out = {
         "scenario": sc.name,
         "segmenter": sc.stack.perception.segmenter,
+        "perception_workers": sc.stack.perception.workers,
         "sim_seconds": res.sim_time,
         "wall_seconds": res.wall_time,
         "cpu_seconds": cpu,

@@ -18,6 +18,9 @@ def register(cli) -> None:
         scenario: str | None = typer.Argument(None, help="scenario (default: the built-in lot)"),
         seconds: float = typer.Option(60.0, "--seconds", help="sim seconds of patrol to time"),
         segmenter: str | None = typer.Option(None, "--segmenter", help="cnn|classical"),
+        pipelined: bool = typer.Option(
+            False, "--pipelined", help="perception in a worker thread (stack.perception.workers = 2)"
+        ),
         json_out: bool = typer.Option(False, "--json", help="print one JSON object"),
         skip_map: bool = typer.Option(
             False, "--skip-map-scaling", help="leave out the 10^5-segment map test"
@@ -28,7 +31,7 @@ def register(cli) -> None:
         from mapping.line_map import bench_line_map
         from sim.bench.run import bench_patrol
 
-        out = {"patrol": bench_patrol(scenario, seconds, segmenter)}
+        out = {"patrol": bench_patrol(scenario, seconds, segmenter, pipelined)}
         if not skip_map:
             out["line_map"] = bench_line_map()
         if json_out:

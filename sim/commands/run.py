@@ -31,6 +31,12 @@ def register(cli) -> None:
             "--occupancy-source",
             help="camera|rgbd|lrf|fused (lrf: markings, spots, occupancy from the LRF alone)",
         ),
+        pipelined: bool = typer.Option(
+            False,
+            "--pipelined",
+            help="perception in a worker thread, its results mapped one perception period later "
+            "(stack.perception.workers = 2; deterministic; uses a second core)",
+        ),
         rerun: Path | None = typer.Option(None, "--rerun", help="also write a rerun recording (.rrd)"),
         quiet: bool = typer.Option(False, "--quiet", help="no progress output"),
         force: bool = typer.Option(
@@ -62,7 +68,7 @@ def register(cli) -> None:
         path = resolve_path(scenario) if scenario else None
         if path is not None and not path.is_file():
             raise ConfigError(f"{path}: no such scenario file")
-        sc = load_scenario(path, scenario_overrides(seed, layout, appearance, segmenter))
+        sc = load_scenario(path, scenario_overrides(seed, layout, appearance, segmenter, pipelined))
         if occupancy_source is not None:
             sc = with_occupancy_source(sc, occupancy_source)
         if print_config:

@@ -200,6 +200,34 @@ def test_host_faults_hit_the_pipeline_the_line_map_and_the_set_points():
     assert inner.setpoints == [4.9, 6.0] and stack.safety.state() == "state"
 
 
+def test_a_failing_stage_fails_as_of_the_time_its_method_was_looked_up():
+    """A pipelined stack looks a camera's ``step`` up when it takes the frame and calls it later, in its
+    perception worker: the frame fails (or not) as of its own time."""
+
+    class Part:
+        def step(self, *a):
+            return "ok"
+
+    class Stack:
+        def __init__(self):
+            self.pipelines = {"left": Part()}
+
+    fault = validate(FaultConfig, {"what": "perception_error", "start_s": 1.0, "duration_s": 1.0}, "t")
+    inj = FaultInjector([fault], np.random.default_rng(0))
+    stack = Stack()
+    inject_into_stack(stack, inj)
+    inj.tick(0.0)
+    inj.tick(0.9)
+    before = stack.pipelines["left"].step
+    inj.tick(1.5)
+    during = stack.pipelines["left"].step
+    assert before() == "ok"  # called in the fault's window, taken before it
+    inj.tick(2.5)
+    with pytest.raises(InjectedFault):
+        during()  # called after the fault's window, taken in it
+    assert stack.pipelines["left"].step() == "ok"
+
+
 def test_outcome_names_the_first_reaction_after_the_fault():
     inj = FaultInjector(
         [validate(FaultConfig, {"what": "command_loss", "start_s": 2.0}, "t")], np.random.default_rng(0)

@@ -163,6 +163,7 @@ def test_every_config_of_perception_and_mapping_is_in_the_stack_config():
         ({"mapping": {"line_map": {"angle_gate_deg": 60.0}}}, "stack.mapping.line_map: .*angle_gate_deg"),
         ({"mapping": {"occupancy": {"eps": "wide"}}}, "stack.mapping.occupancy.eps: .*'wide'"),
         ({"mapping": {"vehicle_eps": 0.5}}, "stack.mapping.vehicle_eps: unknown key"),
+        ({"perception": {"workers": 3}}, "stack.perception.workers"),
     ],
 )
 def test_bad_and_set_elsewhere_fields_are_one_line_errors(data, message):

@@ -182,6 +182,16 @@ def test_print_config_prints_the_resolved_scenario_and_runs_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_pipelined_option_sets_two_perception_workers(tmp_path):
+    import tomllib
+
+    r = _spr("run", "tiny", "--pipelined", "--print-config", "--out", str(tmp_path / "o"), cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert tomllib.loads(r.stdout)["stack"]["perception"]["workers"] == 2
+    assert load_scenario(resolve_path("tiny")).stack.perception.workers == 1  # serial unless asked
+    assert list(tmp_path.iterdir()) == []
+
+
 def _spr(*args, cwd):
     return subprocess.run(
         [sys.executable, "-m", "sim.cli", *args], capture_output=True, text=True, cwd=cwd, timeout=300
