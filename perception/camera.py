@@ -75,6 +75,33 @@ def pixel_rays(uv: np.ndarray, intr: CameraIntrinsics) -> np.ndarray:
     return np.column_stack((n, np.ones(len(n))))
 
 
+def distortion_problem(intr: CameraIntrinsics, step: int = 8, tol_px: float = 0.5) -> str:
+    """What makes ``intr``'s lens distortion no lens over its image ("" when it is one): a pixel whose
+    ray cannot be found (the iterative undistortion gives NaN or a ray that does not project back to the
+    pixel within ``tol_px``), or rays that fold (not increasing along a row or a column). Checked on a
+    grid every ``step`` px and the image's border."""
+    if not _has_distortion(intr):
+        return ""
+    us = np.unique(np.r_[np.arange(0, intr.width, step), intr.width - 1]).astype(np.float64)
+    vs = np.unique(np.r_[np.arange(0, intr.height, step), intr.height - 1]).astype(np.float64)
+    u, v = np.meshgrid(us, vs)
+    uv = np.column_stack((u.ravel(), v.ravel()))
+    with np.errstate(all="ignore"):
+        n = pixel_rays(uv, intr)
+        if not np.isfinite(n).all():
+            return "some pixels have no ray"
+        back, _ = cv2.projectPoints(n.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), intr.K, _dist(intr))
+    err = np.linalg.norm(back.reshape(-1, 2) - uv, axis=1)
+    if not np.all(err <= tol_px):
+        k = int(np.nanargmax(np.where(np.isfinite(err), err, np.inf)))
+        px = f"({uv[k, 0]:.0f}, {uv[k, 1]:.0f})"
+        return f"pixel {px} does not project back from its ray ({err[k]:.3g} px off)"
+    xn, yn = n[:, 0].reshape(u.shape), n[:, 1].reshape(u.shape)
+    if not (np.all(np.diff(xn, axis=1) > 0) and np.all(np.diff(yn, axis=0) > 0)):
+        return "the rays fold (two pixels look the same way)"
+    return ""
+
+
 def pixel_to_ground(uv: np.ndarray, intr: CameraIntrinsics, mount: Mount) -> np.ndarray:
     """(N,2) pixels (u, v) [px] -> (N,2) ``base_link`` (x, y) [m] where the pixel's ray meets z = 0.
 

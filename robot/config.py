@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 import types
 import typing
@@ -194,6 +195,18 @@ class CameraConfig(Strict):
     noise_std: float = Field(2.0, ge=0.0, le=50.0, description="sensor noise, 8-bit levels (1σ)")
     exposure: float = Field(1.0, gt=0.0, le=10.0, description="gain applied before quantisation")
 
+    @model_validator(mode="after")
+    def _a_lens(self) -> CameraConfig:
+        from perception.camera import distortion_problem
+
+        problem = distortion_problem(self.intrinsics())
+        if problem:
+            raise ValueError(
+                f"distortion: {list(self.distortion)} is no lens over the {self.width}x{self.height} image:"
+                f" {problem}"
+            )
+        return self
+
     def intrinsics(self) -> CameraIntrinsics:
         return CameraIntrinsics.from_fov(self.width, self.height, self.hfov_deg, self.distortion)
 
@@ -338,9 +351,16 @@ def _format_error(source: str, err: ValidationError) -> str:
     value = e.get("input")
     shown = "" if unknown or e["type"] == "missing" or isinstance(value, dict) else f" (got {_short(value)})"
     more = f" [+{len(err.errors()) - 1} more]" if len(err.errors()) > 1 else ""
-    if not e["loc"] and e["type"] == "value_error":  # a check of the whole file: its message names fields
-        return f"{source}: {msg.removeprefix('Value error, ')}{more}".replace("\n", " ")
+    if e["type"] == "value_error":  # a model's own check: its message may name a field inside the model
+        msg = msg.removeprefix("Value error, ")
+        if not e["loc"]:  # a check of the whole file: its message names fields
+            return f"{source}: {msg}{more}".replace("\n", " ")
+        if _FIELD_FIRST.match(msg):  # "distortion: ..." of the model at loc
+            return f"{source}: {loc}.{msg}{more}".replace("\n", " ")
     return f"{source}: {loc}: {msg}{shown}{more}".replace("\n", " ")
+
+
+_FIELD_FIRST = re.compile(r"[A-Za-z_][\w.]*: ")
 
 
 def _short(value: Any, limit: int = 80) -> str:

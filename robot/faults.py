@@ -95,6 +95,24 @@ class FaultConfig(Strict):
         return f"{where} {self.what.replace('_', ' ')}".strip()
 
 
+def check_faults(
+    faults: Sequence[FaultConfig], cameras: Sequence[str], duration_s: float | None = None
+) -> None:
+    """ValueError naming ``faults.<i>.<field>`` for a fault that could never happen in its run: on a camera
+    the robot has no enabled camera of that name (``cameras``), or starting at or after the run's
+    ``duration_s`` [s] (None: the run's length is not known beforehand)."""
+    for i, f in enumerate(faults):
+        if f.camera and f.camera not in cameras:
+            raise ValueError(
+                f"faults.{i}.camera: {f.camera!r} is not among the robot's enabled cameras {sorted(cameras)}"
+            )
+        if duration_s is not None and f.start_s >= duration_s:
+            raise ValueError(
+                f"faults.{i}.start_s: {f.start_s} s is not before the run's end"
+                f" (duration_s = {duration_s} s): the fault would never happen"
+            )
+
+
 class InjectedFault(RuntimeError):
     """What an injected perception or mapping error raises."""
 

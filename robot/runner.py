@@ -31,7 +31,7 @@ from pydantic import Field, model_validator
 
 from perception.geometry import Pose2
 from robot.config import ConfigError, OriginConfig, RobotConfig, Strict, load_toml
-from robot.faults import FaultConfig
+from robot.faults import FaultConfig, check_faults
 from robot.hal import SensorFrame
 from robot.real import RealConfig
 from robot.replay import ReplayConfig
@@ -84,6 +84,8 @@ class RobotRunConfig(Strict):
     @model_validator(mode="after")
     def _cameras_of_the_robot(self) -> RobotRunConfig:
         camera_mounts(self.robot, self.stack)
+        cameras = [c.name for c in self.robot.sensors.cameras if c.enabled]
+        check_faults(self.faults, cameras, self.duration_s or None)
         return self
 
 

@@ -369,7 +369,35 @@ def camera_mounts(robot_cfg: RobotConfig, cfg: StackConfig) -> dict:
         raise ConfigError(
             f"stack.perception.cameras: {missing} not among the robot's enabled cameras {sorted(mounts)}"
         )
+    for i, cam in enumerate(robot_cfg.sensors.cameras):
+        if cam.name in cfg.perception.cameras and cam.enabled:
+            problem = _ground_view_problem(cam, cfg.perception)
+            if problem:
+                raise ConfigError(f"robot.sensors.cameras.{i}.mount: camera {cam.name!r} {problem}")
     return mounts
+
+
+def _ground_view_problem(cam, p: PerceptionConfig, n: int = 21) -> str:
+    """Why the perception camera ``cam`` (a ``CameraConfig``) could map nothing ("" when it can): it is not
+    above the ground, or no point of its bird's-eye box (``pipeline_config_for``) is in its image."""
+    from perception.camera import project_points
+
+    m = cam.mount
+    if not m.z > 0.0:
+        return f"is not above the ground (z = {m.z} m; base_link is on the ground)"
+    mount, intr = m.to_mount(), cam.intrinsics()
+    b = pipeline_config_for(mount, p).bev
+    gx, gy = np.meshgrid(np.linspace(b.x_min, b.x_max, n), np.linspace(b.y_min, b.y_max, n))
+    uv = project_points(np.column_stack((gx.ravel(), gy.ravel(), np.zeros(gx.size))), intr, mount)
+    with np.errstate(invalid="ignore"):
+        seen = (uv[:, 0] >= 0) & (uv[:, 0] < intr.width) & (uv[:, 1] >= 0) & (uv[:, 1] < intr.height)
+    if not seen.any():
+        return (
+            "sees none of the ground it maps (stack.perception.bev_near..bev_far ="
+            f" {p.bev_near}..{p.bev_far} m ahead, bev_half_width = {p.bev_half_width} m;"
+            f" mount pitch_deg = {m.pitch_deg}, yaw_deg = {m.yaw_deg})"
+        )
+    return ""
 
 
 class Stack:

@@ -15,7 +15,7 @@ import numpy as np
 from pydantic import Field, field_validator, model_validator
 
 from robot.config import OriginConfig, RobotConfig, Strict, load_toml, set_dotted, validate
-from robot.faults import FaultConfig
+from robot.faults import FaultConfig, check_faults
 from robot.stack import StackConfig, camera_mounts
 from sim.timing import check_patrol_periods
 from sim.world.appearance import AppearanceConfig
@@ -93,9 +93,11 @@ class Scenario(Strict):
     @model_validator(mode="after")
     def _runnable(self) -> Scenario:
         """What only the whole scenario can tell: the control tick and the sensors' periods fall on
-        the patrol's physics steps; the stack's cameras are cameras of the robot."""
+        the patrol's physics steps; the stack's cameras are cameras of the robot; every fault can happen
+        (its camera is one of the robot's, it starts before the run's end)."""
         check_patrol_periods(self.robot)
         camera_mounts(self.robot, self.stack)
+        check_faults(self.faults, [c.name for c in self.robot.sensors.cameras if c.enabled], self.duration_s)
         return self
 
     def rngs(self) -> tuple[np.random.Generator, np.random.Generator]:

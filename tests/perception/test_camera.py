@@ -8,6 +8,7 @@ from perception.camera import (
     BevWarper,
     camera_extrinsics,
     depth_to_points,
+    distortion_problem,
     ground_depth_map,
     ground_homography,
     pixel_rays,
@@ -194,3 +195,19 @@ def test_depth_to_points_with_the_cached_rays_is_the_per_call_computation():
                 ref = (pixel_rays(uv_ref, intr) * z[ok, None] - t_opt) @ r_opt
                 np.testing.assert_array_equal(uv, uv_ref)
                 np.testing.assert_array_equal(pts, ref)
+
+
+@pytest.mark.parametrize(
+    "dist, problem",
+    [
+        ((0.0, 0.0, 0.0, 0.0, 0.0), ""),
+        ((-0.12, 0.03, 0.0015, -0.001, 0.0), ""),  # a real wide-angle lens
+        ((50.0, -80.0, 0.0, 0.0, 100.0), ""),  # extreme pincushion, still one ray per pixel
+        ((0.0, 0.0, 5.0, 5.0, 0.0), "no ray"),  # tangential terms no lens has: no ray for some pixels
+        ((-0.3, 0.0, 0.0, 0.0, 0.0), "project back"),  # barrel bending back before the image's corners
+    ],
+)
+def test_a_distortion_that_is_no_lens_is_told_apart(dist, problem):
+    intr = CameraIntrinsics.from_fov(640, 480, 90.0, dist=dist)
+    got = distortion_problem(intr)
+    assert (problem in got) if problem else got == ""

@@ -79,6 +79,28 @@ def test_the_default_robot_and_the_default_stack_fit_together():
     assert [c.name for c in RobotConfig().sensors.cameras] == ["left", "right"]
 
 
+@pytest.mark.parametrize(
+    "mount, message",
+    [
+        ({"z": 1.0, "pitch_deg": 28.0}, ""),  # the shipped side camera
+        ({"z": 1.0, "pitch_deg": 0.0}, ""),  # level: the ground below the horizon is in view
+        ({"z": 1.0, "pitch_deg": 90.0}, ""),  # straight down: the box's near part is in view
+        ({"z": 1.0, "pitch_deg": -60.0}, "sees none of the ground"),  # at the sky
+        ({"z": 400.0, "pitch_deg": 28.0}, "sees none of the ground"),  # so high its view is far away
+        ({"z": 0.0, "pitch_deg": 28.0}, "not above the ground"),
+    ],
+)
+def test_a_perception_camera_must_see_the_ground_it_maps(mount, message):
+    cam = {"name": "left", "mount": {"x": 0.5, "y": 0.26, "yaw_deg": 90.0, **mount}}
+    data = {"robot": {"sensors": {"cameras": [cam]}}, "stack": {"perception": {"cameras": ["left"]}}}
+    if not message:
+        validate(RobotRunConfig, data)
+        return
+    with pytest.raises(ConfigError, match=message) as err:
+        validate(RobotRunConfig, data)
+    assert "robot.sensors.cameras.0.mount" in str(err.value)
+
+
 @pytest.mark.parametrize("dotted", sorted(REACHED))
 def test_every_library_setting_reaches_its_component_from_a_scenario_and_from_robot_toml(dotted, tmp_path):
     from sim.scenario import Scenario
