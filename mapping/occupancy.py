@@ -37,7 +37,11 @@ class OccupancyConfig:
     side hidden behind its near face, fuses to about 1.2 m, so the bound sits between the two kinds.
     max_overlap: parked cars do not overlap, so a box with more
     than this share of its area under a better-supported one is another view of that car
-    (:func:`suppress_overlaps`; 1 keeps every box)."""
+    (:func:`suppress_overlaps`; 1 keeps every box). piece_support: a box touching a box fused from at
+    least 1 / piece_support times as many detections is a piece of that car (:func:`drop_pieces`;
+    0 keeps every box). split_gap [m]: a cluster whose footprint centres fall in two groups at least this
+    far apart across its box is two cars side by side (:func:`split_side_by_side`): the narrowest car's
+    width, which two parked cars' centres are at least apart (0: no split)."""
 
     eps: float = 0.8
     min_samples: int = 3
@@ -46,6 +50,8 @@ class OccupancyConfig:
     fragment_overlap: float = 0.5
     min_width: float = 0.8
     max_overlap: float = 0.15
+    piece_support: float = 0.2
+    split_gap: float = 1.5
 
     def __post_init__(self) -> None:
         if self.eps <= 0 or self.min_samples < 1 or not (0.0 < self.overlap_threshold < 1.0):
@@ -53,6 +59,10 @@ class OccupancyConfig:
                 f"bad occupancy config: eps={self.eps}, min_samples={self.min_samples}, "
                 f"overlap_threshold={self.overlap_threshold}"
             )
+        if not self.split_gap >= 0.0:
+            raise ValueError(f"bad occupancy config: split_gap={self.split_gap} (>= 0)")
+        if not 0.0 <= self.piece_support < 1.0:
+            raise ValueError(f"bad occupancy config: piece_support={self.piece_support} (0 <= it < 1)")
 
 
 @dataclass(frozen=True)
@@ -150,18 +160,54 @@ class VehicleTracker:
             np.column_stack((cx, cy)), sample_weight=counts
         )
         labels = cell_labels[inv]
-        out = [fuse(rows[labels == k]) for k in sorted(set(cell_labels.tolist()) - {-1})]
+        cfg = self.config
+        out = [
+            fuse(part)
+            for k in sorted(set(cell_labels.tolist()) - {-1})
+            for part in split_side_by_side(rows[labels == k], cfg.split_gap, cfg.min_samples)
+        ]
         self._boxes = sorted(drop_fragments(out, self.config.fragment_overlap), key=lambda v: v.center)
         return list(self._boxes)
 
     def vehicles(self) -> list[Vehicle]:
-        """The cars among :meth:`boxes`: one box per car (boxes narrower than a car dropped, overlapping
-        fits of one car suppressed)."""
+        """The cars among :meth:`boxes`: one box per car (boxes narrower than a car dropped, pieces of a
+        car and overlapping fits of one car suppressed)."""
         if self._cache is not None:
             return list(self._cache)
         out = [v for v in self.boxes() if v.width >= self.config.min_width]
+        out = drop_pieces(out, self.config.piece_support)
         self._cache = sorted(suppress_overlaps(out, self.config.max_overlap), key=lambda v: v.center)
         return list(self._cache)
+
+
+def split_side_by_side(rows: np.ndarray, gap: float, min_rows: int = 3) -> list[np.ndarray]:
+    """The footprint rows (N,6) of one DBSCAN cluster as one array per car: split in two (and each part
+    again) where their centres, across the cluster's fused box, fall in two groups whose means are at
+    least ``gap`` [m] apart and whose spread is less than half that distance (within-group squared
+    deviations under half the total), each of at least ``min_rows`` rows. Partial views of two cars side
+    by side can chain their centres into one cluster; their complete views still centre on each car.
+    ``gap`` 0 keeps the cluster whole."""
+    if gap <= 0.0 or len(rows) < 2 * min_rows:
+        return [rows]
+    v = fuse(rows)
+    across = np.array([-np.sin(v.yaw), np.cos(v.yaw)])
+    t = (rows[:, :2] - np.asarray(v.center)) @ across
+    order = np.argsort(t, kind="stable")
+    ts = t[order]
+    n = len(ts)
+    k = np.arange(min_rows, n - min_rows + 1)  # the first group is ts[:k]
+    c1, c2 = np.cumsum(ts), np.cumsum(ts**2)
+    s1, q1 = c1[k - 1], c2[k - 1]
+    s2, q2 = c1[-1] - s1, c2[-1] - q1
+    within = (q1 - s1**2 / k) + (q2 - s2**2 / (n - k))
+    best = int(np.argmin(within))
+    kb = int(k[best])
+    total = c2[-1] - c1[-1] ** 2 / n
+    sep = s2[best] / (n - kb) - s1[best] / kb
+    if not (sep >= gap and within[best] < 0.5 * total):
+        return [rows]
+    a, b = rows[order[:kb]], rows[order[kb:]]
+    return [*split_side_by_side(a, gap, min_rows), *split_side_by_side(b, gap, min_rows)]
 
 
 def drop_fragments(vehicles: Sequence[Vehicle], overlap: float = 0.5) -> list[Vehicle]:
@@ -187,6 +233,27 @@ def drop_fragments(vehicles: Sequence[Vehicle], overlap: float = 0.5) -> list[Ve
                 inside = True
                 break
         if not inside:
+            keep.append(v)
+    return keep
+
+
+def drop_pieces(vehicles: Sequence[Vehicle], support: float = 0.2) -> list[Vehicle]:
+    """Drop a box that touches (intersects) a box fused from at least ``1 / support`` times as many
+    detections: a piece of that car (a bonnet or a flank seen alone from a few views, outside the box
+    the other views fused), not a car of its own. Parked cars do not touch, and a car beside a well-seen
+    one is passed as closely and for as long, so it is seen in a comparable number of frames.
+    ``support`` 0 keeps every box."""
+    if support <= 0.0 or len(vehicles) < 2:
+        return list(vehicles)
+    polys = [Polygon(v.corners()) for v in vehicles]
+    tree = STRtree(polys)
+    keep = []
+    for i, (v, p) in enumerate(zip(vehicles, polys)):
+        piece = any(
+            int(j) != i and support * vehicles[int(j)].detections >= v.detections
+            for j in tree.query(p, predicate="intersects")
+        )
+        if not piece:
             keep.append(v)
     return keep
 

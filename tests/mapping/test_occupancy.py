@@ -181,6 +181,59 @@ def test_one_car_one_box_and_no_car_narrower_than_a_car():
     assert len(tr.boxes()) == 2 and len(tr.vehicles()) == 1 and tr.vehicles()[0].detections == 9
 
 
+def test_a_few_views_touching_a_well_seen_car_are_a_piece_of_it():
+    from mapping.occupancy import drop_pieces
+
+    car = _box(0.0, 0.0, 0.0, detections=50)
+    bonnet = _box(2.9, 0.3, 0.0, 1.9, 0.9, detections=4)  # beyond the car's fused box, touching it
+    neighbour = _box(0.0, 2.6, 0.0, detections=6)  # the next stall, seen less: touches nothing
+    twin = _box(4.55, 0.0, 0.0, detections=30)  # nose to tail, touching: seen about as often, a car
+    assert drop_pieces([car, bonnet, neighbour, twin]) == [car, neighbour, twin]
+    assert drop_pieces([car, bonnet], support=0.0) == [car, bonnet]
+    seen_more = _box(2.9, 0.3, 0.0, 1.9, 0.9, detections=11)  # more than a fifth of the car's views
+    assert drop_pieces([car, seen_more]) == [car, seen_more]
+    # in the tracker: the piece's few footprints make a box of their own, which the car map leaves out
+    tr = VehicleTracker(OccupancyConfig(eps=0.5, min_samples=3))
+    whole = [Footprint((x, 0.0), 4.5, 1.8, 0.0, 0.9, "map") for x in np.linspace(0.0, 0.2, 40)]
+    piece = [Footprint((x, 0.2), 1.6, 1.0, 0.0, 0.9, "map") for x in np.linspace(3.0, 3.1, 4)]
+    tr.add(whole + piece, Pose2())
+    assert len(tr.boxes()) == 2 and [v.detections for v in tr.vehicles()] == [40]
+    with pytest.raises(ValueError, match="piece_support"):
+        OccupancyConfig(piece_support=1.0)
+
+
+def test_two_cars_side_by_side_chained_into_one_cluster_are_two_boxes():
+    from mapping.occupancy import split_side_by_side
+
+    rng = np.random.default_rng(3)
+    # two cars 2.2 m apart across (tight stalls); complete views centre on each car, and partial views
+    # of their facing flanks put centres in the gap, which chains the two into one DBSCAN cluster
+    cars = [
+        Footprint((rng.normal(0, 0.05), y + rng.normal(0, 0.05)), 4.5, 1.8, 0.0, 0.9, "map")
+        for y in (0.0, 2.2)
+        for _ in range(30)
+    ]
+    flanks = [Footprint((rng.normal(0, 0.2), y), 4.5, 1.0, 0.0, 0.9, "map") for y in np.linspace(0.5, 1.7, 8)]
+    tr = VehicleTracker(OccupancyConfig(eps=0.8, min_samples=3))
+    tr.add(cars + flanks, Pose2())
+    got = sorted(round(v.center[1], 1) for v in tr.vehicles())
+    assert len(got) == 2 and abs(got[0] - 0.1) <= 0.2 and abs(got[1] - 2.1) <= 0.2
+    whole = VehicleTracker(OccupancyConfig(eps=0.8, min_samples=3, split_gap=0.0))
+    whole.add(cars + flanks, Pose2())
+    assert len(whole.vehicles()) == 1  # the failure the split mends
+    # one car's views, complete and partial (nose, tail, a flank): one car, not split
+    one = np.array([[rng.normal(0, 0.3), rng.normal(0, 0.25), 4.5, 1.8, 0.0, 0.9] for _ in range(60)])
+    assert len(split_side_by_side(one, 1.5)) == 1
+    assert (
+        len(
+            split_side_by_side(
+                np.asarray([[f.center[0], f.center[1], 4.5, 1.8, 0.0, 0.9] for f in cars]), 0.0
+            )
+        )
+        == 1
+    )
+
+
 def test_structure_in_the_lidar_map_is_not_a_vehicle():
     from mapping.occupancy import drop_structure, structure_points
 
