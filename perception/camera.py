@@ -17,6 +17,7 @@ BEV image layout (``BevSpec``): forward is up, left is left. Pixel (row r, col c
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -75,13 +76,17 @@ def pixel_rays(uv: np.ndarray, intr: CameraIntrinsics) -> np.ndarray:
     return np.column_stack((n, np.ones(len(n))))
 
 
-def distortion_problem(intr: CameraIntrinsics, step: int = 8, tol_px: float = 0.5) -> str:
+def distortion_problem(intr: CameraIntrinsics, step: int = 8, tol_px: float | None = None) -> str:
     """What makes ``intr``'s lens distortion no lens over its image ("" when it is one): a pixel whose
     ray cannot be found (the iterative undistortion gives NaN or a ray that does not project back to the
     pixel within ``tol_px``), or rays that fold (not increasing along a row or a column). Checked on a
-    grid every ``step`` px and the image's border."""
+    grid every ``step`` px and the image's border. ``tol_px`` None: 1 % of the image diagonal; the
+    iteration's own error at strong but real distortion stays within a few pixels (2.2 px at k1 = -0.2,
+    k2 = 0.05 and 110° across 640 px), a pixel with no ray misses by hundreds."""
     if not _has_distortion(intr):
         return ""
+    if tol_px is None:
+        tol_px = 0.01 * math.hypot(intr.width, intr.height)
     us = np.unique(np.r_[np.arange(0, intr.width, step), intr.width - 1]).astype(np.float64)
     vs = np.unique(np.r_[np.arange(0, intr.height, step), intr.height - 1]).astype(np.float64)
     u, v = np.meshgrid(us, vs)

@@ -331,14 +331,16 @@ def _random_shots(model, data, qa, lot, appearance, n, rng, capture, home):
     from perception.geometry import Mount
     from robot.config import PATROL_CAMERAS, CameraConfig
     from sim.sensors.camera import CameraSensor
-    from sim.world.appearance import lamp_positions
+    from sim.world.appearance import WIDEST_VIEW_DEG, lamp_positions
 
     im = appearance.imaging
     r = math.radians
     k1 = float(rng.uniform(*im.distortion_k1)) if im.distortion_k1[0] < im.distortion_k1[1] else 0.0
     cfgs = {
         "perspective": CameraConfig(
-            name="perspective", hfov_deg=float(rng.uniform(55, 110)), distortion=(k1, -k1 / 4, 0.0, 0.0, 0.0)
+            name="perspective",
+            hfov_deg=float(rng.uniform(55, WIDEST_VIEW_DEG)),
+            distortion=(k1, -k1 / 4, 0.0, 0.0, 0.0),
         ),
         "top": CameraConfig(name="top", hfov_deg=float(rng.uniform(50, 90))),
         "avm": CameraConfig(name="avm", hfov_deg=150.0),

@@ -92,7 +92,22 @@ class ImagingConfig(Strict):
             raise ValueError("exposure and gamma must be > 0")
         if not (self.jpeg_quality[0] >= 1 and self.jpeg_quality[1] <= 100):
             raise ValueError(f"jpeg_quality: expected 1..100, got {self.jpeg_quality}")
+        lo, hi = self.distortion_k1
+        if lo > hi:
+            raise ValueError(f"distortion_k1: expected lo <= hi, got ({lo}, {hi})")
+        from perception.camera import distortion_problem
+        from perception.geometry import CameraIntrinsics
+
+        for k1 in (lo, hi):  # the lens's slope is linear in k1: both ends good, every k1 between too
+            intr = CameraIntrinsics.from_fov(640, 480, WIDEST_VIEW_DEG, dist=(k1, -k1 / 4, 0.0, 0.0, 0.0))
+            problem = distortion_problem(intr)
+            if problem:
+                raise ValueError(f"distortion_k1: {k1} is no lens at {WIDEST_VIEW_DEG}° across: {problem}")
         return self
+
+
+WIDEST_VIEW_DEG = 110.0
+"""[deg] the widest horizontal field of view a distorted training view is drawn with (sim.learn.dataset)"""
 
 
 RANDOM_IMAGING = {

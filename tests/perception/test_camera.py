@@ -211,3 +211,11 @@ def test_a_distortion_that_is_no_lens_is_told_apart(dist, problem):
     intr = CameraIntrinsics.from_fov(640, 480, 90.0, dist=dist)
     got = distortion_problem(intr)
     assert (problem in got) if problem else got == ""
+
+
+def test_strong_real_barrel_distortion_is_a_lens():
+    # the training data's strongest lens: the iterative undistortion is ~2 px off at the corners, no more
+    for fov in (55.0, 90.0, 110.0):
+        assert (
+            distortion_problem(CameraIntrinsics.from_fov(640, 480, fov, dist=(-0.25, 0.0625, 0, 0, 0))) == ""
+        )
