@@ -112,7 +112,7 @@ def test_bad_values_are_rejected():
         ImagingConfig(jpeg_quality=(0, 50))
     with pytest.raises(ValidationError, match="exposure"):
         ImagingConfig(exposure=(2.0, 1.0))
-    with pytest.raises(ValidationError, match="distortion_k1: -0.6 is no lens"):
+    with pytest.raises(ValidationError, match=r"distortion_k1: -0\.6 is no lens"):
         ImagingConfig(distortion_k1=(-0.6, 0.0))  # no ray for the wide training views' corners
     with pytest.raises(ValidationError, match="distortion_k1"):
         ImagingConfig(distortion_k1=(0.1, -0.1))
