@@ -513,6 +513,72 @@ def drop_under_vehicles(
 
 
 @dataclass(frozen=True)
+class PairBlurConfig:
+    """A map line between the two lines of a double line is their blur (:func:`drop_pair_blurs`).
+    max_offset [m]: the farthest each of the pair may lie from it (half the widest double line's spacing;
+    well under the spacing of hatching, whose inner stripes also have a stripe each side; 0: keep every
+    line); angle_deg [deg]: how far from parallel the three may be; cover: the share of the line's length
+    each of the pair must run beside it."""
+
+    max_offset: float = 0.3
+    angle_deg: float = 5.0
+    cover: float = 0.8
+
+    def __post_init__(self) -> None:
+        if not (self.max_offset >= 0.0 and 0.0 < self.angle_deg < 45.0 and 0.0 < self.cover <= 1.0):
+            raise ValueError(
+                f"bad pair blur config: max_offset={self.max_offset}, angle_deg={self.angle_deg}, "
+                f"cover={self.cover}"
+            )
+
+
+_SAME_LINE = 0.03
+"""[m] a line whose ends lie this close to another's centre line is that line, not its neighbour"""
+
+
+def drop_pair_blurs(
+    segments: Sequence[LineSegment], config: PairBlurConfig = PairBlurConfig()
+) -> list[LineSegment]:
+    """``segments`` less each line that runs between two parallel lines, one on each side and each within
+    ``max_offset`` of it along ``cover`` of its length: the blur of a double line (two lines 0.1–0.6 m
+    apart), which frames too far away to resolve the pair see as one line half-way between them. Painted
+    lines are not laid that close on both sides of a third."""
+    segs = list(segments)
+    c = config
+    if c.max_offset <= 0.0 or len(segs) < 3:
+        return segs
+    p0 = np.array([sg.p0 for sg in segs], dtype=float)
+    p1 = np.array([sg.p1 for sg in segs], dtype=float)
+    length = np.linalg.norm(p1 - p0, axis=1)
+    u = (p1 - p0) / np.maximum(length, 1e-9)[:, None]
+    cos_gate = np.cos(np.radians(c.angle_deg))
+    out = []
+    for i, sg in enumerate(segs):
+        if length[i] <= 1e-9:
+            out.append(sg)
+            continue
+        n = np.array([-u[i, 1], u[i, 0]])
+        da, db = (p0 - p0[i]) @ n, (p1 - p0[i]) @ n  # the others' ends across line i
+        ta, tb = (p0 - p0[i]) @ u[i], (p1 - p0[i]) @ u[i]  # and along it
+        beside = np.minimum(np.maximum(ta, tb), length[i]) - np.maximum(np.minimum(ta, tb), 0.0)
+        near = (
+            (np.abs(u @ u[i]) >= cos_gate)
+            & (length > 1e-9)
+            & (np.abs(da) <= c.max_offset)
+            & (np.abs(db) <= c.max_offset)
+            & (np.sign(da) == np.sign(db))
+            & (np.minimum(np.abs(da), np.abs(db)) > _SAME_LINE)
+            & (beside >= c.cover * length[i])
+        )
+        near[i] = False
+        side = np.sign(da[near])
+        if (side > 0).any() and (side < 0).any():
+            continue  # a double line's blur
+        out.append(sg)
+    return out
+
+
+@dataclass(frozen=True)
 class JunctionConfig:
     """Map line ends at the line they run into (:func:`snap_ends`). reach [m]: how far an end may lie
     past (or short of) the other line's centre line, beyond its half-width, and still be its junction;

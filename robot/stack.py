@@ -57,8 +57,10 @@ from mapping.line_map import (
     JunctionConfig,
     LineMap,
     LineMapConfig,
+    PairBlurConfig,
     UnderVehicleConfig,
     bridge_hidden_gaps,
+    drop_pair_blurs,
     drop_under_vehicles,
     snap_ends,
 )
@@ -212,6 +214,9 @@ class MappingConfig(Strict):
     )
     junctions: JunctionConfig = Field(
         JunctionConfig(), description="moving line ends that run into another line onto its centre line"
+    )
+    pair_blurs: PairBlurConfig = Field(
+        PairBlurConfig(), description="dropping a line that runs between the two lines of a double line"
     )
     structure: StructureConfig = Field(
         StructureConfig(),
@@ -707,17 +712,18 @@ class Stack:
     def map_segments(self) -> list[LineSegment]:
         """The marking map in ``map``: the camera line map (read out with the boxes standing on the lot unless
         ``mapping.vehicle_aware_lines`` is off: no lines under a car, pieces a car hides joined, ends at
-        the line they run into), or the LRF's guideline map in laser-only mode."""
+        the line they run into; less the blurs of double lines), or the LRF's guideline map in laser-only
+        mode."""
         if self.laser_only:
             return self.inspector.marking_segments()
         m = self.cfg.mapping
         segs = self.line_map.segments()
-        if not m.vehicle_aware_lines:
-            return segs
-        # what hides paint is whatever stands on the lot, a car seen from one side included
-        cars = [v.corners() for v in self.tracks.boxes()]
-        segs = bridge_hidden_gaps(drop_under_vehicles(segs, cars, m.under_vehicles), cars, m.hidden_gaps)
-        return snap_ends(segs, m.junctions)
+        if m.vehicle_aware_lines:
+            # what hides paint is whatever stands on the lot, a car seen from one side included
+            cars = [v.corners() for v in self.tracks.boxes()]
+            segs = bridge_hidden_gaps(drop_under_vehicles(segs, cars, m.under_vehicles), cars, m.hidden_gaps)
+            segs = snap_ends(segs, m.junctions)
+        return drop_pair_blurs(segs, m.pair_blurs)
 
     def update_spots(self) -> list[LineSegment]:
         """Re-detect the spots from the marking map; returns the map segments they were detected on."""

@@ -283,3 +283,27 @@ def test_map_ends_are_the_views_that_saw_them_not_the_outermost_one():
     assert abs(mapped - 5.0) < 0.5 * abs(max(ends) - 5.0)
     back = LineMap.from_dict(m.to_dict()).segments()
     assert back[0].p0 == pytest.approx(seg.p0) and back[0].p1 == pytest.approx(seg.p1)
+
+
+def test_the_blur_of_a_double_line_is_dropped_and_hatching_is_kept():
+    from mapping.line_map import PairBlurConfig, drop_pair_blurs
+
+    def seg(x0, y0, x1, y1):
+        return LineSegment((x0, y0), (x1, y1), frame="map")
+
+    pair = [seg(0.0, 0.0, 5.0, 0.0), seg(0.0, 0.4, 5.0, 0.4)]  # a double separator, 0.4 m apart
+    blur = seg(0.2, 0.2, 4.8, 0.21)  # far frames saw the pair as one line half-way
+    back = seg(-0.5, -1.0, -0.5, 2.0)  # the back line they meet
+    assert drop_pair_blurs([*pair, blur, back]) == [*pair, back]
+    # a line with a neighbour on one side only, or beside a pair over less than most of its length, stays
+    assert drop_pair_blurs([pair[0], blur, back]) == [pair[0], blur, back]
+    long_blur = seg(-6.0, 0.2, 5.0, 0.2)
+    assert drop_pair_blurs([*pair, long_blur]) == [*pair, long_blur]
+    # hatching: stripes 0.8 m apart, each inner stripe with one each side, farther than a pair's blur
+    hatch = [seg(0.0, 0.8 * k, 4.0, 0.8 * k + 0.01) for k in range(5)]
+    assert drop_pair_blurs(hatch) == hatch
+    # two coincident copies of one line are no pair around a third
+    assert drop_pair_blurs([pair[0], pair[0], blur]) == [pair[0], pair[0], blur]
+    assert drop_pair_blurs([*pair, blur], PairBlurConfig(max_offset=0.0)) == [*pair, blur]
+    with pytest.raises(ValueError, match="pair blur"):
+        PairBlurConfig(cover=0.0)
