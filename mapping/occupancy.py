@@ -38,7 +38,7 @@ class OccupancyConfig:
     max_overlap: parked cars do not overlap, so a box with more
     than this share of its area under a better-supported one is another view of that car
     (:func:`suppress_overlaps`; 1 keeps every box). piece_support: a box touching a box fused from at
-    least 1 / piece_support times as many detections is a piece of that car (:func:`drop_pieces`;
+    least 1 / piece_support times as many detections is a piece of that car (:func:`suppress_overlaps`;
     0 keeps every box). split_gap [m]: a cluster whose footprint centres fall in two groups at least this
     far apart across its box is two cars side by side (:func:`split_side_by_side`): the narrowest car's
     width, which two parked cars' centres are at least apart (0: no split)."""
@@ -162,9 +162,9 @@ class VehicleTracker:
         labels = cell_labels[inv]
         cfg = self.config
         out = [
-            fuse(part)
+            v
             for k in sorted(set(cell_labels.tolist()) - {-1})
-            for part in split_side_by_side(rows[labels == k], cfg.split_gap, cfg.min_samples)
+            for v in split_side_by_side(rows[labels == k], cfg.split_gap, cfg.min_samples)
         ]
         self._boxes = sorted(drop_fragments(out, self.config.fragment_overlap), key=lambda v: v.center)
         return list(self._boxes)
@@ -174,22 +174,23 @@ class VehicleTracker:
         car and overlapping fits of one car suppressed)."""
         if self._cache is not None:
             return list(self._cache)
-        out = [v for v in self.boxes() if v.width >= self.config.min_width]
-        out = drop_pieces(out, self.config.piece_support)
-        self._cache = sorted(suppress_overlaps(out, self.config.max_overlap), key=lambda v: v.center)
+        cfg = self.config
+        out = [v for v in self.boxes() if v.width >= cfg.min_width]
+        kept = suppress_overlaps(out, cfg.max_overlap, cfg.piece_support)
+        self._cache = sorted(kept, key=lambda v: v.center)
         return list(self._cache)
 
 
-def split_side_by_side(rows: np.ndarray, gap: float, min_rows: int = 3) -> list[np.ndarray]:
-    """The footprint rows (N,6) of one DBSCAN cluster as one array per car: split in two (and each part
-    again) where their centres, across the cluster's fused box, fall in two groups whose means are at
-    least ``gap`` [m] apart and whose spread is less than half that distance (within-group squared
+def split_side_by_side(rows: np.ndarray, gap: float, min_rows: int = 3) -> list[Vehicle]:
+    """The footprint rows (N,6) of one DBSCAN cluster fused into one box per car: split in two (and each
+    part again) where their centres, across the cluster's fused box, fall in two groups whose means are
+    at least ``gap`` [m] apart and whose spread is less than half that distance (within-group squared
     deviations under half the total), each of at least ``min_rows`` rows. Partial views of two cars side
     by side can chain their centres into one cluster; their complete views still centre on each car.
     ``gap`` 0 keeps the cluster whole."""
-    if gap <= 0.0 or len(rows) < 2 * min_rows:
-        return [rows]
     v = fuse(rows)
+    if gap <= 0.0 or len(rows) < 2 * min_rows:
+        return [v]
     across = np.array([-np.sin(v.yaw), np.cos(v.yaw)])
     t = (rows[:, :2] - np.asarray(v.center)) @ across
     order = np.argsort(t, kind="stable")
@@ -205,7 +206,7 @@ def split_side_by_side(rows: np.ndarray, gap: float, min_rows: int = 3) -> list[
     total = c2[-1] - c1[-1] ** 2 / n
     sep = s2[best] / (n - kb) - s1[best] / kb
     if not (sep >= gap and within[best] < 0.5 * total):
-        return [rows]
+        return [v]
     a, b = rows[order[:kb]], rows[order[kb:]]
     return [*split_side_by_side(a, gap, min_rows), *split_side_by_side(b, gap, min_rows)]
 
@@ -237,33 +238,19 @@ def drop_fragments(vehicles: Sequence[Vehicle], overlap: float = 0.5) -> list[Ve
     return keep
 
 
-def drop_pieces(vehicles: Sequence[Vehicle], support: float = 0.2) -> list[Vehicle]:
-    """Drop a box that touches (intersects) a box fused from at least ``1 / support`` times as many
-    detections: a piece of that car (a bonnet or a flank seen alone from a few views, outside the box
-    the other views fused), not a car of its own. Parked cars do not touch, and a car beside a well-seen
-    one is passed as closely and for as long, so it is seen in a comparable number of frames.
-    ``support`` 0 keeps every box."""
-    if support <= 0.0 or len(vehicles) < 2:
-        return list(vehicles)
-    polys = [Polygon(v.corners()) for v in vehicles]
-    tree = STRtree(polys)
-    keep = []
-    for i, (v, p) in enumerate(zip(vehicles, polys)):
-        piece = any(
-            int(j) != i and support * vehicles[int(j)].detections >= v.detections
-            for j in tree.query(p, predicate="intersects")
-        )
-        if not piece:
-            keep.append(v)
-    return keep
-
-
-def suppress_overlaps(vehicles: Sequence[Vehicle], max_overlap: float = 0.15) -> list[Vehicle]:
+def suppress_overlaps(
+    vehicles: Sequence[Vehicle], max_overlap: float = 0.15, piece_support: float = 0.0
+) -> list[Vehicle]:
     """One car, one box: boxes taken best-supported first (most detections, then confidence), each
-    dropped when more than ``max_overlap`` of its area lies under the boxes kept before it. Parked cars
+    dropped when more than ``max_overlap`` of its area lies under the boxes kept before it, or when it
+    touches a kept box fused from at least ``1 / piece_support`` times as many detections. Parked cars
     do not overlap; two boxes that do are two fits of one car (from partial views completed along
-    different axes), and the one fused from more views is kept."""
-    if max_overlap >= 1.0 or len(vehicles) < 2:
+    different axes), and the one fused from more views is kept. Nor do they touch, and a car beside a
+    well-seen one is passed as closely and for as long, so it is seen in a comparable number of frames:
+    a box touching one seen far more often is a piece of that car (a bonnet or a flank seen alone from a
+    few views, outside the box the other views fused). ``max_overlap`` ≥ 1 keeps overlapping boxes,
+    ``piece_support`` 0 keeps pieces."""
+    if len(vehicles) < 2 or (max_overlap >= 1.0 and piece_support <= 0.0):
         return list(vehicles)
     order = sorted(range(len(vehicles)), key=lambda i: (-vehicles[i].detections, -vehicles[i].confidence))
     polys = [Polygon(v.corners()) for v in vehicles]
@@ -272,8 +259,11 @@ def suppress_overlaps(vehicles: Sequence[Vehicle], max_overlap: float = 0.15) ->
         p = polys[i]
         if p.area <= 0:
             continue
-        covered = sum(p.intersection(polys[j]).area for j in kept if p.intersects(polys[j]))
-        if covered <= max_overlap * p.area:
+        touching = [j for j in kept if p.intersects(polys[j])]
+        if any(piece_support * vehicles[j].detections >= vehicles[i].detections for j in touching):
+            continue
+        covered = sum(p.intersection(polys[j]).area for j in touching)
+        if max_overlap >= 1.0 or covered <= max_overlap * p.area:
             kept.append(i)
     return [vehicles[i] for i in sorted(kept)]
 

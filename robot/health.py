@@ -244,10 +244,9 @@ class SensorMonitor:
                 track.same += 1
             elif track is not None:
                 track.same, track.signature, track.changed = 0, sig, now
-            limit = self._frozen_after(key, kind)
+            limit, needs_motion = self._frozen_rule(key, kind)
             frozen_drive = kind == "drive" and track is not None and track.same > 0 and abs(reading.rpm) > 1.0
-            still_counts = kind in QUIET_WHEN_STILL  # its limit is set by its dither, not by motion
-            if track is not None and (moving or still_counts) and limit and track.same >= limit:
+            if track is not None and limit and (moving or not needs_motion) and track.same >= limit:
                 why = f"frozen: the same reading {track.same + 1} times in a row"
             elif frozen_drive and track.same >= self.config.frozen_readings:
                 why = f"frozen: counts stand still at {reading.rpm:.0f} rpm"
@@ -279,12 +278,16 @@ class SensorMonitor:
         track.why = ""
         track.stale_since = None
 
-    def _frozen_after(self, key: str, kind: str) -> int:
-        """Identical readings in a row after which ``key`` is frozen (0: never)."""
+    def _frozen_rule(self, key: str, kind: str) -> tuple[int, bool]:
+        """Identical readings in a row after which ``key`` is frozen (0: never), and whether only while
+        the robot moves: a requirement's own count comes from the reading's dither, which needs no
+        motion; the default ``frozen_readings`` holds for readings that change as the robot moves."""
         r = self.requirements.get(key)
         if r is not None and r.frozen_after is not None:
-            return r.frozen_after
-        return 0 if kind in QUIET_WHEN_STILL else self.config.frozen_readings
+            return r.frozen_after, False
+        if kind in QUIET_WHEN_STILL:
+            return 0, False
+        return self.config.frozen_readings, True
 
     def timeout(self, key: str) -> float:
         """[s] silence after which ``key`` is lost."""

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Any, Literal
 
 import numpy as np
@@ -95,12 +96,8 @@ class ImagingConfig(Strict):
         lo, hi = self.distortion_k1
         if lo > hi:
             raise ValueError(f"distortion_k1: expected lo <= hi, got ({lo}, {hi})")
-        from perception.camera import distortion_problem
-        from perception.geometry import CameraIntrinsics
-
         for k1 in (lo, hi):  # the lens's slope is linear in k1: both ends good, every k1 between too
-            intr = CameraIntrinsics.from_fov(640, 480, WIDEST_VIEW_DEG, dist=(k1, -k1 / 4, 0.0, 0.0, 0.0))
-            problem = distortion_problem(intr)
+            problem = _training_lens_problem(k1)
             if problem:
                 raise ValueError(f"distortion_k1: {k1} is no lens at {WIDEST_VIEW_DEG}° across: {problem}")
         return self
@@ -108,6 +105,18 @@ class ImagingConfig(Strict):
 
 WIDEST_VIEW_DEG = 110.0
 """[deg] the widest horizontal field of view a distorted training view is drawn with (sim.learn.dataset)"""
+
+
+@lru_cache(maxsize=64)
+def _training_lens_problem(k1: float) -> str:
+    """``perception.camera.distortion_problem`` of the widest training view with radial ``k1``
+    (k2 = -k1 / 4); cached: every scenario with a randomised appearance checks the same range."""
+    from perception.camera import distortion_problem
+    from perception.geometry import CameraIntrinsics
+
+    return distortion_problem(
+        CameraIntrinsics.from_fov(640, 480, WIDEST_VIEW_DEG, dist=(k1, -k1 / 4, 0.0, 0.0, 0.0))
+    )
 
 
 RANDOM_IMAGING = {

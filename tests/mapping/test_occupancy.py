@@ -182,16 +182,16 @@ def test_one_car_one_box_and_no_car_narrower_than_a_car():
 
 
 def test_a_few_views_touching_a_well_seen_car_are_a_piece_of_it():
-    from mapping.occupancy import drop_pieces
+    from mapping.occupancy import suppress_overlaps
 
     car = _box(0.0, 0.0, 0.0, detections=50)
     bonnet = _box(2.9, 0.3, 0.0, 1.9, 0.9, detections=4)  # beyond the car's fused box, touching it
     neighbour = _box(0.0, 2.6, 0.0, detections=6)  # the next stall, seen less: touches nothing
     twin = _box(4.55, 0.0, 0.0, detections=30)  # nose to tail, touching: seen about as often, a car
-    assert drop_pieces([car, bonnet, neighbour, twin]) == [car, neighbour, twin]
-    assert drop_pieces([car, bonnet], support=0.0) == [car, bonnet]
+    assert suppress_overlaps([car, bonnet, neighbour, twin], piece_support=0.2) == [car, neighbour, twin]
+    assert suppress_overlaps([car, bonnet], max_overlap=1.0) == [car, bonnet]
     seen_more = _box(2.9, 0.3, 0.0, 1.9, 0.9, detections=11)  # more than a fifth of the car's views
-    assert drop_pieces([car, seen_more]) == [car, seen_more]
+    assert suppress_overlaps([car, seen_more], max_overlap=1.0, piece_support=0.2) == [car, seen_more]
     # in the tracker: the piece's few footprints make a box of their own, which the car map leaves out
     tr = VehicleTracker(OccupancyConfig(eps=0.5, min_samples=3))
     whole = [Footprint((x, 0.0), 4.5, 1.8, 0.0, 0.9, "map") for x in np.linspace(0.0, 0.2, 40)]
