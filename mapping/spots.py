@@ -30,7 +30,8 @@ grows. The method, one step per function:
    one that stops short at the open end of a section closed at the other (seen over at least half its
    partner's depth) is extended to it (both with confidence × 0.9); a pair
    two stall widths apart in a row (one line has a neighbour a stall width away), closed by a crossing
-   line, is two stalls whose shared separator was never seen (split halfway, confidence × 0.7).
+   line, or, in a row of bare separators, two of the row's pitches wide with its ends lined up, is two
+   stalls whose shared separator was never seen (split halfway, confidence × 0.7).
 4. type: from the spacing and from the angle between the lines and the entrance side (measured at a
    crossing line where there is one), then per row (``_type_rows``): ≈90° (within 4°)
    perpendicular, 25–85° angled (stall_width apart across the lines, deeper along them by a car's
@@ -40,7 +41,9 @@ grows. The method, one step per function:
    runs on by one pitch (an angled row's: by a pitch plus the separators' lean at the end they lean
    away from), a virtual separator closes the outermost stall (rows whose end separators are not
    painted); steps 2–4 are re-run with it (its spots get 0.85× confidence). Not where that overhang
-   bounds an angled stall across the line.
+   bounds an angled stall across the line. A separator that bounds no stall (a row of two, its outer
+   separators unpainted) gets one on each side where the back line runs on past it by one and the same
+   pitch on both (the lean added on the side it leans away from) and its entrance end is open.
 6. ``_retype_clusters``: runs of at most two perpendicular stalls whose outer line has a same-length
    neighbour a cluster gap (0.3–2.1 m) away are outlined 2×2 clusters, as is a block of four stalls
    on its own (two wide, two deep, separators through both rows); ``_clusters`` finds the
@@ -562,18 +565,22 @@ def _outside_markings(lines: _Lines, edge: np.ndarray, inward: np.ndarray) -> in
 
 
 def _spots_from_pair(
-    lines: _Lines, i: int, j: int, spacing: float, cfg: SpotConfig, allow_double: bool = False
+    lines: _Lines, i: int, j: int, spacing: float, cfg: SpotConfig, pitch: float | None = None
 ) -> list[Spot]:
     wide = cfg.stall_width[0] <= spacing <= cfg.stall_width[1]
     # ticks of parallel stalls: a stall depth long, or two for two rows back to back
     short = max(lines.length[i], lines.length[j]) <= 2 * cfg.parallel_depth[1] + cfg.cross_tol
     tick = cfg.parallel_length[0] <= spacing <= cfg.parallel_length[1] and short
     # two stalls whose shared separator is hidden (a car parked over it, or in front of it from every
-    # view the robot had): only in a row (``allow_double``: one of the lines has a neighbour a stall
-    # width away) and where an end, middle or back line closes both lines
+    # view the robot had): only in a row (``pitch``: the row's separator spacing, one of the lines has a
+    # neighbour a stall width away) and where an end, middle or back line closes both lines, or, in a row
+    # of bare separators, where the pair is two of the row's pitches wide and its ends line up
     double = (
-        allow_double and not (wide or tick) and 2 * cfg.stall_width[0] <= spacing <= 2 * cfg.stall_width[1]
+        pitch is not None
+        and not (wide or tick)
+        and 2 * cfg.stall_width[0] <= spacing <= 2 * cfg.stall_width[1]
     )
+    two_pitches = double and abs(spacing - 2.0 * pitch) <= cfg.row_extension_tol
     if not (wide or tick or double):
         return []
     wide = wide or double
@@ -651,7 +658,9 @@ def _spots_from_pair(
         bounding = tuple(k for k in (i, j, c0.get("line", -1), c1.get("line", -1)) if k >= 0)
         if not double:
             out.append(Spot(ccw(poly), kind, ent, round(conf, 4), bounding, float(phi)))
-        elif c0["closed"] or c1["closed"]:  # split across, halfway between the two lines
+        elif (c0["closed"] or c1["closed"]) or (
+            two_pitches and max(abs(c0["ta"] - c0["tb"]), abs(c1["ta"] - c1["tb"])) <= cfg.tick_align
+        ):  # split across, halfway between the two lines
             m0, m1 = 0.5 * (c0["pa"] + c0["pb"]), 0.5 * (c1["pa"] + c1["pb"])
             em = 0.5 * (ent[0] + ent[1])
             for half, e in (
@@ -756,7 +765,18 @@ def _pair_spots(lines: _Lines, neigh, cfg: SpotConfig) -> list[tuple[int, int, f
     tried: dict[tuple[int, int], list[Spot]] = {}
     spacing: dict[tuple[int, int], float] = {}
 
-    def in_row(k: int) -> bool:  # a neighbour at a stall width: the line separates stalls of a row
+    def row_pitch(k: int, spacing: float) -> float | None:
+        """The spacing of line k's neighbours at a stall width (it separates stalls of a row), the one
+        nearest half of ``spacing``; None: no such neighbour."""
+        near = [
+            d
+            for side in (1, -1)
+            for d, _ in neigh.get((k, side), ())
+            if cfg.stall_width[0] <= d <= cfg.stall_width[1]
+        ]
+        return min(near, key=lambda d: abs(2.0 * d - spacing)) if near else None
+
+    def stall_line(k: int) -> bool:
         return any(
             cfg.stall_width[0] <= d <= cfg.stall_width[1]
             for side in (1, -1)
@@ -768,13 +788,15 @@ def _pair_spots(lines: _Lines, neigh, cfg: SpotConfig) -> list[tuple[int, int, f
         for dist, j in cands:
             key = (min(i, j), max(i, j))
             if key not in tried:
-                tried[key] = _spots_from_pair(
-                    lines, key[0], key[1], dist, cfg, allow_double=in_row(key[0]) or in_row(key[1])
-                )
+                pitches = [q for q in (row_pitch(key[0], dist), row_pitch(key[1], dist)) if q is not None]
+                pitch = min(pitches, key=lambda q: abs(2.0 * q - dist)) if pitches else None
+                tried[key] = _spots_from_pair(lines, key[0], key[1], dist, cfg, pitch=pitch)
                 spacing[key] = dist
             # a line as long as this one bounds what lies between them even where that is no stall (the
-            # gap between two 2×2 clusters): only shorter stray lines are passed over
-            if tried[key] or (ln[j] >= 0.8 * ln[i] and dist > cfg.double_line_gap[1]):
+            # gap between two 2×2 clusters), if it is a stall line itself, a stall width from another
+            # line: shorter stray lines, and lines with no such neighbour (paint seen on a car inside a
+            # stall), are passed over
+            if tried[key] or (ln[j] >= 0.8 * ln[i] and dist > cfg.double_line_gap[1] and stall_line(j)):
                 break
     return [(i, j, spacing[(i, j)], spots) for (i, j), spots in sorted(tried.items()) if spots]
 
@@ -788,7 +810,14 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
     lean along it (``La cos θ``) at the end they lean away from, painted or not: there the overhang of a
     missing separator is a pitch *plus* the lean, and a lean alone (about a pitch at 60°) is not one.
     Not where the overhang bounds an angled stall across the line either: an angled row's back line,
-    shared with a square row, overhangs that row by its lean."""
+    shared with a square row, overhangs that row by its lean.
+
+    A separator of stall depth that bounds no stall at all is a row of two whose end separators are not
+    painted (half of a two-by-two block, or a short row between islands) when the crossing line runs on
+    past it on *both* sides by one and the same pitch (the side the separator leans away from: by that
+    pitch plus the lean), a stall width across, and no line crosses its entrance end (it is open): the
+    pitch is measured twice, so a stray line that happens to cross another one is not taken for a row,
+    nor is a line that spans the gap between two others. It gets a virtual separator on each side."""
     d, mid, ln = lines.d, lines.mid, lines.length
     sides: dict[int, list[tuple[int, float]]] = {}
     for i, j, spacing, _ in found:
@@ -798,12 +827,12 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
     cos_tol = np.cos(np.radians(cfg.parallel_tol_deg))
     angled = [s.shape().boundary for *_, spots in found for s in spots if s.type == "angled"]
     lo, hi = np.cos(np.radians(cfg.angled_range_deg[1])), np.cos(np.radians(cfg.angled_range_deg[0]))
-    new0, new1 = [], []
-    for a, lst in sorted(sides.items()):
-        if len({sd for sd, _ in lst}) != 1:
-            continue
-        side, spacing = lst[0][0], float(np.mean([sp for _, sp in lst]))
-        nrm = np.array([-d[a, 1], d[a, 0]])
+    new0: list[np.ndarray] = []
+    new1: list[np.ndarray] = []
+
+    def crossings(a: int):
+        """Per line crossing line ``a`` within its extent, square or at an angled stall's angle: its index,
+        the crossing point, whether it is square, sin of the crossing angle and the lean of ``a`` along it."""
         t, pts, ok = _line_hits(lines, a, lines.p0[a], d[a], cfg.cross_tol)
         ok &= (t >= -cfg.cross_tol) & (t <= ln[a] + cfg.cross_tol)
         ok[a] = False
@@ -811,34 +840,78 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
         square = cosang <= np.sin(np.radians(cfg.row_square_tol_deg))
         ok &= square | ((cosang >= lo) & (cosang <= hi))
         for c in np.nonzero(ok)[0]:
-            dc, sin_th = d[c], float(np.sqrt(max(1.0 - cosang[c] ** 2, 1e-12)))
+            sin_th = float(np.sqrt(max(1.0 - cosang[c] ** 2, 1e-12)))
             far = max((lines.p0[a], lines.p1[a]), key=lambda q: float(np.linalg.norm(q - pts[c])))
-            lean = float((pts[c] - far) @ dc)  # the separator's lean along the crossing line, signed
+            lean = float((pts[c] - far) @ d[c])  # the separator's lean along the crossing line, signed
+            yield c, pts[c], bool(square[c]), sin_th, lean, float(t[c])
+
+    def add(a: int, c: int, at: np.ndarray, v: np.ndarray, shift: np.ndarray) -> None:
+        """A virtual copy of separator ``a`` moved by ``shift``, for the overhang ``v`` of line ``c`` from
+        ``at``, unless that overhang bounds an angled stall or a line is there already."""
+        over = Point(*(at + 0.5 * v))  # the middle of the overhang: bounds an angled stall?
+        if any(b.distance(over) < 0.3 for b in angled):
+            return
+        q0, q1 = lines.p0[a] + shift, lines.p1[a] + shift
+        qm = 0.5 * (q0 + q1)
+        nrm = np.array([-d[a, 1], d[a, 0]])
+        off = np.abs((mid - qm) @ nrm)
+        # a line is already there when a parallel one covers half the virtual separator: a stub
+        # that only touches its end (a kerb corner, a car's edge) does not count
+        s0, s1 = (lines.p0 - q0) @ d[a], (lines.p1 - q0) @ d[a]
+        cover = np.clip(np.maximum(s0, s1), 0.0, ln[a]) - np.clip(np.minimum(s0, s1), 0.0, ln[a])
+        if np.any((np.abs(d @ d[a]) >= cos_tol) & (off < 0.3) & (cover >= 0.5 * ln[a])):
+            return
+        if any(np.linalg.norm(0.5 * (b0 + b1) - qm) < 0.3 for b0, b1 in zip(new0, new1)):
+            return
+        new0.append(q0)
+        new1.append(q1)
+
+    for a, lst in sorted(sides.items()):
+        if len({sd for sd, _ in lst}) != 1:
+            continue
+        side, spacing = lst[0][0], float(np.mean([sp for _, sp in lst]))
+        nrm = np.array([-d[a, 1], d[a, 0]])
+        for c, at, square, sin_th, lean, _ in crossings(a):
+            dc = d[c]
             for e in (lines.p0[c], lines.p1[c]):
-                v = e - pts[c]
+                v = e - at
                 h, along = float(v @ nrm), float(v @ dc)
                 expect = spacing
-                if not square[c] and along * lean < 0:  # against the lean: the line overhangs by it too
+                if not square and along * lean < 0:  # against the lean: the line overhangs by it too
                     expect += abs(lean) * sin_th
                 if -side * h <= 0 or abs(abs(h) - expect) > cfg.row_extension_tol:
                     continue
-                over = Point(*(pts[c] + 0.5 * v))  # the middle of the overhang: bounds an angled stall?
-                if any(b.distance(over) < 0.3 for b in angled):
-                    continue
-                shift = v if square[c] else dc * np.sign(along) * spacing / sin_th  # one pitch along the line
-                q0, q1 = lines.p0[a] + shift, lines.p1[a] + shift
-                qm = 0.5 * (q0 + q1)
-                off = np.abs((mid - qm) @ nrm)
-                # a line is already there when a parallel one covers half the virtual separator: a stub
-                # that only touches its end (a kerb corner, a car's edge) does not count
-                s0, s1 = (lines.p0 - q0) @ d[a], (lines.p1 - q0) @ d[a]
-                cover = np.clip(np.maximum(s0, s1), 0.0, ln[a]) - np.clip(np.minimum(s0, s1), 0.0, ln[a])
-                if np.any((np.abs(d @ d[a]) >= cos_tol) & (off < 0.3) & (cover >= 0.5 * ln[a])):
-                    continue
-                if any(np.linalg.norm(0.5 * (b0 + b1) - qm) < 0.3 for b0, b1 in zip(new0, new1)):
-                    continue
-                new0.append(q0)
-                new1.append(q1)
+                add(a, c, at, v, v if square else dc * np.sign(along) * spacing / sin_th)
+    lone = [
+        a
+        for a in range(len(lines))
+        if a not in sides and not lines.virtual[a] and cfg.stall_depth[0] <= ln[a] <= cfg.stall_depth[1]
+    ]
+    for a in lone:
+        nrm = np.array([-d[a, 1], d[a, 0]])
+        cross = list(crossings(a))
+        for c, at, square, sin_th, lean, tc in cross:
+            # the entrance end (both ends, for a separator through a back line) is open: a line that spans
+            # the gap between two others is no separator
+            ends = [e for e in (0.0, float(ln[a])) if abs(e - tc) > cfg.end_snap]
+            if any(abs(e - x[5]) <= cfg.end_snap for e in ends for x in cross):
+                continue
+            dc = d[c]
+            runs = []  # per end of the crossing line: (its overhang less the lean, across a), along it
+            for e in (lines.p0[c], lines.p1[c]):
+                v = e - at
+                h, along = abs(float(v @ nrm)), float(v @ dc)
+                if not square and along * lean < 0:
+                    h -= abs(lean) * sin_th
+                runs.append((h, along, v))
+            (h0, t0, _), (h1, t1, _) = runs
+            pitch = 0.5 * (h0 + h1)
+            if t0 * t1 >= 0 or abs(h0 - h1) > cfg.row_extension_tol:
+                continue
+            if not cfg.stall_width[0] <= pitch <= cfg.stall_width[1]:
+                continue
+            for h, along, v in runs:
+                add(a, c, at, v, dc * np.sign(along) * h / sin_th)
     if not new0:
         return lines
     return _Lines(

@@ -269,6 +269,39 @@ def test_separator_hidden_by_a_car(hidden):
     assert sorted(s.confidence for s in found)[1] < 0.8  # the two inferred ones rank lower
 
 
+def test_separator_missing_from_a_row_of_bare_separators():
+    """No end or back line closes the row, and one separator was never seen: the pair around it is two
+    of the row's pitches wide and its ends line up, so it is two stalls, split halfway."""
+    lines, truth = perpendicular_row((0, 0), 0.4, 5, end_line=False)
+    del lines[3]
+    found = _check((lines, truth), seed=5, min_iou=0.75)
+    assert sorted(s.confidence for s in found)[1] < 0.8  # the two inferred ones rank lower
+
+
+def test_a_gap_of_two_pitches_with_ragged_ends_is_not_split():
+    """The same gap between two separators whose ends do not line up (one runs on by a metre) is not
+    taken for two stalls: nothing closes it and nothing says where a hidden separator would be."""
+    lines, truth = perpendicular_row((0, 0), 0.0, 5, end_line=False)
+    a, b = lines[4]
+    lines[4] = (a, (b[0], b[1] + 1.0))
+    del lines[3]
+    found = detect_spots(_segments(lines, np.random.default_rng(5)))
+    gap = Polygon([truth[2][1][0], truth[3][1][1], truth[3][1][2], truth[2][1][3]])  # the two stalls
+    assert len(found) == 3
+    assert all(gap.intersection(s.shape()).area < 0.1 * gap.area for s in found)
+
+
+def test_a_line_seen_on_a_car_inside_a_stall_does_not_hide_it():
+    """A long line inside a stall, 0.8 m from one separator (paint seen on a parked car's side), bounds
+    nothing: it has no neighbour a stall width away, so the stall between the separators is still found.
+    """
+    lines, truth = perpendicular_row((0, 0), 0.2, 3, end_line=True)
+    _o, u, v = _frame((0, 0), 0.2)
+    a = 1.9 * u + 0.5 * v
+    lines.append((a, a + 4.8 * v))
+    _check((lines, truth), seed=6)
+
+
 def test_cluster_2x2():
     _check(cluster((4, 4), 0.9), seed=7)
 
@@ -519,6 +552,16 @@ GEOMETRIES = {
     "parallel ticks, no edge line": dict(layout="parallel", rows=2, spots_per_row=2, back_lines=False),
     "parallel rows, no end ticks": dict(layout="parallel", rows=2, spots_per_row=2, end_lines=False),
     "isolated 2x2 cluster, no end lines": dict(layout="cluster2x2", rows=2, spots_per_row=2, end_lines=False),
+    "angled rows of two, outer separators unpainted": dict(
+        layout="angled", rows=2, spots_per_row=2, angle_deg=60.0, end_lines=False
+    ),
+    "angled row of two at 45 deg, outer separators unpainted": dict(
+        layout="angled", rows=1, spots_per_row=2, angle_deg=45.0, end_lines=False
+    ),
+    "perpendicular row of two, outer separators unpainted": dict(
+        layout="perpendicular", rows=1, spots_per_row=2, end_lines=False
+    ),
+    "two parallel stalls back to back": dict(layout="parallel", rows=2, spots_per_row=1),
 }
 
 
