@@ -380,7 +380,9 @@ class BridgeConfig:
         are 0.35 m apart by default, so they never join; on a 5 m piece it allows 1.6°).
     near [m]: a point of the gap counts as hidden when a vehicle footprint lies within this distance.
     hidden_frac: share of the gap's points (every ``step`` m) that must be hidden.
-    min_piece [m]: both pieces must be at least this long (short ones have no reliable direction).
+    min_piece [m]: the longer piece must be at least this long (its line is the one the other must lie
+        on: a short piece has no reliable direction of its own); min_short [m]: the shorter piece must be
+        at least this long (the end of a separator seen beyond a car is often no more than that).
     """
 
     max_gap: float = 6.0
@@ -389,6 +391,7 @@ class BridgeConfig:
     near: float = 1.0
     hidden_frac: float = 0.6
     min_piece: float = 0.8
+    min_short: float = 0.4
     step: float = 0.25
 
 
@@ -402,7 +405,8 @@ def bridge_hidden_gaps(
     (``config`` gates), a gap of at most ``max_gap`` separates them, and most of that gap lies within
     ``near`` of a vehicle footprint (``occluders``: (K,2) polygons [m] in the segments' frame). A gap with
     no vehicle beside it (an aisle between two rows, a line that really ends) is kept. Joined pieces
-    become one segment as the map merges observations (support-weighted, spanning all of them).
+    become one segment as the map merges observations (support-weighted, spanning all of them); pieces
+    shorter than ``min_piece`` only lengthen it, along the line of the others.
     Segments that join nothing come back unchanged, in their order; each joined group takes the place of
     its first member.
     """
@@ -415,7 +419,7 @@ def bridge_hidden_gaps(
     p0 = np.array([s.p0 for s in segs], dtype=float)
     p1 = np.array([s.p1 for s in segs], dtype=float)
     length = np.linalg.norm(p1 - p0, axis=1)
-    ok = length >= c.min_piece
+    ok = length >= c.min_short
     d = (p1 - p0) / np.maximum(length, 1e-12)[:, None]
     hidden = shapely.union_all(shapely.polygons(polys))
     lines = shapely.linestrings(np.stack([p0, p1], axis=1))
@@ -427,6 +431,8 @@ def bridge_hidden_gaps(
         if i >= j or not (ok[i] and ok[j]) or abs(float(d[i] @ d[j])) < cos_gate:
             continue
         r, o = (i, j) if length[i] >= length[j] else (j, i)
+        if length[r] < c.min_piece:
+            continue
         u = d[r]
         n = np.array([-u[1], u[0]])
         ends_o = np.array([p0[o], p1[o]])
@@ -451,7 +457,16 @@ def bridge_hidden_gaps(
         g = groups[int(label[k])]
         if g[0] != k:
             continue
-        out.append(segs[k] if len(g) == 1 else _joined([segs[m] for m in g]))
+        if len(g) == 1:
+            out.append(segs[k])
+            continue
+        # short pieces lengthen the line but do not turn it: their own direction is not reliable
+        joined = _joined([segs[m] for m in g if length[m] >= c.min_piece])
+        a, b = np.asarray(joined.p0, float), np.asarray(joined.p1, float)
+        u = (b - a) / max(float(np.linalg.norm(b - a)), 1e-12)
+        t = [(np.array(q) - a) @ u for m in g for q in (segs[m].p0, segs[m].p1)]
+        lo, hi = min(min(t), 0.0), max(max(t), float((b - a) @ u))
+        out.append(replace(joined, p0=tuple(map(float, a + lo * u)), p1=tuple(map(float, a + hi * u))))
     return out
 
 
@@ -582,10 +597,84 @@ def drop_pair_blurs(
 class JunctionConfig:
     """Map line ends at the line they run into (:func:`snap_ends`). reach [m]: how far an end may lie
     past (or short of) the other line's centre line, beyond its half-width, and still be its junction;
-    angle_deg [deg]: the smallest crossing angle of a junction."""
+    angle_deg [deg]: the smallest crossing angle of a junction. An end that runs on past a junction by up
+    to overshoot [m], where another line leaves it (an end within meet [m]) at diverge_deg (min, max) [deg]
+    to this one, is cut back to it (:func:`trim_overshoots`); both other lines are at least min_length [m]
+    long (stall lines, not the short pieces a junction's paint also gives)."""
 
     reach: float = 0.15
     angle_deg: float = 30.0
+    overshoot: float = 1.5
+    diverge_deg: tuple[float, float] = (10.0, 45.0)
+    meet: float = 0.4
+    min_length: float = 2.0
+
+
+def trim_overshoots(
+    segments: Sequence[LineSegment], config: JunctionConfig = JunctionConfig()
+) -> list[LineSegment]:
+    """``segments`` with each end that runs on past a line it crosses by more than ``reach`` (beyond that
+    line's half-width) and at most ``overshoot`` cut back to that line's centre line, where another line
+    leaves the junction on that side at ``diverge_deg`` to it (an end within ``meet`` of the crossing).
+
+    Where two lines leave a back or edge line from one point (the separators of a herringbone double row,
+    an angled separator starting where a parallel tick ends), the first metre of the other line's paint
+    lies within a pixel or two of this line's extension: the fit runs on through the junction along it.
+    Painted lines that really run on through a line do so by a stall's width or depth, more than
+    ``overshoot``, and with no line diverging from the crossing. Tests use the untrimmed input only."""
+    segs = list(segments)
+    if len(segs) < 3:
+        return segs
+    c = config
+    p0 = np.array([sg.p0 for sg in segs], dtype=float)
+    p1 = np.array([sg.p1 for sg in segs], dtype=float)
+    length = np.maximum(np.linalg.norm(p1 - p0, axis=1), 1e-9)
+    u = (p1 - p0) / length[:, None]
+    nrm = np.column_stack((-u[:, 1], u[:, 0]))
+    half = np.array([sg.width for sg in segs]) / 2
+    sin_min = np.sin(np.radians(c.angle_deg))
+    cos_lo, cos_hi = np.cos(np.radians(c.diverge_deg[1])), np.cos(np.radians(c.diverge_deg[0]))
+    out = []
+    for i, sg in enumerate(segs):
+        new = [p0[i].copy(), p1[i].copy()]
+        cross = np.abs(u[i, 0] * u[:, 1] - u[i, 1] * u[:, 0])
+        for k, e in enumerate((p0[i], p1[i])):
+            inward = u[i] if k == 0 else -u[i]  # from this end into the line
+            # where line i's centre line crosses each other line's, as a distance back from the end
+            den = nrm @ inward
+            ok = (cross >= sin_min) & (np.abs(den) > 1e-9)
+            back = np.where(ok, -((e - p0) * nrm).sum(axis=1) / np.where(ok, den, 1.0), 0.0)
+            at = e + back[:, None] * inward
+            t = ((at - p0) * u).sum(axis=1)
+            ok &= (back > half + c.reach) & (back <= c.overshoot) & (back < 0.5 * length[i])
+            ok &= (t >= -c.reach) & (t <= length + c.reach) & (length >= c.min_length)
+            ok[i] = False
+            best = None
+            for m in np.nonzero(ok)[0]:
+                x = at[m]
+                side = (e - x) @ nrm[m]  # the overshoot's side of line m
+                # a line that leaves x on that side, diverging from line i: it passes within meet of x
+                # (it may run on through the junction itself) and its far end lies on that side
+                w = x - p0
+                near = p0 + np.clip((w * u).sum(axis=1), 0.0, length)[:, None] * u
+                q0, q1 = (p0 - x) @ nrm[m], (p1 - x) @ nrm[m]
+                far = np.where(np.abs(q0) > np.abs(q1), q0, q1)
+                leaves = (
+                    (np.linalg.norm(near - x, axis=1) <= c.meet)
+                    & (np.sign(far) == np.sign(side))
+                    & (np.abs(u @ u[i]) >= cos_lo)
+                    & (np.abs(u @ u[i]) <= cos_hi)
+                    & (length >= c.min_length)
+                )
+                leaves[[i, m]] = False
+                if leaves.any() and (best is None or back[m] < best[0]):
+                    best = (back[m], x)
+            if best is not None:
+                new[k] = best[1]
+        out.append(
+            replace(sg, p0=(float(new[0][0]), float(new[0][1])), p1=(float(new[1][0]), float(new[1][1])))
+        )
+    return out
 
 
 def snap_ends(

@@ -63,6 +63,7 @@ from mapping.line_map import (
     drop_pair_blurs,
     drop_under_vehicles,
     snap_ends,
+    trim_overshoots,
 )
 from mapping.occupancy import OccupancyConfig, StructureConfig, VehicleTracker, drop_structure, occupancy
 from mapping.slam import LidarSlam, SlamConfig, scan_points_of
@@ -722,7 +723,7 @@ class Stack:
             # what hides paint is whatever stands on the lot, a car seen from one side included
             cars = [v.corners() for v in self.tracks.boxes()]
             segs = bridge_hidden_gaps(drop_under_vehicles(segs, cars, m.under_vehicles), cars, m.hidden_gaps)
-            segs = snap_ends(segs, m.junctions)
+            segs = snap_ends(trim_overshoots(segs, m.junctions), m.junctions)
         return drop_pair_blurs(segs, m.pair_blurs)
 
     def update_spots(self) -> list[LineSegment]:

@@ -234,6 +234,22 @@ def test_bridge_gates_offset_angle_gap_and_chains():
     )
 
 
+def test_bridge_joins_a_short_end_piece_without_turning_the_line():
+    """A separator seen in front of a car and, beyond it, only its last 0.6 m at the back line: the piece
+    joins it across the car, lengthening it to the back line without turning it (a crumb's own
+    direction, 5° off here, and its high support do not count). Two crumbs do not join each other."""
+    from mapping.line_map import bridge_hidden_gaps
+
+    cars = [_car(7.0, 2.6)]
+    a = _seg(0.0, 5.0, support=30)
+    crumb = _seg(9.0, 9.6, y=0.01, y1=-0.04, support=200)
+    (j,) = bridge_hidden_gaps([a, crumb], cars)
+    assert sorted([j.p0[0], j.p1[0]]) == pytest.approx([0.0, 9.6], abs=0.02)
+    assert abs(j.p0[1]) < 0.01 and abs(j.p1[1]) < 0.01
+    crumbs = [_seg(4.4, 5.0), _seg(9.0, 9.6)]
+    assert bridge_hidden_gaps(crumbs, cars) == crumbs
+
+
 def test_drop_under_vehicles_keeps_lines_beside_and_across_a_car():
     from mapping.line_map import drop_under_vehicles
 
@@ -266,6 +282,32 @@ def test_line_ends_snap_to_the_line_they_run_into():
     assert out[4] == free
     rev = snap_ends([back, over, short, angled, free][::-1])[::-1]
     assert [s.p0 + s.p1 for s in rev] == [s.p0 + s.p1 for s in out]  # the order does not matter
+
+
+def test_an_end_run_on_along_a_line_leaving_the_junction_is_cut_back():
+    """Herringbone rows: each separator meets the middle line where the other row's separator leaves it
+    at 28°; the map ran one on by 0.9 m along the other's paint. It is cut back to the middle line. A
+    separator that really runs on through the line (by a stall depth), and one run on with no line
+    leaving the junction, are kept."""
+    from mapping.line_map import trim_overshoots
+
+    def seg(a, b):
+        return LineSegment(tuple(map(float, a)), tuple(map(float, b)), width=0.12, frame="map")
+
+    middle = seg((0.0, 5.0), (20.0, 5.0))
+    lean = np.array([np.cos(np.radians(76.0)), np.sin(np.radians(76.0))])
+    lower = seg(np.array([4.0, 5.0]) - 5.0 * lean, np.array([4.0, 5.0]) + 0.9 * lean)  # runs on 0.9 m
+    upper = seg((4.0, 5.0), np.array([4.0, 5.0]) + 5.0 * np.array([-lean[0], lean[1]]))  # leaves at 28°
+    through = seg((10.0, 0.0), (10.0, 10.0))  # a separator through both rows
+    alone = seg((15.0, 0.0), (15.0, 5.9))  # runs on 0.9 m, nothing leaves its junction: kept
+    out = trim_overshoots([middle, lower, upper, through, alone])
+    assert out[1].p1 == pytest.approx((4.0, 5.0), abs=1e-9) and out[1].p0 == lower.p0
+    assert out[0] == middle and out[2:] == [upper, through, alone]
+    # the same with the leaving line itself run on through the junction: both are cut back
+    upper_on = seg(np.array([4.0, 5.0]) - 0.7 * np.array([-lean[0], lean[1]]), upper.p1)
+    out = trim_overshoots([middle, lower, upper_on])
+    assert out[1].p1 == pytest.approx((4.0, 5.0), abs=1e-9)
+    assert out[2].p0 == pytest.approx((4.0, 5.0), abs=1e-9) and out[2].p1 == upper_on.p1
 
 
 def test_map_ends_are_the_views_that_saw_them_not_the_outermost_one():
