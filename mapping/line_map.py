@@ -547,6 +547,57 @@ class PairBlurConfig:
             )
 
 
+@dataclass(frozen=True)
+class CoveredConfig:
+    """A short map line that lies along longer ones all its length is a piece of their paint
+    (:func:`drop_covered`). max_length [m]: lines this long or longer are kept (0: keep every line);
+    near [m]: how far each point of it may lie from the longer lines; min_other [m]: the length of a line
+    that can cover another."""
+
+    max_length: float = 2.0
+    near: float = 0.3
+    min_other: float = 2.5
+
+    def __post_init__(self) -> None:
+        if not (self.max_length >= 0.0 and self.near >= 0.0 and self.min_other >= self.max_length):
+            raise ValueError(
+                f"bad covered-line config: max_length={self.max_length}, near={self.near}, "
+                f"min_other={self.min_other} (min_other must be at least max_length)"
+            )
+
+
+def drop_covered(
+    segments: Sequence[LineSegment], config: CoveredConfig = CoveredConfig()
+) -> list[LineSegment]:
+    """``segments`` less each line shorter than ``max_length`` whose every point lies within ``near`` of a
+    line at least ``min_other`` long.
+
+    Where lines meet, a frame's mask holds a blob of their paint, and the line fit gives short pieces
+    through it in several directions; the map keeps those beside the lines themselves, a dozen crumbs at
+    a herringbone row's junction. Each is a piece of paint the longer lines already map. Short painted
+    lines of their own (a parallel tick, a stub) leave the lines they meet, so some of their length lies
+    farther away."""
+    segs = list(segments)
+    c = config
+    if c.max_length <= 0.0 or len(segs) < 2:
+        return segs
+    p0 = np.array([sg.p0 for sg in segs], dtype=float)
+    p1 = np.array([sg.p1 for sg in segs], dtype=float)
+    length = np.linalg.norm(p1 - p0, axis=1)
+    long_ = length >= c.min_other
+    if not long_.any():
+        return segs
+    cover = shapely.union_all(shapely.linestrings(np.stack([p0[long_], p1[long_]], axis=1)))
+    out = []
+    for k, sg in enumerate(segs):
+        if length[k] < c.max_length:
+            pts = shapely.points(p0[k] + np.linspace(0.0, 1.0, 6)[:, None] * (p1[k] - p0[k]))
+            if float(shapely.distance(pts, cover).max()) <= c.near:
+                continue
+        out.append(sg)
+    return out
+
+
 _SAME_LINE = 0.03
 """[m] a line whose ends lie this close to another's centre line is that line, not its neighbour"""
 

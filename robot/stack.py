@@ -54,12 +54,14 @@ from mapping.geo import LocalProjection
 from mapping.laser_inspection import InspectionConfig, LrfInspector, fuse, laser_only
 from mapping.line_map import (
     BridgeConfig,
+    CoveredConfig,
     JunctionConfig,
     LineMap,
     LineMapConfig,
     PairBlurConfig,
     UnderVehicleConfig,
     bridge_hidden_gaps,
+    drop_covered,
     drop_pair_blurs,
     drop_under_vehicles,
     snap_ends,
@@ -218,6 +220,9 @@ class MappingConfig(Strict):
     )
     pair_blurs: PairBlurConfig = Field(
         PairBlurConfig(), description="dropping a line that runs between the two lines of a double line"
+    )
+    covered: CoveredConfig = Field(
+        CoveredConfig(), description="dropping a short line that lies along longer ones (a junction's crumbs)"
     )
     structure: StructureConfig = Field(
         StructureConfig(),
@@ -713,8 +718,8 @@ class Stack:
     def map_segments(self) -> list[LineSegment]:
         """The marking map in ``map``: the camera line map (read out with the boxes standing on the lot unless
         ``mapping.vehicle_aware_lines`` is off: no lines under a car, pieces a car hides joined, ends at
-        the line they run into; less the blurs of double lines), or the LRF's guideline map in laser-only
-        mode."""
+        the line they run into; less the blurs of double lines and the short pieces of paint that lie along
+        longer lines), or the LRF's guideline map in laser-only mode."""
         if self.laser_only:
             return self.inspector.marking_segments()
         m = self.cfg.mapping
@@ -724,7 +729,7 @@ class Stack:
             cars = [v.corners() for v in self.tracks.boxes()]
             segs = bridge_hidden_gaps(drop_under_vehicles(segs, cars, m.under_vehicles), cars, m.hidden_gaps)
             segs = snap_ends(trim_overshoots(segs, m.junctions), m.junctions)
-        return drop_pair_blurs(segs, m.pair_blurs)
+        return drop_covered(drop_pair_blurs(segs, m.pair_blurs), m.covered)
 
     def update_spots(self) -> list[LineSegment]:
         """Re-detect the spots from the marking map; returns the map segments they were detected on."""

@@ -310,6 +310,27 @@ def test_an_end_run_on_along_a_line_leaving_the_junction_is_cut_back():
     assert out[2].p0 == pytest.approx((4.0, 5.0), abs=1e-9) and out[2].p1 == upper_on.p1
 
 
+def test_short_pieces_along_longer_lines_are_dropped_and_ticks_kept():
+    """The crumbs a junction's paint gives (short pieces lying along the lines that meet there) are
+    pieces of those lines; a parallel tick leaving an edge line, a short line on its own, and the
+    longer lines themselves are kept."""
+    from mapping.line_map import CoveredConfig, drop_covered
+
+    def seg(a, b):
+        return LineSegment(tuple(map(float, a)), tuple(map(float, b)), width=0.12, frame="map")
+
+    back = seg((0.0, 5.0), (12.0, 5.0))
+    sep = seg((4.0, 0.0), (4.0, 5.0))
+    crumbs = [seg((3.6, 5.1), (4.1, 4.2)), seg((4.05, 4.0), (4.1, 5.2)), seg((5.0, 4.9), (6.2, 5.15))]
+    tick = seg((9.0, 5.0), (9.0, 3.2))  # 1.8 m, leaves the back line
+    alone = seg((20.0, 0.0), (21.0, 0.0))
+    segs = [back, sep, *crumbs, tick, alone]
+    assert drop_covered(segs) == [back, sep, tick, alone]
+    assert drop_covered(segs, CoveredConfig(max_length=0.0)) == segs
+    with pytest.raises(ValueError, match="min_other"):
+        CoveredConfig(max_length=3.0, min_other=2.5)
+
+
 def test_map_ends_are_the_views_that_saw_them_not_the_outermost_one():
     """Twelve views of one line's end scatter 4 cm about it; views that cut the line short end well
     inside. The mapped end is the end, not the outermost view (about two sigma beyond it)."""
