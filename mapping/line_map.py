@@ -655,7 +655,7 @@ class JunctionConfig:
 
     reach: float = 0.15
     angle_deg: float = 30.0
-    overshoot: float = 1.5
+    overshoot: float = 2.5
     diverge_deg: tuple[float, float] = (10.0, 45.0)
     meet: float = 0.4
     min_length: float = 2.0
@@ -671,8 +671,10 @@ def trim_overshoots(
     Where two lines leave a back or edge line from one point (the separators of a herringbone double row,
     an angled separator starting where a parallel tick ends), the first metre of the other line's paint
     lies within a pixel or two of this line's extension: the fit runs on through the junction along it.
-    Painted lines that really run on through a line do so by a stall's width or depth, more than
-    ``overshoot``, and with no line diverging from the crossing. Tests use the untrimmed input only."""
+    The shallower the divergence, the farther the fit runs on: 1 m at 30°, over 2 m at 20°. Painted lines
+    that really run on through a line (a separator through a back line, a tick through the middle line of
+    two parallel rows) do so by a stall's width or depth, and no line leaves their crossing at a shallow
+    angle: the lines they cross are square to them. Tests use the untrimmed input only."""
     segs = list(segments)
     if len(segs) < 3:
         return segs

@@ -308,6 +308,14 @@ def test_an_end_run_on_along_a_line_leaving_the_junction_is_cut_back():
     out = trim_overshoots([middle, lower, upper_on])
     assert out[1].p1 == pytest.approx((4.0, 5.0), abs=1e-9)
     assert out[2].p0 == pytest.approx((4.0, 5.0), abs=1e-9) and out[2].p1 == upper_on.p1
+    # a parallel tick run on 2.2 m along an angled separator leaving its edge-line junction at 20°
+    edge = seg((0.0, 0.0), (20.0, 0.0))
+    tick = seg((6.0, -2.4), (6.0, 2.2))
+    leaving = seg(
+        (6.0, 0.0),
+        np.array([6.0, 0.0]) + 6.0 * np.array([-np.sin(np.radians(20.0)), np.cos(np.radians(20.0))]),
+    )
+    assert trim_overshoots([edge, tick, leaving])[1].p1 == pytest.approx((6.0, 0.0), abs=1e-9)
 
 
 def test_short_pieces_along_longer_lines_are_dropped_and_ticks_kept():
