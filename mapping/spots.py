@@ -12,9 +12,12 @@ grows. The method, one step per function:
    extended to their mean extent (its spots get 0.85× confidence).
 2. ``_neighbours``/``_pair_spots``: every line's nearest near-parallel neighbour of similar length
    (or of twice a stall depth beside one stall depth: a separator running on through a back-to-back
-   row) on either side that overlaps it along its direction (passing over stray lines that bound
-   nothing). A neighbour at a stall width (2.2–3.2 m) is a separator pair of perpendicular or angled
-   stalls; one at a parallel-stall length (5.8–7.8 m) is a pair of parallel-stall ticks.
+   row, or a parallel tick beside a line that runs on through the edge line the tick ends at: a square
+   row's outermost separator painted on as the next parallel row's end tick) on either side that
+   overlaps it along its direction (passing over stray lines that bound nothing, and lines seen on a
+   car that have no neighbour a stall width away). A neighbour at a stall width (2.2–3.2 m) is a
+   separator pair of perpendicular or angled stalls; one at a parallel-stall length (5.8–7.8 m) is a
+   pair of parallel-stall ticks.
 3. ``_sections``: the pair is cut where a crossing line (an end line, curb/edge line, or the shared
    middle line of a double row) meets both of its lines (or passes up to 0.6 m beyond a line's end:
    paint worn where the lines meet); cuts close to the lines' ends close them, cuts inside split
@@ -381,13 +384,41 @@ def _neighbours(lines: _Lines, cfg: SpotConfig, k: int = 3) -> dict[tuple[int, i
             & (np.abs(long_ / np.maximum(short, 1e-9) - 2.0) <= 0.3)
             & (overlap >= 0.9 * short)
         )
-        ok &= similar | half
+        # or a parallel-stall tick beside a line that runs on through the same edge line (a square row's
+        # outermost separator painted on as the next parallel row's end tick)
+        tick = (
+            (short >= cfg.parallel_depth[0])
+            & (short <= cfg.parallel_depth[1] + cfg.cross_tol)
+            & (long_ >= short + cfg.parallel_depth[0])
+            & (overlap >= 0.9 * short)
+            & (np.abs(off) >= cfg.parallel_length[0])
+            & (np.abs(off) <= cfg.parallel_length[1])
+        )
+        for j in np.nonzero(ok & ~(similar | half) & tick)[0]:
+            tick[j] = _runs_on_past_tick(lines, i, int(j), cfg)
+        ok &= similar | half | tick
         for side, m in ((1, ok & (off > 0)), (-1, ok & (off < 0))):
             idx = np.nonzero(m)[0]
             if len(idx):
                 idx = idx[np.argsort(np.abs(off[idx]), kind="stable")][:k]
                 out[(i, side)] = [(float(abs(off[j])), int(j)) for j in idx]
     return out
+
+
+def _runs_on_past_tick(lines: _Lines, a: int, b: int, cfg: SpotConfig) -> bool:
+    """Of lines ``a`` and ``b``, the shorter (a parallel tick) ends at a line that crosses it and the
+    longer one, and the longer one runs on through that crossing (it is crossed inside, a tick's depth or
+    more from its ends)."""
+    s_, l_ = (a, b) if lines.length[a] <= lines.length[b] else (b, a)
+    ts, _, oks = _line_hits(lines, s_, lines.p0[s_], lines.d[s_], cfg.cross_tol)
+    tl, _, okl = _line_hits(lines, l_, lines.p0[l_], lines.d[l_], cfg.cross_tol)
+    at_end = np.minimum(np.abs(ts), np.abs(ts - lines.length[s_])) <= cfg.end_snap
+    inside = (tl >= cfg.parallel_depth[0] - cfg.cross_tol) & (
+        tl <= lines.length[l_] - cfg.parallel_depth[0] + cfg.cross_tol
+    )
+    cross = oks & okl & at_end & inside
+    cross[[a, b]] = False
+    return bool(cross.any())
 
 
 def _pairs(neigh: dict[tuple[int, int], list[tuple[float, int]]]) -> list[tuple[int, int, float]]:
@@ -568,9 +599,16 @@ def _spots_from_pair(
     lines: _Lines, i: int, j: int, spacing: float, cfg: SpotConfig, pitch: float | None = None
 ) -> list[Spot]:
     wide = cfg.stall_width[0] <= spacing <= cfg.stall_width[1]
-    # ticks of parallel stalls: a stall depth long, or two for two rows back to back
+    # ticks of parallel stalls: a stall depth long, or two for two rows back to back, or a tick beside a
+    # line that runs on through the edge line it ends at (a square row's separator painted on as a tick)
     short = max(lines.length[i], lines.length[j]) <= 2 * cfg.parallel_depth[1] + cfg.cross_tol
-    tick = cfg.parallel_length[0] <= spacing <= cfg.parallel_length[1] and short
+    tick = cfg.parallel_length[0] <= spacing <= cfg.parallel_length[1] and (
+        short
+        or (
+            min(lines.length[i], lines.length[j]) <= cfg.parallel_depth[1] + cfg.cross_tol
+            and _runs_on_past_tick(lines, i, j, cfg)
+        )
+    )
     # two stalls whose shared separator is hidden (a car parked over it, or in front of it from every
     # view the robot had): only in a row (``pitch``: the row's separator spacing, one of the lines has a
     # neighbour a stall width away) and where an end, middle or back line closes both lines, or, in a row

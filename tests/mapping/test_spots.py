@@ -302,6 +302,17 @@ def test_a_line_seen_on_a_car_inside_a_stall_does_not_hide_it():
     _check((lines, truth), seed=6)
 
 
+def test_parallel_stall_whose_end_tick_is_a_square_row_separator_painted_on():
+    """A square row's outermost separator runs on through its end line as the end tick of the parallel
+    row beyond, whose edge line that end line is (no curb line mapped): the tick a stall length away
+    pairs with the part of the separator beyond the edge line."""
+    lines, truth = perpendicular_row((0, 0), 0.0, 3, end_line=True)
+    lines[0] = ((0.0, 0.0), (0.0, 5.5 + 2.4))
+    lines.append(((6.7, 5.5), (6.7, 7.9)))
+    truth.append(("parallel", np.array([[0.0, 5.5], [6.7, 5.5], [6.7, 7.9], [0.0, 7.9]])))
+    _check((lines, truth), seed=8)
+
+
 def test_cluster_2x2():
     _check(cluster((4, 4), 0.9), seed=7)
 
