@@ -383,6 +383,9 @@ class BridgeConfig:
     min_piece [m]: the longer piece must be at least this long (its line is the one the other must lie
         on: a short piece has no reliable direction of its own); min_short [m]: the shorter piece must be
         at least this long (the end of a separator seen beyond a car is often no more than that).
+    end_reach [m]: an end this far short of a line it runs towards is carried on to it where vehicles
+        hide the stretch between (:func:`extend_hidden_ends`), if both lines are at least end_min_length
+        [m] long (stall lines: a separator, a back line; not the short pieces seen on a car).
     """
 
     max_gap: float = 6.0
@@ -393,6 +396,8 @@ class BridgeConfig:
     min_piece: float = 0.8
     min_short: float = 0.4
     step: float = 0.25
+    end_reach: float = 1.5
+    end_min_length: float = 3.0
 
 
 def bridge_hidden_gaps(
@@ -467,6 +472,61 @@ def bridge_hidden_gaps(
         t = [(np.array(q) - a) @ u for m in g for q in (segs[m].p0, segs[m].p1)]
         lo, hi = min(min(t), 0.0), max(max(t), float((b - a) @ u))
         out.append(replace(joined, p0=tuple(map(float, a + lo * u)), p1=tuple(map(float, a + hi * u))))
+    return out
+
+
+def extend_hidden_ends(
+    segments: Sequence[LineSegment], occluders: Sequence[np.ndarray], config: BridgeConfig = BridgeConfig()
+) -> list[LineSegment]:
+    """``segments`` with each end that stops short of a line it runs towards (ahead along its own line, at
+    most ``end_reach`` from that line's centre line, crossing it at 30° or more within its extent; both
+    lines at least ``end_min_length`` long) carried on to that line where vehicles hide the stretch
+    between (``near`` / ``hidden_frac`` as for :func:`bridge_hidden_gaps`).
+
+    A car parked in a stall hides the last metre of the separator beside it, where it meets the back
+    line, from every view the aisle gives; the map's line then ends where the car's body began. Stall
+    lines meet the line they run into, so the end is carried on to it. An end with no vehicle beside the
+    gap (paint that stops short, a line across the aisle) is kept."""
+    segs = list(segments)
+    polys = [np.asarray(p, dtype=float).reshape(-1, 2) for p in occluders]
+    polys = [p for p in polys if len(p) >= 3]
+    c = config
+    if len(segs) < 2 or not polys or c.end_reach <= 0.0:
+        return segs
+    hidden = shapely.union_all(shapely.polygons(polys))
+    p0 = np.array([sg.p0 for sg in segs], dtype=float)
+    p1 = np.array([sg.p1 for sg in segs], dtype=float)
+    length = np.maximum(np.linalg.norm(p1 - p0, axis=1), 1e-9)
+    u = (p1 - p0) / length[:, None]
+    nrm = np.column_stack((-u[:, 1], u[:, 0]))
+    sin_min = np.sin(np.radians(30.0))
+    out = []
+    for i, sg in enumerate(segs):
+        new = [p0[i].copy(), p1[i].copy()]
+        if length[i] < c.end_min_length:
+            out.append(sg)
+            continue
+        cross = np.abs(u[i, 0] * u[:, 1] - u[i, 1] * u[:, 0])
+        for k, e in enumerate((p0[i], p1[i])):
+            w = -u[i] if k == 0 else u[i]  # outwards from this end
+            den = nrm @ w
+            ok = (cross >= sin_min) & (np.abs(den) > 1e-9) & (length >= c.end_min_length)
+            x = np.where(ok, ((p0 - e) * nrm).sum(axis=1) / np.where(ok, den, 1.0), np.inf)
+            hit = e + np.where(np.isfinite(x), x, 0.0)[:, None] * w
+            t = ((hit - p0) * u).sum(axis=1)
+            ok &= (x > 0.0) & (x <= c.end_reach) & (t >= 0.0) & (t <= length)
+            ok[i] = False
+            if not ok.any():
+                continue
+            m = int(np.argmin(np.where(ok, x, np.inf)))
+            pts = shapely.points(
+                e + np.linspace(0.0, x[m], max(2, int(np.ceil(x[m] / c.step)) + 1))[:, None] * w
+            )
+            if shapely.dwithin(pts, hidden, c.near).mean() >= c.hidden_frac:
+                new[k] = hit[m]
+        out.append(
+            replace(sg, p0=(float(new[0][0]), float(new[0][1])), p1=(float(new[1][0]), float(new[1][1])))
+        )
     return out
 
 

@@ -43,10 +43,11 @@ grows. The method, one step per function:
 5. ``_extend_rows``: where a row's last separator has stalls on one side only and the back line
    runs on by one pitch (an angled row's: by a pitch plus the separators' lean at the end they lean
    away from), a virtual separator closes the outermost stall (rows whose end separators are not
-   painted); steps 2–4 are re-run with it (its spots get 0.85× confidence). Not where that overhang
-   bounds an angled stall across the line. A separator that bounds no stall (a row of two, its outer
-   separators unpainted) gets one on each side where the back line runs on past it by one and the same
-   pitch on both (the lean added on the side it leans away from) and its entrance end is open.
+   painted); steps 2–4 are re-run with it (its spots get 0.85× confidence). Not for a square row where
+   that overhang bounds an angled stall across the line. A separator that bounds no stall (a row of
+   two, its outer separators unpainted) gets one on each side where the back line runs on past it by
+   one and the same pitch on both (the lean added on the side it leans away from) and its entrance end
+   is open.
 6. ``_retype_clusters``: runs of at most two perpendicular stalls whose outer line has a same-length
    neighbour a cluster gap (0.3–2.1 m) away are outlined 2×2 clusters, as is a block of four stalls
    on its own (two wide, two deep, separators through both rows); ``_clusters`` finds the
@@ -847,8 +848,8 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
     An angled row's back line spans the row's whole extent, so it also overhangs the separators by their
     lean along it (``La cos θ``) at the end they lean away from, painted or not: there the overhang of a
     missing separator is a pitch *plus* the lean, and a lean alone (about a pitch at 60°) is not one.
-    Not where the overhang bounds an angled stall across the line either: an angled row's back line,
-    shared with a square row, overhangs that row by its lean.
+    Not for a square row where the overhang bounds an angled stall across the line: an angled row's back
+    line, shared with a square row, overhangs that row by its lean.
 
     A separator of stall depth that bounds no stall at all is a row of two whose end separators are not
     painted (half of a two-by-two block, or a short row between islands) when the crossing line runs on
@@ -883,11 +884,12 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
             lean = float((pts[c] - far) @ d[c])  # the separator's lean along the crossing line, signed
             yield c, pts[c], bool(square[c]), sin_th, lean, float(t[c])
 
-    def add(a: int, c: int, at: np.ndarray, v: np.ndarray, shift: np.ndarray) -> None:
+    def add(a: int, c: int, at: np.ndarray, v: np.ndarray, shift: np.ndarray, square: bool) -> None:
         """A virtual copy of separator ``a`` moved by ``shift``, for the overhang ``v`` of line ``c`` from
-        ``at``, unless that overhang bounds an angled stall or a line is there already."""
+        ``at``, unless a line is there already or, for a square row, that overhang bounds an angled stall
+        (an angled row's lean; an angled row's own expected overhang has the lean in it already)."""
         over = Point(*(at + 0.5 * v))  # the middle of the overhang: bounds an angled stall?
-        if any(b.distance(over) < 0.3 for b in angled):
+        if square and any(b.distance(over) < 0.3 for b in angled):
             return
         q0, q1 = lines.p0[a] + shift, lines.p1[a] + shift
         qm = 0.5 * (q0 + q1)
@@ -919,7 +921,7 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
                     expect += abs(lean) * sin_th
                 if -side * h <= 0 or abs(abs(h) - expect) > cfg.row_extension_tol:
                     continue
-                add(a, c, at, v, v if square else dc * np.sign(along) * spacing / sin_th)
+                add(a, c, at, v, v if square else dc * np.sign(along) * spacing / sin_th, square)
     lone = [
         a
         for a in range(len(lines))
@@ -949,7 +951,7 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
             if not cfg.stall_width[0] <= pitch <= cfg.stall_width[1]:
                 continue
             for h, along, v in runs:
-                add(a, c, at, v, dc * np.sign(along) * h / sin_th)
+                add(a, c, at, v, dc * np.sign(along) * h / sin_th, square)
     if not new0:
         return lines
     return _Lines(

@@ -64,6 +64,7 @@ from mapping.line_map import (
     drop_covered,
     drop_pair_blurs,
     drop_under_vehicles,
+    extend_hidden_ends,
     snap_ends,
     trim_overshoots,
 )
@@ -728,6 +729,7 @@ class Stack:
             # what hides paint is whatever stands on the lot, a car seen from one side included
             cars = [v.corners() for v in self.tracks.boxes()]
             segs = bridge_hidden_gaps(drop_under_vehicles(segs, cars, m.under_vehicles), cars, m.hidden_gaps)
+            segs = extend_hidden_ends(segs, cars, m.hidden_gaps)
             segs = snap_ends(trim_overshoots(segs, m.junctions), m.junctions)
         return drop_covered(drop_pair_blurs(segs, m.pair_blurs), m.covered)
 

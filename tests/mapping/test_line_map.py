@@ -250,6 +250,23 @@ def test_bridge_joins_a_short_end_piece_without_turning_the_line():
     assert bridge_hidden_gaps(crumbs, cars) == crumbs
 
 
+def test_an_end_a_car_hides_is_carried_on_to_the_line_it_runs_into():
+    """A separator whose last 0.9 m, at the back line, a parked car hides: its end is carried on to the
+    back line. Without a car beside the gap, or farther than end_reach short of it, or a short piece,
+    the end stays."""
+    from mapping.line_map import extend_hidden_ends
+
+    back = _seg(0.0, 14.0, y=5.5)
+    sep = _seg(2.7, 2.7, y=0.0, y1=4.6)
+    far = _seg(8.1, 8.1, y=0.0, y1=3.5)  # 2 m short
+    crumb = _seg(10.8, 10.8, y=2.6, y1=4.6)  # 2 m long: no stall line
+    cars = [_car(3.9, 3.0), _car(9.3, 3.0), _car(12.0, 3.0)]
+    out = extend_hidden_ends([back, sep, far, crumb], cars)
+    assert out[1].p1 == pytest.approx((2.7, 5.5)) and out[1].p0 == sep.p0
+    assert out[0] == back and out[2:] == [far, crumb]
+    assert extend_hidden_ends([back, sep], [_car(30.0, 3.0)]) == [back, sep]
+
+
 def test_drop_under_vehicles_keeps_lines_beside_and_across_a_car():
     from mapping.line_map import drop_under_vehicles
 

@@ -435,6 +435,18 @@ def test_angled_double_row_with_a_full_back_line(theta, end_separators):
     _check(angled_double_row((1, 2), 0.3, 4, theta, end_separators=end_separators), seed=31, min_iou=0.7)
 
 
+@pytest.mark.parametrize("theta", [45.0, 60.0])
+def test_angled_double_row_with_one_row_s_end_separators_unpainted(theta):
+    """The south row's outermost separators are painted, the north row's are not: the north row's end
+    stalls are inferred from the back line's overhang although that overhang is also the edge of the
+    south row's end stalls (an angled row's expected overhang holds its lean; only a square row's is
+    barred by an angled stall across the line)."""
+    lines, truth = angled_double_row((1, 2), 0.3, 4, theta)
+    n, north = 4, lines[1 + 5 :]  # the back line, the south row's 5 separators, the north row's 5
+    lines = lines[: 1 + 5] + north[1:n]
+    _check((lines, truth), seed=32, min_iou=0.7)
+
+
 def test_separator_beside_one_running_on_through_a_back_to_back_row():
     """A row of 4 stalls whose first three separators run on through a second, shorter row behind it
     (one line of two stall depths, crossed by the shared back line): the stall between a long and a short
