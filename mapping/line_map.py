@@ -399,6 +399,23 @@ class BridgeConfig:
     end_reach: float = 1.5
     end_min_length: float = 3.0
 
+    def __post_init__(self) -> None:
+        bad = {
+            k: v
+            for k, v in (
+                ("min_short", self.min_short),
+                ("end_reach", self.end_reach),
+                ("end_min_length", self.end_min_length),
+            )
+            if not v >= 0.0
+        }
+        if bad or not self.min_piece >= self.min_short:
+            raise ValueError(
+                f"bad hidden-gap config: min_short={self.min_short}, min_piece={self.min_piece}, "
+                f"end_reach={self.end_reach}, end_min_length={self.end_min_length} (each >= 0, "
+                "min_short <= min_piece)"
+            )
+
 
 def bridge_hidden_gaps(
     segments: Sequence[LineSegment], occluders: Sequence[np.ndarray], config: BridgeConfig = BridgeConfig()
@@ -719,6 +736,17 @@ class JunctionConfig:
     diverge_deg: tuple[float, float] = (10.0, 45.0)
     meet: float = 0.4
     min_length: float = 2.0
+
+    def __post_init__(self) -> None:
+        lo, hi = self.diverge_deg
+        if not (
+            self.overshoot >= 0.0 and self.meet >= 0.0 and self.min_length >= 0.0 and 0.0 <= lo < hi <= 90.0
+        ):
+            raise ValueError(
+                f"bad junction config: overshoot={self.overshoot}, meet={self.meet}, "
+                f"min_length={self.min_length}, diverge_deg={self.diverge_deg} (each >= 0; diverge_deg "
+                "(min, max) with 0 <= min < max <= 90)"
+            )
 
 
 def trim_overshoots(

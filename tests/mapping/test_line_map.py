@@ -395,3 +395,21 @@ def test_the_blur_of_a_double_line_is_dropped_and_hatching_is_kept():
     assert drop_pair_blurs([*pair, blur], PairBlurConfig(max_offset=0.0)) == [*pair, blur]
     with pytest.raises(ValueError, match="pair blur"):
         PairBlurConfig(cover=0.0)
+
+
+def test_readout_configs_refuse_values_that_mean_nothing():
+    from mapping.line_map import BridgeConfig, JunctionConfig
+
+    for bad in (
+        dict(overshoot=-1.0),
+        dict(diverge_deg=(45.0, 10.0)),
+        dict(diverge_deg=(0.0, 120.0)),
+        dict(meet=float("nan")),
+    ):
+        with pytest.raises(ValueError, match="junction config"):
+            JunctionConfig(**bad)
+    for bad in (dict(end_reach=-0.5), dict(min_short=1.0), dict(end_min_length=float("nan"))):
+        with pytest.raises(ValueError, match="hidden-gap config"):
+            BridgeConfig(**bad)
+    JunctionConfig(overshoot=0.0)  # 0: no end is cut back
+    BridgeConfig(end_reach=0.0)  # 0: no end is carried on

@@ -52,6 +52,8 @@ EXPECTED = {
     "robot_waypoint_string.toml": "route.waypoints.1.0",
     # scenarios (spr run)
     "scenario_bev_nan.toml": "stack.perception.bev_far",
+    "scenario_covered_longer_than_cover.toml": "stack.mapping.covered",
+    "scenario_junction_overshoot_negative.toml": "overshoot=-1.0",
     "scenario_camera_looks_up.toml": "robot.sensors.cameras.0.mount",
     "scenario_camera_mount_nan.toml": "robot.sensors.cameras.0.mount.pitch_deg",
     "scenario_camera_no_lens.toml": "robot.sensors.cameras.0.distortion",
