@@ -417,6 +417,16 @@ class BridgeConfig:
             )
 
 
+def _geometry(segs: Sequence[LineSegment]) -> tuple[np.ndarray, ...]:
+    """(p0, p1, length, u, normal) of ``segs`` as arrays: the ends (N,2) [m], the lengths (N,), the unit
+    directions and their left normals (N,2) (a zero-length segment's direction is zero)."""
+    p0 = np.array([sg.p0 for sg in segs], dtype=float).reshape(-1, 2)
+    p1 = np.array([sg.p1 for sg in segs], dtype=float).reshape(-1, 2)
+    length = np.linalg.norm(p1 - p0, axis=1)
+    u = (p1 - p0) / np.maximum(length, 1e-9)[:, None]
+    return p0, p1, length, u, np.column_stack((-u[:, 1], u[:, 0]))
+
+
 def bridge_hidden_gaps(
     segments: Sequence[LineSegment], occluders: Sequence[np.ndarray], config: BridgeConfig = BridgeConfig()
 ) -> list[LineSegment]:
@@ -438,11 +448,8 @@ def bridge_hidden_gaps(
     if len(segs) < 2 or not polys:
         return segs
     c = config
-    p0 = np.array([s.p0 for s in segs], dtype=float)
-    p1 = np.array([s.p1 for s in segs], dtype=float)
-    length = np.linalg.norm(p1 - p0, axis=1)
+    p0, p1, length, d, _ = _geometry(segs)
     ok = length >= c.min_short
-    d = (p1 - p0) / np.maximum(length, 1e-12)[:, None]
     hidden = shapely.union_all(shapely.polygons(polys))
     lines = shapely.linestrings(np.stack([p0, p1], axis=1))
     tree = shapely.STRtree(lines)
@@ -511,11 +518,8 @@ def extend_hidden_ends(
     if len(segs) < 2 or not polys or c.end_reach <= 0.0:
         return segs
     hidden = shapely.union_all(shapely.polygons(polys))
-    p0 = np.array([sg.p0 for sg in segs], dtype=float)
-    p1 = np.array([sg.p1 for sg in segs], dtype=float)
-    length = np.maximum(np.linalg.norm(p1 - p0, axis=1), 1e-9)
-    u = (p1 - p0) / length[:, None]
-    nrm = np.column_stack((-u[:, 1], u[:, 0]))
+    p0, p1, length, u, nrm = _geometry(segs)
+    length = np.maximum(length, 1e-9)
     sin_min = np.sin(np.radians(30.0))
     out = []
     for i, sg in enumerate(segs):
@@ -658,9 +662,7 @@ def drop_covered(
     c = config
     if c.max_length <= 0.0 or len(segs) < 2:
         return segs
-    p0 = np.array([sg.p0 for sg in segs], dtype=float)
-    p1 = np.array([sg.p1 for sg in segs], dtype=float)
-    length = np.linalg.norm(p1 - p0, axis=1)
+    p0, p1, length, _, _ = _geometry(segs)
     long_ = length >= c.min_other
     if not long_.any():
         return segs
@@ -690,10 +692,7 @@ def drop_pair_blurs(
     c = config
     if c.max_offset <= 0.0 or len(segs) < 3:
         return segs
-    p0 = np.array([sg.p0 for sg in segs], dtype=float)
-    p1 = np.array([sg.p1 for sg in segs], dtype=float)
-    length = np.linalg.norm(p1 - p0, axis=1)
-    u = (p1 - p0) / np.maximum(length, 1e-9)[:, None]
+    p0, p1, length, u, _ = _geometry(segs)
     cos_gate = np.cos(np.radians(c.angle_deg))
     out = []
     for i, sg in enumerate(segs):
@@ -767,11 +766,8 @@ def trim_overshoots(
     if len(segs) < 3:
         return segs
     c = config
-    p0 = np.array([sg.p0 for sg in segs], dtype=float)
-    p1 = np.array([sg.p1 for sg in segs], dtype=float)
-    length = np.maximum(np.linalg.norm(p1 - p0, axis=1), 1e-9)
-    u = (p1 - p0) / length[:, None]
-    nrm = np.column_stack((-u[:, 1], u[:, 0]))
+    p0, p1, length, u, nrm = _geometry(segs)
+    length = np.maximum(length, 1e-9)
     half = np.array([sg.width for sg in segs]) / 2
     sin_min = np.sin(np.radians(c.angle_deg))
     cos_lo, cos_hi = np.cos(np.radians(c.diverge_deg[1])), np.cos(np.radians(c.diverge_deg[0]))
@@ -833,11 +829,8 @@ def snap_ends(
     segs = list(segments)
     if len(segs) < 2:
         return segs
-    p0 = np.array([sg.p0 for sg in segs], dtype=float)
-    p1 = np.array([sg.p1 for sg in segs], dtype=float)
-    length = np.maximum(np.linalg.norm(p1 - p0, axis=1), 1e-9)
-    u = (p1 - p0) / length[:, None]
-    nrm = np.column_stack((-u[:, 1], u[:, 0]))
+    p0, p1, length, u, nrm = _geometry(segs)
+    length = np.maximum(length, 1e-9)
     half = np.array([sg.width for sg in segs]) / 2
     r = config.reach
     sin_min = np.sin(np.radians(config.angle_deg))
