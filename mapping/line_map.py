@@ -427,6 +427,17 @@ def _geometry(segs: Sequence[LineSegment]) -> tuple[np.ndarray, ...]:
     return p0, p1, length, u, np.column_stack((-u[:, 1], u[:, 0]))
 
 
+def _along_to_lines(e, w, p0, u, nrm, crossing):
+    """From point ``e`` along unit ``w``: the distance [m] to each line's centre line, the point where it
+    is met and that point's position along the line (from its p0), and where that is defined (``crossing``:
+    the lines that cross ``w`` at all; not parallel to it)."""
+    den = nrm @ w
+    ok = crossing & (np.abs(den) > 1e-9)
+    x = np.where(ok, ((p0 - e) * nrm).sum(axis=1) / np.where(ok, den, 1.0), 0.0)
+    at = e + x[:, None] * w
+    return x, at, ((at - p0) * u).sum(axis=1), ok
+
+
 def bridge_hidden_gaps(
     segments: Sequence[LineSegment], occluders: Sequence[np.ndarray], config: BridgeConfig = BridgeConfig()
 ) -> list[LineSegment]:
@@ -530,11 +541,9 @@ def extend_hidden_ends(
         cross = np.abs(u[i, 0] * u[:, 1] - u[i, 1] * u[:, 0])
         for k, e in enumerate((p0[i], p1[i])):
             w = -u[i] if k == 0 else u[i]  # outwards from this end
-            den = nrm @ w
-            ok = (cross >= sin_min) & (np.abs(den) > 1e-9) & (length >= c.end_min_length)
-            x = np.where(ok, ((p0 - e) * nrm).sum(axis=1) / np.where(ok, den, 1.0), np.inf)
-            hit = e + np.where(np.isfinite(x), x, 0.0)[:, None] * w
-            t = ((hit - p0) * u).sum(axis=1)
+            x, hit, t, ok = _along_to_lines(
+                e, w, p0, u, nrm, (cross >= sin_min) & (length >= c.end_min_length)
+            )
             ok &= (x > 0.0) & (x <= c.end_reach) & (t >= 0.0) & (t <= length)
             ok[i] = False
             if not ok.any():
@@ -778,11 +787,7 @@ def trim_overshoots(
         for k, e in enumerate((p0[i], p1[i])):
             inward = u[i] if k == 0 else -u[i]  # from this end into the line
             # where line i's centre line crosses each other line's, as a distance back from the end
-            den = nrm @ inward
-            ok = (cross >= sin_min) & (np.abs(den) > 1e-9)
-            back = np.where(ok, -((e - p0) * nrm).sum(axis=1) / np.where(ok, den, 1.0), 0.0)
-            at = e + back[:, None] * inward
-            t = ((at - p0) * u).sum(axis=1)
+            back, at, t, ok = _along_to_lines(e, inward, p0, u, nrm, cross >= sin_min)
             ok &= (back > half + c.reach) & (back <= c.overshoot) & (back < 0.5 * length[i])
             ok &= (t >= -c.reach) & (t <= length + c.reach) & (length >= c.min_length)
             ok[i] = False

@@ -930,11 +930,12 @@ def _extend_rows(lines: _Lines, found, cfg: SpotConfig) -> _Lines:
     for a in lone:
         nrm = np.array([-d[a, 1], d[a, 0]])
         cross = list(crossings(a))
+        at_t = [x[-1] for x in cross]  # where along ``a`` each crossing line crosses it
         for c, at, square, sin_th, lean, tc in cross:
             # the entrance end (both ends, for a separator through a back line) is open: a line that spans
             # the gap between two others is no separator
             ends = [e for e in (0.0, float(ln[a])) if abs(e - tc) > cfg.end_snap]
-            if any(abs(e - x[5]) <= cfg.end_snap for e in ends for x in cross):
+            if any(abs(e - t) <= cfg.end_snap for e in ends for t in at_t):
                 continue
             dc = d[c]
             runs = []  # per end of the crossing line: (its overhang less the lean, across a), along it
