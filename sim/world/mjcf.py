@@ -38,6 +38,16 @@ VEHICLE_CLEARANCE = 0.12
 """[m] vehicle body box bottom above the ground"""
 PLATE_SIZE = (0.52, 0.12, 0.006)
 """[m] licence plate width, height, thickness"""
+GROUND_GRID = 5.0
+"""[m] side of the squares the ground plane is drawn as (a plane geom's third size) in a world lit by
+directional lights only (sun, head light). MuJoCo draws a plane as a grid of such squares, up to 200 a
+side, and lights it per vertex; a directional light lights a flat plane alike at every vertex, so the images
+of a 5 m grid differ from those of a fine one by a colour level or two and the depth by under a millimetre,
+while on a CPU renderer (llvmpipe) the 200 × 200 squares of a fine grid cost about half of a camera frame.
+Much larger squares lose precision over a camera's near range."""
+GROUND_GRID_FINE = 0.1
+"""[m] the same where the light on the ground changes across it: spot lights (lamps; a 0.5 m grid already
+differs by 14 colour levels in a lamp's pool of light) and reflective floors (garage, wet ground)"""
 
 LINE_RGB = PAINT_RGB
 STATIC_RGBA = {
@@ -147,7 +157,11 @@ def world_spec(
         type=mujoco.mjtGeom.mjGEOM_PLANE,
         material="static/asphalt",
         pos=[_r((gx0 + gx1) / 2), _r((gy0 + gy1) / 2), 0.0],
-        size=[_r((gx1 - gx0) / 2), _r((gy1 - gy0) / 2), 0.1],
+        size=[
+            _r((gx1 - gx0) / 2),
+            _r((gy1 - gy0) / 2),
+            GROUND_GRID_FINE if appearance.lamps or appearance.reflectance > 0 else GROUND_GRID,
+        ],
         friction=[1.0, 0.005, 0.0001],
     )
     _add_markings(spec, lot, appearance)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import warnings
 
 import mujoco
@@ -15,7 +16,7 @@ from robot.config import RobotConfig
 from sim.world.appearance import AppearanceConfig, preset, resolve_appearance
 from sim.world.groundtruth import groundtruth_collection
 from sim.world.lot import LotConfig, generate_lot
-from sim.world.mjcf import MARKING_GROUP, MARKING_TOP, world_spec
+from sim.world.mjcf import GROUND_GRID, GROUND_GRID_FINE, MARKING_GROUP, MARKING_TOP, world_spec
 
 LAYOUTS = ["perpendicular", "angled", "parallel", "cluster2x2", "mixed"]
 PROJ = LocalProjection(43.4723, -80.5449)
@@ -245,3 +246,42 @@ def test_randomised_worlds_compile_with_their_lamps_ceiling_and_decorations(ligh
         assert model.geom_group[g] == MARKING_GROUP and model.geom_contype[g] == 0
         assert mapper.geom_class[g] == LabelClass.MARKING
     assert not any(m.id.startswith("deco") for m in lot.markings)  # paint, but not ground-truth lines
+
+
+def test_coarse_ground_grid_renders_the_fine_grids_images():
+    """In sunlight the ground plane drawn as 5 m squares gives the 0.1 m grid's images within a colour
+    level or two and its depth within a millimetre; lamps and a reflective floor keep the fine grid (their
+    light on the ground is computed per vertex)."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from sim.sensors.camera import CameraSensor
+
+    app = AppearanceConfig(texture_px_per_m=8.0)
+    cfg = RobotConfig()
+    frames = []
+    for grid in (GROUND_GRID_FINE, GROUND_GRID):
+        _, appearance, spec = _build("perpendicular", 2, app=app)
+        ground = spec.geom("static/ground/0")
+        assert ground.size[2] == GROUND_GRID
+        ground.size[2] = grid
+        model = spec.compile()
+        data = mujoco.MjData(model)
+        mujoco.mj_forward(model, data)
+        for cam_cfg in cfg.sensors.cameras:
+            cam = CameraSensor(model, cam_cfg.model_copy(update={"noise_std": 0.0}), np.random.default_rng(0))
+            try:
+                rgb, depth = cam.render_rgbd(data)
+            finally:
+                cam.close()
+            frames.append((rgb.astype(int), depth))
+    n = len(frames) // 2
+    for (rgb0, d0), (rgb1, d1) in zip(frames[:n], frames[n:]):
+        assert np.abs(rgb1 - rgb0).max() <= 2 and np.abs(rgb1 - rgb0).mean() < 0.2
+        valid = (d0 > 0) & (d0 < 12.0)
+        assert valid.mean() > 0.5 and np.abs(d1 - d0)[valid].max() < 1e-3
+    for fine in (
+        AppearanceConfig(texture_px_per_m=4.0, lighting=("night",), lighting_weights=None),
+        AppearanceConfig(texture_px_per_m=4.0, ground=("garage",), ground_weights=None),
+    ):
+        _, appearance, spec = _build(app=fine, robot=False)
+        assert appearance.lamps or appearance.reflectance > 0.0
+        assert spec.geom("static/ground/0").size[2] == GROUND_GRID_FINE
