@@ -122,6 +122,8 @@ ODOMETRY_KINDS = {
 }
 
 _X, _Y, _YAW, _V, _B = range(5)
+_EYE5 = np.eye(5)
+_EYE5.flags.writeable = False  # copied, never changed
 
 
 class EkfConfig(BaseModel):
@@ -391,7 +393,7 @@ class DeadReckoningEKF:
             return
         c = self.config
         x, y, yaw, v, b = self._kf.x
-        F = np.eye(5)
+        F = _EYE5.copy()
         if yaw_rate is not None:
             w = yaw_rate - b
             dw_dv, dw_db = 0.0, -1.0
@@ -423,15 +425,14 @@ class DeadReckoningEKF:
         F[2, 3], F[2, 4] = dw_dv * dt, dw_db * dt
         # Process noise: yaw-rate input noise through G = d f / d w, plus random walks.
         G = np.array([-v * sm * 0.5 * dt * dt, v * cm * 0.5 * dt * dt, dt, 0.0, 0.0])
-        Q = np.outer(G, G) * q_w
-        Q += np.diag(
-            [
-                c.walk**2 * dt,
-                c.walk**2 * dt,
-                c.yaw_walk**2 * dt,
-                c.accel_std**2 * dt,
-                (c.gyro_bias_walk**2 * dt) if yaw_rate is not None else 0.0,
-            ]
+        Q = G[:, None] * G
+        Q *= q_w
+        Q.reshape(-1)[::6] += (  # the diagonal
+            c.walk**2 * dt,
+            c.walk**2 * dt,
+            c.yaw_walk**2 * dt,
+            c.accel_std**2 * dt,
+            (c.gyro_bias_walk**2 * dt) if yaw_rate is not None else 0.0,
         )
         self._kf.F = F
         self._kf.P = F @ self._kf.P @ F.T + Q
@@ -451,7 +452,7 @@ class DeadReckoningEKF:
             r = wrap_angle(r)
         dx = K * r
         self._kf.x = self._kf.x + dx
-        A = np.eye(5)
+        A = _EYE5.copy()
         A[:, j] -= K
         self._kf.P = A @ P @ A.T + np.outer(K, K) * var
         return float(dx[j])

@@ -16,6 +16,7 @@ from pydantic import Field
 
 from perception.geometry import Pose2, drop_repeated_points, wrap_angle
 from robot.config import Strict
+from robot.kinematics import clamp
 
 __all__ = [
     "FollowerConfig",
@@ -253,15 +254,13 @@ class PurePursuit:
     def steer(self, pose: Pose2, v: float, path: Path, s_hint: float | None = None) -> SteerCommand:
         c = self.cfg
         proj = path.project((pose.x, pose.y), s_hint, c.projection_window)
-        ld = float(np.clip(c.lookahead_min + c.lookahead_gain * abs(v), c.lookahead_min, c.lookahead_max))
+        ld = min(max(c.lookahead_min + c.lookahead_gain * abs(v), c.lookahead_min), c.lookahead_max)
         target = path.point_at(proj.s + ld)
         local = pose.inverse_transform_points(target[None])[0]
         dist = float(np.hypot(*local))
         alpha = math.atan2(local[1], local[0])
         delta = math.atan2(2.0 * self.L * math.sin(alpha), max(dist, 1e-6))
-        return SteerCommand(
-            float(np.clip(delta, -self.max_steer, self.max_steer)), proj.s, proj.cross_track, target
-        )
+        return SteerCommand(clamp(delta, self.max_steer), proj.s, proj.cross_track, target)
 
 
 class Stanley:
@@ -285,9 +284,7 @@ class Stanley:
         delta = psi_e + math.atan2(-c.stanley_gain * front.cross_track, abs(v) + c.stanley_softening)
         if c.curvature_feedforward:
             delta += math.atan(self.L * front.curvature)
-        return SteerCommand(
-            float(np.clip(delta, -self.max_steer, self.max_steer)), rear.s, rear.cross_track, front.point
-        )
+        return SteerCommand(clamp(delta, self.max_steer), rear.s, rear.cross_track, front.point)
 
 
 def make_follower(cfg: FollowerConfig, wheelbase: float, max_steer: float) -> Follower:

@@ -85,6 +85,12 @@ class BicycleInput:
             raise ValueError("BicycleInput needs exactly one of v and accel")
 
 
+def clamp(value: float, limit: float) -> float:
+    """``value`` limited to [-limit, limit] (NaN stays NaN), as a float: the per-tick limits of speed and
+    steering, where a numpy call costs more than the arithmetic."""
+    return float(min(max(value, -limit), limit))
+
+
 def curvature_from_steer(steer: float, wheelbase: float) -> float:
     """Path curvature [1/m] of the rear axle for a bicycle steering angle [rad]."""
     return math.tan(steer) / wheelbase

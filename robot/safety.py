@@ -66,7 +66,7 @@ from pydantic import Field
 from robot.config import RobotConfig, Strict
 from robot.hal import ActuatorCommand, DriveMode, FaultLog, LaserScan, SensorFrame
 from robot.health import HealthConfig, Requirement, SensorMonitor
-from robot.kinematics import speed_from_rpm
+from robot.kinematics import clamp, speed_from_rpm
 
 __all__ = [
     "SafeSetpoints",
@@ -349,16 +349,16 @@ class SafetyLayer:
         speed, steer = self._sp if self._sp is not None else (0.0, 0.0)
         degraded = self._degraded_mode(now)
         if degraded:
-            speed = float(np.clip(speed, -self.p.degraded_speed, self.p.degraded_speed))
+            speed = clamp(speed, self.p.degraded_speed)
         limited = abs(speed) > c.max_speed
         if limited and not self._limited:
             self.log.add(
                 now, "safety", f"speed limit: set-point {speed:.2f} m/s clipped to {c.max_speed:.2f}"
             )
         self._limited = limited
-        speed = float(np.clip(speed, -c.max_speed, c.max_speed))
+        speed = clamp(speed, c.max_speed)
         max_steer = self.cfg.geometry.max_steer
-        steer = float(np.clip(steer, -max_steer, max_steer))
+        steer = clamp(steer, max_steer)
         over = abs(self._speed) > c.max_speed + self.p.overspeed_margin
         if over and not self._overspeed:
             self.log.add(now, "safety", f"overspeed: measured {self._speed:.2f} m/s")

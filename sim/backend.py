@@ -52,6 +52,9 @@ VESC_RPM_KP = 0.02
 """[A/rpm] proportional gain of the VESC's own speed loop (RPM mode)."""
 VESC_RPM_KI = 0.2
 """[A/(rpm s)] integral gain of the VESC's own speed loop (RPM mode)."""
+_WARN_BADQACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
+_WARN_BADQVEL = int(mujoco.mjtWarning.mjWARN_BADQVEL)
+_WARN_BADQPOS = int(mujoco.mjtWarning.mjWARN_BADQPOS)
 
 
 class SimulationUnstable(RuntimeError):
@@ -126,6 +129,10 @@ class SimRobot:
         self.model.opt.timestep = physics_dt
         self.model.opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
         self.data = mujoco.MjData(self.model)
+        # views into the data checked after every physics chunk (a field read through the bindings costs
+        # several µs each time)
+        self._warnings = self.data.warning.number
+        self._qpos = self.data.qpos
         self.physics_dt = float(physics_dt)
         self.origin = (float(origin[0]), float(origin[1]))
         m = self.model
@@ -309,14 +316,9 @@ class SimRobot:
         self.data.ctrl[self._act_steer] = min(max(pwm, -1.0), 1.0) if math.isfinite(pwm) else 0.0
 
     def _check_stable(self) -> None:
-        d = self.data
-        w = mujoco.mjtWarning
-        bad = (
-            d.warning[w.mjWARN_BADQACC].number
-            + d.warning[w.mjWARN_BADQVEL].number
-            + d.warning[w.mjWARN_BADQPOS].number
-        )
-        if bad > 0 or not np.all(np.isfinite(d.qpos)):
+        n = self._warnings
+        bad = n[_WARN_BADQACC] + n[_WARN_BADQVEL] + n[_WARN_BADQPOS]
+        if bad > 0 or not np.isfinite(self._qpos).all():
             raise SimulationUnstable(
                 f"physics diverged at t={self.clock():.3f} s (bad qacc / non-finite state); "
                 f"check physics_dt={self.physics_dt} and the model"
