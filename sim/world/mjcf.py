@@ -43,8 +43,7 @@ GROUND_GRID = 5.0
 directional lights only (sun, head light). MuJoCo draws a plane as a grid of such squares, up to 200 a
 side, and lights it per vertex; a directional light lights a flat plane alike at every vertex, so the images
 of a 5 m grid differ from those of a fine one by a colour level or two and the depth by under a millimetre,
-while on a CPU renderer (llvmpipe) the 200 × 200 squares of a fine grid cost about half of a camera frame.
-Much larger squares lose precision over a camera's near range."""
+while on a CPU renderer (llvmpipe) the 200 × 200 squares of a fine grid cost about half of a camera frame."""
 GROUND_GRID_FINE = 0.1
 """[m] the same where the light on the ground changes across it: spot lights (lamps; a 0.5 m grid already
 differs by 14 colour levels in a lamp's pool of light) and reflective floors (garage, wet ground)"""
