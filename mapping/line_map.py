@@ -13,6 +13,10 @@ in which observations arrive, up to the gates):
   outermost one (of the ``END_KEEP`` outermost kept), projected onto the merged line. The views that
   saw the end scatter about it, and their outermost one alone would overshoot it by twice their spread;
   views that cut the line short (the image's edge, a car in front) end well inside it and drop out.
+  That median of the outermost views still lies outwards of the end by about their spread (2–3 cm).
+  Where perception says which views saw the paint's end itself (``LineSegment.seen``: bare ground
+  beyond it), the end is the median of those views' endpoints within ``SEEN_WINDOW`` of that first
+  estimate, when there are at least ``SEEN_MIN`` of them: an estimate without the outward bias.
 
 A merged segment is re-indexed (delete + insert). Each update touches only the R-tree neighbourhood
 of the new segment, so its cost does not grow with the map (``bench_line_map`` measures it).
@@ -22,7 +26,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import shapely
@@ -67,11 +71,23 @@ END_KEEP = 12
 END_BAND = 0.12
 """[m] the observed endpoints this close to the outermost one make a segment's end (their median)"""
 
+SEEN_KEEP = 96
+"""observed endpoints kept at each end of a map segment among those whose view saw the paint end there
+(spread evenly over them when there are more)"""
+
+SEEN_WINDOW = 0.25
+"""[m] the seen endpoints this close to an end's outermost-views estimate make the end (their median): the
+paint's end seen from every side, not the end of a worn piece short of it"""
+
+SEEN_MIN = 3
+"""seen endpoints an end needs before their median replaces the outermost-views estimate"""
+
 
 @dataclass
 class _Track:
-    """Sufficient statistics of one map segment (support-weighted sums) and its outermost observed
-    endpoints at each end (raw points, not projected; at most ``END_KEEP`` each)."""
+    """Sufficient statistics of one map segment (support-weighted sums), its outermost observed
+    endpoints at each end (raw points, not projected; at most ``END_KEEP`` each) and the observed
+    endpoints whose view saw the paint end there (at most ``SEEN_KEEP`` each)."""
 
     w: float  # Σ support
     sm: np.ndarray  # Σ w * midpoint (2,)
@@ -81,10 +97,17 @@ class _Track:
     hi: np.ndarray  # (k,2) at the high end
     sy: float = 0.0  # Σ w * yellow over the observations that measured a colour
     wy: float = 0.0  # Σ w over them
+    lo_seen: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (k,2) seen endpoints, low end
+    hi_seen: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # at the high end
 
     @staticmethod
     def from_points(
-        p0: np.ndarray, p1: np.ndarray, width: float, support: float, yellow: float = -1.0
+        p0: np.ndarray,
+        p1: np.ndarray,
+        width: float,
+        support: float,
+        yellow: float = -1.0,
+        seen: tuple[bool, bool] = (False, False),
     ) -> _Track:
         d = p1 - p0
         th = np.arctan2(d[1], d[0])
@@ -99,9 +122,12 @@ class _Track:
             np.array([p1], dtype=float),
             w * float(yellow) if coloured else 0.0,
             w if coloured else 0.0,
+            np.array([p0], dtype=float) if seen[0] else np.zeros((0, 2)),
+            np.array([p1], dtype=float) if seen[1] else np.zeros((0, 2)),
         )
         if (p1 - p0) @ t.direction() < 0:  # lo is the low end along the direction
             t.lo, t.hi = t.hi, t.lo
+            t.lo_seen, t.hi_seen = t.hi_seen, t.lo_seen
         return t
 
     @property
@@ -121,8 +147,8 @@ class _Track:
         """(2,2) endpoints on the merged line: at each end the median of the observed endpoints near the
         outermost one, projected (see the module doc)."""
         c, d = self.centre(), self.direction()
-        lo = -_end_cluster(-((self.lo - c) @ d))
-        hi = _end_cluster((self.hi - c) @ d)
+        lo = -_seen_end(-((self.lo_seen - c) @ d), _end_cluster(-((self.lo - c) @ d)))
+        hi = _seen_end((self.hi_seen - c) @ d, _end_cluster((self.hi - c) @ d))
         return np.array([c + lo * d, c + hi * d])
 
     def bbox(self) -> tuple[float, float, float, float]:
@@ -142,14 +168,17 @@ class _Track:
             self.wy + other.wy,
         )
         c, d = t.centre(), t.direction()
-        lo, hi = [], []
+        lo, hi, lo_seen, hi_seen = [], [], [], []
         for tr in (self, other):  # each track's ends, by the merged direction (a reversed one swaps)
-            a, b = (tr.lo, tr.hi) if ((tr.lo - c) @ d).min() <= ((tr.hi - c) @ d).min() else (tr.hi, tr.lo)
-            lo.append(a)
-            hi.append(b)
+            same = ((tr.lo - c) @ d).min() <= ((tr.hi - c) @ d).min()
+            lo.append(tr.lo if same else tr.hi)
+            hi.append(tr.hi if same else tr.lo)
+            lo_seen.append(tr.lo_seen if same else tr.hi_seen)
+            hi_seen.append(tr.hi_seen if same else tr.lo_seen)
         lo_pts, hi_pts = np.vstack(lo), np.vstack(hi)
         t.lo = lo_pts[np.argsort((lo_pts - c) @ d, kind="stable")][:END_KEEP]
         t.hi = hi_pts[np.argsort(-((hi_pts - c) @ d), kind="stable")][:END_KEEP]
+        t.lo_seen, t.hi_seen = _thinned(np.vstack(lo_seen)), _thinned(np.vstack(hi_seen))
         return t
 
     def segment(self) -> LineSegment:
@@ -168,6 +197,21 @@ def _end_cluster(t: np.ndarray) -> float:
     """The end [m] along a line from endpoint positions ``t`` at its high end: the median of those
     within ``END_BAND`` of the outermost."""
     return float(np.median(t[t >= t.max() - END_BAND]))
+
+
+def _seen_end(t: np.ndarray, first: float) -> float:
+    """The end [m] along a line at its high end from the positions ``t`` of the endpoints whose views saw
+    the paint end: their median within ``SEEN_WINDOW`` of the outermost views' estimate ``first``, or
+    ``first`` when fewer than ``SEEN_MIN`` lie there."""
+    near = t[np.abs(t - first) <= SEEN_WINDOW]
+    return float(np.median(near)) if len(near) >= SEEN_MIN else first
+
+
+def _thinned(pts: np.ndarray) -> np.ndarray:
+    """At most ``SEEN_KEEP`` of the (k,2) points, spread evenly over them (in their order)."""
+    if len(pts) <= SEEN_KEEP:
+        return pts
+    return pts[np.linspace(0, len(pts) - 1, SEEN_KEEP).round().astype(int)]
 
 
 def _gates_pass(a: _Track, b: _Track, cos_gate: float, offset_gate: float, gap_gate: float) -> bool:
@@ -276,7 +320,7 @@ class LineMap:
             if not np.all(np.isfinite(pts)) or np.hypot(*(pts[1] - pts[0])) <= 1e-6:
                 out.append(-1)
                 continue
-            track = _Track.from_points(pts[0], pts[1], seg.width, seg.support, seg.yellow)
+            track = _Track.from_points(pts[0], pts[1], seg.width, seg.support, seg.yellow, seg.seen)
             keep = -1
             while True:  # merge until the grown segment associates with nothing more
                 x0, y0, x1, y1 = track.bbox()
@@ -341,6 +385,8 @@ class LineMap:
                     "hi": t.hi.tolist(),
                     "sy": t.sy,
                     "wy": t.wy,
+                    "lo_seen": t.lo_seen.tolist(),
+                    "hi_seen": t.hi_seen.tolist(),
                 }
                 for i, t in sorted(self._tracks.items())
             ],
@@ -361,6 +407,8 @@ class LineMap:
                 np.asarray(s.get("hi", s.get("ends", [[0.0, 0.0]] * 2)[1:]), float).reshape(-1, 2),
                 float(s.get("sy", 0.0)),
                 float(s.get("wy", 0.0)),
+                np.asarray(s.get("lo_seen", []), float).reshape(-1, 2),
+                np.asarray(s.get("hi_seen", []), float).reshape(-1, 2),
             )
             m._tracks[int(s["id"])] = t
             m._bbox[int(s["id"])] = m._padded_bbox(t)

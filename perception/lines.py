@@ -12,8 +12,8 @@ from dataclasses import dataclass, replace
 import cv2
 import numpy as np
 
-from perception.camera import BevSpec
-from perception.types import LineSegment
+from perception.camera import BevSpec, project_points
+from perception.types import LineSegment, SegClass
 
 
 @dataclass(frozen=True)
@@ -186,6 +186,59 @@ def pull_ends(segments: list[LineSegment], intr, mount, share: float = 0.5) -> l
         replace(s, p0=(float(a[0]), float(a[1])), p1=(float(b[0]), float(b[1])))
         for s, a, b in zip(segments, q0, q1)
     ]
+
+
+SEEN_BEYOND = (0.1, 0.2)
+"""[m] how far beyond a line's end the ground is looked at (:func:`mark_seen_ends`): past the blur of the
+paint's edge, within a stall line's spacing"""
+
+
+def mark_seen_ends(
+    segments: list[LineSegment],
+    mask: np.ndarray,
+    intr,
+    mount,
+    bev: BevSpec,
+    beyond: tuple[float, ...] = SEEN_BEYOND,
+) -> list[LineSegment]:
+    """``segments`` (``base_link``) with ``seen`` set for each end: True where the points ``beyond`` [m]
+    past it along the line lie inside the bird's-eye region ``bev`` and inside the image, and the ``mask``
+    (``SegClass``, camera ``intr``/``mount`` at its resolution) labels them all ground.
+
+    Every frame's end of a line is where the paint stops in view, and most frames see less than the
+    whole line: the image edge, the bird's-eye region's edge or a parked car cuts it. Only an end with
+    bare ground beyond it is the paint's own end; the map estimates an end from such observations
+    (:class:`mapping.line_map.LineMap`) instead of from the outermost ones, which are biased outwards
+    by the noise of every observation."""
+    if not segments:
+        return []
+    mask = np.asarray(mask)
+    h, w = mask.shape[:2]
+    p0 = np.array([s.p0 for s in segments], float)
+    p1 = np.array([s.p1 for s in segments], float)
+    u = (p1 - p0) / np.maximum(np.linalg.norm(p1 - p0, axis=1), 1e-12)[:, None]
+    d = np.asarray(beyond, float)
+    # (2N, K, 2) points beyond each end: p0 backwards, p1 forwards
+    ends = np.concatenate((p0, p1))
+    out_dir = np.concatenate((-u, u))
+    pts = ends[:, None, :] + d[None, :, None] * out_dir[:, None, :]
+    flat = pts.reshape(-1, 2)
+    inside = (
+        (flat[:, 0] >= bev.x_min)
+        & (flat[:, 0] <= bev.x_max)
+        & (flat[:, 1] >= bev.y_min)
+        & (flat[:, 1] <= bev.y_max)
+    )
+    uv = project_points(np.column_stack((flat, np.zeros(len(flat)))), intr, mount)
+    ok = inside & np.all(np.isfinite(uv), axis=1)
+    ok &= (uv[:, 0] >= 0) & (uv[:, 0] < w) & (uv[:, 1] >= 0) & (uv[:, 1] < h)
+    ground = np.zeros(len(flat), bool)
+    iu = np.where(ok, uv[:, 0], 0).astype(int)
+    iv = np.where(ok, uv[:, 1], 0).astype(int)
+    ground[ok] = mask[iv[ok], iu[ok]] == SegClass.GROUND
+    seen = ground.reshape(len(ends), len(d)).all(axis=1)
+    n = len(segments)
+    return [replace(s, seen=(bool(a), bool(b))) for s, a, b in zip(segments, seen[:n], seen[n:])]
 
 
 YELLOW_CHROMA = (0.12, 0.40)

@@ -5,8 +5,9 @@ optional detectors are plugged in, vehicle footprints and laser guidelines) out,
 marking pixels on raised surfaces are dropped) -> IPM -> filter -> detect (PPHT)
 -> cluster -> refine (re-fit each clustered line on the full-resolution BEV, take the half image pixel the
 BEV adds past each end off it, then join lines that meet at their centre-line intersection) -> colour
-(white or yellow, from the image's paint pixels along each line) -> (laser guidelines). Each stage's
-wall time [s] is in ``timing``.
+(white or yellow, from the image's paint pixels along each line) -> ends (which ends have bare ground
+beyond them in the mask: the paint's own ends, not cut by the view or a car) -> (laser guidelines). Each
+stage's wall time [s] is in ``timing``.
 
 The optional slots take any object with a ``detect`` method (``VehicleDetector``, ``GuidelineExtractor``
 below); without them the pipeline returns no footprints / guidelines.
@@ -37,6 +38,7 @@ from perception.lines import (
     HoughConfig,
     detect_fragments,
     fragment_components,
+    mark_seen_ends,
     paint_colour,
     pull_ends,
     refine_lines,
@@ -330,6 +332,7 @@ class Pipeline:
         lines = clock.run("cluster", self._cluster, fragments, blobs)  # 6. pose-based line clustering
         lines = clock.run("refine", self._refine, lines, filtered, (mask_intr, mount))  # 6b. re-fit
         lines = clock.run("colour", paint_colour, lines, image, mask, intrinsics, mount, mask_intr)  # 6c.
+        lines = clock.run("ends", mark_seen_ends, lines, mask, mask_intr, mount, spec)  # 6d. ends seen
         guidelines = clock.run("guidelines", self._guidelines, scan)  # 7. laser guidelines
         clock.timing["total"] = sum(clock.timing.values())
         return PerceptionResult(tuple(lines), footprints, guidelines, mask, filtered, fragments, clock.timing)

@@ -23,7 +23,9 @@ class SegClass(IntEnum):
 class LineSegment:
     """One painted line: centre-line endpoints p0, p1 (x, y) [m] in ``frame``; paint width [m];
     support = how many detections (Hough fragments or map observations) back it; yellow = how yellow
-    its paint looked, 0 (white) … 1 (yellow), -1 when no image saw it."""
+    its paint looked, 0 (white) … 1 (yellow), -1 when no image saw it; seen = whether the frame it came
+    from showed bare ground just beyond p0 and beyond p1 (the paint ends there, rather than the view, the
+    bird's-eye region or something in front of it), False where that is not known."""
 
     p0: tuple[float, float]
     p1: tuple[float, float]
@@ -31,6 +33,7 @@ class LineSegment:
     support: int = 1
     frame: str = "base_link"
     yellow: float = -1.0
+    seen: tuple[bool, bool] = (False, False)
 
     @property
     def color(self) -> str:

@@ -373,6 +373,32 @@ def test_map_ends_are_the_views_that_saw_them_not_the_outermost_one():
     assert back[0].p0 == pytest.approx(seg.p0) and back[0].p1 == pytest.approx(seg.p1)
 
 
+def test_map_ends_seen_by_their_views_are_their_median_without_the_outward_bias():
+    """Sixty views of one line's end scatter 4 cm about it, sixty more cut the line short, and the far end
+    of a worn piece short of the end is seen too. From the outermost views alone the end lies outwards by
+    about their spread; from the views that saw bare ground beyond the paint (``seen``) it is their
+    median, within 2 cm, and the worn piece's end does not pull it in. The seen endpoints survive
+    serialisation."""
+    rng = np.random.default_rng(5)
+    plain, seen = LineMap(), LineMap()
+    for _ in range(60):
+        end = 5.0 + rng.normal(0.0, 0.04)
+        cut = rng.uniform(1.0, 4.0)
+        worn = 3.0 + rng.normal(0.0, 0.02)
+        plain.update([LineSegment((0.0, 0.0), (end, 0.0), frame="map")], Pose2())
+        plain.update([LineSegment((0.0, 0.0), (cut, 0.0), frame="map")], Pose2())
+        seen.update([LineSegment((0.0, 0.0), (end, 0.0), frame="map", seen=(False, True))], Pose2())
+        seen.update([LineSegment((0.0, 0.0), (cut, 0.0), frame="map")], Pose2())
+        seen.update([LineSegment((0.0, 0.0), (worn, 0.0), frame="map", seen=(False, True))], Pose2())
+    (a,) = plain.segments()
+    (b,) = seen.segments()
+    assert max(a.p0[0], a.p1[0]) - 5.0 > 0.03
+    assert abs(max(b.p0[0], b.p1[0]) - 5.0) < 0.02
+    assert min(b.p0[0], b.p1[0]) == pytest.approx(min(a.p0[0], a.p1[0]))  # no view saw the start
+    back = LineMap.from_dict(json.loads(json.dumps(seen.to_dict())))
+    assert back.items() == seen.items()
+
+
 def test_the_blur_of_a_double_line_is_dropped_and_hatching_is_kept():
     from mapping.line_map import PairBlurConfig, drop_pair_blurs
 

@@ -111,3 +111,33 @@ def test_line_ends_lose_half_a_pixel_footprint_along_their_line():
     assert a.p0[1] - 2.26 < 0.01
     (c,) = pull_ends([across], intr, mount)
     assert 0.0 < c.p0[0] + 1.5 < 0.02 and 0.0 < 2.5 - c.p1[0] < 0.02
+
+
+def test_an_end_is_seen_only_with_bare_ground_beyond_it_in_view():
+    """A side camera looking left: a line whose near end has ground beyond it and whose far end runs
+    under a car is seen at its near end only; a line that leaves the image, and one that leaves the
+    bird's-eye region, is not seen there; a mask of unknown classes sees no end."""
+    from perception.camera import project_points
+    from perception.geometry import CameraIntrinsics, Mount
+    from perception.lines import mark_seen_ends
+    from perception.types import SegClass
+
+    intr = CameraIntrinsics.from_fov(640, 480, 90.0)
+    mount = Mount(0.5, 0.26, 1.0, 0.0, np.radians(28.0), np.radians(90.0))
+    spec = BevSpec(x_min=-5.0, x_max=5.0, y_min=1.0, y_max=9.0)
+    mask = np.full((480, 640), SegClass.GROUND, np.uint8)
+    car = project_points(
+        np.array([[-0.5, 6.0, 0.0], [1.5, 6.0, 0.0], [1.5, 8.5, 0.0], [-0.5, 8.5, 0.0]]), intr, mount
+    )
+    cv2.fillPoly(mask, [np.round(car).astype(np.int32)], int(SegClass.VEHICLE))
+    under_car = LineSegment((0.5, 3.0), (0.5, 6.0))
+    off_image = LineSegment((-0.5, 4.0), (-9.0, 4.0))  # runs out of the view to the left
+    off_bev = LineSegment((2.0, 3.0), (2.0, 8.95))  # stops at the region's far edge
+    a, b, c = mark_seen_ends([under_car, off_image, off_bev], mask, intr, mount, spec)
+    assert a.seen == (True, False)
+    assert b.seen == (True, False)
+    assert c.seen == (True, False)
+    assert (a.p0, a.p1) == (under_car.p0, under_car.p1)
+    other = np.full_like(mask, SegClass.OTHER)
+    assert mark_seen_ends([under_car], other, intr, mount, spec)[0].seen == (False, False)
+    assert mark_seen_ends([], mask, intr, mount, spec) == []
