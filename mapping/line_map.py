@@ -4,7 +4,8 @@ Each segment perception reports in ``base_link`` is moved into ``map`` with the 
 over the map segments' bounding boxes finds the few map segments near it; those that pass the angle,
 perpendicular-offset and longitudinal overlap-or-gap gates are merged with it into one segment. The
 merge is a support-weighted average kept as running sums (so the result does not depend on the order
-in which observations arrive, up to the gates):
+in which observations arrive, up to the gates and, past ``SEEN_KEEP`` views that saw one end, to which of
+those are kept):
 
 - direction: the doubled-angle vector sum ``Σ w (cos 2θ, sin 2θ)`` (sign-free, so p0/p1 order is moot),
 - position: the weighted centroid ``Σ w m / Σ w`` of the observations' midpoints (on the line),
@@ -145,7 +146,8 @@ class _Track:
 
     def endpoints(self) -> np.ndarray:
         """(2,2) endpoints on the merged line: at each end the median of the observed endpoints near the
-        outermost one, projected (see the module doc)."""
+        outermost one or, where enough views saw the paint end, of theirs near it; projected (see the
+        module doc)."""
         c, d = self.centre(), self.direction()
         lo = -_seen_end(-((self.lo_seen - c) @ d), _end_cluster(-((self.lo - c) @ d)))
         hi = _seen_end((self.hi_seen - c) @ d, _end_cluster((self.hi - c) @ d))
