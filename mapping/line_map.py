@@ -144,17 +144,20 @@ class _Track:
         th = 0.5 * np.arctan2(self.s2[1], self.s2[0])
         return np.array([np.cos(th), np.sin(th)])
 
-    def endpoints(self) -> np.ndarray:
+    def endpoints(self, seen: bool = True) -> np.ndarray:
         """(2,2) endpoints on the merged line: at each end the median of the observed endpoints near the
-        outermost one or, where enough views saw the paint end, of theirs near it; projected (see the
-        module doc)."""
+        outermost one or, where enough views saw the paint end (and ``seen``), of theirs near it;
+        projected (see the module doc). The association gates and the index use ``seen=False``: which
+        observations belong to one line is decided on the extent the views covered."""
         c, d = self.centre(), self.direction()
-        lo = -_seen_end(-((self.lo_seen - c) @ d), _end_cluster(-((self.lo - c) @ d)))
-        hi = _seen_end((self.hi_seen - c) @ d, _end_cluster((self.hi - c) @ d))
-        return np.array([c + lo * d, c + hi * d])
+        lo = _end_cluster(-((self.lo - c) @ d))
+        hi = _end_cluster((self.hi - c) @ d)
+        if seen:
+            lo, hi = _seen_end(-((self.lo_seen - c) @ d), lo), _seen_end((self.hi_seen - c) @ d, hi)
+        return np.array([c - lo * d, c + hi * d])
 
     def bbox(self) -> tuple[float, float, float, float]:
-        e = self.endpoints()
+        e = self.endpoints(seen=False)
         lo, hi = e.min(axis=0), e.max(axis=0)
         return (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))
 
@@ -225,7 +228,7 @@ def _gates_pass(a: _Track, b: _Track, cos_gate: float, offset_gate: float, gap_g
     ref, oth = (a, b) if a.w >= b.w else (b, a)
     c, d = ref.centre(), ref.direction()
     n = np.array([-d[1], d[0]])
-    er, eo = ref.endpoints(), oth.endpoints()
+    er, eo = ref.endpoints(seen=False), oth.endpoints(seen=False)
     tr, to = (er - c) @ d, (eo - c) @ d
     r0, r1 = tr.min(), tr.max()
     o0, o1 = to.min(), to.max()
