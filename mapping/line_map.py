@@ -17,7 +17,9 @@ those are kept):
   That median of the outermost views still lies outwards of the end by about their spread (2–3 cm).
   Where perception says which views saw the paint's end itself (``LineSegment.seen``: bare ground
   beyond it), the end is the median of those views' endpoints within ``SEEN_WINDOW`` of that first
-  estimate, when there are at least ``SEEN_MIN`` of them: an estimate without the outward bias.
+  estimate, when there are at least ``SEEN_MIN`` of them: an estimate without the outward bias. It is
+  the read-out only: the gates and the index below use the outermost views' extent, so which
+  observations make one line does not depend on it.
 
 A merged segment is re-indexed (delete + insert). Each update touches only the R-tree neighbourhood
 of the new segment, so its cost does not grow with the map (``bench_line_map`` measures it).
