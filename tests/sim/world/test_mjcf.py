@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import os
 import warnings
 
 import mujoco
@@ -252,7 +251,6 @@ def test_coarse_ground_grid_renders_the_fine_grids_images():
     """In sunlight the ground plane drawn as 5 m squares gives the 0.1 m grid's images within a colour
     level or two and its depth within a millimetre; lamps and a reflective floor keep the fine grid (their
     light on the ground is computed per vertex)."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
     from sim.sensors.camera import CameraSensor
 
     app = AppearanceConfig(texture_px_per_m=8.0)
