@@ -37,7 +37,7 @@ from rtree import index
 
 from mapping.graph import components
 from perception.geometry import Pose2
-from perception.types import LineSegment
+from perception.types import LineSegment, segment_arrays
 
 
 @dataclass(frozen=True)
@@ -472,16 +472,6 @@ class BridgeConfig:
             )
 
 
-def _geometry(segs: Sequence[LineSegment]) -> tuple[np.ndarray, ...]:
-    """(p0, p1, length, u, normal) of ``segs`` as arrays: the ends (N,2) [m], the lengths (N,), the unit
-    directions and their left normals (N,2) (a zero-length segment's direction is zero)."""
-    p0 = np.array([sg.p0 for sg in segs], dtype=float).reshape(-1, 2)
-    p1 = np.array([sg.p1 for sg in segs], dtype=float).reshape(-1, 2)
-    length = np.linalg.norm(p1 - p0, axis=1)
-    u = (p1 - p0) / np.maximum(length, 1e-9)[:, None]
-    return p0, p1, length, u, np.column_stack((-u[:, 1], u[:, 0]))
-
-
 def _along_to_lines(e, w, p0, u, nrm, crossing):
     """From point ``e`` along unit ``w``: the distance [m] to each line's centre line, the point where it
     is met and that point's position along the line (from its p0), and where that is defined (``crossing``:
@@ -514,7 +504,7 @@ def bridge_hidden_gaps(
     if len(segs) < 2 or not polys:
         return segs
     c = config
-    p0, p1, length, d, _ = _geometry(segs)
+    p0, p1, length, d, _ = segment_arrays(segs)
     ok = length >= c.min_short
     hidden = shapely.union_all(shapely.polygons(polys))
     lines = shapely.linestrings(np.stack([p0, p1], axis=1))
@@ -584,7 +574,7 @@ def extend_hidden_ends(
     if len(segs) < 2 or not polys or c.end_reach <= 0.0:
         return segs
     hidden = shapely.union_all(shapely.polygons(polys))
-    p0, p1, length, u, nrm = _geometry(segs)
+    p0, p1, length, u, nrm = segment_arrays(segs)
     length = np.maximum(length, 1e-9)
     sin_min = np.sin(np.radians(30.0))
     out = []
@@ -726,7 +716,7 @@ def drop_covered(
     c = config
     if c.max_length <= 0.0 or len(segs) < 2:
         return segs
-    p0, p1, length, _, _ = _geometry(segs)
+    p0, p1, length, _, _ = segment_arrays(segs)
     long_ = length >= c.min_other
     if not long_.any():
         return segs
@@ -756,7 +746,7 @@ def drop_pair_blurs(
     c = config
     if c.max_offset <= 0.0 or len(segs) < 3:
         return segs
-    p0, p1, length, u, _ = _geometry(segs)
+    p0, p1, length, u, _ = segment_arrays(segs)
     cos_gate = np.cos(np.radians(c.angle_deg))
     out = []
     for i, sg in enumerate(segs):
@@ -830,7 +820,7 @@ def trim_overshoots(
     if len(segs) < 3:
         return segs
     c = config
-    p0, p1, length, u, nrm = _geometry(segs)
+    p0, p1, length, u, nrm = segment_arrays(segs)
     length = np.maximum(length, 1e-9)
     half = np.array([sg.width for sg in segs]) / 2
     sin_min = np.sin(np.radians(c.angle_deg))
@@ -889,7 +879,7 @@ def snap_ends(
     segs = list(segments)
     if len(segs) < 2:
         return segs
-    p0, p1, length, u, nrm = _geometry(segs)
+    p0, p1, length, u, nrm = segment_arrays(segs)
     length = np.maximum(length, 1e-9)
     half = np.array([sg.width for sg in segs]) / 2
     r = config.reach

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from perception.camera import BevSpec, project_points
-from perception.types import LineSegment, SegClass
+from perception.types import LineSegment, SegClass, segment_arrays
 
 
 @dataclass(frozen=True)
@@ -172,10 +172,7 @@ def pull_ends(segments: list[LineSegment], intr, mount, share: float = 0.5) -> l
     off keep their length."""
     if not segments:
         return []
-    p0 = np.array([s.p0 for s in segments], float)
-    p1 = np.array([s.p1 for s in segments], float)
-    length = np.linalg.norm(p1 - p0, axis=1)
-    u = (p1 - p0) / np.maximum(length, 1e-12)[:, None]
+    p0, p1, length, u, _ = segment_arrays(segments)
     f0 = np.nan_to_num(pixel_footprint(p0, -u, intr, mount))
     f1 = np.nan_to_num(pixel_footprint(p1, u, intr, mount))
     cut0, cut1 = share * f0, share * f1
@@ -214,9 +211,7 @@ def mark_seen_ends(
         return []
     mask = np.asarray(mask)
     h, w = mask.shape[:2]
-    p0 = np.array([s.p0 for s in segments], float)
-    p1 = np.array([s.p1 for s in segments], float)
-    u = (p1 - p0) / np.maximum(np.linalg.norm(p1 - p0, axis=1), 1e-12)[:, None]
+    p0, p1, _, u, _ = segment_arrays(segments)
     d = np.asarray(beyond, float)
     # (2N, K, 2) points beyond each end: p0 backwards, p1 forwards
     ends = np.concatenate((p0, p1))

@@ -50,6 +50,17 @@ class LineSegment:
         return float(np.arctan2(self.p1[1] - self.p0[1], self.p1[0] - self.p0[0]))
 
 
+def segment_arrays(segments) -> tuple[np.ndarray, ...]:
+    """(p0, p1, length, u, normal) of a sequence of :class:`LineSegment` as arrays: the ends (N,2) [m],
+    the lengths (N,), the unit directions p0 → p1 and their left normals (N,2) (a zero-length segment's
+    direction is zero)."""
+    p0 = np.array([sg.p0 for sg in segments], dtype=float).reshape(-1, 2)
+    p1 = np.array([sg.p1 for sg in segments], dtype=float).reshape(-1, 2)
+    length = np.linalg.norm(p1 - p0, axis=1)
+    u = (p1 - p0) / np.maximum(length, 1e-9)[:, None]
+    return p0, p1, length, u, np.column_stack((-u[:, 1], u[:, 0]))
+
+
 @dataclass(frozen=True)
 class Footprint:
     """A vehicle's oriented box on the ground: centre (x, y) [m], length/width [m] along/across
