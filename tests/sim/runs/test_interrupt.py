@@ -41,7 +41,9 @@ def test_a_signal_mid_patrol_stops_cleanly_and_keeps_the_earlier_output(tmp_path
     assert "duration_s = 120.0" in text
     scenario = tmp_path / "in" / "long.toml"
     scenario.parent.mkdir()
-    scenario.write_text(text.replace("duration_s = 120.0", "duration_s = 600.0"))
+    # laps enough that the patrol outlasts the wait for its first snapshot however fast the machine runs
+    long = text.replace("duration_s = 120.0", "duration_s = 600.0") + "\n[stack.patrol]\nlaps = 20\n"
+    scenario.write_text(long)
     out = tmp_path / "out"
     with output_dir(out, "run") as tmp:  # an earlier run's output
         (tmp / "metrics.json").write_text('{"earlier": true}\n')
